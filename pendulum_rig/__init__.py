@@ -1,0 +1,46 @@
+"""pendulum_rig: the shared base of pendulum-mhe.
+
+The physical model of the pendulum-slider rig (paper Eqs. 3-13 as corrected
+in MODEL.md), its parameters, the marker geometry, motion-capture trials and
+rig manifests, and synthetic rigs with known parameters. ``identification``
+and ``mhe`` both build on this package; it imports neither.
+"""
+
+from .errors import DataError
+from .params import (
+    PARAMETER_NAMES,
+    PRESETS,
+    NondimensionalParameters,
+    PhysicalParameters,
+    load_parameters,
+    paper_nondimensional,
+    paper_preset,
+)
+from .model import MODEL_KINDS, PHYSICAL_NAMES, Model, ModelOptions, build_model
+from .geometry import (
+    GEOMETRY_NAMES,
+    Geometry,
+    RodGeometry,
+    angle_in_plane,
+    fit_circle,
+    fit_plane,
+    plane_frame,
+    project_to_plane,
+)
+from .trial import Trial, read_trial, write_c3d, write_csv
+from .manifest import TRIAL_KINDS, Known, Rig, TrialEntry, read_rig
+from .reference import simulate_reference
+from .synth import SynthOptions, TrialSpec, simulate_rig
+
+__all__ = [
+    "DataError",
+    "PARAMETER_NAMES", "PRESETS", "NondimensionalParameters", "PhysicalParameters", "load_parameters",
+    "paper_nondimensional", "paper_preset",
+    "MODEL_KINDS", "PHYSICAL_NAMES", "Model", "ModelOptions", "build_model",
+    "GEOMETRY_NAMES", "Geometry", "RodGeometry", "angle_in_plane", "fit_circle", "fit_plane", "plane_frame",
+    "project_to_plane",
+    "Trial", "read_trial", "write_c3d", "write_csv",
+    "TRIAL_KINDS", "Known", "Rig", "TrialEntry", "read_rig",
+    "simulate_reference",
+    "SynthOptions", "TrialSpec", "simulate_rig",
+]

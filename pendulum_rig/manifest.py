@@ -1,0 +1,282 @@
+"""The rig manifest: one TOML file naming a rig's markers, encoder, priors and trials.
+
+Schema (exactly these keys; anything else is an error, so a typo never goes
+unnoticed)::
+
+    name = "bench-rig"
+    [markers]
+    pendulum = "PEND"      # marker fixed on the rigid pendulum
+    slider = "SLIDER"      # marker on the slider
+    [reference]            # optional independent angle (encoder)
+    channel = "ENCODER"    # C3D analog label or CSV column
+    unit = "rad"           # rad | deg
+    [csv]                  # only needed for CSV trials
+    length_unit = "mm"     # mm | m
+    [known]                # optional: fixed values or priors, nondimensional or physical names
+    g = 9.81
+    alpha = { value = 0.073, std = 0.005 }
+    [[trial]]
+    file = "locked_decay.c3d"   # relative to the manifest
+    kind = "locked"             # locked | slider | coupled
+
+Which markers a trial needs follows from its kind: a ``locked`` decay needs the
+pendulum marker, a ``slider`` decay (slider on the horizontal rod) and a
+``coupled`` decay the slider marker. When ``[reference]`` is given, ``locked``
+and ``coupled`` trials must carry that channel.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import DataError
+from .model import PHYSICAL_NAMES
+from .params import PARAMETER_NAMES
+from .trial import Trial, read_trial
+
+__all__ = ["Known", "TrialEntry", "Rig", "read_rig", "manifest_text", "TRIAL_KINDS", "KNOWN_NAMES", "reference_angle"]
+
+TRIAL_KINDS = ("locked", "slider", "coupled")
+#: Names a ``[known]`` entry may use: nondimensional, then physical.
+KNOWN_NAMES = tuple(dict.fromkeys(PARAMETER_NAMES + PHYSICAL_NAMES))
+_TOP_KEYS = {"name", "markers", "reference", "csv", "known", "trial"}
+_SECTION_KEYS = {
+    "markers": {"pendulum", "slider"},
+    "reference": {"channel", "unit"},
+    "csv": {"length_unit"},
+}
+_TRIAL_KEYS = {"file", "kind"}
+_ANGLE_UNITS = {"rad": 1.0, "deg": math.pi / 180.0}
+
+
+@dataclass(frozen=True)
+class Known:
+    """A ``[known]`` entry: a fixed value (``std is None``) or a Gaussian prior."""
+
+    value: float
+    std: float | None = None
+
+    @property
+    def fixed(self) -> bool:
+        return self.std is None
+
+
+@dataclass(frozen=True)
+class TrialEntry:
+    """One ``[[trial]]`` of the manifest, with its trial read from disk."""
+
+    file: Path
+    kind: str
+    trial: Trial
+
+
+@dataclass(frozen=True)
+class Rig:
+    """A validated rig manifest and its trials.
+
+    Attributes
+    ----------
+    path : Path
+        The manifest file.
+    name : str
+    pendulum_marker, slider_marker : str or None
+        Marker names (``slider_marker`` is always given).
+    reference_channel : str or None
+        Encoder channel, if any; ``reference_unit`` its unit ("rad" or "deg").
+    csv_length_unit : str
+        Unit of CSV trials' coordinates ("mm" or "m").
+    known : dict of str to Known
+    trials : tuple of TrialEntry
+    """
+
+    path: Path
+    name: str
+    pendulum_marker: str | None
+    slider_marker: str
+    reference_channel: str | None
+    reference_unit: str | None
+    csv_length_unit: str
+    known: dict
+    trials: tuple
+
+    def trials_of_kind(self, kind: str) -> list[TrialEntry]:
+        if kind not in TRIAL_KINDS:
+            raise DataError(self.path, "kind", f"one of {TRIAL_KINDS}", repr(kind))
+        return [t for t in self.trials if t.kind == kind]
+
+    def reference_angle(self, trial: Trial) -> tuple[np.ndarray, np.ndarray] | None:
+        """The encoder angle of a trial, ``(time_s (Ta,), theta_rad (Ta,))``, or None."""
+        if self.reference_channel is None:
+            return None
+        return reference_angle(trial, self.reference_channel, self.reference_unit or "rad")
+
+
+def reference_angle(trial: Trial, channel: str, unit: str = "rad") -> tuple[np.ndarray, np.ndarray]:
+    """An analog angle channel of ``trial`` in radians, ``(time_s, theta_rad)``."""
+    if unit not in _ANGLE_UNITS:
+        raise DataError(trial.source, "reference.unit", "rad or deg", repr(unit))
+    values = trial.analog(channel)
+    return np.asarray(trial.analog_time_s), np.asarray(values, dtype=float) * _ANGLE_UNITS[unit]
+
+
+def _table(doc: dict, key: str, path: Path) -> dict:
+    value = doc.get(key, {})
+    if not isinstance(value, dict):
+        raise DataError(path, f"[{key}]", "a table", type(value).__name__)
+    unknown = set(value) - _SECTION_KEYS[key]
+    if unknown:
+        raise DataError(path, f"[{key}] {', '.join(sorted(unknown))}",
+                        f"only the keys {sorted(_SECTION_KEYS[key])}", "unknown keys")
+    return value
+
+
+def _string(value, path: Path, field: str, choices: tuple[str, ...] | None = None) -> str:
+    if not isinstance(value, str) or not value.strip():
+        raise DataError(path, field, "a non-empty string", repr(value))
+    if choices is not None and value not in choices:
+        raise DataError(path, field, " | ".join(choices), repr(value))
+    return value
+
+
+def _known(doc: dict, path: Path) -> dict[str, Known]:
+    table = doc.get("known", {})
+    if not isinstance(table, dict):
+        raise DataError(path, "[known]", "a table", type(table).__name__)
+    out = {}
+    for name, entry in table.items():
+        field = f"known.{name}"
+        if name not in KNOWN_NAMES:
+            raise DataError(path, field, f"a parameter name ({', '.join(KNOWN_NAMES)})", repr(name))
+        if isinstance(entry, dict):
+            unknown = set(entry) - {"value", "std"}
+            if unknown or "value" not in entry:
+                raise DataError(path, field, "{ value = ..., std = ... } (std optional)",
+                                "keys " + ", ".join(sorted(entry)))
+            value, std = entry["value"], entry.get("std")
+        else:
+            value, std = entry, None
+        for label, v in (("value", value), ("std", std)):
+            if v is None:
+                continue
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise DataError(path, f"{field}.{label}" if isinstance(entry, dict) else field,
+                                "a finite number", repr(v))
+        if std is not None and std <= 0:
+            raise DataError(path, f"{field}.std", "a positive standard deviation", repr(std))
+        out[name] = Known(float(value), None if std is None else float(std))
+    return out
+
+
+def read_rig(path: str | Path) -> Rig:
+    """Read and validate a rig manifest and every trial it lists.
+
+    Raises
+    ------
+    DataError
+        Naming the manifest (or trial) file and the field at fault: a missing
+        or unknown key, an unknown trial kind or unit, a trial file that does
+        not exist, a trial that lacks the marker or channel its kind needs.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(path, "file", "an existing rig manifest (TOML)", "no such file")
+    try:
+        doc = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise DataError(path, "file", "valid TOML", str(exc)) from None
+    except UnicodeDecodeError:
+        raise DataError(path, "file", "a UTF-8 text file", "binary content") from None
+    unknown = set(doc) - _TOP_KEYS
+    if unknown:
+        raise DataError(path, ", ".join(sorted(unknown)), f"only the keys {sorted(_TOP_KEYS)}", "unknown keys")
+    name = _string(doc.get("name"), path, "name")
+    markers = _table(doc, "markers", path)
+    if "slider" not in markers:
+        raise DataError(path, "markers.slider", "the slider marker's name", "missing")
+    slider = _string(markers["slider"], path, "markers.slider")
+    pendulum = _string(markers["pendulum"], path, "markers.pendulum") if "pendulum" in markers else None
+    reference = _table(doc, "reference", path)
+    channel = unit = None
+    if reference:
+        if "channel" not in reference:
+            raise DataError(path, "reference.channel", "the encoder channel's name", "missing")
+        channel = _string(reference["channel"], path, "reference.channel")
+        unit = _string(reference.get("unit", "rad"), path, "reference.unit", tuple(_ANGLE_UNITS))
+    csv = _table(doc, "csv", path)
+    length_unit = _string(csv.get("length_unit", "mm"), path, "csv.length_unit", ("mm", "m"))
+    known = _known(doc, path)
+
+    entries = doc.get("trial")
+    if not isinstance(entries, list) or not entries:
+        raise DataError(path, "[[trial]]", "at least one [[trial]] table", "none")
+    trials = []
+    for i, entry in enumerate(entries):
+        field = f"trial[{i}]"
+        if not isinstance(entry, dict):
+            raise DataError(path, field, "a table with file and kind", type(entry).__name__)
+        unknown = set(entry) - _TRIAL_KEYS
+        if unknown:
+            raise DataError(path, f"{field}.{', '.join(sorted(unknown))}", f"only the keys {sorted(_TRIAL_KEYS)}",
+                            "unknown keys")
+        for key in sorted(_TRIAL_KEYS):
+            if key not in entry:
+                raise DataError(path, f"{field}.{key}", f"a trial {key}", "missing")
+        kind = _string(entry["kind"], path, f"{field}.kind", TRIAL_KINDS)
+        file = path.parent / _string(entry["file"], path, f"{field}.file")
+        if not file.is_file():
+            raise DataError(path, f"{field}.file", "an existing trial file (relative to the manifest)",
+                            f"no such file {file}")
+        trial = read_trial(file, length_unit=length_unit)
+        needed = {"locked": [("markers.pendulum", pendulum)], "slider": [("markers.slider", slider)],
+                  "coupled": [("markers.slider", slider)]}[kind]
+        for label, marker in needed:
+            if marker is None:
+                raise DataError(path, label, f"a marker name ({kind} trials need it)", "missing")
+            trial.marker(marker)  # raises, naming the trial file and the marker
+        if channel is not None and kind in ("locked", "coupled"):
+            trial.analog(channel)
+        trials.append(TrialEntry(file=file, kind=kind, trial=trial))
+    return Rig(path=path, name=name, pendulum_marker=pendulum, slider_marker=slider,
+               reference_channel=channel, reference_unit=unit, csv_length_unit=length_unit,
+               known=known, trials=tuple(trials))
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, Known):
+        return f"{v.value!r}" if v.fixed else f"{{ value = {v.value!r}, std = {v.std!r} }}"
+    return repr(float(v))
+
+
+def manifest_text(*, name: str, slider_marker: str, trials: list[tuple[str, str]],
+                  pendulum_marker: str | None = None, reference_channel: str | None = None,
+                  reference_unit: str = "rad", csv_length_unit: str | None = None,
+                  known: dict[str, Known | float] | None = None) -> str:
+    """The TOML text of a rig manifest in the schema :func:`read_rig` reads.
+
+    ``trials`` is a list of ``(file, kind)`` with files relative to the manifest.
+    """
+    lines = [f"name = {_toml_value(name)}", "", "[markers]"]
+    if pendulum_marker is not None:
+        lines.append(f"pendulum = {_toml_value(pendulum_marker)}")
+    lines += [f"slider = {_toml_value(slider_marker)}", ""]
+    if reference_channel is not None:
+        lines += ["[reference]", f"channel = {_toml_value(reference_channel)}",
+                  f"unit = {_toml_value(reference_unit)}", ""]
+    if csv_length_unit is not None:
+        lines += ["[csv]", f"length_unit = {_toml_value(csv_length_unit)}", ""]
+    if known:
+        lines.append("[known]")
+        lines += [f"{k} = {_toml_value(v)}" for k, v in known.items()]
+        lines.append("")
+    for file, kind in trials:
+        if kind not in TRIAL_KINDS:
+            raise DataError(None, "kind", f"one of {TRIAL_KINDS}", repr(kind))
+        lines += ["[[trial]]", f"file = {_toml_value(file)}", f"kind = {_toml_value(kind)}", ""]
+    return "\n".join(lines)

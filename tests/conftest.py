@@ -1,0 +1,19 @@
+"""Shared fixtures: small synthetic rigs with known parameters (seeded)."""
+
+import pytest
+
+from pendulum_rig import SynthOptions, TrialSpec, paper_preset, simulate_rig
+
+SHORT_TRIALS = (
+    TrialSpec("locked_decay", "locked", 6.0, theta0_rad=0.4),
+    TrialSpec("slider_decay", "slider", 2.0, r0_offset_mm=10.0),
+    TrialSpec("coupled_decay", "coupled", 6.0, theta0_rad=0.4, r0_offset_mm=5.0),
+    TrialSpec("coupled_holdout", "coupled", 4.0, theta0_rad=-0.3, in_manifest=False),
+)
+
+
+@pytest.fixture(scope="session")
+def short_rig(tmp_path_factory):
+    """A paper-preset rig with short trials in C3D and CSV (about 2 s to make)."""
+    out = tmp_path_factory.mktemp("short_rig")
+    return simulate_rig(paper_preset(), out, options=SynthOptions(trials=SHORT_TRIALS, seed=7), preset="paper")
