@@ -61,7 +61,19 @@ degenerate event at ``t0``: a breakaway exactly at the friction limit, where
 the slider's acceleration is 0 and the first step can lean the wrong way) makes
 the next segment begin with an event-free nudge of that length, so every event
 advances time; the total number of events is capped (``max_events``) and
-exceeding it raises :class:`RuntimeError` rather than looping.
+exceeding it raises :class:`RuntimeError` rather than looping. Two more
+guards keep event functions from sitting exactly at 0, which scipy reads as a
+crossing at every step: the friction bound carries a floor of ``1e-12 m g``
+(an exactly balanced rest, such as the static equilibrium or ``mu = 0`` with no
+net force, is stuck with a strictly negative slack), and a slip segment that
+starts with a normal force of exactly 0 gets no restart event.
+
+Accuracy. Each segment starts from the exact switching state (the velocity
+set to exactly 0 at a stop), the steps are capped at ``0.5 / omega`` of the
+fastest mode in play (so no step can hold two velocity zeros), and samples come
+from DOP853's 7th-order dense output. On the paper preset the states agree
+with an ``rtol = 1e-13`` run to ~2e-11 of their scales, and the slider on a
+horizontal rod matches the closed-form Coulomb decay to ~1e-9 of its amplitude.
 """
 
 from __future__ import annotations
@@ -110,8 +122,9 @@ _TINY = 1e-9
 # rest (the static equilibrium, or mu = 0 with no net force) then counts as
 # stuck with a strictly negative slack. Without it the slack would be 0 at both
 # ends of every step, which scipy treats as a crossing: an event at every step.
-# 1e-12 m g is far above the roundoff of the forces (~1e-16 k L) and far below
-# anything physical.
+# 1e-12 m g is ~100 times the roundoff of the spring force (1e-16 k L =
+# 1e-16 gamma m g, gamma ~ 120 on the paper preset) and far below anything
+# physical (the paper's friction bound is ~1e-3 m g near theta = 0.1 rad).
 _FORCE_FLOOR = 1e-12
 
 
@@ -275,7 +288,8 @@ def coupled_accelerations(x, phys: PhysicalParameters, *, normal_force: str = "p
            + _friction(c, th, thd, r, rd, thdd, s, physical, np.sin)) / c.m
     if np.ndim(thdd) == 0 and np.ndim(rdd) == 0:
         return float(thdd), float(rdd)
-    return np.broadcast_arrays(thdd, rdd)
+    thdd, rdd = np.broadcast_arrays(thdd, rdd)
+    return thdd, rdd
 
 
 # --- the three rigs as mode systems for the stick-slip driver ---------------------------
@@ -456,12 +470,15 @@ def _run_modes(system, x0: np.ndarray, t: np.ndarray, rtol: float, atol: float,
             z0, expand = y, None
         max_step = _MAX_STEP / (system.omega_stuck if mode == 0 else system.omega_max)
         t_start = tc
-        if nudge and tc + tiny < t_end:
+        if nudge:
             # the previous segment ended where it began: step over the
             # degenerate start without events so that time advances
-            sol = _solve(rhs, tc, tc + tiny, z0, None, rtol, atol, max_step)
-            fill(sol.sol, tc + tiny, expand, mode == 0)
-            tc, z0 = tc + tiny, sol.y[:, -1]
+            t_n = min(tc + tiny, t_end)
+            sol = _solve(rhs, tc, t_n, z0, None, rtol, atol, max_step)
+            fill(sol.sol, t_n, expand, mode == 0)
+            if t_n >= t_end:
+                break
+            tc, z0 = t_n, sol.y[:, -1]
         sol = _solve(rhs, tc, t_end, z0, events, rtol, atol, max_step)
         if sol.status != 1:  # reached the last sample
             fill(sol.sol, t_end, expand, mode == 0)
