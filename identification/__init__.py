@@ -1,0 +1,36 @@
+"""identification: batch parameter identification of the pendulum-slider rig.
+
+* :func:`identify`: one verb from a rig manifest to a :class:`Calibration`,
+  by the paper's backbone procedure (``method="classical"``) or the joint
+  multiple-shooting fit over all calibration trials (``method="shooting"``).
+* Backbone curves of free decays (paper Eqs. 1-2, Feldman's FREEVIB):
+  :func:`peak_backbone`, :func:`hilbert_backbone` and their fits.
+* The geometric calibration from the markers: :func:`calibrate_geometry`.
+"""
+
+from .backbone import (
+    Backbone,
+    fit_coulomb_damping,
+    fit_coulomb_decay,
+    fit_log_decrement,
+    fit_quadratic_damping,
+    fit_softening,
+    hilbert_backbone,
+    peak_backbone,
+    plot_backbone,
+    three_period_frequency,
+)
+from .classical import classical_calibration
+from .geometric import GeometricCalibration, calibrate_geometry, measured_states, slider_angle
+from .identify import METHODS, build_problem, identify, parameter_spec
+from .result import Calibration, FitInfo, compare_calibrations, read_calibration
+from .shooting import ParameterSpec, ShootingOptions, ShootingProblem, SolverError, TrialData
+
+__all__ = [
+    "identify", "METHODS", "build_problem", "parameter_spec",
+    "Calibration", "FitInfo", "read_calibration", "compare_calibrations",
+    "ShootingOptions", "ShootingProblem", "ParameterSpec", "TrialData", "SolverError",
+    "classical_calibration", "GeometricCalibration", "calibrate_geometry", "measured_states", "slider_angle",
+    "Backbone", "peak_backbone", "hilbert_backbone", "three_period_frequency", "fit_softening",
+    "fit_log_decrement", "fit_quadratic_damping", "fit_coulomb_damping", "fit_coulomb_decay", "plot_backbone",
+]

@@ -4,6 +4,7 @@ Subcommands::
 
     pendulum-mhe inspect RIG.toml | TRIAL          # validate and summarise
     pendulum-mhe simulate --preset paper --out DIR [--plot]   # a synthetic rig with known parameters
+    pendulum-mhe identify RIG.toml --out calibration.json [--method shooting|classical] [--plots DIR]
 
 Bad input exits with status 2 and one line naming the file, the field, what
 was expected and what was found; no traceback and no output file.
@@ -59,6 +60,29 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_identify(args: argparse.Namespace) -> int:
+    from identification import ShootingOptions, SolverError, identify
+    from pendulum_rig import read_rig
+
+    rig = read_rig(args.rig)
+    say = None if args.quiet else _print
+    options = ShootingOptions(hessian=args.hessian, substeps=args.substeps)
+    try:
+        cal = identify(rig, method=args.method, options=options, plots=args.plots, progress=say)
+    except SolverError as exc:
+        print(f"pendulum-mhe: error: {exc}; no calibration written", file=sys.stderr)
+        return 3
+    path = cal.write_json(args.out)
+    if not args.quiet:
+        _print(cal.to_frame().to_string(float_format=lambda v: f"{v:.6g}"))
+        for w in cal.warnings:
+            _print(f"warning: {w}")
+        _print(f"{cal.method}: {cal.fit.status}, {cal.fit.iterations} iterations, {cal.fit.wall_s:.1f} s, "
+               f"marker noise {cal.marker_sigma_mm:.3f} mm")
+        _print(f"wrote {path}" + (f" and plots in {args.plots}" if args.plots else ""))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="pendulum-mhe", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -87,6 +111,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--encoder-ratio", type=int, default=2, help="encoder samples per frame (default 2)")
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
     p.set_defaults(func=_cmd_simulate)
+
+    p = sub.add_parser("identify", help="identify a rig's parameters from its calibration trials")
+    p.add_argument("rig", type=Path, help="rig manifest (.toml)")
+    p.add_argument("--out", type=Path, required=True, help="calibration.json to write")
+    p.add_argument("--method", choices=("shooting", "classical"), default="shooting",
+                   help="joint multiple-shooting fit (default) or the paper's backbone procedure")
+    p.add_argument("--plots", type=Path, default=None, help="folder for the backbone, fit and residual plots")
+    p.add_argument("--hessian", choices=("gauss-newton", "exact"), default="gauss-newton",
+                   help="IPOPT Hessian (default gauss-newton)")
+    p.add_argument("--substeps", type=int, default=4, help="RK4 sub-steps per sample (default 4)")
+    p.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    p.set_defaults(func=_cmd_identify)
     return parser
 
 

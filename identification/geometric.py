@@ -1,0 +1,292 @@
+"""Geometric calibration: the rig's geometry read straight off the markers.
+
+Before any dynamics, the markers give (issue: "geometric calibration"):
+
+* the swing plane: SVD of the pendulum marker's cloud (the marker moves in a
+  plane parallel to the swing plane);
+* the pivot: a circle fit of the pendulum marker in that plane (convention:
+  the pivot is the point of the rotation axis in the pendulum marker's plane,
+  see :mod:`pendulum_rig.geometry`);
+* the slider marker's lateral and out-of-plane offsets and the slider
+  equilibrium ``L``: the slider marker in the rod frame while it is clamped at
+  ``r = L`` (locked trial), or its mean position along the rod (coupled);
+* the marker noise: the scatter that no rigid motion explains (the pendulum
+  marker's out-of-plane coordinate and its distance to the pivot are constant
+  up to noise; the rod marker's distance to its line likewise);
+* for the horizontal rod, its direction and the slider's rest position;
+* when an encoder is present, its zero offset and sign against the markers'
+  angle.
+
+The same pieces give each trial's measured states (angle, elongation and
+their rates) which initialise the shooting nodes of the joint fit.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.signal import savgol_filter
+
+from pendulum_rig import DataError, Geometry, RodGeometry, Rig, Trial, fit_circle, fit_plane, plane_frame
+from pendulum_rig.manifest import TrialEntry
+
+__all__ = ["GeometricCalibration", "EncoderAlignment", "calibrate_geometry", "measured_states", "slider_angle",
+           "fill_gaps"]
+
+
+@dataclass(frozen=True)
+class EncoderAlignment:
+    """``theta_encoder = sign * theta_markers + offset_rad`` (least squares)."""
+
+    sign: int
+    offset_rad: float
+    rms_rad: float
+
+
+@dataclass(frozen=True)
+class GeometricCalibration:
+    """What the markers alone say about the rig.
+
+    Attributes
+    ----------
+    geometry : Geometry
+        Pivot, swing plane and marker offsets (mm, rad).
+    rods : dict of str to RodGeometry
+        Per slider trial (by trial name): the horizontal rod.
+    L_m : float
+        Slider equilibrium distance from the pivot, m.
+    marker_sigma_mm : float
+        Marker noise per coordinate, mm.
+    encoder : EncoderAlignment or None
+    notes : tuple of str
+        What could not be determined and what was assumed instead.
+    """
+
+    geometry: Geometry
+    rods: dict = field(default_factory=dict)
+    L_m: float = float("nan")
+    marker_sigma_mm: float = float("nan")
+    encoder: EncoderAlignment | None = None
+    notes: tuple = ()
+
+
+def fill_gaps(time_s: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Linear interpolation across NaN rows (ends held), per column; shape kept."""
+    v = np.array(values, dtype=float, copy=True)
+    flat = v.reshape(v.shape[0], -1)
+    for j in range(flat.shape[1]):
+        ok = np.isfinite(flat[:, j])
+        if not ok.any():
+            raise DataError(None, "values", "at least one tracked frame", "all frames missing")
+        if not ok.all():
+            flat[~ok, j] = np.interp(time_s[~ok], time_s[ok], flat[ok, j])
+    return flat.reshape(v.shape)
+
+
+def _rate(time_s: np.ndarray) -> float:
+    return 1.0 / float(np.median(np.diff(time_s)))
+
+
+def _derivative(time_s: np.ndarray, y: np.ndarray, window_s: float = 0.07) -> np.ndarray:
+    """Savitzky-Golay derivative (cubic): a smooth initial guess, not an estimate."""
+    fs = _rate(time_s)
+    win = max(5, int(round(window_s * fs)) | 1)
+    if win >= y.size:
+        return np.gradient(y, time_s)
+    return savgol_filter(y, win, 3, deriv=1, delta=1.0 / fs, mode="interp")
+
+
+def _in_plane(points: np.ndarray, origin: np.ndarray, frame) -> np.ndarray:
+    u, v, n = frame
+    d = points - origin
+    return np.stack([d @ u, d @ v, d @ n], axis=1)
+
+
+def _rod_frame(abc: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Along-rod and lateral coordinates of in-plane points for angles ``theta``."""
+    a, b = abc[:, 0], abc[:, 1]
+    along = a * np.sin(theta) - b * np.cos(theta)
+    lateral = a * np.cos(theta) + b * np.sin(theta)
+    return along, lateral
+
+
+def slider_angle(points, geometry: Geometry, *, corrected: bool = True) -> np.ndarray:
+    """The pendulum angle from the slider marker alone, rad, shape (T,).
+
+    ``corrected=False`` is the naive angle of the marker about the pivot;
+    ``corrected=True`` removes the marker's lateral offset:
+    ``theta = phi - atan2(s_l, rho)`` with ``rho`` the marker's in-plane
+    distance along the rod.
+    """
+    frame = plane_frame(geometry.plane_normal)
+    abc = _in_plane(np.asarray(points, dtype=float), np.asarray(geometry.pivot_mm), frame)
+    phi = np.arctan2(abc[:, 0], -abc[:, 1])
+    if not corrected:
+        return phi
+    rho2 = abc[:, 0] ** 2 + abc[:, 1] ** 2 - geometry.slider_lateral_mm**2
+    rho = np.sqrt(np.maximum(rho2, 1e-12))
+    return phi - np.arctan2(geometry.slider_lateral_mm, rho)
+
+
+def _fit_rod(trial: Trial, marker: str) -> tuple[RodGeometry, float]:
+    """Line through the rod marker: direction by SVD, origin at the final rest."""
+    pts = trial.marker(marker)
+    ok = np.all(np.isfinite(pts), axis=1)
+    P = pts[ok]
+    c = P.mean(axis=0)
+    _, s, vt = np.linalg.svd(P - c, full_matrices=False)
+    d = vt[0]
+    if abs(d[2]) > 0.2:
+        raise DataError(trial.source, marker, "a slider moving along a horizontal rod",
+                        f"motion direction {np.round(d, 3)} (vertical component {d[2]:.2f})")
+    yaw = math.atan2(d[1], d[0])
+    e = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+    # The slider ends at rest (Coulomb friction stops it inside its dead band):
+    # the last fifth of the trial marks the origin to within that band.
+    tail = P[int(0.8 * len(P)):]
+    origin = tail.mean(axis=0)
+    perp = (P - origin) - np.outer((P - origin) @ e, e)
+    sigma = float(np.sqrt(np.mean(np.sum(perp**2, axis=1)) / 2.0))
+    return RodGeometry(origin_mm=tuple(origin), yaw_rad=yaw), sigma
+
+
+def calibrate_geometry(rig: Rig) -> GeometricCalibration:
+    """Pivot, swing plane, marker offsets, ``L``, noise and encoder alignment of a rig.
+
+    Parameters
+    ----------
+    rig : Rig
+        A validated rig (:func:`pendulum_rig.read_rig`).
+
+    Returns
+    -------
+    GeometricCalibration
+    """
+    notes = []
+    swing = [t for t in rig.trials if t.kind in ("locked", "coupled")]
+    pend, slid = rig.pendulum_marker, rig.slider_marker
+
+    def cloud(entries, name):
+        parts = [t.trial.markers[name] for t in entries if name in t.trial.markers]
+        return np.vstack(parts) if parts else np.zeros((0, 3))
+
+    rods, rod_sigmas = {}, []
+    for t in rig.trials_of_kind("slider"):
+        rod, s = _fit_rod(t.trial, slid)
+        rods[t.trial.name] = rod
+        rod_sigmas.append(s)
+    if not swing:
+        notes.append("no locked or coupled trial: swing-plane geometry not determined")
+        geom = Geometry(pivot_mm=(0.0, 0.0, 0.0), yaw_rad=0.0)
+        sigma = float(np.mean(rod_sigmas)) if rod_sigmas else float("nan")
+        return GeometricCalibration(geometry=geom, rods=rods, marker_sigma_mm=sigma, notes=tuple(notes))
+
+    P = cloud(swing, pend) if pend else np.zeros((0, 3))
+    use_pend = np.isfinite(P).all(axis=1).sum() >= 10
+    if not use_pend:
+        notes.append("no pendulum marker: plane and pivot from the slider marker (lateral offset folded in)")
+        P = cloud(swing, slid)
+    centroid, normal = fit_plane(P)
+    frame = plane_frame(normal)
+    abc = _in_plane(P, centroid, frame)
+    center, radius = fit_circle(abc[:, :2])
+    u, v, n = frame
+    # the pivot sits in the (pendulum) marker's plane: n-coordinate of the centroid
+    pivot = centroid + center[0] * u + center[1] * v
+    yaw = math.atan2(-normal[0], normal[1])
+    ok = np.isfinite(abc).all(axis=1)
+    radial = np.hypot(abc[ok, 0] - center[0], abc[ok, 1] - center[1]) - radius
+    # out-of-plane scatter and radial scatter are both pure noise for a rigid marker
+    sigmas = [float(np.std(abc[ok, 2])), float(np.std(radial))]
+
+    def theta_of(entry: TrialEntry) -> np.ndarray:
+        tr = entry.trial
+        if use_pend and pend in tr.markers:
+            pts = tr.markers[pend]
+            q = _in_plane(pts, pivot, frame)
+            return np.arctan2(q[:, 0], -q[:, 1])
+        g0 = Geometry(pivot_mm=tuple(pivot), yaw_rad=yaw)
+        return slider_angle(tr.markers[slid], g0, corrected=False)
+
+    # slider offsets: clamped slider (locked) first, else the coupled trials' means
+    along_all, lat_all, out_all = [], [], []
+    sources = [t for t in swing if t.kind == "locked" and slid in t.trial.markers] or \
+              [t for t in swing if slid in t.trial.markers]
+    for entry in sources:
+        th = theta_of(entry)
+        q = _in_plane(entry.trial.markers[slid], pivot, frame)
+        along, lat = _rod_frame(q, th)
+        good = np.isfinite(along) & np.isfinite(lat)
+        along_all.append(along[good])
+        lat_all.append(lat[good])
+        out_all.append(q[good, 2])
+    if along_all:
+        along = np.concatenate(along_all)
+        lateral = float(np.mean(np.concatenate(lat_all)))
+        out = float(np.mean(np.concatenate(out_all)))
+        L_m = float(np.median(along)) / 1000.0
+        if sources[0].kind != "locked":
+            notes.append("no locked trial with the slider marker: L from the coupled trials' median elongation")
+    else:
+        lateral = out = 0.0
+        L_m = float("nan")
+        notes.append("no slider marker on a swinging trial: slider offsets and L not determined")
+    if not use_pend:
+        lateral = 0.0
+        L_m = radius / 1000.0
+    geom = Geometry(pivot_mm=tuple(pivot), yaw_rad=yaw, pendulum_along_mm=radius if use_pend else 0.0,
+                    pendulum_out_of_plane_mm=0.0, slider_lateral_mm=lateral, slider_out_of_plane_mm=out)
+    sigma = float(np.sqrt(np.mean(np.square(sigmas + rod_sigmas))))
+
+    encoder = None
+    if rig.reference_channel is not None:
+        pairs = []
+        for entry in swing:
+            t_enc, th_enc = rig.reference_angle(entry.trial)
+            th_m = theta_of(entry)
+            ok = np.isfinite(th_m)
+            pairs.append((np.interp(entry.trial.time_s[ok], t_enc, th_enc), th_m[ok]))
+        enc = np.concatenate([p[0] for p in pairs])
+        mk = np.concatenate([p[1] for p in pairs])
+        sign = 1 if np.corrcoef(enc, mk)[0, 1] >= 0 else -1
+        offset = float(np.mean(enc - sign * mk))
+        rms = float(np.sqrt(np.mean((enc - sign * mk - offset) ** 2)))
+        encoder = EncoderAlignment(sign=sign, offset_rad=offset, rms_rad=rms)
+    return GeometricCalibration(geometry=geom, rods=rods, L_m=L_m, marker_sigma_mm=sigma, encoder=encoder,
+                                notes=tuple(notes))
+
+
+def measured_states(entry: TrialEntry, calib: GeometricCalibration, *, pendulum_marker: str | None,
+                    slider_marker: str) -> np.ndarray:
+    """States read off the markers (gaps interpolated), shape (T, n_states).
+
+    ``locked``: ``[theta, theta_dot]``; ``slider``: ``[x, x_dot]``;
+    ``coupled``: ``[theta, theta_dot, r, r_dot]`` (SI). Rates by a
+    Savitzky-Golay derivative. Used to initialise shooting nodes.
+    """
+    tr = entry.trial
+    t = tr.time_s
+    g = calib.geometry
+    frame = plane_frame(g.plane_normal)
+    pivot = np.asarray(g.pivot_mm)
+    if entry.kind == "slider":
+        rod = calib.rods[tr.name]
+        e = np.array([math.cos(rod.yaw_rad), math.sin(rod.yaw_rad), 0.0])
+        x = (tr.marker(slider_marker) - np.asarray(rod.origin_mm)) @ e / 1000.0
+        x = fill_gaps(t, x)
+        return np.column_stack([x, _derivative(t, x)])
+    if pendulum_marker and pendulum_marker in tr.markers:
+        q = _in_plane(tr.markers[pendulum_marker], pivot, frame)
+        theta = np.arctan2(q[:, 0], -q[:, 1])
+    else:
+        theta = slider_angle(tr.marker(slider_marker), g, corrected=True)
+    theta = fill_gaps(t, theta)
+    theta_dot = _derivative(t, theta)
+    if entry.kind == "locked":
+        return np.column_stack([theta, theta_dot])
+    q = _in_plane(tr.marker(slider_marker), pivot, frame)
+    along, _ = _rod_frame(q, theta)
+    r = fill_gaps(t, along / 1000.0)
+    return np.column_stack([theta, theta_dot, r, _derivative(t, r)])

@@ -1,0 +1,249 @@
+"""``identify``: one verb from a rig manifest to a calibration.
+
+    calibration = identify(read_rig("rig.toml"), method="shooting")
+
+The shooting method starts from the classical backbone calibration and the
+geometric calibration, then fits all trials jointly (:mod:`.shooting`).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from pendulum_rig import PARAMETER_NAMES, DataError, NondimensionalParameters, Rig
+from pendulum_rig.manifest import Known
+
+from .classical import classical_calibration
+from .geometric import GeometricCalibration, calibrate_geometry, measured_states
+from .result import DERIVED_NAMES, Calibration, FitInfo
+from .shooting import ParameterSpec, ShootingOptions, ShootingProblem, ShootingSolution, TrialData
+
+__all__ = ["identify", "parameter_spec", "build_problem", "METHODS"]
+
+METHODS = ("shooting", "classical")
+_MASS_NAMES = ("M", "Rc", "Jc", "m", "Ic")
+# a pair is "not separated" when nearly collinear AND one of them is loose: a
+# correlation alone also flags well-determined pairs (delta1-delta2 reach -0.997
+# on the sample rig with both known to under 1 %)
+_CORRELATION_WARN = 0.995
+_LOOSE_REL_STD = 0.05
+
+
+def _nondim_from_masses(v: dict, L: float) -> dict[str, float]:
+    I0 = v["Jc"] + v["M"] * v["Rc"] ** 2 + v["Ic"]
+    It = I0 + v["m"] * L**2
+    return {"alpha": v["m"] * L**2 / It, "beta": v["m"] * L / (v["M"] * v["Rc"] + v["m"] * L)}
+
+
+def parameter_spec(known: dict[str, Known], initial: NondimensionalParameters) -> ParameterSpec:
+    """Turn a manifest's ``[known]`` table into the fit's fixed values and priors.
+
+    Nondimensional names and ``g`` are used as given. Physical mass names
+    enter through ``alpha`` and ``beta``: all five of ``M, Rc, Jc, m, Ic``
+    are needed (at the initial ``L``; standard deviations propagated to first
+    order). Other physical names need more scales than the fit has and are
+    refused with a clear error.
+    """
+    fixed, priors = {}, {}
+    g = 9.81
+    physical = {k: v for k, v in known.items() if k not in PARAMETER_NAMES and k != "g"}
+    for name, entry in known.items():
+        if name == "g":
+            if entry.fixed:
+                g = entry.value
+            else:
+                g = None
+                priors["g"] = (entry.value, entry.std)
+        elif name in PARAMETER_NAMES:
+            if entry.fixed:
+                fixed[name] = entry.value
+            else:
+                priors[name] = (entry.value, entry.std)
+    if physical:
+        unusable = sorted(set(physical) - set(_MASS_NAMES))
+        if unusable:
+            raise DataError(None, "known." + ", known.".join(unusable),
+                            "nondimensional names, g, or the mass set M, Rc, Jc, m, Ic",
+                            "physical names the fit cannot map without more scales")
+        missing = sorted(set(_MASS_NAMES) - set(physical))
+        if missing:
+            raise DataError(None, "known", "all five mass names M, Rc, Jc, m, Ic (they set alpha and beta)",
+                            "missing " + ", ".join(missing))
+        values = {k: physical[k].value for k in _MASS_NAMES}
+        nd = _nondim_from_masses(values, initial.L)
+        var = {"alpha": 0.0, "beta": 0.0}
+        for k in _MASS_NAMES:
+            if physical[k].fixed:
+                continue
+            h = 1e-6 * max(abs(values[k]), 1e-9)
+            bumped = _nondim_from_masses({**values, k: values[k] + h}, initial.L)
+            for n in var:
+                var[n] += ((bumped[n] - nd[n]) / h * physical[k].std) ** 2
+        for n in ("alpha", "beta"):
+            if n in fixed or n in priors:
+                raise DataError(None, f"known.{n}", f"{n} either directly or through the masses", "both given")
+            if var[n] == 0.0:
+                fixed[n] = nd[n]
+            else:
+                priors[n] = (nd[n], math.sqrt(var[n]))
+    init = initial.to_dict()
+    init.update(fixed)
+    for n, (mean, _) in priors.items():
+        if n != "g":
+            init[n] = mean
+    return ParameterSpec(initial=NondimensionalParameters(**init), fixed=fixed, priors=priors, g=g)
+
+
+def _trial_data(rig: Rig, geo: GeometricCalibration) -> list[TrialData]:
+    out = []
+    for entry in rig.trials:
+        tr = entry.trial
+        markers = {}
+        if entry.kind == "slider":
+            markers["rod"] = tr.marker(rig.slider_marker)
+        else:
+            if rig.pendulum_marker and rig.pendulum_marker in tr.markers:
+                markers["pendulum"] = tr.markers[rig.pendulum_marker]
+            if rig.slider_marker in tr.markers:
+                markers["slider"] = tr.markers[rig.slider_marker]
+        X0 = measured_states(entry, geo, pendulum_marker=rig.pendulum_marker, slider_marker=rig.slider_marker)
+        out.append(TrialData(name=tr.name, kind=entry.kind, time_s=tr.time_s, markers=markers, initial_states=X0))
+    names = [t.name for t in out]
+    if len(set(names)) != len(names):
+        raise DataError(rig.path, "trial", "trial files with distinct names", f"names {names}")
+    return out
+
+
+def build_problem(rig: Rig, *, options: ShootingOptions = ShootingOptions(),
+                  initial: Calibration | None = None,
+                  geometric: GeometricCalibration | None = None) -> ShootingProblem:
+    """The joint NLP of a rig, initialised from the classical and geometric calibrations."""
+    geo = geometric or calibrate_geometry(rig)
+    start = initial or classical_calibration(rig, geometric=geo)
+    p0 = start.parameters
+    if math.isfinite(geo.L_m):
+        # L from the markers is direct; the backbones only see it through g
+        p0 = p0.replace(L=geo.L_m)
+    spec = parameter_spec(rig.known, p0)
+    if spec.g is not None and spec.derived_name() == "beta":
+        init = spec.initial
+        beta = spec.g * init.alpha / (init.omega_s**2 * init.L)
+        if not 0 < beta < 1:
+            raise DataError(rig.path, "known", "a consistent initial guess (0 < beta < 1 from g, alpha, omega_s, L)",
+                            f"beta = {beta:.4g}")
+        spec = ParameterSpec(initial=init.replace(beta=beta), fixed=spec.fixed, priors=spec.priors, g=spec.g)
+    trials = _trial_data(rig, geo)
+    return ShootingProblem(trials, spec, geo.geometry if any(t.kind != "slider" for t in trials) else None,
+                           geo.rods, geo.marker_sigma_mm, options=options)
+
+
+def _calibration_from_solution(rig: Rig, sol: ShootingSolution, problem: ShootingProblem,
+                               geo: GeometricCalibration, wall_s: float) -> Calibration:
+    p = sol.parameters
+    spec = problem.spec
+    std, status_of, warnings = {}, {}, []
+    for i, name in enumerate(PARAMETER_NAMES):
+        if name in spec.fixed:
+            status_of[name], std[name] = "fixed", None
+        elif name in sol.at_bounds:
+            status_of[name], std[name] = sol.at_bounds[name], None
+        else:
+            status_of[name] = ("derived" if name == problem.derived else
+                               "prior" if name in spec.priors else "free")
+            std[name] = None if sol.cov_params is None else float(math.sqrt(max(sol.cov_params[i, i], 0.0)))
+    derived = p.derived()
+    derived_std = {k: (None if sol.cov_derived is None else float(math.sqrt(max(sol.cov_derived[j, j], 0.0))))
+                   for j, k in enumerate(DERIVED_NAMES)}
+    corr = {}
+    if sol.correlation is not None:
+        names = list(sol.free_names)
+        corr = {"names": names, "matrix": np.round(sol.correlation, 4).tolist()}
+        for a in range(len(names)):
+            for b in range(a + 1, len(names)):
+                c = sol.correlation[a, b]
+                loose = [n for n in (names[a], names[b])
+                         if std.get(n) is not None and std[n] > _LOOSE_REL_STD * abs(getattr(p, n))]
+                if abs(c) > _CORRELATION_WARN and loose:
+                    warnings.append(f"{names[a]} and {names[b]} cannot be separated by these data (correlation "
+                                    f"{c:+.3f}); add a prior for one of them under [known]")
+    elif sol.success:
+        warnings.append("the parameter covariance could not be computed (singular: some parameter is not "
+                        "determined by these data)")
+    for name, s in std.items():
+        v = getattr(p, name)
+        if s is not None and v != 0 and s > 0.5 * abs(v):
+            warnings.append(f"{name} is poorly determined: std {s:.3g} against value {v:.3g}")
+    for name, where in sol.at_bounds.items():
+        warnings.append(f"{name} ended {where} (reported without a variance)")
+    warnings += list(geo.notes)
+    encoder = None
+    if geo.encoder is not None:
+        encoder = {"sign": geo.encoder.sign, "offset_rad": geo.encoder.offset_rad, "rms_rad": geo.encoder.rms_rad}
+    fit = FitInfo(status=sol.status, success=sol.success, iterations=sol.iterations, wall_s=wall_s,
+                  trials=tuple(str(e.file) for e in rig.trials), cost=sol.cost,
+                  details={"stages": list(sol.stages), "residual_rms_mm": sol.residual_rms_mm,
+                           "observations": sol.n_observations, "hessian": problem.options.hessian,
+                           "substeps": problem.options.substeps})
+    return Calibration(rig=rig.name, method="shooting", parameters=p, std=std, derived=derived,
+                       derived_std=derived_std, geometry=sol.geometry or geo.geometry, marker_sigma_mm=sol.sigma_mm,
+                       fit=fit, g=spec.g if spec.g is not None else p.g_implied, rods=sol.rods, correlation=corr,
+                       status_of=status_of, warnings=tuple(warnings), encoder=encoder,
+                       model={"normal_force": problem.options.model.normal_force,
+                              "smoothing": problem.options.model.smoothing,
+                              "eps": problem.options.eps_schedule[-1]},
+                       trial_states=sol.states)
+
+
+def identify(rig: Rig, *, method: str = "shooting", options: ShootingOptions = ShootingOptions(),
+             plots: str | Path | None = None, progress: Callable[[str], None] | None = None) -> Calibration:
+    """Identify a rig's parameters from its calibration trials.
+
+    Parameters
+    ----------
+    rig : Rig
+        A validated rig (:func:`pendulum_rig.read_rig`).
+    method : {"shooting", "classical"}, keyword-only
+        The joint multiple-shooting fit, or the paper's backbone procedure alone.
+    options : ShootingOptions, keyword-only
+    plots : str or Path, optional
+        Folder for PNGs: the backbones, each trial's fit over its data and its residuals.
+    progress : callable, optional
+        ``progress(line)``: one line per step and per IPOPT iteration.
+
+    Returns
+    -------
+    Calibration
+
+    Raises
+    ------
+    DataError
+        Bad manifest or trials, or trials that cannot identify what is asked.
+    SolverError
+        The joint fit did not converge (status and the last iterate's figures).
+    """
+    if method not in METHODS:
+        raise DataError(rig.path, "method", " | ".join(METHODS), repr(method))
+    say = progress or (lambda line: None)
+    t0 = time.perf_counter()
+    geo = calibrate_geometry(rig)
+    say(f"geometric calibration: pivot {np.round(geo.geometry.pivot_mm, 2).tolist()} mm, "
+        f"L {1000 * geo.L_m:.2f} mm, marker noise {geo.marker_sigma_mm:.3f} mm")
+    classical = classical_calibration(rig, geometric=geo, plots=plots)
+    say("classical calibration: " + ", ".join(f"{k} = {v:.5g}" for k, v in classical.parameters.to_dict().items()))
+    if method == "classical":
+        return classical
+    problem = build_problem(rig, options=options, initial=classical, geometric=geo)
+    say(f"joint fit: {problem.nV} variables, {problem.ng} constraints, {problem.n_residuals} residuals, "
+        f"Hessian {options.hessian}")
+    sol = problem.solve(progress=say)
+    calibration = _calibration_from_solution(rig, sol, problem, geo, time.perf_counter() - t0)
+    if plots is not None:
+        from .plots import plot_fit
+
+        plot_fit(rig, calibration, plots)
+    return calibration

@@ -1,0 +1,223 @@
+"""The calibration result: one type for the classical and the shooting method.
+
+A :class:`Calibration` is what ``pendulum-mhe identify`` writes as
+``calibration.json`` and what estimation reads back. Both methods fill the
+same fields, so the two can be compared side by side
+(:func:`compare_calibrations`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from pendulum_rig import PARAMETER_NAMES, DataError, Geometry, NondimensionalParameters, RodGeometry
+from pendulum_rig.atomic import write_text_atomic
+
+__all__ = ["FitInfo", "Calibration", "read_calibration", "compare_calibrations", "DERIVED_NAMES"]
+
+DERIVED_NAMES = ("zeta_theta", "zeta_q", "omega_q_over_omega_theta", "Omega_r")
+
+
+@dataclass(frozen=True)
+class FitInfo:
+    """How the calibration was obtained.
+
+    Attributes
+    ----------
+    status : str
+        Readable solver status (IPOPT's ``return_status`` for the shooting fit).
+    success : bool
+    iterations : int
+    wall_s : float
+    trials : tuple of str
+        Trial files used.
+    cost : float
+        Final cost (0.5 sum of squared normalised residuals), nan when not applicable.
+    details : dict
+        Method-specific figures (per-stage iterations, eps schedule, ...).
+    """
+
+    status: str
+    success: bool
+    iterations: int
+    wall_s: float
+    trials: tuple = ()
+    cost: float = float("nan")
+    details: dict = field(default_factory=dict)
+
+
+def _clean(v):
+    """JSON-safe floats: nan/inf become None."""
+    if isinstance(v, dict):
+        return {k: _clean(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_clean(x) for x in v]
+    if isinstance(v, (float, np.floating)):
+        return float(v) if math.isfinite(v) else None
+    if isinstance(v, np.integer):
+        return int(v)
+    if isinstance(v, np.ndarray):
+        return _clean(v.tolist())
+    return v
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Identified parameters of a rig, with their uncertainty.
+
+    Attributes
+    ----------
+    rig : str
+        Rig name.
+    method : {"shooting", "classical"}
+    parameters : NondimensionalParameters
+        ``omega_s`` in rad/s, ``L`` in m, the rest nondimensional (MODEL.md).
+    std : dict of str to float or None
+        Standard deviations; None for a parameter held fixed, on a bound, or not determined.
+    derived, derived_std : dict
+        ``zeta_theta, zeta_q, omega_q_over_omega_theta, Omega_r`` (rad/s) and their std.
+    geometry : Geometry
+    rods : dict of str to RodGeometry
+        Horizontal rod of each slider trial.
+    marker_sigma_mm : float
+        Marker noise per coordinate, mm.
+    fit : FitInfo
+    g : float
+        Gravity used, m/s^2.
+    correlation : dict
+        ``{"names": [...], "matrix": [[...]]}`` of the free parameters.
+    status_of : dict of str to str
+        Per parameter: "free", "fixed", "prior", "at lower bound", "at upper bound", "derived".
+    warnings : tuple of str
+    encoder : dict or None
+        ``{"sign": s, "offset_rad": c}``: encoder = s * theta + c.
+    model : dict
+        Friction form and smoothing used.
+    trial_states : dict of str to ndarray (N, n_states)
+        Fitted states per calibration trial (shooting only; not written to JSON).
+    """
+
+    rig: str
+    method: str
+    parameters: NondimensionalParameters
+    std: dict
+    derived: dict
+    derived_std: dict
+    geometry: Geometry
+    marker_sigma_mm: float
+    fit: FitInfo
+    g: float = 9.81
+    rods: dict = field(default_factory=dict)
+    correlation: dict = field(default_factory=dict)
+    status_of: dict = field(default_factory=dict)
+    warnings: tuple = ()
+    encoder: dict | None = None
+    model: dict = field(default_factory=dict)
+    trial_states: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def to_dict(self) -> dict:
+        g = self.geometry
+        return _clean({
+            "rig": self.rig,
+            "method": self.method,
+            "parameters": self.parameters.to_dict(),
+            "std": {k: self.std.get(k) for k in PARAMETER_NAMES},
+            "derived": {k: self.derived[k] for k in DERIVED_NAMES},
+            "derived_std": {k: self.derived_std.get(k) for k in DERIVED_NAMES},
+            "geometry": {"pivot_mm": list(g.pivot_mm), "plane_u": g.plane_u.tolist(),
+                         "plane_normal": g.plane_normal.tolist(), "yaw_rad": g.yaw_rad,
+                         "pendulum_along_mm": g.pendulum_along_mm,
+                         "pendulum_out_of_plane_mm": g.pendulum_out_of_plane_mm,
+                         "slider_lateral_mm": g.slider_lateral_mm,
+                         "slider_out_of_plane_mm": g.slider_out_of_plane_mm},
+            "rods": {k: r.to_dict() for k, r in self.rods.items()},
+            "noise": {"marker_sigma_mm": self.marker_sigma_mm},
+            "g": self.g,
+            "fit": {"status": self.fit.status, "success": self.fit.success, "iterations": self.fit.iterations,
+                    "wall_s": self.fit.wall_s, "trials": list(self.fit.trials), "cost": self.fit.cost,
+                    **({"details": self.fit.details} if self.fit.details else {})},
+            "parameter_status": self.status_of,
+            "correlation": self.correlation,
+            "warnings": list(self.warnings),
+            "encoder": self.encoder,
+            "model": self.model,
+        })
+
+    def write_json(self, path: str | Path) -> Path:
+        """Write ``calibration.json`` atomically (temp file, then rename)."""
+        path = Path(path)
+        write_text_atomic(path, json.dumps(self.to_dict(), indent=2) + "\n")
+        return path
+
+    def to_frame(self) -> pd.DataFrame:
+        """One row per parameter and derived quantity: value, std, status."""
+        rows = [{"name": k, "value": getattr(self.parameters, k), "std": self.std.get(k),
+                 "status": self.status_of.get(k, "")} for k in PARAMETER_NAMES]
+        rows += [{"name": k, "value": self.derived[k], "std": self.derived_std.get(k), "status": "derived"}
+                 for k in DERIVED_NAMES]
+        return pd.DataFrame(rows).set_index("name")
+
+
+def read_calibration(path: str | Path) -> Calibration:
+    """Read a ``calibration.json`` (validated: clear errors for a missing or bad field)."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(path, "file", "an existing calibration.json", "no such file")
+    try:
+        d = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise DataError(path, "file", "valid JSON", str(exc).splitlines()[0]) from None
+    for key in ("rig", "method", "parameters", "geometry", "noise", "fit"):
+        if key not in d:
+            raise DataError(path, key, "a calibration field", "missing")
+    fit = d["fit"]
+    if not fit.get("success", False):
+        raise DataError(path, "fit.status", "a successful calibration", repr(fit.get("status")))
+    try:
+        params = NondimensionalParameters(**{k: float(d["parameters"][k]) for k in PARAMETER_NAMES})
+    except KeyError as exc:
+        raise DataError(path, f"parameters.{exc.args[0]}", "a parameter value", "missing") from None
+    except DataError as exc:
+        raise DataError(path, f"parameters.{exc.field}", exc.expected, exc.found) from None
+    except (TypeError, ValueError) as exc:
+        raise DataError(path, "parameters", "numbers", str(exc)) from None
+    try:
+        geometry = Geometry.from_dict(d["geometry"])
+    except DataError as exc:
+        raise DataError(path, f"geometry.{exc.field}", exc.expected, exc.found) from None
+    sigma = d["noise"].get("marker_sigma_mm")
+    if not isinstance(sigma, (int, float)) or not sigma > 0:
+        raise DataError(path, "noise.marker_sigma_mm", "a positive noise level (mm)", repr(sigma))
+    rods = {k: RodGeometry(origin_mm=tuple(v["origin_mm"]), yaw_rad=v["yaw_rad"])
+            for k, v in d.get("rods", {}).items()}
+    nan = float("nan")
+    return Calibration(
+        rig=d["rig"], method=d["method"], parameters=params,
+        std={k: d.get("std", {}).get(k) for k in PARAMETER_NAMES},
+        derived=params.derived(), derived_std=d.get("derived_std", {}), geometry=geometry,
+        marker_sigma_mm=float(sigma),
+        fit=FitInfo(status=fit.get("status", ""), success=True, iterations=int(fit.get("iterations", 0)),
+                    wall_s=float(fit.get("wall_s", nan) or nan), trials=tuple(fit.get("trials", ())),
+                    cost=float(fit.get("cost") or nan), details=fit.get("details", {})),
+        g=float(d.get("g", params.g_implied)), rods=rods, correlation=d.get("correlation", {}),
+        status_of=d.get("parameter_status", {}), warnings=tuple(d.get("warnings", ())),
+        encoder=d.get("encoder"), model=d.get("model", {}),
+    )
+
+
+def compare_calibrations(a: Calibration, b: Calibration) -> pd.DataFrame:
+    """Side-by-side table of two calibrations: values, std, and the difference in std units."""
+    fa, fb = a.to_frame(), b.to_frame()
+    out = pd.DataFrame({f"{a.method}": fa["value"], f"{a.method}_std": fa["std"],
+                        f"{b.method}": fb["value"], f"{b.method}_std": fb["std"]})
+    sa = pd.to_numeric(fa["std"], errors="coerce")
+    sb = pd.to_numeric(fb["std"], errors="coerce")
+    out["difference"] = fb["value"] - fa["value"]
+    out["z"] = out["difference"] / np.sqrt(sa.fillna(0) ** 2 + sb.fillna(0) ** 2).replace(0, np.nan)
+    return out

@@ -1,0 +1,655 @@
+"""Joint identification by direct multiple shooting (CasADi + IPOPT).
+
+One NLP fits every calibration trial of a rig at once against the raw 3-D
+marker positions:
+
+* decision variables: the free parameters (scaled to O(1): log form for the
+  strictly positive ``alpha, beta, gamma, omega_s, L``, a linear scale with a
+  bound at zero for the damping ``delta1, delta2, eta, mu``), the geometry
+  (pivot, swing-plane yaw, marker offsets; one rod per horizontal-slider
+  trial), and a shooting node per sample of every trial (states scaled by the
+  measured states' spread);
+* constraints: continuity of each trial's RK4 samples (one CasADi ``Function``
+  mapped over the trial, interval lengths from the timestamps);
+* cost: the marker residuals through the geometry model divided by the noise
+  level, missing samples masked per channel, plus the ``[known]`` priors;
+* gravity ties the scales, ``g = omega_s^2 beta L / alpha``: with ``g`` known
+  one parameter (``beta`` unless the manifest fixes it) is derived, not fitted.
+
+The NLP is built once per rig (:class:`ShootingProblem`); the data, masks,
+intervals and the friction smoothing ``eps`` are its parameters, so the
+continuation on ``eps`` (smooth first, then sharper, each stage warm-started
+from the last) reuses one solver.
+
+Hessian. Two choices: ``"gauss-newton"`` (default), the generalised
+Gauss-Newton ``J^T J`` of the residuals, which ignores the dynamics'
+curvature, and ``"exact"``, IPOPT with the exact Hessian of the Lagrangian.
+For this small-residual problem Gauss-Newton converges in a handful of
+iterations (the curvature it drops is multiplied by residuals of the size of
+the noise) and each iteration is cheaper; ``scripts/bench_identify.py``
+measures both.
+
+Uncertainty. At the solution, the shooting nodes are eliminated through the
+continuity constraints (a sparse block-triangular solve), which leaves the
+Jacobian of the residuals with respect to the parameters, the geometry and
+each trial's initial state; its Gauss-Newton covariance is scaled by the
+residual variance. Parameters on a bound are held there and reported as such,
+with no variance.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import casadi as ca
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from pendulum_rig import (
+    GEOMETRY_NAMES,
+    PARAMETER_NAMES,
+    DataError,
+    Geometry,
+    ModelOptions,
+    NondimensionalParameters,
+    RodGeometry,
+    build_model,
+)
+from pendulum_rig.compiled import compiled
+from pendulum_rig.geometry import marker_functions
+
+__all__ = ["ShootingOptions", "ShootingProblem", "TrialData", "ParameterSpec", "SolverError", "ShootingSolution"]
+
+_LOG_PARAMS = ("alpha", "beta", "gamma", "omega_s", "L")
+_DERIVE_ORDER = ("beta", "alpha", "L", "omega_s")
+_YAW_SCALE = 1e-3  # rad per unit of the scaled yaw: 1 mrad moves a marker ~0.4 mm
+
+
+class SolverError(RuntimeError):
+    """The NLP solver did not converge: its status and the last iterate's figures."""
+
+    def __init__(self, status: str, iterations: int, cost: float, infeasibility: float, stage: str = ""):
+        self.status = status
+        self.iterations = iterations
+        self.cost = cost
+        self.infeasibility = infeasibility
+        where = f" ({stage})" if stage else ""
+        super().__init__(f"joint fit failed{where}: IPOPT status {status} after {iterations} iterations, "
+                         f"last cost {cost:.6g}, constraint violation {infeasibility:.3g}")
+
+
+@dataclass(frozen=True)
+class ShootingOptions:
+    """Options of the joint multiple-shooting fit.
+
+    Attributes
+    ----------
+    hessian : {"gauss-newton", "exact"}
+    substeps : int
+        RK4 sub-steps per sample (4 resolves the slider's 9.8 Hz at 100 Hz
+        with an RK4 error far below the marker noise).
+    eps_schedule : tuple of float
+        Friction smoothing widths, solved in order, each warm-started from the previous.
+    max_iter : int
+        IPOPT iterations per stage.
+    tol : float
+        IPOPT tolerance.
+    model : ModelOptions
+        Friction form and smoothing kind (its ``eps`` is replaced by the schedule).
+    compile : bool
+        Run the RK4 sample and its Jacobian as compiled C
+        (:func:`pendulum_rig.compiled.compiled`; about 15 times faster than
+        CasADi's virtual machine). Gauss-Newton only: the exact Hessian needs
+        second derivatives, which the compiled kernel does not carry.
+    ipopt : dict
+        Extra IPOPT options (``{"ipopt.linear_solver": ...}``).
+    """
+
+    hessian: str = "gauss-newton"
+    substeps: int = 4
+    eps_schedule: tuple = (1e-2, 1e-3)
+    max_iter: int = 200
+    tol: float = 1e-8
+    model: ModelOptions = ModelOptions()
+    compile: bool = True
+    ipopt: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.hessian not in ("gauss-newton", "exact"):
+            raise DataError(None, "hessian", "'gauss-newton' or 'exact'", repr(self.hessian))
+        if not isinstance(self.substeps, int) or self.substeps < 1:
+            raise DataError(None, "substeps", "a positive integer", repr(self.substeps))
+        if not self.eps_schedule or any(not (e > 0) for e in self.eps_schedule):
+            raise DataError(None, "eps_schedule", "one or more positive smoothing widths", repr(self.eps_schedule))
+        if self.max_iter < 1:
+            raise DataError(None, "max_iter", "a positive iteration count", repr(self.max_iter))
+
+
+@dataclass(frozen=True)
+class ParameterSpec:
+    """How each of the nine parameters enters the fit.
+
+    Attributes
+    ----------
+    initial : NondimensionalParameters
+        Initial guess (and the scaling reference).
+    fixed : dict of str to float
+        Parameters held at a value.
+    priors : dict of str to (mean, std)
+        Gaussian priors on parameters (or on ``g``).
+    g : float or None
+        Fixed gravity, m/s^2 (``None`` when ``g`` has a prior).
+    """
+
+    initial: NondimensionalParameters
+    fixed: dict = field(default_factory=dict)
+    priors: dict = field(default_factory=dict)
+    g: float | None = 9.81
+
+    def derived_name(self) -> str | None:
+        """The parameter eliminated by ``g = omega_s^2 beta L / alpha`` (None if g has a prior)."""
+        if self.g is None:
+            return None
+        for name in _DERIVE_ORDER:
+            if name not in self.fixed and name not in self.priors:
+                return name
+        raise DataError(None, "known", "at most three of alpha, beta, L, omega_s known when g is fixed",
+                        "all four given: the set is over-determined")
+
+    def free_names(self) -> tuple[str, ...]:
+        d = self.derived_name()
+        return tuple(n for n in PARAMETER_NAMES if n not in self.fixed and n != d)
+
+
+@dataclass(frozen=True)
+class TrialData:
+    """One trial prepared for the fit.
+
+    Attributes
+    ----------
+    name, kind : str
+    time_s : ndarray (N,)
+    markers : dict of {"pendulum", "slider", "rod"} to ndarray (N, 3)
+        Measured positions, mm (NaN = missing).
+    initial_states : ndarray (N, n_states)
+        Node initial guess (e.g. :func:`identification.geometric.measured_states`).
+    """
+
+    name: str
+    kind: str
+    time_s: np.ndarray
+    markers: dict
+    initial_states: np.ndarray
+
+
+@dataclass(frozen=True)
+class ShootingSolution:
+    """Raw outcome of :meth:`ShootingProblem.solve`."""
+
+    parameters: NondimensionalParameters
+    geometry: Geometry | None
+    rods: dict
+    states: dict
+    status: str
+    success: bool
+    iterations: int
+    cost: float
+    wall_s: float
+    stages: tuple
+    cov_params: np.ndarray | None
+    cov_derived: np.ndarray | None
+    free_names: tuple
+    correlation: np.ndarray | None
+    sigma_mm: float
+    at_bounds: dict
+    residual_rms_mm: dict
+    n_observations: int
+
+
+class _Progress(ca.Callback):
+    """IPOPT iteration callback: one line per iteration (cost and infeasibility)."""
+
+    def __init__(self, nx: int, ng: int, npar: int, report: Callable[[str], None] | None):
+        ca.Callback.__init__(self)
+        self.nx, self.ng, self.npar = nx, ng, npar
+        self.report = report
+        self.iteration = 0
+        self.last = (float("nan"), float("nan"))
+        self.stage = ""
+        self.construct("progress", {})
+
+    def get_n_in(self):
+        return ca.nlpsol_n_out()
+
+    def get_n_out(self):
+        return 1
+
+    def get_name_in(self, i):
+        return ca.nlpsol_out(i)
+
+    def get_name_out(self, i):
+        return "ret"
+
+    def get_sparsity_in(self, i):
+        name = ca.nlpsol_out(i)
+        if name == "f":
+            return ca.Sparsity.scalar()
+        if name in ("x", "lam_x"):
+            return ca.Sparsity.dense(self.nx)
+        if name in ("g", "lam_g"):
+            return ca.Sparsity.dense(self.ng)
+        if name == "lam_p":
+            return ca.Sparsity.dense(self.npar)
+        return ca.Sparsity(0, 0)
+
+    def eval(self, arg):
+        f = float(arg[ca.nlpsol_out().index("f")])
+        g = np.asarray(arg[ca.nlpsol_out().index("g")]).ravel()
+        inf = float(np.max(np.abs(g))) if g.size else 0.0
+        self.last = (f, inf)
+        if self.report is not None:
+            self.report(f"  {self.stage} iter {self.iteration:4d}  cost {f:14.6e}  infeasibility {inf:9.2e}")
+        self.iteration += 1
+        return [0]
+
+
+def _dm_to_scipy(m: ca.DM) -> sp.csc_matrix:
+    sparsity = m.sparsity()
+    rows, cols = sparsity.get_triplet()
+    return sp.csc_matrix((np.asarray(m.nonzeros()), (rows, cols)), shape=m.shape)
+
+
+class ShootingProblem:
+    """The joint multiple-shooting NLP of one rig, built once.
+
+    Parameters
+    ----------
+    trials : sequence of TrialData
+        Calibration trials (kinds ``locked``, ``slider``, ``coupled``).
+    spec : ParameterSpec
+        Initial guess, fixed values, priors and gravity.
+    geometry : Geometry or None
+        Initial swing-plane geometry (None when no trial swings).
+    rods : dict of str to RodGeometry
+        Initial rod of each slider trial (by trial name).
+    sigma_mm : float
+        Marker noise used to normalise the residuals (from the geometric calibration).
+    options : ShootingOptions, keyword-only
+    """
+
+    def __init__(self, trials, spec: ParameterSpec, geometry: Geometry | None, rods: dict, sigma_mm: float, *,
+                 options: ShootingOptions = ShootingOptions()):
+        self.trials = tuple(trials)
+        self.spec = spec
+        self.options = options
+        if not self.trials:
+            raise DataError(None, "trials", "at least one trial", "none")
+        self.sigma0 = max(float(sigma_mm), 0.02)  # normalisation only: noise-free data still scales sanely
+        self._build(geometry, rods)
+
+    # --- construction ------------------------------------------------------------------
+    def _param_expr(self, s: ca.MX) -> ca.MX:
+        spec = self.spec
+        p0 = spec.initial.to_dict()
+        expr = {}
+        for i, name in enumerate(self.free):
+            if name in _LOG_PARAMS:
+                expr[name] = p0[name] * ca.exp(s[i])
+            else:
+                expr[name] = self.lin_scale[name] * s[i]
+        for name, value in spec.fixed.items():
+            expr[name] = ca.MX(value)
+        d = self.derived
+        if d is not None:
+            g = spec.g
+            if d == "beta":
+                expr[d] = g * expr["alpha"] / (expr["omega_s"] ** 2 * expr["L"])
+            elif d == "alpha":
+                expr[d] = expr["omega_s"] ** 2 * expr["beta"] * expr["L"] / g
+            elif d == "L":
+                expr[d] = g * expr["alpha"] / (expr["omega_s"] ** 2 * expr["beta"])
+            else:
+                expr[d] = ca.sqrt(g * expr["alpha"] / (expr["beta"] * expr["L"]))
+        return ca.vertcat(*[expr[n] for n in PARAMETER_NAMES])
+
+    def _s_of_p(self, p: NondimensionalParameters) -> np.ndarray:
+        p0 = self.spec.initial.to_dict()
+        out = []
+        for name in self.free:
+            v = getattr(p, name)
+            out.append(math.log(v / p0[name]) if name in _LOG_PARAMS else v / self.lin_scale[name])
+        return np.array(out)
+
+    def _build(self, geometry: Geometry | None, rods: dict) -> None:
+        spec, opts = self.spec, self.options
+        self.derived = spec.derived_name()
+        self.free = spec.free_names()
+        p0 = spec.initial.to_dict()
+        # damping parameters scaled by their initial guess, floored so a zero guess still moves
+        floors = {"delta1": 1e-3, "delta2": 1e-4, "eta": 1e-3, "mu": 1e-2}
+        self.lin_scale = {n: max(abs(p0[n]), floors[n]) for n in floors}
+
+        funcs = marker_functions()
+        swing = [t for t in self.trials if t.kind in ("locked", "coupled")]
+        has_pend = any("pendulum" in t.markers for t in swing)
+        has_slider = any("slider" in t.markers for t in swing)
+        if swing and geometry is None:
+            raise DataError(None, "geometry", "an initial swing-plane geometry", "None")
+        # which geometry entries the data can see (the rest stay at their initial value)
+        g_free = []
+        if swing:
+            g_free = [0, 1, 2, 3]
+            if has_pend:
+                g_free.append(4)
+            if has_slider:
+                g_free += [6, 7]
+        self.g_free = g_free
+        self.g_ref = geometry.to_vector() if geometry is not None else np.zeros(len(GEOMETRY_NAMES))
+        g_scale = np.ones(len(GEOMETRY_NAMES))
+        g_scale[3] = _YAW_SCALE
+        self.g_scale = g_scale
+        rod_trials = [t for t in self.trials if t.kind == "slider"]
+        for t in rod_trials:
+            if t.name not in rods:
+                raise DataError(None, f"rods[{t.name!r}]", "an initial rod geometry for each slider trial", "missing")
+        self.rod_ref = {t.name: rods[t.name].to_vector() for t in rod_trials}
+        rod_scale = np.array([1.0, 1.0, 1.0, _YAW_SCALE])
+
+        n_s = len(self.free)
+        s = ca.MX.sym("s", n_s)
+        sg = ca.MX.sym("sg", len(g_free))
+        s_rod = {t.name: ca.MX.sym(f"srod_{t.name}", 4) for t in rod_trials}
+        pvec = self._param_expr(s)
+        gvec_parts = []
+        j = 0
+        for i in range(len(GEOMETRY_NAMES)):
+            if i in g_free:
+                gvec_parts.append(self.g_ref[i] + g_scale[i] * sg[j])
+                j += 1
+            else:
+                gvec_parts.append(ca.MX(self.g_ref[i]))
+        gvec = ca.vertcat(*gvec_parts)
+        Lsym = pvec[PARAMETER_NAMES.index("L")]
+
+        eps = ca.MX.sym("eps")
+        data_syms, head = [eps], [s, sg] + [s_rod[t.name] for t in rod_trials]
+        self.n_head = int(sum(h.numel() for h in head))
+        node_syms, residuals, continuity, self.layout = [], [], [], []
+        for t in self.trials:
+            model = build_model(t.kind, ModelOptions(normal_force=opts.model.normal_force,
+                                                     smoothing=opts.model.smoothing))
+            N = t.time_s.size
+            nx = model.n_states
+            X0 = np.asarray(t.initial_states, dtype=float)
+            if X0.shape != (N, nx):
+                raise DataError(None, f"{t.name}.initial_states", f"shape ({N}, {nx})", f"shape {X0.shape}")
+            off = X0.mean(axis=0)
+            sc = np.maximum(X0.std(axis=0), self._state_floor(t.kind))
+            Z = ca.MX.sym(f"Z_{t.name}", nx, N)
+            node_syms.append(Z)
+            X = ca.repmat(ca.DM(off), 1, N) + ca.repmat(ca.DM(sc), 1, N) * Z
+            DT = ca.MX.sym(f"DT_{t.name}", 1, N - 1)
+            F = self._step(model).map(N - 1)
+            Xn = F(X[:, :-1], ca.DM.zeros(model.n_dof, 1), pvec, DT, eps)
+            continuity.append(ca.vec((Xn - X[:, 1:]) / ca.repmat(ca.DM(sc), 1, N - 1)))
+            channels = []
+            for key in ("pendulum", "slider", "rod"):
+                if key not in t.markers:
+                    continue
+                Y = ca.MX.sym(f"Y_{t.name}_{key}", 3, N)
+                M = ca.MX.sym(f"M_{t.name}_{key}", 3, N)
+                if key == "pendulum":
+                    pos = funcs["pendulum"].map(N)(X[0, :], gvec)
+                elif key == "slider" and t.kind == "coupled":
+                    pos = funcs["slider"].map(N)(X[0, :], X[2, :], gvec)
+                elif key == "slider":  # locked: the slider clamped at its equilibrium L
+                    pos = funcs["slider"].map(N)(X[0, :], ca.repmat(Lsym, 1, N), gvec)
+                else:
+                    rv = ca.DM(self.rod_ref[t.name]) + ca.DM(rod_scale) * s_rod[t.name]
+                    pos = funcs["rod"].map(N)(X[0, :], rv)
+                residuals.append(ca.vec(M * (pos - Y)) / self.sigma0)
+                data_syms += [Y, M]
+                channels.append(key)
+            data_syms.append(DT)
+            self.layout.append({"trial": t, "nx": nx, "N": N, "off": off, "sc": sc, "channels": channels,
+                                "model": model})
+
+        prior_res = []
+        p_of = {n: pvec[i] for i, n in enumerate(PARAMETER_NAMES)}
+        for name, (mean, std) in spec.priors.items():
+            if name == "g":
+                g_expr = p_of["omega_s"] ** 2 * p_of["beta"] * p_of["L"] / p_of["alpha"]
+                prior_res.append((g_expr - mean) / std)
+            else:
+                prior_res.append((p_of[name] - mean) / std)
+
+        V = ca.vertcat(*[ca.vec(h) for h in head], *[ca.vec(z) for z in node_syms])
+        P = ca.vertcat(*[ca.vec(d) for d in data_syms])
+        e_data = ca.vertcat(*residuals)
+        e = ca.vertcat(e_data, *prior_res) if prior_res else e_data
+        gcon = ca.vertcat(*continuity)
+        f = 0.5 * ca.sumsqr(e)
+        self._data_syms = data_syms
+        self.nV, self.ng, self.nP = V.numel(), gcon.numel(), P.numel()
+
+        solver_opts = {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes",
+                       "ipopt.max_iter": opts.max_iter, "ipopt.tol": opts.tol,
+                       "ipopt.acceptable_tol": 1e-6, "ipopt.acceptable_iter": 3, "ipopt.mu_strategy": "adaptive", **opts.ipopt}
+        self._progress = _Progress(self.nV, self.ng, self.nP, None)
+        solver_opts["iteration_callback"] = self._progress
+        J = ca.jacobian(e, V)
+        if opts.hessian == "gauss-newton":
+            sigma = ca.MX.sym("sigma")
+            lam_g = ca.MX.sym("lam_g", self.ng)
+            H = ca.triu(ca.mtimes(J.T, J))
+            solver_opts["hess_lag"] = ca.Function("nlp_hess_l", {"x": V, "p": P, "lam_f": sigma, "lam_g": lam_g,
+                                                                 "hess_gamma_x_x": sigma * H},
+                                                  ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
+        self.solver = ca.nlpsol("joint_fit", "ipopt", {"x": V, "p": P, "f": f, "g": gcon}, solver_opts)
+        # functions for the uncertainty and the report, built once with the solver
+        self._jac = ca.Function("jacobians", [V, P], [J, ca.jacobian(gcon, V), e_data],
+                                ["x", "p"], ["J", "A", "e"])
+        self._unpack = ca.Function("unpack", [V], [pvec, gvec] + [ca.DM(self.rod_ref[t.name]) + ca.DM(rod_scale)
+                                                                  * s_rod[t.name] for t in rod_trials])
+        self._dp_ds = ca.Function("dp_ds", [V], [ca.jacobian(pvec, s)])
+        self._rod_names = [t.name for t in rod_trials]
+        self._n_s = n_s
+        self.n_residuals = int(e_data.numel())
+
+    def _step(self, model) -> ca.Function:
+        F = model.step(self.options.substeps)
+        if self.options.compile and self.options.hessian == "gauss-newton":
+            F = compiled(F)
+        return F
+
+    @staticmethod
+    def _state_floor(kind: str) -> np.ndarray:
+        # smallest state scales: 1 mrad, 10 mrad/s, 0.1 mm, 1 mm/s
+        if kind == "coupled":
+            return np.array([1e-3, 1e-2, 1e-4, 1e-3])
+        if kind == "locked":
+            return np.array([1e-3, 1e-2])
+        return np.array([1e-4, 1e-3])
+
+    # --- data and initial guess ---------------------------------------------------------
+    def _data_vector(self, eps: float) -> tuple[np.ndarray, int]:
+        parts = [np.array([eps])]
+        n_obs = 0
+        for lay in self.layout:
+            t = lay["trial"]
+            for key in lay["channels"]:
+                Y = np.asarray(t.markers[key], dtype=float).T  # (3, N)
+                M = np.isfinite(Y).astype(float)
+                n_obs += int(M.sum())
+                parts += [np.nan_to_num(Y).ravel(order="F"), M.ravel(order="F")]
+            parts.append(np.diff(t.time_s))
+        return np.concatenate(parts), n_obs
+
+    def _initial_vector(self) -> np.ndarray:
+        parts = [np.zeros(self._n_s), np.zeros(len(self.g_free))] + [np.zeros(4) for _ in self._rod_names]
+        for lay in self.layout:
+            X0 = np.asarray(lay["trial"].initial_states, dtype=float)
+            Z = (X0 - lay["off"]) / lay["sc"]
+            parts.append(Z.T.ravel(order="F"))  # column-major of (nx, N)
+        return np.concatenate(parts)
+
+    def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        lbx = np.full(self.nV, -np.inf)
+        ubx = np.full(self.nV, np.inf)
+        for i, name in enumerate(self.free):
+            if name in _LOG_PARAMS:
+                lbx[i], ubx[i] = -5.0, 5.0  # a factor e^5 ~ 150 either way of the initial guess
+            else:
+                lbx[i] = 0.0
+        return lbx, ubx
+
+    # --- solve --------------------------------------------------------------------------
+    def solve(self, *, progress: Callable[[str], None] | None = None, raise_on_failure: bool = True,
+              uncertainty: bool = True) -> ShootingSolution:
+        """Run the eps continuation and return the solution with its uncertainty.
+
+        Raises
+        ------
+        SolverError
+            When a stage ends without convergence (``raise_on_failure``).
+        """
+        lbx, ubx = self._bounds()
+        x = self._initial_vector()
+        lam_x = lam_g = None
+        stages, total_iter = [], 0
+        t0 = time.perf_counter()
+        self._progress.report = progress
+        status, success, cost = "", False, float("nan")
+        for eps in self.options.eps_schedule:
+            pvals, n_obs = self._data_vector(eps)
+            self._progress.iteration = 0
+            self._progress.stage = f"eps={eps:.0e}"
+            args = dict(x0=x, p=pvals, lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0)
+            if lam_x is not None:
+                args.update(lam_x0=lam_x, lam_g0=lam_g)
+            sol = self.solver(**args)
+            st = self.solver.stats()
+            status = st["return_status"]
+            success = bool(st["success"]) or status == "Solved_To_Acceptable_Level"
+            iters = int(st["iter_count"])
+            total_iter += iters
+            cost = float(sol["f"])
+            stages.append({"eps": eps, "status": status, "iterations": iters, "cost": cost,
+                           "wall_s": float(st.get("t_wall_total", float("nan")))})
+            if not success:
+                if raise_on_failure:
+                    raise SolverError(status, total_iter, self._progress.last[0], self._progress.last[1],
+                                      stage=f"eps = {eps:g}")
+                break
+            x = np.asarray(sol["x"]).ravel()
+            lam_x, lam_g = np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel()
+        wall = time.perf_counter() - t0
+        return self._solution(x, pvals, n_obs, lbx, ubx, status, success, total_iter, cost, wall, stages,
+                              uncertainty)
+
+    def _solution(self, x, pvals, n_obs, lbx, ubx, status, success, iters, cost, wall, stages, uncertainty):
+        out = self._unpack(x)
+        p = NondimensionalParameters.from_vector(np.asarray(out[0]).ravel())
+        geometry = Geometry.from_vector(np.asarray(out[1]).ravel()) if any(
+            lay["trial"].kind != "slider" for lay in self.layout) else None
+        rods = {name: RodGeometry(origin_mm=tuple(np.asarray(v).ravel()[:3]), yaw_rad=float(np.asarray(v).ravel()[3]))
+                for name, v in zip(self._rod_names, out[2:])}
+        states, k = {}, self.n_head
+        for lay in self.layout:
+            n = lay["nx"] * lay["N"]
+            Z = x[k:k + n].reshape(lay["N"], lay["nx"])
+            states[lay["trial"].name] = lay["off"] + lay["sc"] * Z
+            k += n
+        J, A, e = self._jac(x, pvals)
+        e = np.asarray(e).ravel()
+        dof = max(n_obs - (self.nV - self.ng), 1)
+        s2 = float(e @ e) / dof
+        sigma_mm = self.sigma0 * math.sqrt(s2)
+        # per-trial, per-channel residual RMS (mm)
+        res_rms, k = {}, 0
+        for lay in self.layout:
+            for key in lay["channels"]:
+                n = 3 * lay["N"]
+                seg = e[k:k + n] * self.sigma0
+                m = np.isfinite(np.asarray(lay["trial"].markers[key]).T.ravel(order="F"))
+                res_rms[f"{lay['trial'].name}.{key}"] = float(np.sqrt(np.mean(seg[m] ** 2)))
+                k += n
+        at_bounds = {}
+        for i, name in enumerate(self.free):
+            if np.isfinite(lbx[i]) and x[i] - lbx[i] < 1e-6:
+                at_bounds[name] = "at lower bound"
+            elif np.isfinite(ubx[i]) and ubx[i] - x[i] < 1e-6:
+                at_bounds[name] = "at upper bound"
+        cov_p = cov_d = corr = None
+        if uncertainty and success:
+            cov_s = self._covariance(_dm_to_scipy(J), _dm_to_scipy(A), s2, [i for i, n in enumerate(self.free)
+                                                                             if n in at_bounds])
+            if cov_s is not None:
+                T = np.asarray(self._dp_ds(x))
+                cov_p = T @ cov_s @ T.T
+                sd = np.sqrt(np.maximum(np.diag(cov_s), 0))
+                with np.errstate(invalid="ignore", divide="ignore"):
+                    corr = cov_s / np.outer(sd, sd)
+                cov_d = _derived_covariance(p, cov_p)
+        return ShootingSolution(parameters=p, geometry=geometry, rods=rods, states=states, status=status,
+                                success=success, iterations=iters, cost=cost, wall_s=wall, stages=tuple(stages),
+                                cov_params=cov_p, cov_derived=cov_d, free_names=self.free, correlation=corr,
+                                sigma_mm=sigma_mm, at_bounds=at_bounds, residual_rms_mm=res_rms,
+                                n_observations=n_obs)
+
+    def _covariance(self, J: sp.csc_matrix, A: sp.csc_matrix, s2: float, held: list[int]) -> np.ndarray | None:
+        """Covariance of the free parameters by eliminating the shooting nodes.
+
+        Every node after a trial's first is fixed by the continuity
+        constraints, so ``dX_dep / dtheta = -A_dep^{-1} A_free`` with
+        ``theta`` the parameters, the geometry and each trial's initial state.
+        ``A_dep`` is block lower-bidiagonal (the RK4 step Jacobians below a
+        diagonal of ``-I``), so its LU in natural order has no fill. The
+        reduced Jacobian ``J_free + J_dep dX_dep/dtheta`` gives the
+        Gauss-Newton covariance ``s^2 (J_r^T J_r)^{-1}``; parameters on a bound
+        are held (dropped from ``theta``) and get no variance.
+        """
+        free = list(range(self.n_head))
+        k = self.n_head
+        for lay in self.layout:
+            free += list(range(k, k + lay["nx"]))
+            k += lay["nx"] * lay["N"]
+        dep = np.setdiff1d(np.arange(self.nV), free)
+        keep = [i for i in free if i not in set(held)]
+        A_dep = A[:, dep].tocsc()
+        if A_dep.shape[0] != A_dep.shape[1]:
+            return None
+        try:
+            lu = spla.splu(A_dep, permc_spec="NATURAL")
+            D = -lu.solve(A[:, keep].toarray())
+        except RuntimeError:
+            return None
+        Jr = J[:, keep].toarray() + J[:, dep] @ D
+        try:
+            info = Jr.T @ Jr
+            cov_all = np.linalg.inv(info) * s2
+        except np.linalg.LinAlgError:
+            return None
+        if not np.all(np.isfinite(cov_all)):
+            return None
+        cov = np.zeros((self._n_s, self._n_s))
+        rows = [keep.index(i) if i in keep else None for i in range(self._n_s)]
+        for a, ra in enumerate(rows):
+            for b, rb in enumerate(rows):
+                if ra is not None and rb is not None:
+                    cov[a, b] = cov_all[ra, rb]
+        return 0.5 * (cov + cov.T)
+
+
+def _derived_covariance(p: NondimensionalParameters, cov_p: np.ndarray) -> np.ndarray:
+    """Delta-method covariance of (zeta_theta, zeta_q, omega_q/omega_theta, Omega_r)."""
+    v = ca.SX.sym("v", len(PARAMETER_NAMES))
+    P = {n: v[i] for i, n in enumerate(PARAMETER_NAMES)}
+    ratio = ca.sqrt(P["beta"] * P["gamma"] / P["alpha"])
+    d = ca.vertcat(P["delta1"] / 2, P["eta"] / (2 * ratio), ratio, ratio * P["omega_s"])
+    D = np.asarray(ca.Function("d", [v], [ca.jacobian(d, v)])(p.to_vector()))
+    return D @ cov_p @ D.T
