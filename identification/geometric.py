@@ -236,6 +236,7 @@ def calibrate_geometry(rig: Rig) -> GeometricCalibration:
     if not use_pend:
         lateral = 0.0
         L_m = radius / 1000.0
+    _check_kinds(swing, slid, pivot, frame, theta_of, L_m)
     geom = Geometry(pivot_mm=tuple(pivot), yaw_rad=yaw, pendulum_along_mm=radius if use_pend else 0.0,
                     pendulum_out_of_plane_mm=0.0, slider_lateral_mm=lateral, slider_out_of_plane_mm=out)
     sigma = float(np.sqrt(np.mean(np.square(sigmas + rod_sigmas))))
@@ -256,6 +257,34 @@ def calibrate_geometry(rig: Rig) -> GeometricCalibration:
         encoder = EncoderAlignment(sign=sign, offset_rad=offset, rms_rad=rms)
     return GeometricCalibration(geometry=geom, rods=rods, L_m=L_m, marker_sigma_mm=sigma, encoder=encoder,
                                 notes=tuple(notes))
+
+
+def _check_kinds(swing, slider: str, pivot, frame, theta_of, L_m: float) -> None:
+    """A trial whose markers do not move as its kind says is named, not fitted.
+
+    A swinging slider marker stays near the swing plane at about ``L`` from
+    the pivot; a locked trial's slider is clamped (its distance along the rod
+    varies by well under a millimetre).
+    """
+    L_mm = 1000.0 * L_m if math.isfinite(L_m) else float("nan")
+    for entry in swing:
+        if slider not in entry.trial.markers:
+            continue
+        q = _in_plane(entry.trial.markers[slider], pivot, frame)
+        ok = np.isfinite(q).all(axis=1)
+        rho = float(np.median(np.hypot(q[ok, 0], q[ok, 1])))
+        out = float(np.median(np.abs(q[ok, 2])))
+        if out > 50.0 or (math.isfinite(L_mm) and abs(rho - L_mm) > 50.0):
+            raise DataError(entry.file, slider, f"a marker swinging about the pivot at about {L_mm:.0f} mm "
+                            f"(a {entry.kind} trial)", f"{rho:.0f} mm from the pivot and {out:.0f} mm out of "
+                            "the swing plane: is the trial's kind right?")
+        if entry.kind == "locked":
+            along, _ = _rod_frame(q, theta_of(entry))
+            spread = float(np.nanstd(along))
+            if spread > 1.0:
+                raise DataError(entry.file, slider, "a slider clamped on the rod (a locked trial: its distance "
+                                "along the rod varies by under 1 mm)", f"a spread of {spread:.1f} mm: is the "
+                                "trial's kind right?")
 
 
 def measured_states(entry: TrialEntry, calib: GeometricCalibration, *, pendulum_marker: str | None,

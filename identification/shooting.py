@@ -552,6 +552,8 @@ class ShootingProblem:
                               uncertainty)
 
     def _solution(self, x, pvals, n_obs, lbx, ubx, status, success, iters, cost, wall, stages, uncertainty):
+        # IPOPT relaxes bounds by ~1e-8 (bound_relax_factor): put the iterate back inside them
+        x = np.clip(x, lbx, ubx)
         out = self._unpack(x)
         p = NondimensionalParameters.from_vector(np.asarray(out[0]).ravel())
         geometry = Geometry.from_vector(np.asarray(out[1]).ravel()) if any(

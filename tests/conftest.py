@@ -5,7 +5,7 @@ import pytest
 from pendulum_rig import SynthOptions, TrialSpec, paper_preset, simulate_rig
 
 SHORT_TRIALS = (
-    TrialSpec("locked_decay", "locked", 6.0, theta0_rad=0.4),
+    TrialSpec("locked_decay", "locked", 10.0, theta0_rad=0.4),
     TrialSpec("slider_decay", "slider", 2.0, r0_offset_mm=10.0),
     TrialSpec("coupled_decay", "coupled", 6.0, theta0_rad=0.4, r0_offset_mm=5.0),
     TrialSpec("coupled_holdout", "coupled", 4.0, theta0_rad=-0.3, in_manifest=False),
