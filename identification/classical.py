@@ -202,7 +202,9 @@ def classical_calibration(rig: Rig, *, geometric: GeometricCalibration | None = 
     used = [e for e in rig.trials if e.kind in ("locked", "slider")]
     fit = FitInfo(status="backbone fits done", success=True, iterations=0, wall_s=time.perf_counter() - t0,
                   trials=tuple(str(e.file) for e in used), details=details)
-    return Calibration(rig=rig.name, method="classical", parameters=params, std=std, derived=derived,
+    return Calibration(rig=rig.name,
+                       markers={"pendulum": rig.pendulum_marker, "slider": rig.slider_marker},
+                       method="classical", parameters=params, std=std, derived=derived,
                        derived_std={k: derived_std[k] for k in DERIVED_NAMES}, geometry=geo.geometry,
                        marker_sigma_mm=geo.marker_sigma_mm, fit=fit, g=g, rods=geo.rods, status_of=status,
                        warnings=tuple(warnings), encoder=encoder, model={})

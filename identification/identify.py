@@ -189,7 +189,9 @@ def _calibration_from_solution(rig: Rig, sol: ShootingSolution, problem: Shootin
                   details={"stages": list(sol.stages), "residual_rms_mm": sol.residual_rms_mm,
                            "observations": sol.n_observations, "hessian": problem.options.hessian,
                            "substeps": problem.options.substeps})
-    return Calibration(rig=rig.name, method="shooting", parameters=p, std=std, derived=derived,
+    return Calibration(rig=rig.name,
+                       markers={"pendulum": rig.pendulum_marker, "slider": rig.slider_marker},
+                       method="shooting", parameters=p, std=std, derived=derived,
                        derived_std=derived_std, geometry=sol.geometry or geo.geometry, marker_sigma_mm=sol.sigma_mm,
                        fit=fit, g=spec.g if spec.g is not None else p.g_implied, rods=sol.rods, correlation=corr,
                        status_of=status_of, warnings=tuple(warnings), encoder=encoder,

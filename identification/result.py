@@ -99,6 +99,12 @@ class Calibration:
         ``{"sign": s, "offset_rad": c}``: encoder = s * theta + c.
     model : dict
         Friction form and smoothing used.
+    markers : dict
+        ``{"pendulum": name, "slider": name}`` as in the rig manifest.
+    process_noise : dict
+        ``{"q": [q_theta, q_r], "rule": "..."}``: the process-noise spectral
+        density for estimation (rad s^-1.5, m s^-1.5), filled by
+        :func:`mhe.noise.process_noise` after the fit; empty until then.
     trial_states : dict of str to ndarray (N, n_states)
         Fitted states per calibration trial (shooting only; not written to JSON).
     """
@@ -119,6 +125,8 @@ class Calibration:
     warnings: tuple = ()
     encoder: dict | None = None
     model: dict = field(default_factory=dict)
+    markers: dict = field(default_factory=dict)
+    process_noise: dict = field(default_factory=dict)
     trial_states: dict = field(default_factory=dict, repr=False, compare=False)
 
     def to_dict(self) -> dict:
@@ -137,7 +145,10 @@ class Calibration:
                          "slider_lateral_mm": g.slider_lateral_mm,
                          "slider_out_of_plane_mm": g.slider_out_of_plane_mm},
             "rods": {k: r.to_dict() for k, r in self.rods.items()},
-            "noise": {"marker_sigma_mm": self.marker_sigma_mm},
+            "noise": {"marker_sigma_mm": self.marker_sigma_mm,
+                      **({"process_q": list(self.process_noise["q"]),
+                          "process_q_rule": self.process_noise.get("rule", "")} if self.process_noise else {})},
+            "markers": self.markers,
             "g": self.g,
             "fit": {"status": self.fit.status, "success": self.fit.success, "iterations": self.fit.iterations,
                     "wall_s": self.fit.wall_s, "trials": list(self.fit.trials), "cost": self.fit.cost,
@@ -207,8 +218,19 @@ def read_calibration(path: str | Path) -> Calibration:
                     cost=float(fit.get("cost") or nan), details=fit.get("details", {})),
         g=float(d.get("g", params.g_implied)), rods=rods, correlation=d.get("correlation", {}),
         status_of=d.get("parameter_status", {}), warnings=tuple(d.get("warnings", ())),
-        encoder=d.get("encoder"), model=d.get("model", {}),
+        encoder=d.get("encoder"), model=d.get("model", {}), markers=d.get("markers", {}),
+        process_noise=_process_noise(path, d["noise"]),
     )
+
+
+def _process_noise(path: Path, noise: dict) -> dict:
+    q = noise.get("process_q")
+    if q is None:
+        return {}
+    if (not isinstance(q, list) or len(q) != 2
+            or not all(isinstance(v, (int, float)) and math.isfinite(v) and v > 0 for v in q)):
+        raise DataError(path, "noise.process_q", "two positive numbers [q_theta, q_r]", repr(q))
+    return {"q": [float(v) for v in q], "rule": str(noise.get("process_q_rule", ""))}
 
 
 def compare_calibrations(a: Calibration, b: Calibration) -> pd.DataFrame:

@@ -1,0 +1,190 @@
+"""One verb from a trial and a calibration to the estimated pendulum angle.
+
+:func:`estimate` runs one method on the slider marker of a trial:
+
+``mhe`` (default)
+    Moving-horizon estimation (:class:`mhe.estimator.MovingHorizonEstimator`).
+``smoother``
+    The full-log smoother (the same NLP over the whole trial): the accuracy
+    reference, not causal.
+``ekf``, ``ukf``
+    Kalman filters on the same model and noise levels.
+``geometric``, ``naive``, ``lowpass``
+    Frame-by-frame geometry (:mod:`mhe.rig`): corrected, naive, and the
+    corrected angle low-pass filtered without phase lag.
+
+The estimators read the slider marker and nothing else. The pendulum marker
+and the encoder, when the trial has them, only feed :func:`reference_angle`
+for the accuracy report.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import pandas as pd
+
+from pendulum_rig import DataError, Rig, Trial, angle_in_plane
+from pendulum_rig.atomic import write_text_atomic
+
+from .estimator import DEFAULT_HORIZON, EstimateResult, MHEOptions, MovingHorizonEstimator, smooth
+from .kalman import ekf, ukf
+from .rig import initial_prior, lowpass_states, slider_states
+from .system import rig_model
+
+__all__ = ["estimate", "METHODS", "reference_angle", "slider_marker_name", "write_estimate", "CSV_COLUMNS",
+           "estimator_model"]
+
+METHODS = ("mhe", "smoother", "ekf", "ukf", "geometric", "naive", "lowpass")
+#: Columns of estimate.csv.
+CSV_COLUMNS = ("time_s", "theta_rad", "theta_dot_rad_s", "r_m", "r_dot_m_s", "theta_std_rad")
+STATE_NAMES = ("theta_rad", "theta_dot_rad_s", "r_m", "r_dot_m_s")
+
+
+def slider_marker_name(trial: Trial, calibration, rig: Rig | None = None, marker: str | None = None) -> str:
+    """The slider marker's label: ``marker``, else the rig's, else the calibration's, else the only marker."""
+    name = marker or (rig.slider_marker if rig is not None else None) or calibration.markers.get("slider")
+    if name is None:
+        if len(trial.marker_names) == 1:
+            return trial.marker_names[0]
+        raise DataError(trial.source, "markers", "a slider marker name (--marker, --rig or calibration.json)",
+                        f"markers {list(trial.marker_names)}")
+    if name not in trial.marker_names:
+        raise DataError(trial.source, f"marker {name!r}", "the slider marker in the trial",
+                        f"markers {list(trial.marker_names)}")
+    return name
+
+
+def _process_q(calibration, q):
+    if q is not None:
+        return np.asarray(q, dtype=float)
+    if calibration.process_noise:
+        return np.asarray(calibration.process_noise["q"], dtype=float)
+    raise DataError(None, "calibration noise.process_q",
+                    "a process-noise level (written by `pendulum-mhe identify`; or pass q=/--rig)", "missing")
+
+
+def estimator_model(calibration, *, q=None, substeps: int = 4):
+    """The rig's :class:`~mhe.system.StateSpaceModel` with the calibration's noise levels."""
+    return rig_model(calibration, q=_process_q(calibration, q), substeps=substeps)
+
+
+def estimate(trial: Trial, calibration, *, method: str = "mhe", rig: Rig | None = None, marker: str | None = None,
+             horizon: int = DEFAULT_HORIZON, options: MHEOptions | None = None, q=None,
+             estimator: MovingHorizonEstimator | None = None,
+             progress: Callable[[str], None] | None = None) -> EstimateResult:
+    """Estimate theta(t) (and theta_dot, r, r_dot) on a trial from its slider marker.
+
+    Parameters
+    ----------
+    trial : Trial
+        The log: only its slider marker is read.
+    calibration : identification.Calibration
+        Parameters, geometry and noise levels (``calibration.json``).
+    method : str, default "mhe"
+        One of :data:`METHODS`.
+    rig : Rig, optional
+        For the slider marker's label (else the calibration's).
+    marker : str, optional
+        The slider marker's label, overriding both.
+    horizon : int, default 20
+        MHE window in samples (ignored when ``options`` is given).
+    options : MHEOptions, optional
+        MHE options (solver, loss, re-estimated parameters...).
+    q : array_like (2,), optional
+        Process-noise spectral density, overriding the calibration's.
+    estimator : MovingHorizonEstimator, optional
+        A built estimator to reuse (its NLP is not rebuilt).
+    progress : callable, optional
+
+    Returns
+    -------
+    EstimateResult
+        One row per frame, gaps included; time along axis 0.
+    """
+    if method not in METHODS:
+        raise DataError(None, "method", f"one of {METHODS}", repr(method))
+    name = slider_marker_name(trial, calibration, rig, marker)
+    t = trial.time_s
+    Y = trial.marker(name)
+    geo = calibration.geometry
+    T = t.size
+    nan = np.full((T, 4), np.nan)
+    if method in ("geometric", "naive", "lowpass"):
+        tic = time.perf_counter()
+        if method == "lowpass":
+            X = lowpass_states(t, Y, geo)
+        else:
+            X = slider_states(t, Y, geo, corrected=(method == "geometric"))
+        wall = time.perf_counter() - tic
+        return EstimateResult(time_s=t, x=X, x_std=nan, state_names=STATE_NAMES, method=method,
+                              step_s=np.full(T, wall / T), iterations=np.zeros(T, dtype=int),
+                              status={"ok": T}, info={"marker": name})
+    x0, P0 = initial_prior(t, Y, geo)
+    if method == "mhe":
+        if estimator is None:
+            opts = options if options is not None else MHEOptions(horizon=horizon)
+            estimator = MovingHorizonEstimator(estimator_model(calibration, q=q), options=opts)
+        res = estimator.run(t, Y, x0=x0, P0=P0, progress=progress)
+        res.info["marker"] = name
+        return res
+    model = estimator_model(calibration, q=q)
+    if method in ("ekf", "ukf"):
+        f = ekf if method == "ekf" else ukf
+        fr = f(model, t, Y, x0=x0, P0=P0, progress=progress)
+        return EstimateResult(time_s=t, x=fr.x, x_std=fr.std, state_names=STATE_NAMES, method=method,
+                              step_s=fr.step_s, iterations=np.zeros(T, dtype=int), status={"ok": T},
+                              info={"marker": name, "q": model.q.tolist(), "loglik": fr.loglik})
+    # smoother: initialised by the EKF (cheap, and already close)
+    fr = ekf(model, t, Y, x0=x0, P0=P0)
+    res = smooth(model, t, Y, x0=x0, P0=P0, initial=fr.x, progress=progress)
+    res.info["marker"] = name
+    return res
+
+
+def reference_angle(trial: Trial, calibration, rig: Rig | None = None) -> tuple[np.ndarray, str] | None:
+    """The independent angle of a trial on its frames, rad, and what it is.
+
+    The encoder (``[reference]`` of the rig manifest) aligned by the
+    calibration's sign and offset, else the angle of the pendulum marker
+    about the calibrated pivot, else None.
+    """
+    if rig is not None and rig.reference_channel and rig.reference_channel in trial.analog_names:
+        t_enc, enc = rig.reference_angle(trial)
+        theta = np.interp(trial.time_s, t_enc, enc)
+        if calibration.encoder:
+            theta = (theta - calibration.encoder["offset_rad"]) / calibration.encoder["sign"]
+        return theta, "encoder"
+    pend = calibration.markers.get("pendulum") or (rig.pendulum_marker if rig is not None else None)
+    if pend and pend in trial.marker_names:
+        g = calibration.geometry
+        return angle_in_plane(trial.marker(pend), np.asarray(g.pivot_mm), g.plane_normal), "pendulum marker"
+    return None
+
+
+def _mot_text(df: pd.DataFrame, name: str) -> str:
+    cols = {"time_s": "time", "theta_rad": "theta", "theta_dot_rad_s": "theta_dot",
+            "r_m": "r", "r_dot_m_s": "r_dot", "theta_std_rad": "theta_std"}
+    out = pd.DataFrame({cols[c]: df[c] for c in df.columns})
+    for c in ("theta", "theta_dot", "theta_std"):
+        out[c] = np.degrees(out[c])
+    head = (f"{name}\nversion=1\nnRows={len(out)}\nnColumns={out.shape[1]}\ninDegrees=yes\n"
+            "units: time s, theta deg, theta_dot deg/s, r m, r_dot m/s, theta_std deg\nendheader\n")
+    return head + out.to_csv(sep="\t", index=False, float_format="%.9g", na_rep="nan")
+
+
+def write_estimate(result: EstimateResult, path: str | Path) -> Path:
+    """Write ``estimate.csv`` (columns :data:`CSV_COLUMNS`) or an OpenSim ``.mot`` (degrees), atomically."""
+    path = Path(path)
+    df = result.to_frame()[list(CSV_COLUMNS)]
+    if path.suffix.lower() == ".mot":
+        write_text_atomic(path, _mot_text(df, path.stem))
+    elif path.suffix.lower() == ".csv":
+        write_text_atomic(path, df.to_csv(index=False, float_format="%.10g"))
+    else:
+        raise DataError(path, "suffix", "'.csv' or '.mot'", repr(path.suffix))
+    return path

@@ -1,0 +1,552 @@
+"""Moving-horizon estimation and the full-log smoother on a :class:`StateSpaceModel`.
+
+MHE (:class:`MovingHorizonEstimator`, verb :func:`mhe`). At each frame ``k``
+the window NLP (:mod:`mhe.window`) is solved over the last ``N`` samples
+``k-N+1 .. k`` and the estimate of frame ``k`` is the window's last node (the
+filtering estimate). Start-up: while fewer than ``N`` frames exist, the
+window's first nodes are copies of frame 0 joined by intervals of zero length
+(an RK4 step over ``dt = 0`` is the identity) with their measurements masked,
+so the same NLP serves from frame 0 on and no frame is thrown away.
+
+Arrival cost. The prior on the window's first node, ``1/2 |S (x_0 - xbar)|^2``
+with ``S^T S = P^-1``, is updated every time the window slides, by an
+EKF step linearised at the MHE's own solution ("smoothed" linearisation
+point, Rao, Rawlings & Lee 2001; Kuehl et al. 2011): the prior ``(xbar, P)``
+of the outgoing frame is updated with that frame's measurement (Joseph form,
+:func:`mhe.kalman.joseph_update`) with ``h`` linearised at the window's
+estimate ``x_hat_0``, then propagated through ``F`` linearised at
+``(x_hat_0, w = 0)``: ``P <- A P_f A^T + G Q G^T``. On a linear model with
+Gaussian noise the linearisation point does not matter, and this arrival
+cost is exactly the Kalman filter's prediction: the MHE then equals the
+Kalman filter at the window's end (tested).
+
+Uncertainty. ``theta_std`` is the square root of an EKF-style covariance run
+along the MHE's own estimates, one prediction and one (masked) update per
+frame: through a gap it grows by ``G Q G^T`` per frame, with no measurement to
+shrink it.
+
+Warm start: the previous window's nodes, disturbances and multipliers are
+shifted by one frame, and the new last node is the model's prediction.
+
+The full-log smoother (:func:`smooth`) is the same NLP over the whole trial
+(one window, ``N = T``), solved by IPOPT with the Gauss-Newton Hessian; its
+covariance comes from a Rauch-Tung-Striebel pass linearised at the smoothed
+trajectory.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import pandas as pd
+from scipy.linalg.lapack import dpotrf as _potrf, dtrtri as _trtri
+
+from pendulum_rig import DataError
+
+from .kalman import _Frames, _Kernel, _as_matrix, _joseph, joseph_update
+from .system import StateSpaceModel
+from .window import LOSSES, SOLVERS, WindowOptions, WindowProblem
+
+__all__ = ["MHEOptions", "MovingHorizonEstimator", "EstimateResult", "mhe", "smooth", "DEFAULT_HORIZON"]
+
+#: Default window (samples). At 100 Hz, 20 samples are 0.2 s: two periods of
+#: the slider's resonance (9.8 Hz on the paper's rig), so the window sees the
+#: slider dynamics that carry the information about theta, while the arrival
+#: cost carries the longer history; longer windows cost time per step and buy
+#: little accuracy (see scripts/bench_mhe.py).
+DEFAULT_HORIZON = 20
+
+
+@dataclass(frozen=True)
+class MHEOptions:
+    """Options of the moving-horizon estimator.
+
+    Attributes
+    ----------
+    horizon : int, default :data:`DEFAULT_HORIZON`
+        Samples per window ``N``.
+    solver : {"gauss-newton", "ipopt", "sqpmethod", "rti"}
+        See :mod:`mhe.window`.
+    loss : {"quadratic", "huber"}
+    huber_delta : float
+        Huber threshold, in marker-noise std.
+    warm_start : bool, default True
+        Shift the previous solution (primal and dual); False starts every
+        window from the model's prediction of the previous estimate.
+    estimate : tuple of str
+        Model parameters re-estimated in every window (names of ``model.p_names``).
+    prior_std : tuple of float
+        Their prior std around the calibration (units of ``p``).
+    max_iter, tol, gn_max_iter, gn_tol, compile, solver_options
+        Passed to :class:`mhe.window.WindowOptions`.
+    """
+
+    horizon: int = DEFAULT_HORIZON
+    solver: str = "gauss-newton"
+    loss: str = "quadratic"
+    huber_delta: float = 3.0
+    warm_start: bool = True
+    estimate: tuple = ()
+    prior_std: tuple = ()
+    max_iter: int = 30
+    tol: float = 1e-8
+    gn_max_iter: int = 6
+    gn_tol: float = 1e-6
+    compile: bool = True
+    solver_options: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.horizon, (int, np.integer)) and self.horizon >= 2):
+            raise DataError(None, "horizon", "an integer number of samples >= 2", repr(self.horizon))
+        if self.solver not in SOLVERS:
+            raise DataError(None, "solver", f"one of {SOLVERS}", repr(self.solver))
+        if self.loss not in LOSSES:
+            raise DataError(None, "loss", f"one of {LOSSES}", repr(self.loss))
+
+    def window_options(self) -> WindowOptions:
+        return WindowOptions(solver=self.solver, loss=self.loss, huber_delta=self.huber_delta,
+                             max_iter=self.max_iter, tol=self.tol, gn_max_iter=self.gn_max_iter,
+                             gn_tol=self.gn_tol, estimate=self.estimate, prior_std=self.prior_std,
+                             compile=self.compile, solver_options=self.solver_options)
+
+
+@dataclass(frozen=True)
+class EstimateResult:
+    """States estimated at every frame.
+
+    Attributes
+    ----------
+    time_s : ndarray, shape (T,)
+    x : ndarray, shape (T, nx)
+        Estimates (NaN where a method has none, e.g. the geometric angle in a gap).
+    x_std : ndarray, shape (T, nx)
+        Their std (NaN when the method gives none).
+    state_names : tuple of str
+    method : str
+    step_s : ndarray, shape (T,)
+        Wall time spent on each frame (NaN for batch methods).
+    iterations : ndarray, shape (T,)
+        Solver iterations per frame (0 for methods without).
+    status : dict
+        Solver statuses and how many frames ended in each.
+    info : dict
+        Method details (horizon, solver, noise levels, parameters re-estimated...).
+    parameters : ndarray, shape (T, n_est) or None
+        Re-estimated parameters per frame.
+    """
+
+    time_s: np.ndarray
+    x: np.ndarray
+    x_std: np.ndarray
+    state_names: tuple
+    method: str
+    step_s: np.ndarray
+    iterations: np.ndarray
+    status: dict = field(default_factory=dict)
+    info: dict = field(default_factory=dict)
+    parameters: np.ndarray | None = None
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        """A state's estimate by name, e.g. ``res["theta_rad"]``."""
+        if name not in self.state_names:
+            raise KeyError(f"{name!r}: states are {self.state_names}")
+        return self.x[:, self.state_names.index(name)]
+
+    def std(self, name: str) -> np.ndarray:
+        return self.x_std[:, self.state_names.index(name)]
+
+    @property
+    def success(self) -> bool:
+        """True when every frame's solve succeeded."""
+        return not any(k.startswith("failed") for k in self.status)
+
+    def to_frame(self) -> pd.DataFrame:
+        """``time_s``, the states, and ``theta_std_rad`` (the rig) or ``<state>_std`` columns."""
+        d = {"time_s": self.time_s}
+        for i, n in enumerate(self.state_names):
+            d[n] = self.x[:, i]
+        if "theta_rad" in self.state_names:
+            d["theta_std_rad"] = self.std("theta_rad")
+        else:
+            for i, n in enumerate(self.state_names):
+                d[f"{n}_std"] = self.x_std[:, i]
+        return pd.DataFrame(d)
+
+    def step_ms(self) -> tuple[float, float]:
+        """Median and 95th percentile of the wall time per frame, ms."""
+        s = self.step_s[np.isfinite(self.step_s)]
+        if s.size == 0:
+            return float("nan"), float("nan")
+        return float(np.median(s) * 1e3), float(np.percentile(s, 95) * 1e3)
+
+
+# --- input checks -----------------------------------------------------------------------
+def _check_inputs(model: StateSpaceModel, time_s, Y, x0, P0):
+    t = np.asarray(time_s, dtype=float).ravel()
+    if t.size < 2 or not np.all(np.isfinite(t)):
+        raise DataError(None, "time_s", "at least 2 finite sample times (s)", f"{t.size} values")
+    dt = np.diff(t)
+    if np.any(dt <= 0):
+        i = int(np.argmax(dt <= 0))
+        raise DataError(None, "time_s", "strictly increasing times", f"time_s[{i + 1}] <= time_s[{i}]")
+    Y = np.asarray(Y, dtype=float)
+    if Y.ndim != 2 or Y.shape != (t.size, model.ny):
+        raise DataError(None, "Y", f"shape ({t.size}, {model.ny}) (frames, outputs)", f"shape {Y.shape}")
+    x0 = np.asarray(x0, dtype=float).ravel()
+    if x0.size != model.nx or not np.all(np.isfinite(x0)):
+        raise DataError(None, "x0", f"{model.nx} finite values {model.state_names}", repr(x0))
+    P0 = np.asarray(P0, dtype=float)
+    if P0.shape != (model.nx, model.nx):
+        raise DataError(None, "P0", f"shape ({model.nx}, {model.nx})", f"shape {P0.shape}")
+    try:
+        np.linalg.cholesky(0.5 * (P0 + P0.T))
+    except np.linalg.LinAlgError:
+        raise DataError(None, "P0", "a symmetric positive definite covariance", "not positive definite") from None
+    return t, dt, Y, x0, 0.5 * (P0 + P0.T)
+
+
+def _sqrt_information(P: np.ndarray) -> np.ndarray:
+    """``S = L^-1`` with ``P = L L^T``, so that ``S^T S = P^-1`` (LAPACK: ~2 us on 4 x 4)."""
+    c, info = _potrf(P, lower=1, clean=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"arrival covariance not positive definite (dpotrf info {info})")
+    S, info = _trtri(c, lower=1)
+    return S
+
+
+class _Lin:
+    """Fast numpy calls of the model's linearisation."""
+
+    def __init__(self, model: StateSpaceModel):
+        self.f = model.linearization
+        self.p = model.p
+        self.nw = model.nw
+
+    def __call__(self, x, dt, p=None):
+        out = self.f(x, np.zeros(self.nw), dt, self.p if p is None else p)
+        return [np.asarray(o) for o in out]
+
+
+# --- MHE --------------------------------------------------------------------------------
+class MovingHorizonEstimator:
+    """The MHE of one model, its window NLP built once (call :meth:`run` on any number of logs).
+
+    Parameters
+    ----------
+    model : StateSpaceModel
+    options : MHEOptions, keyword-only
+    x_scale : array_like, shape (nx,), optional, keyword-only
+        Typical state variation for scaling the NLP; default from the prior
+        covariance of the first :meth:`run` is not possible (the NLP is built
+        here), so the default is ``model.info["x_scale"]`` or ones.
+    """
+
+    def __init__(self, model: StateSpaceModel, *, options: MHEOptions = MHEOptions(), x_scale=None):
+        self.model = model
+        self.options = options
+        if x_scale is None:
+            x_scale = model.info.get("x_scale", np.ones(model.nx))
+        self.problem = WindowProblem(model, options.horizon, x_scale, options=options.window_options())
+        self._lin = _Lin(model)
+
+    def run(self, time_s, Y, *, x0, P0, progress: Callable[[str], None] | None = None,
+            method: str = "mhe") -> EstimateResult:
+        """Estimate the states at every frame of a log.
+
+        Parameters
+        ----------
+        time_s : array_like, shape (T,)
+            Frame times, s, strictly increasing (irregular spacing allowed).
+        Y : array_like, shape (T, ny)
+            Measurements (model output units); NaN = missing, per channel.
+        x0 : array_like, shape (nx,)
+            Prior mean of the state at ``time_s[0]``.
+        P0 : array_like, shape (nx, nx)
+            Its covariance.
+        progress : callable, optional
+            Called with one line every ~1000 frames.
+
+        Returns
+        -------
+        EstimateResult
+        """
+        m, prob, o = self.model, self.problem, self.options
+        t, dt_all, Y, x0, P0 = _check_inputs(m, time_s, Y, x0, P0)
+        T, N, nx, nw, ny = t.size, prob.N, m.nx, m.nw, m.ny
+        ne = len(o.estimate)
+        R = np.diag(m.sigma**2)
+        q2 = m.q**2
+        eye = np.eye(nx)
+        xs = prob.x_scale
+        xoff = x0.copy()
+        fin = np.isfinite(Y)
+        Y0 = np.where(fin, Y, 0.0)
+        frames = _Frames(Y)
+        dt_ext = np.append(dt_all, dt_all[-1])         # the last frame's "next interval", for its covariance
+        wsd_all = np.sqrt(q2[None, :] / dt_all[:, None])
+        Qd_all = q2[None, :] / dt_all[:, None]
+
+        # the NLP's parameter and variable vectors, filled in place
+        sl = prob.parameter_slices()
+        fast = o.solver in ("rti", "gauss-newton")
+        if fast:
+            kern = prob.gn_kernel()
+            wbuf, Pbuf = kern.raw_in
+            w_next_b, lam_b, step_b = kern.raw_out
+        else:
+            wbuf, Pbuf = np.zeros(prob.nV), np.zeros(prob.nP)
+        Pbuf[:] = 0.0
+        Pbuf[sl["xoff"]] = xoff
+        Pbuf[sl["p"]] = m.p
+        Yv = Pbuf[sl["Y"]].reshape(N, ny)
+        Mv = Pbuf[sl["M"]].reshape(N, ny)
+        DTv = Pbuf[sl["DT"]]
+        xbv = Pbuf[sl["xbar"]]
+        STv = Pbuf[sl["S"]].reshape(nx, nx)             # column-major storage: this view is S^T
+        wsdv = Pbuf[sl["wsd"]].reshape(N - 1, nw)
+        nz, nv = nx * N, nw * (N - 1)
+
+        lin = _Kernel(m.linearization)
+        lx, lw, ldt, lp = lin.raw_in
+        l_xn, l_A, l_G, l_y, l_H = lin.raw_out
+        A_v, G_v, H_v = _as_matrix(l_A, nx, nx), _as_matrix(l_G, nx, nw), _as_matrix(l_H, ny, nx)
+        lp[:] = m.p
+        lw[:] = 0.0
+
+        xbar, Pbar = x0.copy(), P0.copy()           # arrival prior of the window's first frame
+        wbuf[:nz] = 0.0                              # every node at x0 (scaled offset 0)
+        wbuf[nz:] = 0.0
+        lam = None
+        out_x = np.full((T, nx), np.nan)
+        out_std = np.full((T, nx), np.nan)
+        out_p = np.full((T, ne), np.nan) if ne else None
+        step_s = np.full(T, np.nan)
+        iters = np.zeros(T, dtype=int)
+        status: dict[str, int] = {}
+        P_end = P0
+        A_prev = G_prev = None
+        clock = time.perf_counter
+        t_start = clock()
+        for k in range(T):
+            tic = clock()
+            n_real = min(k + 1, N)
+            pad = N - n_real
+            first = k - n_real + 1
+            # window data
+            if pad == 0:
+                Yv[:] = Y0[first:k + 1]
+                Mv[:] = fin[first:k + 1]
+                DTv[:] = dt_all[first:k]
+                wsdv[:] = wsd_all[first:k]
+            else:
+                # start-up: the first nodes are copies of frame 0 (dt = 0 intervals, masked data)
+                Yv[:pad] = 0.0
+                Mv[:pad] = 0.0
+                Yv[pad:] = Y0[:k + 1]
+                Mv[pad:] = fin[:k + 1]
+                DTv[:pad] = 0.0
+                DTv[pad:] = dt_all[:k]
+                wsdv[:pad] = 1.0
+                wsdv[pad:] = wsd_all[:k]
+            xbv[:] = xbar
+            STv[:] = _sqrt_information(Pbar).T
+            # solve
+            if fast:
+                if o.solver == "rti":
+                    kern()
+                    wbuf[:] = w_next_b
+                    st, ok, it = "rti step", bool(np.isfinite(step_b[0])), 1
+                else:
+                    w_start = wbuf.copy()
+                    ok = False
+                    for it in range(1, o.gn_max_iter + 1):
+                        kern()
+                        if not np.isfinite(step_b[0]):
+                            break
+                        wbuf[:] = w_next_b
+                        if step_b[0] < o.gn_tol:
+                            ok = True
+                            break
+                    st = "converged"
+                    if not ok:  # hand the window to IPOPT from the same start
+                        w, _, st_i, ok, it_i = prob._nlpsol_solve(Pbuf.copy(), w_start, None)
+                        wbuf[:] = w
+                        st, it = f"ipopt fallback: {st_i}", o.gn_max_iter + it_i
+            else:
+                w, lam_new, st, ok, it = prob.solve(Pbuf.copy(), wbuf.copy(), lam if o.warm_start else None)
+                wbuf[:] = w
+                lam = np.concatenate([lam_new[nx:], np.zeros(nx)]) if o.warm_start else None
+            if not np.all(np.isfinite(wbuf)):
+                ok, st = False, st + " (non-finite)"
+                wbuf[:nz] = np.tile((out_x[k - 1] if k else x0) - xoff, N) / np.tile(xs, N)
+                wbuf[nz:] = 0.0
+            key = st if ok else f"failed: {st}"
+            status[key] = status.get(key, 0) + 1
+            iters[k] = it
+            Z = wbuf[:nz].reshape(N, nx)
+            x_end = xoff + xs * Z[-1]
+            x_first = xoff + xs * Z[0]
+            out_x[k] = x_end
+            if ne:
+                out_p[k] = prob.parameter_values(m.p, wbuf[nz + nv:])[prob.est_index]
+            # covariance of the filtering estimate, along the MHE's estimates
+            if k > 0:
+                P_pred = A_prev @ P_end @ A_prev.T + (G_prev * Qd_all[k - 1]) @ G_prev.T
+            else:
+                P_pred = P0
+            lx[:] = x_end
+            ldt[0] = dt_ext[k]
+            lin()
+            x_new = l_xn.copy()
+            A_prev, G_prev = A_v.copy(), G_v.copy()
+            idx = frames.index(k)
+            if idx is None:
+                P_end = P_pred
+            elif idx is True:
+                _, P_end, _, _, _ = _joseph(x_end, P_pred, Y[k] - l_y, H_v, R, eye)
+            else:
+                _, P_end, _, _, _ = _joseph(x_end, P_pred, Y[k, idx] - l_y[idx], H_v[idx], R[np.ix_(idx, idx)], eye)
+            out_std[k] = np.sqrt(np.maximum(np.diag(P_end), 0.0))
+            if k + 1 < T:
+                # slide: arrival cost of the next window's first frame (EKF step at the MHE's x_hat_0)
+                if pad == 0:
+                    lx[:] = x_first
+                    ldt[0] = dt_all[first]
+                    lin()
+                    idx0 = frames.index(first)
+                    if idx0 is None:
+                        x_f, P_f = xbar, Pbar
+                    else:
+                        y_lin = l_y + H_v @ (xbar - x_first)
+                        if idx0 is True:
+                            x_f, P_f, _, _, _ = _joseph(xbar, Pbar, Y[first] - y_lin, H_v, R, eye)
+                        else:
+                            x_f, P_f, _, _, _ = _joseph(xbar, Pbar, Y[first, idx0] - y_lin[idx0], H_v[idx0],
+                                                        R[np.ix_(idx0, idx0)], eye)
+                    xbar = l_xn + A_v @ (x_f - x_first)
+                    Pbar = A_v @ P_f @ A_v.T + (G_v * Qd_all[first]) @ G_v.T
+                    Pbar = 0.5 * (Pbar + Pbar.T)
+                # warm start of the next window: shift by one frame (same intervals, so the
+                # scaled disturbances shift unchanged); the new last node is the prediction
+                if o.warm_start:
+                    Z[:-1] = Z[1:].copy()
+                    V = wbuf[nz:nz + nv].reshape(N - 1, nw)
+                    V[:-1] = V[1:].copy()
+                    V[-1] = 0.0
+                else:
+                    wbuf[nz:] = 0.0
+                    Z[:-1] = Z[1:].copy()
+                Z[-1] = (x_new - xoff) / xs
+            step_s[k] = clock() - tic
+            if progress is not None and (k + 1) % 1000 == 0:
+                el = clock() - t_start
+                progress(f"  {method}: frame {k + 1}/{T}, {el:.1f} s, "
+                         f"median {1e3 * np.nanmedian(step_s[:k + 1]):.2f} ms/frame")
+        info = {"horizon": N, "solver": o.solver, "loss": o.loss, "q": m.q.tolist(), "sigma": m.sigma.tolist(),
+                "warm_start": o.warm_start, "estimate": list(o.estimate)}
+        return EstimateResult(time_s=t, x=out_x, x_std=out_std, state_names=m.state_names, method=method,
+                              step_s=step_s, iterations=iters, status=status, info=info, parameters=out_p)
+
+
+def mhe(model: StateSpaceModel, time_s, Y, *, x0, P0, options: MHEOptions = MHEOptions(), x_scale=None,
+        progress: Callable[[str], None] | None = None) -> EstimateResult:
+    """Moving-horizon estimation of a log (builds a :class:`MovingHorizonEstimator` and runs it once)."""
+    return MovingHorizonEstimator(model, options=options, x_scale=x_scale).run(time_s, Y, x0=x0, P0=P0,
+                                                                                progress=progress)
+
+
+# --- full-log smoother ------------------------------------------------------------------
+def smooth(model: StateSpaceModel, time_s, Y, *, x0, P0, initial=None, loss: str = "quadratic",
+           huber_delta: float = 3.0, max_iter: int = 100, x_scale=None,
+           progress: Callable[[str], None] | None = None) -> EstimateResult:
+    """The full-log smoother: the window NLP over the whole trial, solved by IPOPT.
+
+    Parameters
+    ----------
+    model : StateSpaceModel
+    time_s, Y, x0, P0
+        As :meth:`MovingHorizonEstimator.run`; the prior is on ``time_s[0]``.
+    initial : array_like, shape (T, nx), optional
+        Initial guess of the trajectory (e.g. an EKF run); default ``x0``
+        propagated by the model.
+    loss, huber_delta
+        Measurement loss (see :class:`mhe.window.WindowOptions`).
+
+    Returns
+    -------
+    EstimateResult
+        ``x_std`` from an RTS pass linearised at the smoothed trajectory.
+
+    Raises
+    ------
+    identification.SolverError-like RuntimeError
+        Never: a failed solve is reported in ``status`` (key ``failed: ...``).
+    """
+    m = model
+    t, dt, Y, x0, P0 = _check_inputs(m, time_s, Y, x0, P0)
+    T, nx, nw = t.size, m.nx, m.nw
+    if x_scale is None:
+        x_scale = m.info.get("x_scale", np.ones(nx))
+    tic = time.perf_counter()
+    prob = WindowProblem(m, T, x_scale, options=WindowOptions(solver="ipopt", loss=loss, huber_delta=huber_delta,
+                                                             max_iter=max_iter, tol=1e-8))
+    build_s = time.perf_counter() - tic
+    q2 = m.q**2
+    wsd = np.sqrt(q2[None, :] / dt[:, None])
+    mask = np.isfinite(Y)
+    Pv = prob.pack_parameters(np.where(mask, Y, 0.0), mask.astype(float), dt, x0, x0, _sqrt_information(P0),
+                              m.p, wsd)
+    if initial is None:
+        X0 = np.empty((T, nx))
+        X0[0] = x0
+        for k in range(T - 1):
+            X0[k + 1] = np.asarray(m.fast_step(X0[k], np.zeros(nw), dt[k], m.p)).ravel()
+    else:
+        X0 = np.asarray(initial, dtype=float)
+        if X0.shape != (T, nx):
+            raise DataError(None, "initial", f"shape ({T}, {nx})", f"shape {X0.shape}")
+        X0 = np.where(np.isfinite(X0), X0, x0)
+    if progress is not None:
+        progress(f"  smoother: {T} frames, {prob.nV} variables, solving with IPOPT")
+    w, _, st, ok, it = prob.solve(Pv, prob.pack_variables(X0, np.zeros((T - 1, nw)), [], x0, wsd))
+    X, W, _ = prob.unpack_variables(w, x0, wsd)
+    solve_s = time.perf_counter() - tic - build_s
+    x_std = _rts_std(m, t, dt, X, Y, P0)
+    if progress is not None:
+        progress(f"  smoother: {st}, {it} iterations, {solve_s:.1f} s")
+    return EstimateResult(time_s=t, x=X, x_std=x_std, state_names=m.state_names, method="smoother",
+                          step_s=np.full(T, np.nan), iterations=np.zeros(T, dtype=int),
+                          status={st if ok else f"failed: {st}": T},
+                          info={"iterations": it, "build_s": build_s, "solve_s": solve_s, "q": m.q.tolist(),
+                                "sigma": m.sigma.tolist(), "loss": loss, "W": W})
+
+
+def _rts_std(m: StateSpaceModel, t, dt, X, Y, P0) -> np.ndarray:
+    """Smoothed state std by an RTS pass linearised at the trajectory ``X``."""
+    T, nx = X.shape
+    lin = _Lin(m)
+    R = m.sigma**2
+    q2 = m.q**2
+    Pf = np.empty((T, nx, nx))
+    Pp = np.empty((T, nx, nx))
+    As = np.empty((T, nx, nx))
+    P = P0
+    for k in range(T):
+        if k > 0:
+            P = As[k - 1] @ Pf[k - 1] @ As[k - 1].T + (Gk * (q2 / dt[k - 1])) @ Gk.T
+        Pp[k] = P
+        _, A, Gk, yk, Hk = lin(X[k], dt[k] if k < T - 1 else 0.0)
+        As[k] = A
+        _, P, _, _ = joseph_update(X[k], P, Y[k], yk.ravel(), Hk, R)
+        Pf[k] = P
+    Ps = Pf[-1]
+    std = np.empty((T, nx))
+    std[-1] = np.sqrt(np.maximum(np.diag(Ps), 0))
+    for k in range(T - 2, -1, -1):
+        C = np.linalg.solve(Pp[k + 1].T, (Pf[k] @ As[k].T).T).T
+        Ps = Pf[k] + C @ (Ps - Pp[k + 1]) @ C.T
+        std[k] = np.sqrt(np.maximum(np.diag(Ps), 0))
+    return std

@@ -1,0 +1,142 @@
+"""Noise levels for estimation, from the data.
+
+Measurement noise: the calibration's marker noise ``marker_sigma_mm`` (the
+RMS residual of the joint fit, per coordinate).
+
+Process noise: the spectral density ``q = [q_theta, q_r]`` of the
+acceleration disturbances (:mod:`mhe.system`) is chosen by **maximum
+likelihood on the calibration's coupled trials**: the extended Kalman
+filter's innovation log-likelihood (the prediction-error decomposition of
+the Gaussian likelihood) is maximised over ``log q`` by a coordinate-wise
+golden-section search. This is the standard way to tune a filter's noise from
+data (Mehra 1972; Shumway & Stoffer): too small a ``q`` makes the
+innovations too large for their predicted covariance (model mismatch is
+ignored), too large a ``q`` throws away the model and inflates the
+predicted covariance; the likelihood balances the two. On clean synthetic
+data from a well-identified model it drives ``q`` down to the floor of the
+search (``Q_BOUNDS``), which is what a perfect model deserves; on real data
+it settles where the model's mismatch is.
+
+The EKF is used rather than the MHE because it costs about 40 us a frame, so
+the search over a few tens of candidate levels takes seconds, and because
+with the same noise levels both give nearly the same answer on clean data.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Callable
+
+import numpy as np
+
+from pendulum_rig import DataError, Rig
+
+from .kalman import ekf
+from .rig import initial_prior
+from .system import rig_model
+
+__all__ = ["process_noise", "likelihood", "Q_BOUNDS", "RULE"]
+
+#: Search bounds of ``q_theta`` (rad s^-1.5) and ``q_r`` (m s^-1.5).
+Q_BOUNDS = ((1e-4, 3.0), (1e-6, 3e-2))
+#: The rule as written into calibration.json.
+RULE = "maximum EKF innovation likelihood on the coupled calibration trials"
+
+
+def _coupled_logs(calibration, rig: Rig, max_s: float) -> list[tuple[np.ndarray, np.ndarray]]:
+    logs = []
+    for entry in rig.trials_of_kind("coupled"):
+        tr = entry.trial
+        t = tr.time_s
+        keep = t <= t[0] + max_s
+        logs.append((t[keep], tr.marker(rig.slider_marker)[keep]))
+    if not logs:
+        raise DataError(rig.path, "trial", "at least one coupled trial to set the process noise from",
+                        "none (kinds: " + ", ".join(sorted({e.kind for e in rig.trials})) + ")")
+    return logs
+
+
+def likelihood(model, logs, q) -> float:
+    """Sum of the EKF innovation log-likelihoods of ``logs`` (list of (time_s, slider_mm)) at ``q``."""
+    m = model.replace(q=np.asarray(q, dtype=float))
+    total = 0.0
+    for t, Y in logs:
+        x0, P0 = initial_prior(t, Y, _geometry(model))
+        try:
+            total += ekf(m, t, Y, x0=x0, P0=P0).loglik
+        except RuntimeError:  # diverged: this q is not a candidate
+            return -math.inf
+    return total
+
+
+def _geometry(model):
+    return model.info["geometry"]
+
+
+def _golden(f, lo: float, hi: float, iters: int) -> float:
+    """Maximise ``f`` on [lo, hi] by golden-section search."""
+    g = (math.sqrt(5) - 1) / 2
+    a, b = lo, hi
+    c, d = b - g * (b - a), a + g * (b - a)
+    fc, fd = f(c), f(d)
+    for _ in range(iters):
+        if fc >= fd:
+            b, d, fd = d, c, fc
+            c = b - g * (b - a)
+            fc = f(c)
+        else:
+            a, c, fc = c, d, fd
+            d = a + g * (b - a)
+            fd = f(d)
+    return c if fc >= fd else d
+
+
+def process_noise(calibration, rig: Rig, *, max_s: float = 30.0, sweeps: int = 2, iters: int = 10,
+                  progress: Callable[[str], None] | None = None):
+    """Choose the process-noise level by maximum likelihood and return the calibration with it.
+
+    Parameters
+    ----------
+    calibration : identification.Calibration
+    rig : pendulum_rig.Rig
+        The rig whose ``coupled`` trials set the level.
+    max_s : float, default 30
+        Seconds of each coupled trial used (the likelihood is flat well before).
+    sweeps, iters : int
+        Coordinate sweeps, and golden-section iterations per coordinate.
+
+    Returns
+    -------
+    identification.Calibration
+        A copy with ``process_noise = {"q": [q_theta, q_r], "rule": RULE,
+        "loglik": ...}``.
+    """
+    logs = _coupled_logs(calibration, rig, max_s)
+    model = rig_model(calibration, q=[1e-2, 1e-3])
+    model = model.replace(info={**model.info, "geometry": calibration.geometry})
+    for kernel in ("linearization", "fast_step", "fast_output"):
+        getattr(model, kernel)  # build once: every candidate q reuses them
+    logq = np.log([1e-2, 1e-3])
+    bounds = np.log(np.array(Q_BOUNDS))
+    cache: dict = {}
+
+    def ll(lq) -> float:
+        key = tuple(np.round(lq, 6))
+        if key not in cache:
+            cache[key] = likelihood(model, logs, np.exp(lq))
+        return cache[key]
+
+    for sweep in range(sweeps):
+        for j in range(2):
+            def f(v, j=j):
+                lq = logq.copy()
+                lq[j] = v
+                return ll(lq)
+            logq[j] = _golden(f, bounds[j, 0], bounds[j, 1], iters)
+        if progress is not None:
+            progress(f"  process noise: sweep {sweep + 1}/{sweeps}: q_theta = {math.exp(logq[0]):.3g} rad s^-1.5, "
+                     f"q_r = {math.exp(logq[1]):.3g} m s^-1.5, loglik = {ll(logq):.1f}")
+    q = np.exp(logq)
+    return dataclasses.replace(calibration, process_noise={"q": [float(q[0]), float(q[1])], "rule": RULE,
+                                                           "loglik": float(ll(logq))})

@@ -1,0 +1,356 @@
+"""The estimation NLP over a window of samples, built once and solved many times.
+
+One :class:`WindowProblem` is the multiple-shooting least-squares problem
+
+    min   1/2 |S (x_0 - xbar)|^2                                arrival cost (prior)
+        + 1/2 sum_k |w_k|^2 dt_k / q^2                           process noise on the accelerations
+        + sum_k  rho( M_k (y_k - h(x_k)) / sigma )               measurements (masked per channel)
+        + 1/2 |(theta - theta_c) / std_c|^2                      re-estimated parameters (optional)
+    s.t.  x_{k+1} = F(x_k, w_k, dt_k, p)                          k = 0 .. N-2
+
+over the nodes ``x_0..x_{N-1}`` and disturbances ``w_0..w_{N-2}``. Everything
+that changes from one window to the next (the data ``y``, the mask ``M``, the
+intervals ``dt``, the prior ``xbar, S``, the nominal parameters) is a parameter
+of the NLP, so the solver is built once (rockit-style: model, problem and
+solver apart) and warm-started by shifting. ``rho`` is the quadratic loss or a
+pseudo-Huber loss on each frame's normalised residual norm (marker swaps and
+ghost markers move all three coordinates of a frame at once).
+
+Variables are scaled to O(1): ``x = xbar0 + x_scale z`` and ``w = q/sqrt(dt)
+v``. The Hessian is the Gauss-Newton one ``J^T J`` of the stacked residuals
+(the problem is a nonlinear least-squares problem; its exact Hessian adds
+only curvature terms weighted by the residuals).
+
+Solvers (all on the same NLP):
+
+``gauss-newton`` (default)
+    Gauss-Newton SQP iterated to convergence: each iteration solves the
+    equality-constrained QP's KKT system by a sparse QR inside one CasADi
+    function over the compiled model kernels (about 0.25 ms at N = 20); a
+    window where it has not converged after ``gn_max_iter`` steps (or
+    produced a non-finite step) is solved again by IPOPT from the same start,
+    so the default is as robust as IPOPT and, warm-started, typically needs
+    one or two steps.
+``ipopt``
+    Interior point, Gauss-Newton Hessian, warm-started primal and dual.
+``sqpmethod``
+    CasADi's SQP with the ``qrqp`` active-set QP solver, Gauss-Newton Hessian.
+``rti``
+    Real-time iteration: one Gauss-Newton SQP step per sample from the shifted
+    previous solution (the equality-constrained QP's KKT system solved by a
+    sparse QR inside one compiled CasADi function).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from pendulum_rig import DataError
+
+from .system import StateSpaceModel
+
+__all__ = ["WindowOptions", "WindowProblem", "WindowSolution", "SOLVERS", "LOSSES"]
+
+SOLVERS = ("gauss-newton", "ipopt", "sqpmethod", "rti")
+LOSSES = ("quadratic", "huber")
+
+
+@dataclass(frozen=True)
+class WindowOptions:
+    """Options of the window NLP and its solver.
+
+    Attributes
+    ----------
+    solver : {"gauss-newton", "ipopt", "sqpmethod", "rti"}
+    loss : {"quadratic", "huber"}
+        Measurement loss; ``huber`` is the pseudo-Huber loss of each frame's
+        normalised residual norm, quadratic inside ``huber_delta`` and linear
+        outside.
+    huber_delta : float, default 3.0
+        Huber threshold in units of the marker noise (a 3-sigma frame is
+        still fully trusted).
+    max_iter : int, default 30
+        Iteration limit of IPOPT / sqpmethod.
+    tol : float, default 1e-8
+    gn_max_iter : int, default 6
+        Gauss-Newton steps before ``gauss-newton`` hands the window to IPOPT.
+    gn_tol : float, default 1e-6
+        ``gauss-newton`` has converged when the largest step of the scaled
+        variables is below this.
+    estimate : tuple of str
+        Names of entries of the model's ``p`` re-estimated in every window,
+        with a Gaussian prior (``prior_std``) around the nominal value.
+    prior_std : tuple of float
+        Prior std of each re-estimated entry (units of ``p``).
+    compile : bool, default True
+        C-compile the residual, Jacobian and RTI kernels.
+    solver_options : dict
+        Extra plugin options (merged last).
+    """
+
+    solver: str = "gauss-newton"
+    loss: str = "quadratic"
+    huber_delta: float = 3.0
+    max_iter: int = 30
+    tol: float = 1e-8
+    gn_max_iter: int = 6
+    gn_tol: float = 1e-6
+    estimate: tuple = ()
+    prior_std: tuple = ()
+    compile: bool = True
+    solver_options: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.solver not in SOLVERS:
+            raise DataError(None, "solver", f"one of {SOLVERS}", repr(self.solver))
+        if self.loss not in LOSSES:
+            raise DataError(None, "loss", f"one of {LOSSES}", repr(self.loss))
+        if not (self.huber_delta > 0):
+            raise DataError(None, "huber_delta", "a positive threshold (in noise std)", repr(self.huber_delta))
+        if not (isinstance(self.max_iter, int) and self.max_iter >= 1):
+            raise DataError(None, "max_iter", "a positive integer", repr(self.max_iter))
+        object.__setattr__(self, "estimate", tuple(self.estimate))
+        object.__setattr__(self, "prior_std", tuple(float(s) for s in self.prior_std))
+        if len(self.prior_std) != len(self.estimate):
+            raise DataError(None, "prior_std", f"one std per re-estimated parameter ({len(self.estimate)})",
+                            f"{len(self.prior_std)} values")
+        if any(not (s > 0) for s in self.prior_std):
+            raise DataError(None, "prior_std", "positive values", repr(self.prior_std))
+
+
+@dataclass
+class WindowSolution:
+    """One window's solution (mutable: reused as the next warm start)."""
+
+    X: np.ndarray          # (N, nx)
+    W: np.ndarray          # (N-1, nw)
+    theta: np.ndarray      # (n_est,)
+    status: str
+    success: bool
+    iterations: int
+    cost: float
+    wall_s: float
+
+
+class WindowProblem:
+    """The estimation NLP over ``n_nodes`` samples (see the module docstring).
+
+    Parameters
+    ----------
+    model : StateSpaceModel
+    n_nodes : int
+        Samples in the window (``N >= 2``).
+    x_scale : array_like, shape (nx,)
+        Typical size of each state's variation (scaling only).
+    options : WindowOptions, keyword-only
+    """
+
+    def __init__(self, model: StateSpaceModel, n_nodes: int, x_scale, *, options: WindowOptions = WindowOptions()):
+        if not (isinstance(n_nodes, (int, np.integer)) and n_nodes >= 2):
+            raise DataError(None, "horizon", "an integer number of samples >= 2", repr(n_nodes))
+        self.model = model
+        self.N = int(n_nodes)
+        self.options = options
+        self.x_scale = np.asarray(x_scale, dtype=float).ravel()
+        if self.x_scale.size != model.nx or np.any(~(self.x_scale > 0)):
+            raise DataError(None, "x_scale", f"{model.nx} positive scales", repr(x_scale))
+        names = model.p_names
+        unknown = [n for n in options.estimate if n not in names]
+        if unknown:
+            raise DataError(None, "estimate", f"entries of the model's parameters {names}", repr(unknown))
+        self.est_index = np.array([names.index(n) for n in options.estimate], dtype=int)
+        self._build()
+
+    # --- construction -------------------------------------------------------------------
+    def _expressions(self, sym, step: ca.Function, output: ca.Function):
+        """Variables ``w``, parameters ``P``, residuals ``e`` and constraints ``g`` in ``sym`` (SX or MX)."""
+        m, N, o = self.model, self.N, self.options
+        nx, nw, ny, npar, ne = m.nx, m.nw, m.ny, m.np, len(self.est_index)
+        Z = sym.sym("Z", nx, N)
+        V = sym.sym("V", nw, N - 1)
+        T = sym.sym("T", ne)
+        Y = sym.sym("Y", ny, N)
+        M = sym.sym("M", ny, N)
+        DT = sym.sym("DT", 1, N - 1)
+        xoff = sym.sym("xoff", nx)
+        xbar = sym.sym("xbar", nx)
+        S = sym.sym("S", nx, nx)
+        p = sym.sym("p", npar)
+        wsd = sym.sym("wsd", nw, N - 1)   # std of w_k (q / sqrt(dt_k)); a parameter, so dt = 0 padding works
+        xs = ca.DM(self.x_scale)
+        X = ca.repmat(xoff, 1, N) + ca.repmat(xs, 1, N) * Z
+        pe = p
+        if ne:
+            sel = np.zeros((npar, ne))
+            sel[self.est_index, np.arange(ne)] = o.prior_std
+            pe = p + ca.DM(sel) @ T
+        Xn = step.map(N - 1)(X[:, :-1], wsd * V, DT, pe)
+        g = ca.vec((Xn - X[:, 1:]) / ca.repmat(xs, 1, N - 1))
+        Hy = output.map(N)(X, pe)
+        E = M * (Y - Hy) / ca.repmat(ca.DM(m.sigma), 1, N)
+        if o.loss == "huber":
+            # pseudo-Huber as a residual: r = e sqrt(2 / (sqrt(1 + |e|^2/d^2) + 1)) gives
+            # 1/2 |r|^2 = d^2 (sqrt(1 + |e|^2/d^2) - 1): smooth, |e|^2/2 near 0, ~ d |e| far out
+            scale = ca.sqrt(2.0 / (ca.sqrt(1.0 + ca.sum1(E * E) / o.huber_delta**2) + 1.0))
+            E = E * ca.repmat(scale, ny, 1)
+        res = [S @ (X[:, 0] - xbar), ca.vec(V), ca.vec(E)]
+        if ne:
+            res.append(T)
+        e = ca.vertcat(*res)
+        w = ca.vertcat(ca.vec(Z), ca.vec(V), T)
+        P = ca.vertcat(ca.vec(Y), ca.vec(M), ca.vec(DT), xoff, xbar, ca.vec(S), p, ca.vec(wsd))
+        self._sizes = dict(nx=nx, nw=nw, ny=ny, np=npar, ne=ne)
+        return w, P, e, g
+
+    def _build(self) -> None:
+        m, o = self.model, self.options
+        # an MX graph over maps of the compiled sample functions (their Jacobians compiled too)
+        w, P, e, g = self._expressions(ca.MX, m.fast_step, m.fast_output)
+        self.nV, self.ng, self.nP = w.numel(), g.numel(), P.numel()
+        J = ca.jacobian(e, w)
+        self.solver = None
+        self._rti = None
+        if o.solver in ("rti", "gauss-newton"):
+            self._build_rti(w, P, e, g, J)
+        if o.solver != "rti":
+            # gauss-newton keeps IPOPT as its fallback
+            self.solver = self._nlpsol(w, P, 0.5 * ca.sumsqr(e), g, J, dict(o.solver_options),
+                                       "ipopt" if o.solver == "gauss-newton" else o.solver)
+        self._cost = ca.Function("cost", [w, P], [0.5 * ca.sumsqr(e)])
+
+    def _nlpsol(self, w, P, f, g, J, opts, name: str) -> ca.Function:
+        o = self.options
+        nlp = {"x": w, "p": P, "f": f, "g": g}
+        base = {"print_time": False, "error_on_fail": False}
+        sym = ca.MX if isinstance(w, ca.MX) else ca.SX
+        lam_g = sym.sym("lam_g", self.ng)
+        sigma = sym.sym("sigma")
+        JtJ = J.T @ J
+        hess = ca.Function("nlp_hess_l", [w, P, sigma, lam_g], [sigma * ca.triu(JtJ)],
+                           ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
+        hess_full = ca.Function("nlp_hess_l", [w, P, sigma, lam_g], [sigma * JtJ],
+                                ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
+        if name == "ipopt":
+            s = {**base, "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": o.max_iter,
+                 "ipopt.tol": o.tol, "ipopt.acceptable_tol": 1e-6, "ipopt.acceptable_iter": 2,
+                 "ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-6,
+                 "ipopt.hessian_constant": "no", "hess_lag": hess}
+            s.update(opts)
+            solver = ca.nlpsol("mhe_window", "ipopt", nlp, s)
+        else:  # sqpmethod
+            s = {**base, "qpsol": "qrqp", "qpsol_options": {"print_iter": False, "print_header": False,
+                                                          "error_on_fail": False},
+                 "print_header": False, "print_iteration": False, "print_status": False,
+                 "max_iter": o.max_iter, "tol_pr": o.tol, "tol_du": o.tol, "hess_lag": hess_full,
+                 "convexify_strategy": "none"}
+            s.update(opts)
+            solver = ca.nlpsol("mhe_window", "sqpmethod", nlp, s)
+        return solver
+
+    def _build_rti(self, w, P, e, g, J) -> None:
+        # One Gauss-Newton SQP step on the equality-constrained least squares,
+        # [J'J A'; A 0] [dw; lam] = [-J'e; -g], solved by CasADi's sparse QR: one
+        # Function call per sample (the model kernels inside are compiled C).
+        A = ca.jacobian(g, w)
+        K = ca.blockcat([[J.T @ J, A.T], [A, ca.MX(self.ng, self.ng)]])
+        rhs = ca.vertcat(-J.T @ e, -g)
+        sol = ca.solve(K, rhs, "qr")
+        dw = sol[: self.nV]
+        self._rti = ca.Function("gn_step", [w, P], [w + dw, -sol[self.nV:], ca.norm_inf(dw)],
+                                ["w", "P"], ["w_next", "lam_g", "step_inf"])
+
+    # --- packing ------------------------------------------------------------------------
+    def parameter_slices(self) -> dict[str, slice]:
+        """Where each block sits in the flat NLP parameter vector (see :meth:`pack_parameters`)."""
+        z = self._sizes
+        N, nx, nw, ny, npar = self.N, z["nx"], z["nw"], z["ny"], z["np"]
+        out, i = {}, 0
+        for name, n in (("Y", N * ny), ("M", N * ny), ("DT", N - 1), ("xoff", nx), ("xbar", nx),
+                        ("S", nx * nx), ("p", npar), ("wsd", nw * (N - 1))):
+            out[name] = slice(i, i + n)
+            i += n
+        return out
+
+    def gn_kernel(self):
+        """The Gauss-Newton step evaluated in place on numpy buffers (``rti``/``gauss-newton`` only).
+
+        ``k.raw_in = [w, P]``, ``k.raw_out = [w_next, lam_g, step_inf]``; ``k()`` evaluates.
+        """
+        from .kalman import _Kernel  # the zero-copy evaluator shared with the filters
+
+        if self._rti is None:
+            raise DataError(None, "solver", "'rti' or 'gauss-newton' for a Gauss-Newton kernel",
+                            repr(self.options.solver))
+        if getattr(self, "_gn_kernel", None) is None:
+            self._gn_kernel = _Kernel(self._rti)
+        return self._gn_kernel
+
+    def pack_parameters(self, Y, M, DT, xoff, xbar, S, p, wsd) -> np.ndarray:
+        """Flat NLP parameter vector. Shapes: Y, M (N, ny); DT (N-1,); xoff, xbar (nx,);
+        S (nx, nx); p (np,); wsd (N-1, nw)."""
+        return np.concatenate([np.asarray(Y).ravel(), np.asarray(M).ravel(), np.asarray(DT).ravel(),
+                               xoff, xbar, np.asarray(S).ravel(order="F"), p, np.asarray(wsd).ravel()])
+
+    def pack_variables(self, X, W, theta, xoff, wsd) -> np.ndarray:
+        """Flat NLP variables from nodes ``X`` (N, nx), disturbances ``W`` (N-1, nw) and the scaled
+        parameter offsets ``theta``; ``xoff`` and ``wsd`` as in :meth:`pack_parameters`."""
+        Zs = (np.asarray(X) - xoff) / self.x_scale
+        V = np.asarray(W) / np.asarray(wsd).reshape(np.shape(W))
+        return np.concatenate([Zs.ravel(), V.ravel(), np.asarray(theta).ravel()])
+
+    def unpack_variables(self, w, xoff, wsd) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        s = self._sizes
+        N, nx, nw = self.N, s["nx"], s["nw"]
+        w = np.asarray(w).ravel()
+        Zs = w[: nx * N].reshape(N, nx)
+        V = w[nx * N: nx * N + nw * (N - 1)].reshape(N - 1, nw)
+        T = w[nx * N + nw * (N - 1):]
+        X = xoff + self.x_scale * Zs
+        return X, V * np.asarray(wsd).reshape(N - 1, nw), T
+
+    def parameter_values(self, p, theta) -> np.ndarray:
+        """``p`` with the re-estimated entries replaced by ``nominal + std * theta``."""
+        p = np.array(p, dtype=float, copy=True)
+        if self.est_index.size:
+            p[self.est_index] += np.asarray(self.options.prior_std) * np.asarray(theta)
+        return p
+
+    # --- solve --------------------------------------------------------------------------
+    def solve(self, Pvec: np.ndarray, w0: np.ndarray, lam_g0: np.ndarray | None = None
+              ) -> tuple[np.ndarray, np.ndarray, str, bool, int]:
+        """Solve from ``w0``; returns ``(w, lam_g, status, success, iterations)``."""
+        o = self.options
+        if o.solver == "rti":
+            w_next, lam, _ = self._rti(w0, Pvec)
+            return np.asarray(w_next).ravel(), np.asarray(lam).ravel(), "rti step", True, 1
+        if o.solver == "gauss-newton":
+            w = w0
+            for it in range(1, o.gn_max_iter + 1):
+                w_next, lam, step = self._rti(w, Pvec)
+                step = float(step)
+                if not np.isfinite(step):
+                    break
+                w = np.asarray(w_next).ravel()
+                if step < o.gn_tol:
+                    return w, np.asarray(lam).ravel(), "converged", True, it
+            w, lam, status, ok, iters = self._nlpsol_solve(Pvec, w0, lam_g0)
+            return w, lam, f"ipopt fallback: {status}", ok, o.gn_max_iter + iters
+        return self._nlpsol_solve(Pvec, w0, lam_g0)
+
+    def _nlpsol_solve(self, Pvec, w0, lam_g0):
+        args = {"x0": w0, "p": Pvec, "lbg": 0.0, "ubg": 0.0}
+        if lam_g0 is not None:
+            args["lam_g0"] = lam_g0
+        sol = self.solver(**args)
+        st = self.solver.stats()
+        status = str(st.get("return_status", "unknown"))
+        success = bool(st.get("success", False)) or status == "Solved_To_Acceptable_Level"
+        iters = int(st.get("iter_count", 0))
+        return np.asarray(sol["x"]).ravel(), np.asarray(sol["lam_g"]).ravel(), status, success, iters
+
+    def cost(self, Pvec, w) -> float:
+        return float(self._cost(w, Pvec))
