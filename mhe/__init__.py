@@ -1,0 +1,36 @@
+"""mhe: moving-horizon estimation of the pendulum angle from the slider marker.
+
+* :func:`estimate`: one verb from a trial and a calibration to theta(t) by
+  any of :data:`METHODS` (``mhe`` by default; ``smoother``, ``ekf``,
+  ``ukf``, and the geometric baselines ``geometric``, ``naive``,
+  ``lowpass``), returning an :class:`EstimateResult` (``.to_frame()``).
+* :class:`MovingHorizonEstimator` (:class:`MHEOptions`): the MHE of any
+  :class:`StateSpaceModel`, its NLP built once and run on any number of
+  logs; :func:`smooth`: the full-log smoother; :func:`ekf`, :func:`ukf`,
+  :func:`rts_smoother`: the Kalman baselines on the same model.
+* :func:`rig_model`: the rig seen through its slider marker, from a
+  calibration; :func:`process_noise`: the process-noise level by maximum
+  likelihood on the calibration trials.
+* :func:`accuracy_report`, :func:`plot_accuracy`: accuracy against an
+  encoder or the pendulum marker (paper Eq. 12, Figs. 6-9).
+"""
+
+from .estimate import CSV_COLUMNS, METHODS, estimate, estimator_model, reference_angle, write_estimate
+from .estimator import DEFAULT_HORIZON, EstimateResult, MHEOptions, MovingHorizonEstimator, mhe, smooth
+from .kalman import FilterResult, ekf, joseph_update, rts_smoother, ukf
+from .noise import process_noise
+from .report import AccuracyReport, MethodAccuracy, accuracy_report, plot_accuracy
+from .rig import initial_prior, lowpass_states, slider_states
+from .system import RIG_P_NAMES, StateSpaceModel, linear_model, rig_model
+from .window import LOSSES, SOLVERS, WindowOptions, WindowProblem
+
+__all__ = [
+    "estimate", "METHODS", "CSV_COLUMNS", "estimator_model", "reference_angle", "write_estimate",
+    "MovingHorizonEstimator", "MHEOptions", "EstimateResult", "DEFAULT_HORIZON", "mhe", "smooth",
+    "ekf", "ukf", "rts_smoother", "joseph_update", "FilterResult",
+    "process_noise",
+    "accuracy_report", "plot_accuracy", "AccuracyReport", "MethodAccuracy",
+    "slider_states", "lowpass_states", "initial_prior",
+    "StateSpaceModel", "rig_model", "linear_model", "RIG_P_NAMES",
+    "WindowProblem", "WindowOptions", "SOLVERS", "LOSSES",
+]

@@ -5,6 +5,8 @@ Subcommands::
     pendulum-mhe inspect RIG.toml | TRIAL          # validate and summarise
     pendulum-mhe simulate --preset paper --out DIR [--plot]   # a synthetic rig with known parameters
     pendulum-mhe identify RIG.toml --out calibration.json [--method shooting|classical] [--plots DIR]
+    pendulum-mhe estimate TRIAL --calibration calibration.json --out estimate.csv [--method mhe|...]
+    pendulum-mhe demo [--out DIR]                  # identify the sample rig, estimate its held-out trial
 
 Bad input exits with status 2 and one line naming the file, the field, what
 was expected and what was found; no traceback and no output file.
@@ -17,6 +19,8 @@ import shlex
 import sys
 import time
 from pathlib import Path
+
+import numpy as np
 
 from pendulum_rig import DataError
 
@@ -72,6 +76,7 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     except SolverError as exc:
         print(f"pendulum-mhe: error: {exc}; no calibration written", file=sys.stderr)
         return 3
+    cal = _with_process_noise(cal, rig, say)
     path = cal.write_json(args.out)
     if not args.quiet:
         _print(cal.to_frame().to_string(float_format=lambda v: f"{v:.6g}"))
@@ -80,6 +85,148 @@ def _cmd_identify(args: argparse.Namespace) -> int:
         _print(f"{cal.method}: {cal.fit.status}, {cal.fit.iterations} iterations, {cal.fit.wall_s:.1f} s, "
                f"marker noise {cal.marker_sigma_mm:.3f} mm")
         _print(f"wrote {path}" + (f" and plots in {args.plots}" if args.plots else ""))
+    return 0
+
+
+def _with_process_noise(cal, rig, say):
+    """The calibration with its process-noise level (when the rig has a coupled trial)."""
+    from mhe.noise import process_noise
+
+    if not rig.trials_of_kind("coupled"):
+        if say:
+            say("note: no coupled trial: no process-noise level (estimate will need --rig with one, or q)")
+        return cal
+    return process_noise(cal, rig, progress=say)
+
+
+def _mhe_options(args):
+    from mhe import MHEOptions
+
+    est = tuple(n.strip() for n in args.estimate_params.split(",") if n.strip()) if args.estimate_params else ()
+    prior = ()
+    if est:
+        prior = tuple(_prior_std(args, n) for n in est)
+    return MHEOptions(horizon=args.horizon, solver=args.solver, loss=args.loss, estimate=est, prior_std=prior)
+
+
+def _prior_std(args, name):
+    # the calibration's std of that parameter, floored at 5 % of its value: a prior, not a constraint
+    cal = args._cal
+    v = getattr(cal.parameters, name, None)
+    if v is None:
+        from pendulum_rig import DataError as _DE
+        raise _DE(None, "--estimate-params", "identified parameter names (alpha, ..., mu, omega_s, L)", repr(name))
+    sd = cal.std.get(name) or 0.0
+    return max(float(sd), 0.05 * abs(v), 1e-6)
+
+
+def _estimates_dict(results):
+    out = {}
+    for label, res in results.items():
+        out[label] = {"theta_rad": res["theta_rad"], "theta_dot_rad_s": res["theta_dot_rad_s"]}
+        std = res.std("theta_rad")
+        if np.isfinite(std).any():
+            out[label]["theta_std_rad"] = std
+    return out
+
+
+def _report(trial, cal, rig, results, folder, say, slider):
+    from mhe import accuracy_report, plot_accuracy, reference_angle
+
+    ref = reference_angle(trial, cal, rig)
+    if ref is None:
+        say("no reference angle (encoder or pendulum marker) in the trial: no accuracy report")
+        return None
+    theta_ref, kind = ref
+    gap = ~np.isfinite(trial.marker(slider)).all(axis=1)
+    est = _estimates_dict(results)
+    speed = {k: r.step_ms() for k, r in results.items() if np.isfinite(r.step_s).any()}
+    rep = accuracy_report(trial.time_s, theta_ref, est, gap_mask=gap, reference=kind, speed=speed)
+    say(rep.to_text())
+    if folder is not None:
+        files = rep.write(folder)
+        files += plot_accuracy(trial.time_s, theta_ref, est, rep, folder, gap_mask=gap)
+        say(f"wrote the report ({len(files)} files) to {folder}")
+    return rep
+
+
+def _cmd_estimate(args: argparse.Namespace) -> int:
+    from identification import read_calibration
+    from mhe import estimate, write_estimate
+    from mhe.estimate import slider_marker_name
+    from pendulum_rig import read_rig, read_trial
+
+    say = (lambda m: None) if args.quiet else _print
+    rig = read_rig(args.rig) if args.rig else None
+    cal = read_calibration(args.calibration)
+    if not cal.process_noise and rig is not None:
+        say("calibration has no process-noise level: choosing it from the rig's coupled trials")
+        cal = _with_process_noise(cal, rig, say)
+    unit = rig.csv_length_unit if rig is not None and Path(args.trial).suffix.lower() == ".csv" else None
+    trial = read_trial(args.trial, length_unit=unit)
+    slider = slider_marker_name(trial, cal, rig, args.marker)
+    args._cal = cal
+    options = _mhe_options(args)
+    if args.out.suffix.lower() not in (".csv", ".mot"):
+        raise DataError(args.out, "suffix", "'.csv' or '.mot'", repr(args.out.suffix))
+    t0 = time.perf_counter()
+    say(f"{args.method} on {trial.source} ({trial.n_frames} frames, {trial.duration_s:.1f} s), "
+        f"slider marker {slider!r}")
+    res = estimate(trial, cal, method=args.method, rig=rig, marker=slider, options=options, progress=say)
+    wall = time.perf_counter() - t0
+    med, p95 = res.step_ms()
+    say(f"{args.method}: {wall:.2f} s" + (f", {med:.3f} ms/frame median, {p95:.3f} ms p95" if np.isfinite(med) else "")
+        + f"; status {res.status}")
+    path = write_estimate(res, args.out)
+    say(f"wrote {path}")
+    if args.report is not None or rig is not None or cal.markers.get("pendulum"):
+        _report(trial, cal, rig, {args.method: res}, args.report, say, slider)
+    return 0 if res.success else 3
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from identification import identify
+    from mhe import (METHODS, MHEOptions, MovingHorizonEstimator, estimate, estimator_model, write_estimate)
+    from pendulum_rig import read_rig, read_trial
+
+    say = _print
+    out = args.out
+    rig = read_rig(args.rig)
+    trial_path = args.trial
+    t_all = time.perf_counter()
+    say(f"1/3 identify {rig.path} ({len(rig.trials)} calibration trials)")
+    t0 = time.perf_counter()
+    out.mkdir(parents=True, exist_ok=True)
+    cal = identify(rig, plots=out / "identify", progress=None if args.quiet else say)
+    cal = _with_process_noise(cal, rig, say)
+    cal.write_json(out / "calibration.json")
+    t_identify = time.perf_counter() - t0
+    say(cal.to_frame().to_string(float_format=lambda v: f"{v:.6g}"))
+    say(f"   identified in {t_identify:.1f} s; process noise q = {cal.process_noise.get('q')}")
+    trial = read_trial(trial_path)
+    (out / "estimates").mkdir(parents=True, exist_ok=True)
+    say(f"2/3 estimate theta on {trial.source} ({trial.duration_s:.0f} s at {trial.rate_hz:g} Hz) by every method")
+    results = {}
+    walls = {}
+    # (IPOPT per window is in scripts/bench_mhe.py: about 3 ms a frame, too slow for a 2-minute demo)
+    variants = [("mhe", "gauss-newton"), ("mhe", "rti")] + [(m, None) for m in METHODS if m != "mhe"]
+    model = estimator_model(cal)
+    for method, solver in variants:
+        label = method if solver in (None, "gauss-newton") else f"mhe-{solver}"
+        t0 = time.perf_counter()
+        kw = {}
+        if method == "mhe":
+            kw["estimator"] = MovingHorizonEstimator(model, options=MHEOptions(horizon=args.horizon, solver=solver))
+        res = estimate(trial, cal, method=method, rig=rig, **kw)
+        walls[label] = time.perf_counter() - t0
+        results[label] = res
+        write_estimate(res, out / "estimates" / f"{label}.csv")
+        med, p95 = res.step_ms()
+        say(f"   {label:14s} {walls[label]:6.2f} s" + (f"  {med:.3f} ms/frame (p95 {p95:.3f})" if np.isfinite(med) else ""))
+    say("3/3 accuracy against the encoder (the estimators saw only the slider marker)")
+    slider = rig.slider_marker
+    _report(trial, cal, rig, results, out / "report", say, slider)
+    say(f"demo done in {time.perf_counter() - t_all:.1f} s: calibration, estimates, report and plots in {out}")
     return 0
 
 
@@ -123,6 +270,36 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--substeps", type=int, default=4, help="RK4 sub-steps per sample (default 4)")
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
     p.set_defaults(func=_cmd_identify)
+
+    from mhe.estimator import DEFAULT_HORIZON
+    from mhe.estimate import METHODS
+    from mhe.window import LOSSES, SOLVERS
+
+    p = sub.add_parser("estimate", help="estimate theta(t) on a trial from its slider marker")
+    p.add_argument("trial", type=Path, help="trial (.c3d or .csv)")
+    p.add_argument("--calibration", type=Path, required=True, help="calibration.json from `identify`")
+    p.add_argument("--rig", type=Path, default=None, help="rig manifest: marker names, encoder, CSV unit")
+    p.add_argument("--out", type=Path, required=True, help="estimate.csv (or .mot for OpenSim, degrees)")
+    p.add_argument("--method", choices=METHODS, default="mhe", help="estimator (default mhe)")
+    p.add_argument("--horizon", type=int, default=DEFAULT_HORIZON, help=f"MHE window, samples (default {DEFAULT_HORIZON})")
+    p.add_argument("--solver", choices=SOLVERS, default="gauss-newton", help="MHE solver (default gauss-newton)")
+    p.add_argument("--loss", choices=LOSSES, default="quadratic", help="measurement loss (huber for outlier frames)")
+    p.add_argument("--estimate-params", default="", metavar="NAMES",
+                   help="comma-separated parameters re-estimated in each window, e.g. mu,eta")
+    p.add_argument("--marker", default=None, help="slider marker label (default from the rig or calibration)")
+    p.add_argument("--report", type=Path, default=None, help="folder for the accuracy table and plots")
+    p.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    p.set_defaults(func=_cmd_estimate)
+
+    here = Path(__file__).resolve().parent.parent / "data" / "sample"
+    p = sub.add_parser("demo", help="identify the sample rig and estimate its held-out trial by every method")
+    p.add_argument("--rig", type=Path, default=Path("data/sample/rig.toml") if Path("data/sample/rig.toml").is_file()
+                   else here / "rig.toml", help="rig manifest (default the sample rig)")
+    p.add_argument("--trial", type=Path, default=None, help="trial to estimate (default the rig's coupled_holdout.c3d)")
+    p.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default out/demo)")
+    p.add_argument("--horizon", type=int, default=DEFAULT_HORIZON, help=f"MHE window (default {DEFAULT_HORIZON})")
+    p.add_argument("--quiet", action="store_true", help="less progress output")
+    p.set_defaults(func=_cmd_demo)
     return parser
 
 
@@ -131,6 +308,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     args.argv = argv
+    if args.command == "demo" and args.trial is None:
+        args.trial = Path(args.rig).parent / "coupled_holdout.c3d"
     try:
         return args.func(args)
     except DataError as exc:

@@ -75,11 +75,17 @@ class MHEOptions:
         Huber threshold, in marker-noise std.
     warm_start : bool, default True
         Shift the previous solution (primal and dual); False starts every
-        window from the model's prediction of the previous estimate.
+        window cold, all its nodes at the model's prediction of the previous
+        estimate and no disturbance.
     estimate : tuple of str
         Model parameters re-estimated in every window (names of ``model.p_names``).
     prior_std : tuple of float
-        Their prior std around the calibration (units of ``p``).
+        Their prior std (units of ``p``) around the calibration's value, in
+        every window: each window's estimate is the calibration corrected by
+        that window's data alone (no arrival cost on parameters), so a
+        parameter the window cannot see stays at the calibration instead of
+        drifting. The filtering covariance (``theta_std``) is computed with
+        the parameters at their calibrated values.
     max_iter, tol, gn_max_iter, gn_tol, compile, solver_options
         Passed to :class:`mhe.window.WindowOptions`.
     """
@@ -92,7 +98,7 @@ class MHEOptions:
     estimate: tuple = ()
     prior_std: tuple = ()
     max_iter: int = 30
-    tol: float = 1e-8
+    tol: float = 1e-6
     gn_max_iter: int = 6
     gn_tol: float = 1e-6
     compile: bool = True
@@ -208,6 +214,19 @@ def _check_inputs(model: StateSpaceModel, time_s, Y, x0, P0):
     return t, dt, Y, x0, 0.5 * (P0 + P0.T)
 
 
+def _huber_inflation(e: np.ndarray, sigma: np.ndarray, delta: float) -> float:
+    """Factor on ``R`` that gives a quadratic update the pseudo-Huber loss's weight.
+
+    The IRLS weight of ``rho(e) = d^2 (sqrt(1 + |e|^2/d^2) - 1)`` is
+    ``rho'(|e|)/|e| = 1 / sqrt(1 + |e|^2/d^2)`` for the frame's normalised
+    residual norm ``|e|``: the arrival-cost and covariance updates use
+    ``R / weight``, so an outlier frame cannot pull the prior either.
+    """
+    z = e / sigma
+    n2 = float(np.sum(z[np.isfinite(z)] ** 2))
+    return float(np.sqrt(1.0 + n2 / delta**2))
+
+
 def _sqrt_information(P: np.ndarray) -> np.ndarray:
     """``S = L^-1`` with ``P = L L^T``, so that ``S^T S = P^-1`` (LAPACK: ~2 us on 4 x 4)."""
     c, info = _potrf(P, lower=1, clean=1)
@@ -278,6 +297,8 @@ class MovingHorizonEstimator:
         T, N, nx, nw, ny = t.size, prob.N, m.nx, m.nw, m.ny
         ne = len(o.estimate)
         R = np.diag(m.sigma**2)
+        sig = m.sigma
+        huber = o.loss == "huber"
         q2 = m.q**2
         eye = np.eye(nx)
         xs = prob.x_scale
@@ -403,12 +424,13 @@ class MovingHorizonEstimator:
             x_new = l_xn.copy()
             A_prev, G_prev = A_v.copy(), G_v.copy()
             idx = frames.index(k)
+            Rk = R if not huber or idx is None else R * _huber_inflation(Y[k] - l_y, sig, o.huber_delta)
             if idx is None:
                 P_end = P_pred
             elif idx is True:
-                _, P_end, _, _, _ = _joseph(x_end, P_pred, Y[k] - l_y, H_v, R, eye)
+                _, P_end, _, _, _ = _joseph(x_end, P_pred, Y[k] - l_y, H_v, Rk, eye)
             else:
-                _, P_end, _, _, _ = _joseph(x_end, P_pred, Y[k, idx] - l_y[idx], H_v[idx], R[np.ix_(idx, idx)], eye)
+                _, P_end, _, _, _ = _joseph(x_end, P_pred, Y[k, idx] - l_y[idx], H_v[idx], Rk[np.ix_(idx, idx)], eye)
             out_std[k] = np.sqrt(np.maximum(np.diag(P_end), 0.0))
             if k + 1 < T:
                 # slide: arrival cost of the next window's first frame (EKF step at the MHE's x_hat_0)
@@ -421,11 +443,12 @@ class MovingHorizonEstimator:
                         x_f, P_f = xbar, Pbar
                     else:
                         y_lin = l_y + H_v @ (xbar - x_first)
+                        Ra = R if not huber else R * _huber_inflation(Y[first] - l_y, sig, o.huber_delta)
                         if idx0 is True:
-                            x_f, P_f, _, _, _ = _joseph(xbar, Pbar, Y[first] - y_lin, H_v, R, eye)
+                            x_f, P_f, _, _, _ = _joseph(xbar, Pbar, Y[first] - y_lin, H_v, Ra, eye)
                         else:
                             x_f, P_f, _, _, _ = _joseph(xbar, Pbar, Y[first, idx0] - y_lin[idx0], H_v[idx0],
-                                                        R[np.ix_(idx0, idx0)], eye)
+                                                        Ra[np.ix_(idx0, idx0)], eye)
                     xbar = l_xn + A_v @ (x_f - x_first)
                     Pbar = A_v @ P_f @ A_v.T + (G_v * Qd_all[first]) @ G_v.T
                     Pbar = 0.5 * (Pbar + Pbar.T)
@@ -436,10 +459,10 @@ class MovingHorizonEstimator:
                     V = wbuf[nz:nz + nv].reshape(N - 1, nw)
                     V[:-1] = V[1:].copy()
                     V[-1] = 0.0
-                else:
+                    Z[-1] = (x_new - xoff) / xs
+                else:  # cold start: every node at the prediction, no disturbance
                     wbuf[nz:] = 0.0
-                    Z[:-1] = Z[1:].copy()
-                Z[-1] = (x_new - xoff) / xs
+                    Z[:] = (x_new - xoff) / xs
             step_s[k] = clock() - tic
             if progress is not None and (k + 1) % 1000 == 0:
                 el = clock() - t_start

@@ -236,7 +236,7 @@ class WindowProblem:
                                 ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
         if name == "ipopt":
             s = {**base, "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": o.max_iter,
-                 "ipopt.tol": o.tol, "ipopt.acceptable_tol": 1e-6, "ipopt.acceptable_iter": 2,
+                 "ipopt.tol": o.tol, "ipopt.acceptable_tol": max(1e-4, o.tol), "ipopt.acceptable_iter": 1,
                  "ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-6,
                  "ipopt.hessian_constant": "no", "hess_lag": hess}
             s.update(opts)

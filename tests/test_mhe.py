@@ -1,0 +1,294 @@
+"""Moving-horizon estimation: against the Kalman filter and RTS smoother on a linear model,
+time alignment, and accuracy on a synthetic rig identified from its own calibration trials."""
+
+import dataclasses
+
+import casadi as ca
+import numpy as np
+import pandas as pd
+import pytest
+from scipy.linalg import expm
+
+from identification import identify
+from mhe import (CSV_COLUMNS, MHEOptions, MovingHorizonEstimator, StateSpaceModel, estimate, linear_model,
+                 process_noise, smooth, write_estimate)
+from mhe.cli import main
+from pendulum_rig import DataError, SynthOptions, TrialSpec, paper_preset, read_rig, read_trial, simulate_rig
+
+
+# --- the linear reference: a textbook Kalman filter and RTS smoother ------------------------
+def _oscillator(dt=0.01):
+    w0, z = 2 * np.pi, 0.05
+    A = expm(np.array([[0.0, 1.0], [-w0**2, -2 * z * w0]]) * dt)
+    G = np.array([[0.5 * dt**2], [dt]])
+    H = np.array([[1.0, 0.0], [1.0, 0.2]])
+    return A, G, H
+
+
+def _textbook_kf(A, G, H, Q, R, x0, P0, Y):
+    """Standard KF; returns filtered and predicted means/covariances (missing entries dropped)."""
+    T, nx = Y.shape[0], A.shape[0]
+    xf, Pf, xp, Pp = (np.empty((T, nx)), np.empty((T, nx, nx)), np.empty((T, nx)), np.empty((T, nx, nx)))
+    x, P = x0, P0
+    for k in range(T):
+        if k:
+            x, P = A @ x, A @ P @ A.T + G @ Q @ G.T
+        xp[k], Pp[k] = x, P
+        m = np.isfinite(Y[k])
+        if m.any():
+            Hm, Rm = H[m], R[np.ix_(m, m)]
+            K = P @ Hm.T @ np.linalg.inv(Hm @ P @ Hm.T + Rm)
+            x = x + K @ (Y[k, m] - Hm @ x)
+            P = (np.eye(nx) - K @ Hm) @ P
+        xf[k], Pf[k] = x, P
+    return xf, Pf, xp, Pp
+
+
+def _textbook_rts(A, xf, Pf, xp, Pp):
+    xs, Ps = xf.copy(), Pf.copy()
+    for k in range(len(xf) - 2, -1, -1):
+        C = Pf[k] @ A.T @ np.linalg.inv(Pp[k + 1])
+        xs[k] = xf[k] + C @ (xs[k + 1] - xp[k + 1])
+        Ps[k] = Pf[k] + C @ (Ps[k + 1] - Pp[k + 1]) @ C.T
+    return xs, Ps
+
+
+@pytest.fixture(scope="module")
+def linear_case():
+    rng = np.random.default_rng(5)
+    dt, T = 0.01, 300
+    A, G, H = _oscillator(dt)
+    q_std, sig = 0.5, np.array([0.01, 0.02])          # q: spectral density, per-step var q^2/dt
+    x = np.zeros((T, 2))
+    x[0] = [0.3, 0.0]
+    for k in range(T - 1):
+        x[k + 1] = A @ x[k] + G[:, 0] * rng.normal() * q_std / np.sqrt(dt)
+    Y = x @ H.T + sig * rng.normal(size=(T, 2))
+    Y[60:100] = np.nan        # a gap of 40 frames, longer than the window
+    Y[150:170, 1] = np.nan    # one channel missing
+    Y[200, 0] = np.nan
+    t = np.arange(T) * dt
+    x0, P0 = np.array([0.25, 0.1]), np.diag([0.1**2, 0.5**2])
+    Q, R = np.array([[q_std**2 / dt]]), np.diag(sig**2)
+    kf = _textbook_kf(A, G, H, Q, R, x0, P0, Y)
+    model = linear_model(A, G, H, q=[q_std], sigma=sig)
+    return model, t, Y, x0, P0, kf, A
+
+
+@pytest.mark.parametrize("solver", ["gauss-newton", "ipopt", "rti"])
+def test_mhe_equals_the_kalman_filter_on_a_linear_model(linear_case, solver):
+    model, t, Y, x0, P0, (xf, Pf, _, _), _ = linear_case
+    res = MovingHorizonEstimator(model, options=MHEOptions(horizon=10, solver=solver, compile=False),
+                                 x_scale=[0.1, 1.0]).run(t, Y, x0=x0, P0=P0)
+    # A linear-Gaussian window with the exact (KF) arrival cost is the full-information
+    # estimate: equal to the KF's filtered mean up to the solver's tolerance. Gauss-Newton
+    # solves the quadratic window exactly in one step (rounding ~1e-13); IPOPT stops at its tol.
+    tol = 1e-7 if solver == "ipopt" else 1e-10
+    np.testing.assert_allclose(res.x, xf, atol=tol * 10, rtol=0)
+    np.testing.assert_allclose(res.x_std, np.sqrt(np.einsum("kii->ki", Pf)), rtol=1e-9)
+    assert res.success
+
+
+def test_smoother_equals_rts_on_a_linear_model(linear_case):
+    model, t, Y, x0, P0, kf, A = linear_case
+    xs, Ps = _textbook_rts(A, *kf)
+    res = smooth(model, t, Y, x0=x0, P0=P0, x_scale=[0.1, 1.0])
+    # one quadratic program solved by IPOPT to tol 1e-8 (scaled): 1e-8 absolute on O(0.3) states
+    np.testing.assert_allclose(res.x, xs, atol=1e-8, rtol=0)
+    np.testing.assert_allclose(res.x_std, np.sqrt(np.einsum("kii->ki", Ps)), rtol=1e-8)
+
+
+def test_uncertainty_grows_through_a_gap(linear_case):
+    model, t, Y, x0, P0, _, _ = linear_case
+    res = MovingHorizonEstimator(model, options=MHEOptions(horizon=10, compile=False),
+                                 x_scale=[0.1, 1.0]).run(t, Y, x0=x0, P0=P0)
+    sd = res.std("x0")[60:100]
+    assert np.all(np.diff(sd) > 0)  # no measurement in the gap: the covariance only grows
+    assert res.std("x0")[100] < sd[-1]  # and the first measurement after it shrinks it
+
+
+def _ramp_model(sigma=1e-3):
+    # x = [position, velocity]; the step uses dt, so a misaligned interval shows at once
+    x = ca.SX.sym("x", 2)
+    w = ca.SX.sym("w", 1)
+    dt = ca.SX.sym("dt")
+    p = ca.SX.sym("p", 1)
+    xn = ca.vertcat(x[0] + dt * x[1] + 0.5 * dt**2 * w, x[1] + dt * w)
+    step = ca.Function("ramp_step", [x, w, dt, p], [xn])
+    out = ca.Function("ramp_out", [x, p], [x[0]])
+    return StateSpaceModel(step=step, output=out, p=[0.0], q=[1e-3], sigma=[sigma],
+                           state_names=("pos_m", "vel_m_s"), output_names=("pos_m",))
+
+
+def test_time_alignment_with_irregular_timestamps():
+    rng = np.random.default_rng(2)
+    t = np.cumsum(np.r_[0.0, 0.01 + 0.01 * rng.random(199)])   # 10-20 ms intervals
+    pos = 0.3 + 2.0 * t
+    Y = pos[:, None].copy()
+    res = MovingHorizonEstimator(_ramp_model(), options=MHEOptions(horizon=8, compile=False),
+                                 x_scale=[0.1, 1.0]).run(t, Y, x0=[0.3, 2.0], P0=np.diag([1e-4, 1e-2]))
+    # exact data of a constant-velocity motion: frame k's estimate is the position at t_k.
+    # Pairing the measurement with the neighbouring node would be off by 2 m/s * 10-20 ms = 20-40 mm,
+    # a wrong interval would bend the velocity by ~50 %.
+    np.testing.assert_allclose(res["pos_m"], pos, atol=1e-5)
+    np.testing.assert_allclose(res["vel_m_s"], 2.0, atol=1e-3)
+
+
+def test_bad_input_and_unknown_options():
+    model = _ramp_model()
+    with pytest.raises(TypeError):
+        MHEOptions(horizn=10)
+    with pytest.raises(DataError, match="horizon"):
+        MHEOptions(horizon=1)
+    with pytest.raises(DataError, match="solver"):
+        MHEOptions(solver="newton")
+    with pytest.raises(DataError, match="estimate"):
+        MovingHorizonEstimator(model, options=MHEOptions(estimate=("mu",), prior_std=(0.1,), compile=False))
+    est = MovingHorizonEstimator(model, options=MHEOptions(horizon=5, compile=False), x_scale=[0.1, 1.0])
+    t = np.arange(20) * 0.01
+    with pytest.raises(DataError, match="Y"):
+        est.run(t, np.zeros((20, 2)), x0=[0, 0], P0=np.eye(2))
+    with pytest.raises(DataError, match="time_s"):
+        est.run(t[::-1], np.zeros((20, 1)), x0=[0, 0], P0=np.eye(2))
+    with pytest.raises(DataError, match="P0"):
+        est.run(t, np.zeros((20, 1)), x0=[0, 0], P0=-np.eye(2))
+
+
+# --- the rig ----------------------------------------------------------------------------------
+RIG_TRIALS = (TrialSpec("locked_decay", "locked", 20.0, theta0_rad=0.5),
+              TrialSpec("slider_decay", "slider", 3.0, r0_offset_mm=15.0),
+              TrialSpec("coupled_decay", "coupled", 20.0, theta0_rad=0.5, r0_offset_mm=6.0),
+              TrialSpec("coupled_holdout", "coupled", 20.0, theta0_rad=-0.4, in_manifest=False))
+
+
+@pytest.fixture(scope="module")
+def rig_case(tmp_path_factory):
+    """0.15 mm noise, 100 Hz, dropout gaps, true stick-slip; identified from its own calibration trials."""
+    out = tmp_path_factory.mktemp("mhe_rig")
+    simulate_rig(paper_preset(), out, options=SynthOptions(trials=RIG_TRIALS, seed=3, formats=("c3d",)))
+    rig = read_rig(out / "rig.toml")
+    cal = process_noise(identify(rig), rig)
+    trial = read_trial(out / "coupled_holdout.c3d")
+    truth = pd.read_csv(out / "truth" / "coupled_holdout_states.csv.gz")
+    return out, rig, cal, trial, truth["theta_rad"].to_numpy()
+
+
+def _rmse_deg(a, b, mask=None):
+    e = a - b
+    ok = np.isfinite(e) if mask is None else (np.isfinite(e) & mask)
+    return float(np.degrees(np.sqrt(np.mean(e[ok] ** 2))))
+
+
+def _with_slider(trial, values):
+    # a trial with the slider marker only: no pendulum marker, no encoder
+    return dataclasses.replace(trial.select(markers=["SLIDER"], analogs=[]), markers={"SLIDER": values})
+
+
+def test_mhe_beats_the_geometric_angle_and_matches_the_ekf(rig_case):
+    _, rig, cal, trial, theta = rig_case
+    # the estimators read the slider marker only: give them a trial that has nothing else
+    only_slider = _with_slider(trial, trial.marker("SLIDER"))
+    r_mhe = estimate(only_slider, cal, method="mhe", rig=rig)
+    r_ekf = estimate(only_slider, cal, method="ekf", rig=rig)
+    r_geo = estimate(only_slider, cal, method="geometric", rig=rig)
+    mhe, ekf, geo = (_rmse_deg(r["theta_rad"], theta) for r in (r_mhe, r_ekf, r_geo))
+    assert mhe < 0.01          # the issue's target (measured about 0.003 deg)
+    assert mhe < geo           # the corrected geometric angle: about 0.028 deg (0.15 mm / 316 mm)
+    # same model and noise levels: on clean data the two agree closely; 5 % allows the
+    # window's re-linearisation to differ from the EKF's one-step linearisation
+    assert mhe <= 1.05 * ekf
+    assert r_mhe.success
+    df = r_mhe.to_frame()
+    assert tuple(df.columns[:6]) == CSV_COLUMNS and len(df) == trial.n_frames
+
+
+def test_mhe_bridges_a_gap_longer_than_the_window(rig_case):
+    _, rig, cal, trial, theta = rig_case
+    Y = trial.marker("SLIDER").copy()
+    Y[700:760] = np.nan                      # 0.6 s: three windows of 20 frames
+    res = estimate(_with_slider(trial, Y), cal, method="mhe", rig=rig)
+    gap = np.zeros(len(Y), bool)
+    gap[700:760] = True
+    geo = estimate(_with_slider(trial, Y), cal, method="geometric", rig=rig)
+    assert np.all(np.isnan(geo["theta_rad"][gap]))          # the geometric angle has nothing
+    # the model carries the estimate across; measured max error ~0.003 deg: bound 0.01 deg
+    err = np.degrees(np.abs(res["theta_rad"][gap] - theta[gap]))
+    assert err.max() < 0.01
+    sd = res.std("theta_rad")
+    # the reported uncertainty grows across the gap (measured x1.12 with the identified, small
+    # process noise; frame to frame theta's std also breathes with the swing phase) and the
+    # first frames after the gap shrink it again
+    assert sd[759] > 1.05 * sd[699]
+    assert sd[770] < sd[759]
+
+
+def test_huber_loss_bounds_the_error_of_outlier_frames(rig_case):
+    _, rig, cal, trial, theta = rig_case
+    Y = trial.marker("SLIDER").copy()
+    bad = np.array([300, 301, 302, 900, 1400, 1401])
+    Y[bad] += np.array([25.0, -15.0, 20.0])                  # marker swaps: ~200 noise std
+    after = np.zeros(len(Y), bool)
+    for i in bad:
+        after[i:i + 100] = True
+    tr = _with_slider(trial, Y)
+    quad = _rmse_deg(estimate(tr, cal, rig=rig, options=MHEOptions(loss="quadratic"))["theta_rad"], theta, after)
+    hub = _rmse_deg(estimate(tr, cal, rig=rig, options=MHEOptions(loss="huber"))["theta_rad"], theta, after)
+    # measured: quadratic ~0.022 deg after the outliers, Huber ~0.0023 deg (clean data: ~0.0016)
+    assert quad > 0.01
+    assert hub < 0.005
+
+
+def test_warm_start_cuts_the_iterations(rig_case):
+    _, rig, cal, trial, _ = rig_case
+    short = trial.select(stop_s=5.0)
+    warm = estimate(short, cal, rig=rig, options=MHEOptions(warm_start=True))
+    cold = estimate(short, cal, rig=rig, options=MHEOptions(warm_start=False))
+    # measured: ~2 Gauss-Newton steps per frame warm, ~6 cold
+    assert warm.iterations.mean() < 0.6 * cold.iterations.mean()
+
+
+def test_re_estimated_parameter_stays_near_its_prior(rig_case):
+    _, rig, cal, trial, theta = rig_case
+    short = trial.select(stop_s=5.0)
+    mu = cal.parameters.mu
+    res = estimate(short, cal, rig=rig, options=MHEOptions(estimate=("mu",), prior_std=(0.2 * mu,)))
+    assert res.parameters.shape == (short.n_frames, 1) and np.all(np.isfinite(res.parameters))
+    # each window corrects the calibration by its own data only: within 3 prior std
+    assert np.all(np.abs(res.parameters[:, 0] - mu) < 3 * 0.2 * mu)
+    assert _rmse_deg(res["theta_rad"], theta[:short.n_frames]) < 0.01
+
+
+def test_estimate_command_writes_the_csv_and_the_report(rig_case, tmp_path, capsys):
+    out, rig, cal, trial, _ = rig_case
+    cal_path = cal.write_json(tmp_path / "calibration.json")
+    csv = tmp_path / "estimate.csv"
+    rc = main(["estimate", str(out / "coupled_holdout.c3d"), "--calibration", str(cal_path), "--rig",
+               str(out / "rig.toml"), "--out", str(csv), "--method", "ekf", "--report", str(tmp_path / "rep"),
+               "--quiet"])
+    assert rc == 0
+    df = pd.read_csv(csv)
+    assert tuple(df.columns) == CSV_COLUMNS and len(df) == trial.n_frames
+    assert (tmp_path / "rep" / "accuracy.csv").is_file()
+    mot = tmp_path / "estimate.mot"
+    assert main(["estimate", str(out / "coupled_holdout.c3d"), "--calibration", str(cal_path), "--rig",
+                 str(out / "rig.toml"), "--out", str(mot), "--method", "geometric", "--quiet"]) == 0
+    head = mot.read_text().splitlines()[:8]
+    assert "inDegrees=yes" in head and "endheader" in head
+
+
+def test_estimate_command_bad_input_is_one_line(rig_case, tmp_path, capsys):
+    out, _, _, _, _ = rig_case
+    rc = main(["estimate", str(out / "coupled_holdout.c3d"), "--calibration", str(tmp_path / "none.json"),
+               "--out", str(tmp_path / "e.csv")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "none.json" in err[0]
+    assert not (tmp_path / "e.csv").exists()
+
+
+def test_write_estimate_rejects_an_unknown_suffix(rig_case, tmp_path):
+    _, rig, cal, trial, _ = rig_case
+    res = estimate(trial.select(stop_s=1.0), cal, method="naive", rig=rig)
+    with pytest.raises(DataError, match="suffix"):
+        write_estimate(res, tmp_path / "e.txt")
+    with pytest.raises(TypeError):
+        estimate(trial, cal, methd="mhe")
