@@ -531,7 +531,9 @@ class ShootingProblem:
             args = dict(x0=x, p=pvals, lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0)
             if lam_x is not None:
                 args.update(lam_x0=lam_x, lam_g0=lam_g)
+            t_stage = time.perf_counter()
             sol = self.solver(**args)
+            t_stage = time.perf_counter() - t_stage
             st = self.solver.stats()
             status = st["return_status"]
             success = bool(st["success"]) or status == "Solved_To_Acceptable_Level"
@@ -539,7 +541,7 @@ class ShootingProblem:
             total_iter += iters
             cost = float(sol["f"])
             stages.append({"eps": eps, "status": status, "iterations": iters, "cost": cost,
-                           "wall_s": float(st.get("t_wall_total", float("nan")))})
+                           "wall_s": t_stage})  # own clock: CasADi records no t_wall_total with print_time off
             if not success:
                 if raise_on_failure:
                     raise SolverError(status, total_iter, self._progress.last[0], self._progress.last[1],
