@@ -55,7 +55,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -1371,26 +1370,9 @@ def fit_coulomb_decay(backbone: Backbone, omega_n: float, g: float = 9.81, *, ze
 
 # --- plot ----------------------------------------------------------------------------------
 def _save_png(fig, path: Path) -> None:
-    try:
-        from pendulum_rig.atomic import atomic_path
-    except ImportError:
-        atomic_path = None
-    if atomic_path is not None:
-        with atomic_path(path, suffix=".png") as tmp:
-            fig.savefig(tmp, format="png")
-        return
-    if not path.parent.is_dir():
-        raise DataError(path, "path", "a file in an existing directory", f"no directory {str(path.parent)!r}")
-    tmp = path.parent / f".{path.name}.{os.getpid()}.tmp.png"
-    try:
-        fig.savefig(tmp, format="png")
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            tmp.unlink()
-        except OSError:
-            pass
-        raise
+    from pendulum_rig.atomic import save_png  # the one atomic PNG writer of the project
+
+    save_png(fig, path)
 
 
 def plot_backbone(backbone: Backbone, path, *, title: str | None = None, fits=(),
@@ -1405,9 +1387,7 @@ def plot_backbone(backbone: Backbone, path, *, title: str | None = None, fits=()
     ----------
     backbone : Backbone
     path : str or PathLike
-        The PNG to write, atomically (a temporary file in the same directory,
-        then ``os.replace``; :func:`pendulum_rig.atomic.atomic_path` when it
-        is available).
+        The PNG to write, atomically (:func:`pendulum_rig.atomic.save_png`).
     title : str, optional
     fits : fit result or sequence of them
         :class:`SofteningFit` (frequency panel), :class:`QuadraticDampingFit`,

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from pendulum_rig import Rig
-from pendulum_rig.atomic import atomic_path
+from pendulum_rig.atomic import save_png
 
 from .geometric import measured_states
 from .result import Calibration
@@ -29,10 +29,7 @@ def _figure(nrows: int):
 
 
 def _save(fig, path: Path) -> Path:
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=100)
-    return path
+    return save_png(fig, path)
 
 
 def plot_fit(rig: Rig, calibration: Calibration, folder: str | Path) -> list[Path]:

@@ -20,7 +20,6 @@ for the accuracy report.
 
 from __future__ import annotations
 
-import math
 import time
 from pathlib import Path
 from typing import Callable

@@ -46,7 +46,7 @@ from scipy.linalg.lapack import dpotrf as _potrf, dtrtri as _trtri
 
 from pendulum_rig import DataError
 
-from .kalman import _Frames, _Kernel, _as_matrix, _joseph, joseph_update
+from .kalman import _Frames, _Kernel, _as_matrix, _check_time, _joseph, joseph_update
 from .system import StateSpaceModel
 from .window import LOSSES, SOLVERS, WindowOptions, WindowProblem
 
@@ -191,13 +191,9 @@ class EstimateResult:
 
 # --- input checks -----------------------------------------------------------------------
 def _check_inputs(model: StateSpaceModel, time_s, Y, x0, P0):
-    t = np.asarray(time_s, dtype=float).ravel()
-    if t.size < 2 or not np.all(np.isfinite(t)):
-        raise DataError(None, "time_s", "at least 2 finite sample times (s)", f"{t.size} values")
-    dt = np.diff(t)
-    if np.any(dt <= 0):
-        i = int(np.argmax(dt <= 0))
-        raise DataError(None, "time_s", "strictly increasing times", f"time_s[{i + 1}] <= time_s[{i}]")
+    t, dt = _check_time(time_s)
+    if t.size < 2:
+        raise DataError(None, "time_s", "at least 2 sample times (s)", f"{t.size}")
     Y = np.asarray(Y, dtype=float)
     if Y.ndim != 2 or Y.shape != (t.size, model.ny):
         raise DataError(None, "Y", f"shape ({t.size}, {model.ny}) (frames, outputs)", f"shape {Y.shape}")
@@ -557,11 +553,12 @@ def _rts_std(m: StateSpaceModel, t, dt, X, Y, P0) -> np.ndarray:
     Pp = np.empty((T, nx, nx))
     As = np.empty((T, nx, nx))
     P = P0
+    G_prev = None
     for k in range(T):
         if k > 0:
-            P = As[k - 1] @ Pf[k - 1] @ As[k - 1].T + (Gk * (q2 / dt[k - 1])) @ Gk.T
+            P = As[k - 1] @ Pf[k - 1] @ As[k - 1].T + (G_prev * (q2 / dt[k - 1])) @ G_prev.T
         Pp[k] = P
-        _, A, Gk, yk, Hk = lin(X[k], dt[k] if k < T - 1 else 0.0)
+        _, A, G_prev, yk, Hk = lin(X[k], dt[k] if k < T - 1 else 0.0)
         As[k] = A
         _, P, _, _ = joseph_update(X[k], P, Y[k], yk.ravel(), Hk, R)
         Pf[k] = P

@@ -42,7 +42,7 @@ import numpy as np
 import pandas as pd
 from scipy.signal import find_peaks, savgol_filter
 
-from pendulum_rig.atomic import atomic_path, write_text_atomic
+from pendulum_rig.atomic import save_png, write_text_atomic
 from pendulum_rig.errors import DataError
 
 __all__ = [
@@ -644,10 +644,7 @@ def _figure(nrows: int, height: float = 2.6):
 
 
 def _save(fig, path: Path) -> Path:
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=100)
-    return path
+    return save_png(fig, path)
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:

@@ -43,7 +43,6 @@ Solvers (all on the same NLP):
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
 
 import casadi as ca

@@ -28,7 +28,7 @@ from pathlib import Path
 
 from .errors import DataError
 
-__all__ = ["atomic_path", "write_text_atomic", "write_bytes_atomic"]
+__all__ = ["atomic_path", "write_text_atomic", "write_bytes_atomic", "save_png"]
 
 
 @contextmanager
@@ -123,6 +123,15 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> Path:
         with open(tmp, "wb") as f:
             f.write(data)
     return Path(path)
+
+
+def save_png(fig, path: str | os.PathLike, *, dpi: int = 100) -> Path:
+    """Lay out and write a matplotlib figure as a PNG, atomically; returns the path."""
+    path = Path(path)
+    fig.tight_layout()
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, format="png", dpi=dpi)
+    return path
 
 
 def _fsync_file(path: Path) -> None:

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .atomic import atomic_path, write_text_atomic
+from .atomic import atomic_path, save_png, write_text_atomic
 from .errors import DataError
 from .geometry import Geometry, RodGeometry
 from .manifest import manifest_text
@@ -391,10 +391,7 @@ def plot_truth(states: dict, kinds: dict, params: PhysicalParameters, plot_dir: 
             ax.grid(alpha=0.3)
         axes[-1, 0].set_xlabel("time [s]")
         axes[0, 0].set_title(f"{name} ({kind}): true motion")
-        fig.tight_layout()
-        path = plot_dir / f"{name}.png"
-        with atomic_path(path) as tmp:
-            fig.savefig(tmp, format="png", dpi=110)
+        path = save_png(fig, plot_dir / f"{name}.png", dpi=110)
         plt.close(fig)
         written.append(path)
     return written
