@@ -760,9 +760,14 @@ def plot_accuracy(time_s, reference_theta_rad, estimates: Mapping[str, Mapping],
             ax.plot(rows["cycle"], rows["eq12_pct"], "o-", color=c, ms=3, lw=0.8, label=name)
         ax.set_ylabel("Eq. 12 error [%]")
         ax.set_title(f"relative error at each {what} amplitude (|ref| >= {report.extremum_threshold_deg:.2g} deg)")
-        ax.grid(alpha=0.3)
-        ax.legend(loc="upper left", fontsize=8)
-        ax.set_ylim(bottom=0)
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(loc="upper left", fontsize=8, ncol=2)
+        # methods differ by orders of magnitude (naive ~20 %, MHE ~0.01 %): a log axis shows them all
+        vals = pd.to_numeric(pc["eq12_pct"], errors="coerce") if len(pc) else pd.Series(dtype=float)
+        if (vals > 0).any():
+            ax.set_yscale("log")
+        else:
+            ax.set_ylim(bottom=0)
     axes[-1].set_xlabel("cycle")
     out.append(_save(fig, folder / "error_per_cycle.png"))
     return out
