@@ -297,8 +297,7 @@ class MovingHorizonEstimator:
         huber = o.loss == "huber"
         q2 = m.q**2
         eye = np.eye(nx)
-        xs = prob.x_scale
-        xoff = x0.copy()
+        sc_floor = 1e-6 * prob.x_scale           # keeps the scaling finite if a covariance collapses
         fin = np.isfinite(Y)
         Y0 = np.where(fin, Y, 0.0)
         frames = _Frames(Y)
@@ -316,8 +315,9 @@ class MovingHorizonEstimator:
         else:
             wbuf, Pbuf = np.zeros(prob.nV), np.zeros(prob.nP)
         Pbuf[:] = 0.0
-        Pbuf[sl["xoff"]] = xoff
         Pbuf[sl["p"]] = m.p
+        Xrefv = Pbuf[sl["xref"]].reshape(N, nx)
+        xscv = Pbuf[sl["xsc"]]
         Yv = Pbuf[sl["Y"]].reshape(N, ny)
         Mv = Pbuf[sl["M"]].reshape(N, ny)
         DTv = Pbuf[sl["DT"]]
@@ -334,8 +334,8 @@ class MovingHorizonEstimator:
         lw[:] = 0.0
 
         xbar, Pbar = x0.copy(), P0.copy()           # arrival prior of the window's first frame
-        wbuf[:nz] = 0.0                              # every node at x0 (scaled offset 0)
-        wbuf[nz:] = 0.0
+        Xg = np.tile(x0, (N, 1))                     # the warm start (reference trajectory)
+        wbuf[:] = 0.0
         lam = None
         out_x = np.full((T, nx), np.nan)
         out_std = np.full((T, nx), np.nan)
@@ -370,6 +370,13 @@ class MovingHorizonEstimator:
                 wsdv[pad:] = wsd_all[:k]
             xbv[:] = xbar
             STv[:] = _sqrt_information(Pbar).T
+            # the variables are corrections to the warm start in units of the arrival std
+            xsc_old = xscv.copy()
+            Xrefv[:] = Xg
+            xscv[:] = np.maximum(np.sqrt(np.diag(Pbar)), sc_floor)
+            wbuf[:nz] = 0.0
+            if lam is not None:
+                lam = lam * np.tile(xscv / np.where(xsc_old > 0, xsc_old, xscv), N - 1)
             # solve
             if fast:
                 if o.solver == "rti":
@@ -398,14 +405,14 @@ class MovingHorizonEstimator:
                 lam = np.concatenate([lam_new[nx:], np.zeros(nx)]) if o.warm_start else None
             if not np.all(np.isfinite(wbuf)):
                 ok, st = False, st + " (non-finite)"
-                wbuf[:nz] = np.tile((out_x[k - 1] if k else x0) - xoff, N) / np.tile(xs, N)
-                wbuf[nz:] = 0.0
+                wbuf[:] = 0.0                          # keep the warm start
+                lam = None
             key = st if ok else f"failed: {st}"
             status[key] = status.get(key, 0) + 1
             iters[k] = it
-            Z = wbuf[:nz].reshape(N, nx)
-            x_end = xoff + xs * Z[-1]
-            x_first = xoff + xs * Z[0]
+            X = Xrefv + xscv * wbuf[:nz].reshape(N, nx)
+            x_end = X[-1]
+            x_first = X[0]
             out_x[k] = x_end
             if ne:
                 out_p[k] = prob.parameter_values(m.p, wbuf[nz + nv:])[prob.est_index]
@@ -451,14 +458,14 @@ class MovingHorizonEstimator:
                 # warm start of the next window: shift by one frame (same intervals, so the
                 # scaled disturbances shift unchanged); the new last node is the prediction
                 if o.warm_start:
-                    Z[:-1] = Z[1:].copy()
+                    Xg[:-1] = X[1:]
+                    Xg[-1] = x_new
                     V = wbuf[nz:nz + nv].reshape(N - 1, nw)
                     V[:-1] = V[1:].copy()
                     V[-1] = 0.0
-                    Z[-1] = (x_new - xoff) / xs
                 else:  # cold start: every node at the prediction, no disturbance
+                    Xg[:] = x_new
                     wbuf[nz:] = 0.0
-                    Z[:] = (x_new - xoff) / xs
             step_s[k] = clock() - tic
             if progress is not None and (k + 1) % 1000 == 0:
                 el = clock() - t_start
@@ -516,8 +523,6 @@ def smooth(model: StateSpaceModel, time_s, Y, *, x0, P0, initial=None, loss: str
     q2 = m.q**2
     wsd = np.sqrt(q2[None, :] / dt[:, None])
     mask = np.isfinite(Y)
-    Pv = prob.pack_parameters(np.where(mask, Y, 0.0), mask.astype(float), dt, x0, x0, _sqrt_information(P0),
-                              m.p, wsd)
     if initial is None:
         X0 = np.empty((T, nx))
         X0[0] = x0
@@ -528,10 +533,13 @@ def smooth(model: StateSpaceModel, time_s, Y, *, x0, P0, initial=None, loss: str
         if X0.shape != (T, nx):
             raise DataError(None, "initial", f"shape ({T}, {nx})", f"shape {X0.shape}")
         X0 = np.where(np.isfinite(X0), X0, x0)
+    xsc = np.asarray(x_scale, dtype=float)
+    Pv = prob.pack_parameters(np.where(mask, Y, 0.0), mask.astype(float), dt, X0, xsc, x0, _sqrt_information(P0),
+                              m.p, wsd)
     if progress is not None:
         progress(f"  smoother: {T} frames, {prob.nV} variables, solving with IPOPT")
-    w, _, st, ok, it = prob.solve(Pv, prob.pack_variables(X0, np.zeros((T - 1, nw)), [], x0, wsd))
-    X, W, _ = prob.unpack_variables(w, x0, wsd)
+    w, _, st, ok, it = prob.solve(Pv, np.zeros(prob.nV))   # z = 0: start at the initial trajectory
+    X, W, _ = prob.unpack_variables(w, X0, xsc, wsd)
     solve_s = time.perf_counter() - tic - build_s
     x_std = _rts_std(m, t, dt, X, Y, P0)
     if progress is not None:

@@ -16,8 +16,12 @@ solver apart) and warm-started by shifting. ``rho`` is the quadratic loss or a
 pseudo-Huber loss on each frame's normalised residual norm (marker swaps and
 ghost markers move all three coordinates of a frame at once).
 
-Variables are scaled to O(1): ``x = xbar0 + x_scale z`` and ``w = q/sqrt(dt)
-v``. The Hessian is the Gauss-Newton one ``J^T J`` of the stacked residuals
+Variables are corrections to a reference trajectory, scaled to O(1):
+``x_k = xref_k + xsc z_k`` and ``w_k = q/sqrt(dt_k) v_k``. ``xref`` (the
+warm start) and ``xsc`` are NLP parameters: the MHE passes the shifted
+previous solution and the arrival cost's std, so every window starts at
+``z = 0`` with the prior's information of order one (IPOPT's tolerances then
+mean the same from window to window, however small the uncertainty gets). The Hessian is the Gauss-Newton one ``J^T J`` of the stacked residuals
 (the problem is a nonlinear least-squares problem; its exact Hessian adds
 only curvature terms weighted by the residuals).
 
@@ -144,7 +148,8 @@ class WindowProblem:
     n_nodes : int
         Samples in the window (``N >= 2``).
     x_scale : array_like, shape (nx,)
-        Typical size of each state's variation (scaling only).
+        Default scale of the state corrections (used when a caller has no
+        better one, e.g. the smoother).
     options : WindowOptions, keyword-only
     """
 
@@ -175,20 +180,20 @@ class WindowProblem:
         Y = sym.sym("Y", ny, N)
         M = sym.sym("M", ny, N)
         DT = sym.sym("DT", 1, N - 1)
-        xoff = sym.sym("xoff", nx)
+        xref = sym.sym("xref", nx, N)
+        xsc = sym.sym("xsc", nx)
         xbar = sym.sym("xbar", nx)
         S = sym.sym("S", nx, nx)
         p = sym.sym("p", npar)
         wsd = sym.sym("wsd", nw, N - 1)   # std of w_k (q / sqrt(dt_k)); a parameter, so dt = 0 padding works
-        xs = ca.DM(self.x_scale)
-        X = ca.repmat(xoff, 1, N) + ca.repmat(xs, 1, N) * Z
+        X = xref + ca.repmat(xsc, 1, N) * Z
         pe = p
         if ne:
             sel = np.zeros((npar, ne))
             sel[self.est_index, np.arange(ne)] = o.prior_std
             pe = p + ca.DM(sel) @ T
         Xn = step.map(N - 1)(X[:, :-1], wsd * V, DT, pe)
-        g = ca.vec((Xn - X[:, 1:]) / ca.repmat(xs, 1, N - 1))
+        g = ca.vec((Xn - X[:, 1:]) / ca.repmat(xsc, 1, N - 1))
         Hy = output.map(N)(X, pe)
         E = M * (Y - Hy) / ca.repmat(ca.DM(m.sigma), 1, N)
         if o.loss == "huber":
@@ -201,7 +206,7 @@ class WindowProblem:
             res.append(T)
         e = ca.vertcat(*res)
         w = ca.vertcat(ca.vec(Z), ca.vec(V), T)
-        P = ca.vertcat(ca.vec(Y), ca.vec(M), ca.vec(DT), xoff, xbar, ca.vec(S), p, ca.vec(wsd))
+        P = ca.vertcat(ca.vec(Y), ca.vec(M), ca.vec(DT), ca.vec(xref), xsc, xbar, ca.vec(S), p, ca.vec(wsd))
         self._sizes = dict(nx=nx, nw=nw, ny=ny, np=npar, ne=ne)
         return w, P, e, g
 
@@ -268,7 +273,7 @@ class WindowProblem:
         z = self._sizes
         N, nx, nw, ny, npar = self.N, z["nx"], z["nw"], z["ny"], z["np"]
         out, i = {}, 0
-        for name, n in (("Y", N * ny), ("M", N * ny), ("DT", N - 1), ("xoff", nx), ("xbar", nx),
+        for name, n in (("Y", N * ny), ("M", N * ny), ("DT", N - 1), ("xref", N * nx), ("xsc", nx), ("xbar", nx),
                         ("S", nx * nx), ("p", npar), ("wsd", nw * (N - 1))):
             out[name] = slice(i, i + n)
             i += n
@@ -288,27 +293,29 @@ class WindowProblem:
             self._gn_kernel = _Kernel(self._rti)
         return self._gn_kernel
 
-    def pack_parameters(self, Y, M, DT, xoff, xbar, S, p, wsd) -> np.ndarray:
-        """Flat NLP parameter vector. Shapes: Y, M (N, ny); DT (N-1,); xoff, xbar (nx,);
+    def pack_parameters(self, Y, M, DT, xref, xsc, xbar, S, p, wsd) -> np.ndarray:
+        """Flat NLP parameter vector. Shapes: Y, M (N, ny); DT (N-1,); xref (N, nx); xsc, xbar (nx,);
         S (nx, nx); p (np,); wsd (N-1, nw)."""
         return np.concatenate([np.asarray(Y).ravel(), np.asarray(M).ravel(), np.asarray(DT).ravel(),
-                               xoff, xbar, np.asarray(S).ravel(order="F"), p, np.asarray(wsd).ravel()])
+                               np.asarray(xref).ravel(), xsc, xbar, np.asarray(S).ravel(order="F"), p,
+                               np.asarray(wsd).ravel()])
 
-    def pack_variables(self, X, W, theta, xoff, wsd) -> np.ndarray:
+    def pack_variables(self, X, W, theta, xref, xsc, wsd) -> np.ndarray:
         """Flat NLP variables from nodes ``X`` (N, nx), disturbances ``W`` (N-1, nw) and the scaled
-        parameter offsets ``theta``; ``xoff`` and ``wsd`` as in :meth:`pack_parameters`."""
-        Zs = (np.asarray(X) - xoff) / self.x_scale
+        parameter offsets ``theta``; ``xref``, ``xsc`` and ``wsd`` as in :meth:`pack_parameters`."""
+        Zs = (np.asarray(X) - xref) / xsc
         V = np.asarray(W) / np.asarray(wsd).reshape(np.shape(W))
         return np.concatenate([Zs.ravel(), V.ravel(), np.asarray(theta).ravel()])
 
-    def unpack_variables(self, w, xoff, wsd) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def unpack_variables(self, w, xref, xsc, wsd) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Nodes (N, nx), disturbances (N-1, nw) and scaled parameter offsets from the flat variables."""
         s = self._sizes
         N, nx, nw = self.N, s["nx"], s["nw"]
         w = np.asarray(w).ravel()
         Zs = w[: nx * N].reshape(N, nx)
         V = w[nx * N: nx * N + nw * (N - 1)].reshape(N - 1, nw)
         T = w[nx * N + nw * (N - 1):]
-        X = xoff + self.x_scale * Zs
+        X = xref + xsc * Zs
         return X, V * np.asarray(wsd).reshape(N - 1, nw), T
 
     def parameter_values(self, p, theta) -> np.ndarray:
