@@ -516,3 +516,25 @@ def test_reference_bad_arguments(kwargs, field):
         coupled_accelerations([0.1, 0.0, PAPER.L], PAPER)
     with pytest.raises(DataError):
         coupled_accelerations([0.1, 0.0, PAPER.L, 0.0], PAPER, friction_sign=0.5)
+
+
+def test_equivalent_pendulum_follows_the_coupled_rig_quasi_statically():
+    # Paper Eqs. (9)-(10): with the slider undamped and started at its quasi-static
+    # position, the equivalent pendulum's q_bar(theta, theta') tracks the coupled slider.
+    # The slider is 12.8x faster than the swing, so the neglected slider inertia is
+    # O((omega_theta/omega_q)^2) ~ 0.6 %: measured 2.3 % of the elongation's range (7 um of
+    # 0.30 mm), bound 5 %; r = L (the locked pendulum's assumption) misses it by ~40 %.
+    from pendulum_rig import build_model, paper_nondimensional
+
+    p = paper_nondimensional().replace(eta=0.0, mu=0.0)
+    eq, co = build_model("equivalent"), build_model("coupled")
+    t = np.arange(0.0, 5.0, 0.005)
+    th0 = 0.3
+    r0 = float(eq.outputs([th0, 0.0], p.to_vector()))
+    xe = eq.simulate([th0, 0.0], p, t)
+    xc = co.simulate([th0, 0.0, r0, 0.0], p, t)
+    r_eq = np.array([float(eq.outputs(x, p.to_vector())) for x in xe])
+    span = np.ptp(xc[:, 2])
+    assert np.abs(r_eq - xc[:, 2]).max() < 0.05 * span
+    assert np.abs(p.L - xc[:, 2]).max() > 0.3 * span
+    assert np.abs(xe[:, 0] - xc[:, 0]).max() < 5e-4  # rad, on a 0.3 rad swing over 4 cycles
