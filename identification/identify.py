@@ -32,6 +32,24 @@ _MASS_NAMES = ("M", "Rc", "Jc", "m", "Ic")
 # on the sample rig with both known to under 1 %)
 _CORRELATION_WARN = 0.995
 _LOOSE_REL_STD = 0.05
+#: Which trial kinds carry the information about each parameter (MODEL.md): what a
+#: poorly determined parameter's warning points at.
+_INFORMED_BY = {
+    "alpha": ("coupled",), "beta": ("coupled",), "gamma": ("slider", "coupled"),
+    "delta1": ("locked", "coupled"), "delta2": ("locked", "coupled"),
+    "eta": ("slider", "coupled"), "mu": ("slider", "coupled"),
+    "omega_s": ("locked", "coupled"), "L": ("locked", "coupled"),
+}
+
+
+def _which_trials(rig: Rig, name: str, sigma_mm: float) -> str:
+    kinds = _INFORMED_BY.get(name, ())
+    entries = [e for e in rig.trials if e.kind in kinds]
+    if not entries:
+        return f"no {' or '.join(kinds)} trial in the rig informs it"
+    parts = [f"{e.trial.name} ({e.kind}, {e.trial.duration_s:.1f} s)" for e in entries]
+    return (f"it is identified by {', '.join(parts)} at {sigma_mm:.2f} mm marker noise: "
+            f"a longer or less noisy {' or '.join(kinds)} trial would determine it")
 
 
 def _nondim_from_masses(v: dict, L: float) -> dict[str, float]:
@@ -177,7 +195,8 @@ def _calibration_from_solution(rig: Rig, sol: ShootingSolution, problem: Shootin
     for name, s in std.items():
         v = getattr(p, name)
         if s is not None and v != 0 and s > 0.5 * abs(v):
-            warnings.append(f"{name} is poorly determined: std {s:.3g} against value {v:.3g}")
+            warnings.append(f"{name} is poorly determined: std {s:.3g} against value {v:.3g}; "
+                            + _which_trials(rig, name, sol.sigma_mm))
     for name, where in sol.at_bounds.items():
         warnings.append(f"{name} ended {where} (reported without a variance)")
     warnings += list(geo.notes)

@@ -233,3 +233,16 @@ def test_geometric_calibration_reads_the_rig(short_rig):
     assert abs(geo.L_m - truth["nondimensional"]["L"]) * 1000 < 0.1
     assert geo.marker_sigma_mm == pytest.approx(0.15, rel=0.1)
     assert geo.encoder.sign == 1 and abs(geo.encoder.offset_rad) < 1e-4
+
+
+def test_a_trial_too_short_and_noisy_says_which(tmp_path):
+    # 3 s of coupled decay at 0.8 mm noise cannot separate the slider's mass ratio:
+    # the warning names the parameter and the trial that would have to be longer or cleaner
+    trials = (TrialSpec("locked_decay", "locked", 10.0, theta0_rad=0.4),
+              TrialSpec("slider_decay", "slider", 2.0, r0_offset_mm=10.0),
+              TrialSpec("coupled_decay", "coupled", 3.0, theta0_rad=0.4, r0_offset_mm=2.0))
+    simulate_rig(paper_preset(), tmp_path, options=SynthOptions(trials=trials, seed=2, noise_mm=0.8,
+                                                                formats=("c3d",)))
+    cal = identify(read_rig(tmp_path / "rig.toml"))
+    hits = [w for w in cal.warnings if w.startswith("alpha is poorly determined")]
+    assert hits and "coupled_decay (coupled, 3.0 s)" in hits[0] and "0.80 mm" in hits[0]
