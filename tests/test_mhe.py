@@ -292,3 +292,20 @@ def test_write_estimate_rejects_an_unknown_suffix(rig_case, tmp_path):
         write_estimate(res, tmp_path / "e.txt")
     with pytest.raises(TypeError):
         estimate(trial, cal, methd="mhe")
+
+
+def test_demo_runs_end_to_end_on_the_sample_rig(tmp_path, capsys):
+    # the README's first command, on the embedded sample rig (about 40 s on 2 cores)
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    assert main(["demo", "--rig", str(root / "data" / "sample" / "rig.toml"), "--out", str(tmp_path), "--quiet"]) == 0
+    acc = pd.read_csv(tmp_path / "report" / "accuracy.csv").set_index("method")
+    # against the encoder (itself 0.0016 deg RMS from the truth): measured 0.0027 deg
+    assert acc.loc["mhe", "rmse_deg"] < 0.01
+    assert acc.loc["mhe", "rmse_deg"] < acc.loc["geometric", "rmse_deg"]
+    for name in ("calibration.json", "estimates/mhe.csv", "report/estimate_over_reference.png",
+                 "report/error_per_cycle.png"):
+        assert (tmp_path / name).is_file()
+    out = capsys.readouterr().out
+    assert "accuracy against the encoder" in out
