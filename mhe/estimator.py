@@ -80,12 +80,15 @@ class MHEOptions:
     estimate : tuple of str
         Model parameters re-estimated in every window (names of ``model.p_names``).
     prior_std : tuple of float
-        Their prior std (units of ``p``) around the calibration's value, in
-        every window: each window's estimate is the calibration corrected by
-        that window's data alone (no arrival cost on parameters), so a
-        parameter the window cannot see stays at the calibration instead of
-        drifting. The filtering covariance (``theta_std``) is computed with
-        the parameters at their calibrated values.
+        Their std around the calibration's value at the start (units of
+        ``p``). The parameters are estimated jointly with the states: the
+        arrival cost is over ``(x_0, parameters)`` and its update is the
+        EKF step of the augmented state, so the information about a
+        parameter accumulates from window to window (and a parameter the
+        data cannot see stays at the calibration, its std unchanged).
+    parameter_drift : tuple of float
+        Random-walk std of each re-estimated parameter per sqrt(s) (default
+        0: constant parameters).
     max_iter, tol, gn_max_iter, gn_tol, compile, solver_options
         Passed to :class:`mhe.window.WindowOptions`.
     """
@@ -97,6 +100,7 @@ class MHEOptions:
     warm_start: bool = True
     estimate: tuple = ()
     prior_std: tuple = ()
+    parameter_drift: tuple = ()
     max_iter: int = 30
     tol: float = 1e-6
     gn_max_iter: int = 6
@@ -111,6 +115,11 @@ class MHEOptions:
             raise DataError(None, "solver", f"one of {SOLVERS}", repr(self.solver))
         if self.loss not in LOSSES:
             raise DataError(None, "loss", f"one of {LOSSES}", repr(self.loss))
+        drift = tuple(float(v) for v in self.parameter_drift) or (0.0,) * len(tuple(self.estimate))
+        if len(drift) != len(tuple(self.estimate)) or any(not (v >= 0) for v in drift):
+            raise DataError(None, "parameter_drift", f"{len(tuple(self.estimate))} non-negative values "
+                            "(one per re-estimated parameter)", repr(self.parameter_drift))
+        object.__setattr__(self, "parameter_drift", drift)
 
     def window_options(self) -> WindowOptions:
         return WindowOptions(solver=self.solver, loss=self.loss, huber_delta=self.huber_delta,
@@ -322,7 +331,8 @@ class MovingHorizonEstimator:
         Mv = Pbuf[sl["M"]].reshape(N, ny)
         DTv = Pbuf[sl["DT"]]
         xbv = Pbuf[sl["xbar"]]
-        STv = Pbuf[sl["S"]].reshape(nx, nx)             # column-major storage: this view is S^T
+        na = nx + ne                                     # the arrival cost's size: x_0 and the parameters
+        STv = Pbuf[sl["S"]].reshape(na, na)             # column-major storage: this view is S^T
         wsdv = Pbuf[sl["wsd"]].reshape(N - 1, nw)
         nz, nv = nx * N, nw * (N - 1)
 
@@ -334,6 +344,21 @@ class MovingHorizonEstimator:
         lw[:] = 0.0
 
         xbar, Pbar = x0.copy(), P0.copy()           # arrival prior of the window's first frame
+        if ne:
+            est = prob.est_index
+            pscv = Pbuf[sl["psc"]]
+            pv = Pbuf[sl["p"]]
+            pbar = m.p[est].copy()                   # prior mean of the parameters (starts at the calibration)
+            p_hat = m.p.copy()
+            Pbar = np.zeros((na, na))
+            Pbar[:nx, :nx] = P0
+            Pbar[nx:, nx:] = np.diag(np.asarray(o.prior_std) ** 2)
+            drift2 = np.asarray(o.parameter_drift) ** 2
+            eye_a = np.eye(na)
+            jac_p = _Kernel(m.parameter_jacobians)
+            jx, jw, jdt, jp = jac_p.raw_in
+            Fp_v, Hp_v = _as_matrix(jac_p.raw_out[0], nx, m.np), _as_matrix(jac_p.raw_out[1], ny, m.np)
+            jw[:] = 0.0
         Xg = np.tile(x0, (N, 1))                     # the warm start (reference trajectory)
         wbuf[:] = 0.0
         lam = None
@@ -373,8 +398,12 @@ class MovingHorizonEstimator:
             # the variables are corrections to the warm start in units of the arrival std
             xsc_old = xscv.copy()
             Xrefv[:] = Xg
-            xscv[:] = np.maximum(np.sqrt(np.diag(Pbar)), sc_floor)
+            xscv[:] = np.maximum(np.sqrt(np.diag(Pbar)[:nx]), sc_floor)
             wbuf[:nz] = 0.0
+            if ne:
+                pscv[:] = np.maximum(np.sqrt(np.diag(Pbar)[nx:]), 1e-12 * np.abs(pbar) + 1e-300)
+                pv[est] = pbar
+                wbuf[nz + nv:] = 0.0
             if lam is not None:
                 lam = lam * np.tile(xscv / np.where(xsc_old > 0, xsc_old, xscv), N - 1)
             # solve
@@ -415,7 +444,9 @@ class MovingHorizonEstimator:
             x_first = X[0]
             out_x[k] = x_end
             if ne:
-                out_p[k] = prob.parameter_values(m.p, wbuf[nz + nv:])[prob.est_index]
+                p_hat[est] = pbar + pscv * wbuf[nz + nv:]
+                out_p[k] = p_hat[est]
+                lp[:] = p_hat                          # linearise at the estimated parameters
             # covariance of the filtering estimate, along the MHE's estimates
             if k > 0:
                 P_pred = A_prev @ P_end @ A_prev.T + (G_prev * Qd_all[k - 1]) @ G_prev.T
@@ -442,7 +473,12 @@ class MovingHorizonEstimator:
                     ldt[0] = dt_all[first]
                     lin()
                     idx0 = frames.index(first)
-                    if idx0 is None:
+                    if ne:
+                        xbar, pbar, Pbar = self._joint_arrival(
+                            Y[first], idx0, xbar, pbar, Pbar, x_first, p_hat, dt_all[first], Qd_all[first],
+                            (l_xn, A_v, G_v, l_y, H_v), (jac_p, jx, jdt, jp, Fp_v, Hp_v), est, R, huber, sig,
+                            drift2, eye_a)
+                    elif idx0 is None:
                         x_f, P_f = xbar, Pbar
                     else:
                         y_lin = l_y + H_v @ (xbar - x_first)
@@ -452,9 +488,10 @@ class MovingHorizonEstimator:
                         else:
                             x_f, P_f, _, _, _ = _joseph(xbar, Pbar, Y[first, idx0] - y_lin[idx0], H_v[idx0],
                                                         Ra[np.ix_(idx0, idx0)], eye)
-                    xbar = l_xn + A_v @ (x_f - x_first)
-                    Pbar = A_v @ P_f @ A_v.T + (G_v * Qd_all[first]) @ G_v.T
-                    Pbar = 0.5 * (Pbar + Pbar.T)
+                    if not ne:
+                        xbar = l_xn + A_v @ (x_f - x_first)
+                        Pbar = A_v @ P_f @ A_v.T + (G_v * Qd_all[first]) @ G_v.T
+                        Pbar = 0.5 * (Pbar + Pbar.T)
                 # warm start of the next window: shift by one frame (same intervals, so the
                 # scaled disturbances shift unchanged); the new last node is the prediction
                 if o.warm_start:
@@ -475,6 +512,40 @@ class MovingHorizonEstimator:
                 "warm_start": o.warm_start, "estimate": list(o.estimate)}
         return EstimateResult(time_s=t, x=out_x, x_std=out_std, state_names=m.state_names, method=method,
                               step_s=step_s, iterations=iters, status=status, info=info, parameters=out_p)
+
+
+    def _joint_arrival(self, y, idx, xbar, pbar, Pbar, x_hat, p_hat, dt, Qd, lin_out, jac, est, R, huber, sig,
+                       drift2, eye_a):
+        """The arrival-cost update of the augmented state ``(x, parameters)`` (EKF step at the MHE's estimate)."""
+        x_next, A, G, y_hat, H = lin_out
+        kern, jx, jdt, jp, Fp, Hp = jac
+        nx = xbar.size
+        jx[:] = x_hat
+        jdt[0] = dt
+        jp[:] = p_hat
+        kern()
+        Ap, Hpe = Fp[:, est], Hp[:, est]
+        H_a = np.hstack([H, Hpe])
+        z_bar = np.concatenate([xbar, pbar])
+        z_hat = np.concatenate([x_hat, p_hat[est]])
+        if idx is None:
+            z_f, P_f = z_bar, Pbar
+        else:
+            y_lin = y_hat + H_a @ (z_bar - z_hat)
+            Ra = R if not huber else R * _huber_inflation(y - y_hat, sig, self.options.huber_delta)
+            if idx is True:
+                z_f, P_f, _, _, _ = _joseph(z_bar, Pbar, y - y_lin, H_a, Ra, eye_a)
+            else:
+                z_f, P_f, _, _, _ = _joseph(z_bar, Pbar, y[idx] - y_lin[idx], H_a[idx], Ra[np.ix_(idx, idx)], eye_a)
+        x_f, p_f = z_f[:nx], z_f[nx:]
+        F_a = eye_a.copy()
+        F_a[:nx, :nx] = A
+        F_a[:nx, nx:] = Ap
+        Pn = F_a @ P_f @ F_a.T
+        Pn[:nx, :nx] += (G * Qd) @ G.T
+        Pn[nx:, nx:] += np.diag(drift2 * dt)
+        xn = x_next + A @ (x_f - x_hat) + Ap @ (p_f - p_hat[est])
+        return xn, p_f.copy(), 0.5 * (Pn + Pn.T)
 
 
 def mhe(model: StateSpaceModel, time_s, Y, *, x0, P0, options: MHEOptions = MHEOptions(), x_scale=None,

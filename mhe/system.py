@@ -113,7 +113,7 @@ class StateSpaceModel:
         new = StateSpaceModel(**kw)
         if all(k in ("p", "q", "sigma") for k in changes):
             # same functions: keep the compiled kernels (they take p as an input)
-            for name in ("fast_step", "fast_output", "linearization"):
+            for name in ("fast_step", "fast_output", "linearization", "parameter_jacobians"):
                 if name in self.__dict__:
                     new.__dict__[name] = self.__dict__[name]
         return new
@@ -145,6 +145,19 @@ class StateSpaceModel:
         f = ca.Function("linearization", [x, w, dt, p],
                         [xn, ca.jacobian(xn, x), ca.jacobian(xn, w), y, ca.jacobian(y, x)],
                         ["x", "w", "dt", "p"], ["x_next", "A", "G", "y", "H"])
+        return _maybe_compiled(f, self.info.get("compile", False))
+
+    @functools.cached_property
+    def parameter_jacobians(self) -> ca.Function:
+        """``jp(x, w, dt, p) -> (dF/dp, dh/dp)``, shapes (nx, np) and (ny, np): for joint
+        state-parameter estimation (compiled like :attr:`linearization`)."""
+        x = ca.SX.sym("x", self.nx)
+        w = ca.SX.sym("w", self.nw)
+        dt = ca.SX.sym("dt")
+        p = ca.SX.sym("p", self.np)
+        f = ca.Function("parameter_jacobians", [x, w, dt, p],
+                        [ca.jacobian(self.step(x, w, dt, p), p), ca.jacobian(self.output(x, p), p)],
+                        ["x", "w", "dt", "p"], ["F_p", "H_p"])
         return _maybe_compiled(f, self.info.get("compile", False))
 
     def process_covariance(self, dt: float) -> np.ndarray:

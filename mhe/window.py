@@ -2,13 +2,14 @@
 
 One :class:`WindowProblem` is the multiple-shooting least-squares problem
 
-    min   1/2 |S (x_0 - xbar)|^2                                arrival cost (prior)
+    min   1/2 |S (x_0 - xbar, theta - theta_bar)|^2            arrival cost (prior; theta optional)
         + 1/2 sum_k |w_k|^2 dt_k / q^2                           process noise on the accelerations
-        + sum_k  rho( M_k (y_k - h(x_k)) / sigma )               measurements (masked per channel)
-        + 1/2 |(theta - theta_c) / std_c|^2                      re-estimated parameters (optional)
+        + sum_k  rho( M_k (y_k - h(x_k, theta)) / sigma )        measurements (masked per channel)
     s.t.  x_{k+1} = F(x_k, w_k, dt_k, p)                          k = 0 .. N-2
 
-over the nodes ``x_0..x_{N-1}`` and disturbances ``w_0..w_{N-2}``. Everything
+over the nodes ``x_0..x_{N-1}``, disturbances ``w_0..w_{N-2}`` and, optionally,
+a few model parameters ``theta`` estimated with the states (``S`` is then
+the joint square-root information of ``(x_0, theta)``). Everything
 that changes from one window to the next (the data ``y``, the mask ``M``, the
 intervals ``dt``, the prior ``xbar, S``, the nominal parameters) is a parameter
 of the NLP, so the solver is built once (rockit-style: model, problem and
@@ -85,10 +86,12 @@ class WindowOptions:
         ``gauss-newton`` has converged when the largest step of the scaled
         variables is below this.
     estimate : tuple of str
-        Names of entries of the model's ``p`` re-estimated in every window,
-        with a Gaussian prior (``prior_std``) around the nominal value.
+        Names of entries of the model's ``p`` estimated jointly with the
+        states; the prior of the window's first node is then joint over
+        ``(x_0, those parameters)``.
     prior_std : tuple of float
-        Prior std of each re-estimated entry (units of ``p``).
+        Std of each re-estimated entry around the calibration at the start
+        (units of ``p``).
     compile : bool, default True
         C-compile the residual, Jacobian and RTI kernels.
     solver_options : dict
@@ -182,16 +185,18 @@ class WindowProblem:
         DT = sym.sym("DT", 1, N - 1)
         xref = sym.sym("xref", nx, N)
         xsc = sym.sym("xsc", nx)
+        psc = sym.sym("psc", ne)          # std of the re-estimated parameters (their variables' scale)
         xbar = sym.sym("xbar", nx)
-        S = sym.sym("S", nx, nx)
+        S = sym.sym("S", nx + ne, nx + ne)  # joint square-root information of (x_0, parameters)
         p = sym.sym("p", npar)
         wsd = sym.sym("wsd", nw, N - 1)   # std of w_k (q / sqrt(dt_k)); a parameter, so dt = 0 padding works
         X = xref + ca.repmat(xsc, 1, N) * Z
         pe = p
         if ne:
+            # p holds the prior mean of the re-estimated entries; they move by psc * T
             sel = np.zeros((npar, ne))
-            sel[self.est_index, np.arange(ne)] = o.prior_std
-            pe = p + ca.DM(sel) @ T
+            sel[self.est_index, np.arange(ne)] = 1.0
+            pe = p + ca.DM(sel) @ (psc * T)
         Xn = step.map(N - 1)(X[:, :-1], wsd * V, DT, pe)
         g = ca.vec((Xn - X[:, 1:]) / ca.repmat(xsc, 1, N - 1))
         Hy = output.map(N)(X, pe)
@@ -201,12 +206,10 @@ class WindowProblem:
             # 1/2 |r|^2 = d^2 (sqrt(1 + |e|^2/d^2) - 1): smooth, |e|^2/2 near 0, ~ d |e| far out
             scale = ca.sqrt(2.0 / (ca.sqrt(1.0 + ca.sum1(E * E) / o.huber_delta**2) + 1.0))
             E = E * ca.repmat(scale, ny, 1)
-        res = [S @ (X[:, 0] - xbar), ca.vec(V), ca.vec(E)]
-        if ne:
-            res.append(T)
-        e = ca.vertcat(*res)
+        prior = X[:, 0] - xbar if not ne else ca.vertcat(X[:, 0] - xbar, psc * T)
+        e = ca.vertcat(S @ prior, ca.vec(V), ca.vec(E))
         w = ca.vertcat(ca.vec(Z), ca.vec(V), T)
-        P = ca.vertcat(ca.vec(Y), ca.vec(M), ca.vec(DT), ca.vec(xref), xsc, xbar, ca.vec(S), p, ca.vec(wsd))
+        P = ca.vertcat(ca.vec(Y), ca.vec(M), ca.vec(DT), ca.vec(xref), xsc, psc, xbar, ca.vec(S), p, ca.vec(wsd))
         self._sizes = dict(nx=nx, nw=nw, ny=ny, np=npar, ne=ne)
         return w, P, e, g
 
@@ -271,10 +274,10 @@ class WindowProblem:
     def parameter_slices(self) -> dict[str, slice]:
         """Where each block sits in the flat NLP parameter vector (see :meth:`pack_parameters`)."""
         z = self._sizes
-        N, nx, nw, ny, npar = self.N, z["nx"], z["nw"], z["ny"], z["np"]
+        N, nx, nw, ny, npar, ne = self.N, z["nx"], z["nw"], z["ny"], z["np"], z["ne"]
         out, i = {}, 0
-        for name, n in (("Y", N * ny), ("M", N * ny), ("DT", N - 1), ("xref", N * nx), ("xsc", nx), ("xbar", nx),
-                        ("S", nx * nx), ("p", npar), ("wsd", nw * (N - 1))):
+        for name, n in (("Y", N * ny), ("M", N * ny), ("DT", N - 1), ("xref", N * nx), ("xsc", nx), ("psc", ne),
+                        ("xbar", nx), ("S", (nx + ne) ** 2), ("p", npar), ("wsd", nw * (N - 1))):
             out[name] = slice(i, i + n)
             i += n
         return out
@@ -293,12 +296,12 @@ class WindowProblem:
             self._gn_kernel = _Kernel(self._rti)
         return self._gn_kernel
 
-    def pack_parameters(self, Y, M, DT, xref, xsc, xbar, S, p, wsd) -> np.ndarray:
+    def pack_parameters(self, Y, M, DT, xref, xsc, xbar, S, p, wsd, psc=()) -> np.ndarray:
         """Flat NLP parameter vector. Shapes: Y, M (N, ny); DT (N-1,); xref (N, nx); xsc, xbar (nx,);
-        S (nx, nx); p (np,); wsd (N-1, nw)."""
+        S (nx + ne, nx + ne); p (np,); wsd (N-1, nw); psc (ne,)."""
         return np.concatenate([np.asarray(Y).ravel(), np.asarray(M).ravel(), np.asarray(DT).ravel(),
-                               np.asarray(xref).ravel(), xsc, xbar, np.asarray(S).ravel(order="F"), p,
-                               np.asarray(wsd).ravel()])
+                               np.asarray(xref).ravel(), xsc, np.asarray(psc, dtype=float).ravel(), xbar,
+                               np.asarray(S).ravel(order="F"), p, np.asarray(wsd).ravel()])
 
     def pack_variables(self, X, W, theta, xref, xsc, wsd) -> np.ndarray:
         """Flat NLP variables from nodes ``X`` (N, nx), disturbances ``W`` (N-1, nw) and the scaled
@@ -318,11 +321,11 @@ class WindowProblem:
         X = xref + xsc * Zs
         return X, V * np.asarray(wsd).reshape(N - 1, nw), T
 
-    def parameter_values(self, p, theta) -> np.ndarray:
-        """``p`` with the re-estimated entries replaced by ``nominal + std * theta``."""
+    def parameter_values(self, p, theta, psc) -> np.ndarray:
+        """``p`` with the re-estimated entries moved to ``p + psc * theta``."""
         p = np.array(p, dtype=float, copy=True)
         if self.est_index.size:
-            p[self.est_index] += np.asarray(self.options.prior_std) * np.asarray(theta)
+            p[self.est_index] += np.asarray(psc) * np.asarray(theta)
         return p
 
     # --- solve --------------------------------------------------------------------------

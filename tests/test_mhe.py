@@ -247,15 +247,21 @@ def test_warm_start_cuts_the_iterations(rig_case):
     assert warm.iterations.mean() < 0.6 * cold.iterations.mean()
 
 
-def test_re_estimated_parameter_stays_near_its_prior(rig_case):
+def test_re_estimated_parameter_recovers_a_wrong_calibration(rig_case):
     _, rig, cal, trial, theta = rig_case
-    short = trial.select(stop_s=5.0)
-    mu = cal.parameters.mu
-    res = estimate(short, cal, rig=rig, options=MHEOptions(estimate=("mu",), prior_std=(0.2 * mu,)))
-    assert res.parameters.shape == (short.n_frames, 1) and np.all(np.isfinite(res.parameters))
-    # each window corrects the calibration by its own data only: within 3 prior std
-    assert np.all(np.abs(res.parameters[:, 0] - mu) < 3 * 0.2 * mu)
-    assert _rmse_deg(res["theta_rad"], theta[:short.n_frames]) < 0.01
+    truth = 0.004                                   # delta1 of the paper preset
+    wrong = dataclasses.replace(cal, parameters=cal.parameters.replace(delta1=1.2 * cal.parameters.delta1))
+    short = trial.select(stop_s=10.0)
+    fixed = estimate(short, wrong, rig=rig)
+    joint = estimate(short, wrong, rig=rig, options=MHEOptions(estimate=("delta1",),
+                                                               prior_std=(0.5 * cal.parameters.delta1,)))
+    assert joint.parameters.shape == (short.n_frames, 1)
+    # joint estimation pulls the 20 % error back: measured 0.00400 after 10 s (identified: 0.00402)
+    assert abs(joint.parameters[-1, 0] - truth) < 0.02 * truth
+    # and the angle with it: measured 0.098 deg with the wrong damping fixed, 0.004 deg re-estimated
+    n = short.n_frames
+    assert _rmse_deg(fixed["theta_rad"], theta[:n]) > 0.05
+    assert _rmse_deg(joint["theta_rad"], theta[:n]) < 0.01
 
 
 def test_estimate_command_writes_the_csv_and_the_report(rig_case, tmp_path, capsys):
