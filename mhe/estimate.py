@@ -168,7 +168,7 @@ def reference_angle(trial: Trial, calibration, rig: Rig | None = None) -> tuple[
 def _mot_text(df: pd.DataFrame, name: str) -> str:
     cols = {"time_s": "time", "theta_rad": "theta", "theta_dot_rad_s": "theta_dot",
             "r_m": "r", "r_dot_m_s": "r_dot", "theta_std_rad": "theta_std"}
-    out = pd.DataFrame({cols[c]: df[c] for c in df.columns})
+    out = pd.DataFrame({cols.get(c, c): df[c] for c in df.columns})
     for c in ("theta", "theta_dot", "theta_std"):
         out[c] = np.degrees(out[c])
     head = (f"{name}\nversion=1\nnRows={len(out)}\nnColumns={out.shape[1]}\ninDegrees=yes\n"
@@ -177,9 +177,11 @@ def _mot_text(df: pd.DataFrame, name: str) -> str:
 
 
 def write_estimate(result: EstimateResult, path: str | Path) -> Path:
-    """Write ``estimate.csv`` (columns :data:`CSV_COLUMNS`) or an OpenSim ``.mot`` (degrees), atomically."""
+    """Write ``estimate.csv`` (columns :data:`CSV_COLUMNS`, then ``<name>_estimate`` for parameters
+    estimated with the states) or an OpenSim ``.mot`` (degrees), atomically."""
     path = Path(path)
-    df = result.to_frame()[list(CSV_COLUMNS)]
+    full = result.to_frame()
+    df = full[list(CSV_COLUMNS) + [c for c in full.columns if c.endswith("_estimate")]]
     if path.suffix.lower() == ".mot":
         write_text_atomic(path, _mot_text(df, path.stem))
     elif path.suffix.lower() == ".csv":

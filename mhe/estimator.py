@@ -179,7 +179,8 @@ class EstimateResult:
         return not any(k.startswith("failed") for k in self.status)
 
     def to_frame(self) -> pd.DataFrame:
-        """``time_s``, the states, and ``theta_std_rad`` (the rig) or ``<state>_std`` columns."""
+        """``time_s``, the states, ``theta_std_rad`` (the rig) or ``<state>_std`` columns, and a
+        ``<name>_estimate`` column per parameter estimated with the states."""
         d = {"time_s": self.time_s}
         for i, n in enumerate(self.state_names):
             d[n] = self.x[:, i]
@@ -188,6 +189,9 @@ class EstimateResult:
         else:
             for i, n in enumerate(self.state_names):
                 d[f"{n}_std"] = self.x_std[:, i]
+        if self.parameters is not None:
+            for j, n in enumerate(self.info.get("estimate", ())):
+                d[f"{n}_estimate"] = self.parameters[:, j]
         return pd.DataFrame(d)
 
     def step_ms(self) -> tuple[float, float]:
