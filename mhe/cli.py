@@ -285,7 +285,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--solver", choices=SOLVERS, default="gauss-newton", help="MHE solver (default gauss-newton)")
     p.add_argument("--loss", choices=LOSSES, default="quadratic", help="measurement loss (huber for outlier frames)")
     p.add_argument("--estimate-params", default="", metavar="NAMES",
-                   help="comma-separated parameters re-estimated in each window, e.g. mu,eta")
+                   help="comma-separated parameters estimated jointly with the states, e.g. delta1,mu")
     p.add_argument("--marker", default=None, help="slider marker label (default from the rig or calibration)")
     p.add_argument("--report", type=Path, default=None, help="folder for the accuracy table and plots")
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
