@@ -46,7 +46,7 @@ from scipy.linalg.lapack import dpotrf as _potrf, dtrtri as _trtri
 
 from pendulum_rig import DataError
 
-from .kalman import _Frames, _Kernel, _as_matrix, _check_time, _joseph, joseph_update
+from .kalman import _Frames, _Kernel, _as_matrix, _masked_update, _setup
 from .system import StateSpaceModel
 from .window import LOSSES, SOLVERS, WindowOptions, WindowProblem
 
@@ -204,23 +204,11 @@ class EstimateResult:
 
 # --- input checks -----------------------------------------------------------------------
 def _check_inputs(model: StateSpaceModel, time_s, Y, x0, P0):
-    t, dt = _check_time(time_s)
+    """The filters' checks (:mod:`mhe.kalman`), plus at least two frames."""
+    t, dt, Y, x0, P0, _ = _setup(model, time_s, Y, x0, P0, None)
     if t.size < 2:
         raise DataError(None, "time_s", "at least 2 sample times (s)", f"{t.size}")
-    Y = np.asarray(Y, dtype=float)
-    if Y.ndim != 2 or Y.shape != (t.size, model.ny):
-        raise DataError(None, "Y", f"shape ({t.size}, {model.ny}) (frames, outputs)", f"shape {Y.shape}")
-    x0 = np.asarray(x0, dtype=float).ravel()
-    if x0.size != model.nx or not np.all(np.isfinite(x0)):
-        raise DataError(None, "x0", f"{model.nx} finite values {model.state_names}", repr(x0))
-    P0 = np.asarray(P0, dtype=float)
-    if P0.shape != (model.nx, model.nx):
-        raise DataError(None, "P0", f"shape ({model.nx}, {model.nx})", f"shape {P0.shape}")
-    try:
-        np.linalg.cholesky(0.5 * (P0 + P0.T))
-    except np.linalg.LinAlgError:
-        raise DataError(None, "P0", "a symmetric positive definite covariance", "not positive definite") from None
-    return t, dt, Y, x0, 0.5 * (P0 + P0.T)
+    return t, dt, Y, x0, P0
 
 
 def _huber_inflation(e: np.ndarray, sigma: np.ndarray, delta: float) -> float:
@@ -304,39 +292,36 @@ class MovingHorizonEstimator:
         m, prob, o = self.model, self.problem, self.options
         t, dt_all, Y, x0, P0 = _check_inputs(m, time_s, Y, x0, P0)
         T, N, nx, nw, ny = t.size, prob.N, m.nx, m.nw, m.ny
-        ne = len(o.estimate)
+        est = prob.est_index
+        ne = est.size
+        na = nx + ne                                  # the arrival cost's size: x_0 and the parameters
         R = np.diag(m.sigma**2)
-        sig = m.sigma
-        huber = o.loss == "huber"
         q2 = m.q**2
-        eye = np.eye(nx)
-        sc_floor = 1e-6 * prob.x_scale           # keeps the scaling finite if a covariance collapses
+        eye, eye_a = np.eye(nx), np.eye(na)
+        sc_floor = 1e-6 * prob.x_scale                # keeps the scaling finite if a covariance collapses
         fin = np.isfinite(Y)
         Y0 = np.where(fin, Y, 0.0)
         frames = _Frames(Y)
-        dt_ext = np.append(dt_all, dt_all[-1])         # the last frame's "next interval", for its covariance
+        dt_ext = np.append(dt_all, dt_all[-1])        # the last frame's "next interval", for its covariance
         wsd_all = np.sqrt(q2[None, :] / dt_all[:, None])
         Qd_all = q2[None, :] / dt_all[:, None]
+        Qa = np.zeros((na, na))                       # process noise of the augmented state, per interval
+        drift2 = np.asarray(o.parameter_drift) ** 2
 
         # the NLP's parameter and variable vectors, filled in place
         sl = prob.parameter_slices()
-        fast = o.solver in ("rti", "gauss-newton")
-        if fast:
-            kern = prob.gn_kernel()
-            wbuf, Pbuf = kern.raw_in
-            w_next_b, lam_b, step_b = kern.raw_out
-        else:
-            wbuf, Pbuf = np.zeros(prob.nV), np.zeros(prob.nP)
+        wbuf, Pbuf = prob.buffers()
         Pbuf[:] = 0.0
         Pbuf[sl["p"]] = m.p
-        Xrefv = Pbuf[sl["xref"]].reshape(N, nx)
-        xscv = Pbuf[sl["xsc"]]
         Yv = Pbuf[sl["Y"]].reshape(N, ny)
         Mv = Pbuf[sl["M"]].reshape(N, ny)
         DTv = Pbuf[sl["DT"]]
+        Xrefv = Pbuf[sl["xref"]].reshape(N, nx)
+        xscv = Pbuf[sl["xsc"]]
+        pscv = Pbuf[sl["psc"]]
+        pv = Pbuf[sl["p"]]
         xbv = Pbuf[sl["xbar"]]
-        na = nx + ne                                     # the arrival cost's size: x_0 and the parameters
-        STv = Pbuf[sl["S"]].reshape(na, na)             # column-major storage: this view is S^T
+        STv = Pbuf[sl["S"]].reshape(na, na)            # column-major storage: this view is S^T
         wsdv = Pbuf[sl["wsd"]].reshape(N - 1, nw)
         nz, nv = nx * N, nw * (N - 1)
 
@@ -346,24 +331,15 @@ class MovingHorizonEstimator:
         A_v, G_v, H_v = _as_matrix(l_A, nx, nx), _as_matrix(l_G, nx, nw), _as_matrix(l_H, ny, nx)
         lp[:] = m.p
         lw[:] = 0.0
+        jac_p = _Kernel(m.parameter_jacobians) if ne else None
 
-        xbar, Pbar = x0.copy(), P0.copy()           # arrival prior of the window's first frame
-        if ne:
-            est = prob.est_index
-            pscv = Pbuf[sl["psc"]]
-            pv = Pbuf[sl["p"]]
-            pbar = m.p[est].copy()                   # prior mean of the parameters (starts at the calibration)
-            p_hat = m.p.copy()
-            Pbar = np.zeros((na, na))
-            Pbar[:nx, :nx] = P0
-            Pbar[nx:, nx:] = np.diag(np.asarray(o.prior_std) ** 2)
-            drift2 = np.asarray(o.parameter_drift) ** 2
-            eye_a = np.eye(na)
-            jac_p = _Kernel(m.parameter_jacobians)
-            jx, jw, jdt, jp = jac_p.raw_in
-            Fp_v, Hp_v = _as_matrix(jac_p.raw_out[0], nx, m.np), _as_matrix(jac_p.raw_out[1], ny, m.np)
-            jw[:] = 0.0
-        Xg = np.tile(x0, (N, 1))                     # the warm start (reference trajectory)
+        # arrival prior of the window's first frame, over (x, re-estimated parameters)
+        zbar = np.concatenate([x0, m.p[est]])
+        Pbar = np.zeros((na, na))
+        Pbar[:nx, :nx] = P0
+        Pbar[nx:, nx:] = np.diag(np.asarray(o.prior_std) ** 2)
+        p_hat = m.p.copy()
+        Xg = np.tile(x0, (N, 1))                      # the warm start (reference trajectory)
         wbuf[:] = 0.0
         lam = None
         out_x = np.full((T, nx), np.nan)
@@ -381,61 +357,31 @@ class MovingHorizonEstimator:
             n_real = min(k + 1, N)
             pad = N - n_real
             first = k - n_real + 1
-            # window data
-            if pad == 0:
-                Yv[:] = Y0[first:k + 1]
-                Mv[:] = fin[first:k + 1]
-                DTv[:] = dt_all[first:k]
-                wsdv[:] = wsd_all[first:k]
-            else:
-                # start-up: the first nodes are copies of frame 0 (dt = 0 intervals, masked data)
-                Yv[:pad] = 0.0
-                Mv[:pad] = 0.0
-                Yv[pad:] = Y0[:k + 1]
-                Mv[pad:] = fin[:k + 1]
-                DTv[:pad] = 0.0
-                DTv[pad:] = dt_all[:k]
-                wsdv[:pad] = 1.0
-                wsdv[pad:] = wsd_all[:k]
-            xbv[:] = xbar
+            # window data; in start-up the first nodes are copies of frame 0 (dt = 0, masked)
+            Yv[:pad] = 0.0
+            Mv[:pad] = 0.0
+            DTv[:pad] = 0.0
+            wsdv[:pad] = 1.0
+            Yv[pad:] = Y0[first:k + 1]
+            Mv[pad:] = fin[first:k + 1]
+            DTv[pad:] = dt_all[first:k]
+            wsdv[pad:] = wsd_all[first:k]
+            xbv[:] = zbar[:nx]
             STv[:] = _sqrt_information(Pbar).T
             # the variables are corrections to the warm start in units of the arrival std
-            xsc_old = xscv.copy()
+            sd = np.sqrt(np.diag(Pbar))
+            if lam is not None:
+                lam = lam * np.tile(np.maximum(sd[:nx], sc_floor) / xscv, N - 1)
             Xrefv[:] = Xg
-            xscv[:] = np.maximum(np.sqrt(np.diag(Pbar)[:nx]), sc_floor)
+            xscv[:] = np.maximum(sd[:nx], sc_floor)
             wbuf[:nz] = 0.0
             if ne:
-                pscv[:] = np.maximum(np.sqrt(np.diag(Pbar)[nx:]), 1e-12 * np.abs(pbar) + 1e-300)
-                pv[est] = pbar
+                pscv[:] = np.maximum(sd[nx:], 1e-12 * np.abs(zbar[nx:]) + 1e-300)
+                pv[est] = zbar[nx:]
                 wbuf[nz + nv:] = 0.0
-            if lam is not None:
-                lam = lam * np.tile(xscv / np.where(xsc_old > 0, xsc_old, xscv), N - 1)
-            # solve
-            if fast:
-                if o.solver == "rti":
-                    kern()
-                    wbuf[:] = w_next_b
-                    st, ok, it = "rti step", bool(np.isfinite(step_b[0])), 1
-                else:
-                    w_start = wbuf.copy()
-                    ok = False
-                    for it in range(1, o.gn_max_iter + 1):
-                        kern()
-                        if not np.isfinite(step_b[0]):
-                            break
-                        wbuf[:] = w_next_b
-                        if step_b[0] < o.gn_tol:
-                            ok = True
-                            break
-                    st = "converged"
-                    if not ok:  # hand the window to IPOPT from the same start
-                        w, _, st_i, ok, it_i = prob._nlpsol_solve(Pbuf.copy(), w_start, None)
-                        wbuf[:] = w
-                        st, it = f"ipopt fallback: {st_i}", o.gn_max_iter + it_i
-            else:
-                w, lam_new, st, ok, it = prob.solve(Pbuf.copy(), wbuf.copy(), lam if o.warm_start else None)
-                wbuf[:] = w
-                lam = np.concatenate([lam_new[nx:], np.zeros(nx)]) if o.warm_start else None
+            lam_new, st, ok, it = prob.solve_in_place(lam if o.warm_start else None)
+            if o.warm_start and lam_new is not None:
+                lam = np.concatenate([lam_new[nx:], np.zeros(nx)])
             if not np.all(np.isfinite(wbuf)):
                 ok, st = False, st + " (non-finite)"
                 wbuf[:] = 0.0                          # keep the warm start
@@ -444,58 +390,29 @@ class MovingHorizonEstimator:
             status[key] = status.get(key, 0) + 1
             iters[k] = it
             X = Xrefv + xscv * wbuf[:nz].reshape(N, nx)
-            x_end = X[-1]
-            x_first = X[0]
-            out_x[k] = x_end
+            out_x[k] = X[-1]
             if ne:
-                p_hat[est] = pbar + pscv * wbuf[nz + nv:]
+                p_hat[est] = zbar[nx:] + pscv * wbuf[nz + nv:]
                 out_p[k] = p_hat[est]
                 lp[:] = p_hat                          # linearise at the estimated parameters
             # covariance of the filtering estimate, along the MHE's estimates
-            if k > 0:
-                P_pred = A_prev @ P_end @ A_prev.T + (G_prev * Qd_all[k - 1]) @ G_prev.T
-            else:
-                P_pred = P0
-            lx[:] = x_end
+            P_pred = P0 if k == 0 else A_prev @ P_end @ A_prev.T + (G_prev * Qd_all[k - 1]) @ G_prev.T
+            lx[:] = X[-1]
             ldt[0] = dt_ext[k]
             lin()
             x_new = l_xn.copy()
             A_prev, G_prev = A_v.copy(), G_v.copy()
             idx = frames.index(k)
-            Rk = R if not huber or idx is None else R * _huber_inflation(Y[k] - l_y, sig, o.huber_delta)
             if idx is None:
                 P_end = P_pred
-            elif idx is True:
-                _, P_end, _, _, _ = _joseph(x_end, P_pred, Y[k] - l_y, H_v, Rk, eye)
             else:
-                _, P_end, _, _, _ = _joseph(x_end, P_pred, Y[k, idx] - l_y[idx], H_v[idx], Rk[np.ix_(idx, idx)], eye)
+                _, P_end, _, _, _ = _masked_update(X[-1], P_pred, Y[k], l_y, H_v, self._R(R, Y[k], l_y), idx, eye)
             out_std[k] = np.sqrt(np.maximum(np.diag(P_end), 0.0))
             if k + 1 < T:
-                # slide: arrival cost of the next window's first frame (EKF step at the MHE's x_hat_0)
                 if pad == 0:
-                    lx[:] = x_first
-                    ldt[0] = dt_all[first]
-                    lin()
-                    idx0 = frames.index(first)
-                    if ne:
-                        xbar, pbar, Pbar = self._joint_arrival(
-                            Y[first], idx0, xbar, pbar, Pbar, x_first, p_hat, dt_all[first], Qd_all[first],
-                            (l_xn, A_v, G_v, l_y, H_v), (jac_p, jx, jdt, jp, Fp_v, Hp_v), est, R, huber, sig,
-                            drift2, eye_a)
-                    elif idx0 is None:
-                        x_f, P_f = xbar, Pbar
-                    else:
-                        y_lin = l_y + H_v @ (xbar - x_first)
-                        Ra = R if not huber else R * _huber_inflation(Y[first] - l_y, sig, o.huber_delta)
-                        if idx0 is True:
-                            x_f, P_f, _, _, _ = _joseph(xbar, Pbar, Y[first] - y_lin, H_v, Ra, eye)
-                        else:
-                            x_f, P_f, _, _, _ = _joseph(xbar, Pbar, Y[first, idx0] - y_lin[idx0], H_v[idx0],
-                                                        Ra[np.ix_(idx0, idx0)], eye)
-                    if not ne:
-                        xbar = l_xn + A_v @ (x_f - x_first)
-                        Pbar = A_v @ P_f @ A_v.T + (G_v * Qd_all[first]) @ G_v.T
-                        Pbar = 0.5 * (Pbar + Pbar.T)
+                    # slide: the arrival cost of the next window's first frame
+                    zbar, Pbar = self._arrival(Y[first], frames.index(first), zbar, Pbar, X[0], p_hat,
+                                               dt_all[first], Qd_all[first], lin, jac_p, R, eye_a, Qa, drift2)
                 # warm start of the next window: shift by one frame (same intervals, so the
                 # scaled disturbances shift unchanged); the new last node is the prediction
                 if o.warm_start:
@@ -517,39 +434,52 @@ class MovingHorizonEstimator:
         return EstimateResult(time_s=t, x=out_x, x_std=out_std, state_names=m.state_names, method=method,
                               step_s=step_s, iterations=iters, status=status, info=info, parameters=out_p)
 
+    def _R(self, R, y, y_hat):
+        """The measurement covariance of a frame: with the Huber loss, inflated by its IRLS weight."""
+        if self.options.loss != "huber":
+            return R
+        return R * _huber_inflation(y - y_hat, self.model.sigma, self.options.huber_delta)
 
-    def _joint_arrival(self, y, idx, xbar, pbar, Pbar, x_hat, p_hat, dt, Qd, lin_out, jac, est, R, huber, sig,
-                       drift2, eye_a):
-        """The arrival-cost update of the augmented state ``(x, parameters)`` (EKF step at the MHE's estimate)."""
-        x_next, A, G, y_hat, H = lin_out
-        kern, jx, jdt, jp, Fp, Hp = jac
-        nx = xbar.size
-        jx[:] = x_hat
-        jdt[0] = dt
-        jp[:] = p_hat
-        kern()
-        Ap, Hpe = Fp[:, est], Hp[:, est]
-        H_a = np.hstack([H, Hpe])
-        z_bar = np.concatenate([xbar, pbar])
-        z_hat = np.concatenate([x_hat, p_hat[est]])
-        if idx is None:
-            z_f, P_f = z_bar, Pbar
-        else:
-            y_lin = y_hat + H_a @ (z_bar - z_hat)
-            Ra = R if not huber else R * _huber_inflation(y - y_hat, sig, self.options.huber_delta)
-            if idx is True:
-                z_f, P_f, _, _, _ = _joseph(z_bar, Pbar, y - y_lin, H_a, Ra, eye_a)
-            else:
-                z_f, P_f, _, _, _ = _joseph(z_bar, Pbar, y[idx] - y_lin[idx], H_a[idx], Ra[np.ix_(idx, idx)], eye_a)
-        x_f, p_f = z_f[:nx], z_f[nx:]
+    def _arrival(self, y, idx, zbar, Pbar, x_hat, p_hat, dt, Qd, lin, jac_p, R, eye_a, Qa, drift2):
+        """The arrival-cost update: one EKF step of ``z = (x, parameters)`` linearised at the MHE's estimate.
+
+        Measurement update of the prior ``(zbar, Pbar)`` with the outgoing
+        frame ``y`` (Joseph form, ``h`` linearised at ``(x_hat, p_hat)``), then
+        the prediction through ``F`` linearised at ``(x_hat, w = 0)``. With no
+        re-estimated parameters ``z = x``.
+        """
+        nx = x_hat.size
+        est = self.problem.est_index
+        lx, _, ldt, _ = lin.raw_in
+        lx[:] = x_hat
+        ldt[0] = dt
+        lin()
+        x_next, A, G, y_hat, H = (lin.raw_out[0], _as_matrix(lin.raw_out[1], nx, nx),
+                                  _as_matrix(lin.raw_out[2], nx, self.model.nw), lin.raw_out[3],
+                                  _as_matrix(lin.raw_out[4], self.model.ny, nx))
         F_a = eye_a.copy()
         F_a[:nx, :nx] = A
-        F_a[:nx, nx:] = Ap
-        Pn = F_a @ P_f @ F_a.T
-        Pn[:nx, :nx] += (G * Qd) @ G.T
-        Pn[nx:, nx:] += np.diag(drift2 * dt)
-        xn = x_next + A @ (x_f - x_hat) + Ap @ (p_f - p_hat[est])
-        return xn, p_f.copy(), 0.5 * (Pn + Pn.T)
+        H_a = H
+        if est.size:
+            jx, jw, jdt, jp = jac_p.raw_in
+            jx[:] = x_hat
+            jw[:] = 0.0
+            jdt[0] = dt
+            jp[:] = p_hat
+            jac_p()
+            F_a[:nx, nx:] = _as_matrix(jac_p.raw_out[0], nx, self.model.np)[:, est]
+            H_a = np.hstack([H, _as_matrix(jac_p.raw_out[1], self.model.ny, self.model.np)[:, est]])
+        z_hat = np.concatenate([x_hat, p_hat[est]])
+        if idx is None:
+            z_f, P_f = zbar, Pbar
+        else:
+            y_lin = y_hat + H_a @ (zbar - z_hat)
+            z_f, P_f, _, _, _ = _masked_update(zbar, Pbar, y, y_lin, H_a, self._R(R, y, y_hat), idx, eye_a)
+        z_next = np.concatenate([x_next + F_a[:nx] @ (z_f - z_hat), z_f[nx:]])
+        Qa[:nx, :nx] = (G * Qd) @ G.T
+        Qa[nx:, nx:] = np.diag(drift2 * dt)
+        P_next = F_a @ P_f @ F_a.T + Qa
+        return z_next, 0.5 * (P_next + P_next.T)
 
 
 def mhe(model: StateSpaceModel, time_s, Y, *, x0, P0, options: MHEOptions = MHEOptions(), x_scale=None,
@@ -630,7 +560,9 @@ def _rts_std(m: StateSpaceModel, t, dt, X, Y, P0) -> np.ndarray:
     """Smoothed state std by an RTS pass linearised at the trajectory ``X``."""
     T, nx = X.shape
     lin = _Lin(m)
-    R = m.sigma**2
+    R = np.diag(m.sigma**2)
+    frames = _Frames(Y)
+    eye = np.eye(nx)
     q2 = m.q**2
     Pf = np.empty((T, nx, nx))
     Pp = np.empty((T, nx, nx))
@@ -643,7 +575,9 @@ def _rts_std(m: StateSpaceModel, t, dt, X, Y, P0) -> np.ndarray:
         Pp[k] = P
         _, A, G_prev, yk, Hk = lin(X[k], dt[k] if k < T - 1 else 0.0)
         As[k] = A
-        _, P, _, _ = joseph_update(X[k], P, Y[k], yk.ravel(), Hk, R)
+        idx = frames.index(k)
+        if idx is not None:
+            _, P, _, _, _ = _masked_update(X[k], P, Y[k], yk.ravel(), Hk, R, idx, eye)
         Pf[k] = P
     Ps = Pf[-1]
     std = np.empty((T, nx))

@@ -219,6 +219,22 @@ def _check_progress(progress):
 
 
 # --- the measurement update --------------------------------------------------------------
+def _masked_update(x, P, y, y_pred, H, R, idx, eye):
+    """:func:`_joseph` on the channels ``idx`` measured in a frame (see :meth:`_Frames.index`).
+
+    ``idx`` is ``True`` (all measured) or an index array (``None``, nothing
+    measured, is the caller's to skip). Returns ``(x+, P+, e, nis, logdet_S)``
+    with ``e`` the innovation on the measured channels.
+    """
+    if idx is True:
+        e = y - y_pred
+        out = _joseph(x, P, e, H, R, eye)
+    else:
+        e = y[idx] - y_pred[idx]
+        out = _joseph(x, P, e, H[idx], R[np.ix_(idx, idx)], eye)
+    return out[0], out[1], e, out[3], out[4]
+
+
 def _joseph(x, P, e, H, R, eye):
     """Joseph-form update on the measured channels only.
 
@@ -411,12 +427,7 @@ def ekf(model, time_s, Y, *, x0, P0, progress: Callable[[str], None] | None = No
         lin()
         idx = frames.index(k)
         if idx is not None:
-            if idx is True:
-                e = Y[k] - yh
-                x, P, _, nis_k, logdet = _joseph(x, P, e, H, R, eye)
-            else:
-                e = Y[k, idx] - yh[idx]
-                x, P, _, nis_k, logdet = _joseph(x, P, e, H[idx], R[np.ix_(idx, idx)], eye)
+            x, P, e, nis_k, logdet = _masked_update(x, P, Y[k], yh, H, R, idx, eye)
             nis[k] = nis_k
             loglik -= 0.5 * (e.size * _LOG_2PI + logdet + nis_k)
             if k < T - 1:
@@ -548,12 +559,7 @@ def ukf(model, time_s, Y, *, x0, P0, alpha: float = 1.0, beta: float = 2.0, kapp
             Pxy = (dX.T * wc_x) @ dY
             Hs = _potrs(Lp, Pxy, lower=1)[0].T  # P_xy^T P^-1 (P symmetric)
             Reff = R + (Pyy - Hs @ Pxy)
-            if idx is True:
-                e = Y[k] - ym
-                x, P, _, nis_k, logdet = _joseph(x, P, e, Hs, Reff, eye)
-            else:
-                e = Y[k, idx] - ym[idx]
-                x, P, _, nis_k, logdet = _joseph(x, P, e, Hs[idx], Reff[np.ix_(idx, idx)], eye)
+            x, P, e, nis_k, logdet = _masked_update(x, P, Y[k], ym, Hs, Reff, idx, eye)
             nis[k] = nis_k
             loglik -= 0.5 * (e.size * _LOG_2PI + logdet + nis_k)
         X[k] = x

@@ -57,7 +57,7 @@ from pendulum_rig import DataError
 
 from .system import StateSpaceModel
 
-__all__ = ["WindowOptions", "WindowProblem", "WindowSolution", "SOLVERS", "LOSSES"]
+__all__ = ["WindowOptions", "WindowProblem", "SOLVERS", "LOSSES"]
 
 SOLVERS = ("gauss-newton", "ipopt", "sqpmethod", "rti")
 LOSSES = ("quadratic", "huber")
@@ -126,20 +126,6 @@ class WindowOptions:
                             f"{len(self.prior_std)} values")
         if any(not (s > 0) for s in self.prior_std):
             raise DataError(None, "prior_std", "positive values", repr(self.prior_std))
-
-
-@dataclass
-class WindowSolution:
-    """One window's solution (mutable: reused as the next warm start)."""
-
-    X: np.ndarray          # (N, nx)
-    W: np.ndarray          # (N-1, nw)
-    theta: np.ndarray      # (n_est,)
-    status: str
-    success: bool
-    iterations: int
-    cost: float
-    wall_s: float
 
 
 class WindowProblem:
@@ -227,7 +213,6 @@ class WindowProblem:
             # gauss-newton keeps IPOPT as its fallback
             self.solver = self._nlpsol(w, P, 0.5 * ca.sumsqr(e), g, J, dict(o.solver_options),
                                        "ipopt" if o.solver == "gauss-newton" else o.solver)
-        self._cost = ca.Function("cost", [w, P], [0.5 * ca.sumsqr(e)])
 
     def _nlpsol(self, w, P, f, g, J, opts, name: str) -> ca.Function:
         o = self.options
@@ -282,33 +267,12 @@ class WindowProblem:
             i += n
         return out
 
-    def gn_kernel(self):
-        """The Gauss-Newton step evaluated in place on numpy buffers (``rti``/``gauss-newton`` only).
-
-        ``k.raw_in = [w, P]``, ``k.raw_out = [w_next, lam_g, step_inf]``; ``k()`` evaluates.
-        """
-        from .kalman import _Kernel  # the zero-copy evaluator shared with the filters
-
-        if self._rti is None:
-            raise DataError(None, "solver", "'rti' or 'gauss-newton' for a Gauss-Newton kernel",
-                            repr(self.options.solver))
-        if getattr(self, "_gn_kernel", None) is None:
-            self._gn_kernel = _Kernel(self._rti)
-        return self._gn_kernel
-
     def pack_parameters(self, Y, M, DT, xref, xsc, xbar, S, p, wsd, psc=()) -> np.ndarray:
         """Flat NLP parameter vector. Shapes: Y, M (N, ny); DT (N-1,); xref (N, nx); xsc, xbar (nx,);
         S (nx + ne, nx + ne); p (np,); wsd (N-1, nw); psc (ne,)."""
         return np.concatenate([np.asarray(Y).ravel(), np.asarray(M).ravel(), np.asarray(DT).ravel(),
                                np.asarray(xref).ravel(), xsc, np.asarray(psc, dtype=float).ravel(), xbar,
                                np.asarray(S).ravel(order="F"), p, np.asarray(wsd).ravel()])
-
-    def pack_variables(self, X, W, theta, xref, xsc, wsd) -> np.ndarray:
-        """Flat NLP variables from nodes ``X`` (N, nx), disturbances ``W`` (N-1, nw) and the scaled
-        parameter offsets ``theta``; ``xref``, ``xsc`` and ``wsd`` as in :meth:`pack_parameters`."""
-        Zs = (np.asarray(X) - xref) / xsc
-        V = np.asarray(W) / np.asarray(wsd).reshape(np.shape(W))
-        return np.concatenate([Zs.ravel(), V.ravel(), np.asarray(theta).ravel()])
 
     def unpack_variables(self, w, xref, xsc, wsd) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Nodes (N, nx), disturbances (N-1, nw) and scaled parameter offsets from the flat variables."""
@@ -329,26 +293,62 @@ class WindowProblem:
         return p
 
     # --- solve --------------------------------------------------------------------------
-    def solve(self, Pvec: np.ndarray, w0: np.ndarray, lam_g0: np.ndarray | None = None
-              ) -> tuple[np.ndarray, np.ndarray, str, bool, int]:
-        """Solve from ``w0``; returns ``(w, lam_g, status, success, iterations)``."""
+    def buffers(self) -> tuple[np.ndarray, np.ndarray]:
+        """The variable and parameter vectors ``(w, P)`` that :meth:`solve_in_place` works on.
+
+        Fill ``P`` (see :meth:`parameter_slices`) and ``w`` in place; for
+        ``rti``/``gauss-newton`` they are the compiled step's own input
+        buffers, so nothing is copied per window.
+        """
+        if getattr(self, "_buffers", None) is None:
+            if self._rti is not None:
+                from .kalman import _Kernel  # the zero-copy evaluator shared with the filters
+
+                self._kernel = _Kernel(self._rti)
+                self._buffers = tuple(self._kernel.raw_in)
+            else:
+                self._buffers = (np.zeros(self.nV), np.zeros(self.nP))
+        return self._buffers
+
+    def solve_in_place(self, lam_g0: np.ndarray | None = None) -> tuple[np.ndarray | None, str, bool, int]:
+        """Solve from the current ``w`` buffer, leaving the solution in it.
+
+        Returns ``(lam_g, status, success, iterations)``; ``lam_g`` is None for
+        the Gauss-Newton solvers (they need no dual warm start).
+        """
         o = self.options
-        if o.solver == "rti":
-            w_next, lam, _ = self._rti(w0, Pvec)
-            return np.asarray(w_next).ravel(), np.asarray(lam).ravel(), "rti step", True, 1
-        if o.solver == "gauss-newton":
-            w = w0
-            for it in range(1, o.gn_max_iter + 1):
-                w_next, lam, step = self._rti(w, Pvec)
-                step = float(step)
-                if not np.isfinite(step):
+        w, P = self.buffers()
+        if o.solver in ("rti", "gauss-newton"):
+            kern = self._kernel
+            w_next, _, step = kern.raw_out
+            w_start = w.copy() if o.solver == "gauss-newton" else None
+            for it in range(1, (1 if o.solver == "rti" else o.gn_max_iter) + 1):
+                kern()
+                if not np.isfinite(step[0]):
                     break
-                w = np.asarray(w_next).ravel()
-                if step < o.gn_tol:
-                    return w, np.asarray(lam).ravel(), "converged", True, it
-            w, lam, status, ok, iters = self._nlpsol_solve(Pvec, w0, lam_g0)
-            return w, lam, f"ipopt fallback: {status}", ok, o.gn_max_iter + iters
-        return self._nlpsol_solve(Pvec, w0, lam_g0)
+                w[:] = w_next
+                if o.solver == "rti":
+                    return None, "rti step", True, 1
+                if step[0] < o.gn_tol:
+                    return None, "converged", True, it
+            if o.solver == "rti":
+                return None, "rti step (non-finite)", False, 1
+            # not converged in gn_max_iter steps: IPOPT from the same start
+            sol_w, _, status, ok, iters = self._nlpsol_solve(P, w_start, None)
+            w[:] = sol_w
+            return None, f"ipopt fallback: {status}", ok, o.gn_max_iter + iters
+        sol_w, lam, status, ok, iters = self._nlpsol_solve(P, w.copy(), lam_g0)
+        w[:] = sol_w
+        return lam, status, ok, iters
+
+    def solve(self, Pvec: np.ndarray, w0: np.ndarray, lam_g0: np.ndarray | None = None
+              ) -> tuple[np.ndarray, np.ndarray | None, str, bool, int]:
+        """Solve from ``w0`` with parameters ``Pvec``; returns ``(w, lam_g, status, success, iterations)``."""
+        w, P = self.buffers()
+        P[:] = Pvec
+        w[:] = w0
+        lam, status, ok, iters = self.solve_in_place(lam_g0)
+        return w.copy(), lam, status, ok, iters
 
     def _nlpsol_solve(self, Pvec, w0, lam_g0):
         args = {"x0": w0, "p": Pvec, "lbg": 0.0, "ubg": 0.0}
@@ -360,6 +360,3 @@ class WindowProblem:
         success = bool(st.get("success", False)) or status == "Solved_To_Acceptable_Level"
         iters = int(st.get("iter_count", 0))
         return np.asarray(sol["x"]).ravel(), np.asarray(sol["lam_g"]).ravel(), status, success, iters
-
-    def cost(self, Pvec, w) -> float:
-        return float(self._cost(w, Pvec))
