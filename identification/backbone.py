@@ -66,6 +66,7 @@ from scipy.interpolate import CubicSpline
 from scipy.ndimage import uniform_filter1d
 from scipy.signal import find_peaks, hilbert
 
+from pendulum_rig.atomic import save_png
 from pendulum_rig.errors import DataError
 
 __all__ = [
@@ -1369,12 +1370,6 @@ def fit_coulomb_decay(backbone: Backbone, omega_n: float, g: float = 9.81, *, ze
 
 
 # --- plot ----------------------------------------------------------------------------------
-def _save_png(fig, path: Path) -> None:
-    from pendulum_rig.atomic import save_png  # the one atomic PNG writer of the project
-
-    save_png(fig, path)
-
-
 def plot_backbone(backbone: Backbone, path, *, title: str | None = None, fits=(),
                   amplitude_label: str = "amplitude") -> Path:
     """Frequency and damping backbones as a PNG (paper Figs. 2b-c, 3b-c).
@@ -1457,5 +1452,5 @@ def plot_backbone(backbone: Backbone, path, *, title: str | None = None, fits=()
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    _save_png(fig, path)
+    save_png(fig, path)
     return path

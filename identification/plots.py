@@ -28,10 +28,6 @@ def _figure(nrows: int):
     return fig, axes
 
 
-def _save(fig, path: Path) -> Path:
-    return save_png(fig, path)
-
-
 def plot_fit(rig: Rig, calibration: Calibration, folder: str | Path) -> list[Path]:
     """``fit_<trial>.png`` per trial: the fitted states over the states read off
     the markers, and the marker residuals (mm) of every channel."""
@@ -81,5 +77,5 @@ def plot_fit(rig: Rig, calibration: Calibration, folder: str | Path) -> list[Pat
         ax.legend(loc="upper right", fontsize=8)
         ax.grid(alpha=0.3)
         axes[0].set_title(f"{name} ({entry.kind}): {calibration.method} fit")
-        written.append(_save(fig, folder / f"fit_{name}.png"))
+        written.append(save_png(fig, folder / f"fit_{name}.png"))
     return written

@@ -99,23 +99,20 @@ def _with_process_noise(cal, rig, say):
     return process_noise(cal, rig, progress=say)
 
 
-def _mhe_options(args):
+def _mhe_options(args, cal):
     from mhe import MHEOptions
 
     est = tuple(n.strip() for n in args.estimate_params.split(",") if n.strip()) if args.estimate_params else ()
-    prior = ()
-    if est:
-        prior = tuple(_prior_std(args, n) for n in est)
-    return MHEOptions(horizon=args.horizon, solver=args.solver, loss=args.loss, estimate=est, prior_std=prior)
+    return MHEOptions(horizon=args.horizon, solver=args.solver, loss=args.loss, estimate=est,
+                      prior_std=tuple(_prior_std(cal, n) for n in est))
 
 
-def _prior_std(args, name):
+def _prior_std(cal, name):
     # the calibration's std of that parameter, floored at 5 % of its value: a prior, not a constraint
-    cal = args._cal
     v = getattr(cal.parameters, name, None)
     if v is None:
-        from pendulum_rig import DataError as _DE
-        raise _DE(None, "--estimate-params", "identified parameter names (alpha, ..., mu, omega_s, L)", repr(name))
+        raise DataError(None, "--estimate-params", "identified parameter names (alpha, ..., mu, omega_s, L)",
+                        repr(name))
     sd = cal.std.get(name) or 0.0
     return max(float(sd), 0.05 * abs(v), 1e-6)
 
@@ -165,8 +162,7 @@ def _cmd_estimate(args: argparse.Namespace) -> int:
     unit = rig.csv_length_unit if rig is not None and Path(args.trial).suffix.lower() == ".csv" else None
     trial = read_trial(args.trial, length_unit=unit)
     slider = slider_marker_name(trial, cal, rig, args.marker)
-    args._cal = cal
-    options = _mhe_options(args)
+    options = _mhe_options(args, cal)
     if args.out.suffix.lower() not in (".csv", ".mot"):
         raise DataError(args.out, "suffix", "'.csv' or '.mot'", repr(args.out.suffix))
     t0 = time.perf_counter()
@@ -186,7 +182,7 @@ def _cmd_estimate(args: argparse.Namespace) -> int:
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     from identification import identify
-    from mhe import (METHODS, MHEOptions, MovingHorizonEstimator, estimate, estimator_model, write_estimate)
+    from mhe import METHODS, MHEOptions, estimate, estimator_model, write_estimate
     from pendulum_rig import read_rig, read_trial
 
     say = _print
@@ -214,10 +210,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     for method, solver in variants:
         label = method if solver in (None, "gauss-newton") else f"mhe-{solver}"
         t0 = time.perf_counter()
-        kw = {}
-        if method == "mhe":
-            kw["estimator"] = MovingHorizonEstimator(model, options=MHEOptions(horizon=args.horizon, solver=solver))
-        res = estimate(trial, cal, method=method, rig=rig, **kw)
+        options = MHEOptions(horizon=args.horizon, solver=solver) if method == "mhe" else None
+        res = estimate(trial, cal, method=method, rig=rig, model=model, options=options)
         walls[label] = time.perf_counter() - t0
         results[label] = res
         write_estimate(res, out / "estimates" / f"{label}.csv")

@@ -33,7 +33,7 @@ from pendulum_rig.atomic import write_text_atomic
 from .estimator import DEFAULT_HORIZON, EstimateResult, MHEOptions, MovingHorizonEstimator, smooth
 from .kalman import ekf, ukf
 from .rig import initial_prior, lowpass_states, slider_states
-from .system import rig_model
+from .system import StateSpaceModel, rig_model
 
 __all__ = ["estimate", "METHODS", "reference_angle", "slider_marker_name", "write_estimate", "CSV_COLUMNS",
            "estimator_model"]
@@ -74,7 +74,7 @@ def estimator_model(calibration, *, q=None, substeps: int = 4):
 
 def estimate(trial: Trial, calibration, *, method: str = "mhe", rig: Rig | None = None, marker: str | None = None,
              horizon: int = DEFAULT_HORIZON, options: MHEOptions | None = None, q=None,
-             estimator: MovingHorizonEstimator | None = None,
+             estimator: MovingHorizonEstimator | None = None, model: StateSpaceModel | None = None,
              progress: Callable[[str], None] | None = None) -> EstimateResult:
     """Estimate theta(t) (and theta_dot, r, r_dot) on a trial from its slider marker.
 
@@ -98,6 +98,9 @@ def estimate(trial: Trial, calibration, *, method: str = "mhe", rig: Rig | None 
         Process-noise spectral density, overriding the calibration's.
     estimator : MovingHorizonEstimator, optional
         A built estimator to reuse (its NLP is not rebuilt).
+    model : StateSpaceModel, optional
+        A built rig model to reuse (see :func:`estimator_model`; its compiled
+        kernels are loaded once); ``q`` is then ignored.
     progress : callable, optional
 
     Returns
@@ -124,14 +127,17 @@ def estimate(trial: Trial, calibration, *, method: str = "mhe", rig: Rig | None 
                               step_s=np.full(T, wall / T), iterations=np.zeros(T, dtype=int),
                               status={"ok": T}, info={"marker": name})
     x0, P0 = initial_prior(t, Y, geo)
-    if method == "mhe":
-        if estimator is None:
-            opts = options if options is not None else MHEOptions(horizon=horizon)
-            estimator = MovingHorizonEstimator(estimator_model(calibration, q=q), options=opts)
+    if method == "mhe" and estimator is not None:
         res = estimator.run(t, Y, x0=x0, P0=P0, progress=progress)
         res.info["marker"] = name
         return res
-    model = estimator_model(calibration, q=q)
+    if model is None:
+        model = estimator_model(calibration, q=q)
+    if method == "mhe":
+        opts = options if options is not None else MHEOptions(horizon=horizon)
+        res = MovingHorizonEstimator(model, options=opts).run(t, Y, x0=x0, P0=P0, progress=progress)
+        res.info["marker"] = name
+        return res
     if method in ("ekf", "ukf"):
         f = ekf if method == "ekf" else ukf
         fr = f(model, t, Y, x0=x0, P0=P0, progress=progress)

@@ -46,7 +46,7 @@ from scipy.linalg.lapack import dpotrf as _potrf, dtrtri as _trtri
 
 from pendulum_rig import DataError
 
-from .kalman import _Frames, _Kernel, _as_matrix, _masked_update, _setup
+from .kalman import FilterResult, _Frames, _Kernel, _as_matrix, _masked_update, _setup, rts_smoother
 from .system import StateSpaceModel
 from .window import LOSSES, SOLVERS, WindowOptions, WindowProblem
 
@@ -233,19 +233,6 @@ def _sqrt_information(P: np.ndarray) -> np.ndarray:
     return S
 
 
-class _Lin:
-    """Fast numpy calls of the model's linearisation."""
-
-    def __init__(self, model: StateSpaceModel):
-        self.f = model.linearization
-        self.p = model.p
-        self.nw = model.nw
-
-    def __call__(self, x, dt, p=None):
-        out = self.f(x, np.zeros(self.nw), dt, self.p if p is None else p)
-        return [np.asarray(o) for o in out]
-
-
 # --- MHE --------------------------------------------------------------------------------
 class MovingHorizonEstimator:
     """The MHE of one model, its window NLP built once (call :meth:`run` on any number of logs).
@@ -255,9 +242,8 @@ class MovingHorizonEstimator:
     model : StateSpaceModel
     options : MHEOptions, keyword-only
     x_scale : array_like, shape (nx,), optional, keyword-only
-        Typical state variation for scaling the NLP; default from the prior
-        covariance of the first :meth:`run` is not possible (the NLP is built
-        here), so the default is ``model.info["x_scale"]`` or ones.
+        Reference state scale (each window is scaled by the arrival cost's
+        std, floored at 1e-6 of this); default ``model.info["x_scale"]`` or ones.
     """
 
     def __init__(self, model: StateSpaceModel, *, options: MHEOptions = MHEOptions(), x_scale=None):
@@ -266,7 +252,6 @@ class MovingHorizonEstimator:
         if x_scale is None:
             x_scale = model.info.get("x_scale", np.ones(model.nx))
         self.problem = WindowProblem(model, options.horizon, x_scale, options=options.window_options())
-        self._lin = _Lin(model)
 
     def run(self, time_s, Y, *, x0, P0, progress: Callable[[str], None] | None = None,
             method: str = "mhe") -> EstimateResult:
@@ -557,33 +542,32 @@ def smooth(model: StateSpaceModel, time_s, Y, *, x0, P0, initial=None, loss: str
 
 
 def _rts_std(m: StateSpaceModel, t, dt, X, Y, P0) -> np.ndarray:
-    """Smoothed state std by an RTS pass linearised at the trajectory ``X``."""
+    """Smoothed state std: a forward covariance pass and the RTS backward pass, both linearised at ``X``."""
     T, nx = X.shape
-    lin = _Lin(m)
+    lin = _Kernel(m.linearization)
+    lx, lw, ldt, lp = lin.raw_in
+    A = _as_matrix(lin.raw_out[1], nx, nx)
+    G = _as_matrix(lin.raw_out[2], nx, m.nw)
+    H = _as_matrix(lin.raw_out[4], m.ny, nx)
+    lp[:] = m.p
+    lw[:] = 0.0
     R = np.diag(m.sigma**2)
     frames = _Frames(Y)
     eye = np.eye(nx)
     q2 = m.q**2
     Pf = np.empty((T, nx, nx))
-    Pp = np.empty((T, nx, nx))
-    As = np.empty((T, nx, nx))
     P = P0
-    G_prev = None
     for k in range(T):
-        if k > 0:
-            P = As[k - 1] @ Pf[k - 1] @ As[k - 1].T + (G_prev * (q2 / dt[k - 1])) @ G_prev.T
-        Pp[k] = P
-        _, A, G_prev, yk, Hk = lin(X[k], dt[k] if k < T - 1 else 0.0)
-        As[k] = A
+        lx[:] = X[k]
+        ldt[0] = dt[k] if k < T - 1 else 0.0
+        lin()                                       # h, H at X[k]; A, G over the next interval
         idx = frames.index(k)
         if idx is not None:
-            _, P, _, _, _ = _masked_update(X[k], P, Y[k], yk.ravel(), Hk, R, idx, eye)
+            _, P, _, _, _ = _masked_update(X[k], P, Y[k], lin.raw_out[3], H, R, idx, eye)
         Pf[k] = P
-    Ps = Pf[-1]
-    std = np.empty((T, nx))
-    std[-1] = np.sqrt(np.maximum(np.diag(Ps), 0))
-    for k in range(T - 2, -1, -1):
-        C = np.linalg.solve(Pp[k + 1].T, (Pf[k] @ As[k].T).T).T
-        Ps = Pf[k] + C @ (Ps - Pp[k + 1]) @ C.T
-        std[k] = np.sqrt(np.maximum(np.diag(Ps), 0))
-    return std
+        if k < T - 1:
+            P = A @ P @ A.T + (G * (q2 / dt[k])) @ G.T
+    smoothed = rts_smoother(m, FilterResult(time_s=t, x=X, P=Pf, x_pred=X, P_pred=Pf, nis=np.full(T, np.nan),
+                                            loglik=float("nan"), method="smoother", state_names=m.state_names,
+                                            step_s=np.zeros(T)))
+    return np.sqrt(np.maximum(np.einsum("kii->ki", smoothed.P), 0.0))

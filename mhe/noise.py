@@ -8,7 +8,7 @@ acceleration disturbances (:mod:`mhe.system`) is chosen by **maximum
 likelihood on the calibration's coupled trials**: the extended Kalman
 filter's innovation log-likelihood (the prediction-error decomposition of
 the Gaussian likelihood) is maximised over ``log q`` by a coordinate-wise
-golden-section search. This is the standard way to tune a filter's noise from
+bounded Brent search. This is the standard way to tune a filter's noise from
 data (Mehra 1972; Shumway & Stoffer): too small a ``q`` makes the
 innovations too large for their predicted covariance (model mismatch is
 ignored), too large a ``q`` throws away the model and inflates the
@@ -29,6 +29,7 @@ import math
 from typing import Callable
 
 import numpy as np
+from scipy.optimize import minimize_scalar
 
 from pendulum_rig import DataError, Rig
 
@@ -44,13 +45,15 @@ Q_BOUNDS = ((1e-4, 3.0), (1e-6, 3e-2))
 RULE = "maximum EKF innovation likelihood on the coupled calibration trials"
 
 
-def _coupled_logs(calibration, rig: Rig, max_s: float) -> list[tuple[np.ndarray, np.ndarray]]:
+def _coupled_logs(calibration, rig: Rig, max_s: float) -> list[tuple]:
+    """``(time_s, slider_mm, x0, P0)`` of each coupled trial (the prior computed once)."""
     logs = []
     for entry in rig.trials_of_kind("coupled"):
         tr = entry.trial
         t = tr.time_s
         keep = t <= t[0] + max_s
-        logs.append((t[keep], tr.marker(rig.slider_marker)[keep]))
+        Y = tr.marker(rig.slider_marker)[keep]
+        logs.append((t[keep], Y, *initial_prior(t[keep], Y, calibration.geometry)))
     if not logs:
         raise DataError(rig.path, "trial", "at least one coupled trial to set the process noise from",
                         "none (kinds: " + ", ".join(sorted({e.kind for e in rig.trials})) + ")")
@@ -58,11 +61,10 @@ def _coupled_logs(calibration, rig: Rig, max_s: float) -> list[tuple[np.ndarray,
 
 
 def likelihood(model, logs, q) -> float:
-    """Sum of the EKF innovation log-likelihoods of ``logs`` (list of (time_s, slider_mm)) at ``q``."""
+    """Sum of the EKF innovation log-likelihoods of ``logs`` (``(time_s, Y, x0, P0)`` each) at ``q``."""
     m = model.replace(q=np.asarray(q, dtype=float))
     total = 0.0
-    for t, Y in logs:
-        x0, P0 = initial_prior(t, Y, _geometry(model))
+    for t, Y, x0, P0 in logs:
         try:
             total += ekf(m, t, Y, x0=x0, P0=P0).loglik
         except RuntimeError:  # diverged: this q is not a candidate
@@ -70,29 +72,7 @@ def likelihood(model, logs, q) -> float:
     return total
 
 
-def _geometry(model):
-    return model.info["geometry"]
-
-
-def _golden(f, lo: float, hi: float, iters: int) -> float:
-    """Maximise ``f`` on [lo, hi] by golden-section search."""
-    g = (math.sqrt(5) - 1) / 2
-    a, b = lo, hi
-    c, d = b - g * (b - a), a + g * (b - a)
-    fc, fd = f(c), f(d)
-    for _ in range(iters):
-        if fc >= fd:
-            b, d, fd = d, c, fc
-            c = b - g * (b - a)
-            fc = f(c)
-        else:
-            a, c, fc = c, d, fd
-            d = a + g * (b - a)
-            fd = f(d)
-    return c if fc >= fd else d
-
-
-def process_noise(calibration, rig: Rig, *, max_s: float = 30.0, sweeps: int = 2, iters: int = 10,
+def process_noise(calibration, rig: Rig, *, max_s: float = 30.0, sweeps: int = 2, xatol: float = 0.1,
                   progress: Callable[[str], None] | None = None):
     """Choose the process-noise level by maximum likelihood and return the calibration with it.
 
@@ -103,8 +83,11 @@ def process_noise(calibration, rig: Rig, *, max_s: float = 30.0, sweeps: int = 2
         The rig whose ``coupled`` trials set the level.
     max_s : float, default 30
         Seconds of each coupled trial used (the likelihood is flat well before).
-    sweeps, iters : int
-        Coordinate sweeps, and golden-section iterations per coordinate.
+    sweeps : int
+        Coordinate sweeps.
+    xatol : float, default 0.1
+        Tolerance of each line search in ``log q`` (10 % in ``q``; the
+        likelihood is flat on that scale).
 
     Returns
     -------
@@ -114,7 +97,6 @@ def process_noise(calibration, rig: Rig, *, max_s: float = 30.0, sweeps: int = 2
     """
     logs = _coupled_logs(calibration, rig, max_s)
     model = rig_model(calibration, q=[1e-2, 1e-3])
-    model = model.replace(info={**model.info, "geometry": calibration.geometry})
     for kernel in ("linearization", "fast_step", "fast_output"):
         getattr(model, kernel)  # build once: every candidate q reuses them
     logq = np.log([1e-2, 1e-3])
@@ -129,11 +111,12 @@ def process_noise(calibration, rig: Rig, *, max_s: float = 30.0, sweeps: int = 2
 
     for sweep in range(sweeps):
         for j in range(2):
-            def f(v, j=j):
+            def neg_ll(v, j=j):
                 lq = logq.copy()
                 lq[j] = v
-                return ll(lq)
-            logq[j] = _golden(f, bounds[j, 0], bounds[j, 1], iters)
+                return min(-ll(lq), 1e300)  # a diverged filter (-inf) is just a very bad candidate
+            logq[j] = minimize_scalar(neg_ll, bounds=tuple(bounds[j]), method="bounded",
+                                      options={"xatol": xatol}).x
         if progress is not None:
             progress(f"  process noise: sweep {sweep + 1}/{sweeps}: q_theta = {math.exp(logq[0]):.3g} rad s^-1.5, "
                      f"q_r = {math.exp(logq[1]):.3g} m s^-1.5, loglik = {ll(logq):.1f}")

@@ -643,10 +643,6 @@ def _figure(nrows: int, height: float = 2.6):
     return fig, axes
 
 
-def _save(fig, path: Path) -> Path:
-    return save_png(fig, path)
-
-
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     """Half-open index ranges [a, b) where `mask` is true."""
     m = np.r_[False, mask.astype(bool), False]
@@ -732,7 +728,7 @@ def plot_accuracy(time_s, reference_theta_rad, estimates: Mapping[str, Mapping],
         pad = 0.05 * (vals.max() - vals.min() + 1e-12)
         ax_zoom.set_ylim(vals.min() - pad, vals.max() + pad)
     ax_zoom.set_title("zoom")
-    out.append(_save(fig, folder / "estimate_over_reference.png"))
+    out.append(save_png(fig, folder / "estimate_over_reference.png"))
 
     # error vs time per method
     fig, axes = _figure(len(est), height=2.0)
@@ -749,7 +745,7 @@ def plot_accuracy(time_s, reference_theta_rad, estimates: Mapping[str, Mapping],
         ax.legend(loc="upper right", fontsize=8)
     axes[0].set_title(f"estimate - {report.reference}")
     axes[-1].set_xlabel("time [s]")
-    out.append(_save(fig, folder / "error.png"))
+    out.append(save_png(fig, folder / "error.png"))
 
     # Eq. 12 per cycle, minimal and maximal amplitudes
     fig, axes = _figure(2, height=2.4)
@@ -769,5 +765,5 @@ def plot_accuracy(time_s, reference_theta_rad, estimates: Mapping[str, Mapping],
         else:
             ax.set_ylim(bottom=0)
     axes[-1].set_xlabel("cycle")
-    out.append(_save(fig, folder / "error_per_cycle.png"))
+    out.append(save_png(fig, folder / "error_per_cycle.png"))
     return out

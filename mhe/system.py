@@ -23,6 +23,7 @@ tests check the estimators against the Kalman filter and RTS smoother on one.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass, field
 
@@ -104,13 +105,7 @@ class StateSpaceModel:
 
     def replace(self, **changes) -> "StateSpaceModel":
         """A copy with some fields changed (e.g. ``q`` or ``p``)."""
-        kw = {f: getattr(self, f) for f in ("step", "output", "p", "q", "sigma", "state_names",
-                                            "output_names", "p_names", "info")}
-        unknown = set(changes) - set(kw)
-        if unknown:
-            raise TypeError(f"replace() got unexpected keyword argument(s) {sorted(unknown)}")
-        kw.update(changes)
-        new = StateSpaceModel(**kw)
+        new = dataclasses.replace(self, **changes)  # unknown fields raise TypeError
         if all(k in ("p", "q", "sigma") for k in changes):
             # same functions: keep the compiled kernels (they take p as an input)
             for name in ("fast_step", "fast_output", "linearization", "parameter_jacobians"):
@@ -233,12 +228,12 @@ def rig_model(calibration, *, q, substeps: int = 4, eps: float | None = None,
                                  "x_scale": np.array([0.1, 1.0, 1e-3, 1e-2])})
 
 
-def linear_model(A, G, H, *, q, sigma, dt_nominal: float | None = None) -> StateSpaceModel:
+def linear_model(A, G, H, *, q, sigma) -> StateSpaceModel:
     """A linear model ``x+ = A x + G w``, ``y = H x`` (fixed matrices; any ``dt > 0`` is one step).
 
-    For tests against the Kalman filter: with ``dt_nominal`` given, the
-    covariance of ``w`` is ``diag(q^2) / dt_nominal`` at that interval, so
-    pass ``q = std * sqrt(dt_nominal)`` to get a per-step std ``std``.
+    For tests against the Kalman filter. The covariance of ``w`` follows the
+    common rule ``diag(q^2) / dt``: for a per-step std ``s`` at intervals
+    ``dt`` pass ``q = s * sqrt(dt)``.
     """
     A, G, H = (np.atleast_2d(np.asarray(m, dtype=float)) for m in (A, G, H))
     nx, nw, ny = A.shape[0], G.shape[1], H.shape[0]
@@ -253,4 +248,4 @@ def linear_model(A, G, H, *, q, sigma, dt_nominal: float | None = None) -> State
     return StateSpaceModel(step=step, output=output, p=np.zeros(1), q=q, sigma=sigma,
                            state_names=tuple(f"x{i}" for i in range(nx)),
                            output_names=tuple(f"y{i}" for i in range(ny)), p_names=("unused",),
-                           info={"compile": False, "kind": "linear", "dt_nominal": dt_nominal})
+                           info={"compile": False, "kind": "linear"})

@@ -46,15 +46,12 @@ Output is plain text on stdout; nothing is plotted.
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import statistics
 import sys
 import time
 import traceback
 from pathlib import Path
 
-import casadi as ca
 import numpy as np
 
 from identification import ShootingOptions, build_problem, identify
@@ -62,31 +59,10 @@ from identification.classical import classical_calibration
 from identification.geometric import calibrate_geometry
 from pendulum_rig import read_rig
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _bench import machine_info  # noqa: E402
+
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def _machine_info() -> list[str]:
-    try:
-        usable = len(os.sched_getaffinity(0))
-    except AttributeError:
-        usable = os.cpu_count()
-    try:
-        load = " ".join(f"{x:.2f}" for x in os.getloadavg())
-    except OSError:
-        load = "n/a"
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return [f"cpu: {cpu}",
-            f"cpu count: {os.cpu_count()} (usable by this process: {usable}), load average {load}",
-            f"python {platform.python_version()}, casadi {ca.__version__}, numpy {np.__version__}, "
-            f"{platform.system()} {platform.release()}"]
 
 
 def _one_run(rig, options: ShootingOptions, geo, classical) -> dict:
@@ -138,7 +114,7 @@ def main(argv=None) -> int:
         ap.error("--repeat and --repeat-exact must be positive")
 
     print("bench_identify: joint multiple-shooting fit, Gauss-Newton vs exact Hessian")
-    for line in _machine_info():
+    for line in machine_info():
         print("  " + line)
     rig = read_rig(args.rig)
     print(f"rig: {args.rig}")

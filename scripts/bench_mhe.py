@@ -68,8 +68,6 @@ Output is plain text on stdout; nothing is plotted or written (except
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import shlex
 import statistics
 import subprocess
@@ -78,7 +76,6 @@ import time
 import traceback
 from pathlib import Path
 
-import casadi as ca
 import numpy as np
 import pandas as pd
 
@@ -90,6 +87,9 @@ from mhe import MHEOptions, MovingHorizonEstimator  # noqa: E402
 from mhe.estimate import slider_marker_name  # noqa: E402
 from mhe.rig import initial_prior  # noqa: E402
 from pendulum_rig import read_rig, read_trial  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _bench import machine_info  # noqa: E402
 
 DASH = "—"
 MHE_SOLVERS = ("gauss-newton", "rti", "ipopt", "sqpmethod")
@@ -105,32 +105,12 @@ STEADY_S = 1.0    # the "tracked" RMSE leaves out the first second (start-up) an
 # --- helpers ----------------------------------------------------------------------------
 def _machine_info() -> list[str]:
     try:
-        usable = len(os.sched_getaffinity(0))
-    except AttributeError:
-        usable = os.cpu_count()
-    try:
-        load = " ".join(f"{x:.2f}" for x in os.getloadavg())
-    except OSError:
-        load = "n/a"
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    try:
         sys.path.insert(0, str(SCRIPTS))
         from dompc_mhe import import_do_mpc
         dompc_version = import_do_mpc().__version__
     except Exception as exc:  # noqa: BLE001
         dompc_version = f"not importable ({type(exc).__name__}: {exc})"
-    return [f"cpu: {cpu}",
-            f"cpu count: {os.cpu_count()} (usable by this process: {usable}), load average {load}",
-            f"python {platform.python_version()}, casadi {ca.__version__}, do-mpc {dompc_version}, "
-            f"numpy {np.__version__}, {platform.system()} {platform.release()}"]
+    return machine_info(f"do-mpc {dompc_version}")
 
 
 def _git_state() -> str:

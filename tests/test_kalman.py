@@ -99,7 +99,7 @@ def linear_case():
     time_s = np.arange(T) * DT
     _, Y = simulate_linear(A, G, H, Q_TRUE, SIGMA, T, seed=1)
     Y = with_gaps(Y, seed=2)
-    model = linear_model(A, G, H, q=[Q_TRUE], sigma=SIGMA, dt_nominal=DT)
+    model = linear_model(A, G, H, q=[Q_TRUE], sigma=SIGMA)
     x0, P0 = np.array([0.0, 0.1]), np.diag([0.1**2, 0.5**2])
     ref = textbook_kf(A, G, H, Q_TRUE, SIGMA, time_s, Y, x0, P0)
     return model, A, time_s, Y, x0, P0, ref
@@ -161,7 +161,7 @@ def test_loglik_is_largest_near_the_true_q():
     x0, P0 = np.zeros(2), np.diag([0.1**2, 0.5**2])
     ll = []
     for f in (0.3, 1.0, 3.0):
-        m = linear_model(A, G, H, q=[f * Q_TRUE], sigma=SIGMA, dt_nominal=DT)
+        m = linear_model(A, G, H, q=[f * Q_TRUE], sigma=SIGMA)
         ll.append(ekf(m, time_s, Y, x0=x0, P0=P0).loglik)
     # A factor 3 in q is a factor 9 in the process variance: the expected loss in
     # log-likelihood is a KL divergence that grows linearly in T (here several
@@ -169,7 +169,7 @@ def test_loglik_is_largest_near_the_true_q():
     # A margin of 20 nats is therefore far from both the noise and the signal.
     assert ll[1] > ll[0] + 20 and ll[1] > ll[2] + 20
     # the NIS of the true model averages the number of channels (2), within a few %
-    res = ekf(linear_model(A, G, H, q=[Q_TRUE], sigma=SIGMA, dt_nominal=DT), time_s, Y, x0=x0, P0=P0)
+    res = ekf(linear_model(A, G, H, q=[Q_TRUE], sigma=SIGMA), time_s, Y, x0=x0, P0=P0)
     assert abs(np.mean(res.nis[50:]) - 2.0) < 0.15  # std of the mean ~ sqrt(2*2/3000) = 0.04
 
 

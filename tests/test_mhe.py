@@ -81,10 +81,10 @@ def test_mhe_equals_the_kalman_filter_on_a_linear_model(linear_case, solver):
     res = MovingHorizonEstimator(model, options=MHEOptions(horizon=10, solver=solver, compile=False),
                                  x_scale=[0.1, 1.0]).run(t, Y, x0=x0, P0=P0)
     # A linear-Gaussian window with the exact (KF) arrival cost is the full-information
-    # estimate: equal to the KF's filtered mean up to the solver's tolerance. Gauss-Newton
-    # solves the quadratic window exactly in one step (rounding ~1e-13); IPOPT stops at its tol.
-    tol = 1e-7 if solver == "ipopt" else 1e-10
-    np.testing.assert_allclose(res.x, xf, atol=tol * 10, rtol=0)
+    # estimate, equal to the KF's filtered mean. The window is a quadratic problem with linear
+    # constraints: one Gauss-Newton (or IPOPT Newton) step solves it exactly; measured <= 1.5e-14
+    # for all three solvers on O(0.3) states, bound 1e-9 (rounding through the 40-frame gap)
+    np.testing.assert_allclose(res.x, xf, atol=1e-9, rtol=0)
     np.testing.assert_allclose(res.x_std, np.sqrt(np.einsum("kii->ki", Pf)), rtol=1e-9)
     assert res.success
 
