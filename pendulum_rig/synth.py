@@ -116,6 +116,11 @@ class SynthOptions:
         Encoder (analog) samples per marker frame.
     encoder_counts : int
         Encoder counts per revolution (quantisation); 0 for an exact angle.
+    encoder_sign : {1, -1}
+        The encoder reads ``encoder_sign * theta + encoder_offset_rad``, with
+        ``theta`` in this geometry's convention (positive towards ``u``): an
+        encoder mounted the other way round, with its zero off the vertical.
+    encoder_offset_rad : float
     simulator : {"reference", "smooth"}
         Non-smooth reference (true stick-slip) or the smooth CasADi model.
     model : ModelOptions
@@ -138,6 +143,8 @@ class SynthOptions:
     rod: RodGeometry = field(default_factory=lambda: RodGeometry(origin_mm=(650.0, 120.0, 880.0), yaw_rad=-0.3))
     encoder_ratio: int = 2
     encoder_counts: int = 65536
+    encoder_sign: int = 1
+    encoder_offset_rad: float = 0.0
     simulator: str = "reference"
     model: ModelOptions = ModelOptions()
     trials: tuple[TrialSpec, ...] = field(default_factory=default_trials)
@@ -161,6 +168,10 @@ class SynthOptions:
             raise DataError(None, "simulator", "reference | smooth", repr(self.simulator))
         if not isinstance(self.encoder_ratio, int) or self.encoder_ratio < 1:
             raise DataError(None, "encoder_ratio", "a positive integer", repr(self.encoder_ratio))
+        if self.encoder_sign not in (1, -1):
+            raise DataError(None, "encoder_sign", "1 or -1", repr(self.encoder_sign))
+        if not math.isfinite(self.encoder_offset_rad):
+            raise DataError(None, "encoder_offset_rad", "a finite angle (rad)", repr(self.encoder_offset_rad))
         if self.encoder_counts < 0:
             raise DataError(None, "encoder_counts", "a non-negative count per revolution", repr(self.encoder_counts))
         names = [t.name for t in self.trials]
@@ -245,6 +256,7 @@ def _record(spec: TrialSpec, states: pd.DataFrame, rng: np.random.Generator, opt
         analog_t = t[0] + np.arange(n * ratio) / analog_rate  # C3D: ratio samples per frame
         from scipy.interpolate import CubicHermiteSpline
         theta = CubicHermiteSpline(t, states["theta_rad"].to_numpy(), states["theta_dot_rad_s"].to_numpy())(analog_t)
+        theta = opts.encoder_sign * theta + opts.encoder_offset_rad
         if opts.encoder_counts:
             step = 2 * math.pi / opts.encoder_counts
             theta = np.round(theta / step) * step
@@ -337,7 +349,8 @@ def simulate_rig(params: PhysicalParameters, out_dir: str | Path, *, options: Sy
         "geometry": options.geometry.to_dict(), "rod": options.rod.to_dict(),
         "markers": {"pendulum": pend_name, "slider": slider_name},
         "encoder": {"channel": options.encoder_channel, "unit": "rad",
-                    "rate_hz": options.rate_hz * options.encoder_ratio, "counts_per_rev": options.encoder_counts},
+                    "rate_hz": options.rate_hz * options.encoder_ratio, "counts_per_rev": options.encoder_counts,
+                    "sign": options.encoder_sign, "offset_rad": options.encoder_offset_rad},
         "noise": {"marker_sigma_mm": options.noise_mm}, "rate_hz": options.rate_hz, "seed": options.seed,
         "gaps_per_marker": options.gaps_per_marker, "gap_s": list(options.gap_s),
         "manifests": {fmt: p.name for fmt, p in manifests.items()},
