@@ -85,6 +85,7 @@ __all__ = [
     "fit_coulomb_damping",
     "fit_coulomb_decay",
     "plot_backbone",
+    "decay_extrema",
 ]
 
 # The smallest number of extrema a backbone needs: Eq. (1) at extremum i uses
@@ -692,6 +693,37 @@ def _find_extrema(t: np.ndarray, y: np.ndarray, *, min_amplitude: float | None, 
     ext.max_gap_s = max_gap_s
     _split_runs_on_spacing(ext)
     return ext
+
+
+def decay_extrema(time_s, y, *, with_release: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """The extrema of a decay, however few: what a too-short backbone still gives.
+
+    The same detection as :func:`peak_backbone` (prominence above the noise,
+    sub-sample refinement, alternation), with no minimum count. A decay
+    released from rest starts at an extremum that peak detection cannot see
+    (it has no left neighbour): with ``with_release`` the first finite sample
+    is added as one when it lies beyond the first detected extremum's rest
+    level on the other side and is farther out than the first extremum
+    (the release of a decaying swing).
+
+    Returns
+    -------
+    times_s, values, sides : ndarray, shape (n,)
+        Extremum times (s), values (units of ``y``) and sides (+1 maxima, -1 minima).
+    noise_std : float
+        The noise standard deviation found in ``y``.
+    """
+    t, v = _check_series(time_s, y, min_samples=5)
+    ext = _find_extrema(t, v, min_amplitude=None, half_window=None, window_periods=0.1, max_gap_s=None)
+    times, values, sides = ext.time, ext.value, ext.side
+    first = int(np.argmax(np.isfinite(v)))
+    if with_release and times.size and t[first] < times[0]:
+        mid = float(np.median(values)) if times.size >= 2 else float(np.nanmean(v))
+        if sides[0] * (v[first] - mid) < 0 and abs(v[first] - mid) >= abs(values[0] - mid):
+            times = np.concatenate([[t[first]], times])
+            values = np.concatenate([[v[first]], values])
+            sides = np.concatenate([[-sides[0]], sides])
+    return times, values, sides, ext.noise
 
 
 def _split_runs_on_spacing(ext: _Extrema) -> None:

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +38,8 @@ import numpy as np
 from pendulum_rig import PARAMETER_NAMES, DataError, NondimensionalParameters, Rig
 
 from .backbone import (
+    Backbone,
+    decay_extrema,
     fit_coulomb_damping,
     fit_log_decrement,
     fit_quadratic_damping,
@@ -47,7 +50,7 @@ from .backbone import (
 from .geometric import GeometricCalibration, calibrate_geometry, measured_states
 from .result import DERIVED_NAMES, Calibration, FitInfo
 
-__all__ = ["classical_calibration", "DecayAnalysis", "analyse_decays"]
+__all__ = ["classical_calibration", "DecayAnalysis", "LockedDecay", "SliderDecay", "analyse_decays"]
 
 _DEFAULT_ALPHA = 0.073  # the paper's value, used only when [known] gives none
 
@@ -60,12 +63,56 @@ _DEFAULT_ALPHA = 0.073  # the paper's value, used only when [known] gives none
 SYSTEMATIC = {"omega_s": 1e-4, "delta1": 0.02, "delta2": 0.05, "mu": 0.05, "gamma": 2e-3, "eta": 0.10}
 
 
+@dataclass(frozen=True)
+class LockedDecay:
+    """What one locked-pendulum decay gave: ``omega_n``, the linear and quadratic damping.
+
+    ``method`` is ``"backbone"`` (paper section 4.1) or a one-line account of
+    the fallback used when the decay had too few extrema for the backbones.
+    """
+
+    name: str
+    omega_n: float
+    omega_n_se: float
+    zeta1: float
+    zeta1_se: float
+    hat_delta2: float
+    hat_delta2_se: float
+    zeta_log: float
+    extrema: int
+    method: str = "backbone"
+    backbone: Backbone | None = None
+    fits: tuple = ()
+
+
+@dataclass(frozen=True)
+class SliderDecay:
+    """What one slider-on-rod decay gave: ``Omega_r``, ``zeta_r`` and ``mu`` (see :class:`LockedDecay`)."""
+
+    name: str
+    omega_r: float
+    omega_r_se: float
+    zeta1: float
+    zeta1_se: float
+    mu: float
+    mu_se: float
+    extrema: int
+    method: str = "backbone"
+    backbone: Backbone | None = None
+    fits: tuple = ()
+
+
 class DecayAnalysis:
     """Backbones and fits of a rig's decoupled decays (kept for plots and reports)."""
 
     def __init__(self):
-        self.locked = []  # (trial name, backbone, softening, quadratic, log)
-        self.slider = []  # (trial name, backbone, coulomb)
+        self.locked: list[LockedDecay] = []
+        self.slider: list[SliderDecay] = []
+
+    @property
+    def notes(self) -> list[str]:
+        """One line per decay that needed a fallback."""
+        return [d.method for d in self.locked + self.slider if d.method != "backbone"]
 
 
 def _weighted(values, ses):
@@ -77,9 +124,80 @@ def _weighted(values, ses):
     return float(np.sum(w * v) / np.sum(w)), float(1.0 / math.sqrt(np.sum(w)))
 
 
+def _half_period_omega(times: np.ndarray, file, field: str) -> tuple[float, float]:
+    """Angular frequency from the spacing of alternating extrema (half periods), and its standard error."""
+    half = np.diff(times)
+    if half.size == 0:
+        raise DataError(file, field, "a decay with at least two extrema (one half period) to read a frequency "
+                        "from", "fewer: nothing can be fitted from this trial")
+    med = float(np.median(half))
+    keep = half[(half > 0.6 * med) & (half < 1.6 * med)]  # a lost extremum doubles a spacing
+    omega = math.pi / float(np.mean(keep))
+    spread = float(np.std(keep)) / math.sqrt(keep.size) if keep.size > 1 else 0.05 * float(np.mean(keep))
+    return omega, omega * spread / float(np.mean(keep))
+
+
+def _locked_fallback(entry, t: np.ndarray, theta: np.ndarray, why: str) -> LockedDecay:
+    """``omega_n`` from the extrema's spacing, ``zeta`` from their log decrement; ``delta2`` left to the fit."""
+    times, values, sides, _ = decay_extrema(t, theta)
+    omega, omega_se = _half_period_omega(times, entry.file, "theta")
+    rest = float(np.median(values)) if values.size >= 2 else 0.0
+    amp = sides * (values - rest)
+    ok = amp > 0
+    # the pendulum softens: omega(A) = omega_n (1 - A^2 / 16) at the extrema's median amplitude
+    a_med = float(np.median(amp[ok])) if ok.any() else 0.0
+    omega_n = omega / (1.0 - a_med**2 / 16.0)
+    zeta, zeta_se = 0.002, 0.002
+    if ok.sum() >= 2 and np.ptp(times[ok]) > 0:
+        slope = np.polyfit(times[ok], np.log(amp[ok]), 1)[0]
+        zeta = max(-slope / omega_n, 0.0)
+        zeta_se = max(zeta, 1e-4)  # two or three points: an order of magnitude, not a measurement
+        how = f"zeta_theta from the log decrement of {int(ok.sum())} amplitudes"
+    else:
+        how = "zeta_theta assumed 0.002"
+    method = (f"{entry.file.name}: {why}; fell back to omega_n from the spacing of {times.size} extrema, {how}, "
+              "delta2 left to the joint fit")
+    return LockedDecay(name=entry.trial.name, omega_n=omega_n, omega_n_se=max(omega_se, 1e-3 * omega_n),
+                       zeta1=zeta, zeta1_se=zeta_se, hat_delta2=0.0, hat_delta2_se=1e-3, zeta_log=zeta,
+                       extrema=int(times.size), method=method)
+
+
+def _slider_fallback(entry, t: np.ndarray, x: np.ndarray, g: float, why: str) -> SliderDecay:
+    """``Omega_r`` from the extrema's spacing, ``mu`` from the linear (Coulomb) decrement; ``zeta_r`` left to the fit.
+
+    Coulomb friction takes ``2 mu g / Omega_r^2`` off the amplitude every half
+    cycle (paper Eq. 13): the alternating extrema ``v_k = e + s_k (A_0 - 2 k D)``
+    are linear in the rest value ``e``, the first amplitude ``A_0`` and
+    ``D = mu g / Omega_r^2``. With two extrema the rest value is taken as
+    where the slider ended.
+    """
+    times, values, sides, _ = decay_extrema(t, x)
+    omega, omega_se = _half_period_omega(times, entry.file, "x")
+    k = np.arange(values.size)
+    if values.size >= 3:
+        J = np.column_stack([np.ones(values.size), sides, -2.0 * sides * k])
+        (rest, _, D), *_ = np.linalg.lstsq(J, values, rcond=None)
+    else:
+        ok = np.isfinite(x)
+        rest = float(np.mean(x[ok][-max(3, ok.sum() // 10):]))
+        D = 0.5 * (abs(values[0] - rest) - abs(values[-1] - rest))
+    mu = max(float(D) * omega**2 / g, 0.0)
+    method = (f"{entry.file.name}: {why}; fell back to Omega_r from the spacing of {values.size} extrema, mu from "
+              "their linear decrement, zeta_r left to the joint fit")
+    return SliderDecay(name=entry.trial.name, omega_r=omega, omega_r_se=max(omega_se, 1e-3 * omega), zeta1=1e-3,
+                       zeta1_se=1e-3, mu=mu, mu_se=max(0.5 * mu, 1e-3), extrema=int(values.size), method=method)
+
+
 def analyse_decays(rig: Rig, geometric: GeometricCalibration) -> DecayAnalysis:
-    """Backbone curves and their fits for every locked and slider trial."""
+    """Backbone curves and their fits for every locked and slider trial.
+
+    A decay with too few extrema for the backbones (heavy friction, a short
+    trial, a low frame rate) falls back to what its extrema still give
+    (:class:`LockedDecay`, :class:`SliderDecay` ``method``); the joint fit
+    does the real work. Only a decay with fewer than two extrema is an error.
+    """
     out = DecayAnalysis()
+    g = _gravity(rig)
     for entry in rig.trials_of_kind("locked"):
         X = measured_states(entry, geometric, pendulum_marker=rig.pendulum_marker, slider_marker=rig.slider_marker)
         theta = X[:, 0].copy()
@@ -89,22 +207,30 @@ def analyse_decays(rig: Rig, geometric: GeometricCalibration) -> DecayAnalysis:
             soft = fit_softening(bb)
             quad = fit_quadratic_damping(bb, soft.omega_n)
             log = fit_log_decrement(bb, omega=soft.omega_n)
+            out.locked.append(LockedDecay(name=entry.trial.name, omega_n=soft.omega_n, omega_n_se=soft.omega_n_se,
+                                          zeta1=quad.zeta1, zeta1_se=quad.zeta1_se, hat_delta2=quad.hat_delta2,
+                                          hat_delta2_se=quad.hat_delta2_se, zeta_log=log.zeta,
+                                          extrema=int(bb.time_s.size), backbone=bb, fits=(soft, quad, log)))
         except DataError as exc:
-            raise DataError(entry.file, exc.field, f"a locked decay long and clean enough for its backbone "
-                            f"({exc.expected})", exc.found) from None
-        out.locked.append((entry.trial.name, bb, soft, quad, log))
+            out.locked.append(_locked_fallback(entry, entry.trial.time_s, theta,
+                                               f"too few extrema for the backbone ({exc.expected}, found {exc.found})"))
     for entry in rig.trials_of_kind("slider"):
         X = measured_states(entry, geometric, pendulum_marker=rig.pendulum_marker, slider_marker=rig.slider_marker)
         x = X[:, 0].copy()
         x[~np.isfinite(entry.trial.marker(rig.slider_marker)).all(axis=1)] = np.nan
         try:
             bb = peak_backbone(entry.trial.time_s, x)
-            omega_r = 2 * math.pi * float(np.median(bb.frequency_hz[np.isfinite(bb.frequency_hz)]))
-            coul = fit_coulomb_damping(bb, omega_r, _gravity(rig))
+            freqs = 2 * math.pi * bb.frequency_hz[np.isfinite(bb.frequency_hz)]
+            omega_r = float(np.median(freqs))
+            coul = fit_coulomb_damping(bb, omega_r, g)
+            # the backbone frequencies scatter; the standard error of their median stands for that of Omega_r
+            omega_r_se = 1.2533 * float(np.std(freqs)) / math.sqrt(max(freqs.size, 1))
+            out.slider.append(SliderDecay(name=entry.trial.name, omega_r=omega_r, omega_r_se=omega_r_se,
+                                          zeta1=coul.zeta1, zeta1_se=coul.zeta1_se, mu=coul.mu, mu_se=coul.mu_se,
+                                          extrema=int(bb.time_s.size), backbone=bb, fits=(coul,)))
         except DataError as exc:
-            raise DataError(entry.file, exc.field, f"a slider decay long and clean enough for its backbone "
-                            f"({exc.expected})", exc.found) from None
-        out.slider.append((entry.trial.name, bb, omega_r, coul))
+            out.slider.append(_slider_fallback(entry, entry.trial.time_s, x, g,
+                                               f"too few extrema for the backbone ({exc.expected}, found {exc.found})"))
     return out
 
 
@@ -128,8 +254,10 @@ def classical_calibration(rig: Rig, *, geometric: GeometricCalibration | None = 
     Raises
     ------
     DataError
-        When the rig has no locked or no slider trial, or a decay is too short
-        or noisy for its backbone (naming the trial file).
+        When the rig has no locked or no slider trial, or a decay has fewer
+        than two extrema (naming the trial file). A decay with too few
+        extrema for its backbone falls back (:func:`analyse_decays`) and says
+        so in ``warnings``.
     """
     t0 = time.perf_counter()
     geo = geometric or calibrate_geometry(rig)
@@ -139,16 +267,13 @@ def classical_calibration(rig: Rig, *, geometric: GeometricCalibration | None = 
         raise DataError(rig.path, "[[trial]]", "a slider trial (Omega_r, zeta_r, mu come from it)", "none")
     dec = analyse_decays(rig, geo)
     g = _gravity(rig)
-    omega_s, omega_s_se = _weighted([f[2].omega_n for f in dec.locked], [f[2].omega_n_se for f in dec.locked])
-    zeta1, zeta1_se = _weighted([f[3].zeta1 for f in dec.locked], [f[3].zeta1_se for f in dec.locked])
-    d2, d2_se = _weighted([f[3].hat_delta2 for f in dec.locked], [f[3].hat_delta2_se for f in dec.locked])
-    omega_r = float(np.mean([s[2] for s in dec.slider]))
-    # the backbone frequencies scatter; the standard error of their median stands for that of Omega_r
-    freqs = np.concatenate([2 * math.pi * s[1].frequency_hz[np.isfinite(s[1].frequency_hz)] for s in dec.slider])
-    omega_r_se = 1.2533 * float(np.std(freqs)) / math.sqrt(max(freqs.size, 1))
-    zr, zr_se = _weighted([s[3].zeta1 for s in dec.slider], [s[3].zeta1_se for s in dec.slider])
-    mu, mu_se = _weighted([s[3].mu for s in dec.slider], [s[3].mu_se for s in dec.slider])
-    warnings = list(geo.notes)
+    omega_s, omega_s_se = _weighted([d.omega_n for d in dec.locked], [d.omega_n_se for d in dec.locked])
+    zeta1, zeta1_se = _weighted([d.zeta1 for d in dec.locked], [d.zeta1_se for d in dec.locked])
+    d2, d2_se = _weighted([d.hat_delta2 for d in dec.locked], [d.hat_delta2_se for d in dec.locked])
+    omega_r, omega_r_se = _weighted([d.omega_r for d in dec.slider], [d.omega_r_se for d in dec.slider])
+    zr, zr_se = _weighted([d.zeta1 for d in dec.slider], [d.zeta1_se for d in dec.slider])
+    mu, mu_se = _weighted([d.mu for d in dec.slider], [d.mu_se for d in dec.slider])
+    warnings = list(geo.notes) + dec.notes
     known = rig.known
     if "alpha" in known:
         alpha, alpha_std = known["alpha"].value, known["alpha"].std
@@ -191,14 +316,12 @@ def classical_calibration(rig: Rig, *, geometric: GeometricCalibration | None = 
     if plots is not None:
         plot_decays(dec, plots)
     details = {
-        "locked": [{"trial": n, "omega_n": s.omega_n, "zeta_theta_line": q.zeta1, "hat_delta2": q.hat_delta2,
-                    "zeta_theta_log_fit": lg.zeta, "extrema": int(bb.time_s.size)} for n, bb, s, q, lg in dec.locked],
-        "slider": [{"trial": n, "Omega_r": w, "zeta_r": c.zeta1, "mu": c.mu, "extrema": int(bb.time_s.size)}
-                   for n, bb, w, c in dec.slider],
+        "locked": [{"trial": d.name, "omega_n": d.omega_n, "zeta_theta_line": d.zeta1, "hat_delta2": d.hat_delta2,
+                    "zeta_theta_log_fit": d.zeta_log, "extrema": d.extrema, "method": d.method} for d in dec.locked],
+        "slider": [{"trial": d.name, "Omega_r": d.omega_r, "zeta_r": d.zeta1, "mu": d.mu, "extrema": d.extrema,
+                    "method": d.method} for d in dec.slider],
     }
-    encoder = None
-    if geo.encoder is not None:
-        encoder = {"sign": geo.encoder.sign, "offset_rad": geo.encoder.offset_rad, "rms_rad": geo.encoder.rms_rad}
+    encoder = None if geo.encoder is None else geo.encoder.to_dict()
     used = [e for e in rig.trials if e.kind in ("locked", "slider")]
     fit = FitInfo(status="backbone fits done", success=True, iterations=0, wall_s=time.perf_counter() - t0,
                   trials=tuple(str(e.file) for e in used), details=details)
@@ -215,10 +338,13 @@ def plot_decays(dec: DecayAnalysis, folder: str | Path) -> list[Path]:
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     out = []
-    for name, bb, soft, quad, log in dec.locked:
-        out.append(plot_backbone(bb, folder / f"backbone_{name}.png", title=f"{name}: locked pendulum",
-                                 fits=(soft, quad, log), amplitude_label="amplitude (rad)"))
-    for name, bb, _, coul in dec.slider:
-        out.append(plot_backbone(bb, folder / f"backbone_{name}.png", title=f"{name}: slider on the horizontal rod",
-                                 fits=(coul,), amplitude_label="amplitude (m)"))
+    for d in dec.locked:
+        if d.backbone is not None:
+            out.append(plot_backbone(d.backbone, folder / f"backbone_{d.name}.png", title=f"{d.name}: locked pendulum",
+                                     fits=d.fits, amplitude_label="amplitude (rad)"))
+    for d in dec.slider:
+        if d.backbone is not None:
+            out.append(plot_backbone(d.backbone, folder / f"backbone_{d.name}.png",
+                                     title=f"{d.name}: slider on the horizontal rod", fits=d.fits,
+                                     amplitude_label="amplitude (m)"))
     return out

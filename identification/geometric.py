@@ -32,17 +32,42 @@ from scipy.signal import savgol_filter
 from pendulum_rig import DataError, Geometry, RodGeometry, Rig, Trial, fit_circle, fit_plane, plane_frame
 from pendulum_rig.manifest import TrialEntry
 
+from .kinds import check_slider_on_rod, check_slider_trial, check_swing_trial
+
 __all__ = ["GeometricCalibration", "EncoderAlignment", "calibrate_geometry", "measured_states", "slider_angle",
-           "fill_gaps"]
+           "fill_gaps", "flip_theta"]
 
 
 @dataclass(frozen=True)
 class EncoderAlignment:
-    """``theta_encoder = sign * theta_markers + offset_rad`` (least squares)."""
+    """The reference angle (encoder) against the markers: ``theta_ref = sign * theta_lab + offset_rad``.
+
+    ``theta_lab`` is theta in the lab convention (:func:`pendulum_rig.fit_plane`);
+    least squares over the swinging calibration trials. The calibrated
+    geometry is turned to the reference's sign, so ``theta_ref = theta_model
+    + offset_rad``: estimates add ``offset_rad`` to be in the reference's
+    convention.
+
+    Attributes
+    ----------
+    sign : {1, -1}
+    offset_rad : float
+        The reference's reading at the downward vertical, rad.
+    rms_rad : float
+        RMS of the reference against the aligned marker angle, rad.
+    channel, unit : str
+        The reference channel's name and unit in the rig manifest.
+    """
 
     sign: int
     offset_rad: float
     rms_rad: float
+    channel: str = ""
+    unit: str = "rad"
+
+    def to_dict(self) -> dict:
+        return {"sign": self.sign, "offset_rad": self.offset_rad, "rms_rad": self.rms_rad,
+                "channel": self.channel, "unit": self.unit}
 
 
 @dataclass(frozen=True)
@@ -155,6 +180,18 @@ def _fit_rod(trial: Trial, marker: str) -> tuple[RodGeometry, float]:
 def calibrate_geometry(rig: Rig) -> GeometricCalibration:
     """Pivot, swing plane, marker offsets, ``L``, noise and encoder alignment of a rig.
 
+    Each trial is first checked to move as its kind says (:mod:`identification.kinds`:
+    checks of the motion against the noise, never of the rig's dimensions).
+
+    The sign of theta: the markers alone fix it by the lab convention of
+    :func:`pendulum_rig.fit_plane` (the swing plane's horizontal axis ``u``
+    has a positive lab-X component, theta > 0 swings toward ``+u``). With a
+    reference channel (an encoder), the geometry is turned to the reference's
+    sign (yaw + pi, lateral and out-of-plane offsets negated, which describes
+    the same marker positions), so every estimate comes out in the
+    reference's sign; :class:`EncoderAlignment` records that sign against the
+    lab convention and the reference's zero offset.
+
     Parameters
     ----------
     rig : Rig
@@ -163,6 +200,11 @@ def calibrate_geometry(rig: Rig) -> GeometricCalibration:
     Returns
     -------
     GeometricCalibration
+
+    Raises
+    ------
+    DataError
+        A trial whose motion contradicts its kind (naming the trial, the marker and the figures).
     """
     notes = []
     swing = [t for t in rig.trials if t.kind in ("locked", "coupled")]
@@ -174,6 +216,7 @@ def calibrate_geometry(rig: Rig) -> GeometricCalibration:
 
     rods, rod_sigmas = {}, []
     for t in rig.trials_of_kind("slider"):
+        check_slider_trial(t.file, slid, t.trial.marker(slid))
         rod, s = _fit_rod(t.trial, slid)
         rods[t.trial.name] = rod
         rod_sigmas.append(s)
@@ -185,6 +228,9 @@ def calibrate_geometry(rig: Rig) -> GeometricCalibration:
 
     P = cloud(swing, pend) if pend else np.zeros((0, 3))
     use_pend = np.isfinite(P).all(axis=1).sum() >= 10
+    for entry in swing:
+        name = pend if use_pend and pend in entry.trial.markers else slid
+        check_swing_trial(entry.file, entry.kind, name, entry.trial.marker(name))
     if not use_pend:
         notes.append("no pendulum marker: plane and pivot from the slider marker (lateral offset folded in)")
         P = cloud(swing, slid)
@@ -236,7 +282,15 @@ def calibrate_geometry(rig: Rig) -> GeometricCalibration:
     if not use_pend:
         lateral = 0.0
         L_m = radius / 1000.0
-    _check_kinds(swing, slid, pivot, frame, theta_of, L_m)
+    else:
+        for entry in swing:
+            tr = entry.trial
+            if slid not in tr.markers or pend not in tr.markers:
+                continue
+            q = _in_plane(tr.markers[slid], pivot, frame)
+            along, _ = _rod_frame(q, theta_of(entry))
+            check_slider_on_rod(entry.file, entry.kind, slid, along, q, _in_plane(tr.markers[pend], pivot, frame),
+                                lateral, radius)
     geom = Geometry(pivot_mm=tuple(pivot), yaw_rad=yaw, pendulum_along_mm=radius if use_pend else 0.0,
                     pendulum_out_of_plane_mm=0.0, slider_lateral_mm=lateral, slider_out_of_plane_mm=out)
     sigma = float(np.sqrt(np.mean(np.square(sigmas + rod_sigmas))))
@@ -254,37 +308,27 @@ def calibrate_geometry(rig: Rig) -> GeometricCalibration:
         sign = 1 if np.corrcoef(enc, mk)[0, 1] >= 0 else -1
         offset = float(np.mean(enc - sign * mk))
         rms = float(np.sqrt(np.mean((enc - sign * mk - offset) ** 2)))
-        encoder = EncoderAlignment(sign=sign, offset_rad=offset, rms_rad=rms)
+        encoder = EncoderAlignment(sign=sign, offset_rad=offset, rms_rad=rms, channel=rig.reference_channel,
+                                   unit=rig.reference_unit or "rad")
+        if sign < 0:
+            geom = flip_theta(geom)
+            notes.append(f"theta follows the reference {rig.reference_channel!r}: its sign is opposite to the lab "
+                         "convention, so the swing plane's axis was turned (yaw + 180 degrees)")
     return GeometricCalibration(geometry=geom, rods=rods, L_m=L_m, marker_sigma_mm=sigma, encoder=encoder,
                                 notes=tuple(notes))
 
 
-def _check_kinds(swing, slider: str, pivot, frame, theta_of, L_m: float) -> None:
-    """A trial whose markers do not move as its kind says is named, not fitted.
+def flip_theta(geometry: Geometry) -> Geometry:
+    """The same marker positions with theta's sign reversed: ``u -> -u``, ``n -> -n``.
 
-    A swinging slider marker stays near the swing plane at about ``L`` from
-    the pivot; a locked trial's slider is clamped (its distance along the rod
-    varies by well under a millimetre).
+    ``e_rod(-theta)`` with ``-u`` is ``e_rod(theta)`` with ``u``, and
+    ``e_perp`` and ``n`` change sign, so the lateral and out-of-plane offsets do.
     """
-    L_mm = 1000.0 * L_m if math.isfinite(L_m) else float("nan")
-    for entry in swing:
-        if slider not in entry.trial.markers:
-            continue
-        q = _in_plane(entry.trial.markers[slider], pivot, frame)
-        ok = np.isfinite(q).all(axis=1)
-        rho = float(np.median(np.hypot(q[ok, 0], q[ok, 1])))
-        out = float(np.median(np.abs(q[ok, 2])))
-        if out > 50.0 or (math.isfinite(L_mm) and abs(rho - L_mm) > 50.0):
-            raise DataError(entry.file, slider, f"a marker swinging about the pivot at about {L_mm:.0f} mm "
-                            f"(a {entry.kind} trial)", f"{rho:.0f} mm from the pivot and {out:.0f} mm out of "
-                            "the swing plane: is the trial's kind right?")
-        if entry.kind == "locked":
-            along, _ = _rod_frame(q, theta_of(entry))
-            spread = float(np.nanstd(along))
-            if spread > 1.0:
-                raise DataError(entry.file, slider, "a slider clamped on the rod (a locked trial: its distance "
-                                "along the rod varies by under 1 mm)", f"a spread of {spread:.1f} mm: is the "
-                                "trial's kind right?")
+    yaw = math.remainder(geometry.yaw_rad + math.pi, 2 * math.pi)
+    return Geometry(pivot_mm=geometry.pivot_mm, yaw_rad=yaw, pendulum_along_mm=geometry.pendulum_along_mm,
+                    pendulum_out_of_plane_mm=-geometry.pendulum_out_of_plane_mm,
+                    slider_lateral_mm=-geometry.slider_lateral_mm,
+                    slider_out_of_plane_mm=-geometry.slider_out_of_plane_mm)
 
 
 def measured_states(entry: TrialEntry, calib: GeometricCalibration, *, pendulum_marker: str | None,

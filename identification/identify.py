@@ -164,6 +164,8 @@ def _calibration_from_solution(rig: Rig, sol: ShootingSolution, problem: Shootin
                                geo: GeometricCalibration, wall_s: float) -> Calibration:
     p = sol.parameters
     spec = problem.spec
+    share = problem.options.bias_std_fraction
+    bias = dict(zip(PARAMETER_NAMES, sol.bias)) if sol.bias is not None else {}
     std, status_of, warnings = {}, {}, []
     for i, name in enumerate(PARAMETER_NAMES):
         if name in spec.fixed:
@@ -173,9 +175,18 @@ def _calibration_from_solution(rig: Rig, sol: ShootingSolution, problem: Shootin
         else:
             status_of[name] = ("derived" if name == problem.derived else
                                "prior" if name in spec.priors else "free")
-            std[name] = None if sol.cov_params is None else float(math.sqrt(max(sol.cov_params[i, i], 0.0)))
+            if sol.cov_params is None:
+                std[name] = None
+            else:
+                # the noise's share and a share of the model's bias (what the correction may have missed)
+                std[name] = float(math.hypot(math.sqrt(max(sol.cov_params[i, i], 0.0)), share * bias.get(name, 0.0)))
     derived = p.derived()
-    derived_std = {k: (None if sol.cov_derived is None else float(math.sqrt(max(sol.cov_derived[j, j], 0.0))))
+    d_bias = {}
+    if sol.model_parameters is not None and sol.bias is not None:
+        d_model = sol.model_parameters.derived()
+        d_bias = {k: derived[k] - d_model[k] for k in DERIVED_NAMES}
+    derived_std = {k: (None if sol.cov_derived is None else
+                       float(math.hypot(math.sqrt(max(sol.cov_derived[j, j], 0.0)), share * d_bias.get(k, 0.0))))
                    for j, k in enumerate(DERIVED_NAMES)}
     corr = {}
     if sol.correlation is not None:
@@ -199,24 +210,28 @@ def _calibration_from_solution(rig: Rig, sol: ShootingSolution, problem: Shootin
                             + _which_trials(rig, name, sol.sigma_mm))
     for name, where in sol.at_bounds.items():
         warnings.append(f"{name} ended {where} (reported without a variance)")
+    if problem.options.bias_correction and sol.bias is None and sol.success:
+        warnings.append(f"the smoothed model's bias was not corrected ({sol.bias_status}): the parameters are the "
+                        "smoothed model's fit and their std leave its bias out")
     warnings += list(geo.notes)
-    encoder = None
-    if geo.encoder is not None:
-        encoder = {"sign": geo.encoder.sign, "offset_rad": geo.encoder.offset_rad, "rms_rad": geo.encoder.rms_rad}
+    encoder = None if geo.encoder is None else geo.encoder.to_dict()
     fit = FitInfo(status=sol.status, success=sol.success, iterations=sol.iterations, wall_s=wall_s,
                   trials=tuple(str(e.file) for e in rig.trials), cost=sol.cost,
                   details={"stages": list(sol.stages), "residual_rms_mm": sol.residual_rms_mm,
                            "observations": sol.n_observations, "hessian": problem.options.hessian,
-                           "substeps": problem.options.substeps})
+                           "substeps": problem.substeps, "bias": bias, "bias_status": sol.bias_status,
+                           "bias_std_fraction": share})
+    model = {"normal_force": problem.options.model.normal_force, "smoothing": problem.options.model.smoothing,
+             "eps": problem.options.eps_schedule[-1], "substeps": problem.substeps}
+    if sol.bias is not None:
+        # the model's own fit is parameters + bias (the correction clipped nothing but damping at 0)
+        model["bias"] = {k: sol.model_parameters.to_dict()[k] - p.to_dict()[k] for k in PARAMETER_NAMES}
     return Calibration(rig=rig.name,
                        markers={"pendulum": rig.pendulum_marker, "slider": rig.slider_marker},
                        method="shooting", parameters=p, std=std, derived=derived,
                        derived_std=derived_std, geometry=sol.geometry or geo.geometry, marker_sigma_mm=sol.sigma_mm,
                        fit=fit, g=spec.g if spec.g is not None else p.g_implied, rods=sol.rods, correlation=corr,
-                       status_of=status_of, warnings=tuple(warnings), encoder=encoder,
-                       model={"normal_force": problem.options.model.normal_force,
-                              "smoothing": problem.options.model.smoothing,
-                              "eps": problem.options.eps_schedule[-1]},
+                       status_of=status_of, warnings=tuple(warnings), encoder=encoder, model=model,
                        trial_states=sol.states)
 
 
@@ -256,6 +271,10 @@ def identify(rig: Rig, *, method: str = "shooting", options: ShootingOptions = S
         f"L {1000 * geo.L_m:.2f} mm, marker noise {geo.marker_sigma_mm:.3f} mm")
     classical = classical_calibration(rig, geometric=geo, plots=plots)
     say("classical calibration: " + ", ".join(f"{k} = {v:.5g}" for k, v in classical.parameters.to_dict().items()))
+    for kind in ("locked", "slider"):
+        for d in classical.fit.details.get(kind, ()):
+            if d["method"] != "backbone":
+                say("  " + d["method"])
     if method == "classical":
         return classical
     problem = build_problem(rig, options=options, initial=classical, geometric=geo)

@@ -96,9 +96,14 @@ class Calibration:
         Per parameter: "free", "fixed", "prior", "at lower bound", "at upper bound", "derived".
     warnings : tuple of str
     encoder : dict or None
-        ``{"sign": s, "offset_rad": c}``: encoder = s * theta + c.
+        The reference channel's alignment (:class:`identification.geometric.EncoderAlignment`):
+        ``{"sign": s, "offset_rad": c, "rms_rad": ..., "channel": ..., "unit": ...}``,
+        ``reference = s * theta_lab + c``. The geometry is already in the
+        reference's sign, so estimates add ``c`` (:attr:`theta_offset_rad`).
     model : dict
-        Friction form and smoothing used.
+        The smoothed model the estimators run: friction form, smoothing,
+        ``eps``, RK4 sub-steps and, when the bias correction ran, its
+        ``bias`` per parameter (:attr:`model_parameters`).
     markers : dict
         ``{"pendulum": name, "slider": name}`` as in the rig manifest.
     process_noise : dict
@@ -129,6 +134,35 @@ class Calibration:
     process_noise: dict = field(default_factory=dict)
     trial_states: dict = field(default_factory=dict, repr=False, compare=False)
 
+    @property
+    def model_parameters(self) -> NondimensionalParameters:
+        """The parameters the smoothed model reproduces the data best with: what the estimators use.
+
+        ``parameters`` are corrected for the smoothed model's bias (they
+        describe the rig); the smoothed model itself fits the data best with
+        ``parameters + model["bias"]``, and the estimators, which run that
+        model, use those. Without a recorded bias, :attr:`parameters`.
+        """
+        bias = (self.model or {}).get("bias")
+        if not bias:
+            return self.parameters
+        try:
+            values = {k: getattr(self.parameters, k) + float(bias.get(k, 0.0)) for k in PARAMETER_NAMES}
+        except (AttributeError, TypeError, ValueError):
+            raise DataError(None, "model.bias", "a number per parameter", repr(bias)) from None
+        for k in ("delta1", "delta2", "eta", "mu"):
+            values[k] = max(values[k], 0.0)
+        return NondimensionalParameters(**values)
+
+    @property
+    def theta_offset_rad(self) -> float:
+        """Added to the model's theta in every output: the reference's zero offset (0 without one)."""
+        return float(self.encoder["offset_rad"]) if self.encoder else 0.0
+
+    def theta_convention(self) -> dict:
+        """How theta is defined in this calibration's outputs (written to ``calibration.json``)."""
+        return theta_convention(self.geometry, self.encoder)
+
     def to_dict(self) -> dict:
         g = self.geometry
         return _clean({
@@ -157,6 +191,7 @@ class Calibration:
             "correlation": self.correlation,
             "warnings": list(self.warnings),
             "encoder": self.encoder,
+            "theta_convention": self.theta_convention(),
             "model": self.model,
         })
 
@@ -173,6 +208,29 @@ class Calibration:
         rows += [{"name": k, "value": self.derived[k], "std": self.derived_std.get(k), "status": "derived"}
                  for k in DERIVED_NAMES]
         return pd.DataFrame(rows).set_index("name")
+
+
+def theta_convention(geometry: Geometry, encoder: dict | None) -> dict:
+    """Theta's zero and sign in words and as a lab vector.
+
+    The model's theta is 0 at the downward vertical and positive for a
+    right-hand rotation about ``axis_lab = u x Z`` (``u`` the swing plane's
+    horizontal axis, ``geometry.plane_u``): the pendulum swings toward ``+u``
+    as theta grows. Without a reference, ``u`` follows the lab convention
+    (positive lab-X component); with one, the geometry is in the reference's
+    sign and outputs add the reference's zero offset.
+    """
+    u = geometry.plane_u
+    axis = np.cross(u, [0.0, 0.0, 1.0])
+    out = {"zero": "downward vertical", "positive": "right-hand rotation about axis_lab (toward plane_u)",
+           "axis_lab": [float(a) for a in axis], "plane_u": [float(a) for a in u], "offset_rad": 0.0,
+           "convention": "lab: plane_u has a positive lab-X component (+Y when the plane is the Y-Z plane)"}
+    if encoder:
+        off = float(encoder["offset_rad"])
+        out.update(offset_rad=off, zero=f"the reference's zero (the downward vertical reads {off:.6g} rad)",
+                   convention=f"the reference channel {encoder.get('channel', '')!r}: theta = theta_model + offset_rad, "
+                              f"sign {int(encoder['sign']):+d} against the lab convention")
+    return out
 
 
 def read_calibration(path: str | Path) -> Calibration:
@@ -207,8 +265,15 @@ def read_calibration(path: str | Path) -> Calibration:
         raise DataError(path, "noise.marker_sigma_mm", "a positive noise level (mm)", repr(sigma))
     rods = {k: RodGeometry(origin_mm=tuple(v["origin_mm"]), yaw_rad=v["yaw_rad"])
             for k, v in d.get("rods", {}).items()}
+    encoder = d.get("encoder")
+    if encoder is not None:
+        if (not isinstance(encoder, dict) or encoder.get("sign") not in (1, -1)
+                or not isinstance(encoder.get("offset_rad"), (int, float))
+                or not math.isfinite(encoder["offset_rad"])):
+            raise DataError(path, "encoder", "null or {sign: 1 | -1, offset_rad: a finite number, ...}",
+                            repr(encoder))
     nan = float("nan")
-    return Calibration(
+    cal = Calibration(
         rig=d["rig"], method=d["method"], parameters=params,
         std={k: d.get("std", {}).get(k) for k in PARAMETER_NAMES},
         derived=params.derived(), derived_std=d.get("derived_std", {}), geometry=geometry,
@@ -218,9 +283,14 @@ def read_calibration(path: str | Path) -> Calibration:
                     cost=float(fit.get("cost") or nan), details=fit.get("details", {})),
         g=float(d.get("g", params.g_implied)), rods=rods, correlation=d.get("correlation", {}),
         status_of=d.get("parameter_status", {}), warnings=tuple(d.get("warnings", ())),
-        encoder=d.get("encoder"), model=d.get("model", {}), markers=d.get("markers", {}),
+        encoder=encoder, model=d.get("model", {}), markers=d.get("markers", {}),
         process_noise=_process_noise(path, d["noise"]),
     )
+    try:
+        cal.model_parameters  # validated here, where the file is known
+    except DataError as exc:
+        raise DataError(path, exc.field, exc.expected, exc.found) from None
+    return cal
 
 
 def _process_noise(path: Path, noise: dict) -> dict:

@@ -56,13 +56,16 @@ from pendulum_rig import (
     Geometry,
     ModelOptions,
     NondimensionalParameters,
+    PhysicalParameters,
     RodGeometry,
     build_model,
+    simulate_reference,
 )
 from pendulum_rig.compiled import compiled
 from pendulum_rig.geometry import marker_functions
 
-__all__ = ["ShootingOptions", "ShootingProblem", "TrialData", "ParameterSpec", "SolverError", "ShootingSolution"]
+__all__ = ["ShootingOptions", "ShootingProblem", "TrialData", "ParameterSpec", "SolverError", "ShootingSolution",
+           "choose_substeps"]
 
 _LOG_PARAMS = ("alpha", "beta", "gamma", "omega_s", "L")
 _DERIVE_ORDER = ("beta", "alpha", "L", "omega_s")
@@ -89,9 +92,11 @@ class ShootingOptions:
     Attributes
     ----------
     hessian : {"gauss-newton", "exact"}
-    substeps : int
-        RK4 sub-steps per sample (4 resolves the slider's 9.8 Hz at 100 Hz
-        with an RK4 error far below the marker noise).
+    substeps : int or None
+        RK4 sub-steps per sample; None (default) chooses them per rig
+        (:func:`choose_substeps`: the smallest of 2, 4, 8, 16, 32 that keeps
+        the step inside the slider's period and the smoothed friction's
+        stiffness at the last ``eps``).
     eps_schedule : tuple of float
         Friction smoothing widths, solved in order, each warm-started from the previous.
     max_iter : int
@@ -107,26 +112,75 @@ class ShootingOptions:
         second derivatives, which the compiled kernel does not carry.
     ipopt : dict
         Extra IPOPT options (``{"ipopt.linear_solver": ...}``).
+    bias_correction : bool
+        Estimate the bias of the smoothed model by refitting it to the
+        non-smooth reference simulator's motion at the fitted parameters
+        (:meth:`ShootingProblem.solve`), report the parameters corrected by
+        it and count a share of it in their standard deviation.
+    bias_std_fraction : float
+        That share: ``std^2 = std_noise^2 + (bias_std_fraction * bias)^2``
+        (the correction is a first-order estimate of a trajectory-dependent
+        bias; see the README's coverage study).
     """
 
     hessian: str = "gauss-newton"
-    substeps: int = 4
+    substeps: int | None = None
     eps_schedule: tuple = (1e-2, 1e-3)
     max_iter: int = 200
     tol: float = 1e-8
     model: ModelOptions = ModelOptions()
     compile: bool = True
     ipopt: dict = field(default_factory=dict)
+    bias_correction: bool = True
+    bias_std_fraction: float = 0.5
 
     def __post_init__(self) -> None:
         if self.hessian not in ("gauss-newton", "exact"):
             raise DataError(None, "hessian", "'gauss-newton' or 'exact'", repr(self.hessian))
-        if not isinstance(self.substeps, int) or self.substeps < 1:
-            raise DataError(None, "substeps", "a positive integer", repr(self.substeps))
+        if self.substeps is not None and (not isinstance(self.substeps, int) or self.substeps < 1):
+            raise DataError(None, "substeps", "a positive integer or None (chosen per rig)", repr(self.substeps))
+        if not (self.bias_std_fraction >= 0 and math.isfinite(self.bias_std_fraction)):
+            raise DataError(None, "bias_std_fraction", "a non-negative number", repr(self.bias_std_fraction))
         if not self.eps_schedule or any(not (e > 0) for e in self.eps_schedule):
             raise DataError(None, "eps_schedule", "one or more positive smoothing widths", repr(self.eps_schedule))
         if self.max_iter < 1:
             raise DataError(None, "max_iter", "a positive iteration count", repr(self.max_iter))
+
+
+#: Candidate RK4 sub-step counts (few distinct values: each is a compiled kernel, cached on disk).
+_SUBSTEP_CHOICES = (2, 4, 8, 16, 32)
+#: Largest ``h Omega_r`` (RK4's relative frequency error is ``(h omega)^4 / 120``: 7e-5 here) and
+#: largest ``h lambda`` of the smoothed friction's stiffness (the Newton iterations of the fit on a
+#: stuck slider stall beyond about 0.6; measured on randomised heavy-friction rigs).
+_H_OMEGA, _H_LAMBDA = 0.3, 0.5
+
+
+def choose_substeps(p: NondimensionalParameters, rate_hz: float, eps: float) -> int:
+    """RK4 sub-steps per sample for a rig: the step resolves the slider and the friction smoothing.
+
+    The smoothed Coulomb force ``mu N tanh(r_dot / (eps L omega_s))`` has the
+    stiffness ``lambda = mu g / (eps L omega_s)`` (1/s) on a stuck slider
+    (``N <= m g``); the slider oscillates at ``Omega_r``. The step ``h =
+    1 / (rate_hz * substeps)`` must keep ``h Omega_r <= 0.3`` and ``h lambda
+    <= 0.5``; the smallest count of ``(2, 4, 8, 16, 32)`` that does is used.
+    """
+    g = p.g_implied
+    lam = p.mu * g / (eps * p.L * p.omega_s)
+    h_max = _H_OMEGA / p.Omega_r
+    if lam > 0:
+        h_max = min(h_max, _H_LAMBDA / lam)
+    for n in _SUBSTEP_CHOICES:
+        if 1.0 / (rate_hz * n) <= h_max:
+            return n
+    return _SUBSTEP_CHOICES[-1]
+
+
+def _physical(p: NondimensionalParameters) -> PhysicalParameters:
+    """Some physical parameters with the motion of ``p`` (a unit slider mass; the split is free)."""
+    m = 1.0
+    It = m * p.L**2 / p.alpha
+    m_rc = m * p.L / p.beta - m * p.L
+    return p.to_physical(m=m, Rc=0.5 * (It - m * p.L**2) / m_rc)
 
 
 @dataclass(frozen=True)
@@ -188,7 +242,14 @@ class TrialData:
 
 @dataclass(frozen=True)
 class ShootingSolution:
-    """Raw outcome of :meth:`ShootingProblem.solve`."""
+    """Raw outcome of :meth:`ShootingProblem.solve`.
+
+    ``parameters`` are corrected for the smoothed model's bias when the bias
+    correction ran (``bias``: the bias in :data:`PARAMETER_NAMES` order,
+    ``model_parameters``: the smoothed model's own best fit, which the
+    estimators, running the same smoothed model, use); otherwise
+    ``parameters`` is that fit and ``bias`` is None.
+    """
 
     parameters: NondimensionalParameters
     geometry: Geometry | None
@@ -208,6 +269,9 @@ class ShootingSolution:
     at_bounds: dict
     residual_rms_mm: dict
     n_observations: int
+    model_parameters: NondimensionalParameters | None = None
+    bias: np.ndarray | None = None
+    bias_status: str = ""
 
 
 class _Progress(ca.Callback):
@@ -289,6 +353,8 @@ class ShootingProblem:
         if not self.trials:
             raise DataError(None, "trials", "at least one trial", "none")
         self.sigma0 = max(float(sigma_mm), 0.02)  # normalisation only: noise-free data still scales sanely
+        rate = max(1.0 / float(np.median(np.diff(t.time_s))) for t in self.trials)
+        self.substeps = options.substeps or choose_substeps(spec.initial, rate, options.eps_schedule[-1])
         self._build(geometry, rods)
 
     # --- construction ------------------------------------------------------------------
@@ -461,7 +527,7 @@ class ShootingProblem:
         self.n_residuals = int(e_data.numel())
 
     def _step(self, model) -> ca.Function:
-        F = model.step(self.options.substeps)
+        F = model.step(self.substeps)
         if self.options.compile and self.options.hessian == "gauss-newton":
             F = compiled(F)
         return F
@@ -476,23 +542,28 @@ class ShootingProblem:
         return np.array([1e-4, 1e-3])
 
     # --- data and initial guess ---------------------------------------------------------
-    def _data_vector(self, eps: float) -> tuple[np.ndarray, int]:
+    def _data_vector(self, eps: float, markers: dict | None = None) -> tuple[np.ndarray, int]:
+        """The NLP's parameter vector; ``markers[(trial, channel)]`` replaces a trial's data."""
         parts = [np.array([eps])]
         n_obs = 0
         for lay in self.layout:
             t = lay["trial"]
             for key in lay["channels"]:
-                Y = np.asarray(t.markers[key], dtype=float).T  # (3, N)
+                data = t.markers[key] if markers is None else markers[(t.name, key)]
+                Y = np.asarray(data, dtype=float).T  # (3, N)
                 M = np.isfinite(Y).astype(float)
                 n_obs += int(M.sum())
                 parts += [np.nan_to_num(Y).ravel(order="F"), M.ravel(order="F")]
             parts.append(np.diff(t.time_s))
         return np.concatenate(parts), n_obs
 
-    def _initial_vector(self) -> np.ndarray:
-        parts = [np.zeros(self._n_s), np.zeros(len(self.g_free))] + [np.zeros(4) for _ in self._rod_names]
+    def _initial_vector(self, head: np.ndarray | None = None, states: dict | None = None) -> np.ndarray:
+        """Start of the NLP: parameters, geometry (``head``, default the initial guess) and the nodes
+        (``states[trial]``, default each trial's ``initial_states``)."""
+        parts = [np.zeros(self.n_head) if head is None else head]
         for lay in self.layout:
-            X0 = np.asarray(lay["trial"].initial_states, dtype=float)
+            name = lay["trial"].name
+            X0 = np.asarray(lay["trial"].initial_states if states is None else states[name], dtype=float)
             Z = (X0 - lay["off"]) / lay["sc"]
             parts.append(Z.T.ravel(order="F"))  # column-major of (nx, N)
         return np.concatenate(parts)
@@ -510,7 +581,19 @@ class ShootingProblem:
     # --- solve --------------------------------------------------------------------------
     def solve(self, *, progress: Callable[[str], None] | None = None, raise_on_failure: bool = True,
               uncertainty: bool = True) -> ShootingSolution:
-        """Run the eps continuation and return the solution with its uncertainty.
+        """Run the eps continuation, then the bias correction, and return the solution with its uncertainty.
+
+        Bias correction (``options.bias_correction``): the smoothed friction
+        and the RK4 steps make the model differ from the rig; on a stuck
+        slider the smoothed force lets it creep. The non-smooth reference
+        simulator (:func:`pendulum_rig.simulate_reference`, true stick-slip)
+        is run at the fitted parameters from each trial's fitted initial
+        state, its markers (through the fitted geometry, with the data's
+        missing samples) are fitted by the same NLP at the last ``eps`` (warm
+        started from the fit, its nodes at the simulated states), and the
+        difference between that fit and the parameters simulated is the
+        model's bias ``b``: the reported parameters are ``p - b``. A failed
+        correction is reported in ``bias_status`` and leaves the fit as it is.
 
         Raises
         ------
@@ -518,19 +601,33 @@ class ShootingProblem:
             When a stage ends without convergence (``raise_on_failure``).
         """
         lbx, ubx = self._bounds()
-        x = self._initial_vector()
-        lam_x = lam_g = None
-        stages, total_iter = [], 0
         t0 = time.perf_counter()
         self._progress.report = progress
+        x, lam, pvals, n_obs, stages, status, success, total_iter, cost = self._continuation(
+            self._initial_vector(), None, self.options.eps_schedule, None, lbx, ubx, raise_on_failure)
+        bias = model_p = None
+        bias_status = "not run"
+        if success and self.options.bias_correction:
+            bias, bias_status, it = self._bias(x, lbx, ubx)
+            total_iter += it
+            stages.append({"eps": self.options.eps_schedule[-1], "status": bias_status, "iterations": it,
+                           "stage": "bias"})
+        wall = time.perf_counter() - t0
+        return self._solution(x, pvals, n_obs, lbx, ubx, status, success, total_iter, cost, wall, stages,
+                              uncertainty, bias, bias_status)
+
+    def _continuation(self, x, lam, schedule, markers, lbx, ubx, raise_on_failure, label="eps"):
+        """Solve at each ``eps`` of ``schedule`` in turn, warm-starting each from the last."""
+        stages, total_iter = [], 0
         status, success, cost = "", False, float("nan")
-        for eps in self.options.eps_schedule:
-            pvals, n_obs = self._data_vector(eps)
+        pvals = n_obs = None
+        for eps in schedule:
+            pvals, n_obs = self._data_vector(eps, markers)
             self._progress.iteration = 0
-            self._progress.stage = f"eps={eps:.0e}"
+            self._progress.stage = f"{label}={eps:.0e}"
             args = dict(x0=x, p=pvals, lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0)
-            if lam_x is not None:
-                args.update(lam_x0=lam_x, lam_g0=lam_g)
+            if lam is not None:
+                args.update(lam_x0=lam[0], lam_g0=lam[1])
             t_stage = time.perf_counter()
             sol = self.solver(**args)
             t_stage = time.perf_counter() - t_stage
@@ -548,16 +645,63 @@ class ShootingProblem:
                                       stage=f"eps = {eps:g}")
                 break
             x = np.asarray(sol["x"]).ravel()
-            lam_x, lam_g = np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel()
-        wall = time.perf_counter() - t0
-        return self._solution(x, pvals, n_obs, lbx, ubx, status, success, total_iter, cost, wall, stages,
-                              uncertainty)
+            lam = (np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel())
+            stages[-1]["parameters"] = np.asarray(self._unpack(np.clip(x, lbx, ubx))[0]).ravel()
+        return x, lam, pvals, n_obs, stages, status, success, total_iter, cost
 
-    def _solution(self, x, pvals, n_obs, lbx, ubx, status, success, iters, cost, wall, stages, uncertainty):
+    def _reference_motion(self, x: np.ndarray) -> tuple[dict, dict]:
+        """The reference simulator's states and markers at the fitted parameters and initial states."""
+        out = self._unpack(x)
+        p = NondimensionalParameters.from_vector(np.asarray(out[0]).ravel())
+        phys = _physical(p)
+        geometry = Geometry.from_vector(np.asarray(out[1]).ravel())
+        rods = {name: RodGeometry(origin_mm=tuple(np.asarray(v).ravel()[:3]), yaw_rad=float(np.asarray(v).ravel()[3]))
+                for name, v in zip(self._rod_names, out[2:])}
+        states, markers, k = {}, {}, self.n_head
+        for lay in self.layout:
+            t = lay["trial"]
+            x0 = lay["off"] + lay["sc"] * x[k:k + lay["nx"]]
+            k += lay["nx"] * lay["N"]
+            X = simulate_reference(t.kind, x0, phys, t.time_s, normal_force=self.options.model.normal_force).states
+            states[t.name] = X
+            for key in lay["channels"]:
+                if key == "pendulum":
+                    pos = geometry.pendulum_marker(X[:, 0])
+                elif key == "slider":
+                    pos = geometry.slider_marker(X[:, 0], X[:, 2] if t.kind == "coupled" else p.L)
+                else:
+                    pos = rods[t.name].marker(X[:, 0])
+                pos[~np.all(np.isfinite(np.asarray(t.markers[key], dtype=float)), axis=1)] = np.nan
+                markers[(t.name, key)] = pos
+        return states, markers
+
+    def _bias(self, x: np.ndarray, lbx, ubx) -> tuple[np.ndarray | None, str, int]:
+        """The smoothed model's bias at the fit ``x`` (see :meth:`solve`): ``(b, status, iterations)``."""
+        p_hat = np.asarray(self._unpack(np.clip(x, lbx, ubx))[0]).ravel()
+        try:
+            states, markers = self._reference_motion(x)
+        except (RuntimeError, DataError) as exc:
+            return None, f"reference simulation failed: {str(exc).splitlines()[0]}", 0
+        start = self._initial_vector(head=x[:self.n_head], states=states)
+        xb, _, _, _, _, status, ok, iters, _ = self._continuation(
+            start, None, self.options.eps_schedule[-1:], markers, lbx, ubx, False, label="bias eps")
+        if not ok:
+            return None, f"refit of the reference motion: {status}", iters
+        p_sim = np.asarray(self._unpack(np.clip(xb, lbx, ubx))[0]).ravel()
+        return p_sim - p_hat, status, iters
+
+    def _solution(self, x, pvals, n_obs, lbx, ubx, status, success, iters, cost, wall, stages, uncertainty,
+                  bias=None, bias_status=""):
         # IPOPT relaxes bounds by ~1e-8 (bound_relax_factor): put the iterate back inside them
         x = np.clip(x, lbx, ubx)
         out = self._unpack(x)
-        p = NondimensionalParameters.from_vector(np.asarray(out[0]).ravel())
+        p_fit = np.asarray(out[0]).ravel()
+        p = model_p = NondimensionalParameters.from_vector(p_fit)
+        if bias is not None:
+            try:
+                p = NondimensionalParameters.from_vector(_corrected(p_fit, bias, self.free))
+            except DataError as exc:
+                bias, bias_status = None, f"correction left the valid range ({exc.field}): not applied"
         geometry = Geometry.from_vector(np.asarray(out[1]).ravel()) if any(
             lay["trial"].kind != "slider" for lay in self.layout) else None
         rods = {name: RodGeometry(origin_mm=tuple(np.asarray(v).ravel()[:3]), yaw_rad=float(np.asarray(v).ravel()[3]))
@@ -603,7 +747,8 @@ class ShootingProblem:
                                 success=success, iterations=iters, cost=cost, wall_s=wall, stages=tuple(stages),
                                 cov_params=cov_p, cov_derived=cov_d, free_names=self.free, correlation=corr,
                                 sigma_mm=sigma_mm, at_bounds=at_bounds, residual_rms_mm=res_rms,
-                                n_observations=n_obs)
+                                n_observations=n_obs, model_parameters=model_p, bias=bias,
+                                bias_status=bias_status)
 
     def _covariance(self, J: sp.csc_matrix, A: sp.csc_matrix, s2: float, held: list[int]) -> np.ndarray | None:
         """Covariance of the free parameters by eliminating the shooting nodes.
@@ -647,6 +792,15 @@ class ShootingProblem:
                 if ra is not None and rb is not None:
                     cov[a, b] = cov_all[ra, rb]
         return 0.5 * (cov + cov.T)
+
+
+def _corrected(p_fit: np.ndarray, bias: np.ndarray, free) -> np.ndarray:
+    """``p_fit - bias``, the damping parameters kept at or above zero (their physical bound)."""
+    out = p_fit - bias
+    for name in ("delta1", "delta2", "eta", "mu"):
+        i = PARAMETER_NAMES.index(name)
+        out[i] = max(out[i], 0.0)
+    return out
 
 
 def _derived_covariance(p: NondimensionalParameters, cov_p: np.ndarray) -> np.ndarray:

@@ -20,6 +20,7 @@ for the accuracy report.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 from typing import Callable
@@ -28,6 +29,7 @@ import numpy as np
 import pandas as pd
 
 from pendulum_rig import DataError, Rig, Trial, angle_in_plane
+from pendulum_rig.manifest import reference_angle as _reference_channel
 from pendulum_rig.atomic import write_text_atomic
 
 from .estimator import DEFAULT_HORIZON, EstimateResult, MHEOptions, MovingHorizonEstimator, smooth
@@ -36,7 +38,7 @@ from .rig import initial_prior, lowpass_states, slider_states
 from .system import StateSpaceModel, rig_model
 
 __all__ = ["estimate", "METHODS", "reference_angle", "slider_marker_name", "write_estimate", "CSV_COLUMNS",
-           "estimator_model"]
+           "estimator_model", "in_output_convention"]
 
 METHODS = ("mhe", "smoother", "ekf", "ukf", "geometric", "naive", "lowpass")
 #: Columns of estimate.csv.
@@ -106,8 +108,20 @@ def estimate(trial: Trial, calibration, *, method: str = "mhe", rig: Rig | None 
     Returns
     -------
     EstimateResult
-        One row per frame, gaps included; time along axis 0.
+        One row per frame, gaps included; time along axis 0. Theta is in the
+        calibration's output convention (:func:`in_output_convention`: the
+        reference channel's sign and zero when the calibration has one).
     """
+    res = _estimate(trial, calibration, method=method, rig=rig, marker=marker, horizon=horizon, options=options,
+                    q=q, estimator=estimator, model=model, progress=progress)
+    return in_output_convention(res, calibration)
+
+
+def _estimate(trial: Trial, calibration, *, method: str = "mhe", rig: Rig | None = None, marker: str | None = None,
+              horizon: int = DEFAULT_HORIZON, options: MHEOptions | None = None, q=None,
+              estimator: MovingHorizonEstimator | None = None, model: StateSpaceModel | None = None,
+              progress: Callable[[str], None] | None = None) -> EstimateResult:
+    """:func:`estimate` in the model's convention (theta 0 at the downward vertical)."""
     if method not in METHODS:
         raise DataError(None, "method", f"one of {METHODS}", repr(method))
     name = slider_marker_name(trial, calibration, rig, marker)
@@ -152,23 +166,42 @@ def estimate(trial: Trial, calibration, *, method: str = "mhe", rig: Rig | None 
 
 
 def reference_angle(trial: Trial, calibration, rig: Rig | None = None) -> tuple[np.ndarray, str] | None:
-    """The independent angle of a trial on its frames, rad, and what it is.
+    """The independent angle of a trial on its frames, rad, in the outputs' convention, and what it is.
 
-    The encoder (``[reference]`` of the rig manifest) aligned by the
-    calibration's sign and offset, else the angle of the pendulum marker
-    about the calibrated pivot, else None.
+    The reference channel (the rig manifest's ``[reference]``, else the one
+    recorded in the calibration) as it reads, since every estimate is in its
+    convention; else the angle of the pendulum marker about the calibrated
+    pivot, shifted by the calibration's theta offset; else None.
     """
-    if rig is not None and rig.reference_channel and rig.reference_channel in trial.analog_names:
-        t_enc, enc = rig.reference_angle(trial)
-        theta = np.interp(trial.time_s, t_enc, enc)
-        if calibration.encoder:
-            theta = (theta - calibration.encoder["offset_rad"]) / calibration.encoder["sign"]
-        return theta, "encoder"
+    channel = unit = None
+    if rig is not None and rig.reference_channel:
+        channel, unit = rig.reference_channel, rig.reference_unit or "rad"
+    elif calibration.encoder and calibration.encoder.get("channel"):
+        channel, unit = calibration.encoder["channel"], calibration.encoder.get("unit", "rad")
+    if channel is not None and channel in trial.analog_names:
+        t_enc, enc = _reference_channel(trial, channel, unit)
+        return np.interp(trial.time_s, t_enc, enc), "encoder"
     pend = calibration.markers.get("pendulum") or (rig.pendulum_marker if rig is not None else None)
     if pend and pend in trial.marker_names:
         g = calibration.geometry
-        return angle_in_plane(trial.marker(pend), np.asarray(g.pivot_mm), g.plane_normal), "pendulum marker"
+        theta = angle_in_plane(trial.marker(pend), np.asarray(g.pivot_mm), g.plane_normal)
+        return theta + calibration.theta_offset_rad, "pendulum marker"
     return None
+
+
+def in_output_convention(result: EstimateResult, calibration) -> EstimateResult:
+    """``result`` with theta shifted by the calibration's theta offset (the reference's zero).
+
+    The model's theta is 0 at the downward vertical (gravity needs it so);
+    with a reference channel in the calibration every output is in the
+    reference's convention, whose sign the calibrated geometry already carries.
+    """
+    off = calibration.theta_offset_rad
+    if off == 0.0 or "theta_rad" not in result.state_names:
+        return result
+    x = result.x.copy()
+    x[:, result.state_names.index("theta_rad")] += off
+    return dataclasses.replace(result, x=x, info={**result.info, "theta_offset_rad": off})
 
 
 def _mot_text(df: pd.DataFrame, name: str) -> str:

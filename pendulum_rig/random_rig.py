@@ -21,7 +21,9 @@ What is drawn (:class:`RigRanges`, uniform unless said otherwise):
 * the recording: frame rate, marker noise, dropout gaps, the encoder's sign
   and zero offset;
 * the trials' initial conditions (release angles of either sign, the
-  slider's initial displacement).
+  slider's initial displacement: on the horizontal rod a few millimetres
+  plus 3-8 Coulomb dead bands ``mu g / Omega_r^2``, so that even a heavily
+  damped slider swings a few half cycles, as a lab would set it up).
 
 Physical parameters follow from the nondimensional ones with a mass scale
 (the total inertia ``It``) and a split of the pendulum's first moment
@@ -188,10 +190,14 @@ def random_rig(seed: int, *, ranges: RigRanges = RigRanges(), durations_s: tuple
                                  _uniform(rng, (700, 1200))), yaw_rad=_uniform(rng, (-math.pi, math.pi)))
     th = ranges.theta0_rad
     so = ranges.slider_offset_mm
+    # Coulomb friction holds the slider on the horizontal rod anywhere within mu g / Omega_r^2 of its
+    # rest position: a lab displaces it several such dead bands, or the decay is a single half cycle
+    dead_band_mm = 1000.0 * nd.mu * _G / nd.Omega_r**2
     d_locked, d_slider, d_coupled, d_hold = durations_s
     trials = (
         TrialSpec("locked_decay", "locked", d_locked, theta0_rad=_sign(rng) * _uniform(rng, th)),
-        TrialSpec("slider_decay", "slider", d_slider, r0_offset_mm=_sign(rng) * _uniform(rng, so)),
+        TrialSpec("slider_decay", "slider", d_slider,
+                  r0_offset_mm=_sign(rng) * (_uniform(rng, so) + dead_band_mm * _uniform(rng, (3.0, 8.0)))),
         TrialSpec("coupled_decay", "coupled", d_coupled, theta0_rad=_sign(rng) * _uniform(rng, th),
                   r0_offset_mm=_sign(rng) * _uniform(rng, so) / 2),
         TrialSpec("coupled_holdout", "coupled", d_hold, theta0_rad=_sign(rng) * _uniform(rng, th),

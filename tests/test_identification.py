@@ -141,8 +141,10 @@ def test_noise_free_rig_recovers_every_parameter_to_1e4(clean_rig):
     # Data from the fit's own model: eps 1e-3 and RK4 with 8 sub-steps (synth's smooth simulator).
     # What is left is the C3D's float32 storage (~4e-5 mm rms at 1.2 m), which moves even the
     # weakest parameter (alpha) by ~1e-6. With the default 4 sub-steps the RK4 mismatch alone
-    # moves alpha by 2.6e-4 and eta by 6.5e-4 (measured), hence substeps=8 here.
-    cal = identify(read_rig(clean_rig / "rig.toml"), options=ShootingOptions(substeps=8))
+    # moves alpha by 2.6e-4 and eta by 6.5e-4 (measured), hence substeps=8 here. The data come from
+    # the smoothed model itself, so there is no smoothing bias to correct: the correction (which
+    # refits the non-smooth reference simulator's motion) is off.
+    cal = identify(read_rig(clean_rig / "rig.toml"), options=ShootingOptions(substeps=8, bias_correction=False))
     for name, true in nd.to_dict().items():
         assert getattr(cal.parameters, name) == pytest.approx(true, rel=1e-4), name
     assert np.max(np.abs(np.array(cal.geometry.pivot_mm) - truth["geometry"]["pivot_mm"])) < 1e-2
@@ -158,8 +160,9 @@ def test_priors_and_fixed_values_from_the_manifest(clean_rig, tmp_path):
     assert problem.spec.fixed["alpha"] == 0.073 and problem.spec.priors["mu"] == (0.04, 1e-6)
     sol = problem.solve()
     assert sol.parameters.alpha == 0.073
-    # a prior 1e-6 wide pins mu against the data (which say 0.0477)
-    assert sol.parameters.mu == pytest.approx(0.04, abs=2e-5)
+    # a prior 1e-6 wide pins the fit's mu against the data (which say 0.0477); the bias correction
+    # then moves the reported value by what the smoothing costs (~3e-5 here), not back to the data
+    assert sol.model_parameters.mu == pytest.approx(0.04, abs=2e-5)
 
 
 def test_parameter_on_its_bound_is_reported_without_a_variance(tmp_path):
