@@ -213,8 +213,10 @@ def _calibration_from_solution(rig: Rig, sol: ShootingSolution, problem: Shootin
     if problem.options.bias_correction and sol.bias is None and sol.success:
         warnings.append(f"the smoothed model's bias was not corrected ({sol.bias_status}): the parameters are the "
                         "smoothed model's fit and their std leave its bias out")
+    if sol.note:
+        warnings.append(sol.note)
     warnings += list(geo.notes)
-    encoder = None if geo.encoder is None else geo.encoder.to_dict()
+    encoder = _encoder_from_fit(rig, sol, geo)
     fit = FitInfo(status=sol.status, success=sol.success, iterations=sol.iterations, wall_s=wall_s,
                   trials=tuple(str(e.file) for e in rig.trials), cost=sol.cost,
                   details={"stages": list(sol.stages), "residual_rms_mm": sol.residual_rms_mm,
@@ -222,10 +224,7 @@ def _calibration_from_solution(rig: Rig, sol: ShootingSolution, problem: Shootin
                            "substeps": problem.substeps, "bias": bias, "bias_status": sol.bias_status,
                            "bias_std_fraction": share})
     model = {"normal_force": problem.options.model.normal_force, "smoothing": problem.options.model.smoothing,
-             "eps": problem.options.eps_schedule[-1], "substeps": problem.substeps}
-    if sol.bias is not None:
-        # the model's own fit is parameters + bias (the correction clipped nothing but damping at 0)
-        model["bias"] = {k: sol.model_parameters.to_dict()[k] - p.to_dict()[k] for k in PARAMETER_NAMES}
+             "eps": sol.eps, "substeps": problem.substeps}
     return Calibration(rig=rig.name,
                        markers={"pendulum": rig.pendulum_marker, "slider": rig.slider_marker},
                        method="shooting", parameters=p, std=std, derived=derived,
@@ -233,6 +232,34 @@ def _calibration_from_solution(rig: Rig, sol: ShootingSolution, problem: Shootin
                        fit=fit, g=spec.g if spec.g is not None else p.g_implied, rods=sol.rods, correlation=corr,
                        status_of=status_of, warnings=tuple(warnings), encoder=encoder, model=model,
                        trial_states=sol.states)
+
+
+def _encoder_from_fit(rig: Rig, sol: ShootingSolution, geo: GeometricCalibration) -> dict | None:
+    """The reference channel's zero offset against the joint fit's angles.
+
+    The geometric calibration aligns the reference with each frame's marker
+    angle, whose noise (marker noise over the marker's radius) leaves the
+    offset uncertain by ~1e-4 rad on a noisy rig with a short pendulum; the
+    fitted angles carry the whole model's information, so the offset is taken
+    again against them (the sign is the geometric calibration's: the fit's
+    geometry is already in the reference's sign).
+    """
+    if geo.encoder is None:
+        return None
+    diffs = []
+    for entry in rig.trials:
+        states = sol.states.get(entry.trial.name)
+        if entry.kind not in ("locked", "coupled") or states is None:
+            continue
+        t_ref, theta_ref = rig.reference_angle(entry.trial)
+        ref = np.interp(entry.trial.time_s, t_ref, theta_ref)
+        diffs.append(ref - states[:, 0])
+    if not diffs:
+        return geo.encoder.to_dict()
+    d = np.concatenate(diffs)
+    d = d[np.isfinite(d)]
+    offset = float(np.mean(d))
+    return {**geo.encoder.to_dict(), "offset_rad": offset, "rms_rad": float(np.sqrt(np.mean((d - offset) ** 2)))}
 
 
 def identify(rig: Rig, *, method: str = "shooting", options: ShootingOptions = ShootingOptions(),

@@ -36,7 +36,7 @@ def plot_fit(rig: Rig, calibration: Calibration, folder: str | Path) -> list[Pat
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     geo = GeometricCalibration(geometry=calibration.geometry, rods=calibration.rods,
-                               L_m=calibration.model_parameters.L, marker_sigma_mm=calibration.marker_sigma_mm)
+                               L_m=calibration.parameters.L, marker_sigma_mm=calibration.marker_sigma_mm)
     written = []
     for entry in rig.trials:
         name = entry.trial.name
@@ -52,14 +52,14 @@ def plot_fit(rig: Rig, calibration: Calibration, folder: str | Path) -> list[Pat
             channels.append(("slider (rod)", entry.trial.marker(rig.slider_marker), rod.marker(X[:, 0])))
             panels = [("x [mm]", 1000 * meas[:, 0], 1000 * X[:, 0])]
         else:
-            r = X[:, 2] if entry.kind == "coupled" else np.full(t.size, calibration.model_parameters.L)
+            r = X[:, 2] if entry.kind == "coupled" else np.full(t.size, calibration.parameters.L)
             if rig.pendulum_marker in entry.trial.markers:
                 channels.append(("pendulum", entry.trial.markers[rig.pendulum_marker], g.pendulum_marker(X[:, 0])))
             if rig.slider_marker in entry.trial.markers:
                 channels.append(("slider", entry.trial.markers[rig.slider_marker], g.slider_marker(X[:, 0], r)))
             panels = [("theta [rad]", meas[:, 0], X[:, 0])]
             if entry.kind == "coupled":
-                L = calibration.model_parameters.L
+                L = calibration.parameters.L
                 panels.append(("r - L [mm]", 1000 * (meas[:, 2] - L), 1000 * (X[:, 2] - L)))
         fig, axes = _figure(len(panels) + 1)
         for ax, (label, m, f) in zip(axes, panels):

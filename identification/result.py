@@ -102,8 +102,7 @@ class Calibration:
         reference's sign, so estimates add ``c`` (:attr:`theta_offset_rad`).
     model : dict
         The smoothed model the estimators run: friction form, smoothing,
-        ``eps``, RK4 sub-steps and, when the bias correction ran, its
-        ``bias`` per parameter (:attr:`model_parameters`).
+        ``eps`` and RK4 sub-steps.
     markers : dict
         ``{"pendulum": name, "slider": name}`` as in the rig manifest.
     process_noise : dict
@@ -133,26 +132,6 @@ class Calibration:
     markers: dict = field(default_factory=dict)
     process_noise: dict = field(default_factory=dict)
     trial_states: dict = field(default_factory=dict, repr=False, compare=False)
-
-    @property
-    def model_parameters(self) -> NondimensionalParameters:
-        """The parameters the smoothed model reproduces the data best with: what the estimators use.
-
-        ``parameters`` are corrected for the smoothed model's bias (they
-        describe the rig); the smoothed model itself fits the data best with
-        ``parameters + model["bias"]``, and the estimators, which run that
-        model, use those. Without a recorded bias, :attr:`parameters`.
-        """
-        bias = (self.model or {}).get("bias")
-        if not bias:
-            return self.parameters
-        try:
-            values = {k: getattr(self.parameters, k) + float(bias.get(k, 0.0)) for k in PARAMETER_NAMES}
-        except (AttributeError, TypeError, ValueError):
-            raise DataError(None, "model.bias", "a number per parameter", repr(bias)) from None
-        for k in ("delta1", "delta2", "eta", "mu"):
-            values[k] = max(values[k], 0.0)
-        return NondimensionalParameters(**values)
 
     @property
     def theta_offset_rad(self) -> float:
@@ -286,10 +265,6 @@ def read_calibration(path: str | Path) -> Calibration:
         encoder=encoder, model=d.get("model", {}), markers=d.get("markers", {}),
         process_noise=_process_noise(path, d["noise"]),
     )
-    try:
-        cal.model_parameters  # validated here, where the file is known
-    except DataError as exc:
-        raise DataError(path, exc.field, exc.expected, exc.found) from None
     return cal
 
 

@@ -39,6 +39,7 @@ with no variance.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -98,9 +99,16 @@ class ShootingOptions:
         the step inside the slider's period and the smoothed friction's
         stiffness at the last ``eps``).
     eps_schedule : tuple of float
-        Friction smoothing widths, solved in order, each warm-started from the previous.
+        Friction smoothing widths, solved in order, each warm-started from the
+        previous. When a later stage does not converge (the sharpest smoothing
+        can stall IPOPT on a long-stuck slider), the fit degrades to the last
+        stage that did, says so, and the bias correction covers the larger
+        smoothing; only a failed first stage is a failure.
     max_iter : int
-        IPOPT iterations per stage.
+        IPOPT iterations of the first stage.
+    stage_max_iter : int
+        IPOPT iterations of each later, warm-started stage and of the bias
+        refit (they converge in 10-25; one that has not by then is cycling).
     tol : float
         IPOPT tolerance.
     model : ModelOptions
@@ -125,8 +133,9 @@ class ShootingOptions:
 
     hessian: str = "gauss-newton"
     substeps: int | None = None
-    eps_schedule: tuple = (1e-2, 1e-3)
+    eps_schedule: tuple = (1e-2, 3e-3, 1e-3)
     max_iter: int = 200
+    stage_max_iter: int = 60
     tol: float = 1e-8
     model: ModelOptions = ModelOptions()
     compile: bool = True
@@ -246,9 +255,13 @@ class ShootingSolution:
 
     ``parameters`` are corrected for the smoothed model's bias when the bias
     correction ran (``bias``: the bias in :data:`PARAMETER_NAMES` order,
-    ``model_parameters``: the smoothed model's own best fit, which the
-    estimators, running the same smoothed model, use); otherwise
-    ``parameters`` is that fit and ``bias`` is None.
+    ``model_parameters``: the smoothed model's own best fit, before the
+    correction); otherwise ``parameters`` is that fit and ``bias`` is None.
+    ``geometry`` and ``rods`` are corrected likewise (``geometry_bias`` in
+    :data:`GEOMETRY_NAMES` order). The estimators run the smoothed model with
+    the corrected values: on randomised rigs their theta is as accurate as
+    with the uncorrected fit, or more (the geometry's correction matters most:
+    a pivot biased 0.3 mm along the rod costs a heavy-friction rig 0.005 deg).
     """
 
     parameters: NondimensionalParameters
@@ -271,7 +284,10 @@ class ShootingSolution:
     n_observations: int
     model_parameters: NondimensionalParameters | None = None
     bias: np.ndarray | None = None
+    geometry_bias: np.ndarray | None = None
     bias_status: str = ""
+    eps: float = float("nan")
+    note: str = ""
 
 
 class _Progress(ca.Callback):
@@ -282,6 +298,7 @@ class _Progress(ca.Callback):
         self.nx, self.ng, self.npar = nx, ng, npar
         self.report = report
         self.iteration = 0
+        self.limit = None  # stop IPOPT after this many iterations of the current stage
         self.last = (float("nan"), float("nan"))
         self.stage = ""
         self.construct("progress", {})
@@ -318,7 +335,8 @@ class _Progress(ca.Callback):
         if self.report is not None:
             self.report(f"  {self.stage} iter {self.iteration:4d}  cost {f:14.6e}  infeasibility {inf:9.2e}")
         self.iteration += 1
-        return [0]
+        # a non-zero return asks IPOPT to stop (status User_Requested_Stop)
+        return [1 if self.limit is not None and self.iteration > self.limit else 0]
 
 
 def _dm_to_scipy(m: ca.DM) -> sp.csc_matrix:
@@ -598,25 +616,41 @@ class ShootingProblem:
         Raises
         ------
         SolverError
-            When a stage ends without convergence (``raise_on_failure``).
+            When the first stage ends without convergence (``raise_on_failure``; a later
+            stage that fails degrades the fit to the last one that converged).
         """
         lbx, ubx = self._bounds()
         t0 = time.perf_counter()
         self._progress.report = progress
         x, lam, pvals, n_obs, stages, status, success, total_iter, cost = self._continuation(
-            self._initial_vector(), None, self.options.eps_schedule, None, lbx, ubx, raise_on_failure)
-        bias = model_p = None
+            self._initial_vector(), None, self.options.eps_schedule, None, lbx, ubx, False)
+        done = [st for st in stages if "parameters" in st]
+        note = ""
+        if not success and done:
+            # degrade: keep the last stage that converged (x, pvals and the status are its own)
+            failed = stages[len(done)]
+            last = done[-1]
+            note = (f"eps = {failed['eps']:g} did not converge ({failed['status']}): the fit stays at eps = "
+                    f"{last['eps']:g}")
+            status, success, cost = last["status"], True, last["cost"]
+            pvals, n_obs = self._data_vector(last["eps"])
+        if not success:
+            if raise_on_failure:
+                raise SolverError(status, total_iter, self._progress.last[0], self._progress.last[1],
+                                  stage=f"eps = {stages[-1]['eps']:g}")
+        eps = done[-1]["eps"] if done else self.options.eps_schedule[0]
+        bias = None
         bias_status = "not run"
         if success and self.options.bias_correction:
-            bias, bias_status, it = self._bias(x, lbx, ubx)
+            bias, bias_status, it = self._bias(x, lbx, ubx, eps)
             total_iter += it
-            stages.append({"eps": self.options.eps_schedule[-1], "status": bias_status, "iterations": it,
-                           "stage": "bias"})
+            stages.append({"eps": eps, "status": bias_status, "iterations": it, "stage": "bias"})
         wall = time.perf_counter() - t0
-        return self._solution(x, pvals, n_obs, lbx, ubx, status, success, total_iter, cost, wall, stages,
-                              uncertainty, bias, bias_status)
+        sol = self._solution(x, pvals, n_obs, lbx, ubx, status, success, total_iter, cost, wall, stages,
+                             uncertainty, bias, bias_status)
+        return dataclasses.replace(sol, eps=eps, note=note)
 
-    def _continuation(self, x, lam, schedule, markers, lbx, ubx, raise_on_failure, label="eps"):
+    def _continuation(self, x, lam, schedule, markers, lbx, ubx, label="eps"):
         """Solve at each ``eps`` of ``schedule`` in turn, warm-starting each from the last."""
         stages, total_iter = [], 0
         status, success, cost = "", False, float("nan")
@@ -625,6 +659,7 @@ class ShootingProblem:
             pvals, n_obs = self._data_vector(eps, markers)
             self._progress.iteration = 0
             self._progress.stage = f"{label}={eps:.0e}"
+            self._progress.limit = None if lam is None and markers is None else self.options.stage_max_iter
             args = dict(x0=x, p=pvals, lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0)
             if lam is not None:
                 args.update(lam_x0=lam[0], lam_g0=lam[1])
@@ -633,6 +668,8 @@ class ShootingProblem:
             t_stage = time.perf_counter() - t_stage
             st = self.solver.stats()
             status = st["return_status"]
+            if status == "User_Requested_Stop":  # our own iteration cap of a warm-started stage
+                status = f"Maximum_Iterations_Exceeded (stage cap {self._progress.limit})"
             success = bool(st["success"]) or status == "Solved_To_Acceptable_Level"
             iters = int(st["iter_count"])
             total_iter += iters
@@ -640,9 +677,6 @@ class ShootingProblem:
             stages.append({"eps": eps, "status": status, "iterations": iters, "cost": cost,
                            "wall_s": t_stage})  # own clock: CasADi records no t_wall_total with print_time off
             if not success:
-                if raise_on_failure:
-                    raise SolverError(status, total_iter, self._progress.last[0], self._progress.last[1],
-                                      stage=f"eps = {eps:g}")
                 break
             x = np.asarray(sol["x"]).ravel()
             lam = (np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel())
@@ -675,20 +709,26 @@ class ShootingProblem:
                 markers[(t.name, key)] = pos
         return states, markers
 
-    def _bias(self, x: np.ndarray, lbx, ubx) -> tuple[np.ndarray | None, str, int]:
-        """The smoothed model's bias at the fit ``x`` (see :meth:`solve`): ``(b, status, iterations)``."""
-        p_hat = np.asarray(self._unpack(np.clip(x, lbx, ubx))[0]).ravel()
+    def _bias(self, x: np.ndarray, lbx, ubx, eps: float) -> tuple[list | None, str, int]:
+        """The smoothed model's bias at the fit ``x`` (see :meth:`solve`): ``(b, status, iterations)``.
+
+        ``b`` is a list like :meth:`_unpack`'s outputs: the parameters' bias
+        (:data:`PARAMETER_NAMES` order), the swing-plane geometry's
+        (:data:`GEOMETRY_NAMES` order) and each rod's.
+        """
+        x = np.clip(x, lbx, ubx)  # IPOPT's bound relaxation can leave a damping at -1e-10
+        fit = [np.asarray(v).ravel() for v in self._unpack(x)]
         try:
             states, markers = self._reference_motion(x)
         except (RuntimeError, DataError) as exc:
             return None, f"reference simulation failed: {str(exc).splitlines()[0]}", 0
         start = self._initial_vector(head=x[:self.n_head], states=states)
-        xb, _, _, _, _, status, ok, iters, _ = self._continuation(
-            start, None, self.options.eps_schedule[-1:], markers, lbx, ubx, False, label="bias eps")
+        xb, _, _, _, _, status, ok, iters, _ = self._continuation(start, None, (eps,), markers, lbx, ubx,
+                                                                  label="bias eps")
         if not ok:
             return None, f"refit of the reference motion: {status}", iters
-        p_sim = np.asarray(self._unpack(np.clip(xb, lbx, ubx))[0]).ravel()
-        return p_sim - p_hat, status, iters
+        sim = [np.asarray(v).ravel() for v in self._unpack(np.clip(xb, lbx, ubx))]
+        return [b - a for a, b in zip(fit, sim)], status, iters
 
     def _solution(self, x, pvals, n_obs, lbx, ubx, status, success, iters, cost, wall, stages, uncertainty,
                   bias=None, bias_status=""):
@@ -697,15 +737,19 @@ class ShootingProblem:
         out = self._unpack(x)
         p_fit = np.asarray(out[0]).ravel()
         p = model_p = NondimensionalParameters.from_vector(p_fit)
+        g_fit = np.asarray(out[1]).ravel()
+        rod_fit = [np.asarray(v).ravel() for v in out[2:]]
         if bias is not None:
             try:
-                p = NondimensionalParameters.from_vector(_corrected(p_fit, bias, self.free))
+                p = NondimensionalParameters.from_vector(_corrected(p_fit, bias[0], self.free))
+                # the geometry is kinematics, not model: its corrected value is what the estimators use
+                g_fit = g_fit - bias[1]
+                rod_fit = [r - b for r, b in zip(rod_fit, bias[2:])]
             except DataError as exc:
                 bias, bias_status = None, f"correction left the valid range ({exc.field}): not applied"
-        geometry = Geometry.from_vector(np.asarray(out[1]).ravel()) if any(
-            lay["trial"].kind != "slider" for lay in self.layout) else None
-        rods = {name: RodGeometry(origin_mm=tuple(np.asarray(v).ravel()[:3]), yaw_rad=float(np.asarray(v).ravel()[3]))
-                for name, v in zip(self._rod_names, out[2:])}
+        geometry = Geometry.from_vector(g_fit) if any(lay["trial"].kind != "slider" for lay in self.layout) else None
+        rods = {name: RodGeometry(origin_mm=tuple(v[:3]), yaw_rad=float(v[3])) for name, v in zip(self._rod_names,
+                                                                                                 rod_fit)}
         states, k = {}, self.n_head
         for lay in self.layout:
             n = lay["nx"] * lay["N"]
@@ -747,8 +791,9 @@ class ShootingProblem:
                                 success=success, iterations=iters, cost=cost, wall_s=wall, stages=tuple(stages),
                                 cov_params=cov_p, cov_derived=cov_d, free_names=self.free, correlation=corr,
                                 sigma_mm=sigma_mm, at_bounds=at_bounds, residual_rms_mm=res_rms,
-                                n_observations=n_obs, model_parameters=model_p, bias=bias,
-                                bias_status=bias_status)
+                                n_observations=n_obs, model_parameters=model_p,
+                                bias=None if bias is None else bias[0],
+                                geometry_bias=None if bias is None else bias[1], bias_status=bias_status)
 
     def _covariance(self, J: sp.csc_matrix, A: sp.csc_matrix, s2: float, held: list[int]) -> np.ndarray | None:
         """Covariance of the free parameters by eliminating the shooting nodes.

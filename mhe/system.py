@@ -219,8 +219,7 @@ def rig_model(calibration, *, q, substeps: int = 4, eps: float | None = None,
     if eps is None:
         eps = float(opts.get("eps", 1e-3))
     step, output = _rig_functions(int(substeps), normal_force, smoothing)
-    # the smoothed model's own fit: the same model the estimators run (Calibration.model_parameters)
-    p = np.concatenate([calibration.model_parameters.to_vector(), calibration.geometry.to_vector(), [eps]])
+    p = np.concatenate([calibration.parameters.to_vector(), calibration.geometry.to_vector(), [eps]])
     sigma = np.full(3, calibration.marker_sigma_mm)
     return StateSpaceModel(step=step, output=output, p=p, q=np.asarray(q, dtype=float), sigma=sigma,
                            state_names=("theta_rad", "theta_dot_rad_s", "r_m", "r_dot_m_s"),

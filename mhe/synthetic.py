@@ -1,0 +1,217 @@
+"""One synthetic rig end to end, scored against its truth: simulate, identify, estimate.
+
+:func:`run_synthetic` takes a drawn rig (:func:`pendulum_rig.random_rig.random_rig`),
+writes it as a lab would (C3D from the non-smooth reference simulator, marker
+noise, dropouts, an encoder channel), identifies it from its calibration
+trials exactly as ``pendulum-mhe identify`` does, estimates theta on its
+held-out log from the slider marker alone and compares everything with the
+truth:
+
+* every identified parameter against the true one, in units of its reported
+  standard deviation (the coverage of the uncertainty) and against the
+  identification tolerances (:data:`TOLERANCES`);
+* the geometry (pivot, marker offsets, ``L``) in millimetres, compared in the
+  identification's convention (the pivot in the pendulum marker's plane, the
+  slider's out-of-plane offset relative to that plane; offsets as lab vectors,
+  so the sign of theta does not matter);
+* theta against the truth expressed in the reference's convention (the
+  encoder's sign and zero, which every output follows), its RMSE and the
+  share of frames within two reported standard deviations.
+
+The randomised-rig tests and ``scripts/coverage_study.py`` are built on it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import pandas as pd
+
+from pendulum_rig import DataError, NondimensionalParameters, read_rig, read_trial, simulate_rig
+from pendulum_rig.random_rig import RandomRig
+
+__all__ = ["TOLERANCES", "SyntheticRun", "run_synthetic"]
+
+#: Identification tolerances (relative, of the quantity named) and the geometry's (mm): the
+#: identification issue's, for the noisy sample-like rig. ``zeta_theta`` and ``zeta_q`` are
+#: ``delta1 / 2`` and ``eta / (2 omega_q)``.
+TOLERANCES = {"omega_s": 1e-3, "omega_q_over_omega_theta": 5e-3, "zeta_theta": 0.10, "delta2": 0.25,
+              "zeta_q": 0.25, "mu": 0.20}
+GEOMETRY_TOLERANCE_MM = 0.5
+#: Absolute floors of the relative tolerances where the truth is near zero (mu = 0 is in the ranges).
+_ABS_FLOOR = {"mu": 2e-3, "delta2": 1e-4, "zeta_q": 1e-4, "zeta_theta": 1e-5}
+
+
+@dataclass(frozen=True)
+class SyntheticRun:
+    """Everything one synthetic rig gave, scored against its truth.
+
+    Attributes
+    ----------
+    seed : int
+    rig : dict
+        What was drawn: frequency ratio, mu, damping ratios, L, rate, noise, yaw,
+        marker offsets, encoder sign.
+    error : str
+        Empty when every step ran; else the step and its one-line error.
+    parameters : pandas.DataFrame
+        One row per parameter and derived quantity: ``truth``, ``value``,
+        ``std``, ``z`` (error in std), ``rel_error``, ``tolerance``, ``within``
+        (the tolerance, or a loose parameter the calibration says is loose:
+        its std above the tolerance and the truth within 3 std), ``status``.
+    geometry_mm : dict
+        Errors of the pivot, offsets and ``L`` (mm).
+    theta_rmse_deg, theta_max_deg : float
+        MHE's theta against the truth in the reference's convention.
+    theta_within_2std : float
+        Share of frames with ``|error| <= 2 theta_std``.
+    wall_s : dict
+        Seconds per step (simulate, identify, process noise, estimate).
+    warnings : tuple of str
+        The calibration's warnings.
+    """
+
+    seed: int
+    rig: dict
+    error: str = ""
+    parameters: pd.DataFrame = field(default_factory=pd.DataFrame, repr=False)
+    geometry_mm: dict = field(default_factory=dict)
+    theta_rmse_deg: float = float("nan")
+    theta_max_deg: float = float("nan")
+    theta_within_2std: float = float("nan")
+    wall_s: dict = field(default_factory=dict)
+    warnings: tuple = ()
+
+    @property
+    def ok(self) -> bool:
+        return not self.error
+
+    def to_frame(self) -> pd.DataFrame:
+        """The parameter table with the seed and the rig's description on every row."""
+        df = self.parameters.copy()
+        df.insert(0, "seed", self.seed)
+        for k, v in self.rig.items():
+            df[k] = v
+        return df
+
+
+def _describe(rr: RandomRig) -> dict:
+    nd, o, g = rr.nondimensional, rr.options, rr.options.geometry
+    return {"ratio": nd.omega_q_over_omega_theta, "mu_true": nd.mu, "zeta_theta_true": nd.zeta_theta,
+            "zeta_q_true": nd.zeta_q, "L_m": nd.L, "rate_hz": o.rate_hz, "noise_mm": o.noise_mm,
+            "yaw_deg": math.degrees(g.yaw_rad) % 360, "lateral_mm": g.slider_lateral_mm,
+            "slider_out_mm": g.slider_out_of_plane_mm, "pendulum_out_mm": g.pendulum_out_of_plane_mm,
+            "encoder_sign": o.encoder_sign, "gaps": o.gaps_per_marker}
+
+
+def _parameter_table(cal, truth: NondimensionalParameters) -> pd.DataFrame:
+    rows = []
+    values = {**cal.parameters.to_dict(), **cal.derived}
+    stds = {**cal.std, **cal.derived_std}
+    true = {**truth.to_dict(), **truth.derived()}
+    for name, tv in true.items():
+        v, s = values[name], stds.get(name)
+        s = float(s) if s is not None else float("nan")
+        err = v - tv
+        tol = TOLERANCES.get(name)
+        rel = err / tv if tv else float("nan")
+        within = None
+        if tol is not None:
+            band = max(tol * abs(tv), _ABS_FLOOR.get(name, 0.0))
+            within = bool(abs(err) <= band)
+            if not within and math.isfinite(s) and s > band:
+                # loose by the calibration's own account: honest if the truth is within its 3 std
+                within = bool(abs(err) <= 3 * s)
+        rows.append({"name": name, "truth": tv, "value": v, "std": s, "z": err / s if s > 0 else float("nan"),
+                     "rel_error": rel, "tolerance": tol, "within": within,
+                     "status": cal.status_of.get(name, "derived")})
+    return pd.DataFrame(rows)
+
+
+def _geometry_errors(cal, rr: RandomRig) -> dict:
+    gt, gc = rr.options.geometry, cal.geometry
+    n_t = gt.plane_normal
+    # the identification's convention: the pivot in the pendulum marker's plane
+    pivot_t = np.asarray(gt.pivot_mm) + gt.pendulum_out_of_plane_mm * n_t
+    out_t = (gt.slider_out_of_plane_mm - gt.pendulum_out_of_plane_mm) * n_t
+    out_c = (gc.slider_out_of_plane_mm - gc.pendulum_out_of_plane_mm) * gc.plane_normal
+    return {"pivot_mm": float(np.max(np.abs(np.asarray(gc.pivot_mm) - pivot_t))),
+            "slider_lateral_mm": float(np.max(np.abs(gc.slider_lateral_mm * gc.plane_u
+                                                     - gt.slider_lateral_mm * gt.plane_u))),
+            "slider_out_of_plane_mm": float(np.max(np.abs(out_c - out_t))),
+            "pendulum_along_mm": abs(gc.pendulum_along_mm - gt.pendulum_along_mm),
+            "L_mm": 1000.0 * abs(cal.parameters.L - rr.nondimensional.L)}
+
+
+def run_synthetic(rr: RandomRig, folder: str | Path, *, estimate_method: str = "mhe",
+                  identify_options=None, progress: Callable[[str], None] | None = None) -> SyntheticRun:
+    """Simulate, identify and estimate one drawn rig, and score it against its truth.
+
+    Parameters
+    ----------
+    rr : RandomRig
+        The rig (:func:`pendulum_rig.random_rig.random_rig`); its options must
+        hold a held-out trial named ``coupled_holdout``.
+    folder : str or Path
+        Where the rig's files are written.
+    estimate_method : str, default "mhe"
+        Method of :func:`mhe.estimate` run on the held-out log.
+    identify_options : identification.ShootingOptions, optional
+    progress : callable, optional
+        One line per step.
+
+    Returns
+    -------
+    SyntheticRun
+        Never raises for a failed step: its error is in ``error``.
+    """
+    from identification import ShootingOptions, SolverError, identify
+
+    from .estimate import estimate
+    from .noise import process_noise
+
+    say = progress or (lambda line: None)
+    folder = Path(folder)
+    desc = _describe(rr)
+    walls = {}
+    t0 = time.perf_counter()
+    simulate_rig(rr.params, folder, options=rr.options)
+    walls["simulate"] = time.perf_counter() - t0
+    step = "identify"
+    try:
+        rig = read_rig(folder / "rig.toml")
+        t0 = time.perf_counter()
+        cal = identify(rig, options=identify_options or ShootingOptions())
+        walls["identify"] = time.perf_counter() - t0
+        step = "process noise"
+        t0 = time.perf_counter()
+        cal = process_noise(cal, rig)
+        walls["process_noise"] = time.perf_counter() - t0
+        say(f"seed {rr.seed}: identified in {walls['identify']:.1f} s")
+        step = "estimate"
+        t0 = time.perf_counter()
+        log = read_trial(folder / "coupled_holdout.c3d")
+        res = estimate(log, cal, method=estimate_method, rig=rig)
+        walls["estimate"] = time.perf_counter() - t0
+    except (DataError, SolverError, RuntimeError) as exc:
+        return SyntheticRun(seed=rr.seed, rig=desc, error=f"{step}: {str(exc).splitlines()[0]}", wall_s=walls)
+    truth = json.loads((folder / "truth.json").read_text())
+    states = pd.read_csv(folder / "truth" / "coupled_holdout_states.csv.gz")
+    sign, offset = truth["encoder"]["sign"], truth["encoder"]["offset_rad"]
+    theta_ref = sign * states["theta_rad"].to_numpy() + offset
+    err = res["theta_rad"] - theta_ref
+    std = res.std("theta_rad")
+    ok = np.isfinite(err)
+    within = np.abs(err[ok & np.isfinite(std)]) <= 2 * std[ok & np.isfinite(std)]
+    return SyntheticRun(seed=rr.seed, rig=desc, parameters=_parameter_table(cal, rr.nondimensional),
+                        geometry_mm=_geometry_errors(cal, rr),
+                        theta_rmse_deg=float(np.degrees(np.sqrt(np.mean(err[ok] ** 2)))),
+                        theta_max_deg=float(np.degrees(np.max(np.abs(err[ok])))),
+                        theta_within_2std=float(np.mean(within)) if within.size else float("nan"),
+                        wall_s=walls, warnings=tuple(cal.warnings))
