@@ -70,10 +70,12 @@ class WindowOptions:
     Attributes
     ----------
     solver : {"gauss-newton", "ipopt", "sqpmethod", "rti"}
-    loss : {"quadratic", "huber"}
+    loss : {"quadratic", "huber"}, default "quadratic"
         Measurement loss; ``huber`` is the pseudo-Huber loss of each frame's
         normalised residual norm, quadratic inside ``huber_delta`` and linear
-        outside.
+        outside (the Gauss-Newton solvers use its exact curvature, see
+        :meth:`WindowProblem._huber_gauss_newton`); ``quadratic`` is the
+        Gaussian one (on a linear model the MHE is then the Kalman filter).
     huber_delta : float, default 3.0
         Huber threshold in units of the marker noise (a 3-sigma frame is
         still fully trusted).
@@ -187,12 +189,13 @@ class WindowProblem:
         g = ca.vec((Xn - X[:, 1:]) / ca.repmat(xsc, 1, N - 1))
         Hy = output.map(N)(X, pe)
         E = M * (Y - Hy) / ca.repmat(ca.DM(m.sigma), 1, N)
+        prior = X[:, 0] - xbar if not ne else ca.vertcat(X[:, 0] - xbar, psc * T)
+        self._raw = (ca.vertcat(S @ prior, ca.vec(V)), E)   # for the Gauss-Newton step of the Huber loss
         if o.loss == "huber":
             # pseudo-Huber as a residual: r = e sqrt(2 / (sqrt(1 + |e|^2/d^2) + 1)) gives
             # 1/2 |r|^2 = d^2 (sqrt(1 + |e|^2/d^2) - 1): smooth, |e|^2/2 near 0, ~ d |e| far out
             scale = ca.sqrt(2.0 / (ca.sqrt(1.0 + ca.sum1(E * E) / o.huber_delta**2) + 1.0))
             E = E * ca.repmat(scale, ny, 1)
-        prior = X[:, 0] - xbar if not ne else ca.vertcat(X[:, 0] - xbar, psc * T)
         e = ca.vertcat(S @ prior, ca.vec(V), ca.vec(E))
         w = ca.vertcat(ca.vec(Z), ca.vec(V), T)
         P = ca.vertcat(ca.vec(Y), ca.vec(M), ca.vec(DT), ca.vec(xref), xsc, psc, xbar, ca.vec(S), p, ca.vec(wsd))
@@ -248,12 +251,58 @@ class WindowProblem:
         # [J'J A'; A 0] [dw; lam] = [-J'e; -g], solved by CasADi's sparse QR: one
         # Function call per sample (the model kernels inside are compiled C).
         A = ca.jacobian(g, w)
-        K = ca.blockcat([[J.T @ J, A.T], [A, ca.MX(self.ng, self.ng)]])
-        rhs = ca.vertcat(-J.T @ e, -g)
+        if self.options.loss == "huber":
+            H, grad = self._huber_gauss_newton(w)
+        else:
+            H, grad = J.T @ J, J.T @ e
+        K = ca.blockcat([[H, A.T], [A, ca.MX(self.ng, self.ng)]])
+        rhs = ca.vertcat(-grad, -g)
         sol = ca.solve(K, rhs, "qr")
         dw = sol[: self.nV]
         self._rti = ca.Function("gn_step", [w, P], [w + dw, -sol[self.nV:], ca.norm_inf(dw)],
                                 ["w", "P"], ["w_next", "lam_g", "step_inf"])
+
+    def _huber_gauss_newton(self, w):
+        """Generalised Gauss-Newton Hessian and gradient of the pseudo-Huber window cost.
+
+        The Gauss-Newton step on the pseudo-Huber residual ``r = e sqrt(2 / (sqrt(1 + |e|^2/d^2) + 1))``
+        neglects the curvature of ``r(e)``, which is not small at noise-level residuals: it
+        converged linearly (3.7 steps a window on the sample log, against 2.2 with the
+        quadratic loss: 0.93 against 0.58 ms a frame). Here the loss is differentiated exactly
+        and only the model is linearised (generalised Gauss-Newton): per frame
+        ``grad rho = wt e`` and ``hess rho = wt (I - (1 - wt^2) u u^T)`` (``u = e/|e|``,
+        ``wt = 1/sqrt(1 + |e|^2/d^2)``, positive definite: eigenvalues ``wt`` and ``wt^3``), whose
+        square root ``sqrt(wt) (I - (1 - wt) u u^T)`` scales the frame's Jacobian rows. The
+        gradient is that of the same objective, so the stationary point (the estimate) is the
+        same; the steps converge as in the quadratic case. IPOPT and sqpmethod keep the
+        Gauss-Newton Hessian of ``r``.
+
+        Returns ``(H, grad)``: the Hessian approximation (nV, nV) and gradient (nV,) in ``w``.
+        """
+        head, E = self._raw
+        ny, N = E.shape
+        d2 = self.options.huber_delta**2
+        sq = ca.sqrt(1.0 + ca.sum1(E * E) / d2)                # 1 x N
+        wt = 1.0 / sq
+        # (1 - wt) u u^T = gam e e^T with gam = (1 - wt)/|e|^2 = wt / (d^2 (1 + sq)): no 0/0 at e = 0.
+        # Safeguard: far out the loss's curvature along e (wt^3) vanishes like |e|^-3 and a full
+        # Newton step overshoots: in the start-up windows, where every residual is large and the
+        # state still poorly known, the iteration diverged. Beyond |e| = 1.5 d a frame keeps the
+        # IRLS curvature wt along e too (gam = 0: the loss's quadratic majoriser, whose step
+        # cannot overshoot). Clean frames are inside (P(chi2_3 > 20) = 1.5e-4) and get the exact
+        # curvature; outliers carry little weight in the step either way. Measured on the sample
+        # log: 2.22 steps a window (quadratic loss: 2.24); a switch at 2 d let the real-time
+        # iteration's start-up go astray (0.0067 deg RMSE instead of 0.0022), at d it costs
+        # 2.54 steps a window.
+        n2 = ca.sum1(E * E)
+        gam = ca.if_else(n2 <= (1.5**2) * d2, wt / (d2 * (1.0 + sq)), 0.0)
+        eye = ca.DM.eye(ny)
+        root = ca.diagcat(*[ca.sqrt(wt[k]) * (eye - gam[k] * (E[:, k] @ E[:, k].T)) for k in range(N)])
+        Jh = ca.jacobian(head, w)
+        JE = ca.jacobian(ca.vec(E), w)
+        Jt = ca.vertcat(Jh, root @ JE)
+        grad = Jh.T @ head + JE.T @ ca.vec(E * ca.repmat(wt, ny, 1))
+        return Jt.T @ Jt, grad
 
     # --- packing ------------------------------------------------------------------------
     def parameter_slices(self) -> dict[str, slice]:
