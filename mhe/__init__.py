@@ -13,10 +13,19 @@
   likelihood on the calibration trials.
 * :func:`accuracy_report`, :func:`plot_accuracy`: accuracy against an
   encoder or the pendulum marker (paper Eq. 12, Figs. 6-9).
+* Per frame, an :class:`EstimateResult` names the solver status
+  (``frame_status``; :data:`CONVERGED` is written ``ok``) and marks outlier
+  measurements (``outlier``, :data:`OUTLIER_WEIGHT`); :func:`estimate`
+  raises :class:`EstimationError` when there is no usable result.
+  :func:`corrupt_marker`: seeded ghost markers, swaps and jumps for
+  robustness checks.
 """
 
+from .corrupt import CORRUPTION_KINDS, Corruption, corrupt_marker
 from .estimate import CSV_COLUMNS, METHODS, estimate, estimator_model, reference_angle, write_estimate
-from .estimator import DEFAULT_HORIZON, EstimateResult, MHEOptions, MovingHorizonEstimator, mhe, smooth
+from .estimator import (CONVERGED, DEFAULT_HORIZON, OUTLIER_FALSE_ALARM, OUTLIER_WEIGHT, EstimateResult,
+                        EstimationError, MHEOptions, MovingHorizonEstimator, mhe, nis_outliers, outlier_threshold,
+                        smooth)
 from .kalman import FilterResult, ekf, joseph_update, rts_smoother, ukf
 from .noise import process_noise
 from .report import AccuracyReport, MethodAccuracy, accuracy_report, plot_accuracy
@@ -26,7 +35,9 @@ from .window import LOSSES, SOLVERS, WindowOptions, WindowProblem
 
 __all__ = [
     "estimate", "METHODS", "CSV_COLUMNS", "estimator_model", "reference_angle", "write_estimate",
-    "MovingHorizonEstimator", "MHEOptions", "EstimateResult", "DEFAULT_HORIZON", "mhe", "smooth",
+    "MovingHorizonEstimator", "MHEOptions", "EstimateResult", "EstimationError", "DEFAULT_HORIZON", "mhe", "smooth",
+    "CONVERGED", "OUTLIER_WEIGHT", "OUTLIER_FALSE_ALARM", "outlier_threshold", "nis_outliers",
+    "corrupt_marker", "Corruption", "CORRUPTION_KINDS",
     "ekf", "ukf", "rts_smoother", "joseph_update", "FilterResult",
     "process_noise",
     "accuracy_report", "plot_accuracy", "AccuracyReport", "MethodAccuracy",

@@ -8,8 +8,22 @@ Subcommands::
     pendulum-mhe estimate TRIAL --calibration calibration.json --out estimate.csv [--method mhe|...]
     pendulum-mhe demo [--out DIR]                  # identify the sample rig, estimate its held-out trial
 
-Bad input exits with status 2 and one line naming the file, the field, what
-was expected and what was found; no traceback and no output file.
+Exit status, the same rule for every command:
+
+0
+    The result is written. Frames whose window did not converge at the
+    first attempt are named in estimate.csv's ``status`` column and counted
+    on one summary line (a usable result with a few fallbacks is a result).
+2
+    Bad input: one line naming the file, the field, what was expected and
+    what was found; nothing written.
+3
+    No usable result (the identification's fit failed, a filter diverged,
+    theta not finite on tracked frames): one line naming the solver status;
+    nothing written (``demo``: the failed method's estimate file is not
+    written, the others are, and the demo exits 3 at the end).
+130
+    Interrupted; every file is written atomically, so none is left half-written.
 """
 
 from __future__ import annotations
@@ -29,6 +43,11 @@ __all__ = ["main", "build_parser"]
 
 def _print(msg: str) -> None:
     print(msg, flush=True)
+
+
+def _error(msg: str) -> None:
+    """The one line on stderr of a failed command."""
+    print(f"pendulum-mhe: error: {msg}", file=sys.stderr, flush=True)
 
 
 def _cmd_inspect(args: argparse.Namespace) -> int:
@@ -74,7 +93,7 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     try:
         cal = identify(rig, method=args.method, options=options, plots=args.plots, progress=say)
     except SolverError as exc:
-        print(f"pendulum-mhe: error: {exc}; no calibration written", file=sys.stderr)
+        _error(f"{exc}; no calibration written")
         return 3
     cal = _with_process_noise(cal, rig, say)
     path = cal.write_json(args.out)
@@ -149,7 +168,7 @@ def _report(trial, cal, rig, results, folder, say, slider):
 
 def _cmd_estimate(args: argparse.Namespace) -> int:
     from identification import read_calibration
-    from mhe import estimate, write_estimate
+    from mhe import EstimationError, estimate, write_estimate
     from mhe.estimate import slider_marker_name
     from pendulum_rig import read_rig, read_trial
 
@@ -168,21 +187,25 @@ def _cmd_estimate(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     say(f"{args.method} on {trial.source} ({trial.n_frames} frames, {trial.duration_s:.1f} s), "
         f"slider marker {slider!r}")
-    res = estimate(trial, cal, method=args.method, rig=rig, marker=slider, options=options, progress=say)
+    try:
+        res = estimate(trial, cal, method=args.method, rig=rig, marker=slider, options=options, progress=say)
+    except EstimationError as exc:
+        _error(f"{exc}; nothing written to {args.out}")
+        return 3
     wall = time.perf_counter() - t0
     med, p95 = res.step_ms()
-    say(f"{args.method}: {wall:.2f} s" + (f", {med:.3f} ms/frame median, {p95:.3f} ms p95" if np.isfinite(med) else "")
-        + f"; status {res.status}")
+    say(f"{args.method}: {wall:.2f} s" + (f", {med:.3f} ms/frame median, {p95:.3f} ms p95" if np.isfinite(med) else ""))
     path = write_estimate(res, args.out)
+    say(res.summary())
     say(f"wrote {path}")
     if args.report is not None or rig is not None or cal.markers.get("pendulum"):
         _report(trial, cal, rig, {args.method: res}, args.report, say, slider)
-    return 0 if res.success else 3
+    return 0
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from identification import identify
-    from mhe import METHODS, MHEOptions, estimate, estimator_model, write_estimate
+    from identification import SolverError, identify
+    from mhe import METHODS, EstimationError, MHEOptions, estimate, estimator_model, write_estimate
     from pendulum_rig import read_rig, read_trial
 
     say = _print
@@ -193,7 +216,11 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     say(f"1/3 identify {rig.path} ({len(rig.trials)} calibration trials)")
     t0 = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
-    cal = identify(rig, plots=out / "identify", progress=None if args.quiet else say)
+    try:
+        cal = identify(rig, plots=out / "identify", progress=None if args.quiet else say)
+    except SolverError as exc:
+        _error(f"{exc}; no calibration and no estimates written")
+        return 3
     cal = _with_process_noise(cal, rig, say)
     cal.write_json(out / "calibration.json")
     t_identify = time.perf_counter() - t0
@@ -203,29 +230,47 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     (out / "estimates").mkdir(parents=True, exist_ok=True)
     say(f"2/3 estimate theta on {trial.source} ({trial.duration_s:.0f} s at {trial.rate_hz:g} Hz) by every method")
     results = {}
-    walls = {}
+    failed = {}
     # (IPOPT per window is in scripts/bench_mhe.py: about 3 ms a frame, too slow for a 2-minute demo)
     variants = [("mhe", "gauss-newton"), ("mhe", "rti")] + [(m, None) for m in METHODS if m != "mhe"]
     model = estimator_model(cal)
     for method, solver in variants:
         label = method if solver in (None, "gauss-newton") else f"mhe-{solver}"
+        path = out / "estimates" / f"{label}.csv"
         t0 = time.perf_counter()
         options = MHEOptions(horizon=args.horizon, solver=solver) if method == "mhe" else None
-        res = estimate(trial, cal, method=method, rig=rig, model=model, options=options)
-        walls[label] = time.perf_counter() - t0
+        try:
+            res = estimate(trial, cal, method=method, rig=rig, model=model, options=options)
+        except EstimationError as exc:
+            # no usable result: no file for it (and none left from an earlier run), no report row
+            failed[label] = exc.status
+            path.unlink(missing_ok=True)
+            say(f"   {label:14s} FAILED: {exc.status}; {path.name} not written")
+            continue
+        wall = time.perf_counter() - t0
         results[label] = res
-        write_estimate(res, out / "estimates" / f"{label}.csv")
+        write_estimate(res, path)
         med, p95 = res.step_ms()
-        say(f"   {label:14s} {walls[label]:6.2f} s" + (f"  {med:.3f} ms/frame (p95 {p95:.3f})" if np.isfinite(med) else ""))
+        say(f"   {label:14s} {wall:6.2f} s" + (f"  {med:.3f} ms/frame (p95 {p95:.3f})" if np.isfinite(med) else "")
+            + "  " + res.summary().split(": ", 1)[1])
     say("3/3 accuracy against the encoder (the estimators saw only the slider marker)")
     slider = rig.slider_marker
-    _report(trial, cal, rig, results, out / "report", say, slider)
+    if results:
+        _report(trial, cal, rig, results, out / "report", say, slider)
+    if failed:
+        _error(f"demo: {len(failed)} of {len(variants)} methods failed ("
+               + "; ".join(f"{k}: {v}" for k, v in failed.items()) + f"); the others are in {out}")
+        return 3
     say(f"demo done in {time.perf_counter() - t_all:.1f} s: calibration, estimates, report and plots in {out}")
     return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="pendulum-mhe", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="pendulum-mhe", description=__doc__.split("\n\n")[0],
+        epilog="exit status: 0 the result is written (frames whose window did not converge are named in "
+               "its status column); 2 bad input, nothing written; 3 no usable result, nothing written; "
+               "130 interrupted")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("inspect", help="validate a rig manifest or a trial and summarise it")
@@ -265,7 +310,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
     p.set_defaults(func=_cmd_identify)
 
-    from mhe.estimator import DEFAULT_HORIZON
+    from mhe.estimator import DEFAULT_HORIZON, MHEOptions
     from mhe.estimate import METHODS
     from mhe.window import LOSSES, SOLVERS
 
@@ -277,7 +322,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", choices=METHODS, default="mhe", help="estimator (default mhe)")
     p.add_argument("--horizon", type=int, default=DEFAULT_HORIZON, help=f"MHE window, samples (default {DEFAULT_HORIZON})")
     p.add_argument("--solver", choices=SOLVERS, default="gauss-newton", help="MHE solver (default gauss-newton)")
-    p.add_argument("--loss", choices=LOSSES, default="quadratic", help="measurement loss (huber for outlier frames)")
+    p.add_argument("--loss", choices=LOSSES, default=MHEOptions().loss,
+                   help=f"measurement loss of the MHE and the smoother (default {MHEOptions().loss})")
     p.add_argument("--estimate-params", default="", metavar="NAMES",
                    help="comma-separated parameters estimated jointly with the states, e.g. delta1,mu")
     p.add_argument("--marker", default=None, help="slider marker label (default from the rig or calibration)")

@@ -30,7 +30,8 @@ import pandas as pd
 from pendulum_rig import DataError, Rig, Trial, angle_in_plane
 from pendulum_rig.atomic import write_text_atomic
 
-from .estimator import DEFAULT_HORIZON, EstimateResult, MHEOptions, MovingHorizonEstimator, smooth
+from .estimator import (DEFAULT_HORIZON, EstimateResult, EstimationError, MHEOptions, MovingHorizonEstimator,
+                        nis_outliers, smooth)
 from .kalman import ekf, ukf
 from .rig import initial_prior, lowpass_states, slider_states
 from .system import StateSpaceModel, rig_model
@@ -39,8 +40,11 @@ __all__ = ["estimate", "METHODS", "reference_angle", "slider_marker_name", "writ
            "estimator_model"]
 
 METHODS = ("mhe", "smoother", "ekf", "ukf", "geometric", "naive", "lowpass")
-#: Columns of estimate.csv.
-CSV_COLUMNS = ("time_s", "theta_rad", "theta_dot_rad_s", "r_m", "r_dot_m_s", "theta_std_rad")
+#: Columns of estimate.csv (then a ``<name>_estimate`` column per parameter estimated with the
+#: states). ``status``: ``ok`` where the frame's window converged at the first attempt, else the
+#: solver's status; ``outlier``: 1 where the frame's measurement is an outlier
+#: (:data:`mhe.estimator.OUTLIER_WEIGHT`; always 0 for the geometric methods).
+CSV_COLUMNS = ("time_s", "theta_rad", "theta_dot_rad_s", "r_m", "r_dot_m_s", "theta_std_rad", "status", "outlier")
 STATE_NAMES = ("theta_rad", "theta_dot_rad_s", "r_m", "r_dot_m_s")
 
 
@@ -106,13 +110,37 @@ def estimate(trial: Trial, calibration, *, method: str = "mhe", rig: Rig | None 
     Returns
     -------
     EstimateResult
-        One row per frame, gaps included; time along axis 0.
+        One row per frame, gaps included; time along axis 0. Frames whose
+        window did not converge at the first attempt are named in
+        ``frame_status`` (the result is still returned).
+
+    Raises
+    ------
+    EstimationError
+        No usable result: a filter diverged (its status), or theta is not
+        finite on a frame where the slider marker is tracked.
+    DataError
+        Bad input.
     """
     if method not in METHODS:
         raise DataError(None, "method", f"one of {METHODS}", repr(method))
     name = slider_marker_name(trial, calibration, rig, marker)
-    t = trial.time_s
     Y = trial.marker(name)
+    try:
+        res = _run(method, trial.time_s, Y, calibration, horizon, options, q, estimator, model, progress)
+    except (RuntimeError, np.linalg.LinAlgError) as exc:
+        # a filter that diverged, a covariance that lost definiteness, a solver error: nothing
+        # usable. One line (a CasADi error is a traceback of lines, its last one says what)
+        if isinstance(exc, EstimationError):
+            raise
+        lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()] or [type(exc).__name__]
+        raise EstimationError(method, lines[-1].removeprefix(f"{method}: ")) from exc
+    res.info["marker"] = name
+    _check_usable(res, Y)
+    return res
+
+
+def _run(method, t, Y, calibration, horizon, options, q, estimator, model, progress) -> EstimateResult:
     geo = calibration.geometry
     T = t.size
     nan = np.full((T, 4), np.nan)
@@ -123,32 +151,38 @@ def estimate(trial: Trial, calibration, *, method: str = "mhe", rig: Rig | None 
         else:
             X = slider_states(t, Y, geo, corrected=(method == "geometric"))
         wall = time.perf_counter() - tic
+        # no residual, no outlier test: the outlier column stays 0
         return EstimateResult(time_s=t, x=X, x_std=nan, state_names=STATE_NAMES, method=method,
                               step_s=np.full(T, wall / T), iterations=np.zeros(T, dtype=int),
-                              status={"ok": T}, info={"marker": name})
+                              info={"outlier_test": False})
     x0, P0 = initial_prior(t, Y, geo)
     if method == "mhe" and estimator is not None:
-        res = estimator.run(t, Y, x0=x0, P0=P0, progress=progress)
-        res.info["marker"] = name
-        return res
+        return estimator.run(t, Y, x0=x0, P0=P0, progress=progress)
     if model is None:
         model = estimator_model(calibration, q=q)
     if method == "mhe":
         opts = options if options is not None else MHEOptions(horizon=horizon)
-        res = MovingHorizonEstimator(model, options=opts).run(t, Y, x0=x0, P0=P0, progress=progress)
-        res.info["marker"] = name
-        return res
+        return MovingHorizonEstimator(model, options=opts).run(t, Y, x0=x0, P0=P0, progress=progress)
     if method in ("ekf", "ukf"):
         f = ekf if method == "ekf" else ukf
         fr = f(model, t, Y, x0=x0, P0=P0, progress=progress)
         return EstimateResult(time_s=t, x=fr.x, x_std=fr.std, state_names=STATE_NAMES, method=method,
-                              step_s=fr.step_s, iterations=np.zeros(T, dtype=int), status={"ok": T},
-                              info={"marker": name, "q": model.q.tolist(), "loglik": fr.loglik})
-    # smoother: initialised by the EKF (cheap, and already close)
+                              step_s=fr.step_s, iterations=np.zeros(T, dtype=int), outlier=nis_outliers(fr.nis, Y),
+                              info={"q": model.q.tolist(), "loglik": fr.loglik})
+    # smoother: initialised by the EKF (cheap, and already close); the MHE options' loss if given
     fr = ekf(model, t, Y, x0=x0, P0=P0)
-    res = smooth(model, t, Y, x0=x0, P0=P0, initial=fr.x, progress=progress)
-    res.info["marker"] = name
-    return res
+    kw = {} if options is None else {"loss": options.loss, "huber_delta": options.huber_delta}
+    return smooth(model, t, Y, x0=x0, P0=P0, initial=fr.x, progress=progress, **kw)
+
+
+def _check_usable(res: EstimateResult, Y: np.ndarray) -> None:
+    """Raise :class:`EstimationError` when theta is not finite on a frame where the marker is tracked."""
+    tracked = np.isfinite(Y).all(axis=1)
+    bad = tracked & ~np.isfinite(res["theta_rad"])
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise EstimationError(res.method, f"theta is not finite on {int(bad.sum())} tracked frames (first at "
+                              f"t = {res.time_s[k]:.6g} s, solver status there: {res.status_names[res.frame_status[k]]})")
 
 
 def reference_angle(trial: Trial, calibration, rig: Rig | None = None) -> tuple[np.ndarray, str] | None:
@@ -177,21 +211,27 @@ def _mot_text(df: pd.DataFrame, name: str) -> str:
     out = pd.DataFrame({cols.get(c, c): df[c] for c in df.columns})
     for c in ("theta", "theta_dot", "theta_std"):
         out[c] = np.degrees(out[c])
+    # a .mot holds numbers only: the status as a code, its legend in the header (0 = ok)
+    legend = ["ok"] + sorted(set(out["status"]) - {"ok"})
+    out["status"] = out["status"].map({n: i for i, n in enumerate(legend)})
     head = (f"{name}\nversion=1\nnRows={len(out)}\nnColumns={out.shape[1]}\ninDegrees=yes\n"
-            "units: time s, theta deg, theta_dot deg/s, r m, r_dot m/s, theta_std deg\nendheader\n")
+            "units: time s, theta deg, theta_dot deg/s, r m, r_dot m/s, theta_std deg\n"
+            "status: " + "; ".join(f"{i} = {n}" for i, n in enumerate(legend)) + "\n"
+            "outlier: 1 = the frame's measurement is an outlier\nendheader\n")
     return head + out.to_csv(sep="\t", index=False, float_format="%.9g", na_rep="nan")
 
 
 def write_estimate(result: EstimateResult, path: str | Path) -> Path:
     """Write ``estimate.csv`` (columns :data:`CSV_COLUMNS`, then ``<name>_estimate`` for parameters
-    estimated with the states) or an OpenSim ``.mot`` (degrees), atomically."""
+    estimated with the states) or an OpenSim ``.mot`` (degrees; ``status`` as a code with its
+    legend in the header), atomically."""
     path = Path(path)
+    if path.suffix.lower() not in (".csv", ".mot"):
+        raise DataError(path, "suffix", "'.csv' or '.mot'", repr(path.suffix))
     full = result.to_frame()
     df = full[list(CSV_COLUMNS) + [c for c in full.columns if c.endswith("_estimate")]]
     if path.suffix.lower() == ".mot":
         write_text_atomic(path, _mot_text(df, path.stem))
-    elif path.suffix.lower() == ".csv":
-        write_text_atomic(path, df.to_csv(index=False, float_format="%.10g"))
     else:
-        raise DataError(path, "suffix", "'.csv' or '.mot'", repr(path.suffix))
+        write_text_atomic(path, df.to_csv(index=False, float_format="%.10g"))
     return path

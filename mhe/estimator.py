@@ -36,6 +36,7 @@ trajectory.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -43,6 +44,7 @@ from typing import Callable
 import numpy as np
 import pandas as pd
 from scipy.linalg.lapack import dpotrf as _potrf, dtrtri as _trtri
+from scipy.stats import chi2
 
 from pendulum_rig import DataError
 
@@ -50,7 +52,9 @@ from .kalman import FilterResult, _Frames, _Kernel, _as_matrix, _masked_update, 
 from .system import StateSpaceModel
 from .window import LOSSES, SOLVERS, WindowOptions, WindowProblem
 
-__all__ = ["MHEOptions", "MovingHorizonEstimator", "EstimateResult", "mhe", "smooth", "DEFAULT_HORIZON"]
+__all__ = ["MHEOptions", "MovingHorizonEstimator", "EstimateResult", "EstimationError", "mhe", "smooth",
+           "DEFAULT_HORIZON", "CONVERGED", "OUTLIER_WEIGHT", "OUTLIER_FALSE_ALARM", "outlier_threshold",
+           "nis_outliers"]
 
 #: Default window (samples). At 100 Hz, 20 samples are 0.2 s: two periods of
 #: the slider's resonance (9.8 Hz on the paper's rig), so the window sees the
@@ -58,6 +62,89 @@ __all__ = ["MHEOptions", "MovingHorizonEstimator", "EstimateResult", "mhe", "smo
 #: cost carries the longer history; longer windows cost time per step and buy
 #: little accuracy (see scripts/bench_mhe.py).
 DEFAULT_HORIZON = 20
+
+#: Solver statuses of a frame whose window converged at the first attempt (written ``ok`` in
+#: estimate.csv): the Gauss-Newton iteration's ``converged``, IPOPT's and sqpmethod's
+#: ``Solve_Succeeded``, IPOPT's ``Solved_To_Acceptable_Level`` (the window and smoother IPOPT
+#: are set to stop at the first acceptable iterate: their normal end), the real-time
+#: iteration's single step (by design), and the methods without a solver. Anything else
+#: (``ipopt fallback: ...``: the Gauss-Newton iteration did not converge; ``failed: ...``) is
+#: named per frame.
+CONVERGED = frozenset({"converged", "Solve_Succeeded", "Solved_To_Acceptable_Level", "rti step", "ok"})
+
+#: A frame is an outlier when the pseudo-Huber IRLS weight of its normalised residual norm,
+#: ``1 / sqrt(1 + |e|^2 / delta^2)``, is below this: the robust loss then trusts it less than
+#: half as much as a clean frame. That is ``|e|^2 > 3 delta^2`` (27 at the default delta = 3,
+#: ``|e| > 5.2``): a clean frame's ``|e|^2`` is chi-square with 3 degrees of freedom (3 marker
+#: coordinates, Gaussian noise), beyond 27 with probability 5.9e-6, about one false alarm in
+#: 170,000 frames (half an hour at 100 Hz), while a ghost marker 20 mm away at 0.15 mm noise is
+#: at ``|e| ~ 130``. The residual at the MHE's estimate is smaller than the noise itself (the
+#: estimate follows the data a little), so the real false-alarm rate is lower still.
+OUTLIER_WEIGHT = 0.5
+#: The false-alarm rate of that test on a clean 3-D frame at the default delta = 3, used to set
+#: the equivalent threshold on the filters' normalised innovation squared (:func:`nis_outliers`).
+OUTLIER_FALSE_ALARM = float(chi2.sf(3.0**2 * (1.0 / OUTLIER_WEIGHT**2 - 1.0), 3))
+
+
+def outlier_threshold(delta: float) -> float:
+    """The squared normalised residual norm ``|e|^2`` beyond which a frame is an outlier.
+
+    ``weight(e) = 1 / sqrt(1 + |e|^2 / delta^2) < OUTLIER_WEIGHT`` is
+    ``|e|^2 > delta^2 (1 / OUTLIER_WEIGHT^2 - 1) = 3 delta^2``; ``delta`` in marker-noise std.
+    """
+    return float(delta) ** 2 * (1.0 / OUTLIER_WEIGHT**2 - 1.0)
+
+
+def _residual_outliers(Y: np.ndarray, Y_hat: np.ndarray, sigma: np.ndarray, delta: float) -> np.ndarray:
+    """Frames whose normalised residual ``(y - y_hat) / sigma`` is beyond :func:`outlier_threshold`.
+
+    ``Y``, ``Y_hat`` (T, ny); NaN (missing channel, or no estimate) counts as no residual.
+    """
+    z = (Y - Y_hat) / sigma
+    n2 = np.sum(np.where(np.isfinite(z), z * z, 0.0), axis=1)
+    return n2 > outlier_threshold(delta)
+
+
+def nis_outliers(nis, Y) -> np.ndarray:
+    """Outlier frames of a Kalman filter: its normalised innovation squared beyond the chi-square
+    quantile of the MHE's false-alarm rate.
+
+    Parameters
+    ----------
+    nis : array_like, shape (T,)
+        ``FilterResult.nis`` (NaN where nothing was measured).
+    Y : array_like, shape (T, ny)
+        The measurements (NaN = missing): frame ``k``'s NIS has ``m_k`` degrees of freedom, its
+        measured channels.
+
+    Returns
+    -------
+    ndarray of bool, shape (T,)
+        ``nis_k > chi2.isf(OUTLIER_FALSE_ALARM, m_k)`` (27.0 for 3 channels). The filters do not
+        down-weight these frames; the flag shows them.
+    """
+    nis = np.asarray(nis, dtype=float)
+    m = np.isfinite(np.asarray(Y, dtype=float)).sum(axis=1)
+    limit = np.full(nis.shape, np.inf)
+    for dof in np.unique(m[m > 0]):
+        limit[m == dof] = chi2.isf(OUTLIER_FALSE_ALARM, dof)
+    return np.isfinite(nis) & (nis > limit)
+
+
+class EstimationError(RuntimeError):
+    """An estimation with no usable result (a filter diverged, theta not finite on tracked frames).
+
+    Attributes
+    ----------
+    method : str
+    status : str
+        The solver's (or filter's) status, one line.
+    """
+
+    def __init__(self, method: str, status: str):
+        self.method = method
+        self.status = status
+        super().__init__(f"{method}: {status}")
 
 
 @dataclass(frozen=True)
@@ -70,9 +157,14 @@ class MHEOptions:
         Samples per window ``N``.
     solver : {"gauss-newton", "ipopt", "sqpmethod", "rti"}
         See :mod:`mhe.window`.
-    loss : {"quadratic", "huber"}
-    huber_delta : float
-        Huber threshold, in marker-noise std.
+    loss : {"huber", "quadratic"}, default "huber"
+        Measurement loss (see :class:`mhe.window.WindowOptions`). The robust
+        loss is the default because it costs no accuracy on clean logs and
+        keeps ghost markers and swaps out of the estimate (the benchmark in
+        ``scripts/bench_loss.py``); ``quadratic`` is the Kalman-equivalent one.
+    huber_delta : float, default 3.0
+        Huber threshold, in marker-noise std; also sets the outlier test
+        (:func:`outlier_threshold`) for either loss.
     warm_start : bool, default True
         Shift the previous solution (primal and dual); False starts every
         window cold, all its nodes at the model's prediction of the previous
@@ -95,7 +187,7 @@ class MHEOptions:
 
     horizon: int = DEFAULT_HORIZON
     solver: str = "gauss-newton"
-    loss: str = "quadratic"
+    loss: str = "huber"
     huber_delta: float = 3.0
     warm_start: bool = True
     estimate: tuple = ()
@@ -145,8 +237,16 @@ class EstimateResult:
         Wall time spent on each frame (NaN for batch methods).
     iterations : ndarray, shape (T,)
         Solver iterations per frame (0 for methods without).
-    status : dict
-        Solver statuses and how many frames ended in each.
+    frame_status : ndarray of int, shape (T,), optional
+        Each frame's solver status, an index into ``status_names`` (default:
+        every frame ``status_names[0]``).
+    status_names : tuple of str
+        The statuses' legend (e.g. ``("converged", "ipopt fallback:
+        Maximum_Iterations_Exceeded")``; ``failed: ...`` when the solve did
+        not succeed). Default ``("ok",)``.
+    outlier : ndarray of bool, shape (T,), optional
+        Frames whose measurement is an outlier (see :data:`OUTLIER_WEIGHT`;
+        default none).
     info : dict
         Method details (horizon, solver, noise levels, parameters re-estimated...).
     parameters : ndarray, shape (T, n_est) or None
@@ -160,9 +260,28 @@ class EstimateResult:
     method: str
     step_s: np.ndarray
     iterations: np.ndarray
-    status: dict = field(default_factory=dict)
+    frame_status: np.ndarray | None = None
+    status_names: tuple = ("ok",)
+    outlier: np.ndarray | None = None
     info: dict = field(default_factory=dict)
     parameters: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        T = len(self.time_s)
+        names = tuple(str(n) for n in self.status_names)
+        if not names:
+            raise DataError(None, "status_names", "at least one status", "()")
+        fs = np.zeros(T, dtype=np.int16) if self.frame_status is None else np.asarray(self.frame_status)
+        if fs.shape != (T,) or not np.issubdtype(fs.dtype, np.integer) or (T and (fs.min() < 0 or
+                                                                                  fs.max() >= len(names))):
+            raise DataError(None, "frame_status", f"({T},) integer codes into {len(names)} status_names",
+                            f"shape {fs.shape}, dtype {fs.dtype}")
+        out = np.zeros(T, dtype=bool) if self.outlier is None else np.asarray(self.outlier, dtype=bool)
+        if out.shape != (T,):
+            raise DataError(None, "outlier", f"shape ({T},)", f"shape {out.shape}")
+        object.__setattr__(self, "status_names", names)
+        object.__setattr__(self, "frame_status", fs)
+        object.__setattr__(self, "outlier", out)
 
     def __getitem__(self, name: str) -> np.ndarray:
         """A state's estimate by name, e.g. ``res["theta_rad"]``."""
@@ -174,13 +293,69 @@ class EstimateResult:
         return self.x_std[:, self.state_names.index(name)]
 
     @property
+    def status(self) -> dict:
+        """Solver statuses and how many frames ended in each (those that occur)."""
+        counts = np.bincount(self.frame_status, minlength=len(self.status_names))
+        return {n: int(c) for n, c in zip(self.status_names, counts) if c}
+
+    @property
     def success(self) -> bool:
-        """True when every frame's solve succeeded."""
+        """True when every frame's solve succeeded (possibly after a fallback)."""
         return not any(k.startswith("failed") for k in self.status)
 
+    @property
+    def converged(self) -> np.ndarray:
+        """Frames whose window converged at the first attempt (status in :data:`CONVERGED`), shape (T,)."""
+        ok = np.array([n in CONVERGED for n in self.status_names])
+        return ok[self.frame_status]
+
+    @property
+    def n_outliers(self) -> int:
+        """How many frames are marked as outliers."""
+        return int(np.count_nonzero(self.outlier))
+
+    def status_text(self) -> np.ndarray:
+        """Each frame's status as written in estimate.csv: ``ok`` when converged at the first
+        attempt, else the solver's status (e.g. ``ipopt fallback: Maximum_Iterations_Exceeded``)."""
+        names = np.array(["ok" if n in CONVERGED else n for n in self.status_names], dtype=object)
+        return names[self.frame_status]
+
+    def summary(self) -> str:
+        """One line: frames, how many converged (methods with a solver), which did not, outliers;
+        e.g. ``mhe: 6001 frames, 5998 converged, 3 fell back to IPOPT (1 did not converge:
+        Maximum_Iterations_Exceeded) -- see the status column; 12 outlier frames``."""
+        T = len(self.time_s)
+        counts = self.status
+        n_ok = sum(c for n, c in counts.items() if n in CONVERGED)
+        parts = [f"{self.method}: {T} frames"]
+        if set(counts) != {"ok"}:                     # a method with a solver
+            parts.append(f"{n_ok} converged")
+        fallback = {n: c for n, c in counts.items() if n.removeprefix("failed: ").startswith("ipopt fallback: ")}
+        if fallback:
+            bad = {n.split("ipopt fallback: ", 1)[1]: c for n, c in fallback.items() if n.startswith("failed: ")}
+            text = f"{sum(fallback.values())} fell back to IPOPT"
+            if bad:
+                text += f" ({sum(bad.values())} did not converge: " + _counted(bad) + ")"
+            parts.append(text)
+        failed = {n.removeprefix("failed: "): c for n, c in counts.items()
+                  if n.startswith("failed: ") and n not in fallback}
+        if failed:
+            parts.append(f"{sum(failed.values())} did not converge: " + _counted(failed))
+        other = {n: c for n, c in counts.items() if n not in CONVERGED and n not in fallback
+                 and not n.startswith("failed: ")}
+        if other:
+            parts.append(f"{sum(other.values())} stopped short of convergence: " + _counted(other))
+        line = ", ".join(parts)
+        if n_ok < T:
+            line += " -- see the status column"
+        if self.info.get("outlier_test", True) is False:
+            return line + "; no residual, no outlier test"
+        return line + f"; {self.n_outliers} outlier frame{'' if self.n_outliers == 1 else 's'}"
+
     def to_frame(self) -> pd.DataFrame:
-        """``time_s``, the states, ``theta_std_rad`` (the rig) or ``<state>_std`` columns, and a
-        ``<name>_estimate`` column per parameter estimated with the states."""
+        """``time_s``, the states, ``theta_std_rad`` (the rig) or ``<state>_std`` columns, ``status``
+        (:meth:`status_text`), ``outlier`` (0/1), and a ``<name>_estimate`` column per parameter
+        estimated with the states."""
         d = {"time_s": self.time_s}
         for i, n in enumerate(self.state_names):
             d[n] = self.x[:, i]
@@ -189,6 +364,8 @@ class EstimateResult:
         else:
             for i, n in enumerate(self.state_names):
                 d[f"{n}_std"] = self.x_std[:, i]
+        d["status"] = self.status_text()
+        d["outlier"] = self.outlier.astype(np.int8)
         if self.parameters is not None:
             for j, n in enumerate(self.info.get("estimate", ())):
                 d[f"{n}_estimate"] = self.parameters[:, j]
@@ -200,6 +377,13 @@ class EstimateResult:
         if s.size == 0:
             return float("nan"), float("nan")
         return float(np.median(s) * 1e3), float(np.percentile(s, 95) * 1e3)
+
+
+def _counted(counts: dict) -> str:
+    """``"A"`` for one status, ``"A 2, B 1"`` for several."""
+    if len(counts) == 1:
+        return next(iter(counts))
+    return ", ".join(f"{n} {c}" for n, c in sorted(counts.items(), key=lambda kv: -kv[1]))
 
 
 # --- input checks -----------------------------------------------------------------------
@@ -220,8 +404,11 @@ def _huber_inflation(e: np.ndarray, sigma: np.ndarray, delta: float) -> float:
     ``R / weight``, so an outlier frame cannot pull the prior either.
     """
     z = e / sigma
-    n2 = float(np.sum(z[np.isfinite(z)] ** 2))
-    return float(np.sqrt(1.0 + n2 / delta**2))
+    n2 = float(z @ z)
+    if not math.isfinite(n2):                 # a missing channel (rare): drop it (3 us against 1 us)
+        z = z[np.isfinite(z)]
+        n2 = float(z @ z)
+    return math.sqrt(1.0 + n2 / (delta * delta))
 
 
 def _sqrt_information(P: np.ndarray) -> np.ndarray:
@@ -332,7 +519,9 @@ class MovingHorizonEstimator:
         out_p = np.full((T, ne), np.nan) if ne else None
         step_s = np.full(T, np.nan)
         iters = np.zeros(T, dtype=int)
-        status: dict[str, int] = {}
+        codes: dict[str, int] = {}                    # status -> its code in frame_status
+        frame_status = np.zeros(T, dtype=np.int16)
+        Y_hat = np.full((T, ny), np.nan)              # h at each frame's best-informed estimate
         P_end = P0
         A_prev = G_prev = None
         clock = time.perf_counter
@@ -372,7 +561,10 @@ class MovingHorizonEstimator:
                 wbuf[:] = 0.0                          # keep the warm start
                 lam = None
             key = st if ok else f"failed: {st}"
-            status[key] = status.get(key, 0) + 1
+            c = codes.get(key)
+            if c is None:
+                c = codes[key] = len(codes)
+            frame_status[k] = c
             iters[k] = it
             X = Xrefv + xscv * wbuf[:nz].reshape(N, nx)
             out_x[k] = X[-1]
@@ -397,7 +589,8 @@ class MovingHorizonEstimator:
                 if pad == 0:
                     # slide: the arrival cost of the next window's first frame
                     zbar, Pbar = self._arrival(Y[first], frames.index(first), zbar, Pbar, X[0], p_hat,
-                                               dt_all[first], Qd_all[first], lin, jac_p, R, eye_a, Qa, drift2)
+                                               dt_all[first], Qd_all[first], lin, jac_p, R, eye_a, Qa, drift2,
+                                               Y_hat[first])
                 # warm start of the next window: shift by one frame (same intervals, so the
                 # scaled disturbances shift unchanged); the new last node is the prediction
                 if o.warm_start:
@@ -414,10 +607,21 @@ class MovingHorizonEstimator:
                 el = clock() - t_start
                 progress(f"  {method}: frame {k + 1}/{T}, {el:.1f} s, "
                          f"median {1e3 * np.nanmedian(step_s[:k + 1]):.2f} ms/frame")
+        # Outliers, judged on each frame's best-informed residual: at the window's estimate of the
+        # frame as it left the window (recorded by the arrival update: the frame had N - 1 later
+        # frames' data behind it), and, for the frames still in the final window, at that window's
+        # estimate (X and n_real from the last iteration). The same test for either loss: with the
+        # quadratic loss the frames were not down-weighted, but the user sees them.
+        for j in range(n_real):
+            lx[:] = X[N - n_real + j]
+            lin()
+            Y_hat[T - n_real + j] = l_y
+        outlier = _residual_outliers(Y, Y_hat, m.sigma, o.huber_delta)
         info = {"horizon": N, "solver": o.solver, "loss": o.loss, "q": m.q.tolist(), "sigma": m.sigma.tolist(),
-                "warm_start": o.warm_start, "estimate": list(o.estimate)}
+                "warm_start": o.warm_start, "estimate": list(o.estimate), "huber_delta": o.huber_delta}
         return EstimateResult(time_s=t, x=out_x, x_std=out_std, state_names=m.state_names, method=method,
-                              step_s=step_s, iterations=iters, status=status, info=info, parameters=out_p)
+                              step_s=step_s, iterations=iters, frame_status=frame_status,
+                              status_names=tuple(codes), outlier=outlier, info=info, parameters=out_p)
 
     def _R(self, R, y, y_hat):
         """The measurement covariance of a frame: with the Huber loss, inflated by its IRLS weight."""
@@ -425,13 +629,14 @@ class MovingHorizonEstimator:
             return R
         return R * _huber_inflation(y - y_hat, self.model.sigma, self.options.huber_delta)
 
-    def _arrival(self, y, idx, zbar, Pbar, x_hat, p_hat, dt, Qd, lin, jac_p, R, eye_a, Qa, drift2):
+    def _arrival(self, y, idx, zbar, Pbar, x_hat, p_hat, dt, Qd, lin, jac_p, R, eye_a, Qa, drift2, y_hat_out):
         """The arrival-cost update: one EKF step of ``z = (x, parameters)`` linearised at the MHE's estimate.
 
         Measurement update of the prior ``(zbar, Pbar)`` with the outgoing
         frame ``y`` (Joseph form, ``h`` linearised at ``(x_hat, p_hat)``), then
         the prediction through ``F`` linearised at ``(x_hat, w = 0)``. With no
-        re-estimated parameters ``z = x``.
+        re-estimated parameters ``z = x``. ``h(x_hat)`` is copied into
+        ``y_hat_out`` (ny,) for the outlier test.
         """
         nx = x_hat.size
         est = self.problem.est_index
@@ -442,6 +647,7 @@ class MovingHorizonEstimator:
         x_next, A, G, y_hat, H = (lin.raw_out[0], _as_matrix(lin.raw_out[1], nx, nx),
                                   _as_matrix(lin.raw_out[2], nx, self.model.nw), lin.raw_out[3],
                                   _as_matrix(lin.raw_out[4], self.model.ny, nx))
+        y_hat_out[:] = y_hat
         F_a = eye_a.copy()
         F_a[:nx, :nx] = A
         H_a = H
@@ -475,7 +681,7 @@ def mhe(model: StateSpaceModel, time_s, Y, *, x0, P0, options: MHEOptions = MHEO
 
 
 # --- full-log smoother ------------------------------------------------------------------
-def smooth(model: StateSpaceModel, time_s, Y, *, x0, P0, initial=None, loss: str = "quadratic",
+def smooth(model: StateSpaceModel, time_s, Y, *, x0, P0, initial=None, loss: str = "huber",
            huber_delta: float = 3.0, max_iter: int = 100, x_scale=None,
            progress: Callable[[str], None] | None = None) -> EstimateResult:
     """The full-log smoother: the window NLP over the whole trial, solved by IPOPT.
@@ -489,17 +695,16 @@ def smooth(model: StateSpaceModel, time_s, Y, *, x0, P0, initial=None, loss: str
         Initial guess of the trajectory (e.g. an EKF run); default ``x0``
         propagated by the model.
     loss, huber_delta
-        Measurement loss (see :class:`mhe.window.WindowOptions`).
+        Measurement loss (see :class:`mhe.window.WindowOptions`); the robust
+        one by default, as the MHE's (the same accuracy on clean logs, and a
+        ghost marker cannot bend the whole smoothed trajectory).
 
     Returns
     -------
     EstimateResult
-        ``x_std`` from an RTS pass linearised at the smoothed trajectory.
-
-    Raises
-    ------
-    identification.SolverError-like RuntimeError
-        Never: a failed solve is reported in ``status`` (key ``failed: ...``).
+        ``x_std`` from an RTS pass linearised at the smoothed trajectory
+        (with the Huber loss, each frame's ``R`` inflated by its IRLS weight).
+        A failed solve is not raised: every frame's status is ``failed: ...``.
     """
     m = model
     t, dt, Y, x0, P0 = _check_inputs(m, time_s, Y, x0, P0)
@@ -531,18 +736,25 @@ def smooth(model: StateSpaceModel, time_s, Y, *, x0, P0, initial=None, loss: str
     w, _, st, ok, it = prob.solve(Pv, np.zeros(prob.nV))   # z = 0: start at the initial trajectory
     X, W, _ = prob.unpack_variables(w, X0, xsc, wsd)
     solve_s = time.perf_counter() - tic - build_s
-    x_std = _rts_std(m, t, dt, X, Y, P0)
+    x_std, Y_hat = _rts_std(m, t, dt, X, Y, P0, huber_delta if loss == "huber" else None)
     if progress is not None:
         progress(f"  smoother: {st}, {it} iterations, {solve_s:.1f} s")
+    # one solve for the whole log: every frame carries its status; outliers by the MHE's test,
+    # on the residual at the smoothed estimate (the best-informed one there is)
     return EstimateResult(time_s=t, x=X, x_std=x_std, state_names=m.state_names, method="smoother",
                           step_s=np.full(T, np.nan), iterations=np.zeros(T, dtype=int),
-                          status={st if ok else f"failed: {st}": T},
+                          status_names=(st if ok else f"failed: {st}",),
+                          outlier=_residual_outliers(Y, Y_hat, m.sigma, huber_delta),
                           info={"iterations": it, "build_s": build_s, "solve_s": solve_s, "q": m.q.tolist(),
-                                "sigma": m.sigma.tolist(), "loss": loss, "W": W})
+                                "sigma": m.sigma.tolist(), "loss": loss, "huber_delta": huber_delta, "W": W})
 
 
-def _rts_std(m: StateSpaceModel, t, dt, X, Y, P0) -> np.ndarray:
-    """Smoothed state std: a forward covariance pass and the RTS backward pass, both linearised at ``X``."""
+def _rts_std(m: StateSpaceModel, t, dt, X, Y, P0, huber_delta=None) -> tuple[np.ndarray, np.ndarray]:
+    """Smoothed state std: a forward covariance pass and the RTS backward pass, both linearised at ``X``.
+
+    With ``huber_delta`` (the Huber loss) each frame's ``R`` is inflated by its IRLS weight at
+    ``X``, as in the MHE. Returns the std (T, nx) and ``h(X)`` (T, ny).
+    """
     T, nx = X.shape
     lin = _Kernel(m.linearization)
     lx, lw, ldt, lp = lin.raw_in
@@ -556,18 +768,21 @@ def _rts_std(m: StateSpaceModel, t, dt, X, Y, P0) -> np.ndarray:
     eye = np.eye(nx)
     q2 = m.q**2
     Pf = np.empty((T, nx, nx))
+    Y_hat = np.empty((T, m.ny))
     P = P0
     for k in range(T):
         lx[:] = X[k]
         ldt[0] = dt[k] if k < T - 1 else 0.0
         lin()                                       # h, H at X[k]; A, G over the next interval
+        Y_hat[k] = lin.raw_out[3]
         idx = frames.index(k)
         if idx is not None:
-            _, P, _, _, _ = _masked_update(X[k], P, Y[k], lin.raw_out[3], H, R, idx, eye)
+            Rk = R if huber_delta is None else R * _huber_inflation(Y[k] - Y_hat[k], m.sigma, huber_delta)
+            _, P, _, _, _ = _masked_update(X[k], P, Y[k], lin.raw_out[3], H, Rk, idx, eye)
         Pf[k] = P
         if k < T - 1:
             P = A @ P @ A.T + (G * (q2 / dt[k])) @ G.T
     smoothed = rts_smoother(m, FilterResult(time_s=t, x=X, P=Pf, x_pred=X, P_pred=Pf, nis=np.full(T, np.nan),
                                             loglik=float("nan"), method="smoother", state_names=m.state_names,
                                             step_s=np.zeros(T)))
-    return np.sqrt(np.maximum(np.einsum("kii->ki", smoothed.P), 0.0))
+    return np.sqrt(np.maximum(np.einsum("kii->ki", smoothed.P), 0.0)), Y_hat

@@ -70,7 +70,7 @@ class WindowOptions:
     Attributes
     ----------
     solver : {"gauss-newton", "ipopt", "sqpmethod", "rti"}
-    loss : {"quadratic", "huber"}, default "quadratic"
+    loss : {"huber", "quadratic"}, default "huber"
         Measurement loss; ``huber`` is the pseudo-Huber loss of each frame's
         normalised residual norm, quadratic inside ``huber_delta`` and linear
         outside (the Gauss-Newton solvers use its exact curvature, see
@@ -101,7 +101,7 @@ class WindowOptions:
     """
 
     solver: str = "gauss-newton"
-    loss: str = "quadratic"
+    loss: str = "huber"
     huber_delta: float = 3.0
     max_iter: int = 30
     tol: float = 1e-8

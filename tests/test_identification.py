@@ -184,6 +184,21 @@ def test_a_diverging_fit_raises_with_its_status(short_rig):
     assert "IPOPT status Maximum_Iterations_Exceeded" in str(err.value)
 
 
+def test_cli_identify_solver_failure_exits_3_and_writes_nothing(short_rig, tmp_path, capsys, monkeypatch):
+    import identification
+    from mhe.cli import main
+
+    def no_fit(*a, **kw):
+        raise SolverError("Maximum_Iterations_Exceeded", 2, 1.0, 0.1, stage="eps = 0.01")
+
+    monkeypatch.setattr(identification, "identify", no_fit)
+    out = tmp_path / "calibration.json"
+    assert main(["identify", str(short_rig.manifest), "--out", str(out), "--quiet"]) == 3
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "IPOPT status Maximum_Iterations_Exceeded" in err[0] and "no calibration" in err[0]
+    assert not out.exists()
+
+
 def test_cli_identify_failure_writes_no_calibration(short_rig, tmp_path):
     bad = tmp_path / "rig.toml"
     bad.write_text((short_rig.manifest).read_text().replace('kind = "slider"', 'kind = "coupled"'))

@@ -2,6 +2,7 @@
 time alignment, and accuracy on a synthetic rig identified from its own calibration trials."""
 
 import dataclasses
+import importlib
 
 import casadi as ca
 import numpy as np
@@ -10,8 +11,11 @@ import pytest
 from scipy.linalg import expm
 
 from identification import identify
-from mhe import (CSV_COLUMNS, MHEOptions, MovingHorizonEstimator, StateSpaceModel, estimate, linear_model,
-                 process_noise, smooth, write_estimate)
+import mhe as mhe_pkg
+from mhe import (CSV_COLUMNS, OUTLIER_FALSE_ALARM, EstimationError, MHEOptions, MovingHorizonEstimator,
+                 StateSpaceModel, corrupt_marker, estimate, estimator_model, linear_model, nis_outliers,
+                 outlier_threshold, process_noise, smooth, write_estimate)
+from mhe.window import WindowProblem
 from mhe.cli import main
 from pendulum_rig import DataError, SynthOptions, TrialSpec, paper_preset, read_rig, read_trial, simulate_rig
 
@@ -78,9 +82,10 @@ def linear_case():
 @pytest.mark.parametrize("solver", ["gauss-newton", "ipopt", "rti"])
 def test_mhe_equals_the_kalman_filter_on_a_linear_model(linear_case, solver):
     model, t, Y, x0, P0, (xf, Pf, _, _), _ = linear_case
-    res = MovingHorizonEstimator(model, options=MHEOptions(horizon=10, solver=solver, compile=False),
+    res = MovingHorizonEstimator(model, options=MHEOptions(horizon=10, solver=solver, loss="quadratic",
+                                                           compile=False),
                                  x_scale=[0.1, 1.0]).run(t, Y, x0=x0, P0=P0)
-    # A linear-Gaussian window with the exact (KF) arrival cost is the full-information
+    # The Gaussian (quadratic) loss, not the robust default. A linear-Gaussian window with the exact (KF) arrival cost is the full-information
     # estimate, equal to the KF's filtered mean. The window is a quadratic problem with linear
     # constraints: one Gauss-Newton (or IPOPT Newton) step solves it exactly; measured <= 1.5e-14
     # for all three solvers on O(0.3) states, bound 1e-9 (rounding through the 40-frame gap)
@@ -92,7 +97,7 @@ def test_mhe_equals_the_kalman_filter_on_a_linear_model(linear_case, solver):
 def test_smoother_equals_rts_on_a_linear_model(linear_case):
     model, t, Y, x0, P0, kf, A = linear_case
     xs, Ps = _textbook_rts(A, *kf)
-    res = smooth(model, t, Y, x0=x0, P0=P0, x_scale=[0.1, 1.0])
+    res = smooth(model, t, Y, x0=x0, P0=P0, x_scale=[0.1, 1.0], loss="quadratic")
     # one quadratic program solved by IPOPT to tol 1e-8 (scaled): 1e-8 absolute on O(0.3) states
     np.testing.assert_allclose(res.x, xs, atol=1e-8, rtol=0)
     np.testing.assert_allclose(res.x_std, np.sqrt(np.einsum("kii->ki", Ps)), rtol=1e-8)
@@ -199,7 +204,7 @@ def test_mhe_beats_the_geometric_angle_and_matches_the_ekf(rig_case):
     assert mhe <= 1.05 * ekf
     assert r_mhe.success
     df = r_mhe.to_frame()
-    assert tuple(df.columns[:6]) == CSV_COLUMNS and len(df) == trial.n_frames
+    assert tuple(df.columns) == CSV_COLUMNS and len(df) == trial.n_frames
 
 
 def test_mhe_bridges_a_gap_longer_than_the_window(rig_case):
@@ -231,11 +236,142 @@ def test_huber_loss_bounds_the_error_of_outlier_frames(rig_case):
     for i in bad:
         after[i:i + 100] = True
     tr = _with_slider(trial, Y)
-    quad = _rmse_deg(estimate(tr, cal, rig=rig, options=MHEOptions(loss="quadratic"))["theta_rad"], theta, after)
+    r_quad = estimate(tr, cal, rig=rig, options=MHEOptions(loss="quadratic"))
+    quad = _rmse_deg(r_quad["theta_rad"], theta, after)
     hub = _rmse_deg(estimate(tr, cal, rig=rig, options=MHEOptions(loss="huber"))["theta_rad"], theta, after)
     # measured: quadratic ~0.022 deg after the outliers, Huber ~0.0023 deg (clean data: ~0.0016)
     assert quad > 0.01
     assert hub < 0.005
+    # the quadratic MHE does not down-weight the swaps but marks them, by the same residual
+    # test; the EKF by its NIS (the frames after a swap may be marked too: the filter was pulled)
+    r_ekf = estimate(tr, cal, rig=rig, method="ekf")
+    for res in (r_quad, r_ekf):
+        assert res.outlier[bad].all()
+
+
+def test_the_default_loss_survives_corrupted_markers_and_marks_them(rig_case):
+    _, rig, cal, trial, theta = rig_case
+    Y = trial.marker("SLIDER")
+    # 12 seeded events in 19 s: ghost markers (1 frame), swaps (2-5), jumps (5-10 frames), 20-50 mm
+    bad = corrupt_marker(trial.time_s, Y, seed=4, n_events=12)
+    est = MovingHorizonEstimator(estimator_model(cal), options=MHEOptions())   # the defaults
+    assert est.options.loss == "huber"
+    clean = estimate(_with_slider(trial, Y), cal, rig=rig, estimator=est)
+    dirty = estimate(_with_slider(trial, bad.marker_mm), cal, rig=rig, estimator=est)
+    # 1.5x: the robust loss keeps the estimate near its clean accuracy (measured here 0.0038
+    # against 0.0030 deg, 1.25x: an event every 1.6 s, the first in the second second; 1.0x on
+    # the sample rig's 60 s, scripts/bench_loss.py); the quadratic MHE is 23x worse on this log
+    assert _rmse_deg(dirty["theta_rad"], theta) < 1.5 * _rmse_deg(clean["theta_rad"], theta)
+    # every frame moved by more than 20 mm (over 130 noise std) is marked (measured: all 30)
+    big = bad.displacement_mm > 20.0
+    assert big.sum() >= 12 and (dirty.outlier & big).sum() >= 0.9 * big.sum()
+    # and almost no clean frame: P(chi2_3 > 27) = 6e-6 per frame; 0.1 % (2 of 2001 frames)
+    # leaves room for a frame right next to an event only (measured: none, on either log; the
+    # quadratic MHE, pulled by the events, marks 129 untouched frames after them)
+    n = trial.n_frames
+    assert clean.n_outliers < 0.001 * n
+    assert (dirty.outlier & ~bad.injected).sum() < 0.001 * n
+    assert dirty.to_frame()["outlier"].sum() == dirty.n_outliers and "outlier frames" in dirty.summary()
+
+
+def test_outlier_tests_share_one_false_alarm_rate():
+    # the MHE's test: pseudo-Huber weight 1/sqrt(1 + |e|^2/delta^2) < 0.5, i.e. |e|^2 > 3 delta^2
+    assert outlier_threshold(3.0) == pytest.approx(27.0)
+    assert OUTLIER_FALSE_ALARM == pytest.approx(5.89e-6, rel=1e-2)
+    # the filters': NIS beyond the chi-square quantile of that rate, per measured channel count
+    Y = np.zeros((6, 3))
+    Y[3:, 1:] = np.nan                                  # one channel measured: quantile 20.5
+    nis = np.array([26.9, 27.1, np.nan, 20.4, 20.6, np.nan])
+    np.testing.assert_array_equal(nis_outliers(nis, Y), [False, True, False, False, True, False])
+    # seeded clean frames (chi-square, 3 dof): 2e5 of them give 1.2 false alarms on average;
+    # 8 or more has probability 1e-5
+    rng = np.random.default_rng(0)
+    assert nis_outliers(rng.chisquare(3, 200_000), np.zeros((200_000, 3))).sum() < 8
+
+
+def test_frames_whose_window_did_not_converge_are_named(rig_case):
+    _, rig, cal, trial, _ = rig_case
+    short = trial.select(stop_s=1.0)
+    # one Gauss-Newton step, then one IPOPT iteration: (nearly) no window converges
+    res = estimate(short, cal, rig=rig, options=MHEOptions(gn_max_iter=1, max_iter=1))
+    df = res.to_frame()
+    assert tuple(df.columns) == CSV_COLUMNS
+    named = df["status"] != "ok"
+    assert named.sum() > 0.5 * len(df)
+    np.testing.assert_array_equal(named.to_numpy(), ~res.converged)
+    assert set(df.loc[named, "status"]) <= {"ipopt fallback: Solved_To_Acceptable_Level",
+                                            "ipopt fallback: Solve_Succeeded",
+                                            "failed: ipopt fallback: Maximum_Iterations_Exceeded"}
+    n_fail = int((df["status"] == "failed: ipopt fallback: Maximum_Iterations_Exceeded").sum())
+    assert (f"mhe: {len(df)} frames, {len(df) - named.sum()} converged, {named.sum()} fell back to IPOPT "
+            f"({n_fail} did not converge: Maximum_Iterations_Exceeded) -- see the status column") in res.summary()
+    assert np.isfinite(res["theta_rad"]).all()          # a result all the same: it is returned
+
+
+def _failing_solver(monkeypatch, frames):
+    """Make the window solver report a non-converged status on the given calls (frames)."""
+    original = WindowProblem.solve_in_place
+    calls = {"n": 0}
+
+    def solve(self, lam_g0=None):
+        out = original(self, lam_g0)
+        k = calls["n"]
+        calls["n"] += 1
+        if k in frames:
+            return out[0], frames[k][0], frames[k][1], out[3]
+        return out
+
+    monkeypatch.setattr(WindowProblem, "solve_in_place", solve)
+
+
+def test_estimate_command_names_unconverged_frames_and_exits_0(rig_case, tmp_path, capsys, monkeypatch):
+    out, rig, cal, trial, _ = rig_case
+    cal_path = cal.write_json(tmp_path / "calibration.json")
+    _failing_solver(monkeypatch, {100: ("ipopt fallback: Maximum_Iterations_Exceeded", False),
+                                  101: ("ipopt fallback: Maximum_Iterations_Exceeded", False),
+                                  500: ("ipopt fallback: Solve_Succeeded", True)})
+    csv = tmp_path / "estimate.csv"
+    rc = main(["estimate", str(out / "coupled_holdout.c3d"), "--calibration", str(cal_path), "--out", str(csv)])
+    assert rc == 0
+    df = pd.read_csv(csv, keep_default_na=False)
+    assert df.loc[[100, 101], "status"].tolist() == ["failed: ipopt fallback: Maximum_Iterations_Exceeded"] * 2
+    assert df.loc[500, "status"] == "ipopt fallback: Solve_Succeeded"
+    # the sample log's own fallbacks (0-2 windows) are named too; everything else is ok
+    others = df.drop(index=[100, 101, 500])["status"]
+    assert (others != "ok").sum() <= 3
+    n = len(df)
+    n_ok = int((df["status"] == "ok").sum())
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("mhe: ") and "frames" in ln]
+    assert len(lines) == 1
+    assert lines[0].startswith(f"mhe: {n} frames, {n_ok} converged, {n - n_ok} fell back to IPOPT (2 did not "
+                               "converge: Maximum_Iterations_Exceeded) -- see the status column; ")
+
+
+@pytest.mark.parametrize("failure", ["diverged", "not finite"])
+def test_estimate_command_without_a_usable_result_exits_3_and_writes_nothing(rig_case, tmp_path, capsys,
+                                                                            monkeypatch, failure):
+    out, rig, cal, trial, _ = rig_case
+    cal_path = cal.write_json(tmp_path / "calibration.json")
+    real_ekf = mhe_pkg.kalman.ekf
+
+    def ekf(*args, **kw):
+        if failure == "diverged":
+            raise RuntimeError("ekf: the estimate became non-finite at frame 7 (t = 0.07 s)")
+        fr = real_ekf(*args, **kw)
+        fr.x[300:310, 0] = np.nan                     # tracked frames (the first gap is later)
+        return fr
+
+    assert np.isfinite(trial.marker("SLIDER")[300:310]).all()
+    monkeypatch.setattr(importlib.import_module("mhe.estimate"), "ekf", ekf)
+    csv = tmp_path / "estimate.csv"
+    rc = main(["estimate", str(out / "coupled_holdout.c3d"), "--calibration", str(cal_path), "--out", str(csv),
+               "--method", "ekf", "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 3 and len(err) == 1 and not csv.exists()
+    expected = "became non-finite at frame 7" if failure == "diverged" else "theta is not finite on 10 tracked frames"
+    assert expected in err[0] and "nothing written" in err[0]
+    with pytest.raises(EstimationError, match="ekf: "):
+        estimate(trial.select(stop_s=5.0), cal, method="ekf", rig=rig)
 
 
 def test_warm_start_cuts_the_iterations(rig_case):
@@ -274,12 +410,14 @@ def test_estimate_command_writes_the_csv_and_the_report(rig_case, tmp_path, caps
     assert rc == 0
     df = pd.read_csv(csv)
     assert tuple(df.columns) == CSV_COLUMNS and len(df) == trial.n_frames
+    assert CSV_COLUMNS[:6] == ("time_s", "theta_rad", "theta_dot_rad_s", "r_m", "r_dot_m_s", "theta_std_rad")
+    assert (df["status"] == "ok").all()          # the EKF has no solver to fail
     assert (tmp_path / "rep" / "accuracy.csv").is_file()
     mot = tmp_path / "estimate.mot"
     assert main(["estimate", str(out / "coupled_holdout.c3d"), "--calibration", str(cal_path), "--rig",
                  str(out / "rig.toml"), "--out", str(mot), "--method", "geometric", "--quiet"]) == 0
-    head = mot.read_text().splitlines()[:8]
-    assert "inDegrees=yes" in head and "endheader" in head
+    head = mot.read_text().splitlines()[:10]
+    assert "inDegrees=yes" in head and "endheader" in head and "status: 0 = ok" in head
 
 
 def test_estimate_command_bad_input_is_one_line(rig_case, tmp_path, capsys):
@@ -294,10 +432,49 @@ def test_estimate_command_bad_input_is_one_line(rig_case, tmp_path, capsys):
 def test_write_estimate_rejects_an_unknown_suffix(rig_case, tmp_path):
     _, rig, cal, trial, _ = rig_case
     res = estimate(trial.select(stop_s=1.0), cal, method="naive", rig=rig)
+    # no residual, no outlier test: the column is there, all 0
+    assert res.n_outliers == 0 and set(res.to_frame()["outlier"]) == {0}
     with pytest.raises(DataError, match="suffix"):
         write_estimate(res, tmp_path / "e.txt")
     with pytest.raises(TypeError):
         estimate(trial, cal, methd="mhe")
+
+
+def test_demo_without_a_usable_result_exits_3(rig_case, tmp_path, capsys, monkeypatch):
+    import identification
+    from identification import SolverError
+
+    out, rig, cal, _, _ = rig_case
+    args = ["demo", "--rig", str(out / "rig.toml"), "--trial", str(out / "coupled_holdout.c3d"), "--out",
+            str(tmp_path), "--quiet"]
+    # the identification fails: nothing written
+    def no_fit(*a, **kw):
+        raise SolverError("Maximum_Iterations_Exceeded", 2, 1.0, 0.1)
+
+    monkeypatch.setattr(identification, "identify", no_fit)
+    assert main(args) == 3
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "Maximum_Iterations_Exceeded" in err[0]
+    assert not (tmp_path / "calibration.json").exists() and not (tmp_path / "estimates").exists()
+    # one method diverges: its file is not written (a stale one from an earlier run goes), the
+    # others and the report are, and the demo exits 3 naming it
+    monkeypatch.setattr(identification, "identify", lambda *a, **kw: cal)
+    monkeypatch.setattr("mhe.cli._with_process_noise", lambda c, r, say: c)
+
+    def ukf(*a, **kw):
+        raise RuntimeError("ukf: the estimate became non-finite at frame 9 (t = 0.09 s)")
+
+    monkeypatch.setattr(importlib.import_module("mhe.estimate"), "ukf", ukf)
+    (tmp_path / "estimates").mkdir()
+    (tmp_path / "estimates" / "ukf.csv").write_text("stale")
+    assert main(args) == 3
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "ukf: the estimate became non-finite at frame 9" in err[0]
+    assert not (tmp_path / "estimates" / "ukf.csv").exists()
+    for label in ("mhe", "mhe-rti", "ekf", "smoother", "geometric"):
+        assert (tmp_path / "estimates" / f"{label}.csv").is_file()
+    acc = pd.read_csv(tmp_path / "report" / "accuracy.csv").set_index("method")
+    assert "ukf" not in acc.index and "mhe" in acc.index
 
 
 def test_demo_runs_end_to_end_on_the_sample_rig(tmp_path, capsys):
