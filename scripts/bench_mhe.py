@@ -58,6 +58,9 @@ Run from the repository root, in the dev environment::
     python scripts/bench_mhe.py                               # everything; do-mpc on the whole log (~90 s)
     python scripts/bench_mhe.py --dompc-seconds 20            # do-mpc on the first 20 s only
     python scripts/bench_mhe.py --skip-dompc --no-sweep --repeat 5
+    python scripts/bench_mhe.py --solvers gauss-newton --skip-dompc --skip-smoother --no-sweep \
+        --repeat 5 --calibration /tmp/cal.json                # the default MHE only (and the filters)
+    python scripts/bench_mhe.py --loss quadratic ...          # the MHE with the quadratic loss
     python scripts/bench_mhe.py --save-calibration /tmp/cal.json
     python scripts/bench_mhe.py --calibration /tmp/cal.json   # skip the identification
 
@@ -374,6 +377,8 @@ def main(argv=None) -> int:
                     help="calibration.json to use (default: identify it from the rig, timed)")
     ap.add_argument("--save-calibration", type=Path, default=None, help="write the calibration used here")
     ap.add_argument("--horizon", type=int, default=mhe.DEFAULT_HORIZON, help="MHE / do-mpc horizon (default 20)")
+    ap.add_argument("--loss", choices=mhe.LOSSES, default=MHEOptions().loss,
+                    help=f"MHE measurement loss (default {MHEOptions().loss}; do-mpc's is quadratic)")
     ap.add_argument("--repeat", type=int, default=3, help="runs of each online method (median), default 3")
     ap.add_argument("--repeat-slow", type=int, default=1,
                     help="runs of the ipopt and sqpmethod MHE and of the smoother (median), default 1")
@@ -454,9 +459,10 @@ def main(argv=None) -> int:
     H = args.horizon
 
     # --- our MHE -----------------------------------------------------------------------
-    print(f"\nMHE (built once per solver, then {args.repeat} runs; ipopt/sqpmethod {args.repeat_slow})")
+    print(f"\nMHE, {args.loss} loss (built once per solver, then {args.repeat} runs; ipopt/sqpmethod "
+          f"{args.repeat_slow})")
     for solver in args.solvers:
-        opts = MHEOptions(horizon=H, solver=solver)
+        opts = MHEOptions(horizon=H, solver=solver, loss=args.loss)
         n = args.repeat_slow if solver in SLOW_SOLVERS else args.repeat
         rows.append(run_online(
             "mhe", solver, H,
@@ -558,7 +564,7 @@ def main(argv=None) -> int:
         print(f"\nhorizon sweep, default MHE (gauss-newton), {args.repeat} run(s) each")
         sweep = []
         for N in args.sweep_horizons:
-            opts = MHEOptions(horizon=N)
+            opts = MHEOptions(horizon=N, loss=args.loss)
             sweep.append(run_online(
                 "mhe", "gauss-newton", N,
                 make=lambda opts=opts: MovingHorizonEstimator(mhe.estimator_model(cal), options=opts),
