@@ -274,6 +274,25 @@ def test_the_default_loss_survives_corrupted_markers_and_marks_them(rig_case):
     assert dirty.to_frame()["outlier"].sum() == dirty.n_outliers and "outlier frames" in dirty.summary()
 
 
+def test_huber_steps_reach_ipopts_estimate_as_fast_as_the_quadratic_loss(rig_case):
+    _, rig, cal, trial, _ = rig_case
+    short = trial.select(stop_s=4.0)
+    bad = corrupt_marker(short.time_s, short.marker("SLIDER"), seed=2, n_events=3)   # a jump, a swap, a ghost
+    tr = _with_slider(short, bad.marker_mm)
+    model = estimator_model(cal)
+    gn, quad, ip = (estimate(tr, cal, rig=rig, model=model, options=MHEOptions(solver=s, loss=loss))
+                    for s, loss in (("gauss-newton", "huber"), ("gauss-newton", "quadratic"), ("ipopt", "huber")))
+    # the generalised Gauss-Newton steps minimise the same objective as IPOPT: measured 5e-8 rad
+    # apart (IPOPT stops at its acceptable level, 1e-4 on the scaled problem); 1e-6 rad is 50x
+    # below the estimate's own error (~5e-5 rad) and far below the 3e-3 rad that separate the
+    # Huber and the quadratic estimates on this log
+    np.testing.assert_allclose(gn["theta_rad"], ip["theta_rad"], atol=1e-6, rtol=0)
+    assert np.abs(gn["theta_rad"] - quad["theta_rad"]).max() > 1e-3
+    # with the loss's exact curvature as few steps as the quadratic loss (measured 3.01 against
+    # 3.18 a window here; the plain Gauss-Newton step of the Huber residual takes 4.52)
+    assert gn.iterations.mean() < 1.1 * quad.iterations.mean()
+
+
 def test_outlier_tests_share_one_false_alarm_rate():
     # the MHE's test: pseudo-Huber weight 1/sqrt(1 + |e|^2/delta^2) < 0.5, i.e. |e|^2 > 3 delta^2
     assert outlier_threshold(3.0) == pytest.approx(27.0)
