@@ -15,7 +15,7 @@ from typing import Callable
 
 import numpy as np
 
-from pendulum_rig import PARAMETER_NAMES, DataError, NondimensionalParameters, Rig
+from pendulum_rig import GEOMETRY_NAMES, PARAMETER_NAMES, DataError, NondimensionalParameters, Rig
 from pendulum_rig.manifest import Known
 
 from .classical import classical_calibration
@@ -223,6 +223,15 @@ def _calibration_from_solution(rig: Rig, sol: ShootingSolution, problem: Shootin
                            "observations": sol.n_observations, "hessian": problem.options.hessian,
                            "substeps": problem.substeps, "bias": bias, "bias_status": sol.bias_status,
                            "bias_std_fraction": share})
+    covariance = {}
+    if sol.cov_model is not None:
+        # the noise's covariance and, on the diagonal, the share of the model's bias (as in std)
+        extra = np.zeros(len(PARAMETER_NAMES) + len(GEOMETRY_NAMES))
+        if sol.bias is not None:
+            extra[:len(PARAMETER_NAMES)] = share * np.asarray(sol.bias)
+            extra[len(PARAMETER_NAMES):] = share * np.asarray(sol.geometry_bias)
+        C = sol.cov_model + np.diag(extra**2)
+        covariance = {"names": list(PARAMETER_NAMES + GEOMETRY_NAMES), "matrix": (0.5 * (C + C.T)).tolist()}
     model = {"normal_force": problem.options.model.normal_force, "smoothing": problem.options.model.smoothing,
              "eps": sol.eps, "substeps": problem.substeps}
     return Calibration(rig=rig.name,
@@ -231,7 +240,7 @@ def _calibration_from_solution(rig: Rig, sol: ShootingSolution, problem: Shootin
                        derived_std=derived_std, geometry=sol.geometry or geo.geometry, marker_sigma_mm=sol.sigma_mm,
                        fit=fit, g=spec.g if spec.g is not None else p.g_implied, rods=sol.rods, correlation=corr,
                        status_of=status_of, warnings=tuple(warnings), encoder=encoder, model=model,
-                       trial_states=sol.states)
+                       covariance=covariance, trial_states=sol.states)
 
 
 def _encoder_from_fit(rig: Rig, sol: ShootingSolution, geo: GeometricCalibration) -> dict | None:

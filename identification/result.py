@@ -109,6 +109,13 @@ class Calibration:
         ``{"q": [q_theta, q_r], "rule": "..."}``: the process-noise spectral
         density for estimation (rad s^-1.5, m s^-1.5), filled by
         :func:`mhe.noise.process_noise` after the fit; empty until then.
+    covariance : dict
+        ``{"names": [...], "matrix": [[...]]}``: the joint covariance of the
+        nine parameters and the swing-plane geometry (:data:`PARAMETER_NAMES`
+        then :data:`pendulum_rig.GEOMETRY_NAMES`), the noise's and, on the
+        diagonal, the bias share counted in ``std``; what the estimators'
+        ``theta_std`` carries of the calibration's uncertainty. Empty when
+        not computed.
     trial_states : dict of str to ndarray (N, n_states)
         Fitted states per calibration trial (shooting only; not written to JSON).
     """
@@ -131,6 +138,7 @@ class Calibration:
     model: dict = field(default_factory=dict)
     markers: dict = field(default_factory=dict)
     process_noise: dict = field(default_factory=dict)
+    covariance: dict = field(default_factory=dict)
     trial_states: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
@@ -171,6 +179,7 @@ class Calibration:
             "warnings": list(self.warnings),
             "encoder": self.encoder,
             "theta_convention": self.theta_convention(),
+            "covariance": self.covariance,
             "model": self.model,
         })
 
@@ -264,8 +273,24 @@ def read_calibration(path: str | Path) -> Calibration:
         status_of=d.get("parameter_status", {}), warnings=tuple(d.get("warnings", ())),
         encoder=encoder, model=d.get("model", {}), markers=d.get("markers", {}),
         process_noise=_process_noise(path, d["noise"]),
+        covariance=_covariance(path, d.get("covariance") or {}),
     )
     return cal
+
+
+def _covariance(path: Path, cov: dict) -> dict:
+    if not cov:
+        return {}
+    names, matrix = cov.get("names"), cov.get("matrix")
+    n = len(names) if isinstance(names, list) else -1
+    try:
+        m = np.asarray(matrix, dtype=float)
+    except (TypeError, ValueError):
+        m = np.zeros((0, 0))
+    if n < 1 or m.shape != (n, n) or not np.all(np.isfinite(m)):
+        raise DataError(path, "covariance", "{names: [n names], matrix: n x n finite numbers}",
+                        f"{n} names and a matrix of shape {m.shape}")
+    return {"names": [str(x) for x in names], "matrix": m.tolist()}
 
 
 def _process_noise(path: Path, noise: dict) -> dict:

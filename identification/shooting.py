@@ -141,6 +141,7 @@ class ShootingOptions:
     compile: bool = True
     ipopt: dict = field(default_factory=dict)
     bias_correction: bool = True
+    bias_iterations: int = 1
     bias_std_fraction: float = 0.5
 
     def __post_init__(self) -> None:
@@ -257,6 +258,9 @@ class ShootingSolution:
     correction ran (``bias``: the bias in :data:`PARAMETER_NAMES` order,
     ``model_parameters``: the smoothed model's own best fit, before the
     correction); otherwise ``parameters`` is that fit and ``bias`` is None.
+    ``cov_model`` is the noise covariance of the parameters and the
+    swing-plane geometry together, shape (17, 17), :data:`PARAMETER_NAMES`
+    then :data:`GEOMETRY_NAMES` (mm, rad), zero for what is held.
     ``geometry`` and ``rods`` are corrected likewise (``geometry_bias`` in
     :data:`GEOMETRY_NAMES` order). The estimators run the smoothed model with
     the corrected values: on randomised rigs their theta is as accurate as
@@ -283,6 +287,7 @@ class ShootingSolution:
     residual_rms_mm: dict
     n_observations: int
     model_parameters: NondimensionalParameters | None = None
+    cov_model: np.ndarray | None = None
     bias: np.ndarray | None = None
     geometry_bias: np.ndarray | None = None
     bias_status: str = ""
@@ -717,18 +722,31 @@ class ShootingProblem:
         (:data:`GEOMETRY_NAMES` order) and each rod's.
         """
         x = np.clip(x, lbx, ubx)  # IPOPT's bound relaxation can leave a damping at -1e-10
+        nh = self.n_head
+        h_fit = x[:nh].copy()
+        h = h_fit.copy()
+        total = 0
+        status = ""
+        for _ in range(self.options.bias_iterations):
+            # indirect inference: the head h whose reference motion the smoothed model fits as h_fit
+            xk = x.copy()
+            xk[:nh] = h
+            try:
+                states, markers = self._reference_motion(xk)
+            except (RuntimeError, DataError) as exc:
+                return None, f"reference simulation failed: {str(exc).splitlines()[0]}", total
+            start = self._initial_vector(head=h, states=states)
+            xb, _, _, _, _, status, ok, iters, _ = self._continuation(start, None, (eps,), markers, lbx, ubx,
+                                                                      label="bias eps")
+            total += iters
+            if not ok:
+                return None, f"refit of the reference motion: {status}", total
+            h = np.clip(h + (h_fit - np.clip(xb, lbx, ubx)[:nh]), lbx[:nh], ubx[:nh])
+        xk = x.copy()
+        xk[:nh] = h
         fit = [np.asarray(v).ravel() for v in self._unpack(x)]
-        try:
-            states, markers = self._reference_motion(x)
-        except (RuntimeError, DataError) as exc:
-            return None, f"reference simulation failed: {str(exc).splitlines()[0]}", 0
-        start = self._initial_vector(head=x[:self.n_head], states=states)
-        xb, _, _, _, _, status, ok, iters, _ = self._continuation(start, None, (eps,), markers, lbx, ubx,
-                                                                  label="bias eps")
-        if not ok:
-            return None, f"refit of the reference motion: {status}", iters
-        sim = [np.asarray(v).ravel() for v in self._unpack(np.clip(xb, lbx, ubx))]
-        return [b - a for a, b in zip(fit, sim)], status, iters
+        true = [np.asarray(v).ravel() for v in self._unpack(xk)]
+        return [a - b for a, b in zip(fit, true)], status, total
 
     def _solution(self, x, pvals, n_obs, lbx, ubx, status, success, iters, cost, wall, stages, uncertainty,
                   bias=None, bias_status=""):
@@ -776,12 +794,20 @@ class ShootingProblem:
                 at_bounds[name] = "at lower bound"
             elif np.isfinite(ubx[i]) and ubx[i] - x[i] < 1e-6:
                 at_bounds[name] = "at upper bound"
-        cov_p = cov_d = corr = None
+        cov_p = cov_d = corr = cov_pg = None
         if uncertainty and success:
-            cov_s = self._covariance(_dm_to_scipy(J), _dm_to_scipy(A), s2, [i for i, n in enumerate(self.free)
+            cov_h = self._covariance(_dm_to_scipy(J), _dm_to_scipy(A), s2, [i for i, n in enumerate(self.free)
                                                                              if n in at_bounds])
-            if cov_s is not None:
+            if cov_h is not None:
                 T = np.asarray(self._dp_ds(x))
+                # (parameters, geometry) from their scaled variables: p = p(s), g = g_ref + g_scale sg
+                n_s = self._n_s
+                Jh = np.zeros((len(PARAMETER_NAMES) + len(GEOMETRY_NAMES), cov_h.shape[0]))
+                Jh[:len(PARAMETER_NAMES), :n_s] = T
+                for j, i in enumerate(self.g_free):
+                    Jh[len(PARAMETER_NAMES) + i, n_s + j] = self.g_scale[i]
+                cov_pg = Jh @ cov_h @ Jh.T
+                cov_s = cov_h[:n_s, :n_s]
                 cov_p = T @ cov_s @ T.T
                 sd = np.sqrt(np.maximum(np.diag(cov_s), 0))
                 with np.errstate(invalid="ignore", divide="ignore"):
@@ -790,13 +816,14 @@ class ShootingProblem:
         return ShootingSolution(parameters=p, geometry=geometry, rods=rods, states=states, status=status,
                                 success=success, iterations=iters, cost=cost, wall_s=wall, stages=tuple(stages),
                                 cov_params=cov_p, cov_derived=cov_d, free_names=self.free, correlation=corr,
+                                cov_model=cov_pg,
                                 sigma_mm=sigma_mm, at_bounds=at_bounds, residual_rms_mm=res_rms,
                                 n_observations=n_obs, model_parameters=model_p,
                                 bias=None if bias is None else bias[0],
                                 geometry_bias=None if bias is None else bias[1], bias_status=bias_status)
 
     def _covariance(self, J: sp.csc_matrix, A: sp.csc_matrix, s2: float, held: list[int]) -> np.ndarray | None:
-        """Covariance of the free parameters by eliminating the shooting nodes.
+        """Covariance of the free parameters' and the geometry's variables by eliminating the shooting nodes.
 
         Every node after a trial's first is fixed by the continuity
         constraints, so ``dX_dep / dtheta = -A_dep^{-1} A_free`` with
@@ -830,8 +857,9 @@ class ShootingProblem:
             return None
         if not np.all(np.isfinite(cov_all)):
             return None
-        cov = np.zeros((self._n_s, self._n_s))
-        rows = [keep.index(i) if i in keep else None for i in range(self._n_s)]
+        n = self._n_s + len(self.g_free)   # the parameters' and the swing-plane geometry's variables
+        cov = np.zeros((n, n))
+        rows = [keep.index(i) if i in keep else None for i in range(n)]
         for a, ra in enumerate(rows):
             for b, rb in enumerate(rows):
                 if ra is not None and rb is not None:

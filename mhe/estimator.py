@@ -23,7 +23,15 @@ Kalman filter at the window's end (tested).
 Uncertainty. ``theta_std`` is the square root of an EKF-style covariance run
 along the MHE's own estimates, one prediction and one (masked) update per
 frame: through a gap it grows by ``G Q G^T`` per frame, with no measurement to
-shrink it.
+shrink it. When the model carries the calibration's covariance
+(:attr:`StateSpaceModel.p_cov`: the identified parameters and geometry), that
+run is the "consider" covariance (:func:`mhe.kalman.consider_update`): the
+error covariance of the estimator as it is (its gain ignores the calibration's
+uncertainty) when the parameters and the geometry are uncertain by ``p_cov``.
+A damping error makes the amplitude drift, a pivot error shifts the angle:
+on rigs calibrated from short or noisy trials these, not the marker noise,
+limit theta, and a std without them covers the truth on far fewer than 95 %
+of the frames.
 
 Warm start: the previous window's nodes, disturbances and multipliers are
 shifted by one frame, and the new last node is the model's prediction.
@@ -48,7 +56,8 @@ from scipy.stats import chi2
 
 from pendulum_rig import DataError
 
-from .kalman import FilterResult, _Frames, _Kernel, _as_matrix, _masked_update, _setup, rts_smoother
+from .kalman import (FilterResult, _Frames, _Kernel, _as_matrix, _masked_update, _setup, consider_predict,
+                     consider_update, rts_smoother)
 from .system import StateSpaceModel
 from .window import LOSSES, SOLVERS, WindowOptions, WindowProblem
 
@@ -504,6 +513,18 @@ class MovingHorizonEstimator:
         lp[:] = m.p
         lw[:] = 0.0
         jac_p = _Kernel(m.parameter_jacobians) if ne else None
+        # theta_std counts the calibration's uncertainty (model.p_cov) without changing the estimate:
+        # the "consider" covariance of the estimator's error (parameters re-estimated are not considered)
+        ci = np.setdiff1d(m.consider_index(), est)
+        nc = ci.size
+        if nc:
+            jac_c = jac_p if jac_p is not None else _Kernel(m.parameter_jacobians)
+            jc_x, jc_w, jc_dt, jc_p = jac_c.raw_in
+            Fp_all = _as_matrix(jac_c.raw_out[0], nx, m.np)
+            Hp_all = _as_matrix(jac_c.raw_out[1], ny, m.np)
+            Cc = m.p_cov[np.ix_(ci, ci)]
+            Pxx, Pxp = P0.copy(), np.zeros((nx, nc))
+            Fp_prev = None
 
         # arrival prior of the window's first frame, over (x, re-estimated parameters)
         zbar = np.concatenate([x0, m.p[est]])
@@ -574,17 +595,29 @@ class MovingHorizonEstimator:
                 lp[:] = p_hat                          # linearise at the estimated parameters
             # covariance of the filtering estimate, along the MHE's estimates
             P_pred = P0 if k == 0 else A_prev @ P_end @ A_prev.T + (G_prev * Qd_all[k - 1]) @ G_prev.T
+            if nc and k > 0:
+                Pxx, Pxp = consider_predict(A_prev, Fp_prev, G_prev, Qd_all[k - 1], Pxx, Pxp, Cc)
             lx[:] = X[-1]
             ldt[0] = dt_ext[k]
             lin()
             x_new = l_xn.copy()
             A_prev, G_prev = A_v.copy(), G_v.copy()
+            if nc:
+                jc_x[:] = X[-1]
+                jc_w[:] = 0.0
+                jc_dt[0] = dt_ext[k]
+                jc_p[:] = p_hat
+                jac_c()
+                Fp_prev = Fp_all[:, ci].copy()
             idx = frames.index(k)
             if idx is None:
                 P_end = P_pred
             else:
-                _, P_end, _, _, _ = _masked_update(X[-1], P_pred, Y[k], l_y, H_v, self._R(R, Y[k], l_y), idx, eye)
-            out_std[k] = np.sqrt(np.maximum(np.diag(P_end), 0.0))
+                Rk = self._R(R, Y[k], l_y)
+                if nc:
+                    Pxx, Pxp = consider_update(P_pred, Pxx, Pxp, Cc, H_v, Hp_all[:, ci], Rk, idx)
+                _, P_end, _, _, _ = _masked_update(X[-1], P_pred, Y[k], l_y, H_v, Rk, idx, eye)
+            out_std[k] = np.sqrt(np.maximum(np.diag(Pxx if nc else P_end), 0.0))
             if k + 1 < T:
                 if pad == 0:
                     # slide: the arrival cost of the next window's first frame

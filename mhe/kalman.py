@@ -263,6 +263,52 @@ def _joseph(x, P, e, H, R, eye):
     return x, P, S, nis, _logdet_chol(c)
 
 
+def consider_update(P, Pxx, Pxp, C, H, Hp, R, idx):
+    """Error covariance of a Kalman-type update that ignores the uncertainty of ``p`` ("consider").
+
+    The estimator's gain ``K = P H^T (H P H^T + R)^-1`` comes from its own
+    covariance ``P`` (``p`` taken as exact); its actual error, with ``p``
+    uncertain by ``C``, is ``e+ = (I - K H) e - K H_p e_p + K v``. Returned:
+    that error's covariance ``Pxx+`` and its cross-covariance with ``p``,
+    ``Pxp+`` (the Schmidt-Kalman bookkeeping with a gain that ignores ``p``).
+
+    Parameters
+    ----------
+    P : ndarray (nx, nx)
+        The estimator's own (predicted) covariance, which sets its gain.
+    Pxx, Pxp : ndarray (nx, nx), (nx, nc)
+        The (predicted) error covariance and cross-covariance with the considered parameters.
+    C : ndarray (nc, nc)
+        Their covariance.
+    H, Hp : ndarray (ny, nx), (ny, nc)
+        Output Jacobians in the state and in the considered parameters.
+    R : ndarray (ny, ny)
+    idx : True or ndarray
+        The measured channels (see :meth:`_Frames.index`).
+    """
+    if idx is not True:
+        H, Hp, R = H[idx], Hp[idx], R[np.ix_(idx, idx)]
+    HP = H @ P
+    S = HP @ H.T + R
+    c, info = _potrf(S, lower=1, clean=0)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"innovation covariance not positive definite (dpotrf info {info})")
+    K = _potrs(c, HP, lower=1)[0].T
+    IKH = np.eye(P.shape[0]) - K @ H
+    KHp = K @ Hp
+    M = IKH @ Pxp - KHp @ C
+    Pxx_new = IKH @ Pxx @ IKH.T - IKH @ Pxp @ KHp.T - KHp @ Pxp.T @ IKH.T + KHp @ C @ KHp.T + (K @ R) @ K.T
+    return 0.5 * (Pxx_new + Pxx_new.T), M
+
+
+def consider_predict(A, Fp, G, Q, Pxx, Pxp, C):
+    """Prediction of :func:`consider_update`'s covariances: ``x+ = A x + F_p p + G w``."""
+    APxp = A @ Pxp
+    FpC = Fp @ C
+    Pxx_new = A @ Pxx @ A.T + APxp @ Fp.T + Fp @ APxp.T + FpC @ Fp.T + (G * Q) @ G.T
+    return 0.5 * (Pxx_new + Pxx_new.T), APxp + FpC
+
+
 def _logdet_chol(c) -> float:
     """``log det`` of ``c c^T`` from its Cholesky factor."""
     d = c.diagonal()

@@ -71,6 +71,10 @@ class SyntheticRun:
         MHE's theta against the truth in the reference's convention.
     theta_within_2std : float
         Share of frames with ``|error| <= 2 theta_std``.
+    theta_rms_z : float
+        RMS of ``error / theta_std`` (about 1 for a consistent std).
+    theta_tracked_rmse_deg : float
+        Theta RMSE after the first second (the start-up from the first frames' geometric angle).
     wall_s : dict
         Seconds per step (simulate, identify, process noise, estimate).
     warnings : tuple of str
@@ -85,6 +89,8 @@ class SyntheticRun:
     theta_rmse_deg: float = float("nan")
     theta_max_deg: float = float("nan")
     theta_within_2std: float = float("nan")
+    theta_rms_z: float = float("nan")
+    theta_tracked_rmse_deg: float = float("nan")
     wall_s: dict = field(default_factory=dict)
     warnings: tuple = ()
 
@@ -115,9 +121,14 @@ def _parameter_table(cal, truth: NondimensionalParameters) -> pd.DataFrame:
     values = {**cal.parameters.to_dict(), **cal.derived}
     stds = {**cal.std, **cal.derived_std}
     true = {**truth.to_dict(), **truth.derived()}
+    bias = cal.fit.details.get("bias") or {}
+    share = float(cal.fit.details.get("bias_std_fraction", 0.0))
     for name, tv in true.items():
         v, s = values[name], stds.get(name)
         s = float(s) if s is not None else float("nan")
+        b = float(bias.get(name, float("nan")))
+        # the noise's share of the std (the std less the bias share): for studying the bias share
+        s_noise = math.sqrt(max(s**2 - (share * b) ** 2, 0.0)) if math.isfinite(b) else s
         err = v - tv
         tol = TOLERANCES.get(name)
         rel = err / tv if tv else float("nan")
@@ -129,6 +140,7 @@ def _parameter_table(cal, truth: NondimensionalParameters) -> pd.DataFrame:
                 # loose by the calibration's own account: honest if the truth is within its 3 std
                 within = bool(abs(err) <= 3 * s)
         rows.append({"name": name, "truth": tv, "value": v, "std": s, "z": err / s if s > 0 else float("nan"),
+                     "bias": b, "z_noise": err / s_noise if s_noise > 0 else float("nan"),
                      "rel_error": rel, "tolerance": tol, "within": within,
                      "status": cal.status_of.get(name, "derived")})
     return pd.DataFrame(rows)
@@ -208,10 +220,14 @@ def run_synthetic(rr: RandomRig, folder: str | Path, *, estimate_method: str = "
     err = res["theta_rad"] - theta_ref
     std = res.std("theta_rad")
     ok = np.isfinite(err)
-    within = np.abs(err[ok & np.isfinite(std)]) <= 2 * std[ok & np.isfinite(std)]
+    both = ok & np.isfinite(std) & (std > 0)
+    within = np.abs(err[both]) <= 2 * std[both]
+    tracked = ok & (log.time_s >= log.time_s[0] + 1.0)
     return SyntheticRun(seed=rr.seed, rig=desc, parameters=_parameter_table(cal, rr.nondimensional),
                         geometry_mm=_geometry_errors(cal, rr),
                         theta_rmse_deg=float(np.degrees(np.sqrt(np.mean(err[ok] ** 2)))),
                         theta_max_deg=float(np.degrees(np.max(np.abs(err[ok])))),
                         theta_within_2std=float(np.mean(within)) if within.size else float("nan"),
+                        theta_rms_z=float(np.sqrt(np.mean((err[both] / std[both]) ** 2))) if both.any() else float("nan"),
+                        theta_tracked_rmse_deg=float(np.degrees(np.sqrt(np.mean(err[tracked] ** 2)))),
                         wall_s=walls, warnings=tuple(cal.warnings))

@@ -62,6 +62,11 @@ class StateSpaceModel:
         Measurement noise std per output channel (units of ``y``).
     state_names, output_names, p_names : tuple of str
         Names with units.
+    p_cov : ndarray, shape (np, np), optional
+        Covariance of ``p`` (the calibration's uncertainty, e.g. of the
+        identified parameters and geometry). The estimators keep their
+        estimate as it is, but their reported std counts it ("consider"
+        covariance, :func:`mhe.kalman.consider_update`). None: ``p`` exact.
     """
 
     step: ca.Function
@@ -73,6 +78,7 @@ class StateSpaceModel:
     output_names: tuple
     p_names: tuple = ()
     info: dict = field(default_factory=dict)
+    p_cov: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         nx, nw, npar = self.step.size1_in(0), self.step.size1_in(1), self.step.size1_in(3)
@@ -86,6 +92,17 @@ class StateSpaceModel:
             raise DataError(None, "output_names", f"{ny} names", f"{len(self.output_names)}")
         if self.p_names and len(self.p_names) != npar:
             raise DataError(None, "p_names", f"{npar} names", f"{len(self.p_names)}")
+        if self.p_cov is not None:
+            C = np.asarray(self.p_cov, dtype=float)
+            if C.shape != (npar, npar) or not np.all(np.isfinite(C)):
+                raise DataError(None, "p_cov", f"a finite ({npar}, {npar}) covariance", f"shape {C.shape}")
+            object.__setattr__(self, "p_cov", 0.5 * (C + C.T))
+
+    def consider_index(self) -> np.ndarray:
+        """Entries of ``p`` with a nonzero variance in :attr:`p_cov` (empty without one)."""
+        if self.p_cov is None:
+            return np.zeros(0, dtype=int)
+        return np.flatnonzero(np.diag(self.p_cov) > 0)
 
     @property
     def nx(self) -> int:
@@ -221,11 +238,18 @@ def rig_model(calibration, *, q, substeps: int = 4, eps: float | None = None,
     step, output = _rig_functions(int(substeps), normal_force, smoothing)
     p = np.concatenate([calibration.parameters.to_vector(), calibration.geometry.to_vector(), [eps]])
     sigma = np.full(3, calibration.marker_sigma_mm)
+    p_cov = None
+    cov = getattr(calibration, "covariance", None) or {}
+    if cov.get("names"):
+        # the calibration's covariance of parameters and geometry, placed at their entries of p
+        p_cov = np.zeros((p.size, p.size))
+        idx = [RIG_P_NAMES.index(n) for n in cov["names"]]
+        p_cov[np.ix_(idx, idx)] = np.asarray(cov["matrix"], dtype=float)
     return StateSpaceModel(step=step, output=output, p=p, q=np.asarray(q, dtype=float), sigma=sigma,
                            state_names=("theta_rad", "theta_dot_rad_s", "r_m", "r_dot_m_s"),
                            output_names=("slider_x_mm", "slider_y_mm", "slider_z_mm"), p_names=RIG_P_NAMES,
                            info={"compile": bool(compile), "substeps": int(substeps), "kind": "rig",
-                                 "x_scale": np.array([0.1, 1.0, 1e-3, 1e-2])})
+                                 "x_scale": np.array([0.1, 1.0, 1e-3, 1e-2])}, p_cov=p_cov)
 
 
 def linear_model(A, G, H, *, q, sigma) -> StateSpaceModel:

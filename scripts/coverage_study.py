@@ -85,7 +85,7 @@ def main(argv=None) -> int:
         runs = [_one(j) for j in jobs]
     print(f"\n{len(runs)} rigs in {time.perf_counter() - t0:.0f} s ({args.workers} workers)\n")
     head = (f"{'seed':>4} {'ratio':>5} {'mu':>5} {'zq':>6} {'Hz':>4} {'noise':>5} {'yaw':>4} {'enc':>3} "
-            f"{'id s':>5} {'max|z|':>6} {'missed tolerances':30s} {'theta deg':>9} {'in 2sd':>6}")
+            f"{'id s':>5} {'max|z|':>6} {'missed tolerances':30s} {'theta deg':>9} {'>1 s':>8} {'in 2sd':>6} {'rms z':>5}")
     print(head)
     print("-" * len(head))
     frames, thetas = [], []
@@ -101,9 +101,10 @@ def main(argv=None) -> int:
         cov = df[df["name"].isin(COVERED)]
         zmax = np.nanmax(np.abs(cov["z"].to_numpy(dtype=float)))
         missed = ",".join(df.loc[df["within"] == False, "name"])  # noqa: E712 (None = no tolerance)
-        thetas.append((r.theta_rmse_deg, r.theta_within_2std))
+        thetas.append((r.theta_rmse_deg, r.theta_within_2std, r.theta_tracked_rmse_deg, r.theta_rms_z))
         print(f"{prefix} {r.wall_s.get('identify', math.nan):5.1f} {zmax:6.2f} {missed or '-':30s} "
-              f"{r.theta_rmse_deg:9.5f} {r.theta_within_2std:6.3f}")
+              f"{r.theta_rmse_deg:9.5f} {r.theta_tracked_rmse_deg:8.5f} {r.theta_within_2std:6.3f} "
+              f"{r.theta_rms_z:5.2f}")
     if not frames:
         return 1
     all_rows = pd.concat(frames, ignore_index=True)
@@ -113,12 +114,18 @@ def main(argv=None) -> int:
     th = np.array(thetas)
     print(f"\ncoverage over {len(z)} (rig, parameter) pairs with a std: within 2 std {np.mean(z <= 2):.3f}, "
           f"within 3 std {np.mean(z <= 3):.3f}  (goals: about 0.95 and at least 0.99)")
+    zn = np.abs(cov["z_noise"].astype(float).to_numpy())
+    zn = zn[np.isfinite(zn)]
+    print(f"  with the noise's share of the std alone (no bias share): within 2 std {np.mean(zn <= 2):.3f}, "
+          f"within 3 std {np.mean(zn <= 3):.3f}, RMS z {np.sqrt(np.mean(zn**2)):.2f}; with it: RMS z "
+          f"{np.sqrt(np.mean(z**2)):.2f}")
     worst = cov.assign(absz=z).sort_values("absz", ascending=False).head(5)
     print("largest |z|: " + ", ".join(f"seed {int(w.seed)} {w.name} {w.z:+.2f}" for w in worst.itertuples()))
     print(f"within the identification tolerances: {tol['within'].astype(bool).mean():.3f} of {len(tol)} "
           f"(rig, quantity) pairs; failed rigs: {sum(not r.ok for r in runs)} of {len(runs)}")
-    print(f"theta RMSE (deg) median {np.median(th[:, 0]):.5f}, max {np.max(th[:, 0]):.5f}; "
-          f"frames within 2 theta_std: median {np.median(th[:, 1]):.3f}, min {np.min(th[:, 1]):.3f}")
+    print(f"theta RMSE (deg) median {np.median(th[:, 0]):.5f}, max {np.max(th[:, 0]):.5f}; after the first "
+          f"second: median {np.median(th[:, 2]):.5f}, max {np.max(th[:, 2]):.5f}; frames within 2 theta_std: "
+          f"median {np.median(th[:, 1]):.3f}, min {np.min(th[:, 1]):.3f}; RMS z median {np.median(th[:, 3]):.2f}")
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         write_text_atomic(args.out, all_rows.to_csv(index=False))
