@@ -75,6 +75,8 @@ class SyntheticRun:
         RMS of ``error / theta_std`` (about 1 for a consistent std).
     theta_tracked_rmse_deg : float
         Theta RMSE after the first second (the start-up from the first frames' geometric angle).
+    theta_oracle_rmse_deg : float
+        The same with the true calibration (:func:`true_calibration`): the marker noise's floor.
     wall_s : dict
         Seconds per step (simulate, identify, process noise, estimate).
     warnings : tuple of str
@@ -91,6 +93,7 @@ class SyntheticRun:
     theta_within_2std: float = float("nan")
     theta_rms_z: float = float("nan")
     theta_tracked_rmse_deg: float = float("nan")
+    theta_oracle_rmse_deg: float = float("nan")
     wall_s: dict = field(default_factory=dict)
     warnings: tuple = ()
 
@@ -161,6 +164,30 @@ def _geometry_errors(cal, rr: RandomRig) -> dict:
             "L_mm": 1000.0 * abs(cal.parameters.L - rr.nondimensional.L)}
 
 
+def true_calibration(cal, rr: RandomRig, truth: dict):
+    """``cal`` with the truth in place of what was identified: parameters, geometry, encoder offset.
+
+    The geometry in the identification's convention (the pivot in the
+    pendulum marker's plane) and in the calibration's sign of theta; the
+    estimators run on it give the accuracy a perfect calibration would allow
+    (the marker noise's floor), against which the identified one is judged.
+    """
+    import dataclasses
+
+    from identification.geometric import flip_theta
+    from pendulum_rig import Geometry
+
+    gt = rr.options.geometry
+    g = Geometry(pivot_mm=tuple(np.asarray(gt.pivot_mm) + gt.pendulum_out_of_plane_mm * gt.plane_normal),
+                 yaw_rad=gt.yaw_rad, pendulum_along_mm=gt.pendulum_along_mm,
+                 slider_lateral_mm=gt.slider_lateral_mm,
+                 slider_out_of_plane_mm=gt.slider_out_of_plane_mm - gt.pendulum_out_of_plane_mm)
+    if float(np.dot(g.plane_u, cal.geometry.plane_u)) < 0:
+        g = flip_theta(g)
+    encoder = dict(cal.encoder or {}, offset_rad=truth["encoder"]["offset_rad"]) if cal.encoder else None
+    return dataclasses.replace(cal, parameters=rr.nondimensional, geometry=g, encoder=encoder, covariance={})
+
+
 def run_synthetic(rr: RandomRig, folder: str | Path, *, estimate_method: str = "mhe",
                   identify_options=None, progress: Callable[[str], None] | None = None) -> SyntheticRun:
     """Simulate, identify and estimate one drawn rig, and score it against its truth.
@@ -223,6 +250,9 @@ def run_synthetic(rr: RandomRig, folder: str | Path, *, estimate_method: str = "
     both = ok & np.isfinite(std) & (std > 0)
     within = np.abs(err[both]) <= 2 * std[both]
     tracked = ok & (log.time_s >= log.time_s[0] + 1.0)
+    oracle = estimate(log, true_calibration(cal, rr, truth), method=estimate_method, rig=rig)
+    err_o = oracle["theta_rad"] - theta_ref
+    tracked_o = tracked & np.isfinite(err_o)
     return SyntheticRun(seed=rr.seed, rig=desc, parameters=_parameter_table(cal, rr.nondimensional),
                         geometry_mm=_geometry_errors(cal, rr),
                         theta_rmse_deg=float(np.degrees(np.sqrt(np.mean(err[ok] ** 2)))),
@@ -230,4 +260,5 @@ def run_synthetic(rr: RandomRig, folder: str | Path, *, estimate_method: str = "
                         theta_within_2std=float(np.mean(within)) if within.size else float("nan"),
                         theta_rms_z=float(np.sqrt(np.mean((err[both] / std[both]) ** 2))) if both.any() else float("nan"),
                         theta_tracked_rmse_deg=float(np.degrees(np.sqrt(np.mean(err[tracked] ** 2)))),
+                        theta_oracle_rmse_deg=float(np.degrees(np.sqrt(np.mean(err_o[tracked_o] ** 2)))),
                         wall_s=walls, warnings=tuple(cal.warnings))

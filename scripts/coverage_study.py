@@ -85,7 +85,8 @@ def main(argv=None) -> int:
         runs = [_one(j) for j in jobs]
     print(f"\n{len(runs)} rigs in {time.perf_counter() - t0:.0f} s ({args.workers} workers)\n")
     head = (f"{'seed':>4} {'ratio':>5} {'mu':>5} {'zq':>6} {'Hz':>4} {'noise':>5} {'yaw':>4} {'enc':>3} "
-            f"{'id s':>5} {'max|z|':>6} {'missed tolerances':30s} {'theta deg':>9} {'>1 s':>8} {'in 2sd':>6} {'rms z':>5}")
+            f"{'id s':>5} {'max|z|':>6} {'missed tolerances':30s} {'theta deg':>9} {'>1 s':>8} {'oracle':>8} {'in 2sd':>6} "
+            f"{'rms z':>5}")
     print(head)
     print("-" * len(head))
     frames, thetas = [], []
@@ -101,9 +102,11 @@ def main(argv=None) -> int:
         cov = df[df["name"].isin(COVERED)]
         zmax = np.nanmax(np.abs(cov["z"].to_numpy(dtype=float)))
         missed = ",".join(df.loc[df["within"] == False, "name"])  # noqa: E712 (None = no tolerance)
-        thetas.append((r.theta_rmse_deg, r.theta_within_2std, r.theta_tracked_rmse_deg, r.theta_rms_z))
+        thetas.append((r.theta_rmse_deg, r.theta_within_2std, r.theta_tracked_rmse_deg, r.theta_rms_z,
+                       r.theta_oracle_rmse_deg))
         print(f"{prefix} {r.wall_s.get('identify', math.nan):5.1f} {zmax:6.2f} {missed or '-':30s} "
-              f"{r.theta_rmse_deg:9.5f} {r.theta_tracked_rmse_deg:8.5f} {r.theta_within_2std:6.3f} "
+              f"{r.theta_rmse_deg:9.5f} {r.theta_tracked_rmse_deg:8.5f} {r.theta_oracle_rmse_deg:8.5f} "
+              f"{r.theta_within_2std:6.3f} "
               f"{r.theta_rms_z:5.2f}")
     if not frames:
         return 1
@@ -126,6 +129,9 @@ def main(argv=None) -> int:
     print(f"theta RMSE (deg) median {np.median(th[:, 0]):.5f}, max {np.max(th[:, 0]):.5f}; after the first "
           f"second: median {np.median(th[:, 2]):.5f}, max {np.max(th[:, 2]):.5f}; frames within 2 theta_std: "
           f"median {np.median(th[:, 1]):.3f}, min {np.min(th[:, 1]):.3f}; RMS z median {np.median(th[:, 3]):.2f}")
+    print(f"theta after the first second <= 0.01 deg on {np.mean(th[:, 2] <= 0.01):.3f} of the rigs; <= max(0.01 deg, "
+          f"2 x the true calibration's) on {np.mean(th[:, 2] <= np.maximum(0.01, 2 * th[:, 4])):.3f}; true "
+          f"calibration: median {np.median(th[:, 4]):.5f}, max {np.max(th[:, 4]):.5f} deg")
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         write_text_atomic(args.out, all_rows.to_csv(index=False))

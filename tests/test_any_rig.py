@@ -238,3 +238,27 @@ def test_the_classical_stage_degrades_at_extreme_rates_noise_and_lengths(tmp_pat
     # a starting point for the joint fit, not a result: omega_s within 1 %, Omega_r within 5 %
     assert abs(cal.parameters.omega_s / nd.omega_s - 1) < 0.01
     assert abs(cal.derived["Omega_r"] / nd.Omega_r - 1) < 0.05
+
+
+# --- the smoothed model's bias, estimated by refitting the reference simulator ----------------
+def test_the_bias_correction_removes_most_of_the_smoothing_bias(tmp_path):
+    # noise-free, gap-free stick-slip data (the reference simulator) of a heavy-friction rig: what
+    # remains of the error is the smoothed model's bias, which the correction estimates by fitting
+    # the same NLP to the reference simulator's motion at the fitted parameters
+    phys = paper_preset().replace(mu=0.10)
+    trials = (TrialSpec("locked_decay", "locked", 10.0, theta0_rad=0.5),
+              TrialSpec("slider_decay", "slider", 3.0, r0_offset_mm=12.0),
+              TrialSpec("coupled_decay", "coupled", 15.0, theta0_rad=0.5, r0_offset_mm=6.0))
+    simulate_rig(phys, tmp_path, options=SynthOptions(trials=trials, noise_mm=0.0, gaps_per_marker=0,
+                                                       encoder_counts=0, formats=("c3d",)))
+    cal = identify(read_rig(tmp_path / "rig.toml"))
+    nd = phys.to_nondimensional()
+    bias = cal.fit.details["bias"]
+    for name in ("alpha", "delta1", "delta2", "eta", "mu"):
+        corrected, true = getattr(cal.parameters, name), getattr(nd, name)
+        smoothed = corrected + bias[name]        # the smoothed model's own fit
+        # measured: the smoothed fit is off by 1.8e-3 (mu, delta1) to 1.8e-2 (delta2) relative,
+        # the corrected values by 1e-5 to 6e-4: a factor 20 to 500 closer
+        assert abs(corrected - true) < 0.1 * abs(smoothed - true), (name, corrected, smoothed, true)
+        # and the std counts what may be left (half the bias)
+        assert abs(corrected - true) < 3 * cal.std[name], name
