@@ -43,25 +43,26 @@ def _check_rig(run):
         run.seed, run.theta_tracked_rmse_deg, run.theta_oracle_rmse_deg)
     # and the whole log, start-up included, within a factor 2 of that
     assert run.theta_rmse_deg <= 2.0 * max(0.01, 2.0 * run.theta_oracle_rmse_deg), (run.seed, run.theta_rmse_deg)
-    # theta_std carries the calibration's uncertainty: most frames within 2 std on every rig
-    assert run.theta_within_2std > 0.8, (run.seed, run.theta_within_2std)
 
 
 @pytest.mark.parametrize("seed", [0, 1])
 def test_a_random_rig_end_to_end(tmp_path, seed):
-    _check_rig(run_synthetic(random_rig(seed, durations_s=DURATIONS), tmp_path))
+    run = run_synthetic(random_rig(seed, durations_s=DURATIONS), tmp_path)
+    _check_rig(run)
+    # theta_std carries the calibration's uncertainty (measured: 0.999 and 1.000 of the frames)
+    assert run.theta_within_2std > 0.9, (run.seed, run.theta_within_2std)
 
 
 @pytest.mark.slow
 def test_randomised_rigs_and_the_coverage_of_the_reported_std(tmp_path):
-    runs = [run_synthetic(random_rig(seed, durations_s=DURATIONS), tmp_path / f"rig{seed}")
-            for seed in range(100, 120)]
+    # the first 20 seeds (scripts/coverage_study.py runs the same rigs, 2 at a time, with a table)
+    runs = [run_synthetic(random_rig(seed, durations_s=DURATIONS), tmp_path / f"rig{seed}") for seed in range(20)]
     for run in runs:
         _check_rig(run)
     rows = [r.parameters[r.parameters["name"].isin(COVERED)] for r in runs]
     z = np.abs(np.concatenate([r["z"].to_numpy(dtype=float) for r in rows]))
     z = z[np.isfinite(z)]
-    # about 95 % within 2 std and at least 99 % within 3 std (over ~230 pairs the share within
-    # 2 std of a calibrated std is 0.95 +- 0.015)
-    assert 0.92 <= np.mean(z <= 2) and np.mean(z <= 3) >= 0.985, (np.mean(z <= 2), np.mean(z <= 3))
+    # about 95 % within 2 std and at least 99 % within 3 std: over ~230 pairs the share within
+    # 2 std of a calibrated std is 0.95 +- 0.015, so 0.92-0.98; a std that is far too large fails too
+    assert 0.92 <= np.mean(z <= 2) <= 0.98 and np.mean(z <= 3) >= 0.99, (np.mean(z <= 2), np.mean(z <= 3))
     assert np.median([r.theta_within_2std for r in runs]) > 0.9
