@@ -8,6 +8,7 @@ geometric calibration, then fits all trials jointly (:mod:`.shooting`).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from pathlib import Path
@@ -21,7 +22,7 @@ from pendulum_rig.manifest import Known
 from .classical import classical_calibration
 from .geometric import GeometricCalibration, calibrate_geometry, measured_states
 from .result import DERIVED_NAMES, Calibration, FitInfo
-from .shooting import ParameterSpec, ShootingOptions, ShootingProblem, ShootingSolution, TrialData
+from .shooting import ParameterSpec, ShootingOptions, ShootingProblem, ShootingSolution, SolverError, TrialData
 
 __all__ = ["identify", "parameter_spec", "build_problem", "METHODS"]
 
@@ -156,8 +157,45 @@ def build_problem(rig: Rig, *, options: ShootingOptions = ShootingOptions(),
                             f"beta = {beta:.4g}")
         spec = ParameterSpec(initial=init.replace(beta=beta), fixed=spec.fixed, priors=spec.priors, g=spec.g)
     trials = _trial_data(rig, geo)
+    rods = geo.rods
+    slider = [t for t in trials if t.kind == "slider"]
+    if slider and any(t.kind != "slider" for t in trials):
+        spec, rods = _slider_prefit(slider, spec, rods, geo.marker_sigma_mm, options)
     return ShootingProblem(trials, spec, geo.geometry if any(t.kind != "slider" for t in trials) else None,
-                           geo.rods, geo.marker_sigma_mm, options=options)
+                           rods, geo.marker_sigma_mm, options=options)
+
+
+#: What the slider on the horizontal rod sees (paper Eq. 13): its frequency (gamma, with the
+#: others held), its linear damping and its Coulomb friction.
+_SLIDER_FREE = ("gamma", "eta", "mu")
+
+
+def _slider_prefit(slider: list[TrialData], spec: ParameterSpec, rods: dict, sigma_mm: float,
+                   options: ShootingOptions) -> tuple[ParameterSpec, dict]:
+    """The joint fit's start refined by a fit of the slider-on-rod trials alone.
+
+    The backbone's Coulomb hyperbola separates viscous and Coulomb damping
+    poorly from a few extrema (on a heavy-friction rig it gave ``mu`` -68 %
+    and ``eta`` x 3.9, from which the joint fit diverged); the same multiple
+    shooting on the slider trials alone (a few seconds of data, two states:
+    a second's work) fixes ``gamma``, ``eta``, ``mu`` and the rods first.
+    The parameters it cannot see are held; a failed pre-fit leaves the start
+    as it was.
+    """
+    held = {n: v for n, v in spec.initial.to_dict().items() if n not in _SLIDER_FREE}
+    held.update({n: v for n, v in spec.fixed.items()})
+    sub = ParameterSpec(initial=spec.initial, fixed=held,
+                        priors={n: v for n, v in spec.priors.items() if n in _SLIDER_FREE}, g=None)
+    opts = dataclasses.replace(options, bias_correction=False, hessian="gauss-newton")
+    try:
+        sol = ShootingProblem(slider, sub, None, rods, sigma_mm, options=opts).solve(raise_on_failure=False,
+                                                                                   uncertainty=False)
+    except (SolverError, DataError):
+        return spec, rods
+    if not sol.success:
+        return spec, rods
+    start = spec.initial.replace(**{n: getattr(sol.parameters, n) for n in _SLIDER_FREE if n not in spec.fixed})
+    return dataclasses.replace(spec, initial=start), {**rods, **sol.rods}
 
 
 def _calibration_from_solution(rig: Rig, sol: ShootingSolution, problem: ShootingProblem,

@@ -628,7 +628,7 @@ class ShootingProblem:
         t0 = time.perf_counter()
         self._progress.report = progress
         x, lam, pvals, n_obs, stages, status, success, total_iter, cost = self._continuation(
-            self._initial_vector(), None, self.options.eps_schedule, None, lbx, ubx, False)
+            self._initial_vector(), None, self.options.eps_schedule, None, lbx, ubx)
         done = [st for st in stages if "parameters" in st]
         note = ""
         if not success and done:
