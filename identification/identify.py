@@ -222,7 +222,7 @@ def _calibration_from_solution(rig: Rig, sol: ShootingSolution, problem: Shootin
                   details={"stages": list(sol.stages), "residual_rms_mm": sol.residual_rms_mm,
                            "observations": sol.n_observations, "hessian": problem.options.hessian,
                            "substeps": problem.substeps, "bias": bias, "bias_status": sol.bias_status,
-                           "bias_std_fraction": share})
+                           "bias_std_fraction": share, "timings": dict(getattr(sol, "timings", {}))})
     covariance = {}
     if sol.cov_model is not None:
         # the noise's covariance and, on the diagonal, the share of the model's bias (as in std)

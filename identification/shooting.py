@@ -329,7 +329,10 @@ class ShootingSolution:
     swing-plane geometry together, shape (17, 17), :data:`PARAMETER_NAMES`
     then :data:`GEOMETRY_NAMES` (mm, rad), zero for what is held.
     ``geometry`` and ``rods`` are corrected likewise (``geometry_bias`` in
-    :data:`GEOMETRY_NAMES` order). The estimators run the smoothed model with
+    :data:`GEOMETRY_NAMES` order). ``timings`` holds wall times (s): ``fit``
+    (the eps continuation), ``bias`` (of which ``bias_reference``, the
+    reference simulation), ``covariance`` (the solution's residuals and
+    covariance) and ``ipopt_build`` when IPOPT's NLP was built. The estimators run the smoothed model with
     the corrected values: on randomised rigs their theta is as accurate as
     with the uncorrected fit, or more (the geometry's correction matters most:
     a pivot biased 0.3 mm along the rod costs a heavy-friction rig 0.005 deg).
@@ -360,6 +363,7 @@ class ShootingSolution:
     bias_status: str = ""
     eps: float = float("nan")
     note: str = ""
+    timings: dict = field(default_factory=dict)
 
 
 def _jac_t(y: ca.SX, x: ca.SX) -> ca.SX:
@@ -492,6 +496,8 @@ class ShootingProblem:
         rate = max(1.0 / float(np.median(np.diff(t.time_s))) for t in self.trials)
         self.substeps = options.substeps or choose_substeps(spec.initial, rate, options.eps_schedule[-1])
         self._ipopt = None
+        self._ipopt_build_s = None
+        self._report = None
         self._build(geometry, rods)
 
     # --- construction ------------------------------------------------------------------
@@ -791,8 +797,18 @@ class ShootingProblem:
 
     def _initial_vector(self, head: np.ndarray | None = None, states: dict | None = None) -> np.ndarray:
         """Start of the fit: parameters, geometry (``head``, default the initial guess) and the nodes
-        (``states[trial]``, default each trial's ``initial_states``)."""
-        parts = [np.zeros(self.n_head) if head is None else head]
+        (``states[trial]``, default each trial's ``initial_states``).
+
+        The default head is the initial guess itself: the log parameters at 0
+        and the damping at ``s = guess / scale`` (1 unless the guess is below
+        its floor). Starting the damping at 0, on its bound, as the fit did
+        before, costs the first stage about 10 more iterations (15 against 6 on
+        the sample rig and the 200 Hz rig, to the same optimum).
+        """
+        if head is None:
+            head = np.zeros(self.n_head)
+            head[:self._n_s] = self._s_of_p(self.spec.initial)
+        parts = [head]
         for lay in self.layout:
             name = lay["trial"].name
             X0 = np.asarray(lay["trial"].initial_states if states is None else states[name], dtype=float)
@@ -954,17 +970,23 @@ class ShootingProblem:
                               stage=f"eps = {last['eps']:g}", solver=last["solver_name"], note=last.get("note", ""))
         eps = done[-1]["eps"] if done else self.options.eps_schedule[0]
         total_iter = run["iterations"]
+        timings = {"fit": time.perf_counter() - t0}
         bias = None
         bias_status = "not run"
         if success and self.options.bias_correction:
-            bias, bias_status, it, bstages = self._bias(x, lbx, ubx, eps)
+            t_bias = time.perf_counter()
+            bias, bias_status, it, bstages, t_ref = self._bias(x, lbx, ubx, eps)
             total_iter += it
+            timings.update(bias=time.perf_counter() - t_bias, bias_reference=t_ref)
             stages.append({"eps": eps, "status": bias_status, "iterations": it, "stage": "bias",
-                           "solver": "+".join(st["solver"] for st in bstages) or "none"})
-        wall = time.perf_counter() - t0
-        sol = self._solution(x, self._data(eps), lbx, ubx, status, success, total_iter, cost, wall, stages,
+                           "solver": "+".join(st["solver"] for st in bstages) or "none",
+                           "wall_s": timings["bias"] - t_ref, "reference_s": t_ref})
+        t_sol = time.perf_counter()
+        sol = self._solution(x, self._data(eps), lbx, ubx, status, success, total_iter, cost, 0.0, stages,
                              uncertainty, bias, bias_status)
-        return dataclasses.replace(sol, eps=eps, note=note)
+        timings["covariance"] = time.perf_counter() - t_sol
+        timings.update({k: v for st in stages for k, v in (("ipopt_build", st.get("ipopt_build_s")),) if v})
+        return dataclasses.replace(sol, eps=eps, note=note, wall_s=time.perf_counter() - t0, timings=timings)
 
     def _continuation(self, x, schedule, markers, lbx, ubx, label="eps") -> dict:
         """Solve at each ``eps`` of ``schedule`` in turn, warm-starting each from the last.
@@ -1007,6 +1029,9 @@ class ShootingProblem:
                 total_iter += it
                 rec.update(status=st, iterations=it, cost=cost_i, solver="ipopt", solver_name="IPOPT")
             rec["wall_s"] = time.perf_counter() - t_stage
+            if self._ipopt_build_s is not None:
+                rec["ipopt_build_s"] = self._ipopt_build_s    # included in wall_s
+                self._ipopt_build_s = None
             stages.append(rec)
             status, success, cost = rec["status"], ok, rec["cost"]
             if not ok:
@@ -1017,7 +1042,7 @@ class ShootingProblem:
                 "cost": cost, "last": last}
 
     def _say(self, line: str) -> None:
-        if getattr(self, "_report", None) is not None:
+        if self._report is not None:
             self._report(line)
 
     def _gauss_newton(self, x, data, limit, lbx, ubx, tag) -> StageResult:
@@ -1036,9 +1061,16 @@ class ShootingProblem:
         return res
 
     def _ipopt_stage(self, x, data, limit, lbx, ubx, tag):
-        """One stage by IPOPT from ``x``: ``(ok, x, status, iterations, cost, (last cost, infeasibility))``."""
+        """One stage by IPOPT from ``x``: ``(ok, x, status, iterations, cost, (last cost, infeasibility))``.
+
+        The first call builds IPOPT's NLP; its wall time is left in ``self._ipopt_build_s``.
+        """
+        built = self._ipopt is not None
+        t = time.perf_counter()
         solver = self._ipopt_solver()
-        self._progress.report = getattr(self, "_report", None)
+        if not built:
+            self._ipopt_build_s = time.perf_counter() - t
+        self._progress.report = self._report
         self._progress.iteration = 0
         self._progress.stage = tag
         # IPOPT's own max_iter is the first stage's; the callback stops a capped stage earlier
@@ -1077,8 +1109,11 @@ class ShootingProblem:
                 markers[(t.name, key)] = pos
         return states, markers
 
-    def _bias(self, x: np.ndarray, lbx, ubx, eps: float) -> tuple[list | None, str, int, list]:
-        """The smoothed model's bias at the fit ``x`` (see :meth:`solve`): ``(b, status, iterations, stages)``.
+    def _bias(self, x: np.ndarray, lbx, ubx, eps: float) -> tuple[list | None, str, int, list, float]:
+        """The smoothed model's bias at the fit ``x`` (see :meth:`solve`).
+
+        Returns ``(b, status, iterations, stages, reference_s)``, the last the
+        reference simulation's wall time.
 
         ``b`` is a list like :meth:`_unpack`'s outputs: the parameters' bias
         (:data:`PARAMETER_NAMES` order), the swing-plane geometry's
@@ -1091,27 +1126,30 @@ class ShootingProblem:
         total = 0
         status = ""
         stages = []
+        t_ref = 0.0
         for _ in range(self.options.bias_iterations):
             # indirect inference: the head h whose reference motion the smoothed model fits as h_fit
             xk = x.copy()
             xk[:nh] = h
+            t = time.perf_counter()
             try:
                 states, markers = self._reference_motion(xk)
             except (RuntimeError, DataError) as exc:
-                return None, f"reference simulation failed: {str(exc).splitlines()[0]}", total, stages
+                return None, f"reference simulation failed: {str(exc).splitlines()[0]}", total, stages, t_ref
+            t_ref += time.perf_counter() - t
             start = self._initial_vector(head=h, states=states)
             run = self._continuation(start, (eps,), markers, lbx, ubx, label="bias eps")
             total += run["iterations"]
             stages += run["stages"]
             status = run["status"]
             if not run["success"]:
-                return None, f"refit of the reference motion: {status}", total, stages
+                return None, f"refit of the reference motion: {status}", total, stages, t_ref
             h = np.clip(h + (h_fit - run["x"][:nh]), lbx[:nh], ubx[:nh])
         xk = x.copy()
         xk[:nh] = h
         fit = self._unpack(x)
         true = self._unpack(xk)
-        return [a - b for a, b in zip(fit, true)], status, total, stages
+        return [a - b for a, b in zip(fit, true)], status, total, stages, t_ref
 
     def _solution(self, x, data, lbx, ubx, status, success, iters, cost, wall, stages, uncertainty,
                   bias=None, bias_status=""):
