@@ -63,6 +63,7 @@ STATUS_NON_FINITE = "Invalid_Number_Detected"
 _ARMIJO = 1e-4        # sufficient-decrease fraction of the merit's directional derivative
 _ALPHA_MIN = 1e-8     # smallest step fraction before the line search gives up
 _ROUNDOFF = 1e-13     # relative slack of the merit comparison: below it a decrease is round-off
+_BLOCK = 2048         # nodes per block of the reduced rows
 
 
 @dataclass
@@ -227,19 +228,21 @@ class Condensed:
         self.n_u = k
         H = np.zeros((k, k))
         b = np.zeros(k)
-        self.G, self.R = [], []
+        self.G = []
         for t, cols in zip(lin.trials, self.cols):
             G = self._forward(t)
-            # reduced rows of all the trial's residuals, with the right-hand side as a last column
-            R = np.matmul(t.E, G)
-            R[:, :, :nh] += t.D
-            R[:, :, -1] += t.e
-            R2 = R.reshape(-1, R.shape[2])
-            T = R2.T @ R2
+            # reduced rows of all the trial's residuals, with the right-hand side as a last column, in
+            # blocks of nodes that stay in cache (whole-trial temporaries make the time grow faster than N)
+            T = 0.0
+            for a in range(0, G.shape[0], _BLOCK):
+                R = np.matmul(t.E[a:a + _BLOCK], G[a:a + _BLOCK])
+                R[:, :, :nh] += t.D[a:a + _BLOCK]
+                R[:, :, -1] += t.e[a:a + _BLOCK]
+                R2 = R.reshape(-1, R.shape[2])
+                T = T + R2.T @ R2
             H[np.ix_(cols, cols)] += T[:-1, :-1]
             b[cols] += T[:-1, -1]
             self.G.append(G)
-            self.R.append(R)
         if lin.prior_r.size:
             H[:nh, :nh] += lin.prior_J.T @ lin.prior_J
             b[:nh] += lin.prior_J.T @ lin.prior_r
@@ -272,7 +275,11 @@ class Condensed:
 
     def predicted(self, u: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
         """Linearised residuals after the step: per trial ``rho`` (N, m), and the priors'."""
-        rho = [R @ np.r_[u[cols], 1.0] for R, cols in zip(self.R, self.cols)]
+        nh = self.n_head
+        rho = []
+        for t, G, cols in zip(self.lin.trials, self.G, self.cols):
+            v = np.r_[u[cols], 1.0]
+            rho.append(np.einsum("kmi,ki->km", t.E, G @ v) + t.D @ v[:nh] + t.e)
         lin = self.lin
         rp = lin.prior_r + lin.prior_J @ u[:self.n_head] if lin.prior_r.size else lin.prior_r
         return rho, rp
@@ -388,6 +395,9 @@ def solve_stage(x0: np.ndarray, *, linearise: Callable, evaluate: Callable, appl
         if it >= max_iter:
             return StageResult(x, STATUS_MAX_ITER, False, it, cost, inf, system=sysm, held=held, damped=damped,
                                history=history)
+        # the step descends on the l1 merit when rho_pen > |lambda|_inf (Nocedal and Wright, Thm. 18.2);
+        # raised only when needed and never lowered within a stage, so the merit does not change under the
+        # line search from one iteration to the next unless it must
         lam_max = _lam_max(sysm, rho)
         if rho_pen <= lam_max:
             rho_pen = 1.5 * lam_max + 1e-10

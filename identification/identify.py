@@ -285,7 +285,7 @@ def identify(rig: Rig, *, method: str = "shooting", options: ShootingOptions = S
     plots : str or Path, optional
         Folder for PNGs: the backbones, each trial's fit over its data and its residuals.
     progress : callable, optional
-        ``progress(line)``: one line per step and per IPOPT iteration.
+        ``progress(line)``: one line per step and per solver iteration (cost and infeasibility).
 
     Returns
     -------

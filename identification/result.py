@@ -31,7 +31,9 @@ class FitInfo:
     Attributes
     ----------
     status : str
-        Readable solver status (IPOPT's ``return_status`` for the shooting fit).
+        Readable solver status (for the shooting fit IPOPT's ``return_status``
+        names: ``Solve_Succeeded`` when the condensed Gauss-Newton iteration
+        or IPOPT converged, ...).
     success : bool
     iterations : int
     wall_s : float

@@ -109,7 +109,7 @@ class SolverError(RuntimeError):
                          f"last cost {cost:.6g}, constraint violation {infeasibility:.3g}{extra}")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class ShootingOptions:
     """Options of the joint multiple-shooting fit (keyword arguments, validated).
 
@@ -475,11 +475,12 @@ class ShootingProblem:
     The variables are ``V = (h, Z_1, Z_2, ...)``: the head ``h`` (the scaled
     parameters ``s``, the free swing-plane geometry ``sg``, each rod's
     ``s_rod``) and each trial's nodes, column-major ``(nx, N)``. Building
-    makes the head functions and, per trial, two compiled kernels mapped over
-    its samples (the RK4 sample with its Jacobians in the state and the nine
-    parameters; all the trial's marker channels with their Jacobians in the
-    state and in the parameters, geometry and rod); IPOPT's MX NLP is built
-    only when IPOPT is asked for (:meth:`_ipopt_solver`).
+    makes the head functions and, per trial, compiled kernels mapped over its
+    samples (:meth:`_kernels`: the RK4 sample, alone and with its Jacobians
+    in the state and the nine parameters; all the trial's marker channels,
+    alone and with their Jacobians in the state and in the parameters,
+    geometry and rod); IPOPT's MX NLP is built only when IPOPT is asked for
+    (:meth:`_ipopt_solver`).
     """
 
     def __init__(self, trials, spec: ParameterSpec, geometry: Geometry | None, rods: dict, sigma_mm: float, *,
@@ -688,7 +689,6 @@ class ShootingProblem:
         The parameter vector ``p`` is :meth:`_data_vector`'s; the variables and
         constraints are ordered as the condensed solver's.
         """
-        opts = self.options
         funcs = marker_functions()
         n_s = self._n_s
         s = ca.MX.sym("s", n_s)

@@ -305,7 +305,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="joint multiple-shooting fit (default) or the paper's backbone procedure")
     p.add_argument("--plots", type=Path, default=None, help="folder for the backbone, fit and residual plots")
     p.add_argument("--hessian", choices=("gauss-newton", "exact"), default="gauss-newton",
-                   help="IPOPT Hessian (default gauss-newton)")
+                   help="Hessian of the joint fit: gauss-newton (default; the condensed Gauss-Newton solver, IPOPT as its "
+                        "fallback) or exact (IPOPT with the exact Hessian of the Lagrangian)")
     p.add_argument("--substeps", type=int, default=4, help="RK4 sub-steps per sample (default 4)")
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
     p.set_defaults(func=_cmd_identify)

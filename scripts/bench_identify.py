@@ -14,7 +14,10 @@ solver, in this one process:
   the MX Jacobians of its covariance); without git, the in-tree
   ``ShootingOptions(solver="ipopt")`` stands in and the table says so;
 * ``ipopt`` (``--with-ipopt``): the in-tree IPOPT path (``solver="ipopt"``:
-  the same NLP, built lazily, the covariance from the condensed system).
+  the same NLP, built lazily, the covariance from the condensed system);
+* ``exact`` (``--with-exact``, sample rig only, one run): IPOPT with the exact
+  Hessian of the Lagrangian (uncompiled: second derivatives through every
+  RK4 step; minutes to build).
 
 Per run, the steps of :func:`identification.identify` timed one by one:
 start-up (geometric and classical calibration), ``build``
@@ -260,6 +263,8 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat-old", type=int, default=1, help="runs of the old solver (median), default 1")
     ap.add_argument("--skip-old", action="store_true", help="only the new solver")
     ap.add_argument("--with-ipopt", action="store_true", help="also the in-tree IPOPT path (solver='ipopt')")
+    ap.add_argument("--with-exact", action="store_true",
+                    help="also IPOPT with the exact Hessian on the sample rig (1 run, several minutes)")
     ap.add_argument("--baseline", default=BASELINE_REV, help=f"git revision of the old fit (default {BASELINE_REV})")
     ap.add_argument("--scaling", action="store_true", help="also a 200 Hz rig with 45 s trials (new solver)")
     args = ap.parse_args(argv)
@@ -284,7 +289,8 @@ def main(argv=None) -> int:
     results = {}
     labels = []
     print()
-    bench_rig("sample", args.rig, choices, results)
+    exact = [("exact", ShootingOptions(hessian="exact"), None, 1)] if args.with_exact else []
+    bench_rig("sample", args.rig, choices + exact, results)
     labels.append("sample")
     with tempfile.TemporaryDirectory() as tmp:
         if not args.skip_200:
@@ -304,7 +310,7 @@ def main(argv=None) -> int:
 
     print("\nmedians (s; solve = the eps continuation, bias = reference simulation + refit, "
           "cov = residuals + covariance, total = the whole identify(); ratio = total / new's)")
-    table(results, labels, ["new", "old", "ipopt"])
+    table(results, labels, ["new", "old", "ipopt", "exact"])
     print("\ntime per iteration against the data (new solver)")
     for label in labels:
         if (label, "new") in results:
