@@ -53,6 +53,7 @@ import numpy as np
 import scipy.linalg as sla
 
 __all__ = ["TrialLinearisation", "Linearisation", "Condensed", "StageResult", "solve_stage", "box_qp",
+           "linear_recursion",
            "STATUS_CONVERGED", "STATUS_MAX_ITER", "STATUS_LINE_SEARCH", "STATUS_NON_FINITE"]
 
 STATUS_CONVERGED = "Solve_Succeeded"             # the names of IPOPT's statuses where one exists
@@ -139,6 +140,53 @@ def _spd_factor(H: np.ndarray):
 def _spd_solve(H: np.ndarray, rhs: np.ndarray) -> np.ndarray:
     c, d, _ = _spd_factor(H)
     return sla.cho_solve(c, rhs / d) / d
+
+
+def linear_recursion(A: np.ndarray, P: np.ndarray, X0: np.ndarray) -> np.ndarray:
+    """All ``X_k`` of ``X_0 = X0``, ``X_{k+1} = A_k X_k + P_k`` (``k < n``), shape ``(n + 1, nx, q)``.
+
+    In chunks, so that Python steps ``O(sqrt n)`` times rather than ``n``
+    (the recursion is sequential; a loop over 18,000 nodes costs more in the
+    interpreter than in arithmetic): the ``n`` steps are cut into ``C``
+    chunks of ``l ~ sqrt(n)``, all chunks are run side by side from zero with
+    their transition matrices ``Phi_j = A_{s+j-1} ... A_s``, the chunks'
+    starting values are chained (``C`` steps), and ``X_{s+j} = Phi_j X_s +
+    X^local_j`` follows for every node at once. The same products as the
+    plain recursion, associated differently.
+    """
+    n, nx = A.shape[0], A.shape[1]
+    q = X0.shape[1]
+    out = np.empty((n + 1, nx, q))
+    out[0] = X0
+    if n <= 64:
+        for k in range(n):
+            np.matmul(A[k], out[k], out=out[k + 1])
+            out[k + 1] += P[k]
+        return out
+    ell = int(math.ceil(math.sqrt(n)))
+    C = -(-n // ell)
+    pad = C * ell - n
+    if pad:
+        A = np.concatenate([A, np.broadcast_to(np.eye(nx), (pad, nx, nx))])
+        P = np.concatenate([P, np.zeros((pad, nx, q))])
+    # step-major (ell, C, ...): each step of all chunks is one contiguous batch
+    Ab = np.ascontiguousarray(A.reshape(C, ell, nx, nx).swapaxes(0, 1))
+    Pb = np.ascontiguousarray(P.reshape(C, ell, nx, q).swapaxes(0, 1))
+    Xl = np.empty((ell + 1, C, nx, q))
+    Phi = np.empty((ell + 1, C, nx, nx))
+    Xl[0] = 0.0
+    Phi[0] = np.eye(nx)
+    for j in range(ell):
+        np.matmul(Ab[j], Xl[j], out=Xl[j + 1])
+        Xl[j + 1] += Pb[j]
+        np.matmul(Ab[j], Phi[j], out=Phi[j + 1])
+    starts = np.empty((C, nx, q))
+    starts[0] = X0
+    for c in range(C - 1):
+        starts[c + 1] = Phi[ell, c] @ starts[c] + Xl[ell, c]
+    full = np.matmul(Phi[1:], starts[None]) + Xl[1:]              # (ell, C, nx, q): X_{c ell + j + 1}
+    out[1:] = full.swapaxes(0, 1).reshape(C * ell, nx, q)[:n]
+    return out
 
 
 def box_qp(H: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndarray, max_iter: int | None = None):
@@ -254,16 +302,12 @@ class Condensed:
         N, nx = t.E.shape[0], t.E.shape[2]
         nh = t.D.shape[2]
         L = nh + nx
-        G = np.zeros((N, nx, L + 1))
-        G[0, :, nh:L] = np.eye(nx)
+        G0 = np.zeros((nx, L + 1))
+        G0[:, nh:L] = np.eye(nx)
         add = np.zeros((N - 1, nx, L + 1))
         add[:, :, :nh] = t.B
         add[:, :, L] = t.g
-        A = t.A
-        for k in range(N - 1):
-            np.matmul(A[k], G[k], out=G[k + 1])
-            G[k + 1] += add[k]
-        return G
+        return linear_recursion(t.A, add, G0)
 
     def nodes(self, u: np.ndarray) -> list[np.ndarray]:
         """Each trial's node steps ``dZ`` (N, nx) for the free step ``u`` (the dependent nodes recovered)."""
@@ -295,13 +339,10 @@ class Condensed:
         for t, r in zip(self.lin.trials, rho):
             N, nx = t.E.shape[0], t.E.shape[2]
             v = np.einsum("kmi,km->ki", t.E, r)
-            lam = np.zeros((N - 1, nx))
-            if N > 1:
-                lam[N - 2] = v[N - 1]
-                AT = t.A
-                for k in range(N - 2, 0, -1):
-                    lam[k - 1] = lam[k] @ AT[k] + v[k]
-            out.append(lam)
+            # backwards: mu_i = lambda_{N-2-i}, mu_0 = v_{N-1}, mu_{i+1} = A_{N-2-i}^T mu_i + v_{N-2-i}
+            AT = t.A[1:][::-1].transpose(0, 2, 1)
+            mu = linear_recursion(AT, v[1:N - 1][::-1, :, None], v[N - 1][:, None])
+            out.append(mu[::-1, :, 0].copy())
         return out
 
 

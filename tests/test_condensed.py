@@ -10,7 +10,7 @@ import scipy.sparse.linalg as spla
 
 import identification.shooting as shooting
 from identification import ShootingOptions, SolverError, build_problem
-from identification.condensed import StageResult, box_qp
+from identification.condensed import StageResult, box_qp, linear_recursion
 from pendulum_rig import DataError, ModelOptions, SynthOptions, TrialSpec, paper_preset, read_rig, simulate_rig
 
 TINY_TRIALS = (TrialSpec("locked_decay", "locked", 2.0, theta0_rad=0.4),
@@ -134,6 +134,22 @@ def _box_brute(H, b, lo, hi):
             if val < best:
                 best, best_u = val, u
     return best_u
+
+
+@pytest.mark.parametrize("n", [0, 1, 63, 64, 65, 1000, 1021])
+def test_the_chunked_recursion_is_the_plain_one(n):
+    rng = np.random.default_rng(n)
+    nx, q = 4, 7
+    # near-rotations, like an RK4 sample of a lightly damped oscillator
+    A = np.eye(nx) + 0.05 * rng.normal(size=(n, nx, nx))
+    P = rng.normal(size=(n, nx, q))
+    X0 = rng.normal(size=(nx, q))
+    X = [X0]
+    for k in range(n):
+        X.append(A[k] @ X[-1] + P[k])
+    got = linear_recursion(A, P, X0)
+    assert got.shape == (n + 1, nx, q)
+    assert np.max(np.abs(got - np.array(X))) <= 1e-12 * max(1.0, np.max(np.abs(X)))
 
 
 def test_the_box_qp_finds_the_constrained_minimiser():
