@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -207,12 +208,10 @@ class ShootingOptions:
             raise DataError(None, "bias_std_fraction", "a non-negative number", repr(self.bias_std_fraction))
         if not self.eps_schedule or any(not (e > 0) for e in self.eps_schedule):
             raise DataError(None, "eps_schedule", "one or more positive smoothing widths", repr(self.eps_schedule))
-        for name in ("max_iter", "stage_max_iter"):
+        for name in ("max_iter", "stage_max_iter", "bias_iterations"):
             v = getattr(self, name)
-            if not isinstance(v, int) or v < 1:
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1:
                 raise DataError(None, name, "a positive iteration count", repr(v))
-        if not isinstance(self.bias_iterations, int) or self.bias_iterations < 1:
-            raise DataError(None, "bias_iterations", "a positive number of refits", repr(self.bias_iterations))
         for name in ("tol", "step_tol", "constr_tol"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and v > 0 and math.isfinite(v)):

@@ -157,6 +157,7 @@ def one_run(rig, options: ShootingOptions, cls=None) -> dict:
         out["status"] = sol.status
         out["parameters"] = cal.parameters
         out["std"] = cal.std
+        out["bias_values"] = dict(cal.fit.details.get("bias") or {})
     except Exception as exc:  # noqa: BLE001 - a benchmark reports, it does not crash
         out["status"] = f"{type(exc).__name__}: {exc}"
         traceback.print_exc(file=sys.stdout)
@@ -237,20 +238,24 @@ def table(results: dict, labels, names) -> None:
 
 
 def compare_parameters(results: dict, label: str) -> None:
+    """Old vs new: the reported (bias-corrected) parameters and the smoothed model's own fit, in old std."""
     if (label, "new") not in results or (label, "old") not in results:
         return
     new = next((r for r in results[(label, "new")][0] if "parameters" in r), None)
     old = next((r for r in results[(label, "old")][0] if "parameters" in r), None)
     if new is None or old is None:
         return
-    print(f"\n{label}: identified parameters, old vs new (difference in units of the old fit's std)")
-    print("parameter | old | new | new - old | (new - old) / std")
-    print("--- | --- | --- | --- | ---")
+    print(f"\n{label}: identified parameters, old vs new (differences in units of the old fit's std; "
+          "'model fit' = before the bias correction, which goes through the non-smooth reference simulator)")
+    print("parameter | old | new | new - old | (new - old) / std | model fit: (new - old) / std")
+    print("--- | --- | --- | --- | --- | ---")
     for name in PARAMETER_NAMES:
         a, b = getattr(old["parameters"], name), getattr(new["parameters"], name)
         s = old["std"].get(name)
+        ma, mb = a + old["bias_values"].get(name, 0.0), b + new["bias_values"].get(name, 0.0)
         z = f"{(b - a) / s:+.2e}" if s else "n/a (no std)"
-        print(f"{name} | {a:.8g} | {b:.8g} | {b - a:+.3e} | {z}")
+        zm = f"{(mb - ma) / s:+.2e}" if s else "n/a"
+        print(f"{name} | {a:.8g} | {b:.8g} | {b - a:+.3e} | {z} | {zm}")
 
 
 def main(argv=None) -> int:
