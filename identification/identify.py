@@ -260,7 +260,7 @@ def _calibration_from_solution(rig: Rig, sol: ShootingSolution, problem: Shootin
                   details={"stages": list(sol.stages), "residual_rms_mm": sol.residual_rms_mm,
                            "observations": sol.n_observations, "hessian": problem.options.hessian,
                            "substeps": problem.substeps, "bias": bias, "bias_status": sol.bias_status,
-                           "bias_std_fraction": share})
+                           "bias_std_fraction": share, "timings": dict(getattr(sol, "timings", {}))})
     covariance = {}
     if sol.cov_model is not None:
         # the noise's covariance and, on the diagonal, the share of the model's bias (as in std)
@@ -323,7 +323,7 @@ def identify(rig: Rig, *, method: str = "shooting", options: ShootingOptions = S
     plots : str or Path, optional
         Folder for PNGs: the backbones, each trial's fit over its data and its residuals.
     progress : callable, optional
-        ``progress(line)``: one line per step and per IPOPT iteration.
+        ``progress(line)``: one line per step and per solver iteration (cost and infeasibility).
 
     Returns
     -------
