@@ -15,7 +15,9 @@ everything else:
    ``(1e-2, 1e-3, 1e-4)``, each stage warm-started from the last) and RK4
    sub-steps 4 and 8;
 3. it prints the relative error ``(fit - truth) / truth`` of each
-   nondimensional parameter per setting (and of the classical backbone
+   nondimensional parameter per setting, for the smoothed model's own fit and
+   (column ``+c``) for the reported values corrected for its bias by the
+   refit of the reference simulator's motion (and of the classical backbone
    calibration the fit starts from), with the iterations, wall time, final
    status and the largest marker residual RMS.
 
@@ -73,7 +75,7 @@ def main(argv=None) -> int:
     ap.add_argument("--coupled-s", type=float, default=30.0, help="coupled decay length, s (preset: 60)")
     ap.add_argument("--eps", type=float, nargs="+", default=[1e-2, 1e-3, 1e-4], help="final eps of each schedule")
     ap.add_argument("--substeps", type=int, nargs="+", default=[4, 8], help="RK4 sub-steps per sample")
-    ap.add_argument("--max-iter", type=int, default=ShootingOptions().max_iter, help="IPOPT iterations per stage")
+    ap.add_argument("--max-iter", type=int, default=ShootingOptions().max_iter, help="iterations of the first stage")
     args = ap.parse_args(argv)
 
     phys = paper_preset()
@@ -135,10 +137,16 @@ def main(argv=None) -> int:
             wall = time.perf_counter() - t0
             st = cal.fit.details["stages"]
             res = cal.fit.details["residual_rms_mm"]
-            columns.append((label, {n: getattr(cal.parameters, n) for n in PARAMETER_NAMES},
-                            {"status": cal.fit.status, "iterations": "+".join(str(s["iterations"]) for s in st),
-                             "wall": wall, "res": max(res.values()), "sigma": cal.marker_sigma_mm,
-                             "bounds": {k: v for k, v in cal.status_of.items() if v.startswith("at ")}}))
+            info = {"status": cal.fit.status, "iterations": "+".join(str(s["iterations"]) for s in st),
+                    "wall": wall, "res": max(res.values()), "sigma": cal.marker_sigma_mm,
+                    "bounds": {k: v for k, v in cal.status_of.items() if v.startswith("at ")}}
+            bias = cal.fit.details.get("bias") or {}
+            # the smoothed model's own fit (corrected + bias), then the reported, corrected values
+            columns.append((label, {n: getattr(cal.parameters, n) + bias.get(n, 0.0) for n in PARAMETER_NAMES},
+                            info))
+            if bias:
+                columns.append((label + "+c", {n: getattr(cal.parameters, n) for n in PARAMETER_NAMES},
+                                {**info, "status": info["status"] + f", bias correction: {cal.fit.details['bias_status']}"}))
             print(f"  {cal.fit.status}, {cal.fit.iterations} iterations, {wall:.1f} s", flush=True)
 
     w = 12
