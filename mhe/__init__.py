@@ -19,15 +19,22 @@
   raises :class:`EstimationError` when there is no usable result.
   :func:`corrupt_marker`: seeded ghost markers, swaps and jumps for
   robustness checks.
+* Trust in the input: :func:`preflight` refuses a trial that does not fit the
+  calibration before any work (units, a moved rig, another rig, the rate);
+  during estimation every frame's normalised innovation is watched
+  (:mod:`mhe.monitor`): gross outliers are left out, a sustained mismatch
+  stops the run (:class:`MismatchError`) or is marked.
 """
 
 from .corrupt import CORRUPTION_KINDS, Corruption, corrupt_marker
 from .estimate import CSV_COLUMNS, METHODS, estimate, estimator_model, reference_angle, write_estimate
-from .estimator import (CONVERGED, DEFAULT_HORIZON, OUTLIER_FALSE_ALARM, OUTLIER_WEIGHT, EstimateResult,
+from .estimator import (CONVERGED, DEFAULT_HORIZON, MAX_HORIZON, OUTLIER_FALSE_ALARM, OUTLIER_WEIGHT, EstimateResult,
                         EstimationError, MHEOptions, MovingHorizonEstimator, mhe, nis_outliers, outlier_threshold,
                         smooth)
 from .kalman import FilterResult, ekf, joseph_update, rts_smoother, ukf
+from .monitor import GROSS_Z, MISMATCH_Z, InnovationMonitor, MismatchError
 from .noise import process_noise
+from .preflight import PreflightReport, preflight
 from .report import AccuracyReport, MethodAccuracy, accuracy_report, plot_accuracy
 from .rig import initial_prior, lowpass_states, slider_states
 from .system import RIG_P_NAMES, StateSpaceModel, linear_model, rig_model
@@ -35,7 +42,9 @@ from .window import LOSSES, SOLVERS, WindowOptions, WindowProblem
 
 __all__ = [
     "estimate", "METHODS", "CSV_COLUMNS", "estimator_model", "reference_angle", "write_estimate",
-    "MovingHorizonEstimator", "MHEOptions", "EstimateResult", "EstimationError", "DEFAULT_HORIZON", "mhe", "smooth",
+    "MovingHorizonEstimator", "MHEOptions", "EstimateResult", "EstimationError", "DEFAULT_HORIZON", "MAX_HORIZON",
+    "mhe", "smooth",
+    "preflight", "PreflightReport", "InnovationMonitor", "MismatchError", "GROSS_Z", "MISMATCH_Z",
     "CONVERGED", "OUTLIER_WEIGHT", "OUTLIER_FALSE_ALARM", "outlier_threshold", "nis_outliers",
     "corrupt_marker", "Corruption", "CORRUPTION_KINDS",
     "ekf", "ukf", "rts_smoother", "joseph_update", "FilterResult",

@@ -188,7 +188,8 @@ def _cmd_estimate(args: argparse.Namespace) -> int:
     say(f"{args.method} on {trial.source} ({trial.n_frames} frames, {trial.duration_s:.1f} s), "
         f"slider marker {slider!r}")
     try:
-        res = estimate(trial, cal, method=args.method, rig=rig, marker=slider, options=options, progress=say)
+        res = estimate(trial, cal, method=args.method, rig=rig, marker=slider, options=options, progress=say,
+                       on_mismatch="continue" if args.continue_on_mismatch else "raise")
     except EstimationError as exc:
         _error(f"{exc}; nothing written to {args.out}")
         return 3
@@ -330,6 +331,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="comma-separated parameters estimated jointly with the states, e.g. delta1,mu")
     p.add_argument("--marker", default=None, help="slider marker label (default from the rig or calibration)")
     p.add_argument("--report", type=Path, default=None, help="folder for the accuracy table and plots")
+    p.add_argument("--continue-on-mismatch", action="store_true",
+                   help="on a sustained mismatch with the calibration (innovations beyond 10 noise std for a "
+                        "second), go on and mark the frames (the mismatch column) instead of stopping")
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
     p.set_defaults(func=_cmd_estimate)
 

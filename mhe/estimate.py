@@ -35,6 +35,8 @@ from pendulum_rig.atomic import write_text_atomic
 from .estimator import (DEFAULT_HORIZON, EstimateResult, EstimationError, MHEOptions, MovingHorizonEstimator,
                         nis_outliers, smooth)
 from .kalman import ekf, ukf
+from .monitor import InnovationMonitor, noise_ratio
+from .preflight import preflight
 from .rig import initial_prior, lowpass_states, slider_states
 from .system import StateSpaceModel, rig_model
 
@@ -46,7 +48,11 @@ METHODS = ("mhe", "smoother", "ekf", "ukf", "geometric", "naive", "lowpass")
 #: states). ``status``: ``ok`` where the frame's window converged at the first attempt, else the
 #: solver's status; ``outlier``: 1 where the frame's measurement is an outlier
 #: (:data:`mhe.estimator.OUTLIER_WEIGHT`; always 0 for the geometric methods).
-CSV_COLUMNS = ("time_s", "theta_rad", "theta_dot_rad_s", "r_m", "r_dot_m_s", "theta_std_rad", "status", "outlier")
+#: ``nis``: the frame's normalised innovation squared against the prediction from the frames
+#: before it (:mod:`mhe.monitor`; empty for the geometric methods and where nothing was measured);
+#: ``mismatch``: 1 inside a sustained mismatch with the calibration (``--continue-on-mismatch``).
+CSV_COLUMNS = ("time_s", "theta_rad", "theta_dot_rad_s", "r_m", "r_dot_m_s", "theta_std_rad", "status", "outlier",
+               "nis", "mismatch")
 STATE_NAMES = ("theta_rad", "theta_dot_rad_s", "r_m", "r_dot_m_s")
 
 
@@ -81,7 +87,8 @@ def estimator_model(calibration, *, q=None, substeps: int = 4):
 def estimate(trial: Trial, calibration, *, method: str = "mhe", rig: Rig | None = None, marker: str | None = None,
              horizon: int = DEFAULT_HORIZON, options: MHEOptions | None = None, q=None,
              estimator: MovingHorizonEstimator | None = None, model: StateSpaceModel | None = None,
-             progress: Callable[[str], None] | None = None) -> EstimateResult:
+             progress: Callable[[str], None] | None = None, on_mismatch: str = "raise",
+             check: bool = True) -> EstimateResult:
     """Estimate theta(t) (and theta_dot, r, r_dot) on a trial from its slider marker.
 
     Parameters
@@ -108,6 +115,15 @@ def estimate(trial: Trial, calibration, *, method: str = "mhe", rig: Rig | None 
         A built rig model to reuse (see :func:`estimator_model`; its compiled
         kernels are loaded once); ``q`` is then ignored.
     progress : callable, optional
+    on_mismatch : {"raise", "continue"}, default "raise"
+        What a sustained mismatch between the trial and the calibration does
+        (:mod:`mhe.monitor`: a second of innovations beyond 10 noise std):
+        stop with :class:`~mhe.monitor.MismatchError`, or go on and mark the
+        frames in ``mismatch``.
+    check : bool, default True
+        Run the pre-flight check (:func:`mhe.preflight.preflight`) first: a
+        trial that does not fit the calibration (units, a moved rig, another
+        rig, the frame rate) is refused before any work.
 
     Returns
     -------
@@ -124,14 +140,18 @@ def estimate(trial: Trial, calibration, *, method: str = "mhe", rig: Rig | None 
         No usable result: a filter diverged (its status), or theta is not
         finite on a frame where the slider marker is tracked.
     DataError
-        Bad input.
+        Bad input: the pre-flight check's findings, a sustained mismatch
+        (:class:`~mhe.monitor.MismatchError`, naming the trial).
     """
     if method not in METHODS:
         raise DataError(None, "method", f"one of {METHODS}", repr(method))
     name = slider_marker_name(trial, calibration, rig, marker)
+    pre = preflight(trial, calibration, marker=name) if check else None
     Y = trial.marker(name)
+    monitor = InnovationMonitor(trial.time_s, on_mismatch=on_mismatch, file=trial.source,
+                                field=f"marker {name!r}")
     try:
-        res = _run(method, trial.time_s, Y, calibration, horizon, options, q, estimator, model, progress)
+        res = _run(method, trial.time_s, Y, calibration, horizon, options, q, estimator, model, progress, monitor)
     except (RuntimeError, np.linalg.LinAlgError) as exc:
         # a filter that diverged, a covariance that lost definiteness, a solver error: nothing
         # usable. One line (a CasADi error is a traceback of lines, its last one says what)
@@ -140,11 +160,13 @@ def estimate(trial: Trial, calibration, *, method: str = "mhe", rig: Rig | None 
         lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()] or [type(exc).__name__]
         raise EstimationError(method, lines[-1].removeprefix(f"{method}: ")) from exc
     res.info["marker"] = name
-    _check_usable(res, Y)
+    if pre is not None:
+        res.info["preflight"] = pre.to_dict()
+    _check_usable(res, Y, res.outlier)
     return in_output_convention(res, calibration)
 
 
-def _run(method, t, Y, calibration, horizon, options, q, estimator, model, progress) -> EstimateResult:
+def _run(method, t, Y, calibration, horizon, options, q, estimator, model, progress, monitor) -> EstimateResult:
     geo = calibration.geometry
     T = t.size
     nan = np.full((T, 4), np.nan)
@@ -161,27 +183,40 @@ def _run(method, t, Y, calibration, horizon, options, q, estimator, model, progr
                               info={"outlier_test": False})
     x0, P0 = initial_prior(t, Y, geo)
     if method == "mhe" and estimator is not None:
-        return estimator.run(t, Y, x0=x0, P0=P0, progress=progress)
+        return estimator.run(t, Y, x0=x0, P0=P0, progress=progress, monitor=monitor)
     if model is None:
         model = estimator_model(calibration, q=q)
     if method == "mhe":
         opts = options if options is not None else MHEOptions(horizon=horizon)
-        return MovingHorizonEstimator(model, options=opts).run(t, Y, x0=x0, P0=P0, progress=progress)
+        if opts.horizon > T:                           # a window longer than the log: the whole log
+            opts = dataclasses.replace(opts, horizon=max(T, 2))
+        return MovingHorizonEstimator(model, options=opts).run(t, Y, x0=x0, P0=P0, progress=progress,
+                                                                monitor=monitor)
+    m_all = np.isfinite(Y).sum(axis=1)
+    f = ukf if method == "ukf" else ekf
+    # the smoother is initialised by the EKF (cheap, and already close), on the frames it used
+    fr = f(model, t, Y, x0=x0, P0=P0, progress=progress if method != "smoother" else None)
+    monitor.run(fr.nis, m_all)                         # the filters are fast: their monitor runs after
+    info = {"gross_outliers": int(fr.gated.sum()), "innovation_ratio": noise_ratio(monitor.z, m_all),
+            "sigma_mm": float(np.median(model.sigma))}
     if method in ("ekf", "ukf"):
-        f = ekf if method == "ekf" else ukf
-        fr = f(model, t, Y, x0=x0, P0=P0, progress=progress)
         return EstimateResult(time_s=t, x=fr.x, x_std=fr.std, state_names=STATE_NAMES, method=method,
-                              step_s=fr.step_s, iterations=np.zeros(T, dtype=int), outlier=nis_outliers(fr.nis, Y),
-                              info={"q": model.q.tolist(), "loglik": fr.loglik})
-    # smoother: initialised by the EKF (cheap, and already close); the MHE options' loss if given
-    fr = ekf(model, t, Y, x0=x0, P0=P0)
+                              step_s=fr.step_s, iterations=np.zeros(T, dtype=int),
+                              outlier=nis_outliers(fr.nis, Y) | fr.gated,
+                              info={"q": model.q.tolist(), "loglik": fr.loglik, **info},
+                              nis=fr.nis, mismatch=monitor.mismatch)
+    # the smoother: the MHE options' loss if given; the EKF's gross outliers left out
+    Yc = np.where(fr.gated[:, None], np.nan, Y)
     kw = {} if options is None else {"loss": options.loss, "huber_delta": options.huber_delta}
-    return smooth(model, t, Y, x0=x0, P0=P0, initial=fr.x, progress=progress, **kw)
+    res = smooth(model, t, Yc, x0=x0, P0=P0, initial=fr.x, progress=progress, **kw)
+    return dataclasses.replace(res, outlier=res.outlier | fr.gated, nis=fr.nis, mismatch=monitor.mismatch,
+                               info={**res.info, **info})
 
 
-def _check_usable(res: EstimateResult, Y: np.ndarray) -> None:
-    """Raise :class:`EstimationError` when theta is not finite on a frame where the marker is tracked."""
-    tracked = np.isfinite(Y).all(axis=1)
+def _check_usable(res: EstimateResult, Y: np.ndarray, outlier: np.ndarray) -> None:
+    """Raise :class:`EstimationError` when theta is not finite on a frame where the marker is tracked
+    (and not an outlier: the geometric methods have no angle on a frame whose marker is absurd)."""
+    tracked = np.isfinite(Y).all(axis=1) & ~outlier
     bad = tracked & ~np.isfinite(res["theta_rad"])
     if bad.any():
         k = int(np.argmax(bad))

@@ -56,13 +56,14 @@ from scipy.stats import chi2
 
 from pendulum_rig import DataError
 
-from .kalman import (FilterResult, _Frames, _Kernel, _as_matrix, _masked_update, _setup, consider_predict,
+from .monitor import GROSS_Z, NOISE_WARN_RATIO, InnovationMonitor, gross, noise_ratio
+from .kalman import (FilterResult, _Frames, _Kernel, _as_matrix, _masked_nis, _masked_update, _setup, consider_predict,
                      consider_update, rts_smoother)
 from .system import StateSpaceModel
 from .window import LOSSES, SOLVERS, WindowOptions, WindowProblem
 
 __all__ = ["MHEOptions", "MovingHorizonEstimator", "EstimateResult", "EstimationError", "mhe", "smooth",
-           "DEFAULT_HORIZON", "CONVERGED", "OUTLIER_WEIGHT", "OUTLIER_FALSE_ALARM", "outlier_threshold",
+           "DEFAULT_HORIZON", "MAX_HORIZON", "CONVERGED", "OUTLIER_WEIGHT", "OUTLIER_FALSE_ALARM", "outlier_threshold",
            "nis_outliers"]
 
 #: Default window (samples). At 100 Hz, 20 samples are 0.2 s: two periods of
@@ -71,6 +72,13 @@ __all__ = ["MHEOptions", "MovingHorizonEstimator", "EstimateResult", "Estimation
 #: cost carries the longer history; longer windows cost time per step and buy
 #: little accuracy (see scripts/bench_mhe.py).
 DEFAULT_HORIZON = 20
+
+#: The longest window (samples). The window NLP's size, its build and compile time grow with the
+#: horizon (about 0.1 s and a few MB per 20 samples for the Gauss-Newton kernel), while the
+#: accuracy stops improving beyond a few slider periods (scripts/bench_mhe.py): 400 samples are
+#: 4 s at 100 Hz, 20 times the default. A horizon longer than the log is cut to the log's length
+#: (:func:`mhe.estimate.estimate`).
+MAX_HORIZON = 400
 
 #: Solver statuses of a frame whose window converged at the first attempt (written ``ok`` in
 #: estimate.csv): the Gauss-Newton iteration's ``converged``, IPOPT's and sqpmethod's
@@ -210,8 +218,10 @@ class MHEOptions:
     solver_options: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.horizon, (int, np.integer)) and self.horizon >= 2):
-            raise DataError(None, "horizon", "an integer number of samples >= 2", repr(self.horizon))
+        if not (isinstance(self.horizon, (int, np.integer)) and not isinstance(self.horizon, bool)
+                and 2 <= self.horizon <= MAX_HORIZON):
+            raise DataError(None, "horizon", f"an integer number of samples from 2 to {MAX_HORIZON} (MAX_HORIZON)",
+                            repr(self.horizon))
         if self.solver not in SOLVERS:
             raise DataError(None, "solver", f"one of {SOLVERS}", repr(self.solver))
         if self.loss not in LOSSES:
@@ -260,6 +270,13 @@ class EstimateResult:
         Method details (horizon, solver, noise levels, parameters re-estimated...).
     parameters : ndarray, shape (T, n_est) or None
         Re-estimated parameters per frame.
+    nis : ndarray, shape (T,), optional
+        Each frame's normalised innovation squared against the prediction
+        from the frames before it (:mod:`mhe.monitor`; NaN where nothing was
+        measured or the method predicts nothing).
+    mismatch : ndarray of bool, shape (T,), optional
+        Frames inside a sustained mismatch with the calibration (marked when
+        the run was told to continue, ``on_mismatch="continue"``).
     """
 
     time_s: np.ndarray
@@ -274,6 +291,8 @@ class EstimateResult:
     outlier: np.ndarray | None = None
     info: dict = field(default_factory=dict)
     parameters: np.ndarray | None = None
+    nis: np.ndarray | None = None
+    mismatch: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         T = len(self.time_s)
@@ -288,9 +307,16 @@ class EstimateResult:
         out = np.zeros(T, dtype=bool) if self.outlier is None else np.asarray(self.outlier, dtype=bool)
         if out.shape != (T,):
             raise DataError(None, "outlier", f"shape ({T},)", f"shape {out.shape}")
+        nis = np.full(T, np.nan) if self.nis is None else np.asarray(self.nis, dtype=float)
+        mis = np.zeros(T, dtype=bool) if self.mismatch is None else np.asarray(self.mismatch, dtype=bool)
+        for name, a in (("nis", nis), ("mismatch", mis)):
+            if a.shape != (T,):
+                raise DataError(None, name, f"shape ({T},)", f"shape {a.shape}")
         object.__setattr__(self, "status_names", names)
         object.__setattr__(self, "frame_status", fs)
         object.__setattr__(self, "outlier", out)
+        object.__setattr__(self, "nis", nis)
+        object.__setattr__(self, "mismatch", mis)
 
     def __getitem__(self, name: str) -> np.ndarray:
         """A state's estimate by name, e.g. ``res["theta_rad"]``."""
@@ -359,7 +385,18 @@ class EstimateResult:
             line += " -- see the status column"
         if self.info.get("outlier_test", True) is False:
             return line + "; no residual, no outlier test"
-        return line + f"; {self.n_outliers} outlier frame{'' if self.n_outliers == 1 else 's'}"
+        line += f"; {self.n_outliers} outlier frame{'' if self.n_outliers == 1 else 's'}"
+        n_gross = int(self.info.get("gross_outliers", 0))
+        if n_gross:
+            line += f" ({n_gross} beyond {GROSS_Z:g} std, not used)"
+        n_mis = int(np.count_nonzero(self.mismatch))
+        if n_mis:
+            line += f"; {n_mis} frames in a mismatch with the calibration (the mismatch column)"
+        ratio = self.info.get("innovation_ratio")
+        if ratio is not None and ratio > NOISE_WARN_RATIO:
+            line += (f"; warning: the innovations are {ratio:.1f} times their calibrated size (marker noise "
+                     f"above the calibration's {self.info.get('sigma_mm', float('nan')):.3g} mm?)")
+        return line
 
     def to_frame(self) -> pd.DataFrame:
         """``time_s``, the states, ``theta_std_rad`` (the rig) or ``<state>_std`` columns, ``status``
@@ -375,6 +412,8 @@ class EstimateResult:
                 d[f"{n}_std"] = self.x_std[:, i]
         d["status"] = self.status_text()
         d["outlier"] = self.outlier.astype(np.int8)
+        d["nis"] = self.nis
+        d["mismatch"] = self.mismatch.astype(np.int8)
         if self.parameters is not None:
             for j, n in enumerate(self.info.get("estimate", ())):
                 d[f"{n}_estimate"] = self.parameters[:, j]
@@ -450,7 +489,7 @@ class MovingHorizonEstimator:
         self.problem = WindowProblem(model, options.horizon, x_scale, options=options.window_options())
 
     def run(self, time_s, Y, *, x0, P0, progress: Callable[[str], None] | None = None,
-            method: str = "mhe") -> EstimateResult:
+            method: str = "mhe", monitor: InnovationMonitor | None = None) -> EstimateResult:
         """Estimate the states at every frame of a log.
 
         Parameters
@@ -465,13 +504,28 @@ class MovingHorizonEstimator:
             Its covariance.
         progress : callable, optional
             Called with one line every ~1000 frames.
+        monitor : InnovationMonitor, optional
+            Watches each frame's innovation for a sustained mismatch with the
+            model (:mod:`mhe.monitor`); default one that raises
+            :class:`~mhe.monitor.MismatchError` at the first.
 
         Returns
         -------
         EstimateResult
+            With ``nis`` (each frame's innovation against the prediction
+            from the frames before it) and ``mismatch``. Gross outliers
+            (:data:`~mhe.monitor.GROSS_Z`) are treated as missing and flagged
+            in ``outlier``.
         """
         m, prob, o = self.model, self.problem, self.options
         t, dt_all, Y, x0, P0 = _check_inputs(m, time_s, Y, x0, P0)
+        Y = np.array(Y, dtype=float)                  # gross outliers are blanked in this copy
+        m_all = np.isfinite(Y).sum(axis=1)            # measured channels per frame, before that
+        if monitor is None:
+            monitor = InnovationMonitor(t)
+        elif monitor.z.shape != (t.size,):
+            raise DataError(None, "monitor", f"an InnovationMonitor of this log's {t.size} frames",
+                            f"one of {monitor.z.size} frames")
         T, N, nx, nw, ny = t.size, prob.N, m.nx, m.nw, m.ny
         est = prob.est_index
         ne = est.size
@@ -545,10 +599,34 @@ class MovingHorizonEstimator:
         Y_hat = np.full((T, ny), np.nan)              # h at each frame's best-informed estimate
         P_end = P0
         A_prev = G_prev = None
+        x_new = x0
+        nis_out = np.full(T, np.nan)
+        gated = np.zeros(T, dtype=bool)
         clock = time.perf_counter
         t_start = clock()
         for k in range(T):
             tic = clock()
+            # the prediction of frame k from the frames before it (the filtering covariance along
+            # the MHE's estimates): its innovation feeds the monitor, and a gross outlier is blanked
+            # before any window sees it
+            P_pred = P0 if k == 0 else A_prev @ P_end @ A_prev.T + (G_prev * Qd_all[k - 1]) @ G_prev.T
+            idx = frames.index(k)
+            if idx is not None:
+                lx[:] = x_new
+                ldt[0] = dt_ext[k]
+                lin()
+                nis_k = _masked_nis(P_pred, Y[k], l_y, H_v, R, idx)
+                m_k = ny if idx is True else idx.size
+                nis_out[k] = nis_k
+                if gross(nis_k, m_k):
+                    gated[k] = True
+                    Y[k] = np.nan
+                    Y0[k] = 0.0
+                    fin[k] = False
+                    frames.fin[k] = False
+                    frames.count[k] = 0
+                    idx = None
+                monitor.push(k, nis_k, m_k)
             n_real = min(k + 1, N)
             pad = N - n_real
             first = k - n_real + 1
@@ -593,8 +671,7 @@ class MovingHorizonEstimator:
                 p_hat[est] = zbar[nx:] + pscv * wbuf[nz + nv:]
                 out_p[k] = p_hat[est]
                 lp[:] = p_hat                          # linearise at the estimated parameters
-            # covariance of the filtering estimate, along the MHE's estimates
-            P_pred = P0 if k == 0 else A_prev @ P_end @ A_prev.T + (G_prev * Qd_all[k - 1]) @ G_prev.T
+            # covariance of the filtering estimate, along the MHE's estimates (P_pred: above)
             if nc and k > 0:
                 Pxx, Pxp = consider_predict(A_prev, Fp_prev, G_prev, Qd_all[k - 1], Pxx, Pxp, Cc)
             lx[:] = X[-1]
@@ -609,7 +686,6 @@ class MovingHorizonEstimator:
                 jc_p[:] = p_hat
                 jac_c()
                 Fp_prev = Fp_all[:, ci].copy()
-            idx = frames.index(k)
             if idx is None:
                 P_end = P_pred
             else:
@@ -640,6 +716,7 @@ class MovingHorizonEstimator:
                 el = clock() - t_start
                 progress(f"  {method}: frame {k + 1}/{T}, {el:.1f} s, "
                          f"median {1e3 * np.nanmedian(step_s[:k + 1]):.2f} ms/frame")
+        monitor.finish()
         # Outliers, judged on each frame's best-informed residual: at the window's estimate of the
         # frame as it left the window (recorded by the arrival update: the frame had N - 1 later
         # frames' data behind it), and, for the frames still in the final window, at that window's
@@ -649,12 +726,15 @@ class MovingHorizonEstimator:
             lx[:] = X[N - n_real + j]
             lin()
             Y_hat[T - n_real + j] = l_y
-        outlier = _residual_outliers(Y, Y_hat, m.sigma, o.huber_delta)
+        outlier = _residual_outliers(Y, Y_hat, m.sigma, o.huber_delta) | gated
         info = {"horizon": N, "solver": o.solver, "loss": o.loss, "q": m.q.tolist(), "sigma": m.sigma.tolist(),
-                "warm_start": o.warm_start, "estimate": list(o.estimate), "huber_delta": o.huber_delta}
+                "warm_start": o.warm_start, "estimate": list(o.estimate), "huber_delta": o.huber_delta,
+                "gross_outliers": int(gated.sum()),
+                "innovation_ratio": noise_ratio(monitor.z, m_all), "sigma_mm": float(np.median(m.sigma))}
         return EstimateResult(time_s=t, x=out_x, x_std=out_std, state_names=m.state_names, method=method,
                               step_s=step_s, iterations=iters, frame_status=frame_status,
-                              status_names=tuple(codes), outlier=outlier, info=info, parameters=out_p)
+                              status_names=tuple(codes), outlier=outlier, info=info, parameters=out_p,
+                              nis=nis_out, mismatch=monitor.mismatch)
 
     def _R(self, R, y, y_hat):
         """The measurement covariance of a frame: with the Huber loss, inflated by its IRLS weight."""

@@ -49,6 +49,8 @@ from scipy.linalg.lapack import dpotrf as _potrf, dpotrs as _potrs
 
 from pendulum_rig import DataError
 
+from .monitor import GROSS_Z
+
 __all__ = ["FilterResult", "ekf", "ukf", "rts_smoother", "joseph_update"]
 
 _LOG_2PI = math.log(2.0 * math.pi)
@@ -83,6 +85,8 @@ class FilterResult:
     state_names : tuple of str
     step_s : ndarray, shape (T,)
         Wall time spent on each frame, s.
+    gated : ndarray of bool, shape (T,), optional
+        Frames not used: a gross outlier (:data:`mhe.monitor.GROSS_Z`).
     """
 
     time_s: np.ndarray
@@ -95,6 +99,7 @@ class FilterResult:
     method: str
     state_names: tuple
     step_s: np.ndarray
+    gated: np.ndarray | None = None
 
     @property
     def std(self) -> np.ndarray:
@@ -219,26 +224,46 @@ def _check_progress(progress):
 
 
 # --- the measurement update --------------------------------------------------------------
-def _masked_update(x, P, y, y_pred, H, R, idx, eye):
+def _masked_update(x, P, y, y_pred, H, R, idx, eye, gate: float = math.inf):
     """:func:`_joseph` on the channels ``idx`` measured in a frame (see :meth:`_Frames.index`).
 
     ``idx`` is ``True`` (all measured) or an index array (``None``, nothing
     measured, is the caller's to skip). Returns ``(x+, P+, e, nis, logdet_S)``
-    with ``e`` the innovation on the measured channels.
+    with ``e`` the innovation on the measured channels. A frame whose
+    ``nis`` exceeds ``gate`` times its channel count (or is not finite) is
+    not used: ``x`` and ``P`` come back unchanged (the caller tells by
+    :func:`mhe.monitor.gross`).
     """
     if idx is True:
         e = y - y_pred
-        out = _joseph(x, P, e, H, R, eye)
+        out = _joseph(x, P, e, H, R, eye, gate * e.size)
     else:
         e = y[idx] - y_pred[idx]
-        out = _joseph(x, P, e, H[idx], R[np.ix_(idx, idx)], eye)
+        out = _joseph(x, P, e, H[idx], R[np.ix_(idx, idx)], eye, gate * e.size)
     return out[0], out[1], e, out[3], out[4]
 
 
-def _joseph(x, P, e, H, R, eye):
+def _masked_nis(P, y, y_pred, H, R, idx) -> float:
+    """The normalised innovation squared ``e^T (H P H^T + R)^-1 e`` of a frame's measured channels
+    (``idx`` as for :func:`_masked_update`), without an update; inf when ``S`` is not positive definite."""
+    if idx is True:
+        e = y - y_pred
+    else:
+        e = y[idx] - y_pred[idx]
+        H, R = H[idx], R[np.ix_(idx, idx)]
+    S = H @ P @ H.T + R
+    c, info = _potrf(S, lower=1, clean=0)
+    if info != 0:
+        return math.inf
+    sol, _ = _potrs(c, e[:, None], lower=1)
+    return float(e @ sol[:, 0])
+
+
+def _joseph(x, P, e, H, R, eye, gate: float = math.inf):
     """Joseph-form update on the measured channels only.
 
-    Returns ``(x+, P+, S, nis, logdet_S)``. One Cholesky factor of ``S``
+    Returns ``(x+, P+, S, nis, logdet_S)``; with ``nis > gate`` (or not
+    finite) the update is skipped and ``x, P`` are returned as given. One Cholesky factor of ``S``
     (LAPACK ``dpotrf``: the positive-definiteness check and ``log det``) and
     one solve with it (``dpotrs``) for ``[K^T, S^-1 e]``; no explicit
     inverse. The raw LAPACK wrappers cost about 1 us on these small
@@ -254,6 +279,8 @@ def _joseph(x, P, e, H, R, eye):
     rhs[:, :nx] = HP
     rhs[:, nx] = e
     sol, _ = _potrs(c, rhs, lower=1)
+    if not float(e @ sol[:, nx]) <= gate:          # a gross outlier (or NaN): not used
+        return x, P, S, float(e @ sol[:, nx]), _logdet_chol(c)
     K = sol[:, :nx].T
     x = x + K @ e
     IKH = eye - K @ H
@@ -420,7 +447,8 @@ def _diverged(method, k, t):
     return RuntimeError(f"{method}: the estimate became non-finite at frame {k} (t = {t:.6g} s)")
 
 
-def ekf(model, time_s, Y, *, x0, P0, progress: Callable[[str], None] | None = None) -> FilterResult:
+def ekf(model, time_s, Y, *, x0, P0, progress: Callable[[str], None] | None = None,
+        gate_z: float = GROSS_Z) -> FilterResult:
     """Extended Kalman filter.
 
     Parameters
@@ -436,6 +464,9 @@ def ekf(model, time_s, Y, *, x0, P0, progress: Callable[[str], None] | None = No
         Prior covariance (symmetric positive definite).
     progress : callable(str), optional
         Called every 1000 frames with a one-line message.
+    gate_z : float, default :data:`mhe.monitor.GROSS_Z`
+        A frame whose innovation is beyond this many std per coordinate
+        (``nis > gate_z^2 m``) is not used (a gross outlier; ``gated``).
 
     Returns
     -------
@@ -459,6 +490,8 @@ def ekf(model, time_s, Y, *, x0, P0, progress: Callable[[str], None] | None = No
     eye = np.eye(nx)
     frames = _Frames(Y)
     X, PP, Xp, PPp, nis, step_s = _alloc(T, nx)
+    gated = np.zeros(T, dtype=bool)
+    gate2 = float(gate_z) ** 2
     loglik = 0.0
     x, P = x0, P0
     Xp[0], PPp[0] = x0, P0
@@ -473,10 +506,13 @@ def ekf(model, time_s, Y, *, x0, P0, progress: Callable[[str], None] | None = No
         lin()
         idx = frames.index(k)
         if idx is not None:
-            x, P, e, nis_k, logdet = _masked_update(x, P, Y[k], yh, H, R, idx, eye)
+            x, P, e, nis_k, logdet = _masked_update(x, P, Y[k], yh, H, R, idx, eye, gate2)
             nis[k] = nis_k
-            loglik -= 0.5 * (e.size * _LOG_2PI + logdet + nis_k)
-            if k < T - 1:
+            if not nis_k <= gate2 * e.size:
+                gated[k] = True
+            else:
+                loglik -= 0.5 * (e.size * _LOG_2PI + logdet + nis_k)
+            if k < T - 1 and not gated[k]:
                 xin[:] = x
                 lin()
         X[k] = x
@@ -493,7 +529,7 @@ def ekf(model, time_s, Y, *, x0, P0, progress: Callable[[str], None] | None = No
         step_s[k] = clock() - t0
         if progress is not None and (k + 1) % _PROGRESS_EVERY == 0:
             progress(f"ekf: frame {k + 1}/{T}, {time.perf_counter() - t_start:.2f} s")
-    return FilterResult(t, X, PP, Xp, PPp, nis, float(loglik), "ekf", tuple(model.state_names), step_s)
+    return FilterResult(t, X, PP, Xp, PPp, nis, float(loglik), "ekf", tuple(model.state_names), step_s, gated)
 
 
 def _as_matrix(raw: np.ndarray, n1: int, n2: int) -> np.ndarray:
@@ -517,7 +553,7 @@ def _ukf_weights(n: int, alpha: float, beta: float, kappa: float):
 
 
 def ukf(model, time_s, Y, *, x0, P0, alpha: float = 1.0, beta: float = 2.0, kappa: float = 0.0,
-        progress: Callable[[str], None] | None = None) -> FilterResult:
+        progress: Callable[[str], None] | None = None, gate_z: float = GROSS_Z) -> FilterResult:
     """Unscented Kalman filter with the process noise in the sigma points.
 
     Prediction: sigma points over the augmented ``[x; w]`` with covariance
@@ -531,7 +567,7 @@ def ukf(model, time_s, Y, *, x0, P0, alpha: float = 1.0, beta: float = 2.0, kapp
 
     Parameters
     ----------
-    model, time_s, Y, x0, P0, progress
+    model, time_s, Y, x0, P0, progress, gate_z
         As for :func:`ekf`.
     alpha, beta, kappa : float
         Scaled unscented transform: ``lambda = alpha^2 (n + kappa) - n``,
@@ -581,6 +617,8 @@ def ukf(model, time_s, Y, *, x0, P0, alpha: float = 1.0, beta: float = 2.0, kapp
     eye = np.eye(nx)
     frames = _Frames(Y)
     X, PP, Xp, PPp, nis, step_s = _alloc(T, nx)
+    gated = np.zeros(T, dtype=bool)
+    gate2 = float(gate_z) ** 2
     loglik = 0.0
     x, P = x0, P0
     Xp[0], PPp[0] = x0, P0
@@ -605,9 +643,12 @@ def ukf(model, time_s, Y, *, x0, P0, alpha: float = 1.0, beta: float = 2.0, kapp
             Pxy = (dX.T * wc_x) @ dY
             Hs = _potrs(Lp, Pxy, lower=1)[0].T  # P_xy^T P^-1 (P symmetric)
             Reff = R + (Pyy - Hs @ Pxy)
-            x, P, e, nis_k, logdet = _masked_update(x, P, Y[k], ym, Hs, Reff, idx, eye)
+            x, P, e, nis_k, logdet = _masked_update(x, P, Y[k], ym, Hs, Reff, idx, eye, gate2)
             nis[k] = nis_k
-            loglik -= 0.5 * (e.size * _LOG_2PI + logdet + nis_k)
+            if not nis_k <= gate2 * e.size:
+                gated[k] = True
+            else:
+                loglik -= 0.5 * (e.size * _LOG_2PI + logdet + nis_k)
         X[k] = x
         PP[k] = P
         if k < T - 1:
@@ -630,7 +671,7 @@ def ukf(model, time_s, Y, *, x0, P0, alpha: float = 1.0, beta: float = 2.0, kapp
         step_s[k] = clock() - t0
         if progress is not None and (k + 1) % _PROGRESS_EVERY == 0:
             progress(f"ukf: frame {k + 1}/{T}, {time.perf_counter() - t_start:.2f} s")
-    return FilterResult(t, X, PP, Xp, PPp, nis, float(loglik), "ukf", tuple(model.state_names), step_s)
+    return FilterResult(t, X, PP, Xp, PPp, nis, float(loglik), "ukf", tuple(model.state_names), step_s, gated)
 
 
 def rts_smoother(model, filtered: FilterResult, Y=None) -> FilterResult:

@@ -17,3 +17,15 @@ def short_rig(tmp_path_factory):
     """A paper-preset rig with short trials in C3D and CSV (about 2 s to make)."""
     out = tmp_path_factory.mktemp("short_rig")
     return simulate_rig(paper_preset(), out, options=SynthOptions(trials=SHORT_TRIALS, seed=7), preset="paper")
+
+
+@pytest.fixture(scope="session")
+def sample_calibration():
+    """The sample rig's calibration (data/sample, identified once per session, about 6 s), with its
+    process-noise level."""
+    from identification import identify
+    from mhe.noise import process_noise
+    from pendulum_rig import read_rig
+
+    rig = read_rig("data/sample/rig.toml")
+    return process_noise(identify(rig), rig)

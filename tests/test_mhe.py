@@ -231,7 +231,9 @@ def test_huber_loss_bounds_the_error_of_outlier_frames(rig_case):
     _, rig, cal, trial, theta = rig_case
     Y = trial.marker("SLIDER").copy()
     bad = np.array([300, 301, 302, 900, 1400, 1401])
-    Y[bad] += np.array([25.0, -15.0, 20.0])                  # marker swaps: ~200 noise std
+    # marker swaps of 17.5 mm, ~117 noise std (0.15 mm) in 3-D, ~67 per coordinate: below the gross
+    # gate (mhe.monitor.GROSS_Z = 100 per coordinate), so the loss, not the gate, has to handle them
+    Y[bad] += np.array([12.0, -8.0, 10.0])
     after = np.zeros(len(Y), bool)
     for i in bad:
         after[i:i + 100] = True
@@ -239,8 +241,8 @@ def test_huber_loss_bounds_the_error_of_outlier_frames(rig_case):
     r_quad = estimate(tr, cal, rig=rig, options=MHEOptions(loss="quadratic"))
     quad = _rmse_deg(r_quad["theta_rad"], theta, after)
     hub = _rmse_deg(estimate(tr, cal, rig=rig, options=MHEOptions(loss="huber"))["theta_rad"], theta, after)
-    # measured: quadratic ~0.022 deg after the outliers, Huber ~0.0023 deg (clean data: ~0.0016)
-    assert quad > 0.01
+    # measured: quadratic ~0.022 deg after 25 mm swaps, Huber ~0.0023 deg (clean data: ~0.0016)
+    assert quad > 0.008
     assert hub < 0.005
     # the quadratic MHE does not down-weight the swaps but marks them, by the same residual
     # test; the EKF by its NIS (the frames after a swap may be marked too: the filter was pulled)
@@ -277,20 +279,44 @@ def test_the_default_loss_survives_corrupted_markers_and_marks_them(rig_case):
 def test_huber_steps_reach_ipopts_estimate_as_fast_as_the_quadratic_loss(rig_case):
     _, rig, cal, trial, _ = rig_case
     short = trial.select(stop_s=4.0)
-    bad = corrupt_marker(short.time_s, short.marker("SLIDER"), seed=2, n_events=3)   # a jump, a swap, a ghost
+    # a jump, a swap, a ghost, 8-12 mm: below the gross gate (mhe.monitor.GROSS_Z), so the loss handles them
+    bad = corrupt_marker(short.time_s, short.marker("SLIDER"), seed=2, n_events=3, distance_mm=(8.0, 12.0))
     tr = _with_slider(short, bad.marker_mm)
     model = estimator_model(cal)
     gn, quad, ip = (estimate(tr, cal, rig=rig, model=model, options=MHEOptions(solver=s, loss=loss))
                     for s, loss in (("gauss-newton", "huber"), ("gauss-newton", "quadratic"), ("ipopt", "huber")))
     # the generalised Gauss-Newton steps minimise the same objective as IPOPT: measured 5e-8 rad
     # apart (IPOPT stops at its acceptable level, 1e-4 on the scaled problem); 1e-6 rad is 50x
-    # below the estimate's own error (~5e-5 rad) and far below the 3e-3 rad that separate the
-    # Huber and the quadratic estimates on this log
+    # below the estimate's own error (~5e-5 rad) and far below the 6e-4 rad (measured) that separate
+    # the Huber and the quadratic estimates on this log: 2e-4 keeps the two tolerances 200x apart
     np.testing.assert_allclose(gn["theta_rad"], ip["theta_rad"], atol=1e-6, rtol=0)
-    assert np.abs(gn["theta_rad"] - quad["theta_rad"]).max() > 1e-3
+    assert np.abs(gn["theta_rad"] - quad["theta_rad"]).max() > 2e-4
     # with the loss's exact curvature as few steps as the quadratic loss (measured 3.01 against
     # 3.18 a window here; the plain Gauss-Newton step of the Huber residual takes 4.52)
     assert gn.iterations.mean() < 1.1 * quad.iterations.mean()
+
+
+def test_gross_outliers_never_reach_a_solver(rig_case):
+    # a 1e9 mm spike and a 1 m one: beyond GROSS_Z = 100 std per coordinate, so every method leaves
+    # them out (treated as missing, flagged) and theta is as on the clean log; before the gate the
+    # 1e9 spike made CasADi print 118 warning lines and the 1 m spike pulled theta by 0.8 degrees
+    _, rig, cal, trial, theta = rig_case
+    short = trial.select(stop_s=6.0)
+    Y = short.marker("SLIDER")
+    clean = {m: estimate(short, cal, rig=rig, method=m) for m in ("mhe", "ekf")}
+    Ys = Y.copy()
+    Ys[200] += 1e9
+    Ys[350] += np.array([1000.0, 0.0, 0.0])
+    tr = _with_slider(short, Ys)
+    for m in ("mhe", "ekf", "ukf", "smoother"):
+        res = estimate(tr, cal, rig=rig, method=m)
+        assert res.outlier[[200, 350]].all() and res.info["gross_outliers"] == 2
+        assert "2 beyond 100 std, not used" in res.summary()
+        if m in clean:
+            # a missing frame instead of a measured one: 1e-4 rad is 30x the MHE's error (~3e-6 rad
+            # rms here is 0.002 deg), so a spike that leaked in (0.8 deg = 1.4e-2 rad) fails it
+            np.testing.assert_allclose(res["theta_rad"], clean[m]["theta_rad"], atol=1e-4, rtol=0)
+        assert np.isfinite(res.nis[[200, 350]]).all() and res.nis[200] > 1e10
 
 
 def test_outlier_tests_share_one_false_alarm_rate():

@@ -1,0 +1,179 @@
+"""Monitoring during estimation: each frame's innovation against the calibrated model.
+
+Every estimator predicts the next frame's marker from its estimate so far;
+the *normalised innovation squared* ``nis_k = e_k^T S_k^-1 e_k`` (``e_k`` the
+measured minus the predicted marker, ``S_k = H P_pred H^T + R`` its
+covariance) is chi-square with ``m_k`` degrees of freedom (the measured
+coordinates) when the trial fits the calibration. Three uses:
+
+*gross outliers* (:data:`GROSS_Z`)
+    A frame whose innovation is beyond ``GROSS_Z`` std per coordinate is not
+    a marker of this rig (a 1e9 mm spike, a marker 1 m away): it is treated
+    as missing, flagged an outlier, and never reaches a solver (so it cannot
+    make CasADi print warnings or pull theta by a degree). Its covariance
+    grows in a gap, so a marker that really jumped (the rig bumped) comes
+    back in once the prediction's uncertainty covers it.
+*a sustained mismatch* (:class:`InnovationMonitor`)
+    When the median normalised innovation ``z = sqrt(nis / m)`` over a second
+    of tracked frames (at least :data:`MISMATCH_MIN_FRAMES`) exceeds
+    :data:`MISMATCH_Z`, the data do not fit the calibration (the rig moved, a
+    marker was re-attached, the wrong calibration): the run stops with a
+    :class:`MismatchError` naming when it started, or, with
+    ``on_mismatch="continue"``, goes on and marks those frames. The median of
+    a second of frames is blind to the isolated corruption events of real
+    logs (ghosts, swaps, jumps of 1-10 frames) and a clean frame's ``z`` has
+    median 0.89 (3 coordinates), so ``MISMATCH_Z = 10`` means the typical
+    frame is ten times further from the model than the noise allows.
+*the noise level* (:func:`noise_ratio`)
+    The median ``z`` over the whole log against its clean value: above
+    :data:`NOISE_WARN_RATIO` the marker noise is larger than the calibration's
+    (another camera set-up, a loose marker): a warning, not an error.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.stats import chi2
+
+from pendulum_rig import DataError
+
+__all__ = ["GROSS_Z", "MISMATCH_Z", "MISMATCH_SECONDS", "MISMATCH_MIN_FRAMES", "NOISE_WARN_RATIO",
+           "MismatchError", "InnovationMonitor", "normalised_innovation", "noise_ratio", "gross"]
+
+#: A frame whose innovation is beyond this many std per coordinate (``sqrt(nis / m)``) is a gross
+#: outlier: treated as missing. A clean frame is beyond it with probability far below 1e-100.
+GROSS_Z = 100.0
+#: A sustained mismatch: the median ``sqrt(nis / m)`` of a second of tracked frames beyond this.
+MISMATCH_Z = 10.0
+#: The span of that median, s.
+MISMATCH_SECONDS = 1.0
+#: ... and at least this many tracked frames (low frame rates).
+MISMATCH_MIN_FRAMES = 50
+#: The median ``z`` over the log above this many times its clean value: the noise is larger than
+#: the calibration's (a warning).
+NOISE_WARN_RATIO = 2.0
+#: The median of ``sqrt(chi2(m) / m)`` for m = 1, 2, 3 measured coordinates.
+_CLEAN_MEDIAN_Z = {m: math.sqrt(chi2.median(m) / m) for m in (1, 2, 3)}
+
+
+class MismatchError(DataError):
+    """The trial does not fit the calibration: a sustained run of large innovations.
+
+    Attributes
+    ----------
+    start_s : float
+        Time of the first frame of the run, s.
+    median_z : float
+        The run's median normalised innovation (std per coordinate).
+    """
+
+    def __init__(self, file, field: str, start_s: float, median_z: float, frames: int):
+        self.start_s, self.median_z, self.frames = float(start_s), float(median_z), int(frames)
+        super().__init__(file, field, f"a trial that fits the calibration (innovations of about 1 noise std; "
+                         f"a sustained median beyond {MISMATCH_Z:g} stops the run)",
+                         f"from t = {start_s:.6g} s a median innovation of {median_z:,.0f} std over {frames} "
+                         f"tracked frames: was the rig moved, a marker re-attached, or is this the wrong "
+                         f"calibration? (--continue-on-mismatch goes on and marks the frames)")
+
+    def __reduce__(self):
+        return (type(self), (self.file, self.field, self.start_s, self.median_z, self.frames))
+
+
+def normalised_innovation(nis, m) -> np.ndarray:
+    """``z = sqrt(nis / m)``, std per measured coordinate; NaN where nothing was measured."""
+    nis = np.asarray(nis, dtype=float)
+    m = np.asarray(m, dtype=float)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(m > 0, np.sqrt(np.maximum(nis, 0.0) / np.where(m > 0, m, 1.0)), np.nan)
+
+
+def gross(nis: float, m: int) -> bool:
+    """Whether a frame's innovation (``nis`` over ``m`` coordinates) is a gross outlier (:data:`GROSS_Z`)."""
+    return m > 0 and not nis <= GROSS_Z**2 * m      # NaN / inf count as gross
+
+
+def noise_ratio(z, m) -> float:
+    """The log's median normalised innovation over its clean value (1 for a trial that fits)."""
+    z = np.asarray(z, dtype=float)
+    m = np.asarray(m)
+    ok = np.isfinite(z) & (m > 0) & (z < GROSS_Z)
+    if not ok.any():
+        return float("nan")
+    clean = np.array([_CLEAN_MEDIAN_Z.get(int(c), 0.89) for c in m[ok]])
+    return float(np.median(z[ok]) / np.median(clean))
+
+
+class InnovationMonitor:
+    """Watch the normalised innovations frame by frame for a sustained mismatch.
+
+    Parameters
+    ----------
+    time_s : ndarray, shape (T,)
+        Frame times, s.
+    on_mismatch : {"raise", "continue"}
+        Stop at the first sustained run (:class:`MismatchError`) or mark it and go on.
+    file : str or Path, optional
+        For the error message.
+    field : str
+        For the error message (e.g. ``marker 'SLIDER'``).
+
+    Notes
+    -----
+    :meth:`push` is called once per frame; it keeps the last second's ``z``
+    of tracked frames in a ring buffer and takes its median every quarter
+    of the buffer (a few microseconds per frame on average).
+    """
+
+    def __init__(self, time_s, *, on_mismatch: str = "raise", file=None, field: str = "marker"):
+        if on_mismatch not in ("raise", "continue"):
+            raise DataError(None, "on_mismatch", "'raise' or 'continue'", repr(on_mismatch))
+        t = np.asarray(time_s, dtype=float)
+        rate = (t.size - 1) / (t[-1] - t[0]) if t.size > 1 and t[-1] > t[0] else 100.0
+        self.W = max(MISMATCH_MIN_FRAMES, int(round(MISMATCH_SECONDS * rate)))
+        self.t = t
+        self.on_mismatch = on_mismatch
+        self.file, self.field = file, field
+        self.z = np.full(t.size, np.nan)
+        self.mismatch = np.zeros(t.size, dtype=bool)
+        self._ring = np.empty(self.W)
+        self._frames = np.empty(self.W, dtype=np.int64)
+        self._n = 0                                    # tracked frames pushed
+        self._every = max(1, self.W // 4)
+
+    def push(self, k: int, nis: float, m: int) -> None:
+        """Record frame ``k``'s innovation (``m`` = 0: nothing measured); raise on a sustained mismatch."""
+        if m <= 0:
+            return
+        z = math.sqrt(nis / m) if nis >= 0 and math.isfinite(nis) else math.inf
+        self.z[k] = z
+        i = self._n % self.W
+        self._ring[i] = z
+        self._frames[i] = k
+        self._n += 1
+        if self._n >= self.W and self._n % self._every == 0:
+            self._check(k)
+
+    def _check(self, k: int) -> None:
+        med = float(np.median(self._ring))
+        if med > MISMATCH_Z:
+            # the run starts at the first frame of the buffer beyond the limit (in time order)
+            first = int(self._frames[self._ring > MISMATCH_Z].min())
+            if self.on_mismatch == "raise":
+                raise MismatchError(self.file, self.field, self.t[first], med, self.W)
+            self.mismatch[first:k + 1] = True
+
+    def finish(self) -> None:
+        """The last check, at the log's end (the frames since the last periodic one)."""
+        if self._n >= self.W and self._n % self._every:
+            self._check(int(self._frames[(self._n - 1) % self.W]))
+
+    def run(self, nis, m) -> "InnovationMonitor":
+        """Push a whole log's innovations (the filters, after their run), then :meth:`finish`."""
+        nis = np.asarray(nis, dtype=float)
+        m = np.asarray(m)
+        for k in range(nis.size):
+            self.push(k, nis[k], int(m[k]))
+        self.finish()
+        return self
