@@ -177,6 +177,55 @@ def _fit_rod(trial: Trial, marker: str) -> tuple[RodGeometry, float]:
     return RodGeometry(origin_mm=tuple(origin), yaw_rad=yaw), sigma
 
 
+#: The slider's distance from the pivot over the pendulum's equivalent length ``g / omega^2``
+#: (``L / L_eq = alpha / beta``, 0.5-1.25 on the randomised rigs, 0.74 on the paper's) outside
+#: this range is refused only when a unit factor brings it inside ``_SCALE_TYPICAL``: the
+#: length unit is then the likelier explanation than an unusual rig.
+_SCALE_PLAUSIBLE = (0.1, 10.0)
+_SCALE_TYPICAL = (0.3, 3.0)
+_SCALE_UNITS = ((1e3, "in metres"), (25.4, "in inches"), (10.0, "in cm"), (1e-3, "in mm while it is read as metres"))
+
+
+def _swing_frequency(time_s: np.ndarray, theta: np.ndarray) -> float:
+    """The swing's angular frequency, rad/s, from the zero crossings of theta about its mean (NaN if < 4)."""
+    ok = np.isfinite(theta)
+    t, th = time_s[ok], theta[ok] - np.median(theta[ok])
+    cross = np.flatnonzero(np.sign(th[1:]) * np.sign(th[:-1]) < 0)
+    if cross.size < 4:
+        return float("nan")
+    return float(math.pi * (cross.size - 1) / (t[cross[-1]] - t[cross[0]]))
+
+
+def _check_length_scale(rig: Rig, swing, theta_of, L_m: float) -> None:
+    """Refuse a rig whose lengths are off by a unit factor (metres, inches, cm read as mm).
+
+    The swing's frequency gives a length in metres that does not depend on the
+    files' unit: the equivalent pendulum length ``g / omega^2``; the markers
+    give the slider's distance ``L`` in the files' unit. A ratio far outside
+    what a pendulum carrying a slider can have, which a unit factor brings to
+    a typical one, is a unit mistake, named as such.
+    """
+    g = rig.known["g"].value if "g" in rig.known else 9.81
+    entries = [e for e in swing if e.kind == "locked"] or list(swing)
+    for entry in entries:
+        omega = _swing_frequency(entry.trial.time_s, theta_of(entry))
+        if not math.isfinite(omega) or omega <= 0:
+            continue
+        ratio = L_m * omega**2 / g
+        if _SCALE_PLAUSIBLE[0] <= ratio <= _SCALE_PLAUSIBLE[1]:
+            return
+        for factor, words in _SCALE_UNITS:
+            if _SCALE_TYPICAL[0] <= ratio * factor <= _SCALE_TYPICAL[1]:
+                unit = "" if not str(entry.file).lower().endswith(".csv") else " ([csv] length_unit in the manifest)"
+                raise DataError(entry.file, f"marker {rig.slider_marker!r}",
+                                "lengths in the manifest's unit (the slider's distance from the pivot comparable "
+                                "to the pendulum's equivalent length g / omega^2)",
+                                f"the slider {1000 * L_m:,.4g} mm from the pivot, the swing at "
+                                f"{omega / (2 * math.pi):.3g} Hz (equivalent length {1000 * g / omega**2:,.0f} mm): "
+                                f"is the trial {words}?{unit}")
+        return
+
+
 def calibrate_geometry(rig: Rig) -> GeometricCalibration:
     """Pivot, swing plane, marker offsets, ``L``, noise and encoder alignment of a rig.
 
@@ -291,6 +340,8 @@ def calibrate_geometry(rig: Rig) -> GeometricCalibration:
             along, _ = _rod_frame(q, theta_of(entry))
             check_slider_on_rod(entry.file, entry.kind, slid, along, q, _in_plane(tr.markers[pend], pivot, frame),
                                 lateral, radius)
+    if math.isfinite(L_m):
+        _check_length_scale(rig, swing, theta_of, L_m)
     geom = Geometry(pivot_mm=tuple(pivot), yaw_rad=yaw, pendulum_along_mm=radius if use_pend else 0.0,
                     pendulum_out_of_plane_mm=0.0, slider_lateral_mm=lateral, slider_out_of_plane_mm=out)
     sigma = float(np.sqrt(np.mean(np.square(sigmas + rod_sigmas))))

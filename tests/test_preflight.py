@@ -233,3 +233,35 @@ def test_the_mhe_on_two_random_rigs_leaves_gross_outliers_out(random_rigs):
         # (~1e-4 rad on these rigs; 2e-4 rad would be a degree-sized pull diluted 100x)
         assert np.nanmax(np.abs(res["theta_rad"] - clean["theta_rad"])) < 2e-4, rr.seed
         assert math.isfinite(res.info["innovation_ratio"])
+
+
+# --- identify: a rig in the wrong length unit -------------------------------------------------------
+@pytest.mark.parametrize("factor, words", [(1e-3, "is the trial in metres?"), (1 / 25.4, "is the trial in inches?"),
+                                           (1e3, "in mm while it is read as metres?")])
+def test_identify_names_the_unit_of_a_rig_off_by_a_unit_factor(tmp_path, factor, words):
+    import shutil
+
+    from identification import identify
+
+    shutil.copy("data/sample/rig.toml", tmp_path / "rig.toml")
+    for name in ("locked_decay", "slider_decay", "coupled_decay"):
+        tr = read_trial(f"data/sample/{name}.c3d")
+        write_c3d(_with_markers(tr, lambda Y: Y * factor), tmp_path / f"{name}.c3d")
+    with pytest.raises(DataError) as info:
+        identify(read_rig(tmp_path / "rig.toml"))
+    msg = str(info.value)
+    # L / (g / omega^2) is 0.74 on the sample rig; read in the wrong unit it is 1000 or 25.4 times off
+    assert msg.startswith(str(tmp_path / "locked_decay.c3d")) and words in msg, msg
+    # the equivalent length from the zero crossings (0.748 Hz at 0.4 rad: 444 mm; 427 mm in the
+    # small-angle limit): the same in any unit, it is what tells the unit
+    assert "equivalent length 444 mm" in msg
+
+
+def test_identify_accepts_every_random_rig_scale(random_rigs):
+    # L / L_eq on the randomised rigs is 0.5-1.25: the check never refuses them (the geometric
+    # stage runs the check; a refused rig would raise here)
+    from identification.geometric import _SCALE_PLAUSIBLE
+
+    for rr, _, _ in random_rigs:
+        nd = rr.nondimensional
+        assert _SCALE_PLAUSIBLE[0] < nd.L * nd.omega_s**2 / 9.81 < _SCALE_PLAUSIBLE[1], rr.seed
