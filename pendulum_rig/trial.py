@@ -855,6 +855,18 @@ def _read_rows(p: Path) -> list[list[str]]:
     numbers in error messages exact; quoted cells spanning lines are not part
     of either CSV layout.
     """
+    return _rows(p, _read_text(p))
+
+
+def _rows(p: Path, text: str) -> list[list[str]]:
+    try:
+        return [[c.strip() for c in row] for row in csv.reader(text.splitlines())]
+    except csv.Error as e:
+        raise DataError(p, "file", "comma-separated text", str(e)) from None
+
+
+def _read_text(p: Path) -> str:
+    """The file's text (UTF-8, else Latin-1), refusing binary and empty files."""
     _check_readable(p)
     try:
         raw = p.read_bytes()
@@ -868,10 +880,42 @@ def _read_rows(p: Path) -> list[list[str]]:
         text = raw.decode("latin-1")  # Windows exports (a degree sign in a unit); never fails
     if not text.strip():
         raise DataError(p, "file", "a header line and data rows", "an empty file (only blank lines)")
+    return text
+
+
+def _tidy_fast(text: str) -> tuple[list[str], np.ndarray] | None:
+    """A tidy CSV's header and data as floats (N, width) by pandas' C parser, or None.
+
+    The strict path (:func:`_read_rows`, :func:`_parse_columns`) holds every
+    cell as a Python string: about 25 times the file's size in memory (a
+    1-hour log at 100 Hz, 26 MB, took 630 MB). This path parses the numbers
+    directly and accepts the result only when it is certainly what the strict
+    path would give: every row exactly as wide as the header (the separators
+    counted), no blank line, every cell a number, empty or ``nan``, no
+    infinity; otherwise None, and the strict path reads the file and names
+    the line at fault.
+    """
+    import io
+
+    first, _, _ = text.partition("\n")
+    if '"' in text or "\r" in first.rstrip("\r"):
+        return None                                     # quoted cells or old Mac line ends: strict path
+    header = [c.strip() for c in first.rstrip("\r").split(",")]
+    if header and header[-1] == "" or not header:
+        return None
     try:
-        return [[c.strip() for c in row] for row in csv.reader(text.splitlines())]
-    except csv.Error as e:
-        raise DataError(p, "file", "comma-separated text", str(e)) from None
+        # bytes, not a StringIO: that holds 4 bytes per character, a second copy 4x the file
+        df = pd.read_csv(io.BytesIO(text.encode("utf-8")), header=0, encoding="utf-8", names=None, dtype=float, na_values=["", "nan", "NaN"],
+                         keep_default_na=False, skip_blank_lines=False, engine="c", skipinitialspace=True)
+    except (ValueError, pd.errors.ParserError, OverflowError):
+        return None
+    data = df.to_numpy(dtype=float)
+    body = text.rstrip("\r\n")
+    n_lines = body.count("\n") + 1
+    if (data.shape != (n_lines - 1, len(header)) or body.count(",") != (len(header) - 1) * n_lines
+            or np.isinf(data).any() or (data.size and np.isnan(data[:, 0]).any())):
+        return None
+    return header, data
 
 
 def _trim(row: list[str]) -> list[str]:
@@ -987,7 +1031,15 @@ def read_csv(
     """
     p = Path(path)
     _check_length_unit(length_unit, p)
-    rows = _read_rows(p)
+    text = _read_text(p)
+    head = [c.strip() for c in text.lstrip().partition("\n")[0].split(",")]
+    if not (_trim(head) and len(_trim(head)) == 1 and _trim(head)[0] in _NEXUS_SECTIONS):
+        fast = _tidy_fast(text)
+        if fast is not None:
+            header, data = fast
+            _check_tidy_header(p, header)
+            return _tidy_trial(p, header, data, np.arange(data.shape[0]) + 2, length_unit or "mm", markers)
+    rows = _rows(p, text)
     first = _trim(rows[0]) if rows else []
     if len(first) == 1 and first[0] in _NEXUS_SECTIONS:
         return _read_nexus(p, rows, length_unit, markers)
@@ -1004,16 +1056,22 @@ def _data_block(
     return cells, lines
 
 
-def _read_tidy(p: Path, rows: list[list[str]], length_unit: str, wanted: Sequence[str] | None) -> Trial:
-    header = _trim(rows[0])
+def _check_tidy_header(p: Path, header: list[str]) -> None:
     if not header or header[0] != "time_s":
         found = repr(header[0]) if header else "an empty first line"
         raise DataError(p, "header (line 1)", "'time_s' as the first column", found)
+    seen: dict[str, int] = {}
     for j, name in enumerate(header):
         if not name:
             raise DataError(p, "header (line 1)", "a name for every column", f"an empty name in column {j + 1}")
-        if header.index(name) != j:
+        if name in seen:                                 # a dict, not header.index: linear in the width
             raise DataError(p, f"column {name!r}", "unique column names", f"{name!r} twice in the header")
+        seen[name] = j
+
+
+def _read_tidy(p: Path, rows: list[list[str]], length_unit: str, wanted: Sequence[str] | None) -> Trial:
+    header = _trim(rows[0])
+    _check_tidy_header(p, header)
     width = len(header)
 
     # trailing blank lines are harmless (an editor's last newline); blank lines
@@ -1025,7 +1083,15 @@ def _read_tidy(p: Path, rows: list[list[str]], length_unit: str, wanted: Sequenc
         if _blank(rows[i]):
             raise DataError(p, f"line {i + 1}", "a data row", "a blank line between data rows")
     cells, lines = _data_block(p, rows, 1, stop, width, 1)
+    # strings to numbers, each column checked (the cell at fault named by its line)
+    time_col = _parse_columns(p, cells[:, [0]], ["time_s"], lines, required=[True])[0]
+    data = np.column_stack([time_col] + _parse_columns(p, cells[:, 1:], header[1:], lines))
+    return _tidy_trial(p, header, data, lines, length_unit, wanted)
 
+
+def _tidy_trial(p: Path, header: list[str], data: np.ndarray, lines: np.ndarray, length_unit: str,
+                wanted: Sequence[str] | None) -> Trial:
+    """The Trial of a tidy CSV's header and numbers (N, width), ``lines`` the file line of each row."""
     # markers: every <name>_x/_y/_z triple, in order of first appearance
     groups: dict[str, dict[str, int]] = {}
     analog_cols: list[int] = []
@@ -1048,7 +1114,7 @@ def _read_tidy(p: Path, rows: list[list[str]], length_unit: str, wanted: Sequenc
         chosen = _pick_markers({b: None for b in groups}, wanted, p)  # type: ignore[arg-type]
         groups = {b: groups[b] for b in chosen}
 
-    time_col = _parse_columns(p, cells[:, [0]], ["time_s"], lines, required=[True])[0]
+    time_col = data[:, 0]
     if time_col.size < 2:
         raise DataError(p, "time_s", "at least 2 data rows", f"{time_col.size}")
     problem = _time_problem(time_col, lambda i: f"line {lines[i]}")
@@ -1059,11 +1125,9 @@ def _read_tidy(p: Path, rows: list[list[str]], length_unit: str, wanted: Sequenc
     found: dict[str, np.ndarray] = {}
     for base, axes in groups.items():
         idx = [axes[a] for a in _AXES]
-        cols = _parse_columns(p, cells[:, idx], [header[j] for j in idx], lines)
-        found[base] = np.column_stack(cols) * factor
+        found[base] = data[:, idx] * factor
     analog_names = [header[j] for j in analog_cols]
-    acols = _parse_columns(p, cells[:, analog_cols], analog_names, lines) if analog_cols else []
-    analogs = dict(zip(analog_names, acols))
+    analogs = {name: data[:, j].copy() for name, j in zip(analog_names, analog_cols)}
     rate = _rate_from_time(time_col)
     return Trial(
         time_s=time_col,
