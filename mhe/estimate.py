@@ -30,7 +30,7 @@ import pandas as pd
 
 from pendulum_rig import DataError, Rig, Trial, angle_in_plane
 from pendulum_rig.manifest import reference_angle as _reference_channel
-from pendulum_rig.atomic import write_text_atomic
+from pendulum_rig.atomic import atomic_path, write_text_atomic
 
 from .estimator import (DEFAULT_HORIZON, EstimateResult, EstimationError, MHEOptions, MovingHorizonEstimator,
                         nis_outliers, smooth)
@@ -291,5 +291,8 @@ def write_estimate(result: EstimateResult, path: str | Path) -> Path:
     if path.suffix.lower() == ".mot":
         write_text_atomic(path, _mot_text(df, path.stem))
     else:
-        write_text_atomic(path, df.to_csv(index=False, float_format="%.10g"))
+        # streamed in chunks: a 1-hour log's CSV is never held as one string (45 MB at 100 Hz)
+        with atomic_path(path) as tmp:
+            with open(tmp, "w", encoding="utf-8", newline="") as f:
+                df.to_csv(f, index=False, float_format="%.10g", chunksize=20000)
     return path

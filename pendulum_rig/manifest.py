@@ -215,6 +215,7 @@ def read_rig(path: str | Path) -> Rig:
     if not isinstance(entries, list) or not entries:
         raise DataError(path, "[[trial]]", "at least one [[trial]] table", "none")
     trials = []
+    seen: dict[Path, int] = {}                           # resolved file -> its entry: linear in the entries
     for i, entry in enumerate(entries):
         field = f"trial[{i}]"
         if not isinstance(entry, dict):
@@ -231,6 +232,12 @@ def read_rig(path: str | Path) -> Rig:
         if not file.is_file():
             raise DataError(path, f"{field}.file", "an existing trial file (relative to the manifest)",
                             f"no such file {file}")
+        # a file listed twice would count twice in the fit (and be read twice): a copy-paste slip
+        key = file.resolve()
+        if key in seen:
+            raise DataError(path, f"{field}.file", "each trial file listed once",
+                            f"{entry['file']!r}, already trial[{seen[key]}]")
+        seen[key] = i
         trial = read_trial(file, length_unit=length_unit)
         needed = {"locked": [("markers.pendulum", pendulum)], "slider": [("markers.slider", slider)],
                   "coupled": [("markers.slider", slider)]}[kind]

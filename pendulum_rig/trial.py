@@ -867,6 +867,11 @@ def _rows(p: Path, text: str) -> list[list[str]]:
 
 def _read_text(p: Path) -> str:
     """The file's text (UTF-8, else Latin-1), refusing binary and empty files."""
+    return _decode(p, _read_bytes(p))
+
+
+def _read_bytes(p: Path) -> bytes:
+    """The file's bytes, refusing binary files."""
     _check_readable(p)
     try:
         raw = p.read_bytes()
@@ -874,45 +879,48 @@ def _read_text(p: Path) -> str:
         raise DataError(p, "file", "a readable file", e.strerror or type(e).__name__) from None
     if b"\x00" in raw:
         raise DataError(p, "file", "a text (CSV) file", "binary data")
-    try:
-        text = raw.decode("utf-8-sig")  # -sig: Excel puts a byte-order mark first
-    except UnicodeDecodeError:
-        text = raw.decode("latin-1")  # Windows exports (a degree sign in a unit); never fails
-    if not text.strip():
+    if not raw.replace(b"\xef\xbb\xbf", b"", 1).strip():
         raise DataError(p, "file", "a header line and data rows", "an empty file (only blank lines)")
-    return text
+    return raw
 
 
-def _tidy_fast(text: str) -> tuple[list[str], np.ndarray] | None:
+def _decode(p: Path, raw: bytes) -> str:
+    try:
+        return raw.decode("utf-8-sig")  # -sig: Excel puts a byte-order mark first
+    except UnicodeDecodeError:
+        return raw.decode("latin-1")  # Windows exports (a degree sign in a unit); never fails
+
+
+def _tidy_fast(raw: bytes) -> tuple[list[str], np.ndarray] | None:
     """A tidy CSV's header and data as floats (N, width) by pandas' C parser, or None.
 
     The strict path (:func:`_read_rows`, :func:`_parse_columns`) holds every
     cell as a Python string: about 25 times the file's size in memory (a
     1-hour log at 100 Hz, 26 MB, took 630 MB). This path parses the numbers
-    directly and accepts the result only when it is certainly what the strict
-    path would give: every row exactly as wide as the header (the separators
-    counted), no blank line, every cell a number, empty or ``nan``, no
-    infinity; otherwise None, and the strict path reads the file and names
-    the line at fault.
+    from the bytes directly and accepts the result only when it is certainly
+    what the strict path would give: ASCII, every row exactly as wide as the
+    header (the separators counted), no blank line, every cell a number,
+    empty or ``nan``, no infinity; otherwise None, and the strict path reads
+    the file and names the line at fault.
     """
     import io
 
-    first, _, _ = text.partition("\n")
-    if '"' in text or "\r" in first.rstrip("\r"):
-        return None                                     # quoted cells or old Mac line ends: strict path
-    header = [c.strip() for c in first.rstrip("\r").split(",")]
-    if header and header[-1] == "" or not header:
+    if not raw.isascii() or b'"' in raw or b"\r" in raw.replace(b"\r\n", b""):
+        return None                                     # quoted cells, old Mac line ends...: strict path
+    first = raw.partition(b"\n")[0].rstrip(b"\r")
+    header = [c.strip() for c in first.decode("ascii").split(",")]
+    if not header or header[-1] == "":
         return None
     try:
-        # bytes, not a StringIO: that holds 4 bytes per character, a second copy 4x the file
-        df = pd.read_csv(io.BytesIO(text.encode("utf-8")), header=0, encoding="utf-8", names=None, dtype=float, na_values=["", "nan", "NaN"],
+        df = pd.read_csv(io.BytesIO(raw), header=0, dtype=float, na_values=["", "nan", "NaN"],
                          keep_default_na=False, skip_blank_lines=False, engine="c", skipinitialspace=True)
     except (ValueError, pd.errors.ParserError, OverflowError):
         return None
     data = df.to_numpy(dtype=float)
-    body = text.rstrip("\r\n")
-    n_lines = body.count("\n") + 1
-    if (data.shape != (n_lines - 1, len(header)) or body.count(",") != (len(header) - 1) * n_lines
+    del df
+    body = raw.rstrip(b"\r\n")
+    n_lines = body.count(b"\n") + 1
+    if (data.shape != (n_lines - 1, len(header)) or body.count(b",") != (len(header) - 1) * n_lines
             or np.isinf(data).any() or (data.size and np.isnan(data[:, 0]).any())):
         return None
     return header, data
@@ -1031,15 +1039,17 @@ def read_csv(
     """
     p = Path(path)
     _check_length_unit(length_unit, p)
-    text = _read_text(p)
-    head = [c.strip() for c in text.lstrip().partition("\n")[0].split(",")]
+    raw = _read_bytes(p)
+    if raw.startswith(b"\xef\xbb\xbf"):              # Excel's byte-order mark
+        raw = raw[3:]
+    head = [c.strip() for c in raw.lstrip().partition(b"\n")[0].decode("latin-1").split(",")]
     if not (_trim(head) and len(_trim(head)) == 1 and _trim(head)[0] in _NEXUS_SECTIONS):
-        fast = _tidy_fast(text)
+        fast = _tidy_fast(raw)
         if fast is not None:
             header, data = fast
             _check_tidy_header(p, header)
             return _tidy_trial(p, header, data, np.arange(data.shape[0]) + 2, length_unit or "mm", markers)
-    rows = _rows(p, text)
+    rows = _rows(p, _decode(p, raw))
     first = _trim(rows[0]) if rows else []
     if len(first) == 1 and first[0] in _NEXUS_SECTIONS:
         return _read_nexus(p, rows, length_unit, markers)
