@@ -11,7 +11,8 @@ Files
 :func:`read_trial` chooses the reader by suffix:
 
 ``.c3d``
-    Read with ezc3d (:func:`read_c3d`).
+    Read with ezc3d, in a child process, after a check of the file's
+    structure (:func:`read_c3d`, :mod:`pendulum_rig.c3d_layout`).
 ``.csv``
     Either the *tidy* layout this package writes, or a *Vicon Nexus* CSV
     export; told apart by the first line (:func:`read_csv`).
@@ -40,7 +41,6 @@ from __future__ import annotations
 import csv
 import math
 import os
-import struct
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -50,7 +50,9 @@ import numpy as np
 import pandas as pd
 
 from .atomic import atomic_path
+from .c3d_layout import C3DLayout, check_c3d
 from .errors import DataError
+from .isolated import ChildFailed, run_in_child
 
 __all__ = [
     "LENGTH_UNITS",
@@ -645,46 +647,81 @@ def _ezc3d():
     return ezc3d
 
 
-def _precheck_c3d(p: Path, size: int) -> None:
-    """Check the C3D header against the file size before ezc3d sees the file.
+#: Time allowed to the child process that reads a C3D file with ezc3d: a
+#: start-up allowance plus the file at 2 MB/s (ezc3d reads about 13 MB/s on
+#: one core of a laptop). A reader that takes longer is stuck on a damaged file.
+_C3D_TIMEOUT_BASE_S = 30.0
+_C3D_TIMEOUT_BYTES_PER_S = 2e6
+#: Memory the child may allocate: ezc3d holds about 30 times the file size
+#: (an object per point and frame); a small file that asks for gigabytes is damaged.
+_C3D_MEMORY_BASE = 512 * 2**20
+_C3D_MEMORY_PER_BYTE = 100
 
-    ezc3d 1.7.2 does not fail cleanly on truncated files: depending on where
-    the file ends it crashes the interpreter (segmentation fault), loops
-    forever in the parameter section, or returns fewer frames than the header
-    announces without a word. The header tells how long the file must be.
+
+def _read_c3d_isolated(p: Path, size: int, timeout_s: float | None) -> dict[str, Any]:
+    """ezc3d's reading of `p`, done in a child process (:mod:`pendulum_rig.isolated`).
+
+    :func:`~pendulum_rig.c3d_layout.check_c3d` refuses the damage known to
+    crash or mislead ezc3d; the child process contains the rest: a crash, a
+    hang or a runaway allocation in ezc3d becomes a DataError here, never the
+    end of the caller's process. There is no in-process path: no check short
+    of reading the whole file the way ezc3d does would prove a file safe, and
+    the child costs some 30 ms.
     """
-    truncated = "the file ends after {} bytes (truncated)"
+    from . import _ezc3d_child
+
+    _ezc3d()  # imported here, before the fork: the child must not import anything
+    limit = _C3D_TIMEOUT_BASE_S + size / _C3D_TIMEOUT_BYTES_PER_S if timeout_s is None else timeout_s
     try:
-        with open(p, "rb") as f:
-            head = f.read(512)
-            pblock = head[0] if head else 0
-            f.seek(max(pblock - 1, 0) * 512)
-            phead = f.read(4)
-    except OSError as e:
-        raise DataError(p, "file", "a readable file", e.strerror or type(e).__name__) from None
-    if len(head) < 512:
-        raise DataError(p, "file", "a C3D file (a 512-byte header, parameters, data)", truncated.format(size))
-    if head[1] != 0x50 or pblock < 2:
-        raise DataError(p, "file", "a C3D file (header key 0x50)", "another kind of file")
-    if len(phead) < 4:
-        raise DataError(p, "file", "a C3D parameter section", truncated.format(size))
-    nblocks, processor = phead[2], phead[3]
-    if processor not in (84, 85, 86):  # Intel, DEC, MIPS
-        raise DataError(p, "file", "a C3D parameter section (processor type 84, 85 or 86)", f"type {processor} (corrupt file)")
-    if size < (pblock - 1 + nblocks) * 512:
-        raise DataError(p, "file", f"a parameter section of {nblocks} blocks of 512 bytes", truncated.format(size))
-    endian = ">" if processor == 86 else "<"
-    n_points, analog_words, first, last = struct.unpack(endian + "HHHH", head[2:10])
-    sign_byte = {84: 15, 85: 13, 86: 12}[processor]  # where the sign bit of the float scale lives
-    is_float = bool(head[sign_byte] & 0x80)
-    (data_start,) = struct.unpack(endian + "H", head[16:18])
-    n_frames = last - first + 1 if last >= first else 0
-    if n_frames and (n_points or analog_words):
-        need = (data_start - 1) * 512 + n_frames * (4 if is_float else 2) * (4 * n_points + analog_words)
-        if data_start < 2 or size < need:
+        got = run_in_child(
+            _ezc3d_child.read,
+            str(p),
+            timeout_s=limit,
+            memory_bytes=_C3D_MEMORY_BASE + _C3D_MEMORY_PER_BYTE * size,
+            standalone=True,
+        )
+    except ChildFailed as e:
+        last = f" ({e.stderr_tail})" if e.stderr_tail else ""
+        if e.timed_out:
+            found = f"the reader did not finish within {limit:g} s and was stopped: is the file damaged?"
+        else:
+            found = f"the reader {e.reason}{last}: the file is damaged in a way the checks before reading did not catch"
+        raise DataError(p, "file", "a C3D file ezc3d can read", found) from None
+    if "error" in got:
+        if got["stage"] == "read":
+            raise DataError(p, "file", "a readable C3D file", got["error"])
+        raise DataError(p, "file", "a C3D file with a POINT group and point data", got["error"])
+    return got
+
+
+def _check_c3d_data(p: Path, layout: C3DLayout, pts: np.ndarray, an: np.ndarray) -> None:
+    """What ezc3d returned against what the parameters announce; no infinite values."""
+    want = (layout.n_points, layout.n_frames)
+    if pts.ndim != 3 or pts.shape[0] < 3 or pts.shape[1:] != want:
+        raise DataError(
+            p, "data section", f"{want[1]} frames of {want[0]} points as the parameters say",
+            f"ezc3d read an array of shape {pts.shape} (4, points, frames)",
+        )
+    if layout.n_analog:
+        want_a = (1, layout.n_analog, layout.n_frames * layout.analog_per_frame)
+        if an.shape != want_a:
             raise DataError(
-                p, "file", f"{n_frames} frames of data as the header says ({need} bytes)", truncated.format(size)
+                p, "data section", f"{want_a[2]} samples of {want_a[1]} analog channels as the parameters say",
+                f"ezc3d read an array of shape {an.shape} (1, channels, samples)",
             )
+    bad = np.isinf(pts[:3]).any(axis=0).T  # (frames, points): the first frame first
+    if bad.any():
+        i, k = (int(v[0]) for v in np.nonzero(bad))
+        raise DataError(
+            p, f"data section: point {layout.labels[k]!r}", "finite coordinates (or NaN for a missing sample)",
+            f"an infinite coordinate at frame {i}",
+        )
+    if layout.n_analog and np.isinf(an).any():
+        j, k = (int(v[0]) for v in np.nonzero(np.isinf(an[0]).T))
+        raise DataError(
+            p, f"data section: analog {layout.analog_labels[k]!r}", "finite samples (or NaN for a dropout)",
+            f"an infinite sample at sample {j}",
+        )
 
 
 def _c3d_strings(group: Mapping, name: str) -> list[str] | None:
@@ -711,8 +748,9 @@ def read_c3d(
     *,
     length_unit: str | None = None,
     markers: Sequence[str] | None = None,
+    timeout_s: float | None = None,
 ) -> Trial:
-    """Read a C3D file with ezc3d.
+    """Read a C3D file with ezc3d, in a child process, after checking its structure.
 
     Parameters
     ----------
@@ -722,6 +760,8 @@ def read_c3d(
         otherwise.
     markers : sequence of str, optional
         Read only these markers (see :func:`read_trial`).
+    timeout_s : float, optional
+        Time allowed to ezc3d; default 30 s plus 1 s per 2 MB of file.
 
     Returns
     -------
@@ -748,29 +788,34 @@ def read_c3d(
     physical values, ``(raw - ANALOG:OFFSET) * ANALOG:SCALE * ANALOG:GEN_SCALE``,
     and applies the inverse when writing (with OFFSET reset to 0); the values
     are therefore used as they are, never scaled a second time.
+
+    *Damaged files.* Before ezc3d sees the file,
+    :func:`~pendulum_rig.c3d_layout.check_c3d` reads its header and parameter
+    section (Intel and DEC formats; SGI/MIPS is refused, ezc3d cannot read
+    it) and checks that the data section has the size the parameters
+    announce, to the block. ezc3d then runs in a child process
+    (:mod:`pendulum_rig.isolated`; forked on Linux, a few milliseconds), so
+    that a crash, a hang or a runaway allocation inside it is a DataError,
+    not the end of the program. What ezc3d returns must have the shape the
+    parameters announce, and no infinite coordinate or analog sample (a NaN
+    coordinate is a missing sample, a NaN analog sample a dropout).
+
+    Raises
+    ------
+    DataError
+        Naming the file and the section or parameter at fault (``header``,
+        ``parameter section: POINT:USED``, ``data section``, ``file``...).
     """
     p = Path(path)
     _check_length_unit(length_unit, p)
     size = _check_readable(p)
-    _precheck_c3d(p, size)
-    ezc3d = _ezc3d()
-    try:
-        c = ezc3d.c3d(str(p))
-    except Exception as e:  # ezc3d raises OSError, RuntimeError, ValueError... for bad files
-        raise DataError(p, "file", "a readable C3D file", f"{type(e).__name__}: {e}".strip()) from None
-
-    try:
-        params = c["parameters"]
-        point = params["POINT"]
-        pts = np.asarray(c["data"]["points"], dtype=float)
-        res = np.asarray(c["data"]["meta_points"]["residuals"], dtype=float)
-        first = int(c["header"]["points"]["first_frame"])
-        header_rate = float(c["header"]["points"]["frame_rate"])
-        analog_group = params["ANALOG"] if "ANALOG" in params else {}
-        an = np.asarray(c["data"]["analogs"], dtype=float)
-        header_analog_rate = float(c["header"]["analogs"]["frame_rate"])
-    except (KeyError, IndexError, TypeError, ValueError) as e:
-        raise DataError(p, "file", "a C3D file with a POINT group and point data", f"{type(e).__name__}: {e}") from None
+    layout = check_c3d(p, size)
+    got = _read_c3d_isolated(p, size, timeout_s)
+    point = got["parameters"].get("POINT", {})
+    analog_group = got["parameters"].get("ANALOG", {})
+    pts, res, an = got["points"], got["residuals"], got["analogs"]
+    first, header_rate, header_analog_rate = got["first_frame"], got["frame_rate"], got["analog_frame_rate"]
+    _check_c3d_data(p, layout, pts, an)
 
     rate = _c3d_float(point, "RATE") or header_rate
     if not (math.isfinite(rate) and rate > 0):
