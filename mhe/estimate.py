@@ -147,11 +147,15 @@ def estimate(trial: Trial, calibration, *, method: str = "mhe", rig: Rig | None 
         raise DataError(None, "method", f"one of {METHODS}", repr(method))
     name = slider_marker_name(trial, calibration, rig, marker)
     pre = preflight(trial, calibration, marker=name) if check else None
-    Y = trial.marker(name)
-    monitor = InnovationMonitor(trial.time_s, on_mismatch=on_mismatch, file=trial.source,
-                                field=f"marker {name!r}")
+    Y_all = trial.marker(name)
+    # the estimators start at the first tracked frame: before it there is nothing to estimate from
+    # (a prior extrapolated over seconds of no data would start the filter far from the truth)
+    tracked = np.flatnonzero(np.isfinite(Y_all).all(axis=1))
+    k0 = int(tracked[0]) if tracked.size and tracked[0] < trial.n_frames - 1 else 0
+    t, Y = trial.time_s[k0:], Y_all[k0:]
+    monitor = InnovationMonitor(t, on_mismatch=on_mismatch, file=trial.source, field=f"marker {name!r}")
     try:
-        res = _run(method, trial.time_s, Y, calibration, horizon, options, q, estimator, model, progress, monitor)
+        res = _run(method, t, Y, calibration, horizon, options, q, estimator, model, progress, monitor)
     except (RuntimeError, np.linalg.LinAlgError) as exc:
         # a filter that diverged, a covariance that lost definiteness, a solver error: nothing
         # usable. One line (a CasADi error is a traceback of lines, its last one says what)
@@ -162,8 +166,10 @@ def estimate(trial: Trial, calibration, *, method: str = "mhe", rig: Rig | None 
     res.info["marker"] = name
     if pre is not None:
         res.info["preflight"] = pre.to_dict()
-    _check_usable(res, Y, res.outlier)
-    return in_output_convention(res, calibration)
+    if k0:
+        res = _pad_front(res, trial.time_s, k0)
+    _check_usable(res, Y_all, res.outlier)
+    return in_output_convention(res, calibration, copy=False)
 
 
 def _run(method, t, Y, calibration, horizon, options, q, estimator, model, progress, monitor) -> EstimateResult:
@@ -213,6 +219,21 @@ def _run(method, t, Y, calibration, horizon, options, q, estimator, model, progr
                                info={**res.info, **info})
 
 
+def _pad_front(res: EstimateResult, time_s: np.ndarray, k0: int) -> EstimateResult:
+    """``res`` (frames ``k0:``) with the ``k0`` frames before the first tracked one put back: no estimate."""
+    def pad(a, fill):
+        if a is None:
+            return None
+        a = np.asarray(a)
+        return np.concatenate([np.full((k0,) + a.shape[1:], fill, dtype=a.dtype), a])
+
+    return dataclasses.replace(
+        res, time_s=np.asarray(time_s), x=pad(res.x, np.nan), x_std=pad(res.x_std, np.nan),
+        step_s=pad(res.step_s, np.nan), iterations=pad(res.iterations, 0), frame_status=pad(res.frame_status, 0),
+        outlier=pad(res.outlier, False), parameters=pad(res.parameters, np.nan), nis=pad(res.nis, np.nan),
+        mismatch=pad(res.mismatch, False), info={**res.info, "first_tracked_frame": k0})
+
+
 def _check_usable(res: EstimateResult, Y: np.ndarray, outlier: np.ndarray) -> None:
     """Raise :class:`EstimationError` when theta is not finite on a frame where the marker is tracked
     (and not an outlier: the geometric methods have no angle on a frame whose marker is absurd)."""
@@ -248,7 +269,7 @@ def reference_angle(trial: Trial, calibration, rig: Rig | None = None) -> tuple[
     return None
 
 
-def in_output_convention(result: EstimateResult, calibration) -> EstimateResult:
+def in_output_convention(result: EstimateResult, calibration, *, copy: bool = True) -> EstimateResult:
     """``result`` with theta shifted by the calibration's theta offset (the reference's zero).
 
     The model's theta is 0 at the downward vertical (gravity needs it so);
@@ -258,7 +279,7 @@ def in_output_convention(result: EstimateResult, calibration) -> EstimateResult:
     off = calibration.theta_offset_rad
     if off == 0.0 or "theta_rad" not in result.state_names:
         return result
-    x = result.x.copy()
+    x = result.x.copy() if copy else result.x     # estimate() shifts its own fresh result in place
     x[:, result.state_names.index("theta_rad")] += off
     return dataclasses.replace(result, x=x, info={**result.info, "theta_offset_rad": off})
 
@@ -287,7 +308,8 @@ def write_estimate(result: EstimateResult, path: str | Path) -> Path:
     if path.suffix.lower() not in (".csv", ".mot"):
         raise DataError(path, "suffix", "'.csv' or '.mot'", repr(path.suffix))
     full = result.to_frame()
-    df = full[list(CSV_COLUMNS) + [c for c in full.columns if c.endswith("_estimate")]]
+    cols = list(CSV_COLUMNS) + [c for c in full.columns if c.endswith("_estimate")]
+    df = full if list(full.columns) == cols else full[cols]     # no copy when already in order
     if path.suffix.lower() == ".mot":
         write_text_atomic(path, _mot_text(df, path.stem))
     else:

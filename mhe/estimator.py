@@ -538,8 +538,10 @@ class MovingHorizonEstimator:
         Y0 = np.where(fin, Y, 0.0)
         frames = _Frames(Y)
         dt_ext = np.append(dt_all, dt_all[-1])        # the last frame's "next interval", for its covariance
-        wsd_all = np.sqrt(q2[None, :] / dt_all[:, None])
-        Qd_all = q2[None, :] / dt_all[:, None]
+        # per-interval process-noise density and the window's disturbance scale, computed per frame
+        # (two (T, nw) arrays would grow with the log: memory flat in its length)
+        def Qd(i):
+            return q2 / dt_all[i]
         Qa = np.zeros((na, na))                       # process noise of the augmented state, per interval
         drift2 = np.asarray(o.parameter_drift) ** 2
 
@@ -609,7 +611,7 @@ class MovingHorizonEstimator:
             # the prediction of frame k from the frames before it (the filtering covariance along
             # the MHE's estimates): its innovation feeds the monitor, and a gross outlier is blanked
             # before any window sees it
-            P_pred = P0 if k == 0 else A_prev @ P_end @ A_prev.T + (G_prev * Qd_all[k - 1]) @ G_prev.T
+            P_pred = P0 if k == 0 else A_prev @ P_end @ A_prev.T + (G_prev * Qd(k - 1)) @ G_prev.T
             idx = frames.index(k)
             if idx is not None:
                 lx[:] = x_new
@@ -638,7 +640,7 @@ class MovingHorizonEstimator:
             Yv[pad:] = Y0[first:k + 1]
             Mv[pad:] = fin[first:k + 1]
             DTv[pad:] = dt_all[first:k]
-            wsdv[pad:] = wsd_all[first:k]
+            wsdv[pad:] = np.sqrt(q2[None, :] / dt_all[first:k, None])
             xbv[:] = zbar[:nx]
             STv[:] = _sqrt_information(Pbar).T
             # the variables are corrections to the warm start in units of the arrival std
@@ -673,7 +675,7 @@ class MovingHorizonEstimator:
                 lp[:] = p_hat                          # linearise at the estimated parameters
             # covariance of the filtering estimate, along the MHE's estimates (P_pred: above)
             if nc and k > 0:
-                Pxx, Pxp = consider_predict(A_prev, Fp_prev, G_prev, Qd_all[k - 1], Pxx, Pxp, Cc)
+                Pxx, Pxp = consider_predict(A_prev, Fp_prev, G_prev, Qd(k - 1), Pxx, Pxp, Cc)
             lx[:] = X[-1]
             ldt[0] = dt_ext[k]
             lin()
@@ -698,7 +700,7 @@ class MovingHorizonEstimator:
                 if pad == 0:
                     # slide: the arrival cost of the next window's first frame
                     zbar, Pbar = self._arrival(Y[first], frames.index(first), zbar, Pbar, X[0], p_hat,
-                                               dt_all[first], Qd_all[first], lin, jac_p, R, eye_a, Qa, drift2,
+                                               dt_all[first], Qd(first), lin, jac_p, R, eye_a, Qa, drift2,
                                                Y_hat[first])
                 # warm start of the next window: shift by one frame (same intervals, so the
                 # scaled disturbances shift unchanged); the new last node is the prediction

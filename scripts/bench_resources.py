@@ -39,14 +39,23 @@ from pathlib import Path
 from _bench import machine_info
 
 _CHILD = r"""
-import json, resource, sys, time
+import json, sys, time
+
+def hwm_mb():
+    # the peak resident memory of this process image (VmHWM; getrusage's ru_maxrss keeps the
+    # parent's peak across fork + exec)
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+
 t0 = time.perf_counter()
 from identification import read_calibration
 from mhe import estimate, write_estimate
 from pendulum_rig import read_trial
 cal = read_calibration(sys.argv[1])
 method, log, out = sys.argv[2], sys.argv[3], sys.argv[4]
-base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+base = hwm_mb()
 t1 = time.perf_counter()
 if method != "baseline":
     trial = read_trial(log)
@@ -59,7 +68,7 @@ if method != "baseline":
 else:
     t2 = t3 = t4 = t1
     med = float("nan")
-print(json.dumps({"import_mb": base, "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+print(json.dumps({"import_mb": base, "peak_mb": hwm_mb(),
                   "read_s": t2 - t1, "estimate_s": t3 - t2, "write_s": t4 - t3, "ms_frame": med}))
 """
 
