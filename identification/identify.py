@@ -148,7 +148,13 @@ def build_problem(rig: Rig, *, options: ShootingOptions = ShootingOptions(),
     if math.isfinite(geo.L_m):
         # L from the markers is direct; the backbones only see it through g
         p0 = p0.replace(L=geo.L_m)
-    spec = parameter_spec(rig.known, p0)
+    try:
+        spec = parameter_spec(rig.known, p0)
+    except DataError as exc:
+        # parameter_spec sees only the [known] table: name the manifest it came from
+        if exc.file is not None:
+            raise
+        raise DataError(rig.path, exc.field, exc.expected, exc.found) from None
     if spec.g is not None and spec.derived_name() == "beta":
         init = spec.initial
         beta = spec.g * init.alpha / (init.omega_s**2 * init.L)

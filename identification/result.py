@@ -18,6 +18,7 @@ import pandas as pd
 
 from pendulum_rig import PARAMETER_NAMES, DataError, Geometry, NondimensionalParameters, RodGeometry
 from pendulum_rig.atomic import write_text_atomic
+from pendulum_rig.params import check_parameter_value
 
 __all__ = ["FitInfo", "Calibration", "read_calibration", "compare_calibrations", "DERIVED_NAMES"]
 
@@ -224,71 +225,198 @@ def theta_convention(geometry: Geometry, encoder: dict | None) -> dict:
 
 
 def read_calibration(path: str | Path) -> Calibration:
-    """Read a ``calibration.json`` (validated: clear errors for a missing or bad field)."""
+    """Read a ``calibration.json``, validated.
+
+    Every field the estimators use is checked: its JSON type (a number is a
+    JSON number, not the string ``"0.0737"``), finite, and in its range (the
+    parameters in :data:`pendulum_rig.params.PARAMETER_RANGES`, both damping
+    ratios below 1, the marker noise and the geometry of plausible size).
+
+    Raises
+    ------
+    DataError
+        Naming the file and the field: a missing or malformed field, a value
+        out of range, a failed fit, a path that does not exist or is a directory.
+    """
     path = Path(path)
+    if path.is_dir():
+        raise DataError(path, "file", "a calibration.json file", "a directory")
     if not path.is_file():
         raise DataError(path, "file", "an existing calibration.json", "no such file")
     try:
         d = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise DataError(path, "file", "valid JSON", str(exc).splitlines()[0]) from None
+    if not isinstance(d, dict):
+        raise DataError(path, "file", "a JSON object of calibration fields", type(d).__name__)
     for key in ("rig", "method", "parameters", "geometry", "noise", "fit"):
         if key not in d:
             raise DataError(path, key, "a calibration field", "missing")
-    fit = d["fit"]
-    if not fit.get("success", False):
+    v = _Validator(path)
+    rig, method = v.string(d["rig"], "rig"), v.string(d["method"], "method")
+    fit = v.table(d["fit"], "fit")
+    if fit.get("success") is not True:
         raise DataError(path, "fit.status", "a successful calibration", repr(fit.get("status")))
-    try:
-        params = NondimensionalParameters(**{k: float(d["parameters"][k]) for k in PARAMETER_NAMES})
-    except KeyError as exc:
-        raise DataError(path, f"parameters.{exc.args[0]}", "a parameter value", "missing") from None
-    except DataError as exc:
-        raise DataError(path, f"parameters.{exc.field}", exc.expected, exc.found) from None
-    except (TypeError, ValueError) as exc:
-        raise DataError(path, "parameters", "numbers", str(exc)) from None
-    try:
-        geometry = Geometry.from_dict(d["geometry"])
-    except DataError as exc:
-        raise DataError(path, f"geometry.{exc.field}", exc.expected, exc.found) from None
-    sigma = d["noise"].get("marker_sigma_mm")
-    if not isinstance(sigma, (int, float)) or not sigma > 0:
-        raise DataError(path, "noise.marker_sigma_mm", "a positive noise level (mm)", repr(sigma))
-    rods = {k: RodGeometry(origin_mm=tuple(v["origin_mm"]), yaw_rad=v["yaw_rad"])
-            for k, v in d.get("rods", {}).items()}
+    params = v.parameters(v.table(d["parameters"], "parameters"))
+    geometry = v.geometry(v.table(d["geometry"], "geometry"))
+    noise = v.table(d["noise"], "noise")
+    sigma = v.number(noise.get("marker_sigma_mm"), "noise.marker_sigma_mm", 0.0, 100.0,
+                     "a marker noise level in (0, 100) mm")
+    rods = {}
+    for name, rod in v.table(d.get("rods", {}), "rods").items():
+        rod = v.table(rod, f"rods.{name}")
+        rods[name] = RodGeometry(origin_mm=v.vector(rod.get("origin_mm"), f"rods.{name}.origin_mm"),
+                                 yaw_rad=v.number(rod.get("yaw_rad"), f"rods.{name}.yaw_rad", -100.0, 100.0,
+                                                  "an azimuth in rad"))
     encoder = d.get("encoder")
     if encoder is not None:
-        if (not isinstance(encoder, dict) or encoder.get("sign") not in (1, -1)
-                or not isinstance(encoder.get("offset_rad"), (int, float))
-                or not math.isfinite(encoder["offset_rad"])):
+        # type(...) is int: JSON true is an int in Python, and true == 1
+        if (not isinstance(encoder, dict) or type(encoder.get("sign")) is not int or encoder["sign"] not in (1, -1)
+                or not _is_number(encoder.get("offset_rad")) or not math.isfinite(encoder["offset_rad"])):
             raise DataError(path, "encoder", "null or {sign: 1 | -1, offset_rad: a finite number, ...}",
                             repr(encoder))
+    std_table = v.table(d.get("std") or {}, "std")
+    std = {k: v.optional_number(std_table.get(k), f"std.{k}") for k in PARAMETER_NAMES}
+    derived_std = {k: v.optional_number(x, f"derived_std.{k}")
+                   for k, x in v.table(d.get("derived_std") or {}, "derived_std").items()}
+    g = v.number(d["g"], "g", 0.0, 100.0, "gravity in (0, 100) m/s^2") if "g" in d else params.g_implied
+    iterations = fit.get("iterations", 0)
+    if type(iterations) is not int or iterations < 0:
+        raise DataError(path, "fit.iterations", "a non-negative integer", repr(iterations))
+    trials = fit.get("trials", [])
+    if not isinstance(trials, list) or not all(isinstance(t, str) for t in trials):
+        raise DataError(path, "fit.trials", "a list of trial files", repr(trials))
     nan = float("nan")
+    wall_s = v.optional_number(fit.get("wall_s"), "fit.wall_s")
+    cost = v.optional_number(fit.get("cost"), "fit.cost")
+    warnings = d.get("warnings", [])
+    if not isinstance(warnings, list) or not all(isinstance(w, str) for w in warnings):
+        raise DataError(path, "warnings", "a list of strings", repr(warnings))
     cal = Calibration(
-        rig=d["rig"], method=d["method"], parameters=params,
-        std={k: d.get("std", {}).get(k) for k in PARAMETER_NAMES},
-        derived=params.derived(), derived_std=d.get("derived_std", {}), geometry=geometry,
-        marker_sigma_mm=float(sigma),
-        fit=FitInfo(status=fit.get("status", ""), success=True, iterations=int(fit.get("iterations", 0)),
-                    wall_s=float(fit.get("wall_s", nan) or nan), trials=tuple(fit.get("trials", ())),
-                    cost=float(fit.get("cost") or nan), details=fit.get("details", {})),
-        g=float(d.get("g", params.g_implied)), rods=rods, correlation=d.get("correlation", {}),
-        status_of=d.get("parameter_status", {}), warnings=tuple(d.get("warnings", ())),
-        encoder=encoder, model=d.get("model", {}), markers=d.get("markers", {}),
-        process_noise=_process_noise(path, d["noise"]),
+        rig=rig, method=method, parameters=params, std=std,
+        derived=params.derived(), derived_std=derived_std, geometry=geometry,
+        marker_sigma_mm=sigma,
+        fit=FitInfo(status=str(fit.get("status", "")), success=True, iterations=iterations,
+                    wall_s=nan if wall_s is None else wall_s, trials=tuple(trials),
+                    cost=nan if cost is None else cost, details=v.table(fit.get("details", {}), "fit.details")),
+        g=g, rods=rods, correlation=v.table(d.get("correlation") or {}, "correlation"),
+        status_of=v.table(d.get("parameter_status") or {}, "parameter_status"), warnings=tuple(warnings),
+        encoder=encoder, model=v.model(v.table(d.get("model") or {}, "model")),
+        markers=v.markers(v.table(d.get("markers") or {}, "markers")),
+        process_noise=_process_noise(path, noise),
         covariance=_covariance(path, d.get("covariance") or {}),
     )
     return cal
 
 
+def _is_number(x) -> bool:
+    """A JSON number: int or float, not a string, not a boolean (``true`` is an int in Python)."""
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+class _Validator:
+    """Type and range checks of one calibration file's fields, each error naming the file and the field."""
+
+    def __init__(self, path: Path):
+        self.path = path
+
+    def table(self, x, field: str) -> dict:
+        if not isinstance(x, dict):
+            raise DataError(self.path, field, "a JSON object", f"{x!r} ({type(x).__name__})")
+        return x
+
+    def string(self, x, field: str) -> str:
+        if not isinstance(x, str):
+            raise DataError(self.path, field, "a string", f"{x!r} ({type(x).__name__})")
+        return x
+
+    def number(self, x, field: str, lo: float, hi: float, words: str) -> float:
+        """A JSON number in the open interval (lo, hi)."""
+        if not _is_number(x):
+            raise DataError(self.path, field, "a number", "missing" if x is None else f"{x!r} ({type(x).__name__})")
+        if not math.isfinite(x):
+            raise DataError(self.path, field, "a finite number", repr(x))
+        if not lo < x < hi:
+            raise DataError(self.path, field, words, f"{x:g}")
+        return float(x)
+
+    def optional_number(self, x, field: str) -> float | None:
+        """null (not determined) or a finite JSON number."""
+        if x is None:
+            return None
+        return self.number(x, field, -math.inf, math.inf, "a finite number or null")
+
+    def vector(self, x, field: str) -> tuple:
+        if not isinstance(x, list) or len(x) != 3:
+            raise DataError(self.path, field, "three coordinates [x, y, z] (mm)", repr(x))
+        # 100 m from the lab origin: beyond any capture volume (a unit slip, m read as mm, lands there)
+        return tuple(self.number(c, f"{field}[{i}]", -1e5, 1e5, "a coordinate within 100 m (in mm)")
+                     for i, c in enumerate(x))
+
+    def parameters(self, table: dict) -> NondimensionalParameters:
+        values = {}
+        for k in PARAMETER_NAMES:
+            if k not in table:
+                raise DataError(self.path, f"parameters.{k}", "a parameter value", "missing")
+            values[k] = check_parameter_value(k, table[k], file=self.path, field=f"parameters.{k}")
+        try:
+            params = NondimensionalParameters(**values)
+        except DataError as exc:
+            raise DataError(self.path, f"parameters.{exc.field}", exc.expected, exc.found) from None
+        # the slider's damping ratio: eta alone has no scale (it is 2 zeta_q omega_q / omega_theta)
+        if not params.zeta_q < 1.0:
+            raise DataError(self.path, "parameters.eta", "a slider damping ratio zeta_q = eta / (2 sqrt(beta gamma "
+                            "/ alpha)) below 1", f"eta = {params.eta:g}, zeta_q = {params.zeta_q:g}")
+        return params
+
+    def geometry(self, table: dict) -> Geometry:
+        for key in ("pivot_mm", "yaw_rad"):
+            if key not in table:
+                raise DataError(self.path, f"geometry.{key}", "a geometry field", "missing")
+        kw = {"pivot_mm": self.vector(table["pivot_mm"], "geometry.pivot_mm"),
+              "yaw_rad": self.number(table["yaw_rad"], "geometry.yaw_rad", -100.0, 100.0, "an azimuth in rad")}
+        for key in ("pendulum_along_mm", "pendulum_out_of_plane_mm", "slider_lateral_mm", "slider_out_of_plane_mm"):
+            if key in table:
+                # 10 m: longer than any pendulum (an offset in m written as mm is 1000 times off)
+                kw[key] = self.number(table[key], f"geometry.{key}", -1e4, 1e4, "an offset within 10 m (in mm)")
+        try:
+            return Geometry(**kw)
+        except DataError as exc:
+            raise DataError(self.path, f"geometry.{exc.field}", exc.expected, exc.found) from None
+
+    def model(self, table: dict) -> dict:
+        choices = {"normal_force": ("physical", "paper"), "smoothing": ("tanh", "sqrt")}
+        for key, allowed in choices.items():
+            if key in table and table[key] not in allowed:
+                raise DataError(self.path, f"model.{key}", " | ".join(allowed), repr(table[key]))
+        if "eps" in table:
+            self.number(table["eps"], "model.eps", 0.0, 1.0, "a friction smoothing width in (0, 1)")
+        if "substeps" in table:
+            n = table["substeps"]
+            if type(n) is not int or not 1 <= n <= 1000:
+                raise DataError(self.path, "model.substeps", "an integer number of RK4 sub-steps in [1, 1000]",
+                                repr(n))
+        return table
+
+    def markers(self, table: dict) -> dict:
+        for key, name in table.items():
+            if name is not None and not isinstance(name, str):
+                raise DataError(self.path, f"markers.{key}", "a marker name or null", repr(name))
+        return table
+
+
 def _covariance(path: Path, cov: dict) -> dict:
     if not cov:
         return {}
+    if not isinstance(cov, dict):
+        raise DataError(path, "covariance", "a JSON object {names, matrix}", type(cov).__name__)
     names, matrix = cov.get("names"), cov.get("matrix")
     n = len(names) if isinstance(names, list) else -1
-    try:
-        m = np.asarray(matrix, dtype=float)
-    except (TypeError, ValueError):
-        m = np.zeros((0, 0))
+    # JSON numbers only: numpy would read the string "1e-6" as a number
+    rows_ok = isinstance(matrix, list) and all(isinstance(r, list) and all(_is_number(x) for x in r) for r in matrix)
+    m = np.asarray(matrix, dtype=float) if rows_ok and len({len(r) for r in matrix}) <= 1 else np.zeros((0, 0))
+    if isinstance(matrix, list) and not rows_ok:
+        raise DataError(path, "covariance.matrix", "rows of JSON numbers", "an entry that is not a number")
     if n < 1 or m.shape != (n, n) or not np.all(np.isfinite(m)):
         raise DataError(path, "covariance", "{names: [n names], matrix: n x n finite numbers}",
                         f"{n} names and a matrix of shape {m.shape}")
@@ -300,8 +428,8 @@ def _process_noise(path: Path, noise: dict) -> dict:
     if q is None:
         return {}
     if (not isinstance(q, list) or len(q) != 2
-            or not all(isinstance(v, (int, float)) and math.isfinite(v) and v > 0 for v in q)):
-        raise DataError(path, "noise.process_q", "two positive numbers [q_theta, q_r]", repr(q))
+            or not all(_is_number(v) and math.isfinite(v) and 0 < v < 1e3 for v in q)):
+        raise DataError(path, "noise.process_q", "two positive numbers below 1e3 [q_theta, q_r]", repr(q))
     return {"q": [float(v) for v in q], "rule": str(noise.get("process_q_rule", ""))}
 
 

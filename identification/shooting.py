@@ -69,6 +69,7 @@ from pendulum_rig import (
 )
 from pendulum_rig.compiled import compiled
 from pendulum_rig.geometry import marker_functions
+from pendulum_rig.interrupt import solver_interrupts
 
 from .condensed import Condensed, Linearisation, StageResult, TrialLinearisation, solve_stage
 
@@ -1065,16 +1066,19 @@ class ShootingProblem:
         The first call builds IPOPT's NLP; its wall time is left in ``self._ipopt_build_s``.
         """
         built = self._ipopt is not None
-        t = time.perf_counter()
-        solver = self._ipopt_solver()
-        if not built:
-            self._ipopt_build_s = time.perf_counter() - t
-        self._progress.report = self._report
-        self._progress.iteration = 0
-        self._progress.stage = tag
-        # IPOPT's own max_iter is the first stage's; the callback stops a capped stage earlier
-        self._progress.limit = limit if limit < self.options.max_iter else None
-        sol = solver(x0=x, p=self._data_vector(data), lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0)
+        # IPOPT catches Ctrl-C and returns a failed status: solver_interrupts turns it back into
+        # KeyboardInterrupt (an interrupted fit is not a failed one); the build is covered too
+        with solver_interrupts():
+            t = time.perf_counter()
+            solver = self._ipopt_solver()
+            if not built:
+                self._ipopt_build_s = time.perf_counter() - t
+            self._progress.report = self._report
+            self._progress.iteration = 0
+            self._progress.stage = tag
+            # IPOPT's own max_iter is the first stage's; the callback stops a capped stage earlier
+            self._progress.limit = limit if limit < self.options.max_iter else None
+            sol = solver(x0=x, p=self._data_vector(data), lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0)
         st = solver.stats()
         status = st["return_status"]
         if status == "User_Requested_Stop":  # our own iteration cap of a warm-started stage

@@ -21,6 +21,10 @@
   robustness checks.
 """
 
+#: The package's version when no installed distribution says it (a source tree on sys.path);
+#: kept equal to pyproject.toml's (tests/test_cli_safety.py checks).
+__version__ = "0.1.0"
+
 from .corrupt import CORRUPTION_KINDS, Corruption, corrupt_marker
 from .estimate import CSV_COLUMNS, METHODS, estimate, estimator_model, reference_angle, write_estimate
 from .estimator import (CONVERGED, DEFAULT_HORIZON, OUTLIER_FALSE_ALARM, OUTLIER_WEIGHT, EstimateResult,

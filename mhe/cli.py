@@ -23,7 +23,12 @@ Exit status, the same rule for every command:
     nothing written (``demo``: the failed method's estimate file is not
     written, the others are, and the demo exits 3 at the end).
 130
-    Interrupted; every file is written atomically, so none is left half-written.
+    Interrupted (Ctrl-C, also inside IPOPT): one line ``interrupted``; the
+    files completed before it stay, the one being written is not left behind.
+
+Every output path is checked before any work starts (its directory exists
+and is writable, its suffix fits, it is none of the inputs): a bad one is a
+bad input (2), found at once rather than after the run.
 """
 
 from __future__ import annotations
@@ -39,6 +44,13 @@ import numpy as np
 from pendulum_rig import DataError
 
 __all__ = ["main", "build_parser"]
+
+PROG = "pendulum-mhe"
+#: The files of an accuracy report (:meth:`mhe.AccuracyReport.write` and :func:`mhe.plot_accuracy`),
+#: checked before a run that writes one.
+REPORT_FILES = ("accuracy.csv", "accuracy.txt", "per_cycle.csv", "estimate_over_reference.png", "error.png",
+                "error_per_cycle.png")
+TRIAL_FORMATS = "C3D, tidy CSV or Vicon Nexus CSV"
 
 
 def _print(msg: str) -> None:
@@ -59,8 +71,11 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from pendulum_rig import PRESETS, ModelOptions, SynthOptions, load_parameters, simulate_rig
+    from pendulum_rig.paths import check_input_file, check_output_dir, remove_on_error
+    from pendulum_rig.synth import output_files
 
     if args.params is not None:
+        check_input_file(args.params, what="--params", expected="a parameter file (.json or .toml)")
         params, preset = load_parameters(args.params), None
     else:
         params, preset = PRESETS[args.preset](), args.preset
@@ -69,10 +84,13 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
                            gaps_per_marker=args.gaps, simulator=args.simulator,
                            encoder_ratio=args.encoder_ratio,
                            model=ModelOptions(normal_force=args.normal_force))
+    # an existing folder is reused (the files of the same names replaced); none of them may be --params
+    check_output_dir(args.out, inputs=[args.params], files=output_files(options, plot=args.plot), what="--out")
     command = "pendulum-mhe " + " ".join(shlex.quote(a) for a in args.argv)
     t0 = time.perf_counter()
-    rig = simulate_rig(params, args.out, options=options, preset=preset, command=command, plot=args.plot,
-                       progress=None if args.quiet else _print)
+    with remove_on_error(args.out):
+        rig = simulate_rig(params, args.out, options=options, preset=preset, command=command, plot=args.plot,
+                           progress=None if args.quiet else _print)
     if not args.quiet:
         nd = params.to_nondimensional()
         _print(f"wrote {len(rig.files)} files to {rig.out_dir} in {time.perf_counter() - t0:.1f} s")
@@ -86,17 +104,23 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 def _cmd_identify(args: argparse.Namespace) -> int:
     from identification import ShootingOptions, SolverError, identify
     from pendulum_rig import read_rig
+    from pendulum_rig.paths import check_input_file, remove_on_error
 
+    check_input_file(args.rig, what="rig", expected="a rig manifest (.toml)")
+    options = ShootingOptions(hessian=args.hessian, solver=args.solver, substeps=args.substeps)
+    _check_identify_outputs(args, [args.rig])
     rig = read_rig(args.rig)
+    # now that the manifest is read: the calibration must not replace one of its trials either
+    _check_identify_outputs(args, [args.rig, *(t.file for t in rig.trials)])
     say = None if args.quiet else _print
-    options = ShootingOptions(hessian=args.hessian, substeps=args.substeps)
-    try:
-        cal = identify(rig, method=args.method, options=options, plots=args.plots, progress=say)
-    except SolverError as exc:
-        _error(f"{exc}; no calibration written")
-        return 3
-    cal = _with_process_noise(cal, rig, say)
-    path = cal.write_json(args.out)
+    with remove_on_error(args.out, args.plots):
+        try:
+            cal = identify(rig, method=args.method, options=options, plots=args.plots, progress=say)
+        except SolverError as exc:
+            _error(f"{exc}; no calibration written")
+            return 3
+        cal = _with_process_noise(cal, rig, say)
+        path = cal.write_json(args.out)
     if not args.quiet:
         _print(cal.to_frame().to_string(float_format=lambda v: f"{v:.6g}"))
         for w in cal.warnings:
@@ -105,6 +129,15 @@ def _cmd_identify(args: argparse.Namespace) -> int:
                f"marker noise {cal.marker_sigma_mm:.3f} mm")
         _print(f"wrote {path}" + (f" and plots in {args.plots}" if args.plots else ""))
     return 0
+
+
+def _check_identify_outputs(args, inputs):
+    """``--out`` and ``--plots`` of `identify`, before any work (:mod:`pendulum_rig.paths`)."""
+    from pendulum_rig.paths import check_output_dir, check_output_file
+
+    check_output_file(args.out, suffixes=(".json",), inputs=inputs, what="--out")
+    if args.plots is not None:
+        check_output_dir(args.plots, inputs=[*inputs, args.out], what="--plots")
 
 
 def _with_process_noise(cal, rig, say):
@@ -171,9 +204,19 @@ def _cmd_estimate(args: argparse.Namespace) -> int:
     from mhe import EstimationError, estimate, write_estimate
     from mhe.estimate import slider_marker_name
     from pendulum_rig import read_rig, read_trial
+    from pendulum_rig.paths import check_input_file, remove_on_error
 
     say = (lambda m: None) if args.quiet else _print
+    check_input_file(args.trial, what="trial", expected=f"a trial file ({TRIAL_FORMATS})")
+    check_input_file(args.calibration, what="--calibration", expected="a calibration.json from `pendulum-mhe identify`")
+    if args.rig is not None:
+        check_input_file(args.rig, what="--rig", expected="a rig manifest (.toml)")
+    inputs = [args.trial, args.calibration, args.rig]
+    _check_estimate_outputs(args, inputs)
     rig = read_rig(args.rig) if args.rig else None
+    if rig is not None:
+        # an estimate must not replace one of the rig's (CSV) trials either
+        _check_estimate_outputs(args, inputs + [t.file for t in rig.trials])
     cal = read_calibration(args.calibration)
     if not cal.process_noise and rig is not None:
         say("calibration has no process-noise level: choosing it from the rig's coupled trials")
@@ -182,37 +225,75 @@ def _cmd_estimate(args: argparse.Namespace) -> int:
     trial = read_trial(args.trial, length_unit=unit)
     slider = slider_marker_name(trial, cal, rig, args.marker)
     options = _mhe_options(args, cal)
-    if args.out.suffix.lower() not in (".csv", ".mot"):
-        raise DataError(args.out, "suffix", "'.csv' or '.mot'", repr(args.out.suffix))
     t0 = time.perf_counter()
     say(f"{args.method} on {trial.source} ({trial.n_frames} frames, {trial.duration_s:.1f} s), "
         f"slider marker {slider!r}")
-    try:
-        res = estimate(trial, cal, method=args.method, rig=rig, marker=slider, options=options, progress=say)
-    except EstimationError as exc:
-        _error(f"{exc}; nothing written to {args.out}")
-        return 3
-    wall = time.perf_counter() - t0
-    med, p95 = res.step_ms()
-    say(f"{args.method}: {wall:.2f} s" + (f", {med:.3f} ms/frame median, {p95:.3f} ms p95" if np.isfinite(med) else ""))
-    path = write_estimate(res, args.out)
-    say(res.summary())
-    say(f"wrote {path}")
-    if args.report is not None or rig is not None or cal.markers.get("pendulum"):
-        _report(trial, cal, rig, {args.method: res}, args.report, say, slider)
+    with remove_on_error(args.out, args.report):
+        try:
+            res = estimate(trial, cal, method=args.method, rig=rig, marker=slider, options=options, progress=say)
+        except EstimationError as exc:
+            _error(f"{exc}; nothing written to {args.out}")
+            return 3
+        wall = time.perf_counter() - t0
+        med, p95 = res.step_ms()
+        say(f"{args.method}: {wall:.2f} s"
+            + (f", {med:.3f} ms/frame median, {p95:.3f} ms p95" if np.isfinite(med) else ""))
+        path = write_estimate(res, args.out)
+        say(res.summary())
+        say(f"wrote {path}")
+        if args.report is not None or rig is not None or cal.markers.get("pendulum"):
+            _report(trial, cal, rig, {args.method: res}, args.report, say, slider)
     return 0
 
 
+def _check_estimate_outputs(args, inputs):
+    """``--out`` and ``--report`` of `estimate`, before any work (:mod:`pendulum_rig.paths`)."""
+    from pendulum_rig.paths import check_output_dir, check_output_file
+
+    # the raw recording, the calibration and the manifest are never replaced by an output
+    check_output_file(args.out, suffixes=(".csv", ".mot"), inputs=inputs, what="--out")
+    if args.report is not None:
+        check_output_dir(args.report, inputs=[*inputs, args.out], files=REPORT_FILES, what="--report")
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from identification import SolverError, identify
-    from mhe import METHODS, EstimationError, MHEOptions, estimate, estimator_model, write_estimate
+    from mhe import METHODS
     from pendulum_rig import read_rig, read_trial
+    from pendulum_rig.paths import check_input_file, check_output_dir, remove_on_error
 
     say = _print
     out = args.out
-    rig = read_rig(args.rig)
     trial_path = args.trial
+    # (IPOPT per window is in scripts/bench_mhe.py: about 3 ms a frame, too slow for a 2-minute demo)
+    variants = [("mhe", "gauss-newton"), ("mhe", "rti")] + [(m, None) for m in METHODS if m != "mhe"]
+    files = (["calibration.json"] + [f"estimates/{_demo_label(m, s)}.csv" for m, s in variants]
+             + [f"report/{f}" for f in REPORT_FILES])
+    # every input and output before the identification: a missing trial found after it left a
+    # calibration and plots behind
+    check_input_file(args.rig, what="--rig", expected="a rig manifest (.toml)")
+    check_input_file(trial_path, what="--trial", expected=f"a trial file ({TRIAL_FORMATS})")
+    check_output_dir(out, inputs=[args.rig, trial_path], files=files, what="--out")
+    rig = read_rig(args.rig)
+    unit = rig.csv_length_unit if Path(trial_path).suffix.lower() == ".csv" else None
+    trial = read_trial(trial_path, length_unit=unit)
+    trial.marker(rig.slider_marker)  # what every estimator reads: raises naming the trial and the marker
+    check_output_dir(out, inputs=[args.rig, trial_path, *(t.file for t in rig.trials)], files=files, what="--out")
     t_all = time.perf_counter()
+    with remove_on_error(out):
+        return _demo(args, rig, trial, variants, t_all, say)
+
+
+def _demo_label(method, solver):
+    """The demo's name of a method and solver: its ``estimates/<label>.csv`` and report row."""
+    return method if solver in (None, "gauss-newton") else f"mhe-{solver}"
+
+
+def _demo(args, rig, trial, variants, t_all, say) -> int:
+    """The demo's work, once its inputs are read and its outputs checked: identify, estimate, report."""
+    from identification import SolverError, identify
+    from mhe import EstimationError, MHEOptions, estimate, estimator_model, write_estimate
+
+    out = args.out
     say(f"1/3 identify {rig.path} ({len(rig.trials)} calibration trials)")
     t0 = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
@@ -226,16 +307,13 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     t_identify = time.perf_counter() - t0
     say(cal.to_frame().to_string(float_format=lambda v: f"{v:.6g}"))
     say(f"   identified in {t_identify:.1f} s; process noise q = {cal.process_noise.get('q')}")
-    trial = read_trial(trial_path)
     (out / "estimates").mkdir(parents=True, exist_ok=True)
     say(f"2/3 estimate theta on {trial.source} ({trial.duration_s:.0f} s at {trial.rate_hz:g} Hz) by every method")
     results = {}
     failed = {}
-    # (IPOPT per window is in scripts/bench_mhe.py: about 3 ms a frame, too slow for a 2-minute demo)
-    variants = [("mhe", "gauss-newton"), ("mhe", "rti")] + [(m, None) for m in METHODS if m != "mhe"]
     model = estimator_model(cal)
     for method, solver in variants:
-        label = method if solver in (None, "gauss-newton") else f"mhe-{solver}"
+        label = _demo_label(method, solver)
         path = out / "estimates" / f"{label}.csv"
         t0 = time.perf_counter()
         options = MHEOptions(horizon=args.horizon, solver=solver) if method == "mhe" else None
@@ -265,31 +343,138 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="pendulum-mhe", description=__doc__.split("\n\n")[0],
-        epilog="exit status: 0 the result is written (frames whose window did not converge are named in "
-               "its status column); 2 bad input, nothing written; 3 no usable result, nothing written; "
-               "130 interrupted")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+_DESCRIPTION = """\
+Estimate the angle theta(t) of a pendulum from motion-capture markers on the
+spring-loaded slider it carries. `identify` fits the rig's physical model to
+its calibration trials (a locked-pendulum decay, the slider decaying on a
+horizontal rod, coupled decays) and writes calibration.json; `estimate` runs
+the moving-horizon estimator (or a Kalman filter, the full-log smoother, a
+geometric baseline) on a trial's slider marker and writes theta(t);
+`inspect` validates a rig manifest or a trial, `simulate` writes a synthetic
+rig with known parameters, and `demo` does identify and estimate on the
+sample rig. Trials are C3D, tidy CSV or Vicon Nexus CSV files."""
 
-    p = sub.add_parser("inspect", help="validate a rig manifest or a trial and summarise it")
-    p.add_argument("path", help="rig manifest (.toml) or trial (.c3d, .csv)")
+_EPILOG = """\
+exit status:
+  0    the result is written (frames whose window did not converge are named
+       in its status column)
+  2    bad input (a file, a field, an output path): one line, nothing written
+  3    no usable result (a failed fit, a diverged filter): one line, nothing written
+  130  interrupted (Ctrl-C): the file being written is not left behind
+
+Every output path is checked before the work starts: its directory exists
+and is writable, its suffix fits, and it is none of the inputs.
+See `pendulum-mhe COMMAND --help` for each command."""
+
+_COMMANDS = {
+    "inspect": ("validate a rig manifest or a trial and summarise it", """\
+Read and validate a rig manifest (.toml: its keys, every trial it lists,
+the markers and channel each trial's kind needs) or one trial (C3D, tidy
+CSV or Vicon Nexus CSV), and print what a user checks first: rate, duration,
+markers with their missing frames and gaps, analog channels.""", """\
+example:
+  pendulum-mhe inspect data/sample/rig.toml
+  pendulum-mhe inspect data/sample/coupled_holdout.c3d"""),
+    "simulate": ("write a synthetic rig with known parameters", """\
+Simulate a rig with known parameters and write it as a lab would record it:
+a locked-pendulum decay, the slider decaying on a horizontal rod, coupled
+decays and a held-out coupled trial, as C3D and/or tidy CSV (mm, Z up,
+Gaussian marker noise, dropout gaps, an encoder channel), with rig.toml
+(the C3D trials when C3D is written, else the CSV ones; with both formats
+rig_csv.toml lists the CSV trials), truth.json and the true states. An
+existing --out folder is reused: the files of the same names are replaced,
+others are left.""", """\
+example:
+  pendulum-mhe simulate --preset paper --out out/rig --formats c3d --plot"""),
+    "identify": ("identify a rig's parameters from its calibration trials", """\
+Identify the rig's parameters from the calibration trials of its manifest:
+the geometric calibration from the markers, the paper's backbone procedure,
+then the joint multiple-shooting fit of all trials at once, and the process
+noise for estimation. Writes calibration.json (parameters, their
+covariance, geometry, noise levels, theta's convention). --out must end in
+.json and may not be the manifest or one of its trials.""", """\
+example:
+  pendulum-mhe identify data/sample/rig.toml --out out/calibration.json --plots out/identify"""),
+    "estimate": ("estimate theta(t) on a trial from its slider marker", f"""\
+Estimate theta(t), theta_dot, r and r_dot on a trial ({TRIAL_FORMATS})
+from its slider marker alone, by the method chosen, and write estimate.csv
+(or an OpenSim .mot: angles in degrees, r_m and r_dot_m_s in metres). When
+the trial has a reference angle (an encoder channel, or the pendulum
+marker), print the accuracy table and, with --report, write it with the
+plots. --out must end in .csv or .mot and may not be one of the inputs.""", """\
+example:
+  pendulum-mhe estimate data/sample/coupled_holdout.c3d --calibration out/calibration.json \\
+      --rig data/sample/rig.toml --out out/estimate.csv --report out/report"""),
+    "demo": ("identify the sample rig and estimate its held-out trial by every method", """\
+Identify the rig (default the sample rig in data/sample), estimate theta on
+its held-out coupled trial by the MHE and by every baseline, and print the
+accuracy and speed table against the encoder. Writes calibration.json,
+estimates/<method>.csv, report/ and identify/ plots to --out. The rig, the
+trial and --out are checked before the identification starts.""", """\
+example:
+  pendulum-mhe demo --rig data/sample/rig.toml --out out/demo"""),
+}
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors: ``pendulum-mhe: error: CMD: MESSAGE (see pendulum-mhe CMD --help)``.
+
+    argparse's own error prints the usage block and the message on separate
+    lines; every other error of the command line is one line (exit 2), so
+    this one is too, with a pointer to the help that has the usage.
+    """
+
+    def error(self, message: str):
+        command = self.prog[len(PROG):].strip()
+        where = f"{command}: " if command else ""
+        text = " ".join(str(message).split())
+        self.exit(2, f"{PROG}: error: {where}{text} (see {self.prog} --help)\n")
+
+
+def _version() -> str:
+    """The installed distribution's version, else the package's ``__version__`` (a source tree)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("pendulum-mhe")
+    except PackageNotFoundError:
+        import mhe
+
+        return mhe.__version__
+
+
+def _add_command(sub, name: str):
+    help_, description, example = _COMMANDS[name]
+    return sub.add_parser(name, help=help_, description=description, epilog=example,
+                          formatter_class=argparse.RawDescriptionHelpFormatter)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog=PROG, description=_DESCRIPTION, epilog=_EPILOG,
+                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    parser.commands = {}
+
+    p = _add_command(sub, "inspect")
+    p.add_argument("path", help=f"rig manifest (.toml) or trial ({TRIAL_FORMATS}: .c3d or .csv)")
     p.add_argument("--length-unit", choices=("mm", "m"), default=None,
                    help="coordinate unit of a CSV trial (default mm)")
     p.set_defaults(func=_cmd_inspect)
+    parser.commands["inspect"] = p
 
-    p = sub.add_parser("simulate", help="write a synthetic rig with known parameters")
+    p = _add_command(sub, "simulate")
     src = p.add_mutually_exclusive_group()
     src.add_argument("--preset", choices=("paper",), default="paper", help="parameter preset (default paper)")
     src.add_argument("--params", type=Path, help="parameter file (.json or .toml, physical or nondimensional)")
-    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--out", type=Path, required=True, help="output folder (created, or reused if it exists)")
     p.add_argument("--plot", action="store_true", help="write PNGs of theta(t) and the slider elongation")
     p.add_argument("--rate-hz", type=float, default=100.0, help="marker frame rate (default 100)")
     p.add_argument("--noise-mm", type=float, default=0.15, help="marker noise std per coordinate (default 0.15)")
     p.add_argument("--gaps", type=int, default=3, help="dropout gaps per marker per trial (default 3)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--formats", default="c3d,csv", help="comma-separated: c3d, csv (default both)")
+    p.add_argument("--formats", default="c3d,csv",
+                   help="comma-separated: c3d (C3D), csv (tidy CSV); default both")
     p.add_argument("--simulator", choices=("reference", "smooth"), default="reference",
                    help="non-smooth reference with true stick-slip (default) or the smooth CasADi model")
     p.add_argument("--normal-force", choices=("physical", "paper"), default="physical",
@@ -297,30 +482,36 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--encoder-ratio", type=int, default=2, help="encoder samples per frame (default 2)")
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
     p.set_defaults(func=_cmd_simulate)
+    parser.commands["simulate"] = p
 
-    p = sub.add_parser("identify", help="identify a rig's parameters from its calibration trials")
+    p = _add_command(sub, "identify")
     p.add_argument("rig", type=Path, help="rig manifest (.toml)")
-    p.add_argument("--out", type=Path, required=True, help="calibration.json to write")
+    p.add_argument("--out", type=Path, required=True, help="calibration file to write (.json)")
     p.add_argument("--method", choices=("shooting", "classical"), default="shooting",
                    help="joint multiple-shooting fit (default) or the paper's backbone procedure")
     p.add_argument("--plots", type=Path, default=None, help="folder for the backbone, fit and residual plots")
     p.add_argument("--hessian", choices=("gauss-newton", "exact"), default="gauss-newton",
                    help="Hessian of the joint fit: gauss-newton (default; the condensed Gauss-Newton solver, IPOPT as its "
                         "fallback) or exact (IPOPT with the exact Hessian of the Lagrangian)")
+    p.add_argument("--solver", choices=("gauss-newton", "ipopt"), default="gauss-newton",
+                   help="algorithm of the Gauss-Newton fit: the condensed Gauss-Newton iteration (default) or IPOPT "
+                        "on the whole problem (slower; for comparison)")
     p.add_argument("--substeps", type=int, default=None,
                    help="RK4 sub-steps per sample (default: chosen per rig from its slider frequency, friction and rate)")
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
     p.set_defaults(func=_cmd_identify)
+    parser.commands["identify"] = p
 
     from mhe.estimator import DEFAULT_HORIZON, MHEOptions
     from mhe.estimate import METHODS
     from mhe.window import LOSSES, SOLVERS
 
-    p = sub.add_parser("estimate", help="estimate theta(t) on a trial from its slider marker")
-    p.add_argument("trial", type=Path, help="trial (.c3d or .csv)")
+    p = _add_command(sub, "estimate")
+    p.add_argument("trial", type=Path, help=f"trial ({TRIAL_FORMATS}: .c3d or .csv)")
     p.add_argument("--calibration", type=Path, required=True, help="calibration.json from `identify`")
     p.add_argument("--rig", type=Path, default=None, help="rig manifest: marker names, encoder, CSV unit")
-    p.add_argument("--out", type=Path, required=True, help="estimate.csv (or .mot for OpenSim, degrees)")
+    p.add_argument("--out", type=Path, required=True,
+                   help="estimate file: .csv, or .mot for OpenSim (angles in degrees, r_m and r_dot_m_s in metres)")
     p.add_argument("--method", choices=METHODS, default="mhe", help="estimator (default mhe)")
     p.add_argument("--horizon", type=int, default=DEFAULT_HORIZON, help=f"MHE window, samples (default {DEFAULT_HORIZON})")
     p.add_argument("--solver", choices=SOLVERS, default="gauss-newton", help="MHE solver (default gauss-newton)")
@@ -329,36 +520,45 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--estimate-params", default="", metavar="NAMES",
                    help="comma-separated parameters estimated jointly with the states, e.g. delta1,mu")
     p.add_argument("--marker", default=None, help="slider marker label (default from the rig or calibration)")
-    p.add_argument("--report", type=Path, default=None, help="folder for the accuracy table and plots")
+    p.add_argument("--report", type=Path, default=None,
+                   help="folder for the accuracy table and plots (created, or reused if it exists)")
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
     p.set_defaults(func=_cmd_estimate)
+    parser.commands["estimate"] = p
 
     here = Path(__file__).resolve().parent.parent / "data" / "sample"
-    p = sub.add_parser("demo", help="identify the sample rig and estimate its held-out trial by every method")
+    p = _add_command(sub, "demo")
     p.add_argument("--rig", type=Path, default=Path("data/sample/rig.toml") if Path("data/sample/rig.toml").is_file()
                    else here / "rig.toml", help="rig manifest (default the sample rig)")
-    p.add_argument("--trial", type=Path, default=None, help="trial to estimate (default the rig's coupled_holdout.c3d)")
-    p.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default out/demo)")
+    p.add_argument("--trial", type=Path, default=None,
+                   help=f"trial to estimate ({TRIAL_FORMATS}; default the rig's coupled_holdout.c3d)")
+    p.add_argument("--out", type=Path, default=Path("out/demo"),
+                   help="output folder (default out/demo; created, or reused if it exists)")
     p.add_argument("--horizon", type=int, default=DEFAULT_HORIZON, help=f"MHE window (default {DEFAULT_HORIZON})")
     p.add_argument("--quiet", action="store_true", help="less progress output")
     p.set_defaults(func=_cmd_demo)
+    parser.commands["demo"] = p
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    args.argv = argv
-    if args.command == "demo" and args.trial is None:
-        args.trial = Path(args.rig).parent / "coupled_holdout.c3d"
+    """Run the command line; returns the exit status (0, 2, 3 or 130; see the module docstring)."""
     try:
+        argv = list(sys.argv[1:] if argv is None else argv)
+        parser = build_parser()
+        args, extra = parser.parse_known_args(argv)
+        if extra:
+            # the subcommand's parser names itself in the error: `estimate: unrecognized arguments ...`
+            parser.commands[args.command].error(f"unrecognized arguments: {' '.join(extra)}")
+        args.argv = argv
+        if args.command == "demo" and args.trial is None:
+            args.trial = Path(args.rig).parent / "coupled_holdout.c3d"
         return args.func(args)
     except DataError as exc:
-        print(f"pendulum-mhe: error: {exc}", file=sys.stderr)
+        _error(str(exc))
         return 2
     except KeyboardInterrupt:
-        print("pendulum-mhe: interrupted", file=sys.stderr)
+        print(f"{PROG}: interrupted", file=sys.stderr, flush=True)
         return 130
 
 

@@ -229,8 +229,11 @@ def in_output_convention(result: EstimateResult, calibration) -> EstimateResult:
 
 
 def _mot_text(df: pd.DataFrame, name: str) -> str:
-    cols = {"time_s": "time", "theta_rad": "theta", "theta_dot_rad_s": "theta_dot",
-            "r_m": "r", "r_dot_m_s": "r_dot", "theta_std_rad": "theta_std"}
+    # OpenSim's convention: inDegrees=yes says the angles are in degrees; it applies to the
+    # rotational columns only (theta, theta_dot, theta_std here). The slider's columns stay in
+    # metres and carry their unit in their names (r_m, r_dot_m_s), so neither a reader nor OpenSim
+    # can take them for degrees; the parameter columns (<name>_estimate) are as in calibration.json.
+    cols = {"time_s": "time", "theta_rad": "theta", "theta_dot_rad_s": "theta_dot", "theta_std_rad": "theta_std"}
     out = pd.DataFrame({cols.get(c, c): df[c] for c in df.columns})
     for c in ("theta", "theta_dot", "theta_std"):
         out[c] = np.degrees(out[c])
@@ -238,7 +241,8 @@ def _mot_text(df: pd.DataFrame, name: str) -> str:
     legend = ["ok"] + sorted(set(out["status"]) - {"ok"})
     out["status"] = out["status"].map({n: i for i, n in enumerate(legend)})
     head = (f"{name}\nversion=1\nnRows={len(out)}\nnColumns={out.shape[1]}\ninDegrees=yes\n"
-            "units: time s, theta deg, theta_dot deg/s, r m, r_dot m/s, theta_std deg\n"
+            "units: time s, theta deg, theta_dot deg/s, r_m m, r_dot_m_s m/s, theta_std deg "
+            "(inDegrees applies to the angles only)\n"
             "status: " + "; ".join(f"{i} = {n}" for i, n in enumerate(legend)) + "\n"
             "outlier: 1 = the frame's measurement is an outlier\nendheader\n")
     return head + out.to_csv(sep="\t", index=False, float_format="%.9g", na_rep="nan")

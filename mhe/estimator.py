@@ -55,6 +55,7 @@ from scipy.linalg.lapack import dpotrf as _potrf, dtrtri as _trtri
 from scipy.stats import chi2
 
 from pendulum_rig import DataError
+from pendulum_rig.progress import Progress
 
 from .kalman import (FilterResult, _Frames, _Kernel, _as_matrix, _masked_update, _setup, consider_predict,
                      consider_update, rts_smoother)
@@ -464,7 +465,8 @@ class MovingHorizonEstimator:
         P0 : array_like, shape (nx, nx)
             Its covariance.
         progress : callable, optional
-            Called with one line every ~1000 frames.
+            Called with a progress line (share done, time left) at most every
+            5 s, and with the last frame (:class:`pendulum_rig.progress.Progress`).
 
         Returns
         -------
@@ -546,7 +548,8 @@ class MovingHorizonEstimator:
         P_end = P0
         A_prev = G_prev = None
         clock = time.perf_counter
-        t_start = clock()
+        # indented, as before: a sub-line of the command's own "mhe on ..." and summary lines
+        report = Progress(progress, f"  {method}") if progress is not None else None
         for k in range(T):
             tic = clock()
             n_real = min(k + 1, N)
@@ -636,10 +639,8 @@ class MovingHorizonEstimator:
                     Xg[:] = x_new
                     wbuf[nz:] = 0.0
             step_s[k] = clock() - tic
-            if progress is not None and (k + 1) % 1000 == 0:
-                el = clock() - t_start
-                progress(f"  {method}: frame {k + 1}/{T}, {el:.1f} s, "
-                         f"median {1e3 * np.nanmedian(step_s[:k + 1]):.2f} ms/frame")
+            if report is not None:
+                report.update(k + 1, T, lambda: f"median {1e3 * np.nanmedian(step_s[:k + 1]):.2f} ms/frame")
         # Outliers, judged on each frame's best-informed residual: at the window's estimate of the
         # frame as it left the window (recorded by the arrival update: the frame had N - 1 later
         # frames' data behind it), and, for the frames still in the final window, at that window's

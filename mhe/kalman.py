@@ -48,11 +48,11 @@ import pandas as pd
 from scipy.linalg.lapack import dpotrf as _potrf, dpotrs as _potrs
 
 from pendulum_rig import DataError
+from pendulum_rig.progress import Progress
 
 __all__ = ["FilterResult", "ekf", "ukf", "rts_smoother", "joseph_update"]
 
 _LOG_2PI = math.log(2.0 * math.pi)
-_PROGRESS_EVERY = 1000
 
 
 @dataclass(frozen=True, eq=False)
@@ -435,7 +435,8 @@ def ekf(model, time_s, Y, *, x0, P0, progress: Callable[[str], None] | None = No
     P0 : array_like, shape (nx, nx)
         Prior covariance (symmetric positive definite).
     progress : callable(str), optional
-        Called every 1000 frames with a one-line message.
+        Called with a progress line (share done, time left) at most every 5 s and with the
+        last frame (:class:`pendulum_rig.progress.Progress`).
 
     Returns
     -------
@@ -463,7 +464,7 @@ def ekf(model, time_s, Y, *, x0, P0, progress: Callable[[str], None] | None = No
     x, P = x0, P0
     Xp[0], PPp[0] = x0, P0
     dt_last = dt[-1] if dt.size else 1.0
-    t_start = time.perf_counter()
+    report = Progress(progress, "ekf") if progress is not None else None
     clock = time.perf_counter
     for k in range(T):
         t0 = clock()
@@ -491,8 +492,8 @@ def ekf(model, time_s, Y, *, x0, P0, progress: Callable[[str], None] | None = No
             Xp[k + 1] = x
             PPp[k + 1] = P
         step_s[k] = clock() - t0
-        if progress is not None and (k + 1) % _PROGRESS_EVERY == 0:
-            progress(f"ekf: frame {k + 1}/{T}, {time.perf_counter() - t_start:.2f} s")
+        if report is not None:
+            report.update(k + 1, T)
     return FilterResult(t, X, PP, Xp, PPp, nis, float(loglik), "ekf", tuple(model.state_names), step_s)
 
 
@@ -584,7 +585,7 @@ def ukf(model, time_s, Y, *, x0, P0, alpha: float = 1.0, beta: float = 2.0, kapp
     loglik = 0.0
     x, P = x0, P0
     Xp[0], PPp[0] = x0, P0
-    t_start = time.perf_counter()
+    report = Progress(progress, "ukf") if progress is not None else None
     clock = time.perf_counter
     sl_p, sl_m = slice(1, 1 + nx), slice(1 + na, 1 + na + nx)
     for k in range(T):
@@ -628,8 +629,8 @@ def ukf(model, time_s, Y, *, x0, P0, alpha: float = 1.0, beta: float = 2.0, kapp
             Xp[k + 1] = x
             PPp[k + 1] = P
         step_s[k] = clock() - t0
-        if progress is not None and (k + 1) % _PROGRESS_EVERY == 0:
-            progress(f"ukf: frame {k + 1}/{T}, {time.perf_counter() - t_start:.2f} s")
+        if report is not None:
+            report.update(k + 1, T)
     return FilterResult(t, X, PP, Xp, PPp, nis, float(loglik), "ukf", tuple(model.state_names), step_s)
 
 

@@ -54,6 +54,7 @@ import casadi as ca
 import numpy as np
 
 from pendulum_rig import DataError
+from pendulum_rig.interrupt import solver_interrupts
 
 from .system import StateSpaceModel
 
@@ -403,7 +404,10 @@ class WindowProblem:
         args = {"x0": w0, "p": Pvec, "lbg": 0.0, "ubg": 0.0}
         if lam_g0 is not None:
             args["lam_g0"] = lam_g0
-        sol = self.solver(**args)
+        # IPOPT and sqpmethod catch Ctrl-C and return a failed status; without this the MHE would
+        # take it for one window that did not converge and run on to the end of the log
+        with solver_interrupts():
+            sol = self.solver(**args)
         st = self.solver.stats()
         status = str(st.get("return_status", "unknown"))
         success = bool(st.get("success", False)) or status == "Solved_To_Acceptable_Level"

@@ -81,12 +81,15 @@ def compiled(fun: ca.Function, *, jacobian: bool = True) -> ca.Function:
             target.parent.mkdir(parents=True, exist_ok=True)
             partial = target.with_name(f".{target.name}.{os.getpid()}.tmp")
             cmd = [cc, *_FLAGS, str(Path(tmp) / f"{name}.c"), "-o", str(partial), "-lm"]
-            proc = subprocess.run(cmd, capture_output=True, text=True)
-            if proc.returncode != 0:
+            try:
+                proc = subprocess.run(cmd, capture_output=True, text=True)
+                if proc.returncode != 0:
+                    warnings.warn(f"compiling {name} failed ({proc.stderr.strip()[:200]}): running it uncompiled",
+                                  RuntimeWarning, stacklevel=2)
+                    return fun
+                os.replace(partial, target)  # atomic: a half-written library never has the final name
+            finally:
+                # a failed or interrupted (Ctrl-C) compile leaves no partial library in the cache
                 partial.unlink(missing_ok=True)
-                warnings.warn(f"compiling {name} failed ({proc.stderr.strip()[:200]}): running it uncompiled",
-                              RuntimeWarning, stacklevel=2)
-                return fun
-            os.replace(partial, target)  # atomic: a half-written library never has the final name
     opts = {"jac_penalty": 0} if jacobian else {}
     return ca.external(name, str(target), opts)

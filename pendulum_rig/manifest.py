@@ -36,7 +36,7 @@ import numpy as np
 
 from .errors import DataError
 from .model import PHYSICAL_NAMES
-from .params import PARAMETER_NAMES
+from .params import PARAMETER_NAMES, check_parameter_value
 from .trial import Trial, read_trial
 
 __all__ = ["Known", "TrialEntry", "Rig", "read_rig", "manifest_text", "TRIAL_KINDS", "KNOWN_NAMES", "reference_angle"]
@@ -160,12 +160,12 @@ def _known(doc: dict, path: Path) -> dict[str, Known]:
             value, std = entry["value"], entry.get("std")
         else:
             value, std = entry, None
-        for label, v in (("value", value), ("std", std)):
-            if v is None:
-                continue
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise DataError(path, f"{field}.{label}" if isinstance(entry, dict) else field,
-                                "a finite number", repr(v))
+        # a TOML number (the string "0.073" is an error, not a value), finite, in the parameter's
+        # plausible range (omega_s = 1e300 is a typo, not a rig)
+        value = check_parameter_value(name, value, file=path,
+                                      field=f"{field}.value" if isinstance(entry, dict) else field)
+        if std is not None and (isinstance(std, bool) or not isinstance(std, (int, float)) or not math.isfinite(std)):
+            raise DataError(path, f"{field}.std", "a finite number", repr(std))
         if std is not None and std <= 0:
             raise DataError(path, f"{field}.std", "a positive standard deviation", repr(std))
         out[name] = Known(float(value), None if std is None else float(std))
@@ -184,7 +184,7 @@ def read_rig(path: str | Path) -> Rig:
     """
     path = Path(path)
     if not path.is_file():
-        raise DataError(path, "file", "an existing rig manifest (TOML)", "no such file")
+        raise DataError(path, "file", "an existing rig manifest (TOML)", "a directory" if path.is_dir() else "no such file")
     try:
         doc = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:

@@ -48,11 +48,83 @@ __all__ = [
     "paper_nondimensional",
     "load_parameters",
     "PRESETS",
+    "PARAMETER_RANGES",
+    "check_parameter_value",
 ]
 
 #: Names of the identified parameter vector, in order (MODEL.md units:
 #: ``omega_s`` in rad/s, ``L`` in m, the rest nondimensional).
 PARAMETER_NAMES = ("alpha", "beta", "gamma", "delta1", "delta2", "eta", "mu", "omega_s", "L")
+
+
+#: Plausible ranges of the parameters a file may give (a rig manifest's ``[known]``,
+#: ``calibration.json``, a ``--params`` file): ``name -> (low, high, low_included, meaning)``, the
+#: high end excluded. They are wide (every rig this package simulates or the paper describes is
+#: well inside) and only catch what cannot be a rig: a unit slip (a length in mm given as m), a
+#: typo (``1e300``), a damping ratio of 1 or more, a friction coefficient above 1. The dataclasses
+#: themselves only require what the equations need (finite, positive where they divide).
+PARAMETER_RANGES = {
+    # nondimensional groups and scales (MODEL.md)
+    "alpha": (0.0, 1.0, False, "m L^2 / It"),
+    "beta": (0.0, 1.0, False, "m L / (M Rc + m L)"),
+    "gamma": (1.0, 1e6, False, "k L / (m g)"),
+    "delta1": (0.0, 2.0, True, "2 zeta_theta, a damping ratio below 1"),
+    "delta2": (0.0, 1.0, True, "quadratic drag d / It"),
+    "eta": (0.0, 1e4, True, "c_r / (m omega_s)"),
+    "mu": (0.0, 1.0, True, "Coulomb coefficient"),
+    "omega_s": (0.0, 1e3, False, "rad/s"),
+    "L": (0.0, 10.0, False, "m"),
+    # physical parameters (SI) and the split scales of a nondimensional parameter file
+    "M": (0.0, 1e4, False, "kg"),
+    "m": (0.0, 1e4, False, "kg"),
+    "Rc": (0.0, 10.0, False, "m"),
+    "Jc": (0.0, 1e4, True, "kg m^2"),
+    "Ic": (0.0, 1e4, True, "kg m^2"),
+    "k1": (0.0, 1e9, True, "N/m"),
+    "k2": (0.0, 1e9, True, "N/m"),
+    "l1": (0.0, 10.0, True, "m"),
+    "b": (0.0, 10.0, True, "m"),
+    "c_theta": (0.0, 1e6, True, "N m s/rad"),
+    "d": (0.0, 1e6, True, "N m s^2/rad^2"),
+    "c_r": (0.0, 1e6, True, "N s/m"),
+    "g": (0.0, 100.0, False, "m/s^2"),
+}
+
+
+def check_parameter_value(name: str, value: Any, *, file: str | Path | None = None,
+                          field: str | None = None) -> float:
+    """A parameter value read from a file: a real number (not a string or a boolean), finite, in its range.
+
+    Parameters
+    ----------
+    name : str
+        A key of :data:`PARAMETER_RANGES`.
+    value : object
+        As read (JSON or TOML).
+    file : str or Path, optional, keyword-only
+        The file, for the error.
+    field : str, optional, keyword-only
+        The field as the file names it (``"parameters.omega_s"``); default `name`.
+
+    Returns
+    -------
+    float
+
+    Raises
+    ------
+    DataError
+        ``"0.0737"`` (a string), ``true``, ``nan``, ``1e300``: naming the file and the field.
+    """
+    field = field or name
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+        raise DataError(file, field, "a number", f"{value!r} ({type(value).__name__})")
+    v = float(value)
+    lo, hi, lo_in, meaning = PARAMETER_RANGES[name]
+    if not math.isfinite(v):
+        raise DataError(file, field, "a finite number", repr(value))
+    if not ((v >= lo if lo_in else v > lo) and v < hi):
+        raise DataError(file, field, f"a value in {'[' if lo_in else '('}{lo:g}, {hi:g}) ({meaning})", f"{v:g}")
+    return v
 
 
 def _check_finite(values: dict[str, float], source: str | None) -> None:
@@ -388,7 +460,7 @@ def load_parameters(path: str | Path) -> PhysicalParameters:
     """
     path = Path(path)
     if not path.is_file():
-        raise DataError(path, "file", "an existing parameter file", "no such file")
+        raise DataError(path, "file", "an existing parameter file", "a directory" if path.is_dir() else "no such file")
     try:
         text = path.read_text()
         if path.suffix.lower() == ".toml":
@@ -410,6 +482,8 @@ def load_parameters(path: str | Path) -> PhysicalParameters:
             if unknown:
                 raise DataError(path, ", ".join(sorted(unknown)), f"only the names {_PHYSICAL_NAMES}", "unknown keys")
             _check_finite(data, str(path))
+            for k, v in data.items():
+                check_parameter_value(k, v, file=path)
             return PhysicalParameters(**{k: float(v) for k, v in data.items()})
         if set(PARAMETER_NAMES) <= keys:
             unknown = keys - set(PARAMETER_NAMES) - set(_SPLIT_NAMES)
@@ -421,6 +495,9 @@ def load_parameters(path: str | Path) -> PhysicalParameters:
                 raise DataError(path, ", ".join(sorted(missing)),
                                 "the mass scale m (kg) and Rc (m) beside a nondimensional set", "missing")
             _check_finite(data, str(path))
+            for k, v in data.items():
+                if k in PARAMETER_RANGES:  # k2_fraction: to_physical checks it is in [0, 1]
+                    check_parameter_value(k, v, file=path)
             nd = NondimensionalParameters(**{k: float(data[k]) for k in PARAMETER_NAMES})
             return nd.to_physical(**{k: float(data[k]) for k in _SPLIT_NAMES if k in data})
     except DataError as exc:

@@ -7,7 +7,9 @@ millimetres, Vicon-like lab frame, Gaussian marker noise, dropout gaps, an
 encoder channel), together with
 
 * ``rig.toml``: the rig manifest listing the calibration trials (held-out
-  trials are written but not listed: they are for estimation);
+  trials are written but not listed: they are for estimation), the C3D ones
+  when C3D is written, else the CSV ones; with both formats the CSV trials
+  are listed in ``rig_csv.toml`` (:func:`manifest_name`, whatever the order);
 * ``truth/<trial>_states.csv.gz``: the true states at every frame;
 * ``truth.json``: physical and nondimensional parameters, geometry, noise,
   initial conditions, gap positions, the command that made it. It is written
@@ -37,7 +39,8 @@ from .params import PhysicalParameters
 from .reference import simulate_reference
 from .trial import Trial, write_c3d, write_csv
 
-__all__ = ["TrialSpec", "SynthOptions", "SyntheticRig", "simulate_rig", "default_trials", "plot_truth"]
+__all__ = ["TrialSpec", "SynthOptions", "SyntheticRig", "simulate_rig", "default_trials", "plot_truth",
+           "manifest_name", "output_files"]
 
 
 @dataclass(frozen=True)
@@ -162,8 +165,8 @@ class SynthOptions:
         if not 0 < lo <= hi:
             raise DataError(None, "gap_s", "0 < shortest <= longest gap (s)", repr(self.gap_s))
         bad = [f for f in self.formats if f not in ("c3d", "csv")]
-        if bad or not self.formats:
-            raise DataError(None, "formats", "one or more of c3d, csv", repr(self.formats))
+        if bad or not self.formats or len(set(self.formats)) != len(self.formats):
+            raise DataError(None, "formats", "one or more of c3d, csv, each once", repr(self.formats))
         if self.simulator not in ("reference", "smooth"):
             raise DataError(None, "simulator", "reference | smooth", repr(self.simulator))
         if not isinstance(self.encoder_ratio, int) or self.encoder_ratio < 1:
@@ -278,7 +281,8 @@ def simulate_rig(params: PhysicalParameters, out_dir: str | Path, *, options: Sy
     params : PhysicalParameters
         The truth.
     out_dir : str or Path
-        Output folder (created; existing files of the same names are replaced).
+        Output folder (created; an existing folder is reused: the files of the
+        same names are replaced, atomically, and other files are left).
     options : SynthOptions, keyword-only
     preset : str, optional
         Name of the preset the parameters came from (recorded in ``truth.json``).
@@ -296,6 +300,8 @@ def simulate_rig(params: PhysicalParameters, out_dir: str | Path, *, options: Sy
     if not isinstance(params, PhysicalParameters):
         raise DataError(None, "params", "PhysicalParameters", type(params).__name__)
     out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise DataError(out, "out_dir", "a folder (created if missing, reused if it exists)", "an existing file")
     out.mkdir(parents=True, exist_ok=True)
     (out / "truth").mkdir(exist_ok=True)
     say = progress or (lambda msg: None)
@@ -327,8 +333,8 @@ def simulate_rig(params: PhysicalParameters, out_dir: str | Path, *, options: Sy
 
     pend_name, slider_name = options.markers
     manifests = {}
-    for i, fmt in enumerate(options.formats):
-        name = "rig.toml" if i == 0 else f"rig_{fmt}.toml"
+    for fmt in dict.fromkeys(options.formats):
+        name = manifest_name(fmt, options.formats)
         text = manifest_text(name="synthetic-" + (preset or "rig"), pendulum_marker=pend_name,
                              slider_marker=slider_name, reference_channel=options.encoder_channel,
                              reference_unit="rad", csv_length_unit="mm" if fmt == "csv" else None,
@@ -359,8 +365,33 @@ def simulate_rig(params: PhysicalParameters, out_dir: str | Path, *, options: Sy
     truth_path = out / "truth.json"
     write_text_atomic(truth_path, json.dumps(truth, indent=2) + "\n")
     files.append(truth_path)
-    return SyntheticRig(out_dir=out, manifest=manifests[options.formats[0]], truth=truth_path,
+    return SyntheticRig(out_dir=out, manifest=out / "rig.toml", truth=truth_path,
                         files=tuple(files), states=states_all)
+
+
+def manifest_name(fmt: str, formats: tuple[str, ...]) -> str:
+    """The manifest file that lists the trials of format `fmt`, whatever the order of `formats`.
+
+    ``rig.toml`` lists the C3D trials when C3D is written, else the CSV
+    trials; with both, the CSV trials are in ``rig_csv.toml``. So
+    ``--formats csv,c3d`` and ``--formats c3d,csv`` write the same files.
+    """
+    if fmt not in ("c3d", "csv"):
+        raise DataError(None, "formats", "c3d or csv", repr(fmt))
+    if fmt == "csv" and "c3d" in formats:
+        return "rig_csv.toml"
+    return "rig.toml"
+
+
+def output_files(options: SynthOptions, *, plot: bool = False) -> list[str]:
+    """The files :func:`simulate_rig` writes, relative to its folder (for checks before it runs)."""
+    files = ["truth.json"] + sorted({manifest_name(f, options.formats) for f in options.formats})
+    for spec in options.trials:
+        files += [f"{spec.name}.{fmt}" for fmt in dict.fromkeys(options.formats)]
+        files.append(f"truth/{spec.name}_states.csv.gz")
+        if plot:
+            files.append(f"plots/{spec.name}.png")
+    return files
 
 
 def _initial(spec: TrialSpec, phys: PhysicalParameters) -> dict:

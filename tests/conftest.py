@@ -17,3 +17,20 @@ def short_rig(tmp_path_factory):
     """A paper-preset rig with short trials in C3D and CSV (about 2 s to make)."""
     out = tmp_path_factory.mktemp("short_rig")
     return simulate_rig(paper_preset(), out, options=SynthOptions(trials=SHORT_TRIALS, seed=7), preset="paper")
+
+
+@pytest.fixture(scope="session")
+def sample_calibration(tmp_path_factory):
+    """``calibration.json`` of the sample rig (``data/sample``), identified once per session (about 6 s).
+
+    The joint fit and the process-noise level, as ``pendulum-mhe identify`` writes them.
+    """
+    from pathlib import Path
+
+    from identification import identify
+    from mhe.noise import process_noise
+    from pendulum_rig import read_rig
+
+    rig = read_rig(Path(__file__).resolve().parents[1] / "data" / "sample" / "rig.toml")
+    cal = process_noise(identify(rig), rig)
+    return cal.write_json(tmp_path_factory.mktemp("sample_calibration") / "calibration.json")

@@ -244,7 +244,8 @@ def test_irregular_time_and_progress():
     lines = []
     res = ukf(model, time_s, Y, x0=x0, P0=P0, progress=lines.append)
     assert rel(res.x, ref[0]) < 1e-9 and rel(res.P, ref[1]) < 1e-9
-    assert len(lines) == 2 and lines[0].startswith("ukf: frame 1000/2100")
+    # the run takes well under the reporter's 5 s: only the last line, the frames with thousands separators
+    assert len(lines) == 1 and lines[0].startswith("ukf: 100 % (2,100 of 2,100 frames) in ")
 
 
 # --- the rig ---------------------------------------------------------------------------------

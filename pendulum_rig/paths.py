@@ -1,0 +1,278 @@
+"""Check a command's input and output paths before any work starts.
+
+A run that fails must fail at once and leave nothing behind: a missing output
+directory found after an hour of estimation, or an output that silently
+replaces the raw recording it was computed from, are the failures this module
+exists to prevent. Every command of the command line calls these checks on
+every path it was given *before* it reads a trial or starts a solver:
+
+* :func:`check_input_file`: the file exists and is a file (a directory is
+  reported as one, not as "no such file");
+* :func:`check_output_file`: the suffix fits, the directory exists and is
+  writable, the path is not a directory and not one of the inputs (the same
+  file by :func:`os.path.samefile`, or the same resolved path);
+* :func:`check_output_dir`: a folder that exists is reused, one that does not
+  is created later (so its nearest existing ancestor must be a writable
+  directory), and none of the files the command will write into it is one of
+  the inputs or an existing directory.
+
+The checks create nothing (the writability probe removes its file at once).
+:func:`remove_on_error` then removes what a run created before it failed on
+bad input. Existing output files are replaced atomically by the writers
+(:mod:`pendulum_rig.atomic`).
+
+Examples
+--------
+>>> import tempfile, pathlib
+>>> d = pathlib.Path(tempfile.mkdtemp())
+>>> check_output_file(d / "estimate.csv", suffixes=(".csv", ".mot"), what="--out").name
+'estimate.csv'
+>>> try:
+...     check_output_file(d / "estimate.txt", suffixes=(".csv", ".mot"), what="--out")
+... except DataError as exc:
+...     print(exc.field, "|", exc.expected, "|", exc.found)
+--out | a file name ending in .csv or .mot | suffix '.txt'
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+import shutil
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+from .errors import DataError
+
+__all__ = ["check_input_file", "check_output_file", "check_output_dir", "remove_on_error"]
+
+PathLike = str | os.PathLike
+
+
+def check_input_file(path: PathLike, *, what: str, expected: str = "an existing file") -> Path:
+    """Check that an input file exists and is a file.
+
+    Parameters
+    ----------
+    path : str or PathLike
+    what : str, keyword-only
+        The field the path came from (``"--calibration"``, ``"trial"``...).
+    expected : str, keyword-only
+        What the file should be, in words (``"a calibration.json"``).
+
+    Returns
+    -------
+    Path
+
+    Raises
+    ------
+    DataError
+        ``no such file`` or ``a directory``.
+    """
+    p = Path(path)
+    if p.is_dir():
+        raise DataError(p, what, expected, "a directory")
+    if not p.is_file():
+        raise DataError(p, what, expected, "no such file")
+    return p
+
+
+def check_output_file(path: PathLike, *, suffixes: Iterable[str], inputs: Iterable[PathLike | None] = (),
+                      what: str) -> Path:
+    """Check, before any work, that an output file can be written at `path`.
+
+    Parameters
+    ----------
+    path : str or PathLike
+        The output file. An existing file is fine: the writers replace it
+        atomically.
+    suffixes : iterable of str, keyword-only
+        Allowed suffixes, with the dot (compared case-insensitively).
+    inputs : iterable of path or None, keyword-only
+        The command's input files; the output must be none of them (None
+        entries are skipped).
+    what : str, keyword-only
+        The option the path came from (``"--out"``), named in the error.
+
+    Returns
+    -------
+    Path
+
+    Raises
+    ------
+    DataError
+        Naming `path` and `what`: a wrong suffix, an existing directory, a
+        directory that does not exist or is not writable, or one of the inputs.
+    """
+    p = Path(path)
+    allowed = tuple(s.lower() for s in suffixes)
+    if allowed and p.suffix.lower() not in allowed:
+        raise DataError(p, what, f"a file name ending in {' or '.join(allowed)}",
+                        f"suffix {p.suffix!r}" if p.suffix else "no suffix")
+    if p.is_dir():
+        raise DataError(p, what, "a file name", "an existing directory")
+    parent = p.parent
+    if not parent.exists():
+        raise DataError(p, what, "a file in an existing directory", f"no directory {str(parent)!r}")
+    if not parent.is_dir():
+        raise DataError(p, what, "a file in an existing directory", f"{str(parent)!r} is a file")
+    _check_writable(parent, p, what)
+    _check_not_input(p, inputs, what)
+    return p
+
+
+def check_output_dir(path: PathLike, *, inputs: Iterable[PathLike | None] = (), files: Iterable[str] = (),
+                     what: str) -> Path:
+    """Check, before any work, that an output folder can be used at `path`.
+
+    An existing folder is reused (the files of the same names are replaced,
+    others are left as they are); a missing one is created by the writer, so
+    its nearest existing ancestor must be a writable directory. Nothing is
+    created here.
+
+    Parameters
+    ----------
+    path : str or PathLike
+        The output folder.
+    inputs : iterable of path or None, keyword-only
+        The command's input files: none of `files` may be one of them.
+    files : iterable of str, keyword-only
+        The files the command will write, relative to `path` (``"report/accuracy.csv"``).
+    what : str, keyword-only
+        The option the path came from (``"--report"``), named in the error.
+
+    Returns
+    -------
+    Path
+
+    Raises
+    ------
+    DataError
+        Naming `path` and `what`: an existing file where the folder (or one
+        of its sub-folders) should be, a directory where a file should be, a
+        folder that cannot be written, a planned file that is an input.
+    """
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise DataError(p, what, "a folder (created if missing, reused if it exists)", "an existing file")
+    inputs = [i for i in inputs if i is not None]
+    probed = set()
+    for rel in ("", *files):
+        target = p / rel if rel else p
+        folder = target.parent if rel else target
+        # every folder on the way must be a folder, or not exist yet (it will be created)
+        part = p
+        for name in folder.relative_to(p).parts:
+            part = part / name
+            if part.exists() and not part.is_dir():
+                raise DataError(p, what, f"a folder at {str(part)!r}", "an existing file there")
+        if rel:
+            if target.is_dir():
+                raise DataError(p, what, f"{str(target)!r} free for a file", "a directory there")
+            _check_not_input(target, inputs, what, shown=p)
+        existing = _nearest_existing(folder)
+        if not existing.is_dir():
+            raise DataError(p, what, "a folder path", f"{str(existing)!r} is a file")
+        if existing not in probed:
+            _check_writable(existing, p, what)
+            probed.add(existing)
+    return p
+
+
+@contextmanager
+def remove_on_error(*paths: PathLike | None, errors: tuple = (DataError,)) -> Iterator[None]:
+    """Remove what the body created at `paths` when it raises one of `errors`.
+
+    A command that fails on bad input writes nothing; when the bad input is
+    only found after a first output was written (an inconsistent ``[known]``
+    table found after the backbone plots), this takes the new files away
+    again. Only what did not exist before is removed: a file that existed is
+    left (the atomic writers replace a file whole or not at all), a folder
+    that existed keeps its earlier files.
+
+    Parameters
+    ----------
+    *paths : path or None
+        Output files and folders (None entries are skipped).
+    errors : tuple of exception types, keyword-only
+        The failures that mean "nothing written" (default: :class:`DataError`).
+        Others (a solver failure, an interruption) keep what was completed.
+    """
+    before = []
+    for path in paths:
+        if path is None:
+            continue
+        p = Path(path)
+        top = _first_missing(p)
+        if top is not None:
+            before.append((top, None))
+        elif p.is_dir():
+            before.append((p, {q for q in p.rglob("*")}))
+        else:
+            before.append((p, {p}))
+    try:
+        yield
+    except errors:
+        for p, existed in before:
+            if existed is None:
+                if p.is_dir():
+                    shutil.rmtree(p, ignore_errors=True)
+                elif p.exists():
+                    p.unlink(missing_ok=True)
+            elif p.is_dir():
+                new = sorted((q for q in p.rglob("*") if q not in existed), key=lambda q: len(q.parts), reverse=True)
+                for q in new:
+                    if q.is_dir():
+                        shutil.rmtree(q, ignore_errors=True)
+                    else:
+                        q.unlink(missing_ok=True)
+        raise
+
+
+def _first_missing(p: Path) -> Path | None:
+    """The top-most ancestor of `p` (or `p`) that does not exist: what creating `p` creates first."""
+    if p.exists() or p.is_symlink():
+        return None
+    top = p
+    while not top.parent.exists() and top.parent != top:
+        top = top.parent
+    return top
+
+
+def _nearest_existing(p: Path) -> Path:
+    while not p.exists() and p.parent != p:
+        p = p.parent
+    return p
+
+
+def _check_writable(directory: Path, shown: Path, what: str) -> None:
+    # a real probe, not os.access: ACLs, read-only mounts and root's rights all answer here
+    probe = directory / f".pendulum-mhe-probe-{secrets.token_hex(6)}"
+    try:
+        fd = os.open(probe, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600)
+    except OSError as exc:
+        raise DataError(shown, what, "a writable directory",
+                        f"{str(directory)!r} is not writable ({exc.strerror or type(exc).__name__})") from None
+    os.close(fd)
+    try:
+        os.unlink(probe)
+    except OSError:
+        pass
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        # one of them does not exist (yet): the same resolved path is still the same file
+        return a.resolve() == Path(b).resolve()
+
+
+def _check_not_input(p: Path, inputs: Iterable[PathLike | None], what: str, shown: Path | None = None) -> None:
+    for i in inputs:
+        if i is not None and _same_file(p, Path(i)):
+            where = "" if shown is None or str(p) == str(i) else f" (as {str(p)!r})"
+            raise DataError(shown if shown is not None else p, what,
+                            "an output apart from the inputs (it would replace one)",
+                            f"the input {str(i)!r}{where}")
