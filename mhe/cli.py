@@ -257,7 +257,7 @@ def _check_estimate_outputs(args, inputs):
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from mhe import METHODS
+    from mhe import METHODS, MHEOptions
     from pendulum_rig import read_rig, read_trial
     from pendulum_rig.paths import check_input_file, check_output_dir, remove_on_error
 
@@ -273,6 +273,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     check_input_file(args.rig, what="--rig", expected="a rig manifest (.toml)")
     check_input_file(trial_path, what="--trial", expected=f"a trial file ({TRIAL_FORMATS})")
     check_output_dir(out, inputs=[args.rig, trial_path], files=files, what="--out")
+    MHEOptions(horizon=args.horizon)  # raises for a bad --horizon now, not after the identification
     rig = read_rig(args.rig)
     unit = rig.csv_length_unit if Path(trial_path).suffix.lower() == ".csv" else None
     trial = read_trial(trial_path, length_unit=unit)

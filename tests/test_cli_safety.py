@@ -319,6 +319,8 @@ CASES = [
     ("demo-estimates-is-file", lambda T, C, RO: ["demo", "--rig", C / "rig.toml", "--trial", C / "short.c3d",
                                                   "--out", _file(_dir(T / "demo") / "estimates").parent],
      ["demo", "--out", "estimates"]),
+    ("demo-horizon", lambda T, C, RO: ["demo", "--rig", C / "rig.toml", "--trial", C / "short.c3d",
+                                        "--out", T / "demo", "--horizon", "1"], ["horizon"]),
     ("demo-rig-missing", lambda T, C, RO: ["demo", "--rig", T / "none.toml", "--trial", C / "short.c3d",
                                             "--out", T / "demo"], ["none.toml", "--rig", "no such file"]),
     ("demo-rig-known", lambda T, C, RO: ["demo", "--rig", _w(T / "rig.toml", manifest(C, "mu = 2.0")),
