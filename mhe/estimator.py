@@ -55,6 +55,7 @@ from scipy.linalg.lapack import dpotrf as _potrf, dtrtri as _trtri
 from scipy.stats import chi2
 
 from pendulum_rig import DataError
+from pendulum_rig.progress import Progress
 
 from .monitor import GROSS_Z, NOISE_WARN_RATIO, InnovationMonitor, gross, noise_ratio
 from .kalman import (FilterResult, _Frames, _Kernel, _as_matrix, _masked_nis, _masked_update, _setup, consider_predict,
@@ -503,7 +504,8 @@ class MovingHorizonEstimator:
         P0 : array_like, shape (nx, nx)
             Its covariance.
         progress : callable, optional
-            Called with one line every ~1000 frames.
+            Called with a progress line (share done, time left) at most every
+            5 s, and with the last frame (:class:`pendulum_rig.progress.Progress`).
         monitor : InnovationMonitor, optional
             Watches each frame's innovation for a sustained mismatch with the
             model (:mod:`mhe.monitor`); default one that raises
@@ -605,7 +607,8 @@ class MovingHorizonEstimator:
         nis_out = np.full(T, np.nan)
         gated = np.zeros(T, dtype=bool)
         clock = time.perf_counter
-        t_start = clock()
+        # indented, as before: a sub-line of the command's own "mhe on ..." and summary lines
+        report = Progress(progress, f"  {method}") if progress is not None else None
         for k in range(T):
             tic = clock()
             # the prediction of frame k from the frames before it (the filtering covariance along
@@ -714,10 +717,8 @@ class MovingHorizonEstimator:
                     Xg[:] = x_new
                     wbuf[nz:] = 0.0
             step_s[k] = clock() - tic
-            if progress is not None and (k + 1) % 1000 == 0:
-                el = clock() - t_start
-                progress(f"  {method}: frame {k + 1}/{T}, {el:.1f} s, "
-                         f"median {1e3 * np.nanmedian(step_s[:k + 1]):.2f} ms/frame")
+            if report is not None:
+                report.update(k + 1, T, lambda: f"median {1e3 * np.nanmedian(step_s[:k + 1]):.2f} ms/frame")
         monitor.finish()
         # Outliers, judged on each frame's best-informed residual: at the window's estimate of the
         # frame as it left the window (recorded by the arrival update: the frame had N - 1 later

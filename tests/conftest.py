@@ -22,10 +22,18 @@ def short_rig(tmp_path_factory):
 @pytest.fixture(scope="session")
 def sample_calibration():
     """The sample rig's calibration (data/sample, identified once per session, about 6 s), with its
-    process-noise level."""
+    process-noise level, as ``pendulum-mhe identify`` makes it."""
+    from pathlib import Path
+
     from identification import identify
     from mhe.noise import process_noise
     from pendulum_rig import read_rig
 
-    rig = read_rig("data/sample/rig.toml")
+    rig = read_rig(Path(__file__).resolve().parents[1] / "data" / "sample" / "rig.toml")
     return process_noise(identify(rig), rig)
+
+
+@pytest.fixture(scope="session")
+def sample_calibration_json(sample_calibration, tmp_path_factory):
+    """``calibration.json`` of :func:`sample_calibration`, written once per session."""
+    return sample_calibration.write_json(tmp_path_factory.mktemp("sample_calibration") / "calibration.json")
