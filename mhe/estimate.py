@@ -313,14 +313,19 @@ def write_estimate(result: EstimateResult, path: str | Path) -> Path:
     path = Path(path)
     if path.suffix.lower() not in (".csv", ".mot"):
         raise DataError(path, "suffix", "'.csv' or '.mot'", repr(path.suffix))
-    full = result.to_frame()
-    cols = list(CSV_COLUMNS) + [c for c in full.columns if c.endswith("_estimate")]
-    df = full if list(full.columns) == cols else full[cols]     # no copy when already in order
+    def frame(rows=None):
+        full = result.to_frame(rows)
+        cols = list(CSV_COLUMNS) + [c for c in full.columns if c.endswith("_estimate")]
+        return full if list(full.columns) == cols else full[cols]
+
     if path.suffix.lower() == ".mot":
-        write_text_atomic(path, _mot_text(df, path.stem))
+        write_text_atomic(path, _mot_text(frame(), path.stem))
     else:
-        # streamed in chunks: a 1-hour log's CSV is never held as one string (45 MB at 100 Hz)
+        # frame by chunk: a 1-hour log's table (35 MB at 100 Hz) and its CSV text (45 MB) are
+        # never held whole
+        T, step = len(result.time_s), 20000
         with atomic_path(path) as tmp:
             with open(tmp, "w", encoding="utf-8", newline="") as f:
-                df.to_csv(f, index=False, float_format="%.10g", chunksize=20000)
+                for i in range(0, max(T, 1), step):
+                    frame(slice(i, i + step)).to_csv(f, index=False, header=(i == 0), float_format="%.10g")
     return path

@@ -399,25 +399,27 @@ class EstimateResult:
                      f"above the calibration's {self.info.get('sigma_mm', float('nan')):.3g} mm?)")
         return line
 
-    def to_frame(self) -> pd.DataFrame:
+    def to_frame(self, rows: slice | None = None) -> pd.DataFrame:
         """``time_s``, the states, ``theta_std_rad`` (the rig) or ``<state>_std`` columns, ``status``
-        (:meth:`status_text`), ``outlier`` (0/1), and a ``<name>_estimate`` column per parameter
-        estimated with the states."""
-        d = {"time_s": self.time_s}
+        (:meth:`status_text`), ``outlier`` (0/1), ``nis``, ``mismatch`` (0/1), and a
+        ``<name>_estimate`` column per parameter estimated with the states; ``rows``: only those
+        frames (a writer's chunk)."""
+        r = slice(None) if rows is None else rows
+        d = {"time_s": self.time_s[r]}
         for i, n in enumerate(self.state_names):
-            d[n] = self.x[:, i]
+            d[n] = self.x[r, i]
         if "theta_rad" in self.state_names:
-            d["theta_std_rad"] = self.std("theta_rad")
+            d["theta_std_rad"] = self.std("theta_rad")[r]
         else:
             for i, n in enumerate(self.state_names):
-                d[f"{n}_std"] = self.x_std[:, i]
-        d["status"] = self.status_text()
-        d["outlier"] = self.outlier.astype(np.int8)
-        d["nis"] = self.nis
-        d["mismatch"] = self.mismatch.astype(np.int8)
+                d[f"{n}_std"] = self.x_std[r, i]
+        d["status"] = self.status_text()[r]
+        d["outlier"] = self.outlier[r].astype(np.int8)
+        d["nis"] = self.nis[r]
+        d["mismatch"] = self.mismatch[r].astype(np.int8)
         if self.parameters is not None:
             for j, n in enumerate(self.info.get("estimate", ())):
-                d[f"{n}_estimate"] = self.parameters[:, j]
+                d[f"{n}_estimate"] = self.parameters[r, j]
         return pd.DataFrame(d)
 
     def step_ms(self) -> tuple[float, float]:
@@ -522,7 +524,7 @@ class MovingHorizonEstimator:
         m, prob, o = self.model, self.problem, self.options
         t, dt_all, Y, x0, P0 = _check_inputs(m, time_s, Y, x0, P0)
         Y = np.array(Y, dtype=float)                  # gross outliers are blanked in this copy
-        m_all = np.isfinite(Y).sum(axis=1)            # measured channels per frame, before that
+        m_all = np.isfinite(Y).sum(axis=1).astype(np.int8)   # measured channels per frame, before that
         if monitor is None:
             monitor = InnovationMonitor(t)
         elif monitor.z.shape != (t.size,):
@@ -537,7 +539,6 @@ class MovingHorizonEstimator:
         eye, eye_a = np.eye(nx), np.eye(na)
         sc_floor = 1e-6 * prob.x_scale                # keeps the scaling finite if a covariance collapses
         fin = np.isfinite(Y)
-        Y0 = np.where(fin, Y, 0.0)
         frames = _Frames(Y)
         dt_ext = np.append(dt_all, dt_all[-1])        # the last frame's "next interval", for its covariance
         # per-interval process-noise density and the window's disturbance scale, computed per frame
@@ -626,7 +627,6 @@ class MovingHorizonEstimator:
                 if gross(nis_k, m_k):
                     gated[k] = True
                     Y[k] = np.nan
-                    Y0[k] = 0.0
                     fin[k] = False
                     frames.fin[k] = False
                     frames.count[k] = 0
@@ -640,7 +640,8 @@ class MovingHorizonEstimator:
             Mv[:pad] = 0.0
             DTv[:pad] = 0.0
             wsdv[:pad] = 1.0
-            Yv[pad:] = Y0[first:k + 1]
+            np.copyto(Yv[pad:], Y[first:k + 1])
+            Yv[pad:][~fin[first:k + 1]] = 0.0            # missing channels: masked, any finite value
             Mv[pad:] = fin[first:k + 1]
             DTv[pad:] = dt_all[first:k]
             wsdv[pad:] = np.sqrt(q2[None, :] / dt_all[first:k, None])

@@ -396,7 +396,8 @@ def test_mot_header_and_columns_agree(tmp_path, corpus, capsys):
     end = lines.index("endheader")
     assert "inDegrees=yes" in lines[:end]
     body = pd.read_csv(mot, sep="\t", skiprows=end + 1)
-    assert list(body.columns) == ["time", "theta", "theta_dot", "r_m", "r_dot_m_s", "theta_std", "status", "outlier"]
+    assert list(body.columns) == ["time", "theta", "theta_dot", "r_m", "r_dot_m_s", "theta_std", "status", "outlier",
+                                  "nis", "mismatch"]
     ref = pd.read_csv(csv)
     # the angles in degrees (inDegrees applies to them), the slider in metres, as its column names say
     np.testing.assert_allclose(body["theta"], np.degrees(ref["theta_rad"]), rtol=1e-8, equal_nan=True)
