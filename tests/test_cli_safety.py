@@ -135,6 +135,24 @@ def _cal(T, C, edit, name="cal.json"):
     return _json(T / name, calibration(C, edit))
 
 
+def _moved(C, path, f, time_factor=1.0):
+    """The corpus's 3 s trial with its markers changed by ``f`` (and its times scaled), written to ``path``."""
+    import dataclasses
+
+    tr = read_trial(C / "short.c3d")
+    tr = dataclasses.replace(tr, markers={k: f(v) for k, v in tr.markers.items()}, time_s=tr.time_s * time_factor,
+                             analog_time_s=tr.analog_time_s * time_factor)
+    return (write_csv if path.suffix == ".csv" else write_c3d)(tr, path)
+
+
+def _plane_u(C):
+    return json.loads((C / "calibration.json").read_text())["geometry"]["plane_u"]
+
+
+def _est_trial(T, C, trial, *extra):
+    return ["estimate", trial, "--calibration", C / "calibration.json", "--out", T / "e.csv", *extra]
+
+
 def _est(T, C, cal, *extra):
     return ["estimate", C / "short.c3d", "--calibration", cal, "--out", T / "e.csv", *extra]
 
@@ -307,6 +325,27 @@ CASES = [
      ["estimate", "unrecognized", "--horizn"]),
     ("estimate-no-out", lambda T, C, RO: ["estimate", C / "short.c3d", "--calibration", C / "calibration.json"],
      ["estimate", "the following arguments are required: --out", "pendulum-mhe estimate --help"]),
+    # --- a trial that does not fit its calibration (mhe.preflight, mhe.monitor) -------------------
+    ("estimate-trial-in-metres", lambda T, C, RO: _est_trial(T, C, _moved(C, T / "m.csv", lambda Y: Y / 1000.0)),
+     ["m.csv", "marker 'SLIDER'", "is the trial in metres?", "csv.length_unit"]),
+    ("estimate-mm-read-as-metres", lambda T, C, RO: _est_trial(
+        T, C, _moved(C, T / "mm.csv", lambda Y: Y), "--rig", _w(T / "rig.toml", manifest(C, trials=(("short.csv", "coupled"),)) + '[csv]\nlength_unit = "m"\n')),
+     ["mm.csv", "in mm while it is read as metres?"]),
+    ("estimate-trial-in-inches", lambda T, C, RO: _est_trial(T, C, _moved(C, T / "in.c3d", lambda Y: Y / 25.4)),
+     ["in.c3d", "is the trial in inches?"]),
+    ("estimate-rig-moved-500mm", lambda T, C, RO: _est_trial(T, C, _moved(C, T / "mv.c3d", lambda Y: Y + [500.0, 0, 0])),
+     ["mv.c3d", "expected about 317 mm", "was the rig moved since the calibration"]),
+    ("estimate-columns-x-z-swapped", lambda T, C, RO: _est_trial(
+        T, C, _moved(C, T / "xz.c3d", lambda Y: Y[:, [2, 1, 0]])), ["xz.c3d", "read as (z, y, x)"]),
+    ("estimate-times-in-ms", lambda T, C, RO: _est_trial(T, C, _moved(C, T / "ms.csv", lambda Y: Y, time_factor=1e3)),
+     ["ms.csv", "time_s", "are the times in ms?"]),
+    ("estimate-calibration-of-another-rig", lambda T, C, RO: _est(T, C, _cal(T, C, _set("parameters.L", 0.20))),
+     ["short.c3d", "another rig"]),
+    ("estimate-rig-moved-in-its-plane", lambda T, C, RO: _est_trial(
+        T, C, _moved(C, T / "ip.c3d", lambda Y: Y + 20.0 * np.asarray(_plane_u(C)))),
+     ["ip.c3d", "median innovation", "was the rig moved, a marker re-attached", "--continue-on-mismatch"]),
+    ("estimate-horizon-100000", lambda T, C, RO: _est(T, C, C / "calibration.json", "--horizon", "100000"),
+     ["horizon", "400", "100000"]),
     # --- demo --------------------------------------------------------------------------------
     ("demo-trial-missing", lambda T, C, RO: ["demo", "--rig", C / "rig.toml", "--trial", T / "missing.c3d",
                                               "--out", T / "demo"], ["missing.c3d", "--trial", "no such file"]),
