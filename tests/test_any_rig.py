@@ -86,15 +86,16 @@ def short_random_rig(tmp_path_factory):
 
 def _relabelled(folder, tmp_path, trials):
     for f, _ in trials:
-        (tmp_path / f).write_bytes((folder / f).read_bytes()) if (folder / f).exists() else None
+        src = folder / f.replace("_copy", "_decay")      # a copy: a manifest lists each file once
+        (tmp_path / f).write_bytes(src.read_bytes()) if src.exists() else None
     path = tmp_path / "rig.toml"
     path.write_text(manifest_text(name="r", pendulum_marker="PEND", slider_marker="SLIDER", trials=trials))
     return read_rig(path)
 
 
 @pytest.mark.parametrize("trials, message", [
-    ([("locked_decay.c3d", "locked"), ("slider_decay.c3d", "slider"), ("locked_decay.c3d", "coupled")],
-     r"locked_decay\.c3d: SLIDER: expected a slider moving along the swinging rod .* a clamped slider"),
+    ([("locked_decay.c3d", "locked"), ("slider_decay.c3d", "slider"), ("locked_copy.c3d", "coupled")],
+     r"locked_copy\.c3d: SLIDER: expected a slider moving along the swinging rod .* a clamped slider"),
     ([("coupled_decay.c3d", "locked"), ("slider_decay.c3d", "slider")],
      r"coupled_decay\.c3d: SLIDER: expected a slider clamped on the rod .* a moving slider"),
     ([("locked_decay.c3d", "locked"), ("slider_decay.c3d", "coupled")],
