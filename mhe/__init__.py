@@ -43,9 +43,11 @@ from .report import AccuracyReport, MethodAccuracy, accuracy_report, plot_accura
 from .rig import initial_prior, lowpass_states, slider_states
 from .system import RIG_P_NAMES, StateSpaceModel, linear_model, rig_model
 from .window import LOSSES, SOLVERS, WindowOptions, WindowProblem
+from .workflow import parameter_prior_std, report_accuracy, with_process_noise
 
 __all__ = [
     "estimate", "METHODS", "CSV_COLUMNS", "estimator_model", "reference_angle", "write_estimate",
+    "with_process_noise", "parameter_prior_std", "report_accuracy",
     "MovingHorizonEstimator", "MHEOptions", "EstimateResult", "EstimationError", "DEFAULT_HORIZON", "MAX_HORIZON",
     "mhe", "smooth",
     "preflight", "PreflightReport", "InnovationMonitor", "MismatchError", "GROSS_Z", "MISMATCH_Z",

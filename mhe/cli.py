@@ -141,61 +141,29 @@ def _check_identify_outputs(args, inputs):
 
 
 def _with_process_noise(cal, rig, say):
-    """The calibration with its process-noise level (when the rig has a coupled trial)."""
-    from mhe.noise import process_noise
+    from mhe import with_process_noise
 
-    if not rig.trials_of_kind("coupled"):
-        if say:
-            say("note: no coupled trial: no process-noise level (estimate will need --rig with one, or q)")
-        return cal
-    return process_noise(cal, rig, progress=say)
+    return with_process_noise(cal, rig, progress=say)
 
 
 def _mhe_options(args, cal):
-    from mhe import MHEOptions
+    from mhe import MHEOptions, parameter_prior_std
 
     est = tuple(n.strip() for n in args.estimate_params.split(",") if n.strip()) if args.estimate_params else ()
     return MHEOptions(horizon=args.horizon, solver=args.solver, loss=args.loss, estimate=est,
-                      prior_std=tuple(_prior_std(cal, n) for n in est))
-
-
-def _prior_std(cal, name):
-    # the calibration's std of that parameter, floored at 5 % of its value: a prior, not a constraint
-    v = getattr(cal.parameters, name, None)
-    if v is None:
-        raise DataError(None, "--estimate-params", "identified parameter names (alpha, ..., mu, omega_s, L)",
-                        repr(name))
-    sd = cal.std.get(name) or 0.0
-    return max(float(sd), 0.05 * abs(v), 1e-6)
-
-
-def _estimates_dict(results):
-    out = {}
-    for label, res in results.items():
-        out[label] = {"theta_rad": res["theta_rad"], "theta_dot_rad_s": res["theta_dot_rad_s"]}
-        std = res.std("theta_rad")
-        if np.isfinite(std).any():
-            out[label]["theta_std_rad"] = std
-    return out
+                      prior_std=parameter_prior_std(cal, est))
 
 
 def _report(trial, cal, rig, results, folder, say, slider):
-    from mhe import accuracy_report, plot_accuracy, reference_angle
+    from mhe import report_accuracy
 
-    ref = reference_angle(trial, cal, rig)
-    if ref is None:
+    rep = report_accuracy(trial, cal, results, rig=rig, marker=slider, folder=folder)
+    if rep is None:
         say("no reference angle (encoder or pendulum marker) in the trial: no accuracy report")
         return None
-    theta_ref, kind = ref
-    gap = ~np.isfinite(trial.marker(slider)).all(axis=1)
-    est = _estimates_dict(results)
-    speed = {k: r.step_ms() for k, r in results.items() if np.isfinite(r.step_s).any()}
-    rep = accuracy_report(trial.time_s, theta_ref, est, gap_mask=gap, reference=kind, speed=speed)
     say(rep.to_text())
     if folder is not None:
-        files = rep.write(folder)
-        files += plot_accuracy(trial.time_s, theta_ref, est, rep, folder, gap_mask=gap)
-        say(f"wrote the report ({len(files)} files) to {folder}")
+        say(f"wrote the report (accuracy.csv, accuracy.txt, per_cycle.csv and the plots) to {folder}")
     return rep
 
 
@@ -218,9 +186,7 @@ def _cmd_estimate(args: argparse.Namespace) -> int:
         # an estimate must not replace one of the rig's (CSV) trials either
         _check_estimate_outputs(args, inputs + [t.file for t in rig.trials])
     cal = read_calibration(args.calibration)
-    if not cal.process_noise and rig is not None:
-        say("calibration has no process-noise level: choosing it from the rig's coupled trials")
-        cal = _with_process_noise(cal, rig, say)
+    # a calibration without its process-noise level: estimate() takes it from the rig's coupled trials
     unit = rig.csv_length_unit if rig is not None and Path(args.trial).suffix.lower() == ".csv" else None
     trial = read_trial(args.trial, length_unit=unit)
     slider = slider_marker_name(trial, cal, rig, args.marker)

@@ -100,7 +100,9 @@ def estimate(trial: Trial, calibration, *, method: str = "mhe", rig: Rig | None 
     method : str, default "mhe"
         One of :data:`METHODS`.
     rig : Rig, optional
-        For the slider marker's label (else the calibration's).
+        For the slider marker's label (else the calibration's), and, when
+        the calibration has no process-noise level (``identify()`` alone),
+        its coupled trials choose it (:func:`mhe.with_process_noise`).
     marker : str, optional
         The slider marker's label, overriding both.
     horizon : int, default 20
@@ -147,6 +149,14 @@ def estimate(trial: Trial, calibration, *, method: str = "mhe", rig: Rig | None 
         raise DataError(None, "method", f"one of {METHODS}", repr(method))
     name = slider_marker_name(trial, calibration, rig, marker)
     pre = preflight(trial, calibration, marker=name) if check else None
+    if (method not in ("geometric", "naive", "lowpass") and not calibration.process_noise and q is None
+            and model is None and estimator is None and rig is not None and rig.trials_of_kind("coupled")):
+        # what `pendulum-mhe estimate --rig` does: the level from the rig's coupled trials
+        from .workflow import with_process_noise
+
+        if progress:
+            progress("calibration has no process-noise level: choosing it from the rig's coupled trials")
+        calibration = with_process_noise(calibration, rig, progress=progress)
     Y_all = trial.marker(name)
     # the estimators start at the first tracked frame: before it there is nothing to estimate from
     # (a prior extrapolated over seconds of no data would start the filter far from the truth)

@@ -1,0 +1,131 @@
+"""The whole job as library calls: what ``pendulum-mhe identify`` and ``estimate`` do, from Python.
+
+The command line is parse -> these calls -> print; a notebook makes the same
+calls and gets the same numbers::
+
+    from pendulum_rig import read_rig, read_trial
+    from identification import identify
+    from mhe import estimate, report_accuracy, with_process_noise
+
+    rig = read_rig("data/sample/rig.toml")
+    cal = with_process_noise(identify(rig), rig)      # what `identify` writes to calibration.json
+    res = estimate(read_trial("data/sample/coupled_holdout.c3d"), cal, rig=rig)
+    rep = report_accuracy(read_trial("data/sample/coupled_holdout.c3d"), cal, {"mhe": res}, rig=rig)
+
+:func:`with_process_noise` is the step ``identify`` adds after the fit (the
+identification package cannot run the estimators' filter itself: it sits
+below them); :func:`mhe.estimate` takes it from the rig on its own when the
+calibration has none and a rig is given, so ``estimate(trial, identify(rig),
+rig=rig)`` works as well.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from pendulum_rig import DataError, Rig, Trial
+
+__all__ = ["with_process_noise", "parameter_prior_std", "report_accuracy"]
+
+
+def with_process_noise(calibration, rig: Rig, *, progress: Callable[[str], None] | None = None):
+    """The calibration with its process-noise level, chosen on the rig's coupled trials.
+
+    Parameters
+    ----------
+    calibration : identification.Calibration
+    rig : Rig
+        Its coupled trials set the level (:func:`mhe.process_noise`: maximum
+        EKF innovation likelihood).
+    progress : callable, optional
+
+    Returns
+    -------
+    identification.Calibration
+        A copy with ``process_noise`` filled; ``calibration`` itself when the
+        rig has no coupled trial (``progress`` is told so).
+    """
+    from .noise import process_noise
+
+    if not rig.trials_of_kind("coupled"):
+        if progress:
+            progress("note: no coupled trial: no process-noise level (estimate will need a rig with one, or q)")
+        return calibration
+    return process_noise(calibration, rig, progress=progress)
+
+
+def parameter_prior_std(calibration, names) -> tuple[float, ...]:
+    """The prior std of parameters re-estimated with the states (``MHEOptions.prior_std``).
+
+    The calibration's std of each parameter, floored at 5 % of its value (and
+    1e-6): a prior that lets the data move the parameter, not a constraint.
+
+    Raises
+    ------
+    DataError
+        A name that is not an identified parameter.
+    """
+    out = []
+    for name in names:
+        v = getattr(calibration.parameters, name, None)
+        if v is None:
+            raise DataError(None, "--estimate-params", "identified parameter names (alpha, ..., mu, omega_s, L)",
+                            repr(name))
+        sd = calibration.std.get(name) or 0.0
+        out.append(max(float(sd), 0.05 * abs(v), 1e-6))
+    return tuple(out)
+
+
+def _estimates_dict(results) -> dict:
+    out = {}
+    for label, res in results.items():
+        out[label] = {"theta_rad": res["theta_rad"], "theta_dot_rad_s": res["theta_dot_rad_s"]}
+        std = res.std("theta_rad")
+        if np.isfinite(std).any():
+            out[label]["theta_std_rad"] = std
+    return out
+
+
+def report_accuracy(trial: Trial, calibration, results: dict, *, rig: Rig | None = None,
+                    marker: str | None = None, folder: str | Path | None = None):
+    """Accuracy of estimates against the trial's reference angle (paper Eq. 12, Figs. 6-9).
+
+    Parameters
+    ----------
+    trial : Trial
+        The log the estimates are of (its encoder, or its pendulum marker, is the reference).
+    calibration : identification.Calibration
+    results : dict of str to EstimateResult
+        One entry per method (the label is the table's row).
+    rig : Rig, optional, keyword-only
+        For the reference channel and the slider marker's label.
+    marker : str, optional, keyword-only
+        The slider marker (its gaps are scored apart); default as :func:`mhe.estimate` chooses it.
+    folder : str or Path, optional, keyword-only
+        Write the table (CSV, text) and the plots (PNG) there.
+
+    Returns
+    -------
+    AccuracyReport or None
+        None when the trial has no reference angle. ``.to_text()``,
+        ``.to_frame()``.
+    """
+    from .estimate import reference_angle, slider_marker_name
+    from .report import accuracy_report, plot_accuracy
+
+    ref = reference_angle(trial, calibration, rig)
+    if ref is None:
+        return None
+    theta_ref, kind = ref
+    slider = slider_marker_name(trial, calibration, rig, marker)
+    gap = ~np.isfinite(trial.marker(slider)).all(axis=1)
+    est = _estimates_dict(results)
+    speed = {k: r.step_ms() for k, r in results.items() if np.isfinite(r.step_s).any()}
+    rep = accuracy_report(trial.time_s, theta_ref, est, gap_mask=gap, reference=kind, speed=speed)
+    if folder is not None:
+        rep.write(folder)
+        plot_accuracy(trial.time_s, theta_ref, est, rep, folder, gap_mask=gap)
+    return rep
