@@ -50,7 +50,7 @@ PROG = "pendulum-mhe"
 #: checked before a run that writes one.
 REPORT_FILES = ("accuracy.csv", "accuracy.txt", "per_cycle.csv", "estimate_over_reference.png", "error.png",
                 "error_per_cycle.png")
-TRIAL_FORMATS = "C3D, tidy CSV or Vicon Nexus CSV"
+TRIAL_FORMATS = "C3D, tidy CSV, Vicon Nexus CSV or OpenSim TRC"
 
 
 def _print(msg: str) -> None:
@@ -346,10 +346,10 @@ example:
     "simulate": ("write a synthetic rig with known parameters", """\
 Simulate a rig with known parameters and write it as a lab would record it:
 a locked-pendulum decay, the slider decaying on a horizontal rod, coupled
-decays and a held-out coupled trial, as C3D and/or tidy CSV (mm, Z up,
-Gaussian marker noise, dropout gaps, an encoder channel), with rig.toml
-(the C3D trials when C3D is written, else the CSV ones; with both formats
-rig_csv.toml lists the CSV trials), truth.json and the true states. An
+decays and a held-out coupled trial, as C3D, tidy CSV and/or OpenSim TRC
+(mm, Z up, Gaussian marker noise, dropout gaps, an encoder channel except in
+TRC), with rig.toml (the trials of the first of C3D, CSV, TRC written; each
+other format's in rig_csv.toml or rig_trc.toml), truth.json and the true states. An
 existing --out folder is reused: the files of the same names are replaced,
 others are left.""", """\
 example:
@@ -442,7 +442,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gaps", type=int, default=3, help="dropout gaps per marker per trial (default 3)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--formats", default="c3d,csv",
-                   help="comma-separated: c3d (C3D), csv (tidy CSV); default both")
+                   help="comma-separated: c3d (C3D), csv (tidy CSV), trc (OpenSim TRC); default c3d,csv")
     p.add_argument("--simulator", choices=("reference", "smooth"), default="reference",
                    help="non-smooth reference with true stick-slip (default) or the smooth CasADi model")
     p.add_argument("--normal-force", choices=("physical", "paper"), default="physical",

@@ -28,6 +28,7 @@ from .geometry import (
     project_to_plane,
 )
 from .trial import Trial, read_trial, write_c3d, write_csv
+from .trc import read_trc, write_trc
 from .manifest import TRIAL_KINDS, Known, Rig, TrialEntry, read_rig
 from .reference import simulate_reference
 from .synth import SynthOptions, TrialSpec, simulate_rig
@@ -39,7 +40,7 @@ __all__ = [
     "MODEL_KINDS", "PHYSICAL_NAMES", "Model", "ModelOptions", "build_model",
     "GEOMETRY_NAMES", "Geometry", "RodGeometry", "angle_in_plane", "fit_circle", "fit_plane", "plane_frame",
     "project_to_plane",
-    "Trial", "read_trial", "write_c3d", "write_csv",
+    "Trial", "read_trial", "write_c3d", "write_csv", "read_trc", "write_trc",
     "TRIAL_KINDS", "Known", "Rig", "TrialEntry", "read_rig",
     "simulate_reference",
     "SynthOptions", "TrialSpec", "simulate_rig",

@@ -37,7 +37,12 @@ from .manifest import manifest_text
 from .model import ModelOptions, build_model
 from .params import PhysicalParameters
 from .reference import simulate_reference
+from .trc import write_trc
 from .trial import Trial, write_c3d, write_csv
+
+#: The formats :func:`simulate_rig` writes, in the order that picks ``rig.toml``'s (:func:`manifest_name`).
+FORMATS = ("c3d", "csv", "trc")
+_WRITERS = {"c3d": write_c3d, "csv": write_csv, "trc": write_trc}
 
 __all__ = ["TrialSpec", "SynthOptions", "SyntheticRig", "simulate_rig", "default_trials", "plot_truth",
            "manifest_name", "output_files"]
@@ -107,7 +112,7 @@ class SynthOptions:
         Range of gap lengths, s.
     seed : int
         Seed of every random draw.
-    formats : tuple of {"c3d", "csv"}
+    formats : tuple of {"c3d", "csv", "trc"}
     geometry : Geometry
         Swing plane, pivot and marker offsets. The default follows the
         identification's convention: the pivot is the point of the rotation
@@ -164,9 +169,9 @@ class SynthOptions:
         lo, hi = self.gap_s
         if not 0 < lo <= hi:
             raise DataError(None, "gap_s", "0 < shortest <= longest gap (s)", repr(self.gap_s))
-        bad = [f for f in self.formats if f not in ("c3d", "csv")]
+        bad = [f for f in self.formats if f not in FORMATS]
         if bad or not self.formats or len(set(self.formats)) != len(self.formats):
-            raise DataError(None, "formats", "one or more of c3d, csv, each once", repr(self.formats))
+            raise DataError(None, "formats", "one or more of c3d, csv, trc, each once", repr(self.formats))
         if self.simulator not in ("reference", "smooth"):
             raise DataError(None, "simulator", "reference | smooth", repr(self.simulator))
         if not isinstance(self.encoder_ratio, int) or self.encoder_ratio < 1:
@@ -314,7 +319,7 @@ def simulate_rig(params: PhysicalParameters, out_dir: str | Path, *, options: Sy
         trial, gaps = _record(spec, states, np.random.default_rng(seed), options, params)
         for fmt in options.formats:
             path = out / f"{spec.name}.{fmt}"
-            (write_c3d if fmt == "c3d" else write_csv)(trial, path)
+            _WRITERS[fmt](trial, path)
             files.append(path)
             if spec.in_manifest:
                 manifest_trials[fmt].append((path.name, spec.kind))
@@ -336,7 +341,9 @@ def simulate_rig(params: PhysicalParameters, out_dir: str | Path, *, options: Sy
     for fmt in dict.fromkeys(options.formats):
         name = manifest_name(fmt, options.formats)
         text = manifest_text(name="synthetic-" + (preset or "rig"), pendulum_marker=pend_name,
-                             slider_marker=slider_name, reference_channel=options.encoder_channel,
+                             slider_marker=slider_name,
+                             # a TRC holds markers only: its manifest names no encoder channel
+                             reference_channel=options.encoder_channel if fmt != "trc" else None,
                              reference_unit="rad", csv_length_unit="mm" if fmt == "csv" else None,
                              known={"g": params.g}, trials=manifest_trials[fmt])
         write_text_atomic(out / name, text)
@@ -372,15 +379,15 @@ def simulate_rig(params: PhysicalParameters, out_dir: str | Path, *, options: Sy
 def manifest_name(fmt: str, formats: tuple[str, ...]) -> str:
     """The manifest file that lists the trials of format `fmt`, whatever the order of `formats`.
 
-    ``rig.toml`` lists the C3D trials when C3D is written, else the CSV
-    trials; with both, the CSV trials are in ``rig_csv.toml``. So
-    ``--formats csv,c3d`` and ``--formats c3d,csv`` write the same files.
+    ``rig.toml`` lists the trials of the first of C3D, CSV, TRC that is
+    written; each other format's trials are in ``rig_<format>.toml``
+    (``rig_csv.toml``, ``rig_trc.toml``). So ``--formats csv,c3d`` and
+    ``--formats c3d,csv`` write the same files.
     """
-    if fmt not in ("c3d", "csv"):
-        raise DataError(None, "formats", "c3d or csv", repr(fmt))
-    if fmt == "csv" and "c3d" in formats:
-        return "rig_csv.toml"
-    return "rig.toml"
+    if fmt not in FORMATS:
+        raise DataError(None, "formats", "c3d, csv or trc", repr(fmt))
+    first = next(f for f in FORMATS if f in formats or f == fmt)
+    return "rig.toml" if fmt == first else f"rig_{fmt}.toml"
 
 
 def output_files(options: SynthOptions, *, plot: bool = False) -> list[str]:

@@ -564,13 +564,14 @@ def read_trial(
     length_unit: str | None = None,
     markers: Sequence[str] | None = None,
 ) -> Trial:
-    """Read a trial from a C3D or CSV file, chosen by suffix.
+    """Read a trial from a C3D, CSV or TRC file, chosen by suffix.
 
     Parameters
     ----------
     path : str or PathLike
-        A ``.c3d`` file (:func:`read_c3d`) or a ``.csv`` file, tidy or Vicon
-        Nexus export (:func:`read_csv`). The suffix is case-insensitive.
+        A ``.c3d`` file (:func:`read_c3d`), a ``.csv`` file, tidy or Vicon
+        Nexus export (:func:`read_csv`), or an OpenSim ``.trc`` marker file
+        (:func:`pendulum_rig.trc.read_trc`). The suffix is case-insensitive.
     length_unit : {"mm", "m"}, optional
         The length unit of the file when the file does not say: tidy CSV
         (default ``"mm"``), or a C3D file without ``POINT:UNITS``. When the
@@ -598,7 +599,11 @@ def read_trial(
         return read_c3d(p, length_unit=length_unit, markers=markers)
     if suffix == ".csv":
         return read_csv(p, length_unit=length_unit, markers=markers)
-    raise DataError(p, "file suffix", "'.c3d' or '.csv'", repr(p.suffix) if p.suffix else "no suffix")
+    if suffix == ".trc":
+        from .trc import read_trc   # its own module; it builds on this one's helpers
+
+        return read_trc(p, length_unit=length_unit, markers=markers)
+    raise DataError(p, "file suffix", "'.c3d', '.csv' or '.trc'", repr(p.suffix) if p.suffix else "no suffix")
 
 
 def _check_readable(p: Path) -> int:
