@@ -144,6 +144,14 @@ def slider_angle(points, geometry: Geometry, *, corrected: bool = True) -> np.nd
     ``corrected=True`` removes the marker's lateral offset:
     ``theta = phi - atan2(s_l, rho)`` with ``rho`` the marker's in-plane
     distance along the rod.
+
+    Parameters
+    ----------
+    points : array_like, shape (T, 3)
+        Slider marker positions, mm.
+    geometry : Geometry
+    corrected : bool, default True, keyword-only
+        Remove the marker's lateral offset (else the plain angle about the pivot).
     """
     frame = plane_frame(geometry.plane_normal)
     abc = _in_plane(np.asarray(points, dtype=float), np.asarray(geometry.pivot_mm), frame)
@@ -389,6 +397,14 @@ def measured_states(entry: TrialEntry, calib: GeometricCalibration, *, pendulum_
     ``locked``: ``[theta, theta_dot]``; ``slider``: ``[x, x_dot]``;
     ``coupled``: ``[theta, theta_dot, r, r_dot]`` (SI). Rates by a
     Savitzky-Golay derivative. Used to initialise shooting nodes.
+
+    Parameters
+    ----------
+    entry : TrialEntry
+        A calibration trial.
+    calib : GeometricCalibration
+    pendulum_marker : str or None, keyword-only
+    slider_marker : str, keyword-only
     """
     tr = entry.trial
     t = tr.time_s

@@ -67,6 +67,13 @@ def parameter_spec(known: dict[str, Known], initial: NondimensionalParameters) -
     are needed (at the initial ``L``; standard deviations propagated to first
     order). Other physical names need more scales than the fit has and are
     refused with a clear error.
+
+    Parameters
+    ----------
+    known : dict of str to Known
+        The manifest's ``[known]`` entries (fixed values or priors).
+    initial : NondimensionalParameters
+        The starting values of the free parameters.
     """
     fixed, priors = {}, {}
     g = 9.81
@@ -141,7 +148,18 @@ def _trial_data(rig: Rig, geo: GeometricCalibration) -> list[TrialData]:
 def build_problem(rig: Rig, *, options: ShootingOptions = ShootingOptions(),
                   initial: Calibration | None = None,
                   geometric: GeometricCalibration | None = None) -> ShootingProblem:
-    """The joint NLP of a rig, initialised from the classical and geometric calibrations."""
+    """The joint NLP of a rig, initialised from the classical and geometric calibrations.
+
+    Parameters
+    ----------
+    rig : Rig
+        The rig with its calibration trials.
+    options : ShootingOptions, keyword-only
+    initial : Calibration, optional, keyword-only
+        Starting parameters (default: the classical calibration's).
+    geometric : GeometricCalibration, optional, keyword-only
+        The geometric stage's result, if already computed.
+    """
     geo = geometric or calibrate_geometry(rig)
     start = initial or classical_calibration(rig, geometric=geo)
     p0 = start.parameters

@@ -434,7 +434,13 @@ def _process_noise(path: Path, noise: dict) -> dict:
 
 
 def compare_calibrations(a: Calibration, b: Calibration) -> pd.DataFrame:
-    """Side-by-side table of two calibrations: values, std, and the difference in std units."""
+    """Side-by-side table of two calibrations: values, std, and the difference in std units.
+
+    Parameters
+    ----------
+    a, b : Calibration
+        The two calibrations (e.g. classical and shooting).
+    """
     fa, fb = a.to_frame(), b.to_frame()
     out = pd.DataFrame({f"{a.method}": fa["value"], f"{a.method}_std": fa["std"],
                         f"{b.method}": fb["value"], f"{b.method}_std": fb["std"]})

@@ -80,7 +80,16 @@ def _process_q(calibration, q):
 
 
 def estimator_model(calibration, *, q=None, substeps: int = 4):
-    """The rig's :class:`~mhe.system.StateSpaceModel` with the calibration's noise levels."""
+    """The rig's :class:`~mhe.system.StateSpaceModel` with the calibration's noise levels.
+
+    Parameters
+    ----------
+    calibration : identification.Calibration
+    q : array_like (2,), optional, keyword-only
+        Process-noise spectral density (default the calibration's).
+    substeps : int, default 4, keyword-only
+        RK4 sub-steps per frame.
+    """
     return rig_model(calibration, q=_process_q(calibration, q), substeps=substeps)
 
 
@@ -262,6 +271,13 @@ def reference_angle(trial: Trial, calibration, rig: Rig | None = None) -> tuple[
     recorded in the calibration) as it reads, since every estimate is in its
     convention; else the angle of the pendulum marker about the calibrated
     pivot, shifted by the calibration's theta offset; else None.
+
+    Parameters
+    ----------
+    trial : Trial
+    calibration : identification.Calibration
+    rig : Rig, optional
+        For the reference channel's name and unit.
     """
     channel = unit = None
     if rig is not None and rig.reference_channel:
@@ -319,7 +335,14 @@ def _mot_text(df: pd.DataFrame, name: str) -> str:
 def write_estimate(result: EstimateResult, path: str | Path) -> Path:
     """Write ``estimate.csv`` (columns :data:`CSV_COLUMNS`, then ``<name>_estimate`` for parameters
     estimated with the states) or an OpenSim ``.mot`` (degrees; ``status`` as a code with its
-    legend in the header), atomically."""
+    legend in the header), atomically.
+
+    Parameters
+    ----------
+    result : EstimateResult
+    path : str or Path
+        ``.csv`` or ``.mot``; its directory must exist.
+    """
     path = Path(path)
     if path.suffix.lower() not in (".csv", ".mot"):
         raise DataError(path, "suffix", "'.csv' or '.mot'", repr(path.suffix))

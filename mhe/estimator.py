@@ -792,7 +792,20 @@ class MovingHorizonEstimator:
 
 def mhe(model: StateSpaceModel, time_s, Y, *, x0, P0, options: MHEOptions = MHEOptions(), x_scale=None,
         progress: Callable[[str], None] | None = None) -> EstimateResult:
-    """Moving-horizon estimation of a log (builds a :class:`MovingHorizonEstimator` and runs it once)."""
+    """Moving-horizon estimation of a log (builds a :class:`MovingHorizonEstimator` and runs it once).
+
+    Parameters
+    ----------
+    model : StateSpaceModel
+    time_s : array_like, shape (T,)
+    Y : array_like, shape (T, ny)
+    x0, P0 : array_like, shapes (nx,), (nx, nx), keyword-only
+        The prior of the first frame's state.
+    options : MHEOptions, keyword-only
+    x_scale : array_like, shape (nx,), optional, keyword-only
+    progress : callable, optional, keyword-only
+        As for :meth:`MovingHorizonEstimator.run`.
+    """
     return MovingHorizonEstimator(model, options=options, x_scale=x_scale).run(time_s, Y, x0=x0, P0=P0,
                                                                                 progress=progress)
 

@@ -82,6 +82,16 @@ def lowpass_states(time_s, slider_mm, geometry: Geometry, *, cutoff_hz: float = 
 
     Gaps are bridged by linear interpolation for the filter only and blanked
     (NaN) in the result.
+
+    Parameters
+    ----------
+    time_s : array_like, shape (T,)
+    slider_mm : array_like, shape (T, 3)
+        The slider marker, mm.
+    geometry : Geometry
+    cutoff_hz : float, default 3.0, keyword-only
+    order : int, default 4, keyword-only
+        Butterworth filter, run forward and backward (no phase lag).
     """
     t = np.asarray(time_s, dtype=float).ravel()
     raw = slider_states(t, slider_mm, geometry, corrected=True)
@@ -110,6 +120,15 @@ def initial_prior(time_s, slider_mm, geometry: Geometry, *, n_frames: int = 5) -
     The std are generous (20 mrad, 1 rad/s, 2 mm, 0.1 m/s), doubled for each
     frame the marker is missing at the start: the prior only has to put the
     first window in the right basin; the data take over within a few frames.
+
+    Parameters
+    ----------
+    time_s : array_like, shape (T,)
+    slider_mm : array_like, shape (T, 3)
+        The slider marker, mm.
+    geometry : Geometry
+    n_frames : int, default 5, keyword-only
+        Tracked frames the straight line goes through.
 
     Raises
     ------

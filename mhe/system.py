@@ -258,6 +258,15 @@ def linear_model(A, G, H, *, q, sigma) -> StateSpaceModel:
     For tests against the Kalman filter. The covariance of ``w`` follows the
     common rule ``diag(q^2) / dt``: for a per-step std ``s`` at intervals
     ``dt`` pass ``q = s * sqrt(dt)``.
+
+    Parameters
+    ----------
+    A, G, H : array_like
+        State transition (nx, nx), disturbance input (nx, nw) and output (ny, nx) matrices.
+    q : array_like (nw,), keyword-only
+        Disturbance spectral density.
+    sigma : array_like (ny,), keyword-only
+        Measurement noise std.
     """
     A, G, H = (np.atleast_2d(np.asarray(m, dtype=float)) for m in (A, G, H))
     nx, nw, ny = A.shape[0], G.shape[1], H.shape[0]

@@ -63,6 +63,12 @@ def parameter_prior_std(calibration, names) -> tuple[float, ...]:
     The calibration's std of each parameter, floored at 5 % of its value (and
     1e-6): a prior that lets the data move the parameter, not a constraint.
 
+    Parameters
+    ----------
+    calibration : identification.Calibration
+    names : sequence of str
+        Parameters re-estimated with the states.
+
     Raises
     ------
     DataError

@@ -318,6 +318,15 @@ def angle_in_plane(points, pivot, normal) -> np.ndarray:
 
     ``theta = atan2(a, -b)`` of the in-plane coordinates: the plain geometric
     angle of a marker about the pivot (no offset correction).
+
+    Parameters
+    ----------
+    points : array_like, shape (T, 3)
+        Marker positions, mm (NaN rows give NaN).
+    pivot : array_like, shape (3,)
+        The pivot, mm.
+    normal : array_like, shape (3,)
+        The swing plane's normal.
     """
     abc = project_to_plane(points, pivot, normal)
     return np.arctan2(abc[:, 0], -abc[:, 1])
