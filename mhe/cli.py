@@ -320,7 +320,7 @@ the moving-horizon estimator (or a Kalman filter, the full-log smoother, a
 geometric baseline) on a trial's slider marker and writes theta(t);
 `inspect` validates a rig manifest or a trial, `simulate` writes a synthetic
 rig with known parameters, and `demo` does identify and estimate on the
-sample rig. Trials are C3D, tidy CSV or Vicon Nexus CSV files."""
+sample rig. Trials are C3D, tidy CSV, Vicon Nexus CSV or OpenSim TRC files."""
 
 _EPILOG = """\
 exit status:

@@ -55,10 +55,10 @@ def inspect_path(path: str | Path, *, length_unit: str | None = None) -> str:
     """Load and validate a rig manifest (``.toml``) or one trial, and describe it."""
     path = Path(path)
     if path.is_dir():
-        raise DataError(path, "file", "a rig manifest (.toml) or a trial file (C3D, tidy CSV or Vicon Nexus CSV)",
+        raise DataError(path, "file", "a rig manifest (.toml) or a trial file (C3D, tidy CSV, Vicon Nexus CSV or OpenSim TRC)",
                         "a directory")
     if path.suffix.lower() == ".toml":
         return describe_rig(read_rig(path))
     if not path.exists():
-        raise DataError(path, "file", "an existing rig manifest (.toml) or trial (.c3d, .csv)", "no such file")
+        raise DataError(path, "file", "an existing rig manifest (.toml) or trial (.c3d, .csv, .trc)", "no such file")
     return describe_trial(read_trial(path, length_unit=length_unit))

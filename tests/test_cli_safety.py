@@ -572,14 +572,14 @@ def test_version(capsys):
 def test_help_describes_each_command_with_an_example(capsys):
     code, out, _ = run(["--help"], capsys)
     assert code == 0 and "The ``pendulum-mhe`` command line." not in out
-    assert "moving-horizon" in out and "exit status" in out and "C3D, tidy CSV or Vicon Nexus CSV" in out
+    assert "moving-horizon" in out and "exit status" in out and "C3D, tidy CSV, Vicon Nexus CSV or OpenSim TRC" in out
     for command in ("inspect", "simulate", "identify", "estimate", "demo"):
         code, out, _ = run([command, "--help"], capsys)
         assert code == 0
         assert f"example:\n  pendulum-mhe {command} " in out, command
         assert len(out.split("\n\n")[1]) > 150   # a description paragraph, not the one-line help
     code, out, _ = run(["estimate", "--help"], capsys)
-    assert "C3D, tidy CSV or Vicon Nexus CSV" in " ".join(out.split())
+    assert "C3D, tidy CSV, Vicon Nexus CSV or OpenSim TRC" in " ".join(out.split())
 
 
 def test_argparse_error_through_the_entry_point_is_one_line():
