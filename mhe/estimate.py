@@ -35,7 +35,7 @@ from pendulum_rig.atomic import atomic_path, write_text_atomic
 from .estimator import (DEFAULT_HORIZON, EstimateResult, EstimationError, MHEOptions, MovingHorizonEstimator,
                         nis_outliers, smooth)
 from .kalman import ekf, ukf
-from .monitor import InnovationMonitor, noise_ratio
+from .monitor import ABSURD_MM, InnovationMonitor, noise_ratio
 from .preflight import preflight
 from .rig import initial_prior, lowpass_states, slider_states
 from .system import StateSpaceModel, rig_model
@@ -47,7 +47,8 @@ METHODS = ("mhe", "smoother", "ekf", "ukf", "geometric", "naive", "lowpass")
 #: Columns of estimate.csv (then a ``<name>_estimate`` column per parameter estimated with the
 #: states). ``status``: ``ok`` where the frame's window converged at the first attempt, else the
 #: solver's status; ``outlier``: 1 where the frame's measurement is an outlier
-#: (:data:`mhe.estimator.OUTLIER_WEIGHT`; always 0 for the geometric methods).
+#: (:data:`mhe.estimator.OUTLIER_WEIGHT`; for the geometric methods only coordinates beyond
+#: :data:`mhe.monitor.ABSURD_MM`).
 #: ``nis``: the frame's normalised innovation squared against the prediction from the frames
 #: before it (:mod:`mhe.monitor`; empty for the geometric methods and where nothing was measured);
 #: ``mismatch``: 1 inside a sustained mismatch with the calibration (``--continue-on-mismatch``).
@@ -157,6 +158,13 @@ def estimate(trial: Trial, calibration, *, method: str = "mhe", rig: Rig | None 
     if method not in METHODS:
         raise DataError(None, "method", f"one of {METHODS}", repr(method))
     name = slider_marker_name(trial, calibration, rig, marker)
+    Y_all = trial.marker(name)
+    # coordinates no camera volume can report (beyond ABSURD_MM): gross outliers, left out before
+    # any arithmetic sees them
+    absurd = (np.abs(np.nan_to_num(Y_all, nan=0.0)) > ABSURD_MM).any(axis=1)
+    if absurd.any():
+        Y_all = np.where(absurd[:, None], np.nan, Y_all)
+        trial = dataclasses.replace(trial, markers={**trial.markers, name: Y_all})
     pre = preflight(trial, calibration, marker=name) if check else None
     if (method not in ("geometric", "naive", "lowpass") and not calibration.process_noise and q is None
             and model is None and estimator is None and rig is not None and rig.trials_of_kind("coupled")):
@@ -166,7 +174,6 @@ def estimate(trial: Trial, calibration, *, method: str = "mhe", rig: Rig | None 
         if progress:
             progress("calibration has no process-noise level: choosing it from the rig's coupled trials")
         calibration = with_process_noise(calibration, rig, progress=progress)
-    Y_all = trial.marker(name)
     # the estimators start at the first tracked frame: before it there is nothing to estimate from
     # (a prior extrapolated over seconds of no data would start the filter far from the truth)
     tracked = np.flatnonzero(np.isfinite(Y_all).all(axis=1))
@@ -187,6 +194,10 @@ def estimate(trial: Trial, calibration, *, method: str = "mhe", rig: Rig | None 
         res.info["preflight"] = pre.to_dict()
     if k0:
         res = _pad_front(res, trial.time_s, k0)
+    if absurd.any():
+        res = dataclasses.replace(res, outlier=res.outlier | absurd,
+                                  info={**res.info, "gross_outliers": int(res.info.get("gross_outliers", 0))
+                                        + int(absurd.sum())})
     _check_usable(res, Y_all, res.outlier)
     return in_output_convention(res, calibration, copy=False)
 

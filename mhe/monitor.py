@@ -39,12 +39,15 @@ from scipy.stats import chi2
 
 from pendulum_rig import DataError
 
-__all__ = ["GROSS_Z", "MISMATCH_Z", "MISMATCH_SECONDS", "MISMATCH_MIN_FRAMES", "NOISE_WARN_RATIO",
+__all__ = ["ABSURD_MM", "GROSS_Z", "MISMATCH_Z", "MISMATCH_SECONDS", "MISMATCH_MIN_FRAMES", "NOISE_WARN_RATIO",
            "MismatchError", "InnovationMonitor", "normalised_innovation", "noise_ratio", "gross"]
 
 #: A frame whose innovation is beyond this many std per coordinate (``sqrt(nis / m)``) is a gross
 #: outlier: treated as missing. A clean frame is beyond it with probability far below 1e-100.
 GROSS_Z = 100.0
+#: A coordinate beyond this (mm: 10 km) is not a measurement of any motion-capture volume: the frame
+#: is a gross outlier before any arithmetic (a 1e308 mm cell would overflow the first square).
+ABSURD_MM = 1e7
 #: A sustained mismatch: the median ``sqrt(nis / m)`` of a second of tracked frames beyond this.
 MISMATCH_Z = 10.0
 #: The span of that median, s.

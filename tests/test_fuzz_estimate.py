@@ -27,9 +27,10 @@ RMSE_FACTOR, RMSE_SLACK_DEG = 2.0, 0.003
 
 
 #: Scored after this start-up from the first tracked frame (for the undamaged trial too): a mutant
-#: whose first 2 s lost the marker starts its estimator 2 s late, and a start-up transient is not
-#: a loss of accuracy (measured: 0.02-0.04 deg in the first 0.2 s, 0.005 deg after 0.5 s).
-STARTUP_S = 0.5
+#: whose first 2 s lost the marker starts its estimator 2 s late, mid-swing, and a start-up
+#: transient is not a loss of accuracy (measured: 0.02-0.04 deg in the first 0.2 s, up to 0.013
+#: deg until 1 s for the EKF); the randomised-rig criterion leaves out the same first second.
+STARTUP_S = 1.0
 
 
 def _score(trial, res, ref_t, ref):

@@ -316,7 +316,9 @@ def test_gross_outliers_never_reach_a_solver(rig_case):
             # a missing frame instead of a measured one: 1e-4 rad is 30x the MHE's error (~3e-6 rad
             # rms here is 0.002 deg), so a spike that leaked in (0.8 deg = 1.4e-2 rad) fails it
             np.testing.assert_allclose(res["theta_rad"], clean[m]["theta_rad"], atol=1e-4, rtol=0)
-        assert np.isfinite(res.nis[[200, 350]]).all() and res.nis[200] > 1e10
+        # the 1 m spike by its innovation (~6,700 std); the 1e9 mm one, beyond ABSURD_MM = 10 km, before
+        # any arithmetic (no innovation computed for it)
+        assert res.nis[350] > 1e6 and np.isnan(res.nis[200])
 
 
 def test_outlier_tests_share_one_false_alarm_rate():

@@ -265,3 +265,19 @@ def test_identify_accepts_every_random_rig_scale(random_rigs):
     for rr, _, _ in random_rigs:
         nd = rr.nondimensional
         assert _SCALE_PLAUSIBLE[0] < nd.L * nd.omega_s**2 / 9.81 < _SCALE_PLAUSIBLE[1], rr.seed
+
+
+def test_a_coordinate_no_camera_can_report_is_left_out_before_any_arithmetic(sample):
+    # the fuzzer's 1e308 mm cell: it overflowed the first square (a numpy warning, an error in this
+    # suite); beyond ABSURD_MM = 10 km the frame is a gross outlier for every method
+    cal, trial = sample
+    Y = trial.marker("SLIDER").copy()
+    Y[300, 1] = -1e308
+    bad = dataclasses.replace(trial, markers={**trial.markers, "SLIDER": Y})
+    for method in ("ekf", "geometric"):
+        res = estimate(bad, cal, method=method)
+        clean = estimate(trial, cal, method=method)
+        assert res.outlier[300] and res.info["gross_outliers"] >= 1
+        # one frame fewer: 1e-4 rad is far above that and far below a leak of the spike
+        ok = np.arange(len(Y)) != 300
+        np.testing.assert_allclose(res["theta_rad"][ok], clean["theta_rad"][ok], atol=1e-4)
