@@ -52,7 +52,18 @@ def _fuzz_estimate(kind, seed, n, n_mhe, cal, tmp_path):
     ref = reference_angle(base, cal)
     ref_t = base.time_s
     base_rmse = {m: _score(base, estimate(base, cal, method=m), ref_t, ref[0]) for m in ("ekf", "mhe")}
-    counts = {"read refused": 0, "estimate refused": 0, "flagged": 0, "accurate": 0}
+    late: dict = {}
+
+    def base_from(t0, method):
+        # a mutant whose marker appears late is compared with the undamaged trial from that moment
+        # (the same data to start from: a start mid-swing converges more slowly than at rest)
+        key = (round(t0, 3), method)
+        if key not in late:
+            cut = base.select(start_s=t0)
+            late[key] = _score(cut, estimate(cut, cal, method=method), ref_t, ref[0])
+        return late[key]
+
+    counts = {"read refused": 0, "estimate refused": 0, "flagged": 0, "accurate": 0, "too short to score": 0}
     failures, mhe_runs = [], 0
     for i, (desc, data) in enumerate(mutants(kind, seed, n)):
         path = tmp_path / f"e{seed}_{i}{KINDS[kind]}"
@@ -80,10 +91,16 @@ def _fuzz_estimate(kind, seed, n, n_mhe, cal, tmp_path):
                 counts["flagged"] += 1
                 continue
             rmse = _score(trial, res, ref_t, ref[0])
-            limit = RMSE_FACTOR * base_rmse[method] + RMSE_SLACK_DEG
+            if not np.isfinite(rmse):                      # nothing tracked after the start-up
+                counts["too short to score"] += 1
+                continue
+            tracked = np.flatnonzero(np.isfinite(trial.marker("SLIDER")).all(axis=1))
+            t0 = trial.time_s[tracked[0]]
+            undamaged = base_rmse[method] if t0 <= base.time_s[0] + 0.05 else base_from(t0, method)
+            limit = RMSE_FACTOR * undamaged + RMSE_SLACK_DEG
             if not rmse <= limit:
                 failures.append(f"{desc}: {method}: theta RMSE {rmse:.4g} deg, not flagged (limit {limit:.4g}, "
-                                f"undamaged {base_rmse[method]:.4g})")
+                                f"undamaged {undamaged:.4g})")
             else:
                 counts["accurate"] += 1
         path.unlink()
