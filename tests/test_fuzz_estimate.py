@@ -38,7 +38,11 @@ def _score(trial, res, ref_t, ref):
     err = res["theta_rad"] - theta_ref
     tracked = np.flatnonzero(np.isfinite(trial.marker("SLIDER")).all(axis=1))
     start = trial.time_s[tracked[0]] + STARTUP_S if tracked.size else np.inf
-    ok = np.isfinite(err) & (trial.time_s >= max(ref_t[0], start)) & (trial.time_s <= ref_t[-1])
+    # on the tracked frames: a mutant's lost frames are gaps, bridged by prediction, whose accuracy
+    # the report scores apart (a 1.7 s gap costs 0.026 deg at its middle, as it would on any log)
+    seen = np.zeros(trial.n_frames, dtype=bool)
+    seen[tracked] = True
+    ok = seen & np.isfinite(err) & (trial.time_s >= max(ref_t[0], start)) & (trial.time_s <= ref_t[-1])
     return float(np.degrees(np.sqrt(np.mean(err[ok] ** 2)))) if ok.any() else float("nan")
 
 
