@@ -195,13 +195,22 @@ _SCALE_UNITS = ((1e3, "in metres"), (25.4, "in inches"), (10.0, "in cm"), (1e-3,
 
 
 def _swing_frequency(time_s: np.ndarray, theta: np.ndarray) -> float:
-    """The swing's angular frequency, rad/s, from the zero crossings of theta about its mean (NaN if < 4)."""
+    """The swing's angular frequency, rad/s, from its zero crossings (NaN with fewer than two).
+
+    A crossing is counted with hysteresis, from below -h to above +h or back (h a fifth of the
+    largest |theta| about the median), so that noise around zero cannot count one crossing
+    several times; two crossings (half a period) are enough, for trials of a few seconds.
+    """
     ok = np.isfinite(theta)
     t, th = time_s[ok], theta[ok] - np.median(theta[ok])
-    cross = np.flatnonzero(np.sign(th[1:]) * np.sign(th[:-1]) < 0)
-    if cross.size < 4:
+    h = 0.2 * float(np.max(np.abs(th))) if th.size else 0.0
+    side = np.where(th > h, 1, np.where(th < -h, -1, 0))
+    idx = np.flatnonzero(side)
+    flips = np.flatnonzero(side[idx][1:] != side[idx][:-1])
+    if flips.size < 2:
         return float("nan")
-    return float(math.pi * (cross.size - 1) / (t[cross[-1]] - t[cross[0]]))
+    t_cross = 0.5 * (t[idx[flips]] + t[idx[flips + 1]])
+    return float(math.pi * (t_cross.size - 1) / (t_cross[-1] - t_cross[0]))
 
 
 def _check_length_scale(rig: Rig, swing, theta_of, L_m: float) -> None:
@@ -214,7 +223,9 @@ def _check_length_scale(rig: Rig, swing, theta_of, L_m: float) -> None:
     a typical one, is a unit mistake, named as such.
     """
     g = rig.known["g"].value if "g" in rig.known else 9.81
-    entries = [e for e in swing if e.kind == "locked"] or list(swing)
+    # the locked trials first (their frequency is omega_s itself), then the coupled ones (within a
+    # few % of it): a trial too short for two zero crossings gives no frequency and the next decides
+    entries = [e for e in swing if e.kind == "locked"] + [e for e in swing if e.kind != "locked"]
     for entry in entries:
         omega = _swing_frequency(entry.trial.time_s, theta_of(entry))
         if not math.isfinite(omega) or omega <= 0:

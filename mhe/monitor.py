@@ -40,7 +40,7 @@ from scipy.stats import chi2
 from pendulum_rig import DataError
 
 __all__ = ["ABSURD_MM", "GROSS_Z", "MISMATCH_Z", "MISMATCH_SECONDS", "MISMATCH_MIN_FRAMES", "NOISE_WARN_RATIO",
-           "MismatchError", "InnovationMonitor", "normalised_innovation", "noise_ratio", "gross"]
+           "MismatchError", "InnovationMonitor", "noise_ratio", "gross"]
 
 #: A frame whose innovation is beyond this many std per coordinate (``sqrt(nis / m)``) is a gross
 #: outlier: treated as missing. A clean frame is beyond it with probability far below 1e-100.
@@ -82,14 +82,6 @@ class MismatchError(DataError):
 
     def __reduce__(self):
         return (type(self), (self.file, self.field, self.start_s, self.median_z, self.frames))
-
-
-def normalised_innovation(nis, m) -> np.ndarray:
-    """``z = sqrt(nis / m)``, std per measured coordinate; NaN where nothing was measured."""
-    nis = np.asarray(nis, dtype=float)
-    m = np.asarray(m, dtype=float)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(m > 0, np.sqrt(np.maximum(nis, 0.0) / np.where(m > 0, m, 1.0)), np.nan)
 
 
 def gross(nis: float, m: int) -> bool:

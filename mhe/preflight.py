@@ -120,10 +120,11 @@ def _measure(Y: np.ndarray, calibration) -> tuple[float, float, float, np.ndarra
     return c, spread, tol, r, rho
 
 
-def _fails(Y: np.ndarray, calibration, allowed: tuple[float, float]) -> str | None:
-    """What is wrong with frames Y (K, 3) against the calibration, in words, or None."""
+def _fails(Y: np.ndarray, calibration, allowed: tuple[float, float], measured=None) -> str | None:
+    """What is wrong with frames Y (K, 3) against the calibration, in words, or None
+    (``measured``: :func:`_measure` of ``Y`` when the caller has it)."""
     g = calibration.geometry
-    c, spread, tol, r, rho = _measure(Y, calibration)
+    c, spread, tol, r, rho = _measure(Y, calibration) if measured is None else measured
     dist = float(np.median(np.linalg.norm(Y - np.asarray(g.pivot_mm), axis=1)))
     L_mm = 1000.0 * calibration.parameters.L
     expected_dist = math.sqrt(L_mm**2 + g.slider_lateral_mm**2 + g.slider_out_of_plane_mm**2)
@@ -208,12 +209,13 @@ def preflight(trial: Trial, calibration, *, marker: str, seconds: float = PREFLI
     Yk = Y[rows]
     travel = _TRAVEL_GAMMAS * p.L / p.gamma
     allowed = (max(p.L - travel, 0.0), p.L + travel)
-    problem = _fails(Yk, calibration, allowed)
+    measured = _measure(Yk, calibration)
+    problem = _fails(Yk, calibration, allowed, measured)
     if problem is not None:
         unit_hint = " (--rig sets csv.length_unit)" if str(trial.source).lower().endswith(".csv") else ""
         raise DataError(trial.source, field, "the calibrated rig's slider",
                         f"{problem}: {_likely_cause(Yk, calibration, allowed, unit_hint)}")
-    c, _, tol, r, _ = _measure(Yk, calibration)
+    c, _, tol, r, _ = measured
     lo, hi = np.percentile(r, [2.0, 98.0])
     return PreflightReport(frames=int(rows.size), out_of_plane_mm=c,
                            expected_out_of_plane_mm=calibration.geometry.slider_out_of_plane_mm,

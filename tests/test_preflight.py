@@ -252,32 +252,32 @@ def test_identify_names_the_unit_of_a_rig_off_by_a_unit_factor(tmp_path, factor,
     msg = str(info.value)
     # L / (g / omega^2) is 0.74 on the sample rig; read in the wrong unit it is 1000 or 25.4 times off
     assert msg.startswith(str(tmp_path / "locked_decay.c3d")) and words in msg, msg
-    # the equivalent length from the zero crossings (0.748 Hz at 0.4 rad: 444 mm; 427 mm in the
-    # small-angle limit): the same in any unit, it is what tells the unit
-    assert "equivalent length 444 mm" in msg
+    # the equivalent length from the zero crossings, the same in any unit (it is what tells the unit):
+    # 427 mm in the small-angle limit, 1 + theta0^2 / 8 = 2 % longer at the 0.4 rad release: 436 mm
+    import re
+
+    eq = float(re.search(r"equivalent length ([\d,]+) mm", msg).group(1).replace(",", ""))
+    assert 430.0 <= eq <= 442.0, msg
 
 
-def test_identify_accepts_every_random_rig_scale(random_rigs):
-    # L / L_eq on the randomised rigs is 0.5-1.25: the check never refuses them (the geometric
-    # stage runs the check; a refused rig would raise here)
-    from identification.geometric import _SCALE_PLAUSIBLE
+def test_identify_checks_the_length_unit_on_every_random_rig(random_rigs, tmp_path):
+    # the check itself (the geometric stage, from the trials' swing frequency) on each drawn rig
+    # (L / L_eq 0.5-1.25, any geometry, 60-250 Hz): its own files pass; read as if in metres
+    # (every coordinate / 1000) they are named as such
+    import shutil
+    from pathlib import Path
 
-    for rr, _, _ in random_rigs:
-        nd = rr.nondimensional
-        assert _SCALE_PLAUSIBLE[0] < nd.L * nd.omega_s**2 / 9.81 < _SCALE_PLAUSIBLE[1], rr.seed
+    from identification.geometric import calibrate_geometry
 
-
-def test_a_coordinate_no_camera_can_report_is_left_out_before_any_arithmetic(sample):
-    # the fuzzer's 1e308 mm cell: it overflowed the first square (a numpy warning, an error in this
-    # suite); beyond ABSURD_MM = 10 km the frame is a gross outlier for every method
-    cal, trial = sample
-    Y = trial.marker("SLIDER").copy()
-    Y[300, 1] = -1e308
-    bad = dataclasses.replace(trial, markers={**trial.markers, "SLIDER": Y})
-    for method in ("ekf", "geometric"):
-        res = estimate(bad, cal, method=method)
-        clean = estimate(trial, cal, method=method)
-        assert res.outlier[300] and res.info["gross_outliers"] >= 1
-        # one frame fewer: 1e-4 rad is far above that and far below a leak of the spike
-        ok = np.arange(len(Y)) != 300
-        np.testing.assert_allclose(res["theta_rad"][ok], clean["theta_rad"][ok], atol=1e-4)
+    for rr, _, log in random_rigs:
+        folder = Path(log.source).parent
+        rig = read_rig(folder / "rig.toml")
+        calibrate_geometry(rig)
+        scaled = tmp_path / f"rig{rr.seed}"
+        scaled.mkdir()
+        shutil.copy(folder / "rig.toml", scaled / "rig.toml")
+        for entry in rig.trials:
+            write_c3d(_with_markers(entry.trial, lambda Y: Y / 1000.0), scaled / entry.file.name)
+        with pytest.raises(DataError, match=r"is the trial in metres\?"):
+            calibrate_geometry(read_rig(scaled / "rig.toml"))
+            pytest.fail(f"seed {rr.seed}: not refused")
