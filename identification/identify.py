@@ -17,12 +17,13 @@ from typing import Callable
 import numpy as np
 
 from pendulum_rig import GEOMETRY_NAMES, PARAMETER_NAMES, DataError, NondimensionalParameters, Rig
+from pendulum_rig.errors import SolverError
 from pendulum_rig.manifest import Known
 
 from .classical import classical_calibration
 from .geometric import GeometricCalibration, calibrate_geometry, measured_states
 from .result import DERIVED_NAMES, Calibration, FitInfo
-from .shooting import ParameterSpec, ShootingOptions, ShootingProblem, ShootingSolution, SolverError, TrialData
+from .shooting import ParameterSpec, ShootingOptions, ShootingProblem, ShootingSolution, TrialData
 
 __all__ = ["identify", "parameter_spec", "build_problem", "METHODS"]
 

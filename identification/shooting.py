@@ -69,46 +69,17 @@ from pendulum_rig import (
 )
 from pendulum_rig.compiled import compiled
 from pendulum_rig.geometry import marker_functions
+from pendulum_rig.errors import FitError
 from pendulum_rig.interrupt import solver_interrupts
 
 from .condensed import Condensed, Linearisation, StageResult, TrialLinearisation, solve_stage
 
-__all__ = ["ShootingOptions", "ShootingProblem", "TrialData", "ParameterSpec", "SolverError", "ShootingSolution",
+__all__ = ["ShootingOptions", "ShootingProblem", "TrialData", "ParameterSpec", "ShootingSolution",
            "choose_substeps"]
 
 _LOG_PARAMS = ("alpha", "beta", "gamma", "omega_s", "L")
 _DERIVE_ORDER = ("beta", "alpha", "L", "omega_s")
 _YAW_SCALE = 1e-3  # rad per unit of the scaled yaw: 1 mrad moves a marker ~0.4 mm
-
-
-class SolverError(RuntimeError):
-    """The joint fit did not converge: the solver's status and the last iterate's figures.
-
-    Attributes
-    ----------
-    status : str
-        The solver's status (IPOPT's ``return_status`` names where one exists:
-        ``Maximum_Iterations_Exceeded``, ...; the Gauss-Newton iteration adds
-        ``Line_Search_Failed``).
-    iterations : int
-        Iterations of the solver whose status this is.
-    cost, infeasibility : float
-        Cost and largest constraint violation of its last iterate.
-    solver : str
-        ``"IPOPT"`` or ``"Gauss-Newton"``.
-    """
-
-    def __init__(self, status: str, iterations: int, cost: float, infeasibility: float, stage: str = "",
-                 solver: str = "IPOPT", note: str = ""):
-        self.status = status
-        self.iterations = iterations
-        self.cost = cost
-        self.infeasibility = infeasibility
-        self.solver = solver
-        where = f" ({stage})" if stage else ""
-        extra = f"; {note}" if note else ""
-        super().__init__(f"joint fit failed{where}: {solver} status {status} after {iterations} iterations, "
-                         f"last cost {cost:.6g}, constraint violation {infeasibility:.3g}{extra}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -945,7 +916,7 @@ class ShootingProblem:
 
         Raises
         ------
-        SolverError
+        FitError
             When the first stage ends without convergence (``raise_on_failure``; a later
             stage that fails degrades the fit to the last one that converged).
         """
@@ -966,7 +937,7 @@ class ShootingProblem:
             status, success, cost = last["status"], True, last["cost"]
         if not success and raise_on_failure:
             last = stages[-1]
-            raise SolverError(status, last["iterations"], run["last"][0], run["last"][1],
+            raise FitError(status, last["iterations"], run["last"][0], run["last"][1],
                               stage=f"eps = {last['eps']:g}", solver=last["solver_name"], note=last.get("note", ""))
         eps = done[-1]["eps"] if done else self.options.eps_schedule[0]
         total_iter = run["iterations"]
@@ -1181,7 +1152,7 @@ class ShootingProblem:
         else:
             system = self.linearise(x, data["eps"])
         if system is None:
-            raise SolverError("Invalid_Number_Detected", iters, cost, float("nan"), stage="covariance",
+            raise FitError("Invalid_Number_Detected", iters, cost, float("nan"), stage="covariance",
                               solver="Gauss-Newton")
         lin = system.lin
         e2 = sum(float(np.sum(t.e * t.e)) for t in lin.trials)

@@ -55,6 +55,7 @@ from scipy.linalg.lapack import dpotrf as _potrf, dtrtri as _trtri
 from scipy.stats import chi2
 
 from pendulum_rig import DataError
+from pendulum_rig.errors import EstimationError
 from pendulum_rig.progress import Progress
 
 from .monitor import GROSS_Z, NOISE_WARN_RATIO, InnovationMonitor, gross, noise_ratio
@@ -147,22 +148,6 @@ def nis_outliers(nis, Y) -> np.ndarray:
     for dof in np.unique(m[m > 0]):
         limit[m == dof] = chi2.isf(OUTLIER_FALSE_ALARM, dof)
     return np.isfinite(nis) & (nis > limit)
-
-
-class EstimationError(RuntimeError):
-    """An estimation with no usable result (a filter diverged, theta not finite on tracked frames).
-
-    Attributes
-    ----------
-    method : str
-    status : str
-        The solver's (or filter's) status, one line.
-    """
-
-    def __init__(self, method: str, status: str):
-        self.method = method
-        self.status = status
-        super().__init__(f"{method}: {status}")
 
 
 @dataclass(frozen=True)

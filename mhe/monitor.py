@@ -38,6 +38,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from pendulum_rig import DataError
+from pendulum_rig.errors import MismatchError
 
 __all__ = ["ABSURD_MM", "GROSS_Z", "MISMATCH_Z", "MISMATCH_SECONDS", "MISMATCH_MIN_FRAMES", "NOISE_WARN_RATIO",
            "MismatchError", "InnovationMonitor", "noise_ratio", "gross"]
@@ -59,29 +60,6 @@ MISMATCH_MIN_FRAMES = 50
 NOISE_WARN_RATIO = 2.0
 #: The median of ``sqrt(chi2(m) / m)`` for m = 1, 2, 3 measured coordinates.
 _CLEAN_MEDIAN_Z = {m: math.sqrt(chi2.median(m) / m) for m in (1, 2, 3)}
-
-
-class MismatchError(DataError):
-    """The trial does not fit the calibration: a sustained run of large innovations.
-
-    Attributes
-    ----------
-    start_s : float
-        Time of the first frame of the run, s.
-    median_z : float
-        The run's median normalised innovation (std per coordinate).
-    """
-
-    def __init__(self, file, field: str, start_s: float, median_z: float, frames: int):
-        self.start_s, self.median_z, self.frames = float(start_s), float(median_z), int(frames)
-        super().__init__(file, field, f"a trial that fits the calibration (innovations of about 1 noise std; "
-                         f"a sustained median beyond {MISMATCH_Z:g} stops the run)",
-                         f"from t = {start_s:.6g} s a median innovation of {median_z:,.0f} std over {frames} "
-                         f"tracked frames: was the rig moved, a marker re-attached, or is this the wrong "
-                         f"calibration? (--continue-on-mismatch goes on and marks the frames)")
-
-    def __reduce__(self):
-        return (type(self), (self.file, self.field, self.start_s, self.median_z, self.frames))
 
 
 def gross(nis: float, m: int) -> bool:
@@ -156,7 +134,7 @@ class InnovationMonitor:
             # the run starts at the first frame of the buffer beyond the limit (in time order)
             first = int(self._frames[self._ring > MISMATCH_Z].min())
             if self.on_mismatch == "raise":
-                raise MismatchError(self.file, self.field, self.t[first], med, self.W)
+                raise MismatchError(self.file, self.field, self.t[first], med, self.W, MISMATCH_Z)
             self.mismatch[first:k + 1] = True
 
     def finish(self) -> None:

@@ -6,7 +6,8 @@ rig manifests, and synthetic rigs with known parameters. ``identification``
 and ``mhe`` both build on this package; it imports neither.
 """
 
-from .errors import DataError
+from .errors import DataError, EstimationError, FitError, MismatchError, PendulumMHEError, SolverError
+from .status import Outcome, Status
 from .params import (
     PARAMETER_NAMES,
     PRESETS,
@@ -34,7 +35,8 @@ from .reference import simulate_reference
 from .synth import SynthOptions, TrialSpec, simulate_rig
 
 __all__ = [
-    "DataError",
+    "PendulumMHEError", "DataError", "MismatchError", "SolverError", "FitError", "EstimationError",
+    "Status", "Outcome",
     "PARAMETER_NAMES", "PRESETS", "NondimensionalParameters", "PhysicalParameters", "load_parameters",
     "paper_nondimensional", "paper_preset",
     "MODEL_KINDS", "PHYSICAL_NAMES", "Model", "ModelOptions", "build_model",

@@ -1,19 +1,34 @@
-"""The one error type for bad input data.
+"""The one error hierarchy of pendulum-mhe.
 
-Every reader, the manifest loader and the command line raise :class:`DataError`
-for input a user must fix. Its message names the file, the field, what was
-expected and what was found, so that the command line can print it as one line
-and exit non-zero without a traceback.
+* :class:`PendulumMHEError`: the base of every error the package raises on
+  purpose (catch it to catch them all).
+* :class:`DataError` (a :class:`ValueError`): input a user must fix. Every
+  reader, the manifest loader and the command line raise it; its message names
+  the file, the field, what was expected and what was found, so that the
+  command line prints it as one line and exits 2 without a traceback.
+  :class:`MismatchError` is the data error of a trial that does not fit its
+  calibration (found during estimation).
+* :class:`SolverError` (a :class:`RuntimeError`): a solve that ended without a
+  usable result; it carries the :class:`~pendulum_rig.status.Status`.
+  :class:`FitError` is the joint identification fit's,
+  :class:`EstimationError` an estimator's (a filter diverged, theta not finite
+  on tracked frames).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-__all__ = ["DataError"]
+from .status import Outcome, Status
+
+__all__ = ["PendulumMHEError", "DataError", "MismatchError", "SolverError", "FitError", "EstimationError"]
 
 
-class DataError(ValueError):
+class PendulumMHEError(Exception):
+    """The base of every error pendulum-mhe raises on purpose."""
+
+
+class DataError(PendulumMHEError, ValueError):
     """Bad input data: a file, a field, what was expected, what was found.
 
     Parameters
@@ -44,3 +59,126 @@ class DataError(ValueError):
 
     def __reduce__(self):  # keep the four fields through pickling (multiprocessing)
         return (type(self), (self.file, self.field, self.expected, self.found))
+
+
+class MismatchError(DataError):
+    """The trial does not fit the calibration: a sustained run of large innovations.
+
+    Parameters
+    ----------
+    file : str or Path or None
+        The trial file.
+    field : str
+        The marker watched.
+    start_s : float
+        Time of the first frame of the run, s.
+    median_z : float
+        The run's median normalised innovation (std per coordinate).
+    frames : int
+        Tracked frames in the run.
+    threshold : float
+        The median beyond which a run stops the estimate.
+    """
+
+    def __init__(self, file, field: str, start_s: float, median_z: float, frames: int, threshold: float):
+        self.start_s, self.median_z, self.frames = float(start_s), float(median_z), int(frames)
+        self.threshold = float(threshold)
+        super().__init__(file, field, f"a trial that fits the calibration (innovations of about 1 noise std; "
+                         f"a sustained median beyond {threshold:g} stops the run)",
+                         f"from t = {start_s:.6g} s a median innovation of {median_z:,.0f} std over {frames} "
+                         f"tracked frames: was the rig moved, a marker re-attached, or is this the wrong "
+                         f"calibration?")
+
+    def __reduce__(self):
+        return (type(self), (self.file, self.field, self.start_s, self.median_z, self.frames, self.threshold))
+
+
+def _as_status(status, solver: str = "") -> Status:
+    return status if isinstance(status, Status) else Status.from_solver(str(status), solver=solver)
+
+
+class SolverError(PendulumMHEError, RuntimeError):
+    """A solve that ended without a usable result.
+
+    Parameters
+    ----------
+    message : str
+        One line: what failed and why.
+    status : Status or str
+        How the solve ended (a solver's status name is turned into a
+        :class:`~pendulum_rig.status.Status`).
+
+    Attributes
+    ----------
+    status : Status
+    """
+
+    def __init__(self, message: str, status: Status | str):
+        self.status = _as_status(status)
+        super().__init__(message)
+
+    def __reduce__(self):
+        return (SolverError, (str(self), self.status))
+
+
+class FitError(SolverError):
+    """The joint identification fit did not converge: its status and the last iterate's figures.
+
+    Parameters
+    ----------
+    status : Status or str
+        The solver's status (IPOPT's ``return_status`` names where one exists:
+        ``Maximum_Iterations_Exceeded``, ...; the Gauss-Newton iteration adds
+        ``Line_Search_Failed``).
+    iterations : int
+        Iterations of the solver whose status this is.
+    cost, infeasibility : float
+        Cost and largest constraint violation of its last iterate.
+    stage : str
+        The stage of the eps schedule (``""``: none).
+    solver : str
+        ``"IPOPT"`` or ``"Gauss-Newton"``.
+    note : str
+        More words, appended to the message.
+    """
+
+    def __init__(self, status: Status | str, iterations: int, cost: float, infeasibility: float, stage: str = "",
+                 solver: str = "IPOPT", note: str = ""):
+        self.iterations = iterations
+        self.cost = cost
+        self.infeasibility = infeasibility
+        self.solver = solver
+        self._args = (status, iterations, cost, infeasibility, stage, solver, note)
+        st = _as_status(status, solver)
+        where = f" ({stage})" if stage else ""
+        extra = f"; {note}" if note else ""
+        super().__init__(f"joint fit failed{where}: {solver} status {st} after {iterations} iterations, "
+                         f"cost {cost:.6g}, infeasibility {infeasibility:.3g}{extra}", st)
+
+    def __reduce__(self):
+        return (FitError, self._args)
+
+
+class EstimationError(SolverError):
+    """An estimation with no usable result (a filter diverged, theta not finite on tracked frames).
+
+    Parameters
+    ----------
+    method : str
+        The estimator (``"mhe"``, ``"ekf"``, ...).
+    status : Status or str
+        How it ended; a string is one line of explanation.
+
+    Attributes
+    ----------
+    method : str
+    status : Status
+    """
+
+    def __init__(self, method: str, status: Status | str):
+        self.method = method
+        st = status if isinstance(status, Status) else Status(Outcome.FAILED, solver=method, detail=str(status))
+        super().__init__(f"{method}: {st}", st)
+
+    def __reduce__(self):
+        return (EstimationError, (self.method, self.status))

@@ -202,7 +202,7 @@ def test_without_the_fallback_an_exhausted_stage_is_the_gauss_newton_status(shor
     problem = build_problem(read_rig(short_rig.manifest), options=ShootingOptions(max_iter=2, fallback=False))
     with pytest.raises(SolverError) as err:
         problem.solve()
-    assert err.value.status == "Maximum_Iterations_Exceeded" and err.value.iterations == 2
+    assert str(err.value.status) == "Maximum_Iterations_Exceeded" and err.value.iterations == 2
     assert err.value.solver == "Gauss-Newton" and "Gauss-Newton status Maximum_Iterations_Exceeded" in str(err.value)
     assert problem._ipopt is None       # never built
 

@@ -10,6 +10,7 @@ import pytest
 from identification import (
     Calibration,
     ShootingOptions,
+    FitError,
     SolverError,
     build_problem,
     calibrate_geometry,
@@ -183,7 +184,7 @@ def test_a_diverging_fit_raises_with_its_status(short_rig):
     problem = build_problem(rig, options=ShootingOptions(max_iter=2))
     with pytest.raises(SolverError) as err:
         problem.solve()
-    assert err.value.status == "Maximum_Iterations_Exceeded" and err.value.iterations == 2
+    assert str(err.value.status) == "Maximum_Iterations_Exceeded" and err.value.iterations == 2
     assert "IPOPT status Maximum_Iterations_Exceeded" in str(err.value)
 
 
@@ -192,7 +193,7 @@ def test_cli_identify_solver_failure_exits_3_and_writes_nothing(short_rig, tmp_p
     from mhe.cli import main
 
     def no_fit(*a, **kw):
-        raise SolverError("Maximum_Iterations_Exceeded", 2, 1.0, 0.1, stage="eps = 0.01")
+        raise FitError("Maximum_Iterations_Exceeded", 2, 1.0, 0.1, stage="eps = 0.01")
 
     monkeypatch.setattr(identification, "identify", no_fit)
     out = tmp_path / "calibration.json"

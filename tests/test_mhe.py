@@ -489,14 +489,14 @@ def test_write_estimate_rejects_an_unknown_suffix(rig_case, tmp_path):
 
 def test_demo_without_a_usable_result_exits_3(rig_case, tmp_path, capsys, monkeypatch):
     import identification
-    from identification import SolverError
+    from identification import FitError
 
     out, rig, cal, _, _ = rig_case
     args = ["demo", "--rig", str(out / "rig.toml"), "--trial", str(out / "coupled_holdout.c3d"), "--out",
             str(tmp_path), "--quiet"]
     # the identification fails: nothing written
     def no_fit(*a, **kw):
-        raise SolverError("Maximum_Iterations_Exceeded", 2, 1.0, 0.1)
+        raise FitError("Maximum_Iterations_Exceeded", 2, 1.0, 0.1)
 
     monkeypatch.setattr(identification, "identify", no_fit)
     assert main(args) == 3
