@@ -21,7 +21,7 @@ from .backbone import (
     three_period_frequency,
 )
 from .classical import classical_calibration
-from .geometric import GeometricCalibration, calibrate_geometry, measured_states, slider_angle
+from .geometric import GeometricCalibration, calibrate_geometry, measured_states
 from .identify import METHODS, build_problem, identify, parameter_spec
 from .result import Calibration, FitInfo, compare_calibrations, read_calibration
 from pendulum_rig.errors import FitError, SolverError
@@ -32,7 +32,7 @@ __all__ = [
     "identify", "METHODS", "build_problem", "parameter_spec",
     "Calibration", "FitInfo", "read_calibration", "compare_calibrations",
     "ShootingOptions", "ShootingProblem", "ParameterSpec", "TrialData", "SolverError", "FitError",
-    "classical_calibration", "GeometricCalibration", "calibrate_geometry", "measured_states", "slider_angle",
+    "classical_calibration", "GeometricCalibration", "calibrate_geometry", "measured_states",
     "Backbone", "peak_backbone", "hilbert_backbone", "three_period_frequency", "fit_softening",
     "fit_log_decrement", "fit_quadratic_damping", "fit_coulomb_damping", "fit_coulomb_decay", "plot_backbone",
 ]

@@ -29,13 +29,15 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.signal import savgol_filter
 
-from pendulum_rig import DataError, Geometry, RodGeometry, Rig, Trial, fit_circle, fit_plane, plane_frame
+from pendulum_rig import (DataError, Geometry, RodGeometry, Rig, Trial, fit_circle, fit_plane, plane_frame,
+                          project_to_plane)
+from pendulum_rig.gaps import fill_gaps
+from pendulum_rig.geometry import slider_angle
 from pendulum_rig.manifest import TrialEntry
 
 from .kinds import check_slider_on_rod, check_slider_trial, check_swing_trial
 
-__all__ = ["GeometricCalibration", "EncoderAlignment", "calibrate_geometry", "measured_states", "slider_angle",
-           "fill_gaps", "flip_theta"]
+__all__ = ["GeometricCalibration", "EncoderAlignment", "calibrate_geometry", "measured_states", "flip_theta"]
 
 
 @dataclass(frozen=True)
@@ -97,19 +99,6 @@ class GeometricCalibration:
     notes: tuple = ()
 
 
-def fill_gaps(time_s: np.ndarray, values: np.ndarray) -> np.ndarray:
-    """Linear interpolation across NaN rows (ends held), per column; shape kept."""
-    v = np.array(values, dtype=float, copy=True)
-    flat = v.reshape(v.shape[0], -1)
-    for j in range(flat.shape[1]):
-        ok = np.isfinite(flat[:, j])
-        if not ok.any():
-            raise DataError(None, "values", "at least one tracked frame", "all frames missing")
-        if not ok.all():
-            flat[~ok, j] = np.interp(time_s[~ok], time_s[ok], flat[ok, j])
-    return flat.reshape(v.shape)
-
-
 def _rate(time_s: np.ndarray) -> float:
     return 1.0 / float(np.median(np.diff(time_s)))
 
@@ -123,44 +112,12 @@ def _derivative(time_s: np.ndarray, y: np.ndarray, window_s: float = 0.07) -> np
     return savgol_filter(y, win, 3, deriv=1, delta=1.0 / fs, mode="interp")
 
 
-def _in_plane(points: np.ndarray, origin: np.ndarray, frame) -> np.ndarray:
-    u, v, n = frame
-    d = points - origin
-    return np.stack([d @ u, d @ v, d @ n], axis=1)
-
-
 def _rod_frame(abc: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Along-rod and lateral coordinates of in-plane points for angles ``theta``."""
     a, b = abc[:, 0], abc[:, 1]
     along = a * np.sin(theta) - b * np.cos(theta)
     lateral = a * np.cos(theta) + b * np.sin(theta)
     return along, lateral
-
-
-def slider_angle(points, geometry: Geometry, *, corrected: bool = True) -> np.ndarray:
-    """The pendulum angle from the slider marker alone, rad, shape (T,).
-
-    ``corrected=False`` is the naive angle of the marker about the pivot;
-    ``corrected=True`` removes the marker's lateral offset:
-    ``theta = phi - atan2(s_l, rho)`` with ``rho`` the marker's in-plane
-    distance along the rod.
-
-    Parameters
-    ----------
-    points : array_like, shape (T, 3)
-        Slider marker positions, mm.
-    geometry : Geometry
-    corrected : bool, default True, keyword-only
-        Remove the marker's lateral offset (else the plain angle about the pivot).
-    """
-    frame = plane_frame(geometry.plane_normal)
-    abc = _in_plane(np.asarray(points, dtype=float), np.asarray(geometry.pivot_mm), frame)
-    phi = np.arctan2(abc[:, 0], -abc[:, 1])
-    if not corrected:
-        return phi
-    rho2 = abc[:, 0] ** 2 + abc[:, 1] ** 2 - geometry.slider_lateral_mm**2
-    rho = np.sqrt(np.maximum(rho2, 1e-12))
-    return phi - np.arctan2(geometry.slider_lateral_mm, rho)
 
 
 def _fit_rod(trial: Trial, marker: str) -> tuple[RodGeometry, float]:
@@ -304,7 +261,7 @@ def calibrate_geometry(rig: Rig) -> GeometricCalibration:
         P = cloud(swing, slid)
     centroid, normal = fit_plane(P)
     frame = plane_frame(normal)
-    abc = _in_plane(P, centroid, frame)
+    abc = project_to_plane(P, centroid, normal)
     center, radius = fit_circle(abc[:, :2])
     u, v, n = frame
     # the pivot sits in the (pendulum) marker's plane: n-coordinate of the centroid
@@ -319,7 +276,7 @@ def calibrate_geometry(rig: Rig) -> GeometricCalibration:
         tr = entry.trial
         if use_pend and pend in tr.markers:
             pts = tr.markers[pend]
-            q = _in_plane(pts, pivot, frame)
+            q = project_to_plane(pts, pivot, normal)
             return np.arctan2(q[:, 0], -q[:, 1])
         g0 = Geometry(pivot_mm=tuple(pivot), yaw_rad=yaw)
         return slider_angle(tr.markers[slid], g0, corrected=False)
@@ -330,7 +287,7 @@ def calibrate_geometry(rig: Rig) -> GeometricCalibration:
               [t for t in swing if slid in t.trial.markers]
     for entry in sources:
         th = theta_of(entry)
-        q = _in_plane(entry.trial.markers[slid], pivot, frame)
+        q = project_to_plane(entry.trial.markers[slid], pivot, normal)
         along, lat = _rod_frame(q, th)
         good = np.isfinite(along) & np.isfinite(lat)
         along_all.append(along[good])
@@ -355,10 +312,10 @@ def calibrate_geometry(rig: Rig) -> GeometricCalibration:
             tr = entry.trial
             if slid not in tr.markers or pend not in tr.markers:
                 continue
-            q = _in_plane(tr.markers[slid], pivot, frame)
+            q = project_to_plane(tr.markers[slid], pivot, normal)
             along, _ = _rod_frame(q, theta_of(entry))
-            check_slider_on_rod(entry.file, entry.kind, slid, along, q, _in_plane(tr.markers[pend], pivot, frame),
-                                lateral, radius)
+            q_pend = project_to_plane(tr.markers[pend], pivot, normal)
+            check_slider_on_rod(entry.file, entry.kind, slid, along, q, q_pend, lateral, radius)
     if math.isfinite(L_m):
         _check_length_scale(rig, swing, theta_of, L_m)
     geom = Geometry(pivot_mm=tuple(pivot), yaw_rad=yaw, pendulum_along_mm=radius if use_pend else 0.0,
@@ -420,7 +377,6 @@ def measured_states(entry: TrialEntry, calib: GeometricCalibration, *, pendulum_
     tr = entry.trial
     t = tr.time_s
     g = calib.geometry
-    frame = plane_frame(g.plane_normal)
     pivot = np.asarray(g.pivot_mm)
     if entry.kind == "slider":
         rod = calib.rods[tr.name]
@@ -429,7 +385,7 @@ def measured_states(entry: TrialEntry, calib: GeometricCalibration, *, pendulum_
         x = fill_gaps(t, x)
         return np.column_stack([x, _derivative(t, x)])
     if pendulum_marker and pendulum_marker in tr.markers:
-        q = _in_plane(tr.markers[pendulum_marker], pivot, frame)
+        q = project_to_plane(tr.markers[pendulum_marker], pivot, g.plane_normal)
         theta = np.arctan2(q[:, 0], -q[:, 1])
     else:
         theta = slider_angle(tr.marker(slider_marker), g, corrected=True)
@@ -437,7 +393,7 @@ def measured_states(entry: TrialEntry, calib: GeometricCalibration, *, pendulum_
     theta_dot = _derivative(t, theta)
     if entry.kind == "locked":
         return np.column_stack([theta, theta_dot])
-    q = _in_plane(tr.marker(slider_marker), pivot, frame)
+    q = project_to_plane(tr.marker(slider_marker), pivot, g.plane_normal)
     along, _ = _rod_frame(q, theta)
     r = fill_gaps(t, along / 1000.0)
     return np.column_stack([theta, theta_dot, r, _derivative(t, r)])

@@ -40,7 +40,6 @@ from .monitor import GROSS_Z, MISMATCH_Z, InnovationMonitor, MismatchError
 from .noise import process_noise
 from .preflight import PreflightReport, preflight
 from .report import AccuracyReport, MethodAccuracy, accuracy_report, plot_accuracy
-from .rig import initial_prior, lowpass_states, slider_states
 from .system import RIG_P_NAMES, StateSpaceModel, linear_model, rig_model
 from .window import LOSSES, SOLVERS, WindowOptions, WindowProblem
 from .workflow import parameter_prior_std, report_accuracy, with_process_noise
@@ -56,7 +55,6 @@ __all__ = [
     "ekf", "ukf", "rts_smoother", "joseph_update", "FilterResult",
     "process_noise",
     "accuracy_report", "plot_accuracy", "AccuracyReport", "MethodAccuracy",
-    "slider_states", "lowpass_states", "initial_prior",
     "StateSpaceModel", "rig_model", "linear_model", "RIG_P_NAMES",
     "WindowProblem", "WindowOptions", "SOLVERS", "LOSSES",
 ]

@@ -10,7 +10,7 @@
 ``ekf``, ``ukf``
     Kalman filters on the same model and noise levels.
 ``geometric``, ``naive``, ``lowpass``
-    Frame-by-frame geometry (:mod:`mhe.rig`): corrected, naive, and the
+    Frame-by-frame geometry (:func:`pendulum_rig.slider_states`): corrected, naive, and the
     corrected angle low-pass filtered without phase lag.
 
 The estimators read the slider marker and nothing else. The pendulum marker
@@ -31,13 +31,14 @@ import pandas as pd
 from pendulum_rig import DataError, Rig, Trial, angle_in_plane
 from pendulum_rig.manifest import reference_angle as _reference_channel
 from pendulum_rig.atomic import atomic_path, write_text_atomic
+from pendulum_rig.geometry import slider_states
+from pendulum_rig.marker_states import initial_prior, lowpass_states
 
 from .estimator import (DEFAULT_HORIZON, EstimateResult, EstimationError, MHEOptions, MovingHorizonEstimator,
                         nis_outliers, smooth)
 from .kalman import ekf, ukf
 from .monitor import ABSURD_MM, InnovationMonitor, noise_ratio
 from .preflight import preflight
-from .rig import initial_prior, lowpass_states, slider_states
 from .system import StateSpaceModel, rig_model
 
 __all__ = ["estimate", "METHODS", "reference_angle", "slider_marker_name", "write_estimate", "CSV_COLUMNS",

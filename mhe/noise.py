@@ -32,9 +32,9 @@ import numpy as np
 from scipy.optimize import minimize_scalar
 
 from pendulum_rig import DataError, Rig
+from pendulum_rig.marker_states import initial_prior
 
 from .kalman import ekf
-from .rig import initial_prior
 from .system import rig_model
 
 __all__ = ["process_noise", "likelihood", "Q_BOUNDS", "RULE"]

@@ -27,7 +27,10 @@ from .geometry import (
     fit_plane,
     plane_frame,
     project_to_plane,
+    slider_angle,
+    slider_states,
 )
+from .gaps import fill_gaps
 from .trial import Trial, read_trial, write_c3d, write_csv
 from .trc import read_trc, write_trc
 from .manifest import TRIAL_KINDS, Known, Rig, TrialEntry, read_rig
@@ -41,7 +44,7 @@ __all__ = [
     "paper_nondimensional", "paper_preset",
     "MODEL_KINDS", "PHYSICAL_NAMES", "Model", "ModelOptions", "build_model",
     "GEOMETRY_NAMES", "Geometry", "RodGeometry", "angle_in_plane", "fit_circle", "fit_plane", "plane_frame",
-    "project_to_plane",
+    "project_to_plane", "slider_angle", "slider_states", "fill_gaps",
     "Trial", "read_trial", "write_c3d", "write_csv", "read_trc", "write_trc",
     "TRIAL_KINDS", "Known", "Rig", "TrialEntry", "read_rig",
     "simulate_reference",

@@ -32,7 +32,9 @@ The forward maps exist once, as CasADi ``Function`` s taking the geometry as a
 vector (:data:`GEOMETRY_NAMES`) so identification can make it an unknown;
 :class:`Geometry` and :class:`RodGeometry` wrap them for numpy. The inverse
 pieces (:func:`fit_plane`, :func:`plane_frame`, :func:`project_to_plane`,
-:func:`fit_circle`, :func:`angle_in_plane`) are plain numpy.
+:func:`fit_circle`, :func:`angle_in_plane`) and the slider marker's inverse
+(:func:`slider_angle`, :func:`slider_states`: the states read off the marker
+frame by frame) are plain numpy.
 """
 
 from __future__ import annotations
@@ -57,6 +59,8 @@ __all__ = [
     "project_to_plane",
     "fit_circle",
     "angle_in_plane",
+    "slider_angle",
+    "slider_states",
 ]
 
 #: Order of the swing-plane geometry vector (mm and rad).
@@ -371,3 +375,76 @@ def fit_circle(points2d) -> tuple[np.ndarray, float]:
         if np.linalg.norm(step) < 1e-10 * max(rad, 1.0):
             break
     return c, float(rad)
+
+
+def slider_angle(points, geometry: Geometry, *, corrected: bool = True) -> np.ndarray:
+    """The pendulum angle from the slider marker alone, rad, shape (T,).
+
+    The inverse of the slider marker's forward map (module docstring):
+    ``corrected=False`` is the naive angle of the marker about the pivot;
+    ``corrected=True`` removes the marker's lateral offset:
+    ``theta = phi - atan2(s_l, rho)`` with ``rho`` the marker's in-plane
+    distance along the rod.
+
+    Parameters
+    ----------
+    points : array_like, shape (T, 3)
+        Slider marker positions, mm (NaN rows give NaN).
+    geometry : Geometry
+    corrected : bool, default True, keyword-only
+        Remove the marker's lateral offset (else the plain angle about the pivot).
+    """
+    abc = project_to_plane(points, geometry.pivot_mm, geometry.plane_normal)
+    phi = np.arctan2(abc[:, 0], -abc[:, 1])
+    if not corrected:
+        return phi
+    rho2 = abc[:, 0] ** 2 + abc[:, 1] ** 2 - geometry.slider_lateral_mm**2
+    rho = np.sqrt(np.maximum(rho2, 1e-12))
+    return phi - np.arctan2(geometry.slider_lateral_mm, rho)
+
+
+def _rates(time_s: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Central differences (one-sided at the ends), NaN next to a gap."""
+    out = np.full_like(y, np.nan)
+    t = time_s
+    ok = np.isfinite(y)
+    mid = ok[:-2] & ok[2:]
+    out[1:-1][mid] = (y[2:][mid] - y[:-2][mid]) / (t[2:][mid] - t[:-2][mid])
+    if ok[0] and ok[1]:
+        out[0] = (y[1] - y[0]) / (t[1] - t[0])
+    if ok[-1] and ok[-2]:
+        out[-1] = (y[-1] - y[-2]) / (t[-1] - t[-2])
+    return out
+
+
+def slider_states(time_s, slider_mm, geometry: Geometry, *, corrected: bool = True) -> np.ndarray:
+    """States read off the slider marker alone, shape (T, 4): theta, theta_dot, r, r_dot (SI).
+
+    The marker inverted frame by frame with no dynamics (the ``geometric``
+    and ``naive`` estimates); rates by central differences, NaN next to a gap.
+
+    Parameters
+    ----------
+    time_s : array_like, shape (T,)
+        Sample times, s.
+    slider_mm : array_like, shape (T, 3)
+        Slider marker, mm, NaN where missing.
+    geometry : Geometry
+        The calibrated geometry (pivot, plane, marker offsets).
+    corrected : bool, default True, keyword-only
+        Remove the marker's lateral offset (``False``: the naive angle and
+        the marker's distance from the pivot).
+    """
+    t = np.asarray(time_s, dtype=float).ravel()
+    pts = np.asarray(slider_mm, dtype=float)
+    if pts.shape != (t.size, 3):
+        raise DataError(None, "slider_mm", f"shape ({t.size}, 3)", f"shape {pts.shape}")
+    theta = slider_angle(pts, geometry, corrected=corrected)
+    u, v, _ = plane_frame(geometry.plane_normal)
+    d = pts - np.asarray(geometry.pivot_mm)
+    a, b = d @ u, d @ v
+    rho2 = a**2 + b**2
+    if corrected:
+        rho2 = rho2 - geometry.slider_lateral_mm**2
+    r = np.sqrt(np.maximum(rho2, 0.0)) / 1000.0
+    return np.column_stack([theta, _rates(t, theta), r, _rates(t, r)])

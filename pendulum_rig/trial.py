@@ -38,7 +38,6 @@ the field (column, marker, parameter or line) and what was expected.
 
 from __future__ import annotations
 
-import csv
 import math
 import os
 from collections.abc import Iterable, Mapping, Sequence
@@ -50,6 +49,7 @@ import numpy as np
 import pandas as pd
 
 from .errors import DataError
+from .gaps import resample_keeping_gaps
 
 __all__ = [
     "LENGTH_UNITS",
@@ -133,31 +133,6 @@ def _unit_choices() -> str:
 def _strip_subject(label: str) -> str:
     """``"Subject:PEND"`` -> ``"PEND"`` (Vicon prefixes markers with the subject)."""
     return label.rpartition(":")[2].strip()
-
-
-def _interp_nan(x: np.ndarray, xp: np.ndarray, fp: np.ndarray) -> np.ndarray:
-    """Linear interpolation that keeps gaps as gaps.
-
-    Unlike :func:`numpy.interp` this gives NaN outside ``[xp[0], xp[-1]]`` (no
-    extrapolation) and where either neighbouring sample is NaN; a target time
-    that coincides with a sample (to 1e-9 of the interval, so that times
-    computed two ways still match) takes that sample as is.
-    """
-    out = np.full(x.shape, np.nan)
-    if xp.size == 0:
-        return out
-    inside = (x >= xp[0]) & (x <= xp[-1])
-    xi = x[inside]
-    j = np.clip(np.searchsorted(xp, xi, side="right") - 1, 0, xp.size - 1)
-    res = fp[j].astype(float)
-    nxt = j < xp.size - 1
-    jj = j[nxt]
-    w = (xi[nxt] - xp[jj]) / (xp[jj + 1] - xp[jj])
-    blend = fp[jj] * (1.0 - w) + fp[jj + 1] * w
-    blend = np.where(w < 1e-9, fp[jj], np.where(w > 1.0 - 1e-9, fp[jj + 1], blend))
-    res[nxt] = blend
-    out[inside] = res
-    return out
 
 
 # ---------------------------------------------------------------------------
@@ -463,7 +438,7 @@ class Trial:
         x = self.time_s if times_s is None else _as_float_array(times_s, self.source, "times_s")
         if times_s is None and self.analogs_aligned():
             return {key: np.array(a) for key, a in self.analogs.items()}
-        return {key: _interp_nan(x, self.analog_time_s, a) for key, a in self.analogs.items()}
+        return {key: resample_keeping_gaps(x, self.analog_time_s, a) for key, a in self.analogs.items()}
 
     def to_frame(self) -> pd.DataFrame:
         """The markers (and aligned analogs) as a DataFrame in the tidy CSV layout.

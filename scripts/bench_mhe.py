@@ -88,7 +88,7 @@ SCRIPTS = Path(__file__).resolve().parent
 import mhe  # noqa: E402
 from mhe import MHEOptions, MovingHorizonEstimator  # noqa: E402
 from mhe.estimate import slider_marker_name  # noqa: E402
-from mhe.rig import initial_prior  # noqa: E402
+from pendulum_rig.marker_states import initial_prior  # noqa: E402
 from pendulum_rig import read_rig, read_trial  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))

@@ -62,3 +62,50 @@ def test_vector_round_trip_and_validation():
         fit_plane(np.full((10, 3), np.nan))
     with pytest.raises(DataError, match="collinear"):
         fit_plane(np.outer(np.arange(10.0), [1.0, 2.0, 3.0]))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_slider_states_invert_the_forward_map_on_random_rigs(seed):
+    # The inverse must undo the forward map exactly (to rounding) for any yaw, pivot and marker
+    # offsets; the rates are central differences of the recovered angle, so they equal numpy's
+    # gradient of the true angle to the same rounding (1e-9 rad over a 1 ms step is 1e-6 rad/s: the
+    # tolerance is loose for rates only through that division).
+    from pendulum_rig import slider_angle, slider_states
+
+    rng = np.random.default_rng(seed)
+    g = Geometry(pivot_mm=tuple(rng.uniform(-2000, 2000, 3)), yaw_rad=float(rng.uniform(-np.pi, np.pi)),
+                 slider_lateral_mm=float(rng.uniform(-60, 60)), slider_out_of_plane_mm=float(rng.uniform(-50, 50)))
+    t = np.arange(0.0, 2.0, 1e-3)
+    w = 2 * np.pi * rng.uniform(0.5, 2.0)
+    theta = rng.uniform(0.1, 1.0) * np.sin(w * t)
+    r = rng.uniform(0.1, 0.6) + 0.01 * np.cos(3 * w * t)
+    pts = g.slider_marker(theta, r)
+    X = slider_states(t, pts, g)
+    np.testing.assert_allclose(X[:, 0], theta, atol=1e-9)
+    np.testing.assert_allclose(X[:, 2], r, atol=1e-9)
+    inner = slice(1, -1)
+    np.testing.assert_allclose(X[inner, 1], np.gradient(theta, t)[inner], atol=1e-6)
+    np.testing.assert_allclose(slider_angle(pts, g), theta, atol=1e-9)
+    # a gap stays a gap, and the rates next to it are unknown rather than invented
+    pts[100:110] = np.nan
+    X = slider_states(t, pts, g)
+    assert np.isnan(X[100:110, 0]).all() and np.isnan(X[[99, 110], 1]).all() and np.isfinite(X[98, 1])
+
+
+def test_fill_gaps_and_the_gap_keeping_resampler():
+    from pendulum_rig.gaps import fill_gaps, resample_keeping_gaps
+
+    t = np.array([0.0, 1.0, 2.0, 4.0, 5.0])
+    y = np.array([np.nan, 1.0, np.nan, 5.0, np.nan])
+    # linear in time across the gap (t = 2 is a third of the way from 1 to 4), ends held
+    np.testing.assert_allclose(fill_gaps(t, y), [1.0, 1.0, 7.0 / 3.0, 5.0, 5.0])
+    # a flagged sample is replaced like a NaN one
+    np.testing.assert_allclose(fill_gaps(t, [0.0, 1.0, 2.0, 99.0, 4.0], missing=[0, 0, 0, 1, 0]),
+                               [0.0, 1.0, 2.0, 10.0 / 3.0, 4.0])
+    with pytest.raises(DataError, match="at least one tracked frame"):
+        fill_gaps(t, np.full(5, np.nan))
+    with pytest.raises(DataError, match="missing"):
+        fill_gaps(t, y, missing=[True])
+    # resampling never bridges a gap nor extrapolates; a coinciding time takes the sample as is
+    out = resample_keeping_gaps(np.array([-1.0, 0.5, 1.5, 2.0, 4.5, 6.0]), t, np.array([0.0, 1.0, np.nan, 5.0, 6.0]))
+    np.testing.assert_allclose(out, [np.nan, 0.5, np.nan, np.nan, 5.5, np.nan])

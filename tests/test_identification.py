@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 from identification import (
-    Calibration,
     ShootingOptions,
     FitError,
     SolverError,

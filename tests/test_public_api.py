@@ -46,13 +46,21 @@ def test_no_public_verb_swallows_unknown_keywords():
         random_rig(0, bogus=1.0)
 
 
-@pytest.mark.parametrize("verb, args", [
-    ("mhe.estimate", 2), ("identification.identify", 1), ("mhe.report_accuracy", 3), ("mhe.with_process_noise", 2),
-    ("pendulum_rig.read_trial", 1), ("pendulum_rig.read_rig", 1), ("pendulum_rig.simulate_rig", 2),
-    ("mhe.preflight", 2),
-])
-def test_a_misspelt_option_is_a_type_error_naming_it(verb, args):
-    pkg, name = verb.split(".")
-    f = getattr(importlib.import_module(pkg), name)
+VERBS = [(n, obj) for n, obj in PUBLIC if inspect.isfunction(obj)]
+
+
+@pytest.mark.parametrize("name, f", VERBS, ids=[n for n, _ in VERBS])
+def test_a_misspelt_option_is_a_type_error_naming_it(name, f):
+    # every public verb: its data positional, a misspelt option refused by name before any work
+    required = [p for p in inspect.signature(f).parameters.values()
+                if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD) and p.default is p.empty]
     with pytest.raises(TypeError, match="horizn"):
-        f(*([None] * args), horizn=10)
+        f(*([None] * len(required)), horizn=10)
+
+
+@pytest.mark.parametrize("name, f", VERBS, ids=[n for n, _ in VERBS])
+def test_options_after_the_data_are_keyword_only(name, f):
+    # diffrax's rule: the data positional, every option (a parameter with a default) keyword-only
+    positional_defaults = [p.name for p in inspect.signature(f).parameters.values()
+                           if p.kind is p.POSITIONAL_OR_KEYWORD and p.default is not p.empty]
+    assert positional_defaults == [], f"{name}: options that may be passed by position: {positional_defaults}"

@@ -1,20 +1,14 @@
-"""The rig's slider marker read geometrically: baselines and the estimators' start.
+"""The slider marker read without dynamics: the low-pass baseline and the estimators' prior.
 
-Everything here inverts the marker geometry of :mod:`pendulum_rig.geometry`
-frame by frame, with no dynamics:
+:func:`pendulum_rig.slider_states` inverts the marker geometry frame by frame
+(the ``geometric`` and, uncorrected, the ``naive`` estimates). Here:
 
-* ``naive``: the angle of the slider marker about the pivot, ignoring the
-  marker's lateral offset from the rod axis (what one gets from "the marker
-  is on the pendulum");
-* ``geometric``: the corrected angle, the lateral offset removed with the
-  calibrated geometry (:func:`identification.slider_angle`), and ``r`` the
-  marker's distance along the rod;
-* ``lowpass``: the corrected angle through a zero-phase Butterworth filter
-  (gaps bridged by linear interpolation for the filter, then blanked again:
-  the filter has nothing to say inside a gap).
-
-Rates are central differences (NaN next to a gap). :func:`initial_prior` turns
-the first tracked frames into the prior of the filters and the MHE.
+* :func:`lowpass_states`: the corrected states through a zero-phase
+  Butterworth filter (the ``lowpass`` estimate; gaps bridged by linear
+  interpolation for the filter, then blanked again: the filter has nothing to
+  say inside a gap);
+* :func:`initial_prior`: the first tracked frames as the prior of the filters,
+  the smoother and the MHE.
 """
 
 from __future__ import annotations
@@ -22,58 +16,17 @@ from __future__ import annotations
 import numpy as np
 from scipy.signal import butter, sosfiltfilt
 
-from identification.geometric import fill_gaps, slider_angle
-from pendulum_rig import DataError, Geometry, plane_frame
+from .errors import DataError
+from .gaps import fill_gaps
+from .geometry import Geometry, slider_states
 
-__all__ = ["slider_states", "lowpass_states", "initial_prior", "DEFAULT_CUTOFF_HZ"]
+__all__ = ["lowpass_states", "initial_prior", "DEFAULT_CUTOFF_HZ"]
 
 #: Low-pass cutoff of the filtered geometric baseline. The pendulum swings at
 #: about 0.9 Hz and the slider's resonance is near 10 Hz on the paper's rig:
 #: 3 Hz keeps the third harmonic of the swing and removes most of the slider's
 #: oscillation and the marker noise.
 DEFAULT_CUTOFF_HZ = 3.0
-
-
-def _rates(time_s: np.ndarray, y: np.ndarray) -> np.ndarray:
-    out = np.full_like(y, np.nan)
-    t = time_s
-    ok = np.isfinite(y)
-    mid = ok[:-2] & ok[2:]
-    out[1:-1][mid] = (y[2:][mid] - y[:-2][mid]) / (t[2:][mid] - t[:-2][mid])
-    if ok[0] and ok[1]:
-        out[0] = (y[1] - y[0]) / (t[1] - t[0])
-    if ok[-1] and ok[-2]:
-        out[-1] = (y[-1] - y[-2]) / (t[-1] - t[-2])
-    return out
-
-
-def slider_states(time_s, slider_mm, geometry: Geometry, *, corrected: bool = True) -> np.ndarray:
-    """States read off the slider marker alone, shape (T, 4): theta, theta_dot, r, r_dot (SI).
-
-    Parameters
-    ----------
-    time_s : array_like, shape (T,)
-    slider_mm : array_like, shape (T, 3)
-        Slider marker, mm, NaN where missing.
-    geometry : Geometry
-        The calibrated geometry (pivot, plane, marker offsets).
-    corrected : bool, default True
-        Remove the marker's lateral offset (``False``: the naive angle and
-        the marker's distance from the pivot).
-    """
-    t = np.asarray(time_s, dtype=float).ravel()
-    pts = np.asarray(slider_mm, dtype=float)
-    if pts.shape != (t.size, 3):
-        raise DataError(None, "slider_mm", f"shape ({t.size}, 3)", f"shape {pts.shape}")
-    theta = slider_angle(pts, geometry, corrected=corrected)
-    u, v, _ = plane_frame(geometry.plane_normal)
-    d = pts - np.asarray(geometry.pivot_mm)
-    a, b = d @ u, d @ v
-    rho2 = a**2 + b**2
-    if corrected:
-        rho2 = rho2 - geometry.slider_lateral_mm**2
-    r = np.sqrt(np.maximum(rho2, 0.0)) / 1000.0
-    return np.column_stack([theta, _rates(t, theta), r, _rates(t, r)])
 
 
 def lowpass_states(time_s, slider_mm, geometry: Geometry, *, cutoff_hz: float = DEFAULT_CUTOFF_HZ,
