@@ -31,14 +31,14 @@ import pandas as pd
 from pendulum_rig import DataError, Rig, Trial, angle_in_plane
 from pendulum_rig.manifest import reference_angle as _reference_channel
 from pendulum_rig.atomic import atomic_path, write_text_atomic
+from pendulum_rig.kalman import ekf, ukf
+from pendulum_rig.statespace import StateSpaceModel, rig_model
 
 from .estimator import (DEFAULT_HORIZON, EstimateResult, EstimationError, MHEOptions, MovingHorizonEstimator,
                         nis_outliers, smooth)
-from .kalman import ekf, ukf
 from .monitor import ABSURD_MM, InnovationMonitor, noise_ratio
 from .preflight import preflight
 from .rig import initial_prior, lowpass_states, slider_states
-from .system import StateSpaceModel, rig_model
 
 __all__ = ["estimate", "METHODS", "reference_angle", "slider_marker_name", "write_estimate", "CSV_COLUMNS",
            "estimator_model", "in_output_convention"]
@@ -81,7 +81,7 @@ def _process_q(calibration, q):
 
 
 def estimator_model(calibration, *, q=None, substeps: int = 4):
-    """The rig's :class:`~mhe.system.StateSpaceModel` with the calibration's noise levels.
+    """The rig's :class:`~pendulum_rig.statespace.StateSpaceModel` with the calibration's noise levels.
 
     Parameters
     ----------

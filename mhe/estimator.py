@@ -13,7 +13,7 @@ with ``S^T S = P^-1``, is updated every time the window slides, by an
 EKF step linearised at the MHE's own solution ("smoothed" linearisation
 point, Rao, Rawlings & Lee 2001; Kuehl et al. 2011): the prior ``(xbar, P)``
 of the outgoing frame is updated with that frame's measurement (Joseph form,
-:func:`mhe.kalman.joseph_update`) with ``h`` linearised at the window's
+:func:`pendulum_rig.gaussian.joseph_update`) with ``h`` linearised at the window's
 estimate ``x_hat_0``, then propagated through ``F`` linearised at
 ``(x_hat_0, w = 0)``: ``P <- A P_f A^T + G Q G^T``. On a linear model with
 Gaussian noise the linearisation point does not matter, and this arrival
@@ -25,7 +25,7 @@ along the MHE's own estimates, one prediction and one (masked) update per
 frame: through a gap it grows by ``G Q G^T`` per frame, with no measurement to
 shrink it. When the model carries the calibration's covariance
 (:attr:`StateSpaceModel.p_cov`: the identified parameters and geometry), that
-run is the "consider" covariance (:func:`mhe.kalman.consider_update`): the
+run is the "consider" covariance (:func:`pendulum_rig.gaussian.consider_update`): the
 error covariance of the estimator as it is (its gain ignores the calibration's
 uncertainty) when the parameters and the geometry are uncertain by ``p_cov``.
 A damping error makes the amplitude drift, a pivot error shifts the angle:
@@ -58,10 +58,12 @@ from pendulum_rig import DataError
 from pendulum_rig.errors import EstimationError
 from pendulum_rig.progress import Progress
 
-from .monitor import GROSS_Z, NOISE_WARN_RATIO, InnovationMonitor, gross, noise_ratio
-from .kalman import (FilterResult, _Frames, _Kernel, _as_matrix, _masked_nis, _masked_update, _setup, consider_predict,
-                     consider_update, rts_smoother)
-from .system import StateSpaceModel
+from pendulum_rig.gaussian import GROSS_Z, as_matrix, consider_predict, consider_update, masked_nis, masked_update
+from pendulum_rig.kalman import FilterResult, check_inputs, rts_smoother
+from pendulum_rig.kernels import Frames, Kernel, linearization_kernel
+from pendulum_rig.statespace import StateSpaceModel
+
+from .monitor import NOISE_WARN_RATIO, InnovationMonitor, gross, noise_ratio
 from .window import LOSSES, SOLVERS, WindowOptions, WindowProblem
 
 __all__ = ["MHEOptions", "MovingHorizonEstimator", "EstimateResult", "EstimationError", "mhe", "smooth",
@@ -424,8 +426,8 @@ def _counted(counts: dict) -> str:
 
 # --- input checks -----------------------------------------------------------------------
 def _check_inputs(model: StateSpaceModel, time_s, Y, x0, P0):
-    """The filters' checks (:mod:`mhe.kalman`), plus at least two frames."""
-    t, dt, Y, x0, P0, _ = _setup(model, time_s, Y, x0, P0, None)
+    """The filters' checks (:func:`pendulum_rig.kalman.check_inputs`), plus at least two frames."""
+    t, dt, Y, x0, P0 = check_inputs(model, time_s, Y, x0, P0)
     if t.size < 2:
         raise DataError(None, "time_s", "at least 2 sample times (s)", f"{t.size}")
     return t, dt, Y, x0, P0
@@ -524,7 +526,7 @@ class MovingHorizonEstimator:
         eye, eye_a = np.eye(nx), np.eye(na)
         sc_floor = 1e-6 * prob.x_scale                # keeps the scaling finite if a covariance collapses
         fin = np.isfinite(Y)
-        frames = _Frames(Y)
+        frames = Frames(Y)
         dt_ext = np.append(dt_all, dt_all[-1])        # the last frame's "next interval", for its covariance
         # per-interval process-noise density and the window's disturbance scale, computed per frame
         # (two (T, nw) arrays would grow with the log: memory flat in its length)
@@ -550,22 +552,19 @@ class MovingHorizonEstimator:
         wsdv = Pbuf[sl["wsd"]].reshape(N - 1, nw)
         nz, nv = nx * N, nw * (N - 1)
 
-        lin = _Kernel(m.linearization)
-        lx, lw, ldt, lp = lin.raw_in
-        l_xn, l_A, l_G, l_y, l_H = lin.raw_out
-        A_v, G_v, H_v = _as_matrix(l_A, nx, nx), _as_matrix(l_G, nx, nw), _as_matrix(l_H, ny, nx)
-        lp[:] = m.p
-        lw[:] = 0.0
-        jac_p = _Kernel(m.parameter_jacobians) if ne else None
+        L = linearization_kernel(m)
+        lin, lx, ldt, lp, l_xn, l_y = L.evaluate, L.x, L.dt, L.p, L.x_next, L.y
+        A_v, G_v, H_v = L.A, L.G, L.H
+        jac_p = Kernel(m.parameter_jacobians) if ne else None
         # theta_std counts the calibration's uncertainty (model.p_cov) without changing the estimate:
         # the "consider" covariance of the estimator's error (parameters re-estimated are not considered)
         ci = np.setdiff1d(m.consider_index(), est)
         nc = ci.size
         if nc:
-            jac_c = jac_p if jac_p is not None else _Kernel(m.parameter_jacobians)
+            jac_c = jac_p if jac_p is not None else Kernel(m.parameter_jacobians)
             jc_x, jc_w, jc_dt, jc_p = jac_c.raw_in
-            Fp_all = _as_matrix(jac_c.raw_out[0], nx, m.np)
-            Hp_all = _as_matrix(jac_c.raw_out[1], ny, m.np)
+            Fp_all = as_matrix(jac_c.raw_out[0], nx, m.np)
+            Hp_all = as_matrix(jac_c.raw_out[1], ny, m.np)
             Cc = m.p_cov[np.ix_(ci, ci)]
             Pxx, Pxp = P0.copy(), np.zeros((nx, nc))
             Fp_prev = None
@@ -606,7 +605,7 @@ class MovingHorizonEstimator:
                 lx[:] = x_new
                 ldt[0] = dt_ext[k]
                 lin()
-                nis_k = _masked_nis(P_pred, Y[k], l_y, H_v, R, idx)
+                nis_k = masked_nis(P_pred, Y[k], l_y, H_v, R, idx)
                 m_k = ny if idx is True else idx.size
                 nis_out[k] = nis_k
                 if gross(nis_k, m_k):
@@ -683,13 +682,13 @@ class MovingHorizonEstimator:
                 Rk = self._R(R, Y[k], l_y)
                 if nc:
                     Pxx, Pxp = consider_update(P_pred, Pxx, Pxp, Cc, H_v, Hp_all[:, ci], Rk, idx)
-                _, P_end, _, _, _ = _masked_update(X[-1], P_pred, Y[k], l_y, H_v, Rk, idx, eye)
+                _, P_end, _, _, _ = masked_update(X[-1], P_pred, Y[k], l_y, H_v, Rk, idx, eye)
             out_std[k] = np.sqrt(np.maximum(np.diag(Pxx if nc else P_end), 0.0))
             if k + 1 < T:
                 if pad == 0:
                     # slide: the arrival cost of the next window's first frame
                     zbar, Pbar = self._arrival(Y[first], frames.index(first), zbar, Pbar, X[0], p_hat,
-                                               dt_all[first], Qd(first), lin, jac_p, R, eye_a, Qa, drift2,
+                                               dt_all[first], Qd(first), L, jac_p, R, eye_a, Qa, drift2,
                                                Y_hat[first])
                 # warm start of the next window: shift by one frame (same intervals, so the
                 # scaled disturbances shift unchanged); the new last node is the prediction
@@ -742,13 +741,10 @@ class MovingHorizonEstimator:
         """
         nx = x_hat.size
         est = self.problem.est_index
-        lx, _, ldt, _ = lin.raw_in
-        lx[:] = x_hat
-        ldt[0] = dt
-        lin()
-        x_next, A, G, y_hat, H = (lin.raw_out[0], _as_matrix(lin.raw_out[1], nx, nx),
-                                  _as_matrix(lin.raw_out[2], nx, self.model.nw), lin.raw_out[3],
-                                  _as_matrix(lin.raw_out[4], self.model.ny, nx))
+        lin.x[:] = x_hat
+        lin.dt[0] = dt
+        lin.evaluate()
+        x_next, A, G, y_hat, H = lin.x_next, lin.A, lin.G, lin.y, lin.H
         y_hat_out[:] = y_hat
         F_a = eye_a.copy()
         F_a[:nx, :nx] = A
@@ -760,14 +756,14 @@ class MovingHorizonEstimator:
             jdt[0] = dt
             jp[:] = p_hat
             jac_p()
-            F_a[:nx, nx:] = _as_matrix(jac_p.raw_out[0], nx, self.model.np)[:, est]
-            H_a = np.hstack([H, _as_matrix(jac_p.raw_out[1], self.model.ny, self.model.np)[:, est]])
+            F_a[:nx, nx:] = as_matrix(jac_p.raw_out[0], nx, self.model.np)[:, est]
+            H_a = np.hstack([H, as_matrix(jac_p.raw_out[1], self.model.ny, self.model.np)[:, est]])
         z_hat = np.concatenate([x_hat, p_hat[est]])
         if idx is None:
             z_f, P_f = zbar, Pbar
         else:
             y_lin = y_hat + H_a @ (zbar - z_hat)
-            z_f, P_f, _, _, _ = _masked_update(zbar, Pbar, y, y_lin, H_a, self._R(R, y, y_hat), idx, eye_a)
+            z_f, P_f, _, _, _ = masked_update(zbar, Pbar, y, y_lin, H_a, self._R(R, y, y_hat), idx, eye_a)
         z_next = np.concatenate([x_next + F_a[:nx] @ (z_f - z_hat), z_f[nx:]])
         Qa[:nx, :nx] = (G * Qd) @ G.T
         Qa[nx:, nx:] = np.diag(drift2 * dt)
@@ -871,15 +867,10 @@ def _rts_std(m: StateSpaceModel, t, dt, X, Y, P0, huber_delta=None) -> tuple[np.
     ``X``, as in the MHE. Returns the std (T, nx) and ``h(X)`` (T, ny).
     """
     T, nx = X.shape
-    lin = _Kernel(m.linearization)
-    lx, lw, ldt, lp = lin.raw_in
-    A = _as_matrix(lin.raw_out[1], nx, nx)
-    G = _as_matrix(lin.raw_out[2], nx, m.nw)
-    H = _as_matrix(lin.raw_out[4], m.ny, nx)
-    lp[:] = m.p
-    lw[:] = 0.0
+    L = linearization_kernel(m)
+    lin, lx, ldt, y_lin, A, G, H = L.evaluate, L.x, L.dt, L.y, L.A, L.G, L.H
     R = np.diag(m.sigma**2)
-    frames = _Frames(Y)
+    frames = Frames(Y)
     eye = np.eye(nx)
     q2 = m.q**2
     Pf = np.empty((T, nx, nx))
@@ -889,11 +880,11 @@ def _rts_std(m: StateSpaceModel, t, dt, X, Y, P0, huber_delta=None) -> tuple[np.
         lx[:] = X[k]
         ldt[0] = dt[k] if k < T - 1 else 0.0
         lin()                                       # h, H at X[k]; A, G over the next interval
-        Y_hat[k] = lin.raw_out[3]
+        Y_hat[k] = y_lin
         idx = frames.index(k)
         if idx is not None:
             Rk = R if huber_delta is None else R * _huber_inflation(Y[k] - Y_hat[k], m.sigma, huber_delta)
-            _, P, _, _, _ = _masked_update(X[k], P, Y[k], lin.raw_out[3], H, Rk, idx, eye)
+            _, P, _, _, _ = masked_update(X[k], P, Y[k], y_lin, H, Rk, idx, eye)
         Pf[k] = P
         if k < T - 1:
             P = A @ P @ A.T + (G * (q2 / dt[k])) @ G.T

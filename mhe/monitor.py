@@ -39,13 +39,13 @@ from scipy.stats import chi2
 
 from pendulum_rig import DataError
 from pendulum_rig.errors import MismatchError
+from pendulum_rig.gaussian import GROSS_Z
 
 __all__ = ["ABSURD_MM", "GROSS_Z", "MISMATCH_Z", "MISMATCH_SECONDS", "MISMATCH_MIN_FRAMES", "NOISE_WARN_RATIO",
            "MismatchError", "InnovationMonitor", "noise_ratio", "gross"]
 
-#: A frame whose innovation is beyond this many std per coordinate (``sqrt(nis / m)``) is a gross
-#: outlier: treated as missing. A clean frame is beyond it with probability far below 1e-100.
-GROSS_Z = 100.0
+# GROSS_Z (pendulum_rig.gaussian): a frame whose innovation is beyond that many std per coordinate
+# (``sqrt(nis / m)``) is a gross outlier, treated as missing (the filters' gate too).
 #: A coordinate beyond this (mm: 10 km) is not a measurement of any motion-capture volume: the frame
 #: is a gross outlier before any arithmetic (a 1e308 mm cell would overflow the first square).
 ABSURD_MM = 1e7

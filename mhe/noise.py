@@ -4,7 +4,7 @@ Measurement noise: the calibration's marker noise ``marker_sigma_mm`` (the
 RMS residual of the joint fit, per coordinate).
 
 Process noise: the spectral density ``q = [q_theta, q_r]`` of the
-acceleration disturbances (:mod:`mhe.system`) is chosen by **maximum
+acceleration disturbances (:mod:`pendulum_rig.statespace`) is chosen by **maximum
 likelihood on the calibration's coupled trials**: the extended Kalman
 filter's innovation log-likelihood (the prediction-error decomposition of
 the Gaussian likelihood) is maximised over ``log q`` by a coordinate-wise
@@ -32,10 +32,10 @@ import numpy as np
 from scipy.optimize import minimize_scalar
 
 from pendulum_rig import DataError, Rig
+from pendulum_rig.kalman import ekf
+from pendulum_rig.statespace import rig_model
 
-from .kalman import ekf
 from .rig import initial_prior
-from .system import rig_model
 
 __all__ = ["process_noise", "likelihood", "Q_BOUNDS", "RULE"]
 

@@ -56,7 +56,8 @@ import numpy as np
 from pendulum_rig import DataError
 from pendulum_rig.interrupt import solver_interrupts
 
-from .system import StateSpaceModel
+from pendulum_rig.kernels import Kernel
+from pendulum_rig.statespace import StateSpaceModel
 
 __all__ = ["WindowOptions", "WindowProblem", "SOLVERS", "LOSSES"]
 
@@ -352,9 +353,7 @@ class WindowProblem:
         """
         if getattr(self, "_buffers", None) is None:
             if self._rti is not None:
-                from .kalman import _Kernel  # the zero-copy evaluator shared with the filters
-
-                self._kernel = _Kernel(self._rti)
+                self._kernel = Kernel(self._rti)  # the zero-copy evaluator shared with the filters
                 self._buffers = tuple(self._kernel.raw_in)
             else:
                 self._buffers = (np.zeros(self.nV), np.zeros(self.nP))

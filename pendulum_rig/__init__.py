@@ -33,6 +33,8 @@ from .trc import read_trc, write_trc
 from .manifest import TRIAL_KINDS, Known, Rig, TrialEntry, read_rig
 from .reference import simulate_reference
 from .synth import SynthOptions, TrialSpec, simulate_rig
+from .statespace import StateSpaceModel, linear_model, rig_model
+from .kalman import FilterResult, ekf, rts_smoother, ukf
 
 __all__ = [
     "PendulumMHEError", "DataError", "MismatchError", "SolverError", "FitError", "EstimationError",
@@ -46,4 +48,5 @@ __all__ = [
     "TRIAL_KINDS", "Known", "Rig", "TrialEntry", "read_rig",
     "simulate_reference",
     "SynthOptions", "TrialSpec", "simulate_rig",
+    "StateSpaceModel", "rig_model", "linear_model", "ekf", "ukf", "rts_smoother", "FilterResult",
 ]

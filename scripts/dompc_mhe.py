@@ -151,7 +151,7 @@ def run_dompc_mhe(model, time_s, Y, *, horizon: int, x0, P0, progress=None, nois
 
     Parameters
     ----------
-    model : mhe.system.StateSpaceModel
+    model : pendulum_rig.statespace.StateSpaceModel
         With SX Functions (``rig_model(..., compile=False)``): ``step`` and
         ``output`` are called on do-mpc's SX symbols.
     time_s : array_like, shape (T,)
@@ -305,7 +305,7 @@ def synthetic_case(duration_s: float = 10.0, rate_hz: float = 100.0, *, noise_mm
     """The paper rig with known parameters: (model, time_s, Y, X_true); the model has SX functions."""
     import identification
     import pendulum_rig
-    from mhe.system import rig_model
+    from pendulum_rig.statespace import rig_model
 
     params = pendulum_rig.paper_nondimensional()
     geometry = pendulum_rig.Geometry(pivot_mm=(100, 200, 1500), yaw_rad=0.3, slider_lateral_mm=8,

@@ -606,8 +606,8 @@ def test_progress_lines_are_rate_limited_with_percentage_and_time_left():
 
 
 def test_progress_detail_and_the_filters_last_line():
-    from mhe.kalman import ekf
-    from mhe.system import linear_model
+    from pendulum_rig.kalman import ekf
+    from pendulum_rig.statespace import linear_model
 
     lines, now = [], [0.0]
     p = Progress(lines.append, "x", every_s=1.0, clock=lambda: now[0])

@@ -10,7 +10,7 @@ pytest.importorskip("do_mpc")
 
 import identification  # noqa: E402
 import pendulum_rig  # noqa: E402
-from mhe.system import rig_model  # noqa: E402
+from pendulum_rig.statespace import rig_model  # noqa: E402
 
 _SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "dompc_mhe.py"
 

@@ -1,4 +1,4 @@
-"""EKF, UKF and RTS smoother (mhe.kalman): textbook equivalence on a linear model, the rig (seeded)."""
+"""EKF, UKF and RTS smoother (pendulum_rig.kalman): textbook equivalence on a linear model, the rig (seeded)."""
 
 import numpy as np
 import pytest
@@ -6,9 +6,10 @@ from scipy.linalg import expm
 
 from identification import Calibration
 from identification.result import FitInfo
-from mhe.kalman import FilterResult, ekf, joseph_update, rts_smoother, ukf
-from mhe.system import linear_model, rig_model
 from pendulum_rig import DataError, Geometry, build_model, paper_nondimensional
+from pendulum_rig.gaussian import joseph_update
+from pendulum_rig.kalman import FilterResult, ekf, rts_smoother, ukf
+from pendulum_rig.statespace import linear_model, rig_model
 
 DT = 0.01
 

@@ -399,7 +399,7 @@ def test_estimate_command_without_a_usable_result_exits_3_and_writes_nothing(rig
                                                                             monkeypatch, failure):
     out, rig, cal, trial, _ = rig_case
     cal_path = cal.write_json(tmp_path / "calibration.json")
-    real_ekf = mhe_pkg.kalman.ekf
+    real_ekf = mhe_pkg.ekf
 
     def ekf(*args, **kw):
         if failure == "diverged":

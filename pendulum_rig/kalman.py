@@ -1,6 +1,6 @@
-"""Kalman-type baselines on a :class:`~mhe.system.StateSpaceModel`: EKF, UKF and the RTS smoother.
+"""Kalman-type filters on a :class:`~pendulum_rig.statespace.StateSpaceModel`: EKF, UKF and the RTS smoother.
 
-All three work on the discrete model of :mod:`mhe.system`::
+All three work on the discrete model of :mod:`pendulum_rig.statespace`::
 
     x[k+1] = F(x[k], w[k], dt[k], p)        w[k] ~ N(0, diag(q^2) / dt[k])
     y[k]   = h(x[k], p) + v[k]              v[k] ~ N(0, diag(sigma^2))
@@ -18,11 +18,11 @@ Conventions
   with nothing measured is a pure prediction.
 * Every measurement update is in Joseph form,
   ``P+ = (I - K H) P (I - K H)^T + K R K^T``, symmetrised, so ``P`` stays
-  symmetric positive definite in floating point.
+  symmetric positive definite in floating point (:mod:`pendulum_rig.gaussian`).
 
 Speed: the filters are per-step baselines, so the loop does no per-step
 CasADi object creation. Each CasADi function is evaluated through its
-``Function.buffer()`` on preallocated numpy arrays (about 1 us of call
+``Function.buffer()`` on preallocated numpy arrays (:mod:`pendulum_rig.kernels`) (about 1 us of call
 overhead instead of about 50 us for an ordinary call that builds ``DM``
 objects), and the linear algebra is small dense numpy.
 
@@ -42,19 +42,16 @@ import time
 from dataclasses import dataclass
 from typing import Callable
 
-import casadi as ca
 import numpy as np
 import pandas as pd
 from scipy.linalg.lapack import dpotrf as _potrf, dpotrs as _potrs
 
-from pendulum_rig import DataError
-from pendulum_rig.progress import Progress
+from .errors import DataError
+from .gaussian import GROSS_Z, LOG_2PI, masked_update
+from .kernels import Frames, Kernel, linearization_kernel
+from .progress import Progress
 
-from .monitor import GROSS_Z
-
-__all__ = ["FilterResult", "ekf", "ukf", "rts_smoother", "joseph_update"]
-
-_LOG_2PI = math.log(2.0 * math.pi)
+__all__ = ["FilterResult", "ekf", "ukf", "rts_smoother", "check_inputs"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -86,7 +83,7 @@ class FilterResult:
     step_s : ndarray, shape (T,)
         Wall time spent on each frame, s.
     gated : ndarray of bool, shape (T,), optional
-        Frames not used: a gross outlier (:data:`mhe.monitor.GROSS_Z`).
+        Frames not used: a gross outlier (:data:`pendulum_rig.gaussian.GROSS_Z`).
     """
 
     time_s: np.ndarray
@@ -115,54 +112,6 @@ class FilterResult:
         for i, name in enumerate(self.state_names):
             data[f"{name}_std"] = std[:, i]
         return pd.DataFrame(data)
-
-
-# --- zero-copy CasADi evaluation ---------------------------------------------------
-class _Kernel:
-    """A CasADi function evaluated in place on preallocated numpy arrays.
-
-    ``raw_in[i]`` / ``raw_out[i]`` hold CasADi's column-major storage: shape
-    ``(size1,)`` for a column vector, else ``(size2, size1)`` (the transpose of
-    the matrix; for a mapped function each row is one evaluation). A sparse
-    output is written to its nonzeros and scattered into a dense
-    ``raw_out[i]`` after each call.
-    """
-
-    def __init__(self, f: ca.Function):
-        self.f = f
-        self._buf, self._eval = f.buffer()
-        self.raw_in, self.raw_out, self._scatter = [], [], []
-        for i in range(f.n_in()):
-            sp = f.sparsity_in(i)
-            if not sp.is_dense():
-                raise ValueError(f"{f.name()}: input {i} is not dense")
-            a = self._storage(sp)
-            self._buf.set_arg(i, memoryview(a))
-            self.raw_in.append(a)
-        for i in range(f.n_out()):
-            sp = f.sparsity_out(i)
-            dense = self._storage(sp)
-            if sp.is_dense():
-                self._buf.set_res(i, memoryview(dense))
-            else:
-                nz = np.zeros(max(sp.nnz(), 1))
-                self._buf.set_res(i, memoryview(nz))
-                rows, cols = sp.get_triplet()
-                # storage is (size2, size1) or (size1,): index accordingly
-                idx = (np.asarray(rows),) if dense.ndim == 1 else (np.asarray(cols), np.asarray(rows))
-                self._scatter.append((dense, idx, nz[:sp.nnz()]))
-            self.raw_out.append(dense)
-
-    @staticmethod
-    def _storage(sp: ca.Sparsity) -> np.ndarray:
-        if sp.size2() == 1:
-            return np.zeros(sp.size1())
-        return np.zeros((sp.size2(), sp.size1()))
-
-    def __call__(self) -> None:
-        self._eval()
-        for dense, idx, nz in self._scatter:
-            dense[idx] = nz
 
 
 # --- input checks ----------------------------------------------------------------------
@@ -223,211 +172,34 @@ def _check_progress(progress):
     return progress
 
 
-# --- the measurement update --------------------------------------------------------------
-def _masked_update(x, P, y, y_pred, H, R, idx, eye, gate: float = math.inf):
-    """:func:`_joseph` on the channels ``idx`` measured in a frame (see :meth:`_Frames.index`).
-
-    ``idx`` is ``True`` (all measured) or an index array (``None``, nothing
-    measured, is the caller's to skip). Returns ``(x+, P+, e, nis, logdet_S)``
-    with ``e`` the innovation on the measured channels. A frame whose
-    ``nis`` exceeds ``gate`` times its channel count (or is not finite) is
-    not used: ``x`` and ``P`` come back unchanged (the caller tells by
-    :func:`mhe.monitor.gross`).
-    """
-    if idx is True:
-        e = y - y_pred
-        out = _joseph(x, P, e, H, R, eye, gate * e.size)
-    else:
-        e = y[idx] - y_pred[idx]
-        out = _joseph(x, P, e, H[idx], R[np.ix_(idx, idx)], eye, gate * e.size)
-    return out[0], out[1], e, out[3], out[4]
-
-
-def _masked_nis(P, y, y_pred, H, R, idx) -> float:
-    """The normalised innovation squared ``e^T (H P H^T + R)^-1 e`` of a frame's measured channels
-    (``idx`` as for :func:`_masked_update`), without an update; inf when ``S`` is not positive definite."""
-    if idx is True:
-        e = y - y_pred
-    else:
-        e = y[idx] - y_pred[idx]
-        H, R = H[idx], R[np.ix_(idx, idx)]
-    S = H @ P @ H.T + R
-    c, info = _potrf(S, lower=1, clean=0)
-    if info != 0:
-        return math.inf
-    sol, _ = _potrs(c, e[:, None], lower=1)
-    return float(e @ sol[:, 0])
-
-
-def _joseph(x, P, e, H, R, eye, gate: float = math.inf):
-    """Joseph-form update on the measured channels only.
-
-    Returns ``(x+, P+, S, nis, logdet_S)``; with ``nis > gate`` (or not
-    finite) the update is skipped and ``x, P`` are returned as given. One Cholesky factor of ``S``
-    (LAPACK ``dpotrf``: the positive-definiteness check and ``log det``) and
-    one solve with it (``dpotrs``) for ``[K^T, S^-1 e]``; no explicit
-    inverse. The raw LAPACK wrappers cost about 1 us on these small
-    matrices, against about 5-10 us for ``numpy.linalg``.
-    """
-    HP = H @ P
-    S = HP @ H.T + R
-    c, info = _potrf(S, lower=1, clean=0)
-    if info != 0:
-        raise np.linalg.LinAlgError(f"innovation covariance not positive definite (dpotrf info {info})")
-    m, nx = HP.shape
-    rhs = np.empty((m, nx + 1))
-    rhs[:, :nx] = HP
-    rhs[:, nx] = e
-    sol, _ = _potrs(c, rhs, lower=1)
-    if not float(e @ sol[:, nx]) <= gate:          # a gross outlier (or NaN): not used
-        return x, P, S, float(e @ sol[:, nx]), _logdet_chol(c)
-    K = sol[:, :nx].T
-    x = x + K @ e
-    IKH = eye - K @ H
-    P = IKH @ P @ IKH.T + (K @ R) @ K.T
-    P = 0.5 * (P + P.T)
-    nis = float(e @ sol[:, nx])
-    return x, P, S, nis, _logdet_chol(c)
-
-
-def consider_update(P, Pxx, Pxp, C, H, Hp, R, idx):
-    """Error covariance of a Kalman-type update that ignores the uncertainty of ``p`` ("consider").
-
-    The estimator's gain ``K = P H^T (H P H^T + R)^-1`` comes from its own
-    covariance ``P`` (``p`` taken as exact); its actual error, with ``p``
-    uncertain by ``C``, is ``e+ = (I - K H) e - K H_p e_p + K v``. Returned:
-    that error's covariance ``Pxx+`` and its cross-covariance with ``p``,
-    ``Pxp+`` (the Schmidt-Kalman bookkeeping with a gain that ignores ``p``).
+# --- the filters ---------------------------------------------------------------------------
+def check_inputs(model, time_s, Y, x0, P0) -> tuple:
+    """The checked inputs of an estimator: times, measurements and the prior.
 
     Parameters
     ----------
-    P : ndarray (nx, nx)
-        The estimator's own (predicted) covariance, which sets its gain.
-    Pxx, Pxp : ndarray (nx, nx), (nx, nc)
-        The (predicted) error covariance and cross-covariance with the considered parameters.
-    C : ndarray (nc, nc)
-        Their covariance.
-    H, Hp : ndarray (ny, nx), (ny, nc)
-        Output Jacobians in the state and in the considered parameters.
-    R : ndarray (ny, ny)
-    idx : True or ndarray
-        The measured channels (see :meth:`_Frames.index`).
-    """
-    if idx is not True:
-        H, Hp, R = H[idx], Hp[idx], R[np.ix_(idx, idx)]
-    HP = H @ P
-    S = HP @ H.T + R
-    c, info = _potrf(S, lower=1, clean=0)
-    if info != 0:
-        raise np.linalg.LinAlgError(f"innovation covariance not positive definite (dpotrf info {info})")
-    K = _potrs(c, HP, lower=1)[0].T
-    IKH = np.eye(P.shape[0]) - K @ H
-    KHp = K @ Hp
-    M = IKH @ Pxp - KHp @ C
-    Pxx_new = IKH @ Pxx @ IKH.T - IKH @ Pxp @ KHp.T - KHp @ Pxp.T @ IKH.T + KHp @ C @ KHp.T + (K @ R) @ K.T
-    return 0.5 * (Pxx_new + Pxx_new.T), M
-
-
-def consider_predict(A, Fp, G, Q, Pxx, Pxp, C):
-    """Prediction of :func:`consider_update`'s covariances: ``x+ = A x + F_p p + G w``."""
-    APxp = A @ Pxp
-    FpC = Fp @ C
-    Pxx_new = A @ Pxx @ A.T + APxp @ Fp.T + Fp @ APxp.T + FpC @ Fp.T + (G * Q) @ G.T
-    return 0.5 * (Pxx_new + Pxx_new.T), APxp + FpC
-
-
-def _logdet_chol(c) -> float:
-    """``log det`` of ``c c^T`` from its Cholesky factor."""
-    d = c.diagonal()
-    pr = float(np.prod(d))
-    if 1e-290 < pr < 1e290:
-        return 2.0 * math.log(pr)
-    return 2.0 * float(np.sum(np.log(d)))
-
-
-def joseph_update(x, P, y, y_pred, H, R):
-    """One Kalman measurement update in Joseph form.
-
-    ``K = P H^T S^-1`` with ``S = H P H^T + R``, ``x+ = x + K (y - y_pred)``,
-    ``P+ = (I - K H) P (I - K H)^T + K R K^T`` (symmetrised): valid for any
-    gain and positive definite in floating point, which is why the MHE's
-    arrival-cost update uses it too.
-
-    Parameters
-    ----------
-    x : array_like, shape (nx,)
-    P : array_like, shape (nx, nx)
-    y : array_like, shape (ny,)
-        Measurement; NaN entries are missing and dropped (with the matching
-        entries of ``y_pred``, rows of ``H`` and rows/columns of ``R``).
-    y_pred : array_like, shape (ny,)
-        Predicted measurement ``h(x)``.
-    H : array_like, shape (ny, nx)
-    R : array_like, shape (ny, ny), or (ny,) for a diagonal of variances
+    model : StateSpaceModel
+    time_s : array_like, shape (T,)
+        Finite, strictly increasing sample times, s.
+    Y : array_like, shape (T, ny)
+        Measurements; NaN = missing, no infinities.
+    x0, P0 : array_like, shapes (nx,), (nx, nx)
+        Finite prior mean and symmetric positive definite covariance.
 
     Returns
     -------
-    x : ndarray (nx,)
-    P : ndarray (nx, nx)
-    innovation : ndarray (m,)
-        ``y - y_pred`` on the ``m`` measured channels.
-    S : ndarray (m, m)
-        Its covariance. With nothing measured ``x`` and ``P`` come back
-        unchanged (copies), with empty ``innovation`` and ``S``.
+    tuple
+        ``(t, dt, Y, x0, P0)`` as float arrays (``dt`` = ``diff(t)``, ``P0`` symmetrised).
+
+    Raises
+    ------
+    DataError
+        Naming the argument at fault.
     """
-    x = np.asarray(x, dtype=float).ravel()
-    nx = x.size
-    P = np.asarray(P, dtype=float)
-    if P.shape != (nx, nx):
-        raise DataError(None, "P", f"shape ({nx}, {nx})", f"shape {P.shape}")
-    y = np.asarray(y, dtype=float).ravel()
-    ny = y.size
-    y_pred = np.asarray(y_pred, dtype=float).ravel()
-    if y_pred.size != ny:
-        raise DataError(None, "y_pred", f"{ny} values (as y)", f"{y_pred.size} values")
-    H = np.asarray(H, dtype=float)
-    if H.shape != (ny, nx):
-        raise DataError(None, "H", f"shape ({ny}, {nx})", f"shape {H.shape}")
-    R = np.asarray(R, dtype=float)
-    if R.ndim == 1:
-        if R.size != ny:
-            raise DataError(None, "R", f"shape ({ny}, {ny}) or ({ny},)", f"shape {R.shape}")
-        R = np.diag(R)
-    elif R.shape != (ny, ny):
-        raise DataError(None, "R", f"shape ({ny}, {ny}) or ({ny},)", f"shape {R.shape}")
-    m = np.isfinite(y)
-    if not m.any():
-        return x.copy(), P.copy(), np.zeros(0), np.zeros((0, 0))
-    e = y[m] - y_pred[m]
-    Hm, Rm = H[m], R[np.ix_(m, m)]
-    xn, Pn, S, _, _ = _joseph(x, P, e, Hm, Rm, np.eye(nx))
-    return xn, Pn, e, 0.5 * (S + S.T)
-
-
-# --- the filters ---------------------------------------------------------------------------
-class _Frames:
-    """Per-frame measurement masks, precomputed: 'all', 'none' or an index array."""
-
-    def __init__(self, Y: np.ndarray):
-        fin = np.isfinite(Y)
-        self.count = fin.sum(axis=1)
-        self.ny = Y.shape[1]
-        self.fin = fin
-
-    def index(self, k: int):
-        c = self.count[k]
-        if c == self.ny:
-            return True
-        if c == 0:
-            return None
-        return np.flatnonzero(self.fin[k])
-
-
-def _setup(model, time_s, Y, x0, P0, progress):
     t, dt = _check_time(time_s)
     Y = _check_Y(model, Y, t.size)
     x0, P0 = _check_prior(model, x0, P0)
-    return t, dt, Y, x0, P0, _check_progress(progress)
+    return t, dt, Y, x0, P0
 
 
 def _alloc(T, nx):
@@ -465,7 +237,7 @@ def ekf(model, time_s, Y, *, x0, P0, progress: Callable[[str], None] | None = No
     progress : callable(str), optional
         Called with a progress line (share done, time left) at most every 5 s and with the
         last frame (:class:`pendulum_rig.progress.Progress`).
-    gate_z : float, default :data:`mhe.monitor.GROSS_Z`
+    gate_z : float, default :data:`pendulum_rig.gaussian.GROSS_Z`
         A frame whose innovation is beyond this many std per coordinate
         (``nis > gate_z^2 m``) is not used (a gross outlier; ``gated``).
 
@@ -476,20 +248,15 @@ def ekf(model, time_s, Y, *, x0, P0, progress: Callable[[str], None] | None = No
         ``P+ = A P A^T + G diag(q^2 / dt) G^T`` with the exact Jacobians at
         the filtered estimate; update with ``h`` and ``H`` at the prediction.
     """
-    t, dt, Y, x0, P0, progress = _setup(model, time_s, Y, x0, P0, progress)
+    t, dt, Y, x0, P0 = check_inputs(model, time_s, Y, x0, P0)
+    progress = _check_progress(progress)
     T, nx = t.size, model.nx
-    lin = _Kernel(model.linearization)
-    xin, win, dtin, pin = lin.raw_in
-    xnext, At, Gt, yh, Ht = lin.raw_out
-    A = _as_matrix(At, nx, nx)
-    G = _as_matrix(Gt, nx, model.nw)
-    H = _as_matrix(Ht, model.ny, nx)
-    pin[:] = model.p
-    win[:] = 0.0
+    L = linearization_kernel(model)
+    lin, xin, dtin, xnext, yh, A, G, H = L.evaluate, L.x, L.dt, L.x_next, L.y, L.A, L.G, L.H
     q2 = model.q**2
     R = np.diag(model.sigma**2)
     eye = np.eye(nx)
-    frames = _Frames(Y)
+    frames = Frames(Y)
     X, PP, Xp, PPp, nis, step_s = _alloc(T, nx)
     gated = np.zeros(T, dtype=bool)
     gate2 = float(gate_z) ** 2
@@ -507,12 +274,12 @@ def ekf(model, time_s, Y, *, x0, P0, progress: Callable[[str], None] | None = No
         lin()
         idx = frames.index(k)
         if idx is not None:
-            x, P, e, nis_k, logdet = _masked_update(x, P, Y[k], yh, H, R, idx, eye, gate2)
+            x, P, e, nis_k, logdet = masked_update(x, P, Y[k], yh, H, R, idx, eye, gate2)
             nis[k] = nis_k
             if not nis_k <= gate2 * e.size:
                 gated[k] = True
             else:
-                loglik -= 0.5 * (e.size * _LOG_2PI + logdet + nis_k)
+                loglik -= 0.5 * (e.size * LOG_2PI + logdet + nis_k)
             if k < T - 1 and not gated[k]:
                 xin[:] = x
                 lin()
@@ -531,13 +298,6 @@ def ekf(model, time_s, Y, *, x0, P0, progress: Callable[[str], None] | None = No
         if report is not None:
             report.update(k + 1, T)
     return FilterResult(t, X, PP, Xp, PPp, nis, float(loglik), "ekf", tuple(model.state_names), step_s, gated)
-
-
-def _as_matrix(raw: np.ndarray, n1: int, n2: int) -> np.ndarray:
-    """The (n1, n2) matrix view of a kernel's column-major storage."""
-    if raw.ndim == 1:  # column vector storage (n1,) with n2 == 1
-        return raw.reshape(n1, 1)
-    return raw.T
 
 
 def _ukf_weights(n: int, alpha: float, beta: float, kappa: float):
@@ -584,7 +344,8 @@ def ukf(model, time_s, Y, *, x0, P0, alpha: float = 1.0, beta: float = 2.0, kapp
     FilterResult
         ``method = "ukf"``.
     """
-    t, dt, Y, x0, P0, progress = _setup(model, time_s, Y, x0, P0, progress)
+    t, dt, Y, x0, P0 = check_inputs(model, time_s, Y, x0, P0)
+    progress = _check_progress(progress)
     for name, v in (("alpha", alpha), ("beta", beta), ("kappa", kappa)):
         if not (isinstance(v, (int, float, np.floating)) and math.isfinite(v)):
             raise DataError(None, name, "a finite number", repr(v))
@@ -598,8 +359,8 @@ def ukf(model, time_s, Y, *, x0, P0, alpha: float = 1.0, beta: float = 2.0, kapp
     # the C-compiled copies when the model has them (same functions, ~2x faster mapped)
     step_fn = getattr(model, "fast_step", model.step)
     output_fn = getattr(model, "fast_output", model.output)
-    step = _Kernel(step_fn.map("ukf_step", "serial", n_a, [2, 3], []))  # dt and p shared by all points
-    out = _Kernel(output_fn.map("ukf_output", "serial", n_x, [1], []))
+    step = Kernel(step_fn.map("ukf_step", "serial", n_a, [2, 3], []))  # dt and p shared by all points
+    out = Kernel(output_fn.map("ukf_output", "serial", n_x, [1], []))
     Xa_in, Wa_in, dt_in, p_step = step.raw_in
     Xa_out = step.raw_out[0].reshape(n_a, nx)
     Xa_in = Xa_in.reshape(n_a, nx)
@@ -616,7 +377,7 @@ def ukf(model, time_s, Y, *, x0, P0, alpha: float = 1.0, beta: float = 2.0, kapp
     q2 = model.q**2
     R = np.diag(model.sigma**2)
     eye = np.eye(nx)
-    frames = _Frames(Y)
+    frames = Frames(Y)
     X, PP, Xp, PPp, nis, step_s = _alloc(T, nx)
     gated = np.zeros(T, dtype=bool)
     gate2 = float(gate_z) ** 2
@@ -644,12 +405,12 @@ def ukf(model, time_s, Y, *, x0, P0, alpha: float = 1.0, beta: float = 2.0, kapp
             Pxy = (dX.T * wc_x) @ dY
             Hs = _potrs(Lp, Pxy, lower=1)[0].T  # P_xy^T P^-1 (P symmetric)
             Reff = R + (Pyy - Hs @ Pxy)
-            x, P, e, nis_k, logdet = _masked_update(x, P, Y[k], ym, Hs, Reff, idx, eye, gate2)
+            x, P, e, nis_k, logdet = masked_update(x, P, Y[k], ym, Hs, Reff, idx, eye, gate2)
             nis[k] = nis_k
             if not nis_k <= gate2 * e.size:
                 gated[k] = True
             else:
-                loglik -= 0.5 * (e.size * _LOG_2PI + logdet + nis_k)
+                loglik -= 0.5 * (e.size * LOG_2PI + logdet + nis_k)
         X[k] = x
         PP[k] = P
         if k < T - 1:
@@ -711,13 +472,8 @@ def rts_smoother(model, filtered: FilterResult, Y=None) -> FilterResult:
             raise DataError(None, name, f"shape {shape}", f"shape {np.shape(arr)}")
     if Y is not None:
         Y = _check_Y(model, Y, T)
-    lin = _Kernel(model.linearization)
-    xin, win, dtin, pin = lin.raw_in
-    xnext, At, Gt, yh, _ = lin.raw_out
-    A = _as_matrix(At, nx, nx)
-    G = _as_matrix(Gt, nx, model.nw)
-    pin[:] = model.p
-    win[:] = 0.0
+    L = linearization_kernel(model)
+    lin, xin, dtin, xnext, yh, A, G = L.evaluate, L.x, L.dt, L.x_next, L.y, L.A, L.G
     q2 = model.q**2
     Xf, Pf = np.asarray(filtered.x, float), np.asarray(filtered.P, float)
     Xs, Ps = Xf.copy(), Pf.copy()

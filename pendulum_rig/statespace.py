@@ -1,4 +1,5 @@
-"""The discrete-time model every estimator here works on.
+"""The discrete-time model every estimator works on (the filters of
+:mod:`pendulum_rig.kalman`, the MHE and the smoother of :mod:`mhe`).
 
 All estimators (MHE, full-log smoother, EKF, UKF) see the rig through one
 interface, :class:`StateSpaceModel`:
@@ -30,9 +31,11 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from pendulum_rig import GEOMETRY_NAMES, PARAMETER_NAMES, DataError, ModelOptions, build_model
-from pendulum_rig.compiled import compiled
-from pendulum_rig.geometry import marker_functions
+from .compiled import compiled
+from .errors import DataError
+from .geometry import GEOMETRY_NAMES, marker_functions
+from .model import ModelOptions, build_model
+from .params import PARAMETER_NAMES
 
 __all__ = ["StateSpaceModel", "rig_model", "linear_model", "RIG_P_NAMES"]
 
@@ -66,7 +69,7 @@ class StateSpaceModel:
         Covariance of ``p`` (the calibration's uncertainty, e.g. of the
         identified parameters and geometry). The estimators keep their
         estimate as it is, but their reported std counts it ("consider"
-        covariance, :func:`mhe.kalman.consider_update`). None: ``p`` exact.
+        covariance, :func:`pendulum_rig.gaussian.consider_update`). None: ``p`` exact.
     """
 
     step: ca.Function
