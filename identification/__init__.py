@@ -23,13 +23,14 @@ from .backbone import (
 from .classical import classical_calibration
 from .geometric import GeometricCalibration, calibrate_geometry, measured_states
 from .identify import METHODS, build_problem, identify, parameter_spec
+from .noise import process_noise
 from .result import Calibration, FitInfo, compare_calibrations, read_calibration
 from pendulum_rig.errors import FitError, SolverError
 
 from .shooting import ParameterSpec, ShootingOptions, ShootingProblem, TrialData
 
 __all__ = [
-    "identify", "METHODS", "build_problem", "parameter_spec",
+    "identify", "METHODS", "build_problem", "parameter_spec", "process_noise",
     "Calibration", "FitInfo", "read_calibration", "compare_calibrations",
     "ShootingOptions", "ShootingProblem", "ParameterSpec", "TrialData", "SolverError", "FitError",
     "classical_calibration", "GeometricCalibration", "calibrate_geometry", "measured_states",

@@ -22,6 +22,7 @@ from pendulum_rig.manifest import Known
 
 from .classical import classical_calibration
 from .geometric import GeometricCalibration, calibrate_geometry, measured_states
+from .noise import NO_COUPLED_TRIAL, process_noise as fit_process_noise
 from .result import DERIVED_NAMES, Calibration, FitInfo
 from .shooting import ParameterSpec, ShootingOptions, ShootingProblem, ShootingSolution, TrialData
 
@@ -335,7 +336,8 @@ def _encoder_from_fit(rig: Rig, sol: ShootingSolution, geo: GeometricCalibration
 
 
 def identify(rig: Rig, *, method: str = "shooting", options: ShootingOptions = ShootingOptions(),
-             plots: str | Path | None = None, progress: Callable[[str], None] | None = None) -> Calibration:
+             process_noise: bool = True, plots: str | Path | None = None,
+             progress: Callable[[str], None] | None = None) -> Calibration:
     """Identify a rig's parameters from its calibration trials.
 
     Parameters
@@ -345,6 +347,13 @@ def identify(rig: Rig, *, method: str = "shooting", options: ShootingOptions = S
     method : {"shooting", "classical"}, keyword-only
         The joint multiple-shooting fit, or the paper's backbone procedure alone.
     options : ShootingOptions, keyword-only
+    process_noise : bool, default True, keyword-only
+        After the fit, choose the estimators' process-noise level on the
+        coupled trials (:func:`identification.process_noise`: maximum EKF
+        innovation likelihood), so that the calibration is complete for
+        :func:`mhe.estimate`. ``False`` skips it (a calibration for its
+        parameters only; a few seconds less). A rig without a coupled trial
+        gets no level (``progress`` is told so).
     plots : str or Path, optional
         Folder for PNGs: the backbones, each trial's fit over its data and its residuals.
     progress : callable, optional
@@ -375,7 +384,7 @@ def identify(rig: Rig, *, method: str = "shooting", options: ShootingOptions = S
             if d["method"] != "backbone":
                 say("  " + d["method"])
     if method == "classical":
-        return classical
+        return _with_process_noise(classical, rig, process_noise, say)
     problem = build_problem(rig, options=options, initial=classical, geometric=geo)
     say(f"joint fit: {problem.nV} variables, {problem.ng} constraints, {problem.n_residuals} residuals, "
         f"Hessian {options.hessian}")
@@ -385,4 +394,14 @@ def identify(rig: Rig, *, method: str = "shooting", options: ShootingOptions = S
         from .plots import plot_fit
 
         plot_fit(rig, calibration, plots)
-    return calibration
+    return _with_process_noise(calibration, rig, process_noise, say)
+
+
+def _with_process_noise(calibration: Calibration, rig: Rig, wanted: bool, say) -> Calibration:
+    """The calibration with its process-noise level (the coupled trials' maximum likelihood)."""
+    if not wanted:
+        return calibration
+    if not rig.trials_of_kind("coupled"):
+        say(f"note: {NO_COUPLED_TRIAL}")
+        return calibration
+    return fit_process_noise(calibration, rig, progress=say)

@@ -111,7 +111,7 @@ class Calibration:
     process_noise : dict
         ``{"q": [q_theta, q_r], "rule": "..."}``: the process-noise spectral
         density for estimation (rad s^-1.5, m s^-1.5), filled by
-        :func:`mhe.noise.process_noise` after the fit; empty until then.
+        :func:`identification.process_noise`, run by :func:`identify` after the fit; empty with ``process_noise=False``.
     covariance : dict
         ``{"names": [...], "matrix": [[...]]}``: the joint covariance of the
         nine parameters and the swing-plane geometry (:data:`PARAMETER_NAMES`

@@ -40,22 +40,20 @@ from .estimator import (CONVERGED, DEFAULT_HORIZON, MAX_HORIZON, OUTLIER_FALSE_A
                         EstimationError, MHEOptions, MovingHorizonEstimator, mhe, nis_outliers, outlier_threshold,
                         smooth)
 from .monitor import MISMATCH_Z, InnovationMonitor, MismatchError
-from .noise import process_noise
 from .preflight import PreflightReport, preflight
 from .report import AccuracyReport, MethodAccuracy, accuracy_report, plot_accuracy
 from .window import LOSSES, SOLVERS, WindowOptions, WindowProblem
-from .workflow import parameter_prior_std, report_accuracy, with_process_noise
+from .workflow import parameter_prior_std, report_accuracy
 
 __all__ = [
     "estimate", "METHODS", "CSV_COLUMNS", "estimator_model", "reference_angle", "write_estimate",
-    "with_process_noise", "parameter_prior_std", "report_accuracy",
+    "parameter_prior_std", "report_accuracy",
     "MovingHorizonEstimator", "MHEOptions", "EstimateResult", "EstimationError", "DEFAULT_HORIZON", "MAX_HORIZON",
     "mhe", "smooth",
     "preflight", "PreflightReport", "InnovationMonitor", "MismatchError", "GROSS_Z", "MISMATCH_Z",
     "CONVERGED", "OUTLIER_WEIGHT", "OUTLIER_FALSE_ALARM", "outlier_threshold", "nis_outliers",
     "corrupt_marker", "Corruption", "CORRUPTION_KINDS",
     "ekf", "ukf", "rts_smoother", "joseph_update", "FilterResult",
-    "process_noise",
     "accuracy_report", "plot_accuracy", "AccuracyReport", "MethodAccuracy",
     "StateSpaceModel", "rig_model", "linear_model", "RIG_P_NAMES",
     "WindowProblem", "WindowOptions", "SOLVERS", "LOSSES",

@@ -119,7 +119,6 @@ def _cmd_identify(args: argparse.Namespace) -> int:
         except SolverError as exc:
             _error(f"{exc}; no calibration written")
             return 3
-        cal = _with_process_noise(cal, rig, say)
         path = cal.write_json(args.out)
     if not args.quiet:
         _print(cal.to_frame().to_string(float_format=lambda v: f"{v:.6g}"))
@@ -138,12 +137,6 @@ def _check_identify_outputs(args, inputs):
     check_output_file(args.out, suffixes=(".json",), inputs=inputs, what="--out")
     if args.plots is not None:
         check_output_dir(args.plots, inputs=[*inputs, args.out], what="--plots")
-
-
-def _with_process_noise(cal, rig, say):
-    from mhe import with_process_noise
-
-    return with_process_noise(cal, rig, progress=say)
 
 
 def _mhe_options(args, cal):
@@ -270,7 +263,6 @@ def _demo(args, rig, trial, variants, t_all, say) -> int:
     except SolverError as exc:
         _error(f"{exc}; no calibration and no estimates written")
         return 3
-    cal = _with_process_noise(cal, rig, say)
     cal.write_json(out / "calibration.json")
     t_identify = time.perf_counter() - t0
     say(cal.to_frame().to_string(float_format=lambda v: f"{v:.6g}"))

@@ -113,7 +113,7 @@ def estimate(trial: Trial, calibration, *, method: str = "mhe", rig: Rig | None 
     rig : Rig, optional
         For the slider marker's label (else the calibration's), and, when
         the calibration has no process-noise level (``identify()`` alone),
-        its coupled trials choose it (:func:`mhe.with_process_noise`).
+        its coupled trials choose it (:func:`identification.process_noise`).
     marker : str, optional
         The slider marker's label, overriding both.
     horizon : int, default 20
@@ -170,11 +170,11 @@ def estimate(trial: Trial, calibration, *, method: str = "mhe", rig: Rig | None 
     if (method not in ("geometric", "naive", "lowpass") and not calibration.process_noise and q is None
             and model is None and estimator is None and rig is not None and rig.trials_of_kind("coupled")):
         # what `pendulum-mhe estimate --rig` does: the level from the rig's coupled trials
-        from .workflow import with_process_noise
+        from identification import process_noise
 
         if progress:
             progress("calibration has no process-noise level: choosing it from the rig's coupled trials")
-        calibration = with_process_noise(calibration, rig, progress=progress)
+        calibration = process_noise(calibration, rig, progress=progress)
     # the estimators start at the first tracked frame: before it there is nothing to estimate from
     # (a prior extrapolated over seconds of no data would start the filter far from the truth)
     tracked = np.flatnonzero(np.isfinite(Y_all).all(axis=1))
@@ -276,7 +276,7 @@ def _check_usable(res: EstimateResult, Y: np.ndarray, outlier: np.ndarray) -> No
                               f"t = {res.time_s[k]:.6g} s, solver status there: {res.status_names[res.frame_status[k]]})")
 
 
-def reference_angle(trial: Trial, calibration, rig: Rig | None = None) -> tuple[np.ndarray, str] | None:
+def reference_angle(trial: Trial, calibration, *, rig: Rig | None = None) -> tuple[np.ndarray, str] | None:
     """The independent angle of a trial on its frames, rad, in the outputs' convention, and what it is.
 
     The reference channel (the rig manifest's ``[reference]``, else the one

@@ -213,7 +213,7 @@ def run_synthetic(rr: RandomRig, folder: str | Path, *, estimate_method: str = "
     from identification import ShootingOptions, SolverError, identify
 
     from .estimate import estimate
-    from .noise import process_noise
+    from identification import process_noise
 
     say = progress or (lambda line: None)
     folder = Path(folder)
@@ -226,7 +226,7 @@ def run_synthetic(rr: RandomRig, folder: str | Path, *, estimate_method: str = "
     try:
         rig = read_rig(folder / "rig.toml")
         t0 = time.perf_counter()
-        cal = identify(rig, options=identify_options or ShootingOptions())
+        cal = identify(rig, options=identify_options or ShootingOptions(), process_noise=False)
         walls["identify"] = time.perf_counter() - t0
         step = "process noise"
         t0 = time.perf_counter()

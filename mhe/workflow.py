@@ -5,56 +5,29 @@ calls and gets the same numbers::
 
     from pendulum_rig import read_rig, read_trial
     from identification import identify
-    from mhe import estimate, report_accuracy, with_process_noise
+    from mhe import estimate, report_accuracy
 
     rig = read_rig("data/sample/rig.toml")
-    cal = with_process_noise(identify(rig), rig)      # what `identify` writes to calibration.json
+    cal = identify(rig)                               # what `identify` writes to calibration.json
     res = estimate(read_trial("data/sample/coupled_holdout.c3d"), cal, rig=rig)
     rep = report_accuracy(read_trial("data/sample/coupled_holdout.c3d"), cal, {"mhe": res}, rig=rig)
 
-:func:`with_process_noise` is the step ``identify`` adds after the fit (the
-identification package cannot run the estimators' filter itself: it sits
-below them); :func:`mhe.estimate` takes it from the rig on its own when the
-calibration has none and a rig is given, so ``estimate(trial, identify(rig),
-rig=rig)`` works as well.
+:func:`identification.identify` includes the process-noise level;
+:func:`mhe.estimate` takes it from the rig on its own when a calibration has
+none (``identify(rig, process_noise=False)``, an older calibration.json) and a
+rig is given. Here: the MHE's parameter prior (:func:`parameter_prior_std`)
+and the accuracy report (:func:`report_accuracy`).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
 from pendulum_rig import DataError, Rig, Trial
 
-__all__ = ["with_process_noise", "parameter_prior_std", "report_accuracy"]
-
-
-def with_process_noise(calibration, rig: Rig, *, progress: Callable[[str], None] | None = None):
-    """The calibration with its process-noise level, chosen on the rig's coupled trials.
-
-    Parameters
-    ----------
-    calibration : identification.Calibration
-    rig : Rig
-        Its coupled trials set the level (:func:`mhe.process_noise`: maximum
-        EKF innovation likelihood).
-    progress : callable, optional
-
-    Returns
-    -------
-    identification.Calibration
-        A copy with ``process_noise`` filled; ``calibration`` itself when the
-        rig has no coupled trial (``progress`` is told so).
-    """
-    from .noise import process_noise
-
-    if not rig.trials_of_kind("coupled"):
-        if progress:
-            progress("note: no coupled trial: no process-noise level (estimate will need a rig with one, or q)")
-        return calibration
-    return process_noise(calibration, rig, progress=progress)
+__all__ = ["parameter_prior_std", "report_accuracy"]
 
 
 def parameter_prior_std(calibration, names) -> tuple[float, ...]:
@@ -122,7 +95,7 @@ def report_accuracy(trial: Trial, calibration, results: dict, *, rig: Rig | None
     from .estimate import reference_angle, slider_marker_name
     from .report import accuracy_report, plot_accuracy
 
-    ref = reference_angle(trial, calibration, rig)
+    ref = reference_angle(trial, calibration, rig=rig)
     if ref is None:
         return None
     theta_ref, kind = ref

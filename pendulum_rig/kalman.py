@@ -436,7 +436,7 @@ def ukf(model, time_s, Y, *, x0, P0, alpha: float = 1.0, beta: float = 2.0, kapp
     return FilterResult(t, X, PP, Xp, PPp, nis, float(loglik), "ukf", tuple(model.state_names), step_s, gated)
 
 
-def rts_smoother(model, filtered: FilterResult, Y=None) -> FilterResult:
+def rts_smoother(model, filtered: FilterResult, *, Y=None) -> FilterResult:
     """Rauch-Tung-Striebel smoother, linearised at the filtered estimates.
 
     Backward pass with ``A_k, G_k`` the Jacobians of ``F`` at ``x[k | k]``

@@ -219,7 +219,7 @@ def rig_model(calibration, *, q, substeps: int = 4, eps: float | None = None,
         Parameters, geometry and marker noise (``calibration.json``).
     q : array_like, shape (2,)
         Process-noise spectral density on ``theta_ddot`` (rad s^-1.5) and
-        ``r_ddot`` (m s^-1.5); see :mod:`mhe.noise` for the rule that picks it.
+        ``r_ddot`` (m s^-1.5); see :mod:`identification.noise` for the rule that picks it.
     substeps : int, default 4
         RK4 sub-steps per sample.
     eps : float, optional

@@ -112,7 +112,8 @@ def main(argv=None) -> int:
         cal = identify(rig)
         print(f"calibration: identify(rig) {time.perf_counter() - tic:.1f} s")
     if not cal.process_noise:
-        cal = mhe.process_noise(cal, rig)
+        from identification import process_noise
+        cal = process_noise(cal, rig)
     if args.save_calibration is not None:
         cal.write_json(args.save_calibration)
     name = slider_marker_name(trial, cal, rig)

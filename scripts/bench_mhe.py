@@ -49,7 +49,7 @@ Horizon sweep (``--sweep``, on by default): the default MHE at N = 10, 20, 40,
 median and p95 ms per frame and the RMSE.
 
 The calibration is identified in-process from the rig's calibration trials
-(``identification.identify`` + ``mhe.process_noise``, wall time printed), or
+(``identification.identify``, which includes the process-noise level; wall time printed), or
 read with ``--calibration calibration.json``; ``--save-calibration PATH``
 writes the one used. The machine is shared: read the medians.
 
@@ -433,7 +433,8 @@ def main(argv=None) -> int:
               f"{cal.fit.iterations} iterations")
     if not cal.process_noise:
         tic = time.perf_counter()
-        cal = mhe.process_noise(cal, rig)
+        from identification import process_noise
+        cal = process_noise(cal, rig)
         print(f"  process_noise(cal, rig): {time.perf_counter() - tic:.2f} s wall")
     q = cal.process_noise["q"]
     print(f"  process noise q = [{q[0]:.4g} rad s^-1.5, {q[1]:.4g} m s^-1.5] ({cal.process_noise.get('rule', '?')}); "
@@ -448,7 +449,7 @@ def main(argv=None) -> int:
     spans = list(zip(runs_of_gaps[::2], runs_of_gaps[1::2]))
     print(f"  slider marker gaps: {gaps.sum()} frames in {len(spans)} gaps "
           f"({', '.join(f'{t[a]:.2f}-{t[b - 1]:.2f} s' for a, b in spans)})")
-    ref = mhe.reference_angle(trial, cal, rig)
+    ref = mhe.reference_angle(trial, cal, rig=rig)
     theta_ref, ref_kind = (ref if ref is not None else (None, "none"))
     print(f"  reference angle for the user-side RMSE: {ref_kind}")
     if theta_ref is not None:

@@ -77,11 +77,10 @@ def _calibration(path: str | None, tmp: Path) -> Path:
     if path:
         return Path(path)
     from identification import identify
-    from mhe.noise import process_noise
     from pendulum_rig import read_rig
 
     rig = read_rig("data/sample/rig.toml")
-    cal = process_noise(identify(rig), rig)
+    cal = identify(rig)
     return cal.write_json(tmp / "calibration.json")
 
 

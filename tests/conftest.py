@@ -26,11 +26,10 @@ def sample_calibration():
     from pathlib import Path
 
     from identification import identify
-    from mhe.noise import process_noise
     from pendulum_rig import read_rig
 
     rig = read_rig(Path(__file__).resolve().parents[1] / "data" / "sample" / "rig.toml")
-    return process_noise(identify(rig), rig)
+    return identify(rig)
 
 
 @pytest.fixture(scope="session")

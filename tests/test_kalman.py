@@ -140,7 +140,7 @@ def test_rts_smoother_equals_the_textbook_smoother(linear_case):
     # smoothing only adds information: trace never above the filter's
     assert np.all(np.trace(sm.P, axis1=1, axis2=2) <= np.trace(PP, axis1=1, axis2=2) * (1 + 1e-12))
     # with Y the nis column is the normalised squared smoothed residual (NaN in the gap)
-    sm_y = rts_smoother(model, ekf(model, time_s, Y, x0=x0, P0=P0), Y)
+    sm_y = rts_smoother(model, ekf(model, time_s, Y, x0=x0, P0=P0), Y=Y)
     assert np.isnan(sm_y.nis[100:130]).all() and np.all(np.isfinite(sm_y.nis[:100]))
 
 

@@ -14,7 +14,7 @@ from identification import identify
 import mhe as mhe_pkg
 from mhe import (CSV_COLUMNS, OUTLIER_FALSE_ALARM, EstimationError, MHEOptions, MovingHorizonEstimator,
                  StateSpaceModel, corrupt_marker, estimate, estimator_model, linear_model, nis_outliers,
-                 outlier_threshold, process_noise, smooth, write_estimate)
+                 outlier_threshold, smooth, write_estimate)
 from mhe.window import WindowProblem
 from mhe.cli import main
 from pendulum_rig import DataError, SynthOptions, TrialSpec, paper_preset, read_rig, read_trial, simulate_rig
@@ -172,7 +172,7 @@ def rig_case(tmp_path_factory):
     out = tmp_path_factory.mktemp("mhe_rig")
     simulate_rig(paper_preset(), out, options=SynthOptions(trials=RIG_TRIALS, seed=3, formats=("c3d",)))
     rig = read_rig(out / "rig.toml")
-    cal = process_noise(identify(rig), rig)
+    cal = identify(rig)
     trial = read_trial(out / "coupled_holdout.c3d")
     truth = pd.read_csv(out / "truth" / "coupled_holdout_states.csv.gz")
     return out, rig, cal, trial, truth["theta_rad"].to_numpy()
@@ -506,7 +506,6 @@ def test_demo_without_a_usable_result_exits_3(rig_case, tmp_path, capsys, monkey
     # one method diverges: its file is not written (a stale one from an earlier run goes), the
     # others and the report are, and the demo exits 3 naming it
     monkeypatch.setattr(identification, "identify", lambda *a, **kw: cal)
-    monkeypatch.setattr("mhe.cli._with_process_noise", lambda c, r, say: c)
 
     def ukf(*a, **kw):
         raise RuntimeError("ukf: the estimate became non-finite at frame 9 (t = 0.09 s)")

@@ -17,7 +17,7 @@ from identification.result import Calibration, FitInfo
 from mhe import MismatchError, estimate, preflight
 from mhe.cli import main
 from mhe.monitor import MISMATCH_Z, InnovationMonitor
-from mhe.noise import process_noise
+from identification import process_noise
 from pendulum_rig import DataError, Geometry, read_rig, read_trial, simulate_rig, write_c3d
 from pendulum_rig.random_rig import random_rig
 

@@ -57,6 +57,15 @@ def test_the_from_python_snippet_runs_and_gives_the_commands_numbers(tmp_path, c
     cli = pd.read_csv(out)
     # written with 10 significant digits: the same estimate to 1e-9 rad
     np.testing.assert_allclose(cli["theta_rad"], res["theta_rad"], atol=1e-9, rtol=0)
+    # `pendulum-mhe identify` is the same call: the same parameters and process-noise level (the
+    # same deterministic solves in the same process; JSON keeps 17 digits, 1e-12 leaves rounding)
+    from identification import read_calibration
+
+    assert main(["identify", "data/sample/rig.toml", "--out", str(tmp_path / "cli.json"), "--quiet"]) == 0
+    by_cli = read_calibration(tmp_path / "cli.json")
+    for name, value in scope["cal"].parameters.to_dict().items():
+        assert abs(getattr(by_cli.parameters, name) - value) <= 1e-12 * max(1.0, abs(value)), name
+    np.testing.assert_allclose(by_cli.process_noise["q"], scope["cal"].process_noise["q"], rtol=1e-12)
 
 
 def test_estimate_takes_the_process_noise_from_the_rig_when_the_calibration_has_none(sample_calibration):

@@ -17,6 +17,11 @@ data from a well-identified model it drives ``q`` down to the floor of the
 search (``Q_BOUNDS``), which is what a perfect model deserves; on real data
 it settles where the model's mismatch is.
 
+:func:`identification.identify` runs it after the fit (``process_noise=True``,
+the default), so a calibration is ready for every estimator; a rig without a
+coupled trial gets none (``progress`` is told so), and :func:`mhe.estimate` then needs
+the level from another rig or ``q``.
+
 The EKF is used rather than the MHE because it costs about 40 us a frame, so
 the search over a few tens of candidate levels takes seconds, and because
 with the same noise levels both give nearly the same answer on clean data.
@@ -36,10 +41,12 @@ from pendulum_rig.kalman import ekf
 from pendulum_rig.marker_states import initial_prior
 from pendulum_rig.statespace import rig_model
 
-__all__ = ["process_noise", "likelihood", "Q_BOUNDS", "RULE"]
+__all__ = ["process_noise", "likelihood", "Q_BOUNDS", "RULE", "NO_COUPLED_TRIAL"]
 
 #: Search bounds of ``q_theta`` (rad s^-1.5) and ``q_r`` (m s^-1.5).
 Q_BOUNDS = ((1e-4, 3.0), (1e-6, 3e-2))
+#: The note of a calibration whose rig has no coupled trial to set the level from.
+NO_COUPLED_TRIAL = "no coupled trial: no process-noise level (estimate needs one from a rig with a coupled trial, or q)"
 #: The rule as written into calibration.json.
 RULE = "maximum EKF innovation likelihood on the coupled calibration trials"
 
