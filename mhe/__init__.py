@@ -38,8 +38,9 @@ from .estimator import (CONVERGED, DEFAULT_HORIZON, MAX_HORIZON, OUTLIER_FALSE_A
 from .kalman import FilterResult, ekf, joseph_update, rts_smoother, ukf
 from .monitor import GROSS_Z, MISMATCH_Z, InnovationMonitor, MismatchError
 from .noise import process_noise
+from .plots import plot_accuracy
 from .preflight import PreflightReport, preflight
-from .report import AccuracyReport, MethodAccuracy, accuracy_report, plot_accuracy
+from .report import AccuracyReport, MethodAccuracy, accuracy_report
 from .rig import initial_prior, lowpass_states, slider_states
 from .system import RIG_P_NAMES, StateSpaceModel, linear_model, rig_model
 from .window import LOSSES, SOLVERS, WindowOptions, WindowProblem

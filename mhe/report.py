@@ -5,8 +5,8 @@ angle of the marker on the rigid pendulum. The estimators see only the
 slider marker (the elastic appendage). :func:`accuracy_report` reduces each
 method's estimate to a few figures (:class:`MethodAccuracy`), one row per
 method, and a per-cycle table of the paper's Eq. (12) error;
-:func:`plot_accuracy` draws the paper's figures (Figs. 6a, 7a, 8: estimate
-over the measured angle; Fig. 9: error at each minimal amplitude).
+:func:`mhe.plots.plot_accuracy` draws the paper's figures (Figs. 6a, 7a, 8:
+estimate over the measured angle; Fig. 9: error at each minimal amplitude).
 
 Paper Eq. (12), section 4.3 "Accuracy of the Estimated Response"::
 
@@ -40,10 +40,11 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from scipy.signal import find_peaks, savgol_filter
 
-from pendulum_rig.atomic import save_png, write_text_atomic
+from pendulum_rig.atomic import write_text_atomic
 from pendulum_rig.errors import DataError
+
+from .reference_signal import ESTIMATE_KEYS, as_vector, check_inputs, dominant_period, find_extrema, reference_rate
 
 __all__ = [
     "ESTIMATE_KEYS",
@@ -52,11 +53,7 @@ __all__ = [
     "accuracy_report",
     "find_extrema",
     "dominant_period",
-    "plot_accuracy",
 ]
-
-#: The keys an estimate dict may hold (``theta_rad`` is required).
-ESTIMATE_KEYS = ("theta_rad", "theta_dot_rad_s", "theta_std_rad")
 
 #: Default extremum threshold: extrema with ``|reference| < 1 %`` of the
 #: largest ``|reference|`` are left out of Eq. (12).
@@ -263,185 +260,6 @@ def _fmt(x: float, digits: int = 4) -> str:
     return "-" if not math.isfinite(x) else f"{x:.{digits}g}"
 
 
-# --------------------------------------------------------------------- inputs
-
-
-def _vector(x, name: str, n: int | None) -> np.ndarray:
-    try:
-        v = np.asarray(x, dtype=float)
-    except (TypeError, ValueError):
-        raise DataError(None, name, "an array of numbers", f"{type(x).__name__}") from None
-    if v.ndim != 1:
-        raise DataError(None, name, "a 1-D array (time along axis 0)", f"shape {v.shape}")
-    if n is not None and v.size != n:
-        raise DataError(None, name, f"{n} samples (one per time_s)", f"{v.size}")
-    return v
-
-
-def _check_inputs(time_s, reference_theta_rad, estimates, gap_mask):
-    t = _vector(time_s, "time_s", None)
-    n = t.size
-    if n < 3:
-        raise DataError(None, "time_s", "at least 3 samples", f"{n}")
-    if not np.isfinite(t).all():
-        raise DataError(None, "time_s", "finite times", f"{int((~np.isfinite(t)).sum())} non-finite")
-    if not (np.diff(t) > 0).all():
-        k = int(np.flatnonzero(np.diff(t) <= 0)[0])
-        raise DataError(None, "time_s", "strictly increasing", f"sample {k + 1} at {t[k + 1]:g} s after {t[k]:g} s")
-    ref = _vector(reference_theta_rad, "reference_theta_rad", n)
-    if not np.isfinite(ref).any():
-        raise DataError(None, "reference_theta_rad", "at least one finite angle", "no finite sample")
-    if not isinstance(estimates, Mapping) or not estimates:
-        raise DataError(None, "estimates", "a non-empty dict: method name -> dict of arrays",
-                        "empty" if isinstance(estimates, Mapping) else type(estimates).__name__)
-    est = {}
-    for name, d in estimates.items():
-        if not isinstance(name, str) or not name:
-            raise DataError(None, "estimates", "method names that are non-empty strings", repr(name))
-        if not isinstance(d, Mapping):
-            raise DataError(None, f"estimates[{name!r}]", f"a dict with keys {', '.join(ESTIMATE_KEYS)}",
-                            type(d).__name__)
-        unknown = [k for k in d if k not in ESTIMATE_KEYS]
-        if unknown:
-            raise DataError(None, f"estimates[{name!r}]", f"only the keys {', '.join(ESTIMATE_KEYS)}",
-                            f"unknown key(s) {', '.join(map(repr, unknown))}")
-        if "theta_rad" not in d:
-            raise DataError(None, f"estimates[{name!r}]", "the key 'theta_rad'", f"keys {sorted(d)}")
-        arrays = {k: _vector(v, f"estimates[{name!r}][{k!r}]", n) for k, v in d.items() if v is not None}
-        std = arrays.get("theta_std_rad")
-        if std is not None and (std[np.isfinite(std)] < 0).any():
-            raise DataError(None, f"estimates[{name!r}]['theta_std_rad']", "standard deviations >= 0",
-                            "negative values")
-        est[name] = arrays
-    if gap_mask is None:
-        gap = np.zeros(n, dtype=bool)
-    else:
-        g = np.asarray(gap_mask)
-        if g.ndim != 1 or g.size != n:
-            raise DataError(None, "gap_mask", f"a 1-D bool array of {n} samples", f"shape {g.shape}")
-        if g.dtype != bool:
-            if not np.isin(g, (0, 1)).all():
-                raise DataError(None, "gap_mask", "bool values", f"dtype {g.dtype} with values other than 0/1")
-            g = g.astype(bool)
-        gap = g
-    return t, ref, est, gap
-
-
-# ------------------------------------------------------------------ signal
-
-
-def dominant_period(time_s: np.ndarray, y: np.ndarray, *, hysteresis: float | None = None) -> float:
-    """Dominant period of an oscillation from its crossings of its median (s).
-
-    A crossing counts only once the signal has gone from below
-    ``median - hysteresis`` to above ``median + hysteresis`` or back (a
-    Schmitt trigger), so that noise near the crossing does not add crossings.
-    The period is twice the median interval between successive crossings.
-
-    Parameters
-    ----------
-    time_s : ndarray, shape (T,)
-        Increasing times (s).
-    y : ndarray, shape (T,)
-        The signal; non-finite samples are skipped.
-    hysteresis : float, optional
-        Half-width of the dead band (units of `y`). Default: 1 % of the
-        largest ``|y - median|``.
-
-    Returns
-    -------
-    float
-        The period (s), ``nan`` with fewer than three crossings.
-    """
-    ok = np.isfinite(y)
-    t, v = time_s[ok], y[ok]
-    if v.size < 3:
-        return _NAN
-    v = v - np.median(v)
-    h = 0.01 * float(np.max(np.abs(v))) if hysteresis is None else float(hysteresis)
-    if h <= 0:
-        return _NAN
-    state = 0
-    crossings = []
-    for ti, vi in zip(t.tolist(), v.tolist()):
-        s = 1 if vi > h else (-1 if vi < -h else 0)
-        if s and s != state:
-            if state:
-                crossings.append(ti)
-            state = s
-    if len(crossings) < 3:
-        return _NAN
-    return 2.0 * float(np.median(np.diff(crossings)))
-
-
-def find_extrema(time_s: np.ndarray, y: np.ndarray, *, min_abs: float,
-                 period_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Discrete local extrema of a (noisy) oscillation: frames of the maxima and minima.
-
-    ``scipy.signal.find_peaks`` on ``+y`` and ``-y`` with a minimum distance
-    of half the dominant period (so noise cannot split one peak in two) and a
-    prominence of at least `min_abs`. An extremum is then kept only if
-    ``|y| >= min_abs`` (a relative error against a near-zero angle means
-    nothing) and its frame and both neighbours are finite (an extremum next to
-    a dropout of `y` may be an artefact of the dropout). No sub-sample
-    refinement: the frames are samples of `y`.
-
-    Parameters
-    ----------
-    time_s : ndarray, shape (T,)
-        Increasing times (s).
-    y : ndarray, shape (T,)
-        The signal; non-finite samples are bridged linearly for the search.
-    min_abs : float
-        Smallest ``|y|`` and prominence of an extremum (units of `y`).
-    period_s : float, optional
-        Dominant period (s); default :func:`dominant_period`. Without one
-        (``nan``) there is no minimum distance.
-
-    Returns
-    -------
-    imax, imin : ndarray of int
-        Frames of the maxima and of the minima, increasing.
-    """
-    ok = np.isfinite(y)
-    if ok.sum() < 3:
-        return np.array([], dtype=int), np.array([], dtype=int)
-    filled = y if ok.all() else np.interp(time_s, time_s[ok], y[ok])
-    if period_s is None:
-        period_s = dominant_period(time_s, y)
-    dt = float(np.median(np.diff(time_s)))
-    distance = max(1, int(0.5 * period_s / dt)) if np.isfinite(period_s) else 1
-    prominence = min_abs if min_abs > 0 else None
-    near_ok = ok & np.r_[True, ok[:-1]] & np.r_[ok[1:], True]
-    out = []
-    for sign in (1.0, -1.0):
-        idx, _ = find_peaks(sign * filled, distance=distance, prominence=prominence)
-        idx = idx[near_ok[idx] & (np.abs(filled[idx]) >= min_abs)]
-        out.append(idx.astype(int))
-    return out[0], out[1]
-
-
-def _reference_rate(t: np.ndarray, ref: np.ndarray, period_s: float) -> np.ndarray:
-    """Rate of the reference: cubic Savitzky-Golay derivative over ~1/20 period (NaN near gaps)."""
-    ok = np.isfinite(ref)
-    filled = ref if ok.all() else np.interp(t, t[ok], ref[ok])
-    dt = np.diff(t)
-    h = float(np.median(dt))
-    window_s = period_s / 20.0 if np.isfinite(period_s) else 0.05
-    win = max(5, int(round(window_s / h)) | 1)
-    uniform = np.max(np.abs(dt - h)) <= 1e-3 * h
-    if uniform and win < t.size:
-        rate = savgol_filter(filled, win, 3, deriv=1, delta=h, mode="interp")
-        half = win // 2
-    else:
-        rate = np.gradient(filled, t)
-        half = 1
-    if not ok.all():  # interpolated samples, and those whose window reaches them, carry no rate
-        bad = np.convolve(~ok, np.ones(2 * half + 1), mode="same") > 0
-        rate = np.where(bad, np.nan, rate)
-    return rate
-
-
 def _rmse(e: np.ndarray) -> float:
     return float(np.sqrt(np.mean(e * e))) if e.size else _NAN
 
@@ -524,7 +342,7 @@ def accuracy_report(time_s, reference_theta_rad, estimates: Mapping[str, Mapping
     period), with ``theta_e`` the estimate at the reference's extremum frame;
     the per-cycle table also gives the amplitude-to-amplitude variant.
     """
-    t, ref, est, gap = _check_inputs(time_s, reference_theta_rad, estimates, gap_mask)
+    t, ref, est, gap = check_inputs(time_s, reference_theta_rad, estimates, gap_mask)
     n = t.size
     skip_s = float(skip_s)
     if not (math.isfinite(skip_s) and skip_s >= 0):
@@ -549,10 +367,10 @@ def accuracy_report(time_s, reference_theta_rad, estimates: Mapping[str, Mapping
     ref_use = np.where(use, ref, np.nan)
     period = dominant_period(t, ref_use)
     if reference_theta_dot_rad_s is None:
-        ref_rate = _reference_rate(t, ref, period)
+        ref_rate = reference_rate(t, ref, period)
         rate_source = "computed (cubic Savitzky-Golay derivative of the reference angle)"
     else:
-        ref_rate = _vector(reference_theta_dot_rad_s, "reference_theta_dot_rad_s", n)
+        ref_rate = as_vector(reference_theta_dot_rad_s, "reference_theta_dot_rad_s", n)
         rate_source = "given"
 
     amax = float(np.nanmax(np.abs(ref_use)))
@@ -628,142 +446,3 @@ def accuracy_report(time_s, reference_theta_rad, estimates: Mapping[str, Mapping
     return AccuracyReport(methods=tuple(methods), reference=str(reference), per_cycle=per_cycle, skip_s=skip_s,
                           n_frames=n, reference_rate=rate_source, extremum_threshold_deg=threshold * deg,
                           period_s=period)
-
-
-# ------------------------------------------------------------------- plots
-
-
-def _figure(nrows: int, height: float = 2.6):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(10, height * nrows + 0.8))
-    FigureCanvasAgg(fig)
-    axes = fig.subplots(nrows, 1, squeeze=False)[:, 0]
-    return fig, axes
-
-
-def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
-    """Half-open index ranges [a, b) where `mask` is true."""
-    m = np.r_[False, mask.astype(bool), False]
-    d = np.diff(m.astype(int))
-    return list(zip(np.flatnonzero(d == 1).tolist(), np.flatnonzero(d == -1).tolist()))
-
-
-def _shade(ax, t: np.ndarray, gap: np.ndarray, skip_end: float | None, *, label: bool) -> None:
-    dt = float(np.median(np.diff(t)))
-    for k, (a, b) in enumerate(_runs(gap)):
-        ax.axvspan(t[a] - dt / 2, t[b - 1] + dt / 2, color="tab:red", alpha=0.12, lw=0,
-                   label="slider marker missing" if (label and k == 0) else None)
-    if skip_end is not None:
-        ax.axvspan(t[0], skip_end, color="0.6", alpha=0.2, lw=0, label="skipped" if label else None)
-
-
-def plot_accuracy(time_s, reference_theta_rad, estimates: Mapping[str, Mapping], report: AccuracyReport,
-                  folder: str | Path, *, gap_mask=None) -> list[Path]:
-    """The paper's accuracy figures, as PNG files written atomically.
-
-    Parameters
-    ----------
-    time_s, reference_theta_rad, estimates, gap_mask
-        As given to :func:`accuracy_report` (same shapes and units).
-    report : AccuracyReport
-        The report of those inputs (its methods must be the keys of
-        `estimates`); gives the per-cycle errors and the skipped transient.
-    folder : str or Path
-        Output folder; created if missing.
-
-    Returns
-    -------
-    list of Path
-        ``estimate_over_reference.png`` (paper Figs. 6a, 7a, 8: each estimate
-        over the reference, whole record and a zoom of three dominant periods
-        around the longest dropout, or at the start), ``error.png``
-        (``estimate - reference`` per method, with ``+-2 theta_std`` when
-        given) and ``error_per_cycle.png`` (paper Fig. 9: Eq. 12 at each
-        minimal and maximal amplitude vs cycle number). Dropout gaps are
-        shaded red, a skipped transient grey. Angles in degrees.
-    """
-    t, ref, est, gap = _check_inputs(time_s, reference_theta_rad, estimates, gap_mask)
-    names = [m.method for m in report.methods]
-    if names != list(est):
-        raise DataError(None, "report", f"the report of these estimates ({list(est)})", f"methods {names}")
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    deg = math.degrees(1.0)
-    skip_end = t[0] + report.skip_s if report.skip_s > 0 else None
-    colors = [f"C{k + 1}" for k in range(len(est))]
-    out = []
-
-    # estimate over reference: whole record and a zoom
-    fig, (ax_all, ax_zoom) = _figure(2)
-    period = report.period_s if math.isfinite(report.period_s) else 0.1 * (t[-1] - t[0])
-    runs = _runs(gap)
-    if runs:
-        a, b = max(runs, key=lambda r: r[1] - r[0])
-        centre = 0.5 * (t[a] + t[b - 1])
-    else:
-        centre = (skip_end if skip_end is not None else t[0]) + 1.5 * period
-    lo = max(t[0], centre - 1.5 * period)
-    hi = min(t[-1], lo + 3.0 * period)
-    lo = max(t[0], hi - 3.0 * period)
-    for ax in (ax_all, ax_zoom):
-        ax.plot(t, ref * deg, color="k", lw=1.6, label=report.reference)
-        for (name, arrays), c in zip(est.items(), colors):
-            ax.plot(t, arrays["theta_rad"] * deg, color=c, lw=0.9, label=name)
-        ax.set_ylabel("theta [deg]")
-        ax.set_xlabel("time [s]")
-        ax.grid(alpha=0.3)
-    _shade(ax_all, t, gap, skip_end, label=True)
-    _shade(ax_zoom, t, gap, skip_end, label=False)
-    ax_all.axvspan(lo, hi, color="tab:blue", alpha=0.06, lw=0, label="zoom")
-    ax_all.set_title(f"pendulum angle: estimates over the {report.reference}")
-    ax_all.legend(loc="upper right", fontsize=8, ncol=2)
-    ax_zoom.set_xlim(lo, hi)
-    sel = (t >= lo) & (t <= hi)
-    vals = [ref[sel]] + [a["theta_rad"][sel] for a in est.values()]
-    vals = np.concatenate(vals) * deg
-    vals = vals[np.isfinite(vals)]
-    if vals.size:
-        pad = 0.05 * (vals.max() - vals.min() + 1e-12)
-        ax_zoom.set_ylim(vals.min() - pad, vals.max() + pad)
-    ax_zoom.set_title("zoom")
-    out.append(save_png(fig, folder / "estimate_over_reference.png"))
-
-    # error vs time per method
-    fig, axes = _figure(len(est), height=2.0)
-    for ax, (name, arrays), c, m in zip(axes, est.items(), colors, report.methods):
-        e = (arrays["theta_rad"] - ref) * deg
-        std = arrays.get("theta_std_rad")
-        if std is not None:
-            ax.fill_between(t, -2 * std * deg, 2 * std * deg, color=c, alpha=0.2, lw=0, label="+-2 std")
-        ax.plot(t, e, color=c, lw=0.8, label=f"{name}: RMSE {_fmt(m.rmse_deg, 3)} deg")
-        ax.axhline(0.0, color="k", lw=0.5)
-        _shade(ax, t, gap, skip_end, label=True)
-        ax.set_ylabel("error [deg]")
-        ax.grid(alpha=0.3)
-        ax.legend(loc="upper right", fontsize=8)
-    axes[0].set_title(f"estimate - {report.reference}")
-    axes[-1].set_xlabel("time [s]")
-    out.append(save_png(fig, folder / "error.png"))
-
-    # Eq. 12 per cycle, minimal and maximal amplitudes
-    fig, axes = _figure(2, height=2.4)
-    pc = report.per_cycle
-    for ax, kind, what in zip(axes, ("min", "max"), ("minimal", "maximal")):
-        for name, c in zip(est, colors):
-            rows = pc[(pc["method"] == name) & (pc["kind"] == kind)] if len(pc) else pc
-            ax.plot(rows["cycle"], rows["eq12_pct"], "o-", color=c, ms=3, lw=0.8, label=name)
-        ax.set_ylabel("Eq. 12 error [%]")
-        ax.set_title(f"relative error at each {what} amplitude (|ref| >= {report.extremum_threshold_deg:.2g} deg)")
-        ax.grid(alpha=0.3, which="both")
-        ax.legend(loc="upper left", fontsize=8, ncol=2)
-        # methods differ by orders of magnitude (naive ~20 %, MHE ~0.01 %): a log axis shows them all
-        vals = pd.to_numeric(pc["eq12_pct"], errors="coerce") if len(pc) else pd.Series(dtype=float)
-        if (vals > 0).any():
-            ax.set_yscale("log")
-        else:
-            ax.set_ylim(bottom=0)
-    axes[-1].set_xlabel("cycle")
-    out.append(save_png(fig, folder / "error_per_cycle.png"))
-    return out

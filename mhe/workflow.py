@@ -120,7 +120,8 @@ def report_accuracy(trial: Trial, calibration, results: dict, *, rig: Rig | None
         ``.to_frame()``.
     """
     from .estimate import reference_angle, slider_marker_name
-    from .report import accuracy_report, plot_accuracy
+    from .plots import plot_accuracy
+    from .report import accuracy_report
 
     ref = reference_angle(trial, calibration, rig)
     if ref is None:

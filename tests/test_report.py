@@ -24,8 +24,8 @@ from mhe.report import (
     accuracy_report,
     dominant_period,
     find_extrema,
-    plot_accuracy,
 )
+from mhe.plots import plot_accuracy
 
 FS = 100.0
 F0 = 0.763
