@@ -6,6 +6,9 @@
 * Backbone curves of free decays (paper Eqs. 1-2, Feldman's FREEVIB):
   :func:`peak_backbone`, :func:`hilbert_backbone` and their fits.
 * The geometric calibration from the markers: :func:`calibrate_geometry`.
+* A :class:`Calibration`'s typed parts: :class:`FitInfo`, :class:`EncoderAlignment`
+  (the reference channel against the markers), :class:`ProcessNoise` (the
+  estimators' process-noise level, chosen by :func:`mhe.process_noise`).
 """
 
 from .backbone import (
@@ -21,8 +24,9 @@ from .backbone import (
     three_period_frequency,
 )
 from .classical import classical_calibration
-from .geometric import GeometricCalibration, calibrate_geometry, measured_states, slider_angle
+from .geometric import EncoderAlignment, GeometricCalibration, calibrate_geometry, measured_states, slider_angle
 from .identify import METHODS, build_problem, identify, parameter_spec
+from .noise_level import ProcessNoise
 from .result import Calibration, FitInfo, compare_calibrations, read_calibration
 from pendulum_rig.errors import FitError, SolverError
 
@@ -30,7 +34,7 @@ from .shooting import ParameterSpec, ShootingOptions, ShootingProblem, TrialData
 
 __all__ = [
     "identify", "METHODS", "build_problem", "parameter_spec",
-    "Calibration", "FitInfo", "read_calibration", "compare_calibrations",
+    "Calibration", "FitInfo", "ProcessNoise", "EncoderAlignment", "read_calibration", "compare_calibrations",
     "ShootingOptions", "ShootingProblem", "ParameterSpec", "TrialData", "SolverError", "FitError",
     "classical_calibration", "GeometricCalibration", "calibrate_geometry", "measured_states", "slider_angle",
     "Backbone", "peak_backbone", "hilbert_backbone", "three_period_frequency", "fit_softening",

@@ -321,7 +321,6 @@ def classical_calibration(rig: Rig, *, geometric: GeometricCalibration | None = 
         "slider": [{"trial": d.name, "Omega_r": d.omega_r, "zeta_r": d.zeta1, "mu": d.mu, "extrema": d.extrema,
                     "method": d.method} for d in dec.slider],
     }
-    encoder = None if geo.encoder is None else geo.encoder.to_dict()
     used = [e for e in rig.trials if e.kind in ("locked", "slider")]
     fit = FitInfo(status="backbone fits done", success=True, iterations=0, wall_s=time.perf_counter() - t0,
                   trials=tuple(str(e.file) for e in used), details=details)
@@ -330,7 +329,7 @@ def classical_calibration(rig: Rig, *, geometric: GeometricCalibration | None = 
                        method="classical", parameters=params, std=std, derived=derived,
                        derived_std={k: derived_std[k] for k in DERIVED_NAMES}, geometry=geo.geometry,
                        marker_sigma_mm=geo.marker_sigma_mm, fit=fit, g=g, rods=geo.rods, status_of=status,
-                       warnings=tuple(warnings), encoder=encoder, model={})
+                       warnings=tuple(warnings), encoder=geo.encoder)
 
 
 def plot_decays(dec: DecayAnalysis, folder: str | Path) -> list[Path]:

@@ -24,6 +24,7 @@ their rates) which initialise the shooting nodes of the joint fit.
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -54,9 +55,16 @@ class EncoderAlignment:
     offset_rad : float
         The reference's reading at the downward vertical, rad.
     rms_rad : float
-        RMS of the reference against the aligned marker angle, rad.
+        RMS of the reference against the aligned marker angle, rad (nan or
+        None: not known).
     channel, unit : str
         The reference channel's name and unit in the rig manifest.
+
+    Raises
+    ------
+    DataError
+        A sign other than the integer 1 or -1, an offset that is not a finite
+        number, a channel or unit that is not a string.
     """
 
     sign: int
@@ -64,6 +72,17 @@ class EncoderAlignment:
     rms_rad: float
     channel: str = ""
     unit: str = "rad"
+
+    def __post_init__(self) -> None:
+        # type(...) is int: a bool is an int, and True == 1
+        if type(self.sign) is not int or self.sign not in (1, -1):
+            raise DataError(None, "encoder.sign", "1 or -1", repr(self.sign))
+        off = self.offset_rad
+        if not (isinstance(off, numbers.Real) and not isinstance(off, bool) and math.isfinite(off)):
+            raise DataError(None, "encoder.offset_rad", "a finite number (rad)", repr(off))
+        for name in ("channel", "unit"):
+            if not isinstance(getattr(self, name), str):
+                raise DataError(None, f"encoder.{name}", "a string", repr(getattr(self, name)))
 
     def to_dict(self) -> dict:
         return {"sign": self.sign, "offset_rad": self.offset_rad, "rms_rad": self.rms_rad,

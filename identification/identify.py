@@ -21,7 +21,7 @@ from pendulum_rig.errors import SolverError
 from pendulum_rig.manifest import Known
 
 from .classical import classical_calibration
-from .geometric import GeometricCalibration, calibrate_geometry, measured_states
+from .geometric import EncoderAlignment, GeometricCalibration, calibrate_geometry, measured_states
 from .result import DERIVED_NAMES, Calibration, FitInfo
 from .shooting import ParameterSpec, ShootingOptions, ShootingProblem, ShootingSolution, TrialData
 
@@ -295,18 +295,17 @@ def _calibration_from_solution(rig: Rig, sol: ShootingSolution, problem: Shootin
             extra[len(PARAMETER_NAMES):] = share * np.asarray(sol.geometry_bias)
         C = sol.cov_model + np.diag(extra**2)
         covariance = {"names": list(PARAMETER_NAMES + GEOMETRY_NAMES), "matrix": (0.5 * (C + C.T)).tolist()}
-    model = {"normal_force": problem.options.model.normal_force, "smoothing": problem.options.model.smoothing,
-             "eps": sol.eps, "substeps": problem.substeps}
+    model = dataclasses.replace(problem.options.model, eps=sol.eps)   # the smoothing the fit ended at
     return Calibration(rig=rig.name,
                        markers={"pendulum": rig.pendulum_marker, "slider": rig.slider_marker},
                        method="shooting", parameters=p, std=std, derived=derived,
                        derived_std=derived_std, geometry=sol.geometry or geo.geometry, marker_sigma_mm=sol.sigma_mm,
                        fit=fit, g=spec.g if spec.g is not None else p.g_implied, rods=sol.rods, correlation=corr,
                        status_of=status_of, warnings=tuple(warnings), encoder=encoder, model=model,
-                       covariance=covariance, trial_states=sol.states)
+                       substeps=problem.substeps, covariance=covariance, trial_states=sol.states)
 
 
-def _encoder_from_fit(rig: Rig, sol: ShootingSolution, geo: GeometricCalibration) -> dict | None:
+def _encoder_from_fit(rig: Rig, sol: ShootingSolution, geo: GeometricCalibration) -> EncoderAlignment | None:
     """The reference channel's zero offset against the joint fit's angles.
 
     The geometric calibration aligns the reference with each frame's marker
@@ -327,11 +326,11 @@ def _encoder_from_fit(rig: Rig, sol: ShootingSolution, geo: GeometricCalibration
         ref = np.interp(entry.trial.time_s, t_ref, theta_ref)
         diffs.append(ref - states[:, 0])
     if not diffs:
-        return geo.encoder.to_dict()
+        return geo.encoder
     d = np.concatenate(diffs)
     d = d[np.isfinite(d)]
     offset = float(np.mean(d))
-    return {**geo.encoder.to_dict(), "offset_rad": offset, "rms_rad": float(np.sqrt(np.mean((d - offset) ** 2)))}
+    return dataclasses.replace(geo.encoder, offset_rad=offset, rms_rad=float(np.sqrt(np.mean((d - offset) ** 2))))
 
 
 def identify(rig: Rig, *, method: str = "shooting", options: ShootingOptions = ShootingOptions(),

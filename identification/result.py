@@ -16,11 +16,15 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from pendulum_rig import PARAMETER_NAMES, DataError, Geometry, NondimensionalParameters, RodGeometry
+from pendulum_rig import PARAMETER_NAMES, DataError, Geometry, ModelOptions, NondimensionalParameters, RodGeometry
 from pendulum_rig.atomic import write_text_atomic
 from pendulum_rig.params import check_parameter_value
 
-__all__ = ["FitInfo", "Calibration", "read_calibration", "compare_calibrations", "DERIVED_NAMES"]
+from .geometric import EncoderAlignment
+from .noise_level import ProcessNoise
+
+__all__ = ["FitInfo", "Calibration", "ProcessNoise", "EncoderAlignment", "read_calibration", "compare_calibrations",
+           "DERIVED_NAMES"]
 
 DERIVED_NAMES = ("zeta_theta", "zeta_q", "omega_q_over_omega_theta", "Omega_r")
 
@@ -70,6 +74,17 @@ def _clean(v):
     return v
 
 
+# (field, allowed types, what was expected): checked when a Calibration is made
+_TYPED_FIELDS = (
+    ("parameters", NondimensionalParameters, "a pendulum_rig.NondimensionalParameters"),
+    ("geometry", Geometry, "a pendulum_rig.Geometry"),
+    ("fit", FitInfo, "an identification.FitInfo"),
+    ("encoder", (EncoderAlignment, type(None)), "an identification.EncoderAlignment or None (no reference channel)"),
+    ("model", (ModelOptions, type(None)), "a pendulum_rig.ModelOptions or None (no smoothed model)"),
+    ("process_noise", (ProcessNoise, type(None)), "an identification.ProcessNoise or None (not chosen yet)"),
+)
+
+
 @dataclass(frozen=True)
 class Calibration:
     """Identified parameters of a rig, with their uncertainty.
@@ -98,20 +113,26 @@ class Calibration:
     status_of : dict of str to str
         Per parameter: "free", "fixed", "prior", "at lower bound", "at upper bound", "derived".
     warnings : tuple of str
-    encoder : dict or None
-        The reference channel's alignment (:class:`identification.geometric.EncoderAlignment`):
-        ``{"sign": s, "offset_rad": c, "rms_rad": ..., "channel": ..., "unit": ...}``,
-        ``reference = s * theta_lab + c``. The geometry is already in the
-        reference's sign, so estimates add ``c`` (:attr:`theta_offset_rad`).
-    model : dict
-        The smoothed model the estimators run: friction form, smoothing,
-        ``eps`` and RK4 sub-steps.
+    encoder : EncoderAlignment or None
+        The reference channel's alignment (sign ``s``, ``offset_rad`` ``c``,
+        ``rms_rad``, ``channel``, ``unit``): ``reference = s * theta_lab + c``.
+        The geometry is already in the reference's sign, so estimates add
+        ``c`` (:attr:`theta_offset_rad`). None without a reference channel.
+    model : ModelOptions or None
+        The smoothed model of the fit, which the estimators run: friction
+        form, smoothing and the final ``eps``. None when the method fits no
+        smoothed model (classical, written ``"model": {}``): the estimators
+        then use ``ModelOptions()``.
+    substeps : int or None
+        RK4 sub-steps per sample of the fit's model (``model.substeps`` in
+        ``calibration.json``); None when not recorded. The estimators choose
+        their own (:func:`mhe.rig_model`).
     markers : dict
         ``{"pendulum": name, "slider": name}`` as in the rig manifest.
-    process_noise : dict
-        ``{"q": [q_theta, q_r], "rule": "..."}``: the process-noise spectral
-        density for estimation (rad s^-1.5, m s^-1.5), filled by
-        :func:`mhe.noise.process_noise` after the fit; empty until then.
+    process_noise : ProcessNoise or None
+        The process-noise spectral density for estimation (``q`` in rad
+        s^-1.5 and m s^-1.5, and its rule), filled by
+        :func:`mhe.noise.process_noise` after the fit; None until then.
     covariance : dict
         ``{"names": [...], "matrix": [[...]]}``: the joint covariance of the
         nine parameters and the swing-plane geometry (:data:`PARAMETER_NAMES`
@@ -121,6 +142,13 @@ class Calibration:
         not computed.
     trial_states : dict of str to ndarray (N, n_states)
         Fitted states per calibration trial (shooting only; not written to JSON).
+
+    Raises
+    ------
+    DataError
+        A typed field given a value of another type (``parameters``,
+        ``geometry``, ``fit``, ``encoder``, ``model``, ``substeps``,
+        ``process_noise``), naming the field.
     """
 
     rig: str
@@ -137,17 +165,27 @@ class Calibration:
     correlation: dict = field(default_factory=dict)
     status_of: dict = field(default_factory=dict)
     warnings: tuple = ()
-    encoder: dict | None = None
-    model: dict = field(default_factory=dict)
+    encoder: EncoderAlignment | None = None
+    model: ModelOptions | None = None
     markers: dict = field(default_factory=dict)
-    process_noise: dict = field(default_factory=dict)
+    process_noise: ProcessNoise | None = None
     covariance: dict = field(default_factory=dict)
     trial_states: dict = field(default_factory=dict, repr=False, compare=False)
+    substeps: int | None = None
+
+    def __post_init__(self) -> None:
+        for name, types, words in _TYPED_FIELDS:
+            value = getattr(self, name)
+            if not isinstance(value, types):
+                raise DataError(None, name, words, f"{value!r} ({type(value).__name__})")
+        # type(...) is int: True == 1
+        if self.substeps is not None and (type(self.substeps) is not int or self.substeps < 1):
+            raise DataError(None, "substeps", "None or a positive integer of RK4 sub-steps", repr(self.substeps))
 
     @property
     def theta_offset_rad(self) -> float:
         """Added to the model's theta in every output: the reference's zero offset (0 without one)."""
-        return float(self.encoder["offset_rad"]) if self.encoder else 0.0
+        return float(self.encoder.offset_rad) if self.encoder is not None else 0.0
 
     def theta_convention(self) -> dict:
         """How theta is defined in this calibration's outputs (written to ``calibration.json``)."""
@@ -170,8 +208,8 @@ class Calibration:
                          "slider_out_of_plane_mm": g.slider_out_of_plane_mm},
             "rods": {k: r.to_dict() for k, r in self.rods.items()},
             "noise": {"marker_sigma_mm": self.marker_sigma_mm,
-                      **({"process_q": list(self.process_noise["q"]),
-                          "process_q_rule": self.process_noise.get("rule", "")} if self.process_noise else {})},
+                      **({"process_q": list(self.process_noise.q), "process_q_rule": self.process_noise.rule}
+                         if self.process_noise is not None else {})},
             "markers": self.markers,
             "g": self.g,
             "fit": {"status": self.fit.status, "success": self.fit.success, "iterations": self.fit.iterations,
@@ -180,11 +218,17 @@ class Calibration:
             "parameter_status": self.status_of,
             "correlation": self.correlation,
             "warnings": list(self.warnings),
-            "encoder": self.encoder,
+            "encoder": None if self.encoder is None else self.encoder.to_dict(),
             "theta_convention": self.theta_convention(),
             "covariance": self.covariance,
-            "model": self.model,
+            "model": self._model_table(),
         })
+
+    def _model_table(self) -> dict:
+        """``calibration.json``'s ``model``: the model's options (none: ``{}``) and the fit's RK4 sub-steps."""
+        m = self.model
+        table = {} if m is None else {"normal_force": m.normal_force, "smoothing": m.smoothing, "eps": m.eps}
+        return table if self.substeps is None else {**table, "substeps": self.substeps}
 
     def write_json(self, path: str | Path) -> Path:
         """Write ``calibration.json`` atomically (temp file, then rename)."""
@@ -201,7 +245,7 @@ class Calibration:
         return pd.DataFrame(rows).set_index("name")
 
 
-def theta_convention(geometry: Geometry, encoder: dict | None) -> dict:
+def theta_convention(geometry: Geometry, encoder: EncoderAlignment | None) -> dict:
     """Theta's zero and sign in words and as a lab vector.
 
     The model's theta is 0 at the downward vertical and positive for a
@@ -216,11 +260,11 @@ def theta_convention(geometry: Geometry, encoder: dict | None) -> dict:
     out = {"zero": "downward vertical", "positive": "right-hand rotation about axis_lab (toward plane_u)",
            "axis_lab": [float(a) for a in axis], "plane_u": [float(a) for a in u], "offset_rad": 0.0,
            "convention": "lab: plane_u has a positive lab-X component (+Y when the plane is the Y-Z plane)"}
-    if encoder:
-        off = float(encoder["offset_rad"])
+    if encoder is not None:
+        off = float(encoder.offset_rad)
         out.update(offset_rad=off, zero=f"the reference's zero (the downward vertical reads {off:.6g} rad)",
-                   convention=f"the reference channel {encoder.get('channel', '')!r}: theta = theta_model + offset_rad, "
-                              f"sign {int(encoder['sign']):+d} against the lab convention")
+                   convention=f"the reference channel {encoder.channel!r}: theta = theta_model + offset_rad, "
+                              f"sign {int(encoder.sign):+d} against the lab convention")
     return out
 
 
@@ -268,13 +312,7 @@ def read_calibration(path: str | Path) -> Calibration:
         rods[name] = RodGeometry(origin_mm=v.vector(rod.get("origin_mm"), f"rods.{name}.origin_mm"),
                                  yaw_rad=v.number(rod.get("yaw_rad"), f"rods.{name}.yaw_rad", -100.0, 100.0,
                                                   "an azimuth in rad"))
-    encoder = d.get("encoder")
-    if encoder is not None:
-        # type(...) is int: JSON true is an int in Python, and true == 1
-        if (not isinstance(encoder, dict) or type(encoder.get("sign")) is not int or encoder["sign"] not in (1, -1)
-                or not _is_number(encoder.get("offset_rad")) or not math.isfinite(encoder["offset_rad"])):
-            raise DataError(path, "encoder", "null or {sign: 1 | -1, offset_rad: a finite number, ...}",
-                            repr(encoder))
+    encoder = v.encoder(d.get("encoder"))
     std_table = v.table(d.get("std") or {}, "std")
     std = {k: v.optional_number(std_table.get(k), f"std.{k}") for k in PARAMETER_NAMES}
     derived_std = {k: v.optional_number(x, f"derived_std.{k}")
@@ -301,7 +339,7 @@ def read_calibration(path: str | Path) -> Calibration:
                     cost=nan if cost is None else cost, details=v.table(fit.get("details", {}), "fit.details")),
         g=g, rods=rods, correlation=v.table(d.get("correlation") or {}, "correlation"),
         status_of=v.table(d.get("parameter_status") or {}, "parameter_status"), warnings=tuple(warnings),
-        encoder=encoder, model=v.model(v.table(d.get("model") or {}, "model")),
+        encoder=encoder, **v.model(v.table(d.get("model") or {}, "model")),
         markers=v.markers(v.table(d.get("markers") or {}, "markers")),
         process_noise=_process_noise(path, noise),
         covariance=_covariance(path, d.get("covariance") or {}),
@@ -385,18 +423,41 @@ class _Validator:
             raise DataError(self.path, f"geometry.{exc.field}", exc.expected, exc.found) from None
 
     def model(self, table: dict) -> dict:
+        """``{"model": ModelOptions or None, "substeps": int or None}`` from the ``model`` table.
+
+        None when the table names none of the options (the classical
+        method's ``{}``); an option left out takes ``ModelOptions``' default.
+        """
         choices = {"normal_force": ("physical", "paper"), "smoothing": ("tanh", "sqrt")}
         for key, allowed in choices.items():
             if key in table and table[key] not in allowed:
                 raise DataError(self.path, f"model.{key}", " | ".join(allowed), repr(table[key]))
         if "eps" in table:
             self.number(table["eps"], "model.eps", 0.0, 1.0, "a friction smoothing width in (0, 1)")
+        substeps = table.get("substeps")
         if "substeps" in table:
-            n = table["substeps"]
-            if type(n) is not int or not 1 <= n <= 1000:
+            if type(substeps) is not int or not 1 <= substeps <= 1000:
                 raise DataError(self.path, "model.substeps", "an integer number of RK4 sub-steps in [1, 1000]",
-                                repr(n))
-        return table
+                                repr(substeps))
+        options = {k: table[k] for k in ("normal_force", "smoothing", "eps") if k in table}
+        return {"model": ModelOptions(**options) if options else None, "substeps": substeps}
+
+    def encoder(self, x) -> EncoderAlignment | None:
+        """The ``encoder`` table (null: no reference channel); ``rms_rad``, ``channel``, ``unit`` may be left out."""
+        if x is None:
+            return None
+        words = "null or {sign: 1 | -1, offset_rad: a finite number, ...}"
+        # type(...) is int: JSON true is an int in Python, and true == 1
+        if (not isinstance(x, dict) or type(x.get("sign")) is not int or x["sign"] not in (1, -1)
+                or not _is_number(x.get("offset_rad")) or not math.isfinite(x["offset_rad"])):
+            raise DataError(self.path, "encoder", words, repr(x))
+        rms = self.optional_number(x.get("rms_rad"), "encoder.rms_rad")
+        for key in ("channel", "unit"):
+            if key in x and not isinstance(x[key], str):
+                raise DataError(self.path, f"encoder.{key}", "a string", repr(x[key]))
+        return EncoderAlignment(sign=x["sign"], offset_rad=x["offset_rad"],
+                                rms_rad=float("nan") if rms is None else x["rms_rad"],
+                                channel=x.get("channel", ""), unit=x.get("unit", "rad"))
 
     def markers(self, table: dict) -> dict:
         for key, name in table.items():
@@ -423,14 +484,14 @@ def _covariance(path: Path, cov: dict) -> dict:
     return {"names": [str(x) for x in names], "matrix": m.tolist()}
 
 
-def _process_noise(path: Path, noise: dict) -> dict:
+def _process_noise(path: Path, noise: dict) -> ProcessNoise | None:
     q = noise.get("process_q")
     if q is None:
-        return {}
+        return None
     if (not isinstance(q, list) or len(q) != 2
             or not all(_is_number(v) and math.isfinite(v) and 0 < v < 1e3 for v in q)):
         raise DataError(path, "noise.process_q", "two positive numbers below 1e3 [q_theta, q_r]", repr(q))
-    return {"q": [float(v) for v in q], "rule": str(noise.get("process_q_rule", ""))}
+    return ProcessNoise(q=tuple(float(v) for v in q), rule=str(noise.get("process_q_rule", "")))
 
 
 def compare_calibrations(a: Calibration, b: Calibration) -> pd.DataFrame:

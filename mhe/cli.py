@@ -274,7 +274,8 @@ def _demo(args, rig, trial, variants, t_all, say) -> int:
     cal.write_json(out / "calibration.json")
     t_identify = time.perf_counter() - t0
     say(cal.to_frame().to_string(float_format=lambda v: f"{v:.6g}"))
-    say(f"   identified in {t_identify:.1f} s; process noise q = {cal.process_noise.get('q')}")
+    q_level = None if cal.process_noise is None else list(cal.process_noise.q)   # printed as a list
+    say(f"   identified in {t_identify:.1f} s; process noise q = {q_level}")
     (out / "estimates").mkdir(parents=True, exist_ok=True)
     say(f"2/3 estimate theta on {trial.source} ({trial.duration_s:.0f} s at {trial.rate_hz:g} Hz) by every method")
     results = {}

@@ -74,8 +74,8 @@ def slider_marker_name(trial: Trial, calibration, rig: Rig | None = None, marker
 def _process_q(calibration, q):
     if q is not None:
         return np.asarray(q, dtype=float)
-    if calibration.process_noise:
-        return np.asarray(calibration.process_noise["q"], dtype=float)
+    if calibration.process_noise is not None:
+        return np.asarray(calibration.process_noise.q, dtype=float)
     raise DataError(None, "calibration noise.process_q",
                     "a process-noise level (written by `pendulum-mhe identify`; or pass q=/--rig)", "missing")
 
@@ -166,7 +166,7 @@ def estimate(trial: Trial, calibration, *, method: str = "mhe", rig: Rig | None 
         Y_all = np.where(absurd[:, None], np.nan, Y_all)
         trial = dataclasses.replace(trial, markers={**trial.markers, name: Y_all})
     pre = preflight(trial, calibration, marker=name) if check else None
-    if (method not in ("geometric", "naive", "lowpass") and not calibration.process_noise and q is None
+    if (method not in ("geometric", "naive", "lowpass") and calibration.process_noise is None and q is None
             and model is None and estimator is None and rig is not None and rig.trials_of_kind("coupled")):
         # what `pendulum-mhe estimate --rig` does: the level from the rig's coupled trials
         from .workflow import with_process_noise
@@ -293,8 +293,8 @@ def reference_angle(trial: Trial, calibration, rig: Rig | None = None) -> tuple[
     channel = unit = None
     if rig is not None and rig.reference_channel:
         channel, unit = rig.reference_channel, rig.reference_unit or "rad"
-    elif calibration.encoder and calibration.encoder.get("channel"):
-        channel, unit = calibration.encoder["channel"], calibration.encoder.get("unit", "rad")
+    elif calibration.encoder is not None and calibration.encoder.channel:
+        channel, unit = calibration.encoder.channel, calibration.encoder.unit
     if channel is not None and channel in trial.analog_names:
         t_enc, enc = _reference_channel(trial, channel, unit)
         return np.interp(trial.time_s, t_enc, enc), "encoder"

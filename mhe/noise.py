@@ -31,6 +31,7 @@ from typing import Callable
 import numpy as np
 from scipy.optimize import minimize_scalar
 
+from identification import ProcessNoise
 from pendulum_rig import DataError, Rig
 
 from .kalman import ekf
@@ -92,8 +93,8 @@ def process_noise(calibration, rig: Rig, *, max_s: float = 30.0, sweeps: int = 2
     Returns
     -------
     identification.Calibration
-        A copy with ``process_noise = {"q": [q_theta, q_r], "rule": RULE,
-        "loglik": ...}``.
+        A copy with ``process_noise = ProcessNoise(q=(q_theta, q_r),
+        rule=RULE, loglik=...)`` (:class:`identification.ProcessNoise`).
     """
     logs = _coupled_logs(calibration, rig, max_s)
     model = rig_model(calibration, q=[1e-2, 1e-3])
@@ -121,5 +122,5 @@ def process_noise(calibration, rig: Rig, *, max_s: float = 30.0, sweeps: int = 2
             progress(f"  process noise: sweep {sweep + 1}/{sweeps}: q_theta = {math.exp(logq[0]):.3g} rad s^-1.5, "
                      f"q_r = {math.exp(logq[1]):.3g} m s^-1.5, loglik = {ll(logq):.1f}")
     q = np.exp(logq)
-    return dataclasses.replace(calibration, process_noise={"q": [float(q[0]), float(q[1])], "rule": RULE,
-                                                           "loglik": float(ll(logq))})
+    return dataclasses.replace(calibration, process_noise=ProcessNoise(q=(float(q[0]), float(q[1])), rule=RULE,
+                                                                       loglik=float(ll(logq))))

@@ -184,7 +184,8 @@ def true_calibration(cal, rr: RandomRig, truth: dict):
                  slider_out_of_plane_mm=gt.slider_out_of_plane_mm - gt.pendulum_out_of_plane_mm)
     if float(np.dot(g.plane_u, cal.geometry.plane_u)) < 0:
         g = flip_theta(g)
-    encoder = dict(cal.encoder or {}, offset_rad=truth["encoder"]["offset_rad"]) if cal.encoder else None
+    encoder = (None if cal.encoder is None
+               else dataclasses.replace(cal.encoder, offset_rad=truth["encoder"]["offset_rad"]))
     return dataclasses.replace(cal, parameters=rr.nondimensional, geometry=g, encoder=encoder, covariance={})
 
 

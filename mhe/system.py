@@ -230,11 +230,10 @@ def rig_model(calibration, *, q, substeps: int = 4, eps: float | None = None,
         ``x = [theta_rad, theta_dot_rad_s, r_m, r_dot_m_s]``, ``w`` (2,),
         ``y`` = slider marker (3,) mm, ``p`` in :data:`RIG_P_NAMES` order.
     """
-    opts = calibration.model or {}
-    normal_force = opts.get("normal_force", "physical")
-    smoothing = opts.get("smoothing", "tanh")
+    opts = calibration.model or ModelOptions()
+    normal_force, smoothing = opts.normal_force, opts.smoothing
     if eps is None:
-        eps = float(opts.get("eps", 1e-3))
+        eps = float(opts.eps)
     step, output = _rig_functions(int(substeps), normal_force, smoothing)
     p = np.concatenate([calibration.parameters.to_vector(), calibration.geometry.to_vector(), [eps]])
     sigma = np.full(3, calibration.marker_sigma_mm)

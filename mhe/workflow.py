@@ -45,8 +45,9 @@ def with_process_noise(calibration, rig: Rig, *, progress: Callable[[str], None]
     Returns
     -------
     identification.Calibration
-        A copy with ``process_noise`` filled; ``calibration`` itself when the
-        rig has no coupled trial (``progress`` is told so).
+        A copy with ``process_noise`` (an :class:`identification.ProcessNoise`)
+        filled; ``calibration`` itself when the rig has no coupled trial
+        (``progress`` is told so).
     """
     from .noise import process_noise
 

@@ -111,7 +111,7 @@ def main(argv=None) -> int:
         tic = time.perf_counter()
         cal = identify(rig)
         print(f"calibration: identify(rig) {time.perf_counter() - tic:.1f} s")
-    if not cal.process_noise:
+    if cal.process_noise is None:
         cal = mhe.process_noise(cal, rig)
     if args.save_calibration is not None:
         cal.write_json(args.save_calibration)

@@ -293,7 +293,7 @@ def run_dompc(cal, trial, Y, horizon, seconds, scorer) -> dict:
     n = t.size if seconds is None else int(min(t.size, np.searchsorted(t, t[0] + seconds, side="right")))
     x0, P0 = initial_prior(t, Y, cal.geometry)   # the prior from the whole log's first frames, as ours
     try:
-        model = mhe.rig_model(cal, q=cal.process_noise["q"], compile=False)
+        model = mhe.rig_model(cal, q=cal.process_noise.q, compile=False)
         print(f"  do-mpc: {n} frames ({t[n - 1] - t[0]:.2f} s of {t[-1] - t[0]:.2f} s), horizon {horizon}")
         sys.stdout.flush()
         res = run_dompc_mhe(model, t[:n], Y[:n], horizon=horizon, x0=x0, P0=P0,
@@ -431,12 +431,12 @@ def main(argv=None) -> int:
         cal = identify(rig)
         print(f"calibration: identify(rig) {time.perf_counter() - tic:.2f} s wall, status {cal.fit.status}, "
               f"{cal.fit.iterations} iterations")
-    if not cal.process_noise:
+    if cal.process_noise is None:
         tic = time.perf_counter()
         cal = mhe.process_noise(cal, rig)
         print(f"  process_noise(cal, rig): {time.perf_counter() - tic:.2f} s wall")
-    q = cal.process_noise["q"]
-    print(f"  process noise q = [{q[0]:.4g} rad s^-1.5, {q[1]:.4g} m s^-1.5] ({cal.process_noise.get('rule', '?')}); "
+    q = cal.process_noise.q
+    print(f"  process noise q = [{q[0]:.4g} rad s^-1.5, {q[1]:.4g} m s^-1.5] ({cal.process_noise.rule}); "
           f"marker sigma {cal.marker_sigma_mm:.4g} mm")
     if args.save_calibration is not None:
         cal.write_json(args.save_calibration)

@@ -314,7 +314,7 @@ def synthetic_case(duration_s: float = 10.0, rate_hz: float = 100.0, *, noise_mm
         rig="synthetic", method="shooting", parameters=params, std={}, derived=params.derived(), derived_std={},
         geometry=geometry, marker_sigma_mm=noise_mm,
         fit=identification.FitInfo(status="ok", success=True, iterations=0, wall_s=0),
-        model={"normal_force": "physical", "smoothing": "tanh", "eps": 1e-3})
+        model=pendulum_rig.ModelOptions(normal_force="physical", smoothing="tanh", eps=1e-3))
     model = rig_model(cal, q=q, compile=False)
     time_s = np.arange(int(round(duration_s * rate_hz)) + 1) / rate_hz
     X = pendulum_rig.build_model("coupled").simulate(x0=[theta0, 0.0, params.L + r0_offset_m, 0.0],

@@ -40,7 +40,7 @@ def truth_case():
         rig="synthetic", method="shooting", parameters=params, std={}, derived=params.derived(),
         derived_std={}, geometry=geometry, marker_sigma_mm=NOISE_MM,
         fit=identification.FitInfo(status="ok", success=True, iterations=0, wall_s=0),
-        model={"normal_force": "physical", "smoothing": "tanh", "eps": 1e-3})
+        model=pendulum_rig.ModelOptions(normal_force="physical", smoothing="tanh", eps=1e-3))
     model = rig_model(cal, q=(0.05, 0.05), compile=False)
     time_s = np.arange(int(5.0 * RATE_HZ) + 1) / RATE_HZ
     X = pendulum_rig.build_model("coupled").simulate(x0=[0.3, 0.0, params.L + 0.003, 0.0], params=params,

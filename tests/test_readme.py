@@ -68,7 +68,7 @@ def test_estimate_takes_the_process_noise_from_the_rig_when_the_calibration_has_
     from pendulum_rig import read_rig, read_trial
 
     rig = read_rig(ROOT / "data" / "sample" / "rig.toml")
-    bare = dataclasses.replace(sample_calibration, process_noise={})
+    bare = dataclasses.replace(sample_calibration, process_noise=None)
     log = read_trial(ROOT / "data" / "sample" / "coupled_holdout.c3d").select(stop_s=3.0)
     res = estimate(log, bare, method="ekf", rig=rig)
-    assert res.info["q"] == sample_calibration.process_noise["q"]
+    assert res.info["q"] == list(sample_calibration.process_noise.q)
