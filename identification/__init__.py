@@ -6,6 +6,9 @@
 * Backbone curves of free decays (paper Eqs. 1-2, Feldman's FREEVIB):
   :func:`peak_backbone`, :func:`hilbert_backbone` and their fits.
 * The geometric calibration from the markers: :func:`calibrate_geometry`.
+* A :class:`Calibration`'s typed parts: :class:`FitInfo`, :class:`EncoderAlignment`
+  (the reference channel against the markers), :class:`ProcessNoise` (the
+  estimators' process-noise level, chosen by :func:`identification.process_noise`).
 """
 
 from .backbone import (
@@ -21,9 +24,10 @@ from .backbone import (
     three_period_frequency,
 )
 from .classical import classical_calibration
-from .geometric import GeometricCalibration, calibrate_geometry, measured_states
+from .geometric import EncoderAlignment, GeometricCalibration, calibrate_geometry, measured_states
 from .identify import METHODS, build_problem, identify, parameter_spec
 from .noise import process_noise
+from .noise_level import ProcessNoise
 from .result import Calibration, FitInfo, compare_calibrations, read_calibration
 from pendulum_rig.errors import FitError, SolverError
 
@@ -31,7 +35,7 @@ from .shooting import ParameterSpec, ShootingOptions, ShootingProblem, TrialData
 
 __all__ = [
     "identify", "METHODS", "build_problem", "parameter_spec", "process_noise",
-    "Calibration", "FitInfo", "read_calibration", "compare_calibrations",
+    "Calibration", "FitInfo", "ProcessNoise", "EncoderAlignment", "read_calibration", "compare_calibrations",
     "ShootingOptions", "ShootingProblem", "ParameterSpec", "TrialData", "SolverError", "FitError",
     "classical_calibration", "GeometricCalibration", "calibrate_geometry", "measured_states",
     "Backbone", "peak_backbone", "hilbert_backbone", "three_period_frequency", "fit_softening",

@@ -40,8 +40,9 @@ from .estimator import (CONVERGED, DEFAULT_HORIZON, MAX_HORIZON, OUTLIER_FALSE_A
                         EstimationError, MHEOptions, MovingHorizonEstimator, mhe, nis_outliers, outlier_threshold,
                         smooth)
 from .monitor import MISMATCH_Z, InnovationMonitor, MismatchError
+from .plots import plot_accuracy
 from .preflight import PreflightReport, preflight
-from .report import AccuracyReport, MethodAccuracy, accuracy_report, plot_accuracy
+from .report import AccuracyReport, MethodAccuracy, accuracy_report
 from .window import LOSSES, SOLVERS, WindowOptions, WindowProblem
 from .workflow import parameter_prior_std, report_accuracy
 

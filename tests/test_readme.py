@@ -65,7 +65,7 @@ def test_the_from_python_snippet_runs_and_gives_the_commands_numbers(tmp_path, c
     by_cli = read_calibration(tmp_path / "cli.json")
     for name, value in scope["cal"].parameters.to_dict().items():
         assert abs(getattr(by_cli.parameters, name) - value) <= 1e-12 * max(1.0, abs(value)), name
-    np.testing.assert_allclose(by_cli.process_noise["q"], scope["cal"].process_noise["q"], rtol=1e-12)
+    np.testing.assert_allclose(by_cli.process_noise.q, scope["cal"].process_noise.q, rtol=1e-12)
 
 
 def test_estimate_takes_the_process_noise_from_the_rig_when_the_calibration_has_none(sample_calibration):
@@ -77,7 +77,7 @@ def test_estimate_takes_the_process_noise_from_the_rig_when_the_calibration_has_
     from pendulum_rig import read_rig, read_trial
 
     rig = read_rig(ROOT / "data" / "sample" / "rig.toml")
-    bare = dataclasses.replace(sample_calibration, process_noise={})
+    bare = dataclasses.replace(sample_calibration, process_noise=None)
     log = read_trial(ROOT / "data" / "sample" / "coupled_holdout.c3d").select(stop_s=3.0)
     res = estimate(log, bare, method="ekf", rig=rig)
-    assert res.info["q"] == sample_calibration.process_noise["q"]
+    assert res.info["q"] == list(sample_calibration.process_noise.q)
