@@ -182,11 +182,11 @@ def estimate(trial: Trial, calibration, *, method: str = "mhe", rig: Rig | None 
     monitor = InnovationMonitor(t, on_mismatch=on_mismatch, file=trial.source, field=f"marker {name!r}")
     try:
         res = _run(method, t, Y, calibration, horizon, options, q, estimator, model, progress, monitor)
+    except EstimationError:
+        raise                                          # a filter that diverged: its own status
     except (RuntimeError, np.linalg.LinAlgError) as exc:
-        # a filter that diverged, a covariance that lost definiteness, a solver error: nothing
-        # usable. One line (a CasADi error is a traceback of lines, its last one says what)
-        if isinstance(exc, EstimationError):
-            raise
+        # a covariance that lost definiteness, a solver error: nothing usable. One line (a CasADi
+        # error is a traceback of lines, its last one says what)
         lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()] or [type(exc).__name__]
         raise EstimationError(method, lines[-1].removeprefix(f"{method}: ")) from exc
     res.info["marker"] = name

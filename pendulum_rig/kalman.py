@@ -19,6 +19,9 @@ Conventions
 * Every measurement update is in Joseph form,
   ``P+ = (I - K H) P (I - K H)^T + K R K^T``, symmetrised, so ``P`` stays
   symmetric positive definite in floating point (:mod:`pendulum_rig.gaussian`).
+* A filter whose estimate becomes non-finite raises
+  :class:`~pendulum_rig.errors.EstimationError` (status
+  :attr:`~pendulum_rig.status.Outcome.DIVERGED`).
 
 Speed: the filters are per-step baselines, so the loop does no per-step
 CasADi object creation. Each CasADi function is evaluated through its
@@ -46,10 +49,11 @@ import numpy as np
 import pandas as pd
 from scipy.linalg.lapack import dpotrf as _potrf, dpotrs as _potrs
 
-from .errors import DataError
+from .errors import DataError, EstimationError
 from .gaussian import GROSS_Z, LOG_2PI, masked_update
 from .kernels import Frames, Kernel, linearization_kernel
 from .progress import Progress
+from .status import Outcome, Status
 
 __all__ = ["FilterResult", "ekf", "ukf", "rts_smoother", "check_inputs"]
 
@@ -216,7 +220,8 @@ def _chol(P, method, k):
 
 
 def _diverged(method, k, t):
-    return RuntimeError(f"{method}: the estimate became non-finite at frame {k} (t = {t:.6g} s)")
+    return EstimationError(method, Status(Outcome.DIVERGED, solver=method,
+                                          detail=f"the estimate became non-finite at frame {k} (t = {t:.6g} s)"))
 
 
 def ekf(model, time_s, Y, *, x0, P0, progress: Callable[[str], None] | None = None,
@@ -247,6 +252,12 @@ def ekf(model, time_s, Y, *, x0, P0, progress: Callable[[str], None] | None = No
         ``method = "ekf"``. Prediction ``x+ = F(x, 0, dt)``,
         ``P+ = A P A^T + G diag(q^2 / dt) G^T`` with the exact Jacobians at
         the filtered estimate; update with ``h`` and ``H`` at the prediction.
+
+    Raises
+    ------
+    EstimationError
+        The estimate became non-finite (the status's outcome is
+        :attr:`~pendulum_rig.status.Outcome.DIVERGED`, its detail names the frame).
     """
     t, dt, Y, x0, P0 = check_inputs(model, time_s, Y, x0, P0)
     progress = _check_progress(progress)
@@ -343,6 +354,11 @@ def ukf(model, time_s, Y, *, x0, P0, alpha: float = 1.0, beta: float = 2.0, kapp
     -------
     FilterResult
         ``method = "ukf"``.
+
+    Raises
+    ------
+    EstimationError
+        As for :func:`ekf`.
     """
     t, dt, Y, x0, P0 = check_inputs(model, time_s, Y, x0, P0)
     progress = _check_progress(progress)

@@ -291,3 +291,13 @@ def test_ekf_and_ukf_track_the_rig_angle(rig_case):
     sm = rts_smoother(model, ekf(model, time_s, Y, x0=x0, P0=P0))
     err_s = sm.x[after, 0] - x_true[after, 0]
     assert np.sqrt(np.mean(err_s**2)) < rmse["ekf"]
+
+
+def test_a_diverging_filter_raises_an_estimation_error_with_its_status():
+    from pendulum_rig import EstimationError, Outcome
+
+    model = linear_model([[1e200]], [[1.0]], [[1.0]], q=[1.0], sigma=[1.0])
+    with pytest.raises(EstimationError) as err:
+        ekf(model, [0.0, 0.01, 0.02], np.full((3, 1), np.nan), x0=[1e200], P0=[[1.0]])
+    assert err.value.status.outcome is Outcome.DIVERGED and err.value.method == "ekf"
+    assert str(err.value) == "ekf: the estimate became non-finite at frame 1 (t = 0.01 s)"
