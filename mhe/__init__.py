@@ -36,9 +36,9 @@ from pendulum_rig.statespace import RIG_P_NAMES, StateSpaceModel, linear_model, 
 
 from .corrupt import CORRUPTION_KINDS, Corruption, corrupt_marker
 from .estimate import CSV_COLUMNS, METHODS, estimate, estimator_model, reference_angle, write_estimate
-from .estimator import (CONVERGED, DEFAULT_HORIZON, MAX_HORIZON, OUTLIER_FALSE_ALARM, OUTLIER_WEIGHT, EstimateResult,
-                        EstimationError, MHEOptions, MovingHorizonEstimator, mhe, nis_outliers, outlier_threshold,
-                        smooth)
+from .horizon import (CONVERGED, DEFAULT_HORIZON, MAX_HORIZON, OUTLIER_FALSE_ALARM, OUTLIER_WEIGHT, EstimateResult,
+                      EstimationError, MHEOptions, MovingHorizonEstimator, mhe, nis_outliers, outlier_threshold,
+                      smooth)
 from .monitor import MISMATCH_Z, InnovationMonitor, MismatchError
 from .noise import process_noise
 from .preflight import PreflightReport, preflight

@@ -470,7 +470,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_identify)
     parser.commands["identify"] = p
 
-    from mhe.estimator import DEFAULT_HORIZON, MHEOptions
+    from mhe.horizon import DEFAULT_HORIZON, MHEOptions
     from mhe.estimate import METHODS
     from mhe.window import LOSSES, SOLVERS
 

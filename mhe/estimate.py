@@ -3,7 +3,7 @@
 :func:`estimate` runs one method on the slider marker of a trial:
 
 ``mhe`` (default)
-    Moving-horizon estimation (:class:`mhe.estimator.MovingHorizonEstimator`).
+    Moving-horizon estimation (:class:`mhe.horizon.MovingHorizonEstimator`).
 ``smoother``
     The full-log smoother (the same NLP over the whole trial): the accuracy
     reference, not causal.
@@ -34,8 +34,8 @@ from pendulum_rig.atomic import atomic_path, write_text_atomic
 from pendulum_rig.kalman import ekf, ukf
 from pendulum_rig.statespace import StateSpaceModel, rig_model
 
-from .estimator import (DEFAULT_HORIZON, EstimateResult, EstimationError, MHEOptions, MovingHorizonEstimator,
-                        nis_outliers, smooth)
+from .horizon import (DEFAULT_HORIZON, EstimateResult, EstimationError, MHEOptions, MovingHorizonEstimator,
+                      nis_outliers, smooth)
 from .monitor import ABSURD_MM, InnovationMonitor, noise_ratio
 from .preflight import preflight
 from .rig import initial_prior, lowpass_states, slider_states
@@ -47,7 +47,7 @@ METHODS = ("mhe", "smoother", "ekf", "ukf", "geometric", "naive", "lowpass")
 #: Columns of estimate.csv (then a ``<name>_estimate`` column per parameter estimated with the
 #: states). ``status``: ``ok`` where the frame's window converged at the first attempt, else the
 #: solver's status; ``outlier``: 1 where the frame's measurement is an outlier
-#: (:data:`mhe.estimator.OUTLIER_WEIGHT`; for the geometric methods only coordinates beyond
+#: (:data:`mhe.horizon.OUTLIER_WEIGHT`; for the geometric methods only coordinates beyond
 #: :data:`mhe.monitor.ABSURD_MM`).
 #: ``nis``: the frame's normalised innovation squared against the prediction from the frames
 #: before it (:mod:`mhe.monitor`; empty for the geometric methods and where nothing was measured);
