@@ -30,20 +30,21 @@
 #: kept equal to pyproject.toml's (tests/test_cli_safety.py checks).
 __version__ = "0.1.0"
 
+from pendulum_rig.errors import EstimationError
 from pendulum_rig.gaussian import GROSS_Z, joseph_update
 from pendulum_rig.kalman import FilterResult, ekf, rts_smoother, ukf
 from pendulum_rig.statespace import RIG_P_NAMES, StateSpaceModel, linear_model, rig_model
 
 from .corrupt import CORRUPTION_KINDS, Corruption, corrupt_marker
 from .estimate import CSV_COLUMNS, METHODS, estimate, estimator_model, reference_angle, write_estimate
-from .horizon import (CONVERGED, DEFAULT_HORIZON, MAX_HORIZON, OUTLIER_FALSE_ALARM, OUTLIER_WEIGHT, EstimateResult,
-                      EstimationError, MHEOptions, MovingHorizonEstimator, mhe, nis_outliers, outlier_threshold,
-                      smooth)
+from .horizon import DEFAULT_HORIZON, MAX_HORIZON, MHEOptions, MovingHorizonEstimator, mhe
 from .monitor import MISMATCH_Z, InnovationMonitor, MismatchError
 from .noise import process_noise
 from .preflight import PreflightReport, preflight
 from .report import AccuracyReport, MethodAccuracy, accuracy_report, plot_accuracy
+from .result import CONVERGED, OUTLIER_FALSE_ALARM, OUTLIER_WEIGHT, EstimateResult, nis_outliers, outlier_threshold
 from .rig import initial_prior, lowpass_states, slider_states
+from .smoother import smooth
 from .window import LOSSES, SOLVERS, WindowOptions, WindowProblem
 from .workflow import parameter_prior_std, report_accuracy, with_process_noise
 

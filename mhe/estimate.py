@@ -29,16 +29,18 @@ import numpy as np
 import pandas as pd
 
 from pendulum_rig import DataError, Rig, Trial, angle_in_plane
+from pendulum_rig.errors import EstimationError
 from pendulum_rig.manifest import reference_angle as _reference_channel
 from pendulum_rig.atomic import atomic_path, write_text_atomic
 from pendulum_rig.kalman import ekf, ukf
 from pendulum_rig.statespace import StateSpaceModel, rig_model
 
-from .horizon import (DEFAULT_HORIZON, EstimateResult, EstimationError, MHEOptions, MovingHorizonEstimator,
-                      nis_outliers, smooth)
+from .horizon import DEFAULT_HORIZON, MHEOptions, MovingHorizonEstimator
 from .monitor import ABSURD_MM, InnovationMonitor, noise_ratio
 from .preflight import preflight
+from .result import EstimateResult, nis_outliers
 from .rig import initial_prior, lowpass_states, slider_states
+from .smoother import smooth
 
 __all__ = ["estimate", "METHODS", "reference_angle", "slider_marker_name", "write_estimate", "CSV_COLUMNS",
            "estimator_model", "in_output_convention"]
@@ -47,7 +49,7 @@ METHODS = ("mhe", "smoother", "ekf", "ukf", "geometric", "naive", "lowpass")
 #: Columns of estimate.csv (then a ``<name>_estimate`` column per parameter estimated with the
 #: states). ``status``: ``ok`` where the frame's window converged at the first attempt, else the
 #: solver's status; ``outlier``: 1 where the frame's measurement is an outlier
-#: (:data:`mhe.horizon.OUTLIER_WEIGHT`; for the geometric methods only coordinates beyond
+#: (:data:`mhe.result.OUTLIER_WEIGHT`; for the geometric methods only coordinates beyond
 #: :data:`mhe.monitor.ABSURD_MM`).
 #: ``nis``: the frame's normalised innovation squared against the prediction from the frames
 #: before it (:mod:`mhe.monitor`; empty for the geometric methods and where nothing was measured);

@@ -55,11 +55,11 @@ import numpy as np
 
 from pendulum_rig import DataError
 from pendulum_rig.interrupt import solver_interrupts
-
+from pendulum_rig.kalman import check_inputs
 from pendulum_rig.kernels import Kernel
 from pendulum_rig.statespace import StateSpaceModel
 
-__all__ = ["WindowOptions", "WindowProblem", "SOLVERS", "LOSSES"]
+__all__ = ["WindowOptions", "WindowProblem", "SOLVERS", "LOSSES", "check_log"]
 
 SOLVERS = ("gauss-newton", "ipopt", "sqpmethod", "rti")
 LOSSES = ("quadratic", "huber")
@@ -130,6 +130,26 @@ class WindowOptions:
                             f"{len(self.prior_std)} values")
         if any(not (s > 0) for s in self.prior_std):
             raise DataError(None, "prior_std", "positive values", repr(self.prior_std))
+
+
+def check_log(model: StateSpaceModel, time_s, Y, x0, P0) -> tuple:
+    """The filters' checks of a log and its prior, plus at least two frames (a window's two nodes).
+
+    Parameters
+    ----------
+    model : StateSpaceModel
+    time_s, Y, x0, P0
+        As for :func:`pendulum_rig.kalman.check_inputs`.
+
+    Returns
+    -------
+    tuple
+        ``(t, dt, Y, x0, P0)``.
+    """
+    t, dt, Y, x0, P0 = check_inputs(model, time_s, Y, x0, P0)
+    if t.size < 2:
+        raise DataError(None, "time_s", "at least 2 sample times (s)", f"{t.size}")
+    return t, dt, Y, x0, P0
 
 
 class WindowProblem:
