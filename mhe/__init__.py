@@ -37,7 +37,7 @@ from pendulum_rig.statespace import RIG_P_NAMES, StateSpaceModel, linear_model, 
 
 from .corrupt import CORRUPTION_KINDS, Corruption, corrupt_marker
 from .estimate import CSV_COLUMNS, METHODS, estimate, estimator_model, reference_angle, write_estimate
-from .horizon import DEFAULT_HORIZON, MAX_HORIZON, MHEOptions, MovingHorizonEstimator, mhe
+from .horizon import DEFAULT_HORIZON, MAX_HORIZON, MHE_WINDOW, MHEOptions, MovingHorizonEstimator, mhe
 from .monitor import MISMATCH_Z, InnovationMonitor, MismatchError
 from .noise import process_noise
 from .preflight import PreflightReport, preflight
@@ -51,7 +51,8 @@ from .workflow import parameter_prior_std, report_accuracy, with_process_noise
 __all__ = [
     "estimate", "METHODS", "CSV_COLUMNS", "estimator_model", "reference_angle", "write_estimate",
     "with_process_noise", "parameter_prior_std", "report_accuracy",
-    "MovingHorizonEstimator", "MHEOptions", "EstimateResult", "EstimationError", "DEFAULT_HORIZON", "MAX_HORIZON",
+    "MovingHorizonEstimator", "MHEOptions", "MHE_WINDOW", "EstimateResult",
+    "EstimationError", "DEFAULT_HORIZON", "MAX_HORIZON",
     "mhe", "smooth",
     "preflight", "PreflightReport", "InnovationMonitor", "MismatchError", "GROSS_Z", "MISMATCH_Z",
     "CONVERGED", "OUTLIER_WEIGHT", "OUTLIER_FALSE_ALARM", "outlier_threshold", "nis_outliers",

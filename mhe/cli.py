@@ -34,6 +34,7 @@ bad input (2), found at once rather than after the run.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import shlex
 import sys
 import time
@@ -147,11 +148,12 @@ def _with_process_noise(cal, rig, say):
 
 
 def _mhe_options(args, cal):
-    from mhe import MHEOptions, parameter_prior_std
+    from mhe import MHE_WINDOW, MHEOptions, parameter_prior_std
 
     est = tuple(n.strip() for n in args.estimate_params.split(",") if n.strip()) if args.estimate_params else ()
-    return MHEOptions(horizon=args.horizon, solver=args.solver, loss=args.loss, estimate=est,
-                      prior_std=parameter_prior_std(cal, est))
+    window = dataclasses.replace(MHE_WINDOW, solver=args.solver, loss=args.loss, estimate=est,
+                                 prior_std=parameter_prior_std(cal, est))
+    return MHEOptions(horizon=args.horizon, window=window)
 
 
 def _report(trial, cal, rig, results, folder, say, slider):
@@ -259,7 +261,7 @@ def _demo_label(method, solver):
 def _demo(args, rig, trial, variants, t_all, say) -> int:
     """The demo's work, once its inputs are read and its outputs checked: identify, estimate, report."""
     from identification import SolverError, identify
-    from mhe import EstimationError, MHEOptions, estimate, estimator_model, write_estimate
+    from mhe import MHE_WINDOW, EstimationError, MHEOptions, estimate, estimator_model, write_estimate
 
     out = args.out
     say(f"1/3 identify {rig.path} ({len(rig.trials)} calibration trials)")
@@ -284,7 +286,8 @@ def _demo(args, rig, trial, variants, t_all, say) -> int:
         label = _demo_label(method, solver)
         path = out / "estimates" / f"{label}.csv"
         t0 = time.perf_counter()
-        options = MHEOptions(horizon=args.horizon, solver=solver) if method == "mhe" else None
+        options = (MHEOptions(horizon=args.horizon, window=dataclasses.replace(MHE_WINDOW, solver=solver))
+                   if method == "mhe" else None)
         try:
             res = estimate(trial, cal, method=method, rig=rig, model=model, options=options)
         except EstimationError as exc:
@@ -470,7 +473,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_identify)
     parser.commands["identify"] = p
 
-    from mhe.horizon import DEFAULT_HORIZON, MHEOptions
+    from mhe.horizon import DEFAULT_HORIZON, MHE_WINDOW
     from mhe.estimate import METHODS
     from mhe.window import LOSSES, SOLVERS
 
@@ -483,8 +486,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", choices=METHODS, default="mhe", help="estimator (default mhe)")
     p.add_argument("--horizon", type=int, default=DEFAULT_HORIZON, help=f"MHE window, samples (default {DEFAULT_HORIZON})")
     p.add_argument("--solver", choices=SOLVERS, default="gauss-newton", help="MHE solver (default gauss-newton)")
-    p.add_argument("--loss", choices=LOSSES, default=MHEOptions().loss,
-                   help=f"measurement loss of the MHE and the smoother (default {MHEOptions().loss})")
+    p.add_argument("--loss", choices=LOSSES, default=MHE_WINDOW.loss,
+                   help=f"measurement loss of the MHE and the smoother (default {MHE_WINDOW.loss})")
     p.add_argument("--estimate-params", default="", metavar="NAMES",
                    help="comma-separated parameters estimated jointly with the states, e.g. delta1,mu")
     p.add_argument("--marker", default=None, help="slider marker label (default from the rig or calibration)")

@@ -23,7 +23,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Literal, get_args
 
 import numpy as np
 import pandas as pd
@@ -45,7 +45,9 @@ from .smoother import smooth
 __all__ = ["estimate", "METHODS", "reference_angle", "slider_marker_name", "write_estimate", "CSV_COLUMNS",
            "estimator_model", "in_output_convention"]
 
-METHODS = ("mhe", "smoother", "ekf", "ukf", "geometric", "naive", "lowpass")
+#: The estimation methods (see the module docstring).
+Method = Literal["mhe", "smoother", "ekf", "ukf", "geometric", "naive", "lowpass"]
+METHODS: tuple[str, ...] = get_args(Method)
 #: Columns of estimate.csv (then a ``<name>_estimate`` column per parameter estimated with the
 #: states). ``status``: ``ok`` where the frame's window converged at the first attempt, else the
 #: solver's status; ``outlier``: 1 where the frame's measurement is an outlier
@@ -96,10 +98,10 @@ def estimator_model(calibration, *, q=None, substeps: int = 4):
     return rig_model(calibration, q=_process_q(calibration, q), substeps=substeps)
 
 
-def estimate(trial: Trial, calibration, *, method: str = "mhe", rig: Rig | None = None, marker: str | None = None,
+def estimate(trial: Trial, calibration, *, method: Method = "mhe", rig: Rig | None = None, marker: str | None = None,
              horizon: int = DEFAULT_HORIZON, options: MHEOptions | None = None, q=None,
              estimator: MovingHorizonEstimator | None = None, model: StateSpaceModel | None = None,
-             progress: Callable[[str], None] | None = None, on_mismatch: str = "raise",
+             progress: Callable[[str], None] | None = None, on_mismatch: Literal["raise", "continue"] = "raise",
              check: bool = True) -> EstimateResult:
     """Estimate theta(t) (and theta_dot, r, r_dot) on a trial from its slider marker.
 
@@ -245,7 +247,7 @@ def _run(method, t, Y, calibration, horizon, options, q, estimator, model, progr
                               nis=fr.nis, mismatch=monitor.mismatch)
     # the smoother: the MHE options' loss if given; the EKF's gross outliers left out
     Yc = np.where(fr.gated[:, None], np.nan, Y)
-    kw = {} if options is None else {"loss": options.loss, "huber_delta": options.huber_delta}
+    kw = {} if options is None else {"loss": options.window.loss, "huber_delta": options.window.huber_delta}
     res = smooth(model, t, Yc, x0=x0, P0=P0, initial=fr.x, progress=progress, **kw)
     return dataclasses.replace(res, outlier=res.outlier | fr.gated, nis=fr.nis, mismatch=monitor.mismatch,
                                info={**res.info, **info})

@@ -53,9 +53,9 @@ from pendulum_rig.statespace import StateSpaceModel
 from .arrival import ArrivalCost, huber_inflation, sqrt_information
 from .monitor import InnovationMonitor, gross, noise_ratio
 from .result import EstimateResult, residual_outliers
-from .window import LOSSES, SOLVERS, WindowOptions, WindowProblem, check_log
+from .window import WindowOptions, WindowProblem, check_log
 
-__all__ = ["MHEOptions", "MovingHorizonEstimator", "mhe", "DEFAULT_HORIZON", "MAX_HORIZON"]
+__all__ = ["MHEOptions", "MovingHorizonEstimator", "mhe", "DEFAULT_HORIZON", "MAX_HORIZON", "MHE_WINDOW"]
 
 #: Default window (samples). At 100 Hz, 20 samples are 0.2 s: two periods of
 #: the slider's resonance (9.8 Hz on the paper's rig), so the window sees the
@@ -71,6 +71,13 @@ DEFAULT_HORIZON = 20
 #: (:func:`mhe.estimate.estimate`).
 MAX_HORIZON = 400
 
+#: The window options of the MHE by default: :class:`~mhe.window.WindowOptions` with IPOPT's
+#: tolerance (``tol``, the ``ipopt`` and ``sqpmethod`` windows and the Gauss-Newton iteration's
+#: fallback) at 1e-6, a window's estimate being good enough long before the smoother's 1e-8.
+#: Change a field with ``dataclasses.replace(MHE_WINDOW, solver="rti")``.
+MHE_WINDOW = WindowOptions(tol=1e-6)
+
+
 @dataclass(frozen=True)
 class MHEOptions:
     """Options of the moving-horizon estimator.
@@ -79,71 +86,44 @@ class MHEOptions:
     ----------
     horizon : int, default :data:`DEFAULT_HORIZON`
         Samples per window ``N``.
-    solver : {"gauss-newton", "ipopt", "sqpmethod", "rti"}
-        See :mod:`mhe.window`.
-    loss : {"huber", "quadratic"}, default "huber"
-        Measurement loss (see :class:`mhe.window.WindowOptions`). The robust
-        loss is the default because it costs no accuracy on clean logs and
-        keeps ghost markers and swaps out of the estimate (the benchmark in
-        ``scripts/bench_loss.py``); ``quadratic`` is the Kalman-equivalent one.
-    huber_delta : float, default 3.0
-        Huber threshold, in marker-noise std; also sets the outlier test
-        (:func:`outlier_threshold`) for either loss.
+    window : WindowOptions, default :data:`MHE_WINDOW`
+        The window NLP and its solver (:class:`mhe.window.WindowOptions`):
+        ``solver``, ``loss`` (the robust ``huber`` by default: it costs no
+        accuracy on clean logs and keeps ghost markers and swaps out of the
+        estimate, ``scripts/bench_loss.py``), ``huber_delta`` (also the outlier
+        test, :func:`~mhe.result.outlier_threshold`, for either loss), the
+        iteration limits and tolerances, and the parameters re-estimated with
+        the states (``estimate``, ``prior_std``: the arrival cost is then over
+        ``(x_0, parameters)`` and its update the EKF step of the augmented
+        state, so the information about a parameter accumulates from window to
+        window, and a parameter the data cannot see stays at the calibration).
     warm_start : bool, default True
         Shift the previous solution (primal and dual); False starts every
         window cold, all its nodes at the model's prediction of the previous
         estimate and no disturbance.
-    estimate : tuple of str
-        Model parameters re-estimated in every window (names of ``model.p_names``).
-    prior_std : tuple of float
-        Their std around the calibration's value at the start (units of
-        ``p``). The parameters are estimated jointly with the states: the
-        arrival cost is over ``(x_0, parameters)`` and its update is the
-        EKF step of the augmented state, so the information about a
-        parameter accumulates from window to window (and a parameter the
-        data cannot see stays at the calibration, its std unchanged).
     parameter_drift : tuple of float
-        Random-walk std of each re-estimated parameter per sqrt(s) (default
-        0: constant parameters).
-    max_iter, tol, gn_max_iter, gn_tol, compile, solver_options
-        Passed to :class:`mhe.window.WindowOptions`.
+        Random-walk std per sqrt(s) of each parameter re-estimated (``window.estimate``)
+        in the arrival cost's update (default 0: constant parameters).
     """
 
     horizon: int = DEFAULT_HORIZON
-    solver: str = "gauss-newton"
-    loss: str = "huber"
-    huber_delta: float = 3.0
+    window: WindowOptions = MHE_WINDOW
     warm_start: bool = True
-    estimate: tuple = ()
-    prior_std: tuple = ()
     parameter_drift: tuple = ()
-    max_iter: int = 30
-    tol: float = 1e-6
-    gn_max_iter: int = 6
-    gn_tol: float = 1e-6
-    compile: bool = True
-    solver_options: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if not (isinstance(self.horizon, (int, np.integer)) and not isinstance(self.horizon, bool)
                 and 2 <= self.horizon <= MAX_HORIZON):
             raise DataError(None, "horizon", f"an integer number of samples from 2 to {MAX_HORIZON} (MAX_HORIZON)",
                             repr(self.horizon))
-        if self.solver not in SOLVERS:
-            raise DataError(None, "solver", f"one of {SOLVERS}", repr(self.solver))
-        if self.loss not in LOSSES:
-            raise DataError(None, "loss", f"one of {LOSSES}", repr(self.loss))
-        drift = tuple(float(v) for v in self.parameter_drift) or (0.0,) * len(tuple(self.estimate))
-        if len(drift) != len(tuple(self.estimate)) or any(not (v >= 0) for v in drift):
-            raise DataError(None, "parameter_drift", f"{len(tuple(self.estimate))} non-negative values "
+        if not isinstance(self.window, WindowOptions):
+            raise DataError(None, "window", "a WindowOptions", type(self.window).__name__)
+        n_est = len(self.window.estimate)
+        drift = tuple(float(v) for v in self.parameter_drift) or (0.0,) * n_est
+        if len(drift) != n_est or any(not (v >= 0) for v in drift):
+            raise DataError(None, "parameter_drift", f"{n_est} non-negative values "
                             "(one per re-estimated parameter)", repr(self.parameter_drift))
         object.__setattr__(self, "parameter_drift", drift)
-
-    def window_options(self) -> WindowOptions:
-        return WindowOptions(solver=self.solver, loss=self.loss, huber_delta=self.huber_delta,
-                             max_iter=self.max_iter, tol=self.tol, gn_max_iter=self.gn_max_iter,
-                             gn_tol=self.gn_tol, estimate=self.estimate, prior_std=self.prior_std,
-                             compile=self.compile, solver_options=self.solver_options)
 
 
 # --- MHE --------------------------------------------------------------------------------
@@ -214,7 +194,7 @@ class MovingHorizonEstimator:
         self.options = options
         if x_scale is None:
             x_scale = model.info.get("x_scale", np.ones(model.nx))
-        self.problem = WindowProblem(model, options.horizon, x_scale, options=options.window_options())
+        self.problem = WindowProblem(model, options.horizon, x_scale, options=options.window)
 
     def run(self, time_s, Y, *, x0, P0, progress: Callable[[str], None] | None = None,
             method: str = "mhe", monitor: InnovationMonitor | None = None) -> EstimateResult:
@@ -298,7 +278,7 @@ class MovingHorizonEstimator:
 
         Returns the last window's nodes and how many of them are real frames.
         """
-        m, prob, o = self.model, self.problem, self.options
+        m, prob, o, w = self.model, self.problem, self.options, self.options.window
         T, N, nx, nw, ny = t.size, prob.N, m.nx, m.nw, m.ny
         est = prob.est_index
         ne = est.size
@@ -332,8 +312,8 @@ class MovingHorizonEstimator:
             Pxx, Pxp = P0.copy(), np.zeros((nx, nc))
             Fp_prev = None
         # arrival prior of the window's first frame, over (x, re-estimated parameters)
-        arrival = ArrivalCost(m, lin, est, jac_p, x0, P0, o.prior_std, o.parameter_drift,
-                              o.huber_delta if o.loss == "huber" else None)
+        arrival = ArrivalCost(m, lin, est, jac_p, x0, P0, w.prior_std, o.parameter_drift,
+                              w.huber_delta if w.loss == "huber" else None)
         zbar, Pbar = arrival.z, arrival.P
         p_hat = m.p.copy()
         Xg = np.tile(x0, (N, 1))                      # the warm start (reference trajectory)
@@ -472,11 +452,11 @@ class MovingHorizonEstimator:
             Y_hat[T - n_real + j] = lin.y
 
     def _result(self, t, Y, out: _Outputs, monitor: InnovationMonitor, m_all, method: str) -> EstimateResult:
-        m, o = self.model, self.options
-        outlier = residual_outliers(Y, out.Y_hat, m.sigma, o.huber_delta) | out.gated
-        info = {"horizon": self.problem.N, "solver": o.solver, "loss": o.loss, "q": m.q.tolist(),
-                "sigma": m.sigma.tolist(), "warm_start": o.warm_start, "estimate": list(o.estimate),
-                "huber_delta": o.huber_delta, "gross_outliers": int(out.gated.sum()),
+        m, o, w = self.model, self.options, self.options.window
+        outlier = residual_outliers(Y, out.Y_hat, m.sigma, w.huber_delta) | out.gated
+        info = {"horizon": self.problem.N, "solver": w.solver, "loss": w.loss, "q": m.q.tolist(),
+                "sigma": m.sigma.tolist(), "warm_start": o.warm_start, "estimate": list(w.estimate),
+                "huber_delta": w.huber_delta, "gross_outliers": int(out.gated.sum()),
                 "innovation_ratio": noise_ratio(monitor.z, m_all), "sigma_mm": float(np.median(m.sigma))}
         return EstimateResult(time_s=t, x=out.x, x_std=out.std, state_names=m.state_names, method=method,
                               step_s=out.step_s, iterations=out.iterations, frame_status=out.frame_status,
@@ -485,9 +465,10 @@ class MovingHorizonEstimator:
 
     def _R(self, R, y, y_hat):
         """The measurement covariance of a frame: with the Huber loss, inflated by its IRLS weight."""
-        if self.options.loss != "huber":
+        w = self.options.window
+        if w.loss != "huber":
             return R
-        return R * huber_inflation(y - y_hat, self.model.sigma, self.options.huber_delta)
+        return R * huber_inflation(y - y_hat, self.model.sigma, w.huber_delta)
 
 
 def mhe(model: StateSpaceModel, time_s, Y, *, x0, P0, options: MHEOptions = MHEOptions(), x_scale=None,

@@ -33,6 +33,7 @@ coordinates) when the trial fits the calibration. Three uses:
 from __future__ import annotations
 
 import math
+from typing import Literal
 
 import numpy as np
 from scipy.stats import chi2
@@ -99,7 +100,8 @@ class InnovationMonitor:
     of the buffer (a few microseconds per frame on average).
     """
 
-    def __init__(self, time_s, *, on_mismatch: str = "raise", file=None, field: str = "marker"):
+    def __init__(self, time_s, *, on_mismatch: Literal["raise", "continue"] = "raise", file=None,
+                 field: str = "marker"):
         if on_mismatch not in ("raise", "continue"):
             raise DataError(None, "on_mismatch", "'raise' or 'continue'", repr(on_mismatch))
         t = np.asarray(time_s, dtype=float)

@@ -49,6 +49,7 @@ Solvers (all on the same NLP):
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal, get_args
 
 import casadi as ca
 import numpy as np
@@ -59,10 +60,14 @@ from pendulum_rig.kalman import check_inputs
 from pendulum_rig.kernels import Kernel
 from pendulum_rig.statespace import StateSpaceModel
 
-__all__ = ["WindowOptions", "WindowProblem", "SOLVERS", "LOSSES", "check_log"]
+__all__ = ["WindowOptions", "WindowProblem", "SOLVERS", "LOSSES", "Solver", "Loss", "check_log"]
 
-SOLVERS = ("gauss-newton", "ipopt", "sqpmethod", "rti")
-LOSSES = ("quadratic", "huber")
+#: The window solvers (see the module docstring).
+Solver = Literal["gauss-newton", "ipopt", "sqpmethod", "rti"]
+#: The measurement losses.
+Loss = Literal["quadratic", "huber"]
+SOLVERS: tuple[str, ...] = get_args(Solver)
+LOSSES: tuple[str, ...] = get_args(Loss)
 
 
 @dataclass(frozen=True)
@@ -102,8 +107,8 @@ class WindowOptions:
         Extra plugin options (merged last).
     """
 
-    solver: str = "gauss-newton"
-    loss: str = "huber"
+    solver: Solver = "gauss-newton"
+    loss: Loss = "huber"
     huber_delta: float = 3.0
     max_iter: int = 30
     tol: float = 1e-8

@@ -58,7 +58,7 @@ def with_process_noise(calibration, rig: Rig, *, progress: Callable[[str], None]
 
 
 def parameter_prior_std(calibration, names) -> tuple[float, ...]:
-    """The prior std of parameters re-estimated with the states (``MHEOptions.prior_std``).
+    """The prior std of parameters re-estimated with the states (``WindowOptions.prior_std`` of ``MHEOptions.window``).
 
     The calibration's std of each parameter, floored at 5 % of its value (and
     1e-6): a prior that lets the data move the parameter, not a constraint.

@@ -47,7 +47,7 @@ import pandas as pd
 ROOT = Path(__file__).resolve().parent.parent
 
 import mhe  # noqa: E402
-from mhe import MHEOptions, MovingHorizonEstimator, corrupt_marker  # noqa: E402
+from mhe import MHE_WINDOW, MHEOptions, MovingHorizonEstimator, corrupt_marker  # noqa: E402
 from mhe.estimate import slider_marker_name  # noqa: E402
 from pendulum_rig import read_rig, read_trial  # noqa: E402
 
@@ -139,7 +139,8 @@ def main(argv=None) -> int:
     model = mhe.estimator_model(cal)
     rows = []   # (method, loss, log, score, med_ms, p95_ms)
     for loss in LOSSES:
-        est = MovingHorizonEstimator(model, options=MHEOptions(horizon=args.horizon, loss=loss))
+        opts = MHEOptions(horizon=args.horizon, window=dataclasses.replace(MHE_WINDOW, loss=loss))
+        est = MovingHorizonEstimator(model, options=opts)
         for label, c, tr in logs:
             meds, p95s = [], []
             for _ in range(args.repeat):
@@ -161,7 +162,8 @@ def main(argv=None) -> int:
         for loss in LOSSES:
             for label, c, tr in logs:
                 tic = time.perf_counter()
-                res = mhe.estimate(tr, cal, rig=rig, method="smoother", options=MHEOptions(loss=loss))
+                res = mhe.estimate(tr, cal, rig=rig, method="smoother",
+                                  options=MHEOptions(window=dataclasses.replace(MHE_WINDOW, loss=loss)))
                 wall = time.perf_counter() - tic
                 sc = _score(res, truth, after_mask(c), c)
                 rows.append(("smoother", loss, label, sc, np.nan, np.nan))

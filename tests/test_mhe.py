@@ -12,12 +12,15 @@ from scipy.linalg import expm
 
 from identification import identify
 import mhe as mhe_pkg
-from mhe import (CSV_COLUMNS, OUTLIER_FALSE_ALARM, EstimationError, MHEOptions, MovingHorizonEstimator,
+from mhe import (CSV_COLUMNS, MHE_WINDOW, OUTLIER_FALSE_ALARM, EstimationError, MHEOptions, MovingHorizonEstimator,
                  StateSpaceModel, corrupt_marker, estimate, estimator_model, linear_model, nis_outliers,
                  outlier_threshold, process_noise, smooth, write_estimate)
-from mhe.window import WindowProblem
+from mhe.window import WindowOptions, WindowProblem
 from mhe.cli import main
 from pendulum_rig import DataError, SynthOptions, TrialSpec, paper_preset, read_rig, read_trial, simulate_rig
+
+#: The MHE's window options without C compilation (the small test models)
+_UNCOMPILED = dataclasses.replace(MHE_WINDOW, compile=False)
 
 
 # --- the linear reference: a textbook Kalman filter and RTS smoother ------------------------
@@ -82,8 +85,8 @@ def linear_case():
 @pytest.mark.parametrize("solver", ["gauss-newton", "ipopt", "rti"])
 def test_mhe_equals_the_kalman_filter_on_a_linear_model(linear_case, solver):
     model, t, Y, x0, P0, (xf, Pf, _, _), _ = linear_case
-    res = MovingHorizonEstimator(model, options=MHEOptions(horizon=10, solver=solver, loss="quadratic",
-                                                           compile=False),
+    window = dataclasses.replace(MHE_WINDOW, solver=solver, loss="quadratic", compile=False)
+    res = MovingHorizonEstimator(model, options=MHEOptions(horizon=10, window=window),
                                  x_scale=[0.1, 1.0]).run(t, Y, x0=x0, P0=P0)
     # The Gaussian (quadratic) loss, not the robust default. A linear-Gaussian window with the exact (KF) arrival cost is the full-information
     # estimate, equal to the KF's filtered mean. The window is a quadratic problem with linear
@@ -105,7 +108,7 @@ def test_smoother_equals_rts_on_a_linear_model(linear_case):
 
 def test_uncertainty_grows_through_a_gap(linear_case):
     model, t, Y, x0, P0, _, _ = linear_case
-    res = MovingHorizonEstimator(model, options=MHEOptions(horizon=10, compile=False),
+    res = MovingHorizonEstimator(model, options=MHEOptions(horizon=10, window=_UNCOMPILED),
                                  x_scale=[0.1, 1.0]).run(t, Y, x0=x0, P0=P0)
     sd = res.std("x0")[60:100]
     assert np.all(np.diff(sd) > 0)  # no measurement in the gap: the covariance only grows
@@ -130,7 +133,7 @@ def test_time_alignment_with_irregular_timestamps():
     t = np.cumsum(np.r_[0.0, 0.01 + 0.01 * rng.random(199)])   # 10-20 ms intervals
     pos = 0.3 + 2.0 * t
     Y = pos[:, None].copy()
-    res = MovingHorizonEstimator(_ramp_model(), options=MHEOptions(horizon=8, compile=False),
+    res = MovingHorizonEstimator(_ramp_model(), options=MHEOptions(horizon=8, window=_UNCOMPILED),
                                  x_scale=[0.1, 1.0]).run(t, Y, x0=[0.3, 2.0], P0=np.diag([1e-4, 1e-2]))
     # exact data of a constant-velocity motion: frame k's estimate is the position at t_k.
     # Pairing the measurement with the neighbouring node would be off by 2 m/s * 10-20 ms = 20-40 mm,
@@ -145,11 +148,21 @@ def test_bad_input_and_unknown_options():
         MHEOptions(horizn=10)
     with pytest.raises(DataError, match="horizon"):
         MHEOptions(horizon=1)
+    with pytest.raises(TypeError):
+        MHEOptions(solver="rti")                         # a window option: MHEOptions(window=...)
     with pytest.raises(DataError, match="solver"):
-        MHEOptions(solver="newton")
+        WindowOptions(solver="newton")
+    with pytest.raises(DataError, match="loss"):
+        WindowOptions(loss="l1")
+    with pytest.raises(DataError, match="window"):
+        MHEOptions(window={"solver": "rti"})
+    with pytest.raises(DataError, match="parameter_drift"):
+        MHEOptions(parameter_drift=(0.1,))               # no parameter re-estimated
+    assert MHEOptions().window == MHE_WINDOW and MHE_WINDOW.tol == 1e-6 and WindowOptions().tol == 1e-8
     with pytest.raises(DataError, match="estimate"):
-        MovingHorizonEstimator(model, options=MHEOptions(estimate=("mu",), prior_std=(0.1,), compile=False))
-    est = MovingHorizonEstimator(model, options=MHEOptions(horizon=5, compile=False), x_scale=[0.1, 1.0])
+        window = dataclasses.replace(_UNCOMPILED, estimate=("mu",), prior_std=(0.1,))
+        MovingHorizonEstimator(model, options=MHEOptions(window=window))
+    est = MovingHorizonEstimator(model, options=MHEOptions(horizon=5, window=_UNCOMPILED), x_scale=[0.1, 1.0])
     t = np.arange(20) * 0.01
     with pytest.raises(DataError, match="Y"):
         est.run(t, np.zeros((20, 2)), x0=[0, 0], P0=np.eye(2))
@@ -238,9 +251,9 @@ def test_huber_loss_bounds_the_error_of_outlier_frames(rig_case):
     for i in bad:
         after[i:i + 100] = True
     tr = _with_slider(trial, Y)
-    r_quad = estimate(tr, cal, rig=rig, options=MHEOptions(loss="quadratic"))
+    r_quad = estimate(tr, cal, rig=rig, options=MHEOptions(window=dataclasses.replace(MHE_WINDOW, loss="quadratic")))
     quad = _rmse_deg(r_quad["theta_rad"], theta, after)
-    hub = _rmse_deg(estimate(tr, cal, rig=rig, options=MHEOptions(loss="huber"))["theta_rad"], theta, after)
+    hub = _rmse_deg(estimate(tr, cal, rig=rig, options=MHEOptions())["theta_rad"], theta, after)   # huber
     # measured: quadratic ~0.022 deg after 25 mm swaps, Huber ~0.0023 deg (clean data: ~0.0016)
     assert quad > 0.008
     assert hub < 0.005
@@ -257,7 +270,7 @@ def test_the_default_loss_survives_corrupted_markers_and_marks_them(rig_case):
     # 12 seeded events in 19 s: ghost markers (1 frame), swaps (2-5), jumps (5-10 frames), 20-50 mm
     bad = corrupt_marker(trial.time_s, Y, seed=4, n_events=12)
     est = MovingHorizonEstimator(estimator_model(cal), options=MHEOptions())   # the defaults
-    assert est.options.loss == "huber"
+    assert est.options.window.loss == "huber"
     clean = estimate(_with_slider(trial, Y), cal, rig=rig, estimator=est)
     dirty = estimate(_with_slider(trial, bad.marker_mm), cal, rig=rig, estimator=est)
     # 1.5x: the robust loss keeps the estimate near its clean accuracy (measured here 0.0038
@@ -283,7 +296,7 @@ def test_huber_steps_reach_ipopts_estimate_as_fast_as_the_quadratic_loss(rig_cas
     bad = corrupt_marker(short.time_s, short.marker("SLIDER"), seed=2, n_events=3, distance_mm=(8.0, 12.0))
     tr = _with_slider(short, bad.marker_mm)
     model = estimator_model(cal)
-    gn, quad, ip = (estimate(tr, cal, rig=rig, model=model, options=MHEOptions(solver=s, loss=loss))
+    gn, quad, ip = (estimate(tr, cal, rig=rig, model=model, options=MHEOptions(window=dataclasses.replace(MHE_WINDOW, solver=s, loss=loss)))
                     for s, loss in (("gauss-newton", "huber"), ("gauss-newton", "quadratic"), ("ipopt", "huber")))
     # the generalised Gauss-Newton steps minimise the same objective as IPOPT: measured 5e-8 rad
     # apart (IPOPT stops at its acceptable level, 1e-4 on the scaled problem); 1e-6 rad is 50x
@@ -340,7 +353,8 @@ def test_frames_whose_window_did_not_converge_are_named(rig_case):
     _, rig, cal, trial, _ = rig_case
     short = trial.select(stop_s=1.0)
     # one Gauss-Newton step, then one IPOPT iteration: (nearly) no window converges
-    res = estimate(short, cal, rig=rig, options=MHEOptions(gn_max_iter=1, max_iter=1))
+    res = estimate(short, cal, rig=rig, options=MHEOptions(window=dataclasses.replace(MHE_WINDOW, gn_max_iter=1,
+                                                                                       max_iter=1)))
     df = res.to_frame()
     assert tuple(df.columns) == CSV_COLUMNS
     named = df["status"] != "ok"
@@ -436,8 +450,8 @@ def test_re_estimated_parameter_recovers_a_wrong_calibration(rig_case):
     wrong = dataclasses.replace(cal, parameters=cal.parameters.replace(delta1=1.2 * cal.parameters.delta1))
     short = trial.select(stop_s=10.0)
     fixed = estimate(short, wrong, rig=rig)
-    joint = estimate(short, wrong, rig=rig, options=MHEOptions(estimate=("delta1",),
-                                                               prior_std=(0.5 * cal.parameters.delta1,)))
+    window = dataclasses.replace(MHE_WINDOW, estimate=("delta1",), prior_std=(0.5 * cal.parameters.delta1,))
+    joint = estimate(short, wrong, rig=rig, options=MHEOptions(window=window))
     assert joint.parameters.shape == (short.n_frames, 1)
     # joint estimation pulls the 20 % error back: measured 0.00400 after 10 s (identified: 0.00402)
     assert abs(joint.parameters[-1, 0] - truth) < 0.02 * truth
