@@ -14,7 +14,8 @@
 * :func:`accuracy_report`, :func:`plot_accuracy`: accuracy against an
   encoder or the pendulum marker (paper Eq. 12, Figs. 6-9).
 * Per frame, an :class:`EstimateResult` names the solver status
-  (``frame_status``; :data:`CONVERGED` is written ``ok``) and marks outlier
+  (``frame_status`` into ``status_names``, :class:`~pendulum_rig.status.Status`
+  values; a convergence at the first attempt is written ``ok``) and marks outlier
   measurements (``outlier``, :data:`OUTLIER_WEIGHT`); :func:`estimate`
   raises :class:`EstimationError` when there is no usable result.
   :func:`corrupt_marker`: seeded ghost markers, swaps and jumps for
@@ -42,7 +43,8 @@ from .monitor import MISMATCH_Z, InnovationMonitor, MismatchError
 from .noise import process_noise
 from .preflight import PreflightReport, preflight
 from .report import AccuracyReport, MethodAccuracy, accuracy_report, plot_accuracy
-from .result import CONVERGED, OUTLIER_FALSE_ALARM, OUTLIER_WEIGHT, EstimateResult, nis_outliers, outlier_threshold
+from .result import (NO_SOLVER, OUTLIER_FALSE_ALARM, OUTLIER_WEIGHT, EstimateResult, first_attempt, nis_outliers,
+                     outlier_threshold, status_label)
 from .rig import initial_prior, lowpass_states, slider_states
 from .smoother import smooth
 from .window import LOSSES, SOLVERS, WindowOptions, WindowProblem
@@ -55,7 +57,7 @@ __all__ = [
     "EstimationError", "DEFAULT_HORIZON", "MAX_HORIZON",
     "mhe", "smooth",
     "preflight", "PreflightReport", "InnovationMonitor", "MismatchError", "GROSS_Z", "MISMATCH_Z",
-    "CONVERGED", "OUTLIER_WEIGHT", "OUTLIER_FALSE_ALARM", "outlier_threshold", "nis_outliers",
+    "NO_SOLVER", "status_label", "first_attempt", "OUTLIER_WEIGHT", "OUTLIER_FALSE_ALARM", "outlier_threshold", "nis_outliers",
     "corrupt_marker", "Corruption", "CORRUPTION_KINDS",
     "ekf", "ukf", "rts_smoother", "joseph_update", "FilterResult",
     "process_noise",

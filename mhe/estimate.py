@@ -38,7 +38,7 @@ from pendulum_rig.statespace import StateSpaceModel, rig_model
 from .horizon import DEFAULT_HORIZON, MHEOptions, MovingHorizonEstimator
 from .monitor import ABSURD_MM, InnovationMonitor, noise_ratio
 from .preflight import preflight
-from .result import EstimateResult, nis_outliers
+from .result import EstimateResult, nis_outliers, status_label
 from .rig import initial_prior, lowpass_states, slider_states
 from .smoother import smooth
 
@@ -276,7 +276,8 @@ def _check_usable(res: EstimateResult, Y: np.ndarray, outlier: np.ndarray) -> No
     if bad.any():
         k = int(np.argmax(bad))
         raise EstimationError(res.method, f"theta is not finite on {int(bad.sum())} tracked frames (first at "
-                              f"t = {res.time_s[k]:.6g} s, solver status there: {res.status_names[res.frame_status[k]]})")
+                              f"t = {res.time_s[k]:.6g} s, solver status there: "
+                              f"{status_label(res.status_names[res.frame_status[k]])})")
 
 
 def reference_angle(trial: Trial, calibration, rig: Rig | None = None) -> tuple[np.ndarray, str] | None:

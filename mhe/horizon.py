@@ -49,6 +49,7 @@ from pendulum_rig.gaussian import as_matrix, consider_predict, consider_update, 
 from pendulum_rig.kernels import Frames, Kernel, Linearization, linearization_kernel
 from pendulum_rig.progress import Progress
 from pendulum_rig.statespace import StateSpaceModel
+from pendulum_rig.status import Outcome, Status
 
 from .arrival import ArrivalCost, huber_inflation, sqrt_information
 from .monitor import InnovationMonitor, gross, noise_ratio
@@ -126,6 +127,12 @@ class MHEOptions:
         object.__setattr__(self, "parameter_drift", drift)
 
 
+def non_finite(status: Status) -> Status:
+    """``status`` of a window whose solution was not finite: failed, ``(non-finite)`` appended."""
+    return Status(Outcome.INVALID_NUMBER, solver=status.solver, detail=f"{status.detail} (non-finite)",
+                  fallback=status.fallback)
+
+
 # --- MHE --------------------------------------------------------------------------------
 @dataclass
 class _Views:
@@ -167,7 +174,7 @@ class _Outputs:
     Y_hat: np.ndarray                                 # h at each frame's best-informed estimate
     nis: np.ndarray
     gated: np.ndarray
-    codes: dict = field(default_factory=dict)         # status -> its code in frame_status
+    codes: dict = field(default_factory=dict)         # Status -> its code in frame_status
 
     @classmethod
     def empty(cls, T: int, nx: int, ny: int, ne: int) -> "_Outputs":
@@ -324,6 +331,7 @@ class MovingHorizonEstimator:
         P_end = P0
         A_prev = G_prev = None
         x_new = x0
+        st_last, c_last = None, 0
         clock = time.perf_counter
         for k in range(T):
             tic = clock()
@@ -373,18 +381,19 @@ class MovingHorizonEstimator:
                 pscv[:] = np.maximum(sd[nx:], 1e-12 * np.abs(zbar[nx:]) + 1e-300)
                 pv[est] = zbar[nx:]
                 wbuf[nz + nv:] = 0.0
-            lam_new, st, ok, it = prob.solve_in_place(lam if o.warm_start else None)
+            lam_new, st, it = prob.solve_in_place(lam if o.warm_start else None)
             if o.warm_start and lam_new is not None:
                 lam = np.concatenate([lam_new[nx:], np.zeros(nx)])
             if not np.all(np.isfinite(wbuf)):
-                ok, st = False, st + " (non-finite)"
+                st = non_finite(st)
                 wbuf[:] = 0.0                          # keep the warm start
                 lam = None
-            key = st if ok else f"failed: {st}"
-            c = codes.get(key)
-            if c is None:
-                c = codes[key] = len(codes)
-            frame_status[k] = c
+            if st is not st_last:                      # mostly the same status object as the last frame's
+                c_last = codes.get(st)
+                if c_last is None:
+                    c_last = codes[st] = len(codes)
+                st_last = st
+            frame_status[k] = c_last
             iters[k] = it
             X = Xrefv + xscv * wbuf[:nz].reshape(N, nx)
             out_x[k] = X[-1]

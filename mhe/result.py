@@ -19,20 +19,48 @@ from scipy.stats import chi2
 
 from pendulum_rig import DataError
 from pendulum_rig.gaussian import GROSS_Z
+from pendulum_rig.status import Outcome, Status
 
 from .monitor import NOISE_WARN_RATIO
 
-__all__ = ["EstimateResult", "CONVERGED", "OUTLIER_WEIGHT", "OUTLIER_FALSE_ALARM", "outlier_threshold",
+__all__ = ["EstimateResult", "NO_SOLVER", "status_label", "first_attempt", "OUTLIER_WEIGHT", "OUTLIER_FALSE_ALARM", "outlier_threshold",
            "residual_outliers", "nis_outliers"]
 
-#: Solver statuses of a frame whose window converged at the first attempt (written ``ok`` in
-#: estimate.csv): the Gauss-Newton iteration's ``converged``, IPOPT's and sqpmethod's
-#: ``Solve_Succeeded``, IPOPT's ``Solved_To_Acceptable_Level`` (the window and smoother IPOPT
-#: are set to stop at the first acceptable iterate: their normal end), the real-time
-#: iteration's single step (by design), and the methods without a solver. Anything else
-#: (``ipopt fallback: ...``: the Gauss-Newton iteration did not converge; ``failed: ...``) is
-#: named per frame.
-CONVERGED = frozenset({"converged", "Solve_Succeeded", "Solved_To_Acceptable_Level", "rti step", "ok"})
+#: The status of a method without a solver (the filters, the geometric methods): written ``ok``.
+NO_SOLVER = Status(Outcome.SUCCESS, detail="ok")
+
+
+def status_label(status: Status) -> str:
+    """A status as estimate.csv names it when it is not ``ok``.
+
+    The solver's own name (:class:`~pendulum_rig.status.Status`'s ``str``), after
+    ``ipopt fallback:`` when the Gauss-Newton iteration handed the window to IPOPT, and after
+    ``failed:`` when the solve did not succeed: ``converged``, ``Solve_Succeeded``,
+    ``ipopt fallback: Solved_To_Acceptable_Level``,
+    ``failed: ipopt fallback: Maximum_Iterations_Exceeded``, ``failed: rti step (non-finite)``.
+
+    Parameters
+    ----------
+    status : Status
+    """
+    text = f"{status.solver.lower()} fallback: {status}" if status.fallback else str(status)
+    return text if status.success else f"failed: {text}"
+
+
+def first_attempt(status: Status) -> bool:
+    """Whether a status is a convergence at the first attempt (written ``ok`` in estimate.csv).
+
+    Success without a fallback: the Gauss-Newton iteration's ``converged``, IPOPT's and
+    sqpmethod's ``Solve_Succeeded``, IPOPT's ``Solved_To_Acceptable_Level`` (the window and
+    smoother IPOPT are set to stop at the first acceptable iterate: their normal end), the
+    real-time iteration's single step (by design), and the methods without a solver.
+
+    Parameters
+    ----------
+    status : Status
+    """
+    return status.success and not status.fallback
+
 
 #: A frame is an outlier when the pseudo-Huber IRLS weight of its normalised residual norm,
 #: ``1 / sqrt(1 + |e|^2 / delta^2)``, is below this: the robust loss then trusts it less than
@@ -113,10 +141,12 @@ class EstimateResult:
     frame_status : ndarray of int, shape (T,), optional
         Each frame's solver status, an index into ``status_names`` (default:
         every frame ``status_names[0]``).
-    status_names : tuple of str
-        The statuses' legend (e.g. ``("converged", "ipopt fallback:
-        Maximum_Iterations_Exceeded")``; ``failed: ...`` when the solve did
-        not succeed). Default ``("ok",)``.
+    status_names : tuple of Status
+        The statuses' legend (:class:`pendulum_rig.status.Status`: the
+        Gauss-Newton iteration's ``converged``, IPOPT's
+        ``Maximum_Iterations_Exceeded`` after a fallback, ...; ``success``
+        false when the solve did not succeed; :func:`status_label` names each
+        as estimate.csv does). Default ``(NO_SOLVER,)``.
     outlier : ndarray of bool, shape (T,), optional
         Frames whose measurement is an outlier (see :data:`OUTLIER_WEIGHT`;
         default none).
@@ -141,7 +171,7 @@ class EstimateResult:
     step_s: np.ndarray
     iterations: np.ndarray
     frame_status: np.ndarray | None = None
-    status_names: tuple = ("ok",)
+    status_names: tuple = (NO_SOLVER,)
     outlier: np.ndarray | None = None
     info: dict = field(default_factory=dict)
     parameters: np.ndarray | None = None
@@ -150,9 +180,12 @@ class EstimateResult:
 
     def __post_init__(self) -> None:
         T = len(self.time_s)
-        names = tuple(str(n) for n in self.status_names)
+        names = tuple(self.status_names)
         if not names:
             raise DataError(None, "status_names", "at least one status", "()")
+        for n in names:
+            if not isinstance(n, Status):
+                raise DataError(None, "status_names", "pendulum_rig.status.Status values", repr(n))
         fs = np.zeros(T, dtype=np.int16) if self.frame_status is None else np.asarray(self.frame_status)
         if fs.shape != (T,) or not np.issubdtype(fs.dtype, np.integer) or (T and (fs.min() < 0 or
                                                                                   fs.max() >= len(names))):
@@ -181,21 +214,25 @@ class EstimateResult:
     def std(self, name: str) -> np.ndarray:
         return self.x_std[:, self.state_names.index(name)]
 
+    def _counts(self) -> list[tuple[Status, int]]:
+        """The statuses that occur, with their number of frames."""
+        counts = np.bincount(self.frame_status, minlength=len(self.status_names))
+        return [(s, int(c)) for s, c in zip(self.status_names, counts) if c]
+
     @property
     def status(self) -> dict:
-        """Solver statuses and how many frames ended in each (those that occur)."""
-        counts = np.bincount(self.frame_status, minlength=len(self.status_names))
-        return {n: int(c) for n, c in zip(self.status_names, counts) if c}
+        """Solver statuses by :func:`status_label` and how many frames ended in each (those that occur)."""
+        return _tally((status_label(s), c) for s, c in self._counts())
 
     @property
     def success(self) -> bool:
         """True when every frame's solve succeeded (possibly after a fallback)."""
-        return not any(k.startswith("failed") for k in self.status)
+        return all(s.success for s, _ in self._counts())
 
     @property
     def converged(self) -> np.ndarray:
-        """Frames whose window converged at the first attempt (status in :data:`CONVERGED`), shape (T,)."""
-        ok = np.array([n in CONVERGED for n in self.status_names])
+        """Frames whose window converged at the first attempt (:func:`first_attempt`), shape (T,)."""
+        ok = np.array([first_attempt(s) for s in self.status_names])
         return ok[self.frame_status]
 
     @property
@@ -206,7 +243,7 @@ class EstimateResult:
     def status_text(self) -> np.ndarray:
         """Each frame's status as written in estimate.csv: ``ok`` when converged at the first
         attempt, else the solver's status (e.g. ``ipopt fallback: Maximum_Iterations_Exceeded``)."""
-        names = np.array(["ok" if n in CONVERGED else n for n in self.status_names], dtype=object)
+        names = np.array(["ok" if first_attempt(s) else status_label(s) for s in self.status_names], dtype=object)
         return names[self.frame_status]
 
     def summary(self) -> str:
@@ -214,26 +251,21 @@ class EstimateResult:
         e.g. ``mhe: 6001 frames, 5998 converged, 3 fell back to IPOPT (1 did not converge:
         Maximum_Iterations_Exceeded) -- see the status column; 12 outlier frames``."""
         T = len(self.time_s)
-        counts = self.status
-        n_ok = sum(c for n, c in counts.items() if n in CONVERGED)
+        counts = self._counts()
+        n_ok = sum(c for s, c in counts if first_attempt(s))
         parts = [f"{self.method}: {T} frames"]
-        if set(counts) != {"ok"}:                     # a method with a solver
+        if any(s.solver for s, _ in counts):          # a method with a solver
             parts.append(f"{n_ok} converged")
-        fallback = {n: c for n, c in counts.items() if n.removeprefix("failed: ").startswith("ipopt fallback: ")}
+        fallback = [(s, c) for s, c in counts if s.fallback]
         if fallback:
-            bad = {n.split("ipopt fallback: ", 1)[1]: c for n, c in fallback.items() if n.startswith("failed: ")}
-            text = f"{sum(fallback.values())} fell back to IPOPT"
+            bad = _tally((str(s), c) for s, c in fallback if not s.success)
+            text = f"{sum(c for _, c in fallback)} fell back to IPOPT"
             if bad:
                 text += f" ({sum(bad.values())} did not converge: " + _counted(bad) + ")"
             parts.append(text)
-        failed = {n.removeprefix("failed: "): c for n, c in counts.items()
-                  if n.startswith("failed: ") and n not in fallback}
+        failed = _tally((str(s), c) for s, c in counts if not s.success and not s.fallback)
         if failed:
             parts.append(f"{sum(failed.values())} did not converge: " + _counted(failed))
-        other = {n: c for n, c in counts.items() if n not in CONVERGED and n not in fallback
-                 and not n.startswith("failed: ")}
-        if other:
-            parts.append(f"{sum(other.values())} stopped short of convergence: " + _counted(other))
         line = ", ".join(parts)
         if n_ok < T:
             line += " -- see the status column"
@@ -281,6 +313,14 @@ class EstimateResult:
         if s.size == 0:
             return float("nan"), float("nan")
         return float(np.median(s) * 1e3), float(np.percentile(s, 95) * 1e3)
+
+
+def _tally(pairs) -> dict:
+    """``{name: count}`` from ``(name, count)`` pairs, a name's counts added, in first-seen order."""
+    out: dict = {}
+    for n, c in pairs:
+        out[n] = out.get(n, 0) + c
+    return out
 
 
 def _counted(counts: dict) -> str:

@@ -78,7 +78,7 @@ def smooth(model: StateSpaceModel, time_s, Y, *, x0, P0, initial=None, loss: str
                               m.p, wsd)
     if progress is not None:
         progress(f"  smoother: {T} frames, {prob.nV} variables, solving with IPOPT")
-    w, _, st, ok, it = prob.solve(Pv, np.zeros(prob.nV))   # z = 0: start at the initial trajectory
+    w, _, st, it = prob.solve(Pv, np.zeros(prob.nV))   # z = 0: start at the initial trajectory
     X, W, _ = prob.unpack_variables(w, X0, xsc, wsd)
     solve_s = time.perf_counter() - tic - build_s
     x_std, Y_hat = _rts_std(m, t, dt, X, Y, P0, huber_delta if loss == "huber" else None)
@@ -88,7 +88,7 @@ def smooth(model: StateSpaceModel, time_s, Y, *, x0, P0, initial=None, loss: str
     # on the residual at the smoothed estimate (the best-informed one there is)
     return EstimateResult(time_s=t, x=X, x_std=x_std, state_names=m.state_names, method="smoother",
                           step_s=np.full(T, np.nan), iterations=np.zeros(T, dtype=int),
-                          status_names=(st if ok else f"failed: {st}",),
+                          status_names=(st,),
                           outlier=residual_outliers(Y, Y_hat, m.sigma, huber_delta),
                           info={"iterations": it, "build_s": build_s, "solve_s": solve_s, "q": m.q.tolist(),
                                 "sigma": m.sigma.tolist(), "loss": loss, "huber_delta": huber_delta, "W": W})

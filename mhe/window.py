@@ -48,6 +48,7 @@ Solvers (all on the same NLP):
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Literal, get_args
 
@@ -59,8 +60,10 @@ from pendulum_rig.interrupt import solver_interrupts
 from pendulum_rig.kalman import check_inputs
 from pendulum_rig.kernels import Kernel
 from pendulum_rig.statespace import StateSpaceModel
+from pendulum_rig.status import Outcome, Status
 
-__all__ = ["WindowOptions", "WindowProblem", "SOLVERS", "LOSSES", "Solver", "Loss", "check_log"]
+__all__ = ["WindowOptions", "WindowProblem", "SOLVERS", "LOSSES", "Solver", "Loss", "check_log", "GN_CONVERGED",
+           "RTI_STEP"]
 
 #: The window solvers (see the module docstring).
 Solver = Literal["gauss-newton", "ipopt", "sqpmethod", "rti"]
@@ -68,6 +71,12 @@ Solver = Literal["gauss-newton", "ipopt", "sqpmethod", "rti"]
 Loss = Literal["quadratic", "huber"]
 SOLVERS: tuple[str, ...] = get_args(Solver)
 LOSSES: tuple[str, ...] = get_args(Loss)
+
+#: A window the Gauss-Newton iteration solved (its step below ``gn_tol``).
+GN_CONVERGED = Status(Outcome.SUCCESS, solver="Gauss-Newton", detail="converged")
+#: The real-time iteration's one step: its normal end, by design.
+RTI_STEP = Status(Outcome.SUCCESS, solver="rti", detail="rti step")
+_RTI_NON_FINITE = Status(Outcome.INVALID_NUMBER, solver="rti", detail="rti step (non-finite)")
 
 
 @dataclass(frozen=True)
@@ -384,11 +393,23 @@ class WindowProblem:
                 self._buffers = (np.zeros(self.nV), np.zeros(self.nP))
         return self._buffers
 
-    def solve_in_place(self, lam_g0: np.ndarray | None = None) -> tuple[np.ndarray | None, str, bool, int]:
+    def solve_in_place(self, lam_g0: np.ndarray | None = None) -> tuple[np.ndarray | None, Status, int]:
         """Solve from the current ``w`` buffer, leaving the solution in it.
 
-        Returns ``(lam_g, status, success, iterations)``; ``lam_g`` is None for
-        the Gauss-Newton solvers (they need no dual warm start).
+        Parameters
+        ----------
+        lam_g0 : ndarray, optional
+            The constraints' multipliers to start from (IPOPT, sqpmethod).
+
+        Returns
+        -------
+        tuple
+            ``(lam_g, status, iterations)``; ``lam_g`` is None for the
+            Gauss-Newton solvers (they need no dual warm start). ``status``
+            (:class:`~pendulum_rig.status.Status`): ``converged`` (the
+            Gauss-Newton iteration), ``rti step``, or the NLP solver's own
+            name; ``fallback`` when the Gauss-Newton iteration handed the
+            window to IPOPT.
         """
         o = self.options
         w, P = self.buffers()
@@ -402,27 +423,42 @@ class WindowProblem:
                     break
                 w[:] = w_next
                 if o.solver == "rti":
-                    return None, "rti step", True, 1
+                    return None, RTI_STEP, 1
                 if step[0] < o.gn_tol:
-                    return None, "converged", True, it
+                    return None, GN_CONVERGED, it
             if o.solver == "rti":
-                return None, "rti step (non-finite)", False, 1
+                return None, _RTI_NON_FINITE, 1
             # not converged in gn_max_iter steps: IPOPT from the same start
-            sol_w, _, status, ok, iters = self._nlpsol_solve(P, w_start, None)
+            sol_w, _, status, iters = self._nlpsol_solve(P, w_start, None)
             w[:] = sol_w
-            return None, f"ipopt fallback: {status}", ok, o.gn_max_iter + iters
-        sol_w, lam, status, ok, iters = self._nlpsol_solve(P, w.copy(), lam_g0)
+            return None, dataclasses.replace(status, fallback=True), o.gn_max_iter + iters
+        sol_w, lam, status, iters = self._nlpsol_solve(P, w.copy(), lam_g0)
         w[:] = sol_w
-        return lam, status, ok, iters
+        return lam, status, iters
 
     def solve(self, Pvec: np.ndarray, w0: np.ndarray, lam_g0: np.ndarray | None = None
-              ) -> tuple[np.ndarray, np.ndarray | None, str, bool, int]:
-        """Solve from ``w0`` with parameters ``Pvec``; returns ``(w, lam_g, status, success, iterations)``."""
+              ) -> tuple[np.ndarray, np.ndarray | None, Status, int]:
+        """Solve from ``w0`` with parameters ``Pvec``.
+
+        Parameters
+        ----------
+        Pvec : ndarray (nP,)
+            The NLP's parameters (:meth:`pack_parameters`).
+        w0 : ndarray (nV,)
+            The variables to start from.
+        lam_g0 : ndarray, optional
+            As for :meth:`solve_in_place`.
+
+        Returns
+        -------
+        tuple
+            ``(w, lam_g, status, iterations)``, ``status`` as for :meth:`solve_in_place`.
+        """
         w, P = self.buffers()
         P[:] = Pvec
         w[:] = w0
-        lam, status, ok, iters = self.solve_in_place(lam_g0)
-        return w.copy(), lam, status, ok, iters
+        lam, status, iters = self.solve_in_place(lam_g0)
+        return w.copy(), lam, status, iters
 
     def _nlpsol_solve(self, Pvec, w0, lam_g0):
         args = {"x0": w0, "p": Pvec, "lbg": 0.0, "ubg": 0.0}
@@ -433,7 +469,11 @@ class WindowProblem:
         with solver_interrupts():
             sol = self.solver(**args)
         st = self.solver.stats()
-        status = str(st.get("return_status", "unknown"))
-        success = bool(st.get("success", False)) or status == "Solved_To_Acceptable_Level"
+        name = str(st.get("return_status", "unknown"))
+        success = bool(st.get("success", False)) or name == "Solved_To_Acceptable_Level"
+        solver = "sqpmethod" if self.options.solver == "sqpmethod" else "IPOPT"
+        status = Status.from_solver(name, solver=solver)
+        if status.success != success:                  # the solver's own verdict decides
+            status = Status(Outcome.ACCEPTABLE if success else Outcome.FAILED, solver=solver, detail=name)
         iters = int(st.get("iter_count", 0))
-        return np.asarray(sol["x"]).ravel(), np.asarray(sol["lam_g"]).ravel(), status, success, iters
+        return np.asarray(sol["x"]).ravel(), np.asarray(sol["lam_g"]).ravel(), status, iters

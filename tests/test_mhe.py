@@ -17,7 +17,7 @@ from mhe import (CSV_COLUMNS, MHE_WINDOW, OUTLIER_FALSE_ALARM, EstimationError, 
                  outlier_threshold, process_noise, smooth, write_estimate)
 from mhe.window import WindowOptions, WindowProblem
 from mhe.cli import main
-from pendulum_rig import DataError, SynthOptions, TrialSpec, paper_preset, read_rig, read_trial, simulate_rig
+from pendulum_rig import DataError, Status, SynthOptions, TrialSpec, paper_preset, read_rig, read_trial, simulate_rig
 
 #: The MHE's window options without C compilation (the small test models)
 _UNCOMPILED = dataclasses.replace(MHE_WINDOW, compile=False)
@@ -379,7 +379,7 @@ def _failing_solver(monkeypatch, frames):
         k = calls["n"]
         calls["n"] += 1
         if k in frames:
-            return out[0], frames[k][0], frames[k][1], out[3]
+            return out[0], frames[k], out[2]
         return out
 
     monkeypatch.setattr(WindowProblem, "solve_in_place", solve)
@@ -388,9 +388,9 @@ def _failing_solver(monkeypatch, frames):
 def test_estimate_command_names_unconverged_frames_and_exits_0(rig_case, tmp_path, capsys, monkeypatch):
     out, rig, cal, trial, _ = rig_case
     cal_path = cal.write_json(tmp_path / "calibration.json")
-    _failing_solver(monkeypatch, {100: ("ipopt fallback: Maximum_Iterations_Exceeded", False),
-                                  101: ("ipopt fallback: Maximum_Iterations_Exceeded", False),
-                                  500: ("ipopt fallback: Solve_Succeeded", True)})
+    failed = Status.from_solver("Maximum_Iterations_Exceeded", solver="IPOPT", fallback=True)
+    _failing_solver(monkeypatch, {100: failed, 101: failed,
+                                  500: Status.from_solver("Solve_Succeeded", solver="IPOPT", fallback=True)})
     csv = tmp_path / "estimate.csv"
     rc = main(["estimate", str(out / "coupled_holdout.c3d"), "--calibration", str(cal_path), "--out", str(csv)])
     assert rc == 0
@@ -553,3 +553,39 @@ def test_demo_runs_end_to_end_on_the_sample_rig(tmp_path, capsys):
         assert (tmp_path / name).is_file()
     out = capsys.readouterr().out
     assert "accuracy against the encoder" in out
+
+
+def test_frame_statuses_are_status_objects_written_as_estimate_csv_names_them():
+    from mhe import NO_SOLVER, EstimateResult
+    from mhe.horizon import non_finite
+    from mhe.window import GN_CONVERGED, RTI_STEP
+
+    ipopt = dict(solver="IPOPT", fallback=True)
+    names = (GN_CONVERGED, Status.from_solver("Solved_To_Acceptable_Level", **ipopt),
+             Status.from_solver("Maximum_Iterations_Exceeded", **ipopt), non_finite(RTI_STEP), RTI_STEP,
+             Status.from_solver("Solve_Succeeded", solver="sqpmethod"), non_finite(GN_CONVERGED))
+    T = 9
+
+    def result(method, **kw):
+        return EstimateResult(time_s=np.arange(T) * 0.01, x=np.zeros((T, 1)), x_std=np.zeros((T, 1)),
+                              state_names=("x0",), method=method, step_s=np.zeros(T),
+                              iterations=np.zeros(T, dtype=int), **kw)
+
+    res = result("mhe", frame_status=np.array([0, 0, 1, 2, 2, 3, 4, 5, 6]), status_names=names)
+    # the texts of the string statuses before (estimate.csv's status column, the summary line)
+    fell = "failed: ipopt fallback: Maximum_Iterations_Exceeded"
+    assert list(res.status_text()) == ["ok", "ok", "ipopt fallback: Solved_To_Acceptable_Level", fell, fell,
+                                       "failed: rti step (non-finite)", "ok", "ok", "failed: converged (non-finite)"]
+    assert res.converged.tolist() == [True, True, False, False, False, False, True, True, False]
+    assert not res.success and res.status_names[2].outcome.value == "the iteration limit was reached"
+    assert res.status == {"converged": 2, "ipopt fallback: Solved_To_Acceptable_Level": 1, fell: 2,
+                          "failed: rti step (non-finite)": 1, "rti step": 1, "Solve_Succeeded": 1,
+                          "failed: converged (non-finite)": 1}
+    assert res.summary() == ("mhe: 9 frames, 4 converged, 3 fell back to IPOPT (2 did not converge: "
+                             "Maximum_Iterations_Exceeded), 2 did not converge: rti step (non-finite) 1, "
+                             "converged (non-finite) 1 -- see the status column; 0 outlier frames")
+    ekf = result("ekf")
+    assert ekf.status_names == (NO_SOLVER,) and ekf.status == {"ok": T} and ekf.success
+    assert ekf.summary() == "ekf: 9 frames; 0 outlier frames"
+    with pytest.raises(DataError, match="status_names"):
+        result("mhe", status_names=("ok",))
