@@ -4,10 +4,13 @@
   any of :data:`METHODS` (``mhe`` by default; ``smoother``, ``ekf``,
   ``ukf``, and the geometric baselines ``geometric``, ``naive``,
   ``lowpass``), returning an :class:`EstimateResult` (``.to_frame()``).
-* :class:`MovingHorizonEstimator` (:class:`MHEOptions`): the MHE of any
+* :class:`MovingHorizonEstimator` (:class:`MHEOptions`, its window NLP's
+  :class:`WindowOptions` in ``window``): the MHE of any
   :class:`StateSpaceModel`, its NLP built once and run on any number of
   logs; :func:`smooth`: the full-log smoother; :func:`ekf`, :func:`ukf`,
-  :func:`rts_smoother`: the Kalman baselines on the same model.
+  :func:`rts_smoother`: the Kalman baselines on the same model (the filter
+  core lives in the base package: :mod:`pendulum_rig.statespace`,
+  :mod:`pendulum_rig.kalman`, re-exported here).
 * :func:`rig_model`: the rig seen through its slider marker, from a
   calibration; :func:`process_noise`: the process-noise level by maximum
   likelihood on the calibration trials.

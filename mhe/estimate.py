@@ -122,7 +122,8 @@ def estimate(trial: Trial, calibration, *, method: Method = "mhe", rig: Rig | No
     horizon : int, default 20
         MHE window in samples (ignored when ``options`` is given).
     options : MHEOptions, optional
-        MHE options (solver, loss, re-estimated parameters...).
+        MHE options (the horizon; the window's solver, loss, re-estimated parameters in
+        ``options.window``; the smoother takes its loss from there too).
     q : array_like (2,), optional
         Process-noise spectral density, overriding the calibration's.
     estimator : MovingHorizonEstimator, optional

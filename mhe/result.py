@@ -23,8 +23,8 @@ from pendulum_rig.status import Outcome, Status
 
 from .monitor import NOISE_WARN_RATIO
 
-__all__ = ["EstimateResult", "NO_SOLVER", "status_label", "first_attempt", "OUTLIER_WEIGHT", "OUTLIER_FALSE_ALARM", "outlier_threshold",
-           "residual_outliers", "nis_outliers"]
+__all__ = ["EstimateResult", "NO_SOLVER", "status_label", "first_attempt", "OUTLIER_WEIGHT", "OUTLIER_FALSE_ALARM",
+           "outlier_threshold", "residual_outliers", "nis_outliers"]
 
 #: The status of a method without a solver (the filters, the geometric methods): written ``ok``.
 NO_SOLVER = Status(Outcome.SUCCESS, detail="ok")

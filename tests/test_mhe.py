@@ -296,7 +296,8 @@ def test_huber_steps_reach_ipopts_estimate_as_fast_as_the_quadratic_loss(rig_cas
     bad = corrupt_marker(short.time_s, short.marker("SLIDER"), seed=2, n_events=3, distance_mm=(8.0, 12.0))
     tr = _with_slider(short, bad.marker_mm)
     model = estimator_model(cal)
-    gn, quad, ip = (estimate(tr, cal, rig=rig, model=model, options=MHEOptions(window=dataclasses.replace(MHE_WINDOW, solver=s, loss=loss)))
+    gn, quad, ip = (estimate(tr, cal, rig=rig, model=model,
+                             options=MHEOptions(window=dataclasses.replace(MHE_WINDOW, solver=s, loss=loss)))
                     for s, loss in (("gauss-newton", "huber"), ("gauss-newton", "quadratic"), ("ipopt", "huber")))
     # the generalised Gauss-Newton steps minimise the same objective as IPOPT: measured 5e-8 rad
     # apart (IPOPT stops at its acceptable level, 1e-4 on the scaled problem); 1e-6 rad is 50x
