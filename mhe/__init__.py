@@ -4,17 +4,21 @@
   any of :data:`METHODS` (``mhe`` by default; ``smoother``, ``ekf``,
   ``ukf``, and the geometric baselines ``geometric``, ``naive``,
   ``lowpass``), returning an :class:`EstimateResult` (``.to_frame()``).
-* :class:`MovingHorizonEstimator` (:class:`MHEOptions`): the MHE of any
+* :class:`MovingHorizonEstimator` (:class:`MHEOptions`, its window NLP's
+  :class:`WindowOptions` in ``window``): the MHE of any
   :class:`StateSpaceModel`, its NLP built once and run on any number of
   logs; :func:`smooth`: the full-log smoother; :func:`ekf`, :func:`ukf`,
-  :func:`rts_smoother`: the Kalman baselines on the same model.
+  :func:`rts_smoother`: the Kalman baselines on the same model (the filter
+  core lives in the base package: :mod:`pendulum_rig.statespace`,
+  :mod:`pendulum_rig.kalman`, re-exported here).
 * :func:`rig_model`: the rig seen through its slider marker, from a
   calibration; :func:`process_noise`: the process-noise level by maximum
   likelihood on the calibration trials.
 * :func:`accuracy_report`, :func:`plot_accuracy`: accuracy against an
   encoder or the pendulum marker (paper Eq. 12, Figs. 6-9).
 * Per frame, an :class:`EstimateResult` names the solver status
-  (``frame_status``; :data:`CONVERGED` is written ``ok``) and marks outlier
+  (``frame_status`` into ``status_names``, :class:`~pendulum_rig.status.Status`
+  values; a convergence at the first attempt is written ``ok``) and marks outlier
   measurements (``outlier``, :data:`OUTLIER_WEIGHT`); :func:`estimate`
   raises :class:`EstimationError` when there is no usable result.
   :func:`corrupt_marker`: seeded ghost markers, swaps and jumps for
@@ -30,29 +34,32 @@
 #: kept equal to pyproject.toml's (tests/test_cli_safety.py checks).
 __version__ = "0.1.0"
 
+from pendulum_rig.errors import EstimationError
 from pendulum_rig.gaussian import GROSS_Z, joseph_update
 from pendulum_rig.kalman import FilterResult, ekf, rts_smoother, ukf
 from pendulum_rig.statespace import RIG_P_NAMES, StateSpaceModel, linear_model, rig_model
 
 from .corrupt import CORRUPTION_KINDS, Corruption, corrupt_marker
 from .estimate import CSV_COLUMNS, METHODS, estimate, estimator_model, reference_angle, write_estimate
-from .estimator import (CONVERGED, DEFAULT_HORIZON, MAX_HORIZON, OUTLIER_FALSE_ALARM, OUTLIER_WEIGHT, EstimateResult,
-                        EstimationError, MHEOptions, MovingHorizonEstimator, mhe, nis_outliers, outlier_threshold,
-                        smooth)
+from .horizon import DEFAULT_HORIZON, MAX_HORIZON, MHE_WINDOW, MHEOptions, MovingHorizonEstimator, mhe
 from .monitor import MISMATCH_Z, InnovationMonitor, MismatchError
 from .plots import plot_accuracy
 from .preflight import PreflightReport, preflight
 from .report import AccuracyReport, MethodAccuracy, accuracy_report
+from .result import (NO_SOLVER, OUTLIER_FALSE_ALARM, OUTLIER_WEIGHT, EstimateResult, first_attempt, nis_outliers,
+                     outlier_threshold, status_label)
+from .smoother import smooth
 from .window import LOSSES, SOLVERS, WindowOptions, WindowProblem
 from .workflow import parameter_prior_std, report_accuracy
 
 __all__ = [
     "estimate", "METHODS", "CSV_COLUMNS", "estimator_model", "reference_angle", "write_estimate",
     "parameter_prior_std", "report_accuracy",
-    "MovingHorizonEstimator", "MHEOptions", "EstimateResult", "EstimationError", "DEFAULT_HORIZON", "MAX_HORIZON",
+    "MovingHorizonEstimator", "MHEOptions", "MHE_WINDOW", "EstimateResult",
+    "EstimationError", "DEFAULT_HORIZON", "MAX_HORIZON",
     "mhe", "smooth",
     "preflight", "PreflightReport", "InnovationMonitor", "MismatchError", "GROSS_Z", "MISMATCH_Z",
-    "CONVERGED", "OUTLIER_WEIGHT", "OUTLIER_FALSE_ALARM", "outlier_threshold", "nis_outliers",
+    "NO_SOLVER", "status_label", "first_attempt", "OUTLIER_WEIGHT", "OUTLIER_FALSE_ALARM", "outlier_threshold", "nis_outliers",
     "corrupt_marker", "Corruption", "CORRUPTION_KINDS",
     "ekf", "ukf", "rts_smoother", "joseph_update", "FilterResult",
     "accuracy_report", "plot_accuracy", "AccuracyReport", "MethodAccuracy",

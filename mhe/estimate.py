@@ -3,7 +3,7 @@
 :func:`estimate` runs one method on the slider marker of a trial:
 
 ``mhe`` (default)
-    Moving-horizon estimation (:class:`mhe.estimator.MovingHorizonEstimator`).
+    Moving-horizon estimation (:class:`mhe.horizon.MovingHorizonEstimator`).
 ``smoother``
     The full-log smoother (the same NLP over the whole trial): the accuracy
     reference, not causal.
@@ -23,12 +23,13 @@ from __future__ import annotations
 import dataclasses
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Literal, get_args
 
 import numpy as np
 import pandas as pd
 
 from pendulum_rig import DataError, Rig, Trial, angle_in_plane
+from pendulum_rig.errors import EstimationError
 from pendulum_rig.manifest import reference_angle as _reference_channel
 from pendulum_rig.atomic import atomic_path, write_text_atomic
 from pendulum_rig.geometry import slider_states
@@ -36,19 +37,22 @@ from pendulum_rig.kalman import ekf, ukf
 from pendulum_rig.marker_states import initial_prior, lowpass_states
 from pendulum_rig.statespace import StateSpaceModel, rig_model
 
-from .estimator import (DEFAULT_HORIZON, EstimateResult, EstimationError, MHEOptions, MovingHorizonEstimator,
-                        nis_outliers, smooth)
+from .horizon import DEFAULT_HORIZON, MHEOptions, MovingHorizonEstimator
 from .monitor import ABSURD_MM, InnovationMonitor, noise_ratio
 from .preflight import preflight
+from .result import EstimateResult, nis_outliers, status_label
+from .smoother import smooth
 
 __all__ = ["estimate", "METHODS", "reference_angle", "slider_marker_name", "write_estimate", "CSV_COLUMNS",
            "estimator_model", "in_output_convention"]
 
-METHODS = ("mhe", "smoother", "ekf", "ukf", "geometric", "naive", "lowpass")
+#: The estimation methods (see the module docstring).
+Method = Literal["mhe", "smoother", "ekf", "ukf", "geometric", "naive", "lowpass"]
+METHODS: tuple[str, ...] = get_args(Method)
 #: Columns of estimate.csv (then a ``<name>_estimate`` column per parameter estimated with the
 #: states). ``status``: ``ok`` where the frame's window converged at the first attempt, else the
 #: solver's status; ``outlier``: 1 where the frame's measurement is an outlier
-#: (:data:`mhe.estimator.OUTLIER_WEIGHT`; for the geometric methods only coordinates beyond
+#: (:data:`mhe.result.OUTLIER_WEIGHT`; for the geometric methods only coordinates beyond
 #: :data:`mhe.monitor.ABSURD_MM`).
 #: ``nis``: the frame's normalised innovation squared against the prediction from the frames
 #: before it (:mod:`mhe.monitor`; empty for the geometric methods and where nothing was measured);
@@ -95,10 +99,10 @@ def estimator_model(calibration, *, q=None, substeps: int = 4):
     return rig_model(calibration, q=_process_q(calibration, q), substeps=substeps)
 
 
-def estimate(trial: Trial, calibration, *, method: str = "mhe", rig: Rig | None = None, marker: str | None = None,
+def estimate(trial: Trial, calibration, *, method: Method = "mhe", rig: Rig | None = None, marker: str | None = None,
              horizon: int = DEFAULT_HORIZON, options: MHEOptions | None = None, q=None,
              estimator: MovingHorizonEstimator | None = None, model: StateSpaceModel | None = None,
-             progress: Callable[[str], None] | None = None, on_mismatch: str = "raise",
+             progress: Callable[[str], None] | None = None, on_mismatch: Literal["raise", "continue"] = "raise",
              check: bool = True) -> EstimateResult:
     """Estimate theta(t) (and theta_dot, r, r_dot) on a trial from its slider marker.
 
@@ -119,7 +123,8 @@ def estimate(trial: Trial, calibration, *, method: str = "mhe", rig: Rig | None 
     horizon : int, default 20
         MHE window in samples (ignored when ``options`` is given).
     options : MHEOptions, optional
-        MHE options (solver, loss, re-estimated parameters...).
+        MHE options (the horizon; the window's solver, loss, re-estimated parameters in
+        ``options.window``; the smoother takes its loss from there too).
     q : array_like (2,), optional
         Process-noise spectral density, overriding the calibration's.
     estimator : MovingHorizonEstimator, optional
@@ -183,11 +188,11 @@ def estimate(trial: Trial, calibration, *, method: str = "mhe", rig: Rig | None 
     monitor = InnovationMonitor(t, on_mismatch=on_mismatch, file=trial.source, field=f"marker {name!r}")
     try:
         res = _run(method, t, Y, calibration, horizon, options, q, estimator, model, progress, monitor)
+    except EstimationError:
+        raise                                          # a filter that diverged: its own status
     except (RuntimeError, np.linalg.LinAlgError) as exc:
-        # a filter that diverged, a covariance that lost definiteness, a solver error: nothing
-        # usable. One line (a CasADi error is a traceback of lines, its last one says what)
-        if isinstance(exc, EstimationError):
-            raise
+        # a covariance that lost definiteness, a solver error: nothing usable. One line (a CasADi
+        # error is a traceback of lines, its last one says what)
         lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()] or [type(exc).__name__]
         raise EstimationError(method, lines[-1].removeprefix(f"{method}: ")) from exc
     res.info["marker"] = name
@@ -244,7 +249,7 @@ def _run(method, t, Y, calibration, horizon, options, q, estimator, model, progr
                               nis=fr.nis, mismatch=monitor.mismatch)
     # the smoother: the MHE options' loss if given; the EKF's gross outliers left out
     Yc = np.where(fr.gated[:, None], np.nan, Y)
-    kw = {} if options is None else {"loss": options.loss, "huber_delta": options.huber_delta}
+    kw = {} if options is None else {"loss": options.window.loss, "huber_delta": options.window.huber_delta}
     res = smooth(model, t, Yc, x0=x0, P0=P0, initial=fr.x, progress=progress, **kw)
     return dataclasses.replace(res, outlier=res.outlier | fr.gated, nis=fr.nis, mismatch=monitor.mismatch,
                                info={**res.info, **info})
@@ -273,7 +278,8 @@ def _check_usable(res: EstimateResult, Y: np.ndarray, outlier: np.ndarray) -> No
     if bad.any():
         k = int(np.argmax(bad))
         raise EstimationError(res.method, f"theta is not finite on {int(bad.sum())} tracked frames (first at "
-                              f"t = {res.time_s[k]:.6g} s, solver status there: {res.status_names[res.frame_status[k]]})")
+                              f"t = {res.time_s[k]:.6g} s, solver status there: "
+                              f"{status_label(res.status_names[res.frame_status[k]])})")
 
 
 def reference_angle(trial: Trial, calibration, *, rig: Rig | None = None) -> tuple[np.ndarray, str] | None:

@@ -48,21 +48,35 @@ Solvers (all on the same NLP):
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
+from typing import Literal, get_args
 
 import casadi as ca
 import numpy as np
 
 from pendulum_rig import DataError
 from pendulum_rig.interrupt import solver_interrupts
-
+from pendulum_rig.kalman import check_inputs
 from pendulum_rig.kernels import Kernel
 from pendulum_rig.statespace import StateSpaceModel
+from pendulum_rig.status import Outcome, Status
 
-__all__ = ["WindowOptions", "WindowProblem", "SOLVERS", "LOSSES"]
+__all__ = ["WindowOptions", "WindowProblem", "SOLVERS", "LOSSES", "Solver", "Loss", "check_log", "GN_CONVERGED",
+           "RTI_STEP"]
 
-SOLVERS = ("gauss-newton", "ipopt", "sqpmethod", "rti")
-LOSSES = ("quadratic", "huber")
+#: The window solvers (see the module docstring).
+Solver = Literal["gauss-newton", "ipopt", "sqpmethod", "rti"]
+#: The measurement losses.
+Loss = Literal["quadratic", "huber"]
+SOLVERS: tuple[str, ...] = get_args(Solver)
+LOSSES: tuple[str, ...] = get_args(Loss)
+
+#: A window the Gauss-Newton iteration solved (its step below ``gn_tol``).
+GN_CONVERGED = Status(Outcome.SUCCESS, solver="Gauss-Newton", detail="converged")
+#: The real-time iteration's one step: its normal end, by design.
+RTI_STEP = Status(Outcome.SUCCESS, solver="rti", detail="rti step")
+_RTI_NON_FINITE = Status(Outcome.INVALID_NUMBER, solver="rti", detail="rti step (non-finite)")
 
 
 @dataclass(frozen=True)
@@ -102,8 +116,8 @@ class WindowOptions:
         Extra plugin options (merged last).
     """
 
-    solver: str = "gauss-newton"
-    loss: str = "huber"
+    solver: Solver = "gauss-newton"
+    loss: Loss = "huber"
     huber_delta: float = 3.0
     max_iter: int = 30
     tol: float = 1e-8
@@ -130,6 +144,26 @@ class WindowOptions:
                             f"{len(self.prior_std)} values")
         if any(not (s > 0) for s in self.prior_std):
             raise DataError(None, "prior_std", "positive values", repr(self.prior_std))
+
+
+def check_log(model: StateSpaceModel, time_s, Y, x0, P0) -> tuple:
+    """The filters' checks of a log and its prior, plus at least two frames (a window's two nodes).
+
+    Parameters
+    ----------
+    model : StateSpaceModel
+    time_s, Y, x0, P0
+        As for :func:`pendulum_rig.kalman.check_inputs`.
+
+    Returns
+    -------
+    tuple
+        ``(t, dt, Y, x0, P0)``.
+    """
+    t, dt, Y, x0, P0 = check_inputs(model, time_s, Y, x0, P0)
+    if t.size < 2:
+        raise DataError(None, "time_s", "at least 2 sample times (s)", f"{t.size}")
+    return t, dt, Y, x0, P0
 
 
 class WindowProblem:
@@ -359,11 +393,23 @@ class WindowProblem:
                 self._buffers = (np.zeros(self.nV), np.zeros(self.nP))
         return self._buffers
 
-    def solve_in_place(self, lam_g0: np.ndarray | None = None) -> tuple[np.ndarray | None, str, bool, int]:
+    def solve_in_place(self, lam_g0: np.ndarray | None = None) -> tuple[np.ndarray | None, Status, int]:
         """Solve from the current ``w`` buffer, leaving the solution in it.
 
-        Returns ``(lam_g, status, success, iterations)``; ``lam_g`` is None for
-        the Gauss-Newton solvers (they need no dual warm start).
+        Parameters
+        ----------
+        lam_g0 : ndarray, optional
+            The constraints' multipliers to start from (IPOPT, sqpmethod).
+
+        Returns
+        -------
+        tuple
+            ``(lam_g, status, iterations)``; ``lam_g`` is None for the
+            Gauss-Newton solvers (they need no dual warm start). ``status``
+            (:class:`~pendulum_rig.status.Status`): ``converged`` (the
+            Gauss-Newton iteration), ``rti step``, or the NLP solver's own
+            name; ``fallback`` when the Gauss-Newton iteration handed the
+            window to IPOPT.
         """
         o = self.options
         w, P = self.buffers()
@@ -377,27 +423,42 @@ class WindowProblem:
                     break
                 w[:] = w_next
                 if o.solver == "rti":
-                    return None, "rti step", True, 1
+                    return None, RTI_STEP, 1
                 if step[0] < o.gn_tol:
-                    return None, "converged", True, it
+                    return None, GN_CONVERGED, it
             if o.solver == "rti":
-                return None, "rti step (non-finite)", False, 1
+                return None, _RTI_NON_FINITE, 1
             # not converged in gn_max_iter steps: IPOPT from the same start
-            sol_w, _, status, ok, iters = self._nlpsol_solve(P, w_start, None)
+            sol_w, _, status, iters = self._nlpsol_solve(P, w_start, None)
             w[:] = sol_w
-            return None, f"ipopt fallback: {status}", ok, o.gn_max_iter + iters
-        sol_w, lam, status, ok, iters = self._nlpsol_solve(P, w.copy(), lam_g0)
+            return None, dataclasses.replace(status, fallback=True), o.gn_max_iter + iters
+        sol_w, lam, status, iters = self._nlpsol_solve(P, w.copy(), lam_g0)
         w[:] = sol_w
-        return lam, status, ok, iters
+        return lam, status, iters
 
     def solve(self, Pvec: np.ndarray, w0: np.ndarray, lam_g0: np.ndarray | None = None
-              ) -> tuple[np.ndarray, np.ndarray | None, str, bool, int]:
-        """Solve from ``w0`` with parameters ``Pvec``; returns ``(w, lam_g, status, success, iterations)``."""
+              ) -> tuple[np.ndarray, np.ndarray | None, Status, int]:
+        """Solve from ``w0`` with parameters ``Pvec``.
+
+        Parameters
+        ----------
+        Pvec : ndarray (nP,)
+            The NLP's parameters (:meth:`pack_parameters`).
+        w0 : ndarray (nV,)
+            The variables to start from.
+        lam_g0 : ndarray, optional
+            As for :meth:`solve_in_place`.
+
+        Returns
+        -------
+        tuple
+            ``(w, lam_g, status, iterations)``, ``status`` as for :meth:`solve_in_place`.
+        """
         w, P = self.buffers()
         P[:] = Pvec
         w[:] = w0
-        lam, status, ok, iters = self.solve_in_place(lam_g0)
-        return w.copy(), lam, status, ok, iters
+        lam, status, iters = self.solve_in_place(lam_g0)
+        return w.copy(), lam, status, iters
 
     def _nlpsol_solve(self, Pvec, w0, lam_g0):
         args = {"x0": w0, "p": Pvec, "lbg": 0.0, "ubg": 0.0}
@@ -408,7 +469,11 @@ class WindowProblem:
         with solver_interrupts():
             sol = self.solver(**args)
         st = self.solver.stats()
-        status = str(st.get("return_status", "unknown"))
-        success = bool(st.get("success", False)) or status == "Solved_To_Acceptable_Level"
+        name = str(st.get("return_status", "unknown"))
+        success = bool(st.get("success", False)) or name == "Solved_To_Acceptable_Level"
+        solver = "sqpmethod" if self.options.solver == "sqpmethod" else "IPOPT"
+        status = Status.from_solver(name, solver=solver)
+        if status.success != success:                  # the solver's own verdict decides
+            status = Status(Outcome.ACCEPTABLE if success else Outcome.FAILED, solver=solver, detail=name)
         iters = int(st.get("iter_count", 0))
-        return np.asarray(sol["x"]).ravel(), np.asarray(sol["lam_g"]).ravel(), status, success, iters
+        return np.asarray(sol["x"]).ravel(), np.asarray(sol["lam_g"]).ravel(), status, iters

@@ -12,12 +12,15 @@ from scipy.linalg import expm
 
 from identification import identify
 import mhe as mhe_pkg
-from mhe import (CSV_COLUMNS, OUTLIER_FALSE_ALARM, EstimationError, MHEOptions, MovingHorizonEstimator,
+from mhe import (CSV_COLUMNS, MHE_WINDOW, OUTLIER_FALSE_ALARM, EstimationError, MHEOptions, MovingHorizonEstimator,
                  StateSpaceModel, corrupt_marker, estimate, estimator_model, linear_model, nis_outliers,
                  outlier_threshold, smooth, write_estimate)
-from mhe.window import WindowProblem
+from mhe.window import WindowOptions, WindowProblem
 from mhe.cli import main
-from pendulum_rig import DataError, SynthOptions, TrialSpec, paper_preset, read_rig, read_trial, simulate_rig
+from pendulum_rig import DataError, Status, SynthOptions, TrialSpec, paper_preset, read_rig, read_trial, simulate_rig
+
+#: The MHE's window options without C compilation (the small test models)
+_UNCOMPILED = dataclasses.replace(MHE_WINDOW, compile=False)
 
 
 # --- the linear reference: a textbook Kalman filter and RTS smoother ------------------------
@@ -82,8 +85,8 @@ def linear_case():
 @pytest.mark.parametrize("solver", ["gauss-newton", "ipopt", "rti"])
 def test_mhe_equals_the_kalman_filter_on_a_linear_model(linear_case, solver):
     model, t, Y, x0, P0, (xf, Pf, _, _), _ = linear_case
-    res = MovingHorizonEstimator(model, options=MHEOptions(horizon=10, solver=solver, loss="quadratic",
-                                                           compile=False),
+    window = dataclasses.replace(MHE_WINDOW, solver=solver, loss="quadratic", compile=False)
+    res = MovingHorizonEstimator(model, options=MHEOptions(horizon=10, window=window),
                                  x_scale=[0.1, 1.0]).run(t, Y, x0=x0, P0=P0)
     # The Gaussian (quadratic) loss, not the robust default. A linear-Gaussian window with the exact (KF) arrival cost is the full-information
     # estimate, equal to the KF's filtered mean. The window is a quadratic problem with linear
@@ -105,7 +108,7 @@ def test_smoother_equals_rts_on_a_linear_model(linear_case):
 
 def test_uncertainty_grows_through_a_gap(linear_case):
     model, t, Y, x0, P0, _, _ = linear_case
-    res = MovingHorizonEstimator(model, options=MHEOptions(horizon=10, compile=False),
+    res = MovingHorizonEstimator(model, options=MHEOptions(horizon=10, window=_UNCOMPILED),
                                  x_scale=[0.1, 1.0]).run(t, Y, x0=x0, P0=P0)
     sd = res.std("x0")[60:100]
     assert np.all(np.diff(sd) > 0)  # no measurement in the gap: the covariance only grows
@@ -130,7 +133,7 @@ def test_time_alignment_with_irregular_timestamps():
     t = np.cumsum(np.r_[0.0, 0.01 + 0.01 * rng.random(199)])   # 10-20 ms intervals
     pos = 0.3 + 2.0 * t
     Y = pos[:, None].copy()
-    res = MovingHorizonEstimator(_ramp_model(), options=MHEOptions(horizon=8, compile=False),
+    res = MovingHorizonEstimator(_ramp_model(), options=MHEOptions(horizon=8, window=_UNCOMPILED),
                                  x_scale=[0.1, 1.0]).run(t, Y, x0=[0.3, 2.0], P0=np.diag([1e-4, 1e-2]))
     # exact data of a constant-velocity motion: frame k's estimate is the position at t_k.
     # Pairing the measurement with the neighbouring node would be off by 2 m/s * 10-20 ms = 20-40 mm,
@@ -145,11 +148,21 @@ def test_bad_input_and_unknown_options():
         MHEOptions(horizn=10)
     with pytest.raises(DataError, match="horizon"):
         MHEOptions(horizon=1)
+    with pytest.raises(TypeError):
+        MHEOptions(solver="rti")                         # a window option: MHEOptions(window=...)
     with pytest.raises(DataError, match="solver"):
-        MHEOptions(solver="newton")
+        WindowOptions(solver="newton")
+    with pytest.raises(DataError, match="loss"):
+        WindowOptions(loss="l1")
+    with pytest.raises(DataError, match="window"):
+        MHEOptions(window={"solver": "rti"})
+    with pytest.raises(DataError, match="parameter_drift"):
+        MHEOptions(parameter_drift=(0.1,))               # no parameter re-estimated
+    assert MHEOptions().window == MHE_WINDOW and MHE_WINDOW.tol == 1e-6 and WindowOptions().tol == 1e-8
     with pytest.raises(DataError, match="estimate"):
-        MovingHorizonEstimator(model, options=MHEOptions(estimate=("mu",), prior_std=(0.1,), compile=False))
-    est = MovingHorizonEstimator(model, options=MHEOptions(horizon=5, compile=False), x_scale=[0.1, 1.0])
+        window = dataclasses.replace(_UNCOMPILED, estimate=("mu",), prior_std=(0.1,))
+        MovingHorizonEstimator(model, options=MHEOptions(window=window))
+    est = MovingHorizonEstimator(model, options=MHEOptions(horizon=5, window=_UNCOMPILED), x_scale=[0.1, 1.0])
     t = np.arange(20) * 0.01
     with pytest.raises(DataError, match="Y"):
         est.run(t, np.zeros((20, 2)), x0=[0, 0], P0=np.eye(2))
@@ -238,9 +251,9 @@ def test_huber_loss_bounds_the_error_of_outlier_frames(rig_case):
     for i in bad:
         after[i:i + 100] = True
     tr = _with_slider(trial, Y)
-    r_quad = estimate(tr, cal, rig=rig, options=MHEOptions(loss="quadratic"))
+    r_quad = estimate(tr, cal, rig=rig, options=MHEOptions(window=dataclasses.replace(MHE_WINDOW, loss="quadratic")))
     quad = _rmse_deg(r_quad["theta_rad"], theta, after)
-    hub = _rmse_deg(estimate(tr, cal, rig=rig, options=MHEOptions(loss="huber"))["theta_rad"], theta, after)
+    hub = _rmse_deg(estimate(tr, cal, rig=rig, options=MHEOptions())["theta_rad"], theta, after)   # huber
     # measured: quadratic ~0.022 deg after 25 mm swaps, Huber ~0.0023 deg (clean data: ~0.0016)
     assert quad > 0.008
     assert hub < 0.005
@@ -257,7 +270,7 @@ def test_the_default_loss_survives_corrupted_markers_and_marks_them(rig_case):
     # 12 seeded events in 19 s: ghost markers (1 frame), swaps (2-5), jumps (5-10 frames), 20-50 mm
     bad = corrupt_marker(trial.time_s, Y, seed=4, n_events=12)
     est = MovingHorizonEstimator(estimator_model(cal), options=MHEOptions())   # the defaults
-    assert est.options.loss == "huber"
+    assert est.options.window.loss == "huber"
     clean = estimate(_with_slider(trial, Y), cal, rig=rig, estimator=est)
     dirty = estimate(_with_slider(trial, bad.marker_mm), cal, rig=rig, estimator=est)
     # 1.5x: the robust loss keeps the estimate near its clean accuracy (measured here 0.0038
@@ -283,7 +296,8 @@ def test_huber_steps_reach_ipopts_estimate_as_fast_as_the_quadratic_loss(rig_cas
     bad = corrupt_marker(short.time_s, short.marker("SLIDER"), seed=2, n_events=3, distance_mm=(8.0, 12.0))
     tr = _with_slider(short, bad.marker_mm)
     model = estimator_model(cal)
-    gn, quad, ip = (estimate(tr, cal, rig=rig, model=model, options=MHEOptions(solver=s, loss=loss))
+    gn, quad, ip = (estimate(tr, cal, rig=rig, model=model,
+                             options=MHEOptions(window=dataclasses.replace(MHE_WINDOW, solver=s, loss=loss)))
                     for s, loss in (("gauss-newton", "huber"), ("gauss-newton", "quadratic"), ("ipopt", "huber")))
     # the generalised Gauss-Newton steps minimise the same objective as IPOPT: measured 5e-8 rad
     # apart (IPOPT stops at its acceptable level, 1e-4 on the scaled problem); 1e-6 rad is 50x
@@ -340,7 +354,8 @@ def test_frames_whose_window_did_not_converge_are_named(rig_case):
     _, rig, cal, trial, _ = rig_case
     short = trial.select(stop_s=1.0)
     # one Gauss-Newton step, then one IPOPT iteration: (nearly) no window converges
-    res = estimate(short, cal, rig=rig, options=MHEOptions(gn_max_iter=1, max_iter=1))
+    res = estimate(short, cal, rig=rig, options=MHEOptions(window=dataclasses.replace(MHE_WINDOW, gn_max_iter=1,
+                                                                                       max_iter=1)))
     df = res.to_frame()
     assert tuple(df.columns) == CSV_COLUMNS
     named = df["status"] != "ok"
@@ -365,7 +380,7 @@ def _failing_solver(monkeypatch, frames):
         k = calls["n"]
         calls["n"] += 1
         if k in frames:
-            return out[0], frames[k][0], frames[k][1], out[3]
+            return out[0], frames[k], out[2]
         return out
 
     monkeypatch.setattr(WindowProblem, "solve_in_place", solve)
@@ -374,9 +389,9 @@ def _failing_solver(monkeypatch, frames):
 def test_estimate_command_names_unconverged_frames_and_exits_0(rig_case, tmp_path, capsys, monkeypatch):
     out, rig, cal, trial, _ = rig_case
     cal_path = cal.write_json(tmp_path / "calibration.json")
-    _failing_solver(monkeypatch, {100: ("ipopt fallback: Maximum_Iterations_Exceeded", False),
-                                  101: ("ipopt fallback: Maximum_Iterations_Exceeded", False),
-                                  500: ("ipopt fallback: Solve_Succeeded", True)})
+    failed = Status.from_solver("Maximum_Iterations_Exceeded", solver="IPOPT", fallback=True)
+    _failing_solver(monkeypatch, {100: failed, 101: failed,
+                                  500: Status.from_solver("Solve_Succeeded", solver="IPOPT", fallback=True)})
     csv = tmp_path / "estimate.csv"
     rc = main(["estimate", str(out / "coupled_holdout.c3d"), "--calibration", str(cal_path), "--out", str(csv)])
     assert rc == 0
@@ -436,8 +451,8 @@ def test_re_estimated_parameter_recovers_a_wrong_calibration(rig_case):
     wrong = dataclasses.replace(cal, parameters=cal.parameters.replace(delta1=1.2 * cal.parameters.delta1))
     short = trial.select(stop_s=10.0)
     fixed = estimate(short, wrong, rig=rig)
-    joint = estimate(short, wrong, rig=rig, options=MHEOptions(estimate=("delta1",),
-                                                               prior_std=(0.5 * cal.parameters.delta1,)))
+    window = dataclasses.replace(MHE_WINDOW, estimate=("delta1",), prior_std=(0.5 * cal.parameters.delta1,))
+    joint = estimate(short, wrong, rig=rig, options=MHEOptions(window=window))
     assert joint.parameters.shape == (short.n_frames, 1)
     # joint estimation pulls the 20 % error back: measured 0.00400 after 10 s (identified: 0.00402)
     assert abs(joint.parameters[-1, 0] - truth) < 0.02 * truth
@@ -538,3 +553,39 @@ def test_demo_runs_end_to_end_on_the_sample_rig(tmp_path, capsys):
         assert (tmp_path / name).is_file()
     out = capsys.readouterr().out
     assert "accuracy against the encoder" in out
+
+
+def test_frame_statuses_are_status_objects_written_as_estimate_csv_names_them():
+    from mhe import NO_SOLVER, EstimateResult
+    from mhe.horizon import non_finite
+    from mhe.window import GN_CONVERGED, RTI_STEP
+
+    ipopt = dict(solver="IPOPT", fallback=True)
+    names = (GN_CONVERGED, Status.from_solver("Solved_To_Acceptable_Level", **ipopt),
+             Status.from_solver("Maximum_Iterations_Exceeded", **ipopt), non_finite(RTI_STEP), RTI_STEP,
+             Status.from_solver("Solve_Succeeded", solver="sqpmethod"), non_finite(GN_CONVERGED))
+    T = 9
+
+    def result(method, **kw):
+        return EstimateResult(time_s=np.arange(T) * 0.01, x=np.zeros((T, 1)), x_std=np.zeros((T, 1)),
+                              state_names=("x0",), method=method, step_s=np.zeros(T),
+                              iterations=np.zeros(T, dtype=int), **kw)
+
+    res = result("mhe", frame_status=np.array([0, 0, 1, 2, 2, 3, 4, 5, 6]), status_names=names)
+    # the texts of the string statuses before (estimate.csv's status column, the summary line)
+    fell = "failed: ipopt fallback: Maximum_Iterations_Exceeded"
+    assert list(res.status_text()) == ["ok", "ok", "ipopt fallback: Solved_To_Acceptable_Level", fell, fell,
+                                       "failed: rti step (non-finite)", "ok", "ok", "failed: converged (non-finite)"]
+    assert res.converged.tolist() == [True, True, False, False, False, False, True, True, False]
+    assert not res.success and res.status_names[2].outcome.value == "the iteration limit was reached"
+    assert res.status == {"converged": 2, "ipopt fallback: Solved_To_Acceptable_Level": 1, fell: 2,
+                          "failed: rti step (non-finite)": 1, "rti step": 1, "Solve_Succeeded": 1,
+                          "failed: converged (non-finite)": 1}
+    assert res.summary() == ("mhe: 9 frames, 4 converged, 3 fell back to IPOPT (2 did not converge: "
+                             "Maximum_Iterations_Exceeded), 2 did not converge: rti step (non-finite) 1, "
+                             "converged (non-finite) 1 -- see the status column; 0 outlier frames")
+    ekf = result("ekf")
+    assert ekf.status_names == (NO_SOLVER,) and ekf.status == {"ok": T} and ekf.success
+    assert ekf.summary() == "ekf: 9 frames; 0 outlier frames"
+    with pytest.raises(DataError, match="status_names"):
+        result("mhe", status_names=("ok",))
