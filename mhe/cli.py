@@ -254,7 +254,7 @@ def _demo_label(method, solver):
 def _demo(args, rig, trial, variants, t_all, say) -> int:
     """The demo's work, once its inputs are read and its outputs checked: identify, estimate, report."""
     from identification import SolverError, identify
-    from mhe import MHE_WINDOW, EstimationError, MHEOptions, estimate, estimator_model, write_estimate
+    from mhe import MHE_WINDOW, EstimationError, MHEOptions, estimate, write_estimate
 
     out = args.out
     say(f"1/3 identify {rig.path} ({len(rig.trials)} calibration trials)")
@@ -274,15 +274,14 @@ def _demo(args, rig, trial, variants, t_all, say) -> int:
     say(f"2/3 estimate theta on {trial.source} ({trial.duration_s:.0f} s at {trial.rate_hz:g} Hz) by every method")
     results = {}
     failed = {}
-    model = estimator_model(cal)
-    for method, solver in variants:
+    for method, solver in variants:     # estimate() builds the rig model once for all of them
         label = _demo_label(method, solver)
         path = out / "estimates" / f"{label}.csv"
         t0 = time.perf_counter()
         options = (MHEOptions(horizon=args.horizon, window=dataclasses.replace(MHE_WINDOW, solver=solver))
                    if method == "mhe" else None)
         try:
-            res = estimate(trial, cal, method=method, rig=rig, model=model, options=options)
+            res = estimate(trial, cal, method=method, rig=rig, options=options)
         except EstimationError as exc:
             # no usable result: no file for it (and none left from an earlier run), no report row
             failed[label] = exc.status

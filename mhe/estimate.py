@@ -20,7 +20,11 @@ for the accuracy report.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
+import hashlib
+import json
+import threading
 import time
 from pathlib import Path
 from typing import Callable, Literal, get_args
@@ -35,9 +39,9 @@ from pendulum_rig.atomic import atomic_path, write_text_atomic
 from pendulum_rig.geometry import slider_states
 from pendulum_rig.kalman import ekf, ukf
 from pendulum_rig.marker_states import initial_prior, lowpass_states
-from pendulum_rig.statespace import StateSpaceModel, rig_model
+from pendulum_rig.statespace import rig_model
 
-from .horizon import DEFAULT_HORIZON, MHEOptions, MovingHorizonEstimator
+from .horizon import MHEOptions, MovingHorizonEstimator
 from .monitor import ABSURD_MM, InnovationMonitor, noise_ratio
 from .preflight import preflight
 from .result import EstimateResult, nis_outliers, status_label
@@ -99,9 +103,8 @@ def estimator_model(calibration, *, q=None, substeps: int = 4):
     return rig_model(calibration, q=_process_q(calibration, q), substeps=substeps)
 
 
-def estimate(trial: Trial, calibration, *, method: Method = "mhe", rig: Rig | None = None, marker: str | None = None,
-             horizon: int = DEFAULT_HORIZON, options: MHEOptions | None = None, q=None,
-             estimator: MovingHorizonEstimator | None = None, model: StateSpaceModel | None = None,
+def estimate(trial: Trial, calibration, *, method: Method | MovingHorizonEstimator = "mhe",
+             options: MHEOptions | None = None, rig: Rig | None = None, marker: str | None = None,
              progress: Callable[[str], None] | None = None, on_mismatch: Literal["raise", "continue"] = "raise",
              check: bool = True) -> EstimateResult:
     """Estimate theta(t) (and theta_dot, r, r_dot) on a trial from its slider marker.
@@ -112,26 +115,21 @@ def estimate(trial: Trial, calibration, *, method: Method = "mhe", rig: Rig | No
         The log: only its slider marker is read.
     calibration : identification.Calibration
         Parameters, geometry and noise levels (``calibration.json``).
-    method : str, default "mhe"
-        One of :data:`METHODS`.
-    rig : Rig, optional
+    method : str or MovingHorizonEstimator, default "mhe", keyword-only
+        One of :data:`METHODS`, or an MHE built once
+        (``MovingHorizonEstimator(estimator_model(calibration), options=...)``)
+        to run as it is. Built models and MHEs are kept for the next call
+        with the same calibration and options (the last few), so a loop over
+        logs builds each once.
+    options : MHEOptions, optional, keyword-only
+        MHE options (the horizon; the window's solver, loss, re-estimated parameters in
+        ``options.window``; the smoother takes its loss from there too).
+    rig : Rig, optional, keyword-only
         For the slider marker's label (else the calibration's), and, when
         the calibration has no process-noise level (``identify()`` alone),
         its coupled trials choose it (:func:`identification.process_noise`).
-    marker : str, optional
+    marker : str, optional, keyword-only
         The slider marker's label, overriding both.
-    horizon : int, default 20
-        MHE window in samples (ignored when ``options`` is given).
-    options : MHEOptions, optional
-        MHE options (the horizon; the window's solver, loss, re-estimated parameters in
-        ``options.window``; the smoother takes its loss from there too).
-    q : array_like (2,), optional
-        Process-noise spectral density, overriding the calibration's.
-    estimator : MovingHorizonEstimator, optional
-        A built estimator to reuse (its NLP is not rebuilt).
-    model : StateSpaceModel, optional
-        A built rig model to reuse (see :func:`estimator_model`; its compiled
-        kernels are loaded once); ``q`` is then ignored.
     progress : callable, optional
     on_mismatch : {"raise", "continue"}, default "raise"
         What a sustained mismatch between the trial and the calibration does
@@ -161,8 +159,14 @@ def estimate(trial: Trial, calibration, *, method: Method = "mhe", rig: Rig | No
         Bad input: the pre-flight check's findings, a sustained mismatch
         (:class:`~mhe.monitor.MismatchError`, naming the trial).
     """
-    if method not in METHODS:
-        raise DataError(None, "method", f"one of {METHODS}", repr(method))
+    estimator = method if isinstance(method, MovingHorizonEstimator) else None
+    if estimator is not None:
+        method = "mhe"
+        if options is not None and options != estimator.options:
+            raise DataError(None, "options", "no options with a built estimator (it has its own)",
+                            repr(options))
+    elif method not in METHODS:
+        raise DataError(None, "method", f"one of {METHODS} or a MovingHorizonEstimator", repr(method))
     name = slider_marker_name(trial, calibration, rig, marker)
     Y_all = trial.marker(name)
     # coordinates no camera volume can report (beyond ABSURD_MM): gross outliers, left out before
@@ -172,8 +176,8 @@ def estimate(trial: Trial, calibration, *, method: Method = "mhe", rig: Rig | No
         Y_all = np.where(absurd[:, None], np.nan, Y_all)
         trial = dataclasses.replace(trial, markers={**trial.markers, name: Y_all})
     pre = preflight(trial, calibration, marker=name) if check else None
-    if (method not in ("geometric", "naive", "lowpass") and calibration.process_noise is None and q is None
-            and model is None and estimator is None and rig is not None and rig.trials_of_kind("coupled")):
+    if (method not in ("geometric", "naive", "lowpass") and calibration.process_noise is None
+            and estimator is None and rig is not None and rig.trials_of_kind("coupled")):
         # what `pendulum-mhe estimate --rig` does: the level from the rig's coupled trials
         from identification import process_noise
 
@@ -187,7 +191,7 @@ def estimate(trial: Trial, calibration, *, method: Method = "mhe", rig: Rig | No
     t, Y = trial.time_s[k0:], Y_all[k0:]
     monitor = InnovationMonitor(t, on_mismatch=on_mismatch, file=trial.source, field=f"marker {name!r}")
     try:
-        res = _run(method, t, Y, calibration, horizon, options, q, estimator, model, progress, monitor)
+        res = _run(method, t, Y, calibration, options, estimator, progress, monitor)
     except EstimationError:
         raise                                          # a filter that diverged: its own status
     except (RuntimeError, np.linalg.LinAlgError) as exc:
@@ -208,7 +212,7 @@ def estimate(trial: Trial, calibration, *, method: Method = "mhe", rig: Rig | No
     return in_output_convention(res, calibration, copy=False)
 
 
-def _run(method, t, Y, calibration, horizon, options, q, estimator, model, progress, monitor) -> EstimateResult:
+def _run(method, t, Y, calibration, options, estimator, progress, monitor) -> EstimateResult:
     geo = calibration.geometry
     T = t.size
     nan = np.full((T, 4), np.nan)
@@ -224,16 +228,16 @@ def _run(method, t, Y, calibration, horizon, options, q, estimator, model, progr
                               step_s=np.full(T, wall / T), iterations=np.zeros(T, dtype=int),
                               info={"outlier_test": False})
     x0, P0 = initial_prior(t, Y, geo)
-    if method == "mhe" and estimator is not None:
+    if estimator is not None:
         return estimator.run(t, Y, x0=x0, P0=P0, progress=progress, monitor=monitor)
-    if model is None:
-        model = estimator_model(calibration, q=q)
+    key = _fingerprint(calibration)
+    model = _BUILT.get(("model", key), lambda: estimator_model(calibration))
     if method == "mhe":
-        opts = options if options is not None else MHEOptions(horizon=horizon)
+        opts = options if options is not None else MHEOptions()
         if opts.horizon > T:                           # a window longer than the log: the whole log
             opts = dataclasses.replace(opts, horizon=max(T, 2))
-        return MovingHorizonEstimator(model, options=opts).run(t, Y, x0=x0, P0=P0, progress=progress,
-                                                                monitor=monitor)
+        est = _BUILT.get(("mhe", key, repr(opts)), lambda: MovingHorizonEstimator(model, options=opts))
+        return est.run(t, Y, x0=x0, P0=P0, progress=progress, monitor=monitor)
     m_all = np.isfinite(Y).sum(axis=1)
     f = ukf if method == "ukf" else ekf
     # the smoother is initialised by the EKF (cheap, and already close), on the frames it used
@@ -253,6 +257,44 @@ def _run(method, t, Y, calibration, horizon, options, q, estimator, model, progr
     res = smooth(model, t, Yc, x0=x0, P0=P0, initial=fr.x, progress=progress, **kw)
     return dataclasses.replace(res, outlier=res.outlier | fr.gated, nis=fr.nis, mismatch=monitor.mismatch,
                                info={**res.info, **info})
+
+
+class _Built:
+    """The last few built models and MHEs, by calibration and options (rockit: build once, call many).
+
+    A loop of ``estimate(log, calibration)`` over logs builds the rig model (its
+    compiled kernels) and the MHE's window NLP once; a lock keeps two threads
+    from building the same one twice.
+    """
+
+    def __init__(self, size: int = 4):
+        self.size = size
+        self._items: collections.OrderedDict = collections.OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, key, build):
+        with self._lock:
+            if key in self._items:
+                self._items.move_to_end(key)
+                return self._items[key]
+            value = build()
+            self._items[key] = value
+            while len(self._items) > self.size:
+                self._items.popitem(last=False)
+            return value
+
+    def clear(self) -> None:
+        with self._lock:
+            self._items.clear()
+
+
+_BUILT = _Built()
+
+
+def _fingerprint(calibration) -> str:
+    """A digest of everything calibration.json holds: equal calibrations build equal models."""
+    text = json.dumps(calibration.to_dict(), sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def _pad_front(res: EstimateResult, time_s: np.ndarray, k0: int) -> EstimateResult:

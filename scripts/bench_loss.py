@@ -145,7 +145,7 @@ def main(argv=None) -> int:
         for label, c, tr in logs:
             meds, p95s = [], []
             for _ in range(args.repeat):
-                res = mhe.estimate(tr, cal, rig=rig, estimator=est)
+                res = mhe.estimate(tr, cal, rig=rig, method=est)
                 m, p = res.step_ms()
                 meds.append(m)
                 p95s.append(p)

@@ -469,7 +469,7 @@ def main(argv=None) -> int:
         rows.append(run_online(
             "mhe", solver, H,
             make=lambda opts=opts: MovingHorizonEstimator(mhe.estimator_model(cal), options=opts),
-            run=lambda est: mhe.estimate(trial, cal, method="mhe", rig=rig, options=est.options, estimator=est),
+            run=lambda est: mhe.estimate(trial, cal, rig=rig, method=est),
             repeat=n, scorer=scorer, T=T))
 
     # --- filters -----------------------------------------------------------------------
@@ -570,7 +570,7 @@ def main(argv=None) -> int:
             sweep.append(run_online(
                 "mhe", "gauss-newton", N,
                 make=lambda opts=opts: MovingHorizonEstimator(mhe.estimator_model(cal), options=opts),
-                run=lambda est: mhe.estimate(trial, cal, method="mhe", rig=rig, options=est.options, estimator=est),
+                run=lambda est: mhe.estimate(trial, cal, rig=rig, method=est),
                 repeat=args.repeat, scorer=scorer, T=T))
         head = (f"{'N':>4} {'med ms':>8} {'p95 ms':>8} {'RTF':>7} {'θ RMSE°':>9} {'gap RMSE°':>10} "
                 f"{'enc RMSE°':>10} {'iters':>5} {'build s':>8}  status")

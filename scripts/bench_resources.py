@@ -101,7 +101,7 @@ def _preflight(cal_path: Path, repeat: int) -> None:
         reads.append(t1 - t0)
         checks.append(t2 - t1)
     est = MovingHorizonEstimator(estimator_model(cal), options=MHEOptions())
-    mhe_ms = estimate(trial.select(stop_s=10.0), cal, estimator=est).step_ms()[0]
+    mhe_ms = estimate(trial.select(stop_s=10.0), cal, method=est).step_ms()[0]
     pf, rd = statistics.median(checks) * 1e3, statistics.median(reads) * 1e3
     print(f"\n1. pre-flight check, {trial.source} ({trial.n_frames} frames), median of {repeat}")
     print(f"   {'step':34s} {'ms':>9s} {'ratio':>8s}")

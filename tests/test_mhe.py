@@ -2,6 +2,7 @@
 time alignment, and accuracy on a synthetic rig identified from its own calibration trials."""
 
 import dataclasses
+from pathlib import Path
 import importlib
 
 import casadi as ca
@@ -271,8 +272,8 @@ def test_the_default_loss_survives_corrupted_markers_and_marks_them(rig_case):
     bad = corrupt_marker(trial.time_s, Y, seed=4, n_events=12)
     est = MovingHorizonEstimator(estimator_model(cal), options=MHEOptions())   # the defaults
     assert est.options.window.loss == "huber"
-    clean = estimate(_with_slider(trial, Y), cal, rig=rig, estimator=est)
-    dirty = estimate(_with_slider(trial, bad.marker_mm), cal, rig=rig, estimator=est)
+    clean = estimate(_with_slider(trial, Y), cal, rig=rig, method=est)
+    dirty = estimate(_with_slider(trial, bad.marker_mm), cal, rig=rig, method=est)
     # 1.5x: the robust loss keeps the estimate near its clean accuracy (measured here 0.0038
     # against 0.0030 deg, 1.25x: an event every 1.6 s, the first in the second second; 1.0x on
     # the sample rig's 60 s, scripts/bench_loss.py); the quadratic MHE is 23x worse on this log
@@ -295,8 +296,7 @@ def test_huber_steps_reach_ipopts_estimate_as_fast_as_the_quadratic_loss(rig_cas
     # a jump, a swap, a ghost, 8-12 mm: below the gross gate (mhe.monitor.GROSS_Z), so the loss handles them
     bad = corrupt_marker(short.time_s, short.marker("SLIDER"), seed=2, n_events=3, distance_mm=(8.0, 12.0))
     tr = _with_slider(short, bad.marker_mm)
-    model = estimator_model(cal)
-    gn, quad, ip = (estimate(tr, cal, rig=rig, model=model,
+    gn, quad, ip = (estimate(tr, cal, rig=rig,
                              options=MHEOptions(window=dataclasses.replace(MHE_WINDOW, solver=s, loss=loss)))
                     for s, loss in (("gauss-newton", "huber"), ("gauss-newton", "quadratic"), ("ipopt", "huber")))
     # the generalised Gauss-Newton steps minimise the same objective as IPOPT: measured 5e-8 rad
@@ -589,3 +589,30 @@ def test_frame_statuses_are_status_objects_written_as_estimate_csv_names_them():
     assert ekf.summary() == "ekf: 9 frames; 0 outlier frames"
     with pytest.raises(DataError, match="status_names"):
         result("mhe", status_names=("ok",))
+
+
+def test_estimate_builds_each_model_and_mhe_once_for_equal_calibrations(sample_calibration, tmp_path):
+    # rockit's rule: a loop of estimate() over logs builds the rig model and the MHE's NLP once.
+    # The key is the calibration's content: a copy read back from calibration.json hits the same
+    # build, a changed noise level does not (it would be a different model)
+    import dataclasses as dc
+
+    from identification import read_calibration
+    from mhe import estimate
+    from mhe.estimate import _BUILT
+    from pendulum_rig import read_trial
+
+    _BUILT.clear()
+    log = read_trial(Path(__file__).parents[1] / "data" / "sample" / "coupled_holdout.c3d").select(stop_s=1.0)
+    first = estimate(log, sample_calibration)
+    assert len(_BUILT._items) == 2                       # the model and the MHE
+    again = estimate(log, read_calibration(sample_calibration.write_json(tmp_path / "c.json")))
+    assert len(_BUILT._items) == 2
+    np.testing.assert_array_equal(first["theta_rad"], again["theta_rad"])   # the same solves
+    estimate(log, dc.replace(sample_calibration, marker_sigma_mm=2 * sample_calibration.marker_sigma_mm))
+    assert len(_BUILT._items) == 4
+    # a built MHE is passed as the method; options beside it would be ignored, so they are refused
+    est = MovingHorizonEstimator(estimator_model(sample_calibration), options=MHEOptions(horizon=10))
+    assert estimate(log, sample_calibration, method=est).info["horizon"] == 10
+    with pytest.raises(DataError, match="options"):
+        estimate(log, sample_calibration, method=est, options=MHEOptions(horizon=20))
