@@ -4,25 +4,17 @@
   by the paper's backbone procedure (``method="classical"``) or the joint
   multiple-shooting fit over all calibration trials (``method="shooting"``).
 * Backbone curves of free decays (paper Eqs. 1-2, Feldman's FREEVIB):
-  :func:`peak_backbone`, :func:`hilbert_backbone` and their fits.
+  :func:`peak_backbone`, :func:`hilbert_backbone` and their fits (:mod:`.damping`),
+  drawn by :func:`plot_backbone` (:mod:`.plots`).
 * The geometric calibration from the markers: :func:`calibrate_geometry`.
 """
 
-from .backbone import (
-    Backbone,
-    fit_coulomb_damping,
-    fit_coulomb_decay,
-    fit_log_decrement,
-    fit_quadratic_damping,
-    fit_softening,
-    hilbert_backbone,
-    peak_backbone,
-    plot_backbone,
-    three_period_frequency,
-)
+from .backbone import Backbone, hilbert_backbone, peak_backbone, three_period_frequency
 from .classical import classical_calibration
+from .damping import fit_coulomb_damping, fit_coulomb_decay, fit_log_decrement, fit_quadratic_damping, fit_softening
 from .geometric import GeometricCalibration, calibrate_geometry, measured_states, slider_angle
 from .identify import METHODS, build_problem, identify, parameter_spec
+from .plots import plot_backbone
 from .result import Calibration, FitInfo, compare_calibrations, read_calibration
 from pendulum_rig.errors import FitError, SolverError
 

@@ -37,17 +37,10 @@ import numpy as np
 
 from pendulum_rig import PARAMETER_NAMES, DataError, NondimensionalParameters, Rig
 
-from .backbone import (
-    Backbone,
-    decay_extrema,
-    fit_coulomb_damping,
-    fit_log_decrement,
-    fit_quadratic_damping,
-    fit_softening,
-    peak_backbone,
-    plot_backbone,
-)
+from .backbone import Backbone, decay_extrema, peak_backbone
+from .damping import fit_coulomb_damping, fit_log_decrement, fit_quadratic_damping, fit_softening
 from .geometric import GeometricCalibration, calibrate_geometry, measured_states
+from .plots import plot_backbone
 from .result import DERIVED_NAMES, Calibration, FitInfo
 
 __all__ = ["classical_calibration", "DecayAnalysis", "LockedDecay", "SliderDecay", "analyse_decays"]

@@ -1,21 +1,30 @@
-"""Plots of a joint fit: each trial's fit over its data, and the residuals.
+"""The plots of identification, the one plotting module of the package.
+
+* :func:`plot_backbone`: the frequency and damping backbones of a free decay
+  with the fitted curves overlaid (:mod:`identification.backbone`,
+  :mod:`identification.damping`), like the paper's Figs. 2b-c and 3b-c;
+* :func:`plot_fit`: each trial's joint fit over its data, and the residuals.
 
 PNG files only, written atomically; nothing is shown on screen.
 """
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
 
 from pendulum_rig import Rig
 from pendulum_rig.atomic import save_png
+from pendulum_rig.errors import DataError
 
+from .backbone import Backbone, _check_backbone
+from .damping import CoulombDampingFit, CoulombDecayFit, LogDecrementFit, QuadraticDampingFit, SofteningFit
 from .geometric import measured_states
 from .result import Calibration
 
-__all__ = ["plot_fit"]
+__all__ = ["plot_backbone", "plot_fit"]
 
 
 def _figure(nrows: int):
@@ -79,3 +88,89 @@ def plot_fit(rig: Rig, calibration: Calibration, folder: str | Path) -> list[Pat
         axes[0].set_title(f"{name} ({entry.kind}): {calibration.method} fit")
         written.append(save_png(fig, folder / f"fit_{name}.png"))
     return written
+
+
+def plot_backbone(backbone: Backbone, path, *, title: str | None = None, fits=(),
+                  amplitude_label: str = "amplitude") -> Path:
+    """Frequency and damping backbones as a PNG (paper Figs. 2b-c, 3b-c).
+
+    Left: amplitude against frequency (Hz); right: amplitude against damping
+    ratio. Maxima are drawn as up-triangles, minima as down-triangles,
+    Hilbert samples as a line. Fitted curves are overlaid.
+
+    Parameters
+    ----------
+    backbone : Backbone
+    path : str or PathLike
+        The PNG to write, atomically (:func:`pendulum_rig.atomic.save_png`).
+    title : str, optional
+    fits : fit result or sequence of them
+        :class:`SofteningFit` (frequency panel), :class:`QuadraticDampingFit`,
+        :class:`CoulombDampingFit`, :class:`CoulombDecayFit` (damping panel,
+        as curves) and :class:`LogDecrementFit` (damping panel, a vertical line).
+    amplitude_label : str, default "amplitude"
+        Axis label, e.g. ``"amplitude (rad)"``.
+
+    Returns
+    -------
+    Path
+        ``path``.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    bb = _check_backbone(backbone)
+    path = Path(path)
+    if isinstance(fits, (SofteningFit, LogDecrementFit, QuadraticDampingFit, CoulombDampingFit, CoulombDecayFit)):
+        fits = (fits,)
+    fits = tuple(fits)
+    for f in fits:
+        if not isinstance(f, (SofteningFit, LogDecrementFit, QuadraticDampingFit, CoulombDampingFit,
+                              CoulombDecayFit)):
+            raise DataError(None, "fits", "fit results of this module", type(f).__name__)
+
+    fig = Figure(figsize=(10.0, 4.2), dpi=100)
+    FigureCanvasAgg(fig)
+    ax_f, ax_z = fig.subplots(1, 2, sharey=True)
+    ok = np.isfinite(bb.amplitude)
+    if bb.method == "peak":
+        for s, marker, label in ((1, "^", "maxima"), (-1, "v", "minima")):
+            sel = ok & (bb.side == s)
+            ax_f.plot(bb.frequency_hz[sel], bb.amplitude[sel], marker, ms=4, ls="none", label=label)
+            ax_z.plot(bb.zeta[sel], bb.amplitude[sel], marker, ms=4, ls="none", label=label)
+    else:
+        ax_f.plot(bb.frequency_hz[ok], bb.amplitude[ok], ".", ms=3, label="Hilbert")
+        ax_z.plot(bb.zeta[ok], bb.amplitude[ok], ".", ms=3, label="Hilbert")
+    a_max = float(np.nanmax(bb.amplitude)) if ok.any() else 1.0
+    a_min = float(np.nanmin(bb.amplitude[ok])) if ok.any() else 0.0
+    grid = np.linspace(max(a_min * 0.9, 1e-12), a_max * 1.05, 200)
+    for f in fits:
+        if isinstance(f, SofteningFit):
+            g0 = np.linspace(0.0, a_max * 1.05, 200)
+            ax_f.plot(f.omega(g0) / (2 * math.pi), g0, "k-",
+                      label=f"omega_n (1 - A^2/16): {f.frequency_hz:.4f} Hz")
+            if math.isfinite(f.omega_n_free):
+                ax_f.plot(f.omega_n_free * (1 - f.curvature * g0**2) / (2 * math.pi), g0, "k--", lw=0.8,
+                          label=f"free: c = {f.curvature:.4f}")
+        elif isinstance(f, QuadraticDampingFit):
+            ax_z.plot(f.zeta(grid), grid, "k-",
+                      label=f"zeta1 = {f.zeta1:.4g}, hat_delta2 = {f.hat_delta2:.4g}")
+        elif isinstance(f, CoulombDampingFit):
+            ax_z.plot(f.zeta(grid), grid, "k-", label=f"zeta1 = {f.zeta1:.3g}, mu = {f.mu:.4g}")
+        elif isinstance(f, CoulombDecayFit):
+            ax_z.plot(f.zeta(grid), grid, "k:", label=f"linear decay: mu = {f.mu:.4g}")
+        elif isinstance(f, LogDecrementFit):
+            ax_z.axvline(f.zeta, color="0.4", ls="--", label=f"log fit: zeta = {f.zeta:.4g}")
+    ax_f.set_xlabel("frequency (Hz)")
+    ax_f.set_ylabel(amplitude_label)
+    ax_f.set_title("frequency backbone")
+    ax_z.set_xlabel("damping ratio zeta")
+    ax_z.set_title("damping backbone")
+    for ax in (ax_f, ax_z):
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7, loc="best")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    save_png(fig, path)
+    return path

@@ -20,19 +20,16 @@ from pendulum_rig.errors import DataError
 from pendulum_rig.model import build_model
 from pendulum_rig.params import paper_nondimensional, paper_preset
 
-from identification.backbone import (
-    Backbone,
+from identification.backbone import Backbone, hilbert_backbone, peak_backbone, three_period_frequency
+from identification.damping import (
     CoulombDampingFit,
     fit_coulomb_damping,
     fit_coulomb_decay,
     fit_log_decrement,
     fit_quadratic_damping,
     fit_softening,
-    hilbert_backbone,
-    peak_backbone,
-    plot_backbone,
-    three_period_frequency,
 )
+from identification.plots import plot_backbone
 
 METHODS = {"peak": peak_backbone, "hilbert": hilbert_backbone}
 ND = paper_nondimensional()
