@@ -8,10 +8,19 @@ import pytest
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-import identification.shooting as shooting
+import identification._shooting_solve as shooting_solve
 from identification import ShootingOptions, SolverError, build_problem
 from identification.condensed import StageResult, box_qp, linear_recursion
-from pendulum_rig import DataError, ModelOptions, SynthOptions, TrialSpec, paper_preset, read_rig, simulate_rig
+from pendulum_rig import (
+    PARAMETER_NAMES,
+    DataError,
+    ModelOptions,
+    SynthOptions,
+    TrialSpec,
+    paper_preset,
+    read_rig,
+    simulate_rig,
+)
 
 TINY_TRIALS = (TrialSpec("locked_decay", "locked", 2.0, theta0_rad=0.4),
                TrialSpec("slider_decay", "slider", 1.0, r0_offset_mm=10.0),
@@ -110,7 +119,7 @@ def test_a_parameter_driven_to_its_bound_ends_exactly_there(tmp_path):
     system = problem.linearise(problem._cache[0], sol.eps)
     assert system.b[i] > 0
     # held: no variance, the others keep theirs
-    names = list(shooting.PARAMETER_NAMES)
+    names = list(PARAMETER_NAMES)
     assert sol.cov_params is not None and np.all(sol.cov_params[:, names.index("eta")] == 0.0)
     assert all(sol.cov_params[names.index(n), names.index(n)] > 0 for n in problem.free if n != "eta")
 
@@ -175,7 +184,7 @@ def test_the_box_qp_finds_the_constrained_minimiser():
 def test_a_failed_gauss_newton_stage_is_handed_to_ipopt(short_rig, monkeypatch):
     rig = read_rig(short_rig.manifest)
     problem = build_problem(rig, options=ShootingOptions(eps_schedule=(1e-2, 3e-3), bias_correction=False))
-    real = shooting.solve_stage
+    real = shooting_solve.solve_stage
     calls = []
 
     def failing_second_stage(x0, **kw):
@@ -184,7 +193,7 @@ def test_a_failed_gauss_newton_stage_is_handed_to_ipopt(short_rig, monkeypatch):
             return StageResult(x0, "Line_Search_Failed", False, 3, 1.0, 0.1)
         return real(x0, **kw)
 
-    monkeypatch.setattr(shooting, "solve_stage", failing_second_stage)
+    monkeypatch.setattr(shooting_solve, "solve_stage", failing_second_stage)
     lines = []
     sol = problem.solve(progress=lines.append)
     first, second = sol.stages

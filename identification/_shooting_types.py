@@ -1,0 +1,243 @@
+"""The data types of the joint multiple-shooting fit (:mod:`identification.shooting`).
+
+* :class:`ShootingOptions`: the fit's options (solver, eps schedule, iteration
+  caps, tolerances, bias correction), validated;
+* :class:`ParameterSpec`: how each of the nine parameters enters the fit
+  (initial guess, fixed values, priors, gravity and the parameter it derives);
+* :class:`TrialData`: one calibration trial prepared for the fit;
+* :class:`ShootingSolution`: the raw outcome of :meth:`ShootingProblem.solve
+  <identification.shooting.ShootingProblem.solve>`.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pendulum_rig import PARAMETER_NAMES, DataError, Geometry, ModelOptions, NondimensionalParameters
+
+__all__ = ["ShootingOptions", "ParameterSpec", "TrialData", "ShootingSolution"]
+
+_DERIVE_ORDER = ("beta", "alpha", "L", "omega_s")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ShootingOptions:
+    """Options of the joint multiple-shooting fit (keyword arguments, validated).
+
+    Attributes
+    ----------
+    hessian : {"gauss-newton", "exact"}
+        ``"gauss-newton"`` (default): the generalised Gauss-Newton Hessian
+        ``J^T J``, by the condensed Gauss-Newton iteration (or IPOPT with
+        ``solver="ipopt"``). ``"exact"``: IPOPT with the exact Hessian of the
+        Lagrangian (uncompiled; ``solver`` is then ignored).
+    solver : {"gauss-newton", "ipopt"}
+        Algorithm of the Gauss-Newton fit: ``"gauss-newton"`` (default),
+        Bock's condensed Gauss-Newton SQP (:mod:`identification.condensed`),
+        whose iteration costs time linear in the samples; ``"ipopt"``, IPOPT
+        on the whole NLP with the ``J^T J`` Hessian (its build and its sparse
+        KKT factorisation grow faster than the data; kept for comparison).
+    fallback : bool
+        Hand a stage the Gauss-Newton iteration does not solve (iteration
+        limit, failed line search, a non-finite evaluation) to IPOPT, from the
+        stage's start (default True). IPOPT's NLP is built then, once.
+    substeps : int or None
+        RK4 sub-steps per sample; None (default) chooses them per rig
+        (:func:`choose_substeps`: the smallest of 2, 4, 8, 16, 32 that keeps
+        the step inside the slider's period and the smoothed friction's
+        stiffness at the last ``eps``).
+    eps_schedule : tuple of float
+        Friction smoothing widths, solved in order, each warm-started from the
+        previous. When a later stage does not converge (the sharpest smoothing
+        can stall the fit on a long-stuck slider), the fit degrades to the last
+        stage that did, says so, and the bias correction covers the larger
+        smoothing; only a failed first stage is a failure.
+    max_iter : int
+        Iterations of the first stage (Gauss-Newton steps, or IPOPT's).
+    stage_max_iter : int
+        Iterations of each later, warm-started stage and of the bias refit
+        (they converge in a few; one that has not by then is cycling).
+    tol : float
+        IPOPT tolerance (``ipopt.tol``).
+    step_tol : float
+        Gauss-Newton convergence: the step changes the fitted residuals by
+        ``|J dV| <= step_tol`` (in units of the marker noise, so no variable
+        moves by more than ``step_tol`` of its standard deviation when the
+        residuals are at the noise level); default 1e-6.
+    constr_tol : float
+        Gauss-Newton convergence: largest continuity defect, in units of each
+        state's spread over its trial; default 1e-8.
+    model : ModelOptions
+        Friction form and smoothing kind (its ``eps`` is replaced by the schedule).
+    compile : bool
+        Run the kernels (the RK4 sample with its Jacobians, the marker
+        residuals with theirs) as compiled C (:func:`pendulum_rig.compiled.compiled`;
+        10-20 times faster than CasADi's virtual machine). IPOPT's exact
+        Hessian needs second derivatives and always runs uncompiled.
+    ipopt : dict
+        Extra IPOPT options (``{"ipopt.linear_solver": ...}``).
+    bias_correction : bool
+        Estimate the bias of the smoothed model by refitting it to the
+        non-smooth reference simulator's motion at the fitted parameters
+        (:meth:`ShootingProblem.solve`), report the parameters corrected by
+        it and count a share of it in their standard deviation.
+    bias_iterations : int
+        Refits of the bias correction (indirect inference; 1 is a first-order
+        correction).
+    bias_std_fraction : float
+        That share: ``std^2 = std_noise^2 + (bias_std_fraction * bias)^2``
+        (the correction is a first-order estimate of a trajectory-dependent
+        bias; see the README's coverage study).
+    """
+
+    hessian: str = "gauss-newton"
+    solver: str = "gauss-newton"
+    fallback: bool = True
+    substeps: int | None = None
+    eps_schedule: tuple = (1e-2, 3e-3, 1e-3)
+    max_iter: int = 200
+    stage_max_iter: int = 60
+    tol: float = 1e-8
+    step_tol: float = 1e-6
+    constr_tol: float = 1e-8
+    model: ModelOptions = ModelOptions()
+    compile: bool = True
+    ipopt: dict = field(default_factory=dict)
+    bias_correction: bool = True
+    bias_iterations: int = 1
+    bias_std_fraction: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.hessian not in ("gauss-newton", "exact"):
+            raise DataError(None, "hessian", "'gauss-newton' or 'exact'", repr(self.hessian))
+        if self.solver not in ("gauss-newton", "ipopt"):
+            raise DataError(None, "solver", "'gauss-newton' or 'ipopt'", repr(self.solver))
+        if self.substeps is not None and (not isinstance(self.substeps, int) or self.substeps < 1):
+            raise DataError(None, "substeps", "a positive integer or None (chosen per rig)", repr(self.substeps))
+        if not (self.bias_std_fraction >= 0 and math.isfinite(self.bias_std_fraction)):
+            raise DataError(None, "bias_std_fraction", "a non-negative number", repr(self.bias_std_fraction))
+        if not self.eps_schedule or any(not (e > 0) for e in self.eps_schedule):
+            raise DataError(None, "eps_schedule", "one or more positive smoothing widths", repr(self.eps_schedule))
+        for name in ("max_iter", "stage_max_iter", "bias_iterations"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1:
+                raise DataError(None, name, "a positive iteration count", repr(v))
+        for name in ("tol", "step_tol", "constr_tol"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and v > 0 and math.isfinite(v)):
+                raise DataError(None, name, "a positive tolerance", repr(v))
+
+    @property
+    def uses_gauss_newton(self) -> bool:
+        """Whether the stages are solved by the condensed Gauss-Newton iteration (else by IPOPT)."""
+        return self.hessian == "gauss-newton" and self.solver == "gauss-newton"
+
+
+@dataclass(frozen=True)
+class ParameterSpec:
+    """How each of the nine parameters enters the fit.
+
+    Attributes
+    ----------
+    initial : NondimensionalParameters
+        Initial guess (and the scaling reference).
+    fixed : dict of str to float
+        Parameters held at a value.
+    priors : dict of str to (mean, std)
+        Gaussian priors on parameters (or on ``g``).
+    g : float or None
+        Fixed gravity, m/s^2 (``None`` when ``g`` has a prior).
+    """
+
+    initial: NondimensionalParameters
+    fixed: dict = field(default_factory=dict)
+    priors: dict = field(default_factory=dict)
+    g: float | None = 9.81
+
+    def derived_name(self) -> str | None:
+        """The parameter eliminated by ``g = omega_s^2 beta L / alpha`` (None if g has a prior)."""
+        if self.g is None:
+            return None
+        for name in _DERIVE_ORDER:
+            if name not in self.fixed and name not in self.priors:
+                return name
+        raise DataError(None, "known", "at most three of alpha, beta, L, omega_s known when g is fixed",
+                        "all four given: the set is over-determined")
+
+    def free_names(self) -> tuple[str, ...]:
+        d = self.derived_name()
+        return tuple(n for n in PARAMETER_NAMES if n not in self.fixed and n != d)
+
+
+@dataclass(frozen=True)
+class TrialData:
+    """One trial prepared for the fit.
+
+    Attributes
+    ----------
+    name, kind : str
+    time_s : ndarray (N,)
+    markers : dict of {"pendulum", "slider", "rod"} to ndarray (N, 3)
+        Measured positions, mm (NaN = missing).
+    initial_states : ndarray (N, n_states)
+        Node initial guess (e.g. :func:`identification.geometric.measured_states`).
+    """
+
+    name: str
+    kind: str
+    time_s: np.ndarray
+    markers: dict
+    initial_states: np.ndarray
+
+
+@dataclass(frozen=True)
+class ShootingSolution:
+    """Raw outcome of :meth:`ShootingProblem.solve`.
+
+    ``parameters`` are corrected for the smoothed model's bias when the bias
+    correction ran (``bias``: the bias in :data:`PARAMETER_NAMES` order,
+    ``model_parameters``: the smoothed model's own best fit, before the
+    correction); otherwise ``parameters`` is that fit and ``bias`` is None.
+    ``cov_model`` is the noise covariance of the parameters and the
+    swing-plane geometry together, shape (17, 17), :data:`PARAMETER_NAMES`
+    then :data:`GEOMETRY_NAMES` (mm, rad), zero for what is held.
+    ``geometry`` and ``rods`` are corrected likewise (``geometry_bias`` in
+    :data:`GEOMETRY_NAMES` order). ``timings`` holds wall times (s): ``fit``
+    (the eps continuation), ``bias`` (of which ``bias_reference``, the
+    reference simulation), ``covariance`` (the solution's residuals and
+    covariance) and ``ipopt_build`` when IPOPT's NLP was built. The estimators run the smoothed model with
+    the corrected values: on randomised rigs their theta is as accurate as
+    with the uncorrected fit, or more (the geometry's correction matters most:
+    a pivot biased 0.3 mm along the rod costs a heavy-friction rig 0.005 deg).
+    """
+
+    parameters: NondimensionalParameters
+    geometry: Geometry | None
+    rods: dict
+    states: dict
+    status: str
+    success: bool
+    iterations: int
+    cost: float
+    wall_s: float
+    stages: tuple
+    cov_params: np.ndarray | None
+    cov_derived: np.ndarray | None
+    free_names: tuple
+    correlation: np.ndarray | None
+    sigma_mm: float
+    at_bounds: dict
+    residual_rms_mm: dict
+    n_observations: int
+    model_parameters: NondimensionalParameters | None = None
+    cov_model: np.ndarray | None = None
+    bias: np.ndarray | None = None
+    geometry_bias: np.ndarray | None = None
+    bias_status: str = ""
+    eps: float = float("nan")
+    note: str = ""
+    timings: dict = field(default_factory=dict)
