@@ -1,109 +1,42 @@
-"""The structure of a C3D file, read and checked in pure Python.
+"""The layout of a C3D file checked against its size, in pure Python.
 
 ezc3d (the C3D reader the package uses) trusts every count and pointer in a
 file. A damaged parameter record can make it allocate gigabytes and crash the
 interpreter (a description length of 255 where the record has none: a
 segmentation fault), and a data section that lost or gained a 512-byte block
 is read without a word, as garbage. :func:`check_c3d` therefore reads the
-header and the parameter section itself, as the C3D specification defines
-them (c3d.org, *The C3D File Format*: "Header Section", "The Parameter
-Section", "The 3D Point Data Section"), and refuses, with a
-:class:`~pendulum_rig.errors.DataError` naming the file, the section and the
-field, any file that ezc3d could not read as the file means it. Only the
-header and the parameter section are read (at most 128 kB); the data section
-is checked by its size.
+header and the parameter section itself (:mod:`pendulum_rig.c3d_parameters`),
+as the C3D specification defines them (c3d.org, *The C3D File Format*:
+"Header Section", "The Parameter Section", "The 3D Point Data Section"), and
+refuses, with a :class:`~pendulum_rig.errors.DataError` naming the file, the
+section and the field, any file that ezc3d could not read as the file means
+it. Only the header and the parameter section are read (at most 128 kB); the
+data section is checked by its size.
 
-Layout of a C3D file (512-byte blocks, numbered from 1):
-
-* the header, block 1: 16-bit words; byte 1 points to the first block of the
-  parameter section, byte 2 is the key 0x50; word 2 the number of points,
-  word 3 the analog samples per frame (all channels), words 4-5 the first and
-  last frame, words 7-8 the point scale (float; negative: the data are
-  floats), word 9 the first block of the data section, word 10 the analog
-  samples per channel per frame, words 11-12 the frame rate (float);
-* the parameter section: 4 bytes (two ignored, the number of blocks of the
-  section, the processor type: 84 Intel, 85 DEC, 86 SGI/MIPS), then group and
-  parameter records, each with a next-pointer to the next record, until a
-  next-pointer of 0 or a name length of 0;
-* the data section: per frame, each point as 4 words (x, y, z, residual and
-  camera mask), then the analog samples; words are 16-bit integers when
-  POINT:SCALE > 0 and 32-bit floats when it is negative.
-
-The processor type sets the number formats of the whole file: Intel is
-little-endian with IEEE floats; DEC (VAX) is little-endian with VAX F
-floats (the two 16-bit halves swapped and the exponent biased by 2 more: the
-IEEE value of the swapped bytes divided by 4); SGI/MIPS is big-endian with
-IEEE floats. All three are read here; ezc3d 1.7.2 refuses MIPS files, so they
-are refused with a message that says so.
+This module owns what the data section depends on: the parameters that size
+it (POINT, ANALOG, ROTATION), the header words that must repeat them (word 2
+the number of points, word 3 the analog samples per frame (all channels),
+words 4-5 the first and last frame, words 7-8 the point scale (float;
+negative: the data are floats), word 9 the first block of the data section,
+word 10 the analog samples per channel per frame, words 11-12 the frame
+rate), and the data section itself: per frame, each point as 4 words (x, y,
+z, residual and camera mask), then the analog samples; words are 16-bit
+integers when POINT:SCALE > 0 and 32-bit floats when it is negative. The
+result is a :class:`C3DLayout`.
 """
 
 from __future__ import annotations
 
 import math
-import struct
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
-import numpy as np
-
+from .c3d_parameters import _BLOCK, _SECTION, _TYPE_NAMES, C3DParameter, _Codec, _read_parameter_section
 from .errors import DataError
 
-__all__ = ["C3DParameter", "C3DLayout", "check_c3d", "PROCESSORS", "decode_floats", "encode_floats"]
+__all__ = ["C3DLayout", "check_c3d"]
 
-#: Processor types of the parameter section's 4th byte.
-PROCESSORS: dict[int, str] = {84: "Intel", 85: "DEC", 86: "SGI/MIPS"}
-_EZC3D_READS = (84, 85)  # ezc3d 1.7.2: "MIPS processor type not supported yet"
-
-_BLOCK = 512
 _MAX_FRAMES = 65535  # POINT:FRAMES is 16-bit; longer files use vendor parameters (below)
-_TYPE_NAMES = {-1: "character", 1: "byte", 2: "16-bit integer", 4: "float"}
-_SECTION = "parameter section"
-
-
-@dataclass(frozen=True)
-class C3DParameter:
-    """One parameter record of the parameter section.
-
-    Attributes
-    ----------
-    group, name : str
-        Group and parameter names as stored (upper case by convention).
-    type : int
-        -1 character, 1 byte, 2 16-bit integer, 4 float.
-    dims : tuple of int
-        Dimensions (Fortran order; for characters the first is the length of
-        each string). Empty for a scalar.
-    record_at, data_at : int
-        Byte offsets in the file of the record and of its data.
-    value : tuple
-        The data: strings (trailing blanks removed) for character
-        parameters, else the numbers in storage order (integers as stored,
-        signed; see :meth:`count`).
-    """
-
-    group: str
-    name: str
-    type: int
-    dims: tuple[int, ...]
-    record_at: int
-    data_at: int
-    value: tuple
-
-    @property
-    def label(self) -> str:
-        """``GROUP:NAME``, as error messages name the parameter."""
-        return f"{self.group}:{self.name}"
-
-    def count(self, i: int = 0) -> int | float:
-        """Element `i` read as a count: unsigned for integers (the C3D rule
-        for values that cannot be negative), as is for floats."""
-        v = self.value[i]
-        if self.type == 2:
-            return int(v) & 0xFFFF
-        if self.type == 1:
-            return int(v) & 0xFF
-        return v
 
 
 @dataclass(frozen=True)
@@ -163,96 +96,12 @@ class C3DLayout:
 
 
 # ---------------------------------------------------------------------------
-# numbers in the three processor formats
-# ---------------------------------------------------------------------------
-
-
-def decode_floats(raw: bytes, processor: int) -> np.ndarray:
-    """32-bit floats stored in `processor`'s format, as float64.
-
-    Parameters
-    ----------
-    raw : bytes
-        A multiple of 4 bytes.
-    processor : int
-        84 Intel (IEEE little-endian), 85 DEC (VAX F), 86 SGI/MIPS (IEEE big-endian).
-
-    Returns
-    -------
-    ndarray of float64
-
-    Notes
-    -----
-    A VAX F float holds the same bits as an IEEE single once its two 16-bit
-    halves are swapped, with an exponent bias of 128 on a mantissa in
-    [0.5, 1) instead of 127 on [1, 2): the IEEE reading of the swapped bytes
-    is 4 times the VAX value.
-    """
-    if processor == 86:
-        return np.frombuffer(raw, dtype=">f4").astype(float)
-    if processor == 85:
-        b = np.frombuffer(raw, dtype=np.uint8).reshape(-1, 4)[:, [2, 3, 0, 1]]
-        return np.ascontiguousarray(b).view("<f4").ravel().astype(float) / 4.0
-    return np.frombuffer(raw, dtype="<f4").astype(float)
-
-
-def encode_floats(values: Any, processor: int) -> bytes:
-    """The inverse of :func:`decode_floats`: floats as 32-bit words in `processor`'s format.
-
-    Values beyond the VAX range (4 times below the IEEE maximum) become
-    infinite in the DEC format's IEEE-shaped bits; this is for writing test
-    files, not for archiving.
-    """
-    a = np.asarray(values, dtype=float).ravel()
-    if processor == 86:
-        return a.astype(">f4").tobytes()
-    if processor == 85:
-        with np.errstate(over="ignore"):
-            b = np.frombuffer((a * 4.0).astype("<f4").tobytes(), dtype=np.uint8).reshape(-1, 4)
-        return np.ascontiguousarray(b[:, [2, 3, 0, 1]]).tobytes()
-    return a.astype("<f4").tobytes()
-
-
-class _Codec:
-    """Integers and floats of one processor format, read from a buffer."""
-
-    def __init__(self, processor: int):
-        self.processor = processor
-        self.order = ">" if processor == 86 else "<"
-
-    def i16(self, buf: bytes, at: int) -> int:
-        return struct.unpack_from(self.order + "h", buf, at)[0]
-
-    def u16(self, buf: bytes, at: int) -> int:
-        return struct.unpack_from(self.order + "H", buf, at)[0]
-
-    def f32(self, buf: bytes, at: int) -> float:
-        return float(decode_floats(buf[at : at + 4], self.processor)[0])
-
-    def values(self, kind: int, raw: bytes) -> tuple:
-        if kind == 1:
-            return tuple(int(v) for v in np.frombuffer(raw, dtype=np.int8))
-        if kind == 2:
-            return tuple(int(v) for v in np.frombuffer(raw, dtype=self.order + "i2"))
-        return tuple(float(v) for v in decode_floats(raw, self.processor))
-
-
-# ---------------------------------------------------------------------------
 # reading
 # ---------------------------------------------------------------------------
 
 
 def _count(n: int, what: str) -> str:
     return f"{n} {what}" + ("" if n == 1 else "s")
-
-
-def _bytes(n: int) -> str:
-    return f"{n:,} byte" + ("" if n == 1 else "s")
-
-
-def _looks_like_text(head: bytes) -> bool:
-    sample = head[:64]
-    return bool(sample) and all(32 <= c < 127 or c in (9, 10, 13) for c in sample)
 
 
 def _blocks_word(k: int) -> str:
@@ -299,175 +148,8 @@ def check_c3d(path: str | Path, size: int | None = None) -> C3DLayout:
           repeated), or starting inside the parameter section.
     """
     p = Path(path)
-    try:
-        with open(p, "rb") as f:
-            if size is None:
-                size = f.seek(0, 2)
-                f.seek(0)
-            head = f.read(_BLOCK)
-            if len(head) < _BLOCK:
-                what = "an empty file" if not head else f"{_bytes(len(head))}: the file is truncated"
-                if head and (head[1:2] != b"\x50" or _looks_like_text(head)):
-                    what = f"{_bytes(len(head))}: not a C3D file"
-                raise DataError(p, "header", "a C3D file starting with a 512-byte header", what)
-            _check_key(p, head)
-            pblock = head[0]
-            pstart = (pblock - 1) * _BLOCK
-            f.seek(pstart)
-            phead = f.read(4)
-            if len(phead) < 4:
-                raise DataError(
-                    p, _SECTION, f"a parameter section at block {pblock} (byte {pstart:,}) as header byte 1 says",
-                    f"the file ends at byte {size:,} (truncated)",
-                )
-            nblocks, processor = phead[2], phead[3]
-            if processor not in PROCESSORS:
-                raise DataError(
-                    p, f"{_SECTION}: processor type (byte 4)",
-                    "84 (Intel), 85 (DEC) or 86 (SGI/MIPS)", f"{processor}: the file is damaged",
-                )
-            if nblocks < 1:
-                raise DataError(p, f"{_SECTION}: block count (byte 3)", "at least 1 block", "0")
-            pend = pstart + nblocks * _BLOCK
-            f.seek(pstart)
-            section = f.read(nblocks * _BLOCK)
-    except OSError as e:
-        raise DataError(p, "file", "a readable file", e.strerror or type(e).__name__) from None
-    if len(section) < nblocks * _BLOCK:
-        raise DataError(
-            p, _SECTION, f"{nblocks} blocks of 512 bytes from block {pblock} (bytes {pstart:,} to {pend:,})",
-            f"the file ends at byte {size:,} (truncated)",
-        )
-    if processor not in _EZC3D_READS:
-        raise DataError(
-            p, f"{_SECTION}: processor type (byte 4)",
-            "84 (Intel) or 85 (DEC), the formats ezc3d reads",
-            f"{processor} (SGI/MIPS): convert the file to the Intel format",
-        )
-    codec = _Codec(processor)
-    params = _walk(p, section, pstart, codec)
+    size, head, codec, params, pstart, pend = _read_parameter_section(p, size)
     return _layout(p, size, head, codec, params, pstart, pend)
-
-
-def _check_key(p: Path, head: bytes) -> None:
-    if _looks_like_text(head):
-        text = head[:24].decode("ascii", "replace").splitlines()[0] if head[:24].strip() else ""
-        raise DataError(p, "header", "a C3D file (byte 2 the key 0x50)", f"text ({text!r}...): not a C3D file")
-    if head[1] != 0x50:
-        raise DataError(p, "header", "a C3D file (byte 2 the key 0x50)", f"0x{head[1]:02X}: not a C3D file")
-    if head[0] < 2:
-        raise DataError(
-            p, "header", "byte 1 pointing to the parameter section (block 2 or later)", f"{head[0]}: the file is damaged"
-        )
-
-
-def _walk(p: Path, sec: bytes, pstart: int, codec: _Codec) -> dict[str, dict[str, C3DParameter]]:
-    """Follow the records of the parameter section; every byte stays inside it."""
-    end = len(sec)
-    pos = 4
-    groups: dict[int, tuple[str, int]] = {}  # id -> (name, file offset)
-    raw_params: list[tuple[int, str, int, tuple[int, ...], int, bytes, int]] = []
-
-    def at(i: int) -> str:
-        return f"byte {pstart + i:,}"
-
-    def fail(field: str, expected: str, found: str) -> None:
-        raise DataError(p, f"{_SECTION}{': ' + field if field else ''}", expected, found)
-
-    while True:
-        if pos + 2 > end:
-            fail(
-                "", f"records ending with a next-pointer of 0 within its {end // _BLOCK} blocks",
-                f"the records run to the section's end ({at(end)})",
-            )
-        n = struct.unpack_from("b", sec, pos)[0]
-        if n == 0:  # a name length of 0 ends the section (ezc3d stops there too)
-            break
-        gid = struct.unpack_from("b", sec, pos + 1)[0]
-        nlen = abs(n)
-        where = f"record at {at(pos)}"
-        if nlen > 127:
-            fail(where, "a name of 1 to 127 characters", f"{nlen}")
-        q = pos + 2 + nlen  # the next-pointer
-        if q + 4 > end:
-            fail(where, "a record inside the section", f"its name runs past the section's end ({at(end)})")
-        raw_name = sec[pos + 2 : q]
-        if not all(0x21 <= c < 0x7F for c in raw_name):
-            fail(where, "a name of printable ASCII characters", repr(raw_name.decode("latin-1")))
-        name = raw_name.decode("ascii")
-        if gid == 0:
-            fail(f"{name} ({where})", "a group id from -127 to -1 (a group) or 1 to 127 (a parameter)", "0")
-        offset = codec.i16(sec, q)
-        if gid < 0:
-            what = f"group {name} ({where})"
-            dlen_at = q + 2
-            parts = f"name {nlen}"
-        else:
-            owner = groups[gid][0] + ":" if gid in groups else f"group id {gid}: "
-            what = f"{owner}{name} ({where})"
-            kind = struct.unpack_from("b", sec, q + 2)[0]
-            if kind not in _TYPE_NAMES:
-                fail(what, "a data type of -1 (character), 1 (byte), 2 (integer) or 4 (float)", f"{kind}")
-            nd = sec[q + 3]
-            if nd > 7:
-                fail(what, "0 to 7 dimensions", f"{nd}")
-            if q + 4 + nd > end:
-                fail(what, "a record inside the section", f"its dimensions run past the section's end ({at(end)})")
-            dims = tuple(sec[q + 4 : q + 4 + nd])
-            if kind == -1 and nd == 0:
-                # ezc3d 1.7.2 reads a character scalar out of an empty list of dimensions
-                fail(what, "a character parameter with at least one dimension (its length)", "none")
-            data_at = q + 4 + nd
-            nbytes = abs(kind) * math.prod(dims)
-            dlen_at = data_at + nbytes
-            parts = f"name {nlen} + {nd} dimensions {list(dims)} + {_bytes(nbytes)} of data"
-            if dlen_at >= end:
-                fail(what, "data inside the section", f"{parts} run past the section's end ({at(end)})")
-        dlen = sec[dlen_at]
-        rec_end = dlen_at + 1 + dlen
-        if dlen > 127:
-            # ezc3d reads this byte signed: 128..255 would be a negative length (a crash)
-            fail(what, "a description of 0 to 127 characters", f"a description length of {dlen}")
-        if rec_end > end:
-            fail(what, "a record inside the section", f"{parts} + a {dlen}-character description run past its end ({at(end)})")
-        if offset < 0:
-            fail(what, "a next-pointer of 0 (the last record) or pointing forward", f"{offset} (backward)")
-        if offset != 0 and q + offset != rec_end:
-            fail(
-                what,
-                f"the record to end where its next-pointer says ({at(q + offset)})",
-                f"it ends at {at(rec_end)} ({parts} + a {dlen}-character description)",
-            )
-        if gid < 0:
-            if -gid in groups:
-                fail(what, f"one group with id {gid}", f"also group {groups[-gid][0]} ({'record at ' + at(groups[-gid][1])})")
-            if any(g == name for g, _ in groups.values()):
-                fail(what, f"one group named {name}", "two")
-            groups[-gid] = (name, pos)
-        else:
-            raw_params.append((gid, name, kind, dims, pos, sec[data_at:dlen_at], data_at))
-        if offset == 0:
-            break
-        pos = rec_end
-
-    out: dict[str, dict[str, C3DParameter]] = {g: {} for g, _ in groups.values()}
-    for gid, name, kind, dims, pos, raw, data_at in raw_params:
-        if gid not in groups:
-            have = ", ".join(f"{g} ({-i})" for i, (g, _) in sorted(groups.items())) or "none"
-            fail(f"parameter {name} (record at {at(pos)})", f"the group id of a group in the file ({have})", f"group id {gid}")
-        gname = groups[gid][0]
-        if name in out[gname]:
-            fail(f"{gname}:{name} (record at {at(pos)})", f"one parameter {name} in group {gname}", "two")
-        if kind == -1:
-            width = dims[0]
-            count = math.prod(dims[1:]) if len(dims) > 1 else 1
-            value: tuple = tuple(
-                raw[i * width : (i + 1) * width].decode("latin-1").rstrip(" \x00") for i in range(count)
-            )
-        else:
-            value = codec.values(kind, raw)
-        out[gname][name] = C3DParameter(gname, name, kind, dims, pstart + pos, pstart + data_at, value)
-    return out
 
 
 # ---------------------------------------------------------------------------
