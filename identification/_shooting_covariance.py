@@ -21,15 +21,17 @@ import numpy as np
 
 from pendulum_rig import GEOMETRY_NAMES, PARAMETER_NAMES, DataError, Geometry, NondimensionalParameters, RodGeometry
 from pendulum_rig.errors import FitError
+from pendulum_rig.status import Outcome, Status
 
 from ._shooting_types import ShootingSolution
+from .condensed import STATUS_NON_FINITE
 
 
 class _ShootingCovariance:
     """The solution and its covariance of :class:`~identification.shooting.ShootingProblem`."""
 
     def _solution(self, x, data, lbx, ubx, status, success, iters, cost, wall, stages, uncertainty,
-                  bias=None, bias_status=""):
+                  bias=None, bias_status: Status = Status(Outcome.NOT_RUN, solver="bias correction")):
         x = np.clip(x, lbx, ubx)
         n_obs = data["n_obs"]
         out = self._unpack(x)
@@ -44,7 +46,9 @@ class _ShootingCovariance:
                 g_fit = g_fit - bias[1]
                 rod_fit = [r - b for r, b in zip(rod_fit, bias[2:])]
             except DataError as exc:
-                bias, bias_status = None, f"correction left the valid range ({exc.field}): not applied"
+                bias = None
+                bias_status = Status(Outcome.FAILED, solver="bias correction",
+                                     detail=f"correction left the valid range ({exc.field}): not applied")
         geometry = Geometry.from_vector(g_fit) if any(lay["trial"].kind != "slider" for lay in self.layout) else None
         rods = {name: RodGeometry(origin_mm=tuple(v[:3]), yaw_rad=float(v[3])) for name, v in zip(self._rod_names,
                                                                                                  rod_fit)}
@@ -55,7 +59,7 @@ class _ShootingCovariance:
         else:
             system = self.linearise(x, data["eps"])
         if system is None:
-            raise FitError("Invalid_Number_Detected", iters, cost, float("nan"), stage="covariance",
+            raise FitError(STATUS_NON_FINITE, iters, cost, float("nan"), stage="covariance",
                               solver="Gauss-Newton")
         lin = system.lin
         e2 = sum(float(np.sum(t.e * t.e)) for t in lin.trials)

@@ -29,6 +29,7 @@ from pendulum_rig import (
 )
 from pendulum_rig.errors import FitError
 from pendulum_rig.interrupt import solver_interrupts
+from pendulum_rig.status import Outcome, Status
 
 from ._shooting_types import ShootingSolution
 from .condensed import StageResult, solve_stage
@@ -97,7 +98,7 @@ class _ShootingSolve:
         total_iter = run["iterations"]
         timings = {"fit": time.perf_counter() - t0}
         bias = None
-        bias_status = "not run"
+        bias_status = Status(Outcome.NOT_RUN, solver="bias correction")
         if success and self.options.bias_correction:
             t_bias = time.perf_counter()
             bias, bias_status, it, bstages, t_ref = self._bias(x, lbx, ubx, eps)
@@ -123,7 +124,7 @@ class _ShootingSolve:
         ``last`` (cost and infeasibility of the last iterate).
         """
         stages, total_iter = [], 0
-        status, success, cost, last = "", False, float("nan"), (float("nan"), float("nan"))
+        status, success, cost, last = Status(Outcome.NOT_RUN), False, float("nan"), (float("nan"), float("nan"))
         x = np.clip(x, lbx, ubx)
         for n, eps in enumerate(schedule):
             data = self._data(eps, markers)
@@ -146,6 +147,7 @@ class _ShootingSolve:
                               "the stage goes to IPOPT")
                     ok, x_new, st, it, cost_i, last = self._ipopt_stage(x, data, limit, lbx, ubx, tag)
                     total_iter += it
+                    st = dataclasses.replace(st, fallback=True)
                     rec.update(status=st, iterations=it, cost=cost_i, solver="ipopt (fallback)", solver_name="IPOPT",
                                gauss_newton=gn,
                                note=f"Gauss-Newton first: {gn['status']} after {gn['iterations']} iterations")
@@ -205,10 +207,11 @@ class _ShootingSolve:
             self._progress.limit = limit if limit < self.options.max_iter else None
             sol = solver(x0=x, p=self._data_vector(data), lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0)
         st = solver.stats()
-        status = st["return_status"]
-        if status == "User_Requested_Stop":  # our own iteration cap of a warm-started stage
-            status = f"Maximum_Iterations_Exceeded (stage cap {self._progress.limit})"
-        ok = bool(st["success"]) or status == "Solved_To_Acceptable_Level"
+        name = st["return_status"]
+        if name == "User_Requested_Stop":  # our own iteration cap of a warm-started stage
+            name = f"Maximum_Iterations_Exceeded (stage cap {self._progress.limit})"
+        status = Status.from_solver(name, solver="IPOPT")
+        ok = bool(st["success"]) or status.outcome is Outcome.ACCEPTABLE
         x_new = np.clip(np.asarray(sol["x"]).ravel(), lbx, ubx)
         return ok, x_new, status, int(st["iter_count"]), float(sol["f"]), self._progress.last
 
@@ -237,7 +240,7 @@ class _ShootingSolve:
                 markers[(t.name, key)] = pos
         return states, markers
 
-    def _bias(self, x: np.ndarray, lbx, ubx, eps: float) -> tuple[list | None, str, int, list, float]:
+    def _bias(self, x: np.ndarray, lbx, ubx, eps: float) -> tuple[list | None, Status, int, list, float]:
         """The smoothed model's bias at the fit ``x`` (see :meth:`solve`).
 
         Returns ``(b, status, iterations, stages, reference_s)``, the last the
@@ -252,7 +255,7 @@ class _ShootingSolve:
         h_fit = x[:nh].copy()
         h = h_fit.copy()
         total = 0
-        status = ""
+        status = Status(Outcome.NOT_RUN)
         stages = []
         t_ref = 0.0
         for _ in range(self.options.bias_iterations):
@@ -263,7 +266,9 @@ class _ShootingSolve:
             try:
                 states, markers = self._reference_motion(xk)
             except (RuntimeError, DataError) as exc:
-                return None, f"reference simulation failed: {str(exc).splitlines()[0]}", total, stages, t_ref
+                failed = Status(Outcome.FAILED, solver="bias correction",
+                                detail=f"reference simulation failed: {str(exc).splitlines()[0]}")
+                return None, failed, total, stages, t_ref
             t_ref += time.perf_counter() - t
             start = self._initial_vector(head=h, states=states)
             run = self._continuation(start, (eps,), markers, lbx, ubx, label="bias eps")
@@ -271,7 +276,8 @@ class _ShootingSolve:
             stages += run["stages"]
             status = run["status"]
             if not run["success"]:
-                return None, f"refit of the reference motion: {status}", total, stages, t_ref
+                failed = dataclasses.replace(status, detail=f"refit of the reference motion: {status}")
+                return None, failed, total, stages, t_ref
             h = np.clip(h + (h_fit - run["x"][:nh]), lbx[:nh], ubx[:nh])
         xk = x.copy()
         xk[:nh] = h

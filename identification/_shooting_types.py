@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pendulum_rig import PARAMETER_NAMES, DataError, Geometry, ModelOptions, NondimensionalParameters
+from pendulum_rig.status import Outcome, Status
 
 __all__ = ["ShootingOptions", "ParameterSpec", "TrialData", "ShootingSolution"]
 
@@ -213,13 +214,17 @@ class ShootingSolution:
     the corrected values: on randomised rigs their theta is as accurate as
     with the uncorrected fit, or more (the geometry's correction matters most:
     a pivot biased 0.3 mm along the rod costs a heavy-friction rig 0.005 deg).
+    ``status`` is the fit's :class:`~pendulum_rig.status.Status` (that of the
+    last stage that converged, or of the stage that failed), ``bias_status``
+    the bias correction's (``not run`` when it did not run); ``str()`` of
+    either is the solver's own status name or the one-line explanation.
     """
 
     parameters: NondimensionalParameters
     geometry: Geometry | None
     rods: dict
     states: dict
-    status: str
+    status: Status
     success: bool
     iterations: int
     cost: float
@@ -237,7 +242,7 @@ class ShootingSolution:
     cov_model: np.ndarray | None = None
     bias: np.ndarray | None = None
     geometry_bias: np.ndarray | None = None
-    bias_status: str = ""
+    bias_status: Status = Status(Outcome.NOT_RUN, solver="bias correction")
     eps: float = float("nan")
     note: str = ""
     timings: dict = field(default_factory=dict)

@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from pendulum_rig import PARAMETER_NAMES, DataError, NondimensionalParameters, Rig
+from pendulum_rig.status import Outcome, Status
 
 from .backbone import Backbone, decay_extrema, peak_backbone
 from .damping import fit_coulomb_damping, fit_log_decrement, fit_quadratic_damping, fit_softening
@@ -316,8 +317,9 @@ def classical_calibration(rig: Rig, *, geometric: GeometricCalibration | None = 
     }
     encoder = None if geo.encoder is None else geo.encoder.to_dict()
     used = [e for e in rig.trials if e.kind in ("locked", "slider")]
-    fit = FitInfo(status="backbone fits done", success=True, iterations=0, wall_s=time.perf_counter() - t0,
-                  trials=tuple(str(e.file) for e in used), details=details)
+    fit = FitInfo(status=Status(Outcome.SUCCESS, solver="backbone", detail="backbone fits done"), success=True,
+                  iterations=0, wall_s=time.perf_counter() - t0, trials=tuple(str(e.file) for e in used),
+                  details=details)
     return Calibration(rig=rig.name,
                        markers={"pendulum": rig.pendulum_marker, "slider": rig.slider_marker},
                        method="classical", parameters=params, std=std, derived=derived,

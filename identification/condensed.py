@@ -52,14 +52,17 @@ from typing import Callable
 import numpy as np
 import scipy.linalg as sla
 
+from pendulum_rig.status import Status
+
 __all__ = ["TrialLinearisation", "Linearisation", "Condensed", "StageResult", "solve_stage", "box_qp",
            "linear_recursion",
            "STATUS_CONVERGED", "STATUS_MAX_ITER", "STATUS_LINE_SEARCH", "STATUS_NON_FINITE"]
 
-STATUS_CONVERGED = "Solve_Succeeded"             # the names of IPOPT's statuses where one exists
-STATUS_MAX_ITER = "Maximum_Iterations_Exceeded"
-STATUS_LINE_SEARCH = "Line_Search_Failed"
-STATUS_NON_FINITE = "Invalid_Number_Detected"
+# the outcomes of solve_stage, named as IPOPT's statuses where one exists
+STATUS_CONVERGED = Status.from_solver("Solve_Succeeded", solver="Gauss-Newton")
+STATUS_MAX_ITER = Status.from_solver("Maximum_Iterations_Exceeded", solver="Gauss-Newton")
+STATUS_LINE_SEARCH = Status.from_solver("Line_Search_Failed", solver="Gauss-Newton")
+STATUS_NON_FINITE = Status.from_solver("Invalid_Number_Detected", solver="Gauss-Newton")
 
 _ARMIJO = 1e-4        # sufficient-decrease fraction of the merit's directional derivative
 _ALPHA_MIN = 1e-8     # smallest step fraction before the line search gives up
@@ -350,6 +353,10 @@ class Condensed:
 class StageResult:
     """Outcome of :func:`solve_stage`.
 
+    ``status`` is one of ``STATUS_CONVERGED``, ``STATUS_MAX_ITER``,
+    ``STATUS_LINE_SEARCH``, ``STATUS_NON_FINITE`` (a
+    :class:`~pendulum_rig.status.Status` of the solver ``"Gauss-Newton"``,
+    named as IPOPT's statuses); ``success`` is ``status.success``.
     ``system`` is the condensed system at ``x`` (the last linearisation: at
     convergence the solution's, which the covariance reuses); ``held`` the
     head variables held on a bound there; ``damped`` how many iterations
@@ -358,7 +365,7 @@ class StageResult:
     """
 
     x: np.ndarray
-    status: str
+    status: Status
     success: bool
     iterations: int
     cost: float

@@ -19,6 +19,7 @@ import pandas as pd
 from pendulum_rig import PARAMETER_NAMES, DataError, Geometry, NondimensionalParameters, RodGeometry
 from pendulum_rig.atomic import write_text_atomic
 from pendulum_rig.params import check_parameter_value
+from pendulum_rig.status import Outcome, Status
 
 __all__ = ["FitInfo", "Calibration", "read_calibration", "compare_calibrations", "DERIVED_NAMES"]
 
@@ -31,10 +32,15 @@ class FitInfo:
 
     Attributes
     ----------
-    status : str
-        Readable solver status (for the shooting fit IPOPT's ``return_status``
-        names: ``Solve_Succeeded`` when the condensed Gauss-Newton iteration
-        or IPOPT converged, ...).
+    status : Status
+        How the fit ended (:class:`pendulum_rig.status.Status`). ``str(status)``
+        is the solver's own name, what ``calibration.json`` carries (for the
+        shooting fit IPOPT's ``return_status`` names: ``Solve_Succeeded`` when
+        the condensed Gauss-Newton iteration or IPOPT converged, ...). Read
+        back, it is :meth:`Status.from_solver <pendulum_rig.status.Status.from_solver>`
+        of that name, a converged one for a name of its own such as
+        ``backbone fits done`` (the file says the fit succeeded); the solver
+        is not stored.
     success : bool
     iterations : int
     wall_s : float
@@ -46,7 +52,7 @@ class FitInfo:
         Method-specific figures (per-stage iterations, eps schedule, ...).
     """
 
-    status: str
+    status: Status
     success: bool
     iterations: int
     wall_s: float
@@ -54,9 +60,15 @@ class FitInfo:
     cost: float = float("nan")
     details: dict = field(default_factory=dict)
 
+    def __post_init__(self) -> None:
+        if not isinstance(self.status, Status):
+            raise TypeError(f"FitInfo.status: expected a Status, found {self.status!r}")
+
 
 def _clean(v):
-    """JSON-safe floats: nan/inf become None."""
+    """JSON-safe floats: nan/inf become None; a Status is its solver's name."""
+    if isinstance(v, Status):
+        return str(v)
     if isinstance(v, dict):
         return {k: _clean(x) for k, x in v.items()}
     if isinstance(v, (list, tuple)):
@@ -174,7 +186,7 @@ class Calibration:
                           "process_q_rule": self.process_noise.get("rule", "")} if self.process_noise else {})},
             "markers": self.markers,
             "g": self.g,
-            "fit": {"status": self.fit.status, "success": self.fit.success, "iterations": self.fit.iterations,
+            "fit": {"status": str(self.fit.status), "success": self.fit.success, "iterations": self.fit.iterations,
                     "wall_s": self.fit.wall_s, "trials": list(self.fit.trials), "cost": self.fit.cost,
                     **({"details": self.fit.details} if self.fit.details else {})},
             "parameter_status": self.status_of,
@@ -222,6 +234,14 @@ def theta_convention(geometry: Geometry, encoder: dict | None) -> dict:
                    convention=f"the reference channel {encoder.get('channel', '')!r}: theta = theta_model + offset_rad, "
                               f"sign {int(encoder['sign']):+d} against the lab convention")
     return out
+
+
+def _fit_status(name) -> Status:
+    """The fit status of a calibration.json, whose ``fit.success`` is true (checked before)."""
+    status = Status.from_solver(str(name))
+    if not status.success:  # a name of its own ("backbone fits done"): the file says the fit succeeded
+        status = Status(Outcome.SUCCESS, detail=status.detail)
+    return status
 
 
 def read_calibration(path: str | Path) -> Calibration:
@@ -296,7 +316,7 @@ def read_calibration(path: str | Path) -> Calibration:
         rig=rig, method=method, parameters=params, std=std,
         derived=params.derived(), derived_std=derived_std, geometry=geometry,
         marker_sigma_mm=sigma,
-        fit=FitInfo(status=str(fit.get("status", "")), success=True, iterations=iterations,
+        fit=FitInfo(status=_fit_status(fit.get("status", "")), success=True, iterations=iterations,
                     wall_s=nan if wall_s is None else wall_s, trials=tuple(trials),
                     cost=nan if cost is None else cost, details=v.table(fit.get("details", {}), "fit.details")),
         g=g, rods=rods, correlation=v.table(d.get("correlation") or {}, "correlation"),

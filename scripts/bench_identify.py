@@ -154,7 +154,7 @@ def one_run(rig, options: ShootingOptions, cls=None) -> dict:
                          for st in sol.stages if st.get("stage") != "bias"]
         out["bias_iterations"] = sum(st["iterations"] for st in sol.stages if st.get("stage") == "bias")
         out["iterations"] = sum(s[1] for s in out["stages"])
-        out["status"] = sol.status
+        out["status"] = str(sol.status)
         out["parameters"] = cal.parameters
         out["std"] = cal.std
         out["bias_values"] = dict(cal.fit.details.get("bias") or {})

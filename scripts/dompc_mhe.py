@@ -313,7 +313,8 @@ def synthetic_case(duration_s: float = 10.0, rate_hz: float = 100.0, *, noise_mm
     cal = identification.Calibration(
         rig="synthetic", method="shooting", parameters=params, std={}, derived=params.derived(), derived_std={},
         geometry=geometry, marker_sigma_mm=noise_mm,
-        fit=identification.FitInfo(status="ok", success=True, iterations=0, wall_s=0),
+        fit=identification.FitInfo(status=pendulum_rig.Status(pendulum_rig.Outcome.SUCCESS, detail="ok"), success=True,
+                                   iterations=0, wall_s=0),
         model={"normal_force": "physical", "smoothing": "tanh", "eps": 1e-3})
     model = rig_model(cal, q=q, compile=False)
     time_s = np.arange(int(round(duration_s * rate_hz)) + 1) / rate_hz

@@ -137,7 +137,7 @@ def main(argv=None) -> int:
             wall = time.perf_counter() - t0
             st = cal.fit.details["stages"]
             res = cal.fit.details["residual_rms_mm"]
-            info = {"status": cal.fit.status, "iterations": "+".join(str(s["iterations"]) for s in st),
+            info = {"status": str(cal.fit.status), "iterations": "+".join(str(s["iterations"]) for s in st),
                     "wall": wall, "res": max(res.values()), "sigma": cal.marker_sigma_mm,
                     "bounds": {k: v for k, v in cal.status_of.items() if v.startswith("at ")}}
             bias = cal.fit.details.get("bias") or {}

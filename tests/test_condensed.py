@@ -10,11 +10,12 @@ import scipy.sparse.linalg as spla
 
 import identification._shooting_solve as shooting_solve
 from identification import ShootingOptions, SolverError, build_problem
-from identification.condensed import StageResult, box_qp, linear_recursion
+from identification.condensed import STATUS_LINE_SEARCH, StageResult, box_qp, linear_recursion
 from pendulum_rig import (
     PARAMETER_NAMES,
     DataError,
     ModelOptions,
+    Outcome,
     SynthOptions,
     TrialSpec,
     paper_preset,
@@ -190,17 +191,19 @@ def test_a_failed_gauss_newton_stage_is_handed_to_ipopt(short_rig, monkeypatch):
     def failing_second_stage(x0, **kw):
         calls.append(1)
         if len(calls) == 2:
-            return StageResult(x0, "Line_Search_Failed", False, 3, 1.0, 0.1)
+            return StageResult(x0, STATUS_LINE_SEARCH, False, 3, 1.0, 0.1)
         return real(x0, **kw)
 
     monkeypatch.setattr(shooting_solve, "solve_stage", failing_second_stage)
     lines = []
     sol = problem.solve(progress=lines.append)
     first, second = sol.stages
-    assert first["solver"] == "gauss-newton" and first["status"] == "Solve_Succeeded"
-    assert second["solver"] == "ipopt (fallback)" and second["gauss_newton"] == {"status": "Line_Search_Failed",
+    assert first["solver"] == "gauss-newton" and first["status"].outcome is Outcome.SUCCESS
+    assert str(first["status"]) == "Solve_Succeeded" and first["status"].solver == "Gauss-Newton"
+    assert second["solver"] == "ipopt (fallback)" and second["gauss_newton"] == {"status": STATUS_LINE_SEARCH,
                                                                                  "iterations": 3}
-    assert second["status"] in ("Solve_Succeeded", "Solved_To_Acceptable_Level") and "parameters" in second
+    assert second["status"].success and second["status"].fallback and "parameters" in second
+    assert second["status"].solver == "IPOPT" and sol.status == second["status"]
     assert sol.success and sol.eps == 3e-3 and sol.iterations == first["iterations"] + 3 + second["iterations"]
     assert any("Gauss-Newton Line_Search_Failed after 3 iterations; the stage goes to IPOPT" in ln for ln in lines)
     # IPOPT's iterations are reported like the Gauss-Newton ones

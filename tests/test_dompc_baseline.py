@@ -39,7 +39,8 @@ def truth_case():
     cal = identification.Calibration(
         rig="synthetic", method="shooting", parameters=params, std={}, derived=params.derived(),
         derived_std={}, geometry=geometry, marker_sigma_mm=NOISE_MM,
-        fit=identification.FitInfo(status="ok", success=True, iterations=0, wall_s=0),
+        fit=identification.FitInfo(status=pendulum_rig.Status(pendulum_rig.Outcome.SUCCESS, detail="ok"), success=True,
+                                   iterations=0, wall_s=0),
         model={"normal_force": "physical", "smoothing": "tanh", "eps": 1e-3})
     model = rig_model(cal, q=(0.05, 0.05), compile=False)
     time_s = np.arange(int(5.0 * RATE_HZ) + 1) / RATE_HZ

@@ -120,6 +120,10 @@ def test_calibration_json_has_the_schema_and_reads_back(noisy_fit, tmp_path):
     assert d["fit"]["iterations"] > 0 and d["fit"]["wall_s"] > 0
     back = read_calibration(path)
     assert back.parameters == cal.parameters and back.geometry == cal.geometry
+    # the fit's Status is written as the solver's own name and read back to the same outcome
+    assert str(cal.fit.status) == d["fit"]["status"] and cal.fit.status.success
+    assert back.fit.status.outcome is cal.fit.status.outcome and str(back.fit.status) == d["fit"]["status"]
+    assert back.write_json(tmp_path / "again.json").read_text() == path.read_text()
     frame = cal.to_frame()
     assert frame.loc["mu", "value"] == cal.parameters.mu
 

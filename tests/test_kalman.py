@@ -8,7 +8,7 @@ from identification import Calibration
 from identification.result import FitInfo
 from mhe.kalman import FilterResult, ekf, joseph_update, rts_smoother, ukf
 from mhe.system import linear_model, rig_model
-from pendulum_rig import DataError, Geometry, build_model, paper_nondimensional
+from pendulum_rig import DataError, Geometry, Outcome, Status, build_model, paper_nondimensional
 
 DT = 0.01
 
@@ -257,7 +257,7 @@ def rig_case():
     nd = paper_nondimensional()
     geo = Geometry(pivot_mm=(100, 200, 1500), yaw_rad=0.3, slider_lateral_mm=8, slider_out_of_plane_mm=12)
     cal = Calibration(rig="test", method="shooting", parameters=nd, std={}, derived=nd.derived(), derived_std={},
-                      geometry=geo, marker_sigma_mm=SIGMA_MM, fit=FitInfo("truth", True, 0, 0.0),
+                      geometry=geo, marker_sigma_mm=SIGMA_MM, fit=FitInfo(Status(Outcome.SUCCESS, detail="truth"), True, 0, 0.0),
                       model={"normal_force": "physical", "smoothing": "tanh", "eps": 1e-3})
     time_s = np.arange(2001) * 0.01  # 20 s at 100 Hz
     x_true = build_model("coupled").simulate([0.3, 0.0, nd.L + 0.003, 0.0], nd, time_s)

@@ -18,7 +18,7 @@ from mhe import MismatchError, estimate, preflight
 from mhe.cli import main
 from mhe.monitor import MISMATCH_Z, InnovationMonitor
 from mhe.noise import process_noise
-from pendulum_rig import DataError, Geometry, read_rig, read_trial, simulate_rig, write_c3d
+from pendulum_rig import DataError, Geometry, Outcome, Status, read_rig, read_trial, simulate_rig, write_c3d
 from pendulum_rig.random_rig import random_rig
 
 
@@ -153,7 +153,7 @@ def _true_calibration(rr) -> Calibration:
     nd = rr.nondimensional
     return Calibration(rig=f"random-{rr.seed}", method="shooting", parameters=nd, std={}, derived=nd.derived(),
                        derived_std={}, geometry=g, marker_sigma_mm=rr.options.noise_mm,
-                       fit=FitInfo(status="truth", success=True, iterations=0, wall_s=0.0),
+                       fit=FitInfo(status=Status(Outcome.SUCCESS, detail="truth"), success=True, iterations=0, wall_s=0.0),
                        markers={"pendulum": "PEND", "slider": "SLIDER"})
 
 
