@@ -36,18 +36,12 @@ from pathlib import Path
 import numpy as np
 
 from pendulum_rig import PARAMETER_NAMES, DataError, NondimensionalParameters, Rig
+from pendulum_rig.status import Outcome, Status
 
-from .backbone import (
-    Backbone,
-    decay_extrema,
-    fit_coulomb_damping,
-    fit_log_decrement,
-    fit_quadratic_damping,
-    fit_softening,
-    peak_backbone,
-    plot_backbone,
-)
+from .backbone import Backbone, decay_extrema, peak_backbone
+from .damping import fit_coulomb_damping, fit_log_decrement, fit_quadratic_damping, fit_softening
 from .geometric import GeometricCalibration, calibrate_geometry, measured_states
+from .plots import plot_backbone
 from .result import DERIVED_NAMES, Calibration, FitInfo
 
 __all__ = ["classical_calibration", "DecayAnalysis", "LockedDecay", "SliderDecay", "analyse_decays"]
@@ -222,7 +216,7 @@ def analyse_decays(rig: Rig, geometric: GeometricCalibration) -> DecayAnalysis:
             bb = peak_backbone(entry.trial.time_s, x)
             freqs = 2 * math.pi * bb.frequency_hz[np.isfinite(bb.frequency_hz)]
             omega_r = float(np.median(freqs))
-            coul = fit_coulomb_damping(bb, omega_r, g)
+            coul = fit_coulomb_damping(bb, omega_r, g=g)
             # the backbone frequencies scatter; the standard error of their median stands for that of Omega_r
             omega_r_se = 1.2533 * float(np.std(freqs)) / math.sqrt(max(freqs.size, 1))
             out.slider.append(SliderDecay(name=entry.trial.name, omega_r=omega_r, omega_r_se=omega_r_se,
@@ -322,8 +316,9 @@ def classical_calibration(rig: Rig, *, geometric: GeometricCalibration | None = 
                     "method": d.method} for d in dec.slider],
     }
     used = [e for e in rig.trials if e.kind in ("locked", "slider")]
-    fit = FitInfo(status="backbone fits done", success=True, iterations=0, wall_s=time.perf_counter() - t0,
-                  trials=tuple(str(e.file) for e in used), details=details)
+    fit = FitInfo(status=Status(Outcome.SUCCESS, solver="backbone", detail="backbone fits done"), success=True,
+                  iterations=0, wall_s=time.perf_counter() - t0, trials=tuple(str(e.file) for e in used),
+                  details=details)
     return Calibration(rig=rig.name,
                        markers={"pendulum": rig.pendulum_marker, "slider": rig.slider_marker},
                        method="classical", parameters=params, std=std, derived=derived,

@@ -20,19 +20,16 @@ from pendulum_rig.errors import DataError
 from pendulum_rig.model import build_model
 from pendulum_rig.params import paper_nondimensional, paper_preset
 
-from identification.backbone import (
-    Backbone,
+from identification.backbone import Backbone, hilbert_backbone, peak_backbone, three_period_frequency
+from identification.damping import (
     CoulombDampingFit,
     fit_coulomb_damping,
     fit_coulomb_decay,
     fit_log_decrement,
     fit_quadratic_damping,
     fit_softening,
-    hilbert_backbone,
-    peak_backbone,
-    plot_backbone,
-    three_period_frequency,
 )
+from identification.plots import plot_backbone
 
 METHODS = {"peak": peak_backbone, "hilbert": hilbert_backbone}
 ND = paper_nondimensional()
@@ -205,7 +202,7 @@ def test_coulomb_slider(method, fs):
     # friction does not change the half-period: frequency = Omega_r sqrt(1 - zeta_q^2). Measured
     # median error -1.5e-4 (peak, 100 Hz), -2.1e-4 (Hilbert); 1e-3 allows ~5x.
     assert np.median(bb.omega_rad_s[bb.valid]) == pytest.approx(omega_r, rel=1e-3)
-    fit = fit_coulomb_damping(bb, omega_r, g)
+    fit = fit_coulomb_damping(bb, omega_r, g=g)
     assert isinstance(fit, CoulombDampingFit)
     # Harmonic balance of Coulomb friction is exact for the extremum envelope (a loss of 4 mu g /
     # omega^2 per cycle). Measured mu error: peak -0.2 % (100 Hz), +0.05 % (1000 Hz); Hilbert
@@ -224,10 +221,10 @@ def test_coulomb_linear_decay_cross_check(fs):
     omega_r, g = phys.Omega_r, phys.g
     zeta_q = phys.to_nondimensional().zeta_q
     bb = peak_backbone(t, x)
-    hyper = fit_coulomb_damping(bb, omega_r, g)
+    hyper = fit_coulomb_damping(bb, omega_r, g=g)
     # "the almost linear decay rate": reading the whole slope as friction over-estimates mu by the
     # linear damping's share zeta_q omega_r mean(A) / B, B = 2 mu g / (pi omega_r).
-    plain = fit_coulomb_decay(bb, omega_r, g)
+    plain = fit_coulomb_decay(bb, omega_r, g=g)
     B = 2 * SLIDER_MU * g / (math.pi * omega_r)
     predicted_bias = zeta_q * omega_r * np.mean(bb.amplitude) / B  # 7.0 %
     # measured +6.8 % (100 Hz), +6.9 % (1000 Hz): the first-order prediction agrees within 0.2 points
@@ -235,7 +232,7 @@ def test_coulomb_linear_decay_cross_check(fs):
     assert plain.drop_per_cycle_m == pytest.approx(4 * plain.mu * g / omega_r**2)
     # with the hyperbola's zeta1 the exact envelope A_dot = -zeta1 omega A - B recovers mu:
     # measured -0.24 % (100 Hz), +0.02 % (1000 Hz); it agrees with the hyperbola (measured 0.03 %)
-    corrected = fit_coulomb_decay(bb, omega_r, g, zeta1=hyper.zeta1)
+    corrected = fit_coulomb_decay(bb, omega_r, g=g, zeta1=hyper.zeta1)
     assert corrected.mu == pytest.approx(SLIDER_MU, rel=2e-2)
     assert corrected.mu == pytest.approx(hyper.mu, rel=2e-2)
     # 4 mu g / omega^2 = 0.52 mm per cycle: the measured drop per cycle
@@ -473,7 +470,7 @@ def test_plot_backbone_writes_png(tmp_path, method):
     # the slider with both Coulomb fits
     ts, xs, phys = slider(1000.0)
     sb = peak_backbone(ts, xs)
-    hyper = fit_coulomb_damping(sb, phys.Omega_r, phys.g)
-    plot_backbone(sb, tmp_path / "slider.png", fits=(hyper, fit_coulomb_decay(sb, phys.Omega_r, phys.g,
+    hyper = fit_coulomb_damping(sb, phys.Omega_r, g=phys.g)
+    plot_backbone(sb, tmp_path / "slider.png", fits=(hyper, fit_coulomb_decay(sb, phys.Omega_r, g=phys.g,
                                                                                zeta1=hyper.zeta1)))
     assert (tmp_path / "slider.png").read_bytes()[:4] == b"\x89PNG"

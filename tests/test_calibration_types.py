@@ -7,7 +7,7 @@ import json
 import pytest
 
 from identification import Calibration, EncoderAlignment, FitInfo, ProcessNoise, read_calibration
-from pendulum_rig import DataError, Geometry, ModelOptions, RodGeometry, paper_nondimensional
+from pendulum_rig import DataError, Geometry, ModelOptions, RodGeometry, Status, paper_nondimensional
 from pendulum_rig.params import PARAMETER_NAMES
 
 
@@ -21,7 +21,7 @@ def _calibration(**kw) -> Calibration:
         geometry=Geometry(pivot_mm=(100.0, 200.0, 1500.0), yaw_rad=0.3, pendulum_along_mm=250.0,
                           slider_lateral_mm=8.0, slider_out_of_plane_mm=12.0),
         marker_sigma_mm=0.15,
-        fit=FitInfo(status="Solve_Succeeded", success=True, iterations=12, wall_s=3.5,
+        fit=FitInfo(status=Status.from_solver("Solve_Succeeded"), success=True, iterations=12, wall_s=3.5,
                     trials=("locked.c3d", "coupled.c3d"), cost=101.25, details={"stages": [1, 2]}),
         g=9.81, rods={"slider_decay": RodGeometry(origin_mm=(90.0, 210.0, 1200.0), yaw_rad=0.31)},
         status_of={k: "free" for k in PARAMETER_NAMES}, warnings=("a warning",),
