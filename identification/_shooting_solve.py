@@ -25,7 +25,7 @@ from pendulum_rig import (
     NondimensionalParameters,
     PhysicalParameters,
     RodGeometry,
-    simulate_reference,
+    simulate_nonsmooth,
 )
 from pendulum_rig.errors import FitError
 from pendulum_rig.interrupt import solver_interrupts
@@ -60,7 +60,7 @@ class _ShootingSolve:
         Bias correction (``options.bias_correction``): the smoothed friction
         and the RK4 steps make the model differ from the rig; on a stuck
         slider the smoothed force lets it creep. The non-smooth reference
-        simulator (:func:`pendulum_rig.simulate_reference`, true stick-slip)
+        simulator (:func:`pendulum_rig.simulate_nonsmooth`, true stick-slip)
         is run at the fitted parameters from each trial's fitted initial
         state, its markers (through the fitted geometry, with the data's
         missing samples) are fitted by the same problem at the last ``eps`` (warm
@@ -216,7 +216,7 @@ class _ShootingSolve:
         return ok, x_new, status, int(st["iter_count"]), float(sol["f"]), self._progress.last
 
     def _reference_motion(self, x: np.ndarray) -> tuple[dict, dict]:
-        """The reference simulator's states and markers at the fitted parameters and initial states."""
+        """The non-smooth simulator's states and markers at the fitted parameters and initial states."""
         out = self._unpack(x)
         p = NondimensionalParameters.from_vector(out[0])
         phys = _physical(p)
@@ -227,7 +227,7 @@ class _ShootingSolve:
         for lay in self.layout:
             t = lay["trial"]
             x0 = self._nodes(x, lay)[0]
-            X = simulate_reference(t.kind, x0, phys, t.time_s, normal_force=self.options.model.normal_force).states
+            X = simulate_nonsmooth(t.kind, x0, phys, t.time_s, normal_force=self.options.model.normal_force).states
             states[t.name] = X
             for key in lay["channels"]:
                 if key == "pendulum":
@@ -244,7 +244,7 @@ class _ShootingSolve:
         """The smoothed model's bias at the fit ``x`` (see :meth:`solve`).
 
         Returns ``(b, status, iterations, stages, reference_s)``, the last the
-        reference simulation's wall time.
+        non-smooth simulation's wall time.
 
         ``b`` is a list like :meth:`_unpack`'s outputs: the parameters' bias
         (:data:`PARAMETER_NAMES` order), the swing-plane geometry's
@@ -259,7 +259,7 @@ class _ShootingSolve:
         stages = []
         t_ref = 0.0
         for _ in range(self.options.bias_iterations):
-            # indirect inference: the head h whose reference motion the smoothed model fits as h_fit
+            # indirect inference: the head h whose non-smooth motion the smoothed model fits as h_fit
             xk = x.copy()
             xk[:nh] = h
             t = time.perf_counter()
@@ -267,7 +267,7 @@ class _ShootingSolve:
                 states, markers = self._reference_motion(xk)
             except (RuntimeError, DataError) as exc:
                 failed = Status(Outcome.FAILED, solver="bias correction",
-                                detail=f"reference simulation failed: {str(exc).splitlines()[0]}")
+                                detail=f"non-smooth simulation failed: {str(exc).splitlines()[0]}")
                 return None, failed, total, stages, t_ref
             t_ref += time.perf_counter() - t
             start = self._initial_vector(head=h, states=states)
@@ -276,7 +276,7 @@ class _ShootingSolve:
             stages += run["stages"]
             status = run["status"]
             if not run["success"]:
-                failed = dataclasses.replace(status, detail=f"refit of the reference motion: {status}")
+                failed = dataclasses.replace(status, detail=f"refit of the non-smooth motion: {status}")
                 return None, failed, total, stages, t_ref
             h = np.clip(h + (h_fit - run["x"][:nh]), lbx[:nh], ubx[:nh])
         xk = x.copy()

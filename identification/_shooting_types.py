@@ -83,7 +83,7 @@ class ShootingOptions:
         Extra IPOPT options (``{"ipopt.linear_solver": ...}``).
     bias_correction : bool
         Estimate the bias of the smoothed model by refitting it to the
-        non-smooth reference simulator's motion at the fitted parameters
+        non-smooth simulator's motion at the fitted parameters
         (:meth:`ShootingProblem.solve`), report the parameters corrected by
         it and count a share of it in their standard deviation.
     bias_iterations : int
@@ -209,7 +209,7 @@ class ShootingSolution:
     ``geometry`` and ``rods`` are corrected likewise (``geometry_bias`` in
     :data:`GEOMETRY_NAMES` order). ``timings`` holds wall times (s): ``fit``
     (the eps continuation), ``bias`` (of which ``bias_reference``, the
-    reference simulation), ``covariance`` (the solution's residuals and
+    non-smooth simulation), ``covariance`` (the solution's residuals and
     covariance) and ``ipopt_build`` when IPOPT's NLP was built. The estimators run the smoothed model with
     the corrected values: on randomised rigs their theta is as accurate as
     with the uncorrected fit, or more (the geometry's correction matters most:

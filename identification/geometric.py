@@ -342,10 +342,10 @@ def calibrate_geometry(rig: Rig) -> GeometricCalibration:
     sigma = float(np.sqrt(np.mean(np.square(sigmas + rod_sigmas))))
 
     encoder = None
-    if rig.reference_channel is not None:
+    if rig.encoder_channel is not None:
         pairs = []
         for entry in swing:
-            t_enc, th_enc = rig.reference_angle(entry.trial)
+            t_enc, th_enc = rig.encoder_angle(entry.trial)
             th_m = theta_of(entry)
             ok = np.isfinite(th_m)
             pairs.append((np.interp(entry.trial.time_s[ok], t_enc, th_enc), th_m[ok]))
@@ -354,11 +354,11 @@ def calibrate_geometry(rig: Rig) -> GeometricCalibration:
         sign = 1 if np.corrcoef(enc, mk)[0, 1] >= 0 else -1
         offset = float(np.mean(enc - sign * mk))
         rms = float(np.sqrt(np.mean((enc - sign * mk - offset) ** 2)))
-        encoder = EncoderAlignment(sign=sign, offset_rad=offset, rms_rad=rms, channel=rig.reference_channel,
-                                   unit=rig.reference_unit or "rad")
+        encoder = EncoderAlignment(sign=sign, offset_rad=offset, rms_rad=rms, channel=rig.encoder_channel,
+                                   unit=rig.encoder_unit or "rad")
         if sign < 0:
             geom = flip_theta(geom)
-            notes.append(f"theta follows the reference {rig.reference_channel!r}: its sign is opposite to the lab "
+            notes.append(f"theta follows the reference {rig.encoder_channel!r}: its sign is opposite to the lab "
                          "convention, so the swing plane's axis was turned (yaw + 180 degrees)")
     return GeometricCalibration(geometry=geom, rods=rods, L_m=L_m, marker_sigma_mm=sigma, encoder=encoder,
                                 notes=tuple(notes))

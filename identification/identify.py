@@ -323,7 +323,7 @@ def _encoder_from_fit(rig: Rig, sol: ShootingSolution, geo: GeometricCalibration
         states = sol.states.get(entry.trial.name)
         if entry.kind not in ("locked", "coupled") or states is None:
             continue
-        t_ref, theta_ref = rig.reference_angle(entry.trial)
+        t_ref, theta_ref = rig.encoder_angle(entry.trial)
         ref = np.interp(entry.trial.time_s, t_ref, theta_ref)
         diffs.append(ref - states[:, 0])
     if not diffs:

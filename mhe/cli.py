@@ -438,8 +438,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--formats", default="c3d,csv",
                    help="comma-separated: c3d (C3D), csv (tidy CSV), trc (OpenSim TRC); default c3d,csv")
-    p.add_argument("--simulator", choices=("reference", "smooth"), default="reference",
-                   help="non-smooth reference with true stick-slip (default) or the smooth CasADi model")
+    p.add_argument("--simulator", choices=("nonsmooth", "smooth", "reference"), default="nonsmooth",
+                   help="the non-smooth simulator with true stick-slip (default) or the smooth CasADi model "
+                        "(reference: the non-smooth simulator's former name)")
     p.add_argument("--normal-force", choices=("physical", "paper"), default="physical",
                    help="Coulomb normal force form (default physical; paper = the printed Eq. 4)")
     p.add_argument("--encoder-ratio", type=int, default=2, help="encoder samples per frame (default 2)")

@@ -34,7 +34,7 @@ import pandas as pd
 
 from pendulum_rig import DataError, Rig, Trial, angle_in_plane
 from pendulum_rig.errors import EstimationError
-from pendulum_rig.manifest import reference_angle as _reference_channel
+from pendulum_rig.manifest import encoder_angle
 from pendulum_rig.atomic import atomic_path, write_text_atomic
 from pendulum_rig.geometry import slider_states
 from pendulum_rig.kalman import ekf, ukf
@@ -340,12 +340,12 @@ def reference_angle(trial: Trial, calibration, *, rig: Rig | None = None) -> tup
         For the reference channel's name and unit.
     """
     channel = unit = None
-    if rig is not None and rig.reference_channel:
-        channel, unit = rig.reference_channel, rig.reference_unit or "rad"
+    if rig is not None and rig.encoder_channel:
+        channel, unit = rig.encoder_channel, rig.encoder_unit or "rad"
     elif calibration.encoder is not None and calibration.encoder.channel:
         channel, unit = calibration.encoder.channel, calibration.encoder.unit
     if channel is not None and channel in trial.analog_names:
-        t_enc, enc = _reference_channel(trial, channel, unit)
+        t_enc, enc = encoder_angle(trial, channel, unit)
         return np.interp(trial.time_s, t_enc, enc), "encoder"
     pend = calibration.markers.get("pendulum") or (rig.pendulum_marker if rig is not None else None)
     if pend and pend in trial.marker_names:

@@ -141,7 +141,7 @@ class _Views:
     Y: np.ndarray
     M: np.ndarray
     DT: np.ndarray
-    xref: np.ndarray
+    xnom: np.ndarray
     xsc: np.ndarray
     psc: np.ndarray
     p: np.ndarray
@@ -264,7 +264,7 @@ class MovingHorizonEstimator:
         Pbuf[:] = 0.0
         Pbuf[sl["p"]] = m.p
         return _Views(Y=Pbuf[sl["Y"]].reshape(N, ny), M=Pbuf[sl["M"]].reshape(N, ny), DT=Pbuf[sl["DT"]],
-                      xref=Pbuf[sl["xref"]].reshape(N, nx), xsc=Pbuf[sl["xsc"]], psc=Pbuf[sl["psc"]],
+                      xnom=Pbuf[sl["xnom"]].reshape(N, nx), xsc=Pbuf[sl["xsc"]], psc=Pbuf[sl["psc"]],
                       p=Pbuf[sl["p"]], xbar=Pbuf[sl["xbar"]], ST=Pbuf[sl["S"]].reshape(na, na),
                       wsd=Pbuf[sl["wsd"]].reshape(N - 1, nw))
 
@@ -304,7 +304,7 @@ class MovingHorizonEstimator:
 
         # the NLP's parameter and variable vectors, filled in place
         v = self._views()
-        Yv, Mv, DTv, Xrefv, xscv, pscv, pv, xbv, STv, wsdv = (v.Y, v.M, v.DT, v.xref, v.xsc, v.psc, v.p, v.xbar,
+        Yv, Mv, DTv, Xnomv, xscv, pscv, pv, xbv, STv, wsdv = (v.Y, v.M, v.DT, v.xnom, v.xsc, v.psc, v.p, v.xbar,
                                                               v.ST, v.wsd)
         wbuf, _ = prob.buffers()
         nz, nv = nx * N, nw * (N - 1)
@@ -323,7 +323,7 @@ class MovingHorizonEstimator:
                               w.huber_delta if w.loss == "huber" else None)
         zbar, Pbar = arrival.z, arrival.P
         p_hat = m.p.copy()
-        Xg = np.tile(x0, (N, 1))                      # the warm start (reference trajectory)
+        Xg = np.tile(x0, (N, 1))                      # the warm start (the nominal trajectory)
         wbuf[:] = 0.0
         lam = None
         out_x, out_std, out_p, step_s, iters = out.x, out.std, out.p, out.step_s, out.iterations
@@ -374,7 +374,7 @@ class MovingHorizonEstimator:
             sd = np.sqrt(np.diag(Pbar))
             if lam is not None:
                 lam = lam * np.tile(np.maximum(sd[:nx], sc_floor) / xscv, N - 1)
-            Xrefv[:] = Xg
+            Xnomv[:] = Xg
             xscv[:] = np.maximum(sd[:nx], sc_floor)
             wbuf[:nz] = 0.0
             if ne:
@@ -395,7 +395,7 @@ class MovingHorizonEstimator:
                 st_last = st
             frame_status[k] = c_last
             iters[k] = it
-            X = Xrefv + xscv * wbuf[:nz].reshape(N, nx)
+            X = Xnomv + xscv * wbuf[:nz].reshape(N, nx)
             out_x[k] = X[-1]
             if ne:
                 p_hat[est] = zbar[nx:] + pscv * wbuf[nz + nv:]

@@ -1,7 +1,7 @@
 """One synthetic rig end to end, scored against its truth: simulate, identify, estimate.
 
 :func:`run_synthetic` takes a drawn rig (:func:`pendulum_rig.random_rig.random_rig`),
-writes it as a lab would (C3D from the non-smooth reference simulator, marker
+writes it as a lab would (C3D from the non-smooth simulator, marker
 noise, dropouts, an encoder channel), identifies it from its calibration
 trials exactly as ``pendulum-mhe identify`` does, estimates theta on its
 held-out log from the slider marker alone and compares everything with the

@@ -17,8 +17,8 @@ solver apart) and warm-started by shifting. ``rho`` is the quadratic loss or a
 pseudo-Huber loss on each frame's normalised residual norm (marker swaps and
 ghost markers move all three coordinates of a frame at once).
 
-Variables are corrections to a reference trajectory, scaled to O(1):
-``x_k = xref_k + xsc z_k`` and ``w_k = q/sqrt(dt_k) v_k``. ``xref`` (the
+Variables are corrections to a nominal trajectory (the warm start), scaled to O(1):
+``x_k = xnom_k + xsc z_k`` and ``w_k = q/sqrt(dt_k) v_k``. ``xnom`` (the
 warm start) and ``xsc`` are NLP parameters: the MHE passes the shifted
 previous solution and the arrival cost's std, so every window starts at
 ``z = 0`` with the prior's information of order one (IPOPT's tolerances then
@@ -207,14 +207,14 @@ class WindowProblem:
         Y = sym.sym("Y", ny, N)
         M = sym.sym("M", ny, N)
         DT = sym.sym("DT", 1, N - 1)
-        xref = sym.sym("xref", nx, N)
+        xnom = sym.sym("xnom", nx, N)
         xsc = sym.sym("xsc", nx)
         psc = sym.sym("psc", ne)          # std of the re-estimated parameters (their variables' scale)
         xbar = sym.sym("xbar", nx)
         S = sym.sym("S", nx + ne, nx + ne)  # joint square-root information of (x_0, parameters)
         p = sym.sym("p", npar)
         wsd = sym.sym("wsd", nw, N - 1)   # std of w_k (q / sqrt(dt_k)); a parameter, so dt = 0 padding works
-        X = xref + ca.repmat(xsc, 1, N) * Z
+        X = xnom + ca.repmat(xsc, 1, N) * Z
         pe = p
         if ne:
             # p holds the prior mean of the re-estimated entries; they move by psc * T
@@ -234,7 +234,7 @@ class WindowProblem:
             E = E * ca.repmat(scale, ny, 1)
         e = ca.vertcat(S @ prior, ca.vec(V), ca.vec(E))
         w = ca.vertcat(ca.vec(Z), ca.vec(V), T)
-        P = ca.vertcat(ca.vec(Y), ca.vec(M), ca.vec(DT), ca.vec(xref), xsc, psc, xbar, ca.vec(S), p, ca.vec(wsd))
+        P = ca.vertcat(ca.vec(Y), ca.vec(M), ca.vec(DT), ca.vec(xnom), xsc, psc, xbar, ca.vec(S), p, ca.vec(wsd))
         self._sizes = dict(nx=nx, nw=nw, ny=ny, np=npar, ne=ne)
         return w, P, e, g
 
@@ -346,20 +346,20 @@ class WindowProblem:
         z = self._sizes
         N, nx, nw, ny, npar, ne = self.N, z["nx"], z["nw"], z["ny"], z["np"], z["ne"]
         out, i = {}, 0
-        for name, n in (("Y", N * ny), ("M", N * ny), ("DT", N - 1), ("xref", N * nx), ("xsc", nx), ("psc", ne),
+        for name, n in (("Y", N * ny), ("M", N * ny), ("DT", N - 1), ("xnom", N * nx), ("xsc", nx), ("psc", ne),
                         ("xbar", nx), ("S", (nx + ne) ** 2), ("p", npar), ("wsd", nw * (N - 1))):
             out[name] = slice(i, i + n)
             i += n
         return out
 
-    def pack_parameters(self, Y, M, DT, xref, xsc, xbar, S, p, wsd, psc=()) -> np.ndarray:
-        """Flat NLP parameter vector. Shapes: Y, M (N, ny); DT (N-1,); xref (N, nx); xsc, xbar (nx,);
+    def pack_parameters(self, Y, M, DT, xnom, xsc, xbar, S, p, wsd, psc=()) -> np.ndarray:
+        """Flat NLP parameter vector. Shapes: Y, M (N, ny); DT (N-1,); xnom (N, nx); xsc, xbar (nx,);
         S (nx + ne, nx + ne); p (np,); wsd (N-1, nw); psc (ne,)."""
         return np.concatenate([np.asarray(Y).ravel(), np.asarray(M).ravel(), np.asarray(DT).ravel(),
-                               np.asarray(xref).ravel(), xsc, np.asarray(psc, dtype=float).ravel(), xbar,
+                               np.asarray(xnom).ravel(), xsc, np.asarray(psc, dtype=float).ravel(), xbar,
                                np.asarray(S).ravel(order="F"), p, np.asarray(wsd).ravel()])
 
-    def unpack_variables(self, w, xref, xsc, wsd) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def unpack_variables(self, w, xnom, xsc, wsd) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Nodes (N, nx), disturbances (N-1, nw) and scaled parameter offsets from the flat variables."""
         s = self._sizes
         N, nx, nw = self.N, s["nx"], s["nw"]
@@ -367,7 +367,7 @@ class WindowProblem:
         Zs = w[: nx * N].reshape(N, nx)
         V = w[nx * N: nx * N + nw * (N - 1)].reshape(N - 1, nw)
         T = w[nx * N + nw * (N - 1):]
-        X = xref + xsc * Zs
+        X = xnom + xsc * Zs
         return X, V * np.asarray(wsd).reshape(N - 1, nw), T
 
     def parameter_values(self, p, theta, psc) -> np.ndarray:

@@ -34,7 +34,7 @@ from .gaps import fill_gaps
 from .trial import Trial, read_trial, write_c3d, write_csv
 from .trc import read_trc, write_trc
 from .manifest import TRIAL_KINDS, Known, Rig, TrialEntry, read_rig
-from .reference import simulate_reference
+from .nonsmooth import simulate_nonsmooth
 from .synth import SynthOptions, TrialSpec, simulate_rig
 from .statespace import StateSpaceModel, linear_model, rig_model
 from .kalman import FilterResult, ekf, rts_smoother, ukf
@@ -49,7 +49,7 @@ __all__ = [
     "project_to_plane", "slider_angle", "slider_states", "fill_gaps",
     "Trial", "read_trial", "write_c3d", "write_csv", "read_trc", "write_trc",
     "TRIAL_KINDS", "Known", "Rig", "TrialEntry", "read_rig",
-    "simulate_reference",
+    "simulate_nonsmooth",
     "SynthOptions", "TrialSpec", "simulate_rig",
     "StateSpaceModel", "rig_model", "linear_model", "ekf", "ukf", "rts_smoother", "FilterResult",
 ]

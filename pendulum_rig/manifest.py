@@ -39,7 +39,7 @@ from .model import PHYSICAL_NAMES
 from .params import PARAMETER_NAMES, check_parameter_value
 from .trial import Trial, read_trial
 
-__all__ = ["Known", "TrialEntry", "Rig", "read_rig", "manifest_text", "TRIAL_KINDS", "KNOWN_NAMES", "reference_angle"]
+__all__ = ["Known", "TrialEntry", "Rig", "read_rig", "manifest_text", "TRIAL_KINDS", "KNOWN_NAMES", "encoder_angle"]
 
 TRIAL_KINDS = ("locked", "slider", "coupled")
 #: Names a ``[known]`` entry may use: nondimensional, then physical.
@@ -86,8 +86,8 @@ class Rig:
     name : str
     pendulum_marker, slider_marker : str or None
         Marker names (``slider_marker`` is always given).
-    reference_channel : str or None
-        Encoder channel, if any; ``reference_unit`` its unit ("rad" or "deg").
+    encoder_channel : str or None
+        Encoder channel, if any; ``encoder_unit`` its unit ("rad" or "deg").
     csv_length_unit : str
         Unit of CSV trials' coordinates ("mm" or "m").
     known : dict of str to Known
@@ -98,8 +98,8 @@ class Rig:
     name: str
     pendulum_marker: str | None
     slider_marker: str
-    reference_channel: str | None
-    reference_unit: str | None
+    encoder_channel: str | None
+    encoder_unit: str | None
     csv_length_unit: str
     known: dict
     trials: tuple
@@ -109,14 +109,14 @@ class Rig:
             raise DataError(self.path, "kind", f"one of {TRIAL_KINDS}", repr(kind))
         return [t for t in self.trials if t.kind == kind]
 
-    def reference_angle(self, trial: Trial) -> tuple[np.ndarray, np.ndarray] | None:
+    def encoder_angle(self, trial: Trial) -> tuple[np.ndarray, np.ndarray] | None:
         """The encoder angle of a trial, ``(time_s (Ta,), theta_rad (Ta,))``, or None."""
-        if self.reference_channel is None:
+        if self.encoder_channel is None:
             return None
-        return reference_angle(trial, self.reference_channel, self.reference_unit or "rad")
+        return encoder_angle(trial, self.encoder_channel, self.encoder_unit or "rad")
 
 
-def reference_angle(trial: Trial, channel: str, unit: str = "rad") -> tuple[np.ndarray, np.ndarray]:
+def encoder_angle(trial: Trial, channel: str, unit: str = "rad") -> tuple[np.ndarray, np.ndarray]:
     """An analog angle channel of ``trial`` in radians, ``(time_s, theta_rad)``."""
     if unit not in _ANGLE_UNITS:
         raise DataError(trial.source, "reference.unit", "rad or deg", repr(unit))
@@ -249,7 +249,7 @@ def read_rig(path: str | Path) -> Rig:
             trial.analog(channel)
         trials.append(TrialEntry(file=file, kind=kind, trial=trial))
     return Rig(path=path, name=name, pendulum_marker=pendulum, slider_marker=slider,
-               reference_channel=channel, reference_unit=unit, csv_length_unit=length_unit,
+               encoder_channel=channel, encoder_unit=unit, csv_length_unit=length_unit,
                known=known, trials=tuple(trials))
 
 
@@ -262,8 +262,8 @@ def _toml_value(v) -> str:
 
 
 def manifest_text(*, name: str, slider_marker: str, trials: list[tuple[str, str]],
-                  pendulum_marker: str | None = None, reference_channel: str | None = None,
-                  reference_unit: str = "rad", csv_length_unit: str | None = None,
+                  pendulum_marker: str | None = None, encoder_channel: str | None = None,
+                  encoder_unit: str = "rad", csv_length_unit: str | None = None,
                   known: dict[str, Known | float] | None = None) -> str:
     """The TOML text of a rig manifest in the schema :func:`read_rig` reads.
 
@@ -273,9 +273,9 @@ def manifest_text(*, name: str, slider_marker: str, trials: list[tuple[str, str]
     if pendulum_marker is not None:
         lines.append(f"pendulum = {_toml_value(pendulum_marker)}")
     lines += [f"slider = {_toml_value(slider_marker)}", ""]
-    if reference_channel is not None:
-        lines += ["[reference]", f"channel = {_toml_value(reference_channel)}",
-                  f"unit = {_toml_value(reference_unit)}", ""]
+    if encoder_channel is not None:
+        lines += ["[reference]", f"channel = {_toml_value(encoder_channel)}",
+                  f"unit = {_toml_value(encoder_unit)}", ""]
     if csv_length_unit is not None:
         lines += ["[csv]", f"length_unit = {_toml_value(csv_length_unit)}", ""]
     if known:

@@ -2,8 +2,8 @@
 
 The sample rig (``data/sample``) is one point of a wide space. Every capability
 that claims to work "on any rig" is tested on rigs drawn from here
-(:func:`random_rig`), simulated by the non-smooth reference simulator
-(:mod:`pendulum_rig.reference`, true stick-slip) and written as C3D by
+(:func:`random_rig`), simulated by the non-smooth simulator
+(:mod:`pendulum_rig.nonsmooth`, true stick-slip) and written as C3D by
 :func:`pendulum_rig.simulate_rig`, the way a lab would record them.
 
 What is drawn (:class:`RigRanges`, uniform unless said otherwise):

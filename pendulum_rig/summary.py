@@ -40,7 +40,7 @@ def describe_rig(rig: Rig) -> str:
     """A summary of a validated rig manifest and each of its trials."""
     lines = [f"rig {rig.name}: {rig.path}",
              f"  markers: pendulum = {rig.pendulum_marker or '-'}, slider = {rig.slider_marker}",
-             "  reference: " + (f"{rig.reference_channel} [{rig.reference_unit}]" if rig.reference_channel else "none"),
+             "  reference: " + (f"{rig.encoder_channel} [{rig.encoder_unit}]" if rig.encoder_channel else "none"),
              f"  CSV length unit: {rig.csv_length_unit}"]
     if rig.known:
         known = ", ".join(f"{k} = {v.value:g}" + ("" if v.fixed else f" +- {v.std:g}") for k, v in rig.known.items())

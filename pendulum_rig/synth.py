@@ -15,8 +15,8 @@ encoder channel), together with
   initial conditions, gap positions, the command that made it. It is written
   last, so a folder without it is an interrupted run.
 
-The true motion comes from the non-smooth reference simulator
-(:mod:`pendulum_rig.reference`, true stick-slip) by default, or from the smooth
+The true motion comes from the non-smooth simulator
+(:mod:`pendulum_rig.nonsmooth`, true stick-slip) by default, or from the smooth
 CasADi model (``simulator="smooth"``).
 """
 
@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import math
+from typing import Literal
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -36,7 +37,7 @@ from .geometry import Geometry, RodGeometry
 from .manifest import manifest_text
 from .model import ModelOptions, build_model
 from .params import PhysicalParameters
-from .reference import simulate_reference
+from .nonsmooth import simulate_nonsmooth
 from .trc import write_trc
 from .trial import Trial, write_c3d, write_csv
 
@@ -129,8 +130,10 @@ class SynthOptions:
         ``theta`` in this geometry's convention (positive towards ``u``): an
         encoder mounted the other way round, with its zero off the vertical.
     encoder_offset_rad : float
-    simulator : {"reference", "smooth"}
-        Non-smooth reference (true stick-slip) or the smooth CasADi model.
+    simulator : {"nonsmooth", "smooth"}
+        The non-smooth simulator (true stick-slip, :mod:`pendulum_rig.nonsmooth`)
+        or the smooth CasADi model. ``"reference"``, its former name, is read
+        as ``"nonsmooth"``.
     model : ModelOptions
         Friction form (and smoothing, for ``simulator="smooth"``).
     trials : tuple of TrialSpec
@@ -153,7 +156,7 @@ class SynthOptions:
     encoder_counts: int = 65536
     encoder_sign: int = 1
     encoder_offset_rad: float = 0.0
-    simulator: str = "reference"
+    simulator: Literal["nonsmooth", "smooth"] = "nonsmooth"
     model: ModelOptions = ModelOptions()
     trials: tuple[TrialSpec, ...] = field(default_factory=default_trials)
     markers: tuple[str, str] = ("PEND", "SLIDER")
@@ -172,8 +175,10 @@ class SynthOptions:
         bad = [f for f in self.formats if f not in FORMATS]
         if bad or not self.formats or len(set(self.formats)) != len(self.formats):
             raise DataError(None, "formats", "one or more of c3d, csv, trc, each once", repr(self.formats))
-        if self.simulator not in ("reference", "smooth"):
-            raise DataError(None, "simulator", "reference | smooth", repr(self.simulator))
+        if self.simulator == "reference":              # the former name (scripts, shell histories)
+            object.__setattr__(self, "simulator", "nonsmooth")
+        if self.simulator not in ("nonsmooth", "smooth"):
+            raise DataError(None, "simulator", "nonsmooth | smooth", repr(self.simulator))
         if not isinstance(self.encoder_ratio, int) or self.encoder_ratio < 1:
             raise DataError(None, "encoder_ratio", "a positive integer", repr(self.encoder_ratio))
         if self.encoder_sign not in (1, -1):
@@ -209,8 +214,8 @@ def _true_states(spec: TrialSpec, phys: PhysicalParameters, time_s: np.ndarray, 
     else:
         x0 = [spec.r0_offset_mm / 1000.0, 0.0]
     model = build_model(spec.kind, opts.model)
-    if opts.simulator == "reference":
-        res = simulate_reference(spec.kind, x0, phys, time_s, normal_force=opts.model.normal_force)
+    if opts.simulator == "nonsmooth":
+        res = simulate_nonsmooth(spec.kind, x0, phys, time_s, normal_force=opts.model.normal_force)
         X = res.states
     else:
         X = model.simulate(x0, phys, time_s, substeps=8)
@@ -343,8 +348,8 @@ def simulate_rig(params: PhysicalParameters, out_dir: str | Path, *, options: Sy
         text = manifest_text(name="synthetic-" + (preset or "rig"), pendulum_marker=pend_name,
                              slider_marker=slider_name,
                              # a TRC holds markers only: its manifest names no encoder channel
-                             reference_channel=options.encoder_channel if fmt != "trc" else None,
-                             reference_unit="rad", csv_length_unit="mm" if fmt == "csv" else None,
+                             encoder_channel=options.encoder_channel if fmt != "trc" else None,
+                             encoder_unit="rad", csv_length_unit="mm" if fmt == "csv" else None,
                              known={"g": params.g}, trials=manifest_trials[fmt])
         write_text_atomic(out / name, text)
         manifests[fmt] = out / name

@@ -23,7 +23,7 @@ Per run, the steps of :func:`identification.identify` timed one by one:
 start-up (geometric and classical calibration), ``build``
 (:func:`identification.build_problem`; for IPOPT its NLP too), ``solve``
 (the eps continuation: per stage the iterations and seconds per iteration),
-``bias`` (the bias correction: the reference simulation and the refit),
+``bias`` (the bias correction: the non-smooth simulation and the refit),
 ``covariance`` (the solution's residuals and covariance) and ``total`` (the
 whole ``identify``, start-up included). Each figure is the median over
 ``--repeat`` runs (``--repeat-old`` for the old solver, which is slow on the
@@ -246,7 +246,7 @@ def compare_parameters(results: dict, label: str) -> None:
     if new is None or old is None:
         return
     print(f"\n{label}: identified parameters, old vs new (differences in units of the old fit's std; "
-          "'model fit' = before the bias correction, which goes through the non-smooth reference simulator)")
+          "'model fit' = before the bias correction, which goes through the non-smooth simulator)")
     print("parameter | old | new | new - old | (new - old) / std | model fit: (new - old) / std")
     print("--- | --- | --- | --- | --- | ---")
     for name in PARAMETER_NAMES:
@@ -313,7 +313,7 @@ def main(argv=None) -> int:
             bench_rig("200 Hz 3x45 s", path, choices[:1], results)
             labels.append("200 Hz 3x45 s")
 
-    print("\nmedians (s; solve = the eps continuation, bias = reference simulation + refit, "
+    print("\nmedians (s; solve = the eps continuation, bias = non-smooth simulation + refit, "
           "cov = residuals + covariance, total = the whole identify(); ratio = total / new's)")
     table(results, labels, ["new", "old", "ipopt", "exact"])
     print("\ntime per iteration against the data (new solver)")

@@ -11,7 +11,7 @@ What it measures.
    and a manifest of 20,000 entries naming one file, refused at its second
    entry.
 3. A 1-hour log at 100 Hz (360,001 frames, the paper-preset rig simulated by
-   the reference simulator, a tidy CSV of 26 MB): read, estimated and written
+   the non-smooth simulator, a tidy CSV of 26 MB): read, estimated and written
    (``estimate.csv``) by each of ``--methods`` in a fresh process, its wall
    time and peak resident memory; the baseline is a fresh process that only
    imports the package and reads the calibration.

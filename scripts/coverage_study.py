@@ -4,7 +4,7 @@ For each seed, a rig is drawn from the wide ranges of
 :class:`pendulum_rig.random_rig.RigRanges` (frequency ratio 1.8-15, Coulomb
 0-0.12, damping ratios 5e-4-1e-2, marker offsets +-100 mm either side, plane
 yaw 0-360 deg, 60-250 Hz, 0.05-0.8 mm noise, dropouts, encoder of either
-sign), simulated by the non-smooth reference simulator, written as C3D,
+sign), simulated by the non-smooth simulator, written as C3D,
 identified, and its held-out log estimated by the MHE from the slider marker
 alone (:func:`mhe.synthetic.run_synthetic`). Printed:
 

@@ -6,7 +6,7 @@ with RK4. Real friction sticks. This script isolates that model error from
 everything else:
 
 1. it writes a noise-free, gap-free synthetic rig (paper preset) with the
-   non-smooth reference simulator (true stick-slip, ``simulator="reference"``),
+   non-smooth simulator (true stick-slip, ``simulator="nonsmooth"``),
    as CSV (1e-4 mm resolution) with an exact encoder (``encoder_counts=0``);
    the trials are shorter than the preset's (see ``--locked-s`` etc.) to keep
    the run to a few minutes;
@@ -17,7 +17,7 @@ everything else:
 3. it prints the relative error ``(fit - truth) / truth`` of each
    nondimensional parameter per setting, for the smoothed model's own fit and
    (column ``+c``) for the reported values corrected for its bias by the
-   refit of the reference simulator's motion (and of the classical backbone
+   refit of the non-smooth simulator's motion (and of the classical backbone
    calibration the fit starts from), with the iterations, wall time, final
    status and the largest marker residual RMS.
 
@@ -84,10 +84,10 @@ def main(argv=None) -> int:
               TrialSpec("slider_decay", "slider", args.slider_s, r0_offset_mm=15.0),
               TrialSpec("coupled_decay", "coupled", args.coupled_s, theta0_rad=0.5, r0_offset_mm=6.0))
     synth = SynthOptions(noise_mm=0.0, gaps_per_marker=0, formats=("csv",), encoder_counts=0,
-                         simulator="reference", trials=trials)
+                         simulator="nonsmooth", trials=trials)
     print("friction_limit: smoothing-limited accuracy of the joint fit on noise-free stick-slip data")
     print(f"casadi {ca.__version__}")
-    print("synthetic rig: paper preset, reference simulator (true stick-slip), normal force "
+    print("synthetic rig: paper preset, non-smooth simulator (true stick-slip), normal force "
           f"'{synth.model.normal_force}', noise 0 mm, no gaps, {synth.rate_hz:g} Hz, CSV, exact encoder")
     for t in trials:
         extra = (f"theta0 {t.theta0_rad} rad" if t.kind != "slider" else "") + \

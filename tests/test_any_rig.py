@@ -1,6 +1,6 @@
 """Rigs unlike the sample: marker placements, yaw, encoder sign, heavy friction, rates (issue: any rig).
 
-Every rig here is simulated by the non-smooth reference simulator (true
+Every rig here is simulated by the non-smooth simulator (true
 stick-slip) and written as C3D; seeds are fixed. The checks of a trial's kind
 must accept any real marker placement and refuse a truly wrong label; theta
 must come out in the encoder's convention at any yaw and either encoder sign;
@@ -172,7 +172,7 @@ def test_without_an_encoder_theta_follows_the_stated_lab_convention(tmp_path):
     text = (tmp_path / "rig.toml").read_text()
     (tmp_path / "rig.toml").write_text(text.replace('[reference]\nchannel = "ENCODER"\nunit = "rad"\n', ""))
     rig = read_rig(tmp_path / "rig.toml")
-    assert rig.reference_channel is None
+    assert rig.encoder_channel is None
     cal = classical_calibration(rig)
     conv = cal.theta_convention()
     u = np.asarray(conv["plane_u"])
@@ -241,11 +241,11 @@ def test_the_classical_stage_degrades_at_extreme_rates_noise_and_lengths(tmp_pat
     assert abs(cal.derived["Omega_r"] / nd.Omega_r - 1) < 0.05
 
 
-# --- the smoothed model's bias, estimated by refitting the reference simulator ----------------
+# --- the smoothed model's bias, estimated by refitting the non-smooth simulator ----------------
 def test_the_bias_correction_removes_most_of_the_smoothing_bias(tmp_path):
-    # noise-free, gap-free stick-slip data (the reference simulator) of a heavy-friction rig: what
+    # noise-free, gap-free stick-slip data (the non-smooth simulator) of a heavy-friction rig: what
     # remains of the error is the smoothed model's bias, which the correction estimates by fitting
-    # the same NLP to the reference simulator's motion at the fitted parameters
+    # the same NLP to the non-smooth simulator's motion at the fitted parameters
     phys = paper_preset().replace(mu=0.10)
     trials = (TrialSpec("locked_decay", "locked", 10.0, theta0_rad=0.5),
               TrialSpec("slider_decay", "slider", 3.0, r0_offset_mm=12.0),

@@ -2,7 +2,7 @@
 
 The decays come from the rig's own models: the locked pendulum (paper Eq. 11,
 ``pendulum_rig.model`` kind ``locked``: smooth, no friction) and the slider on
-a horizontal rod (paper Eq. 13) from the non-smooth stick-slip reference
+a horizontal rod (paper Eq. 13) from the non-smooth stick-slip
 simulator when it is available, else from the smooth model with a small
 friction width. Every tolerance is stated next to the value measured when the
 test was written, so a regression of a few times that shows up.
@@ -62,9 +62,9 @@ def _slider_cached(fs: float):
     phys = paper_preset().replace(mu=SLIDER_MU)  # Omega_r = 61.4 rad/s, zeta_q = 0.0008, g = 9.81
     t = np.arange(0.0, 3.5, 1.0 / fs)  # the slider sticks after ~2.8 s
     try:
-        from pendulum_rig.reference import simulate_reference
+        from pendulum_rig.nonsmooth import simulate_nonsmooth
 
-        x = simulate_reference("slider", [SLIDER_X0, 0.0], phys, t).states[:, 0]
+        x = simulate_nonsmooth("slider", [SLIDER_X0, 0.0], phys, t).states[:, 0]
     except ImportError:
         x = build_model("slider").simulate([SLIDER_X0, 0.0], phys, t, substeps=8, eps=1e-4)[:, 0]
     return t, x, phys

@@ -147,7 +147,7 @@ def test_noise_free_rig_recovers_every_parameter_to_1e4(clean_rig):
     # weakest parameter (alpha) by ~1e-6. With the default 4 sub-steps the RK4 mismatch alone
     # moves alpha by 2.6e-4 and eta by 6.5e-4 (measured), hence substeps=8 here. The data come from
     # the smoothed model itself, so there is no smoothing bias to correct: the correction (which
-    # refits the non-smooth reference simulator's motion) is off.
+    # refits the non-smooth simulator's motion) is off.
     cal = identify(read_rig(clean_rig / "rig.toml"), options=ShootingOptions(substeps=8, bias_correction=False))
     for name, true in nd.to_dict().items():
         assert getattr(cal.parameters, name) == pytest.approx(true, rel=1e-4), name

@@ -41,7 +41,7 @@ def test_synthetic_rig_reads_back_with_its_truth(short_rig):
         assert np.isnan(trial.marker("SLIDER")[(t >= a) & (t <= b)]).all()
     # the encoder (2 samples per frame) is the true angle quantised to 2 pi / 65536: at the frame
     # times it is within half a count (plus float32 storage, 3e-8 rad at 0.4 rad)
-    t_enc, th_enc = rig.reference_angle(trial)
+    t_enc, th_enc = rig.encoder_angle(trial)
     np.testing.assert_allclose(t_enc[::2], states["time_s"], atol=1e-9)
     assert np.max(np.abs(th_enc[::2] - states["theta_rad"])) < 0.5 * 2 * np.pi / 65536 + 1e-7
     # the CSV copy holds the same numbers (written to 1e-4 mm)
@@ -82,7 +82,7 @@ kind = "coupled"
 def test_manifest_schema_and_known(tmp_path, short_rig):
     rig = read_rig(write_manifest(tmp_path, short_rig, GOOD))
     assert rig.known["alpha"].std == 0.005 and rig.known["g"].fixed
-    assert rig.reference_unit == "rad" and rig.csv_length_unit == "mm"
+    assert rig.encoder_unit == "rad" and rig.csv_length_unit == "mm"
 
 
 @pytest.mark.parametrize("change,field", [

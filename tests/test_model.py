@@ -1,6 +1,6 @@
 """Tests of the rig's equations of motion (pendulum_rig.model) against the
-hand-written MODEL.md equations and the non-smooth reference simulator
-(pendulum_rig.reference).
+hand-written MODEL.md equations and the non-smooth simulator
+(pendulum_rig.nonsmooth).
 
 Every tolerance is justified where it is used. Scales used throughout (paper
 preset): omega_s = 4.79 rad/s, Omega_r = sqrt(k / m) = 61.4 rad/s, L = 0.316 m,
@@ -25,11 +25,11 @@ from pendulum_rig.model import (
     coupled_physical_ode,
 )
 from pendulum_rig.params import PhysicalParameters, paper_preset
-from pendulum_rig.reference import (
-    REFERENCE_COLUMNS,
-    ReferenceResult,
+from pendulum_rig.nonsmooth import (
+    NONSMOOTH_COLUMNS,
+    NonsmoothResult,
     coupled_accelerations,
-    simulate_reference,
+    simulate_nonsmooth,
 )
 
 PAPER = paper_preset()
@@ -267,7 +267,7 @@ def test_rk4_is_fourth_order():
     x0 = [0.5, 0.0, 1.01 * phys.L, 0.0]
     # the fine reference: the independent DOP853 simulator at rtol 1e-12, whose error
     # (~1e-11 of the scales) is 1e5 below the finest RK4 error below (~5e-6)
-    ref = simulate_reference("coupled", x0, phys, t, rtol=1e-12, atol=1e-14).states
+    ref = simulate_nonsmooth("coupled", x0, phys, t, rtol=1e-12, atol=1e-14).states
     scale = np.array([1.0, phys.omega_s, phys.L, phys.L * phys.omega_s])
     model = build_model("coupled")
     errs = []
@@ -286,7 +286,7 @@ def test_smooth_coupled_converges_to_reference():
     phys = PAPER
     t = np.linspace(0.0, 10.0, 1001)
     x0 = [0.4, 0.0, phys.L, 0.0]
-    ref = simulate_reference("coupled", x0, phys, t)
+    ref = simulate_nonsmooth("coupled", x0, phys, t)
     assert ref.stuck.any()  # the slider does stick at times: a real stick-slip test
     model = build_model("coupled")
     e_th, e_r = [], []
@@ -313,7 +313,7 @@ def test_smooth_slider_converges_to_reference():
     w_r, D = phys.Omega_r, phys.mu * phys.g / phys.Omega_r**2  # D: Coulomb dead band, m
     t = np.linspace(0.0, 1.0, 1001)  # 1 kHz: ~100 samples per slider period
     x0 = [10.3 * D, 0.0]
-    ref = simulate_reference("slider", x0, phys, t)
+    ref = simulate_nonsmooth("slider", x0, phys, t)
     # the slider visibly sticks: stuck samples, and it rests inside the dead band
     assert ref.stuck.any() and ref.stuck[-1]
     assert abs(ref.states[-1, 0]) <= D and ref.states[-1, 1] == 0.0
@@ -345,7 +345,7 @@ def test_smooth_paper_friction_converges_only_for_tiny_eps():
     phys = PAPER
     t = np.linspace(0.0, 10.0, 1001)
     x0 = [0.4, 0.0, phys.L, 0.0]
-    ref = simulate_reference("coupled", x0, phys, t, normal_force="paper")
+    ref = simulate_nonsmooth("coupled", x0, phys, t, normal_force="paper")
     model = build_model("coupled", ModelOptions(normal_force="paper"))
     e_r = []
     for eps, substeps in ((1e-4, 16), (1e-5, 128), (1e-6, 1024)):
@@ -399,7 +399,7 @@ def test_friction_power_at_random_states():
                 assert np.all(P[sin_th < -1e-6] > 0) and np.all(P[sin_th > 1e-6] < 0)
 
 
-@pytest.mark.parametrize("simulator", ["smooth", "reference"])
+@pytest.mark.parametrize("simulator", ["smooth", "nonsmooth"])
 def test_energy_with_friction_only(simulator):
     phys = PAPER.replace(c_theta=0.0, d=0.0, c_r=0.0)  # friction is the only non-conservative force
     t = np.linspace(0.0, 10.0, 1001)
@@ -410,7 +410,7 @@ def test_energy_with_friction_only(simulator):
         if simulator == "smooth":
             X = build_model("coupled", ModelOptions(normal_force=nf)).simulate(x0, phys, t, substeps=8, eps=1e-3)
         else:
-            X = simulate_reference("coupled", x0, phys, t, normal_force=nf).states
+            X = simulate_nonsmooth("coupled", x0, phys, t, normal_force=nf).states
         E = energy_along(X, phys) - E_star
         steps[nf] = np.diff(E) / E[0]
     # Tolerance 1e-9 of the energy per 10 ms sample: the smooth run's RK4 error (8
@@ -425,7 +425,7 @@ def test_energy_with_friction_only(simulator):
     assert steps["paper"].sum() > steps["physical"].sum()
 
 
-# --- 6. the reference simulator itself ------------------------------------------------------------
+# --- 6. the non-smooth simulator itself ------------------------------------------------------------
 def coulomb_closed_form(t: np.ndarray, X0: float, w: float, D: float):
     """Undamped Coulomb oscillator from rest at X0: piecewise cosines about -+D."""
     x = np.empty_like(t)
@@ -451,7 +451,7 @@ def test_reference_slider_matches_closed_form_coulomb_decay():
     half = math.pi / w
     # a 1 kHz grid plus the exact extremum times n pi / w
     t = np.unique(np.concatenate([np.linspace(0.0, 0.6, 601), half * np.arange(6)]))
-    res = simulate_reference("slider", [X0, 0.0], phys, t)
+    res = simulate_nonsmooth("slider", [X0, 0.0], phys, t)
     x, v, stuck, x_rest, t_rest, n_half = coulomb_closed_form(t, X0, w, D)
     assert n_half == 5 and res.n_events == 5  # 10.3 -> 8.3 -> ... -> 0.3 D: five half cycles
     # rtol = 1e-10: step ends are that accurate, the 7th-order dense output between them
@@ -472,7 +472,7 @@ def test_reference_slider_matches_closed_form_coulomb_decay():
 def test_reference_locked_matches_model():
     phys = PAPER
     t = np.linspace(0.0, 10.0, 1001)
-    ref = simulate_reference("locked", [0.5, 0.0], phys, t)
+    ref = simulate_nonsmooth("locked", [0.5, 0.0], phys, t)
     X = build_model("locked").simulate([0.5, 0.0], phys, t, substeps=4)
     # RK4 global error ~ (omega_s h)^4 omega_s T / 120 * A ~ 1e-9 rad (omega_s h = 0.012);
     # 1e-7 rad leaves a margin of 100, while a wrong hat_delta1 = 2 zeta omega (e.g. the
@@ -485,15 +485,15 @@ def test_reference_locked_matches_model():
 def test_reference_rest_and_frame():
     phys = PAPER
     t = np.linspace(0.0, 1.0, 11)
-    res = simulate_reference("coupled", [0.0, 0.0, phys.L, 0.0], phys, t)
+    res = simulate_nonsmooth("coupled", [0.0, 0.0, phys.L, 0.0], phys, t)
     # at the static equilibrium nothing moves and the slider is held (no event storm)
-    assert isinstance(res, ReferenceResult) and res.n_events == 0 and res.stuck.all()
+    assert isinstance(res, NonsmoothResult) and res.n_events == 0 and res.stuck.all()
     np.testing.assert_allclose(res.states, np.tile([0.0, 0.0, phys.L, 0.0], (t.size, 1)), atol=1e-15)
     frame = res.to_frame()
-    assert list(frame.columns) == ["time_s", *REFERENCE_COLUMNS["coupled"], "stuck"]
+    assert list(frame.columns) == ["time_s", *NONSMOOTH_COLUMNS["coupled"], "stuck"]
     assert list(frame.columns) == ["time_s", *build_model("coupled").state_names, "stuck"]
     assert frame["stuck"].dtype == bool and frame.shape == (t.size, 6)
-    s = simulate_reference("slider", [0.0, 0.0], phys, t).to_frame()
+    s = simulate_nonsmooth("slider", [0.0, 0.0], phys, t).to_frame()
     assert list(s.columns) == ["time_s", "x_m", "x_dot_m_s", "stuck"]
 
 
@@ -510,7 +510,7 @@ def test_reference_bad_arguments(kwargs, field):
     args = dict(kind="coupled", x0=[0.1, 0.0, PAPER.L, 0.0], phys=PAPER, time_s=[0.0, 0.1, 0.2])
     args.update(kwargs)
     with pytest.raises(DataError) as info:
-        simulate_reference(args.pop("kind"), args.pop("x0"), args.pop("phys"), args.pop("time_s"), **args)
+        simulate_nonsmooth(args.pop("kind"), args.pop("x0"), args.pop("phys"), args.pop("time_s"), **args)
     assert info.value.field == field
     with pytest.raises(DataError):
         coupled_accelerations([0.1, 0.0, PAPER.L], PAPER)

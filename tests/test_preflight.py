@@ -3,7 +3,7 @@ during it (mhe.monitor), with the likeliest cause; gross outliers never reach a 
 
 Known answers on the sample rig (each of the issue's cases: units, a moved rig, swapped columns,
 times in ms, another rig), then the same on randomised rigs (pendulum_rig.random_rig: geometry,
-yaw, rates, noise, dropouts from wide ranges, the non-smooth reference simulator) with their true
+yaw, rates, noise, dropouts from wide ranges, the non-smooth simulator) with their true
 calibration, so that no identification is needed and every rig is checked in milliseconds.
 """
 

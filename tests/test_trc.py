@@ -55,7 +55,7 @@ def test_simulate_writes_trc_and_the_commands_read_it(tmp_path, capsys, sample_c
     rig = simulate_rig(paper_preset(), tmp_path / "rig", options=SynthOptions(trials=trials, formats=("c3d", "trc")))
     assert (tmp_path / "rig" / "rig_trc.toml").is_file() and (tmp_path / "rig" / "coupled_holdout.trc").is_file()
     r = read_rig(tmp_path / "rig" / "rig_trc.toml")      # no encoder channel in a TRC manifest
-    assert r.reference_channel is None and r.trials[0].file.suffix == ".trc"
+    assert r.encoder_channel is None and r.trials[0].file.suffix == ".trc"
     assert main(["inspect", str(tmp_path / "rig" / "coupled_holdout.trc")]) == 0
     assert "coupled_holdout" in capsys.readouterr().out
     out = tmp_path / "e.csv"

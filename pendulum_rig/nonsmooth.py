@@ -1,4 +1,4 @@
-"""An independent, non-smooth reference simulator of the rig (true stick-slip).
+"""An independent, non-smooth simulator of the rig (true stick-slip).
 
 Why a second simulator
 ----------------------
@@ -89,12 +89,12 @@ from scipy.integrate import solve_ivp
 from .errors import DataError
 from .params import PhysicalParameters
 
-__all__ = ["REFERENCE_KINDS", "REFERENCE_COLUMNS", "ReferenceResult", "coupled_accelerations",
-           "simulate_reference"]
+__all__ = ["NONSMOOTH_KINDS", "NONSMOOTH_COLUMNS", "NonsmoothResult", "coupled_accelerations",
+           "simulate_nonsmooth"]
 
-REFERENCE_KINDS = ("coupled", "locked", "slider")
+NONSMOOTH_KINDS = ("coupled", "locked", "slider")
 #: State columns per kind, names with units (the CasADi model's ``state_names``).
-REFERENCE_COLUMNS = {
+NONSMOOTH_COLUMNS = {
     "coupled": ("theta_rad", "theta_dot_rad_s", "r_m", "r_dot_m_s"),
     "locked": ("theta_rad", "theta_dot_rad_s"),
     "slider": ("x_m", "x_dot_m_s"),
@@ -129,8 +129,8 @@ _FORCE_FLOOR = 1e-12
 
 
 @dataclass(frozen=True)
-class ReferenceResult:
-    """Output of :func:`simulate_reference`.
+class NonsmoothResult:
+    """Output of :func:`simulate_nonsmooth`.
 
     Attributes
     ----------
@@ -139,7 +139,7 @@ class ReferenceResult:
     time_s : ndarray, shape (T,)
         The requested sample times, s.
     states : ndarray, shape (T, n)
-        States at ``time_s`` (columns :data:`REFERENCE_COLUMNS` of ``kind``).
+        States at ``time_s`` (columns :data:`NONSMOOTH_COLUMNS` of ``kind``).
     stuck : ndarray of bool, shape (T,)
         True where the slider is stuck (always False for ``locked``).
     n_events : int
@@ -156,7 +156,7 @@ class ReferenceResult:
     @property
     def columns(self) -> tuple[str, ...]:
         """State column names with units."""
-        return REFERENCE_COLUMNS[self.kind]
+        return NONSMOOTH_COLUMNS[self.kind]
 
     def to_frame(self) -> pd.DataFrame:
         """The samples as a table: ``time_s``, the state columns, ``stuck``."""
@@ -488,7 +488,7 @@ def _run_modes(system, x0: np.ndarray, t: np.ndarray, rtol: float, atol: float,
         fill(sol.sol, t_e, expand, mode == 0)
         n_terminal += 1
         if n_terminal > max_events:
-            raise RuntimeError(f"reference simulation: more than {max_events} events by t = {t_e:.9g} s "
+            raise RuntimeError(f"non-smooth simulation: more than {max_events} events by t = {t_e:.9g} s "
                                "(Zeno chattering?); raise max_events or check the parameters")
         nudge = (t_e - t_start) <= tiny
         y = z_e if expand is None else expand(z_e)[0]
@@ -508,8 +508,8 @@ def _run_modes(system, x0: np.ndarray, t: np.ndarray, rtol: float, atol: float,
 
 
 # --- public driver ---------------------------------------------------------------------------
-def simulate_reference(kind: str, x0, phys: PhysicalParameters, time_s, *, normal_force: str = "physical",
-                       rtol: float = 1e-10, atol: float = 1e-12, max_events: int = 100_000) -> ReferenceResult:
+def simulate_nonsmooth(kind: str, x0, phys: PhysicalParameters, time_s, *, normal_force: str = "physical",
+                       rtol: float = 1e-10, atol: float = 1e-12, max_events: int = 100_000) -> NonsmoothResult:
     """Simulate one rig with exact (non-smooth) Coulomb friction and true stick-slip.
 
     Parameters
@@ -533,7 +533,7 @@ def simulate_reference(kind: str, x0, phys: PhysicalParameters, time_s, *, norma
 
     Returns
     -------
-    ReferenceResult
+    NonsmoothResult
         States sampled exactly at ``time_s`` from each segment's dense output.
 
     Raises
@@ -551,14 +551,14 @@ def simulate_reference(kind: str, x0, phys: PhysicalParameters, time_s, *, norma
     zero slider velocity begins stuck or slipping by the same rule as at an
     event.
     """
-    if kind not in REFERENCE_KINDS:
-        raise DataError(None, "kind", f"one of {REFERENCE_KINDS}", repr(kind))
+    if kind not in NONSMOOTH_KINDS:
+        raise DataError(None, "kind", f"one of {NONSMOOTH_KINDS}", repr(kind))
     _check_phys(phys)
     physical = _check_normal_force(normal_force)
-    n = len(REFERENCE_COLUMNS[kind])
+    n = len(NONSMOOTH_COLUMNS[kind])
     x0 = np.asarray(x0, dtype=float).ravel()
     if x0.size != n:
-        raise DataError(None, "x0", f"{n} values {REFERENCE_COLUMNS[kind]}", f"{x0.size} values")
+        raise DataError(None, "x0", f"{n} values {NONSMOOTH_COLUMNS[kind]}", f"{x0.size} values")
     if not np.all(np.isfinite(x0)):
         raise DataError(None, "x0", "finite values", repr(x0.tolist()))
     t = np.asarray(time_s, dtype=float)
@@ -589,8 +589,8 @@ def simulate_reference(kind: str, x0, phys: PhysicalParameters, time_s, *, norma
             sol = _solve(rhs, float(t[0]), float(t[-1]), x0, None, rtol, atol, _MAX_STEP / c.omega_s)
             states = np.asarray(sol.sol(t)).T
             states[0] = x0
-        return ReferenceResult(kind, t.copy(), states, np.zeros(t.size, dtype=bool), 0)
+        return NonsmoothResult(kind, t.copy(), states, np.zeros(t.size, dtype=bool), 0)
 
     system = _CoupledSystem(c, physical) if kind == "coupled" else _SliderSystem(c)
     states, stuck, n_events = _run_modes(system, x0, t, rtol, atol, max_events)
-    return ReferenceResult(kind, t.copy(), states, stuck, n_events)
+    return NonsmoothResult(kind, t.copy(), states, stuck, n_events)
