@@ -12,24 +12,23 @@
   estimators' process-noise level, chosen by :func:`identification.process_noise`).
 """
 
+from pendulum_rig.errors import FitError
+
 from .backbone import Backbone, hilbert_backbone, peak_backbone, three_period_frequency
 from .classical import classical_calibration
 from .damping import fit_coulomb_damping, fit_coulomb_decay, fit_log_decrement, fit_quadratic_damping, fit_softening
-from .geometric import EncoderAlignment, GeometricCalibration, calibrate_geometry, measured_states
-from .identify import METHODS, build_problem, identify, parameter_spec
+from .geometric import EncoderAlignment, GeometricCalibration, calibrate_geometry
+from .identify import METHODS, identify
 from .noise import process_noise
 from .noise_level import ProcessNoise
 from .plots import plot_backbone
 from .result import Calibration, FitInfo, compare_calibrations, read_calibration
-from pendulum_rig.errors import FitError, SolverError
-
-from .shooting import ParameterSpec, ShootingOptions, ShootingProblem, TrialData
+from .shooting import ShootingOptions
 
 __all__ = [
-    "identify", "METHODS", "build_problem", "parameter_spec", "process_noise",
+    "identify", "METHODS", "process_noise", "ShootingOptions", "FitError",
     "Calibration", "FitInfo", "ProcessNoise", "EncoderAlignment", "read_calibration", "compare_calibrations",
-    "ShootingOptions", "ShootingProblem", "ParameterSpec", "TrialData", "SolverError", "FitError",
-    "classical_calibration", "GeometricCalibration", "calibrate_geometry", "measured_states",
+    "classical_calibration", "GeometricCalibration", "calibrate_geometry",
     "Backbone", "peak_backbone", "hilbert_backbone", "three_period_frequency", "fit_softening",
     "fit_log_decrement", "fit_quadratic_damping", "fit_coulomb_damping", "fit_coulomb_decay", "plot_backbone",
 ]

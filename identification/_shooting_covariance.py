@@ -24,7 +24,7 @@ from pendulum_rig.errors import FitError
 from pendulum_rig.status import Outcome, Status
 
 from ._shooting_types import ShootingSolution
-from .condensed import STATUS_NON_FINITE
+from ._condensed import STATUS_NON_FINITE
 
 
 class _ShootingCovariance:
@@ -109,7 +109,7 @@ class _ShootingCovariance:
     def _covariance(self, H: np.ndarray, s2: float, held: list[int]) -> np.ndarray | None:
         """Covariance of the free parameters' and the geometry's variables from the condensed system.
 
-        ``H`` (:attr:`identification.condensed.Condensed.H`) is the
+        ``H`` (:attr:`identification._condensed.Condensed.H`) is the
         Gauss-Newton information of ``theta`` = the head and each trial's
         initial state, the other nodes eliminated through the continuity
         constraints (``dX_dep / dtheta = -A_dep^{-1} A_free``): ``H = J_r^T

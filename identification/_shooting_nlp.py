@@ -16,7 +16,7 @@ problem (:class:`_ShootingNLP`, a mixin):
   samples masked per channel) plus the ``[known]`` priors, subject to the
   continuity of each trial's RK4 samples; evaluated (:meth:`_ShootingNLP._evaluate`)
   and linearised for the condensed Gauss-Newton iteration
-  (:meth:`_ShootingNLP._linearise`, :mod:`identification.condensed`);
+  (:meth:`_ShootingNLP._linearise`, :mod:`identification._condensed`);
 * IPOPT's NLP in MX, built on first use (:meth:`_ShootingNLP._ipopt_solver`,
   with the iteration callback :class:`_Progress`).
 """
@@ -42,7 +42,7 @@ from pendulum_rig.compiled import compiled
 from pendulum_rig.geometry import marker_functions
 
 from ._shooting_types import TrialData
-from .condensed import Condensed, Linearisation, TrialLinearisation
+from ._condensed import Condensed, Linearisation, TrialLinearisation
 
 __all__ = ["choose_substeps"]
 
@@ -536,7 +536,7 @@ class _ShootingNLP:
         return cost, l1, inf
 
     def _linearise(self, x: np.ndarray, data: dict) -> Linearisation | None:
-        """The Gauss-Newton linearisation at ``x`` (:class:`identification.condensed.Linearisation`)."""
+        """The Gauss-Newton linearisation at ``x`` (:class:`identification._condensed.Linearisation`)."""
         h = x[:self.n_head]
         out = self._head(h)
         p = out[0].full().ravel()

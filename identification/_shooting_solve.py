@@ -5,7 +5,7 @@ The part of :class:`identification.shooting.ShootingProblem` that solves it
 continuation on the friction smoothing ``eps`` (smooth first, then sharper,
 each stage warm-started from the last; a later stage that fails degrades the
 fit to the last one that converged), each stage by the condensed Gauss-Newton
-iteration (:func:`identification.condensed.solve_stage`) or by IPOPT (when
+iteration (:func:`identification._condensed.solve_stage`) or by IPOPT (when
 asked for, or as the fallback of a stage the iteration did not solve), then
 estimates the smoothed model's bias by refitting the non-smooth reference
 simulator's motion at the fitted parameters (:meth:`~_ShootingSolve._bias`).
@@ -32,7 +32,7 @@ from pendulum_rig.interrupt import solver_interrupts
 from pendulum_rig.status import Outcome, Status
 
 from ._shooting_types import ShootingSolution
-from .condensed import StageResult, solve_stage
+from ._condensed import StageResult, solve_stage
 
 
 def _physical(p: NondimensionalParameters) -> PhysicalParameters:
@@ -53,7 +53,7 @@ class _ShootingSolve:
         """Run the eps continuation, then the bias correction, and return the solution with its uncertainty.
 
         Each stage is solved by the condensed Gauss-Newton iteration
-        (:func:`identification.condensed.solve_stage`), or by IPOPT when the
+        (:func:`identification._condensed.solve_stage`), or by IPOPT when the
         options ask for it or when the iteration fails the stage
         (``options.fallback``; the stage's record says so).
 

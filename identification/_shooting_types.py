@@ -38,7 +38,7 @@ class ShootingOptions:
         Lagrangian (uncompiled; ``solver`` is then ignored).
     solver : {"gauss-newton", "ipopt"}
         Algorithm of the Gauss-Newton fit: ``"gauss-newton"`` (default),
-        Bock's condensed Gauss-Newton SQP (:mod:`identification.condensed`),
+        Bock's condensed Gauss-Newton SQP (:mod:`identification._condensed`),
         whose iteration costs time linear in the samples; ``"ipopt"``, IPOPT
         on the whole NLP with the ``J^T J`` Hessian (its build and its sparse
         KKT factorisation grow faster than the data; kept for comparison).

@@ -36,7 +36,7 @@ from pendulum_rig.gaps import fill_gaps
 from pendulum_rig.geometry import slider_angle
 from pendulum_rig.manifest import TrialEntry
 
-from .kinds import check_slider_on_rod, check_slider_trial, check_swing_trial
+from ._kinds import check_slider_on_rod, check_slider_trial, check_swing_trial
 
 __all__ = ["GeometricCalibration", "EncoderAlignment", "calibrate_geometry", "measured_states", "flip_theta"]
 
@@ -224,7 +224,7 @@ def _check_length_scale(rig: Rig, swing, theta_of, L_m: float) -> None:
 def calibrate_geometry(rig: Rig) -> GeometricCalibration:
     """Pivot, swing plane, marker offsets, ``L``, noise and encoder alignment of a rig.
 
-    Each trial is first checked to move as its kind says (:mod:`identification.kinds`:
+    Each trial is first checked to move as its kind says (:mod:`identification._kinds`:
     checks of the motion against the noise, never of the rig's dimensions).
 
     The sign of theta: the markers alone fix it by the lab convention of

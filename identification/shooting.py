@@ -23,7 +23,7 @@ then sharper, each stage warm-started from the last) and the bias refit (other
 marker data) reuse them.
 
 Solver. The default is Bock's generalised Gauss-Newton method with
-condensing (:mod:`identification.condensed`): small compiled kernels give the
+condensing (:mod:`identification._condensed`): small compiled kernels give the
 RK4 samples and the marker residuals with their Jacobians node by node, each
 trial's nodes are eliminated through the linearised continuity constraints,
 and the step solves a dense least-squares problem in the head variables and

@@ -12,21 +12,21 @@
   core lives in the base package: :mod:`pendulum_rig.statespace`,
   :mod:`pendulum_rig.kalman`, re-exported here).
 * :func:`rig_model`: the rig seen through its slider marker, from a
-  calibration; :func:`process_noise`: the process-noise level by maximum
-  likelihood on the calibration trials.
+  calibration (its process-noise level: :func:`identification.process_noise`,
+  maximum likelihood on the calibration trials, run by ``identify``).
 * :func:`accuracy_report`, :func:`plot_accuracy`: accuracy against an
   encoder or the pendulum marker (paper Eq. 12, Figs. 6-9).
 * Per frame, an :class:`EstimateResult` names the solver status
   (``frame_status`` into ``status_names``, :class:`~pendulum_rig.status.Status`
   values; a convergence at the first attempt is written ``ok``) and marks outlier
-  measurements (``outlier``, :data:`OUTLIER_WEIGHT`); :func:`estimate`
+  measurements (``outlier``, :data:`mhe.result.OUTLIER_WEIGHT`); :func:`estimate`
   raises :class:`EstimationError` when there is no usable result.
   :func:`corrupt_marker`: seeded ghost markers, swaps and jumps for
   robustness checks.
 * Trust in the input: :func:`preflight` refuses a trial that does not fit the
   calibration before any work (units, a moved rig, another rig, the rate);
   during estimation every frame's normalised innovation is watched
-  (:mod:`mhe.monitor`): gross outliers are left out, a sustained mismatch
+  (:mod:`mhe._monitor`): gross outliers are left out, a sustained mismatch
   stops the run (:class:`MismatchError`) or is marked.
 """
 
@@ -34,35 +34,29 @@
 #: kept equal to pyproject.toml's (tests/test_cli_safety.py checks).
 __version__ = "0.1.0"
 
-from pendulum_rig.errors import EstimationError
-from pendulum_rig.gaussian import GROSS_Z, joseph_update
+from pendulum_rig.errors import EstimationError, MismatchError
 from pendulum_rig.kalman import FilterResult, ekf, rts_smoother, ukf
-from pendulum_rig.statespace import RIG_P_NAMES, StateSpaceModel, linear_model, rig_model
+from pendulum_rig.statespace import StateSpaceModel, linear_model, rig_model
 
-from .corrupt import CORRUPTION_KINDS, Corruption, corrupt_marker
-from .estimate import CSV_COLUMNS, METHODS, estimate, estimator_model, reference_angle, write_estimate
-from .horizon import DEFAULT_HORIZON, MAX_HORIZON, MHE_WINDOW, MHEOptions, MovingHorizonEstimator, mhe
-from .monitor import MISMATCH_Z, InnovationMonitor, MismatchError
+from .corrupt import Corruption, corrupt_marker
+from .estimate import METHODS, estimate, estimator_model, reference_angle, write_estimate
+from .horizon import MHEOptions, MovingHorizonEstimator, mhe
 from .plots import plot_accuracy
 from .preflight import PreflightReport, preflight
 from .report import AccuracyReport, MethodAccuracy, accuracy_report
-from .result import (NO_SOLVER, OUTLIER_FALSE_ALARM, OUTLIER_WEIGHT, EstimateResult, first_attempt, nis_outliers,
-                     outlier_threshold, status_label)
+from .result import EstimateResult
 from .smoother import smooth
-from .window import LOSSES, SOLVERS, WindowOptions, WindowProblem
+from .window import WindowOptions
 from .workflow import parameter_prior_std, report_accuracy
 
 __all__ = [
-    "estimate", "METHODS", "CSV_COLUMNS", "estimator_model", "reference_angle", "write_estimate",
+    "estimate", "METHODS", "estimator_model", "reference_angle", "write_estimate",
     "parameter_prior_std", "report_accuracy",
-    "MovingHorizonEstimator", "MHEOptions", "MHE_WINDOW", "EstimateResult",
-    "EstimationError", "DEFAULT_HORIZON", "MAX_HORIZON",
-    "mhe", "smooth",
-    "preflight", "PreflightReport", "InnovationMonitor", "MismatchError", "GROSS_Z", "MISMATCH_Z",
-    "NO_SOLVER", "status_label", "first_attempt", "OUTLIER_WEIGHT", "OUTLIER_FALSE_ALARM", "outlier_threshold", "nis_outliers",
-    "corrupt_marker", "Corruption", "CORRUPTION_KINDS",
-    "ekf", "ukf", "rts_smoother", "joseph_update", "FilterResult",
+    "MovingHorizonEstimator", "MHEOptions", "WindowOptions", "EstimateResult",
+    "EstimationError", "MismatchError",
+    "mhe", "smooth", "ekf", "ukf", "rts_smoother", "FilterResult",
+    "preflight", "PreflightReport",
+    "corrupt_marker", "Corruption",
     "accuracy_report", "plot_accuracy", "AccuracyReport", "MethodAccuracy",
-    "StateSpaceModel", "rig_model", "linear_model", "RIG_P_NAMES",
-    "WindowProblem", "WindowOptions", "SOLVERS", "LOSSES",
+    "StateSpaceModel", "rig_model", "linear_model",
 ]

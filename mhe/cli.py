@@ -103,7 +103,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def _cmd_identify(args: argparse.Namespace) -> int:
-    from identification import ShootingOptions, SolverError, identify
+    from identification import ShootingOptions, identify
+    from pendulum_rig.errors import SolverError
     from pendulum_rig import read_rig
     from pendulum_rig.paths import check_input_file, remove_on_error
 
@@ -141,7 +142,8 @@ def _check_identify_outputs(args, inputs):
 
 
 def _mhe_options(args, cal):
-    from mhe import MHE_WINDOW, MHEOptions, parameter_prior_std
+    from mhe import MHEOptions, parameter_prior_std
+    from mhe.horizon import MHE_WINDOW
 
     est = tuple(n.strip() for n in args.estimate_params.split(",") if n.strip()) if args.estimate_params else ()
     window = dataclasses.replace(MHE_WINDOW, solver=args.solver, loss=args.loss, estimate=est,
@@ -253,8 +255,10 @@ def _demo_label(method, solver):
 
 def _demo(args, rig, trial, variants, t_all, say) -> int:
     """The demo's work, once its inputs are read and its outputs checked: identify, estimate, report."""
-    from identification import SolverError, identify
-    from mhe import MHE_WINDOW, EstimationError, MHEOptions, estimate, write_estimate
+    from identification import identify
+    from pendulum_rig.errors import SolverError
+    from mhe import EstimationError, MHEOptions, estimate, write_estimate
+    from mhe.horizon import MHE_WINDOW
 
     out = args.out
     say(f"1/3 identify {rig.path} ({len(rig.trials)} calibration trials)")

@@ -42,7 +42,7 @@ from pendulum_rig.marker_states import initial_prior, lowpass_states
 from pendulum_rig.statespace import rig_model
 
 from .horizon import MHEOptions, MovingHorizonEstimator
-from .monitor import ABSURD_MM, InnovationMonitor, noise_ratio
+from ._monitor import ABSURD_MM, InnovationMonitor, noise_ratio
 from .preflight import preflight
 from .result import EstimateResult, nis_outliers, status_label
 from .smoother import smooth
@@ -57,9 +57,9 @@ METHODS: tuple[str, ...] = get_args(Method)
 #: states). ``status``: ``ok`` where the frame's window converged at the first attempt, else the
 #: solver's status; ``outlier``: 1 where the frame's measurement is an outlier
 #: (:data:`mhe.result.OUTLIER_WEIGHT`; for the geometric methods only coordinates beyond
-#: :data:`mhe.monitor.ABSURD_MM`).
+#: :data:`mhe._monitor.ABSURD_MM`).
 #: ``nis``: the frame's normalised innovation squared against the prediction from the frames
-#: before it (:mod:`mhe.monitor`; empty for the geometric methods and where nothing was measured);
+#: before it (:mod:`mhe._monitor`; empty for the geometric methods and where nothing was measured);
 #: ``mismatch``: 1 inside a sustained mismatch with the calibration (``--continue-on-mismatch``).
 CSV_COLUMNS = ("time_s", "theta_rad", "theta_dot_rad_s", "r_m", "r_dot_m_s", "theta_std_rad", "status", "outlier",
                "nis", "mismatch")
@@ -133,8 +133,8 @@ def estimate(trial: Trial, calibration, *, method: Method | MovingHorizonEstimat
     progress : callable, optional
     on_mismatch : {"raise", "continue"}, default "raise"
         What a sustained mismatch between the trial and the calibration does
-        (:mod:`mhe.monitor`: a second of innovations beyond 10 noise std):
-        stop with :class:`~mhe.monitor.MismatchError`, or go on and mark the
+        (:mod:`mhe._monitor`: a second of innovations beyond 10 noise std):
+        stop with :class:`~mhe._monitor.MismatchError`, or go on and mark the
         frames in ``mismatch``.
     check : bool, default True
         Run the pre-flight check (:func:`mhe.preflight.preflight`) first: a
@@ -157,7 +157,7 @@ def estimate(trial: Trial, calibration, *, method: Method | MovingHorizonEstimat
         finite on a frame where the slider marker is tracked.
     DataError
         Bad input: the pre-flight check's findings, a sustained mismatch
-        (:class:`~mhe.monitor.MismatchError`, naming the trial).
+        (:class:`~mhe._monitor.MismatchError`, naming the trial).
     """
     estimator = method if isinstance(method, MovingHorizonEstimator) else None
     if estimator is not None:

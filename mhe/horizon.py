@@ -8,7 +8,7 @@ window's first nodes are copies of frame 0 joined by intervals of zero length
 (an RK4 step over ``dt = 0`` is the identity) with their measurements masked,
 so the same NLP serves from frame 0 on and no frame is thrown away.
 
-Arrival cost (:class:`mhe.arrival.ArrivalCost`). The prior on the window's
+Arrival cost (:class:`mhe._arrival.ArrivalCost`). The prior on the window's
 first node, ``1/2 |S (x_0 - xbar)|^2`` with ``S^T S = P^-1``, is updated every
 time the window slides, by an EKF step linearised at the MHE's own solution
 (the outgoing frame's measurement, then the prediction through ``F``). On a
@@ -51,8 +51,8 @@ from pendulum_rig.progress import Progress
 from pendulum_rig.statespace import StateSpaceModel
 from pendulum_rig.status import Outcome, Status
 
-from .arrival import ArrivalCost, huber_inflation, sqrt_information
-from .monitor import InnovationMonitor, gross, noise_ratio
+from ._arrival import ArrivalCost, huber_inflation, sqrt_information
+from ._monitor import InnovationMonitor, gross, noise_ratio
 from .result import EstimateResult, residual_outliers
 from .window import WindowOptions, WindowProblem, check_log
 
@@ -224,8 +224,8 @@ class MovingHorizonEstimator:
             The method named in the result and the progress lines.
         monitor : InnovationMonitor, optional
             Watches each frame's innovation for a sustained mismatch with the
-            model (:mod:`mhe.monitor`); default one that raises
-            :class:`~mhe.monitor.MismatchError` at the first.
+            model (:mod:`mhe._monitor`); default one that raises
+            :class:`~mhe._monitor.MismatchError` at the first.
 
         Returns
         -------

@@ -19,7 +19,7 @@ import pandas as pd
 from pendulum_rig.atomic import save_png
 from pendulum_rig.errors import DataError
 
-from .reference_signal import check_inputs
+from ._reference_signal import check_inputs
 from .report import AccuracyReport, _fmt
 
 __all__ = ["plot_accuracy"]

@@ -44,7 +44,7 @@ import pandas as pd
 from pendulum_rig.atomic import write_text_atomic
 from pendulum_rig.errors import DataError
 
-from .reference_signal import ESTIMATE_KEYS, as_vector, check_inputs, dominant_period, find_extrema, reference_rate
+from ._reference_signal import ESTIMATE_KEYS, as_vector, check_inputs, dominant_period, find_extrema, reference_rate
 
 __all__ = [
     "ESTIMATE_KEYS",

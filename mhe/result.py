@@ -21,7 +21,7 @@ from pendulum_rig import DataError
 from pendulum_rig.gaussian import GROSS_Z
 from pendulum_rig.status import Outcome, Status
 
-from .monitor import NOISE_WARN_RATIO
+from ._monitor import NOISE_WARN_RATIO
 
 __all__ = ["EstimateResult", "NO_SOLVER", "status_label", "first_attempt", "OUTLIER_WEIGHT", "OUTLIER_FALSE_ALARM",
            "outlier_threshold", "residual_outliers", "nis_outliers"]
@@ -156,7 +156,7 @@ class EstimateResult:
         Re-estimated parameters per frame.
     nis : ndarray, shape (T,), optional
         Each frame's normalised innovation squared against the prediction
-        from the frames before it (:mod:`mhe.monitor`; NaN where nothing was
+        from the frames before it (:mod:`mhe._monitor`; NaN where nothing was
         measured or the method predicts nothing).
     mismatch : ndarray of bool, shape (T,), optional
         Frames inside a sustained mismatch with the calibration (marked when

@@ -19,7 +19,7 @@ from pendulum_rig.kalman import FilterResult, rts_smoother
 from pendulum_rig.kernels import Frames, linearization_kernel
 from pendulum_rig.statespace import StateSpaceModel
 
-from .arrival import huber_inflation, sqrt_information
+from ._arrival import huber_inflation, sqrt_information
 from .result import EstimateResult, residual_outliers
 from .window import WindowOptions, WindowProblem, check_log
 

@@ -211,7 +211,8 @@ def run_synthetic(rr: RandomRig, folder: str | Path, *, estimate_method: str = "
     SyntheticRun
         Never raises for a failed step: its error is in ``error``.
     """
-    from identification import ShootingOptions, SolverError, identify
+    from identification import ShootingOptions, identify
+    from pendulum_rig.errors import SolverError
 
     from .estimate import estimate
     from identification import process_noise

@@ -1,7 +1,7 @@
 """The part of :func:`pendulum_rig.trial.read_c3d` that runs ezc3d, in a child process.
 
 It imports only numpy and ezc3d (never the package around it), so that where
-the child is a new interpreter (``"spawn"``, see :mod:`pendulum_rig.isolated`)
+the child is a new interpreter (``"spawn"``, see :mod:`pendulum_rig._isolated`)
 starting it costs an interpreter start-up and those two imports, not the
 package's (CasADi, about 1.5 s). It returns plain numbers, strings and arrays:
 what the parent needs from the file, nothing of ezc3d's objects.

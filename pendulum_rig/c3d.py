@@ -12,8 +12,8 @@ import numpy as np
 
 from .atomic import atomic_path
 from .errors import DataError
-from .c3d_layout import C3DLayout, check_c3d
-from .isolated import ChildFailed, run_in_child
+from ._c3d_layout import C3DLayout, check_c3d
+from ._isolated import ChildFailed, run_in_child
 from .trial import (LENGTH_UNITS, _C3D_MAX_FRAME, Trial, _check_length_unit, _unit_choices, _strip_subject,
                     _check_readable, _pick_markers, _add_unique, _frame_grid, _analog_layout)
 
@@ -37,9 +37,9 @@ _C3D_MEMORY_PER_BYTE = 100
 
 
 def _read_c3d_isolated(p: Path, size: int, timeout_s: float | None) -> dict[str, Any]:
-    """ezc3d's reading of `p`, done in a child process (:mod:`pendulum_rig.isolated`).
+    """ezc3d's reading of `p`, done in a child process (:mod:`pendulum_rig._isolated`).
 
-    :func:`~pendulum_rig.c3d_layout.check_c3d` refuses the damage known to
+    :func:`~pendulum_rig._c3d_layout.check_c3d` refuses the damage known to
     crash or mislead ezc3d; the child process contains the rest: a crash, a
     hang or a runaway allocation in ezc3d becomes a DataError here, never the
     end of the caller's process. There is no in-process path: no check short
@@ -168,11 +168,11 @@ def read_c3d(
     are therefore used as they are, never scaled a second time.
 
     *Damaged files.* Before ezc3d sees the file,
-    :func:`~pendulum_rig.c3d_layout.check_c3d` reads its header and parameter
+    :func:`~pendulum_rig._c3d_layout.check_c3d` reads its header and parameter
     section (Intel and DEC formats; SGI/MIPS is refused, ezc3d cannot read
     it) and checks that the data section has the size the parameters
     announce, to the block. ezc3d then runs in a child process
-    (:mod:`pendulum_rig.isolated`; forked on Linux, a few milliseconds), so
+    (:mod:`pendulum_rig._isolated`; forked on Linux, a few milliseconds), so
     that a crash, a hang or a runaway allocation inside it is a DataError,
     not the end of the program. What ezc3d returns must have the shape the
     parameters announce, and no infinite coordinate or analog sample (a NaN

@@ -16,7 +16,7 @@ from .errors import DataError
 from .nexus import _read_nexus
 from .trial import (LENGTH_UNITS, _AXES, _NEXUS_SECTIONS, Trial, _time_problem, _rate_from_time,
                     _check_length_unit, _pick_markers)
-from .textcells import (_rows, _read_bytes, _decode, _trim, _blank, _parse_columns, _data_block,
+from ._textcells import (_rows, _read_bytes, _decode, _trim, _blank, _parse_columns, _data_block,
                         _column_names, _repr_floats)
 
 

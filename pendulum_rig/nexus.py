@@ -14,7 +14,7 @@ from .atomic import atomic_path
 from .errors import DataError
 from .trial import (LENGTH_UNITS, Trial, _time_problem, _unit_choices, _strip_subject, _pick_markers,
                     _add_unique, _frame_grid, _analog_layout)
-from .textcells import _trim, _blank, _parse_columns, _data_block, _repr_floats
+from ._textcells import _trim, _blank, _parse_columns, _data_block, _repr_floats
 
 
 @dataclass

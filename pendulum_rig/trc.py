@@ -30,7 +30,7 @@ import numpy as np
 
 from .atomic import write_text_atomic
 from .errors import DataError
-from .textcells import _parse_columns, _read_text
+from ._textcells import _parse_columns, _read_text
 from .trial import LENGTH_UNITS, Trial, _check_length_unit, _pick_markers, _rate_from_time, _time_problem
 
 __all__ = ["read_trc", "write_trc"]

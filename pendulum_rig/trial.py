@@ -12,7 +12,7 @@ Files
 
 ``.c3d``
     Read with ezc3d, in a child process, after a check of the file's
-    structure (:func:`read_c3d`, :mod:`pendulum_rig.c3d_layout`).
+    structure (:func:`read_c3d`, :mod:`pendulum_rig._c3d_layout`).
 ``.csv``
     Either the *tidy* layout this package writes, or a *Vicon Nexus* CSV
     export; told apart by the first line (:func:`read_csv`).

@@ -7,7 +7,7 @@ three 90 s trials (``--rig-200 PATH``, or generated in a temporary folder with
 solver, in this one process:
 
 * ``new``: the default, Bock's condensed Gauss-Newton iteration
-  (:mod:`identification.condensed`) over compiled kernels;
+  (:mod:`identification._condensed`) over compiled kernels;
 * ``old``: the fit as it was before it (``--baseline REV``, default
   ``3b6803a``: that revision's ``identification/shooting.py`` loaded from git;
   IPOPT on the whole MX NLP with the ``J^T J`` Hessian, built eagerly with
@@ -21,7 +21,7 @@ solver, in this one process:
 
 Per run, the steps of :func:`identification.identify` timed one by one:
 start-up (geometric and classical calibration), ``build``
-(:func:`identification.build_problem`; for IPOPT its NLP too), ``solve``
+(:func:`identification.identify.build_problem`; for IPOPT its NLP too), ``solve``
 (the eps continuation: per stage the iterations and seconds per iteration),
 ``bias`` (the bias correction: the non-smooth simulation and the refit),
 ``covariance`` (the solution's residuals and covariance) and ``total`` (the
@@ -58,7 +58,8 @@ from pathlib import Path
 
 import numpy as np
 
-from identification import ShootingOptions, build_problem
+from identification import ShootingOptions
+from identification.identify import build_problem
 from identification.classical import classical_calibration
 from identification.geometric import calibrate_geometry
 from pendulum_rig import PARAMETER_NAMES, SynthOptions, TrialSpec, paper_preset, read_rig, simulate_rig

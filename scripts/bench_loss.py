@@ -13,7 +13,7 @@ with each loss.
 
 Scored against the true states (``data/sample/truth/coupled_holdout_states.csv.gz``):
 theta RMSE and max |error| over the whole log, RMSE over the second after
-each event's start ("after ev."), and the outlier marks (:data:`mhe.OUTLIER_WEIGHT`):
+each event's start ("after ev."), and the outlier marks (:data:`mhe.result.OUTLIER_WEIGHT`):
 frames marked, recall of the injected frames displaced by more than 20 mm,
 false marks among the untouched frames.
 
@@ -47,7 +47,8 @@ import pandas as pd
 ROOT = Path(__file__).resolve().parent.parent
 
 import mhe  # noqa: E402
-from mhe import MHE_WINDOW, MHEOptions, MovingHorizonEstimator, corrupt_marker  # noqa: E402
+from mhe import MHEOptions, MovingHorizonEstimator, corrupt_marker  # noqa: E402
+from mhe.horizon import MHE_WINDOW
 from mhe.estimate import slider_marker_name  # noqa: E402
 from pendulum_rig import read_rig, read_trial  # noqa: E402
 
@@ -92,7 +93,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="one corrupted log per seed")
     ap.add_argument("--events", type=int, default=12, help="corruption events per log (default 12)")
     ap.add_argument("--repeat", type=int, default=3, help="runs of each MHE on each log (median), default 3")
-    ap.add_argument("--horizon", type=int, default=mhe.DEFAULT_HORIZON)
+    ap.add_argument("--horizon", type=int, default=mhe.horizon.DEFAULT_HORIZON)
     ap.add_argument("--smoother", action="store_true", help="also the full-log smoother with each loss (1 run)")
     args = ap.parse_args(argv)
 
@@ -124,11 +125,11 @@ def main(argv=None) -> int:
     for seed in args.seeds:
         c = corrupt_marker(t, Y, seed=seed, n_events=args.events)
         logs.append((f"seed {seed}", c, dataclasses.replace(base, markers={name: c.marker_mm})))
-        kinds = {k: sum(1 for e in c.events if e[0] == k) for k in mhe.CORRUPTION_KINDS}
+        kinds = {k: sum(1 for e in c.events if e[0] == k) for k in mhe.corrupt.CORRUPTION_KINDS}
         print(f"  corrupted log, seed {seed}: {len(c.events)} events {kinds}, {int(c.injected.sum())} frames "
               f"moved, {int((c.displacement_mm > RECALL_MM).sum())} by more than {RECALL_MM:g} mm")
     print(f"trial {args.trial.name}: {t.size} frames, {t[-1] - t[0]:.1f} s; sigma {cal.marker_sigma_mm:.3f} mm, "
-          f"outlier test: IRLS weight < {mhe.OUTLIER_WEIGHT} (|e|^2 > {mhe.outlier_threshold(3.0):g} at delta 3)")
+          f"outlier test: IRLS weight < {mhe.result.OUTLIER_WEIGHT} (|e|^2 > {mhe.result.outlier_threshold(3.0):g} at delta 3)")
 
     def after_mask(c):
         m = np.zeros(t.size, bool)

@@ -87,7 +87,8 @@ ROOT = Path(__file__).resolve().parent.parent
 SCRIPTS = Path(__file__).resolve().parent
 
 import mhe  # noqa: E402
-from mhe import MHE_WINDOW, MHEOptions, MovingHorizonEstimator  # noqa: E402
+from mhe import MHEOptions, MovingHorizonEstimator  # noqa: E402
+from mhe.horizon import MHE_WINDOW
 from mhe.estimate import slider_marker_name  # noqa: E402
 from pendulum_rig.marker_states import initial_prior  # noqa: E402
 from pendulum_rig import read_rig, read_trial  # noqa: E402
@@ -377,8 +378,8 @@ def main(argv=None) -> int:
     ap.add_argument("--calibration", type=Path, default=None,
                     help="calibration.json to use (default: identify it from the rig, timed)")
     ap.add_argument("--save-calibration", type=Path, default=None, help="write the calibration used here")
-    ap.add_argument("--horizon", type=int, default=mhe.DEFAULT_HORIZON, help="MHE / do-mpc horizon (default 20)")
-    ap.add_argument("--loss", choices=mhe.LOSSES, default=MHE_WINDOW.loss,
+    ap.add_argument("--horizon", type=int, default=mhe.horizon.DEFAULT_HORIZON, help="MHE / do-mpc horizon (default 20)")
+    ap.add_argument("--loss", choices=mhe.window.LOSSES, default=MHE_WINDOW.loss,
                     help=f"MHE measurement loss (default {MHE_WINDOW.loss}; do-mpc's is quadratic)")
     ap.add_argument("--repeat", type=int, default=3, help="runs of each online method (median), default 3")
     ap.add_argument("--repeat-slow", type=int, default=1,

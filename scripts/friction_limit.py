@@ -52,7 +52,8 @@ from pathlib import Path
 
 import casadi as ca
 
-from identification import ShootingOptions, SolverError, identify
+from identification import ShootingOptions, identify
+from pendulum_rig.errors import SolverError
 from identification.geometric import calibrate_geometry
 from pendulum_rig import PARAMETER_NAMES, SynthOptions, TrialSpec, paper_preset, read_rig, simulate_rig
 

@@ -15,7 +15,7 @@ import pandas as pd
 import pytest
 
 from identification import calibrate_geometry, classical_calibration, identify
-from identification.kinds import CURVATURE_T, check_slider_trial, check_swing_trial, path_shape
+from identification._kinds import CURVATURE_T, check_slider_trial, check_swing_trial, path_shape
 from mhe import estimate
 from mhe.cli import main
 from pendulum_rig import (DataError, Geometry, SynthOptions, TrialSpec, paper_preset, read_rig, read_trial,

@@ -20,10 +20,10 @@ import pytest
 from mhe.cli import main
 from pendulum_rig import _ezc3d_child
 from pendulum_rig import c3d as trial_module   # read_c3d and the check it calls live in pendulum_rig.c3d
-from pendulum_rig.c3d_layout import check_c3d
-from pendulum_rig.c3d_parameters import decode_floats, encode_floats
+from pendulum_rig._c3d_layout import check_c3d
+from pendulum_rig._c3d_parameters import decode_floats, encode_floats
 from pendulum_rig.errors import DataError
-from pendulum_rig.isolated import ChildFailed, run_in_child
+from pendulum_rig._isolated import ChildFailed, run_in_child
 from pendulum_rig.trial import read_c3d, read_trial
 
 ROOT = Path(__file__).resolve().parents[1]

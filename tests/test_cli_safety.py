@@ -325,7 +325,7 @@ CASES = [
      ["estimate", "unrecognized", "--horizn"]),
     ("estimate-no-out", lambda T, C, RO: ["estimate", C / "short.c3d", "--calibration", C / "calibration.json"],
      ["estimate", "the following arguments are required: --out", "pendulum-mhe estimate --help"]),
-    # --- a trial that does not fit its calibration (mhe.preflight, mhe.monitor) -------------------
+    # --- a trial that does not fit its calibration (mhe.preflight, mhe._monitor) -------------------
     ("estimate-trial-in-metres", lambda T, C, RO: _est_trial(T, C, _moved(C, T / "m.csv", lambda Y: Y / 1000.0)),
      ["m.csv", "marker 'SLIDER'", "is the trial in metres?", "csv.length_unit"]),
     ("estimate-mm-read-as-metres", lambda T, C, RO: _est_trial(

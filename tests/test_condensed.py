@@ -1,4 +1,4 @@
-"""The condensed Gauss-Newton solver of the joint fit (identification.condensed) against the full KKT system and IPOPT."""
+"""The condensed Gauss-Newton solver of the joint fit (identification._condensed) against the full KKT system and IPOPT."""
 
 import itertools
 
@@ -9,8 +9,10 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 import identification._shooting_solve as shooting_solve
-from identification import ShootingOptions, SolverError, build_problem
-from identification.condensed import STATUS_LINE_SEARCH, StageResult, box_qp, linear_recursion
+from identification import ShootingOptions
+from pendulum_rig.errors import SolverError
+from identification.identify import build_problem
+from identification._condensed import STATUS_LINE_SEARCH, StageResult, box_qp, linear_recursion
 from pendulum_rig import (
     PARAMETER_NAMES,
     DataError,

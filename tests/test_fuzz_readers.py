@@ -5,7 +5,7 @@ written here with write_c3d / write_csv / write_nexus_csv) with bytes
 flipped, cut, deleted or repeated (512-byte blocks and random lengths), or,
 for the CSV layouts, columns swapped, cells replaced by huge, NaN or text
 numbers, and rows deleted or repeated. It is read with read_trial in a child
-process with a time limit (pendulum_rig.isolated), so that a crash or a hang
+process with a time limit (pendulum_rig._isolated), so that a crash or a hang
 is a test failure, not the end of the test run.
 
 The property: read_trial raises DataError, its message starting with the
@@ -31,9 +31,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pendulum_rig.c3d_layout import check_c3d
+from pendulum_rig._c3d_layout import check_c3d
 from pendulum_rig.errors import DataError
-from pendulum_rig.isolated import ChildFailed, run_in_child
+from pendulum_rig._isolated import ChildFailed, run_in_child
 from pendulum_rig.trial import Trial, read_trial, write_c3d, write_csv, write_nexus_csv
 
 ROOT = Path(__file__).resolve().parents[1]

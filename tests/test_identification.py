@@ -7,16 +7,9 @@ import sys
 import numpy as np
 import pytest
 
-from identification import (
-    ShootingOptions,
-    FitError,
-    SolverError,
-    build_problem,
-    calibrate_geometry,
-    classical_calibration,
-    identify,
-    read_calibration,
-)
+from identification import ShootingOptions, FitError, calibrate_geometry, classical_calibration, identify, read_calibration
+from pendulum_rig.errors import SolverError
+from identification.identify import build_problem
 from pendulum_rig import (
     DataError,
     ModelOptions,

@@ -13,9 +13,10 @@ from scipy.linalg import expm
 
 from identification import identify
 import mhe as mhe_pkg
-from mhe import (CSV_COLUMNS, MHE_WINDOW, OUTLIER_FALSE_ALARM, EstimationError, MHEOptions, MovingHorizonEstimator,
-                 StateSpaceModel, corrupt_marker, estimate, estimator_model, linear_model, nis_outliers,
-                 outlier_threshold, smooth, write_estimate)
+from mhe import EstimationError, MHEOptions, MovingHorizonEstimator, StateSpaceModel, corrupt_marker, estimate, estimator_model, linear_model, smooth, write_estimate
+from mhe.estimate import CSV_COLUMNS
+from mhe.horizon import MHE_WINDOW
+from mhe.result import OUTLIER_FALSE_ALARM, nis_outliers, outlier_threshold
 from mhe.window import WindowOptions, WindowProblem
 from mhe.cli import main
 from pendulum_rig import DataError, Status, SynthOptions, TrialSpec, paper_preset, read_rig, read_trial, simulate_rig
@@ -246,7 +247,7 @@ def test_huber_loss_bounds_the_error_of_outlier_frames(rig_case):
     Y = trial.marker("SLIDER").copy()
     bad = np.array([300, 301, 302, 900, 1400, 1401])
     # marker swaps of 17.5 mm, ~117 noise std (0.15 mm) in 3-D, ~67 per coordinate: below the gross
-    # gate (mhe.monitor.GROSS_Z = 100 per coordinate), so the loss, not the gate, has to handle them
+    # gate (mhe._monitor.GROSS_Z = 100 per coordinate), so the loss, not the gate, has to handle them
     Y[bad] += np.array([12.0, -8.0, 10.0])
     after = np.zeros(len(Y), bool)
     for i in bad:
@@ -293,7 +294,7 @@ def test_the_default_loss_survives_corrupted_markers_and_marks_them(rig_case):
 def test_huber_steps_reach_ipopts_estimate_as_fast_as_the_quadratic_loss(rig_case):
     _, rig, cal, trial, _ = rig_case
     short = trial.select(stop_s=4.0)
-    # a jump, a swap, a ghost, 8-12 mm: below the gross gate (mhe.monitor.GROSS_Z), so the loss handles them
+    # a jump, a swap, a ghost, 8-12 mm: below the gross gate (mhe._monitor.GROSS_Z), so the loss handles them
     bad = corrupt_marker(short.time_s, short.marker("SLIDER"), seed=2, n_events=3, distance_mm=(8.0, 12.0))
     tr = _with_slider(short, bad.marker_mm)
     gn, quad, ip = (estimate(tr, cal, rig=rig,
@@ -556,7 +557,8 @@ def test_demo_runs_end_to_end_on_the_sample_rig(tmp_path, capsys):
 
 
 def test_frame_statuses_are_status_objects_written_as_estimate_csv_names_them():
-    from mhe import NO_SOLVER, EstimateResult
+    from mhe import EstimateResult
+    from mhe.result import NO_SOLVER
     from mhe.horizon import non_finite
     from mhe.window import GN_CONVERGED, RTI_STEP
 

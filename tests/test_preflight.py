@@ -1,5 +1,5 @@
 """A trial that does not fit its calibration is refused before the work (mhe.preflight) or stopped
-during it (mhe.monitor), with the likeliest cause; gross outliers never reach a solver.
+during it (mhe._monitor), with the likeliest cause; gross outliers never reach a solver.
 
 Known answers on the sample rig (each of the issue's cases: units, a moved rig, swapped columns,
 times in ms, another rig), then the same on randomised rigs (pendulum_rig.random_rig: geometry,
@@ -16,7 +16,7 @@ import pytest
 from identification.result import Calibration, FitInfo
 from mhe import MismatchError, estimate, preflight
 from mhe.cli import main
-from mhe.monitor import MISMATCH_Z, InnovationMonitor
+from mhe._monitor import MISMATCH_Z, InnovationMonitor
 from identification import process_noise
 from pendulum_rig import DataError, Geometry, Outcome, Status, read_rig, read_trial, simulate_rig, write_c3d
 from pendulum_rig.random_rig import random_rig

@@ -5,7 +5,7 @@ file. A damaged parameter record can make it allocate gigabytes and crash the
 interpreter (a description length of 255 where the record has none: a
 segmentation fault), and a data section that lost or gained a 512-byte block
 is read without a word, as garbage. :func:`check_c3d` therefore reads the
-header and the parameter section itself (:mod:`pendulum_rig.c3d_parameters`),
+header and the parameter section itself (:mod:`pendulum_rig._c3d_parameters`),
 as the C3D specification defines them (c3d.org, *The C3D File Format*:
 "Header Section", "The Parameter Section", "The 3D Point Data Section"), and
 refuses, with a :class:`~pendulum_rig.errors.DataError` naming the file, the
@@ -31,7 +31,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-from .c3d_parameters import _BLOCK, _SECTION, _TYPE_NAMES, C3DParameter, _Codec, _read_parameter_section
+from ._c3d_parameters import _BLOCK, _SECTION, _TYPE_NAMES, C3DParameter, _Codec, _read_parameter_section
 from .errors import DataError
 
 __all__ = ["C3DLayout", "check_c3d"]

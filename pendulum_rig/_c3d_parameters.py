@@ -5,7 +5,7 @@ As the C3D specification defines them (c3d.org, *The C3D File Format*:
 
 * the header, block 1: 16-bit words; byte 1 points to the first block of the
   parameter section, byte 2 is the key 0x50 (the words that repeat the
-  parameters are checked by :func:`pendulum_rig.c3d_layout.check_c3d`);
+  parameters are checked by :func:`pendulum_rig._c3d_layout.check_c3d`);
 * the parameter section: 4 bytes (two ignored, the number of blocks of the
   section, the processor type: 84 Intel, 85 DEC, 86 SGI/MIPS), then group and
   parameter records, each with a next-pointer to the next record, until a
@@ -186,7 +186,7 @@ def _read_parameter_section(p: Path, size: int | None) -> tuple[int, bytes, _Cod
     """The header block and the parameter section of ``p``, read and walked.
 
     Returns ``(size, header, codec, parameters, parameter_start, parameter_end)``;
-    raises :class:`DataError` as :func:`pendulum_rig.c3d_layout.check_c3d` documents
+    raises :class:`DataError` as :func:`pendulum_rig._c3d_layout.check_c3d` documents
     for the header's key and pointer and the parameter section.
     """
     try:
