@@ -61,7 +61,7 @@ degenerate event at ``t0``: a breakaway exactly at the friction limit, where
 the slider's acceleration is 0 and the first step can lean the wrong way) makes
 the next segment begin with an event-free nudge of that length, so every event
 advances time; the total number of events is capped (``max_events``) and
-exceeding it raises :class:`RuntimeError` rather than looping. Two more
+exceeding it raises :class:`~pendulum_rig.errors.SolverError` rather than looping. Two more
 guards keep event functions from sitting exactly at 0, which scipy reads as a
 crossing at every step: the friction bound carries a floor of ``1e-12 m g``
 (an exactly balanced rest, such as the static equilibrium or ``mu = 0`` with no
@@ -86,7 +86,8 @@ import numpy as np
 import pandas as pd
 from scipy.integrate import solve_ivp
 
-from .errors import DataError
+from .errors import DataError, SolverError
+from .status import Outcome, Status
 from .params import PhysicalParameters
 
 __all__ = ["NONSMOOTH_KINDS", "NONSMOOTH_COLUMNS", "NonsmoothResult", "coupled_accelerations",
@@ -427,7 +428,8 @@ def _solve(rhs, t0: float, t1: float, y0, events, rtol: float, atol: float, max_
     sol = solve_ivp(rhs, (t0, t1), y0, method=_METHOD, events=events, dense_output=True,
                     rtol=rtol, atol=atol, max_step=max_step)
     if sol.status == -1:
-        raise RuntimeError(f"reference integration failed at t = {sol.t[-1]:.9g} s: {sol.message}")
+        raise SolverError(f"non-smooth integration failed at t = {sol.t[-1]:.9g} s: {sol.message}",
+                          Status(Outcome.FAILED, solver=_METHOD, detail=str(sol.message)))
     return sol
 
 
@@ -488,8 +490,9 @@ def _run_modes(system, x0: np.ndarray, t: np.ndarray, rtol: float, atol: float,
         fill(sol.sol, t_e, expand, mode == 0)
         n_terminal += 1
         if n_terminal > max_events:
-            raise RuntimeError(f"non-smooth simulation: more than {max_events} events by t = {t_e:.9g} s "
-                               "(Zeno chattering?); raise max_events or check the parameters")
+            raise SolverError(f"non-smooth simulation: more than {max_events} events by t = {t_e:.9g} s "
+                              "(Zeno chattering?); raise max_events or check the parameters",
+                              Status(Outcome.MAX_ITERATIONS, solver="events", detail=f"max_events = {max_events}"))
         nudge = (t_e - t_start) <= tiny
         y = z_e if expand is None else expand(z_e)[0]
         restarted = False
@@ -542,8 +545,9 @@ def simulate_nonsmooth(kind: str, x0, phys: PhysicalParameters, time_s, *, norma
         Unknown ``kind`` or ``normal_force``, ``x0`` of the wrong length or not
         finite, ``time_s`` empty, not finite or not strictly increasing, bad
         tolerances.
-    RuntimeError
-        More than ``max_events`` events, or the integrator failed.
+    SolverError
+        More than ``max_events`` events (status ``MAX_ITERATIONS``), or the
+        integrator failed (``FAILED``, DOP853's message as the detail).
 
     Notes
     -----
