@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .atomic import atomic_path, save_png, write_text_atomic
+from .atomic import atomic_path, write_text_atomic
 from .errors import DataError
 from .geometry import Geometry, RodGeometry
 from .manifest import manifest_text
@@ -45,7 +45,7 @@ from .trial import Trial, write_c3d, write_csv
 FORMATS = ("c3d", "csv", "trc")
 _WRITERS = {"c3d": write_c3d, "csv": write_csv, "trc": write_trc}
 
-__all__ = ["TrialSpec", "SynthOptions", "SyntheticRig", "simulate_rig", "default_trials", "plot_truth",
+__all__ = ["TrialSpec", "SynthOptions", "SyntheticRig", "simulate_rig", "default_trials",
            "manifest_name", "output_files"]
 
 
@@ -355,6 +355,8 @@ def simulate_rig(params: PhysicalParameters, out_dir: str | Path, *, options: Sy
         manifests[fmt] = out / name
         files.append(out / name)
     if plot:
+        from .plots import plot_truth
+
         files += plot_truth(states_all, {t["name"]: t["kind"] for t in trial_info}, params, out / "plots")
 
     nd = params.to_nondimensional()
@@ -413,41 +415,3 @@ def _initial(spec: TrialSpec, phys: PhysicalParameters) -> dict:
     if spec.kind == "coupled":
         out.update({"r_m": phys.L + spec.r0_offset_mm / 1000.0, "r_dot_m_s": 0.0})
     return out
-
-
-def plot_truth(states: dict, kinds: dict, params: PhysicalParameters, plot_dir: str | Path) -> list[Path]:
-    """PNG per trial of the true motion: theta(t) and the slider elongation.
-
-    Coupled trials get the paper's Fig. 4a (angle) over Fig. 5a (slider
-    elongation ``r - L``, mm); the locked decay Fig. 2a; the slider on the rod
-    Fig. 3a. Files are written atomically; nothing is shown on screen.
-    """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    plot_dir = Path(plot_dir)
-    plot_dir.mkdir(parents=True, exist_ok=True)
-    written = []
-    for name, frame in states.items():
-        kind = kinds[name]
-        t = frame["time_s"].to_numpy()
-        panels = []
-        if kind in ("locked", "coupled"):
-            panels.append(("theta [rad]", frame["theta_rad"].to_numpy()))
-        if kind == "coupled":
-            panels.append(("r - L [mm]", 1000.0 * (frame["r_m"].to_numpy() - params.L)))
-        if kind == "slider":
-            panels.append(("x [mm]", 1000.0 * frame["x_m"].to_numpy()))
-        fig, axes = plt.subplots(len(panels), 1, figsize=(9, 2.6 * len(panels) + 0.6), sharex=True, squeeze=False)
-        for ax, (label, y) in zip(axes[:, 0], panels):
-            ax.plot(t, y, lw=0.7)
-            ax.set_ylabel(label)
-            ax.grid(alpha=0.3)
-        axes[-1, 0].set_xlabel("time [s]")
-        axes[0, 0].set_title(f"{name} ({kind}): true motion")
-        path = save_png(fig, plot_dir / f"{name}.png", dpi=110)
-        plt.close(fig)
-        written.append(path)
-    return written
