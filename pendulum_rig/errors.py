@@ -87,7 +87,7 @@ class MismatchError(DataError):
                          f"a sustained median beyond {threshold:g} stops the run)",
                          f"from t = {start_s:.6g} s a median innovation of {median_z:,.0f} std over {frames} "
                          f"tracked frames: was the rig moved, a marker re-attached, or is this the wrong "
-                         f"calibration?")
+                         f"calibration? (--continue-on-mismatch goes on and marks the frames)")
 
     def __reduce__(self):
         return (type(self), (self.file, self.field, self.start_s, self.median_z, self.frames, self.threshold))
