@@ -34,7 +34,6 @@ bad input (2), found at once rather than after the run.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import shlex
 import sys
 import time
@@ -143,10 +142,10 @@ def _check_identify_outputs(args, inputs):
 
 def _mhe_options(args, cal):
     from mhe import MHEOptions, parameter_prior_std
-    from mhe.horizon import MHE_WINDOW
+    from mhe.window import WindowOptions
 
     est = tuple(n.strip() for n in args.estimate_params.split(",") if n.strip()) if args.estimate_params else ()
-    window = dataclasses.replace(MHE_WINDOW, solver=args.solver, loss=args.loss, estimate=est,
+    window = WindowOptions(solver=args.solver, loss=args.loss, estimate=est,
                                  prior_std=parameter_prior_std(cal, est))
     return MHEOptions(horizon=args.horizon, window=window)
 
@@ -258,7 +257,7 @@ def _demo(args, rig, trial, variants, t_all, say) -> int:
     from identification import identify
     from pendulum_rig.errors import SolverError
     from mhe import EstimationError, MHEOptions, estimate, write_estimate
-    from mhe.horizon import MHE_WINDOW
+    from mhe.window import WindowOptions
 
     out = args.out
     say(f"1/3 identify {rig.path} ({len(rig.trials)} calibration trials)")
@@ -282,7 +281,7 @@ def _demo(args, rig, trial, variants, t_all, say) -> int:
         label = _demo_label(method, solver)
         path = out / "estimates" / f"{label}.csv"
         t0 = time.perf_counter()
-        options = (MHEOptions(horizon=args.horizon, window=dataclasses.replace(MHE_WINDOW, solver=solver))
+        options = (MHEOptions(horizon=args.horizon, window=WindowOptions(solver=solver))
                    if method == "mhe" else None)
         try:
             res = estimate(trial, cal, method=method, rig=rig, options=options)
@@ -470,7 +469,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_identify)
     parser.commands["identify"] = p
 
-    from mhe.horizon import DEFAULT_HORIZON, MHE_WINDOW
+    from mhe.horizon import DEFAULT_HORIZON
+    from mhe.window import WindowOptions
     from mhe.estimate import METHODS
     from mhe.window import LOSSES, SOLVERS
 
@@ -483,8 +483,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", choices=METHODS, default="mhe", help="estimator (default mhe)")
     p.add_argument("--horizon", type=int, default=DEFAULT_HORIZON, help=f"MHE window, samples (default {DEFAULT_HORIZON})")
     p.add_argument("--solver", choices=SOLVERS, default="gauss-newton", help="MHE solver (default gauss-newton)")
-    p.add_argument("--loss", choices=LOSSES, default=MHE_WINDOW.loss,
-                   help=f"measurement loss of the MHE and the smoother (default {MHE_WINDOW.loss})")
+    p.add_argument("--loss", choices=LOSSES, default=WindowOptions().loss,
+                   help=f"measurement loss of the MHE and the smoother (default {WindowOptions().loss})")
     p.add_argument("--estimate-params", default="", metavar="NAMES",
                    help="comma-separated parameters estimated jointly with the states, e.g. delta1,mu")
     p.add_argument("--marker", default=None, help="slider marker label (default from the rig or calibration)")

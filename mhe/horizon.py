@@ -56,7 +56,7 @@ from ._monitor import InnovationMonitor, gross, noise_ratio
 from .result import EstimateResult, residual_outliers
 from .window import WindowOptions, WindowProblem, check_log
 
-__all__ = ["MHEOptions", "MovingHorizonEstimator", "mhe", "DEFAULT_HORIZON", "MAX_HORIZON", "MHE_WINDOW"]
+__all__ = ["MHEOptions", "MovingHorizonEstimator", "mhe", "DEFAULT_HORIZON", "MAX_HORIZON"]
 
 #: Default window (samples). At 100 Hz, 20 samples are 0.2 s: two periods of
 #: the slider's resonance (9.8 Hz on the paper's rig), so the window sees the
@@ -72,11 +72,6 @@ DEFAULT_HORIZON = 20
 #: (:func:`mhe.estimate.estimate`).
 MAX_HORIZON = 400
 
-#: The window options of the MHE by default: :class:`~mhe.window.WindowOptions` with IPOPT's
-#: tolerance (``tol``, the ``ipopt`` and ``sqpmethod`` windows and the Gauss-Newton iteration's
-#: fallback) at 1e-6, a window's estimate being good enough long before the smoother's 1e-8.
-#: Change a field with ``dataclasses.replace(MHE_WINDOW, solver="rti")``.
-MHE_WINDOW = WindowOptions(tol=1e-6)
 
 
 @dataclass(frozen=True)
@@ -87,7 +82,7 @@ class MHEOptions:
     ----------
     horizon : int, default :data:`DEFAULT_HORIZON`
         Samples per window ``N``.
-    window : WindowOptions, default :data:`MHE_WINDOW`
+    window : WindowOptions, default WindowOptions()
         The window NLP and its solver (:class:`mhe.window.WindowOptions`):
         ``solver``, ``loss`` (the robust ``huber`` by default: it costs no
         accuracy on clean logs and keeps ghost markers and swaps out of the
@@ -108,7 +103,7 @@ class MHEOptions:
     """
 
     horizon: int = DEFAULT_HORIZON
-    window: WindowOptions = MHE_WINDOW
+    window: WindowOptions = WindowOptions()
     warm_start: bool = True
     parameter_drift: tuple = ()
 

@@ -22,7 +22,8 @@ Variables are corrections to a nominal trajectory (the warm start), scaled to O(
 warm start) and ``xsc`` are NLP parameters: the MHE passes the shifted
 previous solution and the arrival cost's std, so every window starts at
 ``z = 0`` with the prior's information of order one (IPOPT's tolerances then
-mean the same from window to window, however small the uncertainty gets). The Hessian is the Gauss-Newton one ``J^T J`` of the stacked residuals
+mean the same from window to window, however small the uncertainty gets).
+The Hessian is the Gauss-Newton one ``J^T J`` of the stacked residuals
 (the problem is a nonlinear least-squares problem; its exact Hessian adds
 only curvature terms weighted by the residuals).
 
@@ -97,7 +98,10 @@ class WindowOptions:
         still fully trusted).
     max_iter : int, default 30
         Iteration limit of IPOPT / sqpmethod.
-    tol : float, default 1e-8
+    tol : float, default 1e-6
+        IPOPT's / sqpmethod's tolerance (and the Gauss-Newton iteration's
+        fallback's): a window's estimate is good enough at 1e-6 (the
+        full-log smoother asks 1e-8 for itself).
     gn_max_iter : int, default 6
         Gauss-Newton steps before ``gauss-newton`` hands the window to IPOPT.
     gn_tol : float, default 1e-6
@@ -120,7 +124,7 @@ class WindowOptions:
     loss: Loss = "huber"
     huber_delta: float = 3.0
     max_iter: int = 30
-    tol: float = 1e-8
+    tol: float = 1e-6
     gn_max_iter: int = 6
     gn_tol: float = 1e-6
     estimate: tuple = ()

@@ -48,7 +48,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 import mhe  # noqa: E402
 from mhe import MHEOptions, MovingHorizonEstimator, corrupt_marker  # noqa: E402
-from mhe.horizon import MHE_WINDOW
+from mhe.window import WindowOptions
 from mhe.estimate import slider_marker_name  # noqa: E402
 from pendulum_rig import read_rig, read_trial  # noqa: E402
 
@@ -141,7 +141,7 @@ def main(argv=None) -> int:
     model = mhe.estimator_model(cal)
     rows = []   # (method, loss, log, score, med_ms, p95_ms)
     for loss in LOSSES:
-        opts = MHEOptions(horizon=args.horizon, window=dataclasses.replace(MHE_WINDOW, loss=loss))
+        opts = MHEOptions(horizon=args.horizon, window=WindowOptions(loss=loss))
         est = MovingHorizonEstimator(model, options=opts)
         for label, c, tr in logs:
             meds, p95s = [], []
@@ -165,7 +165,7 @@ def main(argv=None) -> int:
             for label, c, tr in logs:
                 tic = time.perf_counter()
                 res = mhe.estimate(tr, cal, rig=rig, method="smoother",
-                                  options=MHEOptions(window=dataclasses.replace(MHE_WINDOW, loss=loss)))
+                                  options=MHEOptions(window=WindowOptions(loss=loss)))
                 wall = time.perf_counter() - tic
                 sc = _score(res, truth, after_mask(c), c)
                 rows.append(("smoother", loss, label, sc, np.nan, np.nan))

@@ -71,7 +71,6 @@ Output is plain text on stdout; nothing is plotted or written (except
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import shlex
 import statistics
 import subprocess
@@ -88,7 +87,7 @@ SCRIPTS = Path(__file__).resolve().parent
 
 import mhe  # noqa: E402
 from mhe import MHEOptions, MovingHorizonEstimator  # noqa: E402
-from mhe.horizon import MHE_WINDOW
+from mhe.window import WindowOptions
 from mhe.estimate import slider_marker_name  # noqa: E402
 from pendulum_rig.marker_states import initial_prior  # noqa: E402
 from pendulum_rig import read_rig, read_trial  # noqa: E402
@@ -379,8 +378,8 @@ def main(argv=None) -> int:
                     help="calibration.json to use (default: identify it from the rig, timed)")
     ap.add_argument("--save-calibration", type=Path, default=None, help="write the calibration used here")
     ap.add_argument("--horizon", type=int, default=mhe.horizon.DEFAULT_HORIZON, help="MHE / do-mpc horizon (default 20)")
-    ap.add_argument("--loss", choices=mhe.window.LOSSES, default=MHE_WINDOW.loss,
-                    help=f"MHE measurement loss (default {MHE_WINDOW.loss}; do-mpc's is quadratic)")
+    ap.add_argument("--loss", choices=mhe.window.LOSSES, default=WindowOptions().loss,
+                    help=f"MHE measurement loss (default {WindowOptions().loss}; do-mpc's is quadratic)")
     ap.add_argument("--repeat", type=int, default=3, help="runs of each online method (median), default 3")
     ap.add_argument("--repeat-slow", type=int, default=1,
                     help="runs of the ipopt and sqpmethod MHE and of the smoother (median), default 1")
@@ -465,7 +464,7 @@ def main(argv=None) -> int:
     print(f"\nMHE, {args.loss} loss (built once per solver, then {args.repeat} runs; ipopt/sqpmethod "
           f"{args.repeat_slow})")
     for solver in args.solvers:
-        opts = MHEOptions(horizon=H, window=dataclasses.replace(MHE_WINDOW, solver=solver, loss=args.loss))
+        opts = MHEOptions(horizon=H, window=WindowOptions(solver=solver, loss=args.loss))
         n = args.repeat_slow if solver in SLOW_SOLVERS else args.repeat
         rows.append(run_online(
             "mhe", solver, H,
@@ -567,7 +566,7 @@ def main(argv=None) -> int:
         print(f"\nhorizon sweep, default MHE (gauss-newton), {args.repeat} run(s) each")
         sweep = []
         for N in args.sweep_horizons:
-            opts = MHEOptions(horizon=N, window=dataclasses.replace(MHE_WINDOW, loss=args.loss))
+            opts = MHEOptions(horizon=N, window=WindowOptions(loss=args.loss))
             sweep.append(run_online(
                 "mhe", "gauss-newton", N,
                 make=lambda opts=opts: MovingHorizonEstimator(mhe.estimator_model(cal), options=opts),

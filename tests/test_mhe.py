@@ -13,16 +13,16 @@ from scipy.linalg import expm
 
 from identification import identify
 import mhe as mhe_pkg
-from mhe import EstimationError, MHEOptions, MovingHorizonEstimator, StateSpaceModel, corrupt_marker, estimate, estimator_model, linear_model, smooth, write_estimate
+from mhe import (EstimationError, MHEOptions, MovingHorizonEstimator, StateSpaceModel, WindowOptions, corrupt_marker,
+                 estimate, estimator_model, linear_model, smooth, write_estimate)
 from mhe.estimate import CSV_COLUMNS
-from mhe.horizon import MHE_WINDOW
 from mhe.result import OUTLIER_FALSE_ALARM, nis_outliers, outlier_threshold
-from mhe.window import WindowOptions, WindowProblem
+from mhe.window import WindowProblem
 from mhe.cli import main
 from pendulum_rig import DataError, Status, SynthOptions, TrialSpec, paper_preset, read_rig, read_trial, simulate_rig
 
 #: The MHE's window options without C compilation (the small test models)
-_UNCOMPILED = dataclasses.replace(MHE_WINDOW, compile=False)
+_UNCOMPILED = WindowOptions(compile=False)
 
 
 # --- the linear reference: a textbook Kalman filter and RTS smoother ------------------------
@@ -87,7 +87,7 @@ def linear_case():
 @pytest.mark.parametrize("solver", ["gauss-newton", "ipopt", "rti"])
 def test_mhe_equals_the_kalman_filter_on_a_linear_model(linear_case, solver):
     model, t, Y, x0, P0, (xf, Pf, _, _), _ = linear_case
-    window = dataclasses.replace(MHE_WINDOW, solver=solver, loss="quadratic", compile=False)
+    window = WindowOptions(solver=solver, loss="quadratic", compile=False)
     res = MovingHorizonEstimator(model, options=MHEOptions(horizon=10, window=window),
                                  x_scale=[0.1, 1.0]).run(t, Y, x0=x0, P0=P0)
     # The Gaussian (quadratic) loss, not the robust default. A linear-Gaussian window with the exact (KF) arrival cost is the full-information
@@ -160,7 +160,8 @@ def test_bad_input_and_unknown_options():
         MHEOptions(window={"solver": "rti"})
     with pytest.raises(DataError, match="parameter_drift"):
         MHEOptions(parameter_drift=(0.1,))               # no parameter re-estimated
-    assert MHEOptions().window == MHE_WINDOW and MHE_WINDOW.tol == 1e-6 and WindowOptions().tol == 1e-8
+    # one default: the MHE's window is WindowOptions() (IPOPT's tol 1e-6; the smoother asks 1e-8)
+    assert MHEOptions().window == WindowOptions() and WindowOptions().tol == 1e-6
     with pytest.raises(DataError, match="estimate"):
         window = dataclasses.replace(_UNCOMPILED, estimate=("mu",), prior_std=(0.1,))
         MovingHorizonEstimator(model, options=MHEOptions(window=window))
@@ -253,7 +254,7 @@ def test_huber_loss_bounds_the_error_of_outlier_frames(rig_case):
     for i in bad:
         after[i:i + 100] = True
     tr = _with_slider(trial, Y)
-    r_quad = estimate(tr, cal, rig=rig, options=MHEOptions(window=dataclasses.replace(MHE_WINDOW, loss="quadratic")))
+    r_quad = estimate(tr, cal, rig=rig, options=MHEOptions(window=WindowOptions(loss="quadratic")))
     quad = _rmse_deg(r_quad["theta_rad"], theta, after)
     hub = _rmse_deg(estimate(tr, cal, rig=rig, options=MHEOptions())["theta_rad"], theta, after)   # huber
     # measured: quadratic ~0.022 deg after 25 mm swaps, Huber ~0.0023 deg (clean data: ~0.0016)
@@ -298,7 +299,7 @@ def test_huber_steps_reach_ipopts_estimate_as_fast_as_the_quadratic_loss(rig_cas
     bad = corrupt_marker(short.time_s, short.marker("SLIDER"), seed=2, n_events=3, distance_mm=(8.0, 12.0))
     tr = _with_slider(short, bad.marker_mm)
     gn, quad, ip = (estimate(tr, cal, rig=rig,
-                             options=MHEOptions(window=dataclasses.replace(MHE_WINDOW, solver=s, loss=loss)))
+                             options=MHEOptions(window=WindowOptions(solver=s, loss=loss)))
                     for s, loss in (("gauss-newton", "huber"), ("gauss-newton", "quadratic"), ("ipopt", "huber")))
     # the generalised Gauss-Newton steps minimise the same objective as IPOPT: measured 5e-8 rad
     # apart (IPOPT stops at its acceptable level, 1e-4 on the scaled problem); 1e-6 rad is 50x
@@ -355,7 +356,7 @@ def test_frames_whose_window_did_not_converge_are_named(rig_case):
     _, rig, cal, trial, _ = rig_case
     short = trial.select(stop_s=1.0)
     # one Gauss-Newton step, then one IPOPT iteration: (nearly) no window converges
-    res = estimate(short, cal, rig=rig, options=MHEOptions(window=dataclasses.replace(MHE_WINDOW, gn_max_iter=1,
+    res = estimate(short, cal, rig=rig, options=MHEOptions(window=WindowOptions(gn_max_iter=1,
                                                                                        max_iter=1)))
     df = res.to_frame()
     assert tuple(df.columns) == CSV_COLUMNS
@@ -452,7 +453,7 @@ def test_re_estimated_parameter_recovers_a_wrong_calibration(rig_case):
     wrong = dataclasses.replace(cal, parameters=cal.parameters.replace(delta1=1.2 * cal.parameters.delta1))
     short = trial.select(stop_s=10.0)
     fixed = estimate(short, wrong, rig=rig)
-    window = dataclasses.replace(MHE_WINDOW, estimate=("delta1",), prior_std=(0.5 * cal.parameters.delta1,))
+    window = WindowOptions(estimate=("delta1",), prior_std=(0.5 * cal.parameters.delta1,))
     joint = estimate(short, wrong, rig=rig, options=MHEOptions(window=window))
     assert joint.parameters.shape == (short.n_frames, 1)
     # joint estimation pulls the 20 % error back: measured 0.00400 after 10 s (identified: 0.00402)
