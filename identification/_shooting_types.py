@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 import numbers
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 
@@ -95,8 +96,8 @@ class ShootingOptions:
         bias; see the README's coverage study).
     """
 
-    hessian: str = "gauss-newton"
-    solver: str = "gauss-newton"
+    hessian: Literal["gauss-newton", "exact"] = "gauss-newton"
+    solver: Literal["gauss-newton", "ipopt"] = "gauss-newton"
     fallback: bool = True
     substeps: int | None = None
     eps_schedule: tuple = (1e-2, 3e-3, 1e-3)

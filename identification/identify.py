@@ -12,7 +12,7 @@ import dataclasses
 import math
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Literal, get_args
 
 import numpy as np
 
@@ -28,7 +28,9 @@ from .shooting import ParameterSpec, ShootingOptions, ShootingProblem, ShootingS
 
 __all__ = ["identify", "parameter_spec", "build_problem", "METHODS"]
 
-METHODS = ("shooting", "classical")
+#: The identification methods (``identify(method=...)``).
+Method = Literal["shooting", "classical"]
+METHODS: tuple[str, ...] = get_args(Method)
 _MASS_NAMES = ("M", "Rc", "Jc", "m", "Ic")
 # a pair is "not separated" when nearly collinear AND one of them is loose: a
 # correlation alone also flags well-determined pairs (delta1-delta2 reach -0.997
@@ -334,7 +336,7 @@ def _encoder_from_fit(rig: Rig, sol: ShootingSolution, geo: GeometricCalibration
     return dataclasses.replace(geo.encoder, offset_rad=offset, rms_rad=float(np.sqrt(np.mean((d - offset) ** 2))))
 
 
-def identify(rig: Rig, *, method: str = "shooting", options: ShootingOptions = ShootingOptions(),
+def identify(rig: Rig, *, method: Method = "shooting", options: ShootingOptions = ShootingOptions(),
              process_noise: bool = True, plots: str | Path | None = None,
              progress: Callable[[str], None] | None = None) -> Calibration:
     """Identify a rig's parameters from its calibration trials.

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 import tomllib
+from typing import Literal, get_args
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -41,7 +42,9 @@ from .trial import Trial, read_trial
 
 __all__ = ["Known", "TrialEntry", "Rig", "read_rig", "manifest_text", "TRIAL_KINDS", "KNOWN_NAMES", "encoder_angle"]
 
-TRIAL_KINDS = ("locked", "slider", "coupled")
+#: The calibration trials' kinds (a ``[[trial]]``'s ``kind``).
+TrialKind = Literal["locked", "slider", "coupled"]
+TRIAL_KINDS: tuple[str, ...] = get_args(TrialKind)
 #: Names a ``[known]`` entry may use: nondimensional, then physical.
 KNOWN_NAMES = tuple(dict.fromkeys(PARAMETER_NAMES + PHYSICAL_NAMES))
 _TOP_KEYS = {"name", "markers", "reference", "csv", "known", "trial"}
@@ -71,7 +74,7 @@ class TrialEntry:
     """One ``[[trial]]`` of the manifest, with its trial read from disk."""
 
     file: Path
-    kind: str
+    kind: TrialKind
     trial: Trial
 
 

@@ -50,7 +50,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
-from typing import Callable, Literal
+from typing import Callable, Literal, get_args
 
 import casadi as ca
 import numpy as np
@@ -70,7 +70,9 @@ __all__ = [
     "PHYSICAL_NAMES",
 ]
 
-MODEL_KINDS = ("coupled", "locked", "slider", "equivalent")
+#: The models of the rig's trial kinds (``build_model(kind)``).
+ModelKind = Literal["coupled", "locked", "slider", "equivalent"]
+MODEL_KINDS: tuple[str, ...] = get_args(ModelKind)
 PHYSICAL_NAMES = ("M", "Rc", "Jc", "m", "Ic", "k1", "k2", "l1", "b", "c_theta", "d", "c_r", "mu", "g")
 _N_P = len(PARAMETER_NAMES)
 
@@ -439,7 +441,7 @@ _BUILDERS = {"coupled": _coupled, "locked": _locked, "slider": _slider, "equival
 
 
 @functools.lru_cache(maxsize=None)
-def build_model(kind: str = "coupled", options: ModelOptions = ModelOptions()) -> Model:
+def build_model(kind: ModelKind = "coupled", options: ModelOptions = ModelOptions()) -> Model:
     """The model of one rig kind (cached: the same object for the same arguments).
 
     Parameters
