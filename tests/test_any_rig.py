@@ -215,7 +215,7 @@ def test_heavy_friction_at_60_hz_identifies_with_a_fallback(tmp_path):
                                                        formats=("c3d",)))
     rig = read_rig(tmp_path / "rig.toml")
     lines = []
-    cal = identify(rig, progress=lines.append)
+    cal = identify(rig, progress=lines.append, process_noise=False)
     notes = [ln for ln in lines if "fell back" in ln]
     assert len(notes) == 1 and "slider_decay.c3d" in notes[0] and "mu from their linear decrement" in notes[0]
     nd = phys.to_nondimensional()
@@ -252,7 +252,7 @@ def test_the_bias_correction_removes_most_of_the_smoothing_bias(tmp_path):
               TrialSpec("coupled_decay", "coupled", 15.0, theta0_rad=0.5, r0_offset_mm=6.0))
     simulate_rig(phys, tmp_path, options=SynthOptions(trials=trials, noise_mm=0.0, gaps_per_marker=0,
                                                        encoder_counts=0, formats=("c3d",)))
-    cal = identify(read_rig(tmp_path / "rig.toml"))
+    cal = identify(read_rig(tmp_path / "rig.toml"), process_noise=False)
     nd = phys.to_nondimensional()
     bias = cal.fit.details["bias"]
     for name in ("alpha", "delta1", "delta2", "eta", "mu"):

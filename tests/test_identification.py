@@ -141,7 +141,8 @@ def test_noise_free_rig_recovers_every_parameter_to_1e4(clean_rig):
     # moves alpha by 2.6e-4 and eta by 6.5e-4 (measured), hence substeps=8 here. The data come from
     # the smoothed model itself, so there is no smoothing bias to correct: the correction (which
     # refits the non-smooth simulator's motion) is off.
-    cal = identify(read_rig(clean_rig / "rig.toml"), options=ShootingOptions(substeps=8, bias_correction=False))
+    cal = identify(read_rig(clean_rig / "rig.toml"), options=ShootingOptions(substeps=8, bias_correction=False),
+                   process_noise=False)
     for name, true in nd.to_dict().items():
         assert getattr(cal.parameters, name) == pytest.approx(true, rel=1e-4), name
     assert np.max(np.abs(np.array(cal.geometry.pivot_mm) - truth["geometry"]["pivot_mm"])) < 1e-2
@@ -169,7 +170,7 @@ def test_parameter_on_its_bound_is_reported_without_a_variance(tmp_path):
               TrialSpec("coupled_decay", "coupled", 10.0, theta0_rad=0.4, r0_offset_mm=5.0))
     simulate_rig(phys, tmp_path, options=SynthOptions(trials=trials, noise_mm=0.0, gaps_per_marker=0,
                                                       simulator="smooth", formats=("c3d",)))
-    cal = identify(read_rig(tmp_path / "rig.toml"))
+    cal = identify(read_rig(tmp_path / "rig.toml"), process_noise=False)
     assert cal.status_of["eta"] == "at lower bound" and cal.std["eta"] is None
     assert cal.parameters.eta < 1e-6
     assert any("eta ended at lower bound" in w for w in cal.warnings)
@@ -258,6 +259,6 @@ def test_a_trial_too_short_and_noisy_says_which(tmp_path):
               TrialSpec("coupled_decay", "coupled", 3.0, theta0_rad=0.4, r0_offset_mm=2.0))
     simulate_rig(paper_preset(), tmp_path, options=SynthOptions(trials=trials, seed=2, noise_mm=0.8,
                                                                 formats=("c3d",)))
-    cal = identify(read_rig(tmp_path / "rig.toml"))
+    cal = identify(read_rig(tmp_path / "rig.toml"), process_noise=False)
     hits = [w for w in cal.warnings if w.startswith("alpha is poorly determined")]
     assert hits and "coupled_decay (coupled, 3.0 s)" in hits[0] and "0.80 mm" in hits[0]
