@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import numbers
 from dataclasses import dataclass, field
@@ -74,7 +75,9 @@ class ShootingOptions:
         Gauss-Newton convergence: largest continuity defect, in units of each
         state's spread over its trial; default 1e-8.
     model : ModelOptions
-        Friction form and smoothing kind (its ``eps`` is replaced by the schedule).
+        Friction form and smoothing kind. Its ``eps`` is the schedule's last
+        (``eps_schedule`` is the one place the fit's eps is set: a different
+        ``model.eps`` is refused rather than ignored).
     compile : bool
         Run the kernels (the RK4 sample with its Jacobians, the marker
         residuals with theirs) as compiled C (:func:`pendulum_rig.compiled.compiled`;
@@ -124,6 +127,15 @@ class ShootingOptions:
             raise DataError(None, "bias_std_fraction", "a non-negative number", repr(self.bias_std_fraction))
         if not self.eps_schedule or any(not (e > 0) for e in self.eps_schedule):
             raise DataError(None, "eps_schedule", "one or more positive smoothing widths", repr(self.eps_schedule))
+        if not isinstance(self.model, ModelOptions):
+            raise DataError(None, "model", "a pendulum_rig.ModelOptions", repr(self.model))
+        # one eps: the schedule's. A model eps of its own would be ignored by the fit, so one that
+        # disagrees with the schedule's end is refused; the model then carries the final width
+        if self.model.eps != ModelOptions().eps and self.model.eps != self.eps_schedule[-1]:
+            raise DataError(None, "model.eps", f"the schedule's final width eps_schedule[-1] = "
+                            f"{self.eps_schedule[-1]:g} (eps_schedule sets the fit's eps; leave model.eps out)",
+                            repr(self.model.eps))
+        object.__setattr__(self, "model", dataclasses.replace(self.model, eps=float(self.eps_schedule[-1])))
         for name in ("max_iter", "stage_max_iter", "bias_iterations"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1:

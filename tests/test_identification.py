@@ -262,3 +262,14 @@ def test_a_trial_too_short_and_noisy_says_which(tmp_path):
     cal = identify(read_rig(tmp_path / "rig.toml"), process_noise=False)
     hits = [w for w in cal.warnings if w.startswith("alpha is poorly determined")]
     assert hits and "coupled_decay (coupled, 3.0 s)" in hits[0] and "0.80 mm" in hits[0]
+
+
+def test_the_fit_s_eps_is_set_in_one_place():
+    # eps_schedule sets the joint fit's smoothing; the model options carry its final width, and a
+    # model eps of its own (which the fit would ignore) is refused naming both
+    assert ShootingOptions().model.eps == ShootingOptions().eps_schedule[-1] == 1e-3
+    assert ShootingOptions(eps_schedule=(1e-2, 3e-3)).model.eps == 3e-3
+    assert ShootingOptions(model=ModelOptions(smoothing="sqrt"), eps_schedule=(5e-3,)).model == \
+        ModelOptions(smoothing="sqrt", eps=5e-3)
+    with pytest.raises(DataError, match="model.eps.*eps_schedule"):
+        ShootingOptions(model=ModelOptions(eps=1e-4))
