@@ -164,6 +164,7 @@ def build_problem(rig: Rig, *, options: ShootingOptions = ShootingOptions(),
     geometric : GeometricCalibration, optional, keyword-only
         The geometric stage's result, if already computed.
     """
+    rig = rig.calibration_rig()
     geo = geometric or calibrate_geometry(rig)
     start = initial or classical_calibration(rig, geometric=geo)
     p0 = start.parameters
@@ -373,6 +374,7 @@ def identify(rig: Rig, *, method: Method = "shooting", options: ShootingOptions 
     """
     if method not in METHODS:
         raise DataError(rig.path, "method", " | ".join(METHODS), repr(method))
+    rig = rig.calibration_rig()              # the manifest's logs are for estimation, not identification
     say = progress or (lambda line: None)
     t0 = time.perf_counter()
     geo = calibrate_geometry(rig)

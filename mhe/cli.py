@@ -260,7 +260,7 @@ def _demo(args, rig, trial, variants, t_all, say) -> int:
     from mhe.window import WindowOptions
 
     out = args.out
-    say(f"1/3 identify {rig.path} ({len(rig.trials)} calibration trials)")
+    say(f"1/3 identify {rig.path} ({len(rig.calibration_rig().trials)} calibration trials)")
     t0 = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     try:

@@ -17,16 +17,20 @@ unnoticed)::
     alpha = { value = 0.073, std = 0.005 }
     [[trial]]
     file = "locked_decay.c3d"   # relative to the manifest
-    kind = "locked"             # locked | slider | coupled
+    kind = "locked"             # locked | slider | coupled | log
 
 Which markers a trial needs follows from its kind: a ``locked`` decay needs the
 pendulum marker, a ``slider`` decay (slider on the horizontal rod) and a
 ``coupled`` decay the slider marker. When ``[reference]`` is given, ``locked``
-and ``coupled`` trials must carry that channel.
+and ``coupled`` trials must carry that channel. A ``log`` is a recording to be
+estimated, not a calibration trial: it needs the slider marker (what every
+estimator reads), its encoder channel is optional, and identification leaves
+it out (:meth:`Rig.calibration_rig`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import tomllib
 from typing import Literal, get_args
@@ -40,11 +44,13 @@ from .model import PHYSICAL_NAMES
 from .params import PARAMETER_NAMES, check_parameter_value
 from .trial import Trial, read_trial
 
-__all__ = ["Known", "TrialEntry", "Rig", "read_rig", "manifest_text", "TRIAL_KINDS", "KNOWN_NAMES", "encoder_angle"]
+__all__ = ["Known", "TrialEntry", "Rig", "read_rig", "manifest_text", "TRIAL_KINDS", "CALIBRATION_KINDS", "KNOWN_NAMES", "encoder_angle"]
 
-#: The calibration trials' kinds (a ``[[trial]]``'s ``kind``).
-TrialKind = Literal["locked", "slider", "coupled"]
+#: The kinds of a ``[[trial]]``: the calibration trials' and ``log`` (a recording to estimate).
+TrialKind = Literal["locked", "slider", "coupled", "log"]
 TRIAL_KINDS: tuple[str, ...] = get_args(TrialKind)
+#: The kinds identification uses.
+CALIBRATION_KINDS: tuple[str, ...] = ("locked", "slider", "coupled")
 #: Names a ``[known]`` entry may use: nondimensional, then physical.
 KNOWN_NAMES = tuple(dict.fromkeys(PARAMETER_NAMES + PHYSICAL_NAMES))
 _TOP_KEYS = {"name", "markers", "reference", "csv", "known", "trial"}
@@ -111,6 +117,15 @@ class Rig:
         if kind not in TRIAL_KINDS:
             raise DataError(self.path, "kind", f"one of {TRIAL_KINDS}", repr(kind))
         return [t for t in self.trials if t.kind == kind]
+
+    @property
+    def logs(self) -> list[TrialEntry]:
+        """The ``log`` trials: recordings to estimate, not used by identification."""
+        return self.trials_of_kind("log")
+
+    def calibration_rig(self) -> "Rig":
+        """This rig with its calibration trials only (what identification sees)."""
+        return dataclasses.replace(self, trials=tuple(t for t in self.trials if t.kind in CALIBRATION_KINDS))
 
     def encoder_angle(self, trial: Trial) -> tuple[np.ndarray, np.ndarray] | None:
         """The encoder angle of a trial, ``(time_s (Ta,), theta_rad (Ta,))``, or None."""
@@ -243,7 +258,7 @@ def read_rig(path: str | Path) -> Rig:
         seen[key] = i
         trial = read_trial(file, length_unit=length_unit)
         needed = {"locked": [("markers.pendulum", pendulum)], "slider": [("markers.slider", slider)],
-                  "coupled": [("markers.slider", slider)]}[kind]
+                  "coupled": [("markers.slider", slider)], "log": [("markers.slider", slider)]}[kind]
         for label, marker in needed:
             if marker is None:
                 raise DataError(path, label, f"a marker name ({kind} trials need it)", "missing")

@@ -45,7 +45,8 @@ def describe_rig(rig: Rig) -> str:
     if rig.known:
         known = ", ".join(f"{k} = {v.value:g}" + ("" if v.fixed else f" +- {v.std:g}") for k, v in rig.known.items())
         lines.append(f"  known: {known}")
-    lines.append(f"  trials: {len(rig.trials)}")
+    n_logs = len(rig.logs)
+    lines.append(f"  trials: {len(rig.trials) - n_logs} calibration" + (f", {n_logs} logs" if n_logs else ""))
     for entry in rig.trials:
         lines.append(describe_trial(entry.trial, kind=entry.kind, indent="  "))
     return "\n".join(lines)
