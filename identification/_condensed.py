@@ -356,7 +356,7 @@ class StageResult:
     ``status`` is one of ``STATUS_CONVERGED``, ``STATUS_MAX_ITER``,
     ``STATUS_LINE_SEARCH``, ``STATUS_NON_FINITE`` (a
     :class:`~pendulum_rig.status.Status` of the solver ``"Gauss-Newton"``,
-    named as IPOPT's statuses); ``success`` is ``status.success``.
+    named as IPOPT's statuses); ``success`` is ``status.success`` (a property).
     ``system`` is the condensed system at ``x`` (the last linearisation: at
     convergence the solution's, which the covariance reuses); ``held`` the
     head variables held on a bound there; ``damped`` how many iterations
@@ -366,7 +366,6 @@ class StageResult:
 
     x: np.ndarray
     status: Status
-    success: bool
     iterations: int
     cost: float
     infeasibility: float
@@ -374,6 +373,11 @@ class StageResult:
     held: np.ndarray | None = None
     damped: int = 0
     history: list = field(default_factory=list)
+
+    @property
+    def success(self) -> bool:
+        """The stage converged (``status.success``)."""
+        return self.status.success
 
 
 def solve_stage(x0: np.ndarray, *, linearise: Callable, evaluate: Callable, apply_step: Callable,
@@ -412,7 +416,7 @@ def solve_stage(x0: np.ndarray, *, linearise: Callable, evaluate: Callable, appl
     alpha_text = ""
     while True:
         if lin is None:
-            return StageResult(x, STATUS_NON_FINITE, False, it, float("nan"), float("nan"), history=history)
+            return StageResult(x, STATUS_NON_FINITE, it, float("nan"), float("nan"), history=history)
         cost, inf, l1 = lin.cost(), lin.infeasibility(), lin.l1()
         try:
             sysm = Condensed(lin)
@@ -428,7 +432,7 @@ def solve_stage(x0: np.ndarray, *, linearise: Callable, evaluate: Callable, appl
             if _spd_factor(sysm.H[np.ix_(~held, ~held)])[2] > 0:
                 damped += 1
         except np.linalg.LinAlgError:
-            return StageResult(x, STATUS_NON_FINITE, False, it, cost, inf, history=history)
+            return StageResult(x, STATUS_NON_FINITE, it, cost, inf, history=history)
         rho, rp = sysm.predicted(u)
         # the step's change of the fitted residuals, |J dV| (noise units)
         Jd2 = sum(float(np.sum((r - t.e) ** 2)) for r, t in zip(rho, lin.trials))
@@ -438,10 +442,10 @@ def solve_stage(x0: np.ndarray, *, linearise: Callable, evaluate: Callable, appl
         if report is not None:
             report(it, cost, inf, f"step {decrement:9.2e}{alpha_text}")
         if inf <= constr_tol and decrement <= step_tol:
-            return StageResult(x, STATUS_CONVERGED, True, it, cost, inf, system=sysm, held=held, damped=damped,
+            return StageResult(x, STATUS_CONVERGED, it, cost, inf, system=sysm, held=held, damped=damped,
                                history=history)
         if it >= max_iter:
-            return StageResult(x, STATUS_MAX_ITER, False, it, cost, inf, system=sysm, held=held, damped=damped,
+            return StageResult(x, STATUS_MAX_ITER, it, cost, inf, system=sysm, held=held, damped=damped,
                                history=history)
         # the step descends on the l1 merit when rho_pen > |lambda|_inf (Nocedal and Wright, Thm. 18.2);
         # raised only when needed and never lowered within a stage, so the merit does not change under the
@@ -465,7 +469,7 @@ def solve_stage(x0: np.ndarray, *, linearise: Callable, evaluate: Callable, appl
                     break
             alpha *= 0.5
             if alpha < _ALPHA_MIN:
-                return StageResult(x, STATUS_LINE_SEARCH, False, it, cost, inf, system=sysm, held=held,
+                return StageResult(x, STATUS_LINE_SEARCH, it, cost, inf, system=sysm, held=held,
                                    damped=damped, history=history)
         x = x_try
         it += 1

@@ -193,7 +193,7 @@ def test_a_failed_gauss_newton_stage_is_handed_to_ipopt(short_rig, monkeypatch):
     def failing_second_stage(x0, **kw):
         calls.append(1)
         if len(calls) == 2:
-            return StageResult(x0, STATUS_LINE_SEARCH, False, 3, 1.0, 0.1)
+            return StageResult(x0, STATUS_LINE_SEARCH, 3, 1.0, 0.1)
         return real(x0, **kw)
 
     monkeypatch.setattr(shooting_solve, "solve_stage", failing_second_stage)
