@@ -183,7 +183,10 @@ def estimate(trial: Trial, calibration, *, method: Method | MovingHorizonEstimat
 
         if progress:
             progress("calibration has no process-noise level: choosing it from the rig's coupled trials")
-        calibration = process_noise(calibration, rig, progress=progress)
+        # a loop over logs with the same calibration and rig searches once (seconds of EKF runs)
+        coupled = tuple((str(e.file), e.file.stat().st_mtime_ns) for e in rig.trials_of_kind("coupled"))
+        calibration = _BUILT.get(("process noise", _fingerprint(calibration), coupled),
+                                 lambda: process_noise(calibration, rig, progress=progress))
     # the estimators start at the first tracked frame: before it there is nothing to estimate from
     # (a prior extrapolated over seconds of no data would start the filter far from the truth)
     tracked = np.flatnonzero(np.isfinite(Y_all).all(axis=1))
@@ -267,7 +270,7 @@ class _Built:
     from building the same one twice.
     """
 
-    def __init__(self, size: int = 4):
+    def __init__(self, size: int = 6):
         self.size = size
         self._items: collections.OrderedDict = collections.OrderedDict()
         self._lock = threading.Lock()

@@ -281,3 +281,18 @@ def test_identify_checks_the_length_unit_on_every_random_rig(random_rigs, tmp_pa
         with pytest.raises(DataError, match=r"is the trial in metres\?"):
             calibrate_geometry(read_rig(scaled / "rig.toml"))
             pytest.fail(f"seed {rr.seed}: not refused")
+
+
+def test_the_build_once_cache_gives_each_random_rig_its_own_model(random_rigs):
+    # drawn rigs (geometry, yaw, friction, rates, noise, dropouts; the non-smooth simulator): a
+    # cached model must be the one a fresh build gives for that calibration, never another rig's.
+    # The same deterministic EKF on the same inputs: equal to the last bit
+    from mhe.estimate import _BUILT
+
+    runs = []
+    for rr, cal, log in random_rigs[:3]:
+        _BUILT.clear()
+        fresh = estimate(log, cal, method="ekf")["theta_rad"]
+        runs.append((cal, log, fresh))
+    for cal, log, fresh in runs + runs:          # all three in the cache together, twice over
+        np.testing.assert_array_equal(estimate(log, cal, method="ekf")["theta_rad"], fresh)
