@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from pendulum_rig.params import DERIVED_NAMES
 from pendulum_rig import PARAMETER_NAMES, DataError, Geometry, ModelOptions, NondimensionalParameters, RodGeometry
 from pendulum_rig.atomic import write_text_atomic
 from pendulum_rig.params import check_parameter_value
@@ -27,7 +28,6 @@ from .noise_level import ProcessNoise
 __all__ = ["FitInfo", "Calibration", "ProcessNoise", "EncoderAlignment", "read_calibration", "compare_calibrations",
            "DERIVED_NAMES"]
 
-DERIVED_NAMES = ("zeta_theta", "zeta_q", "omega_q_over_omega_theta", "Omega_r")
 
 
 @dataclass(frozen=True)

@@ -28,6 +28,11 @@
   during estimation every frame's normalised innovation is watched
   (:mod:`mhe._monitor`): gross outliers are left out, a sustained mismatch
   stops the run (:class:`MismatchError`) or is marked.
+* Many rigs and logs: :func:`batch` (``pendulum-mhe batch``) identifies every
+  rig and estimates all its logs as Dask tasks (one process, a LocalCluster,
+  or a cluster's scheduler), resumable, into one results table and an HTML
+  report; :func:`study` is a simulation study of accuracy against the rig's
+  and cameras' settings (:mod:`mhe.study`).
 """
 
 #: The package's version when no installed distribution says it (a source tree on sys.path);
@@ -38,6 +43,7 @@ from pendulum_rig.errors import EstimationError, MismatchError
 from pendulum_rig.kalman import FilterResult, ekf, rts_smoother, ukf
 from pendulum_rig.statespace import StateSpaceModel, linear_model, rig_model
 
+from .batch import BatchOptions, BatchResult, batch, study
 from .corrupt import Corruption, corrupt_marker
 from .estimate import METHODS, estimate, estimator_model, reference_angle, write_estimate
 from .horizon import MHEOptions, MovingHorizonEstimator, mhe
@@ -59,4 +65,5 @@ __all__ = [
     "corrupt_marker", "Corruption",
     "accuracy_report", "plot_accuracy", "AccuracyReport", "MethodAccuracy",
     "StateSpaceModel", "rig_model", "linear_model",
+    "batch", "study", "BatchOptions", "BatchResult",
 ]

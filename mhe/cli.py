@@ -7,8 +7,13 @@ Subcommands::
     pendulum-mhe identify RIG.toml --out calibration.json [--method shooting|classical] [--plots DIR]
     pendulum-mhe estimate TRIAL --calibration calibration.json --out estimate.csv [--method mhe|...]
     pendulum-mhe demo [--out DIR]                  # identify the sample rig, estimate its held-out trial
+    pendulum-mhe batch RIG.toml... --out DIR [--methods mhe,ekf] [--workers N | --scheduler ADDR]
+    pendulum-mhe study --preset paper --vary noise_mm=0.1,0.3 --seeds 5 --out DIR
 
 Exit status, the same rule for every command:
+
+(``batch`` and ``study``: 0 when every task succeeded, 1 when some failed and the
+others are written; see :mod:`mhe._batch_cli`.)
 
 0
     The result is written. Frames whose window did not converge at the
@@ -318,12 +323,15 @@ the moving-horizon estimator (or a Kalman filter, the full-log smoother, a
 geometric baseline) on a trial's slider marker and writes theta(t);
 `inspect` validates a rig manifest or a trial, `simulate` writes a synthetic
 rig with known parameters, and `demo` does identify and estimate on the
-sample rig. Trials are C3D, tidy CSV, Vicon Nexus CSV or OpenSim TRC files."""
+sample rig; `batch` runs identify and estimate over many rigs and logs (on
+Dask), and `study` is a simulation study of accuracy against the rig's and
+cameras' settings. Trials are C3D, tidy CSV, Vicon Nexus CSV or OpenSim TRC files."""
 
 _EPILOG = """\
 exit status:
   0    the result is written (frames whose window did not converge are named
        in its status column)
+  1    batch, study: some tasks failed (their rows say why; the others are written)
   2    bad input (a file, a field, an output path): one line, nothing written
   3    no usable result (a failed fit, a diverged filter): one line, nothing written
   130  interrupted (Ctrl-C): the file being written is not left behind
@@ -509,6 +517,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="less progress output")
     p.set_defaults(func=_cmd_demo)
     parser.commands["demo"] = p
+
+    from mhe._batch_cli import add_commands
+
+    def make(name, help_, description, example):
+        return sub.add_parser(name, help=help_, description=description, epilog=example,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+
+    parser.commands.update(add_commands(sub, make))
     return parser
 
 

@@ -272,6 +272,7 @@ class _Built:
 
     def __init__(self, size: int = 6):
         self.size = size
+        self.builds = 0                 # how many were built (not found): a batch checks build-once with it
         self._items: collections.OrderedDict = collections.OrderedDict()
         self._lock = threading.Lock()
 
@@ -281,6 +282,7 @@ class _Built:
                 self._items.move_to_end(key)
                 return self._items[key]
             value = build()
+            self.builds += 1
             self._items[key] = value
             while len(self._items) > self.size:
                 self._items.popitem(last=False)

@@ -77,11 +77,12 @@ class Known:
 
 @dataclass(frozen=True)
 class TrialEntry:
-    """One ``[[trial]]`` of the manifest, with its trial read from disk."""
+    """One ``[[trial]]`` of the manifest, with its trial read from disk (None: a log not read,
+    :func:`read_rig` with ``read_logs=False``)."""
 
     file: Path
     kind: TrialKind
-    trial: Trial
+    trial: Trial | None
 
 
 @dataclass(frozen=True)
@@ -190,8 +191,18 @@ def _known(doc: dict, path: Path) -> dict[str, Known]:
     return out
 
 
-def read_rig(path: str | Path) -> Rig:
+def read_rig(path: str | Path, *, read_logs: bool = True) -> Rig:
     """Read and validate a rig manifest and every trial it lists.
+
+    Parameters
+    ----------
+    path : str or Path
+        The manifest (TOML).
+    read_logs : bool, default True, keyword-only
+        Read and check the ``log`` trials too. ``False`` lists them
+        (``TrialEntry.trial`` is None, the file is not opened or looked for):
+        a batch reads each log in its own task, so that one bad log is one
+        failed task rather than a rig that cannot be read.
 
     Raises
     ------
@@ -247,15 +258,18 @@ def read_rig(path: str | Path) -> Rig:
                 raise DataError(path, f"{field}.{key}", f"a trial {key}", "missing")
         kind = _string(entry["kind"], path, f"{field}.kind", TRIAL_KINDS)
         file = path.parent / _string(entry["file"], path, f"{field}.file")
-        if not file.is_file():
-            raise DataError(path, f"{field}.file", "an existing trial file (relative to the manifest)",
-                            f"no such file {file}")
         # a file listed twice would count twice in the fit (and be read twice): a copy-paste slip
         key = file.resolve()
         if key in seen:
             raise DataError(path, f"{field}.file", "each trial file listed once",
                             f"{entry['file']!r}, already trial[{seen[key]}]")
         seen[key] = i
+        if kind == "log" and not read_logs:
+            trials.append(TrialEntry(file=file, kind=kind, trial=None))
+            continue
+        if not file.is_file():
+            raise DataError(path, f"{field}.file", "an existing trial file (relative to the manifest)",
+                            f"no such file {file}")
         trial = read_trial(file, length_unit=length_unit)
         needed = {"locked": [("markers.pendulum", pendulum)], "slider": [("markers.slider", slider)],
                   "coupled": [("markers.slider", slider)], "log": [("markers.slider", slider)]}[kind]

@@ -48,6 +48,7 @@ __all__ = [
     "paper_nondimensional",
     "load_parameters",
     "PRESETS",
+    "DERIVED_NAMES",
     "PARAMETER_RANGES",
     "check_parameter_value",
 ]
@@ -55,6 +56,8 @@ __all__ = [
 #: Names of the identified parameter vector, in order (MODEL.md units:
 #: ``omega_s`` in rad/s, ``L`` in m, the rest nondimensional).
 PARAMETER_NAMES = ("alpha", "beta", "gamma", "delta1", "delta2", "eta", "mu", "omega_s", "L")
+#: The derived groups a calibration reports beside the parameters (:meth:`NondimensionalParameters.derived`).
+DERIVED_NAMES = ("zeta_theta", "zeta_q", "omega_q_over_omega_theta", "Omega_r")
 
 
 #: Plausible ranges of the parameters a file may give (a rig manifest's ``[known]``,
@@ -335,13 +338,8 @@ class NondimensionalParameters:
         return self.omega_s**2 * self.beta * self.L / self.alpha
 
     def derived(self) -> dict[str, float]:
-        """The derived quantities ``calibration.json`` reports."""
-        return {
-            "zeta_theta": self.zeta_theta,
-            "zeta_q": self.zeta_q,
-            "omega_q_over_omega_theta": self.omega_q_over_omega_theta,
-            "Omega_r": self.Omega_r,
-        }
+        """The derived quantities ``calibration.json`` reports (:data:`DERIVED_NAMES`)."""
+        return {name: getattr(self, name) for name in DERIVED_NAMES}
 
     def to_vector(self) -> np.ndarray:
         """The parameters as a float array in :data:`PARAMETER_NAMES` order, shape (9,)."""

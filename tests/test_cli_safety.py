@@ -573,7 +573,7 @@ def test_help_describes_each_command_with_an_example(capsys):
     code, out, _ = run(["--help"], capsys)
     assert code == 0 and "The ``pendulum-mhe`` command line." not in out
     assert "moving-horizon" in out and "exit status" in out and "C3D, tidy CSV, Vicon Nexus CSV or OpenSim TRC" in out
-    for command in ("inspect", "simulate", "identify", "estimate", "demo"):
+    for command in ("inspect", "simulate", "identify", "estimate", "demo", "batch", "study"):
         code, out, _ = run([command, "--help"], capsys)
         assert code == 0
         assert f"example:\n  pendulum-mhe {command} " in out, command

@@ -1,0 +1,150 @@
+"""Where a batch's tasks run: in this process one after the other, or on a Dask cluster.
+
+Both runners take ``submit(fn, *args, key=...)``, where an argument may be an
+earlier submission (a dependency: the task starts when it is done and gets
+its result), and give the submissions back as they finish (:meth:`completed`,
+which also yields tasks submitted while it runs). ``result(handle)`` returns
+the task's value or raises its exception (a dependency's, for a task whose
+dependency failed).
+
+:class:`DaskRunner` is ``dask.distributed``: a :class:`~distributed.LocalCluster`
+of worker processes (one thread each: CasADi's solvers hold the GIL and a
+process per core is what scales), or an existing cluster's scheduler. Dask
+retries a task whose worker died on another worker, then fails it with
+``KilledWorker``.
+"""
+
+from __future__ import annotations
+
+import collections
+
+__all__ = ["SerialRunner", "DaskRunner", "LOCAL_CONFIG"]
+
+#: Dask settings of the local cluster's workers (an existing cluster's are its own: see the README).
+LOCAL_CONFIG = {"distributed.worker.profile.enabled": False}
+
+
+class _Done:
+    """A serial submission: its function and arguments, then its value or exception."""
+
+    def __init__(self, fn, args, key):
+        self.fn, self.args, self.key = fn, args, key
+        self.value = self.error = None
+        self.ran = False
+
+    def run(self) -> None:
+        try:
+            args = [a.get() if isinstance(a, _Done) else a for a in self.args]
+            self.value = self.fn(*args)
+        except Exception as exc:        # the task's failure is its result (KeyboardInterrupt is not)
+            self.error = exc
+        finally:
+            self.ran = True
+
+    def get(self):
+        if not self.ran:
+            self.run()
+        if self.error is not None:
+            raise self.error
+        return self.value
+
+
+class SerialRunner:
+    """Run each task in this process when :meth:`completed` reaches it, in submission order."""
+
+    dashboard_link = None
+    workers = 1
+
+    def __init__(self):
+        self._queue: collections.deque = collections.deque()
+
+    def submit(self, fn, *args, key: str):
+        h = _Done(fn, args, key)
+        self._queue.append(h)
+        return h
+
+    def completed(self):
+        while self._queue:
+            h = self._queue.popleft()
+            if not h.ran:
+                h.run()
+            yield h
+
+    def result(self, handle):
+        return handle.get()
+
+    def in_flight(self) -> int:
+        return len(self._queue)
+
+    def close(self) -> None:
+        self._queue.clear()
+
+
+class DaskRunner:
+    """Run tasks on a Dask cluster: a new LocalCluster of ``workers`` processes, or ``scheduler``'s.
+
+    Parameters
+    ----------
+    scheduler : str, optional, keyword-only
+        An existing scheduler's address (``tcp://HOST:PORT``).
+    workers : int, optional, keyword-only
+        Worker processes of the local cluster (default: the number of cores).
+    dashboard : bool, default True, keyword-only
+        Serve the local cluster's dashboard (on a free port).
+    """
+
+    def __init__(self, *, scheduler: str | None = None, workers: int | None = None, dashboard: bool = True):
+        import os
+
+        from distributed import Client, LocalCluster, as_completed
+
+        self.cluster = None
+        if scheduler is None:
+            import dask
+
+            n = workers or os.cpu_count() or 1
+            # Dask's statistical profiler samples the task thread's stack every 10 ms, holding the
+            # GIL that the MHE's Python loop needs: off (the workers get this process's config)
+            with dask.config.set(LOCAL_CONFIG):
+                self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                            dashboard_address=":0" if dashboard else None)
+            self.client = Client(self.cluster)
+        else:
+            try:
+                self.client = Client(scheduler, timeout="20s")
+            except (OSError, TimeoutError, ValueError) as exc:
+                from pendulum_rig.errors import DataError
+
+                raise DataError(None, "--scheduler", "the address of a running Dask scheduler (tcp://HOST:PORT)",
+                                f"{scheduler!r}: {type(exc).__name__}: {exc}") from None
+        self.workers = len(self.client.scheduler_info().get("workers", {}))
+        self.dashboard_link = self.client.dashboard_link if (scheduler or dashboard) else None
+        self._completed = as_completed()
+        self._futures: set = set()
+
+    def submit(self, fn, *args, key: str):
+        fut = self.client.submit(fn, *args, key=key, pure=False)
+        self._futures.add(fut)
+        self._completed.add(fut)
+        return fut
+
+    def completed(self):
+        for fut in self._completed:
+            self._futures.discard(fut)
+            yield fut
+
+    def result(self, handle):
+        return handle.result()
+
+    def in_flight(self) -> int:
+        return len(self._futures)
+
+    def close(self) -> None:
+        """Cancel what is left, disconnect, and stop the local cluster (an existing one stays up)."""
+        try:
+            if self._futures:
+                self.client.cancel(list(self._futures))
+        finally:
+            self.client.close()
+            if self.cluster is not None:
+                self.cluster.close()
