@@ -140,6 +140,11 @@ def test_a_rerun_skips_every_done_task_and_the_command_exits_1_naming_the_failur
     # the corrupt log's 3 tasks run again (and fail); the rig that cannot be read fails before any task
     assert f"3 computed, {serial.tasks - serial.failed} cached, {serial.failed} failed" in out
     _same_table(pd.read_parquet(serial.out / "results.parquet"), serial.table)
+    # without --quiet: one progress bar over the tasks, with its counts
+    main(["batch", *map(str, rigs), "--out", str(serial.out), "--workers", "1", "--identify-method",
+          "classical", "--methods", "mhe,ekf,geometric"])
+    err = capsys.readouterr().err
+    assert "batch:" in err and "failed=" in err and "running=" in err and "cached=" in err
 
 
 class _Page(HTMLParser):
@@ -178,8 +183,10 @@ def test_the_report_parses_names_every_rig_and_log_and_its_images_decode(serial)
 
 
 def test_a_two_worker_local_cluster_gives_the_serial_numbers(serial, rigs, tmp_path):
-    res = batch(rigs, tmp_path, options=OPTIONS, workers=2, dashboard=False)
+    lines = []
+    res = batch(rigs, tmp_path, options=OPTIONS, workers=2, say=lines.append)
     assert res.workers == 2 and res.computed == serial.computed
+    assert any(line.startswith("Dask dashboard: http://") for line in lines)
     _same_table(res.table, serial.table)
     assert _same_estimates(serial.out, tmp_path) == 12
     records = [json.loads(p.read_text()) for p in (tmp_path / ".tasks").glob("estimate-*.json")]
@@ -318,7 +325,8 @@ def test_a_task_whose_worker_dies_is_an_error_row_message_and_the_cluster_goes_o
     with dask.config.set({"distributed.scheduler.allowed-failures": 1}):
         runner = DaskRunner(workers=1, dashboard=False)
         try:
-            h_die, h_ok = runner.submit(die, key="die"), runner.submit(fine, 41, key="fine")
+            runner.submit(die, key="die")
+            runner.submit(fine, 41, key="fine")
             results = {}
             for h in runner.completed():
                 try:
@@ -327,9 +335,8 @@ def test_a_task_whose_worker_dies_is_an_error_row_message_and_the_cluster_goes_o
                     results[h.key] = _one_line(exc)
         finally:
             runner.close()
-    assert results["fine"] == 42
-    assert "worker running it died" in results["die"]
-    assert h_die.key == "die" and h_ok.key == "fine"
+    assert results == {"fine": 42, "die": "the worker running it died (Dask KilledWorker, after retries on "
+                                          "other workers)"}
 
 
 def test_a_study_scores_against_the_truth_and_charts_rmse_against_each_setting(tmp_path):
