@@ -4,8 +4,10 @@ A batch (:mod:`mhe.batch`) is resumable: when a task finishes, its outputs are
 written (atomically) and then its record, ``DIR/.tasks/<key>.json``. The key
 is the SHA-256 of a JSON document of the task's inputs: the content hash of
 every file it reads, its options, and the package version. A rerun computes
-each task's key again; a key with a record (whose outputs are still there) is
-done and skipped, any other task runs. So a changed log recomputes that log's
+each task's key again; a key with a record whose outputs are still there, byte
+for byte (their SHA-256 is in the record), is done and skipped; any other task
+runs. So an output deleted or replaced by hand (a calibration.json copied from
+another rig) is recomputed, never taken for the task's own. So a changed log recomputes that log's
 estimates only; a changed calibration trial recomputes that rig's
 identification and, since its key is part of theirs, its estimates.
 
@@ -58,23 +60,16 @@ class TaskStore:
     """
 
     def __init__(self, folder: str | Path, *, force: bool = False):
-        self.folder = Path(folder) / ".tasks"
+        self.root = Path(folder)
+        self.folder = self.root / ".tasks"
         self.folder.mkdir(parents=True, exist_ok=True)
         self.force = force
 
     def _path(self, key: str) -> Path:
         return self.folder / f"{key}.json"
 
-    def get(self, key: str, *, outputs_under: Path | None = None) -> dict | None:
-        """The record of a finished task, or None (not run, ``force``, or an output gone missing).
-
-        Parameters
-        ----------
-        key : str
-        outputs_under : Path, optional, keyword-only
-            The folder the record's ``outputs`` (relative paths) are in: a
-            record whose output file was deleted is not done.
-        """
+    def get(self, key: str) -> dict | None:
+        """The record of a finished task, or None: not run, ``force``, or an output missing or changed."""
         if self.force:
             return None
         path = self._path(key)
@@ -86,13 +81,18 @@ class TaskStore:
             # written atomically, so unreadable means damaged by hand: not done, and said so
             raise DataError(path, "task record", "a JSON record written by `pendulum-mhe batch` "
                             "(delete it, or rerun with --force)", f"{type(exc).__name__}: {exc}") from exc
-        if outputs_under is not None and not all((outputs_under / p).is_file() for p in record.get("outputs", [])):
-            return None
+        for rel, digest in record.get("digests", {}).items():
+            out = self.root / rel
+            if not out.is_file() or file_digest(out) != digest:
+                return None
         return record
 
     def put(self, key: str, record: dict) -> None:
-        """Store a finished task's record (atomically), after its outputs are written."""
-        write_text_atomic(self._path(key), json.dumps(record, sort_keys=True, default=_jsonable) + "\n")
+        """Store a finished task's record (atomically), once its ``outputs`` (paths relative to the
+        batch's folder) are written: their SHA-256 goes with it."""
+        digests = {rel: file_digest(self.root / rel) for rel in record.get("outputs", [])}
+        write_text_atomic(self._path(key), json.dumps({**record, "digests": digests}, sort_keys=True,
+                                                      default=_jsonable) + "\n")
 
 
 def _jsonable(value):

@@ -261,7 +261,7 @@ class _Batch:
                                                      "status": "", "message": ""})
 
     def _plan_identify(self, r: _Rig) -> None:
-        rec = self.store.get(r.cal_key, outputs_under=self.out)
+        rec = self.store.get(r.cal_key)
         if rec is not None:
             from identification import read_calibration
 
@@ -289,7 +289,7 @@ class _Batch:
                       "slider": rig.slider_marker, "csv": rig.csv_length_unit, "truth": r.truth,
                       "options": repr(o.mhe) if m in ("mhe", "smoother") else None}
             key = log.keys[m] = task_key("estimate", inputs, version=__version__)
-            rec = self.store.get(key, outputs_under=self.out)
+            rec = self.store.get(key)
             if rec is not None:
                 self.rows[(r.name, log.name, m)].update(rec["row"])
                 log.done[m] = None                      # read back from its CSV if a plot needs it
@@ -380,7 +380,7 @@ class _Batch:
         methods = [m for m in self.options.methods if m in log.done]
         key = task_key("plot", {"output": f"{r.name}/{log.name}", **{m: log.keys[m] for m in methods}},
                        version=__version__)
-        if self.store.get(key, outputs_under=self.out) is not None:
+        if self.store.get(key) is not None:
             self.plots[(r.name, log.name)] = self._plot_files(r, log)
             return
         ests = [log.done[m] if log.done[m] is not None else _read_estimate(self.out / f"{r.name}/{log.name}.{m}.csv")
@@ -646,7 +646,7 @@ def study(preset, vary: dict, seeds: int, out: str | Path, *, options: BatchOpti
         return [(f"theta RMSE against {Path(p).stem.removeprefix('rmse_vs_')}", p)
                 for p in plot_planning(table, names, out_dir / "charts")]
 
-    out_dir = _check_out(out)
+    out_dir = Path(out)                          # checked (and made) by _execute before the charts need it
     return _execute(out_dir, options, scheduler, workers, force, progress, say, dashboard, plan, charts=charts,
                     settings=names)
 
@@ -659,7 +659,7 @@ def _plan_simulation(b: _Batch, sr) -> None:
     folder = b.out / "rigs" / sr.name
     rel = [f"rigs/{sr.name}/{STUDY_MANIFEST}", f"rigs/{sr.name}/truth.json"]
     key = task_key("simulate", {"rig": repr(sr), "output": rel[0]}, version=__version__)
-    if b.store.get(key, outputs_under=b.out) is not None:
+    if b.store.get(key) is not None:
         b.add_rig(folder / STUDY_MANIFEST, sr.name, settings=settings, truth=True)
         return
 

@@ -226,6 +226,11 @@ def test_a_scheduler_and_workers_started_as_separate_processes_give_the_same_tab
             p.wait(timeout=30)
 
 
+def _sigint_default() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
 def _records(out: Path, kind: str) -> int:
     return len(list((out / ".tasks").glob(f"{kind}-*.json")))
 
@@ -244,9 +249,10 @@ def test_ctrl_c_stops_cleanly_a_killed_run_resumes_and_only_unfinished_tasks_run
     cmd = [sys.executable, "-m", "mhe.cli", "batch", str(rigs[1]), "--out", str(out), "--workers", "1",
            "--identify-method", "classical", "--methods", "mhe,ekf,geometric", "--quiet", "--no-report"]
     # Ctrl-C once the identification is stored: exit 130, one line saying how to resume
-    # (SIGINT to its default in the child: a job started in the background inherits it ignored)
+    # (SIGINT to its default and unblocked in the child: a job started in the background inherits
+    # it ignored, a thread of the test process may have it blocked)
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+                            preexec_fn=_sigint_default)
     _wait_for(proc, out, "identify", 1)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
@@ -265,6 +271,14 @@ def test_ctrl_c_stops_cleanly_a_killed_run_resumes_and_only_unfinished_tasks_run
     res = batch([rigs[1]], out, options=dataclasses_replace(OPTIONS, report=False), workers=1)
     assert (res.computed, res.cached, res.failed) == (6 - done, 1 + done, 0)
     want = serial.table[serial.table["rig"] == "rig4"].reset_index(drop=True)
+    _same_table(res.table, want)
+    # an output replaced by hand (another rig's calibration) is not taken for the task's own: the
+    # identification runs again and writes this rig's calibration back; its estimates are still valid
+    shutil.copy(serial.out / "rig3" / "calibration.json", out / "rig4" / "calibration.json")
+    res = batch([rigs[1]], out, options=dataclasses_replace(OPTIONS, report=False), workers=1)
+    assert (res.computed, res.cached) == (1, 6)
+    assert read_calibration(out / "rig4" / "calibration.json").parameters == \
+        read_calibration(serial.out / "rig4" / "calibration.json").parameters
     _same_table(res.table, want)
 
 
@@ -301,9 +315,13 @@ def test_an_output_folder_that_is_a_file_and_a_damaged_task_record_are_named(tmp
     from mhe._store import TaskStore
 
     store = TaskStore(tmp_path / "out")
+    (tmp_path / "out" / "x.csv").write_text("theta_rad\n0.1\n")
     store.put("estimate-abc", {"outputs": ["x.csv"], "row": {}})
-    assert store.get("estimate-abc") == {"outputs": ["x.csv"], "row": {}}
-    assert store.get("estimate-abc", outputs_under=tmp_path) is None      # its output is gone: not done
+    assert store.get("estimate-abc")["outputs"] == ["x.csv"]
+    (tmp_path / "out" / "x.csv").write_text("theta_rad\n0.2\n")            # replaced by hand: not done
+    assert store.get("estimate-abc") is None
+    (tmp_path / "out" / "x.csv").unlink()                                   # gone: not done
+    assert store.get("estimate-abc") is None
     (tmp_path / "out" / ".tasks" / "estimate-abc.json").write_text("{half a rec")
     with pytest.raises(DataError, match=r"estimate-abc\.json: task record"):
         store.get("estimate-abc")
