@@ -343,14 +343,17 @@ def test_a_task_whose_worker_dies_is_an_error_row_message_and_the_cluster_goes_o
     with dask.config.set({"distributed.scheduler.allowed-failures": 1}):
         runner = DaskRunner(workers=1, dashboard=False)
         try:
+            # the next task only once the dying one has failed: a task queued on the dying worker
+            # beside it would be killed with it (and, at one allowed failure, fail too)
             runner.submit(die, key="die")
-            runner.submit(fine, 41, key="fine")
             results = {}
             for h in runner.completed():
                 try:
                     results[h.key] = runner.result(h)
                 except Exception as exc:                 # the task's failure, as the batch sees it
                     results[h.key] = _one_line(exc)
+                if h.key == "die":
+                    runner.submit(fine, 41, key="fine")
         finally:
             runner.close()
     assert results == {"fine": 42, "die": "the worker running it died (Dask KilledWorker, after retries on "
