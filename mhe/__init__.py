@@ -47,11 +47,14 @@ from .batch import BatchOptions, BatchResult, batch, study
 from .corrupt import Corruption, corrupt_marker
 from .estimate import METHODS, estimate, estimator_model, reference_angle, write_estimate
 from .horizon import MHEOptions, MovingHorizonEstimator, mhe
+from .lsl import replay
+from .online import FrameEstimate, OnlineEstimator
 from .plots import plot_accuracy
 from .preflight import PreflightReport, preflight
 from .report import AccuracyReport, MethodAccuracy, accuracy_report
 from .result import EstimateResult
 from .smoother import smooth
+from .stream import LatePolicy, StreamResult, stream
 from .window import WindowOptions
 from .workflow import parameter_prior_std, report_accuracy
 
@@ -66,4 +69,5 @@ __all__ = [
     "accuracy_report", "plot_accuracy", "AccuracyReport", "MethodAccuracy",
     "StateSpaceModel", "rig_model", "linear_model",
     "batch", "study", "BatchOptions", "BatchResult",
+    "OnlineEstimator", "FrameEstimate", "stream", "StreamResult", "LatePolicy", "replay",
 ]

@@ -42,8 +42,18 @@ from pendulum_rig import DataError
 from pendulum_rig.errors import MismatchError
 from pendulum_rig.gaussian import GROSS_Z
 
-__all__ = ["ABSURD_MM", "GROSS_Z", "MISMATCH_Z", "MISMATCH_SECONDS", "MISMATCH_MIN_FRAMES", "NOISE_WARN_RATIO",
-           "MismatchError", "InnovationMonitor", "noise_ratio", "gross"]
+__all__ = [
+    "ABSURD_MM",
+    "GROSS_Z",
+    "MISMATCH_MIN_FRAMES",
+    "MISMATCH_SECONDS",
+    "MISMATCH_Z",
+    "NOISE_WARN_RATIO",
+    "InnovationMonitor",
+    "MismatchError",
+    "gross",
+    "noise_ratio",
+]
 
 # GROSS_Z (pendulum_rig.gaussian): a frame whose innovation is beyond that many std per coordinate
 # (``sqrt(nis / m)``) is a gross outlier, treated as missing (the filters' gate too).
@@ -84,8 +94,11 @@ class InnovationMonitor:
 
     Parameters
     ----------
-    time_s : ndarray, shape (T,)
-        Frame times, s.
+    time_s : ndarray, shape (T,), optional
+        A log's frame times, s (then :attr:`z` and :attr:`mismatch` are per-frame arrays).
+        Without it (a stream) the monitor keeps only the last second and :attr:`runs`.
+    rate_hz : float, optional, keyword-only
+        The frame rate (the second's frames); default from ``time_s``, else 100.
     on_mismatch : {"raise", "continue"}
         Stop at the first sustained run (:class:`MismatchError`) or mark it and go on.
     file : str or Path, optional
@@ -100,51 +113,91 @@ class InnovationMonitor:
     of the buffer (a few microseconds per frame on average).
     """
 
-    def __init__(self, time_s, *, on_mismatch: Literal["raise", "continue"] = "raise", file=None,
-                 field: str = "marker"):
+    def __init__(self, time_s=None, *, rate_hz: float | None = None,
+                 on_mismatch: Literal["raise", "continue"] = "raise", file=None, field: str = "marker"):
         if on_mismatch not in ("raise", "continue"):
             raise DataError(None, "on_mismatch", "'raise' or 'continue'", repr(on_mismatch))
-        t = np.asarray(time_s, dtype=float)
-        rate = (t.size - 1) / (t[-1] - t[0]) if t.size > 1 and t[-1] > t[0] else 100.0
-        self.W = max(MISMATCH_MIN_FRAMES, int(round(MISMATCH_SECONDS * rate)))
+        t = None if time_s is None else np.asarray(time_s, dtype=float)
+        if rate_hz is None:
+            rate_hz = (t.size - 1) / (t[-1] - t[0]) if t is not None and t.size > 1 and t[-1] > t[0] else 100.0
+        self.W = max(MISMATCH_MIN_FRAMES, round(float(MISMATCH_SECONDS * rate_hz)))
         self.t = t
         self.on_mismatch = on_mismatch
         self.file, self.field = file, field
-        self.z = np.full(t.size, np.nan)
-        self.mismatch = np.zeros(t.size, dtype=bool)
+        # per-frame arrays for a log of known length; a stream keeps only the ring and the runs
+        self.z = None if t is None else np.full(t.size, np.nan)
+        self._mismatch = None if t is None else np.zeros(t.size, dtype=bool)
+        #: the mismatched runs of frames so far, ``(first, last)`` inclusive (``on_mismatch="continue"``)
+        self.runs: list[tuple[int, int]] = []
         self._ring = np.empty(self.W)
         self._frames = np.empty(self.W, dtype=np.int64)
+        self._times = np.empty(self.W)
         self._n = 0                                    # tracked frames pushed
         self._every = max(1, self.W // 4)
 
-    def push(self, k: int, nis: float, m: int) -> None:
-        """Record frame ``k``'s innovation (``m`` = 0: nothing measured); raise on a sustained mismatch."""
+    @property
+    def mismatch(self) -> np.ndarray:
+        """The frames inside a mismatched run, shape (T,) (a monitor made with the log's ``time_s``)."""
+        if self._mismatch is None:
+            raise DataError(None, "mismatch", "a monitor made with the log's time_s", "a stream's monitor")
+        return self._mismatch
+
+    def push(self, k: int, nis: float, m: int, time_s: float | None = None) -> None:
+        """Record frame ``k``'s innovation (``m`` = 0: nothing measured); raise on a sustained mismatch.
+
+        ``time_s``: the frame's time, for the error message (default ``time_s[k]`` of the log).
+        """
         if m <= 0:
             return
         z = math.sqrt(nis / m) if nis >= 0 and math.isfinite(nis) else math.inf
-        self.z[k] = z
+        if self.z is not None:
+            self.z[k] = z
         i = self._n % self.W
         self._ring[i] = z
         self._frames[i] = k
+        self._times[i] = self.t[k] if time_s is None else time_s
         self._n += 1
         if self._n >= self.W and self._n % self._every == 0:
             self._check(k)
+
+    def oldest(self) -> int | None:
+        """The oldest frame a later check could still mark (the ring's oldest; None: nothing pushed)."""
+        if self._n == 0:
+            return None
+        return int(self._frames[self._n % self.W]) if self._n >= self.W else int(self._frames[0])
+
+    def flagged(self, k: int) -> bool:
+        """Whether frame ``k`` is inside a mismatched run."""
+        return any(a <= k <= b for a, b in reversed(self.runs))
+
+    def forget(self, k: int) -> None:
+        """Drop the runs that end before frame ``k`` (a stream's frames before it are written)."""
+        if self.runs and self.runs[0][1] < k:
+            self.runs = [r for r in self.runs if r[1] >= k]
 
     def _check(self, k: int) -> None:
         med = float(np.median(self._ring))
         if med > MISMATCH_Z:
             # the run starts at the first frame of the buffer beyond the limit (in time order)
-            first = int(self._frames[self._ring > MISMATCH_Z].min())
+            beyond = self._ring > MISMATCH_Z
+            j = int(np.argmin(np.where(beyond, self._frames, np.iinfo(np.int64).max)))
+            first = int(self._frames[j])
             if self.on_mismatch == "raise":
-                raise MismatchError(self.file, self.field, self.t[first], med, self.W, MISMATCH_Z)
-            self.mismatch[first:k + 1] = True
+                raise MismatchError(self.file, self.field, float(self._times[j]), med, self.W, MISMATCH_Z)
+            if self.runs and first <= self.runs[-1][1] + 1:
+                first = min(first, self.runs[-1][0])
+                self.runs[-1] = (first, k)
+            else:
+                self.runs.append((first, k))
+            if self._mismatch is not None:
+                self._mismatch[first:k + 1] = True
 
     def finish(self) -> None:
         """The last check, at the log's end (the frames since the last periodic one)."""
         if self._n >= self.W and self._n % self._every:
             self._check(int(self._frames[(self._n - 1) % self.W]))
 
-    def run(self, nis, m) -> "InnovationMonitor":
+    def run(self, nis, m) -> InnovationMonitor:
         """Push a whole log's innovations (the filters, after their run), then :meth:`finish`."""
         nis = np.asarray(nis, dtype=float)
         m = np.asarray(m)

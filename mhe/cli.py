@@ -525,6 +525,8 @@ def build_parser() -> argparse.ArgumentParser:
                               formatter_class=argparse.RawDescriptionHelpFormatter)
 
     parser.commands.update(add_commands(sub, make))
+    from mhe import _lsl_cli
+    parser.commands.update(_lsl_cli.add_commands(sub, make))
     return parser
 
 

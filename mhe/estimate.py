@@ -41,14 +41,17 @@ from pendulum_rig.kalman import ekf, ukf
 from pendulum_rig.marker_states import initial_prior, lowpass_states
 from pendulum_rig.statespace import rig_model
 
+from pendulum_rig.progress import Progress
+
 from .horizon import MHEOptions, MovingHorizonEstimator
+from .online import OnlineEstimator
 from ._monitor import ABSURD_MM, InnovationMonitor, noise_ratio
 from .preflight import preflight
 from .result import EstimateResult, nis_outliers, status_label
 from .smoother import smooth
 
 __all__ = ["estimate", "METHODS", "reference_angle", "slider_marker_name", "write_estimate", "CSV_COLUMNS",
-           "estimator_model", "in_output_convention"]
+           "estimator_model", "in_output_convention", "csv_frame", "built_estimator"]
 
 #: The estimation methods (see the module docstring).
 Method = Literal["mhe", "smoother", "ekf", "ukf", "geometric", "naive", "lowpass"]
@@ -168,7 +171,7 @@ def estimate(trial: Trial, calibration, *, method: Method | MovingHorizonEstimat
     elif method not in METHODS:
         raise DataError(None, "method", f"one of {METHODS} or a MovingHorizonEstimator", repr(method))
     name = slider_marker_name(trial, calibration, rig, marker)
-    Y_all = trial.marker(name)
+    Y_raw = Y_all = trial.marker(name)
     # coordinates no camera volume can report (beyond ABSURD_MM): gross outliers, left out before
     # any arithmetic sees them
     absurd = (np.abs(np.nan_to_num(Y_all, nan=0.0)) > ABSURD_MM).any(axis=1)
@@ -187,14 +190,28 @@ def estimate(trial: Trial, calibration, *, method: Method | MovingHorizonEstimat
         coupled = tuple((str(e.file), e.file.stat().st_mtime_ns) for e in rig.trials_of_kind("coupled"))
         calibration = _BUILT.get(("process noise", _fingerprint(calibration), coupled),
                                  lambda: process_noise(calibration, rig, progress=progress))
-    # the estimators start at the first tracked frame: before it there is nothing to estimate from
-    # (a prior extrapolated over seconds of no data would start the filter far from the truth)
-    tracked = np.flatnonzero(np.isfinite(Y_all).all(axis=1))
-    k0 = int(tracked[0]) if tracked.size and tracked[0] < trial.n_frames - 1 else 0
-    t, Y = trial.time_s[k0:], Y_all[k0:]
-    monitor = InnovationMonitor(t, on_mismatch=on_mismatch, file=trial.source, field=f"marker {name!r}")
+    field = f"marker {name!r}"
     try:
-        res = _run(method, t, Y, calibration, options, estimator, progress, monitor)
+        if method == "mhe":
+            # the online estimator run over the log (mhe.online): the same numbers as a stream of it
+            if estimator is None:
+                opts = options if options is not None else MHEOptions()
+                if opts.horizon > trial.n_frames:      # a window longer than the log: the whole log
+                    opts = dataclasses.replace(opts, horizon=max(trial.n_frames, 2))
+                estimator = built_estimator(calibration, opts)
+            online = OnlineEstimator(calibration, estimator=estimator, rate_hz=_rate(trial),
+                                     on_mismatch=on_mismatch, source=trial.source, field=field)
+            report = Progress(progress, "  mhe") if progress is not None else None
+            res = online.run(trial.time_s, Y_raw, progress=report)
+            k0 = 0
+        else:
+            # the estimators start at the first tracked frame: before it there is nothing to estimate
+            # from (a prior extrapolated over seconds of no data would start the filter far from the truth)
+            tracked = np.flatnonzero(np.isfinite(Y_all).all(axis=1))
+            k0 = int(tracked[0]) if tracked.size and tracked[0] < trial.n_frames - 1 else 0
+            t, Y = trial.time_s[k0:], Y_all[k0:]
+            monitor = InnovationMonitor(t, on_mismatch=on_mismatch, file=trial.source, field=field)
+            res = _run(method, t, Y, calibration, options, progress, monitor)
     except EstimationError:
         raise                                          # a filter that diverged: its own status
     except (RuntimeError, np.linalg.LinAlgError) as exc:
@@ -205,6 +222,9 @@ def estimate(trial: Trial, calibration, *, method: Method | MovingHorizonEstimat
     res.info["marker"] = name
     if pre is not None:
         res.info["preflight"] = pre.to_dict()
+    if method == "mhe":                                # the online estimator did the rest
+        _check_usable(res, Y_all, res.outlier)
+        return res
     if k0:
         res = _pad_front(res, trial.time_s, k0)
     if absurd.any():
@@ -215,7 +235,22 @@ def estimate(trial: Trial, calibration, *, method: Method | MovingHorizonEstimat
     return in_output_convention(res, calibration, copy=False)
 
 
-def _run(method, t, Y, calibration, options, estimator, progress, monitor) -> EstimateResult:
+def _rate(trial: Trial) -> float:
+    """The trial's frame rate, Hz (its own, else from its times)."""
+    if trial.rate_hz:
+        return float(trial.rate_hz)
+    t = trial.time_s
+    return float((t.size - 1) / (t[-1] - t[0])) if t.size > 1 and t[-1] > t[0] else 100.0
+
+
+def built_estimator(calibration, options: MHEOptions) -> MovingHorizonEstimator:
+    """The calibration's MHE with these options, built once (the last few are kept, :class:`_Built`)."""
+    key = _fingerprint(calibration)
+    model = _BUILT.get(("model", key), lambda: estimator_model(calibration))
+    return _BUILT.get(("mhe", key, repr(options)), lambda: MovingHorizonEstimator(model, options=options))
+
+
+def _run(method, t, Y, calibration, options, progress, monitor) -> EstimateResult:
     geo = calibration.geometry
     T = t.size
     nan = np.full((T, 4), np.nan)
@@ -231,16 +266,7 @@ def _run(method, t, Y, calibration, options, estimator, progress, monitor) -> Es
                               step_s=np.full(T, wall / T), iterations=np.zeros(T, dtype=int),
                               info={"outlier_test": False})
     x0, P0 = initial_prior(t, Y, geo)
-    if estimator is not None:
-        return estimator.run(t, Y, x0=x0, P0=P0, progress=progress, monitor=monitor)
-    key = _fingerprint(calibration)
-    model = _BUILT.get(("model", key), lambda: estimator_model(calibration))
-    if method == "mhe":
-        opts = options if options is not None else MHEOptions()
-        if opts.horizon > T:                           # a window longer than the log: the whole log
-            opts = dataclasses.replace(opts, horizon=max(T, 2))
-        est = _BUILT.get(("mhe", key, repr(opts)), lambda: MovingHorizonEstimator(model, options=opts))
-        return est.run(t, Y, x0=x0, P0=P0, progress=progress, monitor=monitor)
+    model = _BUILT.get(("model", _fingerprint(calibration)), lambda: estimator_model(calibration))
     m_all = np.isfinite(Y).sum(axis=1)
     f = ukf if method == "ukf" else ekf
     # the smoother is initialised by the EKF (cheap, and already close), on the frames it used
@@ -397,6 +423,13 @@ def _mot_text(df: pd.DataFrame, name: str) -> str:
     return head + out.to_csv(sep="\t", index=False, float_format="%.9g", na_rep="nan")
 
 
+def csv_frame(result: EstimateResult, rows: slice | None = None) -> pd.DataFrame:
+    """estimate.csv's table of ``result`` (or of its ``rows``): :data:`CSV_COLUMNS`, then ``<name>_estimate``."""
+    full = result.to_frame(rows)
+    cols = list(CSV_COLUMNS) + [c for c in full.columns if c.endswith("_estimate")]
+    return full if list(full.columns) == cols else full[cols]
+
+
 def write_estimate(result: EstimateResult, path: str | Path) -> Path:
     """Write ``estimate.csv`` (columns :data:`CSV_COLUMNS`, then ``<name>_estimate`` for parameters
     estimated with the states) or an OpenSim ``.mot`` (degrees; ``status`` as a code with its
@@ -412,9 +445,7 @@ def write_estimate(result: EstimateResult, path: str | Path) -> Path:
     if path.suffix.lower() not in (".csv", ".mot"):
         raise DataError(path, "suffix", "'.csv' or '.mot'", repr(path.suffix))
     def frame(rows=None):
-        full = result.to_frame(rows)
-        cols = list(CSV_COLUMNS) + [c for c in full.columns if c.endswith("_estimate")]
-        return full if list(full.columns) == cols else full[cols]
+        return csv_frame(result, rows)
 
     if path.suffix.lower() == ".mot":
         write_text_atomic(path, _mot_text(frame(), path.stem))

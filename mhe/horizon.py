@@ -38,25 +38,27 @@ whole trial; :class:`~mhe.result.EstimateResult` is what both return.
 
 from __future__ import annotations
 
-import time
-from dataclasses import dataclass, field
-from typing import Callable
+from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
 from pendulum_rig import DataError
-from pendulum_rig.gaussian import as_matrix, consider_predict, consider_update, masked_nis, masked_update
-from pendulum_rig.kernels import Frames, Kernel, Linearization, linearization_kernel
+from pendulum_rig.gaussian import (
+    as_matrix,
+)
+from pendulum_rig.kernels import Kernel
 from pendulum_rig.progress import Progress
 from pendulum_rig.statespace import StateSpaceModel
-from pendulum_rig.status import Outcome, Status
 
-from ._arrival import ArrivalCost, huber_inflation, sqrt_information
-from ._monitor import InnovationMonitor, gross, noise_ratio
-from .result import EstimateResult, residual_outliers
+from ._arrival import huber_inflation
+from ._loop import FrameLoop
+from ._monitor import InnovationMonitor
+from ._stepper import non_finite  # noqa: F401  (the MHE's status of a non-finite window)
+from .result import EstimateResult
 from .window import WindowOptions, WindowProblem, check_log
 
-__all__ = ["MHEOptions", "MovingHorizonEstimator", "mhe", "DEFAULT_HORIZON", "MAX_HORIZON"]
+__all__ = ["DEFAULT_HORIZON", "MAX_HORIZON", "MHEOptions", "MovingHorizonEstimator", "mhe"]
 
 #: Default window (samples). At 100 Hz, 20 samples are 0.2 s: two periods of
 #: the slider's resonance (9.8 Hz on the paper's rig), so the window sees the
@@ -122,12 +124,6 @@ class MHEOptions:
         object.__setattr__(self, "parameter_drift", drift)
 
 
-def non_finite(status: Status) -> Status:
-    """``status`` of a window whose solution was not finite: failed, ``(non-finite)`` appended."""
-    return Status(Outcome.INVALID_NUMBER, solver=status.solver, detail=f"{status.detail} (non-finite)",
-                  fallback=status.fallback)
-
-
 # --- MHE --------------------------------------------------------------------------------
 @dataclass
 class _Views:
@@ -154,29 +150,6 @@ class _Consider:
     C: np.ndarray                                     # their covariance
     F_p: np.ndarray                                   # (nx, np) view of dF/dp
     H_p: np.ndarray                                   # (ny, np) view of dh/dp
-
-
-@dataclass
-class _Outputs:
-    """The per-frame outputs of a run."""
-
-    x: np.ndarray
-    std: np.ndarray
-    p: np.ndarray | None
-    step_s: np.ndarray
-    iterations: np.ndarray
-    frame_status: np.ndarray
-    Y_hat: np.ndarray                                 # h at each frame's best-informed estimate
-    nis: np.ndarray
-    gated: np.ndarray
-    codes: dict = field(default_factory=dict)         # Status -> its code in frame_status
-
-    @classmethod
-    def empty(cls, T: int, nx: int, ny: int, ne: int) -> "_Outputs":
-        return cls(x=np.full((T, nx), np.nan), std=np.full((T, nx), np.nan),
-                   p=np.full((T, ne), np.nan) if ne else None, step_s=np.full(T, np.nan),
-                   iterations=np.zeros(T, dtype=int), frame_status=np.zeros(T, dtype=np.int16),
-                   Y_hat=np.full((T, ny), np.nan), nis=np.full(T, np.nan), gated=np.zeros(T, dtype=bool))
 
 
 class MovingHorizonEstimator:
@@ -230,23 +203,16 @@ class MovingHorizonEstimator:
             (:data:`~pendulum_rig.gaussian.GROSS_Z`) are treated as missing and flagged
             in ``outlier``.
         """
-        m = self.model
-        t, dt_all, Y, x0, P0 = check_log(m, time_s, Y, x0, P0)
-        Y = np.array(Y, dtype=float)                  # gross outliers are blanked in this copy
-        m_all = np.isfinite(Y).sum(axis=1).astype(np.int8)   # measured channels per frame, before that
+        t, _, Y, x0, P0 = check_log(self.model, time_s, Y, x0, P0)
         if monitor is None:
             monitor = InnovationMonitor(t)
-        elif monitor.z.shape != (t.size,):
+        elif monitor.z is None or monitor.z.shape != (t.size,):
             raise DataError(None, "monitor", f"an InnovationMonitor of this log's {t.size} frames",
-                            f"one of {monitor.z.size} frames")
-        out = _Outputs.empty(t.size, m.nx, m.ny, self.problem.est_index.size)
-        lin = linearization_kernel(m)
+                            "one of another length" if monitor.z is not None else "a stream's monitor")
         # indented, as before: a sub-line of the command's own "mhe on ..." and summary lines
         report = Progress(progress, f"  {method}") if progress is not None else None
-        X, n_real = self._frames(t, dt_all, Y, x0, P0, lin, out, monitor, report)
-        monitor.finish()
-        self._final_window_residuals(lin, X, n_real, out.Y_hat)
-        return self._result(t, Y, out, monitor, m_all, method)
+        loop = FrameLoop(self, prior=(x0, P0), monitor=monitor, restart_after_s=None)
+        return loop.run(t, Y, method=method, progress=report)
 
     # --- the steps of a run ---------------------------------------------------------------
     def _views(self) -> _Views:
@@ -273,199 +239,6 @@ class MovingHorizonEstimator:
         kernel = jac_p if jac_p is not None else Kernel(m.parameter_jacobians)
         return _Consider(kernel=kernel, index=ci, C=m.p_cov[np.ix_(ci, ci)],
                          F_p=as_matrix(kernel.raw_out[0], m.nx, m.np), H_p=as_matrix(kernel.raw_out[1], m.ny, m.np))
-
-    def _frames(self, t, dt_all, Y, x0, P0, lin: Linearization, out: _Outputs, monitor: InnovationMonitor,
-                report: Progress | None) -> tuple[np.ndarray, int]:
-        """The per-frame loop: predict, monitor, solve the window, covariance, slide.
-
-        Returns the last window's nodes and how many of them are real frames.
-        """
-        m, prob, o, w = self.model, self.problem, self.options, self.options.window
-        T, N, nx, nw, ny = t.size, prob.N, m.nx, m.nw, m.ny
-        est = prob.est_index
-        ne = est.size
-        R = np.diag(m.sigma**2)
-        q2 = m.q**2
-        eye = np.eye(nx)
-        sc_floor = 1e-6 * prob.x_scale                # keeps the scaling finite if a covariance collapses
-        fin = np.isfinite(Y)
-        frames = Frames(Y)
-        dt_ext = np.append(dt_all, dt_all[-1])        # the last frame's "next interval", for its covariance
-
-        # per-interval process-noise density and the window's disturbance scale, computed per frame
-        # (two (T, nw) arrays would grow with the log: memory flat in its length)
-        def Qd(i):
-            return q2 / dt_all[i]
-
-        # the NLP's parameter and variable vectors, filled in place
-        v = self._views()
-        Yv, Mv, DTv, Xnomv, xscv, pscv, pv, xbv, STv, wsdv = (v.Y, v.M, v.DT, v.xnom, v.xsc, v.psc, v.p, v.xbar,
-                                                              v.ST, v.wsd)
-        wbuf, _ = prob.buffers()
-        nz, nv = nx * N, nw * (N - 1)
-        lin_eval, lx, ldt, lp, l_xn, l_y = lin.evaluate, lin.x, lin.dt, lin.p, lin.x_next, lin.y
-        A_v, G_v, H_v = lin.A, lin.G, lin.H
-        jac_p = Kernel(m.parameter_jacobians) if ne else None
-        consider = self._consider(jac_p)
-        nc = 0 if consider is None else consider.index.size
-        if nc:
-            jac_c, ci, Cc, Fp_all, Hp_all = consider.kernel, consider.index, consider.C, consider.F_p, consider.H_p
-            jc_x, jc_w, jc_dt, jc_p = jac_c.raw_in
-            Pxx, Pxp = P0.copy(), np.zeros((nx, nc))
-            Fp_prev = None
-        # arrival prior of the window's first frame, over (x, re-estimated parameters)
-        arrival = ArrivalCost(m, lin, est, jac_p, x0, P0, w.prior_std, o.parameter_drift,
-                              w.huber_delta if w.loss == "huber" else None)
-        zbar, Pbar = arrival.z, arrival.P
-        p_hat = m.p.copy()
-        Xg = np.tile(x0, (N, 1))                      # the warm start (the nominal trajectory)
-        wbuf[:] = 0.0
-        lam = None
-        out_x, out_std, out_p, step_s, iters = out.x, out.std, out.p, out.step_s, out.iterations
-        frame_status, Y_hat, nis_out, gated, codes = out.frame_status, out.Y_hat, out.nis, out.gated, out.codes
-        P_end = P0
-        A_prev = G_prev = None
-        x_new = x0
-        st_last, c_last = None, 0
-        clock = time.perf_counter
-        for k in range(T):
-            tic = clock()
-            # the prediction of frame k from the frames before it (the filtering covariance along
-            # the MHE's estimates): its innovation feeds the monitor, and a gross outlier is blanked
-            # before any window sees it
-            P_pred = P0 if k == 0 else A_prev @ P_end @ A_prev.T + (G_prev * Qd(k - 1)) @ G_prev.T
-            idx = frames.index(k)
-            if idx is not None:
-                lx[:] = x_new
-                ldt[0] = dt_ext[k]
-                lin_eval()
-                nis_k = masked_nis(P_pred, Y[k], l_y, H_v, R, idx)
-                m_k = ny if idx is True else idx.size
-                nis_out[k] = nis_k
-                if gross(nis_k, m_k):
-                    gated[k] = True
-                    Y[k] = np.nan
-                    fin[k] = False
-                    frames.fin[k] = False
-                    frames.count[k] = 0
-                    idx = None
-                monitor.push(k, nis_k, m_k)
-            n_real = min(k + 1, N)
-            pad = N - n_real
-            first = k - n_real + 1
-            # window data; in start-up the first nodes are copies of frame 0 (dt = 0, masked)
-            Yv[:pad] = 0.0
-            Mv[:pad] = 0.0
-            DTv[:pad] = 0.0
-            wsdv[:pad] = 1.0
-            np.copyto(Yv[pad:], Y[first:k + 1])
-            Yv[pad:][~fin[first:k + 1]] = 0.0            # missing channels: masked, any finite value
-            Mv[pad:] = fin[first:k + 1]
-            DTv[pad:] = dt_all[first:k]
-            wsdv[pad:] = np.sqrt(q2[None, :] / dt_all[first:k, None])
-            xbv[:] = zbar[:nx]
-            STv[:] = sqrt_information(Pbar).T
-            # the variables are corrections to the warm start in units of the arrival std
-            sd = np.sqrt(np.diag(Pbar))
-            if lam is not None:
-                lam = lam * np.tile(np.maximum(sd[:nx], sc_floor) / xscv, N - 1)
-            Xnomv[:] = Xg
-            xscv[:] = np.maximum(sd[:nx], sc_floor)
-            wbuf[:nz] = 0.0
-            if ne:
-                pscv[:] = np.maximum(sd[nx:], 1e-12 * np.abs(zbar[nx:]) + 1e-300)
-                pv[est] = zbar[nx:]
-                wbuf[nz + nv:] = 0.0
-            lam_new, st, it = prob.solve_in_place(lam if o.warm_start else None)
-            if o.warm_start and lam_new is not None:
-                lam = np.concatenate([lam_new[nx:], np.zeros(nx)])
-            if not np.all(np.isfinite(wbuf)):
-                st = non_finite(st)
-                wbuf[:] = 0.0                          # keep the warm start
-                lam = None
-            if st is not st_last:                      # mostly the same status object as the last frame's
-                c_last = codes.get(st)
-                if c_last is None:
-                    c_last = codes[st] = len(codes)
-                st_last = st
-            frame_status[k] = c_last
-            iters[k] = it
-            X = Xnomv + xscv * wbuf[:nz].reshape(N, nx)
-            out_x[k] = X[-1]
-            if ne:
-                p_hat[est] = zbar[nx:] + pscv * wbuf[nz + nv:]
-                out_p[k] = p_hat[est]
-                lp[:] = p_hat                          # linearise at the estimated parameters
-            # covariance of the filtering estimate, along the MHE's estimates (P_pred: above)
-            if nc and k > 0:
-                Pxx, Pxp = consider_predict(A_prev, Fp_prev, G_prev, Qd(k - 1), Pxx, Pxp, Cc)
-            lx[:] = X[-1]
-            ldt[0] = dt_ext[k]
-            lin_eval()
-            x_new = l_xn.copy()
-            A_prev, G_prev = A_v.copy(), G_v.copy()
-            if nc:
-                jc_x[:] = X[-1]
-                jc_w[:] = 0.0
-                jc_dt[0] = dt_ext[k]
-                jc_p[:] = p_hat
-                jac_c()
-                Fp_prev = Fp_all[:, ci].copy()
-            if idx is None:
-                P_end = P_pred
-            else:
-                Rk = self._R(R, Y[k], l_y)
-                if nc:
-                    Pxx, Pxp = consider_update(P_pred, Pxx, Pxp, Cc, H_v, Hp_all[:, ci], Rk, idx)
-                _, P_end, _, _, _ = masked_update(X[-1], P_pred, Y[k], l_y, H_v, Rk, idx, eye)
-            out_std[k] = np.sqrt(np.maximum(np.diag(Pxx if nc else P_end), 0.0))
-            if k + 1 < T:
-                if pad == 0:
-                    # slide: the arrival cost of the next window's first frame
-                    zbar, Pbar = arrival.update(Y[first], frames.index(first), X[0], p_hat, dt_all[first],
-                                                Qd(first), Y_hat[first])
-                # warm start of the next window: shift by one frame (same intervals, so the
-                # scaled disturbances shift unchanged); the new last node is the prediction
-                if o.warm_start:
-                    Xg[:-1] = X[1:]
-                    Xg[-1] = x_new
-                    V = wbuf[nz:nz + nv].reshape(N - 1, nw)
-                    V[:-1] = V[1:].copy()
-                    V[-1] = 0.0
-                else:  # cold start: every node at the prediction, no disturbance
-                    Xg[:] = x_new
-                    wbuf[nz:] = 0.0
-            step_s[k] = clock() - tic
-            if report is not None:
-                report.update(k + 1, T, lambda: f"median {1e3 * np.nanmedian(step_s[:k + 1]):.2f} ms/frame")
-        return X, n_real
-
-    def _final_window_residuals(self, lin: Linearization, X: np.ndarray, n_real: int, Y_hat: np.ndarray) -> None:
-        """``h`` at the final window's estimate of the frames still in it, into ``Y_hat``.
-
-        Outliers are judged on each frame's best-informed residual: at the window's estimate of
-        the frame as it left the window (recorded by the arrival update: the frame had N - 1 later
-        frames' data behind it), and, for the frames still in the final window, at that window's
-        estimate. The same test for either loss: with the quadratic loss the frames were not
-        down-weighted, but the user sees them.
-        """
-        N, T = self.problem.N, Y_hat.shape[0]
-        for j in range(n_real):
-            lin.x[:] = X[N - n_real + j]
-            lin.evaluate()
-            Y_hat[T - n_real + j] = lin.y
-
-    def _result(self, t, Y, out: _Outputs, monitor: InnovationMonitor, m_all, method: str) -> EstimateResult:
-        m, o, w = self.model, self.options, self.options.window
-        outlier = residual_outliers(Y, out.Y_hat, m.sigma, w.huber_delta) | out.gated
-        info = {"horizon": self.problem.N, "solver": w.solver, "loss": w.loss, "q": m.q.tolist(),
-                "sigma": m.sigma.tolist(), "warm_start": o.warm_start, "estimate": list(w.estimate),
-                "huber_delta": w.huber_delta, "gross_outliers": int(out.gated.sum()),
-                "innovation_ratio": noise_ratio(monitor.z, m_all), "sigma_mm": float(np.median(m.sigma))}
-        return EstimateResult(time_s=t, x=out.x, x_std=out.std, state_names=m.state_names, method=method,
-                              step_s=out.step_s, iterations=out.iterations, frame_status=out.frame_status,
-                              status_names=tuple(out.codes), outlier=outlier, info=info, parameters=out.p,
-                              nis=out.nis, mismatch=monitor.mismatch)
 
     def _R(self, R, y, y_hat):
         """The measurement covariance of a frame: with the Huber loss, inflated by its IRLS weight."""

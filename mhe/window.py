@@ -397,13 +397,18 @@ class WindowProblem:
                 self._buffers = (np.zeros(self.nV), np.zeros(self.nP))
         return self._buffers
 
-    def solve_in_place(self, lam_g0: np.ndarray | None = None) -> tuple[np.ndarray | None, Status, int]:
+    def solve_in_place(self, lam_g0: np.ndarray | None = None, *, max_iter: int | None = None
+                       ) -> tuple[np.ndarray | None, Status, int]:
         """Solve from the current ``w`` buffer, leaving the solution in it.
 
         Parameters
         ----------
         lam_g0 : ndarray, optional
             The constraints' multipliers to start from (IPOPT, sqpmethod).
+        max_iter : int, optional, keyword-only
+            ``gauss-newton`` only: at most this many Gauss-Newton steps and no IPOPT fallback
+            (1: the real-time iteration's one step, for a frame that arrives late); default
+            ``gn_max_iter`` with the fallback.
 
         Returns
         -------
@@ -421,17 +426,19 @@ class WindowProblem:
             kern = self._kernel
             w_next, _, step = kern.raw_out
             w_start = w.copy() if o.solver == "gauss-newton" else None
-            for it in range(1, (1 if o.solver == "rti" else o.gn_max_iter) + 1):
+            capped = o.solver == "gauss-newton" and max_iter is not None
+            n_max = 1 if o.solver == "rti" else (max_iter if capped else o.gn_max_iter)
+            for it in range(1, n_max + 1):
                 kern()
                 if not np.isfinite(step[0]):
                     break
                 w[:] = w_next
                 if o.solver == "rti":
                     return None, RTI_STEP, 1
-                if step[0] < o.gn_tol:
-                    return None, GN_CONVERGED, it
-            if o.solver == "rti":
-                return None, _RTI_NON_FINITE, 1
+                if step[0] < o.gn_tol or (capped and it == n_max):
+                    return None, GN_CONVERGED if step[0] < o.gn_tol else RTI_STEP, it
+            if o.solver == "rti" or capped:
+                return None, _RTI_NON_FINITE, it
             # not converged in gn_max_iter steps: IPOPT from the same start
             sol_w, _, status, iters = self._nlpsol_solve(P, w_start, None)
             w[:] = sol_w
