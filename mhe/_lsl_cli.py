@@ -77,11 +77,13 @@ def add_commands(sub, make_parser) -> dict:
     q.add_argument("--marker", default=None, help="slider marker label (default the calibration's, else the only one)")
     q.add_argument("--lsl-out", default=None, metavar="NAME", help="publish the estimates as an LSL stream of this name")
     q.add_argument("--out", type=Path, default=None, help="CSV of estimate.csv's rows, written as the stream goes")
-    q.add_argument("--duration", type=float, default=None, metavar="S", help="end after S seconds of frames")
+    q.add_argument("--duration", type=float, default=None, metavar="S", help="end S seconds after the first frame")
     q.add_argument("--idle-timeout", type=float, default=None, metavar="S",
                    help="end after S seconds with no frame (default: wait for the stream)")
     q.add_argument("--wait", type=float, default=10.0, metavar="S",
                    help="seconds to look for the stream at the start (default 10)")
+    q.add_argument("--wait-consumer", type=float, default=0.0, metavar="S",
+                   help="wait up to S seconds for a consumer of --lsl-out before reading the first frame (default 0)")
     q.add_argument("--rate-hz", type=float, default=None,
                    help="camera frame rate (default the stream's nominal rate; needed when it has none)")
     q.add_argument("--late", choices=("rti", "off"), default="rti",
@@ -168,8 +170,9 @@ def _cmd_stream(args) -> int:
                              ("--rate-hz", args.rate_hz, 0.0)):
         if value is not None and not (value > low and math.isfinite(value)):
             raise DataError(None, name, "a positive number", repr(value))
-    if not (args.wait >= 0):
-        raise DataError(None, "--wait", "seconds >= 0", repr(args.wait))
+    for name, value in (("--wait", args.wait), ("--wait-consumer", args.wait_consumer)):
+        if not (value >= 0 and math.isfinite(value)):
+            raise DataError(None, name, "seconds >= 0", repr(value))
     if not args.lsl_out and args.out is None:
         raise DataError(None, "--lsl-out / --out", "somewhere to put the estimates (one or both)", "neither")
     import_pylsl()
@@ -187,7 +190,8 @@ def _cmd_stream(args) -> int:
         signal.signal(signal.SIGINT, interrupt)
     try:
         res = stream(cal, args.lsl_in, marker=args.marker, lsl_out=args.lsl_out, out=args.out,
-                     duration_s=args.duration, idle_s=args.idle_timeout, wait_s=args.wait, rate_hz=args.rate_hz,
+                     duration_s=args.duration, idle_s=args.idle_timeout, wait_s=args.wait,
+                     consumer_wait_s=args.wait_consumer, rate_hz=args.rate_hz,
                      on_mismatch="continue" if args.continue_on_mismatch else "raise",
                      late=NEVER_LATE if args.late == "off" else LatePolicy(), stop=stop, say=say)
     finally:

@@ -359,8 +359,8 @@ def replay(trial, name: str, *, speed: float = 1.0, loop: bool = False, markers:
     ``pylsl.local_clock()`` (scheduled from the start: no drift), with that
     due time as its LSL timestamp and ``t_k`` in its :data:`TIME_LABEL`
     channel; coordinates in mm (double64: the trial's exactly), NaN in a gap.
-    The nominal rate is the trial's times `speed` (the timestamps' rate),
-    0 (irregular) for ``speed=inf``. After the last frame the outlet stays
+    The nominal rate is the trial's own (the camera's, whatever the speed: a
+    consumer bridges pauses in the frames' own times). After the last frame the outlet stays
     open :data:`LINGER_S` (less once every consumer has gone) for the inlets
     to receive the tail; it is closed on any exit (an error, `stop`, Ctrl-C).
 
@@ -405,7 +405,9 @@ def replay(trial, name: str, *, speed: float = 1.0, loop: bool = False, markers:
     data = np.column_stack([np.asarray(trial.markers[m], dtype=float) for m in names] + [t])
     period = float(t[-1] - t[0]) + float(np.median(np.diff(t)))
     fast = math.isinf(speed)
-    outlet = lsl.StreamOutlet(marker_stream_info(name, names, 0.0 if fast else float(trial.rate_hz) * speed))
+    # the camera's rate, whatever the speed: the frames carry their own trial times (frame_time_s),
+    # and a consumer bridges pauses and sizes its windows in those
+    outlet = lsl.StreamOutlet(marker_stream_info(name, names, float(trial.rate_hz)))
     sent, first, last = 0, 0.0, 0.0
     try:
         if wait_s > 0 and not _wait_for_consumer(outlet, name, float(wait_s), stop, clock):

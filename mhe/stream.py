@@ -21,9 +21,10 @@ Gauss-Newton step (the real-time iteration, ``late fallback: rti step`` in
 the status column) instead of iterating to convergence; with more than
 ``predict_after_s`` of frames waiting, not at all (``late fallback:
 predicted, not solved``: the estimate is the model's prediction, and the
-frame's marker still enters the next window's solve). A prediction costs a
-tenth of a solve, so the queue drains, and the converged solve returns once
-it has. Every frame is estimated and published; the ones not solved to
+frame's marker still enters the next window's solve), but never more than
+``max_predicted`` frames in a row (the next one's step takes their markers
+in). A prediction skips the window's solve, so the queue drains, and the
+converged solve returns once it has. Every frame is estimated and published; the ones not solved to
 convergence are counted (``could not keep up``).
 
 *The CSV* is valid at any moment: the rows are written in batches of whole
@@ -34,9 +35,10 @@ the stream by about a second; the end (Ctrl-C, ``duration_s``, an idle
 stream) writes the rest.
 
 A stream that disappears (its outlet closed, its machine gone) is waited
-for: one line when it is lost and one when it is back (by name; the
-estimator bridges the pause). ``idle_s`` ends the run instead after that
-long with no frame.
+for: one line when it has sent nothing for 2 s and one when it is back
+(liblsl reconnects to the same source; the frames received before it went
+are all estimated; the estimator bridges the pause). ``idle_s`` ends the
+run instead after that long with no frame.
 
 The stream is not given the pre-flight check of an offline estimate (that
 needs the whole log): a trial that does not fit the calibration is caught by
@@ -83,20 +85,30 @@ class LatePolicy:
     predict_after_s : float, default 0.05
         Frames waiting (in seconds of the stream's rate, at least 2 frames)
         from which a frame is not solved at all: its estimate is the prediction.
+    max_predicted : int, default 4
+        At most this many frames predicted in a row: the next gets its
+        Gauss-Newton step (its window holds the predicted frames' markers), so
+        an estimator that cannot keep up at all still follows the data, a
+        step every ``max_predicted + 1`` frames, instead of drifting on the
+        model alone.
     """
 
     rti_after_frames: int = 1
     predict_after_s: float = 0.05
+    max_predicted: int = 4
 
     def __post_init__(self) -> None:
         if not (isinstance(self.rti_after_frames, int) and self.rti_after_frames >= 1):
             raise DataError(None, "rti_after_frames", "an integer >= 1", repr(self.rti_after_frames))
         if not (self.predict_after_s >= 0):
             raise DataError(None, "predict_after_s", "seconds >= 0", repr(self.predict_after_s))
+        if not (isinstance(self.max_predicted, int) and self.max_predicted >= 0):
+            raise DataError(None, "max_predicted", "an integer >= 0", repr(self.max_predicted))
 
-    def mode(self, waiting: int, rate_hz: float) -> str:
-        """The solve of a frame with ``waiting`` frames behind it."""
-        if waiting >= max(2, math.ceil(self.predict_after_s * rate_hz), self.rti_after_frames + 1):
+    def mode(self, waiting: int, rate_hz: float, predicted: int = 0) -> str:
+        """The solve of a frame with ``waiting`` frames behind it, after ``predicted`` frames predicted in a row."""
+        if (waiting >= max(2, math.ceil(self.predict_after_s * rate_hz), self.rti_after_frames + 1)
+                and predicted < self.max_predicted):
             return "predict"
         return "rti" if waiting >= self.rti_after_frames else "converged"
 
@@ -177,7 +189,7 @@ class StreamResult:
         if self.bridged:
             lines.append(f"bridged pauses with {self.bridged} predicted frames")
         if self.lost:
-            lines.append(f"the stream was lost {self.lost} time{'s' * (self.lost != 1)}")
+            lines.append(f"the stream went silent (lost or paused) {self.lost} time{'s' * (self.lost != 1)}")
         return "\n".join(lines)
 
 
@@ -216,7 +228,7 @@ class _CsvRows:
 
 def stream(calibration, lsl_in: str, *, marker: str | None = None, lsl_out: str | None = None,
            out: str | Path | None = None, duration_s: float | None = None, idle_s: float | None = None,
-           wait_s: float = 10.0, rate_hz: float | None = None, options: MHEOptions | None = None, estimator: OnlineEstimator | None = None,
+           wait_s: float = 10.0, consumer_wait_s: float = 0.0, rate_hz: float | None = None, options: MHEOptions | None = None, estimator: OnlineEstimator | None = None,
            on_mismatch: Literal["raise", "continue"] = "raise", late: LatePolicy = LatePolicy(),
            flush_s: float = 0.25, stop: threading.Event | None = None,
            say: Callable[[str], None] | None = None) -> StreamResult:
@@ -239,6 +251,9 @@ def stream(calibration, lsl_in: str, *, marker: str | None = None, lsl_out: str 
         End after this long with no frame (default: wait for the stream).
     wait_s : float, default 10, keyword-only
         How long to look for the stream at the start.
+    consumer_wait_s : float, default 0, keyword-only
+        Wait up to this long for a consumer of ``lsl_out`` before reading
+        the first frame (a recorder started after this one misses nothing).
     rate_hz : float, optional, keyword-only
         The camera's frame rate (default the stream's nominal rate; needed when it has none).
     options : MHEOptions, optional, keyword-only
@@ -268,11 +283,12 @@ def stream(calibration, lsl_in: str, *, marker: str | None = None, lsl_out: str 
     say = say or (lambda line: None)
     stop = stop or threading.Event()
     where = f"LSL stream {lsl_in!r}"
-    # the output stream exists before the input is found: a consumer can connect first
     info = resolve_marker_stream(lsl_in, timeout_s=wait_s, pylsl=lsl)
-    inlet = lsl.StreamInlet(info, max_buflen=360, recover=False)
+    # recover: liblsl reconnects to a stream that comes back, and the frames already received are
+    # still delivered after their outlet has closed (a replay that ended)
+    inlet = lsl.StreamInlet(info, max_buflen=360, recover=True)
     try:
-        inlet.open_stream(timeout=max(wait_s, 1.0))
+        # the full info (the layout) does not subscribe: no frame is sent before open_stream below
         layout = read_layout(inlet.info(timeout=max(wait_s, 1.0)), stream_name=lsl_in)
     except _lsl_errors(lsl).TimeoutError as exc:
         raise DataError(where, "stream", "a stream that answers (LSL)", f"no answer within {wait_s:g} s") from exc
@@ -290,6 +306,13 @@ def stream(calibration, lsl_in: str, *, marker: str | None = None, lsl_out: str 
         estimator = OnlineEstimator(calibration, options=options, rate_hz=rate, on_mismatch=on_mismatch,
                                     source=where, field=f"marker {name!r}")
     outlet = lsl.StreamOutlet(output_stream_info(lsl_out, rate, pylsl=lsl)) if lsl_out else None
+    if outlet is not None and consumer_wait_s > 0 and not outlet.wait_for_consumers(consumer_wait_s):
+        raise DataError(f"LSL stream {lsl_out!r}", "consumer", "an inlet on the estimates (LSL)",
+                        f"none within {consumer_wait_s:g} s")
+    try:
+        inlet.open_stream(timeout=max(wait_s, 1.0))
+    except _lsl_errors(lsl).TimeoutError as exc:
+        raise DataError(where, "stream", "a stream that answers (LSL)", f"no answer within {wait_s:g} s") from exc
     csv = _CsvRows(Path(out)) if out is not None else None
     say(f"stream: {where}: marker {name!r} of {len(layout.markers)}, {rate:g} Hz"
         + (f"; estimates on LSL stream {lsl_out!r}" if lsl_out else "") + (f"; rows to {out}" if out else ""))
@@ -305,38 +328,42 @@ def stream(calibration, lsl_in: str, *, marker: str | None = None, lsl_out: str 
     t_flush = time.monotonic()
     ended = "stopped"
     mismatch = None
+    silent = False                                     # the stream has sent nothing for quiet_s
+    quiet_s = 2.0
+    t_start = time.monotonic()
+    predicted = 0
     try:
         while not stop.is_set():
             now = time.monotonic()
             if duration_s is not None and t_first is not None and now - t_first >= duration_s:
                 ended = "duration"
                 break
-            try:
-                sample, ts = inlet.pull_sample(timeout=0.1)
-            except _lsl_errors(lsl).LostError:
-                lost += 1
-                say(f"{where} was lost after {n_frames} frames: waiting for it to return (Ctrl-C to end)")
-                inlet.close_stream()
-                inlet = _reconnect(lsl, lsl_in, stop, idle_s, t_last_frame or now, say, where)
-                if inlet is None:
-                    ended = "idle" if not stop.is_set() else "stopped"
-                    break
-                continue
+            sample, ts = inlet.pull_sample(timeout=0.1)
             if sample is None:
-                if idle_s is not None and now - (t_last_frame or now) >= idle_s and t_last_frame is not None:
+                since = now - (t_last_frame if t_last_frame is not None else t_start)
+                if idle_s is not None and t_last_frame is not None and since >= idle_s:
                     ended = "idle"
                     break
+                if not silent and since >= quiet_s:
+                    silent = True
+                    lost += 1
+                    say(f"{where} sent nothing for {since:.0f} s (lost or paused) after {n_frames} frames: "
+                        "waiting for it (Ctrl-C to end)")
                 if now - t_flush >= flush_s:
                     _rows(csv, estimator.pop_settled())
                     t_flush = now
                 continue
+            if silent:
+                silent = False
+                say(f"{where} is back after {time.monotonic() - (t_last_frame or t_start):.1f} s")
             arrival = clock()
             t_last_frame = time.monotonic()
             if t_first is None:
                 t_first = t_last_frame
             n_frames += 1
             behind = inlet.samples_available()
-            mode = late.mode(behind, rate)
+            mode = late.mode(behind, rate, predicted)
+            predicted = predicted + 1 if mode == "predict" else 0
             xyz = np.asarray(sample, dtype=float)[ix] * scale
             t_frame = float(sample[tchan]) if tchan is not None else float(ts)
             k = estimator.frames
@@ -407,20 +434,3 @@ def _linger(outlet, wait_s: float = 1.0) -> None:
     end = time.monotonic() + wait_s
     while outlet.have_consumers() and time.monotonic() < end:
         time.sleep(0.02)
-
-
-def _reconnect(lsl, name: str, stop, idle_s, since: float, say, where: str):
-    """Look for the stream again until it is back (a new inlet), ``idle_s`` passed, or ``stop``."""
-    while not stop.is_set():
-        if idle_s is not None and time.monotonic() - since >= idle_s:
-            return None
-        found = lsl.resolve_byprop("name", name, 1, 0.5)
-        if found:
-            inlet = lsl.StreamInlet(found[0], max_buflen=360, recover=False)
-            try:
-                inlet.open_stream(timeout=2.0)
-            except _lsl_errors(lsl).TimeoutError:
-                continue
-            say(f"{where} is back")
-            return inlet
-    return None

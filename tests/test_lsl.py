@@ -177,7 +177,7 @@ def test_replay_sends_every_frame_once_in_order_at_its_own_time():
         res = job.result(timeout=10)
     assert got.shape == (n, 7) and res.frames_sent == n and res.repetitions == 1 and res.name == name
     assert layout.markers == {"PEND": (0, 1, 2), "SLIDER": (3, 4, 5)} and layout.time_channel == 6
-    assert layout.rate_hz == 400.0   # the timestamps' rate: 200 Hz at twice the speed
+    assert layout.rate_hz == 200.0   # the camera's rate, whatever the speed (frame_time_s is trial time)
     # every frame once, in order, its frame time the trial's exactly, the markers exactly (NaN gaps kept)
     assert np.array_equal(got[:, 6], trial.time_s)
     for m in ("PEND", "SLIDER"):
@@ -200,11 +200,11 @@ def test_replay_as_fast_as_possible_in_a_loop_until_stopped():
     n, period = 50, 0.5   # (t_49 - t_0) + dt
     with ThreadPoolExecutor(1) as pool:
         job = pool.submit(replay, trial, name, speed=math.inf, loop=True, wait_s=10.0, stop=stop)
-        # an irregular stream (speed max) buffers max_buflen x 100 samples: far more than come before the stop
+        # the inlet buffers max_buflen s at the nominal 100 Hz: far more than come before the stop
         layout, got, stamps, _ = _consume(name, 2 * n + 10, max_buflen=3600)
         stop.set()
         res = job.result(timeout=10)
-    assert layout.rate_hz == 0.0 and len(got) == 2 * n + 10
+    assert layout.rate_hz == 100.0 and len(got) == 2 * n + 10
     assert res.repetitions >= 3 and res.frames_sent >= 2 * n + 10 and res.rate_hz > 0
     frame_time = got[:, 6]
     assert np.all(np.diff(frame_time) > 0)   # strictly increasing, across the repetition boundaries too

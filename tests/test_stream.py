@@ -1,0 +1,276 @@
+"""``replay`` -> ``stream`` over real LSL on the loopback (no mocks), on a randomised rig.
+
+Known answers: the streamed CSV is the offline ``estimate`` of the same file row for row (with
+``--late off``: every frame converged, as offline), the LSL output carries the same numbers, and
+frames sent out of order, twice or after a stall are counted and bridged as the online estimator
+does offline. A solver slowed on purpose must not build a queue.
+"""
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+import uuid
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from identification import process_noise, read_calibration
+from mhe import OnlineEstimator, estimate
+from mhe.estimate import csv_frame
+from mhe.lsl import import_pylsl, marker_stream_info, replay
+from mhe.stream import NEVER_LATE, LatePolicy, stream
+from pendulum_rig import read_rig, read_trial, simulate_rig
+from pendulum_rig.random_rig import random_rig
+
+from test_online import _true_calibration, _with_gaps
+
+
+def _name(tag):
+    return f"pmhe-test-{tag}-{uuid.uuid4().hex[:10]}"
+
+
+def _done(p, timeout=60):
+    """A command's exit status, stdout and stderr (its pipes closed)."""
+    out, err = p.communicate(timeout=timeout)
+    return p.returncode, out, err
+
+
+def _cli(*args, **kw):
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "MPLBACKEND": "Agg"}
+    return subprocess.Popen([sys.executable, "-m", "mhe.cli", *map(str, args)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env, **kw)
+
+
+@pytest.fixture(scope="module")
+def rig(tmp_path_factory):
+    """A drawn rig (seed 43: geometry, yaw, friction, rate, noise from wide ranges; the non-smooth
+    simulator), its true calibration with process noise, and a 4 s log with dropouts as a C3D."""
+    from pendulum_rig import write_c3d
+
+    rr = random_rig(43, durations_s=(2.0, 1.0, 4.0, 4.0))
+    folder = tmp_path_factory.mktemp("stream43")
+    simulate_rig(rr.params, folder, options=rr.options)
+    cal = process_noise(_true_calibration(rr), read_rig(folder / "rig.toml"))
+    trial = _with_gaps(read_trial(folder / "coupled_holdout.c3d"), 43)
+    path = folder / "log.c3d"
+    write_c3d(trial, path)
+    trial = read_trial(path)
+    cal_json = cal.write_json(folder / "calibration.json")
+    # the calibration as the command reads it (calibration.json keeps 12 digits)
+    return rr, read_calibration(cal_json), cal_json, trial, path
+
+
+def _pull_all(inlet, n_max, idle_s=3.0):
+    """Every sample of an inlet until it is quiet for ``idle_s``."""
+    rows, stamps = [], []
+    last = time.monotonic()
+    while time.monotonic() - last < idle_s and len(rows) < n_max:
+        s, ts = inlet.pull_sample(timeout=0.1)
+        if s is not None:
+            rows.append(s)
+            stamps.append(ts)
+            last = time.monotonic()
+    return np.array(rows), np.array(stamps)
+
+
+def test_replay_to_stream_is_the_offline_estimate_row_for_row(rig, tmp_path):
+    rr, cal, cal_json, trial, path = rig
+    lsl = import_pylsl()
+    src, dst = _name("in"), _name("out")
+    csv = tmp_path / "live.csv"
+    rp = _cli("replay", path, "--lsl-out", src, "--speed", "2", "--wait", "60")
+    st = _cli("stream", "--calibration", cal_json, "--lsl-in", src, "--lsl-out", dst, "--out", csv,
+              "--idle-timeout", "2", "--wait", "60", "--wait-consumer", "60", "--late", "off")
+    # the test listens on the output stream before any frame is sent (--wait-consumer)
+    found = lsl.resolve_byprop("name", dst, 1, 60.0)
+    assert found, _done(st)[2] if st.poll() is not None else "no output stream"
+    out_inlet = lsl.StreamInlet(found[0], max_buflen=60)
+    out_inlet.open_stream(timeout=10.0)
+    got, stamps = _pull_all(out_inlet, trial.n_frames + 10)
+    rc, _, err = _done(rp)
+    assert rc == 0, err
+    rc, summary, err = _done(st)
+    assert rc == 0, err
+    assert f"stream: {trial.n_frames} frames" in summary and "could not keep up with 0 frames" in summary
+    assert "p99" in summary
+    # the CSV: the offline estimate of the same file, same frames, same gaps, same flags; theta to
+    # 1e-9 rad (both are the same MHE on the same numbers: the CSV's 10 digits are the only loss)
+    offline = estimate(trial, cal, check=False)
+    ref, live = csv_frame(offline), pd.read_csv(csv)
+    assert list(live.columns) == list(ref.columns) and len(live) == len(ref) == trial.n_frames
+    np.testing.assert_array_equal(live["time_s"].to_numpy(), pd.read_csv(_written(ref, tmp_path))["time_s"])
+    for c in ("theta_rad", "theta_dot_rad_s", "r_m", "r_dot_m_s", "theta_std_rad", "nis"):
+        a, b = live[c].to_numpy(), ref[c].to_numpy()
+        assert np.array_equal(np.isnan(a), np.isnan(b)), c
+        assert np.nanmax(np.abs(a - b) / np.maximum(1.0, np.abs(b))) < 1e-9, c
+    for c in ("status", "outlier", "mismatch"):
+        assert (live[c].astype(str).to_numpy() == ref[c].astype(str).to_numpy()).all(), c
+    assert np.isnan(live["theta_rad"][:7]).all()          # the log's leading gap: no estimate there
+    # the LSL output: one sample per frame, the estimate's five channels exactly (double64)
+    assert got.shape == (trial.n_frames, 5)
+    x = np.column_stack([offline.x, offline.std("theta_rad")])
+    assert np.array_equal(np.isnan(got), np.isnan(x))
+    assert np.nanmax(np.abs(got - x)) <= 1e-12
+    assert np.all(np.diff(stamps) > 0)                    # stamped with the frames' own LSL times
+
+
+def _written(frame, tmp_path):
+    p = tmp_path / "offline.csv"
+    frame.to_csv(p, index=False, float_format="%.10g")
+    return p
+
+
+def test_a_missing_stream_is_one_line_and_exit_2(rig, tmp_path):
+    _, _, cal_json, _, _ = rig
+    name = _name("missing")
+    p = _cli("stream", "--calibration", cal_json, "--lsl-in", name, "--out", tmp_path / "x.csv", "--wait", "0.5")
+    rc, _, err = _done(p)
+    assert rc == 2
+    err = err.strip().splitlines()
+    assert len(err) == 1 and name in err[0] and "none within 0.5 s" in err[0], err
+    assert not (tmp_path / "x.csv").exists()
+
+
+def _serve(name, trial, frames, stop_after=None):
+    """Publish ``frames`` (a list of (trial frame index, frame time)) on a marker stream at 100 Hz."""
+    lsl = import_pylsl()
+    outlet = lsl.StreamOutlet(marker_stream_info(name, ["SLIDER"], trial.rate_hz))
+    assert outlet.wait_for_consumers(30.0)
+    Y = trial.marker("SLIDER")
+    t0 = lsl.local_clock()
+    for j, (k, t) in enumerate(frames):
+        due = t0 + j / trial.rate_hz
+        while lsl.local_clock() < due:
+            time.sleep(0.0005)
+        outlet.push_sample([*Y[k], t], due)
+    time.sleep(1.0)
+
+
+def test_out_of_order_duplicate_and_stalled_frames_over_lsl(rig):
+    rr, cal, _, trial, _ = rig
+    t = trial.time_s
+    n = trial.n_frames
+    order = list(range(n))
+    stall = [k for k in order if 1.0 < t[k] - t[0] <= 1.6]            # 0.6 s of frames never sent
+    frames = [(k, t[k]) for k in order if k not in stall]
+    frames.insert(100, (80, t[80]))                                   # an old frame, out of order
+    frames.insert(200, frames[199])                                    # the same frame twice
+    name = _name("rejects")
+    th = threading.Thread(target=_serve, args=(name, trial, frames))
+    th.start()
+    res = stream(cal, name, idle_s=1.5, wait_s=30.0, late=NEVER_LATE)
+    th.join()
+    assert res.frames == len(frames)
+    assert res.rejected == {"out_of_order": 1, "duplicate": 1}
+    assert res.estimated == n - len(stall)
+    assert res.bridged == len(stall)                                 # the stall bridged at the frame rate
+    # the same as the online estimator offline on the frames that were sent
+    keep = np.setdiff1d(np.arange(n), stall)
+    offline = OnlineEstimator(cal, rate_hz=trial.rate_hz).run(t[keep], trial.marker("SLIDER")[keep])
+    assert offline.info["bridged_frames"] == len(stall)
+
+
+class _SlowOnline(OnlineEstimator):
+    """The online MHE with its converged solve slowed by 25 ms (2.5 frame intervals at 100 Hz)."""
+
+    def push(self, time_s, slider_mm, *, mode="converged"):
+        if mode == "converged":
+            time.sleep(0.025)
+        return super().push(time_s, slider_mm, mode=mode)
+
+
+def test_a_slow_solver_never_builds_a_queue(rig):
+    rr, cal, _, trial, _ = rig
+    name = _name("slow")
+    th = threading.Thread(target=lambda: replay(trial, name, speed=1.0, wait_s=30.0))
+    th.start()
+    slow = _SlowOnline(cal, rate_hz=trial.rate_hz, source=name)
+    res = stream(cal, name, idle_s=1.5, wait_s=30.0, estimator=slow, late=LatePolicy())
+    th.join()
+    assert res.frames == res.estimated == trial.n_frames
+    # without the policy every frame would add 25 ms - 1/rate of queue: the last frame would be
+    # n * that late (seconds). With it the late frames take one step (not slowed) and the queue
+    # drains: no frame waits more than a slow solve plus a few frames (0.2 s is 8 slow solves)
+    queue_s = trial.n_frames * (0.025 - 1.0 / trial.rate_hz)
+    assert queue_s > 1.0
+    assert res.age_ms["max"] < 200.0, res.summary()
+    assert res.late["rti"] > 0.2 * trial.n_frames and res.behind < trial.n_frames
+    assert "could not keep up with" in res.summary()
+
+
+def _sigint_default() -> None:
+    # a child of a background job inherits SIGINT ignored (or blocked): give it the default, so
+    # that Python installs its handler and the test tests the interrupt
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
+def test_ctrl_c_ends_the_stream_with_the_csv_complete_to_the_last_frame(rig, tmp_path):
+    rr, cal, cal_json, trial, _ = rig
+    name, stop = _name("ctrlc"), threading.Event()
+    csv = tmp_path / "live.csv"
+    th = threading.Thread(target=lambda: replay(trial, name, speed=1.0, loop=True, wait_s=60.0, stop=stop))
+    th.start()
+    try:
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", "MPLBACKEND": "Agg"}
+        p = subprocess.Popen([sys.executable, "-m", "mhe.cli", "stream", "--calibration", str(cal_json),
+                              "--lsl-in", name, "--out", str(csv), "--wait", "60", "--late", "off"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                             preexec_fn=_sigint_default)
+        # the CSV trails the stream by about a second: wait for its first rows, then interrupt
+        for _ in range(600):
+            if csv.exists() and csv.stat().st_size > 20000:
+                break
+            time.sleep(0.1)
+        p.send_signal(signal.SIGINT)
+        rc, out, err = _done(p)
+    finally:
+        stop.set()
+        th.join()
+    assert rc == 130 and "interrupted" in err, err
+    frames = int(re.search(r"stream: (\d+) frames", out).group(1))
+    live = pd.read_csv(csv)                                  # every line whole
+    assert len(live) == frames > 100 and f"wrote {frames} rows" in out
+    # its first frames are the offline estimate's (the same MHE on the same frames, converged)
+    ref = csv_frame(estimate(trial, cal, check=False))
+    n = min(len(live), trial.n_frames) - 30                   # the offline last rows' flags see the log's end
+    a, b = live["theta_rad"].to_numpy()[:n], ref["theta_rad"].to_numpy()[:n]
+    assert np.array_equal(np.isnan(a), np.isnan(b)) and np.nanmax(np.abs(a - b)) < 1e-9
+
+
+def test_a_stream_that_disappears_is_waited_for_and_named(rig):
+    rr, cal, _, trial, _ = rig
+    lsl = import_pylsl()
+    name = _name("gone")
+    Y, t = trial.marker("SLIDER"), trial.time_s
+    half = trial.n_frames // 2
+
+    def serve():
+        # the first half of the log, then the outlet closes for 3 s (the source's machine gone), then a
+        # new outlet of the same source (same name and source_id) sends the second half
+        for part in (range(half), range(half, trial.n_frames)):
+            outlet = lsl.StreamOutlet(marker_stream_info(name, ["SLIDER"], trial.rate_hz))
+            assert outlet.wait_for_consumers(30.0)
+            for k in part:
+                outlet.push_sample([*Y[k], t[k]])
+                time.sleep(1.0 / trial.rate_hz)
+            time.sleep(0.5)
+            del outlet
+            time.sleep(3.0)
+
+    lines = []
+    th = threading.Thread(target=serve)
+    th.start()
+    res = stream(cal, name, idle_s=6.0, wait_s=30.0, late=NEVER_LATE, say=lines.append)
+    th.join()
+    gone = [ln for ln in lines if "sent nothing" in ln]
+    back = [ln for ln in lines if "is back" in ln]
+    assert len(gone) >= 1 and name in gone[0] and f"after {half} frames" in gone[0], lines
+    assert len(back) == 1 and name in back[0], lines
+    assert res.frames == res.estimated == trial.n_frames and res.lost >= 1
+    assert "went silent" in res.summary()
