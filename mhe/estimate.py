@@ -236,11 +236,13 @@ def estimate(trial: Trial, calibration, *, method: Method | MovingHorizonEstimat
 
 
 def _rate(trial: Trial) -> float:
-    """The trial's frame rate, Hz (its own, else from its times)."""
-    if trial.rate_hz:
-        return float(trial.rate_hz)
+    """The log's frame rate, Hz, from its times (the median interval: pauses are bridged at it, so a
+    declared rate that its times do not keep must not set it), else the declared one."""
     t = trial.time_s
-    return float((t.size - 1) / (t[-1] - t[0])) if t.size > 1 and t[-1] > t[0] else 100.0
+    dt = np.diff(t)
+    if dt.size and np.isfinite(dt).all() and np.median(dt) > 0:
+        return float(1.0 / np.median(dt))
+    return float(trial.rate_hz) if trial.rate_hz else 100.0
 
 
 def built_estimator(calibration, options: MHEOptions) -> MovingHorizonEstimator:

@@ -322,7 +322,7 @@ def stream(calibration, lsl_in: str, *, marker: str | None = None, lsl_out: str 
     clock = lsl.local_clock
     latency, age = array("d"), array("d")
     waiting: dict[int, tuple[float, float]] = {}     # frame -> (LSL timestamp, arrival), until estimated
-    n_frames = estimated = lost = 0
+    n_frames = estimated = lost = rejected = 0
     n_late = {"rti": 0, "predicted": 0}
     t_first = t_last_frame = None
     t_flush = time.monotonic()
@@ -372,7 +372,12 @@ def stream(calibration, lsl_in: str, *, marker: str | None = None, lsl_out: str 
             except MismatchError as exc:
                 mismatch, ended = exc, "mismatch"
                 break
-            if estimator.frames > k:
+            if estimator.frames == k:                 # dropped: not after the last frame
+                rejected += 1
+                if rejected == 1:
+                    say(f"{where}: a frame at {t_frame:.6g} s is not after the last one (out of order or sent "
+                        "twice): dropped, not reordered (the count is in the summary)")
+            else:
                 waiting[k] = (ts, arrival)
                 if mode == "rti":
                     n_late["rti"] += 1

@@ -163,8 +163,10 @@ def test_out_of_order_duplicate_and_stalled_frames_over_lsl(rig):
     name = _name("rejects")
     th = threading.Thread(target=_serve, args=(name, trial, frames))
     th.start()
-    res = stream(cal, name, idle_s=1.5, wait_s=30.0, late=NEVER_LATE)
+    lines = []
+    res = stream(cal, name, idle_s=1.5, wait_s=30.0, late=NEVER_LATE, say=lines.append)
     th.join()
+    assert len([ln for ln in lines if "not after the last one" in ln]) == 1     # one line, then counted
     assert res.frames == len(frames)
     assert res.rejected == {"out_of_order": 1, "duplicate": 1}
     assert res.estimated == n - len(stall)
@@ -274,3 +276,21 @@ def test_a_stream_that_disappears_is_waited_for_and_named(rig):
     assert len(back) == 1 and name in back[0], lines
     assert res.frames == res.estimated == trial.n_frames and res.lost >= 1
     assert "went silent" in res.summary()
+
+
+def test_a_log_from_another_rig_stops_with_one_line_and_the_rows_so_far(rig, sample_calibration_json, tmp_path):
+    # the sample rig's calibration on this drawn rig's frames: another geometry and other dynamics, so
+    # the innovation monitor stops the stream (no pre-flight check on a stream); exit 2, one line
+    # naming the stream, and the CSV holds whole rows up to the stop
+    rr, cal, _, trial, path = rig
+    src = _name("wrongcal")
+    csv = tmp_path / "live.csv"
+    rp = _cli("replay", path, "--lsl-out", src, "--speed", "2", "--wait", "60", "--markers", "SLIDER")
+    st = _cli("stream", "--calibration", sample_calibration_json, "--lsl-in", src, "--marker", "SLIDER",
+              "--out", csv, "--wait", "60", "--late", "off")
+    rc, out, err = _done(st, timeout=120)
+    _done(rp, timeout=120)
+    lines = err.strip().splitlines()
+    assert rc == 2 and len(lines) == 1 and src in lines[0] and "mismatch" in lines[0].lower(), err
+    live = pd.read_csv(csv)
+    assert 0 < len(live) < trial.n_frames
