@@ -169,7 +169,7 @@ class FrameLoop:
             return []
         y = np.array(y, dtype=float).reshape(-1)
         absurd = False
-        if self.absurd is not None and (np.abs(np.nan_to_num(y, nan=0.0)) > self.absurd).any():
+        if self.absurd is not None and (np.abs(y) > self.absurd).any():      # NaN compares False
             y[:] = np.nan
             absurd = True
         k = self.k

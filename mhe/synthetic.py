@@ -36,7 +36,7 @@ import pandas as pd
 from pendulum_rig import DataError, NondimensionalParameters, read_rig, read_trial, simulate_rig
 from pendulum_rig.random_rig import RandomRig
 
-__all__ = ["TOLERANCES", "SyntheticRun", "run_synthetic"]
+__all__ = ["TOLERANCES", "SyntheticRun", "run_synthetic", "truth_calibration"]
 
 #: Identification tolerances (relative, of the quantity named) and the geometry's (mm): the
 #: identification issue's, for the noisy sample-like rig. ``zeta_theta`` and ``zeta_q`` are
@@ -162,6 +162,32 @@ def _geometry_errors(cal, rr: RandomRig) -> dict:
             "slider_out_of_plane_mm": float(np.max(np.abs(out_c - out_t))),
             "pendulum_along_mm": abs(gc.pendulum_along_mm - gt.pendulum_along_mm),
             "L_mm": 1000.0 * abs(cal.parameters.L - rr.nondimensional.L)}
+
+
+def truth_calibration(rr: RandomRig):
+    """A drawn rig's truth as a calibration, with no identification: its parameters, its geometry in
+    the identification's convention (the pivot in the pendulum marker's plane), the marker noise as
+    simulated, markers ``PEND`` and ``SLIDER``; no process-noise level
+    (:func:`identification.process_noise` chooses it from the rig's coupled trials).
+
+    Parameters
+    ----------
+    rr : RandomRig
+    """
+    from identification.result import Calibration, FitInfo
+    from pendulum_rig import Geometry, Outcome, Status
+
+    gt = rr.options.geometry
+    g = Geometry(pivot_mm=tuple(np.asarray(gt.pivot_mm) + gt.pendulum_out_of_plane_mm * gt.plane_normal),
+                 yaw_rad=gt.yaw_rad, pendulum_along_mm=gt.pendulum_along_mm,
+                 slider_lateral_mm=gt.slider_lateral_mm,
+                 slider_out_of_plane_mm=gt.slider_out_of_plane_mm - gt.pendulum_out_of_plane_mm)
+    nd = rr.nondimensional
+    return Calibration(rig=f"random-{rr.seed}", method="shooting", parameters=nd, std={}, derived=nd.derived(),
+                       derived_std={}, geometry=g, marker_sigma_mm=rr.options.noise_mm,
+                       fit=FitInfo(status=Status(Outcome.SUCCESS, detail="truth"), success=True, iterations=0,
+                                   wall_s=0.0),
+                       markers={"pendulum": "PEND", "slider": "SLIDER"})
 
 
 def true_calibration(cal, rr: RandomRig, truth: dict):

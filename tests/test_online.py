@@ -13,27 +13,11 @@ import pandas as pd
 import pytest
 
 from identification import process_noise
-from identification.result import Calibration, FitInfo
 from mhe import OnlineEstimator, estimate
 from mhe.estimate import csv_frame
-from pendulum_rig import DataError, Geometry, Outcome, Status, read_rig, read_trial, simulate_rig
+from mhe.synthetic import truth_calibration
+from pendulum_rig import DataError, read_rig, read_trial, simulate_rig
 from pendulum_rig.random_rig import random_rig
-
-
-def _true_calibration(rr) -> Calibration:
-    """The rig's truth as a calibration (the identification's convention: pivot in the pendulum
-    marker's plane), the marker noise as simulated."""
-    gt = rr.options.geometry
-    g = Geometry(pivot_mm=tuple(np.asarray(gt.pivot_mm) + gt.pendulum_out_of_plane_mm * gt.plane_normal),
-                 yaw_rad=gt.yaw_rad, pendulum_along_mm=gt.pendulum_along_mm,
-                 slider_lateral_mm=gt.slider_lateral_mm,
-                 slider_out_of_plane_mm=gt.slider_out_of_plane_mm - gt.pendulum_out_of_plane_mm)
-    nd = rr.nondimensional
-    return Calibration(rig=f"random-{rr.seed}", method="shooting", parameters=nd, std={}, derived=nd.derived(),
-                       derived_std={}, geometry=g, marker_sigma_mm=rr.options.noise_mm,
-                       fit=FitInfo(status=Status(Outcome.SUCCESS, detail="truth"), success=True, iterations=0,
-                                   wall_s=0.0),
-                       markers={"pendulum": "PEND", "slider": "SLIDER"})
 
 
 @pytest.fixture(scope="module")
@@ -45,7 +29,7 @@ def rigs(tmp_path_factory):
         rr = random_rig(seed, durations_s=(2.0, 1.0, 4.0, 6.0))
         folder = tmp_path_factory.mktemp(f"online{seed}")
         simulate_rig(rr.params, folder, options=rr.options)
-        cal = process_noise(_true_calibration(rr), read_rig(folder / "rig.toml"))
+        cal = process_noise(truth_calibration(rr), read_rig(folder / "rig.toml"))
         out.append((rr, cal, _with_gaps(read_trial(folder / "coupled_holdout.c3d"), seed)))
     return out
 

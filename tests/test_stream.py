@@ -27,7 +27,8 @@ from mhe.stream import NEVER_LATE, LatePolicy, stream
 from pendulum_rig import read_rig, read_trial, simulate_rig
 from pendulum_rig.random_rig import random_rig
 
-from test_online import _true_calibration, _with_gaps
+from mhe.synthetic import truth_calibration
+from test_online import _with_gaps
 
 
 def _name(tag):
@@ -55,7 +56,7 @@ def rig(tmp_path_factory):
     rr = random_rig(43, durations_s=(2.0, 1.0, 4.0, 4.0))
     folder = tmp_path_factory.mktemp("stream43")
     simulate_rig(rr.params, folder, options=rr.options)
-    cal = process_noise(_true_calibration(rr), read_rig(folder / "rig.toml"))
+    cal = process_noise(truth_calibration(rr), read_rig(folder / "rig.toml"))
     trial = _with_gaps(read_trial(folder / "coupled_holdout.c3d"), 43)
     path = folder / "log.c3d"
     write_c3d(trial, path)
