@@ -314,8 +314,11 @@ class FrameLoop:
     def finish(self, *, strict: bool = False, check: bool = True) -> list[Row]:
         """End of the frames: :meth:`flush`, the last window's residuals, every row final.
 
-        ``check``: the mismatch monitor's last check (False after it has raised).
+        ``check``: the mismatch monitor's last check (False after it has raised: the monitor then
+        marks instead of raising, for the rows still to be made final).
         """
+        if not check:
+            self.monitor.on_mismatch = "continue"
         self.flush(strict=strict)
         self._close_stepper()
         if check:

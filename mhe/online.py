@@ -34,6 +34,8 @@ once.
 
 from __future__ import annotations
 
+import math
+import numbers
 from dataclasses import dataclass, fields
 from typing import Literal
 
@@ -128,7 +130,8 @@ class OnlineEstimator:
                  estimator: MovingHorizonEstimator | None = None,
                  on_mismatch: Literal["raise", "continue"] = "raise", source=None, field: str = "slider marker",
                  restart_after_s: float = RESTART_AFTER_S):
-        if not (isinstance(rate_hz, (int, float, np.floating)) and np.isfinite(rate_hz) and rate_hz > 0):
+        if not (isinstance(rate_hz, numbers.Real) and not isinstance(rate_hz, bool) and math.isfinite(rate_hz)
+                and rate_hz > 0):
             raise DataError(source, "rate_hz", "a positive frame rate in Hz", repr(rate_hz))
         if estimator is None:
             from .estimate import built_estimator

@@ -35,7 +35,8 @@ the stream by about a second; the end (Ctrl-C, ``duration_s``, an idle
 stream) writes the rest.
 
 A stream that disappears (its outlet closed, its machine gone) is waited
-for: one line when it has sent nothing for 2 s and one when it is back
+for: one line when it has sent nothing for 2 s (10 frame intervals at
+rates below 5 Hz) and one when it is back
 (liblsl reconnects to the same source; the frames received before it went
 are all estimated; the estimator bridges the pause). ``idle_s`` ends the
 run instead after that long with no frame.
@@ -329,7 +330,7 @@ def stream(calibration, lsl_in: str, *, marker: str | None = None, lsl_out: str 
     ended = "stopped"
     mismatch = None
     silent = False                                     # the stream has sent nothing for quiet_s
-    quiet_s = 2.0
+    quiet_s = max(2.0, 10.0 / rate)                    # silence worth a line: 2 s, or 10 frames of a slow camera
     t_start = time.monotonic()
     predicted = 0
     try:
@@ -395,12 +396,14 @@ def stream(calibration, lsl_in: str, *, marker: str | None = None, lsl_out: str 
                 # rows whose flags are final (handed over even without a CSV: none piles up)
                 _rows(csv, estimator.pop_settled())
                 t_flush = t_last_frame
-        # the end: the frames still held for the prior estimated and published, the last rows
-        for e in estimator.flush():
-            ts_e, _ = waiting.pop(e.frame)
-            if outlet is not None:
-                outlet.push_sample(e.values(), ts_e)
-            estimated += 1
+        # the end: the frames still held for the prior estimated and published (not after a mismatch:
+        # nothing more is estimated then), the last rows
+        if mismatch is None:
+            for e in estimator.flush():
+                ts_e, _ = waiting.pop(e.frame)
+                if outlet is not None:
+                    outlet.push_sample(e.values(), ts_e)
+                estimated += 1
         _rows(csv, estimator.finish(check=mismatch is None))
     finally:
         if csv is not None:
