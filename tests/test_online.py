@@ -191,3 +191,56 @@ def test_bad_input_is_refused_with_its_field(rigs):
         online.push(0.0, [1.0, 2.0, 3.0], mode="fast")
     with pytest.raises(TypeError):
         OnlineEstimator(cal, rate_hz=100.0, horizon=10)          # a misspelt option is an error
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_chaotic_stream_loses_no_frame_and_is_its_own_offline_run(rigs, seed):
+    # seeded chaos on a drawn rig's log: frames dropped, sent twice, sent late (out of order), with
+    # timing jitter kept increasing, pauses of 0.1-2 s, NaN and absurd coordinates, rows taken at
+    # random moments. Known answers: every accepted frame gets exactly one row, in order; the pushed
+    # estimates are the rows'; the rejected count is what was injected; and the whole run equals
+    # the online estimator's offline run over the accepted frames (the same numbers to 1e-12)
+    rng = np.random.default_rng(seed)
+    rr, cal, trial = rigs[seed % 2]
+    Y = trial.marker("SLIDER").copy()
+    t = trial.time_s.copy()
+    keep = rng.random(t.size) > 0.05                                  # 5 % of the frames never sent
+    for start in rng.choice(t.size - 40, 2, replace=False):          # two pauses of 0.1-2 s
+        t[start:] += rng.uniform(0.1, 2.0)
+    t += rng.uniform(0, 0.2, t.size) / trial.rate_hz                 # jitter, still increasing
+    bad = rng.random(t.size) < 0.01
+    Y[bad] = np.where(rng.random((int(bad.sum()), 1)) < 0.5, np.nan, 1e9)
+    sent, injected = [], 0
+    for k in np.flatnonzero(keep):
+        sent.append((t[k], Y[k]))
+        if rng.random() < 0.02 and len(sent) > 3:
+            sent.append(sent[-1 - int(rng.integers(0, 3))])          # the same frame or an older one
+            injected += 1
+    online = OnlineEstimator(cal, rate_hz=trial.rate_hz, on_mismatch="continue")
+    pushed, chunks = [], []
+    for ts, y in sent:
+        pushed += online.push(ts, y)
+        if rng.random() < 0.05:
+            chunks.append(online.pop_settled())
+    pushed += online.flush()
+    chunks.append(online.finish())
+    table = pd.concat([csv_frame(c) for c in chunks if c is not None], ignore_index=True)
+    accepted = online.frames
+    assert sum(online.rejected.values()) == injected and online.bridged > 0      # the chaos happened
+    assert len(table) == accepted == len(sent) - injected
+    assert np.all(np.diff(table["time_s"].to_numpy()) > 0)
+    assert [e.frame for e in pushed] == sorted({e.frame for e in pushed})
+    est = {e.frame: e.theta_rad for e in pushed}
+    theta = table["theta_rad"].to_numpy()
+    assert all(np.isnan(theta[k]) if np.isnan(v) else theta[k] == v for k, v in est.items())
+    # the same frames in one offline run: identical
+    times = np.array([ts for ts, _ in sent])
+    first = np.r_[True, times[1:] > np.maximum.accumulate(times)[:-1]]
+    offline = OnlineEstimator(cal, rate_hz=trial.rate_hz, on_mismatch="continue").run(
+        times[first], np.array([y for _, y in sent])[first])
+    _assert_same_table(table, csv_frame(offline), 1e-12)
+    # and every frame with the marker has a finite theta once the estimator has started
+    tracked = np.isfinite(np.array([y for _, y in sent])[first]).all(axis=1) & (np.abs(
+        np.nan_to_num(np.array([y for _, y in sent])[first])) < 1e7).all(axis=1)
+    started = np.arange(accepted) >= int(np.argmax(tracked))
+    assert np.isfinite(theta[tracked & started]).all()
