@@ -32,6 +32,10 @@ of the frames.
 Warm start: the previous window's nodes, disturbances and multipliers are
 shifted by one frame, and the new last node is the model's prediction.
 
+The frame loop is :mod:`mhe._stepper` (one frame's steps) inside
+:mod:`mhe._loop` (the frames of a log or a stream): a run over a log is the
+online estimator (:class:`mhe.online.OnlineEstimator`) fed its frames.
+
 The full-log smoother (:func:`mhe.smoother.smooth`) is the same NLP over the
 whole trial; :class:`~mhe.result.EstimateResult` is what both return.
 """
@@ -44,9 +48,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pendulum_rig import DataError
-from pendulum_rig.gaussian import (
-    as_matrix,
-)
+from pendulum_rig.gaussian import as_matrix
 from pendulum_rig.kernels import Kernel
 from pendulum_rig.progress import Progress
 from pendulum_rig.statespace import StateSpaceModel
