@@ -154,13 +154,23 @@ def _died(status: int, err: bytes) -> ChildFailed:
 def _run_forked(func, args, timeout_s, memory_bytes) -> tuple[bool, Any]:
     r_out, w_out = os.pipe()
     r_err, w_err = os.pipe()
-    with warnings.catch_warnings():
-        # Python 3.12+ warns about fork in a multi-threaded process; see the module docstring
-        warnings.simplefilter("ignore", DeprecationWarning)
-        pid = os.fork()
+    # SIGINT blocked across the fork: Python would run a Ctrl-C's handler inside the at-fork
+    # callbacks (logging's lock release), where its KeyboardInterrupt is printed and dropped, and the
+    # interrupt lost. Blocked, it waits for the mask's restore below, in the parent's own code
+    # (the child starts with nothing pending)
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        with warnings.catch_warnings():
+            # Python 3.12+ warns about fork in a multi-threaded process; see the module docstring
+            warnings.simplefilter("ignore", DeprecationWarning)
+            pid = os.fork()
+    except BaseException:
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+        raise
     if pid == 0:  # the child: never return into the caller's stack
         status = 70
         try:
+            signal.pthread_sigmask(signal.SIG_SETMASK, mask)
             os.close(r_out)
             os.close(r_err)
             _child_setup(w_err, memory_bytes)
@@ -180,6 +190,7 @@ def _run_forked(func, args, timeout_s, memory_bytes) -> tuple[bool, Any]:
     os.close(w_out)
     os.close(w_err)
     try:
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)   # a Ctrl-C during the fork is raised here
         out, err, finished = _collect(r_out, r_err, time.monotonic() + timeout_s)
     except BaseException:
         _kill(pid)

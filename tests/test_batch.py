@@ -256,7 +256,7 @@ def test_ctrl_c_stops_cleanly_a_killed_run_resumes_and_only_unfinished_tasks_run
     _wait_for(proc, out, "identify", 1)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 130 and "interrupted" in err and "resumes" in err
+    assert proc.returncode == 130 and "interrupted" in err and "resumes" in err, (proc.returncode, err[-3000:])
     # the rerun skips the identification; killed (SIGKILL: no clean-up at all) after an estimate
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     _wait_for(proc, out, "estimate", 1)

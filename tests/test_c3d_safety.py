@@ -431,3 +431,35 @@ def test_inspect_prints_one_line_and_exits_2(sample_bytes, tmp_path, capsys, cas
     lines = err.splitlines()
     assert len(lines) == 1, err
     assert lines[0].startswith(f"pendulum-mhe: error: {bad}: ") and "Traceback" not in err
+
+
+_FORK_SIGINT = """
+import os, signal, sys
+from pendulum_rig._isolated import run_in_child
+# a Ctrl-C that arrives while the process forks: raised from inside an at-fork callback, where
+# Python prints a KeyboardInterrupt and drops it (the interrupt was lost: a batch ran to its end)
+os.register_at_fork(after_in_parent=lambda: os.kill(os.getpid(), signal.SIGINT))
+try:
+    run_in_child(abs, (-3,), timeout_s=30, method="fork")
+except KeyboardInterrupt:
+    print("interrupted")
+    sys.exit(0)
+print("not interrupted")
+"""
+
+
+def test_a_ctrl_c_during_the_readers_fork_is_not_lost():
+    import subprocess
+    import sys
+
+    p = subprocess.run([sys.executable, "-c", _FORK_SIGINT], capture_output=True, text=True, timeout=60,
+                       cwd=ROOT, preexec_fn=_sigint_default)
+    assert p.stdout.strip() == "interrupted", (p.stdout, p.stderr)
+    assert "Exception ignored" not in p.stderr
+
+
+def _sigint_default() -> None:
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
