@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import math
 import numbers
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -86,10 +86,6 @@ class FrameEstimate:
     def values(self) -> tuple[float, ...]:
         """The :data:`OUTPUT_CHANNELS` values, in that order."""
         return (self.theta_rad, self.theta_dot_rad_s, self.r_m, self.r_dot_m_s, self.theta_std_rad)
-
-    @classmethod
-    def columns(cls) -> tuple[str, ...]:
-        return tuple(f.name for f in fields(cls))
 
 
 class OnlineEstimator:

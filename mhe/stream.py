@@ -64,7 +64,7 @@ from pendulum_rig.errors import MismatchError
 
 from .estimate import csv_frame
 from .horizon import MHEOptions
-from .lsl import import_pylsl, read_layout, resolve_marker_stream
+from .lsl import _linger, import_pylsl, read_layout, resolve_marker_stream
 from .online import OUTPUT_CHANNELS, OnlineEstimator
 
 __all__ = ["stream", "StreamResult", "LatePolicy", "NEVER_LATE", "output_stream_info"]
@@ -416,7 +416,7 @@ def stream(calibration, lsl_in: str, *, marker: str | None = None, lsl_out: str 
                        wall_s=wall, rate_hz=n_frames / wall if wall > 0 else 0.0,
                        rows_written=csv.rows if csv is not None else 0, ended=ended, lost=lost)
     if outlet is not None:
-        _linger(outlet)
+        _linger(outlet, lsl.local_clock, None)   # until its consumers have the last samples
     if mismatch is not None:
         raise mismatch
     return res
@@ -435,10 +435,3 @@ def _lsl_errors(lsl):
 def _rows(csv: _CsvRows | None, result) -> None:
     if csv is not None:
         csv.write(result)
-
-
-def _linger(outlet, wait_s: float = 1.0) -> None:
-    """Keep the outlet until its consumers have the last samples (at most ``wait_s``)."""
-    end = time.monotonic() + wait_s
-    while outlet.have_consumers() and time.monotonic() < end:
-        time.sleep(0.02)

@@ -36,3 +36,13 @@ def sample_calibration():
 def sample_calibration_json(sample_calibration, tmp_path_factory):
     """``calibration.json`` of :func:`sample_calibration`, written once per session."""
     return sample_calibration.write_json(tmp_path_factory.mktemp("sample_calibration") / "calibration.json")
+
+
+def sigint_default() -> None:
+    """``preexec_fn`` of a child that must take Ctrl-C: SIGINT at its default and unblocked (a job
+    started in the background inherits it ignored, a thread of the test process may have it blocked),
+    so that Python installs its handler and a test of the interrupt tests it."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})

@@ -28,6 +28,7 @@ from mhe.batch import COLUMNS, BatchOptions, batch
 from mhe.cli import main
 from pendulum_rig import DataError, read_rig, read_trial, simulate_rig
 from pendulum_rig.random_rig import random_rig
+from conftest import sigint_default
 
 LOG = '\n[[trial]]\nfile = "{file}"\nkind = "log"\n'
 DURATIONS = (8.0, 2.5, 8.0, 4.0)
@@ -226,11 +227,6 @@ def test_a_scheduler_and_workers_started_as_separate_processes_give_the_same_tab
             p.wait(timeout=30)
 
 
-def _sigint_default() -> None:
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
-    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
-
-
 def _records(out: Path, kind: str) -> int:
     return len(list((out / ".tasks").glob(f"{kind}-*.json")))
 
@@ -252,7 +248,7 @@ def test_ctrl_c_stops_cleanly_a_killed_run_resumes_and_only_unfinished_tasks_run
     # (SIGINT to its default and unblocked in the child: a job started in the background inherits
     # it ignored, a thread of the test process may have it blocked)
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=_sigint_default)
+                            preexec_fn=sigint_default)
     _wait_for(proc, out, "identify", 1)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)

@@ -24,6 +24,7 @@ from pendulum_rig._c3d_layout import check_c3d
 from pendulum_rig._c3d_parameters import decode_floats, encode_floats
 from pendulum_rig.errors import DataError
 from pendulum_rig._isolated import ChildFailed, run_in_child
+from conftest import sigint_default
 from pendulum_rig.trial import read_c3d, read_trial
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -453,13 +454,8 @@ def test_a_ctrl_c_during_the_readers_fork_is_not_lost():
     import sys
 
     p = subprocess.run([sys.executable, "-c", _FORK_SIGINT], capture_output=True, text=True, timeout=60,
-                       cwd=ROOT, preexec_fn=_sigint_default)
+                       cwd=ROOT, preexec_fn=sigint_default)
     assert p.stdout.strip() == "interrupted", (p.stdout, p.stderr)
     assert "Exception ignored" not in p.stderr
 
 
-def _sigint_default() -> None:
-    import signal
-
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
-    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})

@@ -29,6 +29,7 @@ from pendulum_rig.random_rig import random_rig
 
 from mhe.synthetic import truth_calibration
 from test_online import _with_gaps
+from conftest import sigint_default
 
 
 def _name(tag):
@@ -206,13 +207,6 @@ def test_a_slow_solver_never_builds_a_queue(rig):
     assert "could not keep up with" in res.summary()
 
 
-def _sigint_default() -> None:
-    # a child of a background job inherits SIGINT ignored (or blocked): give it the default, so
-    # that Python installs its handler and the test tests the interrupt
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
-    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
-
-
 def test_ctrl_c_ends_the_stream_with_the_csv_complete_to_the_last_frame(rig, tmp_path):
     rr, cal, cal_json, trial, _ = rig
     name, stop = _name("ctrlc"), threading.Event()
@@ -224,7 +218,7 @@ def test_ctrl_c_ends_the_stream_with_the_csv_complete_to_the_last_frame(rig, tmp
         p = subprocess.Popen([sys.executable, "-m", "mhe.cli", "stream", "--calibration", str(cal_json),
                               "--lsl-in", name, "--out", str(csv), "--wait", "60", "--late", "off"],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-                             preexec_fn=_sigint_default)
+                             preexec_fn=sigint_default)
         # the CSV trails the stream by about a second: wait for its first rows, then interrupt
         for _ in range(600):
             if csv.exists() and csv.stat().st_size > 20000:
