@@ -44,7 +44,7 @@ from pendulum_rig import DataError
 from pendulum_rig.marker_states import initial_prior
 
 from ._monitor import InnovationMonitor, noise_ratio
-from ._stepper import Mode, WindowStepper
+from ._stepper import Mode
 from .result import NO_SOLVER, EstimateResult, residual_outliers
 
 __all__ = ["BRIDGE_FACTOR", "RESTART_AFTER_S", "FrameLoop", "Row", "innovation_z"]
@@ -196,7 +196,7 @@ class FrameLoop:
                 return []
             return self._start(mode)
         if self._stepper is None:
-            self._stepper = WindowStepper(self.estimator, *self.prior)
+            self._stepper = self.estimator.stepper(*self.prior)
             self._t_step = None
         self._step(row, y, mode)
         return [row]
@@ -207,7 +207,7 @@ class FrameLoop:
         ts = np.array([r.time_s for r in rows])
         Y = np.array([y for _, y in self._held])
         x0, P0 = initial_prior(ts, Y, self.geometry)
-        self._stepper = WindowStepper(self.estimator, x0, P0)
+        self._stepper = self.estimator.stepper(x0, P0)
         self._t_step = None
         held, self._held, self._n_held_tracked = self._held, [], 0
         for r, y in held:

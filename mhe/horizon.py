@@ -56,7 +56,8 @@ from pendulum_rig.statespace import StateSpaceModel
 from ._arrival import huber_inflation
 from ._loop import FrameLoop
 from ._monitor import InnovationMonitor
-from ._stepper import non_finite  # noqa: F401  (the MHE's status of a non-finite window)
+from ._frame import CompiledStepper, FrameKernels
+from ._stepper import WindowStepper, non_finite  # noqa: F401  (non_finite: the MHE's status of a non-finite window)
 from .result import EstimateResult
 from .window import WindowOptions, WindowProblem, check_log
 
@@ -75,6 +76,9 @@ DEFAULT_HORIZON = 20
 #: 4 s at 100 Hz, 20 times the default. A horizon longer than the log is cut to the log's length
 #: (:func:`mhe.estimate.estimate`).
 MAX_HORIZON = 400
+
+#: How a frame is computed (:attr:`MHEOptions.engine`).
+ENGINES = ("auto", "compiled", "python")
 
 
 
@@ -104,12 +108,21 @@ class MHEOptions:
     parameter_drift : tuple of float
         Random-walk std per sqrt(s) of each parameter re-estimated (``window.estimate``)
         in the arrival cost's update (default 0: constant parameters).
+    engine : {"auto", "compiled", "python"}, default "auto"
+        How a frame is computed: ``compiled``, the whole frame (slide, arrival cost,
+        prediction, Gauss-Newton iterations by the structured Kalman/RTS solve, covariance)
+        in one generated C function per frame (:mod:`mhe._frame`), for the ``gauss-newton``
+        and ``rti`` solvers without re-estimated parameters; ``python``, the same steps as
+        numpy and CasADi calls around the window's sparse-QR Gauss-Newton kernel
+        (:mod:`mhe._stepper`; every solver and option). ``auto``: compiled where it applies.
+        The two agree to rounding (tested).
     """
 
     horizon: int = DEFAULT_HORIZON
     window: WindowOptions = WindowOptions()
     warm_start: bool = True
     parameter_drift: tuple = ()
+    engine: str = "auto"
 
     def __post_init__(self) -> None:
         if not (isinstance(self.horizon, (int, np.integer)) and not isinstance(self.horizon, bool)
@@ -124,6 +137,22 @@ class MHEOptions:
             raise DataError(None, "parameter_drift", f"{n_est} non-negative values "
                             "(one per re-estimated parameter)", repr(self.parameter_drift))
         object.__setattr__(self, "parameter_drift", drift)
+        if self.engine not in ENGINES:
+            raise DataError(None, "engine", f"one of {ENGINES}", repr(self.engine))
+        if self.engine == "compiled" and not self.compiled_applies:
+            raise DataError(None, "engine", "'compiled' with the gauss-newton or rti solver and no re-estimated "
+                            "parameters (else 'auto' or 'python')",
+                            f"solver {self.window.solver!r}, estimate {list(self.window.estimate)}")
+
+    @property
+    def compiled_applies(self) -> bool:
+        """Whether the compiled frame step covers these options (the solver and no re-estimated parameters)."""
+        return self.window.solver in ("gauss-newton", "rti") and not self.window.estimate
+
+    @property
+    def uses_compiled(self) -> bool:
+        """Whether frames run as the compiled step (``engine`` and :attr:`compiled_applies`)."""
+        return self.engine != "python" and self.compiled_applies
 
 
 # --- MHE --------------------------------------------------------------------------------
@@ -172,6 +201,19 @@ class MovingHorizonEstimator:
         if x_scale is None:
             x_scale = model.info.get("x_scale", np.ones(model.nx))
         self.problem = WindowProblem(model, options.horizon, x_scale, options=options.window)
+        self._frames = None
+
+    def stepper(self, x0, P0):
+        """A fresh per-frame MHE of one log from the prior ``(x0, P0)``: compiled or Python (``engine``)."""
+        if self.options.uses_compiled:
+            return CompiledStepper(self, x0, P0)
+        return WindowStepper(self, x0, P0)
+
+    def _frame_kernels(self) -> FrameKernels:
+        """The compiled frame functions, built (and C-compiled, cached on disk) at first use."""
+        if self._frames is None:
+            self._frames = FrameKernels(self)
+        return self._frames
 
     def run(self, time_s, Y, *, x0, P0, progress: Callable[[str], None] | None = None,
             method: str = "mhe", monitor: InnovationMonitor | None = None) -> EstimateResult:

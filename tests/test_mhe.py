@@ -17,7 +17,6 @@ from mhe import (EstimationError, MHEOptions, MovingHorizonEstimator, StateSpace
                  estimate, estimator_model, linear_model, smooth, write_estimate)
 from mhe.estimate import CSV_COLUMNS
 from mhe.result import OUTLIER_FALSE_ALARM, nis_outliers, outlier_threshold
-from mhe.window import WindowProblem
 from mhe.cli import main
 from pendulum_rig import DataError, Status, SynthOptions, TrialSpec, paper_preset, read_rig, read_trial, simulate_rig
 
@@ -373,19 +372,18 @@ def test_frames_whose_window_did_not_converge_are_named(rig_case):
 
 
 def _failing_solver(monkeypatch, frames):
-    """Make the window solver report a non-converged status on the given calls (frames)."""
-    original = WindowProblem.solve_in_place
-    calls = {"n": 0}
+    """Make the window solves of the given frames report a non-converged status (either engine)."""
+    from mhe._frame import CompiledStepper
+    from mhe._stepper import WindowStepper
 
-    def solve(self, lam_g0=None):
-        out = original(self, lam_g0)
-        k = calls["n"]
-        calls["n"] += 1
-        if k in frames:
-            return out[0], frames[k], out[2]
-        return out
+    for cls in (WindowStepper, CompiledStepper):
+        def step(self, dt, y, *, mode="converged", _original=cls.step):
+            rec = _original(self, dt, y, mode=mode)
+            if rec.index in frames:
+                rec.status = frames[rec.index]
+            return rec
 
-    monkeypatch.setattr(WindowProblem, "solve_in_place", solve)
+        monkeypatch.setattr(cls, "step", step)
 
 
 def test_estimate_command_names_unconverged_frames_and_exits_0(rig_case, tmp_path, capsys, monkeypatch):
