@@ -40,7 +40,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from pendulum_rig.compiled import compiled
+from pendulum_rig.compiled import compiled_together
 from pendulum_rig.gaussian import GROSS_Z
 from pendulum_rig.kernels import Kernel, linearization_kernel
 
@@ -49,7 +49,14 @@ from ._stepper import LATE_PREDICTED, LATE_RTI, StepRecord, non_finite
 from .window import GN_CONVERGED, RTI_STEP, _RTI_NON_FINITE
 from ._riccati import chol, chol_solve, gauss_newton_step, linearizations
 
-__all__ = ["StateLayout", "FrameFunctions", "frame_functions"]
+__all__ = ["LOG_CHUNK", "CompiledStepper", "FrameFunctions", "FrameKernels", "StateLayout", "frame_functions"]
+
+#: Frames per call of the whole-log kernel: a 60 s log at 100 Hz is one call; the states after
+#: each frame of a call (about 400 doubles each at N = 20) are 26 MB, whatever the log's length.
+LOG_CHUNK = 8192
+#: Frames per block of the whole-log kernel (a call is whole blocks; the last one padded with
+#: predicted frames whose states are not used).
+BLOCK = 64
 
 
 class StateLayout:
@@ -112,11 +119,10 @@ class FrameFunctions:
     state: StateLayout
     consts: StateLayout
     N: int
-    chunk: ca.Function | None   # frame mapaccum-ed over `chunk_frames` frames
 
 
 def frame_functions(model, N: int, *, huber_delta: float | None, gn_max_iter: int, warm_start: bool,
-                    consider: np.ndarray, chunk_frames: int = 0) -> FrameFunctions:
+                    consider: np.ndarray) -> FrameFunctions:
     """Build the frame functions of the module docstring (uncompiled CasADi functions).
 
     Parameters
@@ -131,8 +137,6 @@ def frame_functions(model, N: int, *, huber_delta: float | None, gn_max_iter: in
     warm_start : bool, keyword-only
     consider : ndarray of int, keyword-only
         Entries of ``p`` whose covariance the std counts (empty: none).
-    chunk_frames : int, default 0, keyword-only
-        Also build the whole-log function over this many frames (0: not).
     """
     nx, nw, ny, npar, nc = model.nx, model.nw, model.ny, model.np, int(np.size(consider))
     state = StateLayout([("X", nx, N), ("V", nw, N - 1), ("Yw", ny, N), ("Fw", ny, N), ("dtw", 1, N - 1),
@@ -144,16 +148,19 @@ def frame_functions(model, N: int, *, huber_delta: float | None, gn_max_iter: in
                           ("tol", 1, 1)])
     stepjac, outjac = linearizations(model)
     x_, w_, dt_, p_ = (ca.SX.sym("x", nx), ca.SX.sym("w", nw), ca.SX.sym("dt"), ca.SX.sym("p", npar))
-    # reverse mode (one sweep per state / output, not one per parameter), the considered columns
-    jp = ca.Function("mhe_pjac", [x_, w_, dt_, p_],
-                     [ca.jtimes(model.step(x_, w_, dt_, p_), p_, ca.SX.eye(nx), True).T[:, list(consider)]
-                      if nc else ca.SX(nx, 0),
-                      ca.jtimes(model.output(x_, p_), p_, ca.SX.eye(ny), True).T[:, list(consider)]
-                      if nc else ca.SX(ny, 0)])
-    gn = gauss_newton_step(model, N, huber_delta=huber_delta)
-    pre = _pre(model, N, state, consts, stepjac, outjac, jp, huber_delta, warm_start, nc)
+    # reverse mode (one sweep per state / output, not one per parameter), the considered columns;
+    # the step's in the prediction, the output's in the update
+    cols = list(consider)
+    jp_step = ca.Function("mhe_pjac_step", [x_, w_, dt_, p_],
+                          [ca.jtimes(model.step(x_, w_, dt_, p_), p_, ca.SX.eye(nx), True).T[:, cols]
+                           if nc else ca.SX(nx, 0)], {"cse": True})
+    jp_out = ca.Function("mhe_pjac_output", [x_, p_],
+                         [ca.jtimes(model.output(x_, p_), p_, ca.SX.eye(ny), True).T[:, cols]
+                          if nc else ca.SX(ny, 0)], {"cse": True})
+    gn = gauss_newton_step(model, N, huber_delta=huber_delta, linearized=(stepjac, outjac))
+    pre = _pre(model, N, state, consts, stepjac, outjac, jp_step, huber_delta, warm_start, nc)
     iterate = _iterations(gn, state, consts, N, gn_max_iter)
-    post = _post(model, N, state, consts, outjac, jp, huber_delta, nc)
+    post = _post(model, N, state, consts, outjac, jp_out, huber_delta, nc)
     s = ca.MX.sym("s", state.size)
     y = ca.MX.sym("y", ny)
     f = ca.MX.sym("f", ny)
@@ -168,11 +175,10 @@ def frame_functions(model, N: int, *, huber_delta: float | None, gn_max_iter: in
     s_next = state.join(sd)
     full = ca.Function("mhe_frame_full", [s, y, f, dt, n_max, c], [s_next, s_mid])
     frame = ca.Function("mhe_frame", [s, y, f, dt, n_max, c], [s_next])
-    chunk = frame.mapaccum("mhe_frames", chunk_frames, 1, {}) if chunk_frames else None
-    return FrameFunctions(full=full, frame=frame, post=post, state=state, consts=consts, N=N, chunk=chunk)
+    return FrameFunctions(full=full, frame=frame, post=post, state=state, consts=consts, N=N)
 
 
-def _pre(model, N, state, consts, stepjac, outjac, jp, huber_delta, warm_start, nc) -> ca.Function:
+def _pre(model, N, state, consts, stepjac, outjac, jp_step, huber_delta, warm_start, nc) -> ca.Function:
     """Steps 1-3: slide (arrival cost), predict, innovation; the window's data in place."""
     nx, nw, ny = model.nx, model.nw, model.ny
     s = ca.MX.sym("s", state.size)
@@ -214,7 +220,7 @@ def _pre(model, N, state, consts, stepjac, outjac, jp, huber_delta, warm_start, 
     out["Pend"] = ca.if_else(first, S["Pend"], P_pred)    # the first frame's P_pred is P0
     x_new = ca.if_else(first, xl, xn)
     if nc:
-        Fp, _ = jp(xl, zero_w, dt, p)
+        Fp = jp_step(xl, zero_w, dt, p)
         Cc = K["C"]
         APxp = A @ S["Pxp"]
         FpC = Fp @ Cc
@@ -326,7 +332,7 @@ def _iterations(gn, state, consts, N, gn_max_iter) -> ca.Function:
                        [Z, V, res[nz + nv], res[nz + nv + 1], res[nz + nv + 2]])
 
 
-def _post(model, N, state, consts, outjac, jp, huber_delta, nc) -> ca.Function:
+def _post(model, N, state, consts, outjac, jp_out, huber_delta, nc) -> ca.Function:
     """Step 5: the window's solution into the state; the covariance update of the filtering estimate."""
     nx, nw, ny = model.nx, model.nw, model.ny
     s = ca.MX.sym("s", state.size)
@@ -350,7 +356,7 @@ def _post(model, N, state, consts, outjac, jp, huber_delta, nc) -> ca.Function:
     _, Pn = _joseph_function(nx, ny)(xe, Pp, f * (y - yh), ca.diag(f) @ H, Rk)
     out["Pend"] = ca.if_else(any_f, Pn, Pp)
     if nc:
-        _, Hp = jp(xe, ca.DM.zeros(nw), S["dt_last"], p)
+        Hp = jp_out(xe, p)
         Pxx, Pxp = _consider_function(nx, ny, nc)(Pp, S["Pxx"], S["Pxp"], K["C"], ca.diag(f) @ H, ca.diag(f) @ Hp, Rk)
         out["Pxx"] = ca.if_else(any_f, Pxx, S["Pxx"])
         out["Pxp"] = ca.if_else(any_f, Pxp, S["Pxp"])
@@ -424,46 +430,123 @@ class CompiledStepper:
         """The current window's nodes (N, nx), None before the first frame."""
         return None if self.k == 0 else self.lay.view(self.s, "X").copy()
 
-    def step(self, dt: float, y, *, mode: str = "converged"):
+    def _n_max(self, mode: str) -> float:
+        return 0.0 if mode == "predict" else (1.0 if mode == "rti" else self._n_converged)
+
+    def _status(self, mode: str, s_out: np.ndarray):
+        """The frame's status and iterations from its state; None: the window goes to IPOPT."""
+        nm = self._names
+        it = int(s_out[nm["iters"]][0])
+        finite = bool(np.isfinite(s_out[nm["step"]][0]))
+        if mode == "predict":
+            return LATE_PREDICTED, it
+        if self._solver == "rti" or mode == "rti":
+            return ((RTI_STEP if self._solver == "rti" else LATE_RTI) if finite else _RTI_NON_FINITE), it
+        if s_out[nm["conv"]][0] > 0.5:
+            return GN_CONVERGED, it
+        return None
+
+    def _record(self, s, y, fin, st, it, step_s) -> StepRecord:
+        """The frame's :class:`StepRecord` from its state ``s`` (the step's count is ``self.k``)."""
+        nm = self._names
+        gated = bool(s[nm["gated"]][0] > 0.5)
+        m_k = int(np.count_nonzero(fin))
+        y = np.array(y, dtype=float)
+        if gated:
+            y[:] = np.nan
+        X = self.lay.view(s, "X")
+        rec = StepRecord(x=X[-1].copy(), std=s[nm["std"]].copy(), p=None, y=y,
+                         nis=float(s[nm["nis"]][0]) if m_k else float("nan"), m=m_k, gated=gated, status=st,
+                         iterations=it, step_s=step_s, left=s[nm["left"]].copy() if s[nm["full"]][0] > 0.5 else None,
+                         index=self.k)
+        self.k += 1
+        return rec
+
+    def step(self, dt: float, y, *, mode: str = "converged") -> StepRecord:
         """As :meth:`mhe._stepper.WindowStepper.step`."""
         tic = time.perf_counter()
         full = self._full
         s_in, y_in, f_in, dt_in, n_in, c_in = full.raw_in
         np.copyto(s_in, self.s)
         np.copyto(c_in, self.c)
-        y = np.array(y, dtype=float)
+        y = np.asarray(y, dtype=float)
         fin = np.isfinite(y)
         np.copyto(y_in, y)
         y_in[~fin] = 0.0
         f_in[:] = fin
         dt_in[0] = dt if self.k else 0.0
-        n_in[0] = 0.0 if mode == "predict" else (1.0 if mode == "rti" else self._n_converged)
+        n_in[0] = self._n_max(mode)
         full()
         s_out = full.raw_out[0]
-        nm = self._names
-        it = int(s_out[nm["iters"]][0])
-        finite = bool(np.isfinite(s_out[nm["step"]][0]))
-        if mode == "predict":
-            st = LATE_PREDICTED
-        elif self._solver == "rti" or mode == "rti":
-            st = (RTI_STEP if self._solver == "rti" else LATE_RTI) if finite else _RTI_NON_FINITE
-        elif s_out[nm["conv"]][0] > 0.5:
-            st = GN_CONVERGED
-        else:
-            st, it = self._fallback(full.raw_out[1], s_out)
+        got = self._status(mode, s_out)
+        st, it = got if got is not None else self._fallback(full.raw_out[1], s_out)
         np.copyto(self.s, s_out)
-        s = self.s
-        gated = bool(s[nm["gated"]][0] > 0.5)
-        m_k = int(np.count_nonzero(fin))
-        left = s[nm["left"]].copy() if s[nm["full"]][0] > 0.5 else None
-        nis = float(s[nm["nis"]][0]) if m_k else float("nan")
-        if gated:
-            y[:] = np.nan
-        k = self.k
-        self.k = k + 1
-        X = self.lay.view(s, "X")
-        return StepRecord(x=X[-1].copy(), std=s[nm["std"]].copy(), p=None, y=y, nis=nis, m=m_k, gated=gated,
-                          status=st, iterations=it, step_s=time.perf_counter() - tic, left=left, index=k)
+        return self._record(self.s, y, fin, st, it, time.perf_counter() - tic)
+
+    def steps(self, dts, Y, modes) -> list[StepRecord]:
+        """:meth:`step` over many frames, in calls of the whole-log kernel (:meth:`FrameKernels.chunk`).
+
+        The numbers are :meth:`step`'s; a frame whose window goes to IPOPT is redone by
+        :meth:`step` from the state before it, and the chunks after it start small again (the
+        frames computed after it are thrown away). Each frame's ``step_s`` is its chunk's wall
+        time per frame.
+
+        Parameters
+        ----------
+        dts : sequence of float (n,)
+        Y : ndarray (n, ny)
+        modes : sequence of str (n,)
+        """
+        n = len(dts)
+        Y = np.asarray(Y, dtype=float).reshape(n, self.ny)
+        fin = np.isfinite(Y)
+        nmax = np.array([self._n_max(md) for md in modes])
+        dts = np.asarray(dts, dtype=float)
+        out: list[StepRecord] = []
+        i, size = 0, LOG_CHUNK
+        conv, ipopt_mode = self._names["conv"].start, self._solver == "gauss-newton"
+        while i < n:
+            cnt = min(n - i, size)
+            if cnt < 2:
+                out.append(self.step(dts[i], Y[i], mode=modes[i]))
+                i += 1
+                continue
+            tic = time.perf_counter()
+            nb = -(-cnt // BLOCK)
+            K = self.kernels.chunk(nb)
+            s_in, Yi, Fi, DTi, NMi, ci = K.raw_in
+            np.copyto(s_in, self.s)
+            np.copyto(ci, self.c)
+            # padding: predicted frames with nothing measured, at the last interval
+            Yi[:] = 0.0
+            Fi[:] = 0.0
+            Yi[:cnt] = np.where(fin[i:i + cnt], Y[i:i + cnt], 0.0)
+            Fi[:cnt] = fin[i:i + cnt]
+            dt_in, nm_in = DTi.reshape(-1), NMi.reshape(-1)
+            dt_in[:cnt] = dts[i:i + cnt]
+            dt_in[cnt:] = max(float(dts[i + cnt - 1]), 1e-3)
+            if self.k == 0:
+                dt_in[0] = 0.0
+            nm_in[:] = 0.0
+            nm_in[:cnt] = nmax[i:i + cnt]
+            K()
+            S = K.raw_out[1]                                       # (frames, state): after each frame
+            per = (time.perf_counter() - tic) / cnt
+            bad = np.flatnonzero((nmax[i:i + cnt] == self._n_converged) & (S[:cnt, conv] < 0.5)) if ipopt_mode else []
+            take = int(bad[0]) if len(bad) else cnt
+            for r in range(take):
+                st, it = self._status(modes[i + r], S[r])
+                out.append(self._record(S[r], Y[i + r], fin[i + r], st, it, per))
+            if take:
+                np.copyto(self.s, S[take - 1])
+            i += take
+            if take < cnt:                                        # IPOPT for that window, then small chunks
+                out.append(self.step(dts[i], Y[i], mode=modes[i]))
+                i += 1
+                size = 4 * BLOCK
+            else:
+                size = min(2 * size, LOG_CHUNK)
+        return out
 
     def _fallback(self, s_mid: np.ndarray, s_out: np.ndarray):
         """IPOPT on the window that Gauss-Newton did not solve, from the same start (as the Python path)."""
@@ -511,26 +594,61 @@ class CompiledStepper:
 class FrameKernels:
     """The compiled frame functions of one estimator (built once: :meth:`MovingHorizonEstimator._frame_kernels`).
 
+    ``full``, ``frame`` and ``post`` are generated into one C file (their common code once),
+    compiled and cached on disk like the model's kernels; without a C compiler they run in
+    CasADi's virtual machine. :meth:`chunk` is ``frame`` ``mapaccum``-ed over ``n`` frames
+    (a loop in CasADi around the compiled frame: nothing more to compile).
+
     Parameters
     ----------
     estimator : MovingHorizonEstimator
-    chunk_frames : int, default 0, keyword-only
-        Frames per call of the whole-log function (0: none built).
     """
 
-    def __init__(self, estimator, *, chunk_frames: int = 0):
+    def __init__(self, estimator):
         m, o = estimator.model, estimator.options
         w = o.window
         self.consider = np.setdiff1d(m.consider_index(), estimator.problem.est_index)
         fn = frame_functions(m, estimator.problem.N, huber_delta=w.huber_delta if w.loss == "huber" else None,
                              gn_max_iter=w.gn_max_iter if w.solver == "gauss-newton" else 1,
-                             warm_start=o.warm_start, consider=self.consider, chunk_frames=chunk_frames)
+                             warm_start=o.warm_start, consider=self.consider)
         self.N, self.state, self.consts = fn.N, fn.state, fn.consts
-        build = (lambda f: compiled(f, jacobian=False)) if w.compile else (lambda f: f)
-        self.full_kernel = Kernel(build(fn.full))
-        self.post_kernel = Kernel(build(fn.post))
-        self.chunk_kernel = Kernel(build(fn.chunk)) if fn.chunk is not None else None
-        self.chunk_frames = chunk_frames
+        funs = [fn.full, fn.frame, fn.post]
+        if w.compile:
+            funs = compiled_together(funs)
+        self.full_kernel, self.post_kernel = Kernel(funs[0]), Kernel(funs[2])
+        self._frame = funs[1]
+        self._block: ca.Function | None = None
+        self._chunks: dict[int, Kernel] = {}
+
+    def chunk(self, n_blocks: int) -> Kernel:
+        """The whole-log kernel over ``n_blocks`` blocks of :data:`BLOCK` frames.
+
+        ``(s, Y, F, DT, NMAX, c) -> (S_last, S)``: ``Y, F`` (ny, n) the frames' data and masks,
+        ``DT, NMAX`` (1, n) their intervals and iteration caps (``n = n_blocks * BLOCK``), ``S``
+        (state, n) the state after each frame. Two nested ``mapaccum`` (frames in a block, blocks
+        in the call): building it costs ``BLOCK + n_blocks`` nodes, not one per frame.
+        """
+        if n_blocks not in self._chunks:
+            if len(self._chunks) > 4:
+                self._chunks.clear()                   # a few sizes: a long log's chunk and its rest
+            if self._block is None:
+                self._block = self._mapped(self._frame, BLOCK, "mhe_block")
+            self._chunks[n_blocks] = Kernel(self._mapped(self._block, n_blocks, f"mhe_blocks_{n_blocks}"))
+        return self._chunks[n_blocks]
+
+    @staticmethod
+    def _mapped(f: ca.Function, n: int, name: str) -> ca.Function:
+        """``f`` (one frame, or one block) ``mapaccum``-ed ``n`` times: ``(s, Y, F, DT, NM, c) -> (S_last, S)``."""
+        acc = f.mapaccum(name + "_acc", n, 1, {})
+        s, c = ca.MX.sym("s", f.size1_in(0)), ca.MX.sym("c", f.size1_in(5))
+        Y = ca.MX.sym("Y", f.size1_in(1), n * f.size2_in(1))
+        F = ca.MX.sym("F", f.size1_in(2), n * f.size2_in(2))
+        DT, NM = ca.MX.sym("DT", 1, n * f.size2_in(3)), ca.MX.sym("NM", 1, n * f.size2_in(4))
+        # the constants are the same for every frame (mapaccum maps every input but the first)
+        res = acc.call([s, Y, F, DT, NM, ca.repmat(c, 1, n)])
+        S = res[0] if f.n_out() == 1 else res[1]
+        last = res[0][:, -1]
+        return ca.Function(name, [s, Y, F, DT, NM, c], [last, S])
 
     def consts_for(self, estimator) -> np.ndarray:
         """The calibration-dependent inputs ``c`` of the frame functions."""

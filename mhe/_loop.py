@@ -43,6 +43,7 @@ import numpy as np
 from pendulum_rig import DataError
 from pendulum_rig.marker_states import initial_prior
 
+from ._frame import LOG_CHUNK
 from ._monitor import InnovationMonitor, noise_ratio
 from ._stepper import Mode
 from .result import NO_SOLVER, EstimateResult, residual_outliers
@@ -55,6 +56,11 @@ BRIDGE_FACTOR = 1.5
 #: prediction, 1,000 bridging frames at 100 Hz: longer than any transient of the rig, and about a
 #: second of work to bridge).
 RESTART_AFTER_S = 10.0
+
+
+def _median_ms(step_s: np.ndarray) -> str:
+    done = step_s[np.isfinite(step_s)]
+    return f"median {1e3 * np.median(done):.2f} ms/frame" if done.size else "started"
 
 
 def innovation_z(nis, m) -> np.ndarray:
@@ -135,7 +141,8 @@ class FrameLoop:
         self.bridged = 0                              # frames inserted to bridge pauses
         self.restarts = 0
         self.gross = 0
-        self._stepper: WindowStepper | None = None
+        self._stepper = None                          # a WindowStepper or CompiledStepper
+        self._queue: list | None = None               # a log's steps waiting for one compiled call (run)
         self._held: list = []                         # start-up: (row, y) until the prior's frames are in
         self._n_held_tracked = 0
         self._pending: collections.deque[Row] = collections.deque()
@@ -225,12 +232,30 @@ class FrameLoop:
                 h = dt / n
                 blank = np.full(y.size, np.nan)
                 for _ in range(n - 1):
-                    self._take(st.step(h, blank, mode=mode), None)
+                    self._run(st, h, blank, mode, None)
                 self.bridged += n - 1
                 dt = h
-        rec = st.step(dt, y, mode=mode)
+        self._run(st, dt, y, mode, row)
         self._t_step = row.time_s
-        self._take(rec, row)
+
+    def _run(self, st, dt: float, y: np.ndarray, mode: Mode, row: Row | None) -> None:
+        """One step now, or queued for the whole-log kernel (:meth:`run` with the compiled engine)."""
+        if self._queue is None:
+            self._take(st.step(dt, y, mode=mode), row)
+            return
+        self._queue.append((dt, y, mode, row))
+        if len(self._queue) >= LOG_CHUNK:
+            self._drain()
+
+    def _drain(self) -> None:
+        """The queued steps in calls of the whole-log kernel, their records taken in order."""
+        q = self._queue
+        if not q:
+            return
+        self._queue = []
+        recs = self._stepper.steps([d for d, _, _, _ in q], np.array([y for _, y, _, _ in q]), [m for _, _, m, _ in q])
+        for rec, (_, _, _, row) in zip(recs, q):
+            self._take(rec, row)
 
     def _take(self, rec, row: Row | None) -> None:
         """A step's record into its row (None: a bridging frame) and the left frame's residual."""
@@ -258,6 +283,7 @@ class FrameLoop:
 
     def _close_stepper(self) -> None:
         """The last window's residuals into its rows; the next frames start afresh."""
+        self._drain()
         st = self._stepper
         if st is not None and st.X is not None:
             first, Y_hat = st.window_outputs()
@@ -271,6 +297,7 @@ class FrameLoop:
     # --- rows out -------------------------------------------------------------------------
     def pop_settled(self) -> list[Row]:
         """The rows whose flags are final, in frame order (each is handed over once)."""
+        self._drain()
         oldest = self.monitor.oldest()
         out = []
         pend = self._pending
@@ -392,12 +419,17 @@ class FrameLoop:
         # the rows go into arrays as they become final: a long log holds no row objects
         out = self._arrays(T)
         k0 = self.k
+        # the compiled engine takes the log's steps in calls of the whole-log kernel
+        batch = self.estimator.options.uses_compiled
+        self._queue = [] if batch else None
+        every = LOG_CHUNK if batch else 64
         for k in range(T):
             self.push(time_s[k], Y[k])
-            if k % 64 == 63:
+            if k % every == every - 1 or (batch and k == T - 1):
                 self._fill(out, self.pop_settled(), k0)
             if progress is not None:
-                progress.update(k + 1, T, lambda k=k: f"median {1e3 * np.nanmedian(out['step_s'][:k + 1]):.2f} ms/frame")
+                progress.update(k + 1, T, lambda k=k: _median_ms(out["step_s"][:k + 1]))
         self._fill(out, self.finish(strict=True), k0)
+        self._queue = None
         out["t"] = np.asarray(time_s, dtype=float)
         return self._result(out, method, info)

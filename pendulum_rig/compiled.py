@@ -26,7 +26,7 @@ from pathlib import Path
 
 import casadi as ca
 
-__all__ = ["compiled", "cache_dir"]
+__all__ = ["compiled", "compiled_together", "cache_dir"]
 
 _FLAGS = ("-O2", "-fPIC", "-shared")
 
@@ -63,16 +63,37 @@ def compiled(fun: ca.Function, *, jacobian: bool = True) -> ca.Function:
         An external function with the same signature, or ``fun`` itself when
         no C compiler works here.
     """
+    return compiled_together([fun], jacobian=jacobian)[0]
+
+
+def compiled_together(funs, *, jacobian: bool = False) -> list[ca.Function]:
+    """C-compiled copies of several functions from one generated file (their common code once).
+
+    Parameters
+    ----------
+    funs : sequence of casadi.Function
+        The first one names the library.
+    jacobian : bool, default False, keyword-only
+        As for :func:`compiled` (for every function).
+
+    Returns
+    -------
+    list of casadi.Function
+        External functions in the order given, or the functions themselves when no C compiler
+        works here.
+    """
+    funs = list(funs)
     cc = _compiler()
     if cc is None:
-        warnings.warn("no C compiler found: CasADi functions run uncompiled (slower)", RuntimeWarning, stacklevel=2)
-        return fun
-    name = fun.name()
+        warnings.warn("no C compiler found: CasADi functions run uncompiled (slower)", RuntimeWarning, stacklevel=3)
+        return funs
+    name = funs[0].name()
     with tempfile.TemporaryDirectory() as tmp:
         gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
-        gen.add(fun)
-        if jacobian:
-            gen.add(fun.jacobian())
+        for fun in funs:
+            gen.add(fun)
+            if jacobian:
+                gen.add(fun.jacobian())
         gen.generate(tmp + os.sep)
         source = (Path(tmp) / f"{name}.c").read_bytes()
         key = hashlib.sha256(source + " ".join((cc,) + _FLAGS).encode() + ca.__version__.encode()).hexdigest()[:20]
@@ -85,11 +106,11 @@ def compiled(fun: ca.Function, *, jacobian: bool = True) -> ca.Function:
                 proc = subprocess.run(cmd, capture_output=True, text=True)
                 if proc.returncode != 0:
                     warnings.warn(f"compiling {name} failed ({proc.stderr.strip()[:200]}): running it uncompiled",
-                                  RuntimeWarning, stacklevel=2)
-                    return fun
+                                  RuntimeWarning, stacklevel=3)
+                    return funs
                 os.replace(partial, target)  # atomic: a half-written library never has the final name
             finally:
                 # a failed or interrupted (Ctrl-C) compile leaves no partial library in the cache
                 partial.unlink(missing_ok=True)
     opts = {"jac_penalty": 0} if jacobian else {}
-    return ca.external(name, str(target), opts)
+    return [ca.external(fun.name(), str(target), opts) for fun in funs]

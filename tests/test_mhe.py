@@ -83,11 +83,14 @@ def linear_case():
     return model, t, Y, x0, P0, kf, A
 
 
-@pytest.mark.parametrize("solver", ["gauss-newton", "ipopt", "rti"])
-def test_mhe_equals_the_kalman_filter_on_a_linear_model(linear_case, solver):
+@pytest.mark.parametrize("solver, engine, compiled", [
+    ("gauss-newton", "python", False), ("ipopt", "python", False), ("rti", "python", False),
+    ("gauss-newton", "compiled", True), ("gauss-newton", "compiled", False), ("rti", "compiled", True)])
+def test_mhe_equals_the_kalman_filter_on_a_linear_model(linear_case, solver, engine, compiled):
+    # engine "compiled": the whole frame in one generated function (C, or CasADi's VM without it)
     model, t, Y, x0, P0, (xf, Pf, _, _), _ = linear_case
-    window = WindowOptions(solver=solver, loss="quadratic", compile=False)
-    res = MovingHorizonEstimator(model, options=MHEOptions(horizon=10, window=window),
+    window = WindowOptions(solver=solver, loss="quadratic", compile=compiled)
+    res = MovingHorizonEstimator(model, options=MHEOptions(horizon=10, window=window, engine=engine),
                                  x_scale=[0.1, 1.0]).run(t, Y, x0=x0, P0=P0)
     # The Gaussian (quadratic) loss, not the robust default. A linear-Gaussian window with the exact (KF) arrival cost is the full-information
     # estimate, equal to the KF's filtered mean. The window is a quadratic problem with linear
