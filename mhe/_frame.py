@@ -51,9 +51,11 @@ from ._riccati import chol, chol_solve, gauss_newton_step, linearizations
 
 __all__ = ["LOG_CHUNK", "CompiledStepper", "FrameFunctions", "FrameKernels", "StateLayout", "frame_functions"]
 
-#: Frames per call of the whole-log kernel: a 60 s log at 100 Hz is one call; the states after
-#: each frame of a call (about 400 doubles each at N = 20) are 26 MB, whatever the log's length.
-LOG_CHUNK = 8192
+#: Frames per call of the whole-log kernel (16 blocks; a 60 s log at 100 Hz is 6 calls). CasADi's
+#: mapaccum holds work memory in proportion to its length (measured: about 6 MB a block of 64
+#: frames at N = 20: 100 MB for this chunk, 1.2 GB for 8,192 frames), so a log of any length runs
+#: in calls of this size: memory flat in the log's length.
+LOG_CHUNK = 1024
 #: Frames per block of the whole-log kernel (a call is whole blocks; the last one padded with
 #: predicted frames whose states are not used).
 BLOCK = 64
@@ -271,7 +273,7 @@ def _nis_function(nx, ny) -> ca.Function:
     return ca.Function("mhe_nis", [P, e, H, R], [ca.dot(e, sol)])
 
 
-def _window_data(state, consts, N, S, K):
+def _window_data(S, K):
     """The window NLP's data from the state after steps 1-3 (as :meth:`WindowStepper.step` fills it)."""
     dtw = S["dtw"]
     q2 = K["q2"]
@@ -287,7 +289,7 @@ def _iterations(gn, state, consts, N, gn_max_iter) -> ca.Function:
     n_max = ca.MX.sym("n_max")
     c = ca.MX.sym("c", consts.size)
     S, K = state.split(s), consts.split(c)
-    d = _window_data(state, consts, N, S, K)
+    d = _window_data(S, K)
     nz, nv = S["X"].numel(), S["V"].numel()
     nx, nw = S["X"].shape[0], S["V"].shape[0]
     args = [d[n] for n in ("Y", "M", "DT", "xnom", "xsc", "xbar", "Pbar", "p", "wsd", "sigma")]
@@ -340,7 +342,7 @@ def _post(model, N, state, consts, outjac, jp_out, huber_delta, nc) -> ca.Functi
     V = ca.MX.sym("V", nw, N - 1)
     c = ca.MX.sym("c", consts.size)
     S, K = state.split(s), consts.split(c)
-    d = _window_data(state, consts, N, S, K)
+    d = _window_data(S, K)
     p, sigma = K["p"], K["sigma"]
     R = ca.diag(sigma**2)
     X = S["X"] + ca.repmat(d["xsc"], 1, N) * Z
@@ -511,9 +513,9 @@ class CompiledStepper:
                 out.append(self.step(dts[i], Y[i], mode=modes[i]))
                 i += 1
                 continue
-            tic = time.perf_counter()
             nb = -(-cnt // BLOCK)
             K = self.kernels.chunk(nb)
+            tic = time.perf_counter()
             s_in, Yi, Fi, DTi, NMi, ci = K.raw_in
             np.copyto(s_in, self.s)
             np.copyto(ci, self.c)
@@ -629,7 +631,7 @@ class FrameKernels:
         in the call): building it costs ``BLOCK + n_blocks`` nodes, not one per frame.
         """
         if n_blocks not in self._chunks:
-            if len(self._chunks) > 4:
+            if len(self._chunks) > 2:
                 self._chunks.clear()                   # a few sizes: a long log's chunk and its rest
             if self._block is None:
                 self._block = self._mapped(self._frame, BLOCK, "mhe_block")

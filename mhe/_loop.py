@@ -30,6 +30,10 @@ so the two give the same numbers by construction. It adds to the stepper:
     :meth:`FrameLoop.pop_settled` hands over the rows that are final, in
     order; the estimate of every frame is available at once from
     :meth:`FrameLoop.push`.
+*a log at once* (:meth:`FrameLoop.run` with the compiled engine)
+    The steps are queued and taken in calls of the whole-log kernel
+    (:meth:`mhe._frame.CompiledStepper.steps`), up to
+    :data:`~mhe._frame.LOG_CHUNK` frames a call; the rows are the same.
 """
 
 from __future__ import annotations

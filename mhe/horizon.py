@@ -34,7 +34,11 @@ shifted by one frame, and the new last node is the model's prediction.
 
 The frame loop is :mod:`mhe._stepper` (one frame's steps) inside
 :mod:`mhe._loop` (the frames of a log or a stream): a run over a log is the
-online estimator (:class:`mhe.online.OnlineEstimator`) fed its frames.
+online estimator (:class:`mhe.online.OnlineEstimator`) fed its frames. With
+the compiled engine (:attr:`MHEOptions.engine`, the default for the
+Gauss-Newton solvers) the frame is :mod:`mhe._frame`'s one generated
+function, the window's QP solved by :mod:`mhe._riccati`'s Kalman/RTS
+recursion; the numbers agree with the Python stepper to rounding.
 
 The full-log smoother (:func:`mhe.smoother.smooth`) is the same NLP over the
 whole trial; :class:`~mhe.result.EstimateResult` is what both return.

@@ -45,6 +45,12 @@ Solvers (all on the same NLP):
     Real-time iteration: one Gauss-Newton SQP step per sample from the shifted
     previous solution (the equality-constrained QP's KKT system solved by a
     sparse QR inside one compiled CasADi function).
+
+The MHE's compiled engine (:mod:`mhe._frame`) solves the same Gauss-Newton QP
+by its structure instead (:mod:`mhe._riccati`: a Kalman filter and RTS
+smoother over the window, linear in ``N``), inside one generated function per
+frame; this module's QR kernel and IPOPT remain the Python engine's, and IPOPT
+the fallback of both.
 """
 
 from __future__ import annotations

@@ -6,7 +6,15 @@ with a few dropout gaps) is estimated from its slider marker alone by
 
 * our MHE (:class:`mhe.MovingHorizonEstimator`) at ``N = 20`` with each window
   solver: ``gauss-newton`` (the default), ``rti``, ``ipopt``, ``sqpmethod``
-  (a solver that fails is reported with its status, not raised);
+  (a solver that fails is reported with its status, not raised); ``mhe`` is the
+  default compiled engine (the whole frame in one generated C function,
+  :mod:`mhe._frame`; ``gauss-newton`` and ``rti``), ``mhe-py`` the Python engine
+  (numpy and CasADi calls per frame around the window's sparse-QR kernel: the
+  default before it, and the only one for ``ipopt``/``sqpmethod``, listed as ``mhe``);
+  offline, the compiled engine runs the log in calls of its whole-log kernel (a
+  frame's time is its call's time per frame: no per-frame spread), so
+  ``mhe-frame`` is the same engine called once per frame through
+  :class:`mhe.OnlineEstimator` (its p95 is the per-frame one);
 * the Kalman filters on the same model and noise levels (``ekf``, ``ukf``);
 * the frame-by-frame geometric baselines (``geometric``, ``naive``,
   ``lowpass``) and the full-log ``smoother`` (batch, non-causal);
@@ -45,8 +53,20 @@ measured here: median < 1 ms per frame; real-time factor > 10; at least 8 x
 faster than do-mpc per frame, with a theta RMSE against the truth equal (within
 1 %) or better than do-mpc's on the same frames.
 
+Targets of the compiled frame, against the EKF in the same run (MET / NOT MET):
+the default MHE's median per frame <= 4x the EKF's median, its p95 <= 6x the
+EKF's median, the rti's median <= 2x; the theta RMSE equal to the Python
+engine's (today's default) within 1e-6 deg.
+
 Horizon sweep (``--sweep``, on by default): the default MHE at N = 10, 20, 40,
 median and p95 ms per frame and the RMSE.
+
+Scaling (``--scaling``, scripts/_bench_scale.py): the compiled and the Python
+engine at N = 10, 20, 40, 80 on this log (time per frame and per window node),
+and the sample rig simulated at 100, 250 and 1,000 Hz (``--rates``,
+``--rate-seconds``) with the EKF on each. Long logs (``--hour``): a 6-minute
+and a 1-hour 100 Hz log from the estimator's own model, each estimated in a
+child process that reports its wall time and peak memory.
 
 The calibration is identified in-process from the rig's calibration trials
 (``identification.identify``, which includes the process-noise level; wall time printed), or
@@ -63,6 +83,8 @@ Run from the repository root, in the dev environment::
     python scripts/bench_mhe.py --loss quadratic ...          # the MHE with the quadratic loss
     python scripts/bench_mhe.py --save-calibration /tmp/cal.json
     python scripts/bench_mhe.py --calibration /tmp/cal.json   # skip the identification
+    python scripts/bench_mhe.py --solvers gauss-newton rti --skip-dompc --skip-smoother --no-sweep \
+        --scaling --hour --calibration /tmp/cal.json          # the compiled frame's tables (issue 12)
 
 Output is plain text on stdout; nothing is plotted or written (except
 ``--save-calibration``).
@@ -75,6 +97,7 @@ import shlex
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 import traceback
 from pathlib import Path
@@ -102,6 +125,9 @@ BATCH = ("geometric", "naive", "lowpass", "smoother")
 TARGET_MS = 1.0
 TARGET_RTF = 10.0
 TARGET_SPEEDUP = 8.0
+TARGET_EKF_MEDIAN = 4.0   # the compiled default MHE: median per frame <= 4x the EKF's (same run)
+TARGET_EKF_P95 = 6.0      # ... and its p95 <= 6x the EKF's median
+TARGET_RTI = 2.0          # the compiled rti: median <= 2x the EKF's
 RMSE_TOL = 1.01   # "equal or better": within 1 % of do-mpc's RMSE, or below
 STEADY_S = 1.0    # the "tracked" RMSE leaves out the first second (start-up) and the gaps
 
@@ -161,6 +187,15 @@ def _status_text(status: dict) -> str:
     if failed == 0:
         return "ok"
     return f"{failed}/{total} failed"
+
+
+def _frame_by_frame(trial, cal, est, Y):
+    """The log pushed into an :class:`mhe.OnlineEstimator` one frame at a time (one compiled call per frame)."""
+    online = mhe.OnlineEstimator(cal, rate_hz=trial.rate_hz, estimator=est)
+    for k in range(trial.n_frames):
+        online.push(trial.time_s[k], Y[k])
+    online.flush()
+    return online.finish()
 
 
 class Scorer:
@@ -393,6 +428,13 @@ def main(argv=None) -> int:
                     help="horizon sweep of the default MHE (default on)")
     ap.add_argument("--no-sweep", dest="sweep", action="store_false")
     ap.add_argument("--sweep-horizons", type=int, nargs="+", default=[10, 20, 40])
+    ap.add_argument("--scaling", action="store_true",
+                    help="the compiled MHE at several horizons and camera rates (simulated), with the EKF")
+    ap.add_argument("--scaling-horizons", type=int, nargs="+", default=[10, 20, 40, 80])
+    ap.add_argument("--rates", type=float, nargs="+", default=[100.0, 250.0, 1000.0])
+    ap.add_argument("--rate-seconds", type=float, default=10.0, help="length of each simulated rate log, s")
+    ap.add_argument("--hour", action="store_true",
+                    help="a 6-minute and a 1-hour 100 Hz log in child processes: wall time and peak memory")
     args = ap.parse_args(argv)
     if args.repeat < 1 or args.repeat_slow < 1:
         ap.error("--repeat and --repeat-slow must be positive")
@@ -464,13 +506,23 @@ def main(argv=None) -> int:
     print(f"\nMHE, {args.loss} loss (built once per solver, then {args.repeat} runs; ipopt/sqpmethod "
           f"{args.repeat_slow})")
     for solver in args.solvers:
-        opts = MHEOptions(horizon=H, window=WindowOptions(solver=solver, loss=args.loss))
-        n = args.repeat_slow if solver in SLOW_SOLVERS else args.repeat
-        rows.append(run_online(
-            "mhe", solver, H,
-            make=lambda opts=opts: MovingHorizonEstimator(mhe.estimator_model(cal), options=opts),
-            run=lambda est: mhe.estimate(trial, cal, rig=rig, method=est),
-            repeat=n, scorer=scorer, T=T))
+        for engine in ("compiled", "python"):
+            opts = MHEOptions(horizon=H, window=WindowOptions(solver=solver, loss=args.loss), engine=engine)
+            if engine == "compiled" and not opts.compiled_applies:
+                continue
+            n = args.repeat_slow if solver in SLOW_SOLVERS else args.repeat
+            label = "mhe" if engine == "compiled" or not opts.compiled_applies else "mhe-py"
+            rows.append(run_online(
+                label, solver, H,
+                make=lambda opts=opts: MovingHorizonEstimator(mhe.estimator_model(cal), options=opts),
+                run=lambda est: mhe.estimate(trial, cal, rig=rig, method=est),
+                repeat=n, scorer=scorer, T=T))
+            if label == "mhe" and opts.uses_compiled:
+                # the same compiled frame called once per frame (as online): its per-frame p95
+                rows.append(run_online(
+                    "mhe-frame", solver, H,
+                    make=lambda opts=opts: MovingHorizonEstimator(mhe.estimator_model(cal), options=opts),
+                    run=lambda est: _frame_by_frame(trial, cal, est, Y), repeat=n, scorer=scorer, T=T))
 
     # --- filters -----------------------------------------------------------------------
     print(f"\nKalman filters ({args.repeat} runs; the model's compiled kernels come from the disk cache)")
@@ -561,7 +613,50 @@ def main(argv=None) -> int:
             print(f"  combined (>= {TARGET_SPEEDUP:g}x faster AND RMSE equal or better): "
                   f"{verdict(speed >= TARGET_SPEEDUP and ok_rmse)}")
 
+    # --- the compiled frame against the EKF ----------------------------------------------
+    ekf = next((r for r in rows if r["method"] == "ekf"), None)
+    py = next((r for r in rows if r["method"] == "mhe-py" and r["solver"] == "gauss-newton"), None)
+    rti = next((r for r in rows if r["method"] == "mhe" and r["solver"] == "rti"), None)
+    print("\ntargets (the compiled frame, measured against the EKF in this run)")
+    if ekf is None or default is None or default["score"] is None:
+        print("  EKF or default MHE missing: not measured")
+    else:
+        e = ekf["med_ms"]
+        def verdict(ok):
+            return "MET" if ok else "NOT MET"
+        print(f"  default MHE median <= {TARGET_EKF_MEDIAN:g}x EKF: {default['med_ms']:.3f} / {e:.3f} ms = "
+              f"{default['med_ms'] / e:.2f}x -> {verdict(default['med_ms'] <= TARGET_EKF_MEDIAN * e)}")
+        fr = next((r for r in rows if r["method"] == "mhe-frame" and r["solver"] == "gauss-newton"), None)
+        if fr is not None and fr["score"] is not None:
+            print(f"  ... frame by frame (one call per frame, online): median {fr['med_ms']:.3f} ms = "
+                  f"{fr['med_ms'] / e:.2f}x EKF -> {verdict(fr['med_ms'] <= TARGET_EKF_MEDIAN * e)}")
+        p95 = fr if fr is not None and fr["score"] is not None else default
+        print(f"  default MHE p95 <= {TARGET_EKF_P95:g}x EKF median ({p95['method']}): {p95['p95_ms']:.3f} / {e:.3f} ms = "
+              f"{p95['p95_ms'] / e:.2f}x -> {verdict(p95['p95_ms'] <= TARGET_EKF_P95 * e)}")
+        if rti is not None and rti["score"] is not None:
+            print(f"  rti median <= {TARGET_RTI:g}x EKF: {rti['med_ms']:.3f} / {e:.3f} ms = {rti['med_ms'] / e:.2f}x "
+                  f"-> {verdict(rti['med_ms'] <= TARGET_RTI * e)}")
+        if py is not None and py["score"] is not None:
+            d = abs(default["score"]["rmse"] - py["score"]["rmse"])
+            dx = float(np.nanmax(np.abs(np.degrees(default["result"].x[:, 0] - py["result"].x[:, 0]))))
+            print(f"  theta RMSE equal to the Python engine's (today's default) within 1e-6 deg: "
+                  f"{default['score']['rmse']:.7f} vs {py['score']['rmse']:.7f} deg (max |difference| per frame "
+                  f"{dx:.2g} deg) -> {verdict(d <= 1e-6)}")
+            print(f"  speed-up over the Python engine: {py['med_ms'] / default['med_ms']:.2f}x (median per frame)")
+
     # --- horizon sweep -----------------------------------------------------------------
+    if args.scaling:
+        from _bench_scale import horizon_sweep, rate_sweep
+        print(f"\nscaling: horizons {args.scaling_horizons} on this log, then camera rates {args.rates}")
+        horizon_sweep(cal, trial, args.scaling_horizons, args.repeat)
+        rate_sweep(cal, args.rates, args.rate_seconds, args.repeat, horizon=H)
+    if args.hour:
+        from _bench_scale import hour_log
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / "calibration.json"
+            cal.write_json(path)
+            print("\nlong logs (a child process each)")
+            hour_log(path)
     if args.sweep:
         print(f"\nhorizon sweep, default MHE (gauss-newton), {args.repeat} run(s) each")
         sweep = []
