@@ -375,18 +375,18 @@ def test_frames_whose_window_did_not_converge_are_named(rig_case):
 
 
 def _failing_solver(monkeypatch, frames):
-    """Make the window solves of the given frames report a non-converged status (either engine)."""
-    from mhe._frame import CompiledStepper
-    from mhe._stepper import WindowStepper
+    """Make the window solves of the given frames report a non-converged status (either engine, frame
+    by frame or a whole log at once: every step's record passes through FrameLoop._take)."""
+    from mhe._loop import FrameLoop
 
-    for cls in (WindowStepper, CompiledStepper):
-        def step(self, dt, y, *, mode="converged", _original=cls.step):
-            rec = _original(self, dt, y, mode=mode)
-            if rec.index in frames:
-                rec.status = frames[rec.index]
-            return rec
+    original = FrameLoop._take
 
-        monkeypatch.setattr(cls, "step", step)
+    def take(self, rec, row):
+        if rec.index in frames:
+            rec.status = frames[rec.index]
+        return original(self, rec, row)
+
+    monkeypatch.setattr(FrameLoop, "_take", take)
 
 
 def test_estimate_command_names_unconverged_frames_and_exits_0(rig_case, tmp_path, capsys, monkeypatch):
