@@ -45,9 +45,9 @@ from pendulum_rig.gaussian import GROSS_Z
 from pendulum_rig.kernels import Kernel, linearization_kernel
 
 from ._arrival import sqrt_information
-from ._stepper import LATE_PREDICTED, LATE_RTI, StepRecord, non_finite
-from .window import GN_CONVERGED, RTI_STEP, _RTI_NON_FINITE
 from ._riccati import chol, chol_solve, gauss_newton_step, linearizations
+from ._stepper import LATE_PREDICTED, LATE_RTI, StepRecord, non_finite
+from .window import _RTI_NON_FINITE, GN_CONVERGED, RTI_STEP
 
 __all__ = ["LOG_CHUNK", "CompiledStepper", "FrameFunctions", "FrameKernels", "StateLayout", "frame_functions"]
 
@@ -279,8 +279,8 @@ def _window_data(S, K):
     q2 = K["q2"]
     wsd = ca.if_else(ca.repmat(dtw, q2.numel(), 1) > 0, ca.sqrt(q2 @ (1.0 / ca.fmax(dtw, 1e-300))), 1.0)
     xsc = ca.fmax(ca.sqrt(ca.diag(S["Pbar"])), K["floor"])
-    return dict(Y=S["Yw"], M=S["Fw"], DT=dtw, xnom=S["X"], xsc=xsc, xbar=S["zbar"], Pbar=S["Pbar"], p=K["p"],
-                wsd=wsd, sigma=K["sigma"])
+    return {"Y": S["Yw"], "M": S["Fw"], "DT": dtw, "xnom": S["X"], "xsc": xsc, "xbar": S["zbar"], "Pbar": S["Pbar"],
+            "p": K["p"], "wsd": wsd, "sigma": K["sigma"]}
 
 
 def _iterations(gn, state, consts, N, gn_max_iter) -> ca.Function:

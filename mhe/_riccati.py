@@ -35,7 +35,6 @@ Hessian, 0 beyond ``1.5 d``): ``W^-1 = sq (I + (2c + c^2 n2) e e')`` and
 from __future__ import annotations
 
 import casadi as ca
-import numpy as np
 
 __all__ = ["chol", "chol_solve", "gauss_newton_step", "linearizations"]
 

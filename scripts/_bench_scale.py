@@ -72,7 +72,13 @@ def horizon_sweep(cal, trial, horizons, repeat: int) -> list[dict]:
 
 def rate_trials(rates, seconds: float, root: Path) -> dict:
     """The sample rig's held-out trial (the paper preset, default recording) at each camera rate."""
-    from pendulum_rig import SynthOptions, TrialSpec, paper_preset, read_trial, simulate_rig
+    from pendulum_rig import (
+        SynthOptions,
+        TrialSpec,
+        paper_preset,
+        read_trial,
+        simulate_rig,
+    )
     out = {}
     for rate in rates:
         # listed in the manifest: a rig needs one calibration trial
@@ -114,8 +120,8 @@ def rate_sweep(cal, rates, seconds: float, repeat: int, horizon: int = 20) -> li
 
 def _hour_child(cal_path: str, seconds: float) -> None:
     """Simulate ``seconds`` of 100 Hz log from the estimator's model and estimate it; print JSON."""
-    from identification import read_calibration
     import mhe
+    from identification import read_calibration
     from mhe import MovingHorizonEstimator
     from pendulum_rig.kernels import Kernel
     cal = read_calibration(cal_path)
@@ -163,7 +169,7 @@ def hour_log(cal_path: Path, seconds=(360.0, 3600.0)) -> list[dict]:
     rows = []
     for s in seconds:
         proc = subprocess.run([sys.executable, __file__, "--hour-child", str(cal_path), str(s)], capture_output=True,
-                              text=True, cwd=ROOT)
+                              text=True, cwd=ROOT, check=False)
         if proc.returncode != 0:
             print(f"  {s:g} s log: FAILED\n{proc.stderr[-2000:]}")
             continue

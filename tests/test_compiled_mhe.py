@@ -12,7 +12,13 @@ import numpy as np
 import pytest
 
 from identification import process_noise
-from mhe import MHEOptions, MovingHorizonEstimator, WindowOptions, estimate, estimator_model
+from mhe import (
+    MHEOptions,
+    MovingHorizonEstimator,
+    WindowOptions,
+    estimate,
+    estimator_model,
+)
 from mhe._riccati import gauss_newton_step
 from mhe.synthetic import truth_calibration
 from pendulum_rig import DataError, read_rig, read_trial, simulate_rig
@@ -69,7 +75,7 @@ def test_compiled_engine_equals_the_python_engine_on_random_rigs(rigs, window):
 @pytest.mark.parametrize("loss", ["huber", "quadratic"])
 def test_structured_step_equals_the_kkt_solve(rigs, loss):
     """One Gauss-Newton step from a perturbed window, start-up padding included: Kalman/RTS = sparse QR."""
-    rr, cal, trial, _ = rigs[0]
+    _, cal, trial, _ = rigs[0]
     est = _estimator(cal, window=WindowOptions(loss=loss), engine="python")
     m, prob = est.model, est.problem
     N, nx, nw, ny = prob.N, m.nx, m.nw, m.ny
@@ -101,7 +107,7 @@ def test_structured_step_equals_the_kkt_solve(rigs, loss):
 def test_whole_log_kernel_equals_frame_by_frame_with_ipopt_fallbacks(rigs):
     """The log in calls of the whole-log kernel = one call per frame, including windows handed to
     IPOPT (one Gauss-Newton step allowed: many frames fall back) and the chunks restarted after them."""
-    rr, cal, trial, _ = rigs[1]
+    _, cal, trial, _ = rigs[1]
     est = _estimator(cal, window=WindowOptions(gn_max_iter=1))
     t, Y = trial.time_s, trial.marker("SLIDER")
     x0, P0 = initial_prior(t[:5], Y[:5], cal.geometry)
@@ -123,7 +129,7 @@ def test_whole_log_kernel_equals_frame_by_frame_with_ipopt_fallbacks(rigs):
 
 
 def test_late_modes_are_the_same_in_both_engines(rigs):
-    rr, cal, trial, _ = rigs[0]
+    _, cal, trial, _ = rigs[0]
     t, Y = trial.time_s, trial.marker("SLIDER")
     x0, P0 = initial_prior(t[:5], Y[:5], cal.geometry)
     modes = ["converged"] * 40 + ["rti", "rti", "predict", "predict", "predict"] + ["converged"] * 40
@@ -152,14 +158,15 @@ def test_engine_option_is_checked():
 def test_without_a_c_compiler_the_compiled_engine_still_runs(rigs, monkeypatch):
     """No C compiler: a warning, the frame function in CasADi's virtual machine, the same numbers."""
     import pendulum_rig.compiled as comp
-    rr, cal, trial, _ = rigs[0]
+    _, cal, trial, _ = rigs[0]
     short = dataclasses.replace(trial, time_s=trial.time_s[:150],
                                 markers={k: v[:150] for k, v in trial.markers.items()}, analogs={},
                                 analog_time_s=np.empty(0), analog_rate_hz=None, analog_units={})
     ref = estimate(short, cal, method=_estimator(cal))
     monkeypatch.setattr(comp, "_compiler", lambda: None)
+    est = _estimator(cal)
     with pytest.warns(RuntimeWarning, match="no C compiler"):
-        est = _estimator(cal)
-        res = estimate(short, cal, method=est)
+        est.stepper(np.zeros(4), np.eye(4))                # the kernels are built at the first stepper
+    res = estimate(short, cal, method=est)
     # the same expression graph evaluated by the VM instead of the C code: rounding only
     np.testing.assert_allclose(res.x, ref.x, atol=1e-9, rtol=0)
