@@ -164,9 +164,13 @@ def test_without_a_c_compiler_the_compiled_engine_still_runs(rigs, monkeypatch):
                                 analog_time_s=np.empty(0), analog_rate_hz=None, analog_units={})
     ref = estimate(short, cal, method=_estimator(cal))
     monkeypatch.setattr(comp, "_compiler", lambda: None)
-    est = _estimator(cal)
+    def build():
+        est = _estimator(cal)
+        est.stepper(np.zeros(4), np.eye(4))                # the frame kernels are built at the first stepper
+        return est
+
     with pytest.warns(RuntimeWarning, match="no C compiler"):
-        est.stepper(np.zeros(4), np.eye(4))                # the kernels are built at the first stepper
+        est = build()
     res = estimate(short, cal, method=est)
     # the same expression graph evaluated by the VM instead of the C code: rounding only
     np.testing.assert_allclose(res.x, ref.x, atol=1e-9, rtol=0)
