@@ -164,13 +164,7 @@ def test_without_a_c_compiler_the_compiled_engine_still_runs(rigs, monkeypatch):
                                 analog_time_s=np.empty(0), analog_rate_hz=None, analog_units={})
     ref = estimate(short, cal, method=_estimator(cal))
     monkeypatch.setattr(comp, "_compiler", lambda: None)
-    def build():
-        est = _estimator(cal)
-        est.stepper(np.zeros(4), np.eye(4))                # the frame kernels are built at the first stepper
-        return est
-
-    with pytest.warns(RuntimeWarning, match="no C compiler"):
-        est = build()
-    res = estimate(short, cal, method=est)
+    with pytest.warns(RuntimeWarning, match="no C compiler"):      # model kernels and frame functions
+        res = estimate(short, cal, method=_estimator(cal))
     # the same expression graph evaluated by the VM instead of the C code: rounding only
     np.testing.assert_allclose(res.x, ref.x, atol=1e-9, rtol=0)
