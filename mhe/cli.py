@@ -152,7 +152,7 @@ def _mhe_options(args, cal):
     est = tuple(n.strip() for n in args.estimate_params.split(",") if n.strip()) if args.estimate_params else ()
     window = WindowOptions(solver=args.solver, loss=args.loss, estimate=est,
                                  prior_std=parameter_prior_std(cal, est))
-    return MHEOptions(horizon=args.horizon, window=window)
+    return MHEOptions(horizon=args.horizon, window=window, engine=args.engine)
 
 
 def _report(trial, cal, rig, results, folder, say, slider):
@@ -477,7 +477,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_identify)
     parser.commands["identify"] = p
 
-    from mhe.horizon import DEFAULT_HORIZON
+    from mhe.horizon import DEFAULT_HORIZON, ENGINES
     from mhe.window import WindowOptions
     from mhe.estimate import METHODS
     from mhe.window import LOSSES, SOLVERS
@@ -491,6 +491,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", choices=METHODS, default="mhe", help="estimator (default mhe)")
     p.add_argument("--horizon", type=int, default=DEFAULT_HORIZON, help=f"MHE window, samples (default {DEFAULT_HORIZON})")
     p.add_argument("--solver", choices=SOLVERS, default="gauss-newton", help="MHE solver (default gauss-newton)")
+    p.add_argument("--engine", choices=ENGINES, default="auto",
+                   help="MHE frame: compiled (one generated C function a frame), python, or auto (default: "
+                        "compiled for gauss-newton and rti without --estimate-params)")
     p.add_argument("--loss", choices=LOSSES, default=WindowOptions().loss,
                    help=f"measurement loss of the MHE and the smoother (default {WindowOptions().loss})")
     p.add_argument("--estimate-params", default="", metavar="NAMES",

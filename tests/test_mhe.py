@@ -495,6 +495,31 @@ def test_estimate_command_bad_input_is_one_line(rig_case, tmp_path, capsys):
     assert not (tmp_path / "e.csv").exists()
 
 
+def test_estimate_command_engine(rig_case, tmp_path, capsys):
+    from pendulum_rig import write_c3d
+
+    """--engine python runs the previous per-frame path (the same CSV to rounding); --engine compiled
+    with a solver it does not cover is one line naming the option, exit 2, nothing written."""
+    out, rig, cal, trial, _ = rig_case
+    cal_path = cal.write_json(tmp_path / "calibration.json")
+    short = tmp_path / "short.c3d"
+    write_c3d(trial.select(stop_s=3.0), short)
+    tables = {}
+    for engine in ("python", "compiled"):
+        csv = tmp_path / f"{engine}.csv"
+        assert main(["estimate", str(short), "--calibration", str(cal_path), "--out", str(csv),
+                     "--engine", engine]) == 0
+        tables[engine] = pd.read_csv(csv)
+    # the two engines agree to rounding (tests/test_compiled_mhe.py); the CSV keeps 10 digits
+    np.testing.assert_allclose(tables["compiled"]["theta_rad"], tables["python"]["theta_rad"], atol=1e-9)
+    capsys.readouterr()
+    bad = tmp_path / "bad.csv"
+    rc = main(["estimate", str(short), "--calibration", str(cal_path), "--out", str(bad), "--engine", "compiled",
+               "--solver", "ipopt"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "engine" in err[0] and not bad.exists()
+
+
 def test_write_estimate_rejects_an_unknown_suffix(rig_case, tmp_path):
     _, rig, cal, trial, _ = rig_case
     res = estimate(trial.select(stop_s=1.0), cal, method="naive", rig=rig)
