@@ -21,8 +21,8 @@ and with the same formulas (so the two agree to rounding):
 
 Every per-frame quantity lives in one flat state vector ``s`` (layout:
 :class:`StateLayout`), so a call is one buffer in and one out, and a whole
-log is the same function ``mapaccum``-ed over frames (:func:`frame_functions`'s
-``chunk``). Every calibration-dependent value (``p``, ``sigma``, ``q``, the
+log is the same function ``mapaccum``-ed over frames (:meth:`FrameKernels.chunk`,
+:meth:`CompiledStepper.steps`: calls of :data:`LOG_CHUNK` frames). Every calibration-dependent value (``p``, ``sigma``, ``q``, the
 consider covariance, the scaling floor, ``gn_tol``) is an input ``c``: one
 compiled copy serves every calibration of a model and horizon.
 
@@ -113,7 +113,7 @@ def _inflation(z, delta):
 
 @dataclass
 class FrameFunctions:
-    """The compiled functions of :func:`frame_functions` and their layouts."""
+    """The functions of :func:`frame_functions` (CasADi, before compilation) and their layouts."""
 
     full: ca.Function           # (s, y, f, dt, n_max, c) -> (s_next, s_mid)
     frame: ca.Function          # (s, y, f, dt, n_max, c) -> s_next
@@ -598,8 +598,8 @@ class FrameKernels:
 
     ``full``, ``frame`` and ``post`` are generated into one C file (their common code once),
     compiled and cached on disk like the model's kernels; without a C compiler they run in
-    CasADi's virtual machine. :meth:`chunk` is ``frame`` ``mapaccum``-ed over ``n`` frames
-    (a loop in CasADi around the compiled frame: nothing more to compile).
+    CasADi's virtual machine. :meth:`chunk` is ``frame`` ``mapaccum``-ed over blocks of
+    :data:`BLOCK` frames (loops in CasADi around the compiled frame: nothing more to compile).
 
     Parameters
     ----------
