@@ -46,7 +46,7 @@ from pendulum_rig.kernels import Kernel, linearization_kernel
 
 from ._arrival import sqrt_information
 from ._riccati import chol, chol_solve, gauss_newton_step, linearizations
-from ._stepper import LATE_PREDICTED, LATE_RTI, StepRecord, non_finite
+from ._stepper import LATE_PREDICTED, LATE_RTI, StepRecord, non_finite, window_outputs
 from .window import _RTI_NON_FINITE, GN_CONVERGED, RTI_STEP
 
 __all__ = ["LOG_CHUNK", "CompiledStepper", "FrameFunctions", "FrameKernels", "StateLayout", "frame_functions"]
@@ -160,9 +160,10 @@ def frame_functions(model, N: int, *, huber_delta: float | None, gn_max_iter: in
                          [ca.jtimes(model.output(x_, p_), p_, ca.SX.eye(ny), True).T[:, cols]
                           if nc else ca.SX(ny, 0)], {"cse": True})
     gn = gauss_newton_step(model, N, huber_delta=huber_delta, linearized=(stepjac, outjac))
-    pre = _pre(model, N, state, consts, stepjac, outjac, jp_step, huber_delta, warm_start, nc)
+    joseph = _joseph_function(nx, ny)                 # one copy in the code, for the arrival cost and the covariance
+    pre = _pre(model, N, state, consts, stepjac, outjac, jp_step, joseph, huber_delta, warm_start, nc)
     iterate = _iterations(gn, state, consts, N, gn_max_iter)
-    post = _post(model, N, state, consts, outjac, jp_out, huber_delta, nc)
+    post = _post(model, N, state, consts, outjac, jp_out, joseph, huber_delta, nc)
     s = ca.MX.sym("s", state.size)
     y = ca.MX.sym("y", ny)
     f = ca.MX.sym("f", ny)
@@ -180,7 +181,7 @@ def frame_functions(model, N: int, *, huber_delta: float | None, gn_max_iter: in
     return FrameFunctions(full=full, frame=frame, post=post, state=state, consts=consts, N=N)
 
 
-def _pre(model, N, state, consts, stepjac, outjac, jp_step, huber_delta, warm_start, nc) -> ca.Function:
+def _pre(model, N, state, consts, stepjac, outjac, jp_step, joseph, huber_delta, warm_start, nc) -> ca.Function:
     """Steps 1-3: slide (arrival cost), predict, innovation; the window's data in place."""
     nx, nw, ny = model.nx, model.nw, model.ny
     s = ca.MX.sym("s", state.size)
@@ -206,8 +207,7 @@ def _pre(model, N, state, consts, stepjac, outjac, jp_step, huber_delta, warm_st
     y0 = S["Yw"][:, 0]
     zbar, Pbar = S["zbar"], S["Pbar"]
     Ra = R if huber_delta is None else R * _inflation(f0 * (y0 - ya) / sigma, huber_delta)
-    upd = _joseph_function(nx, ny)
-    zf, Pf = upd(zbar, Pbar, f0 * (y0 - (ya + Ha @ (zbar - x0))), ca.diag(f0) @ Ha, Ra)
+    zf, Pf = joseph(zbar, Pbar, f0 * (y0 - (ya + Ha @ (zbar - x0))), ca.diag(f0) @ Ha, Ra)
     z_next = xa + Aa @ (zf - x0)
     P_next = Aa @ Pf @ Aa.T + (Ga * ca.repmat((q2 / dt0).T, nx, 1)) @ Ga.T
     out["zbar"] = ca.if_else(full, z_next, zbar)
@@ -334,7 +334,7 @@ def _iterations(gn, state, consts, N, gn_max_iter) -> ca.Function:
                        [Z, V, res[nz + nv], res[nz + nv + 1], res[nz + nv + 2]])
 
 
-def _post(model, N, state, consts, outjac, jp_out, huber_delta, nc) -> ca.Function:
+def _post(model, N, state, consts, outjac, jp_out, joseph, huber_delta, nc) -> ca.Function:
     """Step 5: the window's solution into the state; the covariance update of the filtering estimate."""
     nx, nw, ny = model.nx, model.nw, model.ny
     s = ca.MX.sym("s", state.size)
@@ -355,7 +355,7 @@ def _post(model, N, state, consts, outjac, jp_out, huber_delta, nc) -> ca.Functi
     any_f = ca.sum1(f) > 0.5
     Rk = R if huber_delta is None else R * _inflation(f * (y - yh) / sigma, huber_delta)
     Pp = S["Pend"]
-    _, Pn = _joseph_function(nx, ny)(xe, Pp, f * (y - yh), ca.diag(f) @ H, Rk)
+    _, Pn = joseph(xe, Pp, f * (y - yh), ca.diag(f) @ H, Rk)
     out["Pend"] = ca.if_else(any_f, Pn, Pp)
     if nc:
         Hp = jp_out(xe, p)
@@ -526,7 +526,7 @@ class CompiledStepper:
             Fi[:cnt] = fin[i:i + cnt]
             dt_in, nm_in = DTi.reshape(-1), NMi.reshape(-1)
             dt_in[:cnt] = dts[i:i + cnt]
-            dt_in[cnt:] = max(float(dts[i + cnt - 1]), 1e-3)
+            dt_in[cnt:] = dts[i + cnt - 1]                        # > 0: a real interval (cnt >= 2)
             if self.k == 0:
                 dt_in[0] = 0.0
             nm_in[:] = 0.0
@@ -583,14 +583,7 @@ class CompiledStepper:
         """As :meth:`mhe._stepper.WindowStepper.window_outputs`."""
         if self._lin is None:
             self._lin = linearization_kernel(self.model)
-        n_real = self.n_real
-        X = self.lay.view(self.s, "X")
-        out = np.empty((n_real, self.ny))
-        for j in range(n_real):
-            self._lin.x[:] = X[self.N - n_real + j]
-            self._lin.evaluate()
-            out[j] = self._lin.y
-        return self.k - n_real, out
+        return window_outputs(self._lin, self.lay.view(self.s, "X"), self.n_real, self.k)
 
 
 class FrameKernels:
@@ -609,7 +602,7 @@ class FrameKernels:
     def __init__(self, estimator):
         m, o = estimator.model, estimator.options
         w = o.window
-        self.consider = np.setdiff1d(m.consider_index(), estimator.problem.est_index)
+        self.consider = estimator._consider_index()
         fn = frame_functions(m, estimator.problem.N, huber_delta=w.huber_delta if w.loss == "huber" else None,
                              gn_max_iter=w.gn_max_iter if w.solver == "gauss-newton" else 1,
                              warm_start=o.warm_start, consider=self.consider)

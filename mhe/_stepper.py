@@ -43,7 +43,7 @@ from pendulum_rig.status import Outcome, Status
 from ._arrival import ArrivalCost, sqrt_information
 from ._monitor import gross
 
-__all__ = ["LATE_PREDICTED", "LATE_RTI", "MODES", "Mode", "StepRecord", "WindowStepper"]
+__all__ = ["LATE_PREDICTED", "LATE_RTI", "MODES", "Mode", "StepRecord", "WindowStepper", "window_outputs"]
 
 #: How a frame's window is solved: to convergence (the options' solver), by one Gauss-Newton step
 #: (the real-time iteration), or not at all (the estimate is the prediction; the frame's data stay in
@@ -334,10 +334,15 @@ class WindowStepper:
         best-informed residual: as it left the window (``StepRecord.left``),
         and for the frames still in the last window, at its estimate.
         """
-        n_real = self.n_real
-        out = np.empty((n_real, self.ny))
-        for j in range(n_real):
-            self.lin.x[:] = self.X[self.N - n_real + j]
-            self.lin.evaluate()
-            out[j] = self.lin.y
-        return self.k - n_real, out
+        return window_outputs(self.lin, self.X, self.n_real, self.k)
+
+
+def window_outputs(lin, X: np.ndarray, n_real: int, k: int) -> tuple[int, np.ndarray]:
+    """``(first, Y_hat)`` of a window's last ``n_real`` nodes ``X[-n_real:]`` after ``k`` steps
+    (:meth:`WindowStepper.window_outputs`; ``lin`` a model's linearisation kernel)."""
+    out = np.empty((n_real, lin.y.size))
+    for j, x in enumerate(X[X.shape[0] - n_real:]):
+        lin.x[:] = x
+        lin.evaluate()
+        out[j] = lin.y
+    return k - n_real, out

@@ -281,12 +281,16 @@ class MovingHorizonEstimator:
         """theta_std counts the calibration's uncertainty (model.p_cov) without changing the estimate:
         the "consider" covariance of the estimator's error (parameters re-estimated are not considered)."""
         m = self.model
-        ci = np.setdiff1d(m.consider_index(), self.problem.est_index)
+        ci = self._consider_index()
         if not ci.size:
             return None
         kernel = jac_p if jac_p is not None else Kernel(m.parameter_jacobians)
         return _Consider(kernel=kernel, index=ci, C=m.p_cov[np.ix_(ci, ci)],
                          F_p=as_matrix(kernel.raw_out[0], m.nx, m.np), H_p=as_matrix(kernel.raw_out[1], m.ny, m.np))
+
+    def _consider_index(self) -> np.ndarray:
+        """Entries of ``p`` the std counts: those with a calibration covariance, not re-estimated."""
+        return np.setdiff1d(self.model.consider_index(), self.problem.est_index)
 
     def _R(self, R, y, y_hat):
         """The measurement covariance of a frame: with the Huber loss, inflated by its IRLS weight."""

@@ -38,6 +38,24 @@ def sample_calibration_json(sample_calibration, tmp_path_factory):
     return sample_calibration.write_json(tmp_path_factory.mktemp("sample_calibration") / "calibration.json")
 
 
+def drawn_rig(seed: int, folder, durations_s=(2.0, 1.0, 4.0, 6.0)):
+    """A rig drawn from wide ranges (:func:`pendulum_rig.random_rig.random_rig`: geometry, yaw,
+    friction, rate, noise), simulated by the non-smooth simulator into ``folder``.
+
+    Returns ``(rr, cal, holdout)``: the draw, its true calibration with the process noise
+    identified from its trials, and its held-out coupled trial (C3D) as read.
+    """
+    from identification import process_noise
+    from mhe.synthetic import truth_calibration
+    from pendulum_rig import read_rig, read_trial
+    from pendulum_rig.random_rig import random_rig
+
+    rr = random_rig(seed, durations_s=durations_s)
+    simulate_rig(rr.params, folder, options=rr.options)
+    cal = process_noise(truth_calibration(rr), read_rig(folder / "rig.toml"))
+    return rr, cal, read_trial(folder / "coupled_holdout.c3d")
+
+
 def sigint_default() -> None:
     """``preexec_fn`` of a child that must take Ctrl-C: SIGINT at its default and unblocked (a job
     started in the background inherits it ignored, a thread of the test process may have it blocked),

@@ -11,7 +11,6 @@ import dataclasses
 import numpy as np
 import pytest
 
-from identification import process_noise
 from mhe import (
     MHEOptions,
     MovingHorizonEstimator,
@@ -20,10 +19,10 @@ from mhe import (
     estimator_model,
 )
 from mhe._riccati import gauss_newton_step
-from mhe.synthetic import truth_calibration
-from pendulum_rig import DataError, read_rig, read_trial, simulate_rig
+from pendulum_rig import DataError
 from pendulum_rig.marker_states import initial_prior
-from pendulum_rig.random_rig import random_rig
+
+from conftest import drawn_rig
 
 
 @pytest.fixture(scope="module")
@@ -32,11 +31,7 @@ def rigs(tmp_path_factory):
     simulator), their true calibration with its process noise, and a 4 s held-out log with dropouts."""
     out = []
     for seed in (51, 52):
-        rr = random_rig(seed, durations_s=(2.0, 1.0, 4.0, 4.0))
-        folder = tmp_path_factory.mktemp(f"compiled{seed}")
-        simulate_rig(rr.params, folder, options=rr.options)
-        cal = process_noise(truth_calibration(rr), read_rig(folder / "rig.toml"))
-        trial = read_trial(folder / "coupled_holdout.c3d")
+        rr, cal, trial = drawn_rig(seed, tmp_path_factory.mktemp(f"compiled{seed}"), (2.0, 1.0, 4.0, 4.0))
         rng = np.random.default_rng(seed)
         Y = trial.marker("SLIDER").copy()
         g = int(rng.integers(60, trial.n_frames - 60))

@@ -12,12 +12,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from identification import process_noise
 from mhe import OnlineEstimator, estimate
 from mhe.estimate import csv_frame
-from mhe.synthetic import truth_calibration
-from pendulum_rig import DataError, read_rig, read_trial, simulate_rig
-from pendulum_rig.random_rig import random_rig
+from pendulum_rig import DataError
+
+from conftest import drawn_rig
 
 
 @pytest.fixture(scope="module")
@@ -26,11 +25,8 @@ def rigs(tmp_path_factory):
     non-smooth simulator): their true calibration with its process noise and a 6 s held-out log."""
     out = []
     for seed in (41, 42):
-        rr = random_rig(seed, durations_s=(2.0, 1.0, 4.0, 6.0))
-        folder = tmp_path_factory.mktemp(f"online{seed}")
-        simulate_rig(rr.params, folder, options=rr.options)
-        cal = process_noise(truth_calibration(rr), read_rig(folder / "rig.toml"))
-        out.append((rr, cal, _with_gaps(read_trial(folder / "coupled_holdout.c3d"), seed)))
+        rr, cal, trial = drawn_rig(seed, tmp_path_factory.mktemp(f"online{seed}"))
+        out.append((rr, cal, _with_gaps(trial, seed)))
     return out
 
 

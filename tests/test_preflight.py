@@ -16,10 +16,9 @@ import pytest
 from mhe import MismatchError, estimate, preflight
 from mhe.cli import main
 from mhe._monitor import MISMATCH_Z, InnovationMonitor
-from mhe.synthetic import truth_calibration
-from identification import process_noise
-from pendulum_rig import DataError, read_rig, read_trial, simulate_rig, write_c3d
-from pendulum_rig.random_rig import random_rig
+from pendulum_rig import DataError, read_rig, read_trial, write_c3d
+
+from conftest import drawn_rig
 
 
 def _with_markers(trial, f):
@@ -150,11 +149,7 @@ def random_rigs(tmp_path_factory):
     """Eight drawn rigs: their true calibration (with its process noise) and a 6 s held-out log."""
     rigs = []
     for seed in SEEDS:
-        rr = random_rig(seed, durations_s=(2.0, 1.0, 4.0, 6.0))
-        folder = tmp_path_factory.mktemp(f"rig{seed}")
-        simulate_rig(rr.params, folder, options=rr.options)
-        cal = process_noise(truth_calibration(rr), read_rig(folder / "rig.toml"))
-        rigs.append((rr, cal, read_trial(folder / "coupled_holdout.c3d")))
+        rigs.append(drawn_rig(seed, tmp_path_factory.mktemp(f"rig{seed}")))
     return rigs
 
 

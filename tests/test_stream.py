@@ -19,17 +19,15 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from identification import process_noise, read_calibration
+from identification import read_calibration
 from mhe import OnlineEstimator, estimate
 from mhe.estimate import csv_frame
 from mhe.lsl import import_pylsl, marker_stream_info, replay
 from mhe.stream import NEVER_LATE, LatePolicy, stream
-from pendulum_rig import read_rig, read_trial, simulate_rig
-from pendulum_rig.random_rig import random_rig
+from pendulum_rig import read_trial
 
-from mhe.synthetic import truth_calibration
 from test_online import _with_gaps
-from conftest import sigint_default
+from conftest import drawn_rig, sigint_default
 
 
 def _name(tag):
@@ -54,11 +52,9 @@ def rig(tmp_path_factory):
     simulator), its true calibration with process noise, and a 4 s log with dropouts as a C3D."""
     from pendulum_rig import write_c3d
 
-    rr = random_rig(43, durations_s=(2.0, 1.0, 4.0, 4.0))
     folder = tmp_path_factory.mktemp("stream43")
-    simulate_rig(rr.params, folder, options=rr.options)
-    cal = process_noise(truth_calibration(rr), read_rig(folder / "rig.toml"))
-    trial = _with_gaps(read_trial(folder / "coupled_holdout.c3d"), 43)
+    rr, cal, trial = drawn_rig(43, folder, (2.0, 1.0, 4.0, 4.0))
+    trial = _with_gaps(trial, 43)
     path = folder / "log.c3d"
     write_c3d(trial, path)
     trial = read_trial(path)
