@@ -35,13 +35,10 @@
   and cameras' settings (:mod:`mhe.study`).
 """
 
-#: The package's version when no installed distribution says it (a source tree on sys.path);
-#: kept equal to pyproject.toml's (tests/test_cli_safety.py checks).
-__version__ = "0.1.0"
-
 from pendulum_rig.errors import EstimationError, MismatchError
 from pendulum_rig.kalman import FilterResult, ekf, rts_smoother, ukf
 from pendulum_rig.statespace import StateSpaceModel, linear_model, rig_model
+from pendulum_rig.version import __version__
 
 from .batch import BatchOptions, BatchResult, batch, study
 from .corrupt import Corruption, corrupt_marker
@@ -59,6 +56,7 @@ from .window import WindowOptions
 from .workflow import parameter_prior_std, report_accuracy
 
 __all__ = [
+    "__version__",
     "estimate", "METHODS", "estimator_model", "reference_angle", "write_estimate",
     "parameter_prior_std", "report_accuracy",
     "MovingHorizonEstimator", "MHEOptions", "WindowOptions", "EstimateResult",

@@ -122,6 +122,9 @@ def _interrupted(out: Path) -> int:
 
 
 def _cmd_batch(args) -> int:
+    from pendulum_rig.extras import require_extra
+
+    require_extra("batch", what="pendulum-mhe batch")   # one line now, before any input is read
     from .batch import batch
 
     options = _options(args)
@@ -134,6 +137,9 @@ def _cmd_batch(args) -> int:
 
 
 def _cmd_study(args) -> int:
+    from pendulum_rig.extras import require_extra
+
+    require_extra("batch", what="pendulum-mhe study")
     from .batch import study
     from .study import parse_vary
 

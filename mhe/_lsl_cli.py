@@ -114,8 +114,11 @@ def _cmd_replay(args) -> int:
     from pendulum_rig import DataError, read_trial
     from pendulum_rig.paths import check_input_file
 
+    from pendulum_rig.extras import require_extra
+
     from .lsl import _replay_markers, import_pylsl, replay
 
+    require_extra("lsl", what="pendulum-mhe replay")   # one line now, before any input is read
     check_input_file(args.trial, what="trial", expected="a trial file (C3D, tidy CSV, Vicon Nexus CSV or OpenSim TRC)")
     speed = _speed(args.speed)
     if not (args.wait >= 0):
@@ -162,7 +165,9 @@ def _cmd_stream(args) -> int:
 
     from .lsl import import_pylsl
     from .stream import NEVER_LATE, LatePolicy, stream
+    from pendulum_rig.extras import require_extra
 
+    require_extra("lsl", what="pendulum-mhe stream")
     check_input_file(args.calibration, what="--calibration", expected="a calibration.json from `pendulum-mhe identify`")
     if args.out is not None:
         check_output_file(args.out, suffixes=(".csv",), inputs=[args.calibration], what="--out")

@@ -41,8 +41,9 @@ import pandas as pd
 from pendulum_rig import PARAMETER_NAMES, DataError, read_rig
 from pendulum_rig.params import DERIVED_NAMES
 from pendulum_rig.atomic import atomic_path, write_bytes_atomic
+from pendulum_rig.extras import require_extra
 
-from . import __version__
+from pendulum_rig.version import __version__
 from ._runner import DaskRunner, SerialRunner
 from ._store import TaskStore, file_digest, task_key
 from ._tasks import ACCURACY_COLUMNS, LOG_PLOTS, estimate_task, identify_task, plot_task
@@ -557,6 +558,7 @@ def batch(manifests, out: str | Path, *, options: BatchOptions = BatchOptions(),
 
 def _execute(out, options, scheduler, workers, force, progress, say, dashboard, plan, *, charts=None,
              settings=()) -> BatchResult:
+    require_extra("batch", what="a batch")   # Parquet and the report even in one process; Dask for workers
     if not isinstance(options, BatchOptions):
         raise DataError(None, "options", "BatchOptions", type(options).__name__)
     out = _check_out(out)

@@ -47,6 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from pendulum_rig import DataError
+from pendulum_rig.errors import MissingExtraError
 
 __all__ = ["main", "build_parser"]
 
@@ -380,12 +381,14 @@ example:
   pendulum-mhe estimate data/sample/coupled_holdout.c3d --calibration out/calibration.json \\
       --rig data/sample/rig.toml --out out/estimate.csv --report out/report"""),
     "demo": ("identify the sample rig and estimate its held-out trial by every method", """\
-Identify the rig (default the sample rig in data/sample), estimate theta on
-its held-out coupled trial by the MHE and by every baseline, and print the
-accuracy and speed table against the encoder. Writes calibration.json,
+Identify the rig (default the sample rig installed with the package: the
+repository's data/sample), estimate theta on its held-out coupled trial by
+the MHE and by every baseline, and print the accuracy and speed table
+against the encoder. Writes calibration.json,
 estimates/<method>.csv, report/ and identify/ plots to --out. The rig, the
 trial and --out are checked before the identification starts.""", """\
 example:
+  pendulum-mhe demo
   pendulum-mhe demo --rig data/sample/rig.toml --out out/demo"""),
 }
 
@@ -406,15 +409,10 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _version() -> str:
-    """The installed distribution's version, else the package's ``__version__`` (a source tree)."""
-    from importlib.metadata import PackageNotFoundError, version
+    """The package's version (:mod:`pendulum_rig.version`, which the distribution's metadata is read from)."""
+    from pendulum_rig.version import __version__
 
-    try:
-        return version("pendulum-mhe")
-    except PackageNotFoundError:
-        import mhe
-
-        return mhe.__version__
+    return __version__
 
 
 def _add_command(sub, name: str):
@@ -508,10 +506,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_estimate)
     parser.commands["estimate"] = p
 
-    here = Path(__file__).resolve().parent.parent / "data" / "sample"
     p = _add_command(sub, "demo")
-    p.add_argument("--rig", type=Path, default=Path("data/sample/rig.toml") if Path("data/sample/rig.toml").is_file()
-                   else here / "rig.toml", help="rig manifest (default the sample rig)")
+    p.add_argument("--rig", type=Path, default=None,
+                   help="rig manifest (default the sample rig installed with the package)")
     p.add_argument("--trial", type=Path, default=None,
                    help=f"trial to estimate ({TRIAL_FORMATS}; default the rig's coupled_holdout.c3d)")
     p.add_argument("--out", type=Path, default=Path("out/demo"),
@@ -533,6 +530,16 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _demo_defaults(args: argparse.Namespace) -> None:
+    """The demo's rig and trial when not given: the sample rig installed with the package."""
+    if args.rig is None:
+        from pendulum_rig.sample import sample_path
+
+        args.rig = sample_path("rig.toml")
+    if args.trial is None:
+        args.trial = Path(args.rig).parent / "coupled_holdout.c3d"
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the command line; returns the exit status (0, 2, 3 or 130; see the module docstring)."""
     try:
@@ -543,10 +550,10 @@ def main(argv: list[str] | None = None) -> int:
             # the subcommand's parser names itself in the error: `estimate: unrecognized arguments ...`
             parser.commands[args.command].error(f"unrecognized arguments: {' '.join(extra)}")
         args.argv = argv
-        if args.command == "demo" and args.trial is None:
-            args.trial = Path(args.rig).parent / "coupled_holdout.c3d"
+        if args.command == "demo":
+            _demo_defaults(args)
         return args.func(args)
-    except DataError as exc:
+    except (DataError, MissingExtraError) as exc:
         _error(str(exc))
         return 2
     except KeyboardInterrupt:

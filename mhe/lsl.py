@@ -52,6 +52,7 @@ from pathlib import Path
 import numpy as np
 
 from pendulum_rig.errors import DataError
+from pendulum_rig.extras import require_extra
 
 __all__ = ["LINGER_S", "TIME_LABEL", "ReplayResult", "StreamLayout", "import_pylsl", "marker_stream_info",
            "read_layout", "replay", "resolve_marker_stream"]
@@ -86,9 +87,10 @@ def import_pylsl():
     if _pylsl is not None:
         return _pylsl
     quiet = not _user_has_config()
+    require_extra("lsl", what="online estimation over LSL")   # not installed: the pip install that adds it
     try:
         import pylsl
-    except (ImportError, RuntimeError, OSError) as exc:  # not installed; liblsl not found or not loadable
+    except (ImportError, RuntimeError, OSError) as exc:  # liblsl not found or not loadable
         text = str(exc).strip().splitlines()
         raise DataError(None, "pylsl", "the pylsl package and its liblsl library (pip install pylsl)",
                         f"{type(exc).__name__}: {text[0] if text else 'no message'}") from None

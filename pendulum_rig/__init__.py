@@ -6,7 +6,7 @@ rig manifests, and synthetic rigs with known parameters. ``identification``
 and ``mhe`` both build on this package; it imports neither.
 """
 
-from .errors import DataError, EstimationError, FitError, MismatchError, PendulumMHEError, SolverError
+from .errors import DataError, EstimationError, FitError, MismatchError, MissingExtraError, PendulumMHEError, SolverError
 from .status import Outcome, Status
 from .params import (
     PARAMETER_NAMES,
@@ -38,9 +38,12 @@ from .nonsmooth import simulate_nonsmooth
 from .synth import SynthOptions, TrialSpec, simulate_rig
 from .statespace import StateSpaceModel, linear_model, rig_model
 from .kalman import FilterResult, ekf, rts_smoother, ukf
+from .sample import sample_dir, sample_path
+from .version import __version__
 
 __all__ = [
-    "PendulumMHEError", "DataError", "MismatchError", "SolverError", "FitError", "EstimationError",
+    "__version__",
+    "PendulumMHEError", "DataError", "MismatchError", "SolverError", "FitError", "EstimationError", "MissingExtraError",
     "Status", "Outcome",
     "PARAMETER_NAMES", "PRESETS", "NondimensionalParameters", "PhysicalParameters", "load_parameters",
     "paper_nondimensional", "paper_preset",
@@ -52,4 +55,5 @@ __all__ = [
     "simulate_nonsmooth",
     "SynthOptions", "TrialSpec", "simulate_rig",
     "StateSpaceModel", "rig_model", "linear_model", "ekf", "ukf", "rts_smoother", "FilterResult",
+    "sample_path", "sample_dir",
 ]

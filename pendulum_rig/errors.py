@@ -13,6 +13,9 @@
   :class:`FitError` is the joint identification fit's,
   :class:`EstimationError` an estimator's (a filter diverged, theta not finite
   on tracked frames).
+* :class:`MissingExtraError` (an :class:`ImportError`): a command or function
+  that needs an optional part of the package (the ``batch`` or ``lsl`` extra)
+  that is not installed; its message names the ``pip install`` that adds it.
 """
 
 from __future__ import annotations
@@ -21,7 +24,8 @@ from pathlib import Path
 
 from .status import Outcome, Status
 
-__all__ = ["PendulumMHEError", "DataError", "MismatchError", "SolverError", "FitError", "EstimationError"]
+__all__ = ["PendulumMHEError", "DataError", "MismatchError", "SolverError", "FitError", "EstimationError",
+           "MissingExtraError"]
 
 
 class PendulumMHEError(Exception):
@@ -182,3 +186,31 @@ class EstimationError(SolverError):
 
     def __reduce__(self):
         return (EstimationError, (self.method, self.status))
+
+
+class MissingExtraError(PendulumMHEError, ImportError):
+    """An optional part of the package that is not installed: what needs it, and how to add it.
+
+    Parameters
+    ----------
+    extra : str
+        The extra (``"batch"``, ``"lsl"``).
+    missing : sequence of str
+        The modules of the extra that cannot be imported.
+    what : str
+        What needs them (``"pendulum-mhe batch"``, ``"mhe.stream()"``).
+
+    Examples
+    --------
+    >>> str(MissingExtraError("lsl", ["pylsl"], "pendulum-mhe stream"))
+    'pendulum-mhe stream needs the optional package pylsl, not installed: pip install "pendulum-mhe[lsl]"'
+    """
+
+    def __init__(self, extra: str, missing: list[str] | tuple[str, ...], what: str):
+        self.extra, self.missing, self.what = extra, tuple(missing), what
+        plural = "s" if len(self.missing) > 1 else ""
+        super().__init__(f"{what} needs the optional package{plural} {', '.join(self.missing)}, not installed: "
+                         f'pip install "pendulum-mhe[{extra}]"')
+
+    def __reduce__(self):
+        return (MissingExtraError, (self.extra, self.missing, self.what))

@@ -14,6 +14,7 @@ import json
 import math
 import os
 import shutil
+import re
 import signal
 import subprocess
 import sys
@@ -559,14 +560,24 @@ def test_solver_interrupts_raises_after_ipopt_swallowed_the_signal(capsys):
 
 # --- the small things ---------------------------------------------------------------------------
 def test_version(capsys):
+    import identification
     import mhe
+    import pendulum_mhe
+    import pendulum_rig
+    from pendulum_rig.version import __version__
 
+    # one place: pyproject.toml reads the version from pendulum_rig/version.py; every package shows it
     pyproject = tomllib.loads((ROOT / "pyproject.toml").read_text())
-    assert mhe.__version__ == pyproject["project"]["version"]
+    assert "version" in pyproject["project"]["dynamic"] and "version" not in pyproject["project"]
+    assert pyproject["tool"]["setuptools"]["dynamic"]["version"] == {"attr": "pendulum_rig.version.__version__"}
+    assert re.fullmatch(r"\d+\.\d+\.\d+", __version__)
+    assert mhe.__version__ == pendulum_mhe.__version__ == pendulum_rig.__version__ == __version__
+    assert not hasattr(identification, "__version__") or identification.__version__ == __version__
     code, out, _ = run(["--version"], capsys)
-    assert code == 0 and out.strip() == f"pendulum-mhe {mhe.__version__}"
-    proc = subprocess.run([sys.executable, "-m", "mhe.cli", "--version"], cwd=ROOT, capture_output=True, text=True)
-    assert proc.returncode == 0 and proc.stdout.strip().startswith("pendulum-mhe ")
+    assert code == 0 and out.strip() == f"pendulum-mhe {__version__}"
+    for module in ("pendulum_mhe", "mhe.cli"):   # python -m pendulum_mhe is the command line
+        proc = subprocess.run([sys.executable, "-m", module, "--version"], cwd=ROOT, capture_output=True, text=True)
+        assert proc.returncode == 0 and proc.stdout.strip() == f"pendulum-mhe {__version__}", module
 
 
 def test_help_describes_each_command_with_an_example(capsys):

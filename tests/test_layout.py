@@ -8,9 +8,11 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("pendulum_rig", "identification", "mhe")
-#: ``pendulum_rig`` <- ``identification`` <- ``mhe``: a package imports only those below it.
-BELOW = {"pendulum_rig": set(), "identification": {"pendulum_rig"}, "mhe": {"pendulum_rig", "identification"}}
+PACKAGES = ("pendulum_rig", "identification", "mhe", "pendulum_mhe")
+#: ``pendulum_rig`` <- ``identification`` <- ``mhe`` <- ``pendulum_mhe`` (the users' one import):
+#: a package imports only those below it.
+BELOW = {"pendulum_rig": set(), "identification": {"pendulum_rig"}, "mhe": {"pendulum_rig", "identification"},
+         "pendulum_mhe": {"pendulum_rig", "identification", "mhe"}}
 MODULES = sorted(p.relative_to(ROOT) for pkg in PACKAGES for p in (ROOT / pkg).glob("*.py"))
 #: The issue's bound ("no module over ~700 lines"): beyond it a module holds more than one thing.
 MAX_LINES = 700
@@ -39,7 +41,9 @@ def test_imports_go_down_the_layers_and_never_into_another_package_s_privates(mo
         if top not in PACKAGES or top == pkg:
             continue
         assert top in BELOW[pkg], f"{module} imports {name}: {pkg} sits below {top}"
-        private = [p for p in rest if p.startswith("_")] + [n for n in names if n.startswith("_")]
+        # a dunder (__version__) is public by convention; one leading underscore is private
+        private = ([p for p in rest if p.startswith("_")]
+                   + [n for n in names if n.startswith("_") and not (n.startswith("__") and n.endswith("__"))])
         assert not private, f"{module} imports {name} {names}: private to {top}"
 
 

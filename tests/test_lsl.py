@@ -294,7 +294,9 @@ def test_cli_missing_trial_and_pylsl_not_loadable_exit_2(tmp_path, capsys, monke
     monkeypatch.setattr(mhe.lsl, "_pylsl", None)
     monkeypatch.setitem(sys.modules, "pylsl", None)   # what Python does when a package cannot be imported
     code, _, err = _run(["replay", SAMPLE_TRIAL, "--lsl-out", _name("cli")], capsys)
-    assert code == 2 and "pylsl: expected the pylsl package and its liblsl library" in _one_error_line(err)
+    # the extra named with the pip install that adds it, before the trial is read
+    assert code == 2 and _one_error_line(err) == ('pendulum-mhe: error: pendulum-mhe replay needs the optional '
+                                                 'package pylsl, not installed: pip install "pendulum-mhe[lsl]"')
 
 
 def test_cli_no_consumer_within_wait_exits_2_naming_the_stream(capsys):

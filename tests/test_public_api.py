@@ -6,7 +6,7 @@ import inspect
 
 import pytest
 
-PACKAGES = ("pendulum_rig", "identification", "mhe")
+PACKAGES = ("pendulum_rig", "identification", "mhe", "pendulum_mhe")
 
 
 def _public():
