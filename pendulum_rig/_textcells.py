@@ -111,7 +111,7 @@ def _parse_columns(
         vals = pd.to_numeric(pd.Series(col, dtype=object), errors="coerce").to_numpy(dtype=float)
         suspicious = np.flatnonzero((np.isnan(vals) & ~empty) | np.isinf(vals))
         for i in suspicious:
-            if col[i].lower() != "nan":  # a literal "nan" is a missing sample, as an empty cell
+            if not _is_nan_text(col[i]):  # a literal "nan" is a missing sample, as an empty cell
                 raise DataError(p, f"column {name!r}", "a finite number or an empty cell", f"{str(col[i])!r} on line {lines[i]}")
         if required is not None and required[j]:
             gaps = np.flatnonzero(np.isnan(vals))
@@ -119,6 +119,13 @@ def _parse_columns(
                 raise DataError(p, f"column {name!r}", "a value on every row", f"an empty cell on line {lines[gaps[0]]}")
         out.append(vals)
     return out
+
+
+def _is_nan_text(cell: str) -> bool:
+    """``nan`` as programs write it: ``nan``, ``NaN``, C++ streams' ``-nan`` (a NaN with its sign bit
+    set, as OpenSim writes it), MSVC's ``nan(ind)`` and ``-nan(ind)``."""
+    text = cell.lower().lstrip("+-")
+    return text == "nan" or (text.startswith("nan(") and text.endswith(")"))
 
 
 def _data_block(

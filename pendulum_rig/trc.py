@@ -10,8 +10,13 @@ The layout OpenSim reads and writes (tab-separated)::
     <blank line, optional>
     1       0.000000  12.3    45.6    789.0   ...
 
-Each marker's name sits above its first column; an empty cell, a ``nan``, or
-a row that ends early (missing trailing columns) is a missing sample.
+Each marker's name sits above its first column; an empty cell, a ``nan`` (also
+``NaN``, ``-nan``: what C++ streams write), or a row that ends early (missing
+trailing columns) is a missing sample. :func:`write_trc` writes a missing
+sample as ``NaN``, every row as wide as the header: OpenSim's reader
+(``TRCFileAdapter``, ``TimeSeriesTableVec3``) counts the cells of each row
+and refuses a row that ends early (trailing empty cells are not counted), and
+stops at the first blank line between rows (:func:`read_trc` refuses one).
 ``Units`` is ``mm`` or ``m`` (the file decides; a different ``length_unit``
 asked for is an error, as for Nexus exports). ``NumMarkers`` must match the
 names and ``NumFrames`` the data rows: a file cut short is refused, not read
@@ -163,6 +168,9 @@ def read_trc(path: str | os.PathLike, *, length_unit: str | None = None,
 def write_trc(trial: Trial, path: str | os.PathLike, *, length_unit: str = "mm") -> Path:
     """Write a trial's markers as an OpenSim ``.trc`` file, atomically (analog channels are not written).
 
+    A missing sample is written ``NaN`` (OpenSim 4.6 reads every row and every column); times with
+    6 decimals, coordinates with 4 decimals in mm, 7 in m.
+
     Parameters
     ----------
     trial : Trial
@@ -189,7 +197,8 @@ def write_trc(trial: Trial, path: str | os.PathLike, *, length_unit: str = "mm")
            ""]
     data = np.column_stack([trial.marker(n) * scale for n in names]) if names else np.zeros((T, 0))
     for k in range(T):
-        vals = ["" if not math.isfinite(v) else fmt % v for v in data[k]]
+        # NaN, not an empty cell: OpenSim counts the cells of a row, and trailing empty ones are lost
+        vals = ["NaN" if not math.isfinite(v) else fmt % v for v in data[k]]
         out.append(f"{k + 1}\t{trial.time_s[k]:.6f}\t" + "\t".join(vals))
     write_text_atomic(p, "\n".join(out) + "\n")
     return p

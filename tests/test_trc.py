@@ -36,6 +36,30 @@ def test_a_hand_written_trc_in_opensims_form(tmp_path):
     assert read_trial(tmp_path / "m.trc").marker("PEND")[0, 0] == pytest.approx(1000.0)
 
 
+def test_a_gap_is_written_nan_in_a_row_as_wide_as_the_header(tmp_path):
+    # OpenSim counts the cells of each row and loses trailing empty ones: a gap in the last marker
+    # written as empty cells made it refuse the file ("Expected = 8. Received = 7")
+    (tmp_path / "hand.trc").write_text(HAND)
+    tr = read_trial(tmp_path / "hand.trc")
+    lines = write_trc(tr, tmp_path / "out.trc").read_text().splitlines()
+    rows = [ln.split("\t") for ln in lines[6:]]
+    assert [len(r) for r in rows] == [8] * 4
+    assert rows[1][5:] == ["NaN"] * 3 and rows[3][5:] == ["NaN"] * 3
+    back = read_trial(tmp_path / "out.trc")
+    for name in tr.marker_names:
+        np.testing.assert_array_equal(back.marker(name), tr.marker(name))   # 1 decimal, written with 4: exact
+
+
+@pytest.mark.parametrize("spelling", ["nan", "NaN", "-nan", "nan(ind)", "-nan(ind)"])
+def test_nan_as_programs_write_it_is_a_gap(tmp_path, spelling):
+    # C++ streams (OpenSim's writers) write a NaN with its sign bit set as -nan, MSVC as -nan(ind)
+    text = HAND.replace("2\t0.010\t1.1\t2.1\t3.1\t\t\t", f"2\t0.010\t1.1\t2.1\t3.1\t{spelling}\t{spelling}\t{spelling}")
+    assert text.count(spelling) == 3
+    (tmp_path / "n.trc").write_text(text)
+    tr = read_trial(tmp_path / "n.trc")
+    assert np.isnan(tr.marker("SLIDER")[1]).all() and tr.marker("PEND")[1, 0] == 1.1
+
+
 def test_the_project_trc_reads_back_and_estimates_like_the_c3d(tmp_path, sample_calibration):
     c3d = read_trial("data/sample/coupled_holdout.c3d").select(stop_s=4.0)
     back = read_trial(write_trc(c3d, tmp_path / "log.trc"))
