@@ -33,6 +33,7 @@ from .geometry import (
 from .gaps import fill_gaps
 from .trial import Trial, read_trial, write_c3d, write_csv
 from .trc import read_trc, write_trc
+from .mot import read_mot, write_mot
 from .manifest import TRIAL_KINDS, Known, Rig, TrialEntry, read_rig
 from .nonsmooth import simulate_nonsmooth
 from .synth import SynthOptions, TrialSpec, simulate_rig
@@ -48,6 +49,7 @@ __all__ = [
     "GEOMETRY_NAMES", "Geometry", "RodGeometry", "angle_in_plane", "fit_circle", "fit_plane", "plane_frame",
     "project_to_plane", "slider_angle", "slider_states", "fill_gaps",
     "Trial", "read_trial", "write_c3d", "write_csv", "read_trc", "write_trc",
+    "read_mot", "write_mot",
     "TRIAL_KINDS", "Known", "Rig", "TrialEntry", "read_rig",
     "simulate_nonsmooth",
     "SynthOptions", "TrialSpec", "simulate_rig",
