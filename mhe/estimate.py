@@ -35,10 +35,11 @@ import pandas as pd
 from pendulum_rig import DataError, Rig, Trial, angle_in_plane
 from pendulum_rig.errors import EstimationError
 from pendulum_rig.manifest import encoder_angle
-from pendulum_rig.atomic import atomic_path, write_text_atomic
+from pendulum_rig.atomic import atomic_path
 from pendulum_rig.geometry import slider_states
 from pendulum_rig.kalman import ekf, ukf
 from pendulum_rig.marker_states import initial_prior, lowpass_states
+from pendulum_rig.mot import write_mot
 from pendulum_rig.statespace import rig_model
 
 from pendulum_rig.progress import Progress
@@ -403,26 +404,34 @@ def in_output_convention(result: EstimateResult, calibration, *, copy: bool = Tr
     return dataclasses.replace(result, x=x, info={**result.info, "theta_offset_rad": off})
 
 
-def _mot_text(df: pd.DataFrame, name: str) -> str:
+def _mot_table(df: pd.DataFrame) -> tuple[pd.DataFrame, dict, list[str]]:
+    """estimate.csv's table as the .mot holds it: the table (indexed by time), the status legend
+    (``status_<code>`` metadata) and the header's notes (:func:`pendulum_rig.mot.write_mot`)."""
     # OpenSim's convention: inDegrees=yes says the angles are in degrees; it applies to the
     # rotational columns only (theta, theta_dot, theta_std here). The slider's columns stay in
     # metres and carry their unit in their names (r_m, r_dot_m_s), so neither a reader nor OpenSim
     # can take them for degrees; the parameter columns (<name>_estimate) are as in calibration.json.
-    cols = {"time_s": "time", "theta_rad": "theta", "theta_dot_rad_s": "theta_dot", "theta_std_rad": "theta_std"}
-    out = pd.DataFrame({cols.get(c, c): df[c] for c in df.columns})
+    cols = {"theta_rad": "theta", "theta_dot_rad_s": "theta_dot", "theta_std_rad": "theta_std"}
+    out = pd.DataFrame({cols.get(c, c): df[c].to_numpy() for c in df.columns if c != "time_s"},
+                       index=pd.Index(df["time_s"].to_numpy(dtype=float), name="time_s"))
     for c in ("theta", "theta_dot", "theta_std"):
         out[c] = np.degrees(out[c])
-    # a .mot holds numbers only: the status as a code, its legend in the header (0 = ok)
+    # a .mot holds numbers only: the status as a code, named by status_<code>=<status> lines
+    # (key=value: OpenSim keeps them as metadata; a status's own '=' would split it elsewhere)
     legend = ["ok"] + sorted(set(out["status"]) - {"ok"})
-    out["status"] = out["status"].map({n: i for i, n in enumerate(legend)})
-    head = (f"{name}\nversion=1\nnRows={len(out)}\nnColumns={out.shape[1]}\ninDegrees=yes\n"
-            "units: time s, theta deg, theta_dot deg/s, r_m m, r_dot_m_s m/s, theta_std deg "
-            "(inDegrees applies to the angles only)\n"
-            "status: " + "; ".join(f"{i} = {n}" for i, n in enumerate(legend)) + "\n"
-            "outlier: 1 = the frame's measurement is an outlier\n"
-            "nis: normalised innovation squared (no unit); mismatch: 1 = inside a sustained mismatch with the "
-            "calibration\nendheader\n")
-    return head + out.to_csv(sep="\t", index=False, float_format="%.9g", na_rep="nan")
+    out["status"] = out["status"].map({n: i for i, n in enumerate(legend)}).astype(int)
+    names = {f"status_{i}": " ".join(str(n).replace("=", ":").split()) for i, n in enumerate(legend)}
+    params = [c for c in out.columns if c.endswith("_estimate")]
+    # free text: no '=', as OpenSim would split such a line into a key and a value
+    notes = ["Columns in degrees (inDegrees applies to these only): theta (deg), theta_dot (deg/s), theta_std "
+             "(deg); in metres: r_m (m), r_dot_m_s (m/s); time in s"
+             + (f"; {', '.join(params)}: parameters estimated with the states, as in calibration.json"
+                if params else ""),
+             "Column status: the frame's solver status, a code named by the status_<code> lines (0: ok); "
+             "outlier: 1 where the frame's measurement is an outlier; nis: the normalised innovation squared "
+             "(no unit; nan where nothing was measured); mismatch: 1 inside a sustained mismatch with the "
+             "calibration"]
+    return out, names, notes
 
 
 def csv_frame(result: EstimateResult, rows: slice | None = None) -> pd.DataFrame:
@@ -437,6 +446,11 @@ def write_estimate(result: EstimateResult, path: str | Path) -> Path:
     estimated with the states) or an OpenSim ``.mot`` (degrees; ``status`` as a code with its
     legend in the header), atomically.
 
+    The ``.mot`` is :func:`pendulum_rig.mot.write_mot`'s version-3 file: OpenSim 4.6
+    (``Storage``, ``TimeSeriesTable``) reads every row and column of it, NaN where nothing was
+    estimated; the status legend is metadata ``status_<code>=<status>``;
+    :func:`pendulum_rig.read_mot` reads it back.
+
     Parameters
     ----------
     result : EstimateResult
@@ -450,7 +464,8 @@ def write_estimate(result: EstimateResult, path: str | Path) -> Path:
         return csv_frame(result, rows)
 
     if path.suffix.lower() == ".mot":
-        write_text_atomic(path, _mot_text(frame(), path.stem))
+        table, legend, notes = _mot_table(frame())
+        write_mot(table, path, in_degrees=True, metadata=legend, notes=notes)
     else:
         # frame by chunk: a 1-hour log's table (35 MB at 100 Hz) and its CSV text (45 MB) are
         # never held whole

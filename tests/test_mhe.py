@@ -483,7 +483,7 @@ def test_estimate_command_writes_the_csv_and_the_report(rig_case, tmp_path, caps
     assert main(["estimate", str(out / "coupled_holdout.c3d"), "--calibration", str(cal_path), "--rig",
                  str(out / "rig.toml"), "--out", str(mot), "--method", "geometric", "--quiet"]) == 0
     head = mot.read_text().splitlines()[:10]
-    assert "inDegrees=yes" in head and "endheader" in head and "status: 0 = ok" in head
+    assert "inDegrees=yes" in head and "endheader" in head and "status_0=ok" in head
 
 
 def test_estimate_command_bad_input_is_one_line(rig_case, tmp_path, capsys):
