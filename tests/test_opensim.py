@@ -40,7 +40,8 @@ class OpenSim:
     def __init__(self, log: Path):
         self.log_path = log
         self.log = open(log, "w")
-        self.proc = subprocess.Popen([sys.executable, str(ROOT / "tests" / "_opensim_child.py")],
+        # cwd: OpenSim writes its own opensim.log into the working directory
+        self.proc = subprocess.Popen([sys.executable, str(ROOT / "tests" / "_opensim_child.py")], cwd=log.parent,
                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self.log, text=True)
 
     def __call__(self, op: str, **fields):
@@ -63,7 +64,7 @@ class OpenSim:
 
 @pytest.fixture(scope="module")
 def osim(tmp_path_factory):
-    child = OpenSim(tmp_path_factory.mktemp("opensim") / "opensim.log")
+    child = OpenSim(tmp_path_factory.mktemp("opensim") / "child.log")
     yield child
     child.close()
 
