@@ -23,12 +23,10 @@ if importlib.util.find_spec("opensim") is None:   # importorskip's rule, without
     pytest.skip("opensim is not installed (pip install opensim)", allow_module_level=True)
 
 from identification import ProcessNoise
-from mhe import METHODS, MHEOptions, estimate, parameter_prior_std, write_estimate
+from mhe import METHODS, MHEOptions, WindowOptions, estimate, parameter_prior_std, write_estimate
 from mhe.estimate import csv_frame
 from mhe.synthetic import truth_calibration
-from mhe.window import WindowOptions
-from pendulum_rig import Geometry, NondimensionalParameters, Trial, read_mot, read_trial
-from pendulum_rig.trc import write_trc
+from pendulum_rig import Geometry, NondimensionalParameters, Trial, read_mot, read_trial, write_trc
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "data" / "sample"
