@@ -74,6 +74,17 @@ def test_storage_print_version_1_reads(tmp_path):
     np.testing.assert_array_equal(df["hip"], [np.nan, 3.0, 4.0])
 
 
+def test_an_estimate_mot_of_the_old_layout_reads(tmp_path):
+    # what write_estimate wrote before version 3: version=1, legend lines with '=' and ':'
+    p = tmp_path / "e.mot"
+    p.write_text("e\nversion=1\nnRows=2\nnColumns=4\ninDegrees=yes\n"
+                 "units: time s, theta deg (inDegrees applies to the angles only)\nstatus: 0 = ok; 1 = failed: x\n"
+                 "endheader\ntime\ttheta\tstatus\tnis\n0\t-22.5\t0\tnan\n0.01\t-22.25\t1\t0.5\n")
+    df = read_mot(p)
+    assert list(df.columns) == ["theta", "status", "nis"] and df.attrs["inDegrees"] == "yes"
+    np.testing.assert_array_equal(df.to_numpy(), [[-22.5, 0, np.nan], [-22.25, 1, 0.5]])
+
+
 def test_an_old_simm_file_with_spaces_and_counts_without_equals(tmp_path):
     p = tmp_path / "old.mot"
     p.write_text("old\ndatacolumns 3\ndatarows 2\nendheader\ntime knee hip\n0.0 1 2\n0.5 3 -nan\n")
