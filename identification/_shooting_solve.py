@@ -14,8 +14,8 @@ simulator's motion at the fitted parameters (:meth:`~_ShootingSolve._bias`).
 from __future__ import annotations
 
 import dataclasses
+import logging
 import time
-from typing import Callable
 
 import numpy as np
 
@@ -29,10 +29,13 @@ from pendulum_rig import (
 )
 from pendulum_rig.errors import FitError
 from pendulum_rig.interrupt import solver_interrupts
+from pendulum_rig.progress import ProgressOption, check_progress, line_sink
 from pendulum_rig.status import Outcome, Status
 
 from ._shooting_types import ShootingSolution
 from ._condensed import StageResult, solve_stage
+
+log = logging.getLogger(__name__)
 
 
 def _physical(p: NondimensionalParameters) -> PhysicalParameters:
@@ -48,7 +51,7 @@ class _ShootingSolve:
     :class:`~identification.shooting.ShootingProblem`."""
 
     # --- solve --------------------------------------------------------------------------
-    def solve(self, *, progress: Callable[[str], None] | None = None, raise_on_failure: bool = True,
+    def solve(self, *, progress: ProgressOption = None, raise_on_failure: bool = True,
               uncertainty: bool = True) -> ShootingSolution:
         """Run the eps continuation, then the bias correction, and return the solution with its uncertainty.
 
@@ -69,6 +72,9 @@ class _ShootingSolve:
         model's bias ``b``: the reported parameters are ``p - b``. A failed
         correction is reported in ``bias_status`` and leaves the fit as it is.
 
+        Each stage's iterations are logged (``identification._shooting_solve``, INFO) and handed
+        to `progress` when it is a callable; ``progress=False`` is silent.
+
         Raises
         ------
         FitError
@@ -77,7 +83,7 @@ class _ShootingSolve:
         """
         lbx, ubx = self._bounds()
         t0 = time.perf_counter()
-        self._report = progress
+        self._report = line_sink(check_progress(progress), log)
         run = self._continuation(self._initial_vector(), self.options.eps_schedule, None, lbx, ubx)
         stages = run["stages"]
         done = [st for st in stages if "parameters" in st]
@@ -169,7 +175,7 @@ class _ShootingSolve:
                 "cost": cost, "last": last}
 
     def _say(self, line: str) -> None:
-        if self._report is not None:
+        if self._report is not None:   # None: a stage solved outside solve()
             self._report(line)
 
     def _gauss_newton(self, x, data, limit, lbx, ubx, tag) -> StageResult:
@@ -200,7 +206,7 @@ class _ShootingSolve:
             solver = self._ipopt_solver()
             if not built:
                 self._ipopt_build_s = time.perf_counter() - t
-            self._progress.report = self._report
+            self._progress.report = self._say
             self._progress.iteration = 0
             self._progress.stage = tag
             # IPOPT's own max_iter is the first stage's; the callback stops a capped stage earlier

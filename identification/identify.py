@@ -9,22 +9,27 @@ geometric calibration, then fits all trials jointly (:mod:`.shooting`).
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
+import os
 import time
 from pathlib import Path
-from typing import Callable, Literal, get_args
+from typing import Literal, get_args
 
 import numpy as np
 
-from pendulum_rig import GEOMETRY_NAMES, PARAMETER_NAMES, DataError, NondimensionalParameters, Rig
+from pendulum_rig import GEOMETRY_NAMES, PARAMETER_NAMES, DataError, NondimensionalParameters, Rig, read_rig
 from pendulum_rig.errors import SolverError
 from pendulum_rig.manifest import Known
+from pendulum_rig.progress import ProgressOption, Steps, check_progress
 
 from .classical import classical_calibration
 from .geometric import EncoderAlignment, GeometricCalibration, calibrate_geometry, measured_states
 from .noise import NO_COUPLED_TRIAL, process_noise as fit_process_noise
 from .result import DERIVED_NAMES, Calibration, FitInfo
 from .shooting import ParameterSpec, ShootingOptions, ShootingProblem, ShootingSolution, TrialData
+
+log = logging.getLogger(__name__)
 
 __all__ = ["identify", "parameter_spec", "build_problem", "METHODS"]
 
@@ -217,8 +222,9 @@ def _slider_prefit(slider: list[TrialData], spec: ParameterSpec, rods: dict, sig
                         priors={n: v for n, v in spec.priors.items() if n in _SLIDER_FREE}, g=None)
     opts = dataclasses.replace(options, bias_correction=False, hessian="gauss-newton")
     try:
+        # a start for the joint fit, not a step of its own: silent
         sol = ShootingProblem(slider, sub, None, rods, sigma_mm, options=opts).solve(raise_on_failure=False,
-                                                                                   uncertainty=False)
+                                                                                   uncertainty=False, progress=False)
     except (SolverError, DataError):
         return spec, rods
     if not sol.success:
@@ -337,15 +343,16 @@ def _encoder_from_fit(rig: Rig, sol: ShootingSolution, geo: GeometricCalibration
     return dataclasses.replace(geo.encoder, offset_rad=offset, rms_rad=float(np.sqrt(np.mean((d - offset) ** 2))))
 
 
-def identify(rig: Rig, *, method: Method = "shooting", options: ShootingOptions = ShootingOptions(),
-             process_noise: bool = True, plots: str | Path | None = None,
-             progress: Callable[[str], None] | None = None) -> Calibration:
+def identify(rig: Rig | str | os.PathLike[str], *, method: Method = "shooting",
+             options: ShootingOptions = ShootingOptions(), process_noise: bool = True,
+             plots: str | Path | None = None, progress: ProgressOption = None) -> Calibration:
     """Identify a rig's parameters from its calibration trials.
 
     Parameters
     ----------
-    rig : Rig
-        A validated rig (:func:`pendulum_rig.read_rig`).
+    rig : Rig, str or path-like
+        A validated rig (:func:`pendulum_rig.read_rig`), or the path of its
+        manifest (``rig.toml``), read here.
     method : {"shooting", "classical"}, keyword-only
         The joint multiple-shooting fit, or the paper's backbone procedure alone.
     options : ShootingOptions, keyword-only
@@ -358,8 +365,11 @@ def identify(rig: Rig, *, method: Method = "shooting", options: ShootingOptions 
         gets no level (``progress`` is told so).
     plots : str or Path, optional
         Folder for PNGs: the backbones, each trial's fit over its data and its residuals.
-    progress : callable, optional
-        ``progress(line)``: one line per step and per solver iteration (cost and infeasibility).
+    progress : callable(str), bool or None, default None, keyword-only
+        One line per step and per solver iteration (cost and infeasibility), to
+        logging (the ``identification`` loggers, INFO) and to a callable; ``None``
+        adds a bar over the steps where a person watches (a terminal, a notebook),
+        ``True`` always, ``False`` is silent (:data:`pendulum_rig.progress.ProgressOption`).
 
     Returns
     -------
@@ -369,17 +379,39 @@ def identify(rig: Rig, *, method: Method = "shooting", options: ShootingOptions 
     ------
     DataError
         Bad manifest or trials, or trials that cannot identify what is asked.
+    TypeError
+        `rig` is neither a :class:`~pendulum_rig.Rig` nor a path.
     SolverError
         The joint fit did not converge (status and the last iterate's figures).
     """
+    rig = _as_rig(rig)
     if method not in METHODS:
         raise DataError(rig.path, "method", " | ".join(METHODS), repr(method))
     rig = rig.calibration_rig()              # the manifest's logs are for estimation, not identification
-    say = progress or (lambda line: None)
+    noise = process_noise and bool(rig.trials_of_kind("coupled"))
+    steps = ["geometry", "classical"] + (["joint fit"] if method == "shooting" else []) + (["process noise"] * noise)
+    with Steps(check_progress(progress), "identify", steps, logger=log) as st:
+        return _identify(rig, method, options, process_noise, plots, st)
+
+
+def _as_rig(rig: object) -> Rig:
+    if isinstance(rig, Rig):
+        return rig
+    if isinstance(rig, (str, os.PathLike)):
+        return read_rig(rig)
+    raise TypeError(f"identify: rig: expected a pendulum_rig.Rig or the path of a rig manifest (.toml), "
+                    f"found {type(rig).__name__}")
+
+
+def _identify(rig: Rig, method: Method, options: ShootingOptions, process_noise: bool, plots: str | Path | None,
+              st: Steps) -> Calibration:
+    say = st.say
     t0 = time.perf_counter()
+    st.step("geometry")
     geo = calibrate_geometry(rig)
     say(f"geometric calibration: pivot {np.round(geo.geometry.pivot_mm, 2).tolist()} mm, "
         f"L {1000 * geo.L_m:.2f} mm, marker noise {geo.marker_sigma_mm:.3f} mm")
+    st.step("classical")
     classical = classical_calibration(rig, geometric=geo, plots=plots)
     say("classical calibration: " + ", ".join(f"{k} = {v:.5g}" for k, v in classical.parameters.to_dict().items()))
     for kind in ("locked", "slider"):
@@ -387,24 +419,26 @@ def identify(rig: Rig, *, method: Method = "shooting", options: ShootingOptions 
             if d["method"] != "backbone":
                 say("  " + d["method"])
     if method == "classical":
-        return _with_process_noise(classical, rig, process_noise, say)
+        return _with_process_noise(classical, rig, process_noise, st)
+    st.step("joint fit")
     problem = build_problem(rig, options=options, initial=classical, geometric=geo)
     say(f"joint fit: {problem.nV} variables, {problem.ng} constraints, {problem.n_residuals} residuals, "
         f"Hessian {options.hessian}")
-    sol = problem.solve(progress=say)
+    sol = problem.solve(progress=st.relay)     # the fit logs its iterations itself
     calibration = _calibration_from_solution(rig, sol, problem, geo, time.perf_counter() - t0)
     if plots is not None:
         from .plots import plot_fit
 
         plot_fit(rig, calibration, plots)
-    return _with_process_noise(calibration, rig, process_noise, say)
+    return _with_process_noise(calibration, rig, process_noise, st)
 
 
-def _with_process_noise(calibration: Calibration, rig: Rig, wanted: bool, say) -> Calibration:
+def _with_process_noise(calibration: Calibration, rig: Rig, wanted: bool, st: Steps) -> Calibration:
     """The calibration with its process-noise level (the coupled trials' maximum likelihood)."""
     if not wanted:
         return calibration
     if not rig.trials_of_kind("coupled"):
-        say(f"note: {NO_COUPLED_TRIAL}")
+        st.say(f"note: {NO_COUPLED_TRIAL}")
         return calibration
-    return fit_process_noise(calibration, rig, progress=say)
+    st.step("process noise")
+    return fit_process_noise(calibration, rig, progress=st.relay)   # its lines logged by identification.noise

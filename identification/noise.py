@@ -30,8 +30,8 @@ with the same noise levels both give nearly the same answer on clean data.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
-from typing import Callable
 
 import numpy as np
 from scipy.optimize import minimize_scalar
@@ -40,7 +40,10 @@ from .noise_level import ProcessNoise
 from pendulum_rig import DataError, Rig
 from pendulum_rig.kalman import ekf
 from pendulum_rig.marker_states import initial_prior
+from pendulum_rig.progress import ProgressOption, check_progress, line_sink
 from pendulum_rig.statespace import rig_model
+
+log = logging.getLogger(__name__)
 
 __all__ = ["process_noise", "likelihood", "Q_BOUNDS", "RULE", "NO_COUPLED_TRIAL"]
 
@@ -73,14 +76,14 @@ def likelihood(model, logs, q) -> float:
     total = 0.0
     for t, Y, x0, P0 in logs:
         try:
-            total += ekf(m, t, Y, x0=x0, P0=P0).loglik
+            total += ekf(m, t, Y, x0=x0, P0=P0, progress=False).loglik   # dozens of runs: silent
         except RuntimeError:  # diverged: this q is not a candidate
             return -math.inf
     return total
 
 
 def process_noise(calibration, rig: Rig, *, max_s: float = 30.0, sweeps: int = 2, xatol: float = 0.1,
-                  progress: Callable[[str], None] | None = None):
+                  progress: ProgressOption = None):
     """Choose the process-noise level by maximum likelihood and return the calibration with it.
 
     Parameters
@@ -95,6 +98,9 @@ def process_noise(calibration, rig: Rig, *, max_s: float = 30.0, sweeps: int = 2
     xatol : float, default 0.1
         Tolerance of each line search in ``log q`` (10 % in ``q``; the
         likelihood is flat on that scale).
+    progress : callable(str), bool or None, default None
+        A line per sweep, to logging and a callable
+        (:data:`pendulum_rig.progress.ProgressOption`; ``False``: silent).
 
     Returns
     -------
@@ -102,6 +108,7 @@ def process_noise(calibration, rig: Rig, *, max_s: float = 30.0, sweeps: int = 2
         A copy with ``process_noise = ProcessNoise(q=(q_theta, q_r),
         rule=RULE, loglik=...)`` (:class:`identification.ProcessNoise`).
     """
+    say = line_sink(check_progress(progress), log)
     logs = _coupled_logs(calibration, rig, max_s)
     model = rig_model(calibration, q=[1e-2, 1e-3])
     for kernel in ("linearization", "fast_step", "fast_output"):
@@ -124,9 +131,8 @@ def process_noise(calibration, rig: Rig, *, max_s: float = 30.0, sweeps: int = 2
                 return min(-ll(lq), 1e300)  # a diverged filter (-inf) is just a very bad candidate
             logq[j] = minimize_scalar(neg_ll, bounds=tuple(bounds[j]), method="bounded",
                                       options={"xatol": xatol}).x
-        if progress is not None:
-            progress(f"  process noise: sweep {sweep + 1}/{sweeps}: q_theta = {math.exp(logq[0]):.3g} rad s^-1.5, "
-                     f"q_r = {math.exp(logq[1]):.3g} m s^-1.5, loglik = {ll(logq):.1f}")
+        say(f"  process noise: sweep {sweep + 1}/{sweeps}: q_theta = {math.exp(logq[0]):.3g} rad s^-1.5, "
+            f"q_r = {math.exp(logq[1]):.3g} m s^-1.5, loglik = {ll(logq):.1f}")
     q = np.exp(logq)
     return dataclasses.replace(calibration, process_noise=ProcessNoise(q=(float(q[0]), float(q[1])), rule=RULE,
                                                                        loglik=float(ll(logq))))

@@ -130,7 +130,7 @@ def _cmd_batch(args) -> int:
     options = _options(args)
     try:
         res = batch(args.rigs, args.out, options=options, scheduler=args.scheduler, workers=args.workers,
-                    force=args.force, progress=not args.quiet, say=_say)
+                    force=args.force, progress=not args.quiet)
     except KeyboardInterrupt:
         return _interrupted(args.out)
     return _finish(res, _say)
@@ -147,7 +147,7 @@ def _cmd_study(args) -> int:
     vary = parse_vary(args.vary)
     try:
         res = study(args.preset, vary, args.seeds, args.out, options=options, scheduler=args.scheduler,
-                    workers=args.workers, force=args.force, progress=not args.quiet, say=_say)
+                    workers=args.workers, force=args.force, progress=not args.quiet)
     except KeyboardInterrupt:
         return _interrupted(args.out)
     return _finish(res, _say)

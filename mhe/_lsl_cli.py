@@ -145,7 +145,7 @@ def _cmd_replay(args) -> int:
         signal.signal(signal.SIGINT, interrupt)
     try:
         res = replay(trial, args.lsl_out, speed=speed, loop=args.loop, markers=names, wait_s=args.wait,
-                     stop=stop, progress=say)
+                     stop=stop, progress=False if args.quiet else None)
     finally:
         if main:
             signal.signal(signal.SIGINT, previous)
@@ -182,7 +182,6 @@ def _cmd_stream(args) -> int:
         raise DataError(None, "--lsl-out / --out", "somewhere to put the estimates (one or both)", "neither")
     import_pylsl()
     cal = read_calibration(args.calibration)
-    say = (lambda line: None) if args.quiet else (lambda line: print(line, flush=True))
     stop = threading.Event()
     main = threading.current_thread() is threading.main_thread()
     previous = (signal.getsignal(signal.SIGINT) if main else None) or signal.default_int_handler
@@ -198,7 +197,7 @@ def _cmd_stream(args) -> int:
                      duration_s=args.duration, idle_s=args.idle_timeout, wait_s=args.wait,
                      consumer_wait_s=args.wait_consumer, rate_hz=args.rate_hz,
                      on_mismatch="continue" if args.continue_on_mismatch else "raise",
-                     late=NEVER_LATE if args.late == "off" else LatePolicy(), stop=stop, say=say)
+                     late=NEVER_LATE if args.late == "off" else LatePolicy(), stop=stop)
     finally:
         if main:
             signal.signal(signal.SIGINT, previous)

@@ -46,7 +46,7 @@ def identify_task(manifest: str, method: str, options) -> dict:
 
     t0, start = time.perf_counter(), time.time()
     rig = read_rig(manifest, read_logs=False)
-    cal = identify(rig, method=method, options=options)
+    cal = identify(rig, method=method, options=options, progress=False)   # a worker: the batch's bar tells
     return {"calibration": cal, "wall_s": time.perf_counter() - t0, "worker": os.getpid(), "span": (start, time.time())}
 
 
@@ -128,7 +128,7 @@ def estimate_task(calibrated: dict, log: str, method: str, options: MHEOptions |
     builds = _BUILT.builds
     trial = _read_log(log, slider, csv_unit)
     res = estimate(trial, cal, method=method, options=options if method in ("mhe", "smoother") else None,
-                   marker=slider)
+                   marker=slider, progress=False)
     wall = time.perf_counter() - t0
     med = res.step_ms()[0]
     rep, kind, _ = _accuracy(trial, cal, slider, {method: res}, truth)

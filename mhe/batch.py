@@ -29,6 +29,7 @@ client, atomically and in the order task results arrive.
 
 from __future__ import annotations
 
+import logging
 import time
 import tomllib
 from dataclasses import dataclass, field
@@ -52,6 +53,9 @@ from .horizon import MHEOptions
 
 if TYPE_CHECKING:
     from identification import ShootingOptions
+
+
+log = logging.getLogger(__name__)
 
 __all__ = ["batch", "study", "BatchOptions", "BatchResult", "COLUMNS", "PARAMETER_COLUMNS"]
 
@@ -471,6 +475,9 @@ class _Progress:
             self.bar.update(1)
 
     def say(self, line: str) -> None:
+        log.info(line)              # the command line prints it (above the bar)
+        if self._say is None:
+            return
         if self.bar is not None:
             self.bar.write(line)
         elif self._say is not None:
@@ -523,7 +530,7 @@ def batch(manifests, out: str | Path, *, options: BatchOptions = BatchOptions(),
     progress : bool, default False, keyword-only
         Show a progress bar over the tasks (done, failed, running).
     say : callable, optional, keyword-only
-        ``say(line)``: the dashboard link, each failure, the summary.
+        ``say(line)``: the dashboard link, each failure, the summary (logged too: ``mhe.batch``, INFO).
     dashboard : bool, default True, keyword-only
         Serve the local cluster's Dask dashboard.
 

@@ -39,9 +39,12 @@ bad input (2), found at once rather than after the run.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import logging
 import shlex
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -59,8 +62,67 @@ REPORT_FILES = ("accuracy.csv", "accuracy.txt", "per_cycle.csv", "estimate_over_
 TRIAL_FORMATS = "C3D, tidy CSV, Vicon Nexus CSV or OpenSim TRC"
 
 
+#: The package's loggers: the command line prints what they log (the library adds no handler).
+LOGGERS = ("pendulum_rig", "identification", "mhe", "pendulum_mhe")
+
+
 def _print(msg: str) -> None:
     print(msg, flush=True)
+
+
+class _Console(logging.Handler):
+    """The command line's log lines: INFO and DEBUG on stdout as they are (written above a progress
+    bar, through ``tqdm.write``), WARNING and above on stderr as ``pendulum-mhe: warning: ...``.
+
+    The streams are looked up at each line (``sys.stdout`` then), so a caller that replaces them
+    (a test's capture) gets the lines.
+    """
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            msg = self.format(record)
+            if record.levelno >= logging.WARNING:
+                print(f"{PROG}: warning: {msg}", file=sys.stderr, flush=True)
+            else:
+                from tqdm import tqdm
+
+                tqdm.write(msg, file=sys.stdout)
+                sys.stdout.flush()
+        except Exception:   # logging's rule: a handler never raises into the code that logs
+            self.handleError(record)
+
+
+@contextlib.contextmanager
+def console_logging(level: int) -> Iterator[None]:
+    """Print the package's log lines at `level` and above while the block runs (then as before).
+
+    ``--quiet`` is WARNING, the default INFO (the progress lines), ``-v``/``--verbose`` DEBUG.
+    """
+    handler = _Console(level)
+    saved = []
+    for name in LOGGERS:
+        logger = logging.getLogger(name)
+        saved.append((logger, logger.level))
+        logger.setLevel(level)
+        logger.addHandler(handler)
+    try:
+        yield
+    finally:
+        for logger, old in saved:
+            logger.removeHandler(handler)
+            logger.setLevel(old)
+
+
+def _level(args: argparse.Namespace) -> int:
+    if getattr(args, "verbose", False):
+        return logging.DEBUG
+    return logging.WARNING if getattr(args, "quiet", False) else logging.INFO
+
+
+def _progress(args: argparse.Namespace) -> bool | None:
+    """The library's ``progress`` for a command: silent with ``--quiet``, else its lines through
+    logging and a bar when stderr is a terminal."""
+    return False if getattr(args, "quiet", False) else None
 
 
 def _error(msg: str) -> None:
@@ -96,7 +158,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     with remove_on_error(args.out):
         rig = simulate_rig(params, args.out, options=options, preset=preset, command=command, plot=args.plot,
-                           progress=None if args.quiet else _print)
+                           progress=_progress(args))
     if not args.quiet:
         nd = params.to_nondimensional()
         _print(f"wrote {len(rig.files)} files to {rig.out_dir} in {time.perf_counter() - t0:.1f} s")
@@ -119,10 +181,9 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     rig = read_rig(args.rig)
     # now that the manifest is read: the calibration must not replace one of its trials either
     _check_identify_outputs(args, [args.rig, *(t.file for t in rig.trials)])
-    say = None if args.quiet else _print
     with remove_on_error(args.out, args.plots):
         try:
-            cal = identify(rig, method=args.method, options=options, plots=args.plots, progress=say)
+            cal = identify(rig, method=args.method, options=options, plots=args.plots, progress=_progress(args))
         except SolverError as exc:
             _error(f"{exc}; no calibration written")
             return 3
@@ -198,7 +259,8 @@ def _cmd_estimate(args: argparse.Namespace) -> int:
         f"slider marker {slider!r}")
     with remove_on_error(args.out, args.report):
         try:
-            res = estimate(trial, cal, method=args.method, rig=rig, marker=slider, options=options, progress=say,
+            res = estimate(trial, cal, method=args.method, rig=rig, marker=slider, options=options,
+                           progress=_progress(args),
                            on_mismatch="continue" if args.continue_on_mismatch else "raise")
         except EstimationError as exc:
             _error(f"{exc}; nothing written to {args.out}")
@@ -261,6 +323,7 @@ def _demo_label(method, solver):
 def _demo(args, rig, trial, variants, t_all, say) -> int:
     """The demo's work, once its inputs are read and its outputs checked: identify, estimate, report."""
     from identification import identify
+    from pendulum_rig.progress import watching
     from pendulum_rig.errors import SolverError
     from mhe import EstimationError, MHEOptions, estimate, write_estimate
     from mhe.window import WindowOptions
@@ -270,7 +333,7 @@ def _demo(args, rig, trial, variants, t_all, say) -> int:
     t0 = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     try:
-        cal = identify(rig, plots=out / "identify", progress=None if args.quiet else say)
+        cal = identify(rig, plots=out / "identify", progress=_progress(args))
     except SolverError as exc:
         _error(f"{exc}; no calibration and no estimates written")
         return 3
@@ -290,7 +353,9 @@ def _demo(args, rig, trial, variants, t_all, say) -> int:
         options = (MHEOptions(horizon=args.horizon, window=WindowOptions(solver=solver))
                    if method == "mhe" else None)
         try:
-            res = estimate(trial, cal, method=method, rig=rig, options=options)
+            # a bar per method on a terminal; its lines would repeat the table row printed below
+            res = estimate(trial, cal, method=method, rig=rig, options=options,
+                           progress=not args.quiet and watching())
         except EstimationError as exc:
             # no usable result: no file for it (and none left from an earlier run), no report row
             failed[label] = exc.status
@@ -388,7 +453,7 @@ against the encoder. Writes calibration.json,
 estimates/<method>.csv, report/ and identify/ plots to --out. The rig, the
 trial and --out are checked before the identification starts.""", """\
 example:
-  pendulum-mhe demo
+  pendulum-mhe demo --out out/demo                            # the sample rig, from any folder
   pendulum-mhe demo --rig data/sample/rig.toml --out out/demo"""),
 }
 
@@ -417,8 +482,14 @@ def _version() -> str:
 
 def _add_command(sub, name: str):
     help_, description, example = _COMMANDS[name]
-    return sub.add_parser(name, help=help_, description=description, epilog=example,
-                          formatter_class=argparse.RawDescriptionHelpFormatter)
+    return _with_verbose(sub.add_parser(name, help=help_, description=description, epilog=example,
+                                        formatter_class=argparse.RawDescriptionHelpFormatter))
+
+
+def _with_verbose(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    p.add_argument("-v", "--verbose", action="store_true",
+                   help="also the debug lines (the progress lines a bar replaces, the solvers' details)")
+    return p
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -521,8 +592,8 @@ def build_parser() -> argparse.ArgumentParser:
     from mhe._batch_cli import add_commands
 
     def make(name, help_, description, example):
-        return sub.add_parser(name, help=help_, description=description, epilog=example,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+        return _with_verbose(sub.add_parser(name, help=help_, description=description, epilog=example,
+                                            formatter_class=argparse.RawDescriptionHelpFormatter))
 
     parser.commands.update(add_commands(sub, make))
     from mhe import _lsl_cli
@@ -552,7 +623,8 @@ def main(argv: list[str] | None = None) -> int:
         args.argv = argv
         if args.command == "demo":
             _demo_defaults(args)
-        return args.func(args)
+        with console_logging(_level(args)):
+            return int(args.func(args))
     except (DataError, MissingExtraError) as exc:
         _error(str(exc))
         return 2

@@ -24,15 +24,18 @@ import collections
 import dataclasses
 import hashlib
 import json
+import logging
+import os
 import threading
 import time
 from pathlib import Path
-from typing import Callable, Literal, get_args
+from typing import Literal, get_args
 
 import numpy as np
 import pandas as pd
 
-from pendulum_rig import DataError, Rig, Trial, angle_in_plane
+from identification import Calibration, read_calibration
+from pendulum_rig import DataError, Rig, Trial, angle_in_plane, read_rig, read_trial
 from pendulum_rig.errors import EstimationError
 from pendulum_rig.manifest import encoder_angle
 from pendulum_rig.atomic import atomic_path
@@ -42,7 +45,7 @@ from pendulum_rig.marker_states import initial_prior, lowpass_states
 from pendulum_rig.mot import write_mot
 from pendulum_rig.statespace import rig_model
 
-from pendulum_rig.progress import Progress
+from pendulum_rig.progress import Progress, ProgressOption, check_progress, line_sink
 
 from .horizon import MHEOptions, MovingHorizonEstimator
 from .online import OnlineEstimator
@@ -50,6 +53,8 @@ from ._monitor import ABSURD_MM, InnovationMonitor, noise_ratio
 from .preflight import preflight
 from .result import EstimateResult, nis_outliers, status_label
 from .smoother import smooth
+
+log = logging.getLogger(__name__)
 
 __all__ = ["estimate", "METHODS", "reference_angle", "slider_marker_name", "write_estimate", "CSV_COLUMNS",
            "estimator_model", "in_output_convention", "csv_frame", "built_estimator"]
@@ -107,18 +112,21 @@ def estimator_model(calibration, *, q=None, substeps: int = 4):
     return rig_model(calibration, q=_process_q(calibration, q), substeps=substeps)
 
 
-def estimate(trial: Trial, calibration, *, method: Method | MovingHorizonEstimator = "mhe",
-             options: MHEOptions | None = None, rig: Rig | None = None, marker: str | None = None,
-             progress: Callable[[str], None] | None = None, on_mismatch: Literal["raise", "continue"] = "raise",
+def estimate(trial: Trial | str | os.PathLike[str], calibration: Calibration | str | os.PathLike[str], *,
+             method: Method | MovingHorizonEstimator = "mhe", options: MHEOptions | None = None,
+             rig: Rig | str | os.PathLike[str] | None = None, marker: str | None = None,
+             progress: ProgressOption = None, on_mismatch: Literal["raise", "continue"] = "raise",
              check: bool = True) -> EstimateResult:
     """Estimate theta(t) (and theta_dot, r, r_dot) on a trial from its slider marker.
 
     Parameters
     ----------
-    trial : Trial
-        The log: only its slider marker is read.
-    calibration : identification.Calibration
-        Parameters, geometry and noise levels (``calibration.json``).
+    trial : Trial, str or path-like
+        The log: only its slider marker is read. A path is read here
+        (:func:`pendulum_rig.read_trial`; a CSV in the rig's ``csv_length_unit``).
+    calibration : identification.Calibration, str or path-like
+        Parameters, geometry and noise levels, or the path of a
+        ``calibration.json`` (:func:`identification.read_calibration`).
     method : str or MovingHorizonEstimator, default "mhe", keyword-only
         One of :data:`METHODS`, or an MHE built once
         (``MovingHorizonEstimator(estimator_model(calibration), options=...)``)
@@ -128,13 +136,17 @@ def estimate(trial: Trial, calibration, *, method: Method | MovingHorizonEstimat
     options : MHEOptions, optional, keyword-only
         MHE options (the horizon; the window's solver, loss, re-estimated parameters in
         ``options.window``; the smoother takes its loss from there too).
-    rig : Rig, optional, keyword-only
-        For the slider marker's label (else the calibration's), and, when
+    rig : Rig, str or path-like, optional, keyword-only
+        A rig or its manifest's path. For the slider marker's label (else the calibration's), and, when
         the calibration has no process-noise level (``identify()`` alone),
         its coupled trials choose it (:func:`identification.process_noise`).
     marker : str, optional, keyword-only
         The slider marker's label, overriding both.
-    progress : callable, optional
+    progress : callable(str), bool or None, default None, keyword-only
+        Progress over the frames (:data:`pendulum_rig.progress.ProgressOption`): a line at most
+        every 5 s and at the end, to logging (``mhe.estimate``, ``pendulum_rig.kalman``; INFO) and
+        to a callable; ``None`` adds a bar where a person watches (a terminal, a notebook),
+        ``True`` always, ``False`` is silent.
     on_mismatch : {"raise", "continue"}, default "raise"
         What a sustained mismatch between the trial and the calibration does
         (:mod:`mhe._monitor`: a second of innovations beyond 10 noise std):
@@ -162,7 +174,11 @@ def estimate(trial: Trial, calibration, *, method: Method | MovingHorizonEstimat
     DataError
         Bad input: the pre-flight check's findings, a sustained mismatch
         (:class:`~mhe._monitor.MismatchError`, naming the trial).
+    TypeError
+        `trial`, `calibration` or `rig` is neither its type nor a path.
     """
+    trial, calibration, rig = _inputs(trial, calibration, rig)
+    progress = check_progress(progress)
     estimator = method if isinstance(method, MovingHorizonEstimator) else None
     if estimator is not None:
         method = "mhe"
@@ -185,8 +201,8 @@ def estimate(trial: Trial, calibration, *, method: Method | MovingHorizonEstimat
         # what `pendulum-mhe estimate --rig` does: the level from the rig's coupled trials
         from identification import process_noise
 
-        if progress:
-            progress("calibration has no process-noise level: choosing it from the rig's coupled trials")
+        line_sink(progress, log)("calibration has no process-noise level: choosing it from the rig's coupled "
+                                 "trials")
         # a loop over logs with the same calibration and rig searches once (seconds of EKF runs)
         coupled = tuple((str(e.file), e.file.stat().st_mtime_ns) for e in rig.trials_of_kind("coupled"))
         calibration = _BUILT.get(("process noise", _fingerprint(calibration), coupled),
@@ -202,7 +218,7 @@ def estimate(trial: Trial, calibration, *, method: Method | MovingHorizonEstimat
                 estimator = built_estimator(calibration, opts)
             online = OnlineEstimator(calibration, estimator=estimator, rate_hz=_rate(trial),
                                      on_mismatch=on_mismatch, source=trial.source, field=field)
-            report = Progress(progress, "  mhe") if progress is not None else None
+            report = Progress.of(progress, "  mhe", log)
             res = online.run(trial.time_s, Y_raw, progress=report)
             k0 = 0
         else:
@@ -253,6 +269,28 @@ def built_estimator(calibration, options: MHEOptions) -> MovingHorizonEstimator:
     return _BUILT.get(("mhe", key, repr(options)), lambda: MovingHorizonEstimator(model, options=options))
 
 
+def _inputs(trial: object, calibration: object, rig: object) -> tuple[Trial, Calibration, Rig | None]:
+    """estimate()'s data, read where they are paths; any other type a TypeError naming the argument."""
+    def wrong(name: str, expected: str, value: object) -> TypeError:
+        return TypeError(f"estimate: {name}: expected {expected}, found {type(value).__name__}")
+
+    paths = (str, os.PathLike)
+    if isinstance(rig, paths):
+        rig = read_rig(rig)
+    elif rig is not None and not isinstance(rig, Rig):
+        raise wrong("rig", "a pendulum_rig.Rig, the path of a rig manifest (.toml) or None", rig)
+    if isinstance(calibration, paths):
+        calibration = read_calibration(calibration)
+    elif not isinstance(calibration, Calibration):
+        raise wrong("calibration", "an identification.Calibration or the path of a calibration.json", calibration)
+    if isinstance(trial, paths):
+        csv = rig is not None and Path(trial).suffix.lower() == ".csv"
+        trial = read_trial(trial, length_unit=rig.csv_length_unit if csv else None)
+    elif not isinstance(trial, Trial):
+        raise wrong("trial", "a pendulum_rig.Trial or the path of a trial file", trial)
+    return trial, calibration, rig
+
+
 def _run(method, t, Y, calibration, options, progress, monitor) -> EstimateResult:
     geo = calibration.geometry
     T = t.size
@@ -273,7 +311,7 @@ def _run(method, t, Y, calibration, options, progress, monitor) -> EstimateResul
     m_all = np.isfinite(Y).sum(axis=1)
     f = ukf if method == "ukf" else ekf
     # the smoother is initialised by the EKF (cheap, and already close), on the frames it used
-    fr = f(model, t, Y, x0=x0, P0=P0, progress=progress if method != "smoother" else None)
+    fr = f(model, t, Y, x0=x0, P0=P0, progress=progress if method != "smoother" else False)
     monitor.run(fr.nis, m_all)                         # the filters are fast: their monitor runs after
     info = {"gross_outliers": int(fr.gated.sum()), "innovation_ratio": noise_ratio(monitor.z, m_all),
             "sigma_mm": float(np.median(model.sigma))}

@@ -46,7 +46,7 @@ whole trial; :class:`~mhe.result.EstimateResult` is what both return.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import logging
 from dataclasses import dataclass
 
 import numpy as np
@@ -54,7 +54,7 @@ import numpy as np
 from pendulum_rig import DataError
 from pendulum_rig.gaussian import as_matrix
 from pendulum_rig.kernels import Kernel
-from pendulum_rig.progress import Progress
+from pendulum_rig.progress import Progress, ProgressOption
 from pendulum_rig.statespace import StateSpaceModel
 
 from ._arrival import huber_inflation
@@ -64,6 +64,8 @@ from ._frame import CompiledStepper, FrameKernels
 from ._stepper import WindowStepper, non_finite  # noqa: F401  (non_finite: the MHE's status of a non-finite window)
 from .result import EstimateResult
 from .window import WindowOptions, WindowProblem, check_log
+
+log = logging.getLogger(__name__)
 
 __all__ = ["DEFAULT_HORIZON", "MAX_HORIZON", "MHEOptions", "MovingHorizonEstimator", "mhe"]
 
@@ -219,7 +221,7 @@ class MovingHorizonEstimator:
             self._frames = FrameKernels(self)
         return self._frames
 
-    def run(self, time_s, Y, *, x0, P0, progress: Callable[[str], None] | None = None,
+    def run(self, time_s, Y, *, x0, P0, progress: ProgressOption = None,
             method: str = "mhe", monitor: InnovationMonitor | None = None) -> EstimateResult:
         """Estimate the states at every frame of a log.
 
@@ -233,9 +235,11 @@ class MovingHorizonEstimator:
             Prior mean of the state at ``time_s[0]``.
         P0 : array_like, shape (nx, nx)
             Its covariance.
-        progress : callable, optional
-            Called with a progress line (share done, time left) at most every
-            5 s, and with the last frame (:class:`pendulum_rig.progress.Progress`).
+        progress : callable(str), bool or None, default None
+            A progress line (share done, time left) at most every 5 s and at the
+            last frame, to logging (``mhe.horizon``, INFO) and to a callable;
+            ``None`` adds a bar where a person watches, ``True`` always, ``False``
+            is silent (:data:`pendulum_rig.progress.ProgressOption`).
         method : str, default "mhe"
             The method named in the result and the progress lines.
         monitor : InnovationMonitor, optional
@@ -258,7 +262,7 @@ class MovingHorizonEstimator:
             raise DataError(None, "monitor", f"an InnovationMonitor of this log's {t.size} frames",
                             "one of another length" if monitor.z is not None else "a stream's monitor")
         # indented, as before: a sub-line of the command's own "mhe on ..." and summary lines
-        report = Progress(progress, f"  {method}") if progress is not None else None
+        report = Progress.of(progress, f"  {method}", log)
         loop = FrameLoop(self, prior=(x0, P0), monitor=monitor, restart_after_s=None)
         return loop.run(t, Y, method=method, progress=report)
 
@@ -301,7 +305,7 @@ class MovingHorizonEstimator:
 
 
 def mhe(model: StateSpaceModel, time_s, Y, *, x0, P0, options: MHEOptions = MHEOptions(), x_scale=None,
-        progress: Callable[[str], None] | None = None) -> EstimateResult:
+        progress: ProgressOption = None) -> EstimateResult:
     """Moving-horizon estimation of a log (builds a :class:`MovingHorizonEstimator` and runs it once).
 
     Parameters

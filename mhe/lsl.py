@@ -26,18 +26,25 @@ name; :func:`replay` (``pendulum-mhe replay``) publishes a recorded trial as a
 marker stream at its own frame times, to run an online consumer without a
 camera system.
 
-:func:`import_pylsl` loads pylsl and quiets liblsl's INFO lines on stderr:
+:func:`import_pylsl` loads pylsl and quiets liblsl's own log lines on stderr:
 unless the user has an LSL configuration (the ``LSLAPICFG`` variable, or an
 ``lsl_api.cfg`` in the working folder, ``~/lsl_api/`` or ``/etc/lsl_api/``,
 which liblsl reads in this order, and which then governs), liblsl gets
-``[log] level = -1`` (loguru's verbosity: warnings and errors) before its
+``[log] level = -3`` (loguru's verbosity: fatal errors only) before its
 first use, by ``pylsl.set_config_content`` (liblsl 1.17.7 on), else through
-``LSLAPICFG`` naming that one-section file in the temporary folder.
+``LSLAPICFG`` naming that one-section file in the temporary folder. Its
+``INFO|`` lines ("Loaded default config") and ``ERR|`` lines ("Stream
+transmission broke off ... re-connecting" when a replay ends) said what the
+package says itself, in its own words and through :mod:`logging` (``stream``
+names a silent stream and its return). With this module's logger enabled for
+DEBUG (``pendulum-mhe stream -v``) liblsl keeps its INFO level (0), for a user
+who wants its own account.
 """
 
 from __future__ import annotations
 
 import contextlib
+import logging
 import math
 import numbers
 import os
@@ -45,7 +52,7 @@ import re
 import tempfile
 import time
 import xml.etree.ElementTree as ET
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -53,6 +60,10 @@ import numpy as np
 
 from pendulum_rig.errors import DataError
 from pendulum_rig.extras import require_extra
+from pendulum_rig.progress import ProgressOption, check_progress, line_sink
+
+
+log = logging.getLogger(__name__)
 
 __all__ = ["LINGER_S", "TIME_LABEL", "ReplayResult", "StreamLayout", "import_pylsl", "marker_stream_info",
            "read_layout", "replay", "resolve_marker_stream"]
@@ -66,7 +77,8 @@ _UNITS = {"millimeters": 1.0, "millimetres": 1.0, "mm": 1.0, "centimeters": 10.0
           "cm": 10.0, "meters": 1000.0, "metres": 1000.0, "m": 1000.0}
 _TIME_UNITS = ("", "s", "seconds", "second", "sec")
 _LABEL = re.compile(r"^(.+?)\s*[_:.\- ]\s*([xyz])$", re.IGNORECASE)
-_QUIET = "[log]\nlevel = -1\n"            # loguru: 0 INFO, -1 WARNING, -2 ERROR
+_QUIET = "[log]\nlevel = -3\n"            # loguru: 0 INFO, -1 WARNING, -2 ERROR, -3 FATAL
+_VERBOSE = "[log]\nlevel = 0\n"
 _USER_CONFIGS = ("lsl_api.cfg", "~/lsl_api/lsl_api.cfg", "/etc/lsl_api/lsl_api.cfg")
 _FLUSH_EVERY = 64                          # speed=max: frames per network push (one per frame is slow)
 _PROGRESS_S = 5.0
@@ -78,10 +90,11 @@ def _user_has_config() -> bool:
 
 
 def import_pylsl():
-    """Import and return the ``pylsl`` module, liblsl's INFO log lines quieted (see the module's notes).
+    """Import and return the ``pylsl`` module, liblsl's own log lines quieted (see the module's notes).
 
-    Raises :class:`~pendulum_rig.errors.DataError` (field ``pylsl``) when the package is not installed
-    or its liblsl cannot be loaded, with the reason in one line.
+    Raises :class:`~pendulum_rig.errors.MissingExtraError` when pylsl is not installed (the ``lsl``
+    extra), :class:`~pendulum_rig.errors.DataError` (field ``pylsl``) when its liblsl cannot be
+    loaded, with the reason in one line.
     """
     global _pylsl
     if _pylsl is not None:
@@ -95,13 +108,14 @@ def import_pylsl():
         raise DataError(None, "pylsl", "the pylsl package and its liblsl library (pip install pylsl)",
                         f"{type(exc).__name__}: {text[0] if text else 'no message'}") from None
     if quiet:
+        config = _VERBOSE if log.isEnabledFor(logging.DEBUG) else _QUIET
         try:
-            pylsl.set_config_content(_QUIET)
+            pylsl.set_config_content(config)
         except (AttributeError, NotImplementedError):   # liblsl < 1.17.7: a config file (read on first use)
-            path = Path(tempfile.gettempdir()) / "pendulum-mhe-lsl_api.cfg"
+            path = Path(tempfile.gettempdir()) / f"pendulum-mhe-lsl_api{'-v' * (config is _VERBOSE)}.cfg"
             with contextlib.suppress(OSError):   # no writable temporary folder: the INFO lines stay
-                if not (path.is_file() and path.read_text() == _QUIET):
-                    (tmp := path.with_suffix(f".{os.getpid()}")).write_text(_QUIET)
+                if not (path.is_file() and path.read_text() == config):
+                    (tmp := path.with_suffix(f".{os.getpid()}")).write_text(config)
                     os.replace(tmp, path)
                 os.environ["LSLAPICFG"] = str(path)
     _pylsl = pylsl
@@ -354,7 +368,7 @@ def _wait_for_consumer(outlet, name: str, wait_s: float, stop, clock) -> bool:
 
 
 def replay(trial, name: str, *, speed: float = 1.0, loop: bool = False, markers: Sequence[str] | None = None,
-           wait_s: float = 30.0, stop=None, progress: Callable[[str], None] | None = None) -> ReplayResult:
+           wait_s: float = 30.0, stop=None, progress: ProgressOption = None) -> ReplayResult:
     """Publish a trial's markers as an LSL marker stream at the trial's own frame times.
 
     Frame k is pushed when ``start + (t_k - t_0) / speed`` is due on
@@ -386,8 +400,9 @@ def replay(trial, name: str, *, speed: float = 1.0, loop: bool = False, markers:
         30 s; 0: start at once; ``math.inf``: wait for ever).
     stop : threading.Event, optional
         Checked between frames and while waiting: set, the replay ends.
-    progress : callable, optional
-        Called with a line at most every 5 s.
+    progress : callable(str), bool or None, default None
+        A line at most every 5 s, to logging (``mhe.lsl``, INFO) and to a callable; ``False`` is
+        silent (:data:`pendulum_rig.progress.ProgressOption`).
 
     Returns
     -------
@@ -396,6 +411,7 @@ def replay(trial, name: str, *, speed: float = 1.0, loop: bool = False, markers:
         not have, a speed not > 0, a negative `wait_s`, pylsl not loadable,
         no consumer within `wait_s`.)
     """
+    say = line_sink(check_progress(progress), log)
     names = _replay_markers(trial, markers)
     if not (isinstance(speed, numbers.Real) and speed > 0):   # NaN fails too
         raise DataError(None, "speed", "a replay speed > 0 (math.inf: as fast as possible)", repr(speed))
@@ -432,9 +448,9 @@ def replay(trial, name: str, *, speed: float = 1.0, loop: bool = False, markers:
                 outlet.push_sample(row, due)
             last = clock()
             first, sent = (last if sent == 0 else first), sent + 1
-            if progress is not None and last - said >= _PROGRESS_S:
+            if last - said >= _PROGRESS_S:
                 said = last
-                progress(f"  replay {name!r}: {sent} frames sent ({-(-sent // n)} repetitions begun), "
+                say(f"  replay {name!r}: {sent} frames sent ({-(-sent // n)} repetitions begun), "
                          f"{(sent - 1) / max(last - first, 1e-9):.1f} Hz")
             if sent == n and not loop:
                 _linger(outlet, clock, stop)

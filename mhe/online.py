@@ -34,6 +34,7 @@ once.
 
 from __future__ import annotations
 
+import logging
 import math
 import numbers
 from dataclasses import dataclass
@@ -42,12 +43,15 @@ from typing import Literal
 import numpy as np
 
 from pendulum_rig import DataError
+from pendulum_rig.progress import Progress, ProgressOption
 
 from ._loop import RESTART_AFTER_S, FrameLoop, Row
 from ._monitor import ABSURD_MM, InnovationMonitor
 from ._stepper import MODES, Mode
 from .horizon import MHEOptions, MovingHorizonEstimator
 from .result import EstimateResult, first_attempt, status_label
+
+log = logging.getLogger(__name__)
 
 __all__ = ["OnlineEstimator", "FrameEstimate", "OUTPUT_CHANNELS"]
 
@@ -238,7 +242,7 @@ class OnlineEstimator:
         off = self.calibration.theta_offset_rad
         return {"theta_offset_rad": off} if off else {}
 
-    def run(self, time_s, slider_mm, *, progress=None) -> EstimateResult:
+    def run(self, time_s, slider_mm, *, progress: ProgressOption | Progress = None) -> EstimateResult:
         """The offline run: every frame of a log pushed (converged), then :meth:`finish`.
 
         Parameters
@@ -247,7 +251,10 @@ class OnlineEstimator:
             Strictly increasing frame times, s.
         slider_mm : array_like (T, 3)
             The slider marker, mm, NaN in gaps.
-        progress : pendulum_rig.progress.Progress, optional, keyword-only
+        progress : callable(str), bool, None or pendulum_rig.progress.Progress, default None, keyword-only
+            Progress over the frames (:data:`pendulum_rig.progress.ProgressOption`: logging,
+            a bar where a person watches, ``False`` silent), or a :class:`~pendulum_rig.progress.Progress`
+            made by the caller.
 
         Returns
         -------
@@ -267,7 +274,12 @@ class OnlineEstimator:
             raise DataError(self.source, "run", "a fresh OnlineEstimator (run is the whole log)",
                             f"one that has taken {self._loop.k} frames")
         info = self._info()
-        res = self._loop.run(t, Y, progress=progress, info=info)
+        report = progress if isinstance(progress, Progress) else Progress.of(progress, "mhe", log)
+        try:
+            res = self._loop.run(t, Y, progress=report, info=info)
+        finally:
+            if report is not None:
+                report.close()      # an error or Ctrl-C: the bar stops where it was
         k0 = self._loop.first_tracked
         if k0:
             res = EstimateResult(**{**res.__dict__, "info": {**res.info, "first_tracked_frame": k0}})

@@ -8,8 +8,8 @@ linearised at the smoothed trajectory (:func:`pendulum_rig.kalman.rts_smoother`)
 
 from __future__ import annotations
 
+import logging
 import time
-from typing import Callable
 
 import numpy as np
 
@@ -17,18 +17,21 @@ from pendulum_rig import DataError
 from pendulum_rig.gaussian import masked_update
 from pendulum_rig.kalman import FilterResult, rts_smoother
 from pendulum_rig.kernels import Frames, linearization_kernel
+from pendulum_rig.progress import ProgressOption, check_progress, line_sink
 from pendulum_rig.statespace import StateSpaceModel
 
 from ._arrival import huber_inflation, sqrt_information
 from .result import EstimateResult, residual_outliers
 from .window import WindowOptions, WindowProblem, check_log
 
+log = logging.getLogger(__name__)
+
 __all__ = ["smooth"]
 
 
 def smooth(model: StateSpaceModel, time_s, Y, *, x0, P0, initial=None, loss: str = "huber",
            huber_delta: float = 3.0, max_iter: int = 100, x_scale=None,
-           progress: Callable[[str], None] | None = None) -> EstimateResult:
+           progress: ProgressOption = None) -> EstimateResult:
     """The full-log smoother: the window NLP over the whole trial, solved by IPOPT.
 
     Parameters
@@ -43,6 +46,9 @@ def smooth(model: StateSpaceModel, time_s, Y, *, x0, P0, initial=None, loss: str
         Measurement loss (see :class:`mhe.window.WindowOptions`); the robust
         one by default, as the MHE's (the same accuracy on clean logs, and a
         ghost marker cannot bend the whole smoothed trajectory).
+    progress : callable(str), bool or None, default None
+        A line before and after the solve, to logging (``mhe.smoother``, INFO) and to a callable;
+        ``False`` is silent (:data:`pendulum_rig.progress.ProgressOption`; one solve: no bar).
 
     Returns
     -------
@@ -51,6 +57,7 @@ def smooth(model: StateSpaceModel, time_s, Y, *, x0, P0, initial=None, loss: str
         (with the Huber loss, each frame's ``R`` inflated by its IRLS weight).
         A failed solve is not raised: every frame's status is ``failed: ...``.
     """
+    say = line_sink(check_progress(progress), log)
     m = model
     t, dt, Y, x0, P0 = check_log(m, time_s, Y, x0, P0)
     T, nx, nw = t.size, m.nx, m.nw
@@ -76,14 +83,12 @@ def smooth(model: StateSpaceModel, time_s, Y, *, x0, P0, initial=None, loss: str
     xsc = np.asarray(x_scale, dtype=float)
     Pv = prob.pack_parameters(np.where(mask, Y, 0.0), mask.astype(float), dt, X0, xsc, x0, sqrt_information(P0),
                               m.p, wsd)
-    if progress is not None:
-        progress(f"  smoother: {T} frames, {prob.nV} variables, solving with IPOPT")
+    say(f"  smoother: {T} frames, {prob.nV} variables, solving with IPOPT")
     w, _, st, it = prob.solve(Pv, np.zeros(prob.nV))   # z = 0: start at the initial trajectory
     X, W, _ = prob.unpack_variables(w, X0, xsc, wsd)
     solve_s = time.perf_counter() - tic - build_s
     x_std, Y_hat = _rts_std(m, t, dt, X, Y, P0, huber_delta if loss == "huber" else None)
-    if progress is not None:
-        progress(f"  smoother: {st}, {it} iterations, {solve_s:.1f} s")
+    say(f"  smoother: {st}, {it} iterations, {solve_s:.1f} s")
     # one solve for the whole log: every frame carries its status; outliers by the MHE's test,
     # on the residual at the smoothed estimate (the best-informed one there is)
     return EstimateResult(time_s=t, x=X, x_std=x_std, state_names=m.state_names, method="smoother",

@@ -49,6 +49,7 @@ the innovation monitor (a second of frames beyond 10 noise std:
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 import time
@@ -61,11 +62,14 @@ import numpy as np
 
 from pendulum_rig import DataError
 from pendulum_rig.errors import MismatchError
+from pendulum_rig.progress import line_sink
 
 from .estimate import csv_frame
 from .horizon import MHEOptions
 from .lsl import _linger, import_pylsl, read_layout, resolve_marker_stream
 from .online import OUTPUT_CHANNELS, OnlineEstimator
+
+log = logging.getLogger(__name__)
 
 __all__ = ["stream", "StreamResult", "LatePolicy", "NEVER_LATE", "output_stream_info"]
 
@@ -267,7 +271,8 @@ def stream(calibration, lsl_in: str, *, marker: str | None = None, lsl_out: str 
     stop : threading.Event, optional, keyword-only
         Ends the run at the next frame boundary (Ctrl-C in the command line).
     say : callable, optional, keyword-only
-        Receives one-line messages (the stream found, lost, back).
+        Receives one-line messages (the stream found, lost, back); they are logged too
+        (``mhe.stream``, INFO).
 
     Returns
     -------
@@ -281,7 +286,7 @@ def stream(calibration, lsl_in: str, *, marker: str | None = None, lsl_out: str 
         A sustained mismatch with the calibration (after the rows so far are written).
     """
     lsl = import_pylsl()
-    say = say or (lambda line: None)
+    say = line_sink(say, log)   # logged (mhe.stream, INFO), and to the callable
     stop = stop or threading.Event()
     where = f"LSL stream {lsl_in!r}"
     info = resolve_marker_stream(lsl_in, timeout_s=wait_s, pylsl=lsl)

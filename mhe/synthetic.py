@@ -248,23 +248,23 @@ def run_synthetic(rr: RandomRig, folder: str | Path, *, estimate_method: str = "
     desc = _describe(rr)
     walls = {}
     t0 = time.perf_counter()
-    simulate_rig(rr.params, folder, options=rr.options)
+    simulate_rig(rr.params, folder, options=rr.options, progress=False)
     walls["simulate"] = time.perf_counter() - t0
     step = "identify"
     try:
         rig = read_rig(folder / "rig.toml")
         t0 = time.perf_counter()
-        cal = identify(rig, options=identify_options or ShootingOptions(), process_noise=False)
+        cal = identify(rig, options=identify_options or ShootingOptions(), process_noise=False, progress=False)
         walls["identify"] = time.perf_counter() - t0
         step = "process noise"
         t0 = time.perf_counter()
-        cal = process_noise(cal, rig)
+        cal = process_noise(cal, rig, progress=False)
         walls["process_noise"] = time.perf_counter() - t0
         say(f"seed {rr.seed}: identified in {walls['identify']:.1f} s")
         step = "estimate"
         t0 = time.perf_counter()
         log = read_trial(folder / "coupled_holdout.c3d")
-        res = estimate(log, cal, method=estimate_method, rig=rig)
+        res = estimate(log, cal, method=estimate_method, rig=rig, progress=False)
         walls["estimate"] = time.perf_counter() - t0
     except (DataError, SolverError, RuntimeError) as exc:
         return SyntheticRun(seed=rr.seed, rig=desc, error=f"{step}: {str(exc).splitlines()[0]}", wall_s=walls)
@@ -278,7 +278,7 @@ def run_synthetic(rr: RandomRig, folder: str | Path, *, estimate_method: str = "
     both = ok & np.isfinite(std) & (std > 0)
     within = np.abs(err[both]) <= 2 * std[both]
     tracked = ok & (log.time_s >= log.time_s[0] + 1.0)
-    oracle = estimate(log, true_calibration(cal, rr, truth), method=estimate_method, rig=rig)
+    oracle = estimate(log, true_calibration(cal, rr, truth), method=estimate_method, rig=rig, progress=False)
     err_o = oracle["theta_rad"] - theta_ref
     tracked_o = tracked & np.isfinite(err_o)
     return SyntheticRun(seed=rr.seed, rig=desc, parameters=_parameter_table(cal, rr.nondimensional),

@@ -40,10 +40,10 @@ positive definite).
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 import pandas as pd
@@ -52,8 +52,10 @@ from scipy.linalg.lapack import dpotrf as _potrf, dpotrs as _potrs
 from .errors import DataError, EstimationError
 from .gaussian import GROSS_Z, LOG_2PI, masked_update
 from .kernels import Frames, Kernel, linearization_kernel
-from .progress import Progress
+from .progress import Progress, ProgressOption, check_progress
 from .status import Outcome, Status
+
+log = logging.getLogger(__name__)
 
 __all__ = ["FilterResult", "ekf", "ukf", "rts_smoother", "check_inputs"]
 
@@ -170,12 +172,6 @@ def _check_prior(model, x0, P0) -> tuple[np.ndarray, np.ndarray]:
     return x0, P0
 
 
-def _check_progress(progress):
-    if progress is not None and not callable(progress):
-        raise DataError(None, "progress", "a callable(str) or None", type(progress).__name__)
-    return progress
-
-
 # --- the filters ---------------------------------------------------------------------------
 def check_inputs(model, time_s, Y, x0, P0) -> tuple:
     """The checked inputs of an estimator: times, measurements and the prior.
@@ -224,7 +220,7 @@ def _diverged(method, k, t):
                                           detail=f"the estimate became non-finite at frame {k} (t = {t:.6g} s)"))
 
 
-def ekf(model, time_s, Y, *, x0, P0, progress: Callable[[str], None] | None = None,
+def ekf(model, time_s, Y, *, x0, P0, progress: ProgressOption = None,
         gate_z: float = GROSS_Z) -> FilterResult:
     """Extended Kalman filter.
 
@@ -239,9 +235,10 @@ def ekf(model, time_s, Y, *, x0, P0, progress: Callable[[str], None] | None = No
         Prior mean of the state at ``time_s[0]``.
     P0 : array_like, shape (nx, nx)
         Prior covariance (symmetric positive definite).
-    progress : callable(str), optional
-        Called with a progress line (share done, time left) at most every 5 s and with the
-        last frame (:class:`pendulum_rig.progress.Progress`).
+    progress : callable(str), bool or None, default None
+        Progress over the frames (:data:`pendulum_rig.progress.ProgressOption`): a line (share
+        done, time left) at most every 5 s and at the last frame, to logging and to a callable;
+        ``None`` adds a bar where a person watches, ``True`` always, ``False`` is silent.
     gate_z : float, default :data:`pendulum_rig.gaussian.GROSS_Z`
         A frame whose innovation is beyond this many std per coordinate
         (``nis > gate_z^2 m``) is not used (a gross outlier; ``gated``).
@@ -260,7 +257,7 @@ def ekf(model, time_s, Y, *, x0, P0, progress: Callable[[str], None] | None = No
         :attr:`~pendulum_rig.status.Outcome.DIVERGED`, its detail names the frame).
     """
     t, dt, Y, x0, P0 = check_inputs(model, time_s, Y, x0, P0)
-    progress = _check_progress(progress)
+    progress = check_progress(progress)
     T, nx = t.size, model.nx
     L = linearization_kernel(model)
     lin, xin, dtin, xnext, yh, A, G, H = L.evaluate, L.x, L.dt, L.x_next, L.y, L.A, L.G, L.H
@@ -275,7 +272,7 @@ def ekf(model, time_s, Y, *, x0, P0, progress: Callable[[str], None] | None = No
     x, P = x0, P0
     Xp[0], PPp[0] = x0, P0
     dt_last = dt[-1] if dt.size else 1.0
-    report = Progress(progress, "ekf") if progress is not None else None
+    report = Progress.of(progress, "ekf", log)
     clock = time.perf_counter
     for k in range(T):
         t0 = clock()
@@ -325,7 +322,7 @@ def _ukf_weights(n: int, alpha: float, beta: float, kappa: float):
 
 
 def ukf(model, time_s, Y, *, x0, P0, alpha: float = 1.0, beta: float = 2.0, kappa: float = 0.0,
-        progress: Callable[[str], None] | None = None, gate_z: float = GROSS_Z) -> FilterResult:
+        progress: ProgressOption = None, gate_z: float = GROSS_Z) -> FilterResult:
     """Unscented Kalman filter with the process noise in the sigma points.
 
     Prediction: sigma points over the augmented ``[x; w]`` with covariance
@@ -361,7 +358,7 @@ def ukf(model, time_s, Y, *, x0, P0, alpha: float = 1.0, beta: float = 2.0, kapp
         As for :func:`ekf`.
     """
     t, dt, Y, x0, P0 = check_inputs(model, time_s, Y, x0, P0)
-    progress = _check_progress(progress)
+    progress = check_progress(progress)
     for name, v in (("alpha", alpha), ("beta", beta), ("kappa", kappa)):
         if not (isinstance(v, (int, float, np.floating)) and math.isfinite(v)):
             raise DataError(None, name, "a finite number", repr(v))
@@ -400,7 +397,7 @@ def ukf(model, time_s, Y, *, x0, P0, alpha: float = 1.0, beta: float = 2.0, kapp
     loglik = 0.0
     x, P = x0, P0
     Xp[0], PPp[0] = x0, P0
-    report = Progress(progress, "ukf") if progress is not None else None
+    report = Progress.of(progress, "ukf", log)
     clock = time.perf_counter
     sl_p, sl_m = slice(1, 1 + nx), slice(1 + na, 1 + na + nx)
     for k in range(T):

@@ -23,6 +23,7 @@ CasADi model (``simulator="smooth"``).
 from __future__ import annotations
 
 import json
+import logging
 import math
 from typing import Literal
 from dataclasses import dataclass, field
@@ -37,6 +38,7 @@ from .geometry import Geometry, RodGeometry
 from .manifest import manifest_text
 from .model import ModelOptions, build_model
 from .params import PhysicalParameters
+from .progress import ProgressOption, check_progress, line_sink
 from .nonsmooth import simulate_nonsmooth
 from .trc import write_trc
 from .trial import Trial, write_c3d, write_csv
@@ -44,6 +46,9 @@ from .trial import Trial, write_c3d, write_csv
 #: The formats :func:`simulate_rig` writes, in the order that picks ``rig.toml``'s (:func:`manifest_name`).
 FORMATS = ("c3d", "csv", "trc")
 _WRITERS = {"c3d": write_c3d, "csv": write_csv, "trc": write_trc}
+
+
+log = logging.getLogger(__name__)
 
 __all__ = ["TrialSpec", "SynthOptions", "SyntheticRig", "simulate_rig", "default_trials",
            "manifest_name", "output_files"]
@@ -283,7 +288,7 @@ def _record(spec: TrialSpec, states: pd.DataFrame, rng: np.random.Generator, opt
 
 def simulate_rig(params: PhysicalParameters, out_dir: str | Path, *, options: SynthOptions = SynthOptions(),
                  preset: str | None = None, command: str | None = None, plot: bool = False,
-                 progress=None) -> SyntheticRig:
+                 progress: ProgressOption = None) -> SyntheticRig:
     """Simulate and write a synthetic rig with known parameters.
 
     Parameters
@@ -300,8 +305,9 @@ def simulate_rig(params: PhysicalParameters, out_dir: str | Path, *, options: Sy
         The command line that made the rig (recorded).
     plot : bool
         Also write ``plots/<trial>.png`` (paper Figs. 2a-5a: theta and the slider elongation).
-    progress : callable, optional
-        ``progress(message)`` for one line per trial.
+    progress : callable(str), bool or None, default None
+        One line per trial, to logging (``pendulum_rig.synth``, INFO) and to a callable;
+        ``False`` is silent (:data:`pendulum_rig.progress.ProgressOption`).
 
     Returns
     -------
@@ -314,7 +320,7 @@ def simulate_rig(params: PhysicalParameters, out_dir: str | Path, *, options: Sy
         raise DataError(out, "out_dir", "a folder (created if missing, reused if it exists)", "an existing file")
     out.mkdir(parents=True, exist_ok=True)
     (out / "truth").mkdir(exist_ok=True)
-    say = progress or (lambda msg: None)
+    say = line_sink(check_progress(progress), log)
     seeds = np.random.SeedSequence(options.seed).spawn(len(options.trials))
     files, states_all, trial_info, manifest_trials = [], {}, [], {f: [] for f in options.formats}
     for spec, seed in zip(options.trials, seeds):

@@ -233,8 +233,12 @@ def test_replay_refuses_bad_options_before_publishing():
 def test_liblsl_info_lines_are_quiet_unless_the_user_configured_lsl(tmp_path):
     if any(Path(p).is_file() for p in ("/etc/lsl_api/lsl_api.cfg",)):
         pytest.skip("this machine has its own /etc/lsl_api/lsl_api.cfg")
+    # the stream's source goes away while the inlet reads (a replay that ends): liblsl's own
+    # "ERR| Stream transmission broke off ... re-connecting" line, which stream says in its words
     script = textwrap.dedent("""
-        import sys
+        import logging, sys, time
+        if len(sys.argv) > 2:
+            logging.basicConfig(level=logging.DEBUG)    # pendulum-mhe -v: liblsl's own lines too
         from mhe.lsl import import_pylsl, marker_stream_info, resolve_marker_stream
         pylsl = import_pylsl()
         outlet = pylsl.StreamOutlet(marker_stream_info(sys.argv[1], ["A"], 100.0))
@@ -242,19 +246,25 @@ def test_liblsl_info_lines_are_quiet_unless_the_user_configured_lsl(tmp_path):
         inlet.open_stream(5.0)
         outlet.push_sample([1.0, 2.0, 3.0, 0.5])
         print(inlet.pull_sample(5.0)[0])
+        del outlet
+        inlet.pull_sample(2.0)
         inlet.close_stream()
-        del inlet, outlet
+        del inlet
     """)
     env = {k: v for k, v in os.environ.items() if k != "LSLAPICFG"} | {"HOME": str(tmp_path)}
-    run = lambda e: subprocess.run([sys.executable, "-c", script, _name("quiet")], cwd=tmp_path, env=e,
-                                   capture_output=True, text=True, timeout=60, check=False)
+    run = lambda e, *a: subprocess.run([sys.executable, "-c", script, _name("quiet"), *a], cwd=tmp_path, env=e,
+                                       capture_output=True, text=True, timeout=60, check=False)
     quiet = run(env)
     assert quiet.returncode == 0 and quiet.stdout.strip() == "[1.0, 2.0, 3.0, 0.5]", quiet.stderr
-    assert quiet.stderr == ""   # liblsl's "Loaded default config" and "git:..." INFO lines are gone
+    # liblsl's "Loaded default config" and "git:..." INFO lines and its ERR| line are gone
+    assert quiet.stderr == ""
+    verbose = run(env, "-v")
+    assert verbose.returncode == 0 and "INFO|" in verbose.stderr, verbose.stderr
     cfg = tmp_path / "mine.cfg"
     cfg.write_text("[log]\nlevel = 0\n")   # the user's own configuration governs: INFO lines wanted
     loud = run(env | {"LSLAPICFG": str(cfg)})
     assert loud.returncode == 0 and "INFO|" in loud.stderr and str(cfg) in loud.stderr, loud.stderr
+    assert "ERR|" in loud.stderr and "transmission broke off" in loud.stderr, loud.stderr
 
 
 # --- the command line ---------------------------------------------------------------------------
