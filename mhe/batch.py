@@ -43,6 +43,7 @@ from pendulum_rig import PARAMETER_NAMES, DataError, read_rig
 from pendulum_rig.params import DERIVED_NAMES
 from pendulum_rig.atomic import atomic_path, write_bytes_atomic
 from pendulum_rig.extras import require_extra
+from pendulum_rig.progress import Progress
 
 from pendulum_rig.version import __version__
 from ._runner import DaskRunner, SerialRunner
@@ -454,6 +455,9 @@ class _Progress:
     def __init__(self, enabled: bool, say: Callable[[str], None] | None):
         self.total = self.done = self.failed = self.cached = 0
         self._say = say
+        # the tasks done, to logging (a line at most every 5 s and at the end; DEBUG under the bar)
+        self._lines = Progress(None, "batch", unit="tasks", logger=log,
+                               level=logging.DEBUG if enabled else logging.INFO)
         self.bar = None
         if enabled:
             from tqdm.auto import tqdm
@@ -473,6 +477,8 @@ class _Progress:
             self.bar.set_postfix(done=self.done, failed=self.failed, running=running, cached=self.cached,
                                  refresh=False)
             self.bar.update(1)
+        self._lines.update(self.done, self.total,
+                           lambda: f"{self.failed} failed, {running} running, {self.cached} cached")
 
     def say(self, line: str) -> None:
         log.info(line)              # the command line prints it (above the bar)

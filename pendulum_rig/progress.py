@@ -141,6 +141,9 @@ class Progress:
     bar : bool, keyword-only, default False
         Show a ``tqdm.auto`` bar of the frames done (see :func:`wants_bar`);
         the lines then go to logging at DEBUG.
+    level : int, keyword-only, optional
+        The lines' logging level (default INFO, DEBUG with a bar; DEBUG where
+        the caller shows a bar of its own).
 
     Notes
     -----
@@ -153,7 +156,7 @@ class Progress:
 
     def __init__(self, report: Callable[[str], None] | None, label: str, *, unit: str = "frames",
                  every_s: float = 5.0, clock: Callable[[], float] = time.monotonic,
-                 logger: logging.Logger | None = None, bar: bool = False):
+                 logger: logging.Logger | None = None, bar: bool = False, level: int | None = None):
         if report is not None and not callable(report):
             raise DataError(None, "report", "a callable(str) or None", type(report).__name__)
         if not every_s >= 0:
@@ -161,6 +164,7 @@ class Progress:
         self.report, self.label, self.unit, self.every_s, self.clock = report, label, unit, float(every_s), clock
         self.logger = logger if logger is not None else log
         self._want_bar = bool(bar)
+        self.level = level if level is not None else logging.DEBUG if bar else logging.INFO
         self.bar: Any = None      # made at the first update, when the total is known
         self.start = clock()
         self._last = self.start
@@ -211,7 +215,7 @@ class Progress:
             line += f", {format_duration(elapsed * (total - done) / done) if done > 0 else '? s'} left"
         if detail is not None:
             line += f"; {detail()}"
-        self.logger.log(logging.DEBUG if self._want_bar else logging.INFO, line)
+        self.logger.log(self.level, line)
         if self.report is not None:
             self.report(line)
 
