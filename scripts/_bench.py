@@ -37,3 +37,20 @@ def machine_info(extra_versions: str = "") -> list[str]:
     return [f"cpu: {cpu}",
             f"cpu count: {os.cpu_count()} (usable by this process: {usable}), load average {load}",
             versions + f"numpy {np.__version__}, {platform.system()} {platform.release()}"]
+
+
+# --- --quick: one flag, the same meaning in every benchmark -------------------------------------------
+QUICK_HELP = ("the smallest run (seconds, for tests and a first look): fewer repeats, a shorter log, the "
+              "smallest sizes; {what}; an option given explicitly wins")
+
+
+def add_quick(ap, what: str) -> None:
+    """Add ``--quick`` to the parser ``ap``; ``what`` names what it changes in this benchmark."""
+    ap.add_argument("--quick", action="store_true", help=QUICK_HELP.format(what=what))
+
+
+def resolve_defaults(args, **defaults) -> None:
+    """Give each option still ``None`` in ``args`` its default: ``name=(full, quick)``, by ``args.quick``."""
+    for name, (full, quick) in defaults.items():
+        if getattr(args, name) is None:
+            setattr(args, name, quick if args.quick else full)

@@ -20,7 +20,9 @@ with a few dropout gaps) is estimated from its slider marker alone by
   ``lowpass``) and the full-log ``smoother`` (batch, non-causal);
 * do-mpc's :class:`do_mpc.estimator.MHE` on the same discrete model, horizon,
   noise weights, prior and data, in the same process
-  (``scripts/dompc_mhe.py``, noise mapping ``"input"``, the exact one);
+  (``scripts/dompc_mhe.py``, noise mapping ``"input"``, the exact one; do-mpc is
+  the optional extra ``bench``: without it, or with ``--skip-dompc``, its row
+  says "skipped" and why, and the targets against it are "not measured");
 
 and scored against the true states of the simulation
 (``data/sample/truth/coupled_holdout_states.csv.gz``) and against the encoder
@@ -75,7 +77,9 @@ writes the one used. The machine is shared: read the medians.
 
 Run from the repository root, in the dev environment::
 
-    python scripts/bench_mhe.py                               # everything; do-mpc on the whole log (~90 s)
+    python scripts/bench_mhe.py                               # everything (~9 min on 2 shared cores;
+                                                              #   do-mpc on the whole log: ~90 s more)
+    python scripts/bench_mhe.py --quick --calibration /tmp/cal.json   # every row on the first 2 s (~20 s)
     python scripts/bench_mhe.py --dompc-seconds 20            # do-mpc on the first 20 s only
     python scripts/bench_mhe.py --skip-dompc --no-sweep --repeat 5
     python scripts/bench_mhe.py --solvers gauss-newton --skip-dompc --skip-smoother --no-sweep \
@@ -85,6 +89,10 @@ Run from the repository root, in the dev environment::
     python scripts/bench_mhe.py --calibration /tmp/cal.json   # skip the identification
     python scripts/bench_mhe.py --solvers gauss-newton rti --skip-dompc --skip-smoother --no-sweep \
         --scaling --hour --calibration /tmp/cal.json          # the compiled frame's tables (issue 12)
+
+``--quick`` is the smallest run that still prints every row and section:
+the first 2 s of the log (``--seconds``), one run each, the sweep at N = 10
+only, do-mpc on 1 s; with ``--scaling`` / ``--hour`` their smallest sizes.
 
 Output is plain text on stdout; nothing is plotted or written (except
 ``--save-calibration``).
@@ -110,13 +118,13 @@ SCRIPTS = Path(__file__).resolve().parent
 
 import mhe  # noqa: E402
 from mhe import MHEOptions, MovingHorizonEstimator  # noqa: E402
-from mhe.window import WindowOptions
+from mhe.window import WindowOptions  # noqa: E402
 from mhe.estimate import slider_marker_name  # noqa: E402
 from pendulum_rig.marker_states import initial_prior  # noqa: E402
 from pendulum_rig import read_rig, read_trial  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _bench import machine_info  # noqa: E402
+from _bench import add_quick, machine_info, resolve_defaults  # noqa: E402
 
 DASH = "—"
 MHE_SOLVERS = ("gauss-newton", "rti", "ipopt", "sqpmethod")
@@ -130,6 +138,10 @@ TARGET_EKF_P95 = 6.0      # ... and its p95 <= 6x the EKF's median
 TARGET_RTI = 2.0          # the compiled rti: median <= 2x the EKF's
 RMSE_TOL = 1.01   # "equal or better": within 1 % of do-mpc's RMSE, or below
 STEADY_S = 1.0    # the "tracked" RMSE leaves out the first second (start-up) and the gaps
+#: the options that --quick changes: (default, with --quick)
+QUICK = {"seconds": (None, 2.0), "repeat": (3, 1), "dompc_seconds": (None, 1.0), "sweep_horizons": ([10, 20, 40], [10]),
+         "scaling_horizons": ([10, 20, 40, 80], [10]), "rates": ([100.0, 250.0, 1000.0], [100.0]),
+         "rate_seconds": (10.0, 1.0)}
 
 
 # --- helpers ----------------------------------------------------------------------------
@@ -233,6 +245,13 @@ class Scorer:
         return out
 
 
+def skipped_row(row: dict, reason: str) -> dict:
+    """``row`` marked as not run, with the reason (printed now and in the table's status column)."""
+    print(f"  {row['method']} [{row['solver']}]: skipped: {reason}")
+    row["status"] = f"skipped: {reason}"
+    return row
+
+
 def _row(method, solver="", horizon=None, **kw) -> dict:
     r = {"method": method, "solver": solver, "horizon": horizon, "med_ms": float("nan"), "p95_ms": float("nan"),
          "total_s": float("nan"), "iters": float("nan"), "build_s": float("nan"), "status": "", "runs": 0,
@@ -321,10 +340,8 @@ def run_dompc(cal, trial, Y, horizon, seconds, scorer) -> dict:
         from dompc_mhe import import_do_mpc
         import_do_mpc()
     except Exception as exc:  # noqa: BLE001
-        print(f"  do-mpc not importable ({type(exc).__name__}: {exc}): skipped")
-        row["status"] = "not importable"
-        row["error"] = str(exc)
-        return row
+        return skipped_row(row, f"do-mpc not importable ({type(exc).__name__}: {exc}; "
+                                "pip install '.[bench]')")
     t = trial.time_s
     n = t.size if seconds is None else int(min(t.size, np.searchsorted(t, t[0] + seconds, side="right")))
     x0, P0 = initial_prior(t, Y, cal.geometry)   # the prior from the whole log's first frames, as ours
@@ -354,7 +371,8 @@ def run_dompc(cal, trial, Y, horizon, seconds, scorer) -> dict:
 
 # --- table ------------------------------------------------------------------------------
 COLS = [("method", "<10"), ("solver", "<13"), ("N", ">3"), ("med ms", ">8"), ("p95 ms", ">8"), ("total s", ">8"),
-        ("RTF", ">8"), ("θ RMSE°", ">8"), ("max|e|°", ">8"), ("gap RMSE°", ">9"), ("tracked°", ">8"), ("θ' RMSE°/s", ">10"),
+        ("RTF", ">8"), ("θ RMSE°", ">8"), ("max|e|°", ">8"), ("gap RMSE°", ">9"), ("tracked°", ">8"),
+        ("θ' RMSE°/s", ">10"),
         ("iters", ">5"), ("x do-mpc", ">8"), ("enc RMSE°", ">9"), ("cover", ">6"), ("build s", ">7"),
         ("runs", ">4"), ("status", "<0")]
 
@@ -385,12 +403,12 @@ def _cells(r: dict, dt: float, dompc_ms: float) -> list[str]:
 def print_table(rows: list[dict], dt: float, dompc_ms: float) -> None:
     widths = []
     cells = [_cells(r, dt, dompc_ms) for r in rows]
-    for j, (name, spec) in enumerate(COLS):
+    for j, (name, _spec) in enumerate(COLS):
         w = max([len(name)] + [len(c[j]) for c in cells])
         widths.append(w)
     def line(values):
         out = []
-        for (name, spec), w, v in zip(COLS, widths, values):
+        for (_name, spec), w, v in zip(COLS, widths, values, strict=True):
             out.append(v.ljust(w) if spec.startswith("<") else v.rjust(w))
         return "  ".join(out).rstrip()
     head = line([c[0] for c in COLS])
@@ -412,32 +430,45 @@ def main(argv=None) -> int:
     ap.add_argument("--calibration", type=Path, default=None,
                     help="calibration.json to use (default: identify it from the rig, timed)")
     ap.add_argument("--save-calibration", type=Path, default=None, help="write the calibration used here")
-    ap.add_argument("--horizon", type=int, default=mhe.horizon.DEFAULT_HORIZON, help="MHE / do-mpc horizon (default 20)")
+    ap.add_argument("--horizon", type=int, default=mhe.horizon.DEFAULT_HORIZON,
+                    help="MHE / do-mpc horizon (default 20)")
     ap.add_argument("--loss", choices=mhe.window.LOSSES, default=WindowOptions().loss,
                     help=f"MHE measurement loss (default {WindowOptions().loss}; do-mpc's is quadratic)")
-    ap.add_argument("--repeat", type=int, default=3, help="runs of each online method (median), default 3")
+    ap.add_argument("--seconds", type=float, default=None,
+                    help=f"the trial's first S s only (default all of it; --quick {QUICK['seconds'][1]:g})")
+    ap.add_argument("--repeat", type=int, default=None, help="runs of each online method (median), default 3; "
+                    "--quick 1")
     ap.add_argument("--repeat-slow", type=int, default=1,
                     help="runs of the ipopt and sqpmethod MHE and of the smoother (median), default 1")
     ap.add_argument("--solvers", nargs="+", choices=MHE_SOLVERS, default=list(MHE_SOLVERS),
                     help="MHE window solvers to run (default all)")
     ap.add_argument("--dompc-seconds", type=float, default=None,
-                    help="run do-mpc on the first S seconds only (default: the whole log, ~15 ms/frame)")
+                    help="run do-mpc on the first S seconds only (default: the whole log, ~15 ms/frame; "
+                    f"--quick {QUICK['dompc_seconds'][1]:g})")
     ap.add_argument("--skip-dompc", action="store_true", help="do not run do-mpc")
     ap.add_argument("--skip-smoother", action="store_true", help="do not run the full-log smoother")
     ap.add_argument("--sweep", dest="sweep", action="store_true", default=True,
                     help="horizon sweep of the default MHE (default on)")
     ap.add_argument("--no-sweep", dest="sweep", action="store_false")
-    ap.add_argument("--sweep-horizons", type=int, nargs="+", default=[10, 20, 40])
+    ap.add_argument("--sweep-horizons", type=int, nargs="+", default=None, help="default 10 20 40; --quick 10")
     ap.add_argument("--scaling", action="store_true",
                     help="the compiled MHE at several horizons and camera rates (simulated), with the EKF")
-    ap.add_argument("--scaling-horizons", type=int, nargs="+", default=[10, 20, 40, 80])
-    ap.add_argument("--rates", type=float, nargs="+", default=[100.0, 250.0, 1000.0])
-    ap.add_argument("--rate-seconds", type=float, default=10.0, help="length of each simulated rate log, s")
+    ap.add_argument("--scaling-horizons", type=int, nargs="+", default=None, help="default 10 20 40 80; --quick 10")
+    ap.add_argument("--rates", type=float, nargs="+", default=None, help="default 100 250 1000; --quick 100")
+    ap.add_argument("--rate-seconds", type=float, default=None,
+                    help="length of each simulated rate log, s (default 10; --quick 1)")
     ap.add_argument("--hour", action="store_true",
-                    help="a 6-minute and a 1-hour 100 Hz log in child processes: wall time and peak memory")
+                    help="a 6-minute and a 1-hour 100 Hz log in child processes: wall time and peak memory "
+                    "(--quick: 6 s and 60 s)")
+    add_quick(ap, "--seconds 2 --repeat 1 --dompc-seconds 1 --sweep-horizons 10 (--scaling: N 10, 100 Hz "
+              "for 1 s; --hour: 6 s and 60 s); with --calibration it runs in seconds, without it the "
+              "identification dominates")
     args = ap.parse_args(argv)
+    resolve_defaults(args, **QUICK)
     if args.repeat < 1 or args.repeat_slow < 1:
         ap.error("--repeat and --repeat-slow must be positive")
+    if args.seconds is not None and not args.seconds > 0:
+        ap.error("--seconds must be positive")
 
     print("bench_mhe: moving-horizon estimation of theta from the slider marker, vs baselines and do-mpc")
     print("command: " + " ".join(shlex.quote(a) for a in [sys.executable, *sys.argv]))
@@ -448,13 +479,16 @@ def main(argv=None) -> int:
     # --- data --------------------------------------------------------------------------
     rig = read_rig(args.rig)
     trial = read_trial(args.trial)
+    truth_df = pd.read_csv(args.truth)
+    if len(truth_df) != trial.n_frames:
+        print(f"ERROR: truth has {len(truth_df)} rows, the trial {trial.n_frames} frames")
+        return 2
+    if args.seconds is not None:
+        trial = trial.select(stop_s=trial.time_s[0] + args.seconds)
+        truth_df = truth_df.iloc[:trial.n_frames]
     t = trial.time_s
     T = t.size
     dt = float(np.median(np.diff(t)))
-    truth_df = pd.read_csv(args.truth)
-    if len(truth_df) != T:
-        print(f"ERROR: truth has {len(truth_df)} rows, the trial {T} frames")
-        return 2
     if "time_s" in truth_df and not np.allclose(truth_df["time_s"].to_numpy(), t - t[0] + truth_df["time_s"][0],
                                                 atol=1e-6):
         print("WARNING: truth time_s does not match the trial's frame times")
@@ -489,7 +523,7 @@ def main(argv=None) -> int:
     Y = trial.marker(slider_marker_name(trial, cal, rig))
     gaps = ~np.all(np.isfinite(Y), axis=1)
     runs_of_gaps = np.flatnonzero(np.diff(np.concatenate([[0], gaps.astype(int), [0]])))
-    spans = list(zip(runs_of_gaps[::2], runs_of_gaps[1::2]))
+    spans = list(zip(runs_of_gaps[::2], runs_of_gaps[1::2], strict=True))
     print(f"  slider marker gaps: {gaps.sum()} frames in {len(spans)} gaps "
           f"({', '.join(f'{t[a]:.2f}-{t[b - 1]:.2f} s' for a, b in spans)})")
     ref = mhe.reference_angle(trial, cal, rig=rig)
@@ -506,12 +540,14 @@ def main(argv=None) -> int:
     print(f"\nMHE, {args.loss} loss (built once per solver, then {args.repeat} runs; ipopt/sqpmethod "
           f"{args.repeat_slow})")
     for solver in args.solvers:
-        for engine in ("compiled", "python"):
-            opts = MHEOptions(horizon=H, window=WindowOptions(solver=solver, loss=args.loss), engine=engine)
-            if engine == "compiled" and not opts.compiled_applies:
-                continue
+        window = WindowOptions(solver=solver, loss=args.loss)
+        # the compiled engine covers gauss-newton and rti only (MHEOptions refuses engine="compiled" otherwise):
+        # the other solvers run once, on the Python engine, listed as "mhe"
+        compiled = MHEOptions(horizon=H, window=window).compiled_applies
+        for engine in ("compiled", "python") if compiled else ("python",):
+            opts = MHEOptions(horizon=H, window=window, engine=engine)
             n = args.repeat_slow if solver in SLOW_SOLVERS else args.repeat
-            label = "mhe" if engine == "compiled" or not opts.compiled_applies else "mhe-py"
+            label = "mhe" if engine == "compiled" or not compiled else "mhe-py"
             rows.append(run_online(
                 label, solver, H,
                 make=lambda opts=opts: MovingHorizonEstimator(mhe.estimator_model(cal), options=opts),
@@ -543,18 +579,17 @@ def main(argv=None) -> int:
                               args.repeat_slow, scorer, T))
 
     # --- do-mpc ------------------------------------------------------------------------
-    dompc = None
+    span = "the whole log" if args.dompc_seconds is None else f"the first {args.dompc_seconds:g} s"
+    print(f"\ndo-mpc MHE on {span} (1 run)")
     if args.skip_dompc:
-        print("\ndo-mpc: skipped (--skip-dompc)")
+        dompc = skipped_row(_row("do-mpc", "ipopt", H), "--skip-dompc")
     else:
-        span = "the whole log" if args.dompc_seconds is None else f"the first {args.dompc_seconds:g} s"
-        print(f"\ndo-mpc MHE on {span} (1 run)")
         dompc = run_dompc(cal, trial, Y, H, args.dompc_seconds, scorer)
-        dompc["partial"] = dompc["frames"] is not None and dompc["frames"] < T
-        if dompc["score"] is None:
-            print(f"  do-mpc: no result ({dompc['status']})")
-        rows.append(dompc)
-    dompc_ms = dompc["med_ms"] if dompc is not None else float("nan")
+    dompc["partial"] = dompc["frames"] is not None and dompc["frames"] < T
+    if dompc["score"] is None and not dompc["status"].startswith("skipped"):
+        print(f"  do-mpc: no result ({dompc['status']})")
+    rows.append(dompc)
+    dompc_ms = dompc["med_ms"]
 
     # --- table -------------------------------------------------------------------------
     print(f"\nresults on {T} frames ({t[-1] - t[0]:.2f} s, frame interval {1e3 * dt:g} ms), horizon N = {H}")
@@ -567,7 +602,7 @@ def main(argv=None) -> int:
     print(f"tracked°: θ RMSE after the first {STEADY_S:g} s and outside the gaps (start-up and gaps left out).")
     print("iters: median solver iterations per frame (gauss-newton: GN steps, + IPOPT's on a fallback; "
           "smoother: IPOPT's for the whole log).")
-    if dompc is not None and dompc.get("partial"):
+    if dompc.get("partial"):
         print(f"* do-mpc scored on its {dompc['frames']} frames only ({t[dompc['frames'] - 1] - t[0]:.2f} s); "
               "the targets compare the MHE on the same frames.")
     print("\nstatus per method (frames per solver status):")
@@ -575,7 +610,7 @@ def main(argv=None) -> int:
         if r.get("status_detail") is not None or r.get("error"):
             print(f"  {r['method']:10s} {r['solver']:13s} {r.get('status_detail', '')}"
                   + (f"  ERROR {r['error']}" if r.get("error") else ""))
-    if dompc is not None and dompc.get("dompc") is not None:
+    if dompc.get("dompc") is not None:
         print("\ndo-mpc notes:")
         for line in dompc["dompc"]["notes"].splitlines():
             print("  " + line)
@@ -592,9 +627,10 @@ def main(argv=None) -> int:
             return "PASS" if ok else "FAIL"
         print(f"  median step < {TARGET_MS:g} ms: {med:.3f} ms -> {verdict(med < TARGET_MS)}")
         print(f"  real-time factor > {TARGET_RTF:g}: {rtf:.1f} -> {verdict(rtf > TARGET_RTF)}")
-        if dompc is None or dompc["score"] is None:
-            print("  >= 8x faster than do-mpc with equal or better RMSE: not measured (do-mpc "
-                  + ("skipped" if dompc is None else dompc["status"]) + ") -> FAIL")
+        if dompc["score"] is None:
+            verdict_dompc = "not measured" if dompc["status"].startswith("skipped") else "FAIL"
+            print(f"  >= 8x faster than do-mpc with equal or better RMSE: not measured (do-mpc {dompc['status']}) "
+                  f"-> {verdict_dompc}")
         else:
             speed = dompc_ms / med
             n = dompc["frames"]
@@ -631,7 +667,8 @@ def main(argv=None) -> int:
             print(f"  ... frame by frame (one call per frame, online): median {fr['med_ms']:.3f} ms = "
                   f"{fr['med_ms'] / e:.2f}x EKF -> {verdict(fr['med_ms'] <= TARGET_EKF_MEDIAN * e)}")
         p95 = fr if fr is not None and fr["score"] is not None else default
-        print(f"  default MHE p95 <= {TARGET_EKF_P95:g}x EKF median ({p95['method']}): {p95['p95_ms']:.3f} / {e:.3f} ms = "
+        print(f"  default MHE p95 <= {TARGET_EKF_P95:g}x EKF median ({p95['method']}): "
+              f"{p95['p95_ms']:.3f} / {e:.3f} ms = "
               f"{p95['p95_ms'] / e:.2f}x -> {verdict(p95['p95_ms'] <= TARGET_EKF_P95 * e)}")
         if rti is not None and rti["score"] is not None:
             print(f"  rti median <= {TARGET_RTI:g}x EKF: {rti['med_ms']:.3f} / {e:.3f} ms = {rti['med_ms'] / e:.2f}x "
@@ -656,7 +693,7 @@ def main(argv=None) -> int:
             path = Path(tmp) / "calibration.json"
             cal.write_json(path)
             print("\nlong logs (a child process each)")
-            hour_log(path)
+            hour_log(path, (6.0, 60.0) if args.quick else (360.0, 3600.0))
     if args.sweep:
         print(f"\nhorizon sweep, default MHE (gauss-newton), {args.repeat} run(s) each")
         sweep = []
