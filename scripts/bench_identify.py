@@ -9,10 +9,12 @@ solver, in this one process:
 * ``new``: the default, Bock's condensed Gauss-Newton iteration
   (:mod:`identification._condensed`) over compiled kernels;
 * ``old``: the fit as it was before it (``--baseline REV``, default
-  ``3b6803a``: that revision's ``identification/shooting.py`` loaded from git;
-  IPOPT on the whole MX NLP with the ``J^T J`` Hessian, built eagerly with
-  the MX Jacobians of its covariance); without git, the in-tree
-  ``ShootingOptions(solver="ipopt")`` stands in and the table says so;
+  ``3b6803a``: IPOPT on the whole MX NLP with the ``J^T J`` Hessian, built
+  eagerly with the MX Jacobians of its covariance): that revision's whole tree
+  (``git archive``) in a temporary folder, the same timed steps run in a child
+  process on its own packages (loading only its ``shooting.py`` into today's
+  package broke with the renames since); without git or the revision, the
+  in-tree ``ShootingOptions(solver="ipopt")`` stands in and the output says so;
 * ``ipopt`` (``--with-ipopt``): the in-tree IPOPT path (``solver="ipopt"``:
   the same NLP, built lazily, the covariance from the condensed system);
 * ``exact`` (``--with-exact``, sample rig only, one run): IPOPT with the exact
@@ -36,6 +38,7 @@ time per iteration against the number of samples.
 Run from the repository root, in the dev environment::
 
     python scripts/bench_identify.py                           # sample + generated 200 Hz rig
+    python scripts/bench_identify.py --quick                   # new and old on a 10/2/6 s 100 Hz rig (~25 s)
     python scripts/bench_identify.py --rig-200 /path/rig.toml --repeat 5 --repeat-old 2
     python scripts/bench_identify.py --skip-old --scaling      # new solver only, with the 45 s rig
 
@@ -45,12 +48,14 @@ Output is plain text on stdout; nothing is plotted.
 from __future__ import annotations
 
 import argparse
-import contextlib
-import importlib.util
+import importlib
+import io
+import json
 import os
 import statistics
 import subprocess
 import sys
+import tarfile
 import tempfile
 import time
 import traceback
@@ -65,44 +70,61 @@ from identification.geometric import calibrate_geometry
 from pendulum_rig import PARAMETER_NAMES, SynthOptions, TrialSpec, paper_preset, read_rig, simulate_rig
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _bench import machine_info  # noqa: E402
+from _bench import add_quick, machine_info, resolve_defaults  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 # the module (the package's ``identify`` attribute is the function of that name)
 ident = importlib.import_module("identification.identify")
 BASELINE_REV = "3b6803a"  # the commit before the condensed Gauss-Newton solver
+SHORT_S = (10.0, 2.0, 6.0)   # --quick's rig in place of the sample: locked, slider, coupled trial lengths, s
+#: the options that --quick changes: (default, with --quick)
+QUICK = {"repeat": (3, 1), "skip_200": (False, True)}
 
 
-def _load_baseline(rev: str):
-    """That revision's ShootingProblem class (its shooting.py from git as a module), or None."""
+_CHILD_FLAG = "--baseline-child"
+
+
+def _baseline_tree(rev: str, folder: Path) -> tuple[Path | None, str]:
+    """That revision's whole tree (``git archive``) in ``folder``, and ``""``; or None and why not."""
     try:
-        src = subprocess.run(["git", "-C", str(ROOT), "show", f"{rev}:identification/shooting.py"],
-                             capture_output=True, text=True, check=True).stdout
-    except (OSError, subprocess.CalledProcessError):
-        return None
-    path = Path(tempfile.mkdtemp(prefix="bench_identify_")) / f"shooting_{rev}.py"
-    path.write_text(src)
-    spec = importlib.util.spec_from_file_location(f"shooting_{rev}", path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod        # dataclasses look their module up there
-    spec.loader.exec_module(mod)
-    return mod.ShootingProblem
+        proc = subprocess.run(["git", "-C", str(ROOT), "archive", "--format=tar", rev], capture_output=True,
+                              timeout=120)
+    except (OSError, subprocess.SubprocessError) as exc:
+        return None, f"no git ({type(exc).__name__}: {exc})"
+    if proc.returncode != 0:
+        return None, f"git archive {rev}: " + (proc.stderr.decode(errors="replace").strip().splitlines()
+                                               or ["failed"])[-1]
+    tree = folder / f"tree_{rev}"
+    with tarfile.open(fileobj=io.BytesIO(proc.stdout)) as tar:
+        tar.extractall(tree, filter="data")
+    return tree, ""
 
 
-@contextlib.contextmanager
-def _problem_class(cls):
-    """build_problem makes a ``cls`` (the baseline's class) inside the block."""
-    saved = ident.ShootingProblem
-    ident.ShootingProblem = cls or saved
-    try:
-        yield
-    finally:
-        ident.ShootingProblem = saved
+def _baseline_runs(tree: Path, rig_path: Path, n: int) -> list[dict]:
+    """``n`` runs of :func:`one_run` with the baseline revision's own packages, in a child process
+    (this script with ``--baseline-child``, the revision's tree first on the path)."""
+    env = {**os.environ, "PYTHONPATH": str(tree)}
+    proc = subprocess.run([sys.executable, __file__, _CHILD_FLAG, str(rig_path), str(n)], capture_output=True,
+                          text=True, env=env, cwd=tree, check=False)
+    runs = [json.loads(line[len(_CHILD_FLAG):]) for line in proc.stdout.splitlines() if line.startswith(_CHILD_FLAG)]
+    if proc.returncode != 0 or len(runs) != n:
+        last = (proc.stderr.strip().splitlines() or ["no output"])[-1]
+        runs.append({"status": f"baseline failed (exit {proc.returncode}): {last}", "stages": [], "load": _load()})
+    return runs
+
+
+def _baseline_child(rig_path: str, n: int) -> None:
+    """The child of :func:`_baseline_runs`: each run as one JSON line after ``--baseline-child``."""
+    rig = read_rig(rig_path)
+    for _ in range(n):
+        print(_CHILD_FLAG + json.dumps(one_run(rig, ShootingOptions())), flush=True)
 
 
 def _timed(obj, name: str, store: dict, key: str) -> None:
     """Wrap the bound method ``obj.name`` so its wall time accumulates in ``store[key]``."""
-    fun = getattr(obj, name)
+    fun = getattr(obj, name, None)
+    if fun is None:               # not in this revision: its time stays in the solve
+        return
 
     def wrapper(*a, **kw):
         t = time.perf_counter()
@@ -121,8 +143,9 @@ def _load() -> str:
         return "n/a"
 
 
-def one_run(rig, options: ShootingOptions, cls=None) -> dict:
-    """The steps of ``identify(rig, options=options)``, each timed; never raises."""
+def one_run(rig, options: ShootingOptions) -> dict:
+    """The steps of ``identify(rig, options=options)``, each timed (JSON-able: the baseline's child
+    prints it); never raises. Also runs on the baseline revision's packages (``--baseline-child``)."""
     out = {"status": "", "stages": [], "load": _load()}
     try:
         t0 = time.perf_counter()
@@ -130,12 +153,9 @@ def one_run(rig, options: ShootingOptions, cls=None) -> dict:
         classical = classical_calibration(rig, geometric=geo)
         out["startup"] = time.perf_counter() - t0
         t = time.perf_counter()
-        with _problem_class(cls):
-            problem = build_problem(rig, options=options, initial=classical, geometric=geo)
-        if cls is not None or not options.uses_gauss_newton:
-            # IPOPT's NLP is part of its build (the baseline builds it eagerly anyway)
-            if hasattr(problem, "_ipopt_solver"):
-                problem._ipopt_solver()
+        problem = build_problem(rig, options=options, initial=classical, geometric=geo)
+        if not getattr(options, "uses_gauss_newton", False) and hasattr(problem, "_ipopt_solver"):
+            problem._ipopt_solver()      # IPOPT's NLP is part of its build (the baseline builds it eagerly)
         out["build"] = time.perf_counter() - t
         out["size"] = (problem.nV, problem.ng, problem.n_residuals)
         parts = {}
@@ -156,9 +176,9 @@ def one_run(rig, options: ShootingOptions, cls=None) -> dict:
         out["bias_iterations"] = sum(st["iterations"] for st in sol.stages if st.get("stage") == "bias")
         out["iterations"] = sum(s[1] for s in out["stages"])
         out["status"] = str(sol.status)
-        out["parameters"] = cal.parameters
-        out["std"] = cal.std
-        out["bias_values"] = dict(cal.fit.details.get("bias") or {})
+        out["parameters"] = {n: float(getattr(cal.parameters, n)) for n in PARAMETER_NAMES}
+        out["std"] = {k: float(v) for k, v in cal.std.items()}
+        out["bias_values"] = {k: float(v) for k, v in (cal.fit.details.get("bias") or {}).items()}
     except Exception as exc:  # noqa: BLE001 - a benchmark reports, it does not crash
         out["status"] = f"{type(exc).__name__}: {exc}"
         traceback.print_exc(file=sys.stdout)
@@ -170,12 +190,13 @@ def _median(values):
     return statistics.median(values) if values else float("nan")
 
 
-def _rig_200(folder: Path, seconds: float) -> Path:
-    """A paper-preset rig at 200 Hz: locked, slider-on-rod and coupled decays of ``seconds`` each."""
-    trials = (TrialSpec("locked_decay", "locked", seconds, theta0_rad=0.5),
-              TrialSpec("slider_decay", "slider", seconds, r0_offset_mm=15.0),
-              TrialSpec("coupled_decay", "coupled", seconds, theta0_rad=0.5, r0_offset_mm=6.0))
-    simulate_rig(paper_preset(), folder, options=SynthOptions(trials=trials, rate_hz=200.0, formats=("c3d",),
+def _rig(folder: Path, seconds, rate_hz: float = 200.0) -> Path:
+    """A paper-preset rig: locked, slider-on-rod and coupled decays of ``seconds`` (one length, or one each)."""
+    locked, slider, coupled = (seconds,) * 3 if np.ndim(seconds) == 0 else seconds
+    trials = (TrialSpec("locked_decay", "locked", locked, theta0_rad=0.5),
+              TrialSpec("slider_decay", "slider", slider, r0_offset_mm=15.0),
+              TrialSpec("coupled_decay", "coupled", coupled, theta0_rad=0.5, r0_offset_mm=6.0))
+    simulate_rig(paper_preset(), folder, options=SynthOptions(trials=trials, rate_hz=rate_hz, formats=("c3d",),
                                                               seed=3))
     return folder / "rig.toml"
 
@@ -194,11 +215,9 @@ def describe(path: Path):
 
 def bench_rig(label: str, path: Path, choices, results: dict) -> None:
     rig, n_samples = describe(path)
-    for name, opts, cls, n in choices:
-        runs = []
-        for k in range(n):
-            r = one_run(rig, opts, cls)
-            runs.append(r)
+    for name, opts, n in choices:
+        runs = _baseline_runs(opts, path, n) if isinstance(opts, Path) else [one_run(rig, opts) for _ in range(n)]
+        for k, r in enumerate(runs):
             st = " + ".join(f"{it}" for _, it, _, _ in r["stages"])
             size = r.get("size")
             print(f"  {name:6s} run {k + 1}/{n} (load {r['load']}): startup {r.get('startup', np.nan):.2f} s, "
@@ -251,7 +270,7 @@ def compare_parameters(results: dict, label: str) -> None:
     print("parameter | old | new | new - old | (new - old) / std | model fit: (new - old) / std")
     print("--- | --- | --- | --- | --- | ---")
     for name in PARAMETER_NAMES:
-        a, b = getattr(old["parameters"], name), getattr(new["parameters"], name)
+        a, b = old["parameters"][name], new["parameters"][name]
         s = old["std"].get(name)
         ma, mb = a + old["bias_values"].get(name, 0.0), b + new["bias_values"].get(name, 0.0)
         z = f"{(b - a) / s:+.2e}" if s else "n/a (no std)"
@@ -261,58 +280,78 @@ def compare_parameters(results: dict, label: str) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--rig", type=Path, default=ROOT / "data" / "sample" / "rig.toml", help="the sample rig")
+    ap.add_argument("--rig", type=Path, default=None,
+                    help="the first rig (default the sample rig; --quick: a generated 100 Hz rig of "
+                    f"{'/'.join(f'{x:g}' for x in SHORT_S)} s trials)")
     ap.add_argument("--rig-200", type=Path, default=None,
                     help="a 200 Hz rig with 3 x 90 s trials (default: generated in a temporary folder)")
-    ap.add_argument("--skip-200", action="store_true", help="only the sample rig")
-    ap.add_argument("--repeat", type=int, default=3, help="runs of the new solver (median), default 3")
+    ap.add_argument("--trial-s-200", type=float, default=90.0,
+                    help="the generated 200 Hz rig's trial length, s (default 90)")
+    ap.add_argument("--skip-200", action="store_true", default=None,
+                    help="only the first rig (--quick: skipped, the same steps as the first rig)")
+    ap.add_argument("--repeat", type=int, default=None, help="runs of the new solver (median), default 3; --quick 1")
     ap.add_argument("--repeat-old", type=int, default=1, help="runs of the old solver (median), default 1")
     ap.add_argument("--skip-old", action="store_true", help="only the new solver")
     ap.add_argument("--with-ipopt", action="store_true", help="also the in-tree IPOPT path (solver='ipopt')")
     ap.add_argument("--with-exact", action="store_true",
                     help="also IPOPT with the exact Hessian on the sample rig (1 run, several minutes)")
     ap.add_argument("--baseline", default=BASELINE_REV, help=f"git revision of the old fit (default {BASELINE_REV})")
-    ap.add_argument("--scaling", action="store_true", help="also a 200 Hz rig with 45 s trials (new solver)")
+    ap.add_argument("--scaling", action="store_true",
+                    help="also a 200 Hz rig with trials half as long (45 s; new solver)")
+    add_quick(ap, "--repeat 1, a generated 100 Hz rig of short trials in place of the sample (unless --rig), "
+              "--skip-200")
     args = ap.parse_args(argv)
+    resolve_defaults(args, **QUICK)
+    if not args.trial_s_200 > 0:
+        ap.error("--trial-s-200 must be positive")
     if args.repeat < 1 or args.repeat_old < 1:
         ap.error("--repeat and --repeat-old must be positive")
 
     print("bench_identify: joint multiple-shooting fit, condensed Gauss-Newton vs IPOPT")
     for line in machine_info():
         print("  " + line)
-    choices = [("new", ShootingOptions(), None, args.repeat)]
-    if not args.skip_old:
-        cls = _load_baseline(args.baseline)
-        if cls is None:
-            print(f"  (git revision {args.baseline} not available: 'old' is the in-tree solver='ipopt')")
-            choices.append(("old", ShootingOptions(solver="ipopt"), None, args.repeat_old))
-        else:
-            print(f"  old: identification/shooting.py of {args.baseline} (IPOPT, built eagerly)")
-            choices.append(("old", ShootingOptions(), cls, args.repeat_old))
-    if args.with_ipopt:
-        choices.append(("ipopt", ShootingOptions(solver="ipopt"), None, args.repeat_old))
-
+    choices = [("new", ShootingOptions(), args.repeat)]
     results = {}
     labels = []
-    print()
-    exact = [("exact", ShootingOptions(hessian="exact"), None, 1)] if args.with_exact else []
-    bench_rig("sample", args.rig, choices + exact, results)
-    labels.append("sample")
     with tempfile.TemporaryDirectory() as tmp:
+        if not args.skip_old:
+            tree, why = _baseline_tree(args.baseline, Path(tmp))
+            if tree is None:
+                print(f"  (git revision {args.baseline} not available: {why}; 'old' is the in-tree solver='ipopt')")
+                choices.append(("old", ShootingOptions(solver="ipopt"), args.repeat_old))
+            else:
+                print(f"  old: revision {args.baseline} (IPOPT, built eagerly), its own packages in a child process")
+                choices.append(("old", tree, args.repeat_old))
+        if args.with_ipopt:
+            choices.append(("ipopt", ShootingOptions(solver="ipopt"), args.repeat_old))
+        print()
+        exact = [("exact", ShootingOptions(hessian="exact"), 1)] if args.with_exact else []
+        first, label = args.rig, "sample"
+        if first is None and args.quick:
+            first, label = _rig(Path(tmp) / "short", SHORT_S, rate_hz=100.0), "short 100 Hz"
+        elif first is None:
+            first = ROOT / "data" / "sample" / "rig.toml"
+        else:
+            label = first.parent.name or "rig"
+        bench_rig(label, first, choices + exact, results)
+        labels.append(label)
+        s200 = args.trial_s_200
         if not args.skip_200:
             path = args.rig_200
+            label = f"200 Hz 3x{s200:g} s" if path is None else f"200 Hz {path.parent.name}"
             if path is None:
                 t = time.perf_counter()
-                path = _rig_200(Path(tmp) / "rig200", 90.0)
-                print(f"\n(generated the 200 Hz 3 x 90 s rig in {time.perf_counter() - t:.1f} s)")
+                path = _rig(Path(tmp) / "rig200", s200)
+                print(f"\n(generated the 200 Hz 3 x {s200:g} s rig in {time.perf_counter() - t:.1f} s)")
             print()
-            bench_rig("200 Hz 3x90 s", path, choices, results)
-            labels.append("200 Hz 3x90 s")
+            bench_rig(label, path, choices, results)
+            labels.append(label)
         if args.scaling:
-            path = _rig_200(Path(tmp) / "rig200_45", 45.0)
+            path = _rig(Path(tmp) / "rig200_half", s200 / 2)
+            label = f"200 Hz 3x{s200 / 2:g} s"
             print()
-            bench_rig("200 Hz 3x45 s", path, choices[:1], results)
-            labels.append("200 Hz 3x45 s")
+            bench_rig(label, path, choices[:1], results)
+            labels.append(label)
 
     print("\nmedians (s; solve = the eps continuation, bias = non-smooth simulation + refit, "
           "cov = residuals + covariance, total = the whole identify(); ratio = total / new's)")
@@ -329,4 +368,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    if len(sys.argv) == 4 and sys.argv[1] == _CHILD_FLAG:
+        _baseline_child(sys.argv[2], int(sys.argv[3]))
+    else:
+        sys.exit(main())
