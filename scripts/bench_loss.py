@@ -27,6 +27,7 @@ Run from the repository root, in the dev environment::
     python scripts/bench_loss.py                                  # identify the rig first (~20 s)
     python scripts/bench_loss.py --calibration /tmp/cal.json --smoother
     python scripts/bench_loss.py --seeds 0 1 2 3 4 --repeat 5
+    python scripts/bench_loss.py --quick --calibration /tmp/cal.json   # 5 s, 1 seed of 3 events (~15 s)
 
 Output is plain text on stdout; nothing is written (except ``--save-calibration``).
 """
@@ -48,16 +49,18 @@ ROOT = Path(__file__).resolve().parent.parent
 
 import mhe  # noqa: E402
 from mhe import MHEOptions, MovingHorizonEstimator, corrupt_marker  # noqa: E402
-from mhe.window import WindowOptions
+from mhe.window import WindowOptions  # noqa: E402
 from mhe.estimate import slider_marker_name  # noqa: E402
 from pendulum_rig import read_rig, read_trial  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _bench import machine_info  # noqa: E402
+from _bench import add_quick, machine_info, resolve_defaults  # noqa: E402
 
 LOSSES = ("quadratic", "huber")
 AFTER_S = 1.0          # "after ev.": the second after each event's start
 RECALL_MM = 20.0       # recall over the injected frames displaced by more than this
+#: the options that --quick changes: (default, with --quick)
+QUICK = {"seconds": (None, 5.0), "seeds": ([0, 1, 2], [0]), "events": (12, 3), "repeat": (3, 1)}
 
 
 def _rmse(e: np.ndarray) -> float:
@@ -90,12 +93,23 @@ def main(argv=None) -> int:
     ap.add_argument("--truth", type=Path, default=ROOT / "data" / "sample" / "truth" / "coupled_holdout_states.csv.gz")
     ap.add_argument("--calibration", type=Path, default=None, help="calibration.json (default: identify the rig)")
     ap.add_argument("--save-calibration", type=Path, default=None)
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="one corrupted log per seed")
-    ap.add_argument("--events", type=int, default=12, help="corruption events per log (default 12)")
-    ap.add_argument("--repeat", type=int, default=3, help="runs of each MHE on each log (median), default 3")
+    ap.add_argument("--seconds", type=float, default=None,
+                    help="the trial's first S s only (default all of it; --quick 5)")
+    ap.add_argument("--seeds", type=int, nargs="+", default=None,
+                    help="one corrupted log per seed (default 0 1 2; --quick 0)")
+    ap.add_argument("--events", type=int, default=None, help="corruption events per log (default 12; --quick 3)")
+    ap.add_argument("--repeat", type=int, default=None,
+                    help="runs of each MHE on each log (median), default 3; --quick 1")
     ap.add_argument("--horizon", type=int, default=mhe.horizon.DEFAULT_HORIZON)
     ap.add_argument("--smoother", action="store_true", help="also the full-log smoother with each loss (1 run)")
+    add_quick(ap, "--seconds 5 --seeds 0 --events 3 --repeat 1; with --calibration it runs in seconds, without "
+              "it the identification dominates")
     args = ap.parse_args(argv)
+    resolve_defaults(args, **QUICK)
+    if args.repeat < 1 or args.events < 1:
+        ap.error("--repeat and --events must be positive")
+    if args.seconds is not None and not args.seconds > 0:
+        ap.error("--seconds must be positive")
 
     print("bench_loss: quadratic vs pseudo-Huber MHE on clean and corrupted logs")
     print("command: " + " ".join(shlex.quote(a) for a in [sys.executable, *sys.argv]))
@@ -103,7 +117,9 @@ def main(argv=None) -> int:
         print("  " + line)
     rig = read_rig(args.rig)
     trial = read_trial(args.trial)
-    truth = pd.read_csv(args.truth)["theta_rad"].to_numpy(float)
+    if args.seconds is not None:
+        trial = trial.select(stop_s=trial.time_s[0] + args.seconds)
+    truth = pd.read_csv(args.truth)["theta_rad"].to_numpy(float)[:trial.n_frames]
     if args.calibration is not None:
         from identification import read_calibration
         cal = read_calibration(args.calibration)
@@ -129,7 +145,8 @@ def main(argv=None) -> int:
         print(f"  corrupted log, seed {seed}: {len(c.events)} events {kinds}, {int(c.injected.sum())} frames "
               f"moved, {int((c.displacement_mm > RECALL_MM).sum())} by more than {RECALL_MM:g} mm")
     print(f"trial {args.trial.name}: {t.size} frames, {t[-1] - t[0]:.1f} s; sigma {cal.marker_sigma_mm:.3f} mm, "
-          f"outlier test: IRLS weight < {mhe.result.OUTLIER_WEIGHT} (|e|^2 > {mhe.result.outlier_threshold(3.0):g} at delta 3)")
+          f"outlier test: IRLS weight < {mhe.result.OUTLIER_WEIGHT} "
+          f"(|e|^2 > {mhe.result.outlier_threshold(3.0):g} at delta 3)")
 
     def after_mask(c):
         m = np.zeros(t.size, bool)
