@@ -37,7 +37,8 @@ largest; rows equal: in how many runs). Run from the repository root, in the
 dev environment::
 
     python scripts/bench_stream.py                      # 60 s trial, 3 repeats (about 12 min)
-    python scripts/bench_stream.py --quick              # 20 s, 1 repeat (about 2-3 min)
+    python scripts/bench_stream.py --quick              # 3 s, 1 repeat (the identification dominates)
+    python scripts/bench_stream.py --quick --calibration cal.json       # about 20 s
     python scripts/bench_stream.py --calibration cal.json --seconds 30 --repeats 5
 
 Output is markdown tables on stdout; nothing is written (except ``--save-calibration``).
@@ -62,10 +63,12 @@ import pandas as pd
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _bench import machine_info
+from _bench import add_quick, machine_info, resolve_defaults  # noqa: E402
 
 GN = "gauss-newton (default)"
 IDLE_S = 2.0   # a backstop: a run ends at the trial's last frame (its stop event), or this long after any frame
+#: the options that --quick changes: (default, with --quick)
+QUICK = {"repeats": (3, 1), "seconds": (None, 3.0)}
 
 
 def table(head: list[str], rows: list[list]) -> None:
@@ -198,12 +201,19 @@ def main(argv=None) -> int:
     ap.add_argument("--trial", type=Path, default=ROOT / "data" / "sample" / "coupled_holdout.c3d")
     ap.add_argument("--calibration", type=Path, default=None, help="calibration.json (default: identify the rig)")
     ap.add_argument("--save-calibration", type=Path, default=None)
-    ap.add_argument("--repeats", type=int, default=None, help="runs of each measurement (median), default 3")
-    ap.add_argument("--seconds", type=float, default=None, help="the trial's first S s (default all of it)")
-    ap.add_argument("--quick", action="store_true", help="--seconds 20 --repeats 1 (unless given)")
+    ap.add_argument("--repeats", type=int, default=None,
+                    help="runs of each measurement (median), default 3; --quick 1")
+    ap.add_argument("--seconds", type=float, default=None,
+                    help="the trial's first S s (default all of it; --quick 3)")
+    add_quick(ap, "--seconds 3 --repeats 1; with --calibration it runs in seconds, without it the "
+              "identification dominates")
     args = ap.parse_args(argv)
-    repeats = args.repeats or (1 if args.quick else 3)
-    seconds = args.seconds if args.seconds is not None else (20.0 if args.quick else None)
+    resolve_defaults(args, **QUICK)
+    if args.repeats < 1:
+        ap.error("--repeats must be positive")
+    if args.seconds is not None and not args.seconds > 0:
+        ap.error("--seconds must be positive")
+    repeats, seconds = args.repeats, args.seconds
 
     import mhe
     from mhe.estimate import csv_frame, slider_marker_name
