@@ -6,21 +6,23 @@ What it measures.
    trial (60 s at 100 Hz): the median of ``--repeat`` runs, against reading
    the same trial (``read_trial``) and the MHE's median time of one frame,
    measured in the same process.
-2. Reading rig manifests of 20, 200 and 2,000 distinct trial files (copies of
-   a 2 s tidy CSV), seconds per entry (linear: the same figure at every size),
-   and a manifest of 20,000 entries naming one file, refused at its second
-   entry.
-3. A 1-hour log at 100 Hz (360,001 frames, the paper-preset rig simulated by
-   the non-smooth simulator, a tidy CSV of 26 MB): read, estimated and written
-   (``estimate.csv``) by each of ``--methods`` in a fresh process, its wall
-   time and peak resident memory; the baseline is a fresh process that only
-   imports the package and reads the calibration.
+2. Reading rig manifests of 20, 200 and 2,000 distinct trial files
+   (``--sizes``; copies of a 2 s tidy CSV), seconds per entry (linear: the
+   same figure at every size), and a manifest of 20,000 entries naming one
+   file (``--duplicates``), refused at its second entry.
+3. A 1-hour log at 100 Hz (``--log-s``; 360,001 frames, the paper-preset rig
+   simulated by the non-smooth simulator, a tidy CSV of 26 MB): read, estimated
+   and written (``estimate.csv``) by each of ``--methods`` in a fresh process,
+   its wall time and peak resident memory; the baseline is a fresh process that
+   only imports the package and reads the calibration. A method whose process
+   fails is listed as failed with its last error line.
 
 Run from the repository root, in the dev environment::
 
     python scripts/bench_resources.py                       # identify the sample rig first (~10 s)
     python scripts/bench_resources.py --calibration /tmp/cal.json --methods ekf
     python scripts/bench_resources.py --skip-hour            # sections 1 and 2 only (~30 s)
+    python scripts/bench_resources.py --quick --calibration /tmp/cal.json   # every section, smallest (~20 s)
 
 Output is plain text on stdout; the temporary files are removed.
 """
@@ -36,7 +38,14 @@ import tempfile
 import time
 from pathlib import Path
 
-from _bench import machine_info
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _bench import add_quick, machine_info, resolve_defaults  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+SAMPLE = ROOT / "data" / "sample"
+#: the options that --quick changes: (default, with --quick)
+QUICK = {"repeat": (20, 3), "sizes": ([20, 200, 2000], [20]), "duplicates": (20000, 200), "log_s": (3600.0, 10.0),
+         "methods": ("mhe,ekf", "mhe")}
 
 _CHILD = r"""
 import json, sys, time
@@ -79,7 +88,7 @@ def _calibration(path: str | None, tmp: Path) -> Path:
     from identification import identify
     from pendulum_rig import read_rig
 
-    rig = read_rig("data/sample/rig.toml")
+    rig = read_rig(SAMPLE / "rig.toml")
     cal = identify(rig)
     return cal.write_json(tmp / "calibration.json")
 
@@ -90,7 +99,7 @@ def _preflight(cal_path: Path, repeat: int) -> None:
     from pendulum_rig import read_trial
 
     cal = read_calibration(cal_path)
-    path = "data/sample/coupled_holdout.c3d"
+    path = SAMPLE / "coupled_holdout.c3d"
     reads, checks = [], []
     for _ in range(repeat):
         t0 = time.perf_counter()
@@ -111,7 +120,7 @@ def _preflight(cal_path: Path, repeat: int) -> None:
     print(f"   the check costs {pf / mhe_ms:.1f} MHE frames (goal: under 50 ms)")
 
 
-def _manifests(tmp: Path) -> None:
+def _manifests(tmp: Path, sizes: list[int], duplicates: int) -> None:
     from pendulum_rig import DataError, SynthOptions, TrialSpec, paper_preset, read_rig, read_trial, simulate_rig
     from pendulum_rig.manifest import manifest_text
 
@@ -121,7 +130,7 @@ def _manifests(tmp: Path) -> None:
     one = (src / "coupled_decay.csv").read_bytes()
     print("\n2. rig manifests (distinct 2 s CSV trials)")
     print(f"   {'entries':>8s} {'read_rig s':>11s} {'ms per entry':>13s}")
-    for n in (20, 200, 2000):
+    for n in sizes:
         folder = tmp / f"m{n}"
         folder.mkdir()
         for i in range(n):
@@ -136,32 +145,36 @@ def _manifests(tmp: Path) -> None:
     folder.mkdir()
     (folder / "t.csv").write_bytes(one)
     (folder / "rig.toml").write_text(manifest_text(name="bench", slider_marker="SLIDER", pendulum_marker="PEND",
-                                                  trials=[("t.csv", "coupled")] * 20000))
+                                                  trials=[("t.csv", "coupled")] * duplicates))
     t0 = time.perf_counter()
     try:
         read_rig(folder / "rig.toml")
         verdict = "read (unexpected)"
     except DataError as exc:
         verdict = str(exc).split(": ", 1)[1]
-    print(f"   20,000 entries of one file: {time.perf_counter() - t0:.2f} s, {verdict}")
+    print(f"   {duplicates:,} entries of one file: {time.perf_counter() - t0:.2f} s, {verdict}")
     del read_trial
 
 
-def _hour(cal_path: Path, tmp: Path, methods: list[str]) -> None:
+def _hour(cal_path: Path, tmp: Path, methods: list[str], seconds: float) -> None:
     from pendulum_rig import SynthOptions, TrialSpec, paper_preset, simulate_rig
 
     t0 = time.perf_counter()
     simulate_rig(paper_preset(), tmp / "hour", options=SynthOptions(
-        trials=(TrialSpec("hour", "coupled", 3600.0, theta0_rad=0.4, r0_offset_mm=5.0),), formats=("csv",), seed=1))
+        trials=(TrialSpec("hour", "coupled", seconds, theta0_rad=0.4, r0_offset_mm=5.0),), formats=("csv",), seed=1))
     log = tmp / "hour" / "hour.csv"
-    print(f"\n3. a 1-hour log at 100 Hz ({log.stat().st_size / 1e6:.0f} MB CSV, simulated in "
+    print(f"\n3. a {seconds:g} s log at 100 Hz ({log.stat().st_size / 1e6:.3g} MB CSV, simulated in "
           f"{time.perf_counter() - t0:.0f} s), each method in a fresh process")
     print(f"   {'method':10s} {'read s':>7s} {'estimate s':>11s} {'write s':>8s} {'ms/frame':>9s} {'peak MB':>8s} "
           f"{'over baseline':>14s}")
     base = None
     for method in ["baseline"] + methods:
         out = subprocess.run([sys.executable, "-c", _CHILD, str(cal_path), method, str(log), str(tmp / "est.csv")],
-                             capture_output=True, text=True, check=True)
+                             capture_output=True, text=True, check=False)
+        if out.returncode != 0:
+            last = (out.stderr.strip().splitlines() or ["no output"])[-1]
+            print(f"   {method:10s} failed (exit {out.returncode}): {last}")
+            continue
         r = json.loads(out.stdout.strip().splitlines()[-1])
         base = r["peak_mb"] if base is None else base
         print(f"   {method:10s} {r['read_s']:7.2f} {r['estimate_s']:11.1f} {r['write_s']:8.2f} {r['ms_frame']:9.3f} "
@@ -171,19 +184,29 @@ def _hour(cal_path: Path, tmp: Path, methods: list[str]) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--calibration", default=None, help="calibration.json of the sample rig (default: identify it)")
-    ap.add_argument("--repeat", type=int, default=20, help="runs of the pre-flight check")
-    ap.add_argument("--methods", default="mhe,ekf", help="methods run on the 1-hour log")
-    ap.add_argument("--skip-hour", action="store_true", help="leave out the 1-hour log")
+    ap.add_argument("--repeat", type=int, default=None, help="runs of the pre-flight check (default 20; --quick 3)")
+    ap.add_argument("--sizes", type=int, nargs="+", default=None,
+                    help="manifest sizes, entries (default 20 200 2000; --quick 20)")
+    ap.add_argument("--duplicates", type=int, default=None,
+                    help="entries of the manifest naming one file (default 20000; --quick 200)")
+    ap.add_argument("--methods", default=None, help="methods run on the long log (default mhe,ekf; --quick mhe)")
+    ap.add_argument("--log-s", type=float, default=None, help="the long log's length, s (default 3600; --quick 10)")
+    ap.add_argument("--skip-hour", action="store_true", help="leave out the long log")
+    add_quick(ap, "--repeat 3 --sizes 20 --duplicates 200 --log-s 10 --methods mhe; with --calibration it runs "
+              "in seconds, without it the identification dominates")
     args = ap.parse_args(argv)
+    resolve_defaults(args, **QUICK)
+    if args.repeat < 1 or args.duplicates < 2 or min(args.sizes) < 1 or not args.log_s > 0:
+        ap.error("--repeat, --sizes and --log-s must be positive, --duplicates at least 2")
     for line in machine_info():
         print(line)
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         cal = _calibration(args.calibration, tmp)
         _preflight(cal, args.repeat)
-        _manifests(tmp)
+        _manifests(tmp, args.sizes, args.duplicates)
         if not args.skip_hour:
-            _hour(cal, tmp, [m.strip() for m in args.methods.split(",") if m.strip()])
+            _hour(cal, tmp, [m.strip() for m in args.methods.split(",") if m.strip()], args.log_s)
     return 0
 
 
