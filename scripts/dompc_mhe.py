@@ -8,6 +8,10 @@ process. Run as a script it prints the setup time, the per-step time and the
 angle error on a synthetic log::
 
     python scripts/dompc_mhe.py --duration 10 --rate 100 --horizon 20
+    python scripts/dompc_mhe.py --duration 1        # the smallest run (~10 s of CPU; each step ~15-140 ms)
+
+do-mpc is the optional extra ``bench`` (``pip install '.[bench]'``); without it
+the script says so in one line and exits with status 2.
 
 How our problem maps onto do-mpc
 --------------------------------
@@ -334,6 +338,12 @@ def main(argv=None) -> int:
     ap.add_argument("--q", type=float, nargs=2, default=(0.05, 0.05), help="process noise density (rad, m) s^-1.5")
     ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args(argv)
+    try:
+        import_do_mpc()
+    except ImportError as exc:
+        print(f"dompc_mhe: do-mpc is not importable ({type(exc).__name__}: {exc}); it is the optional extra "
+              "'bench': pip install '.[bench]'", file=sys.stderr)
+        return 2
 
     model, t, Y, Xt = synthetic_case(args.duration, args.rate, seed=args.seed, q=args.q)
     x0 = Xt[0] + np.array([0.01, 0.0, 0.0005, 0.0])   # a slightly wrong prior
