@@ -20,6 +20,7 @@ alone (:func:`mhe.synthetic.run_synthetic`). Printed:
 
     python scripts/coverage_study.py --seeds 0-19
     python scripts/coverage_study.py --seeds 0-39 --workers 2 --out out/coverage.csv
+    python scripts/coverage_study.py --seeds 0 --durations 2,1,4,6 --workers 1   # the smallest run (~20 s CPU)
 """
 
 from __future__ import annotations
@@ -72,8 +73,16 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=2, help="processes (default 2)")
     ap.add_argument("--out", type=Path, default=None, help="CSV of every (rig, parameter) row")
     args = ap.parse_args(argv)
-    durations = tuple(float(x) for x in args.durations.split(","))
-    seeds = _seeds(args.seeds)
+    try:
+        seeds = _seeds(args.seeds)
+    except ValueError:
+        ap.error(f"--seeds: e.g. 0-19 or 3,5,8, found {args.seeds!r}")
+    try:
+        durations = tuple(float(x) for x in args.durations.split(","))
+    except ValueError:
+        ap.error(f"--durations: four lengths, s, e.g. 30,4,30,20, found {args.durations!r}")
+    if len(durations) != 4 or min(durations) <= 0 or not seeds or args.workers < 1:
+        ap.error("--durations: four positive lengths, s; --seeds: at least one; --workers: at least 1")
     for line in machine_info():
         print(line)
     t0 = time.perf_counter()
@@ -85,7 +94,8 @@ def main(argv=None) -> int:
         runs = [_one(j) for j in jobs]
     print(f"\n{len(runs)} rigs in {time.perf_counter() - t0:.0f} s ({args.workers} workers)\n")
     head = (f"{'seed':>4} {'ratio':>5} {'mu':>5} {'zq':>6} {'Hz':>4} {'noise':>5} {'yaw':>4} {'enc':>3} "
-            f"{'id s':>5} {'max|z|':>6} {'missed tolerances':30s} {'theta deg':>9} {'>1 s':>8} {'oracle':>8} {'in 2sd':>6} "
+            f"{'id s':>5} {'max|z|':>6} {'missed tolerances':30s} {'theta deg':>9} {'>1 s':>8} {'oracle':>8} "
+            f"{'in 2sd':>6} "
             f"{'rms z':>5}")
     print(head)
     print("-" * len(head))

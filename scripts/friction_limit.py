@@ -36,6 +36,7 @@ Run from the repository root, in the dev environment::
     python scripts/friction_limit.py                 # ~2-3 min on 2 cores
     python scripts/friction_limit.py --locked-s 60 --coupled-s 60 --eps 1e-2 1e-3
     python scripts/friction_limit.py --out /tmp/frictionrig   # keep the synthetic rig
+    python scripts/friction_limit.py --locked-s 5 --slider-s 2 --coupled-s 5 --eps 1e-2 --substeps 4  # smallest
 
 Output is plain text on stdout; nothing is plotted.
 """
@@ -147,7 +148,8 @@ def main(argv=None) -> int:
                             info))
             if bias:
                 columns.append((label + "+c", {n: getattr(cal.parameters, n) for n in PARAMETER_NAMES},
-                                {**info, "status": info["status"] + f", bias correction: {cal.fit.details['bias_status']}"}))
+                                {**info, "status": info["status"]
+                                 + f", bias correction: {cal.fit.details['bias_status']}"}))
             print(f"  {cal.fit.status}, {cal.fit.iterations} iterations, {wall:.1f} s", flush=True)
 
     w = 12
