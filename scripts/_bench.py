@@ -54,3 +54,12 @@ def resolve_defaults(args, **defaults) -> None:
     for name, (full, quick) in defaults.items():
         if getattr(args, name) is None:
             setattr(args, name, quick if args.quick else full)
+
+
+def require_positive(ap, args, *names: str) -> None:
+    """``ap.error`` (one line, exit 2) for the first option of ``names`` set and not > 0 (a list: any item)."""
+    for name in names:
+        value = getattr(args, name)
+        items = value if isinstance(value, (list, tuple)) else [value]
+        if value is not None and not all(x > 0 for x in items):
+            ap.error(f"--{name.replace('_', '-')} must be positive, found {value!r}")

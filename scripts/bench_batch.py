@@ -47,7 +47,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _bench import add_quick, machine_info, resolve_defaults  # noqa: E402
+from _bench import add_quick, machine_info, require_positive, resolve_defaults  # noqa: E402
 
 LOG = '\n[[trial]]\nfile = "{file}"\nkind = "log"\n'
 #: the options that --quick changes: (default, with --quick)
@@ -170,11 +170,11 @@ def main(argv=None) -> int:
         trials_s = ()
     if len(trials_s) != 3 or min(trials_s) <= 0:
         ap.error(f"--trials: three positive lengths, s (locked,slider,coupled), found {args.trials!r}")
-    if min(args.rigs, args.logs, args.repeat) < 1 or not args.log_s > 0:
-        ap.error("--rigs, --logs, --repeat and --log-s must be positive")
+    require_positive(ap, args, "rigs", "logs", "repeat", "log_s")
 
     from mhe.batch import BatchOptions, batch
 
+    print("\n".join(machine_info()), flush=True)
     work = args.out or Path(tempfile.mkdtemp(prefix="bench_batch_"))
     work.mkdir(parents=True, exist_ok=True)
     try:
@@ -196,7 +196,6 @@ def main(argv=None) -> int:
         per_log_s = float(est["wall_s"].mean())
         ident = a[(a["log"] == "") & (a["status"] == "ok")]["wall_s"]
         n_tasks = serial.tasks
-        print("\n".join(machine_info()))
         print(f"study: {args.rigs} rigs x {args.logs} logs of {args.log_s:g} s at 100 Hz, methods {args.methods}, "
               f"calibration trials {args.trials} s identified by {args.identify}, report {args.report}; "
               f"{n_tasks} tasks ({serial.failed} failed); simulated in {t_sim:.0f} s")

@@ -70,7 +70,7 @@ from identification.geometric import calibrate_geometry
 from pendulum_rig import PARAMETER_NAMES, SynthOptions, TrialSpec, paper_preset, read_rig, simulate_rig
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _bench import add_quick, machine_info, resolve_defaults  # noqa: E402
+from _bench import add_quick, machine_info, require_positive, resolve_defaults  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 # the module (the package's ``identify`` attribute is the function of that name)
@@ -302,10 +302,7 @@ def main(argv=None) -> int:
               "--skip-200")
     args = ap.parse_args(argv)
     resolve_defaults(args, **QUICK)
-    if not args.trial_s_200 > 0:
-        ap.error("--trial-s-200 must be positive")
-    if args.repeat < 1 or args.repeat_old < 1:
-        ap.error("--repeat and --repeat-old must be positive")
+    require_positive(ap, args, "trial_s_200", "repeat", "repeat_old")
 
     print("bench_identify: joint multiple-shooting fit, condensed Gauss-Newton vs IPOPT")
     for line in machine_info():

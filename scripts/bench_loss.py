@@ -54,7 +54,7 @@ from mhe.estimate import slider_marker_name  # noqa: E402
 from pendulum_rig import read_rig, read_trial  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _bench import add_quick, machine_info, resolve_defaults  # noqa: E402
+from _bench import add_quick, machine_info, require_positive, resolve_defaults  # noqa: E402
 
 LOSSES = ("quadratic", "huber")
 AFTER_S = 1.0          # "after ev.": the second after each event's start
@@ -106,10 +106,7 @@ def main(argv=None) -> int:
               "it the identification dominates")
     args = ap.parse_args(argv)
     resolve_defaults(args, **QUICK)
-    if args.repeat < 1 or args.events < 1:
-        ap.error("--repeat and --events must be positive")
-    if args.seconds is not None and not args.seconds > 0:
-        ap.error("--seconds must be positive")
+    require_positive(ap, args, "repeat", "events", "seconds")
 
     print("bench_loss: quadratic vs pseudo-Huber MHE on clean and corrupted logs")
     print("command: " + " ".join(shlex.quote(a) for a in [sys.executable, *sys.argv]))

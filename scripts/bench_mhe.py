@@ -124,7 +124,7 @@ from pendulum_rig.marker_states import initial_prior  # noqa: E402
 from pendulum_rig import read_rig, read_trial  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _bench import add_quick, machine_info, resolve_defaults  # noqa: E402
+from _bench import add_quick, machine_info, require_positive, resolve_defaults  # noqa: E402
 
 DASH = "—"
 MHE_SOLVERS = ("gauss-newton", "rti", "ipopt", "sqpmethod")
@@ -465,10 +465,7 @@ def main(argv=None) -> int:
               "identification dominates")
     args = ap.parse_args(argv)
     resolve_defaults(args, **QUICK)
-    if args.repeat < 1 or args.repeat_slow < 1:
-        ap.error("--repeat and --repeat-slow must be positive")
-    if args.seconds is not None and not args.seconds > 0:
-        ap.error("--seconds must be positive")
+    require_positive(ap, args, "repeat", "repeat_slow", "seconds", "dompc_seconds", "rate_seconds", "rates")
 
     print("bench_mhe: moving-horizon estimation of theta from the slider marker, vs baselines and do-mpc")
     print("command: " + " ".join(shlex.quote(a) for a in [sys.executable, *sys.argv]))

@@ -39,7 +39,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _bench import add_quick, machine_info, resolve_defaults  # noqa: E402
+from _bench import add_quick, machine_info, require_positive, resolve_defaults  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 SAMPLE = ROOT / "data" / "sample"
@@ -196,8 +196,9 @@ def main(argv=None) -> int:
               "in seconds, without it the identification dominates")
     args = ap.parse_args(argv)
     resolve_defaults(args, **QUICK)
-    if args.repeat < 1 or args.duplicates < 2 or min(args.sizes) < 1 or not args.log_s > 0:
-        ap.error("--repeat, --sizes and --log-s must be positive, --duplicates at least 2")
+    require_positive(ap, args, "repeat", "sizes", "log_s")
+    if args.duplicates < 2:
+        ap.error(f"--duplicates must be at least 2, found {args.duplicates}")
     for line in machine_info():
         print(line)
     with tempfile.TemporaryDirectory() as d:

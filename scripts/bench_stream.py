@@ -63,7 +63,7 @@ import pandas as pd
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _bench import add_quick, machine_info, resolve_defaults  # noqa: E402
+from _bench import add_quick, machine_info, require_positive, resolve_defaults  # noqa: E402
 
 GN = "gauss-newton (default)"
 IDLE_S = 2.0   # a backstop: a run ends at the trial's last frame (its stop event), or this long after any frame
@@ -209,10 +209,7 @@ def main(argv=None) -> int:
               "identification dominates")
     args = ap.parse_args(argv)
     resolve_defaults(args, **QUICK)
-    if args.repeats < 1:
-        ap.error("--repeats must be positive")
-    if args.seconds is not None and not args.seconds > 0:
-        ap.error("--seconds must be positive")
+    require_positive(ap, args, "repeats", "seconds")
     repeats, seconds = args.repeats, args.seconds
 
     import mhe
