@@ -29,6 +29,8 @@ HEADERS = {
     "bench_resources": r"^\s+method\s+read s\s+estimate s\s+write s",
     "bench_stream": r"^\| run \| frames sent \| estimated \|",
 }
+#: bench_identify's line of a run that identified the rig
+SOLVED = r"^  {name} +run 1/1 .*; (Solve_Succeeded|Solved_To_Acceptable_Level)"
 #: what a row that crashed prints (a traceback goes to stdout inside the scripts' own handlers)
 CRASHED = re.compile(r"Traceback|FAILED|baseline failed|failed \(exit")
 
@@ -86,6 +88,7 @@ def test_bench_identify_quick_runs_the_baseline_revision_on_its_own_packages(tmp
     proc = run_quick("bench_identify", tmp_path)
     check_ran("bench_identify", proc)
     assert "old: revision 3b6803a (IPOPT, built eagerly), its own packages in a child process" in proc.stdout
+    assert re.search(SOLVED.format(name="old"), proc.stdout, re.M)
     assert re.search(r"^short 100 Hz \| old \| 1 \| \d", proc.stdout, re.M)
     assert "identified parameters, old vs new" in proc.stdout
 
@@ -95,6 +98,8 @@ def test_bench_identify_quick_without_the_baseline_revision_says_why(tmp_path):
     check_ran("bench_identify", proc)
     assert "(git revision 0000000 not available: git archive 0000000: " in proc.stdout
     assert "'old' is the in-tree solver='ipopt')" in proc.stdout
+    assert re.search(SOLVED.format(name="new"), proc.stdout, re.M)
+    assert re.search(SOLVED.format(name="old"), proc.stdout, re.M)
     assert re.search(r"^short 100 Hz \| old \| 1 \| \d", proc.stdout, re.M)
 
 
