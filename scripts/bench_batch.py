@@ -30,7 +30,7 @@ hour, from the tasks' own wall times) and what that gives for N workers.
 
 Usage::
 
-    python scripts/bench_batch.py [--rigs 2] [--logs 8] [--log-s 60] [--repeat 7] [--out DIR]
+    python scripts/bench_batch.py [--rigs 2] [--logs 8] [--log-s 60] [--repeat 7] [--out DIR]   # ~18 min
     python scripts/bench_batch.py --quick     # 1 rig of 10/2/6 s trials (classical), 2 logs of 4 s (EKF), 1 pair
 """
 

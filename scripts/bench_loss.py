@@ -24,7 +24,8 @@ median over the seeds (each seed's figures are printed above the table).
 
 Run from the repository root, in the dev environment::
 
-    python scripts/bench_loss.py                                  # identify the rig first (~20 s)
+    python scripts/bench_loss.py                                  # identify the rig first; ~5 min on 2
+                                                                  #   shared cores (the identification 2 min)
     python scripts/bench_loss.py --calibration /tmp/cal.json --smoother
     python scripts/bench_loss.py --seeds 0 1 2 3 4 --repeat 5
     python scripts/bench_loss.py --quick --calibration /tmp/cal.json   # 5 s, 1 seed of 3 events (~15 s)

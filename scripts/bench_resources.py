@@ -19,7 +19,9 @@ What it measures.
 
 Run from the repository root, in the dev environment::
 
-    python scripts/bench_resources.py                       # identify the sample rig first (~10 s)
+    python scripts/bench_resources.py                       # identify the sample rig first; ~11 min on 2
+                                                            #   shared cores (the 1-hour log: simulated 80 s,
+                                                            #   the MHE 5 min, the EKF 2 min)
     python scripts/bench_resources.py --calibration /tmp/cal.json --methods ekf
     python scripts/bench_resources.py --skip-hour            # sections 1 and 2 only (~30 s)
     python scripts/bench_resources.py --quick --calibration /tmp/cal.json   # every section, smallest (~20 s)

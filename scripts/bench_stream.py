@@ -36,7 +36,7 @@ Every figure is the median over ``--repeats`` runs (the max diff: the
 largest; rows equal: in how many runs). Run from the repository root, in the
 dev environment::
 
-    python scripts/bench_stream.py                      # 60 s trial, 3 repeats (about 12 min)
+    python scripts/bench_stream.py                      # 60 s trial, 3 repeats (about 11 min)
     python scripts/bench_stream.py --quick              # 3 s, 1 repeat (the identification dominates)
     python scripts/bench_stream.py --quick --calibration cal.json       # about 20 s
     python scripts/bench_stream.py --calibration cal.json --seconds 30 --repeats 5
