@@ -4,9 +4,9 @@ Each benchmark is run as a user would (``python scripts/bench_X.py --quick``, in
 folder, the repository on ``PYTHONPATH``); the checks: exit status 0, its table's header printed, no
 traceback and no row that crashed, and a row that does not apply says "skipped" and why. The
 benchmarks that would identify the sample rig first are given its calibration (the session's
-``sample_calibration_json``, shared with the other tests) so that each run takes seconds. Two runs
-are marked slow (CI's separate step): bench_batch's quick run starts three pools of worker
-processes, and bench_identify's default baseline runs revision 3b6803a's own packages in a child.
+``sample_calibration_json``, shared with the other tests) so that each run takes seconds. One run
+is marked slow (CI's separate step): bench_batch's quick run starts three pools of worker processes
+(about 30 s).
 """
 
 import os
@@ -79,7 +79,6 @@ def test_bench_mhe_quick_lists_do_mpc_as_skipped_with_the_reason(sample_calibrat
     assert "-> not measured" in proc.stdout
 
 
-@pytest.mark.slow
 def test_bench_identify_quick_runs_the_baseline_revision_on_its_own_packages(tmp_path):
     has_rev = subprocess.run(["git", "-C", str(ROOT), "cat-file", "-e", "3b6803a^{commit}"], capture_output=True,
                              check=False).returncode == 0
