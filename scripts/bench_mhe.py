@@ -77,8 +77,8 @@ writes the one used. The machine is shared: read the medians.
 
 Run from the repository root, in the dev environment::
 
-    python scripts/bench_mhe.py                               # everything (~9 min on 2 shared cores;
-                                                              #   do-mpc on the whole log: ~90 s more)
+    python scripts/bench_mhe.py                               # everything (5 min at load 1, 9 at load 3.5,
+                                                              #   on 2 cores; do-mpc's 6,000 steps more)
     python scripts/bench_mhe.py --quick --calibration /tmp/cal.json   # every row on the first 2 s (~20 s)
     python scripts/bench_mhe.py --dompc-seconds 20            # do-mpc on the first 20 s only
     python scripts/bench_mhe.py --skip-dompc --no-sweep --repeat 5
