@@ -30,6 +30,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal, overload
 
 from ._c3d_parameters import _BLOCK, _SECTION, _TYPE_NAMES, C3DParameter, _Codec, _read_parameter_section
 from .errors import DataError
@@ -157,6 +158,12 @@ def check_c3d(path: str | Path, size: int | None = None) -> C3DLayout:
 # ---------------------------------------------------------------------------
 
 
+@overload
+def _get(p: Path, params: dict, group: str, name: str, kinds: tuple[int, ...], *, required: Literal[True] = True,
+         n: int = 1) -> C3DParameter: ...
+@overload
+def _get(p: Path, params: dict, group: str, name: str, kinds: tuple[int, ...], *, required: bool,
+         n: int = 1) -> C3DParameter | None: ...
 def _get(
     p: Path, params: dict, group: str, name: str, kinds: tuple[int, ...], *, required: bool = True, n: int = 1
 ) -> C3DParameter | None:

@@ -18,7 +18,7 @@ from .trial import (LENGTH_UNITS, _C3D_MAX_FRAME, Trial, _check_length_unit, _un
                     _check_readable, _pick_markers, _add_unique, _frame_grid, _analog_layout)
 
 
-def _ezc3d():
+def _ezc3d() -> Any:  # the ezc3d module (no type information)
     # imported on first use: the CSV paths do not need the C++ library
     import ezc3d
 
@@ -51,7 +51,7 @@ def _read_c3d_isolated(p: Path, size: int, timeout_s: float | None) -> dict[str,
     _ezc3d()  # imported here, before the fork: the child must not import anything
     limit = _C3D_TIMEOUT_BASE_S + size / _C3D_TIMEOUT_BYTES_PER_S if timeout_s is None else timeout_s
     try:
-        got = run_in_child(
+        got: dict[str, Any] = run_in_child(
             _ezc3d_child.read,
             str(p),
             timeout_s=limit,
@@ -199,7 +199,7 @@ def read_c3d(
     if not (math.isfinite(rate) and rate > 0):
         raise DataError(p, "POINT:RATE", "a positive frame rate in Hz", repr(rate))
 
-    units = _c3d_strings(point, "UNITS")
+    units = _c3d_strings(point, "UNITS") or []
     unit = units[0].lower() if units and units[0] else None
     if unit is None:
         if length_unit is None:

@@ -176,7 +176,7 @@ def _tidy_trial(p: Path, header: list[str], data: np.ndarray, lines: np.ndarray,
     if not groups:
         raise DataError(p, "header (line 1)", "marker columns <name>_x, <name>_y, <name>_z", "none")
     if wanted is not None:
-        chosen = _pick_markers({b: None for b in groups}, wanted, p)  # type: ignore[arg-type]
+        chosen = _pick_markers({b: None for b in groups}, wanted, p)
         groups = {b: groups[b] for b in chosen}
 
     time_col = data[:, 0]

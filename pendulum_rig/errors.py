@@ -21,6 +21,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 from .status import Outcome, Status
 
@@ -61,7 +62,7 @@ class DataError(PendulumMHEError, ValueError):
         prefix = "" if file is None else f"{file}: "
         super().__init__(f"{prefix}{field}: expected {expected}, found {found}")
 
-    def __reduce__(self):  # keep the four fields through pickling (multiprocessing)
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:  # keep the four fields through pickling (multiprocessing)
         return (type(self), (self.file, self.field, self.expected, self.found))
 
 
@@ -84,7 +85,8 @@ class MismatchError(DataError):
         The median beyond which a run stops the estimate.
     """
 
-    def __init__(self, file, field: str, start_s: float, median_z: float, frames: int, threshold: float):
+    def __init__(self, file: str | Path | None, field: str, start_s: float, median_z: float, frames: int,
+                 threshold: float):
         self.start_s, self.median_z, self.frames = float(start_s), float(median_z), int(frames)
         self.threshold = float(threshold)
         super().__init__(file, field, f"a trial that fits the calibration (innovations of about 1 noise std; "
@@ -93,11 +95,11 @@ class MismatchError(DataError):
                          f"tracked frames: was the rig moved, a marker re-attached, or is this the wrong "
                          f"calibration? (--continue-on-mismatch goes on and marks the frames)")
 
-    def __reduce__(self):
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
         return (type(self), (self.file, self.field, self.start_s, self.median_z, self.frames, self.threshold))
 
 
-def _as_status(status, solver: str = "") -> Status:
+def _as_status(status: Status | str, solver: str = "") -> Status:
     return status if isinstance(status, Status) else Status.from_solver(str(status), solver=solver)
 
 
@@ -121,7 +123,7 @@ class SolverError(PendulumMHEError, RuntimeError):
         self.status = _as_status(status)
         super().__init__(message)
 
-    def __reduce__(self):
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
         return (SolverError, (str(self), self.status))
 
 
@@ -159,7 +161,7 @@ class FitError(SolverError):
         super().__init__(f"joint fit failed{where}: {solver} status {st} after {iterations} iterations, "
                          f"cost {cost:.6g}, infeasibility {infeasibility:.3g}{extra}", st)
 
-    def __reduce__(self):
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
         return (FitError, self._args)
 
 
@@ -184,7 +186,7 @@ class EstimationError(SolverError):
         st = status if isinstance(status, Status) else Status(Outcome.FAILED, solver=method, detail=str(status))
         super().__init__(f"{method}: {st}", st)
 
-    def __reduce__(self):
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
         return (EstimationError, (self.method, self.status))
 
 
@@ -212,5 +214,5 @@ class MissingExtraError(PendulumMHEError, ImportError):
         super().__init__(f"{what} needs the optional package{plural} {', '.join(self.missing)}, not installed: "
                          f'pip install "pendulum-mhe[{extra}]"')
 
-    def __reduce__(self):
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
         return (MissingExtraError, (self.extra, self.missing, self.what))

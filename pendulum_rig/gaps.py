@@ -14,13 +14,14 @@ each is written once:
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .errors import DataError
 
 __all__ = ["fill_gaps", "resample_keeping_gaps"]
 
 
-def fill_gaps(time_s, values, *, missing=None) -> np.ndarray:
+def fill_gaps(time_s: ArrayLike, values: ArrayLike, *, missing: ArrayLike | None = None) -> np.ndarray:
     """Linear interpolation in time across missing rows, per column; ends held.
 
     Parameters
@@ -62,7 +63,7 @@ def fill_gaps(time_s, values, *, missing=None) -> np.ndarray:
     return flat.reshape(v.shape)
 
 
-def resample_keeping_gaps(x, xp, fp) -> np.ndarray:
+def resample_keeping_gaps(x: ArrayLike, xp: ArrayLike, fp: ArrayLike) -> np.ndarray:
     """Linear interpolation onto ``x`` that keeps gaps as gaps.
 
     Unlike :func:`numpy.interp` this gives NaN outside ``[xp[0], xp[-1]]`` (no

@@ -42,9 +42,11 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass
+from typing import Any, cast
 
 import casadi as ca
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .errors import DataError
 
@@ -104,14 +106,14 @@ def marker_functions() -> dict[str, ca.Function]:
     }
 
 
-def _vec3(name: str, value) -> tuple[float, float, float]:
+def _vec3(name: str, value: Any) -> tuple[float, float, float]:
     a = np.asarray(value, dtype=float).ravel()
     if a.size != 3 or not np.all(np.isfinite(a)):
         raise DataError(None, name, "three finite coordinates (mm)", repr(value))
-    return tuple(float(c) for c in a)
+    return (float(a[0]), float(a[1]), float(a[2]))
 
 
-def _finite(name: str, value) -> float:
+def _finite(name: str, value: Any) -> float:
     try:
         v = float(value)
     except (TypeError, ValueError):
@@ -167,7 +169,7 @@ class Geometry:
                          self.slider_out_of_plane_mm])
 
     @classmethod
-    def from_vector(cls, g) -> "Geometry":
+    def from_vector(cls, g: ArrayLike) -> "Geometry":
         g = np.asarray(g, dtype=float).ravel()
         if g.size != len(GEOMETRY_NAMES):
             raise DataError(None, "g", f"{len(GEOMETRY_NAMES)} values {GEOMETRY_NAMES}", f"{g.size} values")
@@ -190,13 +192,13 @@ class Geometry:
             raise DataError(None, ", ".join(missing), "geometry keys " + ", ".join(keys), "missing")
         return cls(**{k: d[k] for k in keys if k in d})
 
-    def pendulum_marker(self, theta_rad) -> np.ndarray:
+    def pendulum_marker(self, theta_rad: ArrayLike) -> np.ndarray:
         """Pendulum marker positions, shape (T, 3) mm, for angles of shape (T,)."""
         th = np.atleast_1d(np.asarray(theta_rad, dtype=float))
         f = marker_functions()["pendulum"].map(th.size)
         return np.asarray(f(th[None, :], self.to_vector())).T
 
-    def slider_marker(self, theta_rad, r_m) -> np.ndarray:
+    def slider_marker(self, theta_rad: ArrayLike, r_m: ArrayLike) -> np.ndarray:
         """Slider marker positions, shape (T, 3) mm, for ``theta`` (rad) and ``r`` (m), shape (T,)."""
         th = np.atleast_1d(np.asarray(theta_rad, dtype=float))
         r = np.broadcast_to(np.asarray(r_m, dtype=float), th.shape)
@@ -229,7 +231,7 @@ class RodGeometry:
     def to_dict(self) -> dict:
         return {"origin_mm": list(self.origin_mm), "yaw_rad": self.yaw_rad}
 
-    def marker(self, x_m) -> np.ndarray:
+    def marker(self, x_m: ArrayLike) -> np.ndarray:
         """Slider marker positions, shape (T, 3) mm, for displacements of shape (T,) m."""
         x = np.atleast_1d(np.asarray(x_m, dtype=float))
         f = marker_functions()["rod"].map(x.size)
@@ -237,17 +239,17 @@ class RodGeometry:
 
 
 # --- inverse pieces ---------------------------------------------------------------------
-def _points(points, name: str = "points", min_rows: int = 3) -> np.ndarray:
+def _points(points: ArrayLike, name: str = "points", min_rows: int = 3) -> np.ndarray:
     a = np.asarray(points, dtype=float)
     if a.ndim != 2 or a.shape[1] != 3:
         raise DataError(None, name, "an array of shape (T, 3)", f"shape {a.shape}")
     a = a[np.all(np.isfinite(a), axis=1)]
     if a.shape[0] < min_rows:
         raise DataError(None, name, f"at least {min_rows} tracked frames", f"{a.shape[0]}")
-    return a
+    return cast(np.ndarray, a)
 
 
-def fit_plane(points) -> tuple[np.ndarray, np.ndarray]:
+def fit_plane(points: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     """Least-squares plane through a marker cloud (SVD; NaN rows ignored).
 
     Parameters
@@ -276,7 +278,7 @@ def fit_plane(points) -> tuple[np.ndarray, np.ndarray]:
     return c, n / np.linalg.norm(n)
 
 
-def plane_frame(normal) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def plane_frame(normal: ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Orthonormal swing-plane frame ``(u, v, n)`` from a plane normal.
 
     ``v`` is lab Z projected into the plane (exactly Z for a vertical plane),
@@ -295,7 +297,7 @@ def plane_frame(normal) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return u, v, n
 
 
-def project_to_plane(points, origin, normal) -> np.ndarray:
+def project_to_plane(points: ArrayLike, origin: ArrayLike, normal: ArrayLike) -> np.ndarray:
     """Coordinates of points in the swing-plane frame.
 
     Parameters
@@ -317,7 +319,7 @@ def project_to_plane(points, origin, normal) -> np.ndarray:
     return np.stack([d @ u, d @ v, d @ n], axis=1)
 
 
-def angle_in_plane(points, pivot, normal) -> np.ndarray:
+def angle_in_plane(points: ArrayLike, pivot: ArrayLike, normal: ArrayLike) -> np.ndarray:
     """Angle from the downward vertical of the pivot-to-point line, rad, shape (T,).
 
     ``theta = atan2(a, -b)`` of the in-plane coordinates: the plain geometric
@@ -333,10 +335,10 @@ def angle_in_plane(points, pivot, normal) -> np.ndarray:
         The swing plane's normal.
     """
     abc = project_to_plane(points, pivot, normal)
-    return np.arctan2(abc[:, 0], -abc[:, 1])
+    return cast(np.ndarray, np.arctan2(abc[:, 0], -abc[:, 1]))
 
 
-def fit_circle(points2d) -> tuple[np.ndarray, float]:
+def fit_circle(points2d: ArrayLike) -> tuple[np.ndarray, float]:
     """Circle through in-plane points: algebraic (Kasa) fit, refined by Gauss-Newton.
 
     Parameters
@@ -377,7 +379,7 @@ def fit_circle(points2d) -> tuple[np.ndarray, float]:
     return c, float(rad)
 
 
-def slider_angle(points, geometry: Geometry, *, corrected: bool = True) -> np.ndarray:
+def slider_angle(points: ArrayLike, geometry: Geometry, *, corrected: bool = True) -> np.ndarray:
     """The pendulum angle from the slider marker alone, rad, shape (T,).
 
     The inverse of the slider marker's forward map (module docstring):
@@ -397,10 +399,10 @@ def slider_angle(points, geometry: Geometry, *, corrected: bool = True) -> np.nd
     abc = project_to_plane(points, geometry.pivot_mm, geometry.plane_normal)
     phi = np.arctan2(abc[:, 0], -abc[:, 1])
     if not corrected:
-        return phi
+        return cast(np.ndarray, phi)
     rho2 = abc[:, 0] ** 2 + abc[:, 1] ** 2 - geometry.slider_lateral_mm**2
     rho = np.sqrt(np.maximum(rho2, 1e-12))
-    return phi - np.arctan2(geometry.slider_lateral_mm, rho)
+    return cast(np.ndarray, phi - np.arctan2(geometry.slider_lateral_mm, rho))
 
 
 def _rates(time_s: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -417,7 +419,7 @@ def _rates(time_s: np.ndarray, y: np.ndarray) -> np.ndarray:
     return out
 
 
-def slider_states(time_s, slider_mm, geometry: Geometry, *, corrected: bool = True) -> np.ndarray:
+def slider_states(time_s: ArrayLike, slider_mm: ArrayLike, geometry: Geometry, *, corrected: bool = True) -> np.ndarray:
     """States read off the slider marker alone, shape (T, 4): theta, theta_dot, r, r_dot (SI).
 
     The marker inverted frame by frame with no dynamics (the ``geometric``

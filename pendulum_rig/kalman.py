@@ -43,9 +43,10 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import Callable
+from typing import TYPE_CHECKING, Callable, cast
 
 import numpy as np
+from numpy.typing import ArrayLike
 import pandas as pd
 from scipy.linalg.lapack import dpotrf as _potrf, dpotrs as _potrs
 
@@ -54,6 +55,9 @@ from .gaussian import GROSS_Z, LOG_2PI, masked_update
 from .kernels import Frames, Kernel, linearization_kernel
 from .progress import Progress
 from .status import Outcome, Status
+
+if TYPE_CHECKING:
+    from .statespace import StateSpaceModel
 
 __all__ = ["FilterResult", "ekf", "ukf", "rts_smoother", "check_inputs"]
 
@@ -105,7 +109,7 @@ class FilterResult:
     @property
     def std(self) -> np.ndarray:
         """Standard deviations ``sqrt(diag P)``, shape (T, nx)."""
-        return np.sqrt(np.clip(np.diagonal(self.P, axis1=1, axis2=2), 0.0, None))
+        return cast(np.ndarray, np.sqrt(np.clip(np.diagonal(self.P, axis1=1, axis2=2), 0.0, None)))
 
     def to_frame(self) -> pd.DataFrame:
         """``time_s``, one column per state and one ``<state>_std`` per state."""
@@ -119,7 +123,7 @@ class FilterResult:
 
 
 # --- input checks ----------------------------------------------------------------------
-def _check_time(time_s) -> tuple[np.ndarray, np.ndarray]:
+def _check_time(time_s: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     t = np.asarray(time_s, dtype=float)
     if t.ndim != 1 or t.size < 1:
         raise DataError(None, "time_s", "a 1-D array of at least one sample time, shape (T,)", f"shape {t.shape}")
@@ -134,7 +138,7 @@ def _check_time(time_s) -> tuple[np.ndarray, np.ndarray]:
     return t.copy(), dt
 
 
-def _check_Y(model, Y, T: int) -> np.ndarray:
+def _check_Y(model: StateSpaceModel, Y: ArrayLike, T: int) -> np.ndarray:
     Y = np.asarray(Y, dtype=float)
     if Y.shape != (T, model.ny):
         raise DataError(None, "Y", f"shape (T, ny) = ({T}, {model.ny})", f"shape {Y.shape}")
@@ -144,7 +148,7 @@ def _check_Y(model, Y, T: int) -> np.ndarray:
     return Y
 
 
-def _check_prior(model, x0, P0) -> tuple[np.ndarray, np.ndarray]:
+def _check_prior(model: StateSpaceModel, x0: ArrayLike, P0: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     nx = model.nx
     x0 = np.asarray(x0, dtype=float)
     if x0.shape not in ((nx,), (nx, 1)):
@@ -170,14 +174,15 @@ def _check_prior(model, x0, P0) -> tuple[np.ndarray, np.ndarray]:
     return x0, P0
 
 
-def _check_progress(progress):
+def _check_progress(progress: Callable[[str], None] | None) -> Callable[[str], None] | None:
     if progress is not None and not callable(progress):
         raise DataError(None, "progress", "a callable(str) or None", type(progress).__name__)
     return progress
 
 
 # --- the filters ---------------------------------------------------------------------------
-def check_inputs(model, time_s, Y, x0, P0) -> tuple:
+def check_inputs(model: StateSpaceModel, time_s: ArrayLike, Y: ArrayLike, x0: ArrayLike, P0: ArrayLike
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The checked inputs of an estimator: times, measurements and the prior.
 
     Parameters
@@ -206,26 +211,26 @@ def check_inputs(model, time_s, Y, x0, P0) -> tuple:
     return t, dt, Y, x0, P0
 
 
-def _alloc(T, nx):
+def _alloc(T: int, nx: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     return (np.empty((T, nx)), np.empty((T, nx, nx)), np.empty((T, nx)), np.empty((T, nx, nx)),
             np.full(T, np.nan), np.empty(T))
 
 
-def _chol(P, method, k):
+def _chol(P: np.ndarray, method: str, k: int) -> np.ndarray:
     """Lower Cholesky factor (upper triangle zeroed), or an error naming the frame."""
     c, info = _potrf(P, lower=1, clean=1)
     if info != 0:
         raise np.linalg.LinAlgError(f"{method}: covariance not positive definite at frame {k} (dpotrf info {info})")
-    return c
+    return cast(np.ndarray, c)
 
 
-def _diverged(method, k, t):
+def _diverged(method: str, k: int, t: float) -> EstimationError:
     return EstimationError(method, Status(Outcome.DIVERGED, solver=method,
                                           detail=f"the estimate became non-finite at frame {k} (t = {t:.6g} s)"))
 
 
-def ekf(model, time_s, Y, *, x0, P0, progress: Callable[[str], None] | None = None,
-        gate_z: float = GROSS_Z) -> FilterResult:
+def ekf(model: StateSpaceModel, time_s: ArrayLike, Y: ArrayLike, *, x0: ArrayLike, P0: ArrayLike,
+        progress: Callable[[str], None] | None = None, gate_z: float = GROSS_Z) -> FilterResult:
     """Extended Kalman filter.
 
     Parameters
@@ -311,7 +316,7 @@ def ekf(model, time_s, Y, *, x0, P0, progress: Callable[[str], None] | None = No
     return FilterResult(t, X, PP, Xp, PPp, nis, float(loglik), "ekf", tuple(model.state_names), step_s, gated)
 
 
-def _ukf_weights(n: int, alpha: float, beta: float, kappa: float):
+def _ukf_weights(n: int, alpha: float, beta: float, kappa: float) -> tuple[np.ndarray, np.ndarray, float]:
     lam = alpha**2 * (n + kappa) - n
     c2 = n + lam
     if not c2 > 0:
@@ -324,8 +329,9 @@ def _ukf_weights(n: int, alpha: float, beta: float, kappa: float):
     return wm, wc, math.sqrt(c2)
 
 
-def ukf(model, time_s, Y, *, x0, P0, alpha: float = 1.0, beta: float = 2.0, kappa: float = 0.0,
-        progress: Callable[[str], None] | None = None, gate_z: float = GROSS_Z) -> FilterResult:
+def ukf(model: StateSpaceModel, time_s: ArrayLike, Y: ArrayLike, *, x0: ArrayLike, P0: ArrayLike, alpha: float = 1.0,
+        beta: float = 2.0, kappa: float = 0.0, progress: Callable[[str], None] | None = None,
+        gate_z: float = GROSS_Z) -> FilterResult:
     """Unscented Kalman filter with the process noise in the sigma points.
 
     Prediction: sigma points over the augmented ``[x; w]`` with covariance
@@ -452,7 +458,7 @@ def ukf(model, time_s, Y, *, x0, P0, alpha: float = 1.0, beta: float = 2.0, kapp
     return FilterResult(t, X, PP, Xp, PPp, nis, float(loglik), "ukf", tuple(model.state_names), step_s, gated)
 
 
-def rts_smoother(model, filtered: FilterResult, *, Y=None) -> FilterResult:
+def rts_smoother(model: StateSpaceModel, filtered: FilterResult, *, Y: ArrayLike | None = None) -> FilterResult:
     """Rauch-Tung-Striebel smoother, linearised at the filtered estimates.
 
     Backward pass with ``A_k, G_k`` the Jacobians of ``F`` at ``x[k | k]``

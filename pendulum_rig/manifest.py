@@ -33,7 +33,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
-from typing import Literal, get_args
+from typing import Any, Literal, cast, get_args
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -154,7 +154,7 @@ def _table(doc: dict, key: str, path: Path) -> dict:
     return value
 
 
-def _string(value, path: Path, field: str, choices: tuple[str, ...] | None = None) -> str:
+def _string(value: Any, path: Path, field: str, choices: tuple[str, ...] | None = None) -> str:
     if not isinstance(value, str) or not value.strip():
         raise DataError(path, field, "a non-empty string", repr(value))
     if choices is not None and value not in choices:
@@ -243,7 +243,7 @@ def read_rig(path: str | Path, *, read_logs: bool = True) -> Rig:
     entries = doc.get("trial")
     if not isinstance(entries, list) or not entries:
         raise DataError(path, "[[trial]]", "at least one [[trial]] table", "none")
-    trials = []
+    trials: list[TrialEntry] = []
     seen: dict[Path, int] = {}                           # resolved file -> its entry: linear in the entries
     for i, entry in enumerate(entries):
         field = f"trial[{i}]"
@@ -256,14 +256,14 @@ def read_rig(path: str | Path, *, read_logs: bool = True) -> Rig:
         for key in sorted(_TRIAL_KEYS):
             if key not in entry:
                 raise DataError(path, f"{field}.{key}", f"a trial {key}", "missing")
-        kind = _string(entry["kind"], path, f"{field}.kind", TRIAL_KINDS)
+        kind = cast(TrialKind, _string(entry["kind"], path, f"{field}.kind", TRIAL_KINDS))
         file = path.parent / _string(entry["file"], path, f"{field}.file")
         # a file listed twice would count twice in the fit (and be read twice): a copy-paste slip
-        key = file.resolve()
-        if key in seen:
+        resolved = file.resolve()
+        if resolved in seen:
             raise DataError(path, f"{field}.file", "each trial file listed once",
-                            f"{entry['file']!r}, already trial[{seen[key]}]")
-        seen[key] = i
+                            f"{entry['file']!r}, already trial[{seen[resolved]}]")
+        seen[resolved] = i
         if kind == "log" and not read_logs:
             trials.append(TrialEntry(file=file, kind=kind, trial=None))
             continue
@@ -271,8 +271,10 @@ def read_rig(path: str | Path, *, read_logs: bool = True) -> Rig:
             raise DataError(path, f"{field}.file", "an existing trial file (relative to the manifest)",
                             f"no such file {file}")
         trial = read_trial(file, length_unit=length_unit)
-        needed = {"locked": [("markers.pendulum", pendulum)], "slider": [("markers.slider", slider)],
-                  "coupled": [("markers.slider", slider)], "log": [("markers.slider", slider)]}[kind]
+        needed_of: dict[str, list[tuple[str, str | None]]] = {
+            "locked": [("markers.pendulum", pendulum)], "slider": [("markers.slider", slider)],
+            "coupled": [("markers.slider", slider)], "log": [("markers.slider", slider)]}
+        needed = needed_of[kind]
         for label, marker in needed:
             if marker is None:
                 raise DataError(path, label, f"a marker name ({kind} trials need it)", "missing")
@@ -285,7 +287,7 @@ def read_rig(path: str | Path, *, read_logs: bool = True) -> Rig:
                known=known, trials=tuple(trials))
 
 
-def _toml_value(v) -> str:
+def _toml_value(v: str | Known | float) -> str:
     if isinstance(v, str):
         return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
     if isinstance(v, Known):

@@ -54,6 +54,7 @@ from typing import Callable, Literal, get_args
 
 import casadi as ca
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .errors import DataError
 from .params import PARAMETER_NAMES, NondimensionalParameters, PhysicalParameters
@@ -108,20 +109,21 @@ class ModelOptions:
         if not (isinstance(self.eps, (int, float)) and self.eps > 0 and np.isfinite(self.eps)):
             raise DataError(None, "eps", "a positive finite smoothing width", repr(self.eps))
 
-    def sgn(self, v, eps):
+    def sgn(self, v: ca.SX, eps: ca.SX | float) -> ca.SX:
         """Smoothed sign."""
         if self.smoothing == "tanh":
             return ca.tanh(v / eps)
         return v / ca.sqrt(v**2 + eps**2)
 
     @staticmethod
-    def abs(v, eps):
+    def abs(v: ca.SX, eps: ca.SX | float) -> ca.SX:
         """Smoothed absolute value."""
         return ca.sqrt(v**2 + eps**2)
 
 
 # --- Lagrange -------------------------------------------------------------------------
-def lagrange_accelerations(KE, PE, q, qd, forces: Callable) -> ca.SX:
+def lagrange_accelerations(KE: ca.SX, PE: ca.SX, q: ca.SX, qd: ca.SX,
+                           forces: Callable[[int, list[ca.SX]], ca.SX]) -> ca.SX:
     """Accelerations from Lagrange's equations for a diagonal mass matrix.
 
     ``d/dt dKE/dqd - d(KE - PE)/dq = Q``. The mass matrix ``d^2 KE / dqd^2``
@@ -156,13 +158,13 @@ def lagrange_accelerations(KE, PE, q, qd, forces: Callable) -> ca.SX:
                 raise ValueError("lagrange_accelerations needs a diagonal mass matrix")
     # everything of d/dt(dKE/dqd) except mass @ qdd, minus dL/dq
     bias = ca.jacobian(p_momentum, q) @ qd - ca.gradient(Lag, q)
-    qdd = []
+    qdd: list[ca.SX] = []
     for i in range(n):
         qdd.append((forces(i, qdd) - bias[i]) / mass[i, i])
     return ca.vertcat(*qdd)
 
 
-def _physical_symbols():
+def _physical_symbols() -> tuple[ca.SX, dict[str, ca.SX]]:
     s = ca.SX.sym("pphys", len(PHYSICAL_NAMES))
     return s, {name: s[i] for i, name in enumerate(PHYSICAL_NAMES)}
 
@@ -175,7 +177,7 @@ def coupled_energy() -> ca.Function:
     return ca.Function("energy", [x, ps], [KE, PE], ["x", "pphys"], ["KE", "PE"])
 
 
-def _coupled_energies_physical(x, P):
+def _coupled_energies_physical(x: ca.SX, P: dict[str, ca.SX]) -> tuple[ca.SX, ca.SX]:
     th, thd, r, rd = x[0], x[1], x[2], x[3]
     I0 = P["Jc"] + P["M"] * P["Rc"] ** 2 + P["Ic"]
     KE = 0.5 * (I0 + P["m"] * r**2) * thd**2 + 0.5 * P["m"] * rd**2
@@ -201,7 +203,7 @@ def coupled_physical_ode(options: ModelOptions = ModelOptions()) -> ca.Function:
     omega_s = ca.sqrt(P["g"] * (P["M"] * P["Rc"] + P["m"] * L) / (I0 + P["m"] * L**2))
     mg = P["m"] * P["g"]
 
-    def forces(i, qdd):
+    def forces(i: int, qdd: list[ca.SX]) -> ca.SX:
         if i == 0:
             return -P["c_theta"] * thd - P["d"] * ca.fabs(thd) * thd
         if options.normal_force == "physical":
@@ -235,7 +237,7 @@ def coupled_nondimensional_ode(options: ModelOptions = ModelOptions()) -> ca.Fun
     KE = 0.5 * (1 + al * (2 + q) * q) * thd**2 + 0.5 * al * qd**2
     PE = -(1 + be * q) * ca.cos(th) + be * q + 0.5 * be * ga * q**2
 
-    def forces(i, qdd):
+    def forces(i: int, qdd: list[ca.SX]) -> ca.SX:
         if i == 0:
             return -(d1 + d2 * ca.fabs(thd)) * thd
         if options.normal_force == "physical":
@@ -318,8 +320,9 @@ class Model:
         # eps is the same for every step: a non-accumulated, repeated input
         return F.mapaccum(f"traj_{self.kind}_{n_steps}", n_steps)
 
-    def simulate(self, x0, params, time_s, *, substeps: int = 4, eps: float | None = None,
-                 w=None) -> np.ndarray:
+    def simulate(self, x0: ArrayLike, params: NondimensionalParameters | PhysicalParameters | ArrayLike,
+                 time_s: ArrayLike, *, substeps: int = 4, eps: float | None = None,
+                 w: ArrayLike | None = None) -> np.ndarray:
         """Simulate from ``x0`` at the given sample times.
 
         Parameters
@@ -360,14 +363,15 @@ class Model:
         X = traj(x0, W, np.repeat(p[:, None], n, axis=1), dt[None, :], self.options.eps if eps is None else eps)
         return np.vstack([x0[None, :], np.asarray(X).T])
 
-    def derivative(self, x, params, *, eps: float | None = None) -> np.ndarray:
+    def derivative(self, x: ArrayLike, params: NondimensionalParameters | PhysicalParameters | ArrayLike, *,
+                   eps: float | None = None) -> np.ndarray:
         """``x_dot`` at one state (numpy convenience), shape (n_states,)."""
         p = _param_vector(params)
         w = np.zeros(self.n_dof)
         return np.asarray(self.ode(np.asarray(x, float), w, p, self.options.eps if eps is None else eps)).ravel()
 
 
-def _param_vector(params) -> np.ndarray:
+def _param_vector(params: NondimensionalParameters | PhysicalParameters | ArrayLike) -> np.ndarray:
     if isinstance(params, PhysicalParameters):
         params = params.to_nondimensional()
     if isinstance(params, NondimensionalParameters):
@@ -378,7 +382,7 @@ def _param_vector(params) -> np.ndarray:
     return p
 
 
-def _symbols(n_states: int, n_dof: int):
+def _symbols(n_states: int, n_dof: int) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX, dict[str, ca.SX]]:
     x = ca.SX.sym("x", n_states)
     w = ca.SX.sym("w", n_dof)
     p = ca.SX.sym("p", _N_P)

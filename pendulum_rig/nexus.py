@@ -143,7 +143,7 @@ def _read_nexus(p: Path, rows: list[list[str]], length_unit: str | None, wanted:
             )
         units_of[key] = unit
     if wanted is not None:
-        cols_of = _pick_markers(cols_of, wanted, p)  # type: ignore[arg-type]
+        cols_of = _pick_markers(cols_of, wanted, p)
 
     frame, _ = _frames(p, traj)
     f0 = frame[0]
@@ -184,9 +184,9 @@ def _read_nexus(p: Path, rows: list[list[str]], length_unit: str | None, wanted:
         channels = dev.header[2:]
         repeated = {c for c in channels if channels.count(c) > 1}
         values = _parse_columns(p, dev.cells[:, 2:], channels, dev.lines)
-        for ch, own, unit, vals in zip(channels, owners, dev.units[2:], values):
+        for ch, own, unit, samples in zip(channels, owners, dev.units[2:], values):
             key = f"{own}:{ch}" if ch in repeated else ch
-            _add_unique(analogs, key, vals, p, "analog", key)
+            _add_unique(analogs, key, samples, p, "analog", key)
             analog_units[key] = unit
         analog_rate = dev.rate
 

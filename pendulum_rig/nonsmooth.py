@@ -80,10 +80,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable
+from collections.abc import Sequence
+from typing import Any, Callable
 
 import numpy as np
 import pandas as pd
+from numpy.typing import ArrayLike
 from scipy.integrate import solve_ivp
 
 from .errors import DataError, SolverError
@@ -197,7 +199,12 @@ class _Coeffs:
 # The helpers below take ``sin`` / ``cos`` as arguments so that one typed-in
 # formula serves both numpy arrays (coupled_accelerations) and the fast scalar
 # ``math`` versions the integrator calls thousands of times.
-def _theta_ddot(c: _Coeffs, th, thd, r, rd, sin):
+_Real = Any  # a float, or numpy arrays that broadcast
+_Fn = Callable[[Any], Any]  # math.sin or np.sin
+_State = np.ndarray | Sequence[float]
+_Rhs = Callable[[float, np.ndarray], list[float]]
+_Event = Callable[[float, np.ndarray], _Real]
+def _theta_ddot(c: _Coeffs, th: _Real, thd: _Real, r: _Real, rd: _Real, sin: _Fn) -> _Real:
     # Paper Eq. (5), first row, with the Coriolis term 2 m r r_dot theta_dot
     # that the printed paper drops (MODEL.md). The mass matrix is diagonal,
     # so theta_ddot does not involve r_ddot or the friction force.
@@ -205,7 +212,7 @@ def _theta_ddot(c: _Coeffs, th, thd, r, rd, sin):
     return -(drag + 2.0 * c.m * r * rd * thd + (c.MRc + c.m * r) * c.g * sin(th)) / (c.I0 + c.m * r * r)
 
 
-def _rod_force(c: _Coeffs, th, thd, r, cos):
+def _rod_force(c: _Coeffs, th: _Real, thd: _Real, r: _Real, cos: _Fn) -> _Real:
     # Forces on the slider along the rod other than damping and friction
     # (MODEL.md, second row of Eq. 5 moved to the right-hand side):
     # centrifugal m r theta_dot^2, gravity m g cos(theta), springs
@@ -213,33 +220,35 @@ def _rod_force(c: _Coeffs, th, thd, r, cos):
     return c.m * r * thd * thd + c.m * c.g * cos(th) - c.k * (r - c.l1) + c.k2b
 
 
-def _normal_signed(c: _Coeffs, th, thd, r, rd, thdd, sin):
+def _normal_signed(c: _Coeffs, th: _Real, thd: _Real, r: _Real, rd: _Real, thdd: _Real, sin: _Fn) -> _Real:
     # Rod reaction normal to the rod, N: m (r theta_ddot + 2 r_dot theta_dot)
     # is the slider's transverse acceleration, -m g sin(theta) the transverse
     # gravity, so N = m g sin(theta) + m (r theta_ddot + 2 r_dot theta_dot).
     return c.m * (c.g * sin(th) + r * thdd + 2.0 * rd * thd)
 
 
-def _friction(c: _Coeffs, th, thd, r, rd, thdd, s, physical: bool, sin):
+def _friction(c: _Coeffs, th: _Real, thd: _Real, r: _Real, rd: _Real, thdd: _Real, s: _Real, physical: bool,
+              sin: _Fn) -> _Real:
     if physical:
         return -c.mu * abs(_normal_signed(c, th, thd, r, rd, thdd, sin)) * s
     # paper Eq. (4) literally: N = m g sin(theta) with its sign
     return -c.mu * c.m * c.g * sin(th) * s
 
 
-def _check_phys(phys) -> None:
+def _check_phys(phys: object) -> None:
     if not isinstance(phys, PhysicalParameters):
         raise DataError(None, "phys", "a PhysicalParameters", type(phys).__name__)
 
 
-def _check_normal_force(normal_force) -> bool:
+def _check_normal_force(normal_force: object) -> bool:
     if normal_force not in _NORMAL_FORCES:
         raise DataError(None, "normal_force", "'physical' or 'paper'", repr(normal_force))
     return normal_force == "physical"
 
 
-def coupled_accelerations(x, phys: PhysicalParameters, *, normal_force: str = "physical",
-                          friction_sign=None):
+def coupled_accelerations(x: ArrayLike, phys: PhysicalParameters, *, normal_force: str = "physical",
+                          friction_sign: ArrayLike | None = None
+                          ) -> tuple[float, float] | tuple[np.ndarray, np.ndarray]:
     """Accelerations of the coupled rig while slipping, typed in from MODEL.md.
 
     The corrected paper Eq. (5) (the Coriolis term ``2 m r r_dot theta_dot``,
@@ -303,19 +312,19 @@ class _CoupledSystem:
 
     n, iv, stuck_permanent = 4, 3, False
 
-    def __init__(self, c: _Coeffs, physical: bool):
+    def __init__(self, c: _Coeffs, physical: bool) -> None:
         self.c, self.physical = c, physical
         self.omega_max = max(c.omega_s, c.Omega_r)
         self.omega_stuck = c.omega_s  # a stuck slider leaves only the pendulum swinging
         self.kink_side = 0  # sign of the normal force in the current slip segment
 
-    def _inner(self, y) -> float:
+    def _inner(self, y: _State) -> _Real:
         c = self.c
         th, thd, r, rd = y
         thdd = _theta_ddot(c, th, thd, r, rd, math.sin)
         return _normal_signed(c, th, thd, r, rd, thdd, math.sin)
 
-    def hold(self, y) -> tuple[float, float]:
+    def hold(self, y: _State) -> tuple[float, float]:
         """Force needed to hold the slider at rest, and the friction bound mu N."""
         c = self.c
         th, thd, r = y[0], y[1], y[2]
@@ -327,23 +336,24 @@ class _CoupledSystem:
             bound = c.mu * c.m * c.g * abs(math.sin(th))
         return F, bound + _FORCE_FLOOR * c.m * c.g
 
-    def slip(self, s: int, y0, restarted: bool):
+    def slip(self, s: int, y0: np.ndarray, restarted: bool) -> tuple[_Rhs, list[_Event]]:
         c, physical = self.c, self.physical
         sin, cos = math.sin, math.cos
 
-        def rhs(t, y):
+        def rhs(t: float, y: np.ndarray) -> list[float]:
             th, thd, r, rd = y
             thdd = _theta_ddot(c, th, thd, r, rd, sin)
             rdd = (_rod_force(c, th, thd, r, cos) - c.c_r * rd
                    + _friction(c, th, thd, r, rd, thdd, s, physical, sin)) / c.m
             return [thd, thdd, rd, rdd]
 
-        def velocity_zero(t, y):
+        def velocity_zero(t: float, y: np.ndarray) -> _Real:
             return y[3]
 
-        velocity_zero.terminal = True
-        velocity_zero.direction = -s  # leaving the slip direction; a start at 0 going the right way is no event
-        events = [velocity_zero]
+        velocity_zero.terminal = True  # type: ignore[attr-defined]  # a solve_ivp event's attribute
+        # leaving the slip direction; a start at 0 going the right way is no event
+        velocity_zero.direction = -s  # type: ignore[attr-defined]  # a solve_ivp event's attribute
+        events: list[_Event] = [velocity_zero]
         if physical:
             # After a restart at the kink the start value is ~0 with either
             # sign, so the side comes from the crossing just made, not from y0.
@@ -357,30 +367,30 @@ class _CoupledSystem:
             # zero at both ends of a step for a crossing. Error control alone
             # copes with the kink (restarts only tighten the result, ~1e-11).
             if self.kink_side != 0:
-                def normal_zero(t, y):
+                def normal_zero(t: float, y: np.ndarray) -> _Real:
                     return self._inner(y)
 
-                normal_zero.terminal = True
-                normal_zero.direction = -self.kink_side  # leaving the current side
+                normal_zero.terminal = True  # type: ignore[attr-defined]  # a solve_ivp event's attribute
+                normal_zero.direction = -self.kink_side  # type: ignore[attr-defined]  # leaving the current side
                 events.append(normal_zero)
         return rhs, events
 
-    def stuck(self, y0):
+    def stuck(self, y0: np.ndarray) -> tuple[_Rhs, list[_Event], np.ndarray, Callable[[np.ndarray], np.ndarray]]:
         c, physical = self.c, self.physical
         rs = float(y0[2])
         sin = math.sin
 
-        def rhs(t, z):
+        def rhs(t: float, z: np.ndarray) -> list[float]:
             return [z[1], _theta_ddot(c, z[0], z[1], rs, 0.0, sin)]
 
-        def slack(t, z):  # |needed force| - mu N (- floor): negative while the slider holds
+        def slack(t: float, z: np.ndarray) -> float:  # |needed force| - mu N (- floor): negative while the slider holds
             F, bound = self.hold((z[0], z[1], rs))
             return abs(F) - bound
 
-        slack.terminal = True
-        slack.direction = 1
+        slack.terminal = True  # type: ignore[attr-defined]  # a solve_ivp event's attribute
+        slack.direction = 1  # type: ignore[attr-defined]  # a solve_ivp event's attribute
 
-        def expand(Z):
+        def expand(Z: np.ndarray) -> np.ndarray:
             Z = np.atleast_2d(Z)
             return np.column_stack([Z[:, 0], Z[:, 1], np.full(len(Z), rs), np.zeros(len(Z))])
 
@@ -392,31 +402,31 @@ class _SliderSystem:
 
     n, iv, stuck_permanent = 2, 1, True
 
-    def __init__(self, c: _Coeffs):
+    def __init__(self, c: _Coeffs) -> None:
         self.c = c
         self.omega_max = self.omega_stuck = c.Omega_r
 
-    def hold(self, y) -> tuple[float, float]:
+    def hold(self, y: _State) -> tuple[float, float]:
         # the spring alone acts on a resting slider; N = m g (gravity normal to the rod)
         c = self.c
         return -c.k * float(y[0]), (c.mu + _FORCE_FLOOR) * c.m * c.g
 
-    def slip(self, s: int, y0, restarted: bool):
+    def slip(self, s: int, y0: np.ndarray, restarted: bool) -> tuple[_Rhs, list[_Event]]:
         c = self.c
         wr2, zc, fg = c.k / c.m, c.c_r / c.m, c.mu * c.g * s
 
-        def rhs(t, y):
+        def rhs(t: float, y: np.ndarray) -> list[float]:
             return [y[1], -wr2 * y[0] - zc * y[1] - fg]
 
-        def velocity_zero(t, y):
+        def velocity_zero(t: float, y: np.ndarray) -> _Real:
             return y[1]
 
-        velocity_zero.terminal = True
-        velocity_zero.direction = -s
+        velocity_zero.terminal = True  # type: ignore[attr-defined]  # a solve_ivp event's attribute
+        velocity_zero.direction = -s  # type: ignore[attr-defined]  # a solve_ivp event's attribute
         return rhs, [velocity_zero]
 
 
-def _decide(system, y) -> int:
+def _decide(system: _CoupledSystem | _SliderSystem, y: _State) -> int:
     """Mode at zero slider velocity: 0 stuck, +-1 slip direction."""
     F, bound = system.hold(y)
     if abs(F) <= bound:
@@ -424,7 +434,8 @@ def _decide(system, y) -> int:
     return _sign(F)
 
 
-def _solve(rhs, t0: float, t1: float, y0, events, rtol: float, atol: float, max_step: float):
+def _solve(rhs: _Rhs, t0: float, t1: float, y0: np.ndarray, events: list[_Event] | None, rtol: float, atol: float,
+           max_step: float) -> Any:  # scipy's OdeResult
     sol = solve_ivp(rhs, (t0, t1), y0, method=_METHOD, events=events, dense_output=True,
                     rtol=rtol, atol=atol, max_step=max_step)
     if sol.status == -1:
@@ -433,7 +444,7 @@ def _solve(rhs, t0: float, t1: float, y0, events, rtol: float, atol: float, max_
     return sol
 
 
-def _run_modes(system, x0: np.ndarray, t: np.ndarray, rtol: float, atol: float,
+def _run_modes(system: _CoupledSystem | _SliderSystem, x0: np.ndarray, t: np.ndarray, rtol: float, atol: float,
                max_events: int) -> tuple[np.ndarray, np.ndarray, int]:
     """Integrate mode by mode, switching at events; samples at ``t``."""
     T = t.size
@@ -443,7 +454,8 @@ def _run_modes(system, x0: np.ndarray, t: np.ndarray, rtol: float, atol: float,
     t_end = float(t[-1])
     nxt = 0  # first sample not yet written
 
-    def fill(sol_fun: Callable, upto: float, expand, flag: bool) -> None:
+    def fill(sol_fun: Callable[[np.ndarray], np.ndarray], upto: float,
+             expand: Callable[[np.ndarray], np.ndarray] | None, flag: bool) -> None:
         nonlocal nxt
         j = int(np.searchsorted(t, upto, side="right"))
         if j > nxt:
@@ -466,6 +478,7 @@ def _run_modes(system, x0: np.ndarray, t: np.ndarray, rtol: float, atol: float,
                 states[nxt:] = y
                 stuck[nxt:] = True
                 break
+            assert isinstance(system, _CoupledSystem)  # a slider that sticks stays stuck: the break above
             rhs, events, z0, expand = system.stuck(y)
         else:
             rhs, events = system.slip(mode, y, restarted)
@@ -511,7 +524,8 @@ def _run_modes(system, x0: np.ndarray, t: np.ndarray, rtol: float, atol: float,
 
 
 # --- public driver ---------------------------------------------------------------------------
-def simulate_nonsmooth(kind: str, x0, phys: PhysicalParameters, time_s, *, normal_force: str = "physical",
+def simulate_nonsmooth(kind: str, x0: ArrayLike, phys: PhysicalParameters, time_s: ArrayLike, *,
+                       normal_force: str = "physical",
                        rtol: float = 1e-10, atol: float = 1e-12, max_events: int = 100_000) -> NonsmoothResult:
     """Simulate one rig with exact (non-smooth) Coulomb friction and true stick-slip.
 
@@ -584,7 +598,7 @@ def simulate_nonsmooth(kind: str, x0, phys: PhysicalParameters, time_s, *, norma
         # hat_delta2 = d / It. Smooth (the drag |theta_dot| theta_dot is C^1), no events.
         w2, h1, h2 = c.omega_s**2, c.c_theta / c.It, c.d / c.It
 
-        def rhs(t_, y):
+        def rhs(t_: float, y: np.ndarray) -> list[float]:
             return [y[1], -w2 * math.sin(y[0]) - h1 * y[1] - h2 * abs(y[1]) * y[1]]
 
         if t.size == 1:

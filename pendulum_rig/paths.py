@@ -199,7 +199,7 @@ def remove_on_error(*paths: PathLike | None, errors: tuple = (DataError,)) -> It
         The failures that mean "nothing written" (default: :class:`DataError`).
         Others (a solver failure, an interruption) keep what was completed.
     """
-    before = []
+    before: list[tuple[Path, set[Path] | None]] = []
     for path in paths:
         if path is None:
             continue

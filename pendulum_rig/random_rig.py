@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -203,7 +204,7 @@ def random_rig(seed: int, *, ranges: RigRanges = RigRanges(), durations_s: tuple
         TrialSpec("coupled_holdout", "coupled", d_hold, theta0_rad=_sign(rng) * _uniform(rng, th),
                   r0_offset_mm=_sign(rng) * _uniform(rng, so) / 3, in_manifest=False),
     )
-    drawn = dict(rate_hz=round(_uniform(rng, ranges.rate_hz)), noise_mm=_uniform(rng, ranges.noise_mm),
+    drawn: dict[str, Any] = dict(rate_hz=round(_uniform(rng, ranges.rate_hz)), noise_mm=_uniform(rng, ranges.noise_mm),
                  gaps_per_marker=int(rng.integers(ranges.gaps_per_marker[0], ranges.gaps_per_marker[1] + 1)),
                  geometry=geometry, rod=rod, encoder_sign=int(_sign(rng)),
                  encoder_offset_rad=_uniform(rng, ranges.encoder_offset_rad), seed=seed, trials=trials,

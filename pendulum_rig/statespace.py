@@ -27,20 +27,38 @@ from __future__ import annotations
 import dataclasses
 import functools
 from dataclasses import dataclass, field
+from typing import Any, Literal, Protocol
 
 import casadi as ca
 import numpy as np
+from numpy.typing import ArrayLike, NDArray
 
 from .compiled import compiled
 from .errors import DataError
-from .geometry import GEOMETRY_NAMES, marker_functions
+from .geometry import GEOMETRY_NAMES, Geometry, marker_functions
 from .model import ModelOptions, build_model
-from .params import PARAMETER_NAMES
+from .params import PARAMETER_NAMES, NondimensionalParameters
 
 __all__ = ["StateSpaceModel", "rig_model", "linear_model", "RIG_P_NAMES"]
 
 #: Order of the rig model's parameter vector ``p``.
 RIG_P_NAMES = PARAMETER_NAMES + GEOMETRY_NAMES + ("eps",)
+
+
+class _CalibrationLike(Protocol):
+    """What :func:`rig_model` reads of an ``identification.Calibration`` (this package cannot import it)."""
+
+    @property
+    def model(self) -> ModelOptions | None: ...
+
+    @property
+    def parameters(self) -> NondimensionalParameters: ...
+
+    @property
+    def geometry(self) -> Geometry: ...
+
+    @property
+    def marker_sigma_mm(self) -> float: ...
 
 
 @dataclass(frozen=True, eq=False)
@@ -123,7 +141,7 @@ class StateSpaceModel:
     def np(self) -> int:
         return self.step.size1_in(3)
 
-    def replace(self, **changes) -> "StateSpaceModel":
+    def replace(self, **changes: Any) -> "StateSpaceModel":
         """A copy with some fields changed (e.g. ``q`` or ``p``)."""
         new = dataclasses.replace(self, **changes)  # unknown fields raise TypeError
         if all(k in ("p", "q", "sigma") for k in changes):
@@ -175,7 +193,7 @@ class StateSpaceModel:
                         ["x", "w", "dt", "p"], ["F_p", "H_p"])
         return _maybe_compiled(f, self.info.get("compile", False))
 
-    def process_covariance(self, dt: float) -> np.ndarray:
+    def process_covariance(self, dt: float) -> NDArray[Any]:  # (np is the property above here)
         """Covariance of ``w[k]`` over an interval of ``dt`` seconds, shape (nw, nw)."""
         return np.diag(self.q**2 / max(float(dt), 1e-12))
 
@@ -184,7 +202,7 @@ def _maybe_compiled(f: ca.Function, flag: bool) -> ca.Function:
     return compiled(f, jacobian=False) if flag else f
 
 
-def _vector(name: str, value, n: int, *, positive: bool = False) -> np.ndarray:
+def _vector(name: str, value: ArrayLike, n: int, *, positive: bool = False) -> np.ndarray:
     a = np.asarray(value, dtype=float).ravel()
     if a.size != n or not np.all(np.isfinite(a)):
         raise DataError(None, name, f"{n} finite values", f"{a.size} values" if a.size != n else repr(a))
@@ -194,7 +212,8 @@ def _vector(name: str, value, n: int, *, positive: bool = False) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=None)
-def _rig_functions(substeps: int, normal_force: str, smoothing: str):
+def _rig_functions(substeps: int, normal_force: Literal["physical", "paper"],
+                   smoothing: Literal["tanh", "sqrt"]) -> tuple[ca.Function, ca.Function]:
     model = build_model("coupled", ModelOptions(normal_force=normal_force, smoothing=smoothing))
     rk4 = model.step(substeps)  # (x, w, p9, dt, eps)
     x = ca.SX.sym("x", 4)
@@ -209,7 +228,7 @@ def _rig_functions(substeps: int, normal_force: str, smoothing: str):
     return step, output
 
 
-def rig_model(calibration, *, q, substeps: int = 4, eps: float | None = None,
+def rig_model(calibration: _CalibrationLike, *, q: ArrayLike, substeps: int = 4, eps: float | None = None,
               compile: bool = True) -> StateSpaceModel:
     """The coupled rig seen through its slider marker, from a calibration.
 
@@ -254,7 +273,7 @@ def rig_model(calibration, *, q, substeps: int = 4, eps: float | None = None,
                                  "x_scale": np.array([0.1, 1.0, 1e-3, 1e-2])}, p_cov=p_cov)
 
 
-def linear_model(A, G, H, *, q, sigma) -> StateSpaceModel:
+def linear_model(A: ArrayLike, G: ArrayLike, H: ArrayLike, *, q: ArrayLike, sigma: ArrayLike) -> StateSpaceModel:
     """A linear model ``x+ = A x + G w``, ``y = H x`` (fixed matrices; any ``dt > 0`` is one step).
 
     For tests against the Kalman filter. The covariance of ``w`` follows the
@@ -280,7 +299,8 @@ def linear_model(A, G, H, *, q, sigma) -> StateSpaceModel:
     xn = ca.if_else(dt > 0, ca.DM(A) @ x + ca.DM(G) @ w, x)
     step = ca.Function("lin_step", [x, w, dt, p], [xn], ["x", "w", "dt", "p"], ["x_next"])
     output = ca.Function("lin_output", [x, p], [ca.DM(H) @ x], ["x", "p"], ["y"])
-    return StateSpaceModel(step=step, output=output, p=np.zeros(1), q=q, sigma=sigma,
+    return StateSpaceModel(step=step, output=output, p=np.zeros(1), q=np.asarray(q, dtype=float),
+                           sigma=np.asarray(sigma, dtype=float),
                            state_names=tuple(f"x{i}" for i in range(nx)),
                            output_names=tuple(f"y{i}" for i in range(ny)), p_names=("unused",),
                            info={"compile": False, "kind": "linear"})

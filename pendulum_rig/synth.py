@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import json
 import math
-from typing import Literal
+from typing import Any, Callable, Literal, cast
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -175,7 +175,7 @@ class SynthOptions:
         bad = [f for f in self.formats if f not in FORMATS]
         if bad or not self.formats or len(set(self.formats)) != len(self.formats):
             raise DataError(None, "formats", "one or more of c3d, csv, trc, each once", repr(self.formats))
-        if self.simulator == "reference":              # the former name (scripts, shell histories)
+        if cast(str, self.simulator) == "reference":              # the former name (scripts, shell histories)
             object.__setattr__(self, "simulator", "nonsmooth")
         if self.simulator not in ("nonsmooth", "smooth"):
             raise DataError(None, "simulator", "nonsmooth | smooth", repr(self.simulator))
@@ -283,7 +283,7 @@ def _record(spec: TrialSpec, states: pd.DataFrame, rng: np.random.Generator, opt
 
 def simulate_rig(params: PhysicalParameters, out_dir: str | Path, *, options: SynthOptions = SynthOptions(),
                  preset: str | None = None, command: str | None = None, plot: bool = False,
-                 progress=None) -> SyntheticRig:
+                 progress: Callable[[str], None] | None = None) -> SyntheticRig:
     """Simulate and write a synthetic rig with known parameters.
 
     Parameters
@@ -316,7 +316,10 @@ def simulate_rig(params: PhysicalParameters, out_dir: str | Path, *, options: Sy
     (out / "truth").mkdir(exist_ok=True)
     say = progress or (lambda msg: None)
     seeds = np.random.SeedSequence(options.seed).spawn(len(options.trials))
-    files, states_all, trial_info, manifest_trials = [], {}, [], {f: [] for f in options.formats}
+    files: list[Path] = []
+    states_all: dict[str, pd.DataFrame] = {}
+    trial_info: list[dict[str, Any]] = []
+    manifest_trials: dict[str, list[tuple[str, str]]] = {f: [] for f in options.formats}
     for spec, seed in zip(options.trials, seeds):
         n = int(math.floor(spec.duration_s * options.rate_hz + 1e-9)) + 1
         time_s = np.arange(n) / options.rate_hz

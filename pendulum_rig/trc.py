@@ -141,9 +141,9 @@ def read_trc(path: str | os.PathLike, *, length_unit: str | None = None,
                         f"{len(rows)} rows: is the file cut short or edited?")
     if n_frames < 2:
         raise DataError(p, "NumFrames (line 3)", "at least 2 frames", f"{n_frames}")
-    cells = np.array(rows, dtype=str).reshape(len(rows), width)
+    table = np.array(rows, dtype=str).reshape(len(rows), width)
     line_no = np.arange(start, stop) + 1
-    time_s = _parse_columns(p, cells[:, [1]], ["Time"], line_no, required=[True])[0]
+    time_s = _parse_columns(p, table[:, [1]], ["Time"], line_no, required=[True])[0]
     problem = _time_problem(time_s, lambda i: f"line {line_no[i]}")
     if problem:
         raise DataError(p, "Time", "strictly increasing times", problem)
@@ -151,7 +151,7 @@ def read_trc(path: str | os.PathLike, *, length_unit: str | None = None,
     found = {}
     for j, name in enumerate(names):
         cols = [2 + 3 * j + a for a in range(3)]
-        xyz = _parse_columns(p, cells[:, cols], [f"{name} {a}" for a in "XYZ"], line_no)
+        xyz = _parse_columns(p, table[:, cols], [f"{name} {a}" for a in "XYZ"], line_no)
         found[name] = np.column_stack(xyz) * factor
     found = _pick_markers(found, markers, p)
     measured = _rate_from_time(time_s)

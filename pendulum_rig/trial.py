@@ -43,7 +43,7 @@ import os
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, TypeVar
 
 import numpy as np
 import pandas as pd
@@ -193,7 +193,7 @@ class Trial:
     markers: dict[str, np.ndarray]
     analog_time_s: np.ndarray = field(default_factory=lambda: np.empty(0))
     analogs: dict[str, np.ndarray] = field(default_factory=dict)
-    rate_hz: float | None = None
+    rate_hz: float = None  # type: ignore[assignment]  # None: from time_s; a float once built (__post_init__)
     analog_rate_hz: float | None = None
     analog_units: dict[str, str] = field(default_factory=dict)
     source: str | None = None
@@ -593,14 +593,17 @@ def _check_readable(p: Path) -> int:
     return st.st_size
 
 
+_V = TypeVar("_V")
+
+
 def _pick_markers(
-    found: dict[str, np.ndarray], wanted: Sequence[str] | None, file: Path
-) -> dict[str, np.ndarray]:
+    found: dict[str, _V], wanted: Sequence[str] | None, file: Path
+) -> dict[str, _V]:
     if wanted is None:
         return found
     if isinstance(wanted, str):  # a lone name is a sequence of characters; help the caller
         wanted = [wanted]
-    out = {}
+    out: dict[str, _V] = {}
     for key in wanted:
         if key not in found:
             raise DataError(file, f"marker {key!r}", f"one of the markers {', '.join(found)}", "no such marker")
