@@ -47,7 +47,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 import scipy.linalg as sla
@@ -224,6 +224,7 @@ def box_qp(H: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndarray, max_ite
             rhs = -(b[free] + H[np.ix_(free, held)] @ u[held])
             target[free] = _spd_solve(H[np.ix_(free, free)], rhs)
         p = target - u
+        block: int | np.integer
         tau, block = 1.0, -1
         for i in np.flatnonzero(free):
             if p[i] < 0 and np.isfinite(lo[i]) and u[i] + p[i] < lo[i]:
@@ -284,7 +285,7 @@ class Condensed:
             G = self._forward(t)
             # reduced rows of all the trial's residuals, with the right-hand side as a last column, in
             # blocks of nodes that stay in cache (whole-trial temporaries make the time grow faster than N)
-            T = 0.0
+            T: Any = 0.0  # then the Gram matrix of the blocks' rows
             for a in range(0, G.shape[0], _BLOCK):
                 R = np.matmul(t.E[a:a + _BLOCK], G[a:a + _BLOCK])
                 R[:, :, :nh] += t.D[a:a + _BLOCK]
@@ -409,7 +410,7 @@ def solve_stage(x0: np.ndarray, *, linearise: Callable, evaluate: Callable, appl
     """
     x = np.asarray(x0, dtype=float).copy()
     rho_pen = 0.0
-    history = []
+    history: list[tuple[float, float, float]] = []
     lin = linearise(x)
     it = 0
     damped = 0

@@ -13,6 +13,7 @@ periods of paper Eq. (1) are never paired across one.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.signal import find_peaks
@@ -174,9 +175,10 @@ def _find_extrema(t: np.ndarray, y: np.ndarray, *, min_amplitude: float | None, 
     dt = float(np.median(np.diff(t)))
     yok = y[finite]
     spread = float(np.max(yok) - np.min(yok)) if yok.size else 0.0
+    prominence: float | None
     prominence = max(_PROMINENCE_SIGMAS * noise, 1e-9 * spread, 0.0 if min_amplitude is None else min_amplitude)
     prominence = prominence if prominence > 0 else None
-    opts = dict(half_window=half_window, window_periods=window_periods, dt=dt)
+    opts: dict[str, Any] = dict(half_window=half_window, window_periods=window_periods, dt=dt)
     if max_gap_s is None:
         if finite.all():
             max_gap_s = 0.0

@@ -25,9 +25,10 @@ from pendulum_rig.status import Outcome, Status
 
 from ._shooting_types import ShootingSolution
 from ._condensed import STATUS_NON_FINITE
+from ._shooting_nlp import _ShootingNLP
 
 
-class _ShootingCovariance:
+class _ShootingCovariance(_ShootingNLP):  # (a base for the type checker; the MRO is ShootingProblem's)
     """The solution and its covariance of :class:`~identification.shooting.ShootingProblem`."""
 
     def _solution(self, x, data, lbx, ubx, status, success, iters, cost, wall, stages, uncertainty,

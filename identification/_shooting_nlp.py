@@ -24,7 +24,7 @@ problem (:class:`_ShootingNLP`, a mixin):
 from __future__ import annotations
 
 import math
-from typing import Callable
+from typing import Any, Callable
 
 import casadi as ca
 import numpy as np
@@ -41,7 +41,7 @@ from pendulum_rig import (
 from pendulum_rig.compiled import compiled
 from pendulum_rig.geometry import marker_functions
 
-from ._shooting_types import TrialData
+from ._shooting_types import ParameterSpec, ShootingOptions, TrialData
 from ._condensed import Condensed, Linearisation, TrialLinearisation
 
 __all__ = ["choose_substeps"]
@@ -97,16 +97,16 @@ class _Mapped:
         self.n = n
         self.fun = fun.map(n)
         self._buf, self._eval = self.fun.buffer()
-        self._in = [np.zeros((n, fun.sparsity_in(i).numel())) for i in range(fun.n_in())]
-        self._out = []
+        self._in: list[np.ndarray] = [np.zeros((n, fun.sparsity_in(i).numel())) for i in range(fun.n_in())]
+        self._out: list[np.ndarray] = []
         for i in range(fun.n_out()):
             sp_out = fun.sparsity_out(i)
             shape = (n, sp_out.size1()) if sp_out.size2() == 1 else (n, sp_out.size2(), sp_out.size1())
             self._out.append(np.zeros(shape))
         for i, a in enumerate(self._in):
-            self._buf.set_arg(i, memoryview(a))
+            self._buf.set_arg(i, memoryview(a))  # type: ignore[arg-type]  # as in pendulum_rig.kernels
         for i, a in enumerate(self._out):
-            self._buf.set_res(i, memoryview(a))
+            self._buf.set_res(i, memoryview(a))  # type: ignore[arg-type]
 
     def __call__(self, *args) -> list[np.ndarray]:
         for a, v in zip(self._in, args):
@@ -166,6 +166,16 @@ class _Progress(ca.Callback):
 
 class _ShootingNLP:
     """The construction, data, evaluation and linearisation of :class:`~identification.shooting.ShootingProblem`."""
+
+    # set by ShootingProblem.__init__
+    trials: tuple[TrialData, ...]
+    spec: ParameterSpec
+    options: ShootingOptions
+    sigma0: float
+    substeps: int
+    _ipopt: ca.Function | None
+    _ipopt_build_s: float | None
+    _report: Callable[[str], None] | None
 
     # --- construction ------------------------------------------------------------------
     def _param_expr(self, s, kind=ca.MX):
@@ -291,7 +301,7 @@ class _ShootingNLP:
         self.nV = k
         self.ng = sum(lay["nx"] * (lay["N"] - 1) for lay in self.layout)
         self.n_residuals = sum(3 * lay["N"] * len(lay["channels"]) for lay in self.layout)
-        self._cache = None   # (x, data key, Linearisation) of the last linearisation
+        self._cache: tuple[np.ndarray, Any, Condensed | None] | None = None  # (x, data key, Linearisation)
 
     def _kernels(self, t: TrialData, model, channels) -> dict:
         """A trial's kernels, mapped over its samples (:class:`_Mapped`).
@@ -314,17 +324,17 @@ class _ShootingNLP:
         funcs = marker_functions()
         q = ca.SX.sym("q", len(PARAMETER_NAMES) + len(GEOMETRY_NAMES) + 4)
         qp, qg, qr = q[:9], q[9:17], q[17:21]
-        pos = []
+        parts = []
         for key in channels:
             if key == "pendulum":
-                pos.append(funcs["pendulum"](x[0], qg))
+                parts.append(funcs["pendulum"](x[0], qg))
             elif key == "slider" and t.kind == "coupled":
-                pos.append(funcs["slider"](x[0], x[2], qg))
+                parts.append(funcs["slider"](x[0], x[2], qg))
             elif key == "slider":  # locked: the slider clamped at its equilibrium L
-                pos.append(funcs["slider"](x[0], qp[PARAMETER_NAMES.index("L")], qg))
+                parts.append(funcs["slider"](x[0], qp[PARAMETER_NAMES.index("L")], qg))
             else:
-                pos.append(funcs["rod"](x[0], qr))
-        pos = ca.vertcat(*pos)
+                parts.append(funcs["rod"](x[0], qr))
+        pos = ca.vertcat(*parts)
         ctag = f"{t.kind}_{'_'.join(channels)}"
         mark_jac = ca.Function(f"gn_markers_jac_{ctag}", [x, q], [pos, _jac_t(pos, x), _jac_t(pos, q)])
         mark = ca.Function(f"gn_markers_{ctag}", [x, q], [pos])

@@ -33,6 +33,7 @@ from pendulum_rig.status import Outcome, Status
 
 from ._shooting_types import ShootingSolution
 from ._condensed import StageResult, solve_stage
+from ._shooting_covariance import _ShootingCovariance
 
 
 def _physical(p: NondimensionalParameters) -> PhysicalParameters:
@@ -43,7 +44,7 @@ def _physical(p: NondimensionalParameters) -> PhysicalParameters:
     return p.to_physical(m=m, Rc=0.5 * (It - m * p.L**2) / m_rc)
 
 
-class _ShootingSolve:
+class _ShootingSolve(_ShootingCovariance):  # (a base for the type checker; the MRO is ShootingProblem's)
     """The eps continuation, the fallback and the bias correction of
     :class:`~identification.shooting.ShootingProblem`."""
 
@@ -256,7 +257,7 @@ class _ShootingSolve:
         h = h_fit.copy()
         total = 0
         status = Status(Outcome.NOT_RUN)
-        stages = []
+        stages: list[dict] = []
         t_ref = 0.0
         for _ in range(self.options.bias_iterations):
             # indirect inference: the head h whose non-smooth motion the smoothed model fits as h_fit

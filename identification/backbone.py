@@ -43,8 +43,10 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+from typing import Any, Literal, cast
 
 import numpy as np
+from numpy.typing import ArrayLike, DTypeLike
 import pandas as pd
 from scipy.fft import next_fast_len
 from scipy.interpolate import CubicSpline
@@ -70,7 +72,11 @@ _MIN_EXTREMA = 5
 
 
 # --- result type ----------------------------------------------------------------------
-def _frozen_array(a, dtype=float) -> np.ndarray:
+#: A decay's rest value: estimated (None or "extrema", "tail") or given.
+_Offset = float | Literal["extrema", "tail"] | None
+
+
+def _frozen_array(a: ArrayLike, dtype: DTypeLike = float) -> np.ndarray:
     out = np.array(a, dtype=dtype, copy=True).ravel()
     out.setflags(write=False)
     return out
@@ -139,14 +145,14 @@ class Backbone:
     @property
     def omega_rad_s(self) -> np.ndarray:
         """Instantaneous angular frequency ``2 pi F``, rad/s, shape (n,)."""
-        return 2.0 * math.pi * self.frequency_hz
+        return cast(np.ndarray, 2.0 * math.pi * self.frequency_hz)
 
     @property
     def valid(self) -> np.ndarray:
         """Points where amplitude, frequency and zeta are all finite, bool (n,)."""
-        return np.isfinite(self.amplitude) & np.isfinite(self.frequency_hz) & np.isfinite(self.zeta)
+        return cast(np.ndarray, np.isfinite(self.amplitude) & np.isfinite(self.frequency_hz) & np.isfinite(self.zeta))
 
-    def subset(self, mask) -> "Backbone":
+    def subset(self, mask: ArrayLike) -> "Backbone":
         """The points where ``mask`` (bool, shape (n,)) is true."""
         mask = np.asarray(mask, dtype=bool)
         if mask.shape != self.time_s.shape:
@@ -169,7 +175,7 @@ class Backbone:
         return frame
 
 
-def _check_backbone(backbone) -> Backbone:
+def _check_backbone(backbone: object) -> Backbone:
     if not isinstance(backbone, Backbone):
         raise DataError(None, "backbone", "a Backbone (peak_backbone or hilbert_backbone)",
                         type(backbone).__name__)
@@ -177,7 +183,8 @@ def _check_backbone(backbone) -> Backbone:
 
 
 # --- input checks ---------------------------------------------------------------------
-def _check_series(time_s, y, *, min_samples: int = 2 * _MIN_EXTREMA + 1) -> tuple[np.ndarray, np.ndarray]:
+def _check_series(time_s: ArrayLike, y: ArrayLike, *,
+                  min_samples: int = 2 * _MIN_EXTREMA + 1) -> tuple[np.ndarray, np.ndarray]:
     try:
         t = np.asarray(time_s, dtype=float)
     except (TypeError, ValueError):
@@ -209,7 +216,7 @@ def _check_series(time_s, y, *, min_samples: int = 2 * _MIN_EXTREMA + 1) -> tupl
     return t, v
 
 
-def _check_offset(offset):
+def _check_offset(offset: _Offset) -> Literal["extrema", "tail"] | float:
     if offset is None or (isinstance(offset, str) and offset in ("extrema", "tail")):
         return "extrema" if offset is None else offset
     if isinstance(offset, (int, float, np.integer, np.floating)) and not isinstance(offset, bool) \
@@ -218,7 +225,7 @@ def _check_offset(offset):
     raise DataError(None, "offset", "None, 'extrema', 'tail' or a finite rest value", repr(offset))
 
 
-def _check_trim(trim) -> tuple[int, int]:
+def _check_trim(trim: int | tuple[int, int]) -> tuple[int, int]:
     if isinstance(trim, (int, np.integer)) and not isinstance(trim, bool):
         pair = (int(trim), int(trim))
     elif isinstance(trim, (tuple, list)) and len(trim) == 2 and all(
@@ -232,7 +239,8 @@ def _check_trim(trim) -> tuple[int, int]:
 
 
 # --- extrema --------------------------------------------------------------------------
-def decay_extrema(time_s, y, *, with_release: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+def decay_extrema(time_s: ArrayLike, y: ArrayLike, *,
+                  with_release: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     """The extrema of a decay, however few: what a too-short backbone still gives.
 
     The same detection as :func:`peak_backbone` (prominence above the noise,
@@ -263,7 +271,8 @@ def decay_extrema(time_s, y, *, with_release: bool = True) -> tuple[np.ndarray, 
     return times, values, sides, ext.noise
 
 
-def _estimate_offset(ext: _Extrema, t: np.ndarray, y: np.ndarray, how, tail_fraction: float) -> float:
+def _estimate_offset(ext: _Extrema, t: np.ndarray, y: np.ndarray, how: Literal["extrema", "tail"] | float,
+                     tail_fraction: float) -> float:
     if not isinstance(how, str):
         return float(how)
     if how == "extrema":
@@ -283,7 +292,7 @@ def _estimate_offset(ext: _Extrema, t: np.ndarray, y: np.ndarray, how, tail_frac
     return float(np.mean(tail))
 
 
-def three_period_frequency(times_s) -> np.ndarray:
+def three_period_frequency(times_s: ArrayLike) -> np.ndarray:
     """Frequency at each extremum by paper Eq. (1), the "three-period mean".
 
     ``times_s`` are the times of consecutive, alternating extrema (max, min,
@@ -329,7 +338,8 @@ def three_period_frequency(times_s) -> np.ndarray:
 
 
 # --- the peak backbone ----------------------------------------------------------------
-def peak_backbone(time_s, y, *, min_amplitude: float | None = None, trim=1, offset=None,
+def peak_backbone(time_s: ArrayLike, y: ArrayLike, *, min_amplitude: float | None = None,
+                  trim: int | tuple[int, int] = 1, offset: _Offset = None,
                   smooth: int = 3, half_window: int | None = None, window_periods: float = 0.1,
                   max_gap_s: float | None = None, tail_fraction: float = 0.1) -> Backbone:
     """Backbone from the extrema of a free decay (the paper's method).
@@ -474,7 +484,8 @@ def peak_backbone(time_s, y, *, min_amplitude: float | None = None, trim=1, offs
 
 
 # --- the Hilbert backbone -------------------------------------------------------------
-def hilbert_backbone(time_s, y, *, smooth_s: float | None = None, trim_s: float | None = None, offset=None,
+def hilbert_backbone(time_s: ArrayLike, y: ArrayLike, *, smooth_s: float | None = None, trim_s: float | None = None,
+                     offset: _Offset = None,
                      step_s: float | None = None, min_amplitude: float | None = None,
                      max_gap_s: float | None = None) -> Backbone:
     """Backbone from the analytic signal (Feldman's FREEVIB).
@@ -549,8 +560,8 @@ def hilbert_backbone(time_s, y, *, smooth_s: float | None = None, trim_s: float 
         raise DataError(None, "y", "a free decay with at least 3 extrema (to set the mean period)",
                         f"{ext.time.size} extrema")
     off = _estimate_offset(ext, t, v, how, 0.1)
-    spacings = [np.diff(ext.time[ext.run == r]) for r in np.unique(ext.run)]
-    spacings = np.concatenate([s for s in spacings if s.size]) if any(s.size for s in spacings) else np.array([])
+    runs = [np.diff(ext.time[ext.run == r]) for r in np.unique(ext.run)]
+    spacings = np.concatenate([s for s in runs if s.size]) if any(s.size for s in runs) else np.array([])
     if spacings.size == 0:
         raise DataError(None, "y", "a free decay with consecutive extrema", "no pair of neighbouring extrema")
     period = 2.0 * float(np.median(spacings))

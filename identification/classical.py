@@ -34,13 +34,15 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from pendulum_rig import PARAMETER_NAMES, DataError, NondimensionalParameters, Rig
+from pendulum_rig.manifest import TrialEntry
 from pendulum_rig.status import Outcome, Status
 
 from .backbone import Backbone, decay_extrema, peak_backbone
 from .damping import fit_coulomb_damping, fit_log_decrement, fit_quadratic_damping, fit_softening
-from .geometric import GeometricCalibration, calibrate_geometry, measured_states
+from .geometric import GeometricCalibration, _trial_of, calibrate_geometry, measured_states
 from .plots import plot_backbone
 from .result import DERIVED_NAMES, Calibration, FitInfo
 
@@ -99,7 +101,7 @@ class SliderDecay:
 class DecayAnalysis:
     """Backbones and fits of a rig's decoupled decays (kept for plots and reports)."""
 
-    def __init__(self):
+    def __init__(self) -> None:
         self.locked: list[LockedDecay] = []
         self.slider: list[SliderDecay] = []
 
@@ -109,7 +111,7 @@ class DecayAnalysis:
         return [d.method for d in self.locked + self.slider if d.method != "backbone"]
 
 
-def _weighted(values, ses):
+def _weighted(values: ArrayLike, ses: ArrayLike) -> tuple[float, float]:
     v = np.asarray(values, float)
     s = np.asarray(ses, float)
     if v.size == 1:
@@ -118,7 +120,7 @@ def _weighted(values, ses):
     return float(np.sum(w * v) / np.sum(w)), float(1.0 / math.sqrt(np.sum(w)))
 
 
-def _half_period_omega(times: np.ndarray, file, field: str) -> tuple[float, float]:
+def _half_period_omega(times: np.ndarray, file: str | Path | None, field: str) -> tuple[float, float]:
     """Angular frequency from the spacing of alternating extrema (half periods), and its standard error."""
     half = np.diff(times)
     if half.size == 0:
@@ -131,7 +133,7 @@ def _half_period_omega(times: np.ndarray, file, field: str) -> tuple[float, floa
     return omega, omega * spread / float(np.mean(keep))
 
 
-def _locked_fallback(entry, t: np.ndarray, theta: np.ndarray, why: str) -> LockedDecay:
+def _locked_fallback(entry: TrialEntry, t: np.ndarray, theta: np.ndarray, why: str) -> LockedDecay:
     """``omega_n`` from the extrema's spacing, ``zeta`` from their log decrement; ``delta2`` left to the fit."""
     times, values, sides, _ = decay_extrema(t, theta)
     omega, omega_se = _half_period_omega(times, entry.file, "theta")
@@ -151,12 +153,12 @@ def _locked_fallback(entry, t: np.ndarray, theta: np.ndarray, why: str) -> Locke
         how = "zeta_theta assumed 0.002"
     method = (f"{entry.file.name}: {why}; fell back to omega_n from the spacing of {times.size} extrema, {how}, "
               "delta2 left to the joint fit")
-    return LockedDecay(name=entry.trial.name, omega_n=omega_n, omega_n_se=max(omega_se, 1e-3 * omega_n),
+    return LockedDecay(name=_trial_of(entry).name, omega_n=omega_n, omega_n_se=max(omega_se, 1e-3 * omega_n),
                        zeta1=zeta, zeta1_se=zeta_se, hat_delta2=0.0, hat_delta2_se=1e-3, zeta_log=zeta,
                        extrema=int(times.size), method=method)
 
 
-def _slider_fallback(entry, t: np.ndarray, x: np.ndarray, g: float, why: str) -> SliderDecay:
+def _slider_fallback(entry: TrialEntry, t: np.ndarray, x: np.ndarray, g: float, why: str) -> SliderDecay:
     """``Omega_r`` from the extrema's spacing, ``mu`` from the linear (Coulomb) decrement; ``zeta_r`` left to the fit.
 
     Coulomb friction takes ``2 mu g / Omega_r^2`` off the amplitude every half
@@ -178,7 +180,7 @@ def _slider_fallback(entry, t: np.ndarray, x: np.ndarray, g: float, why: str) ->
     mu = max(float(D) * omega**2 / g, 0.0)
     method = (f"{entry.file.name}: {why}; fell back to Omega_r from the spacing of {values.size} extrema, mu from "
               "their linear decrement, zeta_r left to the joint fit")
-    return SliderDecay(name=entry.trial.name, omega_r=omega, omega_r_se=max(omega_se, 1e-3 * omega), zeta1=1e-3,
+    return SliderDecay(name=_trial_of(entry).name, omega_r=omega, omega_r_se=max(omega_se, 1e-3 * omega), zeta1=1e-3,
                        zeta1_se=1e-3, mu=mu, mu_se=max(0.5 * mu, 1e-3), extrema=int(values.size), method=method)
 
 
@@ -193,37 +195,38 @@ def analyse_decays(rig: Rig, geometric: GeometricCalibration) -> DecayAnalysis:
     out = DecayAnalysis()
     g = _gravity(rig)
     for entry in rig.trials_of_kind("locked"):
+        assert rig.pendulum_marker is not None  # read_rig: a locked trial needs the pendulum marker
         X = measured_states(entry, geometric, pendulum_marker=rig.pendulum_marker, slider_marker=rig.slider_marker)
         theta = X[:, 0].copy()
-        theta[~np.isfinite(entry.trial.marker(rig.pendulum_marker)).all(axis=1)] = np.nan
+        theta[~np.isfinite(_trial_of(entry).marker(rig.pendulum_marker)).all(axis=1)] = np.nan
         try:
-            bb = peak_backbone(entry.trial.time_s, theta)
+            bb = peak_backbone(_trial_of(entry).time_s, theta)
             soft = fit_softening(bb)
             quad = fit_quadratic_damping(bb, soft.omega_n)
             log = fit_log_decrement(bb, omega=soft.omega_n)
-            out.locked.append(LockedDecay(name=entry.trial.name, omega_n=soft.omega_n, omega_n_se=soft.omega_n_se,
+            out.locked.append(LockedDecay(name=_trial_of(entry).name, omega_n=soft.omega_n, omega_n_se=soft.omega_n_se,
                                           zeta1=quad.zeta1, zeta1_se=quad.zeta1_se, hat_delta2=quad.hat_delta2,
                                           hat_delta2_se=quad.hat_delta2_se, zeta_log=log.zeta,
                                           extrema=int(bb.time_s.size), backbone=bb, fits=(soft, quad, log)))
         except DataError as exc:
-            out.locked.append(_locked_fallback(entry, entry.trial.time_s, theta,
+            out.locked.append(_locked_fallback(entry, _trial_of(entry).time_s, theta,
                                                f"too few extrema for the backbone ({exc.expected}, found {exc.found})"))
     for entry in rig.trials_of_kind("slider"):
         X = measured_states(entry, geometric, pendulum_marker=rig.pendulum_marker, slider_marker=rig.slider_marker)
         x = X[:, 0].copy()
-        x[~np.isfinite(entry.trial.marker(rig.slider_marker)).all(axis=1)] = np.nan
+        x[~np.isfinite(_trial_of(entry).marker(rig.slider_marker)).all(axis=1)] = np.nan
         try:
-            bb = peak_backbone(entry.trial.time_s, x)
+            bb = peak_backbone(_trial_of(entry).time_s, x)
             freqs = 2 * math.pi * bb.frequency_hz[np.isfinite(bb.frequency_hz)]
             omega_r = float(np.median(freqs))
             coul = fit_coulomb_damping(bb, omega_r, g=g)
             # the backbone frequencies scatter; the standard error of their median stands for that of Omega_r
             omega_r_se = 1.2533 * float(np.std(freqs)) / math.sqrt(max(freqs.size, 1))
-            out.slider.append(SliderDecay(name=entry.trial.name, omega_r=omega_r, omega_r_se=omega_r_se,
+            out.slider.append(SliderDecay(name=_trial_of(entry).name, omega_r=omega_r, omega_r_se=omega_r_se,
                                           zeta1=coul.zeta1, zeta1_se=coul.zeta1_se, mu=coul.mu, mu_se=coul.mu_se,
                                           extrema=int(bb.time_s.size), backbone=bb, fits=(coul,)))
         except DataError as exc:
-            out.slider.append(_slider_fallback(entry, entry.trial.time_s, x, g,
+            out.slider.append(_slider_fallback(entry, _trial_of(entry).time_s, x, g,
                                                f"too few extrema for the backbone ({exc.expected}, found {exc.found})"))
     return out
 
@@ -332,6 +335,7 @@ def plot_decays(dec: DecayAnalysis, folder: str | Path) -> list[Path]:
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     out = []
+    d: LockedDecay | SliderDecay
     for d in dec.locked:
         if d.backbone is not None:
             out.append(plot_backbone(d.backbone, folder / f"backbone_{d.name}.png", title=f"{d.name}: locked pendulum",

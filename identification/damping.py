@@ -30,9 +30,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Sequence, cast
 
 import numpy as np
+from numpy.typing import ArrayLike
 import pandas as pd
 
 from pendulum_rig.errors import DataError
@@ -59,6 +60,8 @@ class _FitTable:
     """Shared ``to_frame`` of the fit results: one row per estimated quantity."""
 
     _rows: tuple[tuple[str, str, str], ...] = ()  # (attribute, standard-error attribute or "", unit)
+    n_points: int  # fields of every fit
+    rms: float
 
     def to_frame(self) -> pd.DataFrame:
         """Estimates as a table.
@@ -114,10 +117,10 @@ class SofteningFit(_FitTable):
         """``omega_n / (2 pi)``, Hz."""
         return self.omega_n / (2.0 * math.pi)
 
-    def omega(self, amplitude) -> np.ndarray:
+    def omega(self, amplitude: ArrayLike) -> np.ndarray:
         """The fitted backbone ``omega_n (1 - A^2 / 16)``, rad/s."""
         a = np.asarray(amplitude, dtype=float)
-        return self.omega_n * (1.0 - a**2 / 16.0)
+        return cast(np.ndarray, self.omega_n * (1.0 - a**2 / 16.0))
 
 
 @dataclass(frozen=True)
@@ -199,10 +202,10 @@ class QuadraticDampingFit(_FitTable):
     def delta1_se(self) -> float:
         return 2.0 * self.zeta1_se
 
-    def zeta(self, amplitude) -> np.ndarray:
+    def zeta(self, amplitude: ArrayLike) -> np.ndarray:
         """The fitted damping backbone at ``amplitude`` (rad)."""
         a = np.asarray(amplitude, dtype=float)
-        return self.zeta1 + 4.0 / (3.0 * math.pi) * self.hat_delta2 * a
+        return cast(np.ndarray, self.zeta1 + 4.0 / (3.0 * math.pi) * self.hat_delta2 * a)
 
 
 @dataclass(frozen=True)
@@ -236,11 +239,11 @@ class CoulombDampingFit(_FitTable):
 
     _rows = (("zeta1", "zeta1_se", "1"), ("mu", "mu_se", "1"), ("omega_n", "", "rad/s"), ("g", "", "m/s^2"))
 
-    def zeta(self, amplitude) -> np.ndarray:
+    def zeta(self, amplitude: ArrayLike) -> np.ndarray:
         """The fitted damping backbone at ``amplitude`` (m)."""
         a = np.asarray(amplitude, dtype=float)
         with np.errstate(divide="ignore"):
-            return self.zeta1 + 2.0 * self.mu * self.g / (math.pi * self.omega_n**2 * a)
+            return cast(np.ndarray, self.zeta1 + 2.0 * self.mu * self.g / (math.pi * self.omega_n**2 * a))
 
 
 @dataclass(frozen=True)
@@ -286,15 +289,15 @@ class CoulombDecayFit(_FitTable):
         """Amplitude lost per cycle to friction, ``4 mu g / omega_n^2``, m."""
         return 4.0 * self.mu * self.g / self.omega_n**2
 
-    def zeta(self, amplitude) -> np.ndarray:
+    def zeta(self, amplitude: ArrayLike) -> np.ndarray:
         """The equivalent damping backbone ``zeta1 + 2 mu g / (pi omega_n^2 A)``."""
         a = np.asarray(amplitude, dtype=float)
         with np.errstate(divide="ignore"):
-            return self.zeta1 + 2.0 * self.mu * self.g / (math.pi * self.omega_n**2 * a)
+            return cast(np.ndarray, self.zeta1 + 2.0 * self.mu * self.g / (math.pi * self.omega_n**2 * a))
 
 
 # --- fits -----------------------------------------------------------------------------
-def _select(bb: Backbone, need: Sequence[str], amplitude_range, n_min: int) -> np.ndarray:
+def _select(bb: Backbone, need: Sequence[str], amplitude_range: tuple[float, float] | None, n_min: int) -> np.ndarray:
     mask = np.ones(len(bb), dtype=bool)
     for name in need:
         mask &= np.isfinite(getattr(bb, name))
@@ -330,7 +333,7 @@ def _lstsq(J: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray, f
     return coef, se, rms, cov
 
 
-def fit_softening(backbone: Backbone, *, amplitude_range=None) -> SofteningFit:
+def fit_softening(backbone: Backbone, *, amplitude_range: tuple[float, float] | None = None) -> SofteningFit:
     """Natural frequency from a softening (pendulum) frequency backbone.
 
     Least squares of ``omega_i = omega_n (1 - A_i^2 / 16)`` for ``omega_n``:
@@ -370,7 +373,8 @@ def fit_softening(backbone: Backbone, *, amplitude_range=None) -> SofteningFit:
                         omega_n_free_se=se_free, curvature=c, curvature_se=c_se, n_points=int(m.sum()), rms=rms)
 
 
-def fit_log_decrement(backbone: Backbone, *, omega: float | None = None, amplitude_range=None) -> LogDecrementFit:
+def fit_log_decrement(backbone: Backbone, *, omega: float | None = None,
+                      amplitude_range: tuple[float, float] | None = None) -> LogDecrementFit:
     """Damping ratio from a linear fit of ``ln A_i`` against time.
 
     ``ln A_i = c_side - rate t_i`` with one intercept per side (maxima and
@@ -412,7 +416,8 @@ def fit_log_decrement(backbone: Backbone, *, omega: float | None = None, amplitu
                            omega_rad_s=omega, n_points=int(m.sum()), rms=rms)
 
 
-def fit_quadratic_damping(backbone: Backbone, omega_n: float, *, amplitude_range=None) -> QuadraticDampingFit:
+def fit_quadratic_damping(backbone: Backbone, omega_n: float, *,
+                          amplitude_range: tuple[float, float] | None = None) -> QuadraticDampingFit:
     """Linear and quadratic drag from the damping backbone of the locked pendulum.
 
     Least squares of the line ``zeta_i = zeta1 + (4 / (3 pi)) hat_delta2 A_i``
@@ -442,7 +447,7 @@ def fit_quadratic_damping(backbone: Backbone, omega_n: float, *, amplitude_range
 
 
 def fit_coulomb_damping(backbone: Backbone, omega_n: float, *, g: float = 9.81,
-                        amplitude_range=None) -> CoulombDampingFit:
+                        amplitude_range: tuple[float, float] | None = None) -> CoulombDampingFit:
     """Linear damping and Coulomb friction from the damping backbone of the slider.
 
     Least squares of the hyperbola ``zeta_i = zeta1 + 2 mu g / (pi omega_n^2 A_i)``
@@ -475,7 +480,7 @@ def fit_coulomb_damping(backbone: Backbone, omega_n: float, *, g: float = 9.81,
 
 
 def fit_coulomb_decay(backbone: Backbone, omega_n: float, *, g: float = 9.81, zeta1: float = 0.0,
-                      amplitude_range=None) -> CoulombDecayFit:
+                      amplitude_range: tuple[float, float] | None = None) -> CoulombDecayFit:
     """Coulomb friction from the amplitude decay itself (a cross-check).
 
     Pure Coulomb friction takes ``4 mu g / omega_n^2`` off the amplitude every

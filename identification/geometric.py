@@ -26,6 +26,7 @@ from __future__ import annotations
 import math
 import numbers
 from dataclasses import dataclass, field
+from typing import Callable, cast
 
 import numpy as np
 from scipy.signal import savgol_filter
@@ -127,8 +128,8 @@ def _derivative(time_s: np.ndarray, y: np.ndarray, window_s: float = 0.07) -> np
     fs = _rate(time_s)
     win = max(5, int(round(window_s * fs)) | 1)
     if win >= y.size:
-        return np.gradient(y, time_s)
-    return savgol_filter(y, win, 3, deriv=1, delta=1.0 / fs, mode="interp")
+        return cast(np.ndarray, np.gradient(y, time_s))
+    return cast(np.ndarray, savgol_filter(y, win, 3, deriv=1, delta=1.0 / fs, mode="interp"))
 
 
 def _rod_frame(abc: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -189,7 +190,8 @@ def _swing_frequency(time_s: np.ndarray, theta: np.ndarray) -> float:
     return float(math.pi * (t_cross.size - 1) / (t_cross[-1] - t_cross[0]))
 
 
-def _check_length_scale(rig: Rig, swing, theta_of, L_m: float) -> None:
+def _check_length_scale(rig: Rig, swing: list[TrialEntry], theta_of: Callable[[TrialEntry], np.ndarray],
+                        L_m: float) -> None:
     """Refuse a rig whose lengths are off by a unit factor (metres, inches, cm read as mm).
 
     The swing's frequency gives a length in metres that does not depend on the
@@ -203,7 +205,7 @@ def _check_length_scale(rig: Rig, swing, theta_of, L_m: float) -> None:
     # few % of it): a trial too short for two zero crossings gives no frequency and the next decides
     entries = [e for e in swing if e.kind == "locked"] + [e for e in swing if e.kind != "locked"]
     for entry in entries:
-        omega = _swing_frequency(entry.trial.time_s, theta_of(entry))
+        omega = _swing_frequency(_trial_of(entry).time_s, theta_of(entry))
         if not math.isfinite(omega) or omega <= 0:
             continue
         ratio = L_m * omega**2 / g
@@ -254,15 +256,15 @@ def calibrate_geometry(rig: Rig) -> GeometricCalibration:
     swing = [t for t in rig.trials if t.kind in ("locked", "coupled")]
     pend, slid = rig.pendulum_marker, rig.slider_marker
 
-    def cloud(entries, name):
-        parts = [t.trial.markers[name] for t in entries if name in t.trial.markers]
+    def cloud(entries: list[TrialEntry], name: str) -> np.ndarray:
+        parts = [_trial_of(t).markers[name] for t in entries if name in _trial_of(t).markers]
         return np.vstack(parts) if parts else np.zeros((0, 3))
 
     rods, rod_sigmas = {}, []
     for t in rig.trials_of_kind("slider"):
-        check_slider_trial(t.file, slid, t.trial.marker(slid))
-        rod, s = _fit_rod(t.trial, slid)
-        rods[t.trial.name] = rod
+        check_slider_trial(t.file, slid, _trial_of(t).marker(slid))
+        rod, s = _fit_rod(_trial_of(t), slid)
+        rods[_trial_of(t).name] = rod
         rod_sigmas.append(s)
     if not swing:
         notes.append("no locked or coupled trial: swing-plane geometry not determined")
@@ -273,8 +275,8 @@ def calibrate_geometry(rig: Rig) -> GeometricCalibration:
     P = cloud(swing, pend) if pend else np.zeros((0, 3))
     use_pend = np.isfinite(P).all(axis=1).sum() >= 10
     for entry in swing:
-        name = pend if use_pend and pend in entry.trial.markers else slid
-        check_swing_trial(entry.file, entry.kind, name, entry.trial.marker(name))
+        name = pend if use_pend and pend in _trial_of(entry).markers else slid
+        check_swing_trial(entry.file, entry.kind, name, _trial_of(entry).marker(name))
     if not use_pend:
         notes.append("no pendulum marker: plane and pivot from the slider marker (lateral offset folded in)")
         P = cloud(swing, slid)
@@ -292,21 +294,21 @@ def calibrate_geometry(rig: Rig) -> GeometricCalibration:
     sigmas = [float(np.std(abc[ok, 2])), float(np.std(radial))]
 
     def theta_of(entry: TrialEntry) -> np.ndarray:
-        tr = entry.trial
+        tr = _trial_of(entry)
         if use_pend and pend in tr.markers:
             pts = tr.markers[pend]
             q = project_to_plane(pts, pivot, normal)
-            return np.arctan2(q[:, 0], -q[:, 1])
+            return cast(np.ndarray, np.arctan2(q[:, 0], -q[:, 1]))
         g0 = Geometry(pivot_mm=tuple(pivot), yaw_rad=yaw)
         return slider_angle(tr.markers[slid], g0, corrected=False)
 
     # slider offsets: clamped slider (locked) first, else the coupled trials' means
     along_all, lat_all, out_all = [], [], []
-    sources = [t for t in swing if t.kind == "locked" and slid in t.trial.markers] or \
-              [t for t in swing if slid in t.trial.markers]
+    sources = [t for t in swing if t.kind == "locked" and slid in _trial_of(t).markers] or \
+              [t for t in swing if slid in _trial_of(t).markers]
     for entry in sources:
         th = theta_of(entry)
-        q = project_to_plane(entry.trial.markers[slid], pivot, normal)
+        q = project_to_plane(_trial_of(entry).markers[slid], pivot, normal)
         along, lat = _rod_frame(q, th)
         good = np.isfinite(along) & np.isfinite(lat)
         along_all.append(along[good])
@@ -328,7 +330,7 @@ def calibrate_geometry(rig: Rig) -> GeometricCalibration:
         L_m = radius / 1000.0
     else:
         for entry in swing:
-            tr = entry.trial
+            tr = _trial_of(entry)
             if slid not in tr.markers or pend not in tr.markers:
                 continue
             q = project_to_plane(tr.markers[slid], pivot, normal)
@@ -345,10 +347,12 @@ def calibrate_geometry(rig: Rig) -> GeometricCalibration:
     if rig.encoder_channel is not None:
         pairs = []
         for entry in swing:
-            t_enc, th_enc = rig.encoder_angle(entry.trial)
+            angle = rig.encoder_angle(_trial_of(entry))
+            assert angle is not None  # the rig has a reference channel
+            t_enc, th_enc = angle
             th_m = theta_of(entry)
             ok = np.isfinite(th_m)
-            pairs.append((np.interp(entry.trial.time_s[ok], t_enc, th_enc), th_m[ok]))
+            pairs.append((np.interp(_trial_of(entry).time_s[ok], t_enc, th_enc), th_m[ok]))
         enc = np.concatenate([p[0] for p in pairs])
         mk = np.concatenate([p[1] for p in pairs])
         sign = 1 if np.corrcoef(enc, mk)[0, 1] >= 0 else -1
@@ -377,6 +381,13 @@ def flip_theta(geometry: Geometry) -> Geometry:
                     slider_out_of_plane_mm=-geometry.slider_out_of_plane_mm)
 
 
+def _trial_of(entry: TrialEntry) -> Trial:
+    """The entry's trial: :func:`~pendulum_rig.read_rig` reads every calibration trial (None: a log not read)."""
+    if entry.trial is None:
+        raise DataError(entry.file, "trial", "a trial read from its file", "a log read_rig did not read")
+    return entry.trial
+
+
 def measured_states(entry: TrialEntry, calib: GeometricCalibration, *, pendulum_marker: str | None,
                     slider_marker: str) -> np.ndarray:
     """States read off the markers (gaps interpolated), shape (T, n_states).
@@ -393,7 +404,7 @@ def measured_states(entry: TrialEntry, calib: GeometricCalibration, *, pendulum_
     pendulum_marker : str or None, keyword-only
     slider_marker : str, keyword-only
     """
-    tr = entry.trial
+    tr = _trial_of(entry)
     t = tr.time_s
     g = calib.geometry
     pivot = np.asarray(g.pivot_mm)

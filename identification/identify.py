@@ -21,7 +21,7 @@ from pendulum_rig.errors import SolverError
 from pendulum_rig.manifest import Known
 
 from .classical import classical_calibration
-from .geometric import EncoderAlignment, GeometricCalibration, calibrate_geometry, measured_states
+from .geometric import EncoderAlignment, GeometricCalibration, _trial_of, calibrate_geometry, measured_states
 from .noise import NO_COUPLED_TRIAL, process_noise as fit_process_noise
 from .result import DERIVED_NAMES, Calibration, FitInfo
 from .shooting import ParameterSpec, ShootingOptions, ShootingProblem, ShootingSolution, TrialData
@@ -52,7 +52,7 @@ def _which_trials(rig: Rig, name: str, sigma_mm: float) -> str:
     entries = [e for e in rig.trials if e.kind in kinds]
     if not entries:
         return f"no {' or '.join(kinds)} trial in the rig informs it"
-    parts = [f"{e.trial.name} ({e.kind}, {e.trial.duration_s:.1f} s)" for e in entries]
+    parts = [f"{_trial_of(e).name} ({e.kind}, {_trial_of(e).duration_s:.1f} s)" for e in entries]
     return (f"it is identified by {', '.join(parts)} at {sigma_mm:.2f} mm marker noise: "
             f"a longer or less noisy {' or '.join(kinds)} trial would determine it")
 
@@ -79,8 +79,9 @@ def parameter_spec(known: dict[str, Known], initial: NondimensionalParameters) -
     initial : NondimensionalParameters
         The starting values of the free parameters.
     """
-    fixed, priors = {}, {}
-    g = 9.81
+    fixed: dict[str, float] = {}
+    priors: dict = {}  # name -> (mean, std), as ParameterSpec.priors
+    g: float | None = 9.81
     physical = {k: v for k, v in known.items() if k not in PARAMETER_NAMES and k != "g"}
     for name, entry in known.items():
         if name == "g":
@@ -108,12 +109,13 @@ def parameter_spec(known: dict[str, Known], initial: NondimensionalParameters) -
         nd = _nondim_from_masses(values, initial.L)
         var = {"alpha": 0.0, "beta": 0.0}
         for k in _MASS_NAMES:
-            if physical[k].fixed:
+            std_k = physical[k].std
+            if std_k is None:  # fixed
                 continue
             h = 1e-6 * max(abs(values[k]), 1e-9)
             bumped = _nondim_from_masses({**values, k: values[k] + h}, initial.L)
             for n in var:
-                var[n] += ((bumped[n] - nd[n]) / h * physical[k].std) ** 2
+                var[n] += ((bumped[n] - nd[n]) / h * std_k) ** 2
         for n in ("alpha", "beta"):
             if n in fixed or n in priors:
                 raise DataError(None, f"known.{n}", f"{n} either directly or through the masses", "both given")
@@ -132,7 +134,7 @@ def parameter_spec(known: dict[str, Known], initial: NondimensionalParameters) -
 def _trial_data(rig: Rig, geo: GeometricCalibration) -> list[TrialData]:
     out = []
     for entry in rig.trials:
-        tr = entry.trial
+        tr = _trial_of(entry)
         markers = {}
         if entry.kind == "slider":
             markers["rod"] = tr.marker(rig.slider_marker)
@@ -233,7 +235,9 @@ def _calibration_from_solution(rig: Rig, sol: ShootingSolution, problem: Shootin
     spec = problem.spec
     share = problem.options.bias_std_fraction
     bias = dict(zip(PARAMETER_NAMES, sol.bias)) if sol.bias is not None else {}
-    std, status_of, warnings = {}, {}, []
+    std: dict[str, float | None] = {}
+    status_of: dict[str, str] = {}
+    warnings: list[str] = []
     for i, name in enumerate(PARAMETER_NAMES):
         if name in spec.fixed:
             status_of[name], std[name] = "fixed", None
@@ -323,11 +327,13 @@ def _encoder_from_fit(rig: Rig, sol: ShootingSolution, geo: GeometricCalibration
         return None
     diffs = []
     for entry in rig.trials:
-        states = sol.states.get(entry.trial.name)
+        states = sol.states.get(_trial_of(entry).name)
         if entry.kind not in ("locked", "coupled") or states is None:
             continue
-        t_ref, theta_ref = rig.encoder_angle(entry.trial)
-        ref = np.interp(entry.trial.time_s, t_ref, theta_ref)
+        angle = rig.encoder_angle(_trial_of(entry))
+        assert angle is not None  # geo.encoder: the rig has a reference channel
+        t_ref, theta_ref = angle
+        ref = np.interp(_trial_of(entry).time_s, t_ref, theta_ref)
         diffs.append(ref - states[:, 0])
     if not diffs:
         return geo.encoder
@@ -400,7 +406,7 @@ def identify(rig: Rig, *, method: Method = "shooting", options: ShootingOptions 
     return _with_process_noise(calibration, rig, process_noise, say)
 
 
-def _with_process_noise(calibration: Calibration, rig: Rig, wanted: bool, say) -> Calibration:
+def _with_process_noise(calibration: Calibration, rig: Rig, wanted: bool, say: Callable[[str], None]) -> Calibration:
     """The calibration with its process-noise level (the coupled trials' maximum likelihood)."""
     if not wanted:
         return calibration

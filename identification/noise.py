@@ -31,16 +31,20 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy.optimize import minimize_scalar
 
 from .noise_level import ProcessNoise
 from pendulum_rig import DataError, Rig
 from pendulum_rig.kalman import ekf
 from pendulum_rig.marker_states import initial_prior
-from pendulum_rig.statespace import rig_model
+from pendulum_rig.statespace import StateSpaceModel, rig_model
+
+if TYPE_CHECKING:
+    from .result import Calibration
 
 __all__ = ["process_noise", "likelihood", "Q_BOUNDS", "RULE", "NO_COUPLED_TRIAL"]
 
@@ -52,11 +56,12 @@ NO_COUPLED_TRIAL = "no coupled trial: no process-noise level (estimate needs one
 RULE = "maximum EKF innovation likelihood on the coupled calibration trials"
 
 
-def _coupled_logs(calibration, rig: Rig, max_s: float) -> list[tuple]:
+def _coupled_logs(calibration: Calibration, rig: Rig, max_s: float) -> list[tuple[np.ndarray, ...]]:
     """``(time_s, slider_mm, x0, P0)`` of each coupled trial (the prior computed once)."""
-    logs = []
+    logs: list[tuple[np.ndarray, ...]] = []
     for entry in rig.trials_of_kind("coupled"):
         tr = entry.trial
+        assert tr is not None  # calibration trials are always read
         t = tr.time_s
         keep = t <= t[0] + max_s
         Y = tr.marker(rig.slider_marker)[keep]
@@ -67,7 +72,7 @@ def _coupled_logs(calibration, rig: Rig, max_s: float) -> list[tuple]:
     return logs
 
 
-def likelihood(model, logs, q) -> float:
+def likelihood(model: StateSpaceModel, logs: list[tuple[np.ndarray, ...]], q: ArrayLike) -> float:
     """Sum of the EKF innovation log-likelihoods of ``logs`` (``(time_s, Y, x0, P0)`` each) at ``q``."""
     m = model.replace(q=np.asarray(q, dtype=float))
     total = 0.0
@@ -79,8 +84,8 @@ def likelihood(model, logs, q) -> float:
     return total
 
 
-def process_noise(calibration, rig: Rig, *, max_s: float = 30.0, sweeps: int = 2, xatol: float = 0.1,
-                  progress: Callable[[str], None] | None = None):
+def process_noise(calibration: Calibration, rig: Rig, *, max_s: float = 30.0, sweeps: int = 2, xatol: float = 0.1,
+                  progress: Callable[[str], None] | None = None) -> Calibration:
     """Choose the process-noise level by maximum likelihood and return the calibration with it.
 
     Parameters
@@ -108,9 +113,9 @@ def process_noise(calibration, rig: Rig, *, max_s: float = 30.0, sweeps: int = 2
         getattr(model, kernel)  # build once: every candidate q reuses them
     logq = np.log([1e-2, 1e-3])
     bounds = np.log(np.array(Q_BOUNDS))
-    cache: dict = {}
+    cache: dict[tuple[Any, ...], float] = {}
 
-    def ll(lq) -> float:
+    def ll(lq: np.ndarray) -> float:
         key = tuple(np.round(lq, 6))
         if key not in cache:
             cache[key] = likelihood(model, logs, np.exp(lq))
@@ -118,7 +123,7 @@ def process_noise(calibration, rig: Rig, *, max_s: float = 30.0, sweeps: int = 2
 
     for sweep in range(sweeps):
         for j in range(2):
-            def neg_ll(v, j=j):
+            def neg_ll(v: float, j: int = j) -> float:
                 lq = logq.copy()
                 lq[j] = v
                 return min(-ll(lq), 1e300)  # a diverged filter (-inf) is just a very bad candidate

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
@@ -21,13 +22,18 @@ from pendulum_rig.errors import DataError
 
 from .backbone import Backbone, _check_backbone
 from .damping import CoulombDampingFit, CoulombDecayFit, LogDecrementFit, QuadraticDampingFit, SofteningFit
-from .geometric import measured_states
+from .geometric import _trial_of, measured_states
 from .result import Calibration
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+_Fit = SofteningFit | LogDecrementFit | QuadraticDampingFit | CoulombDampingFit | CoulombDecayFit
 
 __all__ = ["plot_backbone", "plot_fit"]
 
 
-def _figure(nrows: int):
+def _figure(nrows: int) -> tuple[Figure, np.ndarray]:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -48,24 +54,24 @@ def plot_fit(rig: Rig, calibration: Calibration, folder: str | Path) -> list[Pat
                                L_m=calibration.parameters.L, marker_sigma_mm=calibration.marker_sigma_mm)
     written = []
     for entry in rig.trials:
-        name = entry.trial.name
+        name = _trial_of(entry).name
         X = calibration.trial_states.get(name)
         if X is None:
             continue
-        t = entry.trial.time_s
+        t = _trial_of(entry).time_s
         meas = measured_states(entry, geo, pendulum_marker=rig.pendulum_marker, slider_marker=rig.slider_marker)
         g = calibration.geometry
         channels = []
         if entry.kind == "slider":
             rod = calibration.rods[name]
-            channels.append(("slider (rod)", entry.trial.marker(rig.slider_marker), rod.marker(X[:, 0])))
+            channels.append(("slider (rod)", _trial_of(entry).marker(rig.slider_marker), rod.marker(X[:, 0])))
             panels = [("x [mm]", 1000 * meas[:, 0], 1000 * X[:, 0])]
         else:
             r = X[:, 2] if entry.kind == "coupled" else np.full(t.size, calibration.parameters.L)
-            if rig.pendulum_marker in entry.trial.markers:
-                channels.append(("pendulum", entry.trial.markers[rig.pendulum_marker], g.pendulum_marker(X[:, 0])))
-            if rig.slider_marker in entry.trial.markers:
-                channels.append(("slider", entry.trial.markers[rig.slider_marker], g.slider_marker(X[:, 0], r)))
+            if rig.pendulum_marker in _trial_of(entry).markers:
+                channels.append(("pendulum", _trial_of(entry).markers[rig.pendulum_marker], g.pendulum_marker(X[:, 0])))
+            if rig.slider_marker in _trial_of(entry).markers:
+                channels.append(("slider", _trial_of(entry).markers[rig.slider_marker], g.slider_marker(X[:, 0], r)))
             panels = [("theta [rad]", meas[:, 0], X[:, 0])]
             if entry.kind == "coupled":
                 L = calibration.parameters.L
@@ -90,7 +96,7 @@ def plot_fit(rig: Rig, calibration: Calibration, folder: str | Path) -> list[Pat
     return written
 
 
-def plot_backbone(backbone: Backbone, path, *, title: str | None = None, fits=(),
+def plot_backbone(backbone: Backbone, path: str | Path, *, title: str | None = None, fits: _Fit | Sequence[_Fit] = (),
                   amplitude_label: str = "amplitude") -> Path:
     """Frequency and damping backbones as a PNG (paper Figs. 2b-c, 3b-c).
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass, field
+from typing import Any, cast
 from pathlib import Path
 
 import numpy as np
@@ -69,7 +70,7 @@ class FitInfo:
             raise TypeError(f"FitInfo.status: expected a Status, found {self.status!r}")
 
 
-def _clean(v):
+def _clean(v: Any) -> Any:
     """JSON-safe floats: nan/inf become None; a Status is its solver's name."""
     if isinstance(v, Status):
         return str(v)
@@ -206,7 +207,7 @@ class Calibration:
 
     def to_dict(self) -> dict:
         g = self.geometry
-        return _clean({
+        return cast(dict, _clean({
             "rig": self.rig,
             "method": self.method,
             "parameters": self.parameters.to_dict(),
@@ -235,7 +236,7 @@ class Calibration:
             "theta_convention": self.theta_convention(),
             "covariance": self.covariance,
             "model": self._model_table(),
-        })
+        }))
 
     def _model_table(self) -> dict:
         """``calibration.json``'s ``model``: the model's options (none: ``{}``) and the fit's RK4 sub-steps."""
@@ -281,7 +282,7 @@ def theta_convention(geometry: Geometry, encoder: EncoderAlignment | None) -> di
     return out
 
 
-def _fit_status(name) -> Status:
+def _fit_status(name: object) -> Status:
     """The fit status of a calibration.json, whose ``fit.success`` is true (checked before)."""
     status = Status.from_solver(str(name))
     if not status.success:  # a name of its own ("backbone fits done"): the file says the fit succeeded
@@ -368,7 +369,7 @@ def read_calibration(path: str | Path) -> Calibration:
     return cal
 
 
-def _is_number(x) -> bool:
+def _is_number(x: object) -> bool:
     """A JSON number: int or float, not a string, not a boolean (``true`` is an int in Python)."""
     return isinstance(x, (int, float)) and not isinstance(x, bool)
 
@@ -379,17 +380,17 @@ class _Validator:
     def __init__(self, path: Path):
         self.path = path
 
-    def table(self, x, field: str) -> dict:
+    def table(self, x: Any, field: str) -> dict:
         if not isinstance(x, dict):
             raise DataError(self.path, field, "a JSON object", f"{x!r} ({type(x).__name__})")
         return x
 
-    def string(self, x, field: str) -> str:
+    def string(self, x: Any, field: str) -> str:
         if not isinstance(x, str):
             raise DataError(self.path, field, "a string", f"{x!r} ({type(x).__name__})")
         return x
 
-    def number(self, x, field: str, lo: float, hi: float, words: str) -> float:
+    def number(self, x: Any, field: str, lo: float, hi: float, words: str) -> float:
         """A JSON number in the open interval (lo, hi)."""
         if not _is_number(x):
             raise DataError(self.path, field, "a number", "missing" if x is None else f"{x!r} ({type(x).__name__})")
@@ -399,13 +400,13 @@ class _Validator:
             raise DataError(self.path, field, words, f"{x:g}")
         return float(x)
 
-    def optional_number(self, x, field: str) -> float | None:
+    def optional_number(self, x: Any, field: str) -> float | None:
         """null (not determined) or a finite JSON number."""
         if x is None:
             return None
         return self.number(x, field, -math.inf, math.inf, "a finite number or null")
 
-    def vector(self, x, field: str) -> tuple:
+    def vector(self, x: Any, field: str) -> tuple:
         if not isinstance(x, list) or len(x) != 3:
             raise DataError(self.path, field, "three coordinates [x, y, z] (mm)", repr(x))
         # 100 m from the lab origin: beyond any capture volume (a unit slip, m read as mm, lands there)
@@ -432,7 +433,7 @@ class _Validator:
         for key in ("pivot_mm", "yaw_rad"):
             if key not in table:
                 raise DataError(self.path, f"geometry.{key}", "a geometry field", "missing")
-        kw = {"pivot_mm": self.vector(table["pivot_mm"], "geometry.pivot_mm"),
+        kw: dict[str, Any] = {"pivot_mm": self.vector(table["pivot_mm"], "geometry.pivot_mm"),
               "yaw_rad": self.number(table["yaw_rad"], "geometry.yaw_rad", -100.0, 100.0, "an azimuth in rad")}
         for key in ("pendulum_along_mm", "pendulum_out_of_plane_mm", "slider_lateral_mm", "slider_out_of_plane_mm"):
             if key in table:
@@ -463,7 +464,7 @@ class _Validator:
         options = {k: table[k] for k in ("normal_force", "smoothing", "eps") if k in table}
         return {"model": ModelOptions(**options) if options else None, "substeps": substeps}
 
-    def encoder(self, x) -> EncoderAlignment | None:
+    def encoder(self, x: Any) -> EncoderAlignment | None:
         """The ``encoder`` table (null: no reference channel); ``rms_rad``, ``channel``, ``unit`` may be left out."""
         if x is None:
             return None
@@ -492,6 +493,8 @@ def _covariance(path: Path, cov: dict) -> dict:
         return {}
     if not isinstance(cov, dict):
         raise DataError(path, "covariance", "a JSON object {names, matrix}", type(cov).__name__)
+    names: Any
+    matrix: Any  # JSON: checked below
     names, matrix = cov.get("names"), cov.get("matrix")
     n = len(names) if isinstance(names, list) else -1
     # JSON numbers only: numpy would read the string "1e-6" as a number
@@ -512,7 +515,7 @@ def _process_noise(path: Path, noise: dict) -> ProcessNoise | None:
     if (not isinstance(q, list) or len(q) != 2
             or not all(_is_number(v) and math.isfinite(v) and 0 < v < 1e3 for v in q)):
         raise DataError(path, "noise.process_q", "two positive numbers below 1e3 [q_theta, q_r]", repr(q))
-    return ProcessNoise(q=tuple(float(v) for v in q), rule=str(noise.get("process_q_rule", "")))
+    return ProcessNoise(q=(float(q[0]), float(q[1])), rule=str(noise.get("process_q_rule", "")))
 
 
 def compare_calibrations(a: Calibration, b: Calibration) -> pd.DataFrame:

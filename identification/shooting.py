@@ -53,6 +53,8 @@ and its uncertainty); the data types are in
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 from pendulum_rig import DataError, Geometry
@@ -96,8 +98,8 @@ class ShootingProblem(_ShootingSolve, _ShootingCovariance, _ShootingNLP):
     (:meth:`_ipopt_solver`).
     """
 
-    def __init__(self, trials, spec: ParameterSpec, geometry: Geometry | None, rods: dict, sigma_mm: float, *,
-                 options: ShootingOptions = ShootingOptions()):
+    def __init__(self, trials: Sequence[TrialData], spec: ParameterSpec, geometry: Geometry | None, rods: dict,
+                 sigma_mm: float, *, options: ShootingOptions = ShootingOptions()):
         self.trials = tuple(trials)
         self.spec = spec
         self.options = options

@@ -96,8 +96,7 @@ def compiled_together(funs, *, jacobian: bool = False) -> list[ca.Function]:
                 gen.add(fun.jacobian())
         gen.generate(tmp + os.sep)
         source = (Path(tmp) / f"{name}.c").read_bytes()
-        casadi_version: str = ca.__version__  # type: ignore[attr-defined]  # not in casadi's stub
-        key = hashlib.sha256(source + " ".join((cc,) + _FLAGS).encode() + casadi_version.encode()).hexdigest()[:20]
+        key = hashlib.sha256(source + " ".join((cc,) + _FLAGS).encode() + ca.__version__.encode()).hexdigest()[:20]
         target = cache_dir() / f"{name}_{key}.so"
         if not target.is_file():
             target.parent.mkdir(parents=True, exist_ok=True)

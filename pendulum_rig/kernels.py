@@ -38,8 +38,7 @@ class Kernel:
 
     def __init__(self, f: ca.Function):
         self.f = f
-        # set_arg / set_res below: casadi's stub wants a size argument, and typeshed for
-        # Python 3.11 does not count an ndarray as a buffer (both wrong: type: ignore)
+        # memoryview(ndarray) below: typeshed for Python 3.11 does not count an ndarray as a buffer
         self._buf, self._eval = f.buffer()
         self.raw_in, self.raw_out, self._scatter = [], [], []
         for i in range(f.n_in()):
@@ -47,16 +46,16 @@ class Kernel:
             if not sp.is_dense():
                 raise ValueError(f"{f.name()}: input {i} is not dense")
             a = self._storage(sp)
-            self._buf.set_arg(i, memoryview(a))  # type: ignore[call-arg, arg-type]
+            self._buf.set_arg(i, memoryview(a))  # type: ignore[arg-type]
             self.raw_in.append(a)
         for i in range(f.n_out()):
             sp = f.sparsity_out(i)
             dense = self._storage(sp)
             if sp.is_dense():
-                self._buf.set_res(i, memoryview(dense))  # type: ignore[call-arg, arg-type]
+                self._buf.set_res(i, memoryview(dense))  # type: ignore[arg-type]
             else:
                 nz = np.zeros(max(sp.nnz(), 1))
-                self._buf.set_res(i, memoryview(nz))  # type: ignore[call-arg, arg-type]
+                self._buf.set_res(i, memoryview(nz))  # type: ignore[arg-type]
                 rows, cols = sp.get_triplet()
                 # storage is (size2, size1) or (size1,): index accordingly
                 idx = (np.asarray(rows),) if dense.ndim == 1 else (np.asarray(cols), np.asarray(rows))

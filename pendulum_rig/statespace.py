@@ -27,7 +27,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 from dataclasses import dataclass, field
-from typing import Any, Literal, Protocol
+from typing import Any, Literal, Protocol, cast
 
 import casadi as ca
 import numpy as np
@@ -127,19 +127,19 @@ class StateSpaceModel:
 
     @property
     def nx(self) -> int:
-        return self.step.size1_in(0)
+        return cast(int, self.step.size1_in(0))
 
     @property
     def nw(self) -> int:
-        return self.step.size1_in(1)
+        return cast(int, self.step.size1_in(1))
 
     @property
     def ny(self) -> int:
-        return self.output.size1_out(0)
+        return cast(int, self.output.size1_out(0))
 
     @property
     def np(self) -> int:
-        return self.step.size1_in(3)
+        return cast(int, self.step.size1_in(3))
 
     def replace(self, **changes: Any) -> "StateSpaceModel":
         """A copy with some fields changed (e.g. ``q`` or ``p``)."""
