@@ -148,6 +148,7 @@ class ArrivalCost:
         H_a = H
         if est.size:
             m, jac_p = self.model, self.jac_p
+            assert jac_p is not None  # (made when parameters are re-estimated)
             jx, jw, jdt, jp = jac_p.raw_in
             jx[:] = x_hat
             jw[:] = 0.0

@@ -327,6 +327,7 @@ def _iterations(gn, state, consts, N, gn_max_iter) -> ca.Function:
     z0 = ca.DM.zeros(nz)
     v0 = ca.vec(S["V"])
     none = ca.Function("mhe_gn_none", [zs, vs, ps, nm, tol], [ca.vertcat(zs, vs, 0.0, 0.0, 0.0)])
+    assert level is not None  # gn_max_iter >= 1 (WindowOptions)
     res = ca.Function.if_else("mhe_gn_start", level, none)(n_max > 0.5, z0, v0, packed, n_max, K["tol"])
     Z = ca.reshape(res[:nz], nx, N)
     V = ca.reshape(res[nz:nz + nv], nw, N - 1)
@@ -534,6 +535,7 @@ class CompiledStepper:
             K()
             S = K.raw_out[1]                                       # (frames, state): after each frame
             per = (time.perf_counter() - tic) / cnt
+            bad: np.ndarray | list[int]
             bad = np.flatnonzero((nmax[i:i + cnt] == self._n_converged) & (S[:cnt, conv] < 0.5)) if ipopt_mode else []
             take = int(bad[0]) if len(bad) else cnt
             for r in range(take):

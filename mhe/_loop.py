@@ -41,6 +41,7 @@ from __future__ import annotations
 import collections
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
@@ -51,6 +52,14 @@ from ._frame import LOG_CHUNK
 from ._monitor import InnovationMonitor, noise_ratio
 from ._stepper import Mode
 from .result import NO_SOLVER, EstimateResult, residual_outliers
+
+if TYPE_CHECKING:
+    from pendulum_rig.geometry import Geometry
+
+    from pendulum_rig.progress import Progress
+    from pendulum_rig.status import Status
+
+    from .horizon import MovingHorizonEstimator
 
 __all__ = ["BRIDGE_FACTOR", "RESTART_AFTER_S", "FrameLoop", "Row", "innovation_z"]
 
@@ -87,7 +96,7 @@ class Row:
     p: np.ndarray | None
     step_s: float
     iterations: int
-    status: object                                    # a Status
+    status: Status
     nis: float
     m: int                                            # measured channels (before the outlier tests)
     gated: bool                                       # a gross outlier (innovation) or absurd coordinate
@@ -121,9 +130,10 @@ class FrameLoop:
     prior_frames : int, default 5, keyword-only
     """
 
-    def __init__(self, estimator, *, prior=None, geometry=None, rate_hz: float | None = None,
+    def __init__(self, estimator: MovingHorizonEstimator, *, prior: tuple[np.ndarray, np.ndarray] | None = None,
+                 geometry: Geometry | None = None, rate_hz: float | None = None,
                  monitor: InnovationMonitor | None = None, theta_offset: float = 0.0, absurd: float | None = None,
-                 restart_after_s: float = RESTART_AFTER_S, prior_frames: int = 5):
+                 restart_after_s: float | None = RESTART_AFTER_S, prior_frames: int = 5):
         if prior is None and geometry is None:
             raise DataError(None, "prior", "a prior (x0, P0) or the geometry to make one from", "neither")
         self.estimator = estimator
@@ -145,13 +155,13 @@ class FrameLoop:
         self.bridged = 0                              # frames inserted to bridge pauses
         self.restarts = 0
         self.gross = 0
-        self._stepper = None                          # a WindowStepper or CompiledStepper
+        self._stepper: Any = None                     # a WindowStepper or CompiledStepper
         self._queue: list | None = None               # a log's steps waiting for one compiled call (run)
         self._held: list = []                         # start-up: (row, y) until the prior's frames are in
         self._n_held_tracked = 0
         self._pending: collections.deque[Row] = collections.deque()
         self._awaiting: dict[int, Row] = {}          # stepper index -> row still in the window
-        self._t_step = None                           # time of the stepper's last frame
+        self._t_step: float | None = None             # time of the stepper's last frame
         self.first_tracked: int | None = None
         self._nx = self.model.nx
         self._ne = estimator.problem.est_index.size
@@ -159,7 +169,7 @@ class FrameLoop:
         self._sigma = self.model.sigma
 
     # --- frames in ------------------------------------------------------------------------
-    def push(self, time_s: float, y, *, mode: Mode = "converged") -> list[Row]:
+    def push(self, time_s: float, y: np.ndarray, *, mode: Mode = "converged") -> list[Row]:
         """One frame: its row (and those of held frames estimated now); [] when it was rejected.
 
         Parameters
@@ -187,7 +197,8 @@ class FrameLoop:
         self.k += 1
         self.t_last = t
         tracked = bool(np.isfinite(y).all()) and y.size > 0
-        if self._stepper is not None and self.restart_after_s is not None and t - self._t_step > self.restart_after_s:
+        if (self._stepper is not None and self.restart_after_s is not None
+                and t - cast(float, self._t_step) > self.restart_after_s):
             self._close_stepper()
             self.restarts += 1
         row = Row(k=k, time_s=t, x=np.full(self._nx, np.nan), std=np.full(self._nx, np.nan),
@@ -207,6 +218,7 @@ class FrameLoop:
                 return []
             return self._start(mode)
         if self._stepper is None:
+            assert self.prior is not None  # (else held above until the prior's frames are in)
             self._stepper = self.estimator.stepper(*self.prior)
             self._t_step = None
         self._step(row, y, mode)
@@ -217,6 +229,7 @@ class FrameLoop:
         rows = [r for r, _ in self._held]
         ts = np.array([r.time_s for r in rows])
         Y = np.array([y for _, y in self._held])
+        assert self.geometry is not None  # no prior given: the geometry makes it (__init__)
         x0, P0 = initial_prior(ts, Y, self.geometry)
         self._stepper = self.estimator.stepper(x0, P0)
         self._t_step = None
@@ -406,7 +419,8 @@ class FrameLoop:
         return self._result(out, method, info)
 
     # --- a log ----------------------------------------------------------------------------
-    def run(self, time_s, Y, *, method: str = "mhe", progress=None, info: dict | None = None) -> EstimateResult:
+    def run(self, time_s: np.ndarray, Y: np.ndarray, *, method: str = "mhe", progress: Progress | None = None,
+            info: dict | None = None) -> EstimateResult:
         """Push every frame of a log, then :meth:`finish`: the log's :class:`EstimateResult`.
 
         Parameters
@@ -431,8 +445,8 @@ class FrameLoop:
             self.push(time_s[k], Y[k])
             if k % every == every - 1 or (batch and k == T - 1):
                 self._fill(out, self.pop_settled(), k0)
-            if progress is not None:
-                progress.update(k + 1, T, lambda k=k: _median_ms(out["step_s"][:k + 1]))
+            if progress is not None:  # (mypy cannot infer a lambda with a default: type: ignore)
+                progress.update(k + 1, T, lambda k=k: _median_ms(out["step_s"][:k + 1]))  # type: ignore[misc]
         self._fill(out, self.finish(strict=True), k0)
         self._queue = None
         out["t"] = np.asarray(time_s, dtype=float)

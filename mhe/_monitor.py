@@ -33,7 +33,7 @@ coordinates) when the trial fits the calibration. Three uses:
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Literal, cast
 
 import numpy as np
 from scipy.stats import chi2
@@ -155,7 +155,7 @@ class InnovationMonitor:
         i = self._n % self.W
         self._ring[i] = z
         self._frames[i] = k
-        self._times[i] = self.t[k] if time_s is None else time_s
+        self._times[i] = cast(np.ndarray, self.t)[k] if time_s is None else time_s  # (a log's monitor)
         self._n += 1
         if self._n >= self.W and self._n % self._every == 0:
             self._check(k)

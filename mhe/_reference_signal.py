@@ -10,8 +10,10 @@ its discrete extrema (where paper Eq. 12 is evaluated) and its rate.
 from __future__ import annotations
 
 from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy.signal import find_peaks, savgol_filter
 
 from pendulum_rig.errors import DataError
@@ -40,7 +42,9 @@ def as_vector(x, name: str, n: int | None) -> np.ndarray:
     return v
 
 
-def check_inputs(time_s, reference_theta_rad, estimates, gap_mask):
+def check_inputs(time_s: ArrayLike, reference_theta_rad: ArrayLike, estimates: Mapping[str, Mapping[str, Any]],
+                 gap_mask: ArrayLike | None
+                 ) -> tuple[np.ndarray, np.ndarray, dict[str, dict[str, np.ndarray]], np.ndarray]:
     """The inputs of :func:`mhe.accuracy_report` checked: ``(t, ref, est, gap)`` as float arrays and a bool mask.
 
     ``est`` maps each method to its arrays (a ``None`` value left out);

@@ -17,6 +17,8 @@ retries a task whose worker died on another worker, then fails it with
 from __future__ import annotations
 
 import collections
+from collections.abc import Callable, Iterator
+from typing import Any
 
 __all__ = ["SerialRunner", "DaskRunner", "LOCAL_CONFIG"]
 
@@ -27,9 +29,10 @@ LOCAL_CONFIG = {"distributed.worker.profile.enabled": False}
 class _Done:
     """A serial submission: its function and arguments, then its value or exception."""
 
-    def __init__(self, fn, args, key):
+    def __init__(self, fn: Callable[..., Any], args: tuple[Any, ...], key: str) -> None:
         self.fn, self.args, self.key = fn, args, key
-        self.value = self.error = None
+        self.value: Any = None
+        self.error: Exception | None = None
         self.ran = False
 
     def run(self) -> None:
@@ -41,7 +44,7 @@ class _Done:
         finally:
             self.ran = True
 
-    def get(self):
+    def get(self) -> Any:
         if not self.ran:
             self.run()
         if self.error is not None:
@@ -52,25 +55,25 @@ class _Done:
 class SerialRunner:
     """Run each task in this process when :meth:`completed` reaches it, in submission order."""
 
-    dashboard_link = None
+    dashboard_link: str | None = None
     workers = 1
 
-    def __init__(self):
-        self._queue: collections.deque = collections.deque()
+    def __init__(self) -> None:
+        self._queue: collections.deque[_Done] = collections.deque()
 
-    def submit(self, fn, *args, key: str):
+    def submit(self, fn: Callable[..., Any], *args: Any, key: str) -> _Done:
         h = _Done(fn, args, key)
         self._queue.append(h)
         return h
 
-    def completed(self):
+    def completed(self) -> Iterator[_Done]:
         while self._queue:
             h = self._queue.popleft()
             if not h.ran:
                 h.run()
             yield h
 
-    def result(self, handle):
+    def result(self, handle: _Done) -> Any:
         return handle.get()
 
     def in_flight(self) -> int:
@@ -122,18 +125,18 @@ class DaskRunner:
         self._completed = as_completed()
         self._futures: set = set()
 
-    def submit(self, fn, *args, key: str):
+    def submit(self, fn: Callable[..., Any], *args: Any, key: str) -> Any:  # a distributed.Future
         fut = self.client.submit(fn, *args, key=key, pure=False)
         self._futures.add(fut)
         self._completed.add(fut)
         return fut
 
-    def completed(self):
+    def completed(self) -> Iterator[Any]:
         for fut in self._completed:
             self._futures.discard(fut)
             yield fut
 
-    def result(self, handle):
+    def result(self, handle: Any) -> Any:
         return handle.result()
 
     def in_flight(self) -> int:

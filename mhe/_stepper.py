@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -158,7 +158,7 @@ class WindowStepper:
         self.lam = None
         self.P_end = P0
         self.x_new = np.asarray(x0, dtype=float)
-        self.X = None
+        self.X: Any = None                            # the window's estimate, (N, nx) once stepped
         # the window's data: the last N frames (oldest first) and the N - 1 intervals between them
         self.Yw = np.zeros((N, ny))
         self.Fw = np.zeros((N, ny), dtype=bool)

@@ -19,6 +19,7 @@ import os
 import tempfile
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -26,6 +27,11 @@ from pendulum_rig import read_rig, read_trial
 
 from .estimate import _BUILT, estimate
 from .horizon import MHEOptions
+
+if TYPE_CHECKING:
+    from identification.identify import Method as IdentifyMethod
+
+    from .estimate import Method
 
 __all__ = ["identify_task", "estimate_task", "plot_task", "simulate_task", "ACCURACY_COLUMNS"]
 
@@ -37,7 +43,7 @@ ACCURACY_COLUMNS = {"theta_rmse_deg": "rmse_deg", "theta_max_abs_deg": "max_abs_
 LOG_PLOTS = (("estimate over reference", "estimate_over_reference.png"), ("error", "error.png"))
 
 
-def identify_task(manifest: str, method: str, options) -> dict:
+def identify_task(manifest: str, method: IdentifyMethod, options) -> dict:
     """Identify a rig from its manifest's calibration trials (the logs are not read).
 
     Returns ``{"calibration": Calibration, "wall_s": float, "worker": pid}``.
@@ -95,7 +101,7 @@ def _accuracy(trial, calibration, slider, results, truth, speed=None):
     return rep, kind, (trial.time_s, theta_ref, est, gap)
 
 
-def estimate_task(calibrated: dict, log: str, method: str, options: MHEOptions | None, slider: str,
+def estimate_task(calibrated: dict, log: str, method: Method, options: MHEOptions | None, slider: str,
                   csv_unit: str, truth: tuple | None = None) -> dict:
     """Estimate theta on one log by one method, and score it against the log's reference.
 

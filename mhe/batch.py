@@ -33,12 +33,12 @@ import time
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from collections.abc import Callable
-from typing import TYPE_CHECKING
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from typing import TYPE_CHECKING, Any
 
 import pandas as pd
 
-from pendulum_rig import PARAMETER_NAMES, DataError, read_rig
+from pendulum_rig import PARAMETER_NAMES, DataError, Rig, read_rig
 from pendulum_rig.params import DERIVED_NAMES
 from pendulum_rig.atomic import atomic_path, write_bytes_atomic
 from pendulum_rig.extras import require_extra
@@ -51,7 +51,12 @@ from .estimate import METHODS, write_estimate
 from .horizon import MHEOptions
 
 if TYPE_CHECKING:
-    from identification import ShootingOptions
+    from identification import Calibration, ShootingOptions
+    from pendulum_rig import PhysicalParameters, SynthOptions
+
+    from .study import StudyRig
+
+_Charts = Callable[[pd.DataFrame], Sequence[tuple[str, str | Path]]]
 
 __all__ = ["batch", "study", "BatchOptions", "BatchResult", "COLUMNS", "PARAMETER_COLUMNS"]
 
@@ -188,7 +193,7 @@ class _Rig:
     manifest: Path
     settings: dict
     truth: bool
-    rig: object = None
+    rig: Rig | None = None
     error: str | None = None
     cal_key: str | None = None
     calibrated: object = None                      # the identification's handle or its cached result
@@ -198,7 +203,8 @@ class _Rig:
 class _Batch:
     """The client: plans tasks, skips done ones, submits the rest, writes what arrives."""
 
-    def __init__(self, out: Path, options: BatchOptions, runner, store: TaskStore, progress):
+    def __init__(self, out: Path, options: BatchOptions, runner: SerialRunner | DaskRunner, store: TaskStore,
+                 progress: _Progress) -> None:
         self.out, self.options, self.runner, self.store = out, options, runner, store
         self.progress = progress
         self.rows: dict = {}
@@ -247,7 +253,7 @@ class _Batch:
         self._row(r, "", self.options.identify_method)
         self._fail(r, "", self.options.identify_method, message)
 
-    def _identify_key(self, rig, name: str) -> str:
+    def _identify_key(self, rig: Rig, name: str) -> str:
         o = self.options
         trials = [[e.kind, file_digest(e.file)] for e in rig.calibration_rig().trials]
         # what identification reads of the manifest (not its logs: adding one keeps the calibration)
@@ -262,6 +268,7 @@ class _Batch:
                                                      "status": "", "message": ""})
 
     def _plan_identify(self, r: _Rig) -> None:
+        assert r.cal_key is not None  # (the rig was read)
         rec = self.store.get(r.cal_key)
         if rec is not None:
             from identification import read_calibration
@@ -277,6 +284,7 @@ class _Batch:
 
     def _plan_log(self, r: _Rig, log: _Log) -> None:
         rig, o = r.rig, self.options
+        assert rig is not None  # (a rig that could not be read plans no log)
         try:
             log.digest = file_digest(log.path)
         except OSError as exc:
@@ -299,14 +307,14 @@ class _Batch:
             log.pending.add(m)
             self._submit(estimate_task, r.calibrated, str(log.path), m, o.mhe, rig.slider_marker,
                          rig.csv_length_unit, self._truth(r, log),
-                         key=f"estimate-{r.name}-{log.name}-{m}-{key[-8:]}",
-                         then=lambda h, m=m: self._estimated(r, log, m, h))
+                         key=f"estimate-{r.name}-{log.name}-{m}-{key[-8:]}",  # (mypy: no lambda with a default)
+                         then=lambda h, m=m: self._estimated(r, log, m, h))  # type: ignore[misc]
         self._maybe_plot(r, log)
 
-    def _truth(self, r: _Rig, log: _Log):
+    def _truth(self, r: _Rig, log: _Log) -> tuple[str, str] | None:
         return (str(r.manifest.parent), log.path.stem) if r.truth else None
 
-    def _submit(self, fn, *args, key: str, then):
+    def _submit(self, fn: Callable[..., Any], *args: Any, key: str, then: Callable[[Any], None]) -> Any:
         h = self.runner.submit(fn, *args, key=key)
         self.handlers[h.key] = then
         self.progress.plan()
@@ -329,13 +337,13 @@ class _Batch:
         self.progress.failed += 1
         self.progress.say(f"failed: {r.name}{'/' + log if log else ''} {method}: {message}")
 
-    def _result(self, h):
+    def _result(self, h: Any) -> tuple[Any, Exception | None]:
         try:
             return self.runner.result(h), None
         except Exception as exc:       # the task's own failure, or its dependency's, or its worker's death
             return None, exc
 
-    def _identified(self, r: _Rig, h) -> None:
+    def _identified(self, r: _Rig, h: Any) -> None:
         value, exc = self._result(h)
         self.computed += 1
         method = self.options.identify_method
@@ -343,13 +351,14 @@ class _Batch:
             r.error = _one_line(exc)
             self._fail(r, "", method, r.error)
             return
+        assert r.cal_key is not None
         cal = value["calibration"]
         cal.write_json(self.out / r.name / "calibration.json")
         row = _rig_row(cal, value["wall_s"])
         self.rows[(r.name, "", method)].update(row)
         self.store.put(r.cal_key, {"row": row, "outputs": [f"{r.name}/calibration.json"]})
 
-    def _estimated(self, r: _Rig, log: _Log, method: str, h) -> None:
+    def _estimated(self, r: _Rig, log: _Log, method: str, h: Any) -> None:
         value, exc = self._result(h)
         self.computed += 1
         log.pending.discard(method)
@@ -386,11 +395,12 @@ class _Batch:
             return
         ests = [log.done[m] if log.done[m] is not None else _read_estimate(self.out / f"{r.name}/{log.name}.{m}.csv")
                 for m in methods]
+        assert r.rig is not None
         self._submit(plot_task, r.calibrated, str(log.path), r.rig.slider_marker, r.rig.csv_length_unit,
                      self._truth(r, log), methods, *ests, key=f"plot-{r.name}-{log.name}-{key[-8:]}",
                      then=lambda h: self._plotted(r, log, key, h))
 
-    def _plotted(self, r: _Rig, log: _Log, key: str, h) -> None:
+    def _plotted(self, r: _Rig, log: _Log, key: str, h: Any) -> None:
         value, exc = self._result(h)
         if exc is not None:
             self.progress.say(f"no plots for {r.name}/{log.name}: {_one_line(exc)}")
@@ -427,10 +437,12 @@ def _listed_logs(manifest: Path) -> list[Path]:
         return []
 
 
-def _rig_row(cal, wall_s: float) -> dict:
+def _rig_row(cal: Calibration, wall_s: float) -> dict:
     frame = cal.to_frame()
     row = {"status": "ok", "message": str(cal.fit.status), "wall_s": wall_s,
            "warnings": " | ".join(cal.warnings)}
+    v: Any                                       # a float (pandas-stubs: any scalar)
+    s: Any
     for n in PARAMETER_COLUMNS:
         if n in frame.index:
             v, s = frame.loc[n, "value"], frame.loc[n, "std"]
@@ -481,7 +493,7 @@ class _Progress:
             self.bar.close()
 
 
-def _runner(scheduler: str | None, workers: int | None, dashboard: bool):
+def _runner(scheduler: str | None, workers: int | None, dashboard: bool) -> SerialRunner | DaskRunner:
     if scheduler is None and workers == 1:
         return SerialRunner()
     if workers is not None and (type(workers) is not int or workers < 1):
@@ -492,7 +504,7 @@ def _runner(scheduler: str | None, workers: int | None, dashboard: bool):
     return DaskRunner(scheduler=scheduler, workers=workers, dashboard=dashboard)
 
 
-def _check_out(out) -> Path:
+def _check_out(out: str | Path) -> Path:
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise DataError(out, "--out", "a folder (created if missing, reused to resume)", "an existing file")
@@ -500,8 +512,8 @@ def _check_out(out) -> Path:
     return out
 
 
-def batch(manifests, out: str | Path, *, options: BatchOptions = BatchOptions(), scheduler: str | None = None,
-          workers: int | None = None, force: bool = False, progress: bool = False,
+def batch(manifests: Iterable[str | Path], out: str | Path, *, options: BatchOptions = BatchOptions(),
+          scheduler: str | None = None, workers: int | None = None, force: bool = False, progress: bool = False,
           say: Callable[[str], None] | None = None, dashboard: bool = True) -> BatchResult:
     """Identify every rig and estimate all its logs by every method, resumably.
 
@@ -556,8 +568,9 @@ def batch(manifests, out: str | Path, *, options: BatchOptions = BatchOptions(),
     return _execute(out, options, scheduler, workers, force, progress, say, dashboard, plan)
 
 
-def _execute(out, options, scheduler, workers, force, progress, say, dashboard, plan, *, charts=None,
-             settings=()) -> BatchResult:
+def _execute(out: str | Path, options: BatchOptions, scheduler: str | None, workers: int | None, force: bool,
+             progress: bool, say: Callable[[str], None] | None, dashboard: bool, plan: Callable[[_Batch], None], *,
+             charts: _Charts | None = None, settings: Sequence[str] = ()) -> BatchResult:
     require_extra("batch", what="a batch")   # Parquet and the report even in one process; Dask for workers
     if not isinstance(options, BatchOptions):
         raise DataError(None, "options", "BatchOptions", type(options).__name__)
@@ -592,7 +605,8 @@ def _write_table(table: pd.DataFrame, out: Path) -> list[Path]:
     return [out / "results.parquet", out / "results.csv"]
 
 
-def _write_report(b: _Batch, table: pd.DataFrame, out: Path, charts, settings) -> Path:
+def _write_report(b: _Batch, table: pd.DataFrame, out: Path, charts: Sequence[tuple[str, str | Path]],
+                  settings: Sequence[str]) -> Path:
     from .batch_report import write_batch_report
 
     plots = {k: [(cap, out / rel) for (cap, _), rel in zip(LOG_PLOTS, files)] for k, files in b.plots.items()}
@@ -601,8 +615,9 @@ def _write_report(b: _Batch, table: pd.DataFrame, out: Path, charts, settings) -
                               notes=notes)
 
 
-def study(preset, vary: dict, seeds: int, out: str | Path, *, options: BatchOptions = BatchOptions(),
-          base=None, scheduler: str | None = None, workers: int | None = None, force: bool = False,
+def study(preset: str | PhysicalParameters, vary: Mapping[str, Sequence[Any]], seeds: int, out: str | Path, *,
+          options: BatchOptions = BatchOptions(), base: SynthOptions | None = None, scheduler: str | None = None,
+          workers: int | None = None, force: bool = False,
           progress: bool = False, say: Callable[[str], None] | None = None, dashboard: bool = True) -> BatchResult:
     """A simulation study: every combination of the varied settings x seeds, simulated, identified,
     estimated and scored against the truth.
@@ -641,7 +656,7 @@ def study(preset, vary: dict, seeds: int, out: str | Path, *, options: BatchOpti
         for sr in rigs:
             _plan_simulation(b, sr)
 
-    def charts(table):
+    def charts(table: pd.DataFrame) -> list[tuple[str, str | Path]]:
         from .study import plot_planning
 
         (out_dir / "charts").mkdir(exist_ok=True)
@@ -653,7 +668,7 @@ def study(preset, vary: dict, seeds: int, out: str | Path, *, options: BatchOpti
                     settings=names)
 
 
-def _plan_simulation(b: _Batch, sr) -> None:
+def _plan_simulation(b: _Batch, sr: StudyRig) -> None:
     from ._tasks import simulate_task
     from .study import STUDY_MANIFEST
 
@@ -665,7 +680,7 @@ def _plan_simulation(b: _Batch, sr) -> None:
         b.add_rig(folder / STUDY_MANIFEST, sr.name, settings=settings, truth=True)
         return
 
-    def simulated(h) -> None:
+    def simulated(h: Any) -> None:
         value, exc = b._result(h)
         if exc is not None:
             b.add_failed_rig(sr.name, f"not simulated: {_one_line(exc)}", settings=settings)

@@ -401,6 +401,8 @@ class _Parser(argparse.ArgumentParser):
     this one is too, with a pointer to the help that has the usage.
     """
 
+    commands: dict[str, argparse.ArgumentParser]   # each subcommand's parser (build_parser)
+
     def error(self, message: str):
         command = self.prog[len(PROG):].strip()
         where = f"{command}: " if command else ""
@@ -421,7 +423,7 @@ def _add_command(sub, name: str):
                           formatter_class=argparse.RawDescriptionHelpFormatter)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser() -> _Parser:
     parser = _Parser(prog=PROG, description=_DESCRIPTION, epilog=_EPILOG,
                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")

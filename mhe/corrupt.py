@@ -21,9 +21,11 @@ cover only tracked frames, and are at least ``min_gap_s`` apart. Used by
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from pendulum_rig import DataError
 
@@ -57,7 +59,8 @@ class Corruption:
         return self.displacement_mm > 0
 
 
-def corrupt_marker(time_s, marker_mm, *, seed: int, n_events: int = 12, kinds=CORRUPTION_KINDS,
+def corrupt_marker(time_s: ArrayLike, marker_mm: ArrayLike, *, seed: int, n_events: int = 12,
+                   kinds: Sequence[str] = CORRUPTION_KINDS,
                    distance_mm: tuple[float, float] = (20.0, 50.0), skip_s: float = 1.0,
                    min_gap_s: float = 1.0) -> Corruption:
     """Inject ``n_events`` corruption events (the kinds in turn, in random order) into a copy of a marker.

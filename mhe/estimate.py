@@ -27,9 +27,10 @@ import json
 import threading
 import time
 from pathlib import Path
-from typing import Callable, Literal, get_args
+from typing import TYPE_CHECKING, Any, Callable, Hashable, Literal, TypeVar, cast, get_args
 
 import numpy as np
+from numpy.typing import ArrayLike
 import pandas as pd
 
 from pendulum_rig import DataError, Rig, Trial, angle_in_plane
@@ -50,6 +51,10 @@ from .preflight import preflight
 from .result import EstimateResult, nis_outliers, status_label
 from .smoother import smooth
 
+if TYPE_CHECKING:
+    from identification.result import Calibration
+    from pendulum_rig.statespace import StateSpaceModel
+
 __all__ = ["estimate", "METHODS", "reference_angle", "slider_marker_name", "write_estimate", "CSV_COLUMNS",
            "estimator_model", "in_output_convention", "csv_frame", "built_estimator"]
 
@@ -69,7 +74,8 @@ CSV_COLUMNS = ("time_s", "theta_rad", "theta_dot_rad_s", "r_m", "r_dot_m_s", "th
 STATE_NAMES = ("theta_rad", "theta_dot_rad_s", "r_m", "r_dot_m_s")
 
 
-def slider_marker_name(trial: Trial, calibration, rig: Rig | None = None, marker: str | None = None) -> str:
+def slider_marker_name(trial: Trial, calibration: Calibration, rig: Rig | None = None,
+                       marker: str | None = None) -> str:
     """The slider marker's label: ``marker``, else the rig's, else the calibration's, else the only marker."""
     name = marker or (rig.slider_marker if rig is not None else None) or calibration.markers.get("slider")
     if name is None:
@@ -83,7 +89,7 @@ def slider_marker_name(trial: Trial, calibration, rig: Rig | None = None, marker
     return name
 
 
-def _process_q(calibration, q):
+def _process_q(calibration: Calibration, q: ArrayLike | None) -> np.ndarray:
     if q is not None:
         return np.asarray(q, dtype=float)
     if calibration.process_noise is not None:
@@ -92,7 +98,7 @@ def _process_q(calibration, q):
                     "a process-noise level (written by `pendulum-mhe identify`; or pass q=/--rig)", "missing")
 
 
-def estimator_model(calibration, *, q=None, substeps: int = 4):
+def estimator_model(calibration: Calibration, *, q: ArrayLike | None = None, substeps: int = 4) -> StateSpaceModel:
     """The rig's :class:`~pendulum_rig.statespace.StateSpaceModel` with the calibration's noise levels.
 
     Parameters
@@ -106,7 +112,7 @@ def estimator_model(calibration, *, q=None, substeps: int = 4):
     return rig_model(calibration, q=_process_q(calibration, q), substeps=substeps)
 
 
-def estimate(trial: Trial, calibration, *, method: Method | MovingHorizonEstimator = "mhe",
+def estimate(trial: Trial, calibration: Calibration, *, method: Method | MovingHorizonEstimator = "mhe",
              options: MHEOptions | None = None, rig: Rig | None = None, marker: str | None = None,
              progress: Callable[[str], None] | None = None, on_mismatch: Literal["raise", "continue"] = "raise",
              check: bool = True) -> EstimateResult:
@@ -245,14 +251,15 @@ def _rate(trial: Trial) -> float:
     return float(trial.rate_hz) if trial.rate_hz else 100.0
 
 
-def built_estimator(calibration, options: MHEOptions) -> MovingHorizonEstimator:
+def built_estimator(calibration: Calibration, options: MHEOptions) -> MovingHorizonEstimator:
     """The calibration's MHE with these options, built once (the last few are kept, :class:`_Built`)."""
     key = _fingerprint(calibration)
     model = _BUILT.get(("model", key), lambda: estimator_model(calibration))
     return _BUILT.get(("mhe", key, repr(options)), lambda: MovingHorizonEstimator(model, options=options))
 
 
-def _run(method, t, Y, calibration, options, progress, monitor) -> EstimateResult:
+def _run(method: str, t: np.ndarray, Y: np.ndarray, calibration: Calibration, options: MHEOptions | None,
+         progress: Callable[[str], None] | None, monitor: InnovationMonitor) -> EstimateResult:
     geo = calibration.geometry
     T = t.size
     nan = np.full((T, 4), np.nan)
@@ -273,6 +280,7 @@ def _run(method, t, Y, calibration, options, progress, monitor) -> EstimateResul
     f = ukf if method == "ukf" else ekf
     # the smoother is initialised by the EKF (cheap, and already close), on the frames it used
     fr = f(model, t, Y, x0=x0, P0=P0, progress=progress if method != "smoother" else None)
+    assert fr.gated is not None  # (the filters mark their gross outliers)
     monitor.run(fr.nis, m_all)                         # the filters are fast: their monitor runs after
     info = {"gross_outliers": int(fr.gated.sum()), "innovation_ratio": noise_ratio(monitor.z, m_all),
             "sigma_mm": float(np.median(model.sigma))}
@@ -284,10 +292,14 @@ def _run(method, t, Y, calibration, options, progress, monitor) -> EstimateResul
                               nis=fr.nis, mismatch=monitor.mismatch)
     # the smoother: the MHE options' loss if given; the EKF's gross outliers left out
     Yc = np.where(fr.gated[:, None], np.nan, Y)
-    kw = {} if options is None else {"loss": options.window.loss, "huber_delta": options.window.huber_delta}
+    kw: dict[str, Any] = ({} if options is None else
+                          {"loss": options.window.loss, "huber_delta": options.window.huber_delta})
     res = smooth(model, t, Yc, x0=x0, P0=P0, initial=fr.x, progress=progress, **kw)
     return dataclasses.replace(res, outlier=res.outlier | fr.gated, nis=fr.nis, mismatch=monitor.mismatch,
                                info={**res.info, **info})
+
+
+_T = TypeVar("_T")
 
 
 class _Built:
@@ -298,17 +310,17 @@ class _Built:
     from building the same one twice.
     """
 
-    def __init__(self, size: int = 6):
+    def __init__(self, size: int = 6) -> None:
         self.size = size
         self.builds = 0                 # how many were built (not found): a batch checks build-once with it
-        self._items: collections.OrderedDict = collections.OrderedDict()
+        self._items: collections.OrderedDict[Hashable, Any] = collections.OrderedDict()
         self._lock = threading.Lock()
 
-    def get(self, key, build):
+    def get(self, key: Hashable, build: Callable[[], _T]) -> _T:
         with self._lock:
             if key in self._items:
                 self._items.move_to_end(key)
-                return self._items[key]
+                return cast(_T, self._items[key])  # what build() made for this key
             value = build()
             self.builds += 1
             self._items[key] = value
@@ -324,7 +336,7 @@ class _Built:
 _BUILT = _Built()
 
 
-def _fingerprint(calibration) -> str:
+def _fingerprint(calibration: Calibration) -> str:
     """A digest of everything calibration.json holds: equal calibrations build equal models."""
     text = json.dumps(calibration.to_dict(), sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()
@@ -332,7 +344,7 @@ def _fingerprint(calibration) -> str:
 
 def _pad_front(res: EstimateResult, time_s: np.ndarray, k0: int) -> EstimateResult:
     """``res`` (frames ``k0:``) with the ``k0`` frames before the first tracked one put back: no estimate."""
-    def pad(a, fill):
+    def pad(a: np.ndarray | None, fill: float) -> Any:  # (an array, or None for None)
         if a is None:
             return None
         a = np.asarray(a)
@@ -357,7 +369,7 @@ def _check_usable(res: EstimateResult, Y: np.ndarray, outlier: np.ndarray) -> No
                               f"{status_label(res.status_names[res.frame_status[k]])})")
 
 
-def reference_angle(trial: Trial, calibration, *, rig: Rig | None = None) -> tuple[np.ndarray, str] | None:
+def reference_angle(trial: Trial, calibration: Calibration, *, rig: Rig | None = None) -> tuple[np.ndarray, str] | None:
     """The independent angle of a trial on its frames, rad, in the outputs' convention, and what it is.
 
     The reference channel (the rig manifest's ``[reference]``, else the one
@@ -372,7 +384,8 @@ def reference_angle(trial: Trial, calibration, *, rig: Rig | None = None) -> tup
     rig : Rig, optional
         For the reference channel's name and unit.
     """
-    channel = unit = None
+    channel: str | None = None
+    unit = "rad"
     if rig is not None and rig.encoder_channel:
         channel, unit = rig.encoder_channel, rig.encoder_unit or "rad"
     elif calibration.encoder is not None and calibration.encoder.channel:
@@ -388,7 +401,7 @@ def reference_angle(trial: Trial, calibration, *, rig: Rig | None = None) -> tup
     return None
 
 
-def in_output_convention(result: EstimateResult, calibration, *, copy: bool = True) -> EstimateResult:
+def in_output_convention(result: EstimateResult, calibration: Calibration, *, copy: bool = True) -> EstimateResult:
     """``result`` with theta shifted by the calibration's theta offset (the reference's zero).
 
     The model's theta is 0 at the downward vertical (gravity needs it so);
@@ -446,7 +459,7 @@ def write_estimate(result: EstimateResult, path: str | Path) -> Path:
     path = Path(path)
     if path.suffix.lower() not in (".csv", ".mot"):
         raise DataError(path, "suffix", "'.csv' or '.mot'", repr(path.suffix))
-    def frame(rows=None):
+    def frame(rows: slice | None = None) -> pd.DataFrame:
         return csv_frame(result, rows)
 
     if path.suffix.lower() == ".mot":

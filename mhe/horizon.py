@@ -47,9 +47,11 @@ whole trial; :class:`~mhe.result.EstimateResult` is what both return.
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import cast
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from pendulum_rig import DataError
 from pendulum_rig.gaussian import as_matrix
@@ -199,15 +201,16 @@ class MovingHorizonEstimator:
         std, floored at 1e-6 of this); default ``model.info["x_scale"]`` or ones.
     """
 
-    def __init__(self, model: StateSpaceModel, *, options: MHEOptions = MHEOptions(), x_scale=None):
+    def __init__(self, model: StateSpaceModel, *, options: MHEOptions = MHEOptions(),
+                 x_scale: ArrayLike | None = None):
         self.model = model
         self.options = options
         if x_scale is None:
             x_scale = model.info.get("x_scale", np.ones(model.nx))
         self.problem = WindowProblem(model, options.horizon, x_scale, options=options.window)
-        self._frames = None
+        self._frames: FrameKernels | None = None
 
-    def stepper(self, x0, P0):
+    def stepper(self, x0: np.ndarray, P0: np.ndarray) -> CompiledStepper | WindowStepper:
         """A fresh per-frame MHE of one log from the prior ``(x0, P0)``: compiled or Python (``engine``)."""
         if self.options.uses_compiled:
             return CompiledStepper(self, x0, P0)
@@ -219,8 +222,9 @@ class MovingHorizonEstimator:
             self._frames = FrameKernels(self)
         return self._frames
 
-    def run(self, time_s, Y, *, x0, P0, progress: Callable[[str], None] | None = None,
-            method: str = "mhe", monitor: InnovationMonitor | None = None) -> EstimateResult:
+    def run(self, time_s: ArrayLike, Y: ArrayLike, *, x0: ArrayLike, P0: ArrayLike,
+            progress: Callable[[str], None] | None = None, method: str = "mhe",
+            monitor: InnovationMonitor | None = None) -> EstimateResult:
         """Estimate the states at every frame of a log.
 
         Parameters
@@ -284,6 +288,7 @@ class MovingHorizonEstimator:
         ci = self._consider_index()
         if not ci.size:
             return None
+        assert m.p_cov is not None  # (ci: the entries with a covariance)
         kernel = jac_p if jac_p is not None else Kernel(m.parameter_jacobians)
         return _Consider(kernel=kernel, index=ci, C=m.p_cov[np.ix_(ci, ci)],
                          F_p=as_matrix(kernel.raw_out[0], m.nx, m.np), H_p=as_matrix(kernel.raw_out[1], m.ny, m.np))
@@ -292,15 +297,16 @@ class MovingHorizonEstimator:
         """Entries of ``p`` the std counts: those with a calibration covariance, not re-estimated."""
         return np.setdiff1d(self.model.consider_index(), self.problem.est_index)
 
-    def _R(self, R, y, y_hat):
+    def _R(self, R: np.ndarray, y: np.ndarray, y_hat: np.ndarray) -> np.ndarray:
         """The measurement covariance of a frame: with the Huber loss, inflated by its IRLS weight."""
         w = self.options.window
         if w.loss != "huber":
             return R
-        return R * huber_inflation(y - y_hat, self.model.sigma, w.huber_delta)
+        return cast(np.ndarray, R * huber_inflation(y - y_hat, self.model.sigma, w.huber_delta))
 
 
-def mhe(model: StateSpaceModel, time_s, Y, *, x0, P0, options: MHEOptions = MHEOptions(), x_scale=None,
+def mhe(model: StateSpaceModel, time_s: ArrayLike, Y: ArrayLike, *, x0: ArrayLike, P0: ArrayLike,
+        options: MHEOptions = MHEOptions(), x_scale: ArrayLike | None = None,
         progress: Callable[[str], None] | None = None) -> EstimateResult:
     """Moving-horizon estimation of a log (builds a :class:`MovingHorizonEstimator` and runs it once).
 

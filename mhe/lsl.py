@@ -48,11 +48,19 @@ import xml.etree.ElementTree as ET
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from types import ModuleType
+from typing import TYPE_CHECKING, Any, Literal, cast
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from pendulum_rig.errors import DataError
 from pendulum_rig.extras import require_extra
+
+if TYPE_CHECKING:
+    import threading
+
+    from pendulum_rig.trial import Trial
 
 __all__ = ["LINGER_S", "TIME_LABEL", "ReplayResult", "StreamLayout", "import_pylsl", "marker_stream_info",
            "read_layout", "replay", "resolve_marker_stream"]
@@ -70,14 +78,14 @@ _QUIET = "[log]\nlevel = -1\n"            # loguru: 0 INFO, -1 WARNING, -2 ERROR
 _USER_CONFIGS = ("lsl_api.cfg", "~/lsl_api/lsl_api.cfg", "/etc/lsl_api/lsl_api.cfg")
 _FLUSH_EVERY = 64                          # speed=max: frames per network push (one per frame is slow)
 _PROGRESS_S = 5.0
-_pylsl = None
+_pylsl: ModuleType | None = None
 
 
 def _user_has_config() -> bool:
     return bool(os.environ.get("LSLAPICFG")) or any(os.access(os.path.expanduser(p), os.R_OK) for p in _USER_CONFIGS)
 
 
-def import_pylsl():
+def import_pylsl() -> ModuleType:
     """Import and return the ``pylsl`` module, liblsl's INFO log lines quieted (see the module's notes).
 
     Raises :class:`~pendulum_rig.errors.DataError` (field ``pylsl``) when the package is not installed
@@ -105,11 +113,11 @@ def import_pylsl():
                     os.replace(tmp, path)
                 os.environ["LSLAPICFG"] = str(path)
     _pylsl = pylsl
-    return pylsl
+    return cast(ModuleType, pylsl)
 
 
 def marker_stream_info(name: str, markers: Sequence[str], rate_hz: float, *, source_id: str | None = None,
-                       frame_time: bool = True, unit: str = "millimeters"):
+                       frame_time: bool = True, unit: str = "millimeters") -> Any:  # a pylsl.StreamInfo
     """The ``pylsl.StreamInfo`` of a marker stream (double64) in the module's convention.
 
     Parameters
@@ -175,19 +183,19 @@ class StreamLayout:
     rate_hz: float
     channel_count: int
 
-    def marker_mm(self, sample, marker: str) -> np.ndarray:
+    def marker_mm(self, sample: ArrayLike, marker: str) -> np.ndarray:
         """One marker's x, y, z in a sample (array_like, shape (channel_count,)), mm: an array (3,), NaN in a gap."""
         if marker not in self.markers:
             raise DataError(f"LSL stream {self.name!r}", "marker", f"one of {', '.join(self.markers)}", repr(marker))
         scale = self.to_mm[marker] if isinstance(self.to_mm, dict) else self.to_mm
-        return np.asarray(sample, dtype=float)[list(self.markers[marker])] * scale
+        return cast(np.ndarray, np.asarray(sample, dtype=float)[list(self.markers[marker])] * scale)
 
-    def frame_time_s(self, sample, timestamp: float) -> float:
+    def frame_time_s(self, sample: Any, timestamp: float) -> float:  # sample: a sequence of floats
         """A sample's frame time, s: its :data:`TIME_LABEL` channel, else its LSL `timestamp`."""
         return float(timestamp if self.time_channel is None else sample[self.time_channel])
 
 
-def _coordinate(i: int, ch, where: str):
+def _coordinate(i: int, ch: ET.Element, where: str) -> tuple[str, str, float] | Literal["time"] | None:
     """Channel `i`'s (marker, axis, factor to mm); ``"time"`` for :data:`TIME_LABEL`; None: not a coordinate."""
     d = {c.tag.lower(): (c.text or "").strip() for c in ch}
     label, kind, marker, unit = (d.get(k, "") for k in ("label", "type", "marker", "unit"))
@@ -210,10 +218,13 @@ def _coordinate(i: int, ch, where: str):
     if unit and unit.lower() not in _UNITS:
         raise DataError(where, f"channel {i} unit", f"a length unit ({', '.join(_UNITS)})",
                         f"{unit!r} (label {label!r})")
-    return marker or match.group(1), axis, _UNITS[unit.lower()] if unit else 1.0
+    if not marker:
+        assert match is not None  # (no <marker>: the label names it, or the error above)
+        marker = match.group(1)
+    return marker, axis, _UNITS[unit.lower()] if unit else 1.0
 
 
-def read_layout(info, *, stream_name: str | None = None) -> StreamLayout:
+def read_layout(info: Any, *, stream_name: str | None = None) -> StreamLayout:
     """Read a marker stream's layout from its description.
 
     Parameters
@@ -278,12 +289,12 @@ def read_layout(info, *, stream_name: str | None = None) -> StreamLayout:
         if len({f for _, f in seen.values()}) > 1:
             raise DataError(where, f"marker {marker!r} unit", "one unit for x, y and z",
                             ", ".join(f"{a.upper()} x{f:g} to mm" for a, (_, f) in sorted(seen.items())))
-    return StreamLayout(name=name, markers={m: tuple(s[a][0] for a in "xyz") for m, s in axes.items()},
+    return StreamLayout(name=name, markers={m: (s["x"][0], s["y"][0], s["z"][0]) for m, s in axes.items()},
                         to_mm={m: s["x"][1] for m, s in axes.items()}, time_channel=time_channel,
                         rate_hz=float(root.findtext("nominal_srate") or 0.0), channel_count=count)
 
 
-def resolve_marker_stream(name: str, *, timeout_s: float, pylsl=None):
+def resolve_marker_stream(name: str, *, timeout_s: float, pylsl: ModuleType | None = None) -> Any:
     """Find an LSL stream by name on this machine or the network.
 
     Parameters
@@ -323,7 +334,7 @@ class ReplayResult:
     name: str
 
 
-def _replay_markers(trial, markers) -> list[str]:
+def _replay_markers(trial: Trial, markers: Sequence[str] | None) -> list[str]:
     names = list(trial.markers) if markers is None else [str(m) for m in markers]
     unknown = [m for m in names if m not in trial.markers]
     if unknown or not names or len(set(names)) != len(names):
@@ -333,7 +344,7 @@ def _replay_markers(trial, markers) -> list[str]:
     return names
 
 
-def _sleep_until(clock, due: float, stop) -> bool:
+def _sleep_until(clock: Callable[[], float], due: float, stop: threading.Event | None) -> bool:
     """Sleep until ``clock() >= due`` (in slices, so that `stop` and Ctrl-C are seen); False when stopped."""
     while (left := due - clock()) > 0:
         if stop is not None and stop.is_set():
@@ -342,7 +353,8 @@ def _sleep_until(clock, due: float, stop) -> bool:
     return True
 
 
-def _wait_for_consumer(outlet, name: str, wait_s: float, stop, clock) -> bool:
+def _wait_for_consumer(outlet: Any, name: str, wait_s: float, stop: threading.Event | None,
+                       clock: Callable[[], float]) -> bool:
     deadline = clock() + wait_s
     while not outlet.wait_for_consumers(max(0.0, min(0.1, deadline - clock()))):
         if stop is not None and stop.is_set():
@@ -353,8 +365,9 @@ def _wait_for_consumer(outlet, name: str, wait_s: float, stop, clock) -> bool:
     return True
 
 
-def replay(trial, name: str, *, speed: float = 1.0, loop: bool = False, markers: Sequence[str] | None = None,
-           wait_s: float = 30.0, stop=None, progress: Callable[[str], None] | None = None) -> ReplayResult:
+def replay(trial: Trial, name: str, *, speed: float = 1.0, loop: bool = False, markers: Sequence[str] | None = None,
+           wait_s: float = 30.0, stop: threading.Event | None = None,
+           progress: Callable[[str], None] | None = None) -> ReplayResult:
     """Publish a trial's markers as an LSL marker stream at the trial's own frame times.
 
     Frame k is pushed when ``start + (t_k - t_0) / speed`` is due on
@@ -445,7 +458,7 @@ def replay(trial, name: str, *, speed: float = 1.0, loop: bool = False, markers:
     return ReplayResult(sent, -(-sent // n), wall, (sent - 1) / wall if sent > 1 and wall > 0 else 0.0, name)
 
 
-def _linger(outlet, clock, stop) -> None:
+def _linger(outlet: Any, clock: Callable[[], float], stop: threading.Event | None) -> None:
     """Keep the outlet open :data:`LINGER_S` after the last frame, or until no consumer or `stop` is left."""
     end = clock() + LINGER_S
     while clock() < end and outlet.have_consumers() and not (stop is not None and stop.is_set()):

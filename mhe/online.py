@@ -37,9 +37,10 @@ from __future__ import annotations
 import math
 import numbers
 from dataclasses import dataclass
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from pendulum_rig import DataError
 
@@ -48,6 +49,11 @@ from ._monitor import ABSURD_MM, InnovationMonitor
 from ._stepper import MODES, Mode
 from .horizon import MHEOptions, MovingHorizonEstimator
 from .result import EstimateResult, first_attempt, status_label
+
+if TYPE_CHECKING:
+    from identification.result import Calibration
+    from pendulum_rig.progress import Progress
+    from pendulum_rig.status import Status
 
 __all__ = ["OnlineEstimator", "FrameEstimate", "OUTPUT_CHANNELS"]
 
@@ -122,10 +128,13 @@ class OnlineEstimator:
     ...         print(e.time_s, e.theta_rad)
     """
 
-    def __init__(self, calibration, *, options: MHEOptions | None = None, rate_hz: float,
+    _loop: FrameLoop
+
+    def __init__(self, calibration: Calibration, *, options: MHEOptions | None = None, rate_hz: float,
                  estimator: MovingHorizonEstimator | None = None,
-                 on_mismatch: Literal["raise", "continue"] = "raise", source=None, field: str = "slider marker",
-                 restart_after_s: float = RESTART_AFTER_S):
+                 on_mismatch: Literal["raise", "continue"] = "raise", source: str | None = None,
+                 field: str = "slider marker",
+                 restart_after_s: float | None = RESTART_AFTER_S):
         if not (isinstance(rate_hz, numbers.Real) and not isinstance(rate_hz, bool) and math.isfinite(rate_hz)
                 and rate_hz > 0):
             raise DataError(source, "rate_hz", "a positive frame rate in Hz", repr(rate_hz))
@@ -135,15 +144,15 @@ class OnlineEstimator:
             estimator = built_estimator(calibration, options if options is not None else MHEOptions())
         elif options is not None and options != estimator.options:
             raise DataError(None, "options", "no options with a built estimator (it has its own)", repr(options))
-        self.calibration = calibration
-        self.estimator = estimator
+        self.calibration: Calibration = calibration
+        self.estimator: MovingHorizonEstimator = estimator
         self.rate_hz = float(rate_hz)
-        self.source = source
+        self.source: str | None = source
         monitor = InnovationMonitor(rate_hz=self.rate_hz, on_mismatch=on_mismatch, file=source, field=field)
         self._loop = FrameLoop(estimator, geometry=calibration.geometry, rate_hz=self.rate_hz, monitor=monitor,
                                theta_offset=calibration.theta_offset_rad, absurd=ABSURD_MM,
                                restart_after_s=restart_after_s)
-        self._labels: dict = {}
+        self._labels: dict[Status, str] = {}
 
     # --- counts ---------------------------------------------------------------------------
     @property
@@ -166,7 +175,7 @@ class OnlineEstimator:
         return self._loop.restarts
 
     # --- frames ---------------------------------------------------------------------------
-    def push(self, time_s: float, slider_mm, *, mode: Mode = "converged") -> tuple[FrameEstimate, ...]:
+    def push(self, time_s: float, slider_mm: ArrayLike, *, mode: Mode = "converged") -> tuple[FrameEstimate, ...]:
         """Take one frame; return the estimates of the frames estimated now.
 
         Parameters
@@ -204,7 +213,7 @@ class OnlineEstimator:
                              r_m=float(x[2]), r_dot_m_s=float(x[3]), theta_std_rad=float(r.std[0]),
                              status=self._label(r.status))
 
-    def _label(self, status) -> str:
+    def _label(self, status: Status) -> str:
         text = self._labels.get(status)
         if text is None:
             text = self._labels[status] = "ok" if first_attempt(status) else status_label(status)
@@ -238,7 +247,7 @@ class OnlineEstimator:
         off = self.calibration.theta_offset_rad
         return {"theta_offset_rad": off} if off else {}
 
-    def run(self, time_s, slider_mm, *, progress=None) -> EstimateResult:
+    def run(self, time_s: ArrayLike, slider_mm: ArrayLike, *, progress: Progress | None = None) -> EstimateResult:
         """The offline run: every frame of a log pushed (converged), then :meth:`finish`.
 
         Parameters

@@ -12,8 +12,10 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+from numpy.typing import ArrayLike
 import pandas as pd
 
 from pendulum_rig.atomic import save_png
@@ -22,10 +24,14 @@ from pendulum_rig.errors import DataError
 from ._reference_signal import check_inputs
 from .report import AccuracyReport, _fmt
 
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
+
 __all__ = ["plot_accuracy"]
 
 
-def _figure(nrows: int, height: float = 2.6):
+def _figure(nrows: int, height: float = 2.6) -> tuple[Figure, np.ndarray]:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -42,7 +48,7 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(np.flatnonzero(d == 1).tolist(), np.flatnonzero(d == -1).tolist()))
 
 
-def _shade(ax, t: np.ndarray, gap: np.ndarray, skip_end: float | None, *, label: bool) -> None:
+def _shade(ax: Axes, t: np.ndarray, gap: np.ndarray, skip_end: float | None, *, label: bool) -> None:
     dt = float(np.median(np.diff(t)))
     for k, (a, b) in enumerate(_runs(gap)):
         ax.axvspan(t[a] - dt / 2, t[b - 1] + dt / 2, color="tab:red", alpha=0.12, lw=0,
@@ -51,8 +57,8 @@ def _shade(ax, t: np.ndarray, gap: np.ndarray, skip_end: float | None, *, label:
         ax.axvspan(t[0], skip_end, color="0.6", alpha=0.2, lw=0, label="skipped" if label else None)
 
 
-def plot_accuracy(time_s, reference_theta_rad, estimates: Mapping[str, Mapping], report: AccuracyReport,
-                  folder: str | Path, *, gap_mask=None) -> list[Path]:
+def plot_accuracy(time_s: ArrayLike, reference_theta_rad: ArrayLike, estimates: Mapping[str, Mapping],
+                  report: AccuracyReport, folder: str | Path, *, gap_mask: ArrayLike | None = None) -> list[Path]:
     """The paper's accuracy figures, as PNG files written atomically.
 
     Parameters
@@ -151,8 +157,8 @@ def plot_accuracy(time_s, reference_theta_rad, estimates: Mapping[str, Mapping],
         ax.grid(alpha=0.3, which="both")
         ax.legend(loc="upper left", fontsize=8, ncol=2)
         # methods differ by orders of magnitude (naive ~20 %, MHE ~0.01 %): a log axis shows them all
-        vals = pd.to_numeric(pc["eq12_pct"], errors="coerce") if len(pc) else pd.Series(dtype=float)
-        if (vals > 0).any():
+        pct = pd.to_numeric(pc["eq12_pct"], errors="coerce") if len(pc) else pd.Series(dtype=float)
+        if (pct > 0).any():
             ax.set_yscale("log")
         else:
             ax.set_ylim(bottom=0)

@@ -47,10 +47,14 @@ from __future__ import annotations
 import itertools
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from pendulum_rig import DataError, Trial, project_to_plane
+
+if TYPE_CHECKING:
+    from identification.result import Calibration
 
 __all__ = ["PreflightReport", "preflight", "PREFLIGHT_SECONDS"]
 
@@ -106,7 +110,7 @@ def _first_tracked(time_s: np.ndarray, Y: np.ndarray, seconds: float) -> np.ndar
     return inside if inside.size >= _MIN_FRAMES else idx[:_MIN_FRAMES]
 
 
-def _measure(Y: np.ndarray, calibration) -> tuple[float, float, float, np.ndarray, np.ndarray]:
+def _measure(Y: np.ndarray, calibration: Calibration) -> tuple[float, float, float, np.ndarray, np.ndarray]:
     """(median out-of-plane mm, its robust spread mm, tolerance mm, r of each frame m, rho mm)
     of frames Y (K, 3)."""
     g = calibration.geometry
@@ -120,7 +124,8 @@ def _measure(Y: np.ndarray, calibration) -> tuple[float, float, float, np.ndarra
     return c, spread, tol, r, rho
 
 
-def _fails(Y: np.ndarray, calibration, allowed: tuple[float, float], measured=None) -> str | None:
+def _fails(Y: np.ndarray, calibration: Calibration, allowed: tuple[float, float],
+           measured: tuple[float, float, float, np.ndarray, np.ndarray] | None = None) -> str | None:
     """What is wrong with frames Y (K, 3) against the calibration, in words, or None
     (``measured``: :func:`_measure` of ``Y`` when the caller has it)."""
     g = calibration.geometry
@@ -150,7 +155,7 @@ def _fails(Y: np.ndarray, calibration, allowed: tuple[float, float], measured=No
     return None
 
 
-def _likely_cause(Y: np.ndarray, calibration, allowed, unit_hint: str) -> str:
+def _likely_cause(Y: np.ndarray, calibration: Calibration, allowed: tuple[float, float], unit_hint: str) -> str:
     for factor, words in _UNIT_FACTORS:
         if _fails(Y * factor, calibration, allowed) is None:
             return f"is the trial {words}?{unit_hint}"
@@ -161,7 +166,8 @@ def _likely_cause(Y: np.ndarray, calibration, allowed, unit_hint: str) -> str:
     return "was the rig moved since the calibration, or is the trial of another rig?"
 
 
-def preflight(trial: Trial, calibration, *, marker: str, seconds: float = PREFLIGHT_SECONDS) -> PreflightReport:
+def preflight(trial: Trial, calibration: Calibration, *, marker: str,
+              seconds: float = PREFLIGHT_SECONDS) -> PreflightReport:
     """Check that a trial fits a calibration before estimating; raise :class:`DataError` if not.
 
     Parameters

@@ -24,6 +24,7 @@ figures read directly; time runs along axis 0 of every array.
 Examples
 --------
 >>> import numpy as np
+from numpy.typing import ArrayLike
 >>> t = np.arange(0, 10, 0.01)
 >>> ref = 0.4 * np.exp(-t / 5) * np.cos(2 * np.pi * 0.763 * t)
 >>> rep = accuracy_report(t, ref, {"scaled": {"theta_rad": 1.01 * ref}})
@@ -39,6 +40,7 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import ArrayLike
 import pandas as pd
 
 from pendulum_rig.atomic import write_text_atomic
@@ -226,7 +228,7 @@ class AccuracyReport:
             ])
         widths = [max(len(r[j]) for r in [header] + rows) for j in range(len(header))]
 
-        def line(r):
+        def line(r: list[str]) -> str:
             return "  ".join(c.ljust(w) if j == 0 else c.rjust(w) for j, (c, w) in enumerate(zip(r, widths)))
 
         lines.append(line(header))
@@ -281,8 +283,9 @@ def _worst(x: np.ndarray) -> float:
 # ------------------------------------------------------------------ report
 
 
-def accuracy_report(time_s, reference_theta_rad, estimates: Mapping[str, Mapping], *, gap_mask=None,
-                    reference_theta_dot_rad_s=None, reference: str = "encoder", skip_s: float = 0.0,
+def accuracy_report(time_s: ArrayLike, reference_theta_rad: ArrayLike, estimates: Mapping[str, Mapping], *,
+                    gap_mask: ArrayLike | None = None, reference_theta_dot_rad_s: ArrayLike | None = None,
+                    reference: str = "encoder", skip_s: float = 0.0,
                     speed: Mapping[str, tuple[float, float]] | None = None,
                     min_extremum_frac: float = MIN_EXTREMUM_FRAC) -> AccuracyReport:
     """Accuracy of each method's angle (and rate) against the reference angle.

@@ -12,8 +12,10 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Iterable, cast
 
 import numpy as np
+from numpy.typing import ArrayLike
 import pandas as pd
 from scipy.stats import chi2
 
@@ -92,10 +94,10 @@ def residual_outliers(Y: np.ndarray, Y_hat: np.ndarray, sigma: np.ndarray, delta
     """
     z = (Y - Y_hat) / sigma
     n2 = np.sum(np.where(np.isfinite(z), z * z, 0.0), axis=1)
-    return n2 > outlier_threshold(delta)
+    return cast(np.ndarray, n2 > outlier_threshold(delta))
 
 
-def nis_outliers(nis, Y) -> np.ndarray:
+def nis_outliers(nis: ArrayLike, Y: ArrayLike) -> np.ndarray:
     """Outlier frames of a Kalman filter: its normalised innovation squared beyond the chi-square
     quantile of the MHE's false-alarm rate.
 
@@ -118,7 +120,7 @@ def nis_outliers(nis, Y) -> np.ndarray:
     limit = np.full(nis.shape, np.inf)
     for dof in np.unique(m[m > 0]):
         limit[m == dof] = chi2.isf(OUTLIER_FALSE_ALARM, dof)
-    return np.isfinite(nis) & (nis > limit)
+    return cast(np.ndarray, np.isfinite(nis) & (nis > limit))
 
 
 @dataclass(frozen=True)
@@ -170,13 +172,13 @@ class EstimateResult:
     method: str
     step_s: np.ndarray
     iterations: np.ndarray
-    frame_status: np.ndarray | None = None
+    frame_status: np.ndarray = None  # type: ignore[assignment]  # None: the default; an array once built
     status_names: tuple = (NO_SOLVER,)
-    outlier: np.ndarray | None = None
+    outlier: np.ndarray = None  # type: ignore[assignment]  # None: the default; an array once built
     info: dict = field(default_factory=dict)
     parameters: np.ndarray | None = None
-    nis: np.ndarray | None = None
-    mismatch: np.ndarray | None = None
+    nis: np.ndarray = None  # type: ignore[assignment]  # None: the default; an array once built
+    mismatch: np.ndarray = None  # type: ignore[assignment]  # None: the default; an array once built
 
     def __post_init__(self) -> None:
         T = len(self.time_s)
@@ -233,7 +235,7 @@ class EstimateResult:
     def converged(self) -> np.ndarray:
         """Frames whose window converged at the first attempt (:func:`first_attempt`), shape (T,)."""
         ok = np.array([first_attempt(s) for s in self.status_names])
-        return ok[self.frame_status]
+        return cast(np.ndarray, ok[self.frame_status])
 
     @property
     def n_outliers(self) -> int:
@@ -244,7 +246,7 @@ class EstimateResult:
         """Each frame's status as written in estimate.csv: ``ok`` when converged at the first
         attempt, else the solver's status (e.g. ``ipopt fallback: Maximum_Iterations_Exceeded``)."""
         names = np.array(["ok" if first_attempt(s) else status_label(s) for s in self.status_names], dtype=object)
-        return names[self.frame_status]
+        return cast(np.ndarray, names[self.frame_status])
 
     def summary(self) -> str:
         """One line: frames, how many converged (methods with a solver), which did not, outliers;
@@ -315,7 +317,7 @@ class EstimateResult:
         return float(np.median(s) * 1e3), float(np.percentile(s, 95) * 1e3)
 
 
-def _tally(pairs) -> dict:
+def _tally(pairs: Iterable[tuple[str, int]]) -> dict:
     """``{name: count}`` from ``(name, count)`` pairs, a name's counts added, in first-seen order."""
     out: dict = {}
     for n, c in pairs:
@@ -323,7 +325,7 @@ def _tally(pairs) -> dict:
     return out
 
 
-def _counted(counts: dict) -> str:
+def _counted(counts: dict[str, int]) -> str:
     """``"A"`` for one status, ``"A 2, B 1"`` for several."""
     if len(counts) == 1:
         return next(iter(counts))

@@ -9,9 +9,10 @@ linearised at the smoothed trajectory (:func:`pendulum_rig.kalman.rts_smoother`)
 from __future__ import annotations
 
 import time
-from typing import Callable
+from typing import Callable, Literal
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from pendulum_rig import DataError
 from pendulum_rig.gaussian import masked_update
@@ -26,8 +27,9 @@ from .window import WindowOptions, WindowProblem, check_log
 __all__ = ["smooth"]
 
 
-def smooth(model: StateSpaceModel, time_s, Y, *, x0, P0, initial=None, loss: str = "huber",
-           huber_delta: float = 3.0, max_iter: int = 100, x_scale=None,
+def smooth(model: StateSpaceModel, time_s: ArrayLike, Y: ArrayLike, *, x0: ArrayLike, P0: ArrayLike,
+           initial: ArrayLike | None = None, loss: Literal["quadratic", "huber"] = "huber",
+           huber_delta: float = 3.0, max_iter: int = 100, x_scale: ArrayLike | None = None,
            progress: Callable[[str], None] | None = None) -> EstimateResult:
     """The full-log smoother: the window NLP over the whole trial, solved by IPOPT.
 
@@ -94,7 +96,8 @@ def smooth(model: StateSpaceModel, time_s, Y, *, x0, P0, initial=None, loss: str
                                 "sigma": m.sigma.tolist(), "loss": loss, "huber_delta": huber_delta, "W": W})
 
 
-def _rts_std(m: StateSpaceModel, t, dt, X, Y, P0, huber_delta=None) -> tuple[np.ndarray, np.ndarray]:
+def _rts_std(m: StateSpaceModel, t: np.ndarray, dt: np.ndarray, X: np.ndarray, Y: np.ndarray, P0: np.ndarray,
+             huber_delta: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Smoothed state std: a forward covariance pass and the RTS backward pass, both linearised at ``X``.
 
     With ``huber_delta`` (the Huber loss) each frame's ``R`` is inflated by its IRLS weight at

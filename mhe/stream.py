@@ -55,7 +55,8 @@ import time
 from array import array
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Literal
+from types import ModuleType
+from typing import TYPE_CHECKING, Any, Callable, Literal, cast
 
 import numpy as np
 
@@ -66,6 +67,11 @@ from .estimate import csv_frame
 from .horizon import MHEOptions
 from .lsl import _linger, import_pylsl, read_layout, resolve_marker_stream
 from .online import OUTPUT_CHANNELS, OnlineEstimator
+from ._stepper import Mode
+from .result import EstimateResult
+
+if TYPE_CHECKING:
+    from identification.result import Calibration
 
 __all__ = ["stream", "StreamResult", "LatePolicy", "NEVER_LATE", "output_stream_info"]
 
@@ -106,7 +112,7 @@ class LatePolicy:
         if not (isinstance(self.max_predicted, int) and self.max_predicted >= 0):
             raise DataError(None, "max_predicted", "an integer >= 0", repr(self.max_predicted))
 
-    def mode(self, waiting: int, rate_hz: float, predicted: int = 0) -> str:
+    def mode(self, waiting: int, rate_hz: float, predicted: int = 0) -> Mode:
         """The solve of a frame with ``waiting`` frames behind it, after ``predicted`` frames predicted in a row."""
         if (waiting >= max(2, math.ceil(self.predict_after_s * rate_hz), self.rti_after_frames + 1)
                 and predicted < self.max_predicted):
@@ -118,7 +124,7 @@ class LatePolicy:
 NEVER_LATE = LatePolicy(rti_after_frames=2**62)
 
 
-def _percentiles(values) -> dict:
+def _percentiles(values: array) -> dict:
     a = np.frombuffer(values, dtype=float) if len(values) else np.array([np.nan])
     return {"median": float(np.median(a)) * 1e3, "p95": float(np.percentile(a, 95)) * 1e3,
             "p99": float(np.percentile(a, 99)) * 1e3, "max": float(np.max(a)) * 1e3}
@@ -194,7 +200,7 @@ class StreamResult:
         return "\n".join(lines)
 
 
-def output_stream_info(name: str, rate_hz: float, *, pylsl=None):
+def output_stream_info(name: str, rate_hz: float, *, pylsl: ModuleType | None = None) -> Any:  # pylsl.StreamInfo
     """The LSL stream of the estimates: type ``Estimate``, :data:`~mhe.online.OUTPUT_CHANNELS` (double64)."""
     lsl = import_pylsl() if pylsl is None else pylsl
     info = lsl.StreamInfo(name, "Estimate", len(OUTPUT_CHANNELS), float(rate_hz), lsl.cf_double64,
@@ -210,12 +216,12 @@ def output_stream_info(name: str, rate_hz: float, *, pylsl=None):
 class _CsvRows:
     """estimate.csv's rows appended in batches of whole lines (one write and a flush each)."""
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path) -> None:
         self.path = path
         self.f = open(path, "w", encoding="utf-8", newline="")
         self.rows = 0
 
-    def write(self, result) -> None:
+    def write(self, result: EstimateResult | None) -> None:
         if result is None:
             return
         text = csv_frame(result).to_csv(index=False, header=(self.rows == 0), float_format="%.10g")
@@ -227,9 +233,10 @@ class _CsvRows:
         self.f.close()
 
 
-def stream(calibration, lsl_in: str, *, marker: str | None = None, lsl_out: str | None = None,
+def stream(calibration: Calibration, lsl_in: str, *, marker: str | None = None, lsl_out: str | None = None,
            out: str | Path | None = None, duration_s: float | None = None, idle_s: float | None = None,
-           wait_s: float = 10.0, consumer_wait_s: float = 0.0, rate_hz: float | None = None, options: MHEOptions | None = None, estimator: OnlineEstimator | None = None,
+           wait_s: float = 10.0, consumer_wait_s: float = 0.0, rate_hz: float | None = None,
+           options: MHEOptions | None = None, estimator: OnlineEstimator | None = None,
            on_mismatch: Literal["raise", "continue"] = "raise", late: LatePolicy = LatePolicy(),
            flush_s: float = 0.25, stop: threading.Event | None = None,
            say: Callable[[str], None] | None = None) -> StreamResult:
@@ -325,7 +332,8 @@ def stream(calibration, lsl_in: str, *, marker: str | None = None, lsl_out: str 
     waiting: dict[int, tuple[float, float]] = {}     # frame -> (LSL timestamp, arrival), until estimated
     n_frames = estimated = lost = rejected = 0
     n_late = {"rti": 0, "predicted": 0}
-    t_first = t_last_frame = None
+    t_first: float | None = None
+    t_last_frame: float | None = None
     t_flush = time.monotonic()
     ended = "stopped"
     mismatch = None
@@ -410,7 +418,7 @@ def stream(calibration, lsl_in: str, *, marker: str | None = None, lsl_out: str 
             csv.close()
         if inlet is not None:
             inlet.close_stream()
-    wall = (t_last_frame - t_first) if t_first is not None else 0.0
+    wall = (cast(float, t_last_frame) - t_first) if t_first is not None else 0.0  # (set together)
     res = StreamResult(frames=n_frames, estimated=estimated, late=n_late, rejected=estimator.rejected,
                        bridged=estimator.bridged, latency_ms=_percentiles(latency), age_ms=_percentiles(age),
                        wall_s=wall, rate_hz=n_frames / wall if wall > 0 else 0.0,
@@ -422,7 +430,7 @@ def stream(calibration, lsl_in: str, *, marker: str | None = None, lsl_out: str 
     return res
 
 
-def _lsl_errors(lsl):
+def _lsl_errors(lsl: ModuleType) -> ModuleType:
     """pylsl's error classes (in ``pylsl.util`` since 1.16, at the top level before)."""
     import importlib
 
@@ -432,6 +440,6 @@ def _lsl_errors(lsl):
         return lsl
 
 
-def _rows(csv: _CsvRows | None, result) -> None:
+def _rows(csv: _CsvRows | None, result: EstimateResult | None) -> None:
     if csv is not None:
         csv.write(result)

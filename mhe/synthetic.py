@@ -28,13 +28,16 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 import pandas as pd
 
 from pendulum_rig import DataError, NondimensionalParameters, read_rig, read_trial, simulate_rig
 from pendulum_rig.random_rig import RandomRig
+
+if TYPE_CHECKING:
+    from .estimate import Method
 
 __all__ = ["TOLERANCES", "SyntheticRun", "run_synthetic", "truth_calibration"]
 
@@ -215,7 +218,7 @@ def true_calibration(cal, rr: RandomRig, truth: dict):
     return dataclasses.replace(cal, parameters=rr.nondimensional, geometry=g, encoder=encoder, covariance={})
 
 
-def run_synthetic(rr: RandomRig, folder: str | Path, *, estimate_method: str = "mhe",
+def run_synthetic(rr: RandomRig, folder: str | Path, *, estimate_method: Method = "mhe",
                   identify_options=None, progress: Callable[[str], None] | None = None) -> SyntheticRun:
     """Simulate, identify and estimate one drawn rig, and score it against its truth.
 

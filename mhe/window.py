@@ -57,10 +57,11 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Literal, get_args
+from typing import Any, Literal, cast, get_args
 
 import casadi as ca
 import numpy as np
+from numpy.typing import ArrayLike
 
 from pendulum_rig import DataError
 from pendulum_rig.interrupt import solver_interrupts
@@ -156,7 +157,8 @@ class WindowOptions:
             raise DataError(None, "prior_std", "positive values", repr(self.prior_std))
 
 
-def check_log(model: StateSpaceModel, time_s, Y, x0, P0) -> tuple:
+def check_log(model: StateSpaceModel, time_s: ArrayLike, Y: ArrayLike, x0: ArrayLike, P0: ArrayLike
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The filters' checks of a log and its prior, plus at least two frames (a window's two nodes).
 
     Parameters
@@ -190,7 +192,11 @@ class WindowProblem:
     options : WindowOptions, keyword-only
     """
 
-    def __init__(self, model: StateSpaceModel, n_nodes: int, x_scale, *, options: WindowOptions = WindowOptions()):
+    _kernel: Kernel                                # with _buffers, for rti and gauss-newton (buffers())
+    _buffers: tuple[np.ndarray, np.ndarray]
+
+    def __init__(self, model: StateSpaceModel, n_nodes: int, x_scale: ArrayLike, *,
+                 options: WindowOptions = WindowOptions()):
         if not (isinstance(n_nodes, (int, np.integer)) and n_nodes >= 2):
             raise DataError(None, "horizon", "an integer number of samples >= 2", repr(n_nodes))
         self.model = model
@@ -207,7 +213,8 @@ class WindowProblem:
         self._build()
 
     # --- construction -------------------------------------------------------------------
-    def _expressions(self, sym, step: ca.Function, output: ca.Function):
+    def _expressions(self, sym: type[ca.MX] | type[ca.SX], step: ca.Function, output: ca.Function
+                     ) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX]:
         """Variables ``w``, parameters ``P``, residuals ``e`` and constraints ``g`` in ``sym`` (SX or MX)."""
         m, N, o = self.model, self.N, self.options
         nx, nw, ny, npar, ne = m.nx, m.nw, m.ny, m.np, len(self.est_index)
@@ -254,8 +261,8 @@ class WindowProblem:
         w, P, e, g = self._expressions(ca.MX, m.fast_step, m.fast_output)
         self.nV, self.ng, self.nP = w.numel(), g.numel(), P.numel()
         J = ca.jacobian(e, w)
-        self.solver = None
-        self._rti = None
+        self.solver: ca.Function | None = None
+        self._rti: ca.Function | None = None
         if o.solver in ("rti", "gauss-newton"):
             self._build_rti(w, P, e, g, J)
         if o.solver != "rti":
@@ -263,7 +270,8 @@ class WindowProblem:
             self.solver = self._nlpsol(w, P, 0.5 * ca.sumsqr(e), g, J, dict(o.solver_options),
                                        "ipopt" if o.solver == "gauss-newton" else o.solver)
 
-    def _nlpsol(self, w, P, f, g, J, opts, name: str) -> ca.Function:
+    def _nlpsol(self, w: ca.MX, P: ca.MX, f: ca.MX, g: ca.MX, J: ca.MX, opts: dict[str, Any], name: str
+                ) -> ca.Function:
         o = self.options
         nlp = {"x": w, "p": P, "f": f, "g": g}
         base = {"print_time": False, "error_on_fail": False}
@@ -292,7 +300,7 @@ class WindowProblem:
             solver = ca.nlpsol("mhe_window", "sqpmethod", nlp, s)
         return solver
 
-    def _build_rti(self, w, P, e, g, J) -> None:
+    def _build_rti(self, w: ca.MX, P: ca.MX, e: ca.MX, g: ca.MX, J: ca.MX) -> None:
         # One Gauss-Newton SQP step on the equality-constrained least squares,
         # [J'J A'; A 0] [dw; lam] = [-J'e; -g], solved by CasADi's sparse QR: one
         # Function call per sample (the model kernels inside are compiled C).
@@ -308,7 +316,7 @@ class WindowProblem:
         self._rti = ca.Function("gn_step", [w, P], [w + dw, -sol[self.nV:], ca.norm_inf(dw)],
                                 ["w", "P"], ["w_next", "lam_g", "step_inf"])
 
-    def _huber_gauss_newton(self, w):
+    def _huber_gauss_newton(self, w: ca.MX) -> tuple[ca.MX, ca.MX]:
         """Generalised Gauss-Newton Hessian and gradient of the pseudo-Huber window cost.
 
         The Gauss-Newton step on the pseudo-Huber residual ``r = e sqrt(2 / (sqrt(1 + |e|^2/d^2) + 1))``
@@ -362,14 +370,16 @@ class WindowProblem:
             i += n
         return out
 
-    def pack_parameters(self, Y, M, DT, xnom, xsc, xbar, S, p, wsd, psc=()) -> np.ndarray:
+    def pack_parameters(self, Y: ArrayLike, M: ArrayLike, DT: ArrayLike, xnom: ArrayLike, xsc: ArrayLike,
+                        xbar: ArrayLike, S: ArrayLike, p: ArrayLike, wsd: ArrayLike, psc: ArrayLike = ()) -> np.ndarray:
         """Flat NLP parameter vector. Shapes: Y, M (N, ny); DT (N-1,); xnom (N, nx); xsc, xbar (nx,);
         S (nx + ne, nx + ne); p (np,); wsd (N-1, nw); psc (ne,)."""
         return np.concatenate([np.asarray(Y).ravel(), np.asarray(M).ravel(), np.asarray(DT).ravel(),
                                np.asarray(xnom).ravel(), xsc, np.asarray(psc, dtype=float).ravel(), xbar,
                                np.asarray(S).ravel(order="F"), p, np.asarray(wsd).ravel()])
 
-    def unpack_variables(self, w, xnom, xsc, wsd) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def unpack_variables(self, w: ArrayLike, xnom: np.ndarray, xsc: np.ndarray,
+                         wsd: ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Nodes (N, nx), disturbances (N-1, nw) and scaled parameter offsets from the flat variables."""
         s = self._sizes
         N, nx, nw = self.N, s["nx"], s["nw"]
@@ -380,7 +390,7 @@ class WindowProblem:
         X = xnom + xsc * Zs
         return X, V * np.asarray(wsd).reshape(N - 1, nw), T
 
-    def parameter_values(self, p, theta, psc) -> np.ndarray:
+    def parameter_values(self, p: ArrayLike, theta: ArrayLike, psc: ArrayLike) -> np.ndarray:
         """``p`` with the re-estimated entries moved to ``p + psc * theta``."""
         p = np.array(p, dtype=float, copy=True)
         if self.est_index.size:
@@ -398,7 +408,7 @@ class WindowProblem:
         if getattr(self, "_buffers", None) is None:
             if self._rti is not None:
                 self._kernel = Kernel(self._rti)  # the zero-copy evaluator shared with the filters
-                self._buffers = tuple(self._kernel.raw_in)
+                self._buffers = cast(tuple[np.ndarray, np.ndarray], tuple(self._kernel.raw_in))  # (w, P)
             else:
                 self._buffers = (np.zeros(self.nV), np.zeros(self.nP))
         return self._buffers
@@ -433,7 +443,7 @@ class WindowProblem:
             w_next, _, step = kern.raw_out
             w_start = w.copy() if o.solver == "gauss-newton" else None
             capped = o.solver == "gauss-newton" and max_iter is not None
-            n_max = 1 if o.solver == "rti" else (max_iter if capped else o.gn_max_iter)
+            n_max = 1 if o.solver == "rti" else (cast(int, max_iter) if capped else o.gn_max_iter)
             for it in range(1, n_max + 1):
                 kern()
                 if not np.isfinite(step[0]):
@@ -446,6 +456,7 @@ class WindowProblem:
             if o.solver == "rti" or capped:
                 return None, _RTI_NON_FINITE, it
             # not converged in gn_max_iter steps: IPOPT from the same start
+            assert w_start is not None  # (gauss-newton)
             sol_w, _, status, iters = self._nlpsol_solve(P, w_start, None)
             w[:] = sol_w
             return None, dataclasses.replace(status, fallback=True), o.gn_max_iter + iters
@@ -477,12 +488,14 @@ class WindowProblem:
         lam, status, iters = self.solve_in_place(lam_g0)
         return w.copy(), lam, status, iters
 
-    def _nlpsol_solve(self, Pvec, w0, lam_g0):
+    def _nlpsol_solve(self, Pvec: np.ndarray, w0: np.ndarray, lam_g0: np.ndarray | None
+                      ) -> tuple[np.ndarray, np.ndarray, Status, int]:
         args = {"x0": w0, "p": Pvec, "lbg": 0.0, "ubg": 0.0}
         if lam_g0 is not None:
             args["lam_g0"] = lam_g0
         # IPOPT and sqpmethod catch Ctrl-C and return a failed status; without this the MHE would
         # take it for one window that did not converge and run on to the end of the log
+        assert self.solver is not None  # (built for every solver but rti)
         with solver_interrupts():
             sol = self.solver(**args)
         st = self.solver.stats()

@@ -21,16 +21,24 @@ and the accuracy report (:func:`report_accuracy`).
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from pendulum_rig import DataError, Rig, Trial
 
+if TYPE_CHECKING:
+    from identification.result import Calibration
+
+    from .report import AccuracyReport
+    from .result import EstimateResult
+
 __all__ = ["parameter_prior_std", "report_accuracy"]
 
 
-def parameter_prior_std(calibration, names) -> tuple[float, ...]:
+def parameter_prior_std(calibration: Calibration, names: Sequence[str]) -> tuple[float, ...]:
     """The prior std of parameters re-estimated with the states (``WindowOptions.prior_std`` of ``MHEOptions.window``).
 
     The calibration's std of each parameter, floored at 5 % of its value (and
@@ -58,7 +66,7 @@ def parameter_prior_std(calibration, names) -> tuple[float, ...]:
     return tuple(out)
 
 
-def _estimates_dict(results) -> dict:
+def _estimates_dict(results: Mapping[str, EstimateResult]) -> dict:
     out = {}
     for label, res in results.items():
         out[label] = {"theta_rad": res["theta_rad"], "theta_dot_rad_s": res["theta_dot_rad_s"]}
@@ -68,8 +76,9 @@ def _estimates_dict(results) -> dict:
     return out
 
 
-def report_accuracy(trial: Trial, calibration, results: dict, *, rig: Rig | None = None,
-                    marker: str | None = None, folder: str | Path | None = None):
+def report_accuracy(trial: Trial, calibration: Calibration, results: Mapping[str, EstimateResult], *,
+                    rig: Rig | None = None, marker: str | None = None,
+                    folder: str | Path | None = None) -> AccuracyReport | None:
     """Accuracy of estimates against the trial's reference angle (paper Eq. 12, Figs. 6-9).
 
     Parameters
