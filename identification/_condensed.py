@@ -281,7 +281,7 @@ class Condensed:
         H = np.zeros((k, k))
         b = np.zeros(k)
         self.G = []
-        for t, cols in zip(lin.trials, self.cols):
+        for t, cols in zip(lin.trials, self.cols, strict=True):
             G = self._forward(t)
             # reduced rows of all the trial's residuals, with the right-hand side as a last column, in
             # blocks of nodes that stay in cache (whole-trial temporaries make the time grow faster than N)
@@ -316,7 +316,7 @@ class Condensed:
     def nodes(self, u: np.ndarray) -> list[np.ndarray]:
         """Each trial's node steps ``dZ`` (N, nx) for the free step ``u`` (the dependent nodes recovered)."""
         out = []
-        for G, cols in zip(self.G, self.cols):
+        for G, cols in zip(self.G, self.cols, strict=True):
             v = np.r_[u[cols], 1.0]
             out.append(G @ v)
         return out
@@ -325,7 +325,7 @@ class Condensed:
         """Linearised residuals after the step: per trial ``rho`` (N, m), and the priors'."""
         nh = self.n_head
         rho = []
-        for t, G, cols in zip(self.lin.trials, self.G, self.cols):
+        for t, G, cols in zip(self.lin.trials, self.G, self.cols, strict=True):
             v = np.r_[u[cols], 1.0]
             rho.append(np.einsum("kmi,ki->km", t.E, G @ v) + t.D @ v[:nh] + t.e)
         lin = self.lin
@@ -340,8 +340,8 @@ class Condensed:
         rho_k`` with ``lambda_{N-1} = 0`` (IPOPT's sign convention, ``L = f + g^T lambda``).
         """
         out = []
-        for t, r in zip(self.lin.trials, rho):
-            N, nx = t.E.shape[0], t.E.shape[2]
+        for t, r in zip(self.lin.trials, rho, strict=True):
+            N = t.E.shape[0]
             v = np.einsum("kmi,km->ki", t.E, r)
             # backwards: mu_i = lambda_{N-2-i}, mu_0 = v_{N-1}, mu_{i+1} = A_{N-2-i}^T mu_i + v_{N-2-i}
             AT = t.A[1:][::-1].transpose(0, 2, 1)
@@ -436,7 +436,7 @@ def solve_stage(x0: np.ndarray, *, linearise: Callable, evaluate: Callable, appl
             return StageResult(x, STATUS_NON_FINITE, it, cost, inf, history=history)
         rho, rp = sysm.predicted(u)
         # the step's change of the fitted residuals, |J dV| (noise units)
-        Jd2 = sum(float(np.sum((r - t.e) ** 2)) for r, t in zip(rho, lin.trials))
+        Jd2 = sum(float(np.sum((r - t.e) ** 2)) for r, t in zip(rho, lin.trials, strict=True))
         Jd2 += float(np.sum((rp - lin.prior_r) ** 2))
         decrement = math.sqrt(Jd2)
         history.append((cost, inf, decrement))
@@ -455,7 +455,7 @@ def solve_stage(x0: np.ndarray, *, linearise: Callable, evaluate: Callable, appl
         if rho_pen <= lam_max:
             rho_pen = 1.5 * lam_max + 1e-10
         dZ = sysm.nodes(u)
-        grad_d = sum(float(np.sum(t.e * (r - t.e))) for r, t in zip(rho, lin.trials))
+        grad_d = sum(float(np.sum(t.e * (r - t.e))) for r, t in zip(rho, lin.trials, strict=True))
         grad_d += float(lin.prior_r @ (rp - lin.prior_r)) if lin.prior_r.size else 0.0
         slope = grad_d - rho_pen * l1
         phi0 = cost + rho_pen * l1

@@ -55,7 +55,7 @@ def _alternate(idx: np.ndarray, side: np.ndarray, yv: np.ndarray) -> tuple[np.nd
     keep_s: list[int] = []
     brk: list[bool] = []
     pending = False
-    for i, s in zip(idx.tolist(), side.tolist()):
+    for i, s in zip(idx.tolist(), side.tolist(), strict=True):
         if keep_s and keep_s[-1] == s:
             if s * yv[i] > s * yv[keep_i[-1]]:
                 keep_i[-1] = i
@@ -146,7 +146,7 @@ def _detect(t: np.ndarray, y: np.ndarray, usable: np.ndarray, prominence, *, hal
         idx, sd, brk = _alternate(idx, sd, filled)
         half = np.diff(t[idx])
         run += 1
-        for k, (c, s) in enumerate(zip(idx.tolist(), sd.tolist())):
+        for k, (c, s) in enumerate(zip(idx.tolist(), sd.tolist(), strict=True)):
             if brk[k]:
                 run += 1
             if half_window is not None:

@@ -45,14 +45,14 @@ class _ShootingCovariance(_ShootingNLP):  # (a base for the type checker; the MR
                 p = NondimensionalParameters.from_vector(_corrected(p_fit, bias[0], self.free))
                 # the geometry is kinematics, not model: its corrected value is what the estimators use
                 g_fit = g_fit - bias[1]
-                rod_fit = [r - b for r, b in zip(rod_fit, bias[2:])]
+                rod_fit = [r - b for r, b in zip(rod_fit, bias[2:], strict=True)]
             except DataError as exc:
                 bias = None
                 bias_status = Status(Outcome.FAILED, solver="bias correction",
                                      detail=f"correction left the valid range ({exc.field}): not applied")
         geometry = Geometry.from_vector(g_fit) if any(lay["trial"].kind != "slider" for lay in self.layout) else None
         rods = {name: RodGeometry(origin_mm=tuple(v[:3]), yaw_rad=float(v[3])) for name, v in zip(self._rod_names,
-                                                                                                 rod_fit)}
+                                                                                                 rod_fit, strict=True)}
         states = {lay["trial"].name: self._nodes(x, lay) for lay in self.layout}
         # the condensed system at the solution: the last stage's own when it was solved there, else built now
         if self._cache is not None and self._cache[1] == data["key"] and np.array_equal(self._cache[0], x):
@@ -69,7 +69,7 @@ class _ShootingCovariance(_ShootingNLP):  # (a base for the type checker; the MR
         sigma_mm = self.sigma0 * math.sqrt(s2)
         # per-trial, per-channel residual RMS (mm)
         res_rms = {}
-        for lay, t, d in zip(self.layout, lin.trials, data["trials"]):
+        for lay, t, d in zip(self.layout, lin.trials, data["trials"], strict=True):
             for c, key in enumerate(lay["channels"]):
                 seg = t.e[:, 3 * c:3 * c + 3] * self.sigma0
                 m = d["M"][3 * c:3 * c + 3].T > 0

@@ -109,7 +109,7 @@ class _Mapped:
             self._buf.set_res(i, memoryview(a))  # type: ignore[arg-type]
 
     def __call__(self, *args) -> list[np.ndarray]:
-        for a, v in zip(self._in, args):
+        for a, v in zip(self._in, args, strict=True):
             a[...] = np.reshape(v, (self.n, -1)) if np.ndim(v) and np.size(v) == a.size else np.ravel(v)[None, :]
         self._eval()
         return self._out
@@ -458,14 +458,15 @@ class _ShootingNLP:
             n_obs += int(M.sum())
             Y = np.nan_to_num(Y)
             # the kernels' layout, one row per sample: YT, WT (N, m)
-            trials.append({"Y": Y, "M": M, "YT": np.ascontiguousarray(Y.T), "WT": np.ascontiguousarray(M.T) / self.sigma0,
+            trials.append({"Y": Y, "M": M, "YT": np.ascontiguousarray(Y.T),
+                           "WT": np.ascontiguousarray(M.T) / self.sigma0,
                            "dt": np.diff(t.time_s)})
         return {"eps": float(eps), "trials": trials, "n_obs": n_obs, "key": (float(eps), markers is None)}
 
     def _data_vector(self, data: dict) -> np.ndarray:
         """IPOPT's parameter vector (:meth:`_nlp` order) of a stage's :meth:`_data`."""
         parts = [np.array([data["eps"]])]
-        for lay, d in zip(self.layout, data["trials"]):
+        for lay, d in zip(self.layout, data["trials"], strict=True):
             for c in range(len(lay["channels"])):
                 parts += [d["Y"][3 * c:3 * c + 3].ravel(order="F"), d["M"][3 * c:3 * c + 3].ravel(order="F")]
             parts.append(d["dt"])
@@ -531,7 +532,7 @@ class _ShootingNLP:
         gv = self.g_ref + self._Hg @ h
         cost, l1, inf = 0.5 * float(rp @ rp), 0.0, 0.0
         eps = data["eps"]
-        for lay, d in zip(self.layout, data["trials"]):
+        for lay, d in zip(self.layout, data["trials"], strict=True):
             X = self._nodes(x, lay)
             (Xn,) = lay["step"](X[:-1], p, d["dt"], eps)
             g = (Xn - X[1:]) / lay["sc"]
@@ -556,7 +557,7 @@ class _ShootingNLP:
         gv = self.g_ref + self._Hg @ h
         eps = data["eps"]
         trials = []
-        for lay, d in zip(self.layout, data["trials"]):
+        for lay, d in zip(self.layout, data["trials"], strict=True):
             sc = lay["sc"]
             X = self._nodes(x, lay)
             Xn, A, Bp = lay["step_jac"](X[:-1], p, d["dt"], eps)
@@ -587,7 +588,7 @@ class _ShootingNLP:
             for i in np.flatnonzero(held[:nh]):
                 target = x[i] + u[i]
                 xn[i] = lbx[i] if abs(target - lbx[i]) <= abs(target - ubx[i]) else ubx[i]
-        for lay, dz in zip(self.layout, dZ):
+        for lay, dz in zip(self.layout, dZ, strict=True):
             k0, n = lay["k0"], lay["nx"] * lay["N"]
             xn[k0:k0 + n] += alpha * dz.ravel()
         return xn

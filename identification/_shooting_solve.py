@@ -223,7 +223,7 @@ class _ShootingSolve(_ShootingCovariance):  # (a base for the type checker; the 
         phys = _physical(p)
         geometry = Geometry.from_vector(out[1])
         rods = {name: RodGeometry(origin_mm=tuple(v[:3]), yaw_rad=float(v[3])) for name, v in zip(self._rod_names,
-                                                                                                 out[2:])}
+                                                                                                 out[2:], strict=True)}
         states, markers = {}, {}
         for lay in self.layout:
             t = lay["trial"]
@@ -284,4 +284,4 @@ class _ShootingSolve(_ShootingCovariance):  # (a base for the type checker; the 
         xk[:nh] = h
         fit = self._unpack(x)
         true = self._unpack(xk)
-        return [a - b for a, b in zip(fit, true)], status, total, stages, t_ref
+        return [a - b for a, b in zip(fit, true, strict=True)], status, total, stages, t_ref

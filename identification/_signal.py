@@ -36,7 +36,7 @@ def _segments(valid: np.ndarray) -> list[tuple[int, int]]:
     d = np.diff(v)
     starts = np.flatnonzero(d == 1)
     stops = np.flatnonzero(d == -1)
-    return list(zip(starts.tolist(), stops.tolist()))
+    return list(zip(starts.tolist(), stops.tolist(), strict=True))
 
 
 def _noise_std(y: np.ndarray, segs) -> float:

@@ -234,7 +234,7 @@ def _calibration_from_solution(rig: Rig, sol: ShootingSolution, problem: Shootin
     p = sol.parameters
     spec = problem.spec
     share = problem.options.bias_std_fraction
-    bias = dict(zip(PARAMETER_NAMES, sol.bias)) if sol.bias is not None else {}
+    bias = dict(zip(PARAMETER_NAMES, sol.bias, strict=True)) if sol.bias is not None else {}
     std: dict[str, float | None] = {}
     status_of: dict[str, str] = {}
     warnings: list[str] = []

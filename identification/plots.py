@@ -77,7 +77,7 @@ def plot_fit(rig: Rig, calibration: Calibration, folder: str | Path) -> list[Pat
                 L = calibration.parameters.L
                 panels.append(("r - L [mm]", 1000 * (meas[:, 2] - L), 1000 * (X[:, 2] - L)))
         fig, axes = _figure(len(panels) + 1)
-        for ax, (label, m, f) in zip(axes, panels):
+        for ax, (label, m, f) in zip(axes, panels, strict=False):
             ax.plot(t, m, ".", ms=1.5, color="0.6", label="from markers")
             ax.plot(t, f, lw=0.8, color="C0", label="fit")
             ax.set_ylabel(label)

@@ -22,7 +22,8 @@ and with the same formulas (so the two agree to rounding):
 Every per-frame quantity lives in one flat state vector ``s`` (layout:
 :class:`StateLayout`), so a call is one buffer in and one out, and a whole
 log is the same function ``mapaccum``-ed over frames (:meth:`FrameKernels.chunk`,
-:meth:`CompiledStepper.steps`: calls of :data:`LOG_CHUNK` frames). Every calibration-dependent value (``p``, ``sigma``, ``q``, the
+:meth:`CompiledStepper.steps`: calls of :data:`LOG_CHUNK` frames). Every calibration-dependent value (``p``, ``sigma``,
+                                                                                                      ``q``, the
 consider covariance, the scaling floor, ``gn_tol``) is an input ``c``: one
 compiled copy serves every calibration of a model and horizon.
 
@@ -320,7 +321,8 @@ def _iterations(gn, state, consts, N, gn_max_iter) -> ca.Function:
             # a Switch between explicit functions of explicit inputs (MX if_else's short circuit
             # would re-evaluate this iteration inside each branch, from the symbolic primitives)
             done = ca.logic_or(ca.logic_or(conv, ca.logic_not(finite)), nm <= j)
-            more = ca.Function(f"mhe_gn_more_{j}", [pk, zs, vs, ps, nm, tol], [level(pk[:nz], pk[nz:nz + nv], ps, nm, tol)])
+            more = ca.Function(f"mhe_gn_more_{j}", [pk, zs, vs, ps, nm, tol],
+                               [level(pk[:nz], pk[nz:nz + nv], ps, nm, tol)])
             here = ca.Function.if_else(f"mhe_gn_switch_{j}", keep, more)(done, here, zk, vk, ps, nm, tol)
         level = ca.Function(f"mhe_gn_from_{j}", [zs, vs, ps, nm, tol], [here])
     packed = ca.vertcat(*[ca.vec(a) for a in args])

@@ -271,7 +271,7 @@ class FrameLoop:
             return
         self._queue = []
         recs = self._stepper.steps([d for d, _, _, _ in q], np.array([y for _, y, _, _ in q]), [m for _, _, m, _ in q])
-        for rec, (_, _, _, row) in zip(recs, q):
+        for rec, (_, _, _, row) in zip(recs, q, strict=True):
             self._take(rec, row)
 
     def _take(self, rec, row: Row | None) -> None:

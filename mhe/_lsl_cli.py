@@ -75,7 +75,8 @@ def add_commands(sub, make_parser) -> dict:
     q.add_argument("--calibration", type=Path, required=True, help="calibration.json from `identify`")
     q.add_argument("--lsl-in", required=True, metavar="NAME", help="name of the LSL marker stream to read")
     q.add_argument("--marker", default=None, help="slider marker label (default the calibration's, else the only one)")
-    q.add_argument("--lsl-out", default=None, metavar="NAME", help="publish the estimates as an LSL stream of this name")
+    q.add_argument("--lsl-out", default=None, metavar="NAME",
+                   help="publish the estimates as an LSL stream of this name")
     q.add_argument("--out", type=Path, default=None, help="CSV of estimate.csv's rows, written as the stream goes")
     q.add_argument("--duration", type=float, default=None, metavar="S", help="end S seconds after the first frame")
     q.add_argument("--idle-timeout", type=float, default=None, metavar="S",

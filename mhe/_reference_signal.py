@@ -142,7 +142,7 @@ def dominant_period(time_s: np.ndarray, y: np.ndarray, *, hysteresis: float | No
         return _NAN
     state = 0
     crossings = []
-    for ti, vi in zip(t.tolist(), v.tolist()):
+    for ti, vi in zip(t.tolist(), v.tolist(), strict=True):
         s = 1 if vi > h else (-1 if vi < -h else 0)
         if s and s != state:
             if state:

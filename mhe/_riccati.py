@@ -219,8 +219,8 @@ def gauss_newton_step(model, N: int, *, huber_delta: float | None, linearized=No
     m0 = -(X[:, 0] - xbar) / xsc
     P0 = Pbar * ((1.0 / xsc) @ (1.0 / xsc).T)
     mf0, Pf0 = _first(nx, ny)(m0, P0, C[:, :nx], Winv[:, :ny], yt[:, 0])
-    mf, Pf, mp, Pp, At, Bt = fwd.mapaccum("mhe_forward", N - 1, 2, {})(mf0, Pf0, A, G, wsd, ca.repmat(xsc, 1, N - 1), g, V,
-                                                 C[:, nx:], Winv[:, ny:], yt[:, 1:])
+    mf, Pf, mp, Pp, At, Bt = fwd.mapaccum("mhe_forward", N - 1, 2, {})(
+        mf0, Pf0, A, G, wsd, ca.repmat(xsc, 1, N - 1), g, V, C[:, nx:], Winv[:, ny:], yt[:, 1:])
     mf_all = ca.horzcat(mf0, mf)                      # (nx, N)
     Pf_prev = ca.horzcat(Pf0, Pf[:, : nx * (N - 2)])  # Pf_0 .. Pf_{N-2}
     n1 = N - 1

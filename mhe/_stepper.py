@@ -184,7 +184,7 @@ class WindowStepper:
             How the window is solved (:data:`MODES`).
         """
         tic = time.perf_counter()
-        m, prob, o = self.model, self.problem, self.options
+        prob, o = self.problem, self.options
         N, nx, nw, nz, nv, ne = self.N, self.nx, self.nw, self.nz, self.nv, self.ne
         lin, v, wbuf, q2 = self.lin, self.v, self.wbuf, self.q2
         k = self.k

@@ -161,7 +161,7 @@ def plot_task(calibrated: dict, log: str, slider: str, csv_unit: str, truth: tup
 
     cal = calibrated["calibration"]
     trial = _read_log(log, slider, csv_unit)
-    results = {m: (e["result"] if "result" in e else e) for m, e in zip(methods, estimates)}
+    results = {m: (e["result"] if "result" in e else e) for m, e in zip(methods, estimates, strict=True)}
     rep, _, inputs = _accuracy(trial, cal, slider, results, truth)
     if rep is None:
         return {}

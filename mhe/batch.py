@@ -162,7 +162,7 @@ def _unique(names: list[str], alternatives: list[str]) -> list[str]:
     """``names``, each duplicate replaced by its alternative (then numbered if still not unique)."""
     out, seen = [], set()
     counts = {n: names.count(n) for n in names}
-    for n, alt in zip(names, alternatives):
+    for n, alt in zip(names, alternatives, strict=True):
         name = n if counts[n] == 1 else alt
         base, k = name, 2
         while name in seen:
@@ -231,7 +231,7 @@ class _Batch:
                for f in files]
         names = _unique([_safe(f.stem) for f in files],
                         [_safe("_".join(p.with_suffix("").parts) + f"_{p.suffix[1:]}") for p in rel])
-        r.logs = [_Log(name=n, path=f) for n, f in zip(names, files)]
+        r.logs = [_Log(name=n, path=f) for n, f in zip(names, files, strict=True)]
         self._row(r, "", self.options.identify_method)
         for log in r.logs:
             for m in self.options.methods:
@@ -408,7 +408,7 @@ class _Batch:
             return                       # a log without a reference angle has no plots
         (self.out / r.name / "plots").mkdir(exist_ok=True)
         files = self._plot_files(r, log)
-        for (_, name), rel in zip(LOG_PLOTS, files):
+        for (_, name), rel in zip(LOG_PLOTS, files, strict=True):
             write_bytes_atomic(self.out / rel, value[name])
         self.store.put(key, {"outputs": files})
         self.plots[(r.name, log.name)] = files
@@ -562,7 +562,7 @@ def batch(manifests: Iterable[str | Path], out: str | Path, *, options: BatchOpt
                     [_safe(f"{p.resolve().parent.name}-{p.stem}") for p in paths])
 
     def plan(b: _Batch) -> None:
-        for p, name in zip(paths, names):
+        for p, name in zip(paths, names, strict=True):
             b.add_rig(p, name)
 
     return _execute(out, options, scheduler, workers, force, progress, say, dashboard, plan)
@@ -609,7 +609,8 @@ def _write_report(b: _Batch, table: pd.DataFrame, out: Path, charts: Sequence[tu
                   settings: Sequence[str]) -> Path:
     from .batch_report import write_batch_report
 
-    plots = {k: [(cap, out / rel) for (cap, _), rel in zip(LOG_PLOTS, files)] for k, files in b.plots.items()}
+    plots = {k: [(cap, out / rel) for (cap, _), rel in zip(LOG_PLOTS, files, strict=True)] for k,
+             files in b.plots.items()}
     notes = [f"{len(b.rigs)} rigs; methods {', '.join(b.options.methods)}; package version {__version__}"]
     return write_batch_report(out / "report.html", table, plots=plots, charts=list(charts), settings=settings,
                               notes=notes)

@@ -266,7 +266,7 @@ def write_batch_report(path: str | os.PathLike, table: pd.DataFrame, *,
         raise DataError(None, "plots", "a mapping (rig, log) -> [(caption, png path), ...]", type(plots).__name__)
     rig_rows = table[table["log"] == ""]
     est = table[table["log"] != ""]
-    known = set(zip(est["rig"], est["log"]))
+    known = set(zip(est["rig"], est["log"], strict=True))
     for key in plots:
         if tuple(key) not in known:
             raise DataError(None, "plots", "keys (rig, log) of the table's estimation rows", repr(key))

@@ -466,13 +466,14 @@ def build_parser() -> _Parser:
                    help="joint multiple-shooting fit (default) or the paper's backbone procedure")
     p.add_argument("--plots", type=Path, default=None, help="folder for the backbone, fit and residual plots")
     p.add_argument("--hessian", choices=("gauss-newton", "exact"), default="gauss-newton",
-                   help="Hessian of the joint fit: gauss-newton (default; the condensed Gauss-Newton solver, IPOPT as its "
-                        "fallback) or exact (IPOPT with the exact Hessian of the Lagrangian)")
+                   help="Hessian of the joint fit: gauss-newton (default; the condensed Gauss-Newton solver, IPOPT "
+                        "as its fallback) or exact (IPOPT with the exact Hessian of the Lagrangian)")
     p.add_argument("--solver", choices=("gauss-newton", "ipopt"), default="gauss-newton",
                    help="algorithm of the Gauss-Newton fit: the condensed Gauss-Newton iteration (default) or IPOPT "
                         "on the whole problem (slower; for comparison)")
     p.add_argument("--substeps", type=int, default=None,
-                   help="RK4 sub-steps per sample (default: chosen per rig from its slider frequency, friction and rate)")
+                   help="RK4 sub-steps per sample (default: chosen per rig from its slider frequency, friction "
+                        "and rate)")
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
     p.set_defaults(func=_cmd_identify)
     parser.commands["identify"] = p
@@ -489,7 +490,8 @@ def build_parser() -> _Parser:
     p.add_argument("--out", type=Path, required=True,
                    help="estimate file: .csv, or .mot for OpenSim (angles in degrees, r_m and r_dot_m_s in metres)")
     p.add_argument("--method", choices=METHODS, default="mhe", help="estimator (default mhe)")
-    p.add_argument("--horizon", type=int, default=DEFAULT_HORIZON, help=f"MHE window, samples (default {DEFAULT_HORIZON})")
+    p.add_argument("--horizon", type=int, default=DEFAULT_HORIZON,
+                   help=f"MHE window, samples (default {DEFAULT_HORIZON})")
     p.add_argument("--solver", choices=SOLVERS, default="gauss-newton", help="MHE solver (default gauss-newton)")
     p.add_argument("--engine", choices=ENGINES, default="auto",
                    help="MHE frame: compiled (one generated C function a frame), python, or auto (default: "

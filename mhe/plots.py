@@ -45,7 +45,7 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     """Half-open index ranges [a, b) where `mask` is true."""
     m = np.r_[False, mask.astype(bool), False]
     d = np.diff(m.astype(int))
-    return list(zip(np.flatnonzero(d == 1).tolist(), np.flatnonzero(d == -1).tolist()))
+    return list(zip(np.flatnonzero(d == 1).tolist(), np.flatnonzero(d == -1).tolist(), strict=True))
 
 
 def _shade(ax: Axes, t: np.ndarray, gap: np.ndarray, skip_end: float | None, *, label: bool) -> None:
@@ -107,7 +107,7 @@ def plot_accuracy(time_s: ArrayLike, reference_theta_rad: ArrayLike, estimates: 
     lo = max(t[0], hi - 3.0 * period)
     for ax in (ax_all, ax_zoom):
         ax.plot(t, ref * deg, color="k", lw=1.6, label=report.reference)
-        for (name, arrays), c in zip(est.items(), colors):
+        for (name, arrays), c in zip(est.items(), colors, strict=True):
             ax.plot(t, arrays["theta_rad"] * deg, color=c, lw=0.9, label=name)
         ax.set_ylabel("theta [deg]")
         ax.set_xlabel("time [s]")
@@ -130,7 +130,7 @@ def plot_accuracy(time_s: ArrayLike, reference_theta_rad: ArrayLike, estimates: 
 
     # error vs time per method
     fig, axes = _figure(len(est), height=2.0)
-    for ax, (name, arrays), c, m in zip(axes, est.items(), colors, report.methods):
+    for ax, (name, arrays), c, m in zip(axes, est.items(), colors, report.methods, strict=False):
         e = (arrays["theta_rad"] - ref) * deg
         std = arrays.get("theta_std_rad")
         if std is not None:
@@ -148,8 +148,8 @@ def plot_accuracy(time_s: ArrayLike, reference_theta_rad: ArrayLike, estimates: 
     # Eq. 12 per cycle, minimal and maximal amplitudes
     fig, axes = _figure(2, height=2.4)
     pc = report.per_cycle
-    for ax, kind, what in zip(axes, ("min", "max"), ("minimal", "maximal")):
-        for name, c in zip(est, colors):
+    for ax, kind, what in zip(axes, ("min", "max"), ("minimal", "maximal"), strict=True):
+        for name, c in zip(est, colors, strict=True):
             rows = pc[(pc["method"] == name) & (pc["kind"] == kind)] if len(pc) else pc
             ax.plot(rows["cycle"], rows["eq12_pct"], "o-", color=c, ms=3, lw=0.8, label=name)
         ax.set_ylabel("Eq. 12 error [%]")

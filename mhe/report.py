@@ -229,7 +229,8 @@ class AccuracyReport:
         widths = [max(len(r[j]) for r in [header] + rows) for j in range(len(header))]
 
         def line(r: list[str]) -> str:
-            return "  ".join(c.ljust(w) if j == 0 else c.rjust(w) for j, (c, w) in enumerate(zip(r, widths)))
+            return "  ".join(c.ljust(w) if j == 0 else c.rjust(w) for j,
+                             (c, w) in enumerate(zip(r, widths, strict=True)))
 
         lines.append(line(header))
         lines.append("  ".join("-" * w for w in widths))

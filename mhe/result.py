@@ -219,7 +219,7 @@ class EstimateResult:
     def _counts(self) -> list[tuple[Status, int]]:
         """The statuses that occur, with their number of frames."""
         counts = np.bincount(self.frame_status, minlength=len(self.status_names))
-        return [(s, int(c)) for s, c in zip(self.status_names, counts) if c]
+        return [(s, int(c)) for s, c in zip(self.status_names, counts, strict=True) if c]
 
     @property
     def status(self) -> dict:

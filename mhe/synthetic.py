@@ -289,7 +289,8 @@ def run_synthetic(rr: RandomRig, folder: str | Path, *, estimate_method: Method 
                         theta_rmse_deg=float(np.degrees(np.sqrt(np.mean(err[ok] ** 2)))),
                         theta_max_deg=float(np.degrees(np.max(np.abs(err[ok])))),
                         theta_within_2std=float(np.mean(within)) if within.size else float("nan"),
-                        theta_rms_z=float(np.sqrt(np.mean((err[both] / std[both]) ** 2))) if both.any() else float("nan"),
+                        theta_rms_z=(float(np.sqrt(np.mean((err[both] / std[both]) ** 2))) if both.any()
+                                     else float("nan")),
                         theta_tracked_rmse_deg=float(np.degrees(np.sqrt(np.mean(err[tracked] ** 2)))),
                         theta_oracle_rmse_deg=float(np.degrees(np.sqrt(np.mean(err_o[tracked_o] ** 2)))),
                         wall_s=walls, warnings=tuple(cal.warnings))

@@ -6,7 +6,8 @@ rig manifests, and synthetic rigs with known parameters. ``identification``
 and ``mhe`` both build on this package; it imports neither.
 """
 
-from .errors import DataError, EstimationError, FitError, MismatchError, MissingExtraError, PendulumMHEError, SolverError
+from .errors import (DataError, EstimationError, FitError, MismatchError, MissingExtraError, PendulumMHEError,
+                     SolverError)
 from .status import Outcome, Status
 from .params import (
     PARAMETER_NAMES,

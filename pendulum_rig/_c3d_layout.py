@@ -176,10 +176,12 @@ def _get(
         return None
     if prm.type not in kinds:
         raise DataError(
-            p, field, f"a {' or '.join(_TYPE_NAMES[k] for k in kinds)} parameter", f"a {_TYPE_NAMES[prm.type]} parameter"
+            p, field, f"a {' or '.join(_TYPE_NAMES[k] for k in kinds)} parameter",
+            f"a {_TYPE_NAMES[prm.type]} parameter"
         )
     if len(prm.value) < n:
-        raise DataError(p, field, f"at least {n} value" + ("" if n == 1 else "s"), f"{len(prm.value)} (dimensions {list(prm.dims)})")
+        raise DataError(p, field, f"at least {n} value" + ("" if n == 1 else "s"),
+                        f"{len(prm.value)} (dimensions {list(prm.dims)})")
     return prm
 
 
@@ -258,7 +260,8 @@ def _layout(p: Path, size: int, head: bytes, codec: _Codec, params: dict, pstart
     if len(labels) != n_points:
         extra = ""
         if len(labels) > n_points:
-            extra = f": {', '.join(repr(s) for s in labels[n_points:][:3])}{'...' if len(labels) - n_points > 3 else ''} without data"
+            extra = (f": {', '.join(repr(s) for s in labels[n_points:][:3])}"
+                     f"{'...' if len(labels) - n_points > 3 else ''} without data")
         raise DataError(
             p, f"{_SECTION}: {labels_field}", f"{_count(n_points, 'label')}, one per point (POINT:USED = {n_points})",
             f"{len(labels)}{extra}",
@@ -288,7 +291,8 @@ def _layout(p: Path, size: int, head: bytes, codec: _Codec, params: dict, pstart
         alabels, alabels_field = _strings(p, params, "ANALOG", "LABELS")
         if len(alabels) != n_analog:
             raise DataError(
-                p, f"{_SECTION}: {alabels_field}", f"{_count(n_analog, 'label')}, one per channel (ANALOG:USED = {n_analog})",
+                p, f"{_SECTION}: {alabels_field}",
+                f"{_count(n_analog, 'label')}, one per channel (ANALOG:USED = {n_analog})",
                 f"{len(alabels)}",
             )
         # ezc3d scales channel k with SCALE[k] and OFFSET[k], unchecked: both must cover every channel
@@ -299,7 +303,8 @@ def _layout(p: Path, size: int, head: bytes, codec: _Codec, params: dict, pstart
                     p, f"{_SECTION}: ANALOG:{name}", f"{_count(n_analog, 'value')}, one per channel", f"{len(values)}"
                 )
             if name == "SCALE" and not all(math.isfinite(v) for v in values):
-                raise DataError(p, f"{_SECTION}: ANALOG:SCALE", "finite scales", repr([v for v in values if not math.isfinite(v)][0]))
+                raise DataError(p, f"{_SECTION}: ANALOG:SCALE", "finite scales",
+                                repr([v for v in values if not math.isfinite(v)][0]))
 
     # -- the header repeats the parameters ------------------------------------------
     def header_mismatch(words: str, expected: str, found: str) -> None:
@@ -313,14 +318,15 @@ def _layout(p: Path, size: int, head: bytes, codec: _Codec, params: dict, pstart
     if hw(3) != per_frame * n_analog or (n_analog and hw(10) != per_frame):
         header_mismatch(
             "words 3 and 10 (analog samples per frame)",
-            f"{per_frame * n_analog} and {per_frame} ({n_analog} channels of ANALOG:USED x {per_frame} samples per frame "
-            f"from ANALOG:RATE / POINT:RATE)",
+            f"{per_frame * n_analog} and {per_frame} ({n_analog} channels of ANALOG:USED x {per_frame} samples per "
+            f"frame from ANALOG:RATE / POINT:RATE)",
             f"{hw(3)} and {hw(10)}",
         )
     hscale = codec.f32(head, 12)
     if not (math.isfinite(hscale) and hscale != 0 and (hscale < 0) == is_float):
         header_mismatch(
-            "words 7-8 (scale)", f"a scale of the sign of POINT:SCALE = {scale:g} ({'float' if is_float else 'integer'} data)",
+            "words 7-8 (scale)",
+            f"a scale of the sign of POINT:SCALE = {scale:g} ({'float' if is_float else 'integer'} data)",
             f"{hscale!r}",
         )
     hrate = codec.f32(head, 20)
@@ -337,7 +343,8 @@ def _layout(p: Path, size: int, head: bytes, codec: _Codec, params: dict, pstart
     data_start = (data_block - 1) * _BLOCK
     if data_block < 1 or data_start < pend:
         raise DataError(
-            p, field(ds_p), f"a block after the parameter section (block {pend // _BLOCK + 1} or later)", f"block {data_block}"
+            p, field(ds_p), f"a block after the parameter section (block {pend // _BLOCK + 1} or later)",
+            f"block {data_block}"
         )
     word = 4 if is_float else 2
     frame_bytes = word * (4 * n_points + n_analog * per_frame)
@@ -391,7 +398,8 @@ def _rotation_block(p: Path, params: dict, n_frames: int, rate: float, data_end:
         rrate_p = _get(p, params, "ROTATION", "RATE", (4,))
         ratio = rrate_p.value[0] / rate
         if not (math.isfinite(ratio) and ratio == int(ratio) and ratio >= 0):
-            raise DataError(p, f"{_SECTION}: ROTATION:RATE", f"a whole multiple of POINT:RATE = {rate:g} Hz", repr(rrate_p.value[0]))
+            raise DataError(p, f"{_SECTION}: ROTATION:RATE", f"a whole multiple of POINT:RATE = {rate:g} Hz",
+                            repr(rrate_p.value[0]))
         ratio = int(ratio)
     else:
         ratio = int(ratio_p.count())

@@ -247,7 +247,8 @@ def _check_key(p: Path, head: bytes) -> None:
         raise DataError(p, "header", "a C3D file (byte 2 the key 0x50)", f"0x{head[1]:02X}: not a C3D file")
     if head[0] < 2:
         raise DataError(
-            p, "header", "byte 1 pointing to the parameter section (block 2 or later)", f"{head[0]}: the file is damaged"
+            p, "header", "byte 1 pointing to the parameter section (block 2 or later)",
+            f"{head[0]}: the file is damaged"
         )
 
 
@@ -319,7 +320,8 @@ def _walk(p: Path, sec: bytes, pstart: int, codec: _Codec) -> dict[str, dict[str
             # ezc3d reads this byte signed: 128..255 would be a negative length (a crash)
             fail(what, "a description of 0 to 127 characters", f"a description length of {dlen}")
         if rec_end > end:
-            fail(what, "a record inside the section", f"{parts} + a {dlen}-character description run past its end ({at(end)})")
+            fail(what, "a record inside the section",
+                 f"{parts} + a {dlen}-character description run past its end ({at(end)})")
         if offset < 0:
             fail(what, "a next-pointer of 0 (the last record) or pointing forward", f"{offset} (backward)")
         if offset != 0 and q + offset != rec_end:
@@ -330,7 +332,8 @@ def _walk(p: Path, sec: bytes, pstart: int, codec: _Codec) -> dict[str, dict[str
             )
         if gid < 0:
             if -gid in groups:
-                fail(what, f"one group with id {gid}", f"also group {groups[-gid][0]} ({'record at ' + at(groups[-gid][1])})")
+                fail(what, f"one group with id {gid}",
+                     f"also group {groups[-gid][0]} ({'record at ' + at(groups[-gid][1])})")
             if any(g == name for g, _ in groups.values()):
                 fail(what, f"one group named {name}", "two")
             groups[-gid] = (name, pos)
@@ -344,7 +347,8 @@ def _walk(p: Path, sec: bytes, pstart: int, codec: _Codec) -> dict[str, dict[str
     for gid, name, kind, dims, pos, raw, data_at in raw_params:
         if gid not in groups:
             have = ", ".join(f"{g} ({-i})" for i, (g, _) in sorted(groups.items())) or "none"
-            fail(f"parameter {name} (record at {at(pos)})", f"the group id of a group in the file ({have})", f"group id {gid}")
+            fail(f"parameter {name} (record at {at(pos)})", f"the group id of a group in the file ({have})",
+                 f"group id {gid}")
         gname = groups[gid][0]
         if name in out[gname]:
             fail(f"{gname}:{name} (record at {at(pos)})", f"one parameter {name} in group {gname}", "two")

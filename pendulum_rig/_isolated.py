@@ -181,7 +181,8 @@ def _run_forked(func, args, timeout_s, memory_bytes) -> tuple[bool, Any]:
             try:
                 payload = pickle.dumps(result, protocol=pickle.HIGHEST_PROTOCOL)
             except Exception as e:
-                payload = pickle.dumps((False, TypeError(f"the child's result does not pickle: {type(e).__name__}: {e}")))
+                payload = pickle.dumps((False,
+                                        TypeError(f"the child's result does not pickle: {type(e).__name__}: {e}")))
             _write_all(w_out, payload)
             status = 0
         finally:

@@ -112,11 +112,13 @@ def _parse_columns(
         suspicious = np.flatnonzero((np.isnan(vals) & ~empty) | np.isinf(vals))
         for i in suspicious:
             if col[i].lower() != "nan":  # a literal "nan" is a missing sample, as an empty cell
-                raise DataError(p, f"column {name!r}", "a finite number or an empty cell", f"{str(col[i])!r} on line {lines[i]}")
+                raise DataError(p, f"column {name!r}", "a finite number or an empty cell",
+                                f"{str(col[i])!r} on line {lines[i]}")
         if required is not None and required[j]:
             gaps = np.flatnonzero(np.isnan(vals))
             if gaps.size:
-                raise DataError(p, f"column {name!r}", "a value on every row", f"an empty cell on line {lines[gaps[0]]}")
+                raise DataError(p, f"column {name!r}", "a value on every row",
+                                f"an empty cell on line {lines[gaps[0]]}")
         out.append(vals)
     return out
 

@@ -171,7 +171,8 @@ def _tidy_trial(p: Path, header: list[str], data: np.ndarray, lines: np.ndarray,
             if axis not in axes:
                 have = ", ".join(f"{base}_{a}" for a in _AXES if a in axes)
                 raise DataError(
-                    p, f"column '{base}_{axis}'", f"columns {base}_x, {base}_y and {base}_z for marker {base!r}", f"only {have}"
+                    p, f"column '{base}_{axis}'", f"columns {base}_x, {base}_y and {base}_z for marker {base!r}",
+                    f"only {have}"
                 )
     if not groups:
         raise DataError(p, "header (line 1)", "marker columns <name>_x, <name>_y, <name>_z", "none")
@@ -192,7 +193,7 @@ def _tidy_trial(p: Path, header: list[str], data: np.ndarray, lines: np.ndarray,
         idx = [axes[a] for a in _AXES]
         found[base] = data[:, idx] * factor
     analog_names = [header[j] for j in analog_cols]
-    analogs = {name: data[:, j].copy() for name, j in zip(analog_names, analog_cols)}
+    analogs = {name: data[:, j].copy() for name, j in zip(analog_names, analog_cols, strict=True)}
     rate = _rate_from_time(time_col)
     return Trial(
         time_s=time_col,

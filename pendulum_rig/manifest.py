@@ -44,7 +44,8 @@ from .model import PHYSICAL_NAMES
 from .params import PARAMETER_NAMES, check_parameter_value
 from .trial import Trial, read_trial
 
-__all__ = ["Known", "TrialEntry", "Rig", "read_rig", "manifest_text", "TRIAL_KINDS", "CALIBRATION_KINDS", "KNOWN_NAMES", "encoder_angle"]
+__all__ = ["Known", "TrialEntry", "Rig", "read_rig", "manifest_text", "TRIAL_KINDS", "CALIBRATION_KINDS",
+           "KNOWN_NAMES", "encoder_angle"]
 
 #: The kinds of a ``[[trial]]``: the calibration trials' and ``log`` (a recording to estimate).
 TrialKind = Literal["locked", "slider", "coupled", "log"]
@@ -213,7 +214,8 @@ def read_rig(path: str | Path, *, read_logs: bool = True) -> Rig:
     """
     path = Path(path)
     if not path.is_file():
-        raise DataError(path, "file", "an existing rig manifest (TOML)", "a directory" if path.is_dir() else "no such file")
+        raise DataError(path, "file", "an existing rig manifest (TOML)",
+                        "a directory" if path.is_dir() else "no such file")
     try:
         doc = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:

@@ -283,7 +283,7 @@ class Model:
     def __repr__(self) -> str:
         return f"Model(kind={self.kind!r}, options={self.options!r})"
 
-    @functools.lru_cache(maxsize=None)
+    @functools.lru_cache(maxsize=None)  # noqa: B019  (a few models, kept for the process: intended)
     def step(self, substeps: int = 4) -> ca.Function:
         """One sample by classical RK4 with ``substeps`` equal sub-steps.
 
@@ -308,7 +308,7 @@ class Model:
         return ca.Function(f"rk4_{self.kind}", [x, w, p, dt, eps], [xk],
                            ["x", "w", "p", "dt", "eps"], ["x_next"])
 
-    @functools.lru_cache(maxsize=None)
+    @functools.lru_cache(maxsize=None)  # noqa: B019  (a few models, kept for the process: intended)
     def trajectory(self, n_steps: int, substeps: int = 4) -> ca.Function:
         """``n_steps`` samples chained by ``mapaccum``.
 
@@ -387,7 +387,7 @@ def _symbols(n_states: int, n_dof: int) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX, dic
     w = ca.SX.sym("w", n_dof)
     p = ca.SX.sym("p", _N_P)
     eps = ca.SX.sym("eps")
-    names = dict(zip(PARAMETER_NAMES, (p[i] for i in range(_N_P))))
+    names = dict(zip(PARAMETER_NAMES, (p[i] for i in range(_N_P)), strict=True))
     return x, w, p, eps, names
 
 

@@ -49,23 +49,27 @@ def _nexus_sections(p: Path, rows: list[list[str]]) -> dict[str, _Section]:
         title = _trim(rows[i])
         if len(title) != 1 or _is_number(title[0]):
             raise DataError(
-                p, f"line {i + 1}", "a section name line (Trajectories or Devices) after a blank line", repr(",".join(rows[i]))
+                p, f"line {i + 1}", "a section name line (Trajectories or Devices) after a blank line",
+                repr(",".join(rows[i]))
             )
         name = title[0]
         rate_row = _trim(need(i + 1, "the rate line", name))
         if len(rate_row) != 1 or not _is_number(rate_row[0]) or not float(rate_row[0]) > 0:
-            raise DataError(p, f"line {i + 2}", f"the rate in Hz of section {name!r} (one positive number)", repr(",".join(rate_row)))
+            raise DataError(p, f"line {i + 2}", f"the rate in Hz of section {name!r} (one positive number)",
+                            repr(",".join(rate_row)))
         names = need(i + 2, "the names line", name)
         header = _trim(need(i + 3, "the header line (Frame,Sub Frame,...)", name))
         if len(header) < 3 or header[0].lower() != "frame" or header[1].lower() != "sub frame" or not all(header[2:]):
             raise DataError(
-                p, f"line {i + 4}", f"the header line 'Frame,Sub Frame,<columns>' of section {name!r}", repr(",".join(rows[i + 3]))
+                p, f"line {i + 4}", f"the header line 'Frame,Sub Frame,<columns>' of section {name!r}",
+                repr(",".join(rows[i + 3]))
             )
         width = len(header)
         names = _fit_names(p, names, width, i + 3, "names line")
         units = _fit_names(p, need(i + 4, "the units line", name), width, i + 5, "units line")
         if names[0] or names[1] or units[0] or units[1]:
-            raise DataError(p, f"line {i + 3}", "names and units lines starting with two empty cells", "a value under Frame or Sub Frame")
+            raise DataError(p, f"line {i + 3}", "names and units lines starting with two empty cells",
+                            "a value under Frame or Sub Frame")
         start = i + 5
         stop = start
         while stop < n and not _blank(rows[stop]):
@@ -74,8 +78,10 @@ def _nexus_sections(p: Path, rows: list[list[str]]) -> dict[str, _Section]:
             raise DataError(p, f"line {start + 1}", f"data rows in section {name!r}", "none")
         cells, lines = _data_block(p, rows, start, stop, width, i + 4)
         if name in sections:
-            raise DataError(p, f"line {i + 1}", f"one {name!r} section", f"a second one (the first on line {sections[name].title_line})")
-        sections[name] = _Section(name, float(rate_row[0]), names, header, units, cells, lines, i + 1, i + 3, i + 4, i + 5)
+            raise DataError(p, f"line {i + 1}", f"one {name!r} section",
+                            f"a second one (the first on line {sections[name].title_line})")
+        sections[name] = _Section(name, float(rate_row[0]), names, header, units, cells, lines, i + 1, i + 3, i + 4,
+                                  i + 5)
         i = stop
     return sections
 
@@ -83,7 +89,8 @@ def _nexus_sections(p: Path, rows: list[list[str]]) -> dict[str, _Section]:
 def _fit_names(p: Path, row: list[str], width: int, line: int, what: str) -> list[str]:
     # names and units lines may stop early when their last cells are empty
     if any(row[width:]):
-        raise DataError(p, f"line {line}", f"a {what} no wider than the header ({width} cells)", f"{len(_trim(row))} cells")
+        raise DataError(p, f"line {line}", f"a {what} no wider than the header ({width} cells)",
+                        f"{len(_trim(row))} cells")
     row = row[:width]
     return row + [""] * (width - len(row))
 
@@ -112,7 +119,8 @@ def _read_nexus(p: Path, rows: list[list[str]], length_unit: str | None, wanted:
     traj = sections["Trajectories"]
     width = len(traj.header)
     if (width - 2) % 3:
-        raise DataError(p, f"line {traj.header_line}", "X,Y,Z columns for every marker", f"{width - 2} columns after Sub Frame")
+        raise DataError(p, f"line {traj.header_line}", "X,Y,Z columns for every marker",
+                        f"{width - 2} columns after Sub Frame")
 
     found: dict[str, np.ndarray] = {}
     units_of: dict[str, str] = {}
@@ -121,25 +129,30 @@ def _read_nexus(p: Path, rows: list[list[str]], length_unit: str | None, wanted:
         label = traj.names[j]
         if not label or traj.names[j + 1] or traj.names[j + 2]:
             raise DataError(
-                p, f"line {traj.names_line}", f"one marker name per X,Y,Z triple (at column {j + 1})", repr(",".join(traj.names[j : j + 3]))
+                p, f"line {traj.names_line}", f"one marker name per X,Y,Z triple (at column {j + 1})",
+                repr(",".join(traj.names[j : j + 3]))
             )
         if [h.upper() for h in traj.header[j : j + 3]] != ["X", "Y", "Z"]:
-            raise DataError(p, f"line {traj.header_line}", f"X,Y,Z under marker {label!r}", repr(",".join(traj.header[j : j + 3])))
+            raise DataError(p, f"line {traj.header_line}", f"X,Y,Z under marker {label!r}",
+                            repr(",".join(traj.header[j : j + 3])))
         key = _strip_subject(label)
         if not key:
             raise DataError(p, f"line {traj.names_line}", "a marker name after the subject", repr(label))
         _add_unique(cols_of, key, [j, j + 1, j + 2], p, "marker", label)
         unit_cells = {u.lower() for u in traj.units[j : j + 3]}
         if len(unit_cells) != 1:
-            raise DataError(p, f"units of marker {key!r} (line {traj.units_line})", "one unit for X, Y and Z", repr(",".join(traj.units[j : j + 3])))
+            raise DataError(p, f"units of marker {key!r} (line {traj.units_line})", "one unit for X, Y and Z",
+                            repr(",".join(traj.units[j : j + 3])))
         unit = unit_cells.pop() or length_unit
         if unit is None:
             raise DataError(p, f"units of marker {key!r} (line {traj.units_line})", _unit_choices(), "an empty unit")
         if unit not in LENGTH_UNITS:
-            raise DataError(p, f"units of marker {key!r} (line {traj.units_line})", _unit_choices(), repr(traj.units[j]))
+            raise DataError(p, f"units of marker {key!r} (line {traj.units_line})", _unit_choices(),
+                            repr(traj.units[j]))
         if length_unit is not None and unit != length_unit:
             raise DataError(
-                p, f"units of marker {key!r} (line {traj.units_line})", f"{length_unit!r} as passed in length_unit", repr(unit)
+                p, f"units of marker {key!r} (line {traj.units_line})", f"{length_unit!r} as passed in length_unit",
+                repr(unit)
             )
         units_of[key] = unit
     if wanted is not None:
@@ -184,7 +197,7 @@ def _read_nexus(p: Path, rows: list[list[str]], length_unit: str | None, wanted:
         channels = dev.header[2:]
         repeated = {c for c in channels if channels.count(c) > 1}
         values = _parse_columns(p, dev.cells[:, 2:], channels, dev.lines)
-        for ch, own, unit, samples in zip(channels, owners, dev.units[2:], values):
+        for ch, own, unit, samples in zip(channels, owners, dev.units[2:], values, strict=True):
             key = f"{own}:{ch}" if ch in repeated else ch
             _add_unique(analogs, key, samples, p, "analog", key)
             analog_units[key] = unit
@@ -264,7 +277,7 @@ def write_nexus_csv(trial: Trial, path: str | os.PathLike, *, subject: str = "Su
             coords.append(np.char.mod("%.6f", trial.markers[key][:, k]))
     missing = [np.isnan(trial.markers[key][:, 0]) for key in names for _ in range(3)]
     for i in range(n):
-        lines.append([str(i + 1), "0"] + ["" if m[i] else c[i] for c, m in zip(coords, missing)])
+        lines.append([str(i + 1), "0"] + ["" if m[i] else c[i] for c, m in zip(coords, missing, strict=True)])
     with atomic_path(p) as tmp:
         with open(tmp, "w", encoding="utf-8", newline="") as f:
             csv.writer(f, lineterminator="\r\n").writerows(lines)  # Nexus is a Windows program

@@ -376,7 +376,7 @@ class _CoupledSystem:
         return rhs, events
 
     def stuck(self, y0: np.ndarray) -> tuple[_Rhs, list[_Event], np.ndarray, Callable[[np.ndarray], np.ndarray]]:
-        c, physical = self.c, self.physical
+        c = self.c
         rs = float(y0[2])
         sin = math.sin
 

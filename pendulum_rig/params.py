@@ -351,7 +351,7 @@ class NondimensionalParameters:
         p = np.asarray(p, dtype=float).ravel()
         if p.size != len(PARAMETER_NAMES):
             raise DataError(None, "p", f"{len(PARAMETER_NAMES)} values {PARAMETER_NAMES}", f"{p.size} values")
-        return cls(**{n: float(v) for n, v in zip(PARAMETER_NAMES, p)})
+        return cls(**{n: float(v) for n, v in zip(PARAMETER_NAMES, p, strict=True)})
 
     def to_physical(self, *, m: float, Rc: float, Ic: float = 0.0, k2_fraction: float = 0.5,
                     b: float = 0.0) -> PhysicalParameters:

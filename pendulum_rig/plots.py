@@ -40,7 +40,7 @@ def plot_truth(states: dict, kinds: dict, params: PhysicalParameters, plot_dir: 
         if kind == "slider":
             panels.append(("x [mm]", 1000.0 * frame["x_m"].to_numpy()))
         fig, axes = plt.subplots(len(panels), 1, figsize=(9, 2.6 * len(panels) + 0.6), sharex=True, squeeze=False)
-        for ax, (label, y) in zip(axes[:, 0], panels):
+        for ax, (label, y) in zip(axes[:, 0], panels, strict=True):
             ax.plot(t, y, lw=0.7)
             ax.set_ylabel(label)
             ax.grid(alpha=0.3)

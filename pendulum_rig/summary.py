@@ -56,7 +56,8 @@ def inspect_path(path: str | Path, *, length_unit: str | None = None) -> str:
     """Load and validate a rig manifest (``.toml``) or one trial, and describe it."""
     path = Path(path)
     if path.is_dir():
-        raise DataError(path, "file", "a rig manifest (.toml) or a trial file (C3D, tidy CSV, Vicon Nexus CSV or OpenSim TRC)",
+        raise DataError(path, "file",
+                        "a rig manifest (.toml) or a trial file (C3D, tidy CSV, Vicon Nexus CSV or OpenSim TRC)",
                         "a directory")
     if path.suffix.lower() == ".toml":
         return describe_rig(read_rig(path))

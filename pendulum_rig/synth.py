@@ -320,7 +320,7 @@ def simulate_rig(params: PhysicalParameters, out_dir: str | Path, *, options: Sy
     states_all: dict[str, pd.DataFrame] = {}
     trial_info: list[dict[str, Any]] = []
     manifest_trials: dict[str, list[tuple[str, str]]] = {f: [] for f in options.formats}
-    for spec, seed in zip(options.trials, seeds):
+    for spec, seed in zip(options.trials, seeds, strict=True):
         n = int(math.floor(spec.duration_s * options.rate_hz + 1e-9)) + 1
         time_s = np.arange(n) / options.rate_hz
         states = _true_states(spec, params, time_s, options)

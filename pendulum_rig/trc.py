@@ -87,7 +87,7 @@ def read_trc(path: str | os.PathLike, *, length_unit: str | None = None,
     if _cells(lines[0])[0] != "PathFileType":
         raise DataError(p, "line 1", "'PathFileType' (an OpenSim .trc file)", repr(_cells(lines[0])[0][:40]))
     keys, values = _cells(lines[1]), _cells(lines[2])
-    head = dict(zip(keys, values))
+    head = dict(zip(keys, values, strict=False))
     for key in ("DataRate", "NumFrames", "NumMarkers", "Units"):
         if key not in head:
             raise DataError(p, "line 2", f"the header keys {', '.join(_HEADER_KEYS[:5])}, ...", f"no {key}")

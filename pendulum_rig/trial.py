@@ -375,9 +375,11 @@ class Trial:
             return self.analogs[name]
         except (KeyError, TypeError):
             if not self.analogs:
-                raise DataError(self.source, f"analog {name!r}", "an analog channel", "a trial without analog channels") from None
+                raise DataError(self.source, f"analog {name!r}", "an analog channel",
+                                "a trial without analog channels") from None
             raise DataError(
-                self.source, f"analog {name!r}", f"one of the analog channels {', '.join(self.analogs)}", "no such channel"
+                self.source, f"analog {name!r}", f"one of the analog channels {', '.join(self.analogs)}",
+                "no such channel"
             ) from None
 
     def missing_summary(self) -> dict[str, dict[str, float]]:
@@ -635,7 +637,8 @@ def _frame_grid(trial: Trial, p: Path, fmt: str) -> int:
         raise DataError(
             p,
             "time_s",
-            f"time_s[0] a non-negative multiple of 1/rate_hz = {1 / rate:.6g} s ({fmt} stores frame numbers, not times)",
+            f"time_s[0] a non-negative multiple of 1/rate_hz = {1 / rate:.6g} s ({fmt} stores frame numbers, "
+            "not times)",
             _fmt_s(t[0]),
         )
     off = np.abs(t * rate - (first + np.arange(t.size)))
@@ -665,13 +668,15 @@ def _analog_layout(trial: Trial, p: Path, fmt: str) -> int:
         raise DataError(
             p,
             "analog_rate_hz",
-            f"an integer multiple of the marker rate {rate:g} Hz ({fmt} stores a whole number of analog samples per frame)",
+            f"an integer multiple of the marker rate {rate:g} Hz ({fmt} stores a whole number of analog samples "
+            "per frame)",
             f"{arate:g} Hz ({ratio:.6g} times the marker rate)",
         )
     n = trial.n_frames * per
     if trial.analog_time_s.size != n:
         raise DataError(
-            p, "analog_time_s", f"{n} samples ({per} per frame x {trial.n_frames} frames)", f"{trial.analog_time_s.size}"
+            p, "analog_time_s", f"{n} samples ({per} per frame x {trial.n_frames} frames)",
+            f"{trial.analog_time_s.size}"
         )
     off = np.abs((trial.analog_time_s - trial.time_s[0]) * arate - np.arange(n))
     i = int(np.argmax(off))

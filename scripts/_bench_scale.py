@@ -109,7 +109,8 @@ def rate_sweep(cal, rates, seconds: float, repeat: int, horizon: int = 20) -> li
         rows.append(r)
     print(f"\ncamera rates (the paper preset simulated for {seconds:g} s at each rate, N = {horizon}, "
           f"median of {repeat} runs)")
-    head = f"{'rate Hz':>8} {'frames':>7} {'med ms':>8} {'p95 ms':>8} {'EKF ms':>8} {'x EKF':>6} {'iters':>6} {'RTF':>6}"
+    head = (f"{'rate Hz':>8} {'frames':>7} {'med ms':>8} {'p95 ms':>8} {'EKF ms':>8} {'x EKF':>6} {'iters':>6} "
+            f"{'RTF':>6}")
     print(head)
     print("-" * len(head))
     for r in rows:
@@ -185,7 +186,8 @@ def hour_log(cal_path: Path, seconds=(360.0, 3600.0)) -> list[dict]:
         print(head)
         print("-" * len(head))
         for r in rows:
-            print(f"{r['seconds'] / 60:>6.0f} min {r['frames']:>8} {r['wall_s']:>8.1f} {r['frames'] / r['wall_s']:>9.0f} "
+            print(f"{r['seconds'] / 60:>6.0f} min {r['frames']:>8} {r['wall_s']:>8.1f} "
+                  f"{r['frames'] / r['wall_s']:>9.0f} "
                   f"{r['median_ms']:>7.3f} {r['rss_before_mb']:>13.0f} {r['rss_peak_mb']:>8.0f} "
                   f"{r['rss_peak_mb'] - r['rss_before_mb']:>9.0f} {r['outputs_mb'] + r['input_mb']:>10.1f}")
         print("growth: peak RSS during the run minus before it; outputs: the result's arrays and the input log.")

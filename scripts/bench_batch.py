@@ -108,8 +108,8 @@ def overhead(manifest: Path, out: Path, repeat: int) -> dict:
             inside.append(value["wall_s"])
     med = statistics.median
     return {"direct": med(direct), "dask": med(through), "in_task": med(inside),
-            "pairs": med([b - a for a, b in zip(direct, through)]),
-            "transfer": med([b - c for b, c in zip(through, inside)])}
+            "pairs": med([b - a for a, b in zip(direct, through, strict=True)]),
+            "transfer": med([b - c for b, c in zip(through, inside, strict=True)])}
 
 
 def ceiling(manifest: Path, out: Path, repeat: int) -> float:
@@ -127,13 +127,13 @@ def ceiling(manifest: Path, out: Path, repeat: int) -> float:
     args = (cal, str(rig.logs[0].file), "mhe", MHEOptions(), rig.slider_marker, rig.csv_length_unit, None)
     alone, together = [], []
     with ProcessPoolExecutor(max_workers=2) as pool:
-        list(pool.map(estimate_task, *zip(args, args)))           # both processes build the model
+        list(pool.map(estimate_task, *zip(args, args, strict=True)))           # both processes build the model
         for _ in range(repeat):
             t0 = time.perf_counter()
             pool.submit(estimate_task, *args).result()
             alone.append(time.perf_counter() - t0)
             t0 = time.perf_counter()
-            list(pool.map(estimate_task, *zip(args, args)))
+            list(pool.map(estimate_task, *zip(args, args, strict=True)))
             together.append(time.perf_counter() - t0)
     return 2 * statistics.median(alone) / statistics.median(together)
 

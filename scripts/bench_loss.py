@@ -48,7 +48,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 import mhe  # noqa: E402
 from mhe import MHEOptions, MovingHorizonEstimator, corrupt_marker  # noqa: E402
-from mhe.window import WindowOptions
+from mhe.window import WindowOptions  # noqa: E402
 from mhe.estimate import slider_marker_name  # noqa: E402
 from pendulum_rig import read_rig, read_trial  # noqa: E402
 
@@ -129,7 +129,8 @@ def main(argv=None) -> int:
         print(f"  corrupted log, seed {seed}: {len(c.events)} events {kinds}, {int(c.injected.sum())} frames "
               f"moved, {int((c.displacement_mm > RECALL_MM).sum())} by more than {RECALL_MM:g} mm")
     print(f"trial {args.trial.name}: {t.size} frames, {t[-1] - t[0]:.1f} s; sigma {cal.marker_sigma_mm:.3f} mm, "
-          f"outlier test: IRLS weight < {mhe.result.OUTLIER_WEIGHT} (|e|^2 > {mhe.result.outlier_threshold(3.0):g} at delta 3)")
+          f"outlier test: IRLS weight < {mhe.result.OUTLIER_WEIGHT} "
+          f"(|e|^2 > {mhe.result.outlier_threshold(3.0):g} at delta 3)")
 
     def after_mask(c):
         m = np.zeros(t.size, bool)

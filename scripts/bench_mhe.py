@@ -110,7 +110,7 @@ SCRIPTS = Path(__file__).resolve().parent
 
 import mhe  # noqa: E402
 from mhe import MHEOptions, MovingHorizonEstimator  # noqa: E402
-from mhe.window import WindowOptions
+from mhe.window import WindowOptions  # noqa: E402
 from mhe.estimate import slider_marker_name  # noqa: E402
 from pendulum_rig.marker_states import initial_prior  # noqa: E402
 from pendulum_rig import read_rig, read_trial  # noqa: E402
@@ -354,7 +354,8 @@ def run_dompc(cal, trial, Y, horizon, seconds, scorer) -> dict:
 
 # --- table ------------------------------------------------------------------------------
 COLS = [("method", "<10"), ("solver", "<13"), ("N", ">3"), ("med ms", ">8"), ("p95 ms", ">8"), ("total s", ">8"),
-        ("RTF", ">8"), ("θ RMSE°", ">8"), ("max|e|°", ">8"), ("gap RMSE°", ">9"), ("tracked°", ">8"), ("θ' RMSE°/s", ">10"),
+        ("RTF", ">8"), ("θ RMSE°", ">8"), ("max|e|°", ">8"), ("gap RMSE°", ">9"), ("tracked°", ">8"),
+        ("θ' RMSE°/s", ">10"),
         ("iters", ">5"), ("x do-mpc", ">8"), ("enc RMSE°", ">9"), ("cover", ">6"), ("build s", ">7"),
         ("runs", ">4"), ("status", "<0")]
 
@@ -385,12 +386,12 @@ def _cells(r: dict, dt: float, dompc_ms: float) -> list[str]:
 def print_table(rows: list[dict], dt: float, dompc_ms: float) -> None:
     widths = []
     cells = [_cells(r, dt, dompc_ms) for r in rows]
-    for j, (name, spec) in enumerate(COLS):
+    for j, (name, _spec) in enumerate(COLS):
         w = max([len(name)] + [len(c[j]) for c in cells])
         widths.append(w)
     def line(values):
         out = []
-        for (name, spec), w, v in zip(COLS, widths, values):
+        for (_name, spec), w, v in zip(COLS, widths, values, strict=True):
             out.append(v.ljust(w) if spec.startswith("<") else v.rjust(w))
         return "  ".join(out).rstrip()
     head = line([c[0] for c in COLS])
@@ -412,7 +413,8 @@ def main(argv=None) -> int:
     ap.add_argument("--calibration", type=Path, default=None,
                     help="calibration.json to use (default: identify it from the rig, timed)")
     ap.add_argument("--save-calibration", type=Path, default=None, help="write the calibration used here")
-    ap.add_argument("--horizon", type=int, default=mhe.horizon.DEFAULT_HORIZON, help="MHE / do-mpc horizon (default 20)")
+    ap.add_argument("--horizon", type=int, default=mhe.horizon.DEFAULT_HORIZON,
+                    help="MHE / do-mpc horizon (default 20)")
     ap.add_argument("--loss", choices=mhe.window.LOSSES, default=WindowOptions().loss,
                     help=f"MHE measurement loss (default {WindowOptions().loss}; do-mpc's is quadratic)")
     ap.add_argument("--repeat", type=int, default=3, help="runs of each online method (median), default 3")
@@ -489,7 +491,7 @@ def main(argv=None) -> int:
     Y = trial.marker(slider_marker_name(trial, cal, rig))
     gaps = ~np.all(np.isfinite(Y), axis=1)
     runs_of_gaps = np.flatnonzero(np.diff(np.concatenate([[0], gaps.astype(int), [0]])))
-    spans = list(zip(runs_of_gaps[::2], runs_of_gaps[1::2]))
+    spans = list(zip(runs_of_gaps[::2], runs_of_gaps[1::2], strict=True))
     print(f"  slider marker gaps: {gaps.sum()} frames in {len(spans)} gaps "
           f"({', '.join(f'{t[a]:.2f}-{t[b - 1]:.2f} s' for a, b in spans)})")
     ref = mhe.reference_angle(trial, cal, rig=rig)
@@ -631,7 +633,8 @@ def main(argv=None) -> int:
             print(f"  ... frame by frame (one call per frame, online): median {fr['med_ms']:.3f} ms = "
                   f"{fr['med_ms'] / e:.2f}x EKF -> {verdict(fr['med_ms'] <= TARGET_EKF_MEDIAN * e)}")
         p95 = fr if fr is not None and fr["score"] is not None else default
-        print(f"  default MHE p95 <= {TARGET_EKF_P95:g}x EKF median ({p95['method']}): {p95['p95_ms']:.3f} / {e:.3f} ms = "
+        print(f"  default MHE p95 <= {TARGET_EKF_P95:g}x EKF median ({p95['method']}): "
+              f"{p95['p95_ms']:.3f} / {e:.3f} ms = "
               f"{p95['p95_ms'] / e:.2f}x -> {verdict(p95['p95_ms'] <= TARGET_EKF_P95 * e)}")
         if rti is not None and rti["score"] is not None:
             print(f"  rti median <= {TARGET_RTI:g}x EKF: {rti['med_ms']:.3f} / {e:.3f} ms = {rti['med_ms'] / e:.2f}x "

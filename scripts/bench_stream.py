@@ -62,7 +62,7 @@ import pandas as pd
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _bench import machine_info
+from _bench import machine_info  # noqa: E402
 
 GN = "gauss-newton (default)"
 IDLE_S = 2.0   # a backstop: a run ends at the trial's last frame (its stop event), or this long after any frame

@@ -85,7 +85,8 @@ def main(argv=None) -> int:
         runs = [_one(j) for j in jobs]
     print(f"\n{len(runs)} rigs in {time.perf_counter() - t0:.0f} s ({args.workers} workers)\n")
     head = (f"{'seed':>4} {'ratio':>5} {'mu':>5} {'zq':>6} {'Hz':>4} {'noise':>5} {'yaw':>4} {'enc':>3} "
-            f"{'id s':>5} {'max|z|':>6} {'missed tolerances':30s} {'theta deg':>9} {'>1 s':>8} {'oracle':>8} {'in 2sd':>6} "
+            f"{'id s':>5} {'max|z|':>6} {'missed tolerances':30s} {'theta deg':>9} {'>1 s':>8} {'oracle':>8} "
+            f"{'in 2sd':>6} "
             f"{'rms z':>5}")
     print(head)
     print("-" * len(head))

@@ -147,7 +147,8 @@ def main(argv=None) -> int:
                             info))
             if bias:
                 columns.append((label + "+c", {n: getattr(cal.parameters, n) for n in PARAMETER_NAMES},
-                                {**info, "status": info["status"] + f", bias correction: {cal.fit.details['bias_status']}"}))
+                                {**info,
+                                 "status": info["status"] + f", bias correction: {cal.fit.details['bias_status']}"}))
             print(f"  {cal.fit.status}, {cal.fit.iterations} iterations, {wall:.1f} s", flush=True)
 
     w = 12

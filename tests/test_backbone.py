@@ -10,6 +10,7 @@ test was written, so a regression of a few times that shows up.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 
@@ -443,9 +444,9 @@ def test_results_are_frozen_and_tabulate():
                                    "segment"]
     assert len(frame) == len(bb) and frame.attrs["method"] == "peak"
     assert set(np.unique(bb.side)) == {-1, 1}
-    with pytest.raises(Exception):
+    with pytest.raises(ValueError):
         bb.zeta[0] = 1.0  # read-only arrays
-    with pytest.raises(Exception):
+    with pytest.raises(dataclasses.FrozenInstanceError):
         bb.offset = 1.0  # frozen dataclass
     assert isinstance(bb.subset(bb.valid), Backbone) and bb.subset(bb.valid).valid.all()
     fit = fit_quadratic_damping(bb, OMEGA_S)

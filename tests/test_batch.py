@@ -170,7 +170,7 @@ def test_the_report_parses_names_every_rig_and_log_and_its_images_decode(serial)
     page = _Page()
     page.feed((serial.out / "report.html").read_text())
     est = serial.table[serial.table["log"] != ""]
-    assert sorted(page.rows) == sorted(zip(est["rig"], est["log"], est["method"]))
+    assert sorted(page.rows) == sorted(zip(est["rig"], est["log"], est["method"], strict=True))
     text = " ".join(page.text)
     for name in set(serial.table["rig"]) | set(est["log"]):
         assert name in text

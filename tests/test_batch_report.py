@@ -137,7 +137,7 @@ def test_every_estimation_row_appears_exactly_once(inputs, report):
     _, root = report
     found = [(tr.attrs["data-rig"], tr.attrs["data-log"], tr.attrs["data-method"]) for tr in accuracy_rows(root)]
     est = table[table["log"] != ""]
-    expected = list(zip(est["rig"], est["log"], est["method"]))
+    expected = list(zip(est["rig"], est["log"], est["method"], strict=True))
     assert sorted(found) == sorted(expected) and len(set(found)) == len(found) == 8
     header = [th.all_text() for th in next(t for t in root.iter("table") if "accuracy" in t.attrs["class"]).iter("th")]
     assert header[:5] == ["rig", "log", "method", "noise_mm", "seed"]
@@ -151,7 +151,7 @@ def test_numeric_cells_carry_the_raw_number_and_nan_is_a_dash(inputs, report):
     header = [th.all_text() for th in next(t for t in root.iter("table") if "accuracy" in t.attrs["class"]).iter("th")]
     est = table[table["log"] != ""].set_index(["rig", "log", "method"])
     for tr in accuracy_rows(root):
-        cells = dict(zip(header, tr.iter("td")))
+        cells = dict(zip(header, tr.iter("td"), strict=True))
         want = est.loc[(tr.attrs["data-rig"], tr.attrs["data-log"], tr.attrs["data-method"])]
         rmse = cells["theta_rmse_deg"]
         if math.isnan(want["theta_rmse_deg"]):
@@ -207,7 +207,8 @@ def test_the_summary_counts_and_lists_every_failure(report):
     failures = next(t for t in summary.iter("table") if "failures" in t.attrs["class"])
     rows = [[td.all_text() for td in tr.iter("td")] for tr in failures.iter("tr")][1:]
     assert rows == [["alpha rig", "<b>&x", "ekf", "ekf: failed (filter diverged)"],
-                    ["beta", "(identification)", "shooting", "joint fit failed: IPOPT status Maximum_Iterations_Exceeded"]]
+                    ["beta", "(identification)", "shooting",
+                     "joint fit failed: IPOPT status Maximum_Iterations_Exceeded"]]
     assert [li.all_text() for li in summary.iter("li")] == ["command: pendulum-mhe batch rigs/",
                                                             "scheduler: 4 processes"]
 
@@ -249,7 +250,7 @@ def test_a_csv_round_trip_and_a_table_without_settings(inputs, tmp_path):
     back = pd.read_csv(io.StringIO(table.to_csv(index=False)))  # "" comes back as NaN
     root = Tree(write_batch_report(tmp_path / "r.html", back).read_text(encoding="utf-8")).root
     found = sorted((tr.attrs["data-rig"], tr.attrs["data-log"], tr.attrs["data-method"]) for tr in accuracy_rows(root))
-    assert found == sorted(zip(*(table.loc[table["log"] != "", c] for c in ("rig", "log", "method"))))
+    assert found == sorted(zip(*(table.loc[table["log"] != "", c] for c in ("rig", "log", "method")), strict=True))
     first_log = next(s for s in root.iter("section") if "log" in s.attrs.get("class", ""))
     assert first_log.all_text().count("no figures") == 1
 

@@ -115,7 +115,8 @@ def test_a_data_block_lost_or_repeated(sample_bytes, tmp_path, edit, how, block)
 
 
 def test_a_few_bytes_lost_or_added_at_the_end(sample_bytes, tmp_path):
-    refused(put(tmp_path, "short.c3d", sample_bytes[:-200]), "data section", "112 bytes short")  # the data end 88 bytes before the file
+    refused(put(tmp_path, "short.c3d", sample_bytes[:-200]), "data section",
+            "112 bytes short")  # the data end 88 bytes before the file
     refused(put(tmp_path, "long.c3d", sample_bytes + b"\0" * 100), "data section", "100 bytes too long")
     # the zeros that fill the last block are part of the file: the file ends anywhere in it
     layout = check_c3d(SAMPLE)
@@ -136,7 +137,7 @@ def test_a_few_bytes_lost_or_added_at_the_end(sample_bytes, tmp_path):
 )
 def test_truncated_empty_and_other_files(sample_bytes, tmp_path, name, data, fields):
     if isinstance(data, str):
-        data = sample_bytes[: int(data.lstrip("headrpams"))]
+        data = sample_bytes[: int(data.lstrip("headrpams"))]  # noqa: B005  (the prefix head/params)
     refused(put(tmp_path, name, data), *fields)
 
 
@@ -258,7 +259,8 @@ def test_mips_and_unknown_processors_are_refused(sample_bytes, tmp_path):
 @pytest.mark.parametrize(
     "label, raw, fields",
     [
-        ("POINT:USED", (1).to_bytes(2, "little"), ("POINT:LABELS", "1 label, one per point", "found 2", "'SLIDER' without data")),
+        ("POINT:USED", (1).to_bytes(2, "little"),
+         ("POINT:LABELS", "1 label, one per point", "found 2", "'SLIDER' without data")),
         ("POINT:USED", (3).to_bytes(2, "little"), ("POINT:LABELS", "3 labels", "found 2")),
         ("ANALOG:USED", (2).to_bytes(2, "little"), ("ANALOG:LABELS", "2 labels", "found 1")),
         ("POINT:RATE", f32(0.0), ("POINT:RATE", "a positive frame rate", "0.0")),

@@ -217,7 +217,8 @@ CASES = [
     # --- identify ----------------------------------------------------------------------------
     ("identify-out-no-directory", lambda T, C, RO: ["identify", C / "rig.toml", "--out", T / "nodir" / "cal.json"],
      ["nodir", "--out", "existing directory"]),
-    ("identify-out-is-manifest", lambda T, C, RO: ["identify", _w(T / "rig.json", manifest(C)), "--out", T / "rig.json"],
+    ("identify-out-is-manifest", lambda T, C,
+     RO: ["identify", _w(T / "rig.json", manifest(C)), "--out", T / "rig.json"],
      ["rig.json", "--out", "input"]),
     ("identify-out-toml", lambda T, C, RO: ["identify", C / "rig.toml", "--out", C / "rig.toml"],
      ["rig.toml", "--out", ".json"]),
@@ -330,11 +331,13 @@ CASES = [
     ("estimate-trial-in-metres", lambda T, C, RO: _est_trial(T, C, _moved(C, T / "m.csv", lambda Y: Y / 1000.0)),
      ["m.csv", "marker 'SLIDER'", "is the trial in metres?", "csv.length_unit"]),
     ("estimate-mm-read-as-metres", lambda T, C, RO: _est_trial(
-        T, C, _moved(C, T / "mm.csv", lambda Y: Y), "--rig", _w(T / "rig.toml", manifest(C, trials=(("short.csv", "coupled"),)) + '[csv]\nlength_unit = "m"\n')),
+        T, C, _moved(C, T / "mm.csv", lambda Y: Y), "--rig",
+        _w(T / "rig.toml", manifest(C, trials=(("short.csv", "coupled"),)) + '[csv]\nlength_unit = "m"\n')),
      ["mm.csv", "in mm while it is read as metres?"]),
     ("estimate-trial-in-inches", lambda T, C, RO: _est_trial(T, C, _moved(C, T / "in.c3d", lambda Y: Y / 25.4)),
      ["in.c3d", "is the trial in inches?"]),
-    ("estimate-rig-moved-500mm", lambda T, C, RO: _est_trial(T, C, _moved(C, T / "mv.c3d", lambda Y: Y + [500.0, 0, 0])),
+    ("estimate-rig-moved-500mm", lambda T, C,
+     RO: _est_trial(T, C, _moved(C, T / "mv.c3d", lambda Y: Y + [500.0, 0, 0])),
      ["mv.c3d", "expected about 317 mm", "was the rig moved since the calibration"]),
     ("estimate-columns-x-z-swapped", lambda T, C, RO: _est_trial(
         T, C, _moved(C, T / "xz.c3d", lambda Y: Y[:, [2, 1, 0]])), ["xz.c3d", "read as (z, y, x)"]),
@@ -625,7 +628,7 @@ def test_progress_detail_and_the_filters_last_line():
     calls = []
     for k in range(1, 11):
         now[0] = k * 0.25
-        p.update(k, 10, lambda: calls.append(k) or f"median {k} ms")
+        p.update(k, 10, lambda k=k: calls.append(k) or f"median {k} ms")
     assert lines == ["x: 40 % (4 of 10 frames), 1.5 s left; median 4 ms",
                      "x: 80 % (8 of 10 frames), 0.5 s left; median 8 ms",
                      "x: 100 % (10 of 10 frames) in 2.5 s; median 10 ms"]

@@ -114,7 +114,7 @@ def test_whole_log_kernel_equals_frame_by_frame_with_ipopt_fallbacks(rigs):
     assert len(a) == len(b) == t.size
     fell_back = sum(r.status.fallback for r in a)
     assert fell_back >= 5                              # the path under test was taken
-    for r, q in zip(a, b):
+    for r, q in zip(a, b, strict=True):
         # the same compiled frame function, called alone or inside the mapaccum: bit for bit but
         # for IPOPT's own rounding on the fallback windows
         np.testing.assert_allclose(q.x, r.x, atol=1e-12, rtol=0)
@@ -132,7 +132,7 @@ def test_late_modes_are_the_same_in_both_engines(rigs):
     for engine in ("python", "compiled"):
         st = _estimator(cal, engine=engine).stepper(x0, P0)
         runs.append([st.step(t[k] - t[k - 1] if k else 0.0, Y[k], mode=md) for k, md in enumerate(modes)])
-    for r, q in zip(*runs):
+    for r, q in zip(*runs, strict=True):
         # tolerance as for the whole-log comparison above (the same arithmetic, rounding only)
         np.testing.assert_allclose(q.x, r.x, atol=1e-9, rtol=0)
         assert q.status == r.status and q.iterations == r.iterations

@@ -1,4 +1,5 @@
-"""The condensed Gauss-Newton solver of the joint fit (identification._condensed) against the full KKT system and IPOPT."""
+"""The condensed Gauss-Newton solver of the joint fit (identification._condensed) against the full KKT system
+and IPOPT."""
 
 import itertools
 

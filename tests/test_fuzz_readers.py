@@ -165,7 +165,8 @@ def _text_mutation(rng, data: bytes, kind: str) -> tuple[str, bytes]:
     if op == 2:  # rows deleted
         k = int(rng.integers(1, 4))
         gone = sorted(int(i) for i in rng.choice(n, min(k, n), replace=False))
-        return f"lines {[g + 1 for g in gone]} deleted", "\n".join(ln for i, ln in enumerate(lines) if i not in gone).encode("latin-1")
+        return (f"lines {[g + 1 for g in gone]} deleted",
+                "\n".join(ln for i, ln in enumerate(lines) if i not in gone).encode("latin-1"))
     if op == 3:  # a row repeated
         i = int(rng.integers(0, n))
         return f"line {i + 1} repeated", "\n".join(lines[: i + 1] + lines[i:]).encode("latin-1")

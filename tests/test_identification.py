@@ -7,7 +7,8 @@ import sys
 import numpy as np
 import pytest
 
-from identification import ShootingOptions, FitError, calibrate_geometry, classical_calibration, identify, read_calibration
+from identification import (ShootingOptions, FitError, calibrate_geometry, classical_calibration, identify,
+                            read_calibration)
 from pendulum_rig.errors import SolverError
 from identification.identify import build_problem
 from pendulum_rig import (
@@ -150,7 +151,8 @@ def test_noise_free_rig_recovers_every_parameter_to_1e4(clean_rig):
 
 def test_priors_and_fixed_values_from_the_manifest(clean_rig, tmp_path):
     text = (clean_rig / "rig.toml").read_text().replace("[known]\ng = 9.81",
-                                                        "[known]\ng = 9.81\nalpha = 0.073\nmu = { value = 0.04, std = 1e-6 }")
+                                                        "[known]\ng = 9.81\nalpha = 0.073\n"
+                                                        "mu = { value = 0.04, std = 1e-6 }")
     path = clean_rig / "rig_known.toml"
     path.write_text(text)
     problem = build_problem(read_rig(path), options=ShootingOptions(eps_schedule=(1e-2,)))

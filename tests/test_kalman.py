@@ -57,7 +57,8 @@ def textbook_kf(A, G, H, q, sigma, time_s, Y, x0, P0):
     T, nx = Y.shape[0], A.shape[0]
     R = np.diag(sigma**2)
     x, P = x0.copy(), P0.copy()
-    X, PP, Xp, PPp, nis = np.zeros((T, nx)), np.zeros((T, nx, nx)), np.zeros((T, nx)), np.zeros((T, nx, nx)), np.full(T, np.nan)
+    X, PP, Xp, PPp, nis = (np.zeros((T, nx)), np.zeros((T, nx, nx)), np.zeros((T, nx)), np.zeros((T, nx, nx)),
+                           np.full(T, np.nan))
     ll = 0.0
     for k in range(T):
         Xp[k], PPp[k] = x, P

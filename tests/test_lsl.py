@@ -246,8 +246,10 @@ def test_liblsl_info_lines_are_quiet_unless_the_user_configured_lsl(tmp_path):
         del inlet, outlet
     """)
     env = {k: v for k, v in os.environ.items() if k != "LSLAPICFG"} | {"HOME": str(tmp_path)}
-    run = lambda e: subprocess.run([sys.executable, "-c", script, _name("quiet")], cwd=tmp_path, env=e,
-                                   capture_output=True, text=True, timeout=60, check=False)
+    def run(e):
+        return subprocess.run([sys.executable, "-c", script, _name("quiet")], cwd=tmp_path, env=e,
+                              capture_output=True, text=True, timeout=60, check=False)
+
     quiet = run(env)
     assert quiet.returncode == 0 and quiet.stdout.strip() == "[1.0, 2.0, 3.0, 0.5]", quiet.stderr
     assert quiet.stderr == ""   # liblsl's "Loaded default config" and "git:..." INFO lines are gone

@@ -92,9 +92,9 @@ def test_mhe_equals_the_kalman_filter_on_a_linear_model(linear_case, solver, eng
     window = WindowOptions(solver=solver, loss="quadratic", compile=compiled)
     res = MovingHorizonEstimator(model, options=MHEOptions(horizon=10, window=window, engine=engine),
                                  x_scale=[0.1, 1.0]).run(t, Y, x0=x0, P0=P0)
-    # The Gaussian (quadratic) loss, not the robust default. A linear-Gaussian window with the exact (KF) arrival cost is the full-information
-    # estimate, equal to the KF's filtered mean. The window is a quadratic problem with linear
-    # constraints: one Gauss-Newton (or IPOPT Newton) step solves it exactly; measured <= 1.5e-14
+    # The Gaussian (quadratic) loss, not the robust default. A linear-Gaussian window with the exact (KF) arrival
+    # cost is the full-information estimate, equal to the KF's filtered mean. The window is a quadratic problem
+    # with linear constraints: one Gauss-Newton (or IPOPT Newton) step solves it exactly; measured <= 1.5e-14
     # for all three solvers on O(0.3) states (the compiled engine, C or VM: <= 5.1e-15, std 1.2e-14
     # relative), bound 1e-10 (rounding through the 40-frame gap)
     np.testing.assert_allclose(res.x, xf, atol=1e-10, rtol=0)

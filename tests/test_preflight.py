@@ -176,7 +176,7 @@ def test_every_random_rig_names_a_move_and_ms_times(random_rigs):
     rng = np.random.default_rng(11)
     for rr, cal, log in random_rigs:
         d = rng.normal(size=3)
-        moved = _with_markers(log, lambda Y: Y + 300.0 * d / np.linalg.norm(d))   # 300 mm, any direction
+        moved = _with_markers(log, lambda Y, d=d: Y + 300.0 * d / np.linalg.norm(d))   # 300 mm, any direction
         assert "was the rig moved" in _message(moved, cal), rr.seed
         msg = _message(dataclasses.replace(log, time_s=log.time_s * 1000.0), cal)
         assert "are the times in ms?" in msg, rr.seed
@@ -270,7 +270,7 @@ def test_the_build_once_cache_gives_each_random_rig_its_own_model(random_rigs):
     from mhe.estimate import _BUILT
 
     runs = []
-    for rr, cal, log in random_rigs[:3]:
+    for _rr, cal, log in random_rigs[:3]:
         _BUILT.clear()
         fresh = estimate(log, cal, method="ekf")["theta_rad"]
         runs.append((cal, log, fresh))

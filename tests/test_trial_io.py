@@ -49,7 +49,8 @@ def make_trial(rng, *, n=200, first_frame=0, ratio=None, gaps=True, rate=RATE):
         ta = t[0] + np.arange(n * ratio) / (rate * ratio)
         enc = np.degrees(0.4 * np.sin(2 * np.pi * 0.7 * ta)) + rng.normal(0, 0.01, ta.size)
         enc[7] = np.nan  # analog dropouts survive too
-        kw = dict(analog_time_s=ta, analogs={"ENCODER": enc}, analog_rate_hz=rate * ratio, analog_units={"ENCODER": "deg"})
+        kw = dict(analog_time_s=ta, analogs={"ENCODER": enc}, analog_rate_hz=rate * ratio,
+                  analog_units={"ENCODER": "deg"})
     return Trial(time_s=t, markers={"PEND": pend, "SLIDER": slider}, rate_hz=rate, **kw)
 
 
@@ -207,7 +208,8 @@ def test_nexus_export(tmp_path):
     np.testing.assert_allclose(trial.analog_time_s, np.arange(30) / 1000, atol=1e-12)
     np.testing.assert_allclose(trial.analog("ENCODER"), 0.5 * np.arange(30))
     assert trial.analogs_aligned() is False
-    assert list(trial.to_frame().columns) == ["time_s", "PEND_x", "PEND_y", "PEND_z", "SLIDER_x", "SLIDER_y", "SLIDER_z"]
+    assert list(trial.to_frame().columns) == ["time_s", "PEND_x", "PEND_y", "PEND_z", "SLIDER_x", "SLIDER_y",
+                                              "SLIDER_z"]
 
 
 def test_nexus_round_trip(tmp_path):
@@ -279,7 +281,8 @@ BAD_CSV = {
     "header_only": ("time_s,A_x,A_y,A_z\n", "time_s", "at least 2"),
     "ragged_last_row": ("time_s,A_x,A_y,A_z\n0,1,2,3\n0.01,1,2,3\n0.02,1,2\n", "line 4", "truncated"),
     "garbage_number": ("time_s,A_x,A_y,A_z\n0,1,2,3\n0.01,1,2.5.1,3\n", "column 'A_y'", "line 3"),
-    "all_missing": ("time_s,A_x,A_y,A_z,B_x,B_y,B_z\n0,1,2,3,,,\n0.01,1,2,3,,,\n", "marker 'B'", "all 2 frames missing"),
+    "all_missing": ("time_s,A_x,A_y,A_z,B_x,B_y,B_z\n0,1,2,3,,,\n0.01,1,2,3,,,\n", "marker 'B'",
+                    "all 2 frames missing"),
     "no_time_column": ("t,A_x,A_y,A_z\n0,1,2,3\n", "header", "'time_s'"),
     "empty_time": ("time_s,A_x,A_y,A_z\n0,1,2,3\n,1,2,3\n", "column 'time_s'", "empty cell on line 3"),
 }
@@ -296,7 +299,8 @@ def test_bad_tidy_csv(tmp_path, case):
     assert detail in msg, msg
 
 
-NEXUS_TRAJ = "Trajectories\n100\n,,Subject:PEND,,\nFrame,Sub Frame,X,Y,Z\n,,{unit},{unit},{unit}\n1,0,1,2,3\n2,0,1,2,3\n"
+NEXUS_TRAJ = ("Trajectories\n100\n,,Subject:PEND,,\nFrame,Sub Frame,X,Y,Z\n,,{unit},{unit},{unit}\n"
+              "1,0,1,2,3\n2,0,1,2,3\n")
 
 
 @pytest.mark.parametrize(
@@ -308,7 +312,8 @@ NEXUS_TRAJ = "Trajectories\n100\n,,Subject:PEND,,\nFrame,Sub Frame,X,Y,Z\n,,{uni
         ("no_rows", NEXUS_TRAJ.format(unit="mm").split("1,0")[0], "line 6", "data rows"),
         ("ragged", NEXUS_TRAJ.format(unit="mm") + "3,0,1,2\n", "line 8", "truncated"),
         ("only_devices", "Devices\n1000\n,,Enc - E\nFrame,Sub Frame,E\n,,V\n1,0,1\n", "Trajectories", "only Devices"),
-        ("two_names", "Trajectories\n100\n,,Subject:PEND,Subject:X,\nFrame,Sub Frame,X,Y,Z\n,,mm,mm,mm\n1,0,1,2,3\n", "line 3", "one marker name"),
+        ("two_names", "Trajectories\n100\n,,Subject:PEND,Subject:X,\nFrame,Sub Frame,X,Y,Z\n,,mm,mm,mm\n1,0,1,2,3\n",
+         "line 3", "one marker name"),
     ],
 )
 def test_bad_nexus_csv(tmp_path, case, text, field, detail):
