@@ -9,7 +9,7 @@ shows indirectly. The three verbs::
 
     rig = pm.read_rig(pm.sample_path("rig.toml"))      # a rig manifest: markers, encoder, trials
     cal = pm.identify(rig)                               # parameters from the calibration trials
-    res = pm.estimate(pm.sample_path("coupled_holdout.c3d"), cal, rig=rig)   # theta(t) by the MHE
+    res = pm.estimate(pm.read_trial(pm.sample_path("coupled_holdout.c3d")), cal, rig=rig)  # theta(t), MHE
     res.to_frame()                                       # one row per frame, time_s first
 
 * Trials and rigs (:mod:`pendulum_rig`): :func:`read_trial` (C3D, tidy CSV,
