@@ -48,6 +48,9 @@ def describe_rig(rig: Rig) -> str:
     n_logs = len(rig.logs)
     lines.append(f"  trials: {len(rig.trials) - n_logs} calibration" + (f", {n_logs} logs" if n_logs else ""))
     for entry in rig.trials:
+        if entry.trial is None:                       # a log read_rig(read_logs=False) did not read
+            lines.append(f"  trial {entry.file.stem} ({entry.kind}): {entry.file} (not read)")
+            continue
         lines.append(describe_trial(entry.trial, kind=entry.kind, indent="  "))
     return "\n".join(lines)
 

@@ -118,6 +118,18 @@ def test_inspect_prints_the_summary(short_rig, capsys):
     assert "coupled_holdout" in capsys.readouterr().out
 
 
+def test_a_rig_summary_names_the_logs_it_did_not_read(tmp_path, short_rig):
+    # found by typing (issue 20): describe_rig took every trial for read, and a rig read with
+    # read_logs=False (a batch's) has None for its logs
+    from pendulum_rig.summary import describe_rig
+
+    shutil.copy(short_rig.out_dir / "coupled_holdout.csv", tmp_path / "coupled_holdout.csv")
+    path = write_manifest(tmp_path, short_rig, GOOD + '[[trial]]\nfile = "coupled_holdout.csv"\nkind = "log"\n')
+    text = describe_rig(read_rig(path, read_logs=False))
+    assert "trial coupled_holdout (log): " in text and text.rstrip().endswith("(not read)")
+    assert "trial locked_decay (locked)" in text
+
+
 @pytest.mark.parametrize("name,text,field", [
     ("missing.c3d", None, "no such file"),
     ("empty.csv", "", "empty.csv"),
