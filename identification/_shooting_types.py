@@ -15,7 +15,7 @@ import dataclasses
 import math
 import numbers
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -103,7 +103,7 @@ class ShootingOptions:
     solver: Literal["gauss-newton", "ipopt"] = "gauss-newton"
     fallback: bool = True
     substeps: int | None = None
-    eps_schedule: tuple = (1e-2, 3e-3, 1e-3)
+    eps_schedule: tuple[float, ...] = (1e-2, 3e-3, 1e-3)
     max_iter: int = 200
     stage_max_iter: int = 60
     tol: float = 1e-8
@@ -111,7 +111,7 @@ class ShootingOptions:
     constr_tol: float = 1e-8
     model: ModelOptions = ModelOptions()
     compile: bool = True
-    ipopt: dict = field(default_factory=dict)
+    ipopt: dict[str, Any] = field(default_factory=dict)
     bias_correction: bool = True
     bias_iterations: int = 1
     bias_std_fraction: float = 0.5
@@ -168,8 +168,8 @@ class ParameterSpec:
     """
 
     initial: NondimensionalParameters
-    fixed: dict = field(default_factory=dict)
-    priors: dict = field(default_factory=dict)
+    fixed: dict[str, Any] = field(default_factory=dict)
+    priors: dict[str, Any] = field(default_factory=dict)
     g: float | None = 9.81
 
     def derived_name(self) -> str | None:
@@ -204,7 +204,7 @@ class TrialData:
     name: str
     kind: str
     time_s: np.ndarray
-    markers: dict
+    markers: dict[str, Any]
     initial_states: np.ndarray
 
 
@@ -235,21 +235,21 @@ class ShootingSolution:
 
     parameters: NondimensionalParameters
     geometry: Geometry | None
-    rods: dict
-    states: dict
+    rods: dict[str, Any]
+    states: dict[str, Any]
     status: Status
     success: bool
     iterations: int
     cost: float
     wall_s: float
-    stages: tuple
+    stages: tuple[dict[str, Any], ...]
     cov_params: np.ndarray | None
     cov_derived: np.ndarray | None
-    free_names: tuple
+    free_names: tuple[str, ...]
     correlation: np.ndarray | None
     sigma_mm: float
-    at_bounds: dict
-    residual_rms_mm: dict
+    at_bounds: dict[str, Any]
+    residual_rms_mm: dict[str, Any]
     n_observations: int
     model_parameters: NondimensionalParameters | None = None
     cov_model: np.ndarray | None = None
@@ -258,4 +258,4 @@ class ShootingSolution:
     bias_status: Status = Status(Outcome.NOT_RUN, solver="bias correction")
     eps: float = float("nan")
     note: str = ""
-    timings: dict = field(default_factory=dict)
+    timings: dict[str, Any] = field(default_factory=dict)

@@ -32,6 +32,7 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -78,7 +79,7 @@ class LockedDecay:
     extrema: int
     method: str = "backbone"
     backbone: Backbone | None = None
-    fits: tuple = ()
+    fits: tuple[Any, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -95,7 +96,7 @@ class SliderDecay:
     extrema: int
     method: str = "backbone"
     backbone: Backbone | None = None
-    fits: tuple = ()
+    fits: tuple[Any, ...] = ()
 
 
 class DecayAnalysis:

@@ -26,7 +26,7 @@ from __future__ import annotations
 import math
 import numbers
 from dataclasses import dataclass, field
-from typing import Callable, cast
+from typing import Any, Callable, cast
 
 import numpy as np
 from scipy.signal import savgol_filter
@@ -87,7 +87,7 @@ class EncoderAlignment:
             if not isinstance(getattr(self, name), str):
                 raise DataError(None, f"encoder.{name}", "a string", repr(getattr(self, name)))
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {"sign": self.sign, "offset_rad": self.offset_rad, "rms_rad": self.rms_rad,
                 "channel": self.channel, "unit": self.unit}
 
@@ -112,11 +112,11 @@ class GeometricCalibration:
     """
 
     geometry: Geometry
-    rods: dict = field(default_factory=dict)
+    rods: dict[str, Any] = field(default_factory=dict)
     L_m: float = float("nan")
     marker_sigma_mm: float = float("nan")
     encoder: EncoderAlignment | None = None
-    notes: tuple = ()
+    notes: tuple[str, ...] = ()
 
 
 def _rate(time_s: np.ndarray) -> float:

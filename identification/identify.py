@@ -12,7 +12,7 @@ import dataclasses
 import math
 import time
 from pathlib import Path
-from typing import Callable, Literal, get_args
+from typing import Any, Callable, Literal, get_args
 
 import numpy as np
 
@@ -57,7 +57,7 @@ def _which_trials(rig: Rig, name: str, sigma_mm: float) -> str:
             f"a longer or less noisy {' or '.join(kinds)} trial would determine it")
 
 
-def _nondim_from_masses(v: dict, L: float) -> dict[str, float]:
+def _nondim_from_masses(v: dict[str, Any], L: float) -> dict[str, float]:
     I0 = v["Jc"] + v["M"] * v["Rc"] ** 2 + v["Ic"]
     It = I0 + v["m"] * L**2
     return {"alpha": v["m"] * L**2 / It, "beta": v["m"] * L / (v["M"] * v["Rc"] + v["m"] * L)}
@@ -80,7 +80,7 @@ def parameter_spec(known: dict[str, Known], initial: NondimensionalParameters) -
         The starting values of the free parameters.
     """
     fixed: dict[str, float] = {}
-    priors: dict = {}  # name -> (mean, std), as ParameterSpec.priors
+    priors: dict[str, Any] = {}  # name -> (mean, std), as ParameterSpec.priors
     g: float | None = 9.81
     physical = {k: v for k, v in known.items() if k not in PARAMETER_NAMES and k != "g"}
     for name, entry in known.items():
@@ -201,8 +201,8 @@ def build_problem(rig: Rig, *, options: ShootingOptions = ShootingOptions(),
 _SLIDER_FREE = ("gamma", "eta", "mu")
 
 
-def _slider_prefit(slider: list[TrialData], spec: ParameterSpec, rods: dict, sigma_mm: float,
-                   options: ShootingOptions) -> tuple[ParameterSpec, dict]:
+def _slider_prefit(slider: list[TrialData], spec: ParameterSpec, rods: dict[str, Any], sigma_mm: float,
+                   options: ShootingOptions) -> tuple[ParameterSpec, dict[str, Any]]:
     """The joint fit's start refined by a fit of the slider-on-rod trials alone.
 
     The backbone's Coulomb hyperbola separates viscous and Coulomb damping

@@ -61,9 +61,9 @@ class FitInfo:
     success: bool
     iterations: int
     wall_s: float
-    trials: tuple = ()
+    trials: tuple[str, ...] = ()
     cost: float = float("nan")
-    details: dict = field(default_factory=dict)
+    details: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if not isinstance(self.status, Status):
@@ -168,23 +168,23 @@ class Calibration:
     rig: str
     method: str
     parameters: NondimensionalParameters
-    std: dict
-    derived: dict
-    derived_std: dict
+    std: dict[str, Any]
+    derived: dict[str, Any]
+    derived_std: dict[str, Any]
     geometry: Geometry
     marker_sigma_mm: float
     fit: FitInfo
     g: float = 9.81
-    rods: dict = field(default_factory=dict)
-    correlation: dict = field(default_factory=dict)
-    status_of: dict = field(default_factory=dict)
-    warnings: tuple = ()
+    rods: dict[str, Any] = field(default_factory=dict)
+    correlation: dict[str, Any] = field(default_factory=dict)
+    status_of: dict[str, Any] = field(default_factory=dict)
+    warnings: tuple[str, ...] = ()
     encoder: EncoderAlignment | None = None
     model: ModelOptions | None = None
-    markers: dict = field(default_factory=dict)
+    markers: dict[str, Any] = field(default_factory=dict)
     process_noise: ProcessNoise | None = None
-    covariance: dict = field(default_factory=dict)
-    trial_states: dict = field(default_factory=dict, repr=False, compare=False)
+    covariance: dict[str, Any] = field(default_factory=dict)
+    trial_states: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
     substeps: int | None = None
 
     def __post_init__(self) -> None:
@@ -201,13 +201,13 @@ class Calibration:
         """Added to the model's theta in every output: the reference's zero offset (0 without one)."""
         return float(self.encoder.offset_rad) if self.encoder is not None else 0.0
 
-    def theta_convention(self) -> dict:
+    def theta_convention(self) -> dict[str, Any]:
         """How theta is defined in this calibration's outputs (written to ``calibration.json``)."""
         return theta_convention(self.geometry, self.encoder)
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         g = self.geometry
-        return cast(dict, _clean({
+        return cast(dict[str, Any], _clean({
             "rig": self.rig,
             "method": self.method,
             "parameters": self.parameters.to_dict(),
@@ -238,7 +238,7 @@ class Calibration:
             "model": self._model_table(),
         }))
 
-    def _model_table(self) -> dict:
+    def _model_table(self) -> dict[str, Any]:
         """``calibration.json``'s ``model``: the model's options (none: ``{}``) and the fit's RK4 sub-steps."""
         m = self.model
         table = {} if m is None else {"normal_force": m.normal_force, "smoothing": m.smoothing, "eps": m.eps}
@@ -259,7 +259,7 @@ class Calibration:
         return pd.DataFrame(rows).set_index("name")
 
 
-def theta_convention(geometry: Geometry, encoder: EncoderAlignment | None) -> dict:
+def theta_convention(geometry: Geometry, encoder: EncoderAlignment | None) -> dict[str, Any]:
     """Theta's zero and sign in words and as a lab vector.
 
     The model's theta is 0 at the downward vertical and positive for a
@@ -380,7 +380,7 @@ class _Validator:
     def __init__(self, path: Path):
         self.path = path
 
-    def table(self, x: Any, field: str) -> dict:
+    def table(self, x: Any, field: str) -> dict[str, Any]:
         if not isinstance(x, dict):
             raise DataError(self.path, field, "a JSON object", f"{x!r} ({type(x).__name__})")
         return x
@@ -406,14 +406,15 @@ class _Validator:
             return None
         return self.number(x, field, -math.inf, math.inf, "a finite number or null")
 
-    def vector(self, x: Any, field: str) -> tuple:
+    def vector(self, x: Any, field: str) -> tuple[float, float, float]:
         if not isinstance(x, list) or len(x) != 3:
             raise DataError(self.path, field, "three coordinates [x, y, z] (mm)", repr(x))
         # 100 m from the lab origin: beyond any capture volume (a unit slip, m read as mm, lands there)
-        return tuple(self.number(c, f"{field}[{i}]", -1e5, 1e5, "a coordinate within 100 m (in mm)")
-                     for i, c in enumerate(x))
+        return cast(tuple[float, float, float],    # (three: checked above)
+                    tuple(self.number(c, f"{field}[{i}]", -1e5, 1e5, "a coordinate within 100 m (in mm)")
+                          for i, c in enumerate(x)))
 
-    def parameters(self, table: dict) -> NondimensionalParameters:
+    def parameters(self, table: dict[str, Any]) -> NondimensionalParameters:
         values = {}
         for k in PARAMETER_NAMES:
             if k not in table:
@@ -429,7 +430,7 @@ class _Validator:
                             "/ alpha)) below 1", f"eta = {params.eta:g}, zeta_q = {params.zeta_q:g}")
         return params
 
-    def geometry(self, table: dict) -> Geometry:
+    def geometry(self, table: dict[str, Any]) -> Geometry:
         for key in ("pivot_mm", "yaw_rad"):
             if key not in table:
                 raise DataError(self.path, f"geometry.{key}", "a geometry field", "missing")
@@ -444,7 +445,7 @@ class _Validator:
         except DataError as exc:
             raise DataError(self.path, f"geometry.{exc.field}", exc.expected, exc.found) from None
 
-    def model(self, table: dict) -> dict:
+    def model(self, table: dict[str, Any]) -> dict[str, Any]:
         """``{"model": ModelOptions or None, "substeps": int or None}`` from the ``model`` table.
 
         None when the table names none of the options (the classical
@@ -481,14 +482,14 @@ class _Validator:
                                 rms_rad=float("nan") if rms is None else x["rms_rad"],
                                 channel=x.get("channel", ""), unit=x.get("unit", "rad"))
 
-    def markers(self, table: dict) -> dict:
+    def markers(self, table: dict[str, Any]) -> dict[str, Any]:
         for key, name in table.items():
             if name is not None and not isinstance(name, str):
                 raise DataError(self.path, f"markers.{key}", "a marker name or null", repr(name))
         return table
 
 
-def _covariance(path: Path, cov: dict) -> dict:
+def _covariance(path: Path, cov: dict[str, Any]) -> dict[str, Any]:
     if not cov:
         return {}
     if not isinstance(cov, dict):
@@ -508,7 +509,7 @@ def _covariance(path: Path, cov: dict) -> dict:
     return {"names": [str(x) for x in names], "matrix": m.tolist()}
 
 
-def _process_noise(path: Path, noise: dict) -> ProcessNoise | None:
+def _process_noise(path: Path, noise: dict[str, Any]) -> ProcessNoise | None:
     q = noise.get("process_q")
     if q is None:
         return None

@@ -54,6 +54,7 @@ and its uncertainty); the data types are in
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -98,7 +99,8 @@ class ShootingProblem(_ShootingSolve, _ShootingCovariance, _ShootingNLP):
     (:meth:`_ipopt_solver`).
     """
 
-    def __init__(self, trials: Sequence[TrialData], spec: ParameterSpec, geometry: Geometry | None, rods: dict,
+    def __init__(self, trials: Sequence[TrialData], spec: ParameterSpec, geometry: Geometry | None,
+                 rods: dict[str, Any],
                  sigma_mm: float, *, options: ShootingOptions = ShootingOptions()):
         self.trials = tuple(trials)
         self.spec = spec

@@ -22,9 +22,8 @@ and with the same formulas (so the two agree to rounding):
 Every per-frame quantity lives in one flat state vector ``s`` (layout:
 :class:`StateLayout`), so a call is one buffer in and one out, and a whole
 log is the same function ``mapaccum``-ed over frames (:meth:`FrameKernels.chunk`,
-:meth:`CompiledStepper.steps`: calls of :data:`LOG_CHUNK` frames). Every calibration-dependent value (``p``, ``sigma``,
-                                                                                                      ``q``, the
-consider covariance, the scaling floor, ``gn_tol``) is an input ``c``: one
+:meth:`CompiledStepper.steps`: calls of :data:`LOG_CHUNK` frames). Every calibration-dependent
+value (``p``, ``sigma``, ``q``, the consider covariance, the scaling floor, ``gn_tol``) is an input ``c``: one
 compiled copy serves every calibration of a model and horizon.
 
 A frame whose iterations did not converge is reported in ``s`` (``conv = 0``);

@@ -138,7 +138,7 @@ class BatchResult:
     failed: int
     wall_s: float
     workers: int
-    files: tuple = ()
+    files: tuple[Path, ...] = ()
 
     def to_frame(self) -> pd.DataFrame:
         """The results table."""
@@ -182,22 +182,22 @@ class _Log:
     path: Path
     digest: str | None = None
     error: str | None = None
-    keys: dict = field(default_factory=dict)       # method -> estimation key
-    pending: set = field(default_factory=set)      # methods not finished
-    done: dict = field(default_factory=dict)       # method -> result (a task's, or arrays from its CSV)
+    keys: dict[str, Any] = field(default_factory=dict)       # method -> estimation key
+    pending: set[str] = field(default_factory=set)      # methods not finished
+    done: dict[str, Any] = field(default_factory=dict)       # method -> result (a task's, or arrays from its CSV)
 
 
 @dataclass
 class _Rig:
     name: str
     manifest: Path
-    settings: dict
+    settings: dict[str, Any]
     truth: bool
     rig: Rig | None = None
     error: str | None = None
     cal_key: str | None = None
     calibrated: object = None                      # the identification's handle or its cached result
-    logs: list = field(default_factory=list)
+    logs: list[Any] = field(default_factory=list)
 
 
 class _Batch:
@@ -207,15 +207,16 @@ class _Batch:
                  progress: _Progress) -> None:
         self.out, self.options, self.runner, self.store = out, options, runner, store
         self.progress = progress
-        self.rows: dict = {}
+        self.rows: dict[tuple[str, str, str], dict[str, Any]] = {}    # (rig, log, method) -> row
         self.rigs: list[_Rig] = []
-        self.handlers: dict = {}
+        self.handlers: dict[str, Any] = {}
         self.computed = self.cached = 0
-        self.plots: dict = {}
+        self.plots: dict[tuple[str, str], list[str]] = {}             # (rig, log) -> plot files
         self.order: list[str] = []                 # rig names in the table's order (default: as added)
 
     # ---- planning
-    def add_rig(self, manifest: Path, name: str, *, settings: dict | None = None, truth: bool = False) -> None:
+    def add_rig(self, manifest: Path, name: str, *, settings: dict[str, Any] | None = None,
+                truth: bool = False) -> None:
         r = _Rig(name=name, manifest=Path(manifest), settings=dict(settings or {}), truth=truth)
         self.rigs.append(r)
         (self.out / name).mkdir(parents=True, exist_ok=True)
@@ -246,7 +247,7 @@ class _Batch:
         for log in r.logs:
             self._plan_log(r, log)
 
-    def add_failed_rig(self, name: str, message: str, *, settings: dict) -> None:
+    def add_failed_rig(self, name: str, message: str, *, settings: dict[str, Any]) -> None:
         """A rig that could not be made (a study's simulation that failed): its error row."""
         r = _Rig(name=name, manifest=Path(), settings=dict(settings), truth=True, error=message)
         self.rigs.append(r)
@@ -437,7 +438,7 @@ def _listed_logs(manifest: Path) -> list[Path]:
         return []
 
 
-def _rig_row(cal: Calibration, wall_s: float) -> dict:
+def _rig_row(cal: Calibration, wall_s: float) -> dict[str, Any]:
     frame = cal.to_frame()
     row = {"status": "ok", "message": str(cal.fit.status), "wall_s": wall_s,
            "warnings": " | ".join(cal.warnings)}
@@ -451,7 +452,7 @@ def _rig_row(cal: Calibration, wall_s: float) -> dict:
     return row
 
 
-def _read_estimate(path: Path) -> dict:
+def _read_estimate(path: Path) -> dict[str, Any]:
     df = pd.read_csv(path)
     return {c: df[c].to_numpy(dtype=float) for c in ("theta_rad", "theta_dot_rad_s", "theta_std_rad") if c in df}
 
@@ -609,8 +610,8 @@ def _write_report(b: _Batch, table: pd.DataFrame, out: Path, charts: Sequence[tu
                   settings: Sequence[str]) -> Path:
     from .batch_report import write_batch_report
 
-    plots = {k: [(cap, out / rel) for (cap, _), rel in zip(LOG_PLOTS, files, strict=True)] for k,
-             files in b.plots.items()}
+    plots = {k: [(cap, out / rel) for (cap, _), rel in zip(LOG_PLOTS, files, strict=True)]
+             for k, files in b.plots.items()}
     notes = [f"{len(b.rigs)} rigs; methods {', '.join(b.options.methods)}; package version {__version__}"]
     return write_batch_report(out / "report.html", table, plots=plots, charts=list(charts), settings=settings,
                               notes=notes)

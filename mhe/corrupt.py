@@ -23,6 +23,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -51,7 +52,7 @@ class Corruption:
 
     marker_mm: np.ndarray
     displacement_mm: np.ndarray
-    events: tuple
+    events: tuple[Any, ...]
 
     @property
     def injected(self) -> np.ndarray:

@@ -127,7 +127,7 @@ class MHEOptions:
     horizon: int = DEFAULT_HORIZON
     window: WindowOptions = WindowOptions()
     warm_start: bool = True
-    parameter_drift: tuple = ()
+    parameter_drift: tuple[float, ...] = ()
     engine: str = "auto"
 
     def __post_init__(self) -> None:

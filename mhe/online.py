@@ -37,7 +37,7 @@ from __future__ import annotations
 import math
 import numbers
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Literal
+from typing import Any, Literal, TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -161,7 +161,7 @@ class OnlineEstimator:
         return self._loop.k
 
     @property
-    def rejected(self) -> dict:
+    def rejected(self) -> dict[str, Any]:
         """Frames dropped: ``{"out_of_order": n, "duplicate": n}``."""
         return dict(self._loop.rejected)
 
@@ -243,7 +243,7 @@ class OnlineEstimator:
             return None
         return self._loop.rows_result(rows, info=self._info())
 
-    def _info(self) -> dict:
+    def _info(self) -> dict[str, Any]:
         off = self.calibration.theta_offset_rad
         return {"theta_offset_rad": off} if off else {}
 

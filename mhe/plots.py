@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Any, TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -57,7 +57,7 @@ def _shade(ax: Axes, t: np.ndarray, gap: np.ndarray, skip_end: float | None, *, 
         ax.axvspan(t[0], skip_end, color="0.6", alpha=0.2, lw=0, label="skipped" if label else None)
 
 
-def plot_accuracy(time_s: ArrayLike, reference_theta_rad: ArrayLike, estimates: Mapping[str, Mapping],
+def plot_accuracy(time_s: ArrayLike, reference_theta_rad: ArrayLike, estimates: Mapping[str, Mapping[str, Any]],
                   report: AccuracyReport, folder: str | Path, *, gap_mask: ArrayLike | None = None) -> list[Path]:
     """The paper's accuracy figures, as PNG files written atomically.
 

@@ -47,7 +47,7 @@ from __future__ import annotations
 import itertools
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import Any, TYPE_CHECKING
 
 import numpy as np
 
@@ -92,12 +92,12 @@ class PreflightReport:
     out_of_plane_mm: float
     expected_out_of_plane_mm: float
     plane_tolerance_mm: float
-    r_range_m: tuple
-    r_allowed_m: tuple
+    r_range_m: tuple[float, float]
+    r_allowed_m: tuple[float, float]
     rate_hz: float
     min_rate_hz: float
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
 
 

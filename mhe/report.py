@@ -24,7 +24,6 @@ figures read directly; time runs along axis 0 of every array.
 Examples
 --------
 >>> import numpy as np
-from numpy.typing import ArrayLike
 >>> t = np.arange(0, 10, 0.01)
 >>> ref = 0.4 * np.exp(-t / 5) * np.cos(2 * np.pi * 0.763 * t)
 >>> rep = accuracy_report(t, ref, {"scaled": {"theta_rad": 1.01 * ref}})
@@ -38,6 +37,7 @@ import math
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -229,8 +229,8 @@ class AccuracyReport:
         widths = [max(len(r[j]) for r in [header] + rows) for j in range(len(header))]
 
         def line(r: list[str]) -> str:
-            return "  ".join(c.ljust(w) if j == 0 else c.rjust(w) for j,
-                             (c, w) in enumerate(zip(r, widths, strict=True)))
+            return "  ".join(c.ljust(w) if j == 0 else c.rjust(w)
+                             for j, (c, w) in enumerate(zip(r, widths, strict=True)))
 
         lines.append(line(header))
         lines.append("  ".join("-" * w for w in widths))
@@ -284,7 +284,7 @@ def _worst(x: np.ndarray) -> float:
 # ------------------------------------------------------------------ report
 
 
-def accuracy_report(time_s: ArrayLike, reference_theta_rad: ArrayLike, estimates: Mapping[str, Mapping], *,
+def accuracy_report(time_s: ArrayLike, reference_theta_rad: ArrayLike, estimates: Mapping[str, Mapping[str, Any]], *,
                     gap_mask: ArrayLike | None = None, reference_theta_dot_rad_s: ArrayLike | None = None,
                     reference: str = "encoder", skip_s: float = 0.0,
                     speed: Mapping[str, tuple[float, float]] | None = None,

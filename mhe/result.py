@@ -12,7 +12,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Iterable, cast
+from typing import Any, Iterable, cast
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -168,14 +168,14 @@ class EstimateResult:
     time_s: np.ndarray
     x: np.ndarray
     x_std: np.ndarray
-    state_names: tuple
+    state_names: tuple[str, ...]
     method: str
     step_s: np.ndarray
     iterations: np.ndarray
     frame_status: np.ndarray = None  # type: ignore[assignment]  # None: the default; an array once built
-    status_names: tuple = (NO_SOLVER,)
+    status_names: tuple[Status, ...] = (NO_SOLVER,)
     outlier: np.ndarray = None  # type: ignore[assignment]  # None: the default; an array once built
-    info: dict = field(default_factory=dict)
+    info: dict[str, Any] = field(default_factory=dict)
     parameters: np.ndarray | None = None
     nis: np.ndarray = None  # type: ignore[assignment]  # None: the default; an array once built
     mismatch: np.ndarray = None  # type: ignore[assignment]  # None: the default; an array once built
@@ -222,7 +222,7 @@ class EstimateResult:
         return [(s, int(c)) for s, c in zip(self.status_names, counts, strict=True) if c]
 
     @property
-    def status(self) -> dict:
+    def status(self) -> dict[str, Any]:
         """Solver statuses by :func:`status_label` and how many frames ended in each (those that occur)."""
         return _tally((status_label(s), c) for s, c in self._counts())
 
@@ -317,9 +317,9 @@ class EstimateResult:
         return float(np.median(s) * 1e3), float(np.percentile(s, 95) * 1e3)
 
 
-def _tally(pairs: Iterable[tuple[str, int]]) -> dict:
+def _tally(pairs: Iterable[tuple[str, int]]) -> dict[str, Any]:
     """``{name: count}`` from ``(name, count)`` pairs, a name's counts added, in first-seen order."""
-    out: dict = {}
+    out: dict[str, Any] = {}
     for n, c in pairs:
         out[n] = out.get(n, 0) + c
     return out

@@ -124,7 +124,7 @@ class LatePolicy:
 NEVER_LATE = LatePolicy(rti_after_frames=2**62)
 
 
-def _percentiles(values: array) -> dict:
+def _percentiles(values: array[float]) -> dict[str, Any]:
     a = np.frombuffer(values, dtype=float) if len(values) else np.array([np.nan])
     return {"median": float(np.median(a)) * 1e3, "p95": float(np.percentile(a, 95)) * 1e3,
             "p99": float(np.percentile(a, 99)) * 1e3, "max": float(np.max(a)) * 1e3}
@@ -162,17 +162,17 @@ class StreamResult:
 
     frames: int
     estimated: int
-    late: dict
-    rejected: dict
+    late: dict[str, Any]
+    rejected: dict[str, Any]
     bridged: int
-    latency_ms: dict
-    age_ms: dict
+    latency_ms: dict[str, Any]
+    age_ms: dict[str, Any]
     wall_s: float
     rate_hz: float
     rows_written: int
     ended: str
     lost: int = 0
-    messages: tuple = field(default=())
+    messages: tuple[str, ...] = field(default=())
 
     @property
     def behind(self) -> int:

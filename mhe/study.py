@@ -345,9 +345,8 @@ def truth_angle(folder: str | Path, log: str) -> tuple[np.ndarray, np.ndarray]:
         raise DataError(truth_path, "file", "valid JSON", str(exc).splitlines()[0]) from None
     enc = truth.get("encoder") if isinstance(truth, dict) else None
     sign, offset = (enc.get("sign"), enc.get("offset_rad")) if isinstance(enc, dict) else (None, None)
-    if sign not in (1,
-                    -1) or isinstance(offset,
-                                      bool) or not isinstance(offset, (int, float)) or not math.isfinite(offset):
+    if (sign not in (1, -1) or isinstance(offset, bool) or not isinstance(offset, (int, float))
+            or not math.isfinite(offset)):
         raise DataError(truth_path, "encoder", "{sign: 1 | -1, offset_rad: a finite number}", repr(enc))
     states_path = folder / "truth" / f"{stem}_states.csv.gz"
     if not states_path.is_file():

@@ -134,10 +134,10 @@ class WindowOptions:
     tol: float = 1e-6
     gn_max_iter: int = 6
     gn_tol: float = 1e-6
-    estimate: tuple = ()
-    prior_std: tuple = ()
+    estimate: tuple[str, ...] = ()
+    prior_std: tuple[float, ...] = ()
     compile: bool = True
-    solver_options: dict = field(default_factory=dict)
+    solver_options: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.solver not in SOLVERS:

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Any, TYPE_CHECKING
 
 import numpy as np
 
@@ -66,7 +66,7 @@ def parameter_prior_std(calibration: Calibration, names: Sequence[str]) -> tuple
     return tuple(out)
 
 
-def _estimates_dict(results: Mapping[str, EstimateResult]) -> dict:
+def _estimates_dict(results: Mapping[str, EstimateResult]) -> dict[str, Any]:
     out = {}
     for label, res in results.items():
         out[label] = {"theta_rad": res["theta_rad"], "theta_dot_rad_s": res["theta_dot_rad_s"]}

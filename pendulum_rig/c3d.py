@@ -102,7 +102,7 @@ def _check_c3d_data(p: Path, layout: C3DLayout, pts: np.ndarray, an: np.ndarray)
         )
 
 
-def _c3d_strings(group: Mapping, name: str) -> list[str] | None:
+def _c3d_strings(group: Mapping[str, Any], name: str) -> list[str] | None:
     """A CHAR parameter and its continuations (``LABELS``, ``LABELS2``, ...)."""
     if name not in group:
         return None
@@ -114,7 +114,7 @@ def _c3d_strings(group: Mapping, name: str) -> list[str] | None:
     return [str(v).strip() for v in values]
 
 
-def _c3d_float(group: Mapping, name: str) -> float | None:
+def _c3d_float(group: Mapping[str, Any], name: str) -> float | None:
     if name not in group:
         return None
     value = np.asarray(group[name]["value"], dtype=float).ravel()
@@ -122,7 +122,7 @@ def _c3d_float(group: Mapping, name: str) -> float | None:
 
 
 def read_c3d(
-    path: str | os.PathLike,
+    path: str | os.PathLike[str],
     *,
     length_unit: str | None = None,
     markers: Sequence[str] | None = None,
@@ -268,7 +268,7 @@ def read_c3d(
     )
 
 
-def write_c3d(trial: Trial, path: str | os.PathLike) -> Path:
+def write_c3d(trial: Trial, path: str | os.PathLike[str]) -> Path:
     """Write a trial to a C3D file (ezc3d), atomically.
 
     Parameters

@@ -56,7 +56,7 @@ def _tidy_fast(raw: bytes) -> tuple[list[str], np.ndarray] | None:
 
 
 def read_csv(
-    path: str | os.PathLike,
+    path: str | os.PathLike[str],
     *,
     length_unit: str | None = None,
     markers: Sequence[str] | None = None,
@@ -208,7 +208,7 @@ def _tidy_trial(p: Path, header: list[str], data: np.ndarray, lines: np.ndarray,
 
 def write_csv(
     trial: Trial,
-    path: str | os.PathLike,
+    path: str | os.PathLike[str],
     *,
     length_unit: str = "mm",
     float_format: str | None = None,

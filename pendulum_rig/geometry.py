@@ -175,7 +175,7 @@ class Geometry:
             raise DataError(None, "g", f"{len(GEOMETRY_NAMES)} values {GEOMETRY_NAMES}", f"{g.size} values")
         return cls(tuple(g[:3]), *g[3:])
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {"pivot_mm": list(self.pivot_mm), "yaw_rad": self.yaw_rad,
                 "plane_u": self.plane_u.tolist(), "plane_normal": self.plane_normal.tolist(),
                 "pendulum_along_mm": self.pendulum_along_mm,
@@ -184,7 +184,7 @@ class Geometry:
                 "slider_out_of_plane_mm": self.slider_out_of_plane_mm}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Geometry":
+    def from_dict(cls, d: dict[str, Any]) -> "Geometry":
         keys = ("pivot_mm", "yaw_rad", "pendulum_along_mm", "pendulum_out_of_plane_mm",
                 "slider_lateral_mm", "slider_out_of_plane_mm")
         missing = [k for k in keys[:2] if k not in d]
@@ -228,7 +228,7 @@ class RodGeometry:
     def to_vector(self) -> np.ndarray:
         return np.array([*self.origin_mm, self.yaw_rad])
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {"origin_mm": list(self.origin_mm), "yaw_rad": self.yaw_rad}
 
     def marker(self, x_m: ArrayLike) -> np.ndarray:

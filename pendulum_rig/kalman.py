@@ -102,7 +102,7 @@ class FilterResult:
     nis: np.ndarray
     loglik: float
     method: str
-    state_names: tuple
+    state_names: tuple[str, ...]
     step_s: np.ndarray
     gated: np.ndarray | None = None
 

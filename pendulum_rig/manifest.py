@@ -112,8 +112,8 @@ class Rig:
     encoder_channel: str | None
     encoder_unit: str | None
     csv_length_unit: str
-    known: dict
-    trials: tuple
+    known: dict[str, Any]
+    trials: tuple[TrialEntry, ...]
 
     def trials_of_kind(self, kind: str) -> list[TrialEntry]:
         if kind not in TRIAL_KINDS:
@@ -144,7 +144,7 @@ def encoder_angle(trial: Trial, channel: str, unit: str = "rad") -> tuple[np.nda
     return np.asarray(trial.analog_time_s), np.asarray(values, dtype=float) * _ANGLE_UNITS[unit]
 
 
-def _table(doc: dict, key: str, path: Path) -> dict:
+def _table(doc: dict[str, Any], key: str, path: Path) -> dict[str, Any]:
     value = doc.get(key, {})
     if not isinstance(value, dict):
         raise DataError(path, f"[{key}]", "a table", type(value).__name__)
@@ -163,7 +163,7 @@ def _string(value: Any, path: Path, field: str, choices: tuple[str, ...] | None 
     return value
 
 
-def _known(doc: dict, path: Path) -> dict[str, Known]:
+def _known(doc: dict[str, Any], path: Path) -> dict[str, Known]:
     table = doc.get("known", {})
     if not isinstance(table, dict):
         raise DataError(path, "[known]", "a table", type(table).__name__)

@@ -95,10 +95,10 @@ class StateSpaceModel:
     p: np.ndarray
     q: np.ndarray
     sigma: np.ndarray
-    state_names: tuple
-    output_names: tuple
-    p_names: tuple = ()
-    info: dict = field(default_factory=dict)
+    state_names: tuple[str, ...]
+    output_names: tuple[str, ...]
+    p_names: tuple[str, ...] = ()
+    info: dict[str, Any] = field(default_factory=dict)
     p_cov: np.ndarray | None = None
 
     def __post_init__(self) -> None:

@@ -202,7 +202,7 @@ class SyntheticRig:
     manifest: Path
     truth: Path
     files: tuple[Path, ...]
-    states: dict  # trial name -> DataFrame of the true states
+    states: dict[str, Any]  # trial name -> DataFrame of the true states
 
 
 def _true_states(spec: TrialSpec, phys: PhysicalParameters, time_s: np.ndarray, opts: SynthOptions) -> pd.DataFrame:
@@ -241,7 +241,7 @@ def _gaps(rng: np.random.Generator, n_frames: int, opts: SynthOptions) -> list[t
 
 
 def _record(spec: TrialSpec, states: pd.DataFrame, rng: np.random.Generator, opts: SynthOptions,
-            phys: PhysicalParameters) -> tuple[Trial, dict]:
+            phys: PhysicalParameters) -> tuple[Trial, dict[str, Any]]:
     t = states["time_s"].to_numpy()
     n = t.size
     pend_name, slider_name = opts.markers
@@ -411,7 +411,7 @@ def output_files(options: SynthOptions, *, plot: bool = False) -> list[str]:
     return files
 
 
-def _initial(spec: TrialSpec, phys: PhysicalParameters) -> dict:
+def _initial(spec: TrialSpec, phys: PhysicalParameters) -> dict[str, Any]:
     if spec.kind == "slider":
         return {"x_m": spec.r0_offset_mm / 1000.0, "x_dot_m_s": 0.0}
     out = {"theta_rad": spec.theta0_rad, "theta_dot_rad_s": 0.0}

@@ -53,7 +53,7 @@ def _positive_int(p: Path, name: str, text: str) -> int:
     return int(v)
 
 
-def read_trc(path: str | os.PathLike, *, length_unit: str | None = None,
+def read_trc(path: str | os.PathLike[str], *, length_unit: str | None = None,
              markers: Sequence[str] | None = None) -> Trial:
     """Read an OpenSim ``.trc`` marker file.
 
@@ -160,7 +160,7 @@ def read_trc(path: str | os.PathLike, *, length_unit: str | None = None,
     return Trial(time_s=time_s, markers=found, rate_hz=rate, source=str(p), name=p.stem)
 
 
-def write_trc(trial: Trial, path: str | os.PathLike, *, length_unit: str = "mm") -> Path:
+def write_trc(trial: Trial, path: str | os.PathLike[str], *, length_unit: str = "mm") -> Path:
     """Write a trial's markers as an OpenSim ``.trc`` file, atomically (analog channels are not written).
 
     Parameters

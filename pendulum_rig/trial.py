@@ -533,7 +533,7 @@ class Trial:
 
 
 def read_trial(
-    path: str | os.PathLike,
+    path: str | os.PathLike[str],
     *,
     length_unit: str | None = None,
     markers: Sequence[str] | None = None,

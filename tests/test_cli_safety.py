@@ -217,8 +217,8 @@ CASES = [
     # --- identify ----------------------------------------------------------------------------
     ("identify-out-no-directory", lambda T, C, RO: ["identify", C / "rig.toml", "--out", T / "nodir" / "cal.json"],
      ["nodir", "--out", "existing directory"]),
-    ("identify-out-is-manifest", lambda T, C,
-     RO: ["identify", _w(T / "rig.json", manifest(C)), "--out", T / "rig.json"],
+    ("identify-out-is-manifest",
+     lambda T, C, RO: ["identify", _w(T / "rig.json", manifest(C)), "--out", T / "rig.json"],
      ["rig.json", "--out", "input"]),
     ("identify-out-toml", lambda T, C, RO: ["identify", C / "rig.toml", "--out", C / "rig.toml"],
      ["rig.toml", "--out", ".json"]),
@@ -336,8 +336,8 @@ CASES = [
      ["mm.csv", "in mm while it is read as metres?"]),
     ("estimate-trial-in-inches", lambda T, C, RO: _est_trial(T, C, _moved(C, T / "in.c3d", lambda Y: Y / 25.4)),
      ["in.c3d", "is the trial in inches?"]),
-    ("estimate-rig-moved-500mm", lambda T, C,
-     RO: _est_trial(T, C, _moved(C, T / "mv.c3d", lambda Y: Y + [500.0, 0, 0])),
+    ("estimate-rig-moved-500mm",
+     lambda T, C, RO: _est_trial(T, C, _moved(C, T / "mv.c3d", lambda Y: Y + [500.0, 0, 0])),
      ["mv.c3d", "expected about 317 mm", "was the rig moved since the calibration"]),
     ("estimate-columns-x-z-swapped", lambda T, C, RO: _est_trial(
         T, C, _moved(C, T / "xz.c3d", lambda Y: Y[:, [2, 1, 0]])), ["xz.c3d", "read as (z, y, x)"]),
