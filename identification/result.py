@@ -168,23 +168,23 @@ class Calibration:
     rig: str
     method: str
     parameters: NondimensionalParameters
-    std: dict[str, Any]
-    derived: dict[str, Any]
-    derived_std: dict[str, Any]
+    std: dict[str, float | None]
+    derived: dict[str, float]
+    derived_std: dict[str, float | None]
     geometry: Geometry
     marker_sigma_mm: float
     fit: FitInfo
     g: float = 9.81
-    rods: dict[str, Any] = field(default_factory=dict)
+    rods: dict[str, RodGeometry] = field(default_factory=dict)
     correlation: dict[str, Any] = field(default_factory=dict)
-    status_of: dict[str, Any] = field(default_factory=dict)
+    status_of: dict[str, str] = field(default_factory=dict)
     warnings: tuple[str, ...] = ()
     encoder: EncoderAlignment | None = None
     model: ModelOptions | None = None
-    markers: dict[str, Any] = field(default_factory=dict)
+    markers: dict[str, str | None] = field(default_factory=dict)
     process_noise: ProcessNoise | None = None
     covariance: dict[str, Any] = field(default_factory=dict)
-    trial_states: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
+    trial_states: dict[str, np.ndarray] = field(default_factory=dict, repr=False, compare=False)
     substeps: int | None = None
 
     def __post_init__(self) -> None:

@@ -54,11 +54,10 @@ and its uncertainty); the data types are in
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
 
 import numpy as np
 
-from pendulum_rig import DataError, Geometry
+from pendulum_rig import DataError, Geometry, RodGeometry
 
 from ._shooting_covariance import _ShootingCovariance
 from ._shooting_nlp import _ShootingNLP, choose_substeps
@@ -100,8 +99,7 @@ class ShootingProblem(_ShootingSolve, _ShootingCovariance, _ShootingNLP):
     """
 
     def __init__(self, trials: Sequence[TrialData], spec: ParameterSpec, geometry: Geometry | None,
-                 rods: dict[str, Any],
-                 sigma_mm: float, *, options: ShootingOptions = ShootingOptions()):
+                 rods: dict[str, RodGeometry], sigma_mm: float, *, options: ShootingOptions = ShootingOptions()):
         self.trials = tuple(trials)
         self.spec = spec
         self.options = options
