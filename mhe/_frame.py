@@ -41,6 +41,7 @@ import casadi as ca
 import numpy as np
 
 from pendulum_rig.compiled import compiled_together
+from pendulum_rig.errors import DataError
 from pendulum_rig.gaussian import GROSS_Z
 from pendulum_rig.kernels import Kernel, linearization_kernel
 
@@ -328,7 +329,9 @@ def _iterations(gn, state, consts, N, gn_max_iter) -> ca.Function:
     z0 = ca.DM.zeros(nz)
     v0 = ca.vec(S["V"])
     none = ca.Function("mhe_gn_none", [zs, vs, ps, nm, tol], [ca.vertcat(zs, vs, 0.0, 0.0, 0.0)])
-    assert level is not None  # gn_max_iter >= 1 (WindowOptions)
+    if level is None:  # (it crashed inside CasADi before: found by typing)
+        raise DataError(None, "gn_max_iter", "at least one Gauss-Newton step for the compiled engine "
+                        "(engine='python' runs IPOPT alone at 0)", repr(gn_max_iter))
     res = ca.Function.if_else("mhe_gn_start", level, none)(n_max > 0.5, z0, v0, packed, n_max, K["tol"])
     Z = ca.reshape(res[:nz], nx, N)
     V = ca.reshape(res[nz:nz + nv], nw, N - 1)

@@ -17,6 +17,7 @@ from mhe import (
     WindowOptions,
     estimate,
     estimator_model,
+    linear_model,
 )
 from mhe._riccati import gauss_newton_step
 from pendulum_rig import DataError
@@ -148,6 +149,16 @@ def test_engine_option_is_checked():
     with pytest.raises(TypeError):
         MHEOptions(engin="compiled")                   # a misspelt keyword is not ignored
     assert MHEOptions().uses_compiled and not MHEOptions(window=WindowOptions(solver="ipopt")).uses_compiled
+
+
+def test_no_gauss_newton_step_is_a_data_error_for_the_compiled_engine():
+    # found by typing (issue 20): gn_max_iter=0 built no iteration, and the frame function failed
+    # inside CasADi (the Python engine runs IPOPT alone then)
+    model = linear_model([[1.0, 0.01], [0.0, 1.0]], [[0.0], [0.01]], [[1.0, 0.0]], q=[0.1], sigma=[0.01])
+    options = MHEOptions(horizon=5, engine="compiled", window=WindowOptions(gn_max_iter=0))
+    t = np.arange(20) * 0.01
+    with pytest.raises(DataError, match="gn_max_iter"):
+        MovingHorizonEstimator(model, options=options).run(t, np.sin(t)[:, None], x0=[0.0, 1.0], P0=np.eye(2))
 
 
 def test_without_a_c_compiler_the_compiled_engine_still_runs(rigs, monkeypatch):
