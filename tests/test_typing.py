@@ -13,7 +13,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 #: mypy's cache: the project's default folder, kept between runs. Cold, a whole run of the four
-#: packages takes about a minute on one core (two minutes on a loaded machine); warm, about 2 s.
+#: packages takes 35 s on an idle machine (two minutes on a loaded one); warm, about 1 s.
 CACHE = ROOT / ".mypy_cache"
 
 needs_mypy = pytest.mark.skipif(importlib.util.find_spec("mypy") is None, reason="mypy not installed")
