@@ -13,6 +13,7 @@ periods of paper Eq. (1) are never paired across one.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.signal import find_peaks
@@ -54,7 +55,7 @@ def _alternate(idx: np.ndarray, side: np.ndarray, yv: np.ndarray) -> tuple[np.nd
     keep_s: list[int] = []
     brk: list[bool] = []
     pending = False
-    for i, s in zip(idx.tolist(), side.tolist()):
+    for i, s in zip(idx.tolist(), side.tolist(), strict=True):
         if keep_s and keep_s[-1] == s:
             if s * yv[i] > s * yv[keep_i[-1]]:
                 keep_i[-1] = i
@@ -145,7 +146,7 @@ def _detect(t: np.ndarray, y: np.ndarray, usable: np.ndarray, prominence, *, hal
         idx, sd, brk = _alternate(idx, sd, filled)
         half = np.diff(t[idx])
         run += 1
-        for k, (c, s) in enumerate(zip(idx.tolist(), sd.tolist())):
+        for k, (c, s) in enumerate(zip(idx.tolist(), sd.tolist(), strict=True)):
             if brk[k]:
                 run += 1
             if half_window is not None:
@@ -174,9 +175,10 @@ def _find_extrema(t: np.ndarray, y: np.ndarray, *, min_amplitude: float | None, 
     dt = float(np.median(np.diff(t)))
     yok = y[finite]
     spread = float(np.max(yok) - np.min(yok)) if yok.size else 0.0
+    prominence: float | None
     prominence = max(_PROMINENCE_SIGMAS * noise, 1e-9 * spread, 0.0 if min_amplitude is None else min_amplitude)
     prominence = prominence if prominence > 0 else None
-    opts = dict(half_window=half_window, window_periods=window_periods, dt=dt)
+    opts: dict[str, Any] = dict(half_window=half_window, window_periods=window_periods, dt=dt)
     if max_gap_s is None:
         if finite.all():
             max_gap_s = 0.0

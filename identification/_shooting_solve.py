@@ -34,6 +34,7 @@ from pendulum_rig.status import Outcome, Status
 
 from ._shooting_types import ShootingSolution
 from ._condensed import StageResult, solve_stage
+from ._shooting_covariance import _ShootingCovariance
 
 log = logging.getLogger(__name__)
 
@@ -46,7 +47,7 @@ def _physical(p: NondimensionalParameters) -> PhysicalParameters:
     return p.to_physical(m=m, Rc=0.5 * (It - m * p.L**2) / m_rc)
 
 
-class _ShootingSolve:
+class _ShootingSolve(_ShootingCovariance):  # (a base for the type checker; the MRO is ShootingProblem's)
     """The eps continuation, the fallback and the bias correction of
     :class:`~identification.shooting.ShootingProblem`."""
 
@@ -228,7 +229,7 @@ class _ShootingSolve:
         phys = _physical(p)
         geometry = Geometry.from_vector(out[1])
         rods = {name: RodGeometry(origin_mm=tuple(v[:3]), yaw_rad=float(v[3])) for name, v in zip(self._rod_names,
-                                                                                                 out[2:])}
+                                                                                                 out[2:], strict=True)}
         states, markers = {}, {}
         for lay in self.layout:
             t = lay["trial"]
@@ -262,7 +263,7 @@ class _ShootingSolve:
         h = h_fit.copy()
         total = 0
         status = Status(Outcome.NOT_RUN)
-        stages = []
+        stages: list[dict] = []
         t_ref = 0.0
         for _ in range(self.options.bias_iterations):
             # indirect inference: the head h whose non-smooth motion the smoothed model fits as h_fit
@@ -289,4 +290,4 @@ class _ShootingSolve:
         xk[:nh] = h
         fit = self._unpack(x)
         true = self._unpack(xk)
-        return [a - b for a, b in zip(fit, true)], status, total, stages, t_ref
+        return [a - b for a, b in zip(fit, true, strict=True)], status, total, stages, t_ref

@@ -14,7 +14,7 @@ import math
 import os
 import time
 from pathlib import Path
-from typing import Literal, get_args
+from typing import Any, Literal, get_args
 
 import numpy as np
 
@@ -24,7 +24,7 @@ from pendulum_rig.manifest import Known
 from pendulum_rig.progress import ProgressOption, Steps, check_progress
 
 from .classical import classical_calibration
-from .geometric import EncoderAlignment, GeometricCalibration, calibrate_geometry, measured_states
+from .geometric import EncoderAlignment, GeometricCalibration, _trial_of, calibrate_geometry, measured_states
 from .noise import NO_COUPLED_TRIAL, process_noise as fit_process_noise
 from .result import DERIVED_NAMES, Calibration, FitInfo
 from .shooting import ParameterSpec, ShootingOptions, ShootingProblem, ShootingSolution, TrialData
@@ -57,12 +57,12 @@ def _which_trials(rig: Rig, name: str, sigma_mm: float) -> str:
     entries = [e for e in rig.trials if e.kind in kinds]
     if not entries:
         return f"no {' or '.join(kinds)} trial in the rig informs it"
-    parts = [f"{e.trial.name} ({e.kind}, {e.trial.duration_s:.1f} s)" for e in entries]
+    parts = [f"{_trial_of(e).name} ({e.kind}, {_trial_of(e).duration_s:.1f} s)" for e in entries]
     return (f"it is identified by {', '.join(parts)} at {sigma_mm:.2f} mm marker noise: "
             f"a longer or less noisy {' or '.join(kinds)} trial would determine it")
 
 
-def _nondim_from_masses(v: dict, L: float) -> dict[str, float]:
+def _nondim_from_masses(v: dict[str, Any], L: float) -> dict[str, float]:
     I0 = v["Jc"] + v["M"] * v["Rc"] ** 2 + v["Ic"]
     It = I0 + v["m"] * L**2
     return {"alpha": v["m"] * L**2 / It, "beta": v["m"] * L / (v["M"] * v["Rc"] + v["m"] * L)}
@@ -84,8 +84,9 @@ def parameter_spec(known: dict[str, Known], initial: NondimensionalParameters) -
     initial : NondimensionalParameters
         The starting values of the free parameters.
     """
-    fixed, priors = {}, {}
-    g = 9.81
+    fixed: dict[str, float] = {}
+    priors: dict[str, Any] = {}  # name -> (mean, std), as ParameterSpec.priors
+    g: float | None = 9.81
     physical = {k: v for k, v in known.items() if k not in PARAMETER_NAMES and k != "g"}
     for name, entry in known.items():
         if name == "g":
@@ -113,12 +114,13 @@ def parameter_spec(known: dict[str, Known], initial: NondimensionalParameters) -
         nd = _nondim_from_masses(values, initial.L)
         var = {"alpha": 0.0, "beta": 0.0}
         for k in _MASS_NAMES:
-            if physical[k].fixed:
+            std_k = physical[k].std
+            if std_k is None:  # fixed
                 continue
             h = 1e-6 * max(abs(values[k]), 1e-9)
             bumped = _nondim_from_masses({**values, k: values[k] + h}, initial.L)
             for n in var:
-                var[n] += ((bumped[n] - nd[n]) / h * physical[k].std) ** 2
+                var[n] += ((bumped[n] - nd[n]) / h * std_k) ** 2
         for n in ("alpha", "beta"):
             if n in fixed or n in priors:
                 raise DataError(None, f"known.{n}", f"{n} either directly or through the masses", "both given")
@@ -137,7 +139,7 @@ def parameter_spec(known: dict[str, Known], initial: NondimensionalParameters) -
 def _trial_data(rig: Rig, geo: GeometricCalibration) -> list[TrialData]:
     out = []
     for entry in rig.trials:
-        tr = entry.trial
+        tr = _trial_of(entry)
         markers = {}
         if entry.kind == "slider":
             markers["rod"] = tr.marker(rig.slider_marker)
@@ -204,8 +206,8 @@ def build_problem(rig: Rig, *, options: ShootingOptions = ShootingOptions(),
 _SLIDER_FREE = ("gamma", "eta", "mu")
 
 
-def _slider_prefit(slider: list[TrialData], spec: ParameterSpec, rods: dict, sigma_mm: float,
-                   options: ShootingOptions) -> tuple[ParameterSpec, dict]:
+def _slider_prefit(slider: list[TrialData], spec: ParameterSpec, rods: dict[str, Any], sigma_mm: float,
+                   options: ShootingOptions) -> tuple[ParameterSpec, dict[str, Any]]:
     """The joint fit's start refined by a fit of the slider-on-rod trials alone.
 
     The backbone's Coulomb hyperbola separates viscous and Coulomb damping
@@ -238,8 +240,10 @@ def _calibration_from_solution(rig: Rig, sol: ShootingSolution, problem: Shootin
     p = sol.parameters
     spec = problem.spec
     share = problem.options.bias_std_fraction
-    bias = dict(zip(PARAMETER_NAMES, sol.bias)) if sol.bias is not None else {}
-    std, status_of, warnings = {}, {}, []
+    bias = dict(zip(PARAMETER_NAMES, sol.bias, strict=True)) if sol.bias is not None else {}
+    std: dict[str, float | None] = {}
+    status_of: dict[str, str] = {}
+    warnings: list[str] = []
     for i, name in enumerate(PARAMETER_NAMES):
         if name in spec.fixed:
             status_of[name], std[name] = "fixed", None
@@ -329,11 +333,13 @@ def _encoder_from_fit(rig: Rig, sol: ShootingSolution, geo: GeometricCalibration
         return None
     diffs = []
     for entry in rig.trials:
-        states = sol.states.get(entry.trial.name)
+        states = sol.states.get(_trial_of(entry).name)
         if entry.kind not in ("locked", "coupled") or states is None:
             continue
-        t_ref, theta_ref = rig.encoder_angle(entry.trial)
-        ref = np.interp(entry.trial.time_s, t_ref, theta_ref)
+        angle = rig.encoder_angle(_trial_of(entry))
+        assert angle is not None  # geo.encoder: the rig has a reference channel
+        t_ref, theta_ref = angle
+        ref = np.interp(_trial_of(entry).time_s, t_ref, theta_ref)
         diffs.append(ref - states[:, 0])
     if not diffs:
         return geo.encoder

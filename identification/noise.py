@@ -32,8 +32,10 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy.optimize import minimize_scalar
 
 from .noise_level import ProcessNoise
@@ -41,7 +43,10 @@ from pendulum_rig import DataError, Rig
 from pendulum_rig.kalman import ekf
 from pendulum_rig.marker_states import initial_prior
 from pendulum_rig.progress import ProgressOption, check_progress, line_sink
-from pendulum_rig.statespace import rig_model
+from pendulum_rig.statespace import StateSpaceModel, rig_model
+
+if TYPE_CHECKING:
+    from .result import Calibration
 
 log = logging.getLogger(__name__)
 
@@ -55,11 +60,12 @@ NO_COUPLED_TRIAL = "no coupled trial: no process-noise level (estimate needs one
 RULE = "maximum EKF innovation likelihood on the coupled calibration trials"
 
 
-def _coupled_logs(calibration, rig: Rig, max_s: float) -> list[tuple]:
+def _coupled_logs(calibration: Calibration, rig: Rig, max_s: float) -> list[tuple[np.ndarray, ...]]:
     """``(time_s, slider_mm, x0, P0)`` of each coupled trial (the prior computed once)."""
-    logs = []
+    logs: list[tuple[np.ndarray, ...]] = []
     for entry in rig.trials_of_kind("coupled"):
         tr = entry.trial
+        assert tr is not None  # calibration trials are always read
         t = tr.time_s
         keep = t <= t[0] + max_s
         Y = tr.marker(rig.slider_marker)[keep]
@@ -70,7 +76,7 @@ def _coupled_logs(calibration, rig: Rig, max_s: float) -> list[tuple]:
     return logs
 
 
-def likelihood(model, logs, q) -> float:
+def likelihood(model: StateSpaceModel, logs: list[tuple[np.ndarray, ...]], q: ArrayLike) -> float:
     """Sum of the EKF innovation log-likelihoods of ``logs`` (``(time_s, Y, x0, P0)`` each) at ``q``."""
     m = model.replace(q=np.asarray(q, dtype=float))
     total = 0.0
@@ -82,8 +88,8 @@ def likelihood(model, logs, q) -> float:
     return total
 
 
-def process_noise(calibration, rig: Rig, *, max_s: float = 30.0, sweeps: int = 2, xatol: float = 0.1,
-                  progress: ProgressOption = None):
+def process_noise(calibration: Calibration, rig: Rig, *, max_s: float = 30.0, sweeps: int = 2, xatol: float = 0.1,
+                  progress: ProgressOption = None) -> Calibration:
     """Choose the process-noise level by maximum likelihood and return the calibration with it.
 
     Parameters
@@ -115,9 +121,9 @@ def process_noise(calibration, rig: Rig, *, max_s: float = 30.0, sweeps: int = 2
         getattr(model, kernel)  # build once: every candidate q reuses them
     logq = np.log([1e-2, 1e-3])
     bounds = np.log(np.array(Q_BOUNDS))
-    cache: dict = {}
+    cache: dict[tuple[Any, ...], float] = {}
 
-    def ll(lq) -> float:
+    def ll(lq: np.ndarray) -> float:
         key = tuple(np.round(lq, 6))
         if key not in cache:
             cache[key] = likelihood(model, logs, np.exp(lq))
@@ -125,7 +131,7 @@ def process_noise(calibration, rig: Rig, *, max_s: float = 30.0, sweeps: int = 2
 
     for sweep in range(sweeps):
         for j in range(2):
-            def neg_ll(v, j=j):
+            def neg_ll(v: float, j: int = j) -> float:
                 lq = logq.copy()
                 lq[j] = v
                 return min(-ll(lq), 1e300)  # a diverged filter (-inf) is just a very bad candidate

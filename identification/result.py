@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from dataclasses import dataclass, field
+from typing import Any, cast
 from pathlib import Path
 
 import numpy as np
@@ -60,16 +62,16 @@ class FitInfo:
     success: bool
     iterations: int
     wall_s: float
-    trials: tuple = ()
+    trials: tuple[str, ...] = ()
     cost: float = float("nan")
-    details: dict = field(default_factory=dict)
+    details: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if not isinstance(self.status, Status):
             raise TypeError(f"FitInfo.status: expected a Status, found {self.status!r}")
 
 
-def _clean(v):
+def _clean(v: Any) -> Any:
     """JSON-safe floats: nan/inf become None; a Status is its solver's name."""
     if isinstance(v, Status):
         return str(v)
@@ -167,23 +169,23 @@ class Calibration:
     rig: str
     method: str
     parameters: NondimensionalParameters
-    std: dict
-    derived: dict
-    derived_std: dict
+    std: dict[str, float | None]
+    derived: dict[str, float]
+    derived_std: dict[str, float | None]
     geometry: Geometry
     marker_sigma_mm: float
     fit: FitInfo
     g: float = 9.81
-    rods: dict = field(default_factory=dict)
-    correlation: dict = field(default_factory=dict)
-    status_of: dict = field(default_factory=dict)
-    warnings: tuple = ()
+    rods: dict[str, RodGeometry] = field(default_factory=dict)
+    correlation: dict[str, Any] = field(default_factory=dict)
+    status_of: dict[str, str] = field(default_factory=dict)
+    warnings: tuple[str, ...] = ()
     encoder: EncoderAlignment | None = None
     model: ModelOptions | None = None
-    markers: dict = field(default_factory=dict)
+    markers: dict[str, str | None] = field(default_factory=dict)
     process_noise: ProcessNoise | None = None
-    covariance: dict = field(default_factory=dict)
-    trial_states: dict = field(default_factory=dict, repr=False, compare=False)
+    covariance: dict[str, Any] = field(default_factory=dict)
+    trial_states: dict[str, np.ndarray] = field(default_factory=dict, repr=False, compare=False)
     substeps: int | None = None
 
     def __post_init__(self) -> None:
@@ -200,13 +202,13 @@ class Calibration:
         """Added to the model's theta in every output: the reference's zero offset (0 without one)."""
         return float(self.encoder.offset_rad) if self.encoder is not None else 0.0
 
-    def theta_convention(self) -> dict:
+    def theta_convention(self) -> dict[str, Any]:
         """How theta is defined in this calibration's outputs (written to ``calibration.json``)."""
         return theta_convention(self.geometry, self.encoder)
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         g = self.geometry
-        return _clean({
+        return cast(dict[str, Any], _clean({
             "rig": self.rig,
             "method": self.method,
             "parameters": self.parameters.to_dict(),
@@ -235,9 +237,9 @@ class Calibration:
             "theta_convention": self.theta_convention(),
             "covariance": self.covariance,
             "model": self._model_table(),
-        })
+        }))
 
-    def _model_table(self) -> dict:
+    def _model_table(self) -> dict[str, Any]:
         """``calibration.json``'s ``model``: the model's options (none: ``{}``) and the fit's RK4 sub-steps."""
         m = self.model
         table = {} if m is None else {"normal_force": m.normal_force, "smoothing": m.smoothing, "eps": m.eps}
@@ -258,7 +260,7 @@ class Calibration:
         return pd.DataFrame(rows).set_index("name")
 
 
-def theta_convention(geometry: Geometry, encoder: EncoderAlignment | None) -> dict:
+def theta_convention(geometry: Geometry, encoder: EncoderAlignment | None) -> dict[str, Any]:
     """Theta's zero and sign in words and as a lab vector.
 
     The model's theta is 0 at the downward vertical and positive for a
@@ -281,7 +283,7 @@ def theta_convention(geometry: Geometry, encoder: EncoderAlignment | None) -> di
     return out
 
 
-def _fit_status(name) -> Status:
+def _fit_status(name: object) -> Status:
     """The fit status of a calibration.json, whose ``fit.success`` is true (checked before)."""
     status = Status.from_solver(str(name))
     if not status.success:  # a name of its own ("backbone fits done"): the file says the fit succeeded
@@ -289,7 +291,7 @@ def _fit_status(name) -> Status:
     return status
 
 
-def read_calibration(path: str | Path) -> Calibration:
+def read_calibration(path: str | os.PathLike[str]) -> Calibration:
     """Read a ``calibration.json``, validated.
 
     Every field the estimators use is checked: its JSON type (a number is a
@@ -368,7 +370,7 @@ def read_calibration(path: str | Path) -> Calibration:
     return cal
 
 
-def _is_number(x) -> bool:
+def _is_number(x: object) -> bool:
     """A JSON number: int or float, not a string, not a boolean (``true`` is an int in Python)."""
     return isinstance(x, (int, float)) and not isinstance(x, bool)
 
@@ -379,17 +381,17 @@ class _Validator:
     def __init__(self, path: Path):
         self.path = path
 
-    def table(self, x, field: str) -> dict:
+    def table(self, x: Any, field: str) -> dict[str, Any]:
         if not isinstance(x, dict):
             raise DataError(self.path, field, "a JSON object", f"{x!r} ({type(x).__name__})")
         return x
 
-    def string(self, x, field: str) -> str:
+    def string(self, x: Any, field: str) -> str:
         if not isinstance(x, str):
             raise DataError(self.path, field, "a string", f"{x!r} ({type(x).__name__})")
         return x
 
-    def number(self, x, field: str, lo: float, hi: float, words: str) -> float:
+    def number(self, x: Any, field: str, lo: float, hi: float, words: str) -> float:
         """A JSON number in the open interval (lo, hi)."""
         if not _is_number(x):
             raise DataError(self.path, field, "a number", "missing" if x is None else f"{x!r} ({type(x).__name__})")
@@ -399,20 +401,21 @@ class _Validator:
             raise DataError(self.path, field, words, f"{x:g}")
         return float(x)
 
-    def optional_number(self, x, field: str) -> float | None:
+    def optional_number(self, x: Any, field: str) -> float | None:
         """null (not determined) or a finite JSON number."""
         if x is None:
             return None
         return self.number(x, field, -math.inf, math.inf, "a finite number or null")
 
-    def vector(self, x, field: str) -> tuple:
+    def vector(self, x: Any, field: str) -> tuple[float, float, float]:
         if not isinstance(x, list) or len(x) != 3:
             raise DataError(self.path, field, "three coordinates [x, y, z] (mm)", repr(x))
         # 100 m from the lab origin: beyond any capture volume (a unit slip, m read as mm, lands there)
-        return tuple(self.number(c, f"{field}[{i}]", -1e5, 1e5, "a coordinate within 100 m (in mm)")
-                     for i, c in enumerate(x))
+        return cast(tuple[float, float, float],    # (three: checked above)
+                    tuple(self.number(c, f"{field}[{i}]", -1e5, 1e5, "a coordinate within 100 m (in mm)")
+                          for i, c in enumerate(x)))
 
-    def parameters(self, table: dict) -> NondimensionalParameters:
+    def parameters(self, table: dict[str, Any]) -> NondimensionalParameters:
         values = {}
         for k in PARAMETER_NAMES:
             if k not in table:
@@ -428,11 +431,11 @@ class _Validator:
                             "/ alpha)) below 1", f"eta = {params.eta:g}, zeta_q = {params.zeta_q:g}")
         return params
 
-    def geometry(self, table: dict) -> Geometry:
+    def geometry(self, table: dict[str, Any]) -> Geometry:
         for key in ("pivot_mm", "yaw_rad"):
             if key not in table:
                 raise DataError(self.path, f"geometry.{key}", "a geometry field", "missing")
-        kw = {"pivot_mm": self.vector(table["pivot_mm"], "geometry.pivot_mm"),
+        kw: dict[str, Any] = {"pivot_mm": self.vector(table["pivot_mm"], "geometry.pivot_mm"),
               "yaw_rad": self.number(table["yaw_rad"], "geometry.yaw_rad", -100.0, 100.0, "an azimuth in rad")}
         for key in ("pendulum_along_mm", "pendulum_out_of_plane_mm", "slider_lateral_mm", "slider_out_of_plane_mm"):
             if key in table:
@@ -443,7 +446,7 @@ class _Validator:
         except DataError as exc:
             raise DataError(self.path, f"geometry.{exc.field}", exc.expected, exc.found) from None
 
-    def model(self, table: dict) -> dict:
+    def model(self, table: dict[str, Any]) -> dict[str, Any]:
         """``{"model": ModelOptions or None, "substeps": int or None}`` from the ``model`` table.
 
         None when the table names none of the options (the classical
@@ -463,7 +466,7 @@ class _Validator:
         options = {k: table[k] for k in ("normal_force", "smoothing", "eps") if k in table}
         return {"model": ModelOptions(**options) if options else None, "substeps": substeps}
 
-    def encoder(self, x) -> EncoderAlignment | None:
+    def encoder(self, x: Any) -> EncoderAlignment | None:
         """The ``encoder`` table (null: no reference channel); ``rms_rad``, ``channel``, ``unit`` may be left out."""
         if x is None:
             return None
@@ -480,18 +483,20 @@ class _Validator:
                                 rms_rad=float("nan") if rms is None else x["rms_rad"],
                                 channel=x.get("channel", ""), unit=x.get("unit", "rad"))
 
-    def markers(self, table: dict) -> dict:
+    def markers(self, table: dict[str, Any]) -> dict[str, Any]:
         for key, name in table.items():
             if name is not None and not isinstance(name, str):
                 raise DataError(self.path, f"markers.{key}", "a marker name or null", repr(name))
         return table
 
 
-def _covariance(path: Path, cov: dict) -> dict:
+def _covariance(path: Path, cov: dict[str, Any]) -> dict[str, Any]:
     if not cov:
         return {}
     if not isinstance(cov, dict):
         raise DataError(path, "covariance", "a JSON object {names, matrix}", type(cov).__name__)
+    names: Any
+    matrix: Any  # JSON: checked below
     names, matrix = cov.get("names"), cov.get("matrix")
     n = len(names) if isinstance(names, list) else -1
     # JSON numbers only: numpy would read the string "1e-6" as a number
@@ -505,14 +510,14 @@ def _covariance(path: Path, cov: dict) -> dict:
     return {"names": [str(x) for x in names], "matrix": m.tolist()}
 
 
-def _process_noise(path: Path, noise: dict) -> ProcessNoise | None:
+def _process_noise(path: Path, noise: dict[str, Any]) -> ProcessNoise | None:
     q = noise.get("process_q")
     if q is None:
         return None
     if (not isinstance(q, list) or len(q) != 2
             or not all(_is_number(v) and math.isfinite(v) and 0 < v < 1e3 for v in q)):
         raise DataError(path, "noise.process_q", "two positive numbers below 1e3 [q_theta, q_r]", repr(q))
-    return ProcessNoise(q=tuple(float(v) for v in q), rule=str(noise.get("process_q_rule", "")))
+    return ProcessNoise(q=(float(q[0]), float(q[1])), rule=str(noise.get("process_q_rule", "")))
 
 
 def compare_calibrations(a: Calibration, b: Calibration) -> pd.DataFrame:

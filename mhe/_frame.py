@@ -22,8 +22,8 @@ and with the same formulas (so the two agree to rounding):
 Every per-frame quantity lives in one flat state vector ``s`` (layout:
 :class:`StateLayout`), so a call is one buffer in and one out, and a whole
 log is the same function ``mapaccum``-ed over frames (:meth:`FrameKernels.chunk`,
-:meth:`CompiledStepper.steps`: calls of :data:`LOG_CHUNK` frames). Every calibration-dependent value (``p``, ``sigma``, ``q``, the
-consider covariance, the scaling floor, ``gn_tol``) is an input ``c``: one
+:meth:`CompiledStepper.steps`: calls of :data:`LOG_CHUNK` frames). Every calibration-dependent
+value (``p``, ``sigma``, ``q``, the consider covariance, the scaling floor, ``gn_tol``) is an input ``c``: one
 compiled copy serves every calibration of a model and horizon.
 
 A frame whose iterations did not converge is reported in ``s`` (``conv = 0``);
@@ -41,6 +41,7 @@ import casadi as ca
 import numpy as np
 
 from pendulum_rig.compiled import compiled_together
+from pendulum_rig.errors import DataError
 from pendulum_rig.gaussian import GROSS_Z
 from pendulum_rig.kernels import Kernel, linearization_kernel
 
@@ -320,13 +321,17 @@ def _iterations(gn, state, consts, N, gn_max_iter) -> ca.Function:
             # a Switch between explicit functions of explicit inputs (MX if_else's short circuit
             # would re-evaluate this iteration inside each branch, from the symbolic primitives)
             done = ca.logic_or(ca.logic_or(conv, ca.logic_not(finite)), nm <= j)
-            more = ca.Function(f"mhe_gn_more_{j}", [pk, zs, vs, ps, nm, tol], [level(pk[:nz], pk[nz:nz + nv], ps, nm, tol)])
+            more = ca.Function(f"mhe_gn_more_{j}", [pk, zs, vs, ps, nm, tol],
+                               [level(pk[:nz], pk[nz:nz + nv], ps, nm, tol)])
             here = ca.Function.if_else(f"mhe_gn_switch_{j}", keep, more)(done, here, zk, vk, ps, nm, tol)
         level = ca.Function(f"mhe_gn_from_{j}", [zs, vs, ps, nm, tol], [here])
     packed = ca.vertcat(*[ca.vec(a) for a in args])
     z0 = ca.DM.zeros(nz)
     v0 = ca.vec(S["V"])
     none = ca.Function("mhe_gn_none", [zs, vs, ps, nm, tol], [ca.vertcat(zs, vs, 0.0, 0.0, 0.0)])
+    if level is None:  # (it crashed inside CasADi before: found by typing)
+        raise DataError(None, "gn_max_iter", "at least one Gauss-Newton step for the compiled engine "
+                        "(engine='python' runs IPOPT alone at 0)", repr(gn_max_iter))
     res = ca.Function.if_else("mhe_gn_start", level, none)(n_max > 0.5, z0, v0, packed, n_max, K["tol"])
     Z = ca.reshape(res[:nz], nx, N)
     V = ca.reshape(res[nz:nz + nv], nw, N - 1)
@@ -534,6 +539,7 @@ class CompiledStepper:
             K()
             S = K.raw_out[1]                                       # (frames, state): after each frame
             per = (time.perf_counter() - tic) / cnt
+            bad: np.ndarray | list[int]
             bad = np.flatnonzero((nmax[i:i + cnt] == self._n_converged) & (S[:cnt, conv] < 0.5)) if ipopt_mode else []
             take = int(bad[0]) if len(bad) else cnt
             for r in range(take):

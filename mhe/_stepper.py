@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -158,7 +158,7 @@ class WindowStepper:
         self.lam = None
         self.P_end = P0
         self.x_new = np.asarray(x0, dtype=float)
-        self.X = None
+        self.X: Any = None                            # the window's estimate, (N, nx) once stepped
         # the window's data: the last N frames (oldest first) and the N - 1 intervals between them
         self.Yw = np.zeros((N, ny))
         self.Fw = np.zeros((N, ny), dtype=bool)
@@ -184,7 +184,7 @@ class WindowStepper:
             How the window is solved (:data:`MODES`).
         """
         tic = time.perf_counter()
-        m, prob, o = self.model, self.problem, self.options
+        prob, o = self.problem, self.options
         N, nx, nw, nz, nv, ne = self.N, self.nx, self.nw, self.nz, self.nv, self.ne
         lin, v, wbuf, q2 = self.lin, self.v, self.wbuf, self.q2
         k = self.k

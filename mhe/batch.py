@@ -34,12 +34,12 @@ import time
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from collections.abc import Callable
-from typing import TYPE_CHECKING
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from typing import TYPE_CHECKING, Any
 
 import pandas as pd
 
-from pendulum_rig import PARAMETER_NAMES, DataError, read_rig
+from pendulum_rig import PARAMETER_NAMES, DataError, Rig, read_rig
 from pendulum_rig.params import DERIVED_NAMES
 from pendulum_rig.atomic import atomic_path, write_bytes_atomic
 from pendulum_rig.extras import require_extra
@@ -53,7 +53,12 @@ from .estimate import METHODS, write_estimate
 from .horizon import MHEOptions
 
 if TYPE_CHECKING:
-    from identification import ShootingOptions
+    from identification import Calibration, ShootingOptions
+    from pendulum_rig import PhysicalParameters, SynthOptions
+
+    from .study import StudyRig
+
+_Charts = Callable[[pd.DataFrame], Sequence[tuple[str, str | Path]]]
 
 
 log = logging.getLogger(__name__)
@@ -138,7 +143,7 @@ class BatchResult:
     failed: int
     wall_s: float
     workers: int
-    files: tuple = ()
+    files: tuple[Path, ...] = ()
 
     def to_frame(self) -> pd.DataFrame:
         """The results table."""
@@ -162,7 +167,7 @@ def _unique(names: list[str], alternatives: list[str]) -> list[str]:
     """``names``, each duplicate replaced by its alternative (then numbered if still not unique)."""
     out, seen = [], set()
     counts = {n: names.count(n) for n in names}
-    for n, alt in zip(names, alternatives):
+    for n, alt in zip(names, alternatives, strict=True):
         name = n if counts[n] == 1 else alt
         base, k = name, 2
         while name in seen:
@@ -182,39 +187,41 @@ class _Log:
     path: Path
     digest: str | None = None
     error: str | None = None
-    keys: dict = field(default_factory=dict)       # method -> estimation key
-    pending: set = field(default_factory=set)      # methods not finished
-    done: dict = field(default_factory=dict)       # method -> result (a task's, or arrays from its CSV)
+    keys: dict[str, Any] = field(default_factory=dict)       # method -> estimation key
+    pending: set[str] = field(default_factory=set)      # methods not finished
+    done: dict[str, Any] = field(default_factory=dict)       # method -> result (a task's, or arrays from its CSV)
 
 
 @dataclass
 class _Rig:
     name: str
     manifest: Path
-    settings: dict
+    settings: dict[str, Any]
     truth: bool
-    rig: object = None
+    rig: Rig | None = None
     error: str | None = None
     cal_key: str | None = None
     calibrated: object = None                      # the identification's handle or its cached result
-    logs: list = field(default_factory=list)
+    logs: list[Any] = field(default_factory=list)
 
 
 class _Batch:
     """The client: plans tasks, skips done ones, submits the rest, writes what arrives."""
 
-    def __init__(self, out: Path, options: BatchOptions, runner, store: TaskStore, progress):
+    def __init__(self, out: Path, options: BatchOptions, runner: SerialRunner | DaskRunner, store: TaskStore,
+                 progress: _Progress) -> None:
         self.out, self.options, self.runner, self.store = out, options, runner, store
         self.progress = progress
-        self.rows: dict = {}
+        self.rows: dict[tuple[str, str, str], dict[str, Any]] = {}    # (rig, log, method) -> row
         self.rigs: list[_Rig] = []
-        self.handlers: dict = {}
+        self.handlers: dict[str, Any] = {}
         self.computed = self.cached = 0
-        self.plots: dict = {}
+        self.plots: dict[tuple[str, str], list[str]] = {}             # (rig, log) -> plot files
         self.order: list[str] = []                 # rig names in the table's order (default: as added)
 
     # ---- planning
-    def add_rig(self, manifest: Path, name: str, *, settings: dict | None = None, truth: bool = False) -> None:
+    def add_rig(self, manifest: Path, name: str, *, settings: dict[str, Any] | None = None,
+                truth: bool = False) -> None:
         r = _Rig(name=name, manifest=Path(manifest), settings=dict(settings or {}), truth=truth)
         self.rigs.append(r)
         (self.out / name).mkdir(parents=True, exist_ok=True)
@@ -230,7 +237,7 @@ class _Batch:
                for f in files]
         names = _unique([_safe(f.stem) for f in files],
                         [_safe("_".join(p.with_suffix("").parts) + f"_{p.suffix[1:]}") for p in rel])
-        r.logs = [_Log(name=n, path=f) for n, f in zip(names, files)]
+        r.logs = [_Log(name=n, path=f) for n, f in zip(names, files, strict=True)]
         self._row(r, "", self.options.identify_method)
         for log in r.logs:
             for m in self.options.methods:
@@ -245,14 +252,14 @@ class _Batch:
         for log in r.logs:
             self._plan_log(r, log)
 
-    def add_failed_rig(self, name: str, message: str, *, settings: dict) -> None:
+    def add_failed_rig(self, name: str, message: str, *, settings: dict[str, Any]) -> None:
         """A rig that could not be made (a study's simulation that failed): its error row."""
         r = _Rig(name=name, manifest=Path(), settings=dict(settings), truth=True, error=message)
         self.rigs.append(r)
         self._row(r, "", self.options.identify_method)
         self._fail(r, "", self.options.identify_method, message)
 
-    def _identify_key(self, rig, name: str) -> str:
+    def _identify_key(self, rig: Rig, name: str) -> str:
         o = self.options
         trials = [[e.kind, file_digest(e.file)] for e in rig.calibration_rig().trials]
         # what identification reads of the manifest (not its logs: adding one keeps the calibration)
@@ -267,6 +274,7 @@ class _Batch:
                                                      "status": "", "message": ""})
 
     def _plan_identify(self, r: _Rig) -> None:
+        assert r.cal_key is not None  # (the rig was read)
         rec = self.store.get(r.cal_key)
         if rec is not None:
             from identification import read_calibration
@@ -282,6 +290,7 @@ class _Batch:
 
     def _plan_log(self, r: _Rig, log: _Log) -> None:
         rig, o = r.rig, self.options
+        assert rig is not None  # (a rig that could not be read plans no log)
         try:
             log.digest = file_digest(log.path)
         except OSError as exc:
@@ -304,14 +313,14 @@ class _Batch:
             log.pending.add(m)
             self._submit(estimate_task, r.calibrated, str(log.path), m, o.mhe, rig.slider_marker,
                          rig.csv_length_unit, self._truth(r, log),
-                         key=f"estimate-{r.name}-{log.name}-{m}-{key[-8:]}",
-                         then=lambda h, m=m: self._estimated(r, log, m, h))
+                         key=f"estimate-{r.name}-{log.name}-{m}-{key[-8:]}",  # (mypy: no lambda with a default)
+                         then=lambda h, m=m: self._estimated(r, log, m, h))  # type: ignore[misc]
         self._maybe_plot(r, log)
 
-    def _truth(self, r: _Rig, log: _Log):
+    def _truth(self, r: _Rig, log: _Log) -> tuple[str, str] | None:
         return (str(r.manifest.parent), log.path.stem) if r.truth else None
 
-    def _submit(self, fn, *args, key: str, then):
+    def _submit(self, fn: Callable[..., Any], *args: Any, key: str, then: Callable[[Any], None]) -> Any:
         h = self.runner.submit(fn, *args, key=key)
         self.handlers[h.key] = then
         self.progress.plan()
@@ -334,13 +343,13 @@ class _Batch:
         self.progress.failed += 1
         self.progress.say(f"failed: {r.name}{'/' + log if log else ''} {method}: {message}")
 
-    def _result(self, h):
+    def _result(self, h: Any) -> tuple[Any, Exception | None]:
         try:
             return self.runner.result(h), None
         except Exception as exc:       # the task's own failure, or its dependency's, or its worker's death
             return None, exc
 
-    def _identified(self, r: _Rig, h) -> None:
+    def _identified(self, r: _Rig, h: Any) -> None:
         value, exc = self._result(h)
         self.computed += 1
         method = self.options.identify_method
@@ -348,13 +357,14 @@ class _Batch:
             r.error = _one_line(exc)
             self._fail(r, "", method, r.error)
             return
+        assert r.cal_key is not None
         cal = value["calibration"]
         cal.write_json(self.out / r.name / "calibration.json")
         row = _rig_row(cal, value["wall_s"])
         self.rows[(r.name, "", method)].update(row)
         self.store.put(r.cal_key, {"row": row, "outputs": [f"{r.name}/calibration.json"]})
 
-    def _estimated(self, r: _Rig, log: _Log, method: str, h) -> None:
+    def _estimated(self, r: _Rig, log: _Log, method: str, h: Any) -> None:
         value, exc = self._result(h)
         self.computed += 1
         log.pending.discard(method)
@@ -391,11 +401,12 @@ class _Batch:
             return
         ests = [log.done[m] if log.done[m] is not None else _read_estimate(self.out / f"{r.name}/{log.name}.{m}.csv")
                 for m in methods]
+        assert r.rig is not None
         self._submit(plot_task, r.calibrated, str(log.path), r.rig.slider_marker, r.rig.csv_length_unit,
                      self._truth(r, log), methods, *ests, key=f"plot-{r.name}-{log.name}-{key[-8:]}",
                      then=lambda h: self._plotted(r, log, key, h))
 
-    def _plotted(self, r: _Rig, log: _Log, key: str, h) -> None:
+    def _plotted(self, r: _Rig, log: _Log, key: str, h: Any) -> None:
         value, exc = self._result(h)
         if exc is not None:
             self.progress.say(f"no plots for {r.name}/{log.name}: {_one_line(exc)}")
@@ -403,7 +414,7 @@ class _Batch:
             return                       # a log without a reference angle has no plots
         (self.out / r.name / "plots").mkdir(exist_ok=True)
         files = self._plot_files(r, log)
-        for (_, name), rel in zip(LOG_PLOTS, files):
+        for (_, name), rel in zip(LOG_PLOTS, files, strict=True):
             write_bytes_atomic(self.out / rel, value[name])
         self.store.put(key, {"outputs": files})
         self.plots[(r.name, log.name)] = files
@@ -432,10 +443,12 @@ def _listed_logs(manifest: Path) -> list[Path]:
         return []
 
 
-def _rig_row(cal, wall_s: float) -> dict:
+def _rig_row(cal: Calibration, wall_s: float) -> dict[str, Any]:
     frame = cal.to_frame()
     row = {"status": "ok", "message": str(cal.fit.status), "wall_s": wall_s,
            "warnings": " | ".join(cal.warnings)}
+    v: Any                                       # a float (pandas-stubs: any scalar)
+    s: Any
     for n in PARAMETER_COLUMNS:
         if n in frame.index:
             v, s = frame.loc[n, "value"], frame.loc[n, "std"]
@@ -444,7 +457,7 @@ def _rig_row(cal, wall_s: float) -> dict:
     return row
 
 
-def _read_estimate(path: Path) -> dict:
+def _read_estimate(path: Path) -> dict[str, Any]:
     df = pd.read_csv(path)
     return {c: df[c].to_numpy(dtype=float) for c in ("theta_rad", "theta_dot_rad_s", "theta_std_rad") if c in df}
 
@@ -494,7 +507,7 @@ class _Progress:
             self.bar.close()
 
 
-def _runner(scheduler: str | None, workers: int | None, dashboard: bool):
+def _runner(scheduler: str | None, workers: int | None, dashboard: bool) -> SerialRunner | DaskRunner:
     if scheduler is None and workers == 1:
         return SerialRunner()
     if workers is not None and (type(workers) is not int or workers < 1):
@@ -505,7 +518,7 @@ def _runner(scheduler: str | None, workers: int | None, dashboard: bool):
     return DaskRunner(scheduler=scheduler, workers=workers, dashboard=dashboard)
 
 
-def _check_out(out) -> Path:
+def _check_out(out: str | Path) -> Path:
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise DataError(out, "--out", "a folder (created if missing, reused to resume)", "an existing file")
@@ -513,8 +526,8 @@ def _check_out(out) -> Path:
     return out
 
 
-def batch(manifests, out: str | Path, *, options: BatchOptions = BatchOptions(), scheduler: str | None = None,
-          workers: int | None = None, force: bool = False, progress: bool = False,
+def batch(manifests: Iterable[str | Path], out: str | Path, *, options: BatchOptions = BatchOptions(),
+          scheduler: str | None = None, workers: int | None = None, force: bool = False, progress: bool = False,
           say: Callable[[str], None] | None = None, dashboard: bool = True) -> BatchResult:
     """Identify every rig and estimate all its logs by every method, resumably.
 
@@ -563,14 +576,15 @@ def batch(manifests, out: str | Path, *, options: BatchOptions = BatchOptions(),
                     [_safe(f"{p.resolve().parent.name}-{p.stem}") for p in paths])
 
     def plan(b: _Batch) -> None:
-        for p, name in zip(paths, names):
+        for p, name in zip(paths, names, strict=True):
             b.add_rig(p, name)
 
     return _execute(out, options, scheduler, workers, force, progress, say, dashboard, plan)
 
 
-def _execute(out, options, scheduler, workers, force, progress, say, dashboard, plan, *, charts=None,
-             settings=()) -> BatchResult:
+def _execute(out: str | Path, options: BatchOptions, scheduler: str | None, workers: int | None, force: bool,
+             progress: bool, say: Callable[[str], None] | None, dashboard: bool, plan: Callable[[_Batch], None], *,
+             charts: _Charts | None = None, settings: Sequence[str] = ()) -> BatchResult:
     require_extra("batch", what="a batch")   # Parquet and the report even in one process; Dask for workers
     if not isinstance(options, BatchOptions):
         raise DataError(None, "options", "BatchOptions", type(options).__name__)
@@ -605,17 +619,20 @@ def _write_table(table: pd.DataFrame, out: Path) -> list[Path]:
     return [out / "results.parquet", out / "results.csv"]
 
 
-def _write_report(b: _Batch, table: pd.DataFrame, out: Path, charts, settings) -> Path:
+def _write_report(b: _Batch, table: pd.DataFrame, out: Path, charts: Sequence[tuple[str, str | Path]],
+                  settings: Sequence[str]) -> Path:
     from .batch_report import write_batch_report
 
-    plots = {k: [(cap, out / rel) for (cap, _), rel in zip(LOG_PLOTS, files)] for k, files in b.plots.items()}
+    plots = {k: [(cap, out / rel) for (cap, _), rel in zip(LOG_PLOTS, files, strict=True)]
+             for k, files in b.plots.items()}
     notes = [f"{len(b.rigs)} rigs; methods {', '.join(b.options.methods)}; package version {__version__}"]
     return write_batch_report(out / "report.html", table, plots=plots, charts=list(charts), settings=settings,
                               notes=notes)
 
 
-def study(preset, vary: dict, seeds: int, out: str | Path, *, options: BatchOptions = BatchOptions(),
-          base=None, scheduler: str | None = None, workers: int | None = None, force: bool = False,
+def study(preset: str | PhysicalParameters, vary: Mapping[str, Sequence[Any]], seeds: int, out: str | Path, *,
+          options: BatchOptions = BatchOptions(), base: SynthOptions | None = None, scheduler: str | None = None,
+          workers: int | None = None, force: bool = False,
           progress: bool = False, say: Callable[[str], None] | None = None, dashboard: bool = True) -> BatchResult:
     """A simulation study: every combination of the varied settings x seeds, simulated, identified,
     estimated and scored against the truth.
@@ -654,7 +671,7 @@ def study(preset, vary: dict, seeds: int, out: str | Path, *, options: BatchOpti
         for sr in rigs:
             _plan_simulation(b, sr)
 
-    def charts(table):
+    def charts(table: pd.DataFrame) -> list[tuple[str, str | Path]]:
         from .study import plot_planning
 
         (out_dir / "charts").mkdir(exist_ok=True)
@@ -666,7 +683,7 @@ def study(preset, vary: dict, seeds: int, out: str | Path, *, options: BatchOpti
                     settings=names)
 
 
-def _plan_simulation(b: _Batch, sr) -> None:
+def _plan_simulation(b: _Batch, sr: StudyRig) -> None:
     from ._tasks import simulate_task
     from .study import STUDY_MANIFEST
 
@@ -678,7 +695,7 @@ def _plan_simulation(b: _Batch, sr) -> None:
         b.add_rig(folder / STUDY_MANIFEST, sr.name, settings=settings, truth=True)
         return
 
-    def simulated(h) -> None:
+    def simulated(h: Any) -> None:
         value, exc = b._result(h)
         if exc is not None:
             b.add_failed_rig(sr.name, f"not simulated: {_one_line(exc)}", settings=settings)

@@ -29,9 +29,10 @@ import os
 import threading
 import time
 from pathlib import Path
-from typing import Literal, get_args
+from typing import TYPE_CHECKING, Any, Callable, Hashable, Literal, TypeVar, cast, get_args
 
 import numpy as np
+from numpy.typing import ArrayLike
 import pandas as pd
 
 from identification import Calibration, read_calibration
@@ -56,6 +57,9 @@ from .smoother import smooth
 
 log = logging.getLogger(__name__)
 
+if TYPE_CHECKING:
+    from pendulum_rig.statespace import StateSpaceModel
+
 __all__ = ["estimate", "METHODS", "reference_angle", "slider_marker_name", "write_estimate", "CSV_COLUMNS",
            "estimator_model", "in_output_convention", "csv_frame", "built_estimator"]
 
@@ -75,7 +79,8 @@ CSV_COLUMNS = ("time_s", "theta_rad", "theta_dot_rad_s", "r_m", "r_dot_m_s", "th
 STATE_NAMES = ("theta_rad", "theta_dot_rad_s", "r_m", "r_dot_m_s")
 
 
-def slider_marker_name(trial: Trial, calibration, rig: Rig | None = None, marker: str | None = None) -> str:
+def slider_marker_name(trial: Trial, calibration: Calibration, rig: Rig | None = None,
+                       marker: str | None = None) -> str:
     """The slider marker's label: ``marker``, else the rig's, else the calibration's, else the only marker."""
     name = marker or (rig.slider_marker if rig is not None else None) or calibration.markers.get("slider")
     if name is None:
@@ -89,7 +94,7 @@ def slider_marker_name(trial: Trial, calibration, rig: Rig | None = None, marker
     return name
 
 
-def _process_q(calibration, q):
+def _process_q(calibration: Calibration, q: ArrayLike | None) -> np.ndarray:
     if q is not None:
         return np.asarray(q, dtype=float)
     if calibration.process_noise is not None:
@@ -98,7 +103,7 @@ def _process_q(calibration, q):
                     "a process-noise level (written by `pendulum-mhe identify`; or pass q=/--rig)", "missing")
 
 
-def estimator_model(calibration, *, q=None, substeps: int = 4):
+def estimator_model(calibration: Calibration, *, q: ArrayLike | None = None, substeps: int = 4) -> StateSpaceModel:
     """The rig's :class:`~pendulum_rig.statespace.StateSpaceModel` with the calibration's noise levels.
 
     Parameters
@@ -262,7 +267,7 @@ def _rate(trial: Trial) -> float:
     return float(trial.rate_hz) if trial.rate_hz else 100.0
 
 
-def built_estimator(calibration, options: MHEOptions) -> MovingHorizonEstimator:
+def built_estimator(calibration: Calibration, options: MHEOptions) -> MovingHorizonEstimator:
     """The calibration's MHE with these options, built once (the last few are kept, :class:`_Built`)."""
     key = _fingerprint(calibration)
     model = _BUILT.get(("model", key), lambda: estimator_model(calibration))
@@ -285,13 +290,14 @@ def _inputs(trial: object, calibration: object, rig: object) -> tuple[Trial, Cal
         raise wrong("calibration", "an identification.Calibration or the path of a calibration.json", calibration)
     if isinstance(trial, paths):
         csv = rig is not None and Path(trial).suffix.lower() == ".csv"
-        trial = read_trial(trial, length_unit=rig.csv_length_unit if csv else None)
+        trial = read_trial(trial, length_unit=rig.csv_length_unit if csv and rig is not None else None)
     elif not isinstance(trial, Trial):
         raise wrong("trial", "a pendulum_rig.Trial or the path of a trial file", trial)
     return trial, calibration, rig
 
 
-def _run(method, t, Y, calibration, options, progress, monitor) -> EstimateResult:
+def _run(method: str, t: np.ndarray, Y: np.ndarray, calibration: Calibration, options: MHEOptions | None,
+         progress: ProgressOption, monitor: InnovationMonitor) -> EstimateResult:
     geo = calibration.geometry
     T = t.size
     nan = np.full((T, 4), np.nan)
@@ -312,6 +318,7 @@ def _run(method, t, Y, calibration, options, progress, monitor) -> EstimateResul
     f = ukf if method == "ukf" else ekf
     # the smoother is initialised by the EKF (cheap, and already close), on the frames it used
     fr = f(model, t, Y, x0=x0, P0=P0, progress=progress if method != "smoother" else False)
+    assert fr.gated is not None  # (the filters mark their gross outliers)
     monitor.run(fr.nis, m_all)                         # the filters are fast: their monitor runs after
     info = {"gross_outliers": int(fr.gated.sum()), "innovation_ratio": noise_ratio(monitor.z, m_all),
             "sigma_mm": float(np.median(model.sigma))}
@@ -323,10 +330,14 @@ def _run(method, t, Y, calibration, options, progress, monitor) -> EstimateResul
                               nis=fr.nis, mismatch=monitor.mismatch)
     # the smoother: the MHE options' loss if given; the EKF's gross outliers left out
     Yc = np.where(fr.gated[:, None], np.nan, Y)
-    kw = {} if options is None else {"loss": options.window.loss, "huber_delta": options.window.huber_delta}
+    kw: dict[str, Any] = ({} if options is None else
+                          {"loss": options.window.loss, "huber_delta": options.window.huber_delta})
     res = smooth(model, t, Yc, x0=x0, P0=P0, initial=fr.x, progress=progress, **kw)
     return dataclasses.replace(res, outlier=res.outlier | fr.gated, nis=fr.nis, mismatch=monitor.mismatch,
                                info={**res.info, **info})
+
+
+_T = TypeVar("_T")
 
 
 class _Built:
@@ -337,17 +348,17 @@ class _Built:
     from building the same one twice.
     """
 
-    def __init__(self, size: int = 6):
+    def __init__(self, size: int = 6) -> None:
         self.size = size
         self.builds = 0                 # how many were built (not found): a batch checks build-once with it
-        self._items: collections.OrderedDict = collections.OrderedDict()
+        self._items: collections.OrderedDict[Hashable, Any] = collections.OrderedDict()
         self._lock = threading.Lock()
 
-    def get(self, key, build):
+    def get(self, key: Hashable, build: Callable[[], _T]) -> _T:
         with self._lock:
             if key in self._items:
                 self._items.move_to_end(key)
-                return self._items[key]
+                return cast(_T, self._items[key])  # what build() made for this key
             value = build()
             self.builds += 1
             self._items[key] = value
@@ -363,7 +374,7 @@ class _Built:
 _BUILT = _Built()
 
 
-def _fingerprint(calibration) -> str:
+def _fingerprint(calibration: Calibration) -> str:
     """A digest of everything calibration.json holds: equal calibrations build equal models."""
     text = json.dumps(calibration.to_dict(), sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()
@@ -371,7 +382,7 @@ def _fingerprint(calibration) -> str:
 
 def _pad_front(res: EstimateResult, time_s: np.ndarray, k0: int) -> EstimateResult:
     """``res`` (frames ``k0:``) with the ``k0`` frames before the first tracked one put back: no estimate."""
-    def pad(a, fill):
+    def pad(a: np.ndarray | None, fill: float) -> Any:  # (an array, or None for None)
         if a is None:
             return None
         a = np.asarray(a)
@@ -396,7 +407,7 @@ def _check_usable(res: EstimateResult, Y: np.ndarray, outlier: np.ndarray) -> No
                               f"{status_label(res.status_names[res.frame_status[k]])})")
 
 
-def reference_angle(trial: Trial, calibration, *, rig: Rig | None = None) -> tuple[np.ndarray, str] | None:
+def reference_angle(trial: Trial, calibration: Calibration, *, rig: Rig | None = None) -> tuple[np.ndarray, str] | None:
     """The independent angle of a trial on its frames, rad, in the outputs' convention, and what it is.
 
     The reference channel (the rig manifest's ``[reference]``, else the one
@@ -411,7 +422,8 @@ def reference_angle(trial: Trial, calibration, *, rig: Rig | None = None) -> tup
     rig : Rig, optional
         For the reference channel's name and unit.
     """
-    channel = unit = None
+    channel: str | None = None
+    unit = "rad"
     if rig is not None and rig.encoder_channel:
         channel, unit = rig.encoder_channel, rig.encoder_unit or "rad"
     elif calibration.encoder is not None and calibration.encoder.channel:
@@ -427,7 +439,7 @@ def reference_angle(trial: Trial, calibration, *, rig: Rig | None = None) -> tup
     return None
 
 
-def in_output_convention(result: EstimateResult, calibration, *, copy: bool = True) -> EstimateResult:
+def in_output_convention(result: EstimateResult, calibration: Calibration, *, copy: bool = True) -> EstimateResult:
     """``result`` with theta shifted by the calibration's theta offset (the reference's zero).
 
     The model's theta is 0 at the downward vertical (gravity needs it so);
@@ -442,7 +454,7 @@ def in_output_convention(result: EstimateResult, calibration, *, copy: bool = Tr
     return dataclasses.replace(result, x=x, info={**result.info, "theta_offset_rad": off})
 
 
-def _mot_table(df: pd.DataFrame) -> tuple[pd.DataFrame, dict, list[str]]:
+def _mot_table(df: pd.DataFrame) -> tuple[pd.DataFrame, dict[str, str], list[str]]:
     """estimate.csv's table as the .mot holds it: the table (indexed by time), the status legend
     (``status_<code>`` metadata) and the header's notes (:func:`pendulum_rig.mot.write_mot`)."""
     # OpenSim's convention: inDegrees=yes says the angles are in degrees; it applies to the
@@ -498,7 +510,7 @@ def write_estimate(result: EstimateResult, path: str | Path) -> Path:
     path = Path(path)
     if path.suffix.lower() not in (".csv", ".mot"):
         raise DataError(path, "suffix", "'.csv' or '.mot'", repr(path.suffix))
-    def frame(rows=None):
+    def frame(rows: slice | None = None) -> pd.DataFrame:
         return csv_frame(result, rows)
 
     if path.suffix.lower() == ".mot":

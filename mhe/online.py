@@ -38,9 +38,10 @@ import logging
 import math
 import numbers
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal, TYPE_CHECKING
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from pendulum_rig import DataError
 from pendulum_rig.progress import Progress, ProgressOption
@@ -52,6 +53,10 @@ from .horizon import MHEOptions, MovingHorizonEstimator
 from .result import EstimateResult, first_attempt, status_label
 
 log = logging.getLogger(__name__)
+
+if TYPE_CHECKING:
+    from identification.result import Calibration
+    from pendulum_rig.status import Status
 
 __all__ = ["OnlineEstimator", "FrameEstimate", "OUTPUT_CHANNELS"]
 
@@ -126,10 +131,13 @@ class OnlineEstimator:
     ...         print(e.time_s, e.theta_rad)
     """
 
-    def __init__(self, calibration, *, options: MHEOptions | None = None, rate_hz: float,
+    _loop: FrameLoop
+
+    def __init__(self, calibration: Calibration, *, options: MHEOptions | None = None, rate_hz: float,
                  estimator: MovingHorizonEstimator | None = None,
-                 on_mismatch: Literal["raise", "continue"] = "raise", source=None, field: str = "slider marker",
-                 restart_after_s: float = RESTART_AFTER_S):
+                 on_mismatch: Literal["raise", "continue"] = "raise", source: str | None = None,
+                 field: str = "slider marker",
+                 restart_after_s: float | None = RESTART_AFTER_S):
         if not (isinstance(rate_hz, numbers.Real) and not isinstance(rate_hz, bool) and math.isfinite(rate_hz)
                 and rate_hz > 0):
             raise DataError(source, "rate_hz", "a positive frame rate in Hz", repr(rate_hz))
@@ -139,15 +147,15 @@ class OnlineEstimator:
             estimator = built_estimator(calibration, options if options is not None else MHEOptions())
         elif options is not None and options != estimator.options:
             raise DataError(None, "options", "no options with a built estimator (it has its own)", repr(options))
-        self.calibration = calibration
-        self.estimator = estimator
+        self.calibration: Calibration = calibration
+        self.estimator: MovingHorizonEstimator = estimator
         self.rate_hz = float(rate_hz)
-        self.source = source
+        self.source: str | None = source
         monitor = InnovationMonitor(rate_hz=self.rate_hz, on_mismatch=on_mismatch, file=source, field=field)
         self._loop = FrameLoop(estimator, geometry=calibration.geometry, rate_hz=self.rate_hz, monitor=monitor,
                                theta_offset=calibration.theta_offset_rad, absurd=ABSURD_MM,
                                restart_after_s=restart_after_s)
-        self._labels: dict = {}
+        self._labels: dict[Status, str] = {}
 
     # --- counts ---------------------------------------------------------------------------
     @property
@@ -156,7 +164,7 @@ class OnlineEstimator:
         return self._loop.k
 
     @property
-    def rejected(self) -> dict:
+    def rejected(self) -> dict[str, Any]:
         """Frames dropped: ``{"out_of_order": n, "duplicate": n}``."""
         return dict(self._loop.rejected)
 
@@ -170,7 +178,7 @@ class OnlineEstimator:
         return self._loop.restarts
 
     # --- frames ---------------------------------------------------------------------------
-    def push(self, time_s: float, slider_mm, *, mode: Mode = "converged") -> tuple[FrameEstimate, ...]:
+    def push(self, time_s: float, slider_mm: ArrayLike, *, mode: Mode = "converged") -> tuple[FrameEstimate, ...]:
         """Take one frame; return the estimates of the frames estimated now.
 
         Parameters
@@ -208,7 +216,7 @@ class OnlineEstimator:
                              r_m=float(x[2]), r_dot_m_s=float(x[3]), theta_std_rad=float(r.std[0]),
                              status=self._label(r.status))
 
-    def _label(self, status) -> str:
+    def _label(self, status: Status) -> str:
         text = self._labels.get(status)
         if text is None:
             text = self._labels[status] = "ok" if first_attempt(status) else status_label(status)
@@ -238,11 +246,12 @@ class OnlineEstimator:
             return None
         return self._loop.rows_result(rows, info=self._info())
 
-    def _info(self) -> dict:
+    def _info(self) -> dict[str, Any]:
         off = self.calibration.theta_offset_rad
         return {"theta_offset_rad": off} if off else {}
 
-    def run(self, time_s, slider_mm, *, progress: ProgressOption | Progress = None) -> EstimateResult:
+    def run(self, time_s: ArrayLike, slider_mm: ArrayLike, *,
+            progress: ProgressOption | Progress = None) -> EstimateResult:
         """The offline run: every frame of a log pushed (converged), then :meth:`finish`.
 
         Parameters

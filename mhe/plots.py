@@ -12,8 +12,10 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from pathlib import Path
+from typing import Any, TYPE_CHECKING
 
 import numpy as np
+from numpy.typing import ArrayLike
 import pandas as pd
 
 from pendulum_rig.atomic import save_png
@@ -22,10 +24,14 @@ from pendulum_rig.errors import DataError
 from ._reference_signal import check_inputs
 from .report import AccuracyReport, _fmt
 
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
+
 __all__ = ["plot_accuracy"]
 
 
-def _figure(nrows: int, height: float = 2.6):
+def _figure(nrows: int, height: float = 2.6) -> tuple[Figure, np.ndarray]:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -39,10 +45,10 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     """Half-open index ranges [a, b) where `mask` is true."""
     m = np.r_[False, mask.astype(bool), False]
     d = np.diff(m.astype(int))
-    return list(zip(np.flatnonzero(d == 1).tolist(), np.flatnonzero(d == -1).tolist()))
+    return list(zip(np.flatnonzero(d == 1).tolist(), np.flatnonzero(d == -1).tolist(), strict=True))
 
 
-def _shade(ax, t: np.ndarray, gap: np.ndarray, skip_end: float | None, *, label: bool) -> None:
+def _shade(ax: Axes, t: np.ndarray, gap: np.ndarray, skip_end: float | None, *, label: bool) -> None:
     dt = float(np.median(np.diff(t)))
     for k, (a, b) in enumerate(_runs(gap)):
         ax.axvspan(t[a] - dt / 2, t[b - 1] + dt / 2, color="tab:red", alpha=0.12, lw=0,
@@ -51,8 +57,8 @@ def _shade(ax, t: np.ndarray, gap: np.ndarray, skip_end: float | None, *, label:
         ax.axvspan(t[0], skip_end, color="0.6", alpha=0.2, lw=0, label="skipped" if label else None)
 
 
-def plot_accuracy(time_s, reference_theta_rad, estimates: Mapping[str, Mapping], report: AccuracyReport,
-                  folder: str | Path, *, gap_mask=None) -> list[Path]:
+def plot_accuracy(time_s: ArrayLike, reference_theta_rad: ArrayLike, estimates: Mapping[str, Mapping[str, Any]],
+                  report: AccuracyReport, folder: str | Path, *, gap_mask: ArrayLike | None = None) -> list[Path]:
     """The paper's accuracy figures, as PNG files written atomically.
 
     Parameters
@@ -101,7 +107,7 @@ def plot_accuracy(time_s, reference_theta_rad, estimates: Mapping[str, Mapping],
     lo = max(t[0], hi - 3.0 * period)
     for ax in (ax_all, ax_zoom):
         ax.plot(t, ref * deg, color="k", lw=1.6, label=report.reference)
-        for (name, arrays), c in zip(est.items(), colors):
+        for (name, arrays), c in zip(est.items(), colors, strict=True):
             ax.plot(t, arrays["theta_rad"] * deg, color=c, lw=0.9, label=name)
         ax.set_ylabel("theta [deg]")
         ax.set_xlabel("time [s]")
@@ -124,7 +130,7 @@ def plot_accuracy(time_s, reference_theta_rad, estimates: Mapping[str, Mapping],
 
     # error vs time per method
     fig, axes = _figure(len(est), height=2.0)
-    for ax, (name, arrays), c, m in zip(axes, est.items(), colors, report.methods):
+    for ax, (name, arrays), c, m in zip(axes, est.items(), colors, report.methods, strict=False):
         e = (arrays["theta_rad"] - ref) * deg
         std = arrays.get("theta_std_rad")
         if std is not None:
@@ -142,8 +148,8 @@ def plot_accuracy(time_s, reference_theta_rad, estimates: Mapping[str, Mapping],
     # Eq. 12 per cycle, minimal and maximal amplitudes
     fig, axes = _figure(2, height=2.4)
     pc = report.per_cycle
-    for ax, kind, what in zip(axes, ("min", "max"), ("minimal", "maximal")):
-        for name, c in zip(est, colors):
+    for ax, kind, what in zip(axes, ("min", "max"), ("minimal", "maximal"), strict=True):
+        for name, c in zip(est, colors, strict=True):
             rows = pc[(pc["method"] == name) & (pc["kind"] == kind)] if len(pc) else pc
             ax.plot(rows["cycle"], rows["eq12_pct"], "o-", color=c, ms=3, lw=0.8, label=name)
         ax.set_ylabel("Eq. 12 error [%]")
@@ -151,8 +157,8 @@ def plot_accuracy(time_s, reference_theta_rad, estimates: Mapping[str, Mapping],
         ax.grid(alpha=0.3, which="both")
         ax.legend(loc="upper left", fontsize=8, ncol=2)
         # methods differ by orders of magnitude (naive ~20 %, MHE ~0.01 %): a log axis shows them all
-        vals = pd.to_numeric(pc["eq12_pct"], errors="coerce") if len(pc) else pd.Series(dtype=float)
-        if (vals > 0).any():
+        pct = pd.to_numeric(pc["eq12_pct"], errors="coerce") if len(pc) else pd.Series(dtype=float)
+        if (pct > 0).any():
             ax.set_yscale("log")
         else:
             ax.set_ylim(bottom=0)

@@ -37,8 +37,10 @@ import math
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 import pandas as pd
 
 from pendulum_rig.atomic import write_text_atomic
@@ -226,8 +228,9 @@ class AccuracyReport:
             ])
         widths = [max(len(r[j]) for r in [header] + rows) for j in range(len(header))]
 
-        def line(r):
-            return "  ".join(c.ljust(w) if j == 0 else c.rjust(w) for j, (c, w) in enumerate(zip(r, widths)))
+        def line(r: list[str]) -> str:
+            return "  ".join(c.ljust(w) if j == 0 else c.rjust(w)
+                             for j, (c, w) in enumerate(zip(r, widths, strict=True)))
 
         lines.append(line(header))
         lines.append("  ".join("-" * w for w in widths))
@@ -281,8 +284,9 @@ def _worst(x: np.ndarray) -> float:
 # ------------------------------------------------------------------ report
 
 
-def accuracy_report(time_s, reference_theta_rad, estimates: Mapping[str, Mapping], *, gap_mask=None,
-                    reference_theta_dot_rad_s=None, reference: str = "encoder", skip_s: float = 0.0,
+def accuracy_report(time_s: ArrayLike, reference_theta_rad: ArrayLike, estimates: Mapping[str, Mapping[str, Any]], *,
+                    gap_mask: ArrayLike | None = None, reference_theta_dot_rad_s: ArrayLike | None = None,
+                    reference: str = "encoder", skip_s: float = 0.0,
                     speed: Mapping[str, tuple[float, float]] | None = None,
                     min_extremum_frac: float = MIN_EXTREMUM_FRAC) -> AccuracyReport:
     """Accuracy of each method's angle (and rate) against the reference angle.

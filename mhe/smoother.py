@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import logging
 import time
+from typing import Literal
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from pendulum_rig import DataError
 from pendulum_rig.gaussian import masked_update
@@ -29,8 +31,9 @@ log = logging.getLogger(__name__)
 __all__ = ["smooth"]
 
 
-def smooth(model: StateSpaceModel, time_s, Y, *, x0, P0, initial=None, loss: str = "huber",
-           huber_delta: float = 3.0, max_iter: int = 100, x_scale=None,
+def smooth(model: StateSpaceModel, time_s: ArrayLike, Y: ArrayLike, *, x0: ArrayLike, P0: ArrayLike,
+           initial: ArrayLike | None = None, loss: Literal["quadratic", "huber"] = "huber",
+           huber_delta: float = 3.0, max_iter: int = 100, x_scale: ArrayLike | None = None,
            progress: ProgressOption = None) -> EstimateResult:
     """The full-log smoother: the window NLP over the whole trial, solved by IPOPT.
 
@@ -99,7 +102,8 @@ def smooth(model: StateSpaceModel, time_s, Y, *, x0, P0, initial=None, loss: str
                                 "sigma": m.sigma.tolist(), "loss": loss, "huber_delta": huber_delta, "W": W})
 
 
-def _rts_std(m: StateSpaceModel, t, dt, X, Y, P0, huber_delta=None) -> tuple[np.ndarray, np.ndarray]:
+def _rts_std(m: StateSpaceModel, t: np.ndarray, dt: np.ndarray, X: np.ndarray, Y: np.ndarray, P0: np.ndarray,
+             huber_delta: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Smoothed state std: a forward covariance pass and the RTS backward pass, both linearised at ``X``.
 
     With ``huber_delta`` (the Huber loss) each frame's ``R`` is inflated by its IRLS weight at

@@ -56,7 +56,7 @@ def _tidy_fast(raw: bytes) -> tuple[list[str], np.ndarray] | None:
 
 
 def read_csv(
-    path: str | os.PathLike,
+    path: str | os.PathLike[str],
     *,
     length_unit: str | None = None,
     markers: Sequence[str] | None = None,
@@ -171,12 +171,13 @@ def _tidy_trial(p: Path, header: list[str], data: np.ndarray, lines: np.ndarray,
             if axis not in axes:
                 have = ", ".join(f"{base}_{a}" for a in _AXES if a in axes)
                 raise DataError(
-                    p, f"column '{base}_{axis}'", f"columns {base}_x, {base}_y and {base}_z for marker {base!r}", f"only {have}"
+                    p, f"column '{base}_{axis}'", f"columns {base}_x, {base}_y and {base}_z for marker {base!r}",
+                    f"only {have}"
                 )
     if not groups:
         raise DataError(p, "header (line 1)", "marker columns <name>_x, <name>_y, <name>_z", "none")
     if wanted is not None:
-        chosen = _pick_markers({b: None for b in groups}, wanted, p)  # type: ignore[arg-type]
+        chosen = _pick_markers({b: None for b in groups}, wanted, p)
         groups = {b: groups[b] for b in chosen}
 
     time_col = data[:, 0]
@@ -192,7 +193,7 @@ def _tidy_trial(p: Path, header: list[str], data: np.ndarray, lines: np.ndarray,
         idx = [axes[a] for a in _AXES]
         found[base] = data[:, idx] * factor
     analog_names = [header[j] for j in analog_cols]
-    analogs = {name: data[:, j].copy() for name, j in zip(analog_names, analog_cols)}
+    analogs = {name: data[:, j].copy() for name, j in zip(analog_names, analog_cols, strict=True)}
     rate = _rate_from_time(time_col)
     return Trial(
         time_s=time_col,
@@ -207,7 +208,7 @@ def _tidy_trial(p: Path, header: list[str], data: np.ndarray, lines: np.ndarray,
 
 def write_csv(
     trial: Trial,
-    path: str | os.PathLike,
+    path: str | os.PathLike[str],
     *,
     length_unit: str = "mm",
     float_format: str | None = None,

@@ -32,8 +32,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import tomllib
-from typing import Literal, get_args
+from typing import Any, Literal, cast, get_args
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -44,7 +45,8 @@ from .model import PHYSICAL_NAMES
 from .params import PARAMETER_NAMES, check_parameter_value
 from .trial import Trial, read_trial
 
-__all__ = ["Known", "TrialEntry", "Rig", "read_rig", "manifest_text", "TRIAL_KINDS", "CALIBRATION_KINDS", "KNOWN_NAMES", "encoder_angle"]
+__all__ = ["Known", "TrialEntry", "Rig", "read_rig", "manifest_text", "TRIAL_KINDS", "CALIBRATION_KINDS",
+           "KNOWN_NAMES", "encoder_angle"]
 
 #: The kinds of a ``[[trial]]``: the calibration trials' and ``log`` (a recording to estimate).
 TrialKind = Literal["locked", "slider", "coupled", "log"]
@@ -111,8 +113,8 @@ class Rig:
     encoder_channel: str | None
     encoder_unit: str | None
     csv_length_unit: str
-    known: dict
-    trials: tuple
+    known: dict[str, Any]
+    trials: tuple[TrialEntry, ...]
 
     def trials_of_kind(self, kind: str) -> list[TrialEntry]:
         if kind not in TRIAL_KINDS:
@@ -143,7 +145,7 @@ def encoder_angle(trial: Trial, channel: str, unit: str = "rad") -> tuple[np.nda
     return np.asarray(trial.analog_time_s), np.asarray(values, dtype=float) * _ANGLE_UNITS[unit]
 
 
-def _table(doc: dict, key: str, path: Path) -> dict:
+def _table(doc: dict[str, Any], key: str, path: Path) -> dict[str, Any]:
     value = doc.get(key, {})
     if not isinstance(value, dict):
         raise DataError(path, f"[{key}]", "a table", type(value).__name__)
@@ -154,7 +156,7 @@ def _table(doc: dict, key: str, path: Path) -> dict:
     return value
 
 
-def _string(value, path: Path, field: str, choices: tuple[str, ...] | None = None) -> str:
+def _string(value: Any, path: Path, field: str, choices: tuple[str, ...] | None = None) -> str:
     if not isinstance(value, str) or not value.strip():
         raise DataError(path, field, "a non-empty string", repr(value))
     if choices is not None and value not in choices:
@@ -162,7 +164,7 @@ def _string(value, path: Path, field: str, choices: tuple[str, ...] | None = Non
     return value
 
 
-def _known(doc: dict, path: Path) -> dict[str, Known]:
+def _known(doc: dict[str, Any], path: Path) -> dict[str, Known]:
     table = doc.get("known", {})
     if not isinstance(table, dict):
         raise DataError(path, "[known]", "a table", type(table).__name__)
@@ -191,7 +193,7 @@ def _known(doc: dict, path: Path) -> dict[str, Known]:
     return out
 
 
-def read_rig(path: str | Path, *, read_logs: bool = True) -> Rig:
+def read_rig(path: str | os.PathLike[str], *, read_logs: bool = True) -> Rig:
     """Read and validate a rig manifest and every trial it lists.
 
     Parameters
@@ -213,7 +215,8 @@ def read_rig(path: str | Path, *, read_logs: bool = True) -> Rig:
     """
     path = Path(path)
     if not path.is_file():
-        raise DataError(path, "file", "an existing rig manifest (TOML)", "a directory" if path.is_dir() else "no such file")
+        raise DataError(path, "file", "an existing rig manifest (TOML)",
+                        "a directory" if path.is_dir() else "no such file")
     try:
         doc = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:
@@ -243,7 +246,7 @@ def read_rig(path: str | Path, *, read_logs: bool = True) -> Rig:
     entries = doc.get("trial")
     if not isinstance(entries, list) or not entries:
         raise DataError(path, "[[trial]]", "at least one [[trial]] table", "none")
-    trials = []
+    trials: list[TrialEntry] = []
     seen: dict[Path, int] = {}                           # resolved file -> its entry: linear in the entries
     for i, entry in enumerate(entries):
         field = f"trial[{i}]"
@@ -256,14 +259,14 @@ def read_rig(path: str | Path, *, read_logs: bool = True) -> Rig:
         for key in sorted(_TRIAL_KEYS):
             if key not in entry:
                 raise DataError(path, f"{field}.{key}", f"a trial {key}", "missing")
-        kind = _string(entry["kind"], path, f"{field}.kind", TRIAL_KINDS)
+        kind = cast(TrialKind, _string(entry["kind"], path, f"{field}.kind", TRIAL_KINDS))
         file = path.parent / _string(entry["file"], path, f"{field}.file")
         # a file listed twice would count twice in the fit (and be read twice): a copy-paste slip
-        key = file.resolve()
-        if key in seen:
+        resolved = file.resolve()
+        if resolved in seen:
             raise DataError(path, f"{field}.file", "each trial file listed once",
-                            f"{entry['file']!r}, already trial[{seen[key]}]")
-        seen[key] = i
+                            f"{entry['file']!r}, already trial[{seen[resolved]}]")
+        seen[resolved] = i
         if kind == "log" and not read_logs:
             trials.append(TrialEntry(file=file, kind=kind, trial=None))
             continue
@@ -271,8 +274,10 @@ def read_rig(path: str | Path, *, read_logs: bool = True) -> Rig:
             raise DataError(path, f"{field}.file", "an existing trial file (relative to the manifest)",
                             f"no such file {file}")
         trial = read_trial(file, length_unit=length_unit)
-        needed = {"locked": [("markers.pendulum", pendulum)], "slider": [("markers.slider", slider)],
-                  "coupled": [("markers.slider", slider)], "log": [("markers.slider", slider)]}[kind]
+        needed_of: dict[str, list[tuple[str, str | None]]] = {
+            "locked": [("markers.pendulum", pendulum)], "slider": [("markers.slider", slider)],
+            "coupled": [("markers.slider", slider)], "log": [("markers.slider", slider)]}
+        needed = needed_of[kind]
         for label, marker in needed:
             if marker is None:
                 raise DataError(path, label, f"a marker name ({kind} trials need it)", "missing")
@@ -285,7 +290,7 @@ def read_rig(path: str | Path, *, read_logs: bool = True) -> Rig:
                known=known, trials=tuple(trials))
 
 
-def _toml_value(v) -> str:
+def _toml_value(v: str | Known | float) -> str:
     if isinstance(v, str):
         return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
     if isinstance(v, Known):

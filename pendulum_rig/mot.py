@@ -139,7 +139,7 @@ def write_mot(table: pd.DataFrame, path: str | os.PathLike, *, in_degrees: bool,
     metadata = dict(metadata or {})
     _check_header_text(p, metadata, notes)
     labels = [str(c) for c in table.columns]
-    for c, dtype in zip(labels, table.dtypes):
+    for c, dtype in zip(labels, table.dtypes, strict=True):
         if not c or re.search(r"\s", c) or c.lower() == "time" or labels.count(c) > 1:
             raise DataError(p, f"column {c!r}", "unique labels without whitespace, none named time", repr(c))
         if not (pd.api.types.is_numeric_dtype(dtype) or pd.api.types.is_bool_dtype(dtype)):

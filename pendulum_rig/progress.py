@@ -74,7 +74,7 @@ def format_duration(seconds: float) -> str:
 def check_progress(progress: object, field: str = "progress") -> ProgressOption:
     """`progress` if it is a :data:`ProgressOption`, else a :class:`DataError` naming `field`."""
     if progress is None or isinstance(progress, bool) or callable(progress):
-        return progress  # type: ignore[return-value]   # narrowed by the test above
+        return progress
     raise DataError(None, field, "a callable(str), True, False or None", type(progress).__name__)
 
 

@@ -48,6 +48,9 @@ def describe_rig(rig: Rig) -> str:
     n_logs = len(rig.logs)
     lines.append(f"  trials: {len(rig.trials) - n_logs} calibration" + (f", {n_logs} logs" if n_logs else ""))
     for entry in rig.trials:
+        if entry.trial is None:                       # a log read_rig(read_logs=False) did not read
+            lines.append(f"  trial {entry.file.stem} ({entry.kind}): {entry.file} (not read)")
+            continue
         lines.append(describe_trial(entry.trial, kind=entry.kind, indent="  "))
     return "\n".join(lines)
 
@@ -56,7 +59,8 @@ def inspect_path(path: str | Path, *, length_unit: str | None = None) -> str:
     """Load and validate a rig manifest (``.toml``) or one trial, and describe it."""
     path = Path(path)
     if path.is_dir():
-        raise DataError(path, "file", "a rig manifest (.toml) or a trial file (C3D, tidy CSV, Vicon Nexus CSV or OpenSim TRC)",
+        raise DataError(path, "file",
+                        "a rig manifest (.toml) or a trial file (C3D, tidy CSV, Vicon Nexus CSV or OpenSim TRC)",
                         "a directory")
     if path.suffix.lower() == ".toml":
         return describe_rig(read_rig(path))

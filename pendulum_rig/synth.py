@@ -25,7 +25,7 @@ from __future__ import annotations
 import json
 import logging
 import math
-from typing import Literal
+from typing import Any, Literal, cast
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -180,7 +180,7 @@ class SynthOptions:
         bad = [f for f in self.formats if f not in FORMATS]
         if bad or not self.formats or len(set(self.formats)) != len(self.formats):
             raise DataError(None, "formats", "one or more of c3d, csv, trc, each once", repr(self.formats))
-        if self.simulator == "reference":              # the former name (scripts, shell histories)
+        if cast(str, self.simulator) == "reference":              # the former name (scripts, shell histories)
             object.__setattr__(self, "simulator", "nonsmooth")
         if self.simulator not in ("nonsmooth", "smooth"):
             raise DataError(None, "simulator", "nonsmooth | smooth", repr(self.simulator))
@@ -207,7 +207,7 @@ class SyntheticRig:
     manifest: Path
     truth: Path
     files: tuple[Path, ...]
-    states: dict  # trial name -> DataFrame of the true states
+    states: dict[str, Any]  # trial name -> DataFrame of the true states
 
 
 def _true_states(spec: TrialSpec, phys: PhysicalParameters, time_s: np.ndarray, opts: SynthOptions) -> pd.DataFrame:
@@ -246,7 +246,7 @@ def _gaps(rng: np.random.Generator, n_frames: int, opts: SynthOptions) -> list[t
 
 
 def _record(spec: TrialSpec, states: pd.DataFrame, rng: np.random.Generator, opts: SynthOptions,
-            phys: PhysicalParameters) -> tuple[Trial, dict]:
+            phys: PhysicalParameters) -> tuple[Trial, dict[str, Any]]:
     t = states["time_s"].to_numpy()
     n = t.size
     pend_name, slider_name = opts.markers
@@ -322,8 +322,11 @@ def simulate_rig(params: PhysicalParameters, out_dir: str | Path, *, options: Sy
     (out / "truth").mkdir(exist_ok=True)
     say = line_sink(check_progress(progress), log)
     seeds = np.random.SeedSequence(options.seed).spawn(len(options.trials))
-    files, states_all, trial_info, manifest_trials = [], {}, [], {f: [] for f in options.formats}
-    for spec, seed in zip(options.trials, seeds):
+    files: list[Path] = []
+    states_all: dict[str, pd.DataFrame] = {}
+    trial_info: list[dict[str, Any]] = []
+    manifest_trials: dict[str, list[tuple[str, str]]] = {f: [] for f in options.formats}
+    for spec, seed in zip(options.trials, seeds, strict=True):
         n = int(math.floor(spec.duration_s * options.rate_hz + 1e-9)) + 1
         time_s = np.arange(n) / options.rate_hz
         states = _true_states(spec, params, time_s, options)
@@ -414,7 +417,7 @@ def output_files(options: SynthOptions, *, plot: bool = False) -> list[str]:
     return files
 
 
-def _initial(spec: TrialSpec, phys: PhysicalParameters) -> dict:
+def _initial(spec: TrialSpec, phys: PhysicalParameters) -> dict[str, Any]:
     if spec.kind == "slider":
         return {"x_m": spec.r0_offset_mm / 1000.0, "x_dot_m_s": 0.0}
     out = {"theta_rad": spec.theta0_rad, "theta_dot_rad_s": 0.0}

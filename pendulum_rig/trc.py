@@ -58,7 +58,7 @@ def _positive_int(p: Path, name: str, text: str) -> int:
     return int(v)
 
 
-def read_trc(path: str | os.PathLike, *, length_unit: str | None = None,
+def read_trc(path: str | os.PathLike[str], *, length_unit: str | None = None,
              markers: Sequence[str] | None = None) -> Trial:
     """Read an OpenSim ``.trc`` marker file.
 
@@ -92,7 +92,7 @@ def read_trc(path: str | os.PathLike, *, length_unit: str | None = None,
     if _cells(lines[0])[0] != "PathFileType":
         raise DataError(p, "line 1", "'PathFileType' (an OpenSim .trc file)", repr(_cells(lines[0])[0][:40]))
     keys, values = _cells(lines[1]), _cells(lines[2])
-    head = dict(zip(keys, values))
+    head = dict(zip(keys, values, strict=False))
     for key in ("DataRate", "NumFrames", "NumMarkers", "Units"):
         if key not in head:
             raise DataError(p, "line 2", f"the header keys {', '.join(_HEADER_KEYS[:5])}, ...", f"no {key}")
@@ -146,9 +146,9 @@ def read_trc(path: str | os.PathLike, *, length_unit: str | None = None,
                         f"{len(rows)} rows: is the file cut short or edited?")
     if n_frames < 2:
         raise DataError(p, "NumFrames (line 3)", "at least 2 frames", f"{n_frames}")
-    cells = np.array(rows, dtype=str).reshape(len(rows), width)
+    table = np.array(rows, dtype=str).reshape(len(rows), width)
     line_no = np.arange(start, stop) + 1
-    time_s = _parse_columns(p, cells[:, [1]], ["Time"], line_no, required=[True])[0]
+    time_s = _parse_columns(p, table[:, [1]], ["Time"], line_no, required=[True])[0]
     problem = _time_problem(time_s, lambda i: f"line {line_no[i]}")
     if problem:
         raise DataError(p, "Time", "strictly increasing times", problem)
@@ -156,7 +156,7 @@ def read_trc(path: str | os.PathLike, *, length_unit: str | None = None,
     found = {}
     for j, name in enumerate(names):
         cols = [2 + 3 * j + a for a in range(3)]
-        xyz = _parse_columns(p, cells[:, cols], [f"{name} {a}" for a in "XYZ"], line_no)
+        xyz = _parse_columns(p, table[:, cols], [f"{name} {a}" for a in "XYZ"], line_no)
         found[name] = np.column_stack(xyz) * factor
     found = _pick_markers(found, markers, p)
     measured = _rate_from_time(time_s)
@@ -165,7 +165,7 @@ def read_trc(path: str | os.PathLike, *, length_unit: str | None = None,
     return Trial(time_s=time_s, markers=found, rate_hz=rate, source=str(p), name=p.stem)
 
 
-def write_trc(trial: Trial, path: str | os.PathLike, *, length_unit: str = "mm") -> Path:
+def write_trc(trial: Trial, path: str | os.PathLike[str], *, length_unit: str = "mm") -> Path:
     """Write a trial's markers as an OpenSim ``.trc`` file, atomically (analog channels are not written).
 
     A missing sample is written ``NaN`` (OpenSim 4.6 reads every row and every column); times with

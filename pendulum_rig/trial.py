@@ -43,7 +43,7 @@ import os
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, TypeVar
 
 import numpy as np
 import pandas as pd
@@ -193,7 +193,7 @@ class Trial:
     markers: dict[str, np.ndarray]
     analog_time_s: np.ndarray = field(default_factory=lambda: np.empty(0))
     analogs: dict[str, np.ndarray] = field(default_factory=dict)
-    rate_hz: float | None = None
+    rate_hz: float = None  # type: ignore[assignment]  # None: from time_s; a float once built (__post_init__)
     analog_rate_hz: float | None = None
     analog_units: dict[str, str] = field(default_factory=dict)
     source: str | None = None
@@ -375,9 +375,11 @@ class Trial:
             return self.analogs[name]
         except (KeyError, TypeError):
             if not self.analogs:
-                raise DataError(self.source, f"analog {name!r}", "an analog channel", "a trial without analog channels") from None
+                raise DataError(self.source, f"analog {name!r}", "an analog channel",
+                                "a trial without analog channels") from None
             raise DataError(
-                self.source, f"analog {name!r}", f"one of the analog channels {', '.join(self.analogs)}", "no such channel"
+                self.source, f"analog {name!r}", f"one of the analog channels {', '.join(self.analogs)}",
+                "no such channel"
             ) from None
 
     def missing_summary(self) -> dict[str, dict[str, float]]:
@@ -531,7 +533,7 @@ class Trial:
 
 
 def read_trial(
-    path: str | os.PathLike,
+    path: str | os.PathLike[str],
     *,
     length_unit: str | None = None,
     markers: Sequence[str] | None = None,
@@ -593,14 +595,17 @@ def _check_readable(p: Path) -> int:
     return st.st_size
 
 
+_V = TypeVar("_V")
+
+
 def _pick_markers(
-    found: dict[str, np.ndarray], wanted: Sequence[str] | None, file: Path
-) -> dict[str, np.ndarray]:
+    found: dict[str, _V], wanted: Sequence[str] | None, file: Path
+) -> dict[str, _V]:
     if wanted is None:
         return found
     if isinstance(wanted, str):  # a lone name is a sequence of characters; help the caller
         wanted = [wanted]
-    out = {}
+    out: dict[str, _V] = {}
     for key in wanted:
         if key not in found:
             raise DataError(file, f"marker {key!r}", f"one of the markers {', '.join(found)}", "no such marker")
@@ -632,7 +637,8 @@ def _frame_grid(trial: Trial, p: Path, fmt: str) -> int:
         raise DataError(
             p,
             "time_s",
-            f"time_s[0] a non-negative multiple of 1/rate_hz = {1 / rate:.6g} s ({fmt} stores frame numbers, not times)",
+            f"time_s[0] a non-negative multiple of 1/rate_hz = {1 / rate:.6g} s ({fmt} stores frame numbers, "
+            "not times)",
             _fmt_s(t[0]),
         )
     off = np.abs(t * rate - (first + np.arange(t.size)))
@@ -662,13 +668,15 @@ def _analog_layout(trial: Trial, p: Path, fmt: str) -> int:
         raise DataError(
             p,
             "analog_rate_hz",
-            f"an integer multiple of the marker rate {rate:g} Hz ({fmt} stores a whole number of analog samples per frame)",
+            f"an integer multiple of the marker rate {rate:g} Hz ({fmt} stores a whole number of analog samples "
+            "per frame)",
             f"{arate:g} Hz ({ratio:.6g} times the marker rate)",
         )
     n = trial.n_frames * per
     if trial.analog_time_s.size != n:
         raise DataError(
-            p, "analog_time_s", f"{n} samples ({per} per frame x {trial.n_frames} frames)", f"{trial.analog_time_s.size}"
+            p, "analog_time_s", f"{n} samples ({per} per frame x {trial.n_frames} frames)",
+            f"{trial.analog_time_s.size}"
         )
     off = np.abs((trial.analog_time_s - trial.time_s[0]) * arate - np.arange(n))
     i = int(np.argmax(off))

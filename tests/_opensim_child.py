@@ -50,7 +50,7 @@ def storage(path):
         col = osim.ArrayDouble()
         s.getDataColumn(label, col)
         data.append([col.get(i) for i in range(col.getSize())])
-    rows = [list(r) for r in zip(*data)] if data else [[] for _ in range(n)]
+    rows = [list(r) for r in zip(*data, strict=True)] if data else [[] for _ in range(n)]
     return {"rows": n, "labels": labels, "time": time, "data": rows, "in_degrees": s.isInDegrees(),
             "name": s.getName()}
 
@@ -87,7 +87,7 @@ def write_trc(path, time, labels, data, meta, negative_nan=False):
     data = _signed(data, negative_nan)
     t = osim.TimeSeriesTableVec3()
     t.setColumnLabels(labels)
-    for k, row in zip(time, data):
+    for k, row in zip(time, data, strict=True):
         t.appendRow(k, osim.RowVectorVec3([osim.Vec3(*row[3 * j:3 * j + 3]) for j in range(len(labels))]))
     for key, value in meta.items():
         t.addTableMetaDataString(key, value)
@@ -99,7 +99,7 @@ def write_sto(path, time, labels, data, meta, negative_nan=False):
     data = _signed(data, negative_nan)
     t = osim.TimeSeriesTable()
     t.setColumnLabels(labels)
-    for k, row in zip(time, data):
+    for k, row in zip(time, data, strict=True):
         t.appendRow(k, osim.RowVector(row))
     for key, value in meta.items():
         t.addTableMetaDataString(key, value)

@@ -17,6 +17,7 @@ from mhe import (
     WindowOptions,
     estimate,
     estimator_model,
+    linear_model,
 )
 from mhe._riccati import gauss_newton_step
 from pendulum_rig import DataError
@@ -114,7 +115,7 @@ def test_whole_log_kernel_equals_frame_by_frame_with_ipopt_fallbacks(rigs):
     assert len(a) == len(b) == t.size
     fell_back = sum(r.status.fallback for r in a)
     assert fell_back >= 5                              # the path under test was taken
-    for r, q in zip(a, b):
+    for r, q in zip(a, b, strict=True):
         # the same compiled frame function, called alone or inside the mapaccum: bit for bit but
         # for IPOPT's own rounding on the fallback windows
         np.testing.assert_allclose(q.x, r.x, atol=1e-12, rtol=0)
@@ -132,7 +133,7 @@ def test_late_modes_are_the_same_in_both_engines(rigs):
     for engine in ("python", "compiled"):
         st = _estimator(cal, engine=engine).stepper(x0, P0)
         runs.append([st.step(t[k] - t[k - 1] if k else 0.0, Y[k], mode=md) for k, md in enumerate(modes)])
-    for r, q in zip(*runs):
+    for r, q in zip(*runs, strict=True):
         # tolerance as for the whole-log comparison above (the same arithmetic, rounding only)
         np.testing.assert_allclose(q.x, r.x, atol=1e-9, rtol=0)
         assert q.status == r.status and q.iterations == r.iterations
@@ -148,6 +149,16 @@ def test_engine_option_is_checked():
     with pytest.raises(TypeError):
         MHEOptions(engin="compiled")                   # a misspelt keyword is not ignored
     assert MHEOptions().uses_compiled and not MHEOptions(window=WindowOptions(solver="ipopt")).uses_compiled
+
+
+def test_no_gauss_newton_step_is_a_data_error_for_the_compiled_engine():
+    # found by typing (issue 20): gn_max_iter=0 built no iteration, and the frame function failed
+    # inside CasADi (the Python engine runs IPOPT alone then)
+    model = linear_model([[1.0, 0.01], [0.0, 1.0]], [[0.0], [0.01]], [[1.0, 0.0]], q=[0.1], sigma=[0.01])
+    options = MHEOptions(horizon=5, engine="compiled", window=WindowOptions(gn_max_iter=0))
+    t = np.arange(20) * 0.01
+    with pytest.raises(DataError, match="gn_max_iter"):
+        MovingHorizonEstimator(model, options=options).run(t, np.sin(t)[:, None], x0=[0.0, 1.0], P0=np.eye(2))
 
 
 def test_without_a_c_compiler_the_compiled_engine_still_runs(rigs, monkeypatch):
