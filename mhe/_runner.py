@@ -17,10 +17,15 @@ retries a task whose worker died on another worker, then fails it with
 from __future__ import annotations
 
 import collections
+import logging
 from collections.abc import Callable, Iterator
 from typing import Any
 
-__all__ = ["SerialRunner", "DaskRunner", "LOCAL_CONFIG"]
+from pendulum_rig.progress import Progress
+
+log = logging.getLogger(__name__)
+
+__all__ = ["SerialRunner", "DaskRunner", "TaskProgress", "LOCAL_CONFIG"]
 
 #: Dask settings of the local cluster's workers (an existing cluster's are its own: see the README).
 LOCAL_CONFIG = {"distributed.worker.profile.enabled": False}
@@ -151,3 +156,48 @@ class DaskRunner:
             self.client.close()
             if self.cluster is not None:
                 self.cluster.close()
+
+
+class TaskProgress:
+    """One progress bar over the tasks (tqdm, on stderr): done / failed / running, and lines above it."""
+
+    def __init__(self, enabled: bool, say: Callable[[str], None] | None):
+        self.total = self.done = self.failed = self.cached = 0
+        self._say = say
+        # the tasks done, to logging (a line at most every 5 s and at the end; DEBUG under the bar)
+        self._lines = Progress(None, "batch", unit="tasks", logger=log,
+                               level=logging.DEBUG if enabled else logging.INFO)
+        self.bar = None
+        if enabled:
+            from tqdm.auto import tqdm
+
+            self.bar = tqdm(total=0, unit="task", desc="batch", dynamic_ncols=True, leave=True)
+
+    def plan(self) -> None:
+        self.total += 1
+        if self.bar is not None:
+            self.bar.total = self.total
+            self.bar.refresh()
+
+    def finish(self, running: int, *, cached: bool = False) -> None:
+        self.done += 1
+        self.cached += cached
+        if self.bar is not None:
+            self.bar.set_postfix(done=self.done, failed=self.failed, running=running, cached=self.cached,
+                                 refresh=False)
+            self.bar.update(1)
+        self._lines.update(self.done, self.total,
+                           lambda: f"{self.failed} failed, {running} running, {self.cached} cached")
+
+    def say(self, line: str) -> None:
+        log.info(line)              # the command line prints it (above the bar)
+        if self._say is None:
+            return
+        if self.bar is not None:
+            self.bar.write(line)
+        elif self._say is not None:
+            self._say(line)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()

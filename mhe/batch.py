@@ -29,7 +29,6 @@ client, atomically and in the order task results arrive.
 
 from __future__ import annotations
 
-import logging
 import time
 import tomllib
 from dataclasses import dataclass, field
@@ -43,10 +42,9 @@ from pendulum_rig import PARAMETER_NAMES, DataError, Rig, read_rig
 from pendulum_rig.params import DERIVED_NAMES
 from pendulum_rig.atomic import atomic_path, write_bytes_atomic
 from pendulum_rig.extras import require_extra
-from pendulum_rig.progress import Progress
 
 from pendulum_rig.version import __version__
-from ._runner import DaskRunner, SerialRunner
+from ._runner import DaskRunner, SerialRunner, TaskProgress
 from ._store import TaskStore, file_digest, task_key
 from ._tasks import ACCURACY_COLUMNS, LOG_PLOTS, estimate_task, identify_task, plot_task
 from .estimate import METHODS, write_estimate
@@ -60,8 +58,6 @@ if TYPE_CHECKING:
 
 _Charts = Callable[[pd.DataFrame], Sequence[tuple[str, str | Path]]]
 
-
-log = logging.getLogger(__name__)
 
 __all__ = ["batch", "study", "BatchOptions", "BatchResult", "COLUMNS", "PARAMETER_COLUMNS"]
 
@@ -209,7 +205,7 @@ class _Batch:
     """The client: plans tasks, skips done ones, submits the rest, writes what arrives."""
 
     def __init__(self, out: Path, options: BatchOptions, runner: SerialRunner | DaskRunner, store: TaskStore,
-                 progress: _Progress) -> None:
+                 progress: TaskProgress) -> None:
         self.out, self.options, self.runner, self.store = out, options, runner, store
         self.progress = progress
         self.rows: dict[tuple[str, str, str], dict[str, Any]] = {}    # (rig, log, method) -> row
@@ -462,51 +458,6 @@ def _read_estimate(path: Path) -> dict[str, Any]:
     return {c: df[c].to_numpy(dtype=float) for c in ("theta_rad", "theta_dot_rad_s", "theta_std_rad") if c in df}
 
 
-class _Progress:
-    """One progress bar over the tasks (tqdm, on stderr): done / failed / running, and lines above it."""
-
-    def __init__(self, enabled: bool, say: Callable[[str], None] | None):
-        self.total = self.done = self.failed = self.cached = 0
-        self._say = say
-        # the tasks done, to logging (a line at most every 5 s and at the end; DEBUG under the bar)
-        self._lines = Progress(None, "batch", unit="tasks", logger=log,
-                               level=logging.DEBUG if enabled else logging.INFO)
-        self.bar = None
-        if enabled:
-            from tqdm.auto import tqdm
-
-            self.bar = tqdm(total=0, unit="task", desc="batch", dynamic_ncols=True, leave=True)
-
-    def plan(self) -> None:
-        self.total += 1
-        if self.bar is not None:
-            self.bar.total = self.total
-            self.bar.refresh()
-
-    def finish(self, running: int, *, cached: bool = False) -> None:
-        self.done += 1
-        self.cached += cached
-        if self.bar is not None:
-            self.bar.set_postfix(done=self.done, failed=self.failed, running=running, cached=self.cached,
-                                 refresh=False)
-            self.bar.update(1)
-        self._lines.update(self.done, self.total,
-                           lambda: f"{self.failed} failed, {running} running, {self.cached} cached")
-
-    def say(self, line: str) -> None:
-        log.info(line)              # the command line prints it (above the bar)
-        if self._say is None:
-            return
-        if self.bar is not None:
-            self.bar.write(line)
-        elif self._say is not None:
-            self._say(line)
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
-
-
 def _runner(scheduler: str | None, workers: int | None, dashboard: bool) -> SerialRunner | DaskRunner:
     if scheduler is None and workers == 1:
         return SerialRunner()
@@ -591,7 +542,7 @@ def _execute(out: str | Path, options: BatchOptions, scheduler: str | None, work
     out = _check_out(out)
     t0 = time.perf_counter()
     runner = _runner(scheduler, workers, dashboard)
-    bar = _Progress(progress, say)
+    bar = TaskProgress(progress, say)
     b = _Batch(out, options, runner, TaskStore(out, force=force), bar)
     try:
         if runner.dashboard_link:

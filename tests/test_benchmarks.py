@@ -4,9 +4,11 @@ Each benchmark is run as a user would (``python scripts/bench_X.py --quick``, in
 folder, the repository on ``PYTHONPATH``); the checks: exit status 0, its table's header printed, no
 traceback and no row that crashed, and a row that does not apply says "skipped" and why. The
 benchmarks that would identify the sample rig first are given its calibration (the session's
-``sample_calibration_json``, shared with the other tests) so that each run takes seconds. One run
-is marked slow (CI's separate step): bench_batch's quick run starts three pools of worker processes
-(about 30 s).
+``sample_calibration_json``, shared with the other tests) so that each run takes seconds.
+
+All slow: the scripts, not the library, and their quick runs total 80-135 s on 2 cores (bench_batch's
+alone about 30 s: three pools of worker processes), so .ci/run runs them in its slow step after the
+README's test command.
 """
 
 import os
@@ -16,6 +18,8 @@ import sys
 from pathlib import Path
 
 import pytest
+
+pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPTS = ROOT / "scripts"
@@ -102,7 +106,7 @@ def test_bench_identify_quick_without_the_baseline_revision_says_why(tmp_path):
     assert re.search(r"^short 100 Hz \| old \| 1 \| \d", proc.stdout, re.M)
 
 
-@pytest.mark.slow      # 30-40 s: three pools of worker processes start (2 + 1 + 2), each importing the package
+# 30-40 s: three pools of worker processes start (2 + 1 + 2), each importing the package
 def test_bench_batch_quick(tmp_path):
     proc = run_quick("bench_batch", tmp_path)
     check_ran("bench_batch", proc)

@@ -102,11 +102,18 @@ def test_the_users_one_import_has_the_verbs_and_runs_as_the_command_line():
     (["stream", "--calibration", "cal.json", "--lsl-in", "X"], "lsl"),
     (["replay", "trial.c3d", "--lsl-out", "X"], "lsl"),
 ])
-def test_a_command_whose_extra_is_missing_is_one_line_naming_the_pip_install(argv, extra, tmp_path):
-    proc = _without_extras(f"from mhe.cli import main\nsys.exit(main({argv!r}))", tmp_path=tmp_path)
-    assert proc.returncode == 2, proc.stderr
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1, proc.stderr
+def test_a_command_whose_extra_is_missing_is_one_line_naming_the_pip_install(argv, extra, tmp_path, capsys,
+                                                                              monkeypatch):
+    # sys.modules[name] = None: what Python does for a package that cannot be imported (the extra's
+    # modules are found without importing them, so none is loaded here)
+    from mhe.cli import main
+
+    for name in EXTRA_MODULES:
+        monkeypatch.setitem(sys.modules, name, None)
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1, lines
     assert lines[0].startswith(f"pendulum-mhe: error: pendulum-mhe {argv[0]} needs the optional package")
     assert lines[0].endswith(f'pip install "pendulum-mhe[{extra}]"')
     assert not list(tmp_path.iterdir())   # found before anything was read or written

@@ -17,6 +17,9 @@ ROOT = Path(__file__).resolve().parents[1]
 CACHE = ROOT / ".mypy_cache"
 
 needs_mypy = pytest.mark.skipif(importlib.util.find_spec("mypy") is None, reason="mypy not installed")
+#: the mypy runs are slow cold (35-120 s each); .ci/run runs them after its own `python -m mypy`
+#: (the cache then warm), with the other slow checks
+slow_mypy = pytest.mark.slow
 
 
 def _env() -> dict:
@@ -30,6 +33,7 @@ def _run(*args: str, cwd: Path) -> subprocess.CompletedProcess:
                           timeout=900, check=False)
 
 
+@slow_mypy
 @needs_mypy
 def test_mypy_with_the_project_s_configuration_finds_nothing():
     run = _run("mypy", cwd=ROOT)                      # no arguments: [tool.mypy] names the packages
@@ -83,6 +87,7 @@ def _docstring_example() -> str:
     return textwrap.dedent("\n".join(lines)).strip() + "\n"
 
 
+@slow_mypy
 @needs_mypy
 def test_a_user_s_strict_code_sees_the_project_s_types(tmp_path):
     # type-checked only (never run): every call and result of the users' one import is typed; the
