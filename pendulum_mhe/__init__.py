@@ -9,8 +9,10 @@ shows indirectly. The three verbs::
 
     rig = pm.read_rig(pm.sample_path("rig.toml"))      # a rig manifest: markers, encoder, trials
     cal = pm.identify(rig)                               # parameters from the calibration trials
-    res = pm.estimate(pm.read_trial(pm.sample_path("coupled_holdout.c3d")), cal, rig=rig)  # theta(t), MHE
+    res = pm.estimate(pm.sample_path("coupled_holdout.c3d"), cal, rig=rig)   # theta(t) by the MHE
     res.to_frame()                                       # one row per frame, time_s first
+
+(``identify`` and ``estimate`` take paths or loaded objects.)
 
 * Trials and rigs (:mod:`pendulum_rig`): :func:`read_trial` (C3D, tidy CSV,
   Vicon Nexus CSV, OpenSim TRC), :func:`read_rig`, :func:`simulate_rig` (a
