@@ -333,8 +333,9 @@ def classical_calibration(rig: Rig, *, geometric: GeometricCalibration | None = 
 
 def plot_decays(dec: DecayAnalysis, folder: str | Path) -> list[Path]:
     """Backbone PNGs: ``backbone_<trial>.png`` (paper Figs. 2b-c and 3b-c)."""
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
+    from pendulum_rig.atomic import make_dirs
+
+    folder = make_dirs(folder)
     out = []
     d: LockedDecay | SliderDecay
     for d in dec.locked:

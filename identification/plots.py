@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Sequence
 import numpy as np
 
 from pendulum_rig import Rig
-from pendulum_rig.atomic import save_png
+from pendulum_rig.atomic import make_dirs, save_png
 from pendulum_rig.errors import DataError
 
 from .backbone import Backbone, _check_backbone
@@ -48,8 +48,7 @@ def plot_fit(rig: Rig, calibration: Calibration, folder: str | Path) -> list[Pat
     the markers, and the marker residuals (mm) of every channel."""
     from .geometric import GeometricCalibration
 
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
+    folder = make_dirs(folder)
     geo = GeometricCalibration(geometry=calibration.geometry, rods=calibration.rods,
                                L_m=calibration.parameters.L, marker_sigma_mm=calibration.marker_sigma_mm)
     written = []

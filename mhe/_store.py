@@ -25,7 +25,7 @@ import hashlib
 import json
 from pathlib import Path
 
-from pendulum_rig.atomic import write_text_atomic
+from pendulum_rig.atomic import make_dirs, write_text_atomic
 from pendulum_rig.errors import DataError
 
 __all__ = ["TaskStore", "file_digest", "task_key"]
@@ -62,7 +62,7 @@ class TaskStore:
     def __init__(self, folder: str | Path, *, force: bool = False):
         self.root = Path(folder)
         self.folder = self.root / ".tasks"
-        self.folder.mkdir(parents=True, exist_ok=True)
+        make_dirs(self.folder)
         self.force = force
 
     def _path(self, key: str) -> Path:

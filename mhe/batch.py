@@ -40,7 +40,7 @@ import pandas as pd
 
 from pendulum_rig import PARAMETER_NAMES, DataError, Rig, read_rig
 from pendulum_rig.params import DERIVED_NAMES
-from pendulum_rig.atomic import atomic_path, write_bytes_atomic
+from pendulum_rig.atomic import atomic_file, make_dirs, write_bytes_atomic
 from pendulum_rig.extras import require_extra
 
 from pendulum_rig.version import __version__
@@ -220,7 +220,7 @@ class _Batch:
                 truth: bool = False) -> None:
         r = _Rig(name=name, manifest=Path(manifest), settings=dict(settings or {}), truth=truth)
         self.rigs.append(r)
-        (self.out / name).mkdir(parents=True, exist_ok=True)
+        make_dirs(self.out / name)
         try:
             r.rig = read_rig(r.manifest, read_logs=False)
             files = [e.file for e in r.rig.logs]
@@ -408,7 +408,7 @@ class _Batch:
             self.progress.say(f"no plots for {r.name}/{log.name}: {_one_line(exc)}")
         if exc is not None or not value:
             return                       # a log without a reference angle has no plots
-        (self.out / r.name / "plots").mkdir(exist_ok=True)
+        make_dirs(self.out / r.name / "plots")
         files = self._plot_files(r, log)
         for (_, name), rel in zip(LOG_PLOTS, files, strict=True):
             write_bytes_atomic(self.out / rel, value[name])
@@ -473,8 +473,7 @@ def _check_out(out: str | Path) -> Path:
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise DataError(out, "--out", "a folder (created if missing, reused to resume)", "an existing file")
-    out.mkdir(parents=True, exist_ok=True)
-    return out
+    return make_dirs(out)
 
 
 def batch(manifests: Iterable[str | Path], out: str | Path, *, options: BatchOptions = BatchOptions(),
@@ -563,10 +562,10 @@ def _execute(out: str | Path, options: BatchOptions, scheduler: str | None, work
 
 
 def _write_table(table: pd.DataFrame, out: Path) -> list[Path]:
-    with atomic_path(out / "results.parquet") as tmp:
-        table.to_parquet(tmp, engine="pyarrow", index=False)
-    with atomic_path(out / "results.csv") as tmp:
-        table.to_csv(tmp, index=False, float_format="%.10g")
+    with atomic_file(out / "results.parquet") as f:
+        table.to_parquet(f, engine="pyarrow", index=False)
+    with atomic_file(out / "results.csv", "w") as f:
+        table.to_csv(f, index=False, float_format="%.10g")
     return [out / "results.parquet", out / "results.csv"]
 
 
@@ -617,7 +616,7 @@ def study(preset: str | PhysicalParameters, vary: Mapping[str, Sequence[Any]], s
     names = list(vary) + ["seed"]
 
     def plan(b: _Batch) -> None:
-        (b.out / "rigs").mkdir(exist_ok=True)
+        make_dirs(b.out / "rigs")
         b.order = [sr.name for sr in rigs]       # the table's order, whatever order the simulations end in
         for sr in rigs:
             _plan_simulation(b, sr)
@@ -625,7 +624,7 @@ def study(preset: str | PhysicalParameters, vary: Mapping[str, Sequence[Any]], s
     def charts(table: pd.DataFrame) -> list[tuple[str, str | Path]]:
         from .study import plot_planning
 
-        (out_dir / "charts").mkdir(exist_ok=True)
+        make_dirs(out_dir / "charts")
         return [(f"theta RMSE against {Path(p).stem.removeprefix('rmse_vs_')}", p)
                 for p in plot_planning(table, names, out_dir / "charts")]
 
@@ -654,5 +653,5 @@ def _plan_simulation(b: _Batch, sr: StudyRig) -> None:
         b.store.put(key, {"outputs": rel})
         b.add_rig(Path(value["manifest"]), sr.name, settings=settings, truth=True)
 
-    folder.mkdir(parents=True, exist_ok=True)
+    make_dirs(folder)
     b._submit(simulate_task, sr, str(folder), key=f"simulate-{sr.name}-{key[-8:]}", then=simulated)

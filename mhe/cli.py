@@ -323,6 +323,7 @@ def _demo_label(method, solver):
 def _demo(args, rig, trial, variants, t_all, say) -> int:
     """The demo's work, once its inputs are read and its outputs checked: identify, estimate, report."""
     from identification import identify
+    from pendulum_rig.atomic import make_dirs
     from pendulum_rig.progress import watching
     from pendulum_rig.errors import SolverError
     from mhe import EstimationError, MHEOptions, estimate, write_estimate
@@ -331,7 +332,7 @@ def _demo(args, rig, trial, variants, t_all, say) -> int:
     out = args.out
     say(f"1/3 identify {rig.path} ({len(rig.calibration_rig().trials)} calibration trials)")
     t0 = time.perf_counter()
-    out.mkdir(parents=True, exist_ok=True)
+    make_dirs(out)
     try:
         cal = identify(rig, plots=out / "identify", progress=_progress(args))
     except SolverError as exc:
@@ -342,7 +343,7 @@ def _demo(args, rig, trial, variants, t_all, say) -> int:
     say(cal.to_frame().to_string(float_format=lambda v: f"{v:.6g}"))
     q_level = None if cal.process_noise is None else list(cal.process_noise.q)   # printed as a list
     say(f"   identified in {t_identify:.1f} s; process noise q = {q_level}")
-    (out / "estimates").mkdir(parents=True, exist_ok=True)
+    make_dirs(out / "estimates")
     say(f"2/3 estimate theta on {trial.source} ({trial.duration_s:.0f} s at {trial.rate_hz:g} Hz) by every method")
     results = {}
     failed = {}

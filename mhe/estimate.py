@@ -39,7 +39,7 @@ from identification import Calibration, read_calibration
 from pendulum_rig import DataError, Rig, Trial, angle_in_plane, read_rig, read_trial
 from pendulum_rig.errors import EstimationError
 from pendulum_rig.manifest import encoder_angle
-from pendulum_rig.atomic import atomic_path
+from pendulum_rig.atomic import atomic_file
 from pendulum_rig.geometry import slider_states
 from pendulum_rig.kalman import ekf, ukf
 from pendulum_rig.marker_states import initial_prior, lowpass_states
@@ -520,8 +520,7 @@ def write_estimate(result: EstimateResult, path: str | Path) -> Path:
         # frame by chunk: a 1-hour log's table (35 MB at 100 Hz) and its CSV text (45 MB) are
         # never held whole
         T, step = len(result.time_s), 20000
-        with atomic_path(path) as tmp:
-            with open(tmp, "w", encoding="utf-8", newline="") as f:
-                for i in range(0, max(T, 1), step):
-                    frame(slice(i, i + step)).to_csv(f, index=False, header=(i == 0), float_format="%.10g")
+        with atomic_file(path, "w") as f:
+            for i in range(0, max(T, 1), step):
+                frame(slice(i, i + step)).to_csv(f, index=False, header=(i == 0), float_format="%.10g")
     return path

@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 import pandas as pd
 
-from pendulum_rig.atomic import save_png
+from pendulum_rig.atomic import make_dirs, save_png
 from pendulum_rig.errors import DataError
 
 from ._reference_signal import check_inputs
@@ -86,8 +86,7 @@ def plot_accuracy(time_s: ArrayLike, reference_theta_rad: ArrayLike, estimates: 
     names = [m.method for m in report.methods]
     if names != list(est):
         raise DataError(None, "report", f"the report of these estimates ({list(est)})", f"methods {names}")
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
+    folder = make_dirs(folder)
     deg = math.degrees(1.0)
     skip_end = t[0] + report.skip_s if report.skip_s > 0 else None
     colors = [f"C{k + 1}" for k in range(len(est))]

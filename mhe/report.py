@@ -43,7 +43,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 import pandas as pd
 
-from pendulum_rig.atomic import write_text_atomic
+from pendulum_rig.atomic import make_dirs, write_text_atomic
 from pendulum_rig.errors import DataError
 
 from ._reference_signal import ESTIMATE_KEYS, as_vector, check_inputs, dominant_period, find_extrema, reference_rate
@@ -251,7 +251,7 @@ class AccuracyReport:
             The three files, in that order.
         """
         folder = Path(folder)
-        folder.mkdir(parents=True, exist_ok=True)
+        make_dirs(folder)
         return [
             write_text_atomic(folder / "accuracy.csv", self.to_frame().to_csv(index=False)),
             write_text_atomic(folder / "accuracy.txt", self.to_text()),

@@ -28,7 +28,7 @@ import numpy as np
 import pandas as pd
 
 from pendulum_rig import PARAMETER_NAMES, PRESETS, DataError, PhysicalParameters
-from pendulum_rig.atomic import atomic_path, write_text_atomic
+from pendulum_rig.atomic import make_dirs, save_png, write_text_atomic
 from pendulum_rig.manifest import Known, manifest_text
 from pendulum_rig.params import PARAMETER_RANGES, check_parameter_value
 from pendulum_rig.synth import FORMATS, SynthOptions, manifest_name, simulate_rig
@@ -400,8 +400,7 @@ def plot_planning(table: pd.DataFrame, settings: Iterable[str], folder: str | Pa
     lo_q, hi_q = (float(b) for b in band)
     if not 0.0 <= lo_q <= hi_q <= 100.0:
         raise DataError(None, "band", "percentiles 0 <= low <= high <= 100", repr(band))
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
+    folder = make_dirs(folder)
     est = table[table["log"].fillna("").astype(str) != ""]
     rmse = pd.to_numeric(est["theta_rmse_deg"], errors="coerce")
     ok = (est["status"] == "ok") & np.isfinite(rmse) & (rmse > 0)
@@ -445,7 +444,6 @@ def plot_planning(table: pd.DataFrame, settings: Iterable[str], folder: str | Pa
                      fontsize="medium")
         ax.grid(True, which="both", alpha=0.3)
         path = folder / f"rmse_vs_{name}.png"
-        with atomic_path(path, suffix=".png") as tmp:
-            fig.savefig(tmp, format="png", dpi=dpi)
+        save_png(fig, path, dpi=dpi, layout=False)
         paths.append(path)
     return paths

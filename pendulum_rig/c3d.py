@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from .atomic import atomic_path
+from .atomic import atomic_path, short_file_error
 from .errors import DataError
 from ._c3d_layout import C3DLayout, check_c3d
 from ._isolated import ChildFailed, run_in_child
@@ -338,11 +338,36 @@ def write_c3d(trial: Trial, path: str | os.PathLike[str]) -> Path:
     c["header"]["points"]["first_frame"] = first
 
     # ezc3d appends ".c3d" to any other name: the temporary name must end so
-    with atomic_path(p, suffix=".c3d") as tmp:
+    expect = (len(names), n, len(trial.analogs), per if trial.analogs else 0)
+    with atomic_path(p, suffix=".c3d", check=lambda tmp: _check_written(p, tmp, expect)) as tmp:
         try:
             c.write(str(tmp))
-        except (OSError, RuntimeError, ValueError, TypeError) as e:
+        except (RuntimeError, ValueError, TypeError) as e:   # an OSError is the atomic layer's OutputError
             raise DataError(p, "file", "a C3D file written by ezc3d", f"{type(e).__name__}: {e}") from None
     return p
+
+
+def _check_written(p: Path, tmp: Path, expect: tuple[int, int, int, int]) -> None:
+    """The C3D file ezc3d wrote at `tmp` for `p`, read back before it is renamed: header, parameters and size.
+
+    ezc3d writes through a C++ stream and does not check it: on a full disk
+    (or at a file-size limit) it returns success and leaves a short file. The
+    header and parameter section are read back (:func:`check_c3d`, no ezc3d),
+    the data section's size must be what they announce, and the points,
+    frames and analog channels what was written (`expect`: points, frames,
+    channels, analog samples per frame).
+    """
+    if not tmp.exists():   # ezc3d could not open it (a read-only folder...) and said nothing
+        raise short_file_error(p, tmp, "ezc3d wrote no file")
+    size = tmp.stat().st_size
+    try:
+        layout = check_c3d(tmp)
+    except DataError as exc:
+        raise short_file_error(p, tmp, f"ezc3d's file ends at {size:,} bytes, short of what its header and "
+                               f"parameters announce ({exc.field})") from None
+    found = (layout.n_points, layout.n_frames, layout.n_analog, layout.analog_per_frame)
+    if found != expect:
+        raise short_file_error(p, tmp, "a C3D file of {} points, {} frames, {} analog channels at {} samples a "
+                               "frame read back".format(*found))
 
 

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from .atomic import atomic_path
+from .atomic import atomic_file
 from .errors import DataError
 from .nexus import _read_nexus
 from .trial import (LENGTH_UNITS, _AXES, _NEXUS_SECTIONS, Trial, _time_problem, _rate_from_time,
@@ -261,8 +261,8 @@ def write_csv(
     for key, a in analogs.items():
         data[key] = _repr_floats(a)
     frame = pd.DataFrame(data, columns=cols)
-    with atomic_path(p) as tmp:
-        frame.to_csv(tmp, index=False, float_format=ff, na_rep="", lineterminator="\n")
+    with atomic_file(p, "w") as f:
+        frame.to_csv(f, index=False, float_format=ff, na_rep="", lineterminator="\n")
     return p
 
 

@@ -7,7 +7,9 @@
   the file, the field, what was expected and what was found, so that the
   command line prints it as one line and exits 2 without a traceback.
   :class:`MismatchError` is the data error of a trial that does not fit its
-  calibration (found during estimation).
+  calibration (found during estimation); :class:`OutputError` the one of an
+  output the system would not let us write (a full disk, a quota, a file-size
+  limit, a name too long, a read-only file system, no permission).
 * :class:`SolverError` (a :class:`RuntimeError`): a solve that ended without a
   usable result; it carries the :class:`~pendulum_rig.status.Status`.
   :class:`FitError` is the joint identification fit's,
@@ -25,8 +27,8 @@ from typing import Any
 
 from .status import Outcome, Status
 
-__all__ = ["PendulumMHEError", "DataError", "MismatchError", "SolverError", "FitError", "EstimationError",
-           "MissingExtraError"]
+__all__ = ["PendulumMHEError", "DataError", "MismatchError", "OutputError", "SolverError", "FitError",
+           "EstimationError", "MissingExtraError"]
 
 
 class PendulumMHEError(Exception):
@@ -97,6 +99,73 @@ class MismatchError(DataError):
 
     def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
         return (type(self), (self.file, self.field, self.start_s, self.median_z, self.frames, self.threshold))
+
+
+#: The words of an output's OSError, by errno name: (what was expected, what was found).
+_OUTPUT_CAUSES = {
+    "ENOSPC": ("room to write it", "no space left on device"),
+    "EDQUOT": ("room to write it", "the disk quota is exceeded"),
+    "EFBIG": ("a file size the system allows", "file too large (the file system's or the process's limit)"),
+    "ENAMETOOLONG": ("a name the file system accepts", "file name too long"),
+    "EROFS": ("a writable file system", "a read-only file system"),
+    "EACCES": ("permission to write it", "permission denied"),
+    "EPERM": ("permission to write it", "operation not permitted"),
+}
+
+
+class OutputError(DataError):
+    """An output file that could not be written: its path and the system's cause.
+
+    Raised by :mod:`pendulum_rig.atomic` (and the checks of
+    :mod:`pendulum_rig.paths`) instead of the :class:`OSError` of a full disk,
+    an exceeded quota, a file-size limit, a name too long, a read-only file
+    system or a missing permission, so that every command prints it as one
+    line (exit 2, like every input the user must fix) and removes what it
+    wrote. The field is always ``output``.
+
+    Parameters
+    ----------
+    file : str or Path
+        The output file (the target, not its temporary name).
+    expected, found : str
+        As for :class:`DataError`.
+    errno : int or None
+        The :mod:`errno` code, when there is one.
+
+    Examples
+    --------
+    >>> import errno
+    >>> str(OutputError.from_os_error("out/e.csv", OSError(errno.ENOSPC, "No space left on device")))
+    'out/e.csv: output: expected room to write it, found no space left on device (ENOSPC)'
+    """
+
+    def __init__(self, file: str | Path | None, expected: str, found: str, errno: int | None = None):
+        self.errno = errno
+        super().__init__(file, "output", expected, found)
+
+    @classmethod
+    def from_os_error(cls, file: str | Path, exc: OSError, *, detail: str = "") -> OutputError:
+        """The output error of `exc`, raised while `file` was written.
+
+        Parameters
+        ----------
+        file : str or Path
+            The output file named in the message.
+        exc : OSError
+            The system's error.
+        detail : str, keyword-only
+            Words appended to what was found (``": 24,576 of 241,152 bytes written"``).
+        """
+        import errno as errno_module
+
+        code = exc.errno
+        name = errno_module.errorcode.get(code, "") if code is not None else ""
+        expected, found = _OUTPUT_CAUSES.get(name, ("the file written", (exc.strerror or str(exc) or
+                                                                         type(exc).__name__).lower()))
+        return cls(file, expected, f"{found} ({name or type(exc).__name__}){detail}", code)
+
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        return (type(self), (self.file, self.expected, self.found, self.errno))
 
 
 def _as_status(status: Status | str, solver: str = "") -> Status:

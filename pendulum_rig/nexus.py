@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .atomic import atomic_path
+from .atomic import atomic_file
 from .errors import DataError
 from .trial import (LENGTH_UNITS, Trial, _time_problem, _unit_choices, _strip_subject, _pick_markers,
                     _add_unique, _frame_grid, _analog_layout)
@@ -278,7 +278,6 @@ def write_nexus_csv(trial: Trial, path: str | os.PathLike, *, subject: str = "Su
     missing = [np.isnan(trial.markers[key][:, 0]) for key in names for _ in range(3)]
     for i in range(n):
         lines.append([str(i + 1), "0"] + ["" if m[i] else c[i] for c, m in zip(coords, missing, strict=True)])
-    with atomic_path(p) as tmp:
-        with open(tmp, "w", encoding="utf-8", newline="") as f:
-            csv.writer(f, lineterminator="\r\n").writerows(lines)  # Nexus is a Windows program
+    with atomic_file(p, "w") as f:
+        csv.writer(f, lineterminator="\r\n").writerows(lines)  # Nexus is a Windows program
     return p

@@ -8,9 +8,12 @@ every path it was given *before* it reads a trial or starts a solver:
 
 * :func:`check_input_file`: the file exists and is a file (a directory is
   reported as one, not as "no such file");
-* :func:`check_output_file`: the suffix fits, the directory exists and is
-  writable, the path is not a directory and not one of the inputs (the same
-  file by :func:`os.path.samefile`, or the same resolved path);
+* :func:`check_output_file`: the suffix fits, every name in the path fits the
+  file system's NAME_MAX and the path (with its temporary file's name) its
+  PATH_MAX, the directory exists and is writable (a one-byte probe: a full
+  disk or an exceeded quota is found here), the path is not a directory and
+  not one of the inputs (the same file by :func:`os.path.samefile`, or the
+  same resolved path);
 * :func:`check_output_dir`: a folder that exists is reused, one that does not
   is created later (so its nearest existing ancestor must be a writable
   directory), and none of the files the command will write into it is one of
@@ -43,7 +46,8 @@ from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from .errors import DataError
+from .atomic import name_max, path_max, restore_on_error, temp_name
+from .errors import DataError, OutputError
 
 __all__ = ["check_input_file", "check_output_file", "check_output_dir", "remove_on_error"]
 
@@ -71,10 +75,13 @@ def check_input_file(path: PathLike, *, what: str, expected: str = "an existing 
         ``no such file`` or ``a directory``.
     """
     p = Path(path)
-    if p.is_dir():
-        raise DataError(p, what, expected, "a directory")
-    if not p.is_file():
-        raise DataError(p, what, expected, "no such file")
+    try:
+        if p.is_dir():
+            raise DataError(p, what, expected, "a directory")
+        if not p.is_file():
+            raise DataError(p, what, expected, "no such file")
+    except OSError as exc:   # a name too long, a loop of links: no traceback
+        raise DataError(p, what, expected, OutputError.from_os_error(p, exc).found) from None
     return p
 
 
@@ -102,14 +109,17 @@ def check_output_file(path: PathLike, *, suffixes: Iterable[str], inputs: Iterab
     Raises
     ------
     DataError
-        Naming `path` and `what`: a wrong suffix, an existing directory, a
-        directory that does not exist or is not writable, or one of the inputs.
+        Naming `path` and `what`: a wrong suffix, a name longer than NAME_MAX
+        or a path longer than PATH_MAX, an existing directory, a directory
+        that does not exist, is not writable or has no room, or one of the
+        inputs.
     """
     p = Path(path)
     allowed = tuple(s.lower() for s in suffixes)
     if allowed and p.suffix.lower() not in allowed:
         raise DataError(p, what, f"a file name ending in {' or '.join(allowed)}",
                         f"suffix {p.suffix!r}" if p.suffix else "no suffix")
+    _check_lengths(p, p, what)
     if p.is_dir():
         raise DataError(p, what, "a file name", "an existing directory")
     parent = p.parent
@@ -154,6 +164,9 @@ def check_output_dir(path: PathLike, *, inputs: Iterable[PathLike | None] = (), 
         folder that cannot be written, a planned file that is an input.
     """
     p = Path(path)
+    files = list(files)
+    for rel in files or ["-" * 64]:   # no names given: room for a 64-byte one
+        _check_lengths(p / rel, p, what)
     if p.exists() and not p.is_dir():
         raise DataError(p, what, "a folder (created if missing, reused if it exists)", "an existing file")
     inputs = [i for i in inputs if i is not None]
@@ -186,10 +199,11 @@ def remove_on_error(*paths: PathLike | None, errors: tuple = (DataError,)) -> It
 
     A command that fails on bad input writes nothing; when the bad input is
     only found after a first output was written (an inconsistent ``[known]``
-    table found after the backbone plots), this takes the new files away
-    again. Only what did not exist before is removed: a file that existed is
-    left (the atomic writers replace a file whole or not at all), a folder
-    that existed keeps its earlier files.
+    table found after the backbone plots, a full disk at the fifth file),
+    this takes the new files away again and puts back the files the block
+    replaced (:func:`pendulum_rig.atomic.restore_on_error`). Only what did
+    not exist before is removed; a folder that existed keeps its earlier
+    files, as they were.
 
     Parameters
     ----------
@@ -212,7 +226,8 @@ def remove_on_error(*paths: PathLike | None, errors: tuple = (DataError,)) -> It
         else:
             before.append((p, {p}))
     try:
-        yield
+        with restore_on_error(errors):   # the files the block replaced: put back on one of `errors`
+            yield
     except errors:
         for p, existed in before:
             if existed is None:
@@ -246,19 +261,52 @@ def _nearest_existing(p: Path) -> Path:
     return p
 
 
+def _check_lengths(target: Path, shown: Path, what: str) -> None:
+    """Every name on the way to `target` within NAME_MAX, and its temporary file's path within PATH_MAX.
+
+    The temporary name (:func:`pendulum_rig.atomic.temp_name`) is cut to fit
+    NAME_MAX, so any name the file system takes can be written; the path of
+    the temporary file can still be 22 bytes longer than the target's.
+    """
+    base = target.parent
+    while not os.path.isdir(base) and base.parent != base:   # isdir: False, never an error, for a name too long
+        base = base.parent
+    limit = name_max(base)
+    for part in target.parts:
+        n = len(os.fsencode(part))
+        if n > limit:
+            raise DataError(shown, what, f"names of at most {limit} bytes (the file system's NAME_MAX)",
+                            f"a name of {n} bytes")
+    longest = max(len(os.fsencode(str(target))),
+                  len(os.fsencode(str(target.parent / temp_name(target.name, target.suffix, limit)))))
+    plimit = path_max(base)
+    if longest >= plimit:
+        raise DataError(shown, what, f"a path shorter than {plimit} bytes with its temporary file's name (the "
+                        f"system's PATH_MAX)", f"{longest} bytes")
+
+
 def _check_writable(directory: Path, shown: Path, what: str) -> None:
-    # a real probe, not os.access: ACLs, read-only mounts and root's rights all answer here
+    # a real probe, not os.access: ACLs, read-only mounts and root's rights all answer here; its one
+    # byte finds a full disk or an exceeded quota before the work rather than after it
     probe = directory / f".pendulum-mhe-probe-{secrets.token_hex(6)}"
     try:
         fd = os.open(probe, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600)
     except OSError as exc:
         raise DataError(shown, what, "a writable directory",
-                        f"{str(directory)!r} is not writable ({exc.strerror or type(exc).__name__})") from None
-    os.close(fd)
+                        f"{str(directory)!r} is not writable ({OutputError.from_os_error(directory, exc).found})"
+                        ) from None
     try:
-        os.unlink(probe)
-    except OSError:
-        pass
+        os.write(fd, b"\0")
+    except OSError as exc:
+        raise DataError(shown, what, "a writable directory with room for the output",
+                        f"{str(directory)!r} is not writable ({OutputError.from_os_error(directory, exc).found})"
+                        ) from None
+    finally:
+        os.close(fd)
+        try:
+            os.unlink(probe)
+        except OSError:
+            pass
 
 
 def _same_file(a: Path, b: Path) -> bool:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .atomic import save_png
+from .atomic import make_dirs, save_png
 from .params import PhysicalParameters
 
 __all__ = ["plot_truth"]
@@ -27,7 +27,7 @@ def plot_truth(states: dict, kinds: dict, params: PhysicalParameters, plot_dir: 
     import matplotlib.pyplot as plt
 
     plot_dir = Path(plot_dir)
-    plot_dir.mkdir(parents=True, exist_ok=True)
+    make_dirs(plot_dir)
     written = []
     for name, frame in states.items():
         kind = kinds[name]

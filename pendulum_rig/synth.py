@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .atomic import atomic_path, write_text_atomic
+from .atomic import atomic_file, make_dirs, write_text_atomic
 from .errors import DataError
 from .geometry import Geometry, RodGeometry
 from .manifest import manifest_text
@@ -318,8 +318,7 @@ def simulate_rig(params: PhysicalParameters, out_dir: str | Path, *, options: Sy
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise DataError(out, "out_dir", "a folder (created if missing, reused if it exists)", "an existing file")
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "truth").mkdir(exist_ok=True)
+    make_dirs(out / "truth")
     say = line_sink(check_progress(progress), log)
     seeds = np.random.SeedSequence(options.seed).spawn(len(options.trials))
     files: list[Path] = []
@@ -338,8 +337,7 @@ def simulate_rig(params: PhysicalParameters, out_dir: str | Path, *, options: Sy
             if spec.in_manifest:
                 manifest_trials[fmt].append((path.name, spec.kind))
         states_path = out / "truth" / f"{spec.name}_states.csv.gz"
-        with atomic_path(states_path) as tmp:
-            states.to_csv(tmp, index=False, float_format="%.10g", compression="gzip")
+        write_states(states, states_path)
         files.append(states_path)
         states_all[spec.name] = states
         trial_info.append({
@@ -390,6 +388,21 @@ def simulate_rig(params: PhysicalParameters, out_dir: str | Path, *, options: Sy
     files.append(truth_path)
     return SyntheticRig(out_dir=out, manifest=out / "rig.toml", truth=truth_path,
                         files=tuple(files), states=states_all)
+
+
+def write_states(states: pd.DataFrame, path: str | Path) -> Path:
+    """Write a trial's true states as a gzip-compressed CSV (``truth/<trial>_states.csv.gz``), atomically.
+
+    Parameters
+    ----------
+    states : pandas.DataFrame
+        One row per frame (time in s, angles in rad, lengths in m).
+    path : str or Path
+        The ``.csv.gz`` file; its directory must exist.
+    """
+    with atomic_file(path) as f:
+        states.to_csv(f, mode="wb", index=False, float_format="%.10g", compression="gzip")
+    return Path(path)
 
 
 def manifest_name(fmt: str, formats: tuple[str, ...]) -> str:

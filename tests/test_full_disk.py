@@ -1,0 +1,696 @@
+"""Full disks and file-system limits lose nothing (issue 21).
+
+Every writer writes to a temporary file checked before its rename
+(:mod:`pendulum_rig.atomic`); a full disk, a quota, a file-size limit, a name
+too long, a read-only file system or a missing permission ends in one
+:class:`OutputError` line naming the file and the cause (the command line:
+exit 2), with nothing left behind and an existing file byte for byte as it was.
+The systems' refusals are met three ways:
+
+* fault injection (always runs): the raw file under every writer's buffer
+  raises ``OSError(errno)`` at its opening, at the first write or half-way
+  through the file; ezc3d (C++, its writes out of Python's reach) is made to
+  stop short without a word, which is what it does on a full disk;
+* ``RLIMIT_FSIZE`` in a child process: the kernel's EFBIG, for every writer;
+* a real tmpfs (``mount -t tmpfs -o size=...``, skipped with the reason when it
+  cannot be mounted, as in an unprivileged container): the kernel's ENOSPC and
+  EROFS, the command-line runs of ``simulate --formats c3d,csv,trc``,
+  ``estimate --report`` and ``identify``.
+
+Names: a file name of 234-255 bytes (the temporary name is cut to NAME_MAX)
+writes; one over NAME_MAX, or a path over PATH_MAX, is refused before any work.
+"""
+
+from __future__ import annotations
+
+import builtins
+import errno
+import io
+import json
+import os
+import pickle
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from pendulum_rig import DataError, atomic
+from pendulum_rig.errors import OutputError
+
+TESTS = Path(__file__).resolve().parent
+REPORT_FILES = ("accuracy.csv", "accuracy.txt", "per_cycle.csv", "estimate_over_reference.png", "error.png",
+                "error_per_cycle.png")
+OLD = b"the file of an earlier run\n"
+PAGE = 4096   # tmpfs allocates pages: the unit of its free space
+
+#: The known words of each cause: errno name -> (expected, found), as OutputError writes them.
+CAUSES = {
+    "ENOSPC": ("room to write it", "no space left on device"),
+    "EDQUOT": ("room to write it", "the disk quota is exceeded"),
+    "EFBIG": ("a file size the system allows", "file too large (the file system's or the process's limit)"),
+    "ENAMETOOLONG": ("a name the file system accepts", "file name too long"),
+    "EROFS": ("a writable file system", "a read-only file system"),
+    "EACCES": ("permission to write it", "permission denied"),
+}
+
+
+def line(target: Path, name: str) -> str:
+    """The start of the one line of an output refused with errno `name`."""
+    expected, found = CAUSES[name]
+    return f"{target}: output: expected {expected}, found {found} ({name})"
+
+
+def listing(folder: Path, skip: tuple[str, ...] = ()) -> dict[str, bytes | None]:
+    """Every file (with its bytes) and folder (None) under `folder`, hidden ones included."""
+    return {str(p.relative_to(folder)): (p.read_bytes() if p.is_file() else None)
+            for p in sorted(folder.rglob("*")) if p.name not in skip}
+
+
+# --------------------------------------------------------------------------- the data every writer writes
+
+@dataclass
+class World:
+    """A seeded random rig (pendulum_rig.random_rig, seed 21) and what each writer needs of it."""
+
+    folder: Path
+    trial: object
+    cal: object
+    result: object
+    states: pd.DataFrame
+    truth: dict
+    table: pd.DataFrame
+
+    @property
+    def rig(self) -> Path:
+        return self.folder / "rig.toml"
+
+    @property
+    def holdout(self) -> Path:
+        return self.folder / "coupled_holdout.c3d"
+
+    @property
+    def calibration(self) -> Path:
+        return self.folder / "calibration.json"
+
+
+def make_world(folder: Path) -> World:
+    from identification.noise_level import ProcessNoise
+    from mhe import estimate
+    from mhe.synthetic import truth_calibration
+    from pendulum_rig import read_rig, read_trial, simulate_rig
+    from pendulum_rig.random_rig import random_rig
+
+    rr = random_rig(21, durations_s=(1.5, 1.0, 3.0, 3.0))
+    simulate_rig(rr.params, folder, options=rr.options)
+    # a fixed process-noise level (not identified: 6 s saved); only the files matter here
+    cal = replace(truth_calibration(rr), process_noise=ProcessNoise(q=(0.05, 0.005), rule="fixed for the test"))
+    cal.write_json(folder / "calibration.json")
+    trial = read_trial(folder / "coupled_holdout.c3d")
+    result = estimate(trial, cal, method="ekf", rig=read_rig(folder / "rig.toml"))
+    states = pd.read_csv(folder / "truth" / "coupled_holdout_states.csv.gz")
+    table = batch_table()
+    return World(folder, trial, cal, result, states, json.loads((folder / "truth.json").read_text()), table)
+
+
+def batch_table() -> pd.DataFrame:
+    """A batch's results table: one rig, its identification row and two estimates."""
+    from mhe.batch_report import PARAMETER_NAMES, REQUIRED_COLUMNS
+
+    cols = list(REQUIRED_COLUMNS) + [c for n in PARAMETER_NAMES for c in (n, f"{n}_std")]
+    base = dict.fromkeys(cols, np.nan) | {"message": "", "warnings": "", "reference": ""}
+    rows = [base | {"rig": "r1", "log": "", "method": "shooting", "status": "ok", "wall_s": 2.0, "alpha": 1.25}]
+    rows += [base | {"rig": "r1", "log": "holdout", "method": m, "status": "ok", "frames": 496.0, "duration_s": 4.95,
+                     "wall_s": 0.5, "reference": "encoder", "theta_rmse_deg": 0.1 * k}
+             for k, m in enumerate(("mhe", "ekf"))]
+    return pd.DataFrame(rows, columns=cols)
+
+
+def figure():
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(4, 3))
+    ax = fig.add_subplot()
+    x = np.linspace(0, 6, 400)
+    ax.plot(x, np.sin(3 * x) * np.exp(-0.2 * x))
+    ax.set_title("a decay")
+    return fig
+
+
+def _write_csv(w, p):
+    from pendulum_rig import write_csv
+    return write_csv(w.trial, p)
+
+
+def _write_c3d(w, p):
+    from pendulum_rig import write_c3d
+    return write_c3d(w.trial, p)
+
+
+def _write_trc(w, p):
+    from pendulum_rig import write_trc
+    return write_trc(w.trial, p)
+
+
+def _write_nexus(w, p):
+    from pendulum_rig.nexus import write_nexus_csv
+    return write_nexus_csv(w.trial, p)
+
+
+def _write_estimate(w, p):
+    from mhe import write_estimate
+    return write_estimate(w.result, p)
+
+
+def _write_truth(w, p):   # how simulate_rig writes truth.json
+    return atomic.write_text_atomic(p, json.dumps(w.truth, indent=2) + "\n")
+
+
+def _write_states(w, p):
+    from pendulum_rig.synth import write_states
+    return write_states(w.states, p)
+
+
+def _write_png(w, p):
+    return atomic.save_png(figure(), p)
+
+
+def _write_html(w, p):
+    from mhe.batch_report import write_batch_report
+    return write_batch_report(p, w.table)
+
+
+def _write_parquet(w, p):   # results.parquet, then results.csv: the first one fails here
+    from mhe.batch import _write_table
+    return _write_table(w.table, p.parent)
+
+
+#: writer -> (the file it writes, how)
+WRITERS = {
+    "trial-csv": ("trial.csv", _write_csv),
+    "c3d": ("trial.c3d", _write_c3d),
+    "trc": ("trial.trc", _write_trc),
+    "nexus-csv": ("nexus.csv", _write_nexus),
+    "estimate-csv": ("estimate.csv", _write_estimate),
+    "estimate-mot": ("estimate.mot", _write_estimate),
+    "calibration-json": ("calibration.json", lambda w, p: w.cal.write_json(p)),
+    "truth-json": ("truth.json", _write_truth),
+    "states-gz": ("coupled_holdout_states.csv.gz", _write_states),
+    "png": ("plot.png", _write_png),
+    "html": ("report.html", _write_html),
+    "parquet": ("results.parquet", _write_parquet),
+}
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory) -> World:
+    return make_world(tmp_path_factory.mktemp("world"))
+
+
+@pytest.fixture(scope="module")
+def sizes(world, tmp_path_factory) -> dict[str, int]:
+    """Each writer's file written whole (bytes): where half-way is."""
+    d = tmp_path_factory.mktemp("whole")
+    out = {}
+    for key, (name, write) in WRITERS.items():
+        write(world, d / name)
+        out[key] = (d / name).stat().st_size
+    return out
+
+
+# --------------------------------------------------------------------------- fault injection
+
+class _FailingFile(io.FileIO):
+    """A raw file that takes ``state["left"]`` more bytes (the last write short, as the kernel does), then raises."""
+
+    def __init__(self, file, mode, code, state):
+        super().__init__(file, mode)
+        self.code, self.state = code, state
+
+    def write(self, b):
+        view = memoryview(b).cast("B")
+        left = self.state["left"]
+        if left <= 0:
+            raise OSError(self.code, os.strerror(self.code))
+        view = view[:left]
+        self.state["left"] -= len(view)
+        return super().write(view)
+
+
+def inject(monkeypatch, code: int, stage: str, size: int) -> None:
+    """Make the system refuse the output with `code`: at its opening (``open``), at its first byte
+    (``first``) or after half of its `size` bytes (``middle``), or after `stage` bytes when it is an int.
+
+    The lowest Python layer: the raw files :mod:`pendulum_rig.atomic` opens under every writer's
+    buffer (pandas, gzip, pyarrow, matplotlib, json all write through them). ezc3d writes its file
+    itself (C++): it is made to stop at the same byte and return as if all was well (what it does on
+    a full disk); the atomic layer's check finds the short file and its probe meets `code`.
+    """
+    import ezc3d
+
+    left = {"open": 0, "first": 0, "middle": size // 2}.get(stage, stage)
+    state = {"left": left}
+    real_open = builtins.open
+
+    def failing_open(file, mode="r", buffering=-1, *args, **kwargs):
+        if any(c in mode for c in "wxa+"):
+            if stage == "open":
+                raise OSError(code, os.strerror(code), str(file))
+            if "b" in mode and buffering == 0:
+                return _FailingFile(file, mode.replace("b", ""), code, state)
+        return real_open(file, mode, buffering, *args, **kwargs)
+
+    real_write = ezc3d.c3d.write
+
+    def short_write(self, path, *args, **kwargs):
+        if stage == "open":
+            return                   # ezc3d cannot open the file: no file, no error
+        real_write(self, path, *args, **kwargs)
+        os.truncate(path, min(state["left"], os.path.getsize(path)))
+        state["left"] = 0
+
+    monkeypatch.setattr(atomic, "open", failing_open, raising=False)
+    monkeypatch.setattr(ezc3d.c3d, "write", short_write)
+
+
+@pytest.mark.parametrize("stage", ["open", "first", "middle"])
+@pytest.mark.parametrize("name", list(CAUSES))
+@pytest.mark.parametrize("writer", list(WRITERS))
+def test_a_writer_the_system_refuses_names_the_file_and_the_cause_and_leaves_the_folder_as_it_was(
+        world, sizes, tmp_path, monkeypatch, writer, name, stage):
+    fname, write = WRITERS[writer]
+    folder = tmp_path / "out"
+    folder.mkdir()
+    (folder / "other.txt").write_bytes(b"another file, never touched\n")
+    target = folder / fname
+    if stage != "open":          # an earlier run's file: kept byte for byte
+        target.write_bytes(OLD)
+    before = listing(folder)
+    code = getattr(errno, name)
+    inject(monkeypatch, code, stage, sizes[writer])
+    with pytest.raises(OutputError) as info:
+        write(world, target)
+    monkeypatch.undo()
+    msg = str(info.value)
+    assert "\n" not in msg
+    assert msg.startswith(line(target, name)), msg
+    assert info.value.errno == code and info.value.field == "output"
+    assert listing(folder) == before          # no temporary file, nothing partial, the old file intact
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_a_random_byte_of_a_random_writer(world, sizes, tmp_path, monkeypatch, seed):
+    """Seeded: the system refuses at a byte drawn uniformly in the file, for a drawn writer and cause."""
+    rng = np.random.default_rng(seed)
+    writer = list(WRITERS)[rng.integers(len(WRITERS))]
+    name = list(CAUSES)[rng.integers(len(CAUSES))]
+    at = int(rng.integers(sizes[writer]))
+    fname, write = WRITERS[writer]
+    target = tmp_path / fname
+    target.write_bytes(OLD)
+    inject(monkeypatch, getattr(errno, name), at, sizes[writer])
+    with pytest.raises(OutputError) as info:
+        write(world, target)
+    monkeypatch.undo()
+    assert str(info.value).startswith(line(target, name)), (writer, at, str(info.value))
+    assert listing(tmp_path) == {fname: OLD}
+
+
+def test_bytes_lost_without_an_error_are_found_by_the_size_check(tmp_path, monkeypatch):
+    """A file system that takes the bytes and drops half (no errno): the size check refuses the file."""
+    real_open = builtins.open
+
+    class Lying(io.FileIO):
+        def write(self, b):
+            view = memoryview(b).cast("B")
+            super().write(view[:len(view) // 2])
+            return len(view)
+
+    def lying_open(file, mode="r", buffering=-1, *args, **kwargs):
+        if mode == "xb":
+            return Lying(file, "x")
+        return real_open(file, mode, buffering, *args, **kwargs)
+
+    monkeypatch.setattr(atomic, "open", lying_open, raising=False)
+    target = tmp_path / "x.bin"
+    target.write_bytes(OLD)
+    with pytest.raises(OutputError) as info:
+        atomic.write_bytes_atomic(target, b"x" * 10000)   # one raw write of 10,000 bytes (over the 8 KiB buffer)
+    assert str(info.value) == (f"{target}: output: expected the whole file written, found 5,000 of the 10,000 bytes "
+                               f"written are in the file")
+    assert info.value.errno is None
+    assert listing(tmp_path) == {"x.bin": OLD}
+
+
+def test_a_c3d_file_ezc3d_left_short_with_room_on_the_disk_is_refused(world, tmp_path, monkeypatch):
+    """ezc3d stopping short for no reason the system gives: the read-back of its header finds it."""
+    import ezc3d
+
+    from pendulum_rig import write_c3d
+
+    real_write = ezc3d.c3d.write
+
+    def short_write(self, path, *args, **kwargs):
+        real_write(self, path, *args, **kwargs)
+        os.truncate(path, 4096)
+
+    monkeypatch.setattr(ezc3d.c3d, "write", short_write)
+    target = tmp_path / "t.c3d"
+    with pytest.raises(OutputError) as info:
+        write_c3d(world.trial, target)
+    assert str(info.value).startswith(f"{target}: output: expected the whole file written, found ezc3d's file ends "
+                                      f"at 4,096 bytes, short of what its header and parameters announce")
+    assert listing(tmp_path) == {}
+
+
+def test_make_dirs_turns_the_system_refusal_into_one_line(tmp_path, monkeypatch):
+    def refuse(self, *args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device", str(self))
+
+    monkeypatch.setattr(Path, "mkdir", refuse)
+    with pytest.raises(OutputError) as info:
+        atomic.make_dirs(tmp_path / "plots")
+    assert str(info.value) == line(tmp_path / "plots", "ENOSPC")
+
+
+# --------------------------------------------------------------------------- EFBIG from the kernel
+
+CHILD = """
+import json, os, pickle, resource, sys
+sys.path.insert(0, sys.argv[1])
+import test_full_disk as t
+world = pickle.loads(open(sys.argv[2], "rb").read())
+out = t.Path(sys.argv[3])
+for key, (name, _) in t.WRITERS.items():
+    (out / key).mkdir()
+    (out / key / name).write_bytes(t.OLD)
+t.figure()   # matplotlib's caches before the limit
+resource.setrlimit(resource.RLIMIT_FSIZE, (1024, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
+found = {}
+for key, (name, write) in t.WRITERS.items():
+    try:
+        write(world, out / key / name)
+        found[key] = [None, "written"]
+    except Exception as exc:
+        found[key] = [getattr(exc, "errno", None), type(exc).__name__ + ": " + str(exc)]
+print(json.dumps(found))
+"""
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="RLIMIT_FSIZE is POSIX")
+def test_every_writer_past_the_file_size_limit_is_efbig(world, tmp_path):
+    """A child process limited to files of 1 KiB (RLIMIT_FSIZE; Python ignores SIGXFSZ, so writes
+    fail with EFBIG): every writer, ezc3d included, ends in the one line, the old files intact."""
+    (tmp_path / "world.pkl").write_bytes(pickle.dumps(world))
+    out = tmp_path / "out"
+    out.mkdir()
+    env = {**os.environ, "MPLBACKEND": "Agg"}
+    r = subprocess.run([sys.executable, "-c", CHILD, str(TESTS), str(tmp_path / "world.pkl"), str(out)],
+                       capture_output=True, text=True, env=env, timeout=120)
+    assert r.returncode == 0, r.stderr
+    found = json.loads(r.stdout.strip().splitlines()[-1])
+    for key, (name, _) in WRITERS.items():
+        code, msg = found[key]
+        assert code == errno.EFBIG and msg.startswith("OutputError: " + line(out / key / name, "EFBIG")), (key, msg)
+        assert listing(out / key) == {name: OLD}, key
+
+
+# --------------------------------------------------------------------------- a real small disk (tmpfs)
+
+@pytest.fixture
+def disk(tmp_path):
+    """``disk(size, ro=False, files={})``: a tmpfs of `size` mounted in tmp_path (skipped when this
+    process may not mount), with `files` written before a read-only remount."""
+    mounted = []
+
+    def mount(size: str = "64k", *, ro: bool = False, files: dict[str, bytes] | None = None) -> Path:
+        if sys.platform != "linux" or shutil.which("mount") is None:
+            pytest.skip("a tmpfs needs Linux and mount(8)")
+        d = tmp_path / f"disk{len(mounted)}"
+        d.mkdir()
+        r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size},mode=0777", "tmpfs", str(d)],
+                           capture_output=True, text=True)
+        if r.returncode != 0:
+            pytest.skip(f"cannot mount a tmpfs (needs root or CAP_SYS_ADMIN): {r.stderr.strip() or r.returncode}")
+        mounted.append(d)
+        for rel, data in (files or {}).items():
+            (d / rel).parent.mkdir(parents=True, exist_ok=True)
+            (d / rel).write_bytes(data)
+        if ro:
+            subprocess.run(["mount", "-o", "remount,ro", str(d)], check=True, capture_output=True)
+        return d
+
+    yield mount
+    for d in mounted:
+        subprocess.run(["umount", "-l", str(d)], capture_output=True)
+
+
+def fill(disk: Path, leave: int = 0) -> None:
+    """Fill the tmpfs `disk`, then free `leave` bytes (rounded up to pages) again."""
+    filler = disk / ".filler"
+    fd = os.open(filler, os.O_WRONLY | os.O_CREAT | os.O_APPEND)
+    try:
+        chunk = bytes(1 << 16)
+        while True:
+            try:
+                os.write(fd, chunk)
+            except OSError as exc:
+                assert exc.errno == errno.ENOSPC
+                break
+    finally:
+        os.close(fd)
+    size = filler.stat().st_size
+    keep = max(0, size - -(-leave // PAGE) * PAGE)
+    os.truncate(filler, keep - keep % PAGE)
+
+
+def run(argv, capsys) -> tuple[int, str, str]:
+    from mhe.cli import main
+
+    code = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+@pytest.mark.parametrize("writer", list(WRITERS))
+def test_every_writer_on_a_full_disk(world, sizes, disk, writer):
+    """A real tmpfs with one page free (none for a file that would fit in it): each file meets the
+    kernel's ENOSPC, the C3D one too (ezc3d returns as if all was written: the read-back finds it
+    short); the old file stays."""
+    fname, write = WRITERS[writer]
+    d = disk("256k", files={fname: OLD, "other.txt": b"x"})
+    fill(d, leave=PAGE if sizes[writer] > 2 * PAGE else 0)
+    before = listing(d)
+    with pytest.raises(OutputError) as info:
+        write(world, d / fname)
+    assert str(info.value).startswith(line(d / fname, "ENOSPC")), str(info.value)
+    assert listing(d) == before
+
+
+@pytest.mark.parametrize("writer", list(WRITERS))
+def test_every_writer_on_a_read_only_file_system(world, disk, writer):
+    """A tmpfs mounted read-only (root writes past chmod 555, not past -o ro): EROFS, nothing changed."""
+    fname, write = WRITERS[writer]
+    d = disk(ro=True, files={fname: OLD})
+    with pytest.raises(OutputError) as info:
+        write(world, d / fname)
+    assert str(info.value).startswith(line(d / fname, "EROFS")), str(info.value)
+    assert listing(d) == {fname: OLD}
+
+
+def test_simulate_on_a_full_disk_writes_nothing_and_keeps_the_old_files(disk, capsys):
+    """The user's report: ``simulate --formats c3d,csv,trc`` on a 64 KiB disk. The first C3D file
+    (241 KB) does not fit; ezc3d returns as if written, the read-back finds it short: one line, exit
+    2, the folder as it was (an earlier file of the same name byte for byte, no truth/ folder)."""
+    d = disk("64k", files={"rig/locked_decay.c3d": OLD, "rig/notes.txt": b"mine\n"})
+    before = listing(d)
+    code, out, err = run(["simulate", "--out", d / "rig", "--formats", "c3d,csv,trc", "--quiet"], capsys)
+    assert code == 2
+    assert err.splitlines() == [err.rstrip("\n")]
+    assert err.startswith("pendulum-mhe: error: " + line(d / "rig" / "locked_decay.c3d", "ENOSPC")), err
+    assert listing(d) == before
+
+
+def test_a_full_disk_is_refused_before_any_work(world, disk, capsys):
+    """No room at all: the output check's one-byte probe finds it at once (nothing estimated)."""
+    d = disk("64k")
+    fill(d)
+    t0 = time.perf_counter()
+    code, out, err = run(["estimate", world.holdout, "--calibration", world.calibration, "--out", d / "e.csv",
+                          "--method", "ekf", "--quiet"], capsys)
+    assert code == 2 and time.perf_counter() - t0 < 2.0     # the estimate would take longer; the check, ms
+    assert err == (f"pendulum-mhe: error: {d / 'e.csv'}: --out: expected a writable directory with room for the "
+                   f"output, found '{d}' is not writable (no space left on device (ENOSPC))\n")
+    assert listing(d, skip=(".filler",)) == {}
+
+
+def test_a_read_only_folder_is_refused_before_any_work(world, disk, capsys):
+    d = disk(ro=True, files={"e.csv": OLD})
+    code, out, err = run(["estimate", world.holdout, "--calibration", world.calibration, "--out", d / "e.csv",
+                          "--method", "ekf", "--quiet"], capsys)
+    assert code == 2
+    assert err == (f"pendulum-mhe: error: {d / 'e.csv'}: --out: expected a writable directory, found '{d}' is not "
+                   f"writable (a read-only file system (EROFS))\n")
+    assert listing(d) == {"e.csv": OLD}
+
+
+def _filling(monkeypatch, module, name, disk: Path, room):
+    """Wrap ``module.name`` so that, once it has worked, the disk is full but for ``room(result)`` bytes:
+    another program filled it during the run."""
+    real = getattr(module, name)
+
+    def wrapper(*args, **kwargs):
+        result = real(*args, **kwargs)
+        fill(disk, leave=room(result))
+        return result
+
+    monkeypatch.setattr(module, name, wrapper)
+
+
+@pytest.mark.parametrize("where", ["estimate", "report"])
+def test_estimate_with_a_report_on_a_disk_that_fills_up(world, disk, monkeypatch, capsys, tmp_path, where):
+    """``estimate --report``: the disk fills during the estimation, leaving no room for the estimate
+    (``estimate``) or room for it and no more than one page (``report``: a report file fails). One
+    line naming the file and ENOSPC, exit 2; the files of an earlier run (the estimate, a report
+    file) byte for byte as they were, nothing new."""
+    import mhe
+    from mhe import write_estimate
+
+    d = disk("1m", files={"e.csv": OLD, "report/accuracy.csv": OLD})
+
+    def room(res):
+        if where == "estimate":
+            return 0
+        write_estimate(res, tmp_path / "e.csv")
+        return (tmp_path / "e.csv").stat().st_size + PAGE
+
+    _filling(monkeypatch, mhe, "estimate", d, room)
+    before = listing(d)
+    code, out, err = run(["estimate", world.holdout, "--calibration", world.calibration, "--rig", world.rig,
+                          "--out", d / "e.csv", "--report", d / "report", "--method", "ekf", "--quiet"], capsys)
+    assert code == 2 and len(err.splitlines()) == 1
+    failed = Path(err.split(": output: ")[0].removeprefix("pendulum-mhe: error: "))
+    if where == "estimate":
+        assert failed == d / "e.csv"
+    else:
+        assert failed.parent == d / "report" and failed.name in REPORT_FILES
+    assert err.startswith("pendulum-mhe: error: " + line(failed, "ENOSPC")), err
+    assert listing(d, skip=(".filler",)) == {k: v for k, v in before.items() if k != ".filler"}
+
+
+def test_identify_on_a_disk_that_fills_up_writes_no_calibration(world, disk, monkeypatch, capsys):
+    """``identify``: the disk fills during the fit (the fit is the drawn rig's truth, not run here);
+    calibration.json meets ENOSPC: one line, exit 2, an earlier calibration.json intact."""
+    import identification
+
+    d = disk("64k", files={"calibration.json": OLD})
+    monkeypatch.setattr(identification, "identify", lambda *a, **k: world.cal)
+    _filling(monkeypatch, identification, "identify", d, lambda _: 0)
+    code, out, err = run(["identify", world.rig, "--out", d / "calibration.json", "--quiet"], capsys)
+    assert (code, err) == (2, f"pendulum-mhe: error: {line(d / 'calibration.json', 'ENOSPC')}\n")
+    assert listing(d, skip=(".filler",)) == {"calibration.json": OLD}
+
+
+@pytest.mark.parametrize("name", ["EDQUOT", "EACCES"])
+def test_identify_refused_at_its_output_by_the_quota_or_the_permissions(world, tmp_path, monkeypatch, capsys, name):
+    import identification
+
+    monkeypatch.setattr(identification, "identify", lambda *a, **k: world.cal)
+    (tmp_path / "calibration.json").write_bytes(OLD)
+    inject(monkeypatch, getattr(errno, name), "first", 0)
+    code, out, err = run(["identify", world.rig, "--out", tmp_path / "calibration.json", "--quiet"], capsys)
+    assert (code, err) == (2, f"pendulum-mhe: error: {line(tmp_path / 'calibration.json', name)}\n")
+    assert listing(tmp_path) == {"calibration.json": OLD}
+
+
+# --------------------------------------------------------------------------- names and paths
+
+def test_the_temporary_name_fits_name_max_and_keeps_the_suffix():
+    tok = "0123456789ab"
+    assert atomic.temp_name("e.csv", ".csv", token=tok) == ".e.csv.0123456789ab.tmp.csv"
+    name = "x" * 251 + ".c3d"
+    t = atomic.temp_name(name, ".c3d", 255, token=tok)
+    assert len(t) == 255 and t.endswith(".0123456789ab.tmp.c3d") and t.startswith(".xxx")
+    # bytes, not characters: 'é' is 2 bytes in UTF-8, never cut in half
+    t = atomic.temp_name("é" * 120 + ".csv", ".csv", 255, token=tok)
+    assert len(os.fsencode(t)) <= 255 and t.endswith(".tmp.csv")
+    assert atomic.temp_name("a." + "b" * 40, ".bbbb" * 8, token=tok) == ".a." + "b" * 40 + ".0123456789ab.tmp"
+
+
+@pytest.mark.parametrize("length", [234, 245, 255])
+def test_a_name_up_to_name_max_is_written(world, tmp_path, capsys, length):
+    """``--out`` of 234-255 bytes (legal on ext4; the temporary name used to be 22 bytes longer)."""
+    from pendulum_rig import read_trial, write_c3d
+
+    name = "e" * (length - 4) + ".csv"
+    code, out, err = run(["estimate", world.holdout, "--calibration", world.calibration, "--out", tmp_path / name,
+                          "--method", "ekf", "--quiet"], capsys)
+    assert (code, err) == (0, "")
+    assert [p.name for p in tmp_path.iterdir()] == [name]
+    assert len(pd.read_csv(tmp_path / name)) == world.trial.n_frames
+    c3d = tmp_path / ("t" * (length - 4) + ".c3d")
+    write_c3d(world.trial, c3d)
+    np.testing.assert_allclose(read_trial(c3d).time_s, world.trial.time_s, rtol=0, atol=1e-9)   # float times
+
+
+def test_a_random_name_length_up_to_name_max_is_written(world, tmp_path):
+    """Seeded: names of a drawn length in 200..255 bytes, of 1- and 2-byte characters, every writer."""
+    rng = np.random.default_rng(5)
+    for key, (fname, write) in WRITERS.items():
+        if key == "parquet":
+            continue                 # writes results.parquet under its own name
+        suffix = "".join(Path(fname).suffixes)
+        length = int(rng.integers(200, 256))
+        stem = ""
+        while len(os.fsencode(stem + suffix)) < length - 1:
+            stem += rng.choice(["a", "é"])
+        target = tmp_path / key / (stem + suffix)
+        target.parent.mkdir()
+        write(world, target)
+        assert [p.name for p in target.parent.iterdir()] == [target.name], key
+
+
+@pytest.mark.parametrize("length", [256, 300])
+def test_a_name_over_name_max_is_refused_at_once(world, tmp_path, capsys, length):
+    name = "e" * (length - 4) + ".csv"
+    code, out, err = run(["estimate", world.holdout, "--calibration", world.calibration, "--out", tmp_path / name,
+                          "--method", "ekf", "--quiet"], capsys)
+    assert (code, out) == (2, "")
+    assert err == (f"pendulum-mhe: error: {tmp_path / name}: --out: expected names of at most 255 bytes (the file "
+                   f"system's NAME_MAX), found a name of {length} bytes\n")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_folder_name_over_name_max_and_a_path_over_path_max_are_refused_at_once(world, tmp_path, capsys):
+    long_dir = tmp_path / ("r" * 256)
+    code, out, err = run(["simulate", "--out", long_dir, "--quiet"], capsys)
+    assert (code, err) == (2, f"pendulum-mhe: error: {long_dir}: --out: expected names of at most 255 bytes (the "
+                              f"file system's NAME_MAX), found a name of 256 bytes\n")
+    deep = tmp_path.joinpath(*["d" * 200] * 21)     # 21 legal names, over 4096 bytes in all
+    code, out, err = run(["estimate", world.holdout, "--calibration", world.calibration, "--out", deep / "e.csv",
+                          "--quiet"], capsys)
+    n = len(os.fsencode(str(deep / atomic.temp_name("e.csv", ".csv"))))
+    assert (code, err) == (2, f"pendulum-mhe: error: {deep / 'e.csv'}: --out: expected a path shorter than 4096 "
+                              f"bytes with its temporary file's name (the system's PATH_MAX), found {n} bytes\n")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_an_input_name_over_name_max_is_one_line(world, tmp_path, capsys):
+    trial = tmp_path / ("t" * 300 + ".c3d")
+    code, out, err = run(["estimate", trial, "--calibration", world.calibration, "--out", tmp_path / "e.csv"], capsys)
+    assert code == 2
+    assert err == (f"pendulum-mhe: error: {trial}: trial: expected a trial file (C3D, tidy CSV, Vicon Nexus CSV or "
+                   f"OpenSim TRC), found file name too long (ENAMETOOLONG)\n")
+
+
+def test_output_error_pickles_and_is_a_data_error():
+    exc = OutputError.from_os_error("out/e.csv", OSError(errno.EDQUOT, "Disk quota exceeded"), detail=": at 3 bytes")
+    back = pickle.loads(pickle.dumps(exc))
+    assert isinstance(back, DataError) and str(back) == str(exc) == (
+        "out/e.csv: output: expected room to write it, found the disk quota is exceeded (EDQUOT): at 3 bytes")
+    assert back.errno == errno.EDQUOT
