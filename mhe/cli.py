@@ -20,8 +20,10 @@ others are written; see :mod:`mhe._batch_cli`.)
     first attempt are named in estimate.csv's ``status`` column and counted
     on one summary line (a usable result with a few fallbacks is a result).
 2
-    Bad input: one line naming the file, the field, what was expected and
-    what was found; nothing written.
+    Bad input, or an output the system refuses (a full disk, a quota, a
+    file-size limit, a name too long, a read-only file system): one line
+    naming the file, the field, what was expected and what was found;
+    nothing written (the files a run replaced are put back).
 3
     No usable result (the identification's fit failed, a filter diverged,
     theta not finite on tracked frames): one line naming the solver status;
@@ -399,7 +401,9 @@ exit status:
   0    the result is written (frames whose window did not converge are named
        in its status column)
   1    batch, study: some tasks failed (their rows say why; the others are written)
-  2    bad input (a file, a field, an output path): one line, nothing written
+  2    bad input (a file, a field, an output path) or an output the system
+       refuses (a full disk, a quota, a read-only file system): one line,
+       nothing written
   3    no usable result (a failed fit, a diverged filter): one line, nothing written
   130  interrupted (Ctrl-C): the file being written is not left behind
 
