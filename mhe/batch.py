@@ -41,6 +41,8 @@ import pandas as pd
 from pendulum_rig import PARAMETER_NAMES, DataError, Rig, read_rig
 from pendulum_rig.params import DERIVED_NAMES
 from pendulum_rig.atomic import atomic_file, make_dirs, write_bytes_atomic
+from pendulum_rig.errors import OutputError
+from pendulum_rig.paths import check_output_dir, remove_on_error
 from pendulum_rig.extras import require_extra
 
 from pendulum_rig.version import __version__
@@ -342,6 +344,8 @@ class _Batch:
     def _result(self, h: Any) -> tuple[Any, Exception | None]:
         try:
             return self.runner.result(h), None
+        except OutputError:            # a full disk, a quota, a read-only folder: the run's, not the task's
+            raise
         except Exception as exc:       # the task's own failure, or its dependency's, or its worker's death
             return None, exc
 
@@ -469,11 +473,17 @@ def _runner(scheduler: str | None, workers: int | None, dashboard: bool) -> Seri
     return DaskRunner(scheduler=scheduler, workers=workers, dashboard=dashboard)
 
 
+#: The names a batch writes in its folder, checked against NAME_MAX before any task (a rig's own names: 64 bytes).
+_OUT_FILES = ("results.parquet", "results.csv", "report.html", ".tasks/" + "-" * 64, "-" * 64 + "/" + "-" * 64)
+
+
 def _check_out(out: str | Path) -> Path:
+    """The batch's folder, before any task: not a file, its names within NAME_MAX, room for a byte."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise DataError(out, "--out", "a folder (created if missing, reused to resume)", "an existing file")
-    return make_dirs(out)
+    check_output_dir(out, files=_OUT_FILES, what="--out")
+    return out
 
 
 def batch(manifests: Iterable[str | Path], out: str | Path, *, options: BatchOptions = BatchOptions(),
@@ -539,6 +549,16 @@ def _execute(out: str | Path, options: BatchOptions, scheduler: str | None, work
     if not isinstance(options, BatchOptions):
         raise DataError(None, "options", "BatchOptions", type(options).__name__)
     out = _check_out(out)
+    # a full disk (or any other refused output) leaves the folder as it was: what the run created is
+    # removed, what it replaced put back, the task store included (an interruption keeps what finished)
+    with remove_on_error(out):
+        make_dirs(out)
+        return _run(out, options, scheduler, workers, force, progress, say, dashboard, plan, charts, settings)
+
+
+def _run(out: Path, options: BatchOptions, scheduler: str | None, workers: int | None, force: bool,
+         progress: bool, say: Callable[[str], None] | None, dashboard: bool, plan: Callable[[_Batch], None],
+         charts: _Charts | None, settings: Sequence[str]) -> BatchResult:
     t0 = time.perf_counter()
     runner = _runner(scheduler, workers, dashboard)
     bar = TaskProgress(progress, say)
