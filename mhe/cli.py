@@ -325,7 +325,7 @@ def _demo_label(method, solver):
 def _demo(args, rig, trial, variants, t_all, say) -> int:
     """The demo's work, once its inputs are read and its outputs checked: identify, estimate, report."""
     from identification import identify
-    from pendulum_rig.atomic import make_dirs
+    from pendulum_rig.atomic import make_dirs, remove_file
     from pendulum_rig.progress import watching
     from pendulum_rig.errors import SolverError
     from mhe import EstimationError, MHEOptions, estimate, write_estimate
@@ -362,7 +362,7 @@ def _demo(args, rig, trial, variants, t_all, say) -> int:
         except EstimationError as exc:
             # no usable result: no file for it (and none left from an earlier run), no report row
             failed[label] = exc.status
-            path.unlink(missing_ok=True)
+            remove_file(path)        # put back if the run then fails (a full disk)
             say(f"   {label:14s} FAILED: {exc.status}; {path.name} not written")
             continue
         wall = time.perf_counter() - t0

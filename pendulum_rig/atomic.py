@@ -42,7 +42,7 @@ from typing import Any
 from .errors import DataError, OutputError
 
 __all__ = ["atomic_path", "atomic_file", "write_text_atomic", "write_bytes_atomic", "save_png", "make_dirs",
-           "name_max", "path_max", "temp_name", "short_file_error", "restore_on_error"]
+           "name_max", "path_max", "temp_name", "short_file_error", "restore_on_error", "remove_file"]
 
 #: NAME_MAX and PATH_MAX where the system cannot tell (:func:`os.pathconf` missing or refusing).
 DEFAULT_NAME_MAX, DEFAULT_PATH_MAX = 255, 4096
@@ -235,6 +235,25 @@ def _keep_old(target: Path, parent: Path) -> None:
     except (OSError, NotImplementedError):   # no hard links here (FAT, some network file systems)
         return
     kept[target] = old
+
+
+def remove_file(path: str | os.PathLike) -> None:
+    """Remove the output file `path` (one from an earlier run that this run has no result for).
+
+    Inside :func:`restore_on_error` it is kept as a hard link first, so that a
+    run that fails afterwards puts it back with the files it replaced.
+
+    Raises
+    ------
+    OutputError
+        When the system refuses (a read-only file system, a permission).
+    """
+    p = Path(path)
+    _keep_old(p, p.parent)
+    try:
+        p.unlink(missing_ok=True)
+    except OSError as exc:
+        raise OutputError.from_os_error(p, exc) from None
 
 
 def _drop(kept: dict[Path, Path]) -> None:
