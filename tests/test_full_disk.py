@@ -278,9 +278,15 @@ def inject(monkeypatch, code: int, stage: str, size: int) -> None:
     monkeypatch.setattr(ezc3d.c3d, "write", short_write)
 
 
-@pytest.mark.parametrize("stage", ["open", "first", "middle"])
-@pytest.mark.parametrize("name", list(CAUSES))
-@pytest.mark.parametrize("writer", list(WRITERS))
+STAGES = ("open", "first", "middle")
+#: Every writer at every stage, every cause at every stage on two writers (the causes cycled) and on
+#: the CSV writer: the words of a cause do not depend on the writer (OutputError.from_os_error), the
+#: path to them does; the whole product (216 cases) adds none.
+MATRIX = [(w, list(CAUSES)[(i + j) % len(CAUSES)], st) for i, w in enumerate(WRITERS) for j, st in enumerate(STAGES)]
+MATRIX += [("trial-csv", n, st) for n in CAUSES for st in STAGES if ("trial-csv", n, st) not in MATRIX]
+
+
+@pytest.mark.parametrize("writer, name, stage", MATRIX)
 def test_a_writer_the_system_refuses_names_the_file_and_the_cause_and_leaves_the_folder_as_it_was(
         world, sizes, tmp_path, monkeypatch, writer, name, stage):
     fname, write = WRITERS[writer]
@@ -694,3 +700,210 @@ def test_output_error_pickles_and_is_a_data_error():
     assert isinstance(back, DataError) and str(back) == str(exc) == (
         "out/e.csv: output: expected room to write it, found the disk quota is exceeded (EDQUOT): at 3 bytes")
     assert back.errno == errno.EDQUOT
+
+
+# --------------------------------------------------------------------------- every command, refused at its k-th file
+
+#: Short trials for the commands' runs (the paper preset's full ones take 90 s to simulate).
+SHORT = (("locked_decay", "locked", 1.0, 0.4, 0.0), ("slider_decay", "slider", 0.5, 0.0, 10.0),
+         ("coupled_decay", "coupled", 1.0, 0.4, 5.0), ("coupled_holdout", "coupled", 1.0, -0.3, 0.0))
+
+
+def refuse_nth(monkeypatch, code: int | None, at: int | None) -> list[Path]:
+    """Count the output files a run opens (their temporary paths, in order); the `at`-th (0-based)
+    meets errno `code` at its first byte (a C3D file: ezc3d returns with an empty file and the
+    atomic layer's probe meets `code`). ``at=None``: none refused, only counted."""
+    import ezc3d
+
+    opened: list[Path] = []
+    real_open = builtins.open
+    state = {"left": 0}
+
+    def refused() -> bool:
+        return at is not None and len(opened) - 1 == at
+
+    def counting_open(file, mode="r", buffering=-1, *args, **kwargs):
+        if mode == "xb" and buffering == 0:
+            opened.append(Path(file))
+            if refused():
+                return _FailingFile(file, "x", code, state)
+        elif mode == "ab" and buffering == 0 and refused():   # the probe of the short C3D file
+            return _FailingFile(file, "a", code, state)
+        return real_open(file, mode, buffering, *args, **kwargs)
+
+    real_write = ezc3d.c3d.write
+
+    def c3d_write(self, path, *args, **kwargs):
+        opened.append(Path(path))
+        real_write(self, path, *args, **kwargs)
+        if refused():
+            os.truncate(path, 0)
+
+    monkeypatch.setattr(atomic, "open", counting_open, raising=False)
+    monkeypatch.setattr(ezc3d.c3d, "write", c3d_write)
+    return opened
+
+
+def target_of(tmp: Path) -> Path:
+    """The output a temporary file ``.<name>.<12 hex>.tmp<suffix>`` is written for."""
+    import re
+
+    m = re.fullmatch(r"\.(.+)\.[0-9a-f]{12}\.tmp.*", tmp.name)
+    assert m is not None, tmp
+    return tmp.parent / m.group(1)
+
+
+def mark(folder: Path) -> dict[str, bytes | None]:
+    """Make every file of a finished run under `folder` an "earlier run's" (its bytes changed, so that a
+    file put back is told from one written again), but the task store's; returns the listing."""
+    for p in folder.rglob("*"):
+        if p.is_file() and ".tasks" not in p.parts:
+            p.write_bytes(OLD + str(p.relative_to(folder)).encode())
+    return listing(folder)
+
+
+def refused_run(argv, out: Path, monkeypatch, capsys, seed: int, *, quick=None, make: bool = False, status: int = 0,
+                earlier: tuple[str, ...] = ()) -> None:
+    """Run the command `argv` (``{out}`` its output folder, made first if `make`): once whole, counting
+    its files; then refused by a drawn cause (seeded) at a drawn file into a new folder, and at its last
+    file over the marked first run. Each time: exit 2, one line naming that file and the cause, the
+    folders as they were. `status`: the whole run's exit status; `earlier`: files (relative to `out`)
+    of an earlier run the whole run did not write (made before the marked run)."""
+    rng = np.random.default_rng(seed)
+
+    def once(folder: Path, code: int | None, at: int | None) -> tuple[int, str, list[Path]]:
+        if make:
+            folder.mkdir(exist_ok=True)
+        with monkeypatch.context() as m:
+            if quick is not None:
+                quick(m)
+            opened = refuse_nth(m, code, at)
+            rc, _, err = run([a.format(out=folder) if isinstance(a, str) else a for a in argv], capsys)
+        return rc, err, opened
+
+    code, err, opened = once(out, None, None)
+    assert code == status and (err == "") == (status == 0), err
+    assert len(opened) >= 3, opened
+    # a new folder refused at a drawn file; the first run's folder at its last file (every other one
+    # replaced by then, and put back)
+    for folder, k in ((out.parent / "fresh", int(rng.integers(len(opened)))), (out, len(opened) - 1)):
+        if make:
+            folder.mkdir(exist_ok=True)
+        if folder == out:
+            for rel in earlier:
+                (out / rel).write_bytes(OLD)
+        before = listing(out.parent) if folder != out else mark(out.parent)
+        name = list(CAUSES)[rng.integers(len(CAUSES))]
+        code, err, now = once(folder, getattr(errno, name), k)
+        failed = target_of(now[k])
+        assert code == 2 and err.count("\n") == 1, (k, err)
+        assert failed.is_relative_to(folder) and err.startswith("pendulum-mhe: error: " + line(failed, name)), (
+            k, now[k], err)
+        assert listing(out.parent) == before, (k, now[k])
+
+
+def _short_synth(m) -> None:
+    import pendulum_rig
+    from pendulum_rig import SynthOptions, TrialSpec
+
+    trials = tuple(TrialSpec(n, k, d, theta0_rad=t, r0_offset_mm=r, in_manifest=n != "coupled_holdout")
+                   for n, k, d, t, r in SHORT)
+    m.setattr(pendulum_rig, "SynthOptions", lambda **kw: SynthOptions(**{"trials": trials, **kw}))
+
+
+def test_simulate_refused_at_any_file(tmp_path, monkeypatch, capsys):
+    """``simulate --formats c3d,csv,trc`` (short trials at 50 Hz): C3D, CSV, TRC, the true states,
+    truth.json, the manifests; any one refused (seeded draw) leaves the folder as it was."""
+    refused_run(["simulate", "--out", "{out}", "--formats", "c3d,csv,trc", "--rate-hz", "50", "--quiet"],
+                tmp_path / "rig",
+                monkeypatch, capsys, seed=1, quick=_short_synth)
+
+
+def test_estimate_with_a_report_refused_at_any_file(world, tmp_path, monkeypatch, capsys):
+    """``estimate --report``: est.csv then the report's three tables and three plots."""
+    refused_run(["estimate", world.holdout, "--calibration", world.calibration, "--rig", world.rig,
+                 "--out", "{out}/e.csv", "--report", "{out}/report", "--method", "ekf", "--quiet"],
+                tmp_path / "run", monkeypatch, capsys, seed=2, make=True)
+
+
+def _fixed_noise(m) -> None:
+    """The process noise fixed, not fitted (its maximum likelihood is most of the classical method's time)."""
+    from identification.noise_level import ProcessNoise
+
+    noise = ProcessNoise(q=(0.05, 0.005), rule="fixed for the test")
+    m.setattr(sys.modules["identification.identify"], "fit_process_noise",
+              lambda cal, rig, progress=None: replace(cal, process_noise=noise))
+
+
+def test_identify_with_plots_refused_at_any_file(short_rig, tmp_path, monkeypatch, capsys):
+    """``identify --plots`` (the classical fit of conftest's short rig): the backbone plots, then calibration.json."""
+    refused_run(["identify", short_rig.manifest, "--method", "classical", "--plots", "{out}/plots",
+                 "--out", "{out}/calibration.json", "--quiet"], tmp_path / "run", monkeypatch, capsys, seed=3,
+                make=True, quick=_fixed_noise)
+
+
+def test_demo_refused_at_any_file(world, tmp_path, monkeypatch, capsys):
+    """``demo``: calibration.json, the estimates, the report. The identification is the drawn rig's
+    truth, every method's estimate the EKF's (only the files matter here) but the UKF's, which fails:
+    its earlier ``estimates/ukf.csv`` is removed, and put back with the rest when the run then fails."""
+    import identification
+    import mhe
+    from pendulum_rig.errors import EstimationError
+
+    real = mhe.estimate
+
+    def estimate(trial, cal, method, rig=None, **k):
+        if method == "ukf":
+            raise EstimationError("ukf", "diverged (for the test)")
+        return real(trial, cal, method="ekf", rig=rig)
+
+    def quick(m):
+        m.setattr(identification, "identify", lambda *a, **k: world.cal)
+        m.setattr(mhe, "estimate", estimate)
+
+    refused_run(["demo", "--rig", world.rig, "--trial", world.holdout, "--out", "{out}", "--quiet"],
+                tmp_path / "demo", monkeypatch, capsys, seed=4, quick=quick, status=3,
+                earlier=("estimates/ukf.csv",))
+
+
+def _batch_rig(world, folder: Path) -> Path:
+    """A copy of the drawn rig with its held-out trial as a log."""
+    shutil.copytree(world.folder, folder)
+    manifest = folder / "rig.toml"
+    manifest.write_text(manifest.read_text() + '\n[[trial]]\nfile = "coupled_holdout.c3d"\nkind = "log"\n')
+    return manifest
+
+
+def test_batch_refused_at_any_file(world, tmp_path, monkeypatch, capsys):
+    """``batch`` (in this process): the task records, calibration.json, the estimates, the log's plots,
+    results.parquet and .csv, report.html; the task store is put back too (a rerun resumes as before)."""
+    import identification
+
+    pytest.importorskip("pyarrow")
+    manifest = _batch_rig(world, tmp_path / "rig")
+    refused_run(["batch", manifest, "--out", "{out}", "--workers", "1", "--methods", "ekf,geometric", "--quiet"],
+                tmp_path / "out" / "batch", monkeypatch, capsys, seed=5,
+                quick=lambda m: m.setattr(identification, "identify", lambda *a, **k: world.cal))
+
+
+def test_study_refused_at_any_file(tmp_path, monkeypatch, capsys):
+    """``study`` (in this process, short trials, the classical fit): a simulated rig's files (written by
+    its task), then the batch's; a full disk in the simulation is the run's error, not a task's."""
+    import mhe.study
+    from pendulum_rig.synth import SynthOptions, TrialSpec
+
+    pytest.importorskip("pyarrow")
+    base = SynthOptions(formats=("c3d",), trials=(
+        TrialSpec("locked_decay", "locked", 8.0, theta0_rad=0.5),
+        TrialSpec("slider_decay", "slider", 2.5, r0_offset_mm=15.0),
+        TrialSpec("coupled_decay", "coupled", 4.0, theta0_rad=0.5, r0_offset_mm=6.0),
+        TrialSpec("coupled_holdout", "coupled", 2.0, theta0_rad=-0.4, in_manifest=False)))
+    real = mhe.study.study_rigs
+
+    def quick(m):
+        _fixed_noise(m)
+        m.setattr(mhe.study, "study_rigs", lambda *a, **k: real(*a, **{**k, "base": base}))
+
+    refused_run(["study", "--vary", "noise_mm=0.3", "--out", "{out}", "--workers", "1", "--methods", "geometric",
+                 "--identify-method", "classical", "--no-report", "--quiet"], tmp_path / "out" / "study",
+                monkeypatch, capsys, seed=6, quick=quick)
