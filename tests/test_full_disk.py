@@ -802,6 +802,20 @@ def refused_run(argv, out: Path, monkeypatch, capsys, seed: int, *, quick=None, 
         assert listing(out.parent) == before, (k, now[k])
 
 
+def _small_plots(m) -> None:
+    """The accuracy report's plots as small figures: the same files through the same writer (matplotlib
+    draws the real ones in seconds each on a loaded machine; only the files matter here)."""
+    import mhe.plots
+    from matplotlib.figure import Figure
+
+    def plot_accuracy(time_s, reference, estimates, report, folder, *, gap_mask=None):
+        folder = atomic.make_dirs(folder)
+        return [atomic.save_png(Figure(figsize=(1, 1)), folder / n, dpi=20, layout=False)
+                for n in REPORT_FILES if n.endswith(".png")]
+
+    m.setattr(mhe.plots, "plot_accuracy", plot_accuracy)
+
+
 def _short_synth(m) -> None:
     import pendulum_rig
     from pendulum_rig import SynthOptions, TrialSpec
@@ -812,18 +826,18 @@ def _short_synth(m) -> None:
 
 
 def test_simulate_refused_at_any_file(tmp_path, monkeypatch, capsys):
-    """``simulate --formats c3d,csv,trc`` (short trials at 50 Hz): C3D, CSV, TRC, the true states,
-    truth.json, the manifests; any one refused (seeded draw) leaves the folder as it was."""
-    refused_run(["simulate", "--out", "{out}", "--formats", "c3d,csv,trc", "--rate-hz", "50", "--quiet"],
-                tmp_path / "rig",
-                monkeypatch, capsys, seed=1, quick=_short_synth)
+    """``simulate --formats c3d,csv,trc`` (short smooth-model trials at 50 Hz): C3D, CSV, TRC, the
+    true states, truth.json, the manifests; any one refused leaves the folder as it was."""
+    refused_run(["simulate", "--out", "{out}", "--formats", "c3d,csv,trc", "--rate-hz", "50",
+                 "--simulator", "smooth", "--quiet"], tmp_path / "rig", monkeypatch, capsys, seed=1,
+                quick=_short_synth)
 
 
 def test_estimate_with_a_report_refused_at_any_file(world, tmp_path, monkeypatch, capsys):
-    """``estimate --report``: est.csv then the report's three tables and three plots."""
+    """``estimate --report``: est.csv, then the report's three tables and three plots (small ones)."""
     refused_run(["estimate", world.holdout, "--calibration", world.calibration, "--rig", world.rig,
                  "--out", "{out}/e.csv", "--report", "{out}/report", "--method", "ekf", "--quiet"],
-                tmp_path / "run", monkeypatch, capsys, seed=2, make=True)
+                tmp_path / "run", monkeypatch, capsys, seed=2, make=True, quick=_small_plots)
 
 
 def _fixed_noise(m) -> None:
@@ -858,6 +872,7 @@ def test_demo_refused_at_any_file(world, tmp_path, monkeypatch, capsys):
         return real(trial, cal, method="ekf", rig=rig)
 
     def quick(m):
+        _small_plots(m)
         m.setattr(identification, "identify", lambda *a, **k: world.cal)
         m.setattr(mhe, "estimate", estimate)
 
@@ -883,21 +898,22 @@ def test_batch_refused_at_any_file(world, tmp_path, monkeypatch, capsys):
     manifest = _batch_rig(world, tmp_path / "rig")
     refused_run(["batch", manifest, "--out", "{out}", "--workers", "1", "--methods", "ekf,geometric", "--quiet"],
                 tmp_path / "out" / "batch", monkeypatch, capsys, seed=5,
-                quick=lambda m: m.setattr(identification, "identify", lambda *a, **k: world.cal))
+                quick=lambda m: (_small_plots(m), m.setattr(identification, "identify", lambda *a, **k: world.cal)))
 
 
 def test_study_refused_at_any_file(tmp_path, monkeypatch, capsys):
-    """``study`` (in this process, short trials, the classical fit): a simulated rig's files (written by
-    its task), then the batch's; a full disk in the simulation is the run's error, not a task's."""
+    """``study`` (in this process; short smooth-model trials at 50 Hz, the classical fit): a simulated
+    rig's files (written by its task), then the batch's; a full disk in the simulation is the run's
+    error, not a task's."""
     import mhe.study
     from pendulum_rig.synth import SynthOptions, TrialSpec
 
     pytest.importorskip("pyarrow")
-    base = SynthOptions(formats=("c3d",), trials=(
-        TrialSpec("locked_decay", "locked", 8.0, theta0_rad=0.5),
-        TrialSpec("slider_decay", "slider", 2.5, r0_offset_mm=15.0),
-        TrialSpec("coupled_decay", "coupled", 4.0, theta0_rad=0.5, r0_offset_mm=6.0),
-        TrialSpec("coupled_holdout", "coupled", 2.0, theta0_rad=-0.4, in_manifest=False)))
+    base = SynthOptions(formats=("c3d",), rate_hz=50.0, simulator="smooth", trials=(
+        TrialSpec("locked_decay", "locked", 6.0, theta0_rad=0.5),
+        TrialSpec("slider_decay", "slider", 2.0, r0_offset_mm=15.0),
+        TrialSpec("coupled_decay", "coupled", 2.0, theta0_rad=0.5, r0_offset_mm=6.0),
+        TrialSpec("coupled_holdout", "coupled", 1.0, theta0_rad=-0.4, in_manifest=False)))
     real = mhe.study.study_rigs
 
     def quick(m):
