@@ -2,8 +2,9 @@
 
 Exit status: 0 when every task succeeded; 1 when some failed (their rows say
 why, the others are written; the count is printed); 2 for bad input found
-before any task (a manifest path, an option); 130 on Ctrl-C (what finished is
-stored: the same command resumes).
+before any task (a manifest path, an option) or an output the system refuses
+(a full disk, a quota, a read-only folder: one line, --out left as it was);
+130 on Ctrl-C (what finished is stored: the same command resumes).
 """
 
 from __future__ import annotations
@@ -26,7 +27,9 @@ results.parquet and results.csv (a row per rig, log and method, and per rig
 its parameters) and report.html (self-contained). Each finished task is
 stored under a hash of its inputs, options and the package version: a rerun
 skips what is done and recomputes only what changed (--force: all). A task
-that fails is an error row; the others finish; the exit status is then 1.""", """\
+that fails is an error row; the others finish; the exit status is then 1.
+An output the system refuses (a full disk, a quota) stops the run: one line,
+exit 2, --out as it was before it.""", """\
 example:
   pendulum-mhe batch lab/rig1/rig.toml lab/rig2/rig.toml --out out/batch --methods mhe,ekf,geometric""")
 

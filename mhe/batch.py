@@ -24,7 +24,9 @@ Outputs in ``out``:
 
 Inputs are read by the workers from their paths (a cluster needs them on a
 filesystem its workers share); outputs are written by this process, the
-client, atomically and in the order task results arrive.
+client, atomically and in the order task results arrive. An output the system
+refuses (:class:`~pendulum_rig.errors.OutputError`) is the run's failure, not
+a task's: the run stops and ``out`` is put back as it was.
 """
 
 from __future__ import annotations
@@ -524,6 +526,11 @@ def batch(manifests: Iterable[str | Path], out: str | Path, *, options: BatchOpt
     ------
     DataError
         A manifest path that does not exist, a bad option, ``out`` a file.
+    OutputError
+        An output the system refused (a full disk, a quota, a read-only
+        folder), here or in a study's simulation task: ``out`` is left as it
+        was before the call (what the run wrote removed, what it replaced put
+        back).
     """
     paths = [Path(m) for m in manifests]
     if not paths:

@@ -101,20 +101,20 @@ class MismatchError(DataError):
         return (type(self), (self.file, self.field, self.start_s, self.median_z, self.frames, self.threshold))
 
 
-#: The words of an output's OSError, by errno name: (what was expected, what was found).
-_OUTPUT_CAUSES = {
-    "ENOSPC": ("room to write it", "no space left on device"),
-    "EDQUOT": ("room to write it", "the disk quota is exceeded"),
-    "EFBIG": ("a file size the system allows", "file too large (the file system's or the process's limit)"),
-    "ENAMETOOLONG": ("a name the file system accepts", "file name too long"),
-    "EROFS": ("a writable file system", "a read-only file system"),
-    "EACCES": ("permission to write it", "permission denied"),
-    "EPERM": ("permission to write it", "operation not permitted"),
+#: What an output refused with each errno needed (what was found is the system's strerror).
+_OUTPUT_EXPECTED = {
+    "ENOSPC": "room to write it",
+    "EDQUOT": "room to write it",
+    "EFBIG": "a file size the system allows (the file system's or the process's limit)",
+    "ENAMETOOLONG": "a name the file system accepts",
+    "EROFS": "a writable file system",
+    "EACCES": "permission to write it",
+    "EPERM": "permission to write it",
 }
 
 
 class OutputError(DataError):
-    """An output file that could not be written: its path and the system's cause.
+    """An output file that could not be written: its path and the system's cause (its errno's name and words).
 
     Raised by :mod:`pendulum_rig.atomic` (and the checks of
     :mod:`pendulum_rig.paths`) instead of the :class:`OSError` of a full disk,
@@ -157,12 +157,14 @@ class OutputError(DataError):
             Words appended to what was found (``": 24,576 of 241,152 bytes written"``).
         """
         import errno as errno_module
+        import os
 
         code = exc.errno
         name = errno_module.errorcode.get(code, "") if code is not None else ""
-        expected, found = _OUTPUT_CAUSES.get(name, ("the file written", (exc.strerror or str(exc) or
-                                                                         type(exc).__name__).lower()))
-        return cls(file, expected, f"{found} ({name or type(exc).__name__}){detail}", code)
+        words = exc.strerror or (os.strerror(code) if code is not None else "") or str(exc) or type(exc).__name__
+        found = words[:1].lower() + words[1:]         # "No space left on device": inside a sentence
+        return cls(file, _OUTPUT_EXPECTED.get(name, "the file written"),
+                   f"{found} ({name or type(exc).__name__}){detail}", code)
 
     def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
         return (type(self), (self.file, self.expected, self.found, self.errno))

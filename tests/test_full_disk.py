@@ -49,13 +49,14 @@ REPORT_FILES = ("accuracy.csv", "accuracy.txt", "per_cycle.csv", "estimate_over_
 OLD = b"the file of an earlier run\n"
 PAGE = 4096   # tmpfs allocates pages: the unit of its free space
 
-#: The known words of each cause: errno name -> (expected, found), as OutputError writes them.
+#: The known words of each cause: errno name -> (expected, found), as OutputError writes them (found:
+#: the C library's strerror on Linux).
 CAUSES = {
     "ENOSPC": ("room to write it", "no space left on device"),
-    "EDQUOT": ("room to write it", "the disk quota is exceeded"),
-    "EFBIG": ("a file size the system allows", "file too large (the file system's or the process's limit)"),
+    "EDQUOT": ("room to write it", "disk quota exceeded"),
+    "EFBIG": ("a file size the system allows (the file system's or the process's limit)", "file too large"),
     "ENAMETOOLONG": ("a name the file system accepts", "file name too long"),
-    "EROFS": ("a writable file system", "a read-only file system"),
+    "EROFS": ("a writable file system", "read-only file system"),
     "EACCES": ("permission to write it", "permission denied"),
 }
 
@@ -541,7 +542,7 @@ def test_a_read_only_folder_is_refused_before_any_work(world, disk, capsys):
                           "--method", "ekf", "--quiet"], capsys)
     assert code == 2
     assert err == (f"pendulum-mhe: error: {d / 'e.csv'}: --out: expected a writable directory, found '{d}' is not "
-                   f"writable (a read-only file system (EROFS))\n")
+                   f"writable (read-only file system (EROFS))\n")
     assert listing(d) == {"e.csv": OLD}
 
 
@@ -698,7 +699,7 @@ def test_output_error_pickles_and_is_a_data_error():
     exc = OutputError.from_os_error("out/e.csv", OSError(errno.EDQUOT, "Disk quota exceeded"), detail=": at 3 bytes")
     back = pickle.loads(pickle.dumps(exc))
     assert isinstance(back, DataError) and str(back) == str(exc) == (
-        "out/e.csv: output: expected room to write it, found the disk quota is exceeded (EDQUOT): at 3 bytes")
+        "out/e.csv: output: expected room to write it, found disk quota exceeded (EDQUOT): at 3 bytes")
     assert back.errno == errno.EDQUOT
 
 
