@@ -924,3 +924,20 @@ def test_study_refused_at_any_file(tmp_path, monkeypatch, capsys):
     refused_run(["study", "--vary", "noise_mm=0.3", "--out", "{out}", "--workers", "1", "--methods", "geometric",
                  "--identify-method", "classical", "--no-report", "--quiet"], tmp_path / "out" / "study",
                 monkeypatch, capsys, seed=6, quick=quick)
+
+
+def test_a_batch_on_a_disk_that_fills_up_leaves_its_folder_as_it_was(world, disk, tmp_path, monkeypatch, capsys):
+    """``batch`` on a real tmpfs filled while the rig is identified: its calibration.json meets the
+    kernel's ENOSPC; one line, exit 2; the folder (an earlier results.csv, no task store) as it was."""
+    import identification
+
+    pytest.importorskip("pyarrow")
+    manifest = _batch_rig(world, tmp_path / "rig")
+    d = disk("1m", files={"batch/results.csv": OLD})
+    monkeypatch.setattr(identification, "identify", lambda *a, **k: world.cal)
+    _filling(monkeypatch, identification, "identify", d, lambda _: 0)
+    before = listing(d)
+    code, out, err = run(["batch", manifest, "--out", d / "batch", "--workers", "1", "--methods", "ekf", "--quiet"],
+                         capsys)
+    assert (code, err) == (2, f"pendulum-mhe: error: {line(d / 'batch' / 'rig' / 'calibration.json', 'ENOSPC')}\n")
+    assert listing(d, skip=(".filler",)) == {k: v for k, v in before.items() if k != ".filler"}
