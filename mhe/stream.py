@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import threading
 import time
 from array import array
@@ -62,7 +63,7 @@ from typing import TYPE_CHECKING, Any, Callable, Literal, cast
 import numpy as np
 
 from pendulum_rig import DataError
-from pendulum_rig.errors import MismatchError
+from pendulum_rig.errors import MismatchError, OutputError
 from pendulum_rig.progress import line_sink
 
 from .estimate import csv_frame
@@ -218,23 +219,52 @@ def output_stream_info(name: str, rate_hz: float, *, pylsl: ModuleType | None = 
 
 
 class _CsvRows:
-    """estimate.csv's rows appended in batches of whole lines (one write and a flush each)."""
+    """estimate.csv's rows appended in batches of whole lines (one write and a flush each).
+
+    A batch the system refuses (a full disk, a quota, a file-size limit) ends
+    the stream in an :class:`~pendulum_rig.errors.OutputError` naming the file;
+    the file is cut back to its last whole batch (whole rows only).
+    """
 
     def __init__(self, path: Path) -> None:
         self.path = path
-        self.f = open(path, "w", encoding="utf-8", newline="")
+        try:
+            self.f = open(path, "wb")
+        except OSError as exc:
+            raise OutputError.from_os_error(path, exc) from None
         self.rows = 0
+        self.size = 0                  # bytes of the whole batches written, B
+        self.failed = False
 
     def write(self, result: EstimateResult | None) -> None:
         if result is None:
             return
-        text = csv_frame(result).to_csv(index=False, header=(self.rows == 0), float_format="%.10g")
-        self.f.write(text)
-        self.f.flush()
+        data = csv_frame(result).to_csv(index=False, header=(self.rows == 0), float_format="%.10g").encode()
+        try:
+            self.f.write(data)
+            self.f.flush()
+        except OSError as exc:
+            self.failed = True
+            raise OutputError.from_os_error(self.path, exc) from None
+        self.size += len(data)
         self.rows += len(result.time_s)
 
     def close(self) -> None:
-        self.f.close()
+        try:
+            self.f.close()
+        except OSError as exc:
+            if not self.failed:        # its buffer met the disk at the end
+                self.failed = True
+                self._cut()
+                raise OutputError.from_os_error(self.path, exc) from None
+        if self.failed:
+            self._cut()
+
+    def _cut(self) -> None:
+        try:
+            os.truncate(self.path, self.size)
+        except OSError:
+            pass
 
 
 def stream(calibration: Calibration, lsl_in: str, *, marker: str | None = None, lsl_out: str | None = None,

@@ -941,3 +941,47 @@ def test_a_batch_on_a_disk_that_fills_up_leaves_its_folder_as_it_was(world, disk
                          capsys)
     assert (code, err) == (2, f"pendulum-mhe: error: {line(d / 'batch' / 'rig' / 'calibration.json', 'ENOSPC')}\n")
     assert listing(d, skip=(".filler",)) == {k: v for k, v in before.items() if k != ".filler"}
+
+
+def test_the_stream_csv_on_a_disk_that_fills_up_keeps_whole_rows(world, disk):
+    """``stream --out`` appends batches of rows: on a real tmpfs with room for one batch, the second
+    meets ENOSPC: the one error line, and the file cut back to the whole batch before it."""
+    from mhe.estimate import csv_frame
+    from mhe.stream import _CsvRows
+
+    batch = len(csv_frame(world.result).to_csv(index=False, float_format="%.10g").encode())
+    d = disk("512k")
+    fill(d, leave=batch)                  # rounded up to pages: less than a page more than one batch
+    rows = _CsvRows(d / "e.csv")
+    with pytest.raises(OutputError) as info:
+        for _ in range(100):
+            rows.write(world.result)
+    rows.close()
+    assert str(info.value) == line(d / "e.csv", "ENOSPC")
+    assert (d / "e.csv").stat().st_size == rows.size == batch and rows.rows == world.trial.n_frames
+    table = pd.read_csv(d / "e.csv")
+    assert len(table) == rows.rows and table["theta_rad"].notna().any()
+
+
+@pytest.mark.parametrize("name", ["EDQUOT", "EFBIG"])
+def test_the_stream_csv_refused_at_its_opening_or_a_write(world, tmp_path, monkeypatch, name):
+    from mhe.stream import _CsvRows
+
+    module = sys.modules["mhe.stream"]        # (mhe.stream is the function)
+    code = getattr(errno, name)
+    real_open = builtins.open
+    monkeypatch.setattr(module, "open", lambda *a, **k: (_ for _ in ()).throw(OSError(code, os.strerror(code))),
+                        raising=False)
+    with pytest.raises(OutputError) as info:
+        _CsvRows(tmp_path / "e.csv")
+    assert str(info.value) == line(tmp_path / "e.csv", name)
+    state = {"left": 1000}
+    monkeypatch.setattr(module, "open", lambda p, mode: io.BufferedWriter(_FailingFile(p, "w", code, state))
+                        if mode == "wb" else real_open(p, mode), raising=False)
+    rows = _CsvRows(tmp_path / "e.csv")
+    rows.write(None)
+    with pytest.raises(OutputError) as info:
+        rows.write(world.result)
+    rows.close()
+    assert str(info.value) == line(tmp_path / "e.csv", name)
+    assert (tmp_path / "e.csv").read_bytes() == b"" and rows.rows == 0
