@@ -2,8 +2,9 @@
 
 Exit status: 0 when every task succeeded; 1 when some failed (their rows say
 why, the others are written; the count is printed); 2 for bad input found
-before any task (a manifest path, an option); 130 on Ctrl-C (what finished is
-stored: the same command resumes).
+before any task (a manifest path, an option); 130 on Ctrl-C, 143 on SIGTERM,
+129 on SIGHUP (the cluster is shut down, what finished is stored: the same
+command resumes).
 """
 
 from __future__ import annotations
@@ -113,12 +114,19 @@ def _say(line: str) -> None:
     print(line, flush=True)
 
 
-def _interrupted(out: Path) -> int:
+def _interrupted(out: Path, exc: KeyboardInterrupt) -> int:
+    """Ctrl-C, SIGTERM or SIGHUP (:mod:`pendulum_rig.interrupt`): one line, 128 + the signal's number."""
     import sys
 
-    print(f"pendulum-mhe: interrupted; the tasks that finished are stored in {out / '.tasks'}: "
-          "the same command resumes", file=sys.stderr, flush=True)
-    return 130
+    from pendulum_rig.interrupt import describe, exit_status, interrupt_signal
+
+    signum = interrupt_signal(exc)
+    try:
+        print(f"pendulum-mhe: {describe(signum)}; the tasks that finished are stored in {out / '.tasks'}: "
+              "the same command resumes", file=sys.stderr, flush=True)
+    except (OSError, ValueError):   # stderr gone (SIGHUP: the terminal closed)
+        pass
+    return exit_status(signum)
 
 
 def _cmd_batch(args) -> int:
@@ -131,8 +139,8 @@ def _cmd_batch(args) -> int:
     try:
         res = batch(args.rigs, args.out, options=options, scheduler=args.scheduler, workers=args.workers,
                     force=args.force, progress=not args.quiet)
-    except KeyboardInterrupt:
-        return _interrupted(args.out)
+    except KeyboardInterrupt as exc:   # SIGTERM and SIGHUP too (mhe.cli.main)
+        return _interrupted(args.out, exc)
     return _finish(res, _say)
 
 
@@ -148,6 +156,6 @@ def _cmd_study(args) -> int:
     try:
         res = study(args.preset, vary, args.seeds, args.out, options=options, scheduler=args.scheduler,
                     workers=args.workers, force=args.force, progress=not args.quiet)
-    except KeyboardInterrupt:
-        return _interrupted(args.out)
+    except KeyboardInterrupt as exc:   # SIGTERM and SIGHUP too (mhe.cli.main)
+        return _interrupted(args.out, exc)
     return _finish(res, _say)

@@ -5,17 +5,19 @@ Exit status: 0 when the trial was sent / the stream ended (``--duration``,
 ``--idle-timeout``); 2 for bad input (one line: a missing trial or
 calibration, a bad option, a marker the stream or trial does not have, pylsl
 not loadable, no stream or no consumer within --wait, a sustained mismatch
-with the calibration); 130 on Ctrl-C, once the outlet is closed and the CSV
-complete up to the last frame.
+with the calibration); 130 on Ctrl-C, 143 on SIGTERM, 129 on SIGHUP, once the
+outlet is closed and the CSV complete up to the last frame (the rows held back
+written, the summary printed).
 """
 
 from __future__ import annotations
 
 import math
-import signal
 import sys
 import threading
 from pathlib import Path
+
+from pendulum_rig.interrupt import describe, exit_status, stop_on_signals
 
 __all__ = ["add_commands"]
 
@@ -133,27 +135,14 @@ def _cmd_replay(args) -> int:
     wait = f"; waiting up to {args.wait:g} s for a consumer" if args.wait > 0 else ""
     say(f"replay: LSL stream {args.lsl_out!r}: {', '.join(names)} (+ frame_time_s), {len(trial.time_s)} frames "
         f"at {trial.rate_hz:g} Hz ({trial.duration_s:.1f} s), {pace}{' in a loop' if args.loop else ''}{wait}")
-    # Ctrl-C sets `stop`: the replay ends between two frames and closes its outlet; a second one raises
+    # Ctrl-C, SIGTERM or SIGHUP sets `stop`: the replay ends between two frames and closes its outlet;
+    # a second one raises
     stop = threading.Event()
-    main = threading.current_thread() is threading.main_thread()
-    previous = (signal.getsignal(signal.SIGINT) if main else None) or signal.default_int_handler
-
-    def interrupt(signum, frame):
-        stop.set()
-        signal.signal(signal.SIGINT, previous)
-
-    if main:
-        signal.signal(signal.SIGINT, interrupt)
-    try:
+    with stop_on_signals(stop) as came:
         res = replay(trial, args.lsl_out, speed=speed, loop=args.loop, markers=names, wait_s=args.wait,
                      stop=stop, progress=False if args.quiet else None)
-    finally:
-        if main:
-            signal.signal(signal.SIGINT, previous)
-    if stop.is_set():
-        print(f"pendulum-mhe: interrupted: LSL stream {args.lsl_out!r} closed after {res.frames_sent} frames",
-              file=sys.stderr, flush=True)
-        return 130
+    if came:
+        return _stopped(came[0], f"LSL stream {args.lsl_out!r} closed after {res.frames_sent} frames")
     say(f"sent {res.frames_sent} frames ({res.repetitions} repetition{'s' * (res.repetitions != 1)}) in "
         f"{res.wall_s:.2f} s: {res.rate_hz:.1f} Hz achieved")
     return 0
@@ -184,29 +173,26 @@ def _cmd_stream(args) -> int:
     import_pylsl()
     cal = read_calibration(args.calibration)
     stop = threading.Event()
-    main = threading.current_thread() is threading.main_thread()
-    previous = (signal.getsignal(signal.SIGINT) if main else None) or signal.default_int_handler
-
-    def interrupt(signum, frame):
-        stop.set()                                     # the loop ends at the next frame boundary
-        signal.signal(signal.SIGINT, previous)
-
-    if main:
-        signal.signal(signal.SIGINT, interrupt)
-    try:
+    # Ctrl-C, SIGTERM or SIGHUP sets `stop`: the loop ends at the next frame boundary, the rows held
+    # back are written; a second one raises
+    with stop_on_signals(stop) as came:
         res = stream(cal, args.lsl_in, marker=args.marker, lsl_out=args.lsl_out, out=args.out,
                      duration_s=args.duration, idle_s=args.idle_timeout, wait_s=args.wait,
                      consumer_wait_s=args.wait_consumer, rate_hz=args.rate_hz,
                      on_mismatch="continue" if args.continue_on_mismatch else "raise",
                      late=NEVER_LATE if args.late == "off" else LatePolicy(), stop=stop)
-    finally:
-        if main:
-            signal.signal(signal.SIGINT, previous)
-    print(res.summary(), flush=True)
-    if args.out is not None:
-        print(f"wrote {res.rows_written} rows to {args.out}", flush=True)
-    if stop.is_set():
-        print("pendulum-mhe: interrupted: the stream ended at the last frame (the CSV is complete up to it)",
-              file=sys.stderr, flush=True)
-        return 130
+        print(res.summary(), flush=True)
+        if args.out is not None:
+            print(f"wrote {res.rows_written} rows to {args.out}", flush=True)
+    if came:
+        return _stopped(came[0], "the stream ended at the last frame (the CSV is complete up to it)")
     return 0
+
+
+def _stopped(signum: int, what: str) -> int:
+    """The one line of a replay or stream a signal ended; 128 + its number (130, 143, 129)."""
+    try:
+        print(f"pendulum-mhe: {describe(signum)}: {what}", file=sys.stderr, flush=True)
+    except (OSError, ValueError):   # stderr gone (SIGHUP: the terminal closed)
+        pass
+    return exit_status(signum)

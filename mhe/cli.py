@@ -27,9 +27,15 @@ others are written; see :mod:`mhe._batch_cli`.)
     theta not finite on tracked frames): one line naming the solver status;
     nothing written (``demo``: the failed method's estimate file is not
     written, the others are, and the demo exits 3 at the end).
-130
-    Interrupted (Ctrl-C, also inside IPOPT): one line ``interrupted``; the
-    files completed before it stay, the one being written is not left behind.
+130, 143, 129
+    Interrupted: 128 + the signal's number. Ctrl-C (SIGINT, 130: one line
+    ``interrupted``), SIGTERM (143: ``kill``, ``timeout``, SLURM, PBS,
+    systemd; one line ``terminated (SIGTERM)``) and SIGHUP (129, the
+    terminal closed: ``terminated (SIGHUP)``) are handled alike, also inside
+    IPOPT: the files completed before it stay, the one being written is not
+    left behind (no temporary file either). ``batch``/``study``: the same
+    command resumes; ``stream``: the rows held back are written first. An
+    ignored signal (``nohup``'s SIGHUP) stays ignored.
 
 Every output path is checked before any work starts (its directory exists
 and is writable, its suffix fits, it is none of the inputs): a bad one is a
@@ -51,6 +57,7 @@ import numpy as np
 
 from pendulum_rig import DataError
 from pendulum_rig.errors import MissingExtraError
+from pendulum_rig.interrupt import describe, exit_status, interrupt_signal, terminate_as_interrupt
 
 __all__ = ["main", "build_parser"]
 
@@ -400,7 +407,8 @@ exit status:
   1    batch, study: some tasks failed (their rows say why; the others are written)
   2    bad input (a file, a field, an output path): one line, nothing written
   3    no usable result (a failed fit, a diverged filter): one line, nothing written
-  130  interrupted (Ctrl-C): the file being written is not left behind
+  130  interrupted (Ctrl-C); 143 SIGTERM, 129 SIGHUP alike (128 + the signal):
+       the files completed stay, the one being written is not left behind
 
 Every output path is checked before the work starts: its directory exists
 and is writable, its suffix fits, and it is none of the inputs.
@@ -616,25 +624,43 @@ def _demo_defaults(args: argparse.Namespace) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the command line; returns the exit status (0, 2, 3 or 130; see the module docstring)."""
+    """Run the command line; returns the exit status (0, 2, 3, or 128 + a signal's number: 130, 143,
+    129; see the module docstring)."""
+    # SIGTERM and SIGHUP raise a KeyboardInterrupt (Terminated) where Ctrl-C would: every clean-up
+    # of an interruption (the atomic writers, the solvers', the batch's cluster) runs for them too
+    with terminate_as_interrupt():
+        try:
+            try:
+                return _run(argv)
+            except (DataError, MissingExtraError) as exc:
+                _error(str(exc))
+                return 2
+        except KeyboardInterrupt as exc:
+            signum = interrupt_signal(exc)
+            _last_line(f"{PROG}: {describe(signum)}")
+            return exit_status(signum)
+
+
+def _run(argv: list[str] | None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    args, extra = parser.parse_known_args(argv)
+    if extra:
+        # the subcommand's parser names itself in the error: `estimate: unrecognized arguments ...`
+        parser.commands[args.command].error(f"unrecognized arguments: {' '.join(extra)}")
+    args.argv = argv
+    if args.command == "demo":
+        _demo_defaults(args)
+    with console_logging(_level(args)):
+        return int(args.func(args))
+
+
+def _last_line(msg: str) -> None:
+    """The interrupted command's line on stderr; none when stderr is gone (SIGHUP: the terminal closed)."""
     try:
-        argv = list(sys.argv[1:] if argv is None else argv)
-        parser = build_parser()
-        args, extra = parser.parse_known_args(argv)
-        if extra:
-            # the subcommand's parser names itself in the error: `estimate: unrecognized arguments ...`
-            parser.commands[args.command].error(f"unrecognized arguments: {' '.join(extra)}")
-        args.argv = argv
-        if args.command == "demo":
-            _demo_defaults(args)
-        with console_logging(_level(args)):
-            return int(args.func(args))
-    except (DataError, MissingExtraError) as exc:
-        _error(str(exc))
-        return 2
-    except KeyboardInterrupt:
-        print(f"{PROG}: interrupted", file=sys.stderr, flush=True)
-        return 130
+        print(msg, file=sys.stderr, flush=True)
+    except (OSError, ValueError):
+        pass
 
 
 if __name__ == "__main__":

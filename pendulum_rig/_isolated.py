@@ -43,6 +43,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from .interrupt import INTERRUPT_SIGNALS
+
 __all__ = ["ChildFailed", "run_in_child", "default_method"]
 
 _STDERR_TAIL = 4096  # bytes of the child's stderr kept for the message (an abort's last words)
@@ -118,7 +120,8 @@ def run_in_child(
     ChildFailed
         The child gave no result.
     KeyboardInterrupt
-        Interrupted; the child is killed first.
+        Interrupted (Ctrl-C, or :class:`~pendulum_rig.interrupt.Terminated` for the command line's
+        SIGTERM and SIGHUP); the child is killed first.
     """
     method = method or default_method()
     if method == "fork":
@@ -154,11 +157,12 @@ def _died(status: int, err: bytes) -> ChildFailed:
 def _run_forked(func, args, timeout_s, memory_bytes) -> tuple[bool, Any]:
     r_out, w_out = os.pipe()
     r_err, w_err = os.pipe()
-    # SIGINT blocked across the fork: Python would run a Ctrl-C's handler inside the at-fork
-    # callbacks (logging's lock release), where its KeyboardInterrupt is printed and dropped, and the
-    # interrupt lost. Blocked, it waits for the mask's restore below, in the parent's own code
-    # (the child starts with nothing pending)
-    mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    # SIGINT, SIGTERM and SIGHUP blocked across the fork: Python would run a Ctrl-C's handler inside
+    # the at-fork callbacks (logging's lock release), where its KeyboardInterrupt is printed and
+    # dropped, and the interrupt lost (the command line's SIGTERM and SIGHUP raise one too). Blocked,
+    # it waits for the mask's restore below, in the parent's own code (the child starts with nothing
+    # pending)
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, set(INTERRUPT_SIGNALS))
     try:
         with warnings.catch_warnings():
             # Python 3.12+ warns about fork in a multi-threaded process; see the module docstring
