@@ -111,12 +111,14 @@ class DaskRunner:
             import dask
 
             n = workers or os.cpu_count() or 1
+            _start_resource_tracker()
             # Dask's statistical profiler samples the task thread's stack every 10 ms, holding the
             # GIL that the MHE's Python loop needs: off (the workers get this process's config)
             with dask.config.set(LOCAL_CONFIG):
                 self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                                             dashboard_address=":0" if dashboard else None)
             self.client = Client(self.cluster)
+            self.client.register_plugin(_quiet_close_plugin())
         else:
             try:
                 self.client = Client(scheduler, timeout="20s")
@@ -155,7 +157,66 @@ class DaskRunner:
         finally:
             self.client.close()
             if self.cluster is not None:
-                self.cluster.close()
+                nanny = logging.getLogger("distributed.nanny")   # this process's: the local cluster's nannies
+                nanny.addFilter(_CLOSING_NOISE)
+                try:
+                    self.cluster.close()
+                finally:
+                    nanny.removeFilter(_CLOSING_NOISE)
+
+
+class _ClosingNoise(logging.Filter):
+    """Drop Dask's warnings about a shut-down the batch asked for (on Ctrl-C, SIGTERM, SIGHUP).
+
+    A task cancelled as its worker closes (``Async instruction ... ended with CancelledError``, which
+    Dask logs only from ``Worker.close``) and a worker busy in a solve killed after the nanny's grace
+    period (``Worker process still alive after 4.0 seconds, killing``): the command prints its own line.
+    """
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        msg = record.getMessage()
+        return not ("ended with CancelledError" in msg or "still alive after" in msg)
+
+
+_CLOSING_NOISE = _ClosingNoise()
+
+
+def _start_resource_tracker() -> None:
+    """Start multiprocessing's resource tracker (the local cluster's workers use it) with SIGHUP ignored.
+
+    It ignores SIGINT and SIGTERM itself, but a SIGHUP to the process group (the terminal closed)
+    would kill it, and the workers' shut-down then prints its tracebacks.
+    """
+    import signal
+    import threading
+    from multiprocessing import resource_tracker
+
+    hup = getattr(signal, "SIGHUP", None)
+    if hup is None or threading.current_thread() is not threading.main_thread():
+        resource_tracker.ensure_running()
+        return
+    previous = signal.signal(hup, signal.SIG_IGN)     # inherited by the tracker (kept across exec)
+    try:
+        resource_tracker.ensure_running()
+    finally:
+        signal.signal(hup, previous)
+
+
+def _quiet_close() -> None:
+    """In a local cluster's worker: its shut-down's cancellation warning dropped (:class:`_ClosingNoise`)."""
+    logging.getLogger("distributed.worker.state_machine").addFilter(_CLOSING_NOISE)
+
+
+def _quiet_close_plugin() -> Any:
+    from distributed.diagnostics.plugin import WorkerPlugin
+
+    class QuietClose(WorkerPlugin):
+        name = "pendulum-mhe-quiet-close"
+
+        def setup(self, worker: Any) -> None:
+            _quiet_close()
+
+    return QuietClose()
 
 
 class TaskProgress:

@@ -493,8 +493,10 @@ def test_stream_and_replay_end_on_sigterm_and_sighup_with_the_rows_held_back_wri
 
 # --- batch: the cluster shut down, the same command resumes ---------------------------------------
 @pytest.mark.slow
-@pytest.mark.parametrize("signum", [TERM, HUP])
-def test_batch_on_a_signal_shuts_its_cluster_down_and_resumes(rig, hook, tmp_path, signum):
+@pytest.mark.parametrize("signum, group", [(TERM, False), (HUP, True)])
+def test_batch_on_a_signal_shuts_its_cluster_down_and_resumes(rig, hook, tmp_path, signum, group):
+    """SIGTERM to the command alone (``kill``, ``timeout``), SIGHUP to its process group (the terminal
+    closed: the cluster's worker processes get it too)."""
     pytest.importorskip("distributed")
     from mhe.batch import BatchOptions, batch
 
@@ -502,31 +504,52 @@ def test_batch_on_a_signal_shuts_its_cluster_down_and_resumes(rig, hook, tmp_pat
     methods = ("mhe", "ekf", "geometric")
     out = tmp_path / "out"
     run = Held(["batch", manifest, "--out", out, "--workers", "2", "--identify-method", "classical",
-                "--methods", ",".join(methods), "--quiet", "--no-report"], tmp_path, hook, None)
+                "--methods", ",".join(methods), "--quiet", "--no-report"], tmp_path, hook, None,
+               start_new_session=group)
     tasks = out / ".tasks"
     deadline = time.monotonic() + 300
-    # the signal once the identification is stored and its estimates are running
-    while not list(tasks.glob("identify-*.json")):
+    # the signal once the identification and a first estimate are stored, the other estimates running
+    while not (list(tasks.glob("identify-*.json")) and list(tasks.glob("estimate-*.json"))):
         assert run.proc.poll() is None, run.stderr()
-        assert time.monotonic() < deadline, "no identification within 300 s"
-        time.sleep(0.05)
-    time.sleep(float(np.random.default_rng(SEED + signum).uniform(0.5, 3.0)))
+        assert time.monotonic() < deadline, "no identification and estimate within 300 s"
+        time.sleep(0.02)
+    time.sleep(float(np.random.default_rng(SEED + signum).uniform(0.0, 0.3)))
     family = psutil.Process(run.proc.pid).children(recursive=True)
     assert len(family) >= 2, family                                # the cluster's processes
-    run.signal(signum)
+    if group:
+        os.killpg(run.proc.pid, signum)
+    else:
+        run.signal(signum)
     rc = run.finish(timeout_s=180)
     _, alive = psutil.wait_procs(family, timeout=30)
     assert alive == [], alive                                      # no orphan worker
     err = run.stderr().splitlines()
     assert rc == 128 + signum, run.stderr()
-    assert err[-1] == f"{LINE[signum]}; the tasks that finished are stored in {tasks}: the same command resumes", err
+    assert err == [f"{LINE[signum]}; the tasks that finished are stored in {tasks}: the same command resumes"], err
     assert _temporary(out) == []
     done = len(list(tasks.glob("estimate-*.json")))
     n = read_trial(holdout).n_frames
     for p in tasks.glob("estimate-*.json"):                        # every stored task's output whole
         assert len(pd.read_csv(out / json.loads(p.read_text())["outputs"][0])) == n
     total = 2 * len(methods)                                       # two logs
-    assert done < total
+    print(f"{signal.Signals(signum).name}: {done} of {total} estimates stored")
+    assert 1 <= done < total
     res = batch([manifest], out, options=BatchOptions(methods=methods, identify_method="classical", report=False),
                 workers=1)
     assert (res.computed, res.cached, res.failed) == (total - done, 1 + done, 0)
+
+
+@pytest.mark.slow
+def test_study_on_sigterm_while_writing_a_simulated_rig_leaves_no_record_and_no_temporary_file(hook, tmp_path):
+    pytest.importorskip("distributed")
+    n = int(np.random.default_rng(SEED).integers(1, 4))            # held at the n-th file it writes
+    out = tmp_path / "out"
+    run = Held(["study", "--vary", "noise_mm=0.2,0.4", "--seeds", "1", "--out", out, "--workers", "1",
+                "--identify-method", "classical", "--no-report", "--quiet"], tmp_path, hook, f"write:{n}")
+    (rc, err), = _signalled([(run, TERM)])
+    assert (rc, err.splitlines()) == (143, [f"{LINE[TERM]}; the tasks that finished are stored in {out / '.tasks'}: "
+                                            "the same command resumes"]), err
+    assert _temporary(out) == [] and not list(out.glob(".tasks/*.json"))   # the rig's simulation not stored
+    held = re.fullmatch(r"\.(.+)\.[0-9a-f]{12}\.tmp\.\w+", (run.marks / "at").read_text().split()[1])
+    assert held and not any(Path(f).name == held.group(1) for f in _files(out))   # the one being written
+    assert len([f for f in _files(out) if f.startswith("rigs/")]) == n - 1   # the files written before it
