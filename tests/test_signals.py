@@ -10,9 +10,17 @@ ends it; the test waits for the file, then sends the signal. After each: the exi
 signal's number), the one line on stderr, and the output folder listed: only complete files, no
 temporary file (``.<name>.<hex>.tmp<suffix>``), the file being written not there.
 
+By default (about 90 s on a loaded machine, the children side by side): the handlers in this
+process, and estimate (every moment), inspect (reading) and identify (writing). Slow: every signal
+at every moment of estimate; simulate and demo, whose files completed before the signal stay;
+stream and replay over LSL on the loopback (the rows held back written, the summary printed); batch
+(SIGTERM to it, SIGHUP to its process group: the cluster's processes all gone, the same command
+resumes, running only what was not stored) and study.
+
 The rig is drawn (:func:`pendulum_rig.random_rig.random_rig`, seeded) with short trials, its
 calibration the truth with a fixed process-noise level (no identification: the estimators' accuracy
-is not what is tested here); the frame at which the MHE is held is drawn from a seeded generator.
+is not what is tested here); the frame at which the MHE is held, the moment of a batch's signal and
+the rows before a stream's are drawn from seeded generators.
 """
 
 from __future__ import annotations
