@@ -189,12 +189,12 @@ def _start_resource_tracker() -> None:
     """
     import signal
     import threading
-    from multiprocessing import resource_tracker
 
     hup = getattr(signal, "SIGHUP", None)
     if hup is None or threading.current_thread() is not threading.main_thread():
-        resource_tracker.ensure_running()
-        return
+        return                                        # (Windows: no tracker, no SIGHUP) started when needed
+    from multiprocessing import resource_tracker
+
     previous = signal.signal(hup, signal.SIG_IGN)     # inherited by the tracker (kept across exec)
     try:
         resource_tracker.ensure_running()

@@ -465,11 +465,13 @@ def test_simulate_and_demo_keep_the_files_completed_before_the_signal(rig, hook,
 
 # --- stream and replay over LSL on the loopback ---------------------------------------------------
 @pytest.mark.slow
-def test_stream_and_replay_end_on_sigterm_and_sighup_with_the_rows_held_back_written(rig, hook, tmp_path):
+@pytest.mark.parametrize("to_stream, to_replay", [(TERM, HUP), (HUP, TERM)])
+def test_stream_and_replay_end_on_sigterm_and_sighup_with_the_rows_held_back_written(rig, hook, tmp_path, to_stream,
+                                                                                   to_replay):
     pytest.importorskip("pylsl")
     _, cal_json, holdout = rig
     name = f"pmhe-signals-{uuid.uuid4().hex[:10]}"
-    rows_at = int(np.random.default_rng(SEED).integers(150, 400))   # how many rows before the signal
+    rows_at = int(np.random.default_rng(SEED + to_stream).integers(150, 400))   # how many rows before the signal
     play = Held(["replay", holdout, "--lsl-out", name, "--loop", "--wait", "60", "--quiet"], tmp_path, hook, None)
     live = tmp_path / "live.csv"
     st = Held(["stream", "--calibration", cal_json, "--lsl-in", name, "--out", live, "--wait", "60",
@@ -480,22 +482,22 @@ def test_stream_and_replay_end_on_sigterm_and_sighup_with_the_rows_held_back_wri
             assert st.proc.poll() is None and play.proc.poll() is None, (st.stderr(), play.stderr())
             assert time.monotonic() < deadline, "no rows within 180 s"
             time.sleep(0.05)
-        st.signal(TERM)
+        st.signal(to_stream)
         rc = st.finish()
-        play.signal(HUP)
+        play.signal(to_replay)
         rc_play = play.finish()
     finally:
         for run in (st, play):
             if run.proc.poll() is None:
                 run.proc.kill()
-    assert (rc, st.stderr().splitlines()) == (143, [LINE[TERM] + ": the stream ended at the last frame "
-                                                   "(the CSV is complete up to it)"]), st.stderr()
+    line = f"{LINE[to_stream]}: the stream ended at the last frame (the CSV is complete up to it)"
+    assert (rc, st.stderr().splitlines()) == (128 + to_stream, [line]), st.stderr()
     frames = int(re.search(r"stream: (\d+) frames", st.stdout()).group(1))
     table = pd.read_csv(live)                                    # every line whole
     assert len(table) == frames > rows_at and f"wrote {frames} rows to" in st.stdout()
     assert table["time_s"].is_monotonic_increasing
-    assert rc_play == 129, play.stderr()
-    assert re.fullmatch(rf"{re.escape(LINE[HUP])}: LSL stream '{name}' closed after \d+ frames\n", play.stderr())
+    assert rc_play == 128 + to_replay, play.stderr()
+    assert re.fullmatch(rf"{re.escape(LINE[to_replay])}: LSL stream '{name}' closed after \d+ frames\n", play.stderr())
     assert _temporary(tmp_path) == []
 
 
