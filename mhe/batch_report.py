@@ -38,7 +38,7 @@ import jinja2
 import pandas as pd
 
 from pendulum_rig.atomic import write_text_atomic
-from pendulum_rig.errors import DataError
+from pendulum_rig.errors import DataError, name_list
 from pendulum_rig.params import DERIVED_NAMES
 from pendulum_rig.params import PARAMETER_NAMES as _PARAMETERS
 
@@ -319,8 +319,8 @@ def _check_table(table, settings: Sequence[str]) -> pd.DataFrame:
         raise DataError(None, "settings", "a sequence of column names", f"the string {settings!r}")
     missing = [c for c in (*REQUIRED_COLUMNS, *settings) if c not in table.columns]
     if missing:
-        raise DataError(None, ", ".join(missing), "a column of the results table",
-                        f"a table without it (columns: {', '.join(map(str, table.columns))})")
+        raise DataError(None, name_list(missing), "a column of the results table",
+                        f"a table without it (columns: {name_list(table.columns)})")
     table = table.copy()
     for c in _TEXT_COLUMNS:  # a CSV round trip turns "" into NaN
         table[c] = [_text(v) for v in table[c]]

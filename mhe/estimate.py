@@ -37,7 +37,8 @@ import pandas as pd
 
 from identification import Calibration, read_calibration
 from pendulum_rig import DataError, Rig, Trial, angle_in_plane, read_rig, read_trial
-from pendulum_rig.errors import EstimationError
+from pendulum_rig.errors import EstimationError, name_list
+from pendulum_rig.csvfiles import csv_header
 from pendulum_rig.manifest import encoder_angle
 from pendulum_rig.atomic import atomic_path
 from pendulum_rig.geometry import slider_states
@@ -61,7 +62,7 @@ if TYPE_CHECKING:
     from pendulum_rig.statespace import StateSpaceModel
 
 __all__ = ["estimate", "METHODS", "reference_angle", "slider_marker_name", "write_estimate", "CSV_COLUMNS",
-           "estimator_model", "in_output_convention", "csv_frame", "built_estimator"]
+           "estimator_model", "in_output_convention", "csv_frame", "built_estimator", "read_log"]
 
 #: The estimation methods (see the module docstring).
 Method = Literal["mhe", "smoother", "ekf", "ukf", "geometric", "naive", "lowpass"]
@@ -87,11 +88,66 @@ def slider_marker_name(trial: Trial, calibration: Calibration, rig: Rig | None =
         if len(trial.marker_names) == 1:
             return trial.marker_names[0]
         raise DataError(trial.source, "markers", "a slider marker name (--marker, --rig or calibration.json)",
-                        f"markers {list(trial.marker_names)}")
+                        f"markers [{name_list(trial.marker_names, quote=True)}]")
     if name not in trial.marker_names:
         raise DataError(trial.source, f"marker {name!r}", "the slider marker in the trial",
-                        f"markers {list(trial.marker_names)}")
+                        f"markers [{name_list(trial.marker_names, quote=True)}]")
     return name
+
+
+def read_log(path: str | os.PathLike[str], calibration: Calibration | None = None, *, rig: Rig | None = None,
+             marker: str | None = None, length_unit: str | None = None) -> Trial:
+    """A log as estimation reads it: of a tidy CSV only the columns estimation and its accuracy
+    report use, found in the header before any data row is parsed.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The log (C3D, tidy CSV, Vicon Nexus CSV or TRC: those other than a tidy CSV are read whole,
+        :func:`pendulum_rig.read_trial`).
+    calibration : identification.Calibration, optional
+        For the marker names and the reference channel (after the rig's).
+    rig : Rig, optional, keyword-only
+        For the marker names, the reference channel and the CSV length unit.
+    marker : str, optional, keyword-only
+        The slider marker's label, overriding both.
+    length_unit : {"mm", "m"}, optional, keyword-only
+        A CSV's unit (default the rig's ``csv_length_unit``, else mm).
+
+    Returns
+    -------
+    Trial
+        Of a tidy CSV: the slider marker, and the pendulum marker and the
+        reference channel when the file has them (a million-column CSV is
+        read in about a second).
+
+    Raises
+    ------
+    DataError
+        The slider marker not in the header (naming the first markers there
+        and counting the others), or what :func:`pendulum_rig.read_trial` finds.
+    """
+    p = Path(path)
+    csv = p.suffix.lower() == ".csv"
+    unit = length_unit or (rig.csv_length_unit if rig is not None and csv else None)
+    header = csv_header(p) if csv else None
+    if header is None:                                  # C3D, TRC, a Nexus export: whole
+        return read_trial(p, length_unit=unit)
+    cal_markers = calibration.markers if calibration is not None else {}
+    name = marker or (rig.slider_marker if rig is not None else None) or cal_markers.get("slider")
+    if name is None and header.n_markers == 1 and header.first_markers:
+        name = header.first_markers[0]                 # the only marker
+    if name is None or not header.has_marker(name):
+        markers = f"markers [{name_list(header.first_markers, quote=True, total=header.n_markers)}]"
+        raise DataError(p, "markers" if name is None else f"marker {name!r}",
+                        "a slider marker name (--marker, --rig or calibration.json)" if name is None
+                        else "the slider marker in the trial", markers)
+    pend = cal_markers.get("pendulum") or (rig.pendulum_marker if rig is not None else None)
+    channel = ((rig.encoder_channel if rig is not None else None)
+               or (calibration.encoder.channel if calibration is not None and calibration.encoder else None))
+    return read_trial(p, length_unit=unit,
+                      markers=[name] + ([pend] if pend and pend != name and header.has_marker(pend) else []),
+                      analogs=[channel] if channel and header.has_analog(channel) else [])
 
 
 def _process_q(calibration: Calibration, q: ArrayLike | None) -> np.ndarray:
@@ -128,7 +184,8 @@ def estimate(trial: Trial | str | os.PathLike[str], calibration: Calibration | s
     ----------
     trial : Trial, str or path-like
         The log: only its slider marker is read. A path is read here
-        (:func:`pendulum_rig.read_trial`; a CSV in the rig's ``csv_length_unit``).
+        (:func:`read_log`: of a tidy CSV only the slider marker's, the pendulum marker's and the
+        reference channel's columns; a CSV in the rig's ``csv_length_unit``).
     calibration : identification.Calibration, str or path-like
         Parameters, geometry and noise levels, or the path of a
         ``calibration.json`` (:func:`identification.read_calibration`).
@@ -182,7 +239,7 @@ def estimate(trial: Trial | str | os.PathLike[str], calibration: Calibration | s
     TypeError
         `trial`, `calibration` or `rig` is neither its type nor a path.
     """
-    trial, calibration, rig = _inputs(trial, calibration, rig)
+    trial, calibration, rig = _inputs(trial, calibration, rig, marker)
     progress = check_progress(progress)
     estimator = method if isinstance(method, MovingHorizonEstimator) else None
     if estimator is not None:
@@ -274,7 +331,8 @@ def built_estimator(calibration: Calibration, options: MHEOptions) -> MovingHori
     return _BUILT.get(("mhe", key, repr(options)), lambda: MovingHorizonEstimator(model, options=options))
 
 
-def _inputs(trial: object, calibration: object, rig: object) -> tuple[Trial, Calibration, Rig | None]:
+def _inputs(trial: object, calibration: object, rig: object, marker: str | None) -> tuple[Trial, Calibration,
+                                                                                           Rig | None]:
     """estimate()'s data, read where they are paths; any other type a TypeError naming the argument."""
     def wrong(name: str, expected: str, value: object) -> TypeError:
         return TypeError(f"estimate: {name}: expected {expected}, found {type(value).__name__}")
@@ -289,8 +347,7 @@ def _inputs(trial: object, calibration: object, rig: object) -> tuple[Trial, Cal
     elif not isinstance(calibration, Calibration):
         raise wrong("calibration", "an identification.Calibration or the path of a calibration.json", calibration)
     if isinstance(trial, paths):
-        csv = rig is not None and Path(trial).suffix.lower() == ".csv"
-        trial = read_trial(trial, length_unit=rig.csv_length_unit if csv and rig is not None else None)
+        trial = read_log(trial, calibration, rig=rig, marker=marker)   # a CSV: only the columns used
     elif not isinstance(trial, Trial):
         raise wrong("trial", "a pendulum_rig.Trial or the path of a trial file", trial)
     return trial, calibration, rig
@@ -510,11 +567,8 @@ def write_estimate(result: EstimateResult, path: str | Path) -> Path:
     path = Path(path)
     if path.suffix.lower() not in (".csv", ".mot"):
         raise DataError(path, "suffix", "'.csv' or '.mot'", repr(path.suffix))
-    def frame(rows: slice | None = None) -> pd.DataFrame:
-        return csv_frame(result, rows)
-
     if path.suffix.lower() == ".mot":
-        table, legend, notes = _mot_table(frame())
+        table, legend, notes = _mot_table(csv_frame(result))
         write_mot(table, path, in_degrees=True, metadata=legend, notes=notes)
     else:
         # frame by chunk: a 1-hour log's table (35 MB at 100 Hz) and its CSV text (45 MB) are
@@ -523,5 +577,13 @@ def write_estimate(result: EstimateResult, path: str | Path) -> Path:
         with atomic_path(path) as tmp:
             with open(tmp, "w", encoding="utf-8", newline="") as f:
                 for i in range(0, max(T, 1), step):
-                    frame(slice(i, i + step)).to_csv(f, index=False, header=(i == 0), float_format="%.10g")
+                    f.write(_csv_text(csv_frame(result, slice(i, i + step)), header=(i == 0)))
     return path
+
+
+def _csv_text(frame: pd.DataFrame, *, header: bool) -> str:
+    """estimate.csv's lines of a :func:`csv_frame` table: ``time_s`` exactly (the shortest text that
+    reads back as the same double: a Unix-epoch time, 1.7e9 s, keeps its microseconds, where
+    ``%.10g`` kept a tenth of a second), the other numbers to 10 significant digits."""
+    text = frame.assign(time_s=[repr(v) for v in frame["time_s"].to_numpy(dtype=float).tolist()])
+    return text.to_csv(index=False, header=header, float_format="%.10g")

@@ -13,6 +13,21 @@ import pandas as pd
 from .errors import DataError
 from .trial import _AXES, Trial, _check_readable
 
+#: The most columns (cells in a line) a text trial file is read whole with: a tidy CSV wider than
+#: this is read only by the columns named (:mod:`pendulum_rig._widecsv`), a wider Nexus export or
+#: TRC file is refused before its cells are parsed. A rig's trial has a few markers; a full-body
+#: capture a few hundred columns.
+MAX_COLUMNS = 10_000
+
+
+def _check_widths(p: Path, lines: Iterable[bytes | str], sep: bytes | str, what: str) -> None:
+    """DataError naming the first line of more than :data:`MAX_COLUMNS` cells (`sep` between them):
+    before a reader that holds every cell as a string (25 times the file's size) parses any."""
+    for i, line in enumerate(lines):
+        n = line.count(sep) + 1           # type: ignore[arg-type]  # bytes with bytes, str with str
+        if n > MAX_COLUMNS:
+            raise DataError(p, f"line {i + 1}", f"at most {MAX_COLUMNS:,} cells in a line ({what})", f"{n:,} cells")
+
 
 def _read_rows(p: Path) -> list[list[str]]:
     """The file as rows of stripped cells, one row per physical line.
@@ -159,5 +174,12 @@ def _column_names(trial: Trial, p: Path, channels: Iterable[str]) -> list[str]:
 def _repr_floats(a: np.ndarray) -> list[str]:
     # shortest text that reads back as the same double; "" for a missing sample
     return ["" if v != v else repr(v) for v in a.tolist()]
+
+
+def exact_texts(a: np.ndarray) -> list[str]:
+    """Each number as the shortest text that reads back as the same double (Python's ``repr``):
+    the times of every writer, so that a Unix-epoch time (1.7e9 s, a double's step 2.4e-7 s)
+    keeps its microseconds and 0.01 stays ``0.01``; ``nan`` for NaN."""
+    return [repr(v) for v in np.asarray(a, dtype=float).tolist()]
 
 

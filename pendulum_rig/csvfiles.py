@@ -12,12 +12,44 @@ import numpy as np
 import pandas as pd
 
 from .atomic import atomic_path
-from .errors import DataError
+from .errors import DataError, name_list
 from .nexus import _read_nexus
 from .trial import (LENGTH_UNITS, _AXES, _NEXUS_SECTIONS, Trial, _time_problem, _rate_from_time,
                     _check_length_unit, _pick_markers)
 from ._textcells import (_rows, _read_bytes, _decode, _trim, _blank, _parse_columns, _data_block,
-                        _column_names, _repr_floats)
+                        _column_names, _repr_floats, _check_widths, _check_readable)
+from ._textcells import MAX_COLUMNS as MAX_COLUMNS
+from ._widecsv import CsvHeader as CsvHeader
+from ._widecsv import read_wide, split_names
+
+
+def csv_header(path: str | os.PathLike[str]) -> CsvHeader | None:
+    """The markers and channels a tidy CSV names, from its first line alone (no data row is read).
+
+    Parameters
+    ----------
+    path : str or PathLike
+
+    Returns
+    -------
+    CsvHeader or None
+        Its column counts, its first markers and channels, and
+        ``has_marker(name)``, ``has_analog(name)`` (a search of the line, not
+        a Python object a column). None for a Vicon Nexus export (its names
+        are in its sections: read it). A reader that needs only some columns
+        passes them to :func:`read_csv` (a file of more than
+        :data:`MAX_COLUMNS` columns is read only so).
+    """
+    p = Path(path)
+    _check_readable(p)
+    try:
+        with open(p, "rb") as f:
+            first = f.readline().removeprefix(b"\xef\xbb\xbf").rstrip(b"\r\n")
+    except OSError as e:
+        raise DataError(p, "file", "a readable file", e.strerror or type(e).__name__) from None
+    if first.decode("latin-1").strip().rstrip(",").strip() in _NEXUS_SECTIONS:
+        return None
+    return CsvHeader(p, first)
 
 
 def _tidy_fast(raw: bytes) -> tuple[list[str], np.ndarray] | None:
@@ -60,6 +92,7 @@ def read_csv(
     *,
     length_unit: str | None = None,
     markers: Sequence[str] | None = None,
+    analogs: Sequence[str] | None = None,
 ) -> Trial:
     """Read a tidy CSV or a Vicon Nexus CSV export.
 
@@ -75,12 +108,23 @@ def read_csv(
         the units line decides; a different `length_unit` is an error.
     markers : sequence of str, optional
         Read only these markers.
+    analogs : sequence of str, optional
+        Read only these analog channels (``()``: none).
 
     Returns
     -------
     Trial
         Tidy: ``rate_hz = 1 / median(diff(time_s))``; the analog channels are
         on the marker times. Nexus: see Notes.
+
+    Raises
+    ------
+    DataError
+        Naming the file and the line, column, marker or channel. A tidy file
+        of more than :data:`MAX_COLUMNS` columns is read only by the columns
+        named (`markers` and `analogs`, each checked against the header before
+        any data row is parsed; at most :data:`MAX_COLUMNS` of them); a Nexus
+        export with a line of more cells is refused before its cells are parsed.
 
     Notes
     -----
@@ -107,18 +151,27 @@ def read_csv(
     raw = _read_bytes(p)
     if raw.startswith(b"\xef\xbb\xbf"):              # Excel's byte-order mark
         raw = raw[3:]
-    head = [c.strip() for c in raw.lstrip().partition(b"\n")[0].decode("latin-1").split(",")]
+    line1 = raw.lstrip().partition(b"\n")[0]
+    head = [c.strip() for c in line1.decode("latin-1").split(",", 2)]
     if not (_trim(head) and len(_trim(head)) == 1 and _trim(head)[0] in _NEXUS_SECTIONS):
+        if line1.count(b",") >= MAX_COLUMNS:           # wide: only the columns asked for
+            header, data, lines = read_wide(p, raw, markers, analogs)
+            return _tidy_trial(p, header, data, lines, length_unit or "mm", markers, analogs)
         fast = _tidy_fast(raw)
         if fast is not None:
             header, data = fast
             _check_tidy_header(p, header)
-            return _tidy_trial(p, header, data, np.arange(data.shape[0]) + 2, length_unit or "mm", markers)
+            return _tidy_trial(p, header, data, np.arange(data.shape[0]) + 2, length_unit or "mm", markers,
+                               analogs)
+    # the strict path holds every cell as a string: no line wider than MAX_COLUMNS
+    _check_widths(p, raw.split(b"\n"), b",", "a CSV file of more columns is read by the columns named; a "
+                  "Vicon Nexus export is read whole")
     rows = _rows(p, _decode(p, raw))
     first = _trim(rows[0]) if rows else []
     if len(first) == 1 and first[0] in _NEXUS_SECTIONS:
-        return _read_nexus(p, rows, length_unit, markers)
-    return _read_tidy(p, rows, length_unit or "mm", markers)
+        trial = _read_nexus(p, rows, length_unit, markers)
+        return trial if analogs is None else trial.select(analogs=analogs)
+    return _read_tidy(p, rows, length_unit or "mm", markers, analogs)
 
 
 def _check_tidy_header(p: Path, header: list[str]) -> None:
@@ -134,7 +187,8 @@ def _check_tidy_header(p: Path, header: list[str]) -> None:
         seen[name] = j
 
 
-def _read_tidy(p: Path, rows: list[list[str]], length_unit: str, wanted: Sequence[str] | None) -> Trial:
+def _read_tidy(p: Path, rows: list[list[str]], length_unit: str, wanted: Sequence[str] | None,
+               analogs: Sequence[str] | None) -> Trial:
     header = _trim(rows[0])
     _check_tidy_header(p, header)
     width = len(header)
@@ -151,21 +205,14 @@ def _read_tidy(p: Path, rows: list[list[str]], length_unit: str, wanted: Sequenc
     # strings to numbers, each column checked (the cell at fault named by its line)
     time_col = _parse_columns(p, cells[:, [0]], ["time_s"], lines, required=[True])[0]
     data = np.column_stack([time_col] + _parse_columns(p, cells[:, 1:], header[1:], lines))
-    return _tidy_trial(p, header, data, lines, length_unit, wanted)
+    return _tidy_trial(p, header, data, lines, length_unit, wanted, analogs)
 
 
 def _tidy_trial(p: Path, header: list[str], data: np.ndarray, lines: np.ndarray, length_unit: str,
-                wanted: Sequence[str] | None) -> Trial:
+                wanted: Sequence[str] | None, analogs: Sequence[str] | None = None) -> Trial:
     """The Trial of a tidy CSV's header and numbers (N, width), ``lines`` the file line of each row."""
     # markers: every <name>_x/_y/_z triple, in order of first appearance
-    groups: dict[str, dict[str, int]] = {}
-    analog_cols: list[int] = []
-    for j, name in enumerate(header[1:], start=1):
-        base, sep, axis = name.rpartition("_")
-        if sep and base and axis in _AXES:
-            groups.setdefault(base, {})[axis] = j
-        else:
-            analog_cols.append(j)
+    groups, analog_cols = split_names(header)
     for base, axes in groups.items():
         for axis in _AXES:
             if axis not in axes:
@@ -179,6 +226,13 @@ def _tidy_trial(p: Path, header: list[str], data: np.ndarray, lines: np.ndarray,
     if wanted is not None:
         chosen = _pick_markers({b: None for b in groups}, wanted, p)
         groups = {b: groups[b] for b in chosen}
+    if analogs is not None:
+        by_name = {header[j]: j for j in analog_cols}
+        for key in [analogs] if isinstance(analogs, str) else analogs:
+            if key not in by_name:
+                raise DataError(p, f"analog {key!r}", f"one of the analog channels {name_list(by_name)}"
+                                if by_name else "an analog channel", "no such channel")
+        analog_cols = [by_name[key] for key in ([analogs] if isinstance(analogs, str) else analogs)]
 
     time_col = data[:, 0]
     if time_col.size < 2:
@@ -193,15 +247,15 @@ def _tidy_trial(p: Path, header: list[str], data: np.ndarray, lines: np.ndarray,
         idx = [axes[a] for a in _AXES]
         found[base] = data[:, idx] * factor
     analog_names = [header[j] for j in analog_cols]
-    analogs = {name: data[:, j].copy() for name, j in zip(analog_names, analog_cols, strict=True)}
+    channels = {name: data[:, j].copy() for name, j in zip(analog_names, analog_cols, strict=True)}
     rate = _rate_from_time(time_col)
     return Trial(
         time_s=time_col,
         markers=found,
-        analog_time_s=time_col if analogs else np.empty(0),
-        analogs=analogs,
+        analog_time_s=time_col if channels else np.empty(0),
+        analogs=channels,
         rate_hz=rate,
-        analog_rate_hz=rate if analogs else None,
+        analog_rate_hz=rate if channels else None,
         source=str(p),
     )
 

@@ -5,7 +5,9 @@
 * :class:`DataError` (a :class:`ValueError`): input a user must fix. Every
   reader, the manifest loader and the command line raise it; its message names
   the file, the field, what was expected and what was found, so that the
-  command line prints it as one line and exits 2 without a traceback.
+  command line prints it as one line and exits 2 without a traceback (each
+  part at most :data:`MAX_PART_CHARS` characters; :func:`name_list` shows the
+  first few of a list of names and counts the others).
   :class:`MismatchError` is the data error of a trial that does not fit its
   calibration (found during estimation).
 * :class:`SolverError` (a :class:`RuntimeError`): a solve that ended without a
@@ -20,6 +22,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +30,53 @@ from .status import Outcome, Status
 
 __all__ = ["PendulumMHEError", "DataError", "MismatchError", "SolverError", "FitError", "EstimationError",
            "MissingExtraError"]
+
+
+#: Characters of a DataError's field, expected or found text kept in its one line (the rest is
+#: counted): a name list of a million-column file was a 10.9 MB line.
+MAX_PART_CHARS = 400
+#: Characters of names :func:`name_list` shows before it counts the others.
+NAMES_CHARS = 160
+
+
+def name_list(names: Iterable[object], *, quote: bool = False, limit: int = 10, total: int | None = None) -> str:
+    """Names for one line of a message: the first few (up to `limit`, about :data:`NAMES_CHARS`
+    characters), then ``... and 999,996 more``.
+
+    Parameters
+    ----------
+    names : iterable
+        Marker, column or channel names (each shown as ``str``, or ``repr`` with `quote`).
+    quote : bool, default False, keyword-only
+        Show each name quoted (``'SLIDER'``).
+    limit : int, default 10, keyword-only
+        At most this many names (at least one is always shown).
+    total : int, optional, keyword-only
+        How many names there are, when `names` are only the first of them.
+
+    Examples
+    --------
+    >>> name_list([f"M{i}" for i in range(1000)], limit=3)
+    'M0, M1, M2 ... and 997 more'
+    """
+    items = list(names)
+    shown: list[str] = []
+    used = 0
+    for n in items[:limit]:
+        text = repr(n) if quote else str(n)
+        if shown and used + len(text) > NAMES_CHARS:
+            break
+        shown.append(text[:NAMES_CHARS] + ("..." if len(text) > NAMES_CHARS else ""))
+        used += len(text) + 2
+    more = max(len(items) if total is None else total, len(items)) - len(shown)
+    return ", ".join(shown) + (f" ... and {more:,} more" if more else "")
+
+
+def _capped(text: str) -> str:
+    """`text` kept to :data:`MAX_PART_CHARS` characters, the rest counted."""
+    if len(text) <= MAX_PART_CHARS:
+        return text
+    return f"{text[:MAX_PART_CHARS - 60]}... ({len(text) - MAX_PART_CHARS + 60:,} more characters)"
 
 
 class PendulumMHEError(Exception):
@@ -55,6 +105,9 @@ class DataError(PendulumMHEError, ValueError):
     """
 
     def __init__(self, file: str | Path | None, field: str, expected: str, found: str):
+        # one line, whatever the input: a part beyond MAX_PART_CHARS is cut and counted (the
+        # lists of names are cut before, by name_list)
+        field, expected, found = _capped(field), _capped(expected), _capped(found)
         self.file = None if file is None else str(file)
         self.field = field
         self.expected = expected

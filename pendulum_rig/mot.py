@@ -49,7 +49,7 @@ import pandas as pd
 
 from .atomic import write_text_atomic
 from .errors import DataError
-from ._textcells import _is_nan_text, _read_text
+from ._textcells import _is_nan_text, _read_text, exact_texts
 from .trial import _time_problem
 
 __all__ = ["read_mot", "write_mot"]
@@ -123,7 +123,8 @@ def write_mot(table: pd.DataFrame, path: str | os.PathLike, *, in_degrees: bool,
     name : str, optional
         The first line, which ``Storage`` reads as the name (default the file's stem).
     float_format : str, default "%.9g"
-        The numbers' format (times included).
+        The format of the numbers but the times. The times are written exactly (the shortest
+        text that reads back as the same double: a Unix-epoch time keeps its microseconds).
 
     Returns
     -------
@@ -133,7 +134,7 @@ def write_mot(table: pd.DataFrame, path: str | os.PathLike, *, in_degrees: bool,
     ------
     DataError
         A table, a key, a value or a note OpenSim would read differently (the
-        field named); times that are not strictly increasing once written.
+        field named); times that are not strictly increasing.
     """
     p = Path(path)
     metadata = dict(metadata or {})
@@ -153,14 +154,15 @@ def write_mot(table: pd.DataFrame, path: str | os.PathLike, *, in_degrees: bool,
     time_s = np.asarray(table.index, dtype=float)
     if not np.isfinite(time_s).all():
         raise DataError(p, "time", "finite times, s", "a time that is not finite")
-    written = np.array([float(float_format % t) for t in time_s])
-    problem = _time_problem(written, lambda i: f"row {i + 1}")
+    problem = _time_problem(time_s, lambda i: f"row {i + 1}")
     if problem:
-        raise DataError(p, "time", f"strictly increasing times as written ({float_format})", problem)
+        raise DataError(p, "time", "strictly increasing times", problem)
     head = [_name_line(p.stem if name is None else name), "version=3", f"nRows={len(table)}",
             f"nColumns={len(labels) + 1}", f"inDegrees={'yes' if in_degrees else 'no'}", "DataType=double",
             *(f"{k}={str(v).strip()}" for k, v in metadata.items()), *notes, "endheader"]
-    body = pd.DataFrame(values, columns=labels, index=pd.Index(time_s, name="time"))
+    # the times exactly: the shortest text that reads back as the same double (%.9g would keep
+    # 10 s of a Unix-epoch time, 1.7e9 s, in 9 digits: every frame of a second on one time)
+    body = pd.DataFrame(values, columns=labels, index=pd.Index(exact_texts(time_s), name="time"))
     text = body.to_csv(sep="\t", float_format=float_format, na_rep="nan", lineterminator="\n")
     write_text_atomic(p, "\n".join(head) + "\n" + text)
     return p

@@ -35,7 +35,7 @@ import numpy as np
 
 from .atomic import write_text_atomic
 from .errors import DataError
-from ._textcells import _parse_columns, _read_text
+from ._textcells import _parse_columns, _read_text, exact_texts
 from .trial import LENGTH_UNITS, Trial, _check_length_unit, _pick_markers, _rate_from_time, _time_problem
 
 __all__ = ["read_trc", "write_trc"]
@@ -168,8 +168,9 @@ def read_trc(path: str | os.PathLike[str], *, length_unit: str | None = None,
 def write_trc(trial: Trial, path: str | os.PathLike[str], *, length_unit: str = "mm") -> Path:
     """Write a trial's markers as an OpenSim ``.trc`` file, atomically (analog channels are not written).
 
-    A missing sample is written ``NaN`` (OpenSim 4.6 reads every row and every column); times with
-    6 decimals, coordinates with 4 decimals in mm, 7 in m.
+    A missing sample is written ``NaN`` (OpenSim 4.6 reads every row and every column); times
+    exactly (the shortest text that reads back as the same double), coordinates with 4 decimals
+    in mm, 7 in m.
 
     Parameters
     ----------
@@ -196,9 +197,10 @@ def write_trc(trial: Trial, path: str | os.PathLike[str], *, length_unit: str = 
            "\t\t" + "\t".join(f"X{i + 1}\tY{i + 1}\tZ{i + 1}" for i in range(len(names))),
            ""]
     data = np.column_stack([trial.marker(n) * scale for n in names]) if names else np.zeros((T, 0))
+    times = exact_texts(trial.time_s)   # a Unix-epoch time keeps its microseconds (%.6f: 1 us steps)
     for k in range(T):
         # NaN, not an empty cell: OpenSim counts the cells of a row, and trailing empty ones are lost
         vals = ["NaN" if not math.isfinite(v) else fmt % v for v in data[k]]
-        out.append(f"{k + 1}\t{trial.time_s[k]:.6f}\t" + "\t".join(vals))
+        out.append(f"{k + 1}\t{times[k]}\t" + "\t".join(vals))
     write_text_atomic(p, "\n".join(out) + "\n")
     return p

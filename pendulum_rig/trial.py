@@ -48,19 +48,10 @@ from typing import Any, Callable, TypeVar
 import numpy as np
 import pandas as pd
 
-from .errors import DataError
+from .errors import DataError, name_list
 from .gaps import resample_keeping_gaps
 
-__all__ = [
-    "LENGTH_UNITS",
-    "Trial",
-    "read_trial",
-    "read_c3d",
-    "read_csv",
-    "write_c3d",
-    "write_csv",
-    "write_nexus_csv",
-]
+__all__ = ["LENGTH_UNITS", "Trial", "read_trial", "read_c3d", "read_csv", "write_c3d", "write_csv", "write_nexus_csv"]
 
 #: Length units understood in files and in ``length_unit`` arguments, with the
 #: factor that converts them to millimetres.
@@ -111,12 +102,14 @@ def _as_float_array(x: Any, file: str | None, what: str) -> np.ndarray:
 
 
 def _rate_from_time(t: np.ndarray) -> float:
-    """1 / median sample interval, rounded to 9 significant digits.
-
-    The rounding removes the decimal round-off of printed times (0.03 - 0.02 is
-    0.009999999999999998 in binary), so that a 100 Hz file reads as 100 Hz.
-    """
-    return float(f"{1.0 / float(np.median(np.diff(t))):.9g}")
+    """1 / the median sample interval, rounded to 9 significant digits (0.03 - 0.02 is
+    0.009999999999999998: a 100 Hz file reads as 100 Hz). The interval is the mean of those within
+    4 steps of a double of the median: at a Unix-epoch time (1.7e9 s, steps of 2.4e-7 s) 100 Hz
+    intervals are 0.01 s +- 2.4e-7 s, and one of them would read as 100.000095 Hz."""
+    d = np.diff(t)
+    med = float(np.median(d))
+    near = d[np.abs(d - med) <= 4 * np.spacing(float(np.abs(t).max()))]
+    return float(f"{1.0 / float(near.mean() if near.size else med):.9g}")
 
 
 def _check_length_unit(length_unit: str | None, file: Path | str | None, *, allow_none: bool = True) -> None:
@@ -355,7 +348,7 @@ class Trial:
             return self.markers[name]
         except (KeyError, TypeError):
             raise DataError(
-                self.source, f"marker {name!r}", f"one of the markers {', '.join(self.markers)}", "no such marker"
+                self.source, f"marker {name!r}", f"one of the markers {name_list(self.markers)}", "no such marker"
             ) from None
 
     def analog(self, name: str) -> np.ndarray:
@@ -378,7 +371,7 @@ class Trial:
                 raise DataError(self.source, f"analog {name!r}", "an analog channel",
                                 "a trial without analog channels") from None
             raise DataError(
-                self.source, f"analog {name!r}", f"one of the analog channels {', '.join(self.analogs)}",
+                self.source, f"analog {name!r}", f"one of the analog channels {name_list(self.analogs)}",
                 "no such channel"
             ) from None
 
@@ -537,6 +530,7 @@ def read_trial(
     *,
     length_unit: str | None = None,
     markers: Sequence[str] | None = None,
+    analogs: Sequence[str] | None = None,
 ) -> Trial:
     """Read a trial from a C3D, CSV or TRC file, chosen by suffix.
 
@@ -555,6 +549,9 @@ def read_trial(
         Read only these markers (after removing ``Subject:`` prefixes). Real
         C3D files often carry labels that are never tracked in a trial; those
         would otherwise fail validation (a marker missing in every frame).
+    analogs : sequence of str, optional
+        Read only these analog channels (``()``: none). A tidy CSV wider than
+        :data:`pendulum_rig.csvfiles.MAX_COLUMNS` is read only so, by name.
 
     Returns
     -------
@@ -569,15 +566,17 @@ def read_trial(
     p = Path(path)
     _check_length_unit(length_unit, p)
     suffix = p.suffix.lower()
-    if suffix == ".c3d":
-        return read_c3d(p, length_unit=length_unit, markers=markers)
     if suffix == ".csv":
-        return read_csv(p, length_unit=length_unit, markers=markers)
-    if suffix == ".trc":
+        return read_csv(p, length_unit=length_unit, markers=markers, analogs=analogs)
+    if suffix == ".c3d":
+        trial = read_c3d(p, length_unit=length_unit, markers=markers)
+    elif suffix == ".trc":
         from .trc import read_trc   # its own module; it builds on this one's helpers
 
-        return read_trc(p, length_unit=length_unit, markers=markers)
-    raise DataError(p, "file suffix", "'.c3d', '.csv' or '.trc'", repr(p.suffix) if p.suffix else "no suffix")
+        trial = read_trc(p, length_unit=length_unit, markers=markers)
+    else:
+        raise DataError(p, "file suffix", "'.c3d', '.csv' or '.trc'", repr(p.suffix) if p.suffix else "no suffix")
+    return trial if analogs is None else trial.select(analogs=analogs)
 
 
 def _check_readable(p: Path) -> int:
@@ -608,7 +607,7 @@ def _pick_markers(
     out: dict[str, _V] = {}
     for key in wanted:
         if key not in found:
-            raise DataError(file, f"marker {key!r}", f"one of the markers {', '.join(found)}", "no such marker")
+            raise DataError(file, f"marker {key!r}", f"one of the markers {name_list(found)}", "no such marker")
         out[key] = found[key]
     return out
 

@@ -164,7 +164,7 @@ def test_write_mot_refuses_header_text_opensim_would_misread(tmp_path, kwargs, f
     (pd.DataFrame({"x": ["a", "b"]}, index=[0.0, 0.1]), "column 'x'"),
     (pd.DataFrame({"a b": [1.0, 2.0]}, index=[0.0, 0.1]), "column 'a b'"),
     (pd.DataFrame({"time": [1.0, 2.0]}, index=[0.0, 0.1]), "column 'time'"),
-    (pd.DataFrame({"x": [1.0, 2.0]}, index=[1000.0, 1000.0000001]), "time"),   # one time at %.9g
+    (pd.DataFrame({"x": [1.0, 2.0]}, index=[1000.0, 1000.0]), "time"),   # (times are written exactly)
     (pd.DataFrame({"x": [1.0, 2.0]}, index=[0.0, np.nan]), "time"),
 ])
 def test_write_mot_refuses_a_table_opensim_would_misread(tmp_path, table, field):
