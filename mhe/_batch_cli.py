@@ -21,6 +21,8 @@ of cores), in this process with --workers 1, or on an existing Dask cluster
 with --scheduler tcp://HOST:PORT (workers started with `dask scheduler` and
 `dask worker`; they read the inputs from their paths, so these must be on a
 filesystem the workers share; the outputs are written by this command).
+A local cluster listens on 127.0.0.1 only: its scheduler, its workers and its
+dashboard (a free port; --dashboard-address HOST:PORT to serve it elsewhere).
 Writes to --out: <rig>/calibration.json, <rig>/<log>.<method>.csv,
 results.parquet and results.csv (a row per rig, log and method, and per rig
 its parameters) and report.html (self-contained). Each finished task is
@@ -55,6 +57,9 @@ def _common(p: argparse.ArgumentParser) -> None:
                        help="an existing Dask scheduler, tcp://HOST:PORT (default: a local cluster)")
     where.add_argument("--workers", type=int, default=None,
                        help="local worker processes (default the number of cores; 1: in this process, no Dask)")
+    p.add_argument("--dashboard-address", default=None, metavar="HOST:PORT",
+                   help="where the local cluster's Dask dashboard listens (default 127.0.0.1:0: this machine "
+                        "only, a free port; 0.0.0.0:8787 would serve it to the network)")
     p.add_argument("--force", action="store_true", help="recompute every task (ignore the stored results)")
     p.add_argument("--horizon", type=int, default=DEFAULT_HORIZON, help=f"MHE window (default {DEFAULT_HORIZON})")
     p.add_argument("--identify-method", choices=("shooting", "classical"), default="shooting",
@@ -88,6 +93,10 @@ def _options(args):
     methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
     if args.workers is not None and args.workers < 1:
         raise DataError(None, "--workers", "a positive number of worker processes", repr(args.workers))
+    if args.dashboard_address is not None:
+        from ._runner import dashboard_address
+
+        dashboard_address(args.dashboard_address)     # a bad address: exit 2 before any work
     return BatchOptions(methods=methods, identify_method=args.identify_method, mhe=MHEOptions(horizon=args.horizon),
                         report=not args.no_report)
 
@@ -130,7 +139,7 @@ def _cmd_batch(args) -> int:
     options = _options(args)
     try:
         res = batch(args.rigs, args.out, options=options, scheduler=args.scheduler, workers=args.workers,
-                    force=args.force, progress=not args.quiet)
+                    force=args.force, progress=not args.quiet, dashboard=args.dashboard_address or True)
     except KeyboardInterrupt:
         return _interrupted(args.out)
     return _finish(res, _say)
@@ -147,7 +156,8 @@ def _cmd_study(args) -> int:
     vary = parse_vary(args.vary)
     try:
         res = study(args.preset, vary, args.seeds, args.out, options=options, scheduler=args.scheduler,
-                    workers=args.workers, force=args.force, progress=not args.quiet)
+                    workers=args.workers, force=args.force, progress=not args.quiet,
+                    dashboard=args.dashboard_address or True)
     except KeyboardInterrupt:
         return _interrupted(args.out)
     return _finish(res, _say)

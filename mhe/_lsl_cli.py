@@ -37,7 +37,8 @@ example:
 _STREAM = ("estimate theta live on an LSL marker stream, frame by frame, with its latency", """\
 Resolve the LSL marker stream --lsl-in (type MoCap: x, y, z channels per
 marker, as vendors' LSL bridges and `pendulum-mhe replay` publish; see
-mhe/lsl.py), estimate theta on every frame of its slider marker with the
+mhe/lsl.py; more than one of that name is refused, each named by its host and
+source id, unless --lsl-source-id or --lsl-host picks one), estimate theta on every frame of its slider marker with the
 moving-horizon estimator of --calibration (the offline `estimate`'s own,
 frame by frame), and publish each estimate at once as the LSL stream
 --lsl-out (theta_rad, theta_dot_rad_s, r_m, r_dot_m_s, theta_std_rad,
@@ -74,6 +75,10 @@ def add_commands(sub, make_parser) -> dict:
     q = make_parser("stream", *_STREAM)
     q.add_argument("--calibration", type=Path, required=True, help="calibration.json from `identify`")
     q.add_argument("--lsl-in", required=True, metavar="NAME", help="name of the LSL marker stream to read")
+    q.add_argument("--lsl-source-id", default=None, metavar="ID",
+                   help="the --lsl-in stream of this source id (when more than one has its name)")
+    q.add_argument("--lsl-host", default=None, metavar="HOST",
+                   help="the --lsl-in stream from this host name (when more than one has its name)")
     q.add_argument("--marker", default=None, help="slider marker label (default the calibration's, else the only one)")
     q.add_argument("--lsl-out", default=None, metavar="NAME",
                    help="publish the estimates as an LSL stream of this name")
@@ -198,7 +203,8 @@ def _cmd_stream(args) -> int:
                      duration_s=args.duration, idle_s=args.idle_timeout, wait_s=args.wait,
                      consumer_wait_s=args.wait_consumer, rate_hz=args.rate_hz,
                      on_mismatch="continue" if args.continue_on_mismatch else "raise",
-                     late=NEVER_LATE if args.late == "off" else LatePolicy(), stop=stop)
+                     late=NEVER_LATE if args.late == "off" else LatePolicy(), stop=stop,
+                     source_id=args.lsl_source_id, host=args.lsl_host)
     finally:
         if main:
             signal.signal(signal.SIGINT, previous)

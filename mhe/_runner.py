@@ -88,6 +88,36 @@ class SerialRunner:
         self._queue.clear()
 
 
+#: Where a local cluster's Dask dashboard listens by default: this machine only, a free port
+#: (``:0`` listened on every interface: anyone on the network could read the tasks and the logs'
+#: paths; a fixed 8787 collides with another user's cluster).
+DASHBOARD_ADDRESS = "127.0.0.1:0"
+
+
+def dashboard_address(text: str) -> str:
+    """`text` checked as a dashboard address ``HOST:PORT`` (``127.0.0.1:0``: this machine, a free port;
+    ``0.0.0.0:8787``: every interface, port 8787).
+
+    Raises
+    ------
+    DataError
+        Not ``HOST:PORT`` with a port 0-65535 (``--dashboard-address``).
+    """
+    host, sep, port = str(text).rpartition(":")
+    if not (sep and host and port.isdigit() and int(port) <= 65535 and " " not in host):
+        from pendulum_rig.errors import DataError
+
+        raise DataError(None, "--dashboard-address", "HOST:PORT (e.g. 127.0.0.1:0: this machine, a free port)",
+                        repr(text))
+    return f"{host}:{int(port)}"
+
+
+def _dashboard(dashboard: bool | str) -> str | None:
+    if dashboard is True:
+        return DASHBOARD_ADDRESS
+    return dashboard_address(dashboard) if isinstance(dashboard, str) else None
+
+
 class DaskRunner:
     """Run tasks on a Dask cluster: a new LocalCluster of ``workers`` processes, or ``scheduler``'s.
 
@@ -97,11 +127,13 @@ class DaskRunner:
         An existing scheduler's address (``tcp://HOST:PORT``).
     workers : int, optional, keyword-only
         Worker processes of the local cluster (default: the number of cores).
-    dashboard : bool, default True, keyword-only
-        Serve the local cluster's dashboard (on a free port).
+    dashboard : bool or str, default True, keyword-only
+        Serve the local cluster's dashboard: True on :data:`DASHBOARD_ADDRESS` (this machine only, a
+        free port), a ``"HOST:PORT"`` there (:func:`dashboard_address`), False not at all.
     """
 
-    def __init__(self, *, scheduler: str | None = None, workers: int | None = None, dashboard: bool = True):
+    def __init__(self, *, scheduler: str | None = None, workers: int | None = None,
+                 dashboard: bool | str = True):
         import os
 
         from distributed import Client, LocalCluster, as_completed
@@ -115,7 +147,7 @@ class DaskRunner:
             # GIL that the MHE's Python loop needs: off (the workers get this process's config)
             with dask.config.set(LOCAL_CONFIG):
                 self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                            dashboard_address=":0" if dashboard else None)
+                                            dashboard_address=_dashboard(dashboard))
             self.client = Client(self.cluster)
         else:
             try:
@@ -127,6 +159,13 @@ class DaskRunner:
                                 f"{scheduler!r}: {type(exc).__name__}: {exc}") from None
         self.workers = len(self.client.scheduler_info().get("workers", {}))
         self.dashboard_link = self.client.dashboard_link if (scheduler or dashboard) else None
+        bound = _dashboard(dashboard) if scheduler is None else None
+        host = bound.rpartition(":")[0] if bound else ""
+        if self.dashboard_link and host not in ("", "0.0.0.0", "[::]", "::"):
+            # Dask's link names the scheduler's host: the dashboard's own when --dashboard-address names one
+            scheme, _, rest = self.dashboard_link.partition("://")
+            port_path = rest.partition(":")[2] if not rest.startswith("[") else rest.partition("]:")[2]
+            self.dashboard_link = f"{scheme}://{host}:{port_path}"
         self._completed = as_completed()
         self._futures: set = set()
 

@@ -458,7 +458,7 @@ def _read_estimate(path: Path) -> dict[str, Any]:
     return {c: df[c].to_numpy(dtype=float) for c in ("theta_rad", "theta_dot_rad_s", "theta_std_rad") if c in df}
 
 
-def _runner(scheduler: str | None, workers: int | None, dashboard: bool) -> SerialRunner | DaskRunner:
+def _runner(scheduler: str | None, workers: int | None, dashboard: bool | str) -> SerialRunner | DaskRunner:
     if scheduler is None and workers == 1:
         return SerialRunner()
     if workers is not None and (type(workers) is not int or workers < 1):
@@ -479,7 +479,7 @@ def _check_out(out: str | Path) -> Path:
 
 def batch(manifests: Iterable[str | Path], out: str | Path, *, options: BatchOptions = BatchOptions(),
           scheduler: str | None = None, workers: int | None = None, force: bool = False, progress: bool = False,
-          say: Callable[[str], None] | None = None, dashboard: bool = True) -> BatchResult:
+          say: Callable[[str], None] | None = None, dashboard: bool | str = True) -> BatchResult:
     """Identify every rig and estimate all its logs by every method, resumably.
 
     Parameters
@@ -501,8 +501,9 @@ def batch(manifests: Iterable[str | Path], out: str | Path, *, options: BatchOpt
         Show a progress bar over the tasks (done, failed, running).
     say : callable, optional, keyword-only
         ``say(line)``: the dashboard link, each failure, the summary (logged too: ``mhe.batch``, INFO).
-    dashboard : bool, default True, keyword-only
-        Serve the local cluster's Dask dashboard.
+    dashboard : bool or str, default True, keyword-only
+        Serve the local cluster's Dask dashboard: True on 127.0.0.1 (this machine only) on a free
+        port, ``"HOST:PORT"`` there (``--dashboard-address``), False not at all.
 
     Returns
     -------
@@ -534,7 +535,8 @@ def batch(manifests: Iterable[str | Path], out: str | Path, *, options: BatchOpt
 
 
 def _execute(out: str | Path, options: BatchOptions, scheduler: str | None, workers: int | None, force: bool,
-             progress: bool, say: Callable[[str], None] | None, dashboard: bool, plan: Callable[[_Batch], None], *,
+             progress: bool, say: Callable[[str], None] | None, dashboard: bool | str,
+             plan: Callable[[_Batch], None], *,
              charts: _Charts | None = None, settings: Sequence[str] = ()) -> BatchResult:
     require_extra("batch", what="a batch")   # Parquet and the report even in one process; Dask for workers
     if not isinstance(options, BatchOptions):
@@ -583,8 +585,8 @@ def _write_report(b: _Batch, table: pd.DataFrame, out: Path, charts: Sequence[tu
 
 def study(preset: str | PhysicalParameters, vary: Mapping[str, Sequence[Any]], seeds: int, out: str | Path, *,
           options: BatchOptions = BatchOptions(), base: SynthOptions | None = None, scheduler: str | None = None,
-          workers: int | None = None, force: bool = False,
-          progress: bool = False, say: Callable[[str], None] | None = None, dashboard: bool = True) -> BatchResult:
+          workers: int | None = None, force: bool = False, progress: bool = False,
+          say: Callable[[str], None] | None = None, dashboard: bool | str = True) -> BatchResult:
     """A simulation study: every combination of the varied settings x seeds, simulated, identified,
     estimated and scored against the truth.
 

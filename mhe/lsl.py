@@ -61,7 +61,7 @@ from typing import TYPE_CHECKING, Any, Literal, cast
 import numpy as np
 from numpy.typing import ArrayLike
 
-from pendulum_rig.errors import DataError
+from pendulum_rig.errors import DataError, name_list
 from pendulum_rig.extras import require_extra
 from pendulum_rig.progress import ProgressOption, check_progress, line_sink
 
@@ -200,7 +200,7 @@ class StreamLayout:
     def marker_mm(self, sample: ArrayLike, marker: str) -> np.ndarray:
         """One marker's x, y, z in a sample (array_like, shape (channel_count,)), mm: an array (3,), NaN in a gap."""
         if marker not in self.markers:
-            raise DataError(f"LSL stream {self.name!r}", "marker", f"one of {', '.join(self.markers)}", repr(marker))
+            raise DataError(f"LSL stream {self.name!r}", "marker", f"one of {name_list(self.markers)}", repr(marker))
         scale = self.to_mm[marker] if isinstance(self.to_mm, dict) else self.to_mm
         return cast(np.ndarray, np.asarray(sample, dtype=float)[list(self.markers[marker])] * scale)
 
@@ -308,31 +308,59 @@ def read_layout(info: Any, *, stream_name: str | None = None) -> StreamLayout:
                         rate_hz=float(root.findtext("nominal_srate") or 0.0), channel_count=count)
 
 
-def resolve_marker_stream(name: str, *, timeout_s: float, pylsl: ModuleType | None = None) -> Any:
-    """Find an LSL stream by name on this machine or the network.
+#: More sources than a resolution returns (pylsl's buffer: 1024): wait the whole time, collecting all.
+_ALL = 1024
+
+
+def resolve_marker_stream(name: str, *, timeout_s: float, pylsl: ModuleType | None = None,
+                          source_id: str | None = None, host: str | None = None) -> Any:
+    """Find an LSL stream by name on this machine or the network: exactly one.
 
     Parameters
     ----------
     name : str
         Stream name.
     timeout_s : float
-        How long to look, s.
+        How long to look, s (once one is found, 1 s more for others of that name).
     pylsl : module, optional
         The pylsl module (default :func:`import_pylsl`).
+    source_id : str, optional, keyword-only
+        Only the stream of this source id (``--lsl-source-id``).
+    host : str, optional, keyword-only
+        Only a stream from this host name (``--lsl-host``).
 
     Returns
     -------
     pylsl.StreamInfo
-        The first found. It has no ``<desc>``: read the layout from
-        ``pylsl.StreamInlet(info).info()``. None found within `timeout_s`:
-        a :class:`~pendulum_rig.errors.DataError`.
+        The one stream of that name (and source id, host). It has no
+        ``<desc>``: read the layout from ``pylsl.StreamInlet(info).info()``.
+
+    Raises
+    ------
+    DataError
+        None found within `timeout_s`; or more than one (anyone on the
+        network can publish a stream of the same name), each named by its
+        (host, source_id): pick one with `source_id` or `host`.
     """
     lsl = import_pylsl() if pylsl is None else pylsl
-    found = lsl.resolve_byprop("name", name, 1, float(timeout_s))
-    if not found:
-        raise DataError(f"LSL stream {name!r}", "stream", "a stream of that name on the network (LSL)",
+    where = f"LSL stream {name!r}"
+    found = list(lsl.resolve_byprop("name", name, 1, float(timeout_s)))
+    if found:   # every other source of the name answers within a moment: collect for that long
+        found = list(lsl.resolve_byprop("name", name, _ALL, min(float(timeout_s), 1.0))) or found
+    unique = {info.uid(): info for info in found}
+    picked = [info for info in unique.values()
+              if (source_id is None or info.source_id() == source_id) and (host is None or info.hostname() == host)]
+    if len(picked) == 1:
+        return picked[0]
+    seen = name_list(sorted(f"(host {i.hostname()!r}, source_id {i.source_id()!r})" for i in unique.values()))
+    if not unique:
+        raise DataError(where, "stream", "a stream of that name on the network (LSL)",
                         f"none within {timeout_s:g} s")
-    return found[0]
+    asked = ", ".join(f"{k} {v!r}" for k, v in (("source_id", source_id), ("host", host)) if v is not None)
+    if not picked:
+        raise DataError(where, "stream", f"a stream of that name with {asked}", f"only {seen}")
+    raise DataError(where, "stream", "one stream of that name (pick one: --lsl-source-id ID or --lsl-host HOST)",
+                    f"{len(picked)} streams{' with ' + asked if asked else ''}: {seen}")
 
 
 @dataclass(frozen=True)
@@ -352,9 +380,9 @@ def _replay_markers(trial: Trial, markers: Sequence[str] | None) -> list[str]:
     names = list(trial.markers) if markers is None else [str(m) for m in markers]
     unknown = [m for m in names if m not in trial.markers]
     if unknown or not names or len(set(names)) != len(names):
-        found = (f"{', '.join(map(repr, unknown))} not in the trial" if unknown else
-                 "no marker names" if not names else f"a repeated name in {names}")
-        raise DataError(trial.source, "markers", f"marker names of the trial ({', '.join(trial.markers)})", found)
+        found = (f"{name_list(unknown, quote=True)} not in the trial" if unknown else
+                 "no marker names" if not names else f"a repeated name in [{name_list(names, quote=True)}]")
+        raise DataError(trial.source, "markers", f"marker names of the trial ({name_list(trial.markers)})", found)
     return names
 
 

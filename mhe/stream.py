@@ -62,10 +62,10 @@ from typing import TYPE_CHECKING, Any, Callable, Literal, cast
 import numpy as np
 
 from pendulum_rig import DataError
-from pendulum_rig.errors import MismatchError
+from pendulum_rig.errors import MismatchError, name_list
 from pendulum_rig.progress import line_sink
 
-from .estimate import csv_frame
+from .estimate import _csv_text, csv_frame
 from .horizon import MHEOptions
 from .lsl import _linger, import_pylsl, read_layout, resolve_marker_stream
 from .online import OUTPUT_CHANNELS, OnlineEstimator
@@ -228,7 +228,7 @@ class _CsvRows:
     def write(self, result: EstimateResult | None) -> None:
         if result is None:
             return
-        text = csv_frame(result).to_csv(index=False, header=(self.rows == 0), float_format="%.10g")
+        text = _csv_text(csv_frame(result), header=(self.rows == 0))
         self.f.write(text)
         self.f.flush()
         self.rows += len(result.time_s)
@@ -243,7 +243,8 @@ def stream(calibration: Calibration, lsl_in: str, *, marker: str | None = None, 
            options: MHEOptions | None = None, estimator: OnlineEstimator | None = None,
            on_mismatch: Literal["raise", "continue"] = "raise", late: LatePolicy = LatePolicy(),
            flush_s: float = 0.25, stop: threading.Event | None = None,
-           say: Callable[[str], None] | None = None) -> StreamResult:
+           say: Callable[[str], None] | None = None, source_id: str | None = None,
+           host: str | None = None) -> StreamResult:
     """Estimate theta on every frame of an LSL marker stream as it arrives (see the module docstring).
 
     Parameters
@@ -280,6 +281,9 @@ def stream(calibration: Calibration, lsl_in: str, *, marker: str | None = None, 
     say : callable, optional, keyword-only
         Receives one-line messages (the stream found, lost, back); they are logged too
         (``mhe.stream``, INFO).
+    source_id, host : str, optional, keyword-only
+        Pick the stream named `lsl_in` by its source id or host when more than one has that name
+        (:func:`mhe.lsl.resolve_marker_stream`; without them, more than one is a DataError).
 
     Returns
     -------
@@ -288,7 +292,8 @@ def stream(calibration: Calibration, lsl_in: str, *, marker: str | None = None, 
     Raises
     ------
     DataError
-        No stream of that name within ``wait_s``; a layout without the marker; pylsl not loadable.
+        No stream of that name within ``wait_s``, or more than one; a layout without the marker;
+        pylsl not loadable.
     MismatchError
         A sustained mismatch with the calibration (after the rows so far are written).
     """
@@ -296,7 +301,7 @@ def stream(calibration: Calibration, lsl_in: str, *, marker: str | None = None, 
     say = line_sink(say, log)   # logged (mhe.stream, INFO), and to the callable
     stop = stop or threading.Event()
     where = f"LSL stream {lsl_in!r}"
-    info = resolve_marker_stream(lsl_in, timeout_s=wait_s, pylsl=lsl)
+    info = resolve_marker_stream(lsl_in, timeout_s=wait_s, pylsl=lsl, source_id=source_id, host=host)
     # recover: liblsl reconnects to a stream that comes back, and the frames already received are
     # still delivered after their outlet has closed (a replay that ended)
     inlet = lsl.StreamInlet(info, max_buflen=360, recover=True)
@@ -310,7 +315,8 @@ def stream(calibration: Calibration, lsl_in: str, *, marker: str | None = None, 
         name = next(iter(layout.markers))
     if name not in layout.markers:
         raise DataError(where, "marker" if name is None else f"marker {name!r}",
-                        "the slider marker (--marker or calibration.json)", f"markers {list(layout.markers)}")
+                        "the slider marker (--marker or calibration.json)",
+                        f"markers [{name_list(layout.markers, quote=True)}]")
     rate = float(rate_hz) if rate_hz is not None else layout.rate_hz
     if not (rate > 0 and math.isfinite(rate)):
         raise DataError(where, "nominal_srate", "the camera's frame rate (or pass rate_hz / --rate-hz)",
