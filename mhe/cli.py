@@ -233,8 +233,8 @@ def _report(trial, cal, rig, results, folder, say, slider):
 def _cmd_estimate(args: argparse.Namespace) -> int:
     from identification import read_calibration
     from mhe import EstimationError, estimate, write_estimate
-    from mhe.estimate import slider_marker_name
-    from pendulum_rig import read_rig, read_trial
+    from mhe.estimate import read_log, slider_marker_name
+    from pendulum_rig import read_rig
     from pendulum_rig.paths import check_input_file, remove_on_error
 
     say = (lambda m: None) if args.quiet else _print
@@ -251,7 +251,7 @@ def _cmd_estimate(args: argparse.Namespace) -> int:
     cal = read_calibration(args.calibration)
     # a calibration without its process-noise level: estimate() takes it from the rig's coupled trials
     unit = rig.csv_length_unit if rig is not None and Path(args.trial).suffix.lower() == ".csv" else None
-    trial = read_trial(args.trial, length_unit=unit)
+    trial = read_log(args.trial, cal, rig=rig, marker=args.marker, length_unit=unit)   # a CSV: the columns used
     slider = slider_marker_name(trial, cal, rig, args.marker)
     options = _mhe_options(args, cal)
     t0 = time.perf_counter()
