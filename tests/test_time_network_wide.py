@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import importlib.util
 import json
 import socket
 import subprocess
@@ -119,6 +120,28 @@ def test_mot_times_round_trip_exactly_at_microsecond_steps(tmp_path):
     back = np.asarray(read_mot(tmp_path / "m.mot").index, dtype=float)
     assert len(np.unique(back)) == 7
     assert np.abs(back - t).max() <= 0.25 * MICRO_S      # a quarter step: each read as its own microsecond
+
+
+def test_opensim_reads_the_epoch_times_of_a_mot_and_a_trc(epoch_rig, tmp_path):
+    """OpenSim's readers (Storage, TimeSeriesTable, TimeSeriesTableVec3) on the exact-time files, in
+    its own process (tests/test_opensim.py: it cannot share one with CasADi)."""
+    if importlib.util.find_spec("opensim") is None:
+        pytest.skip("opensim is not installed (pip install opensim)")
+    from test_opensim import OpenSim   # (tests/ is on the path: pytest's rootdir conftest)
+
+    from mhe.estimate import estimate, write_estimate
+    from pendulum_rig.trc import write_trc
+
+    trial = _shifted(epoch_rig.trial, EPOCH_S)
+    mot = str(write_estimate(estimate(trial, epoch_rig.cal, method="geometric"), tmp_path / "e.mot"))
+    trc = str(write_trc(trial, tmp_path / "t.trc"))
+    osim = OpenSim(tmp_path / "child.log")
+    try:
+        times = [osim("storage", path=mot)["time"], osim("table", path=mot)["time"], osim("vec3", path=trc)["time"]]
+    finally:
+        osim.close()
+    for t in times:    # OpenSim parses the exact text: within 1 us (the requirement), each time its own
+        assert np.abs(np.asarray(t) - trial.time_s).max() <= MICRO_S and len(np.unique(t)) == len(t)
 
 
 # ---------------------------------------------------------------- item 8: what listens where
