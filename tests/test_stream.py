@@ -118,8 +118,11 @@ def test_replay_to_stream_is_the_offline_estimate_row_for_row(rig, tmp_path):
 
 
 def _written(frame, tmp_path):
+    """The offline table as estimate.csv writes it (time_s exact, the rest to 10 digits)."""
+    from mhe.estimate import _csv_text
+
     p = tmp_path / "offline.csv"
-    frame.to_csv(p, index=False, float_format="%.10g")
+    p.write_text(_csv_text(frame, header=True), encoding="utf-8")
     return p
 
 
