@@ -198,7 +198,6 @@ def test_local_cluster_listens_on_loopback_only():
     assert listening and {ip for ip, _ in listening} == {"127.0.0.1"}
 
 
-@pytest.mark.slow
 def test_dashboard_address_picks_the_dashboards_host():
     """Seeded: the dashboard on a drawn loopback address (127.x.y.z answers on Linux's lo)."""
     rng = np.random.default_rng(81)
