@@ -35,7 +35,7 @@ import numpy as np
 
 from .atomic import write_text_atomic
 from .errors import DataError
-from ._textcells import _parse_columns, _read_text, exact_texts
+from ._textcells import _check_widths, _parse_columns, _read_text, exact_texts
 from .trial import LENGTH_UNITS, Trial, _check_length_unit, _pick_markers, _rate_from_time, _time_problem
 
 __all__ = ["read_trc", "write_trc"]
@@ -87,6 +87,7 @@ def read_trc(path: str | os.PathLike[str], *, length_unit: str | None = None,
     p = Path(path)
     _check_length_unit(length_unit, p)
     lines = _read_text(p).splitlines()
+    _check_widths(p, lines, "\t", "a TRC file is read whole")   # before a cell is held as a string
     if len(lines) < 5:
         raise DataError(p, "header", "the 5 header lines of a TRC file", f"{len(lines)} lines")
     if _cells(lines[0])[0] != "PathFileType":

@@ -399,6 +399,25 @@ def test_estimate_command_on_a_wide_epoch_log(epoch_rig, tmp_path, capsys):
     assert np.abs(back - log.time_s).max() <= MICRO_S and len(np.unique(back)) == len(back)
 
 
+@pytest.mark.parametrize("seed", [None, 98])
+def test_a_trc_wider_than_max_columns_is_refused_before_its_cells(tmp_path, seed):
+    """Known answer (10,001 cells on line 4) and a seeded width and line."""
+    from pendulum_rig.csvfiles import MAX_COLUMNS
+
+    rng = np.random.default_rng(seed)
+    width = MAX_COLUMNS + 1 if seed is None else int(rng.integers(MAX_COLUMNS + 1, 5 * MAX_COLUMNS))
+    at = 4 if seed is None else int(rng.integers(1, 7))
+    lines = ["PathFileType\t4\t(X/Y/Z)\tm.trc", "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits",
+             "100\t100\t2\t1\tmm", "Frame#\tTime\tA", "\t\tX1\tY1\tZ1", "1\t0\t1\t2\t3", "2\t0.01\t1\t2\t3"]
+    lines[at - 1] = "\t".join(["1"] * width)
+    path = tmp_path / "wide.trc"
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(DataError) as e:
+        read_trial(path)
+    assert str(e.value) == (f"{path}: line {at}: expected at most {MAX_COLUMNS:,} cells in a line (a TRC file is "
+                            f"read whole), found {width:,} cells")
+
+
 _MEASURE = textwrap.dedent("""
     import json, resource, sys, time
     from pendulum_rig import DataError, read_trial
