@@ -26,6 +26,7 @@ from pendulum_rig.status import Outcome, Status
 
 from .geometric import EncoderAlignment
 from .noise_level import ProcessNoise
+from . import _calibration_schema as _schema
 
 __all__ = ["FitInfo", "Calibration", "ProcessNoise", "EncoderAlignment", "read_calibration", "compare_calibrations",
            "DERIVED_NAMES"]
@@ -209,6 +210,7 @@ class Calibration:
     def to_dict(self) -> dict[str, Any]:
         g = self.geometry
         return cast(dict[str, Any], _clean({
+            "schema": _schema.SCHEMA,
             "rig": self.rig,
             "method": self.method,
             "parameters": self.parameters.to_dict(),
@@ -294,80 +296,77 @@ def _fit_status(name: object) -> Status:
 def read_calibration(path: str | os.PathLike[str]) -> Calibration:
     """Read a ``calibration.json``, validated.
 
-    Every field the estimators use is checked: its JSON type (a number is a
-    JSON number, not the string ``"0.0737"``), finite, and in its range (the
+    The file is bounded (:data:`identification._calibration_schema.MAX_BYTES`,
+    ``MAX_DEPTH``), carries this schema's version (``"schema":
+    "pendulum-mhe/calibration/1"``; a file without it, written before it, is
+    version 1) and only known keys, at every level: an unknown key is refused,
+    naming the closest known one (``Encoder`` for ``encoder`` would otherwise
+    drop the encoder's offset). Every field is checked: its JSON type (a number
+    is a JSON number, not the string ``"0.0737"``), finite, and in its range (the
     parameters in :data:`pendulum_rig.params.PARAMETER_RANGES`, both damping
-    ratios below 1, the marker noise and the geometry of plausible size).
+    ratios below 1, the marker noise and the geometry of plausible size, the
+    process noise inside the search box of :data:`identification.noise.Q_BOUNDS`),
+    the covariance a symmetric positive semi-definite matrix of the parameters
+    and the geometry that agrees with ``std``, and the fields written for the
+    reader (``plane_u``, ``theta_convention``) with what they follow from.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The ``calibration.json``.
+
+    Returns
+    -------
+    Calibration
 
     Raises
     ------
     DataError
-        Naming the file and the field: a missing or malformed field, a value
-        out of range, a failed fit, a path that does not exist or is a directory.
+        One line naming the file and the field: a missing, unknown or malformed
+        field, a value out of range, a failed fit, a path that does not exist or
+        is a directory, a file too large or nested too deep, another schema version.
     """
     path = Path(path)
     if path.is_dir():
         raise DataError(path, "file", "a calibration.json file", "a directory")
     if not path.is_file():
         raise DataError(path, "file", "an existing calibration.json", "no such file")
-    try:
-        d = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise DataError(path, "file", "valid JSON", str(exc).splitlines()[0]) from None
-    if not isinstance(d, dict):
-        raise DataError(path, "file", "a JSON object of calibration fields", type(d).__name__)
+    d = _schema.load(path)
     for key in ("rig", "method", "parameters", "geometry", "noise", "fit"):
         if key not in d:
             raise DataError(path, key, "a calibration field", "missing")
     v = _Validator(path)
-    rig, method = v.string(d["rig"], "rig"), v.string(d["method"], "method")
     fit = v.table(d["fit"], "fit")
     if fit.get("success") is not True:
-        raise DataError(path, "fit.status", "a successful calibration", repr(fit.get("status")))
+        raise DataError(path, "fit.status", "a successful calibration", _shown(fit.get("status")))
     params = v.parameters(v.table(d["parameters"], "parameters"))
     geometry = v.geometry(v.table(d["geometry"], "geometry"))
     noise = v.table(d["noise"], "noise")
-    sigma = v.number(noise.get("marker_sigma_mm"), "noise.marker_sigma_mm", 0.0, 100.0,
-                     "a marker noise level in (0, 100) mm")
-    rods = {}
-    for name, rod in v.table(d.get("rods", {}), "rods").items():
-        rod = v.table(rod, f"rods.{name}")
-        rods[name] = RodGeometry(origin_mm=v.vector(rod.get("origin_mm"), f"rods.{name}.origin_mm"),
-                                 yaw_rad=v.number(rod.get("yaw_rad"), f"rods.{name}.yaw_rad", -100.0, 100.0,
-                                                  "an azimuth in rad"))
     encoder = v.encoder(d.get("encoder"))
-    std_table = v.table(d.get("std") or {}, "std")
-    std = {k: v.optional_number(std_table.get(k), f"std.{k}") for k in PARAMETER_NAMES}
-    derived_std = {k: v.optional_number(x, f"derived_std.{k}")
-                   for k, x in v.table(d.get("derived_std") or {}, "derived_std").items()}
+    std_given = v.stds(d.get("std"), "std", PARAMETER_NAMES)
+    std = {k: std_given.get(k) for k in PARAMETER_NAMES}
+    derived_std = v.stds(d.get("derived_std"), "derived_std", DERIVED_NAMES)
+    v.stds(d.get("derived"), "derived", DERIVED_NAMES, signed=True)  # informational: recomputed below
+    _schema.recomputed(path, d, geometry.plane_u, geometry.plane_normal, theta_convention(geometry, encoder))
     g = v.number(d["g"], "g", 0.0, 100.0, "gravity in (0, 100) m/s^2") if "g" in d else params.g_implied
-    iterations = fit.get("iterations", 0)
-    if type(iterations) is not int or iterations < 0:
-        raise DataError(path, "fit.iterations", "a non-negative integer", repr(iterations))
-    trials = fit.get("trials", [])
-    if not isinstance(trials, list) or not all(isinstance(t, str) for t in trials):
-        raise DataError(path, "fit.trials", "a list of trial files", repr(trials))
-    nan = float("nan")
-    wall_s = v.optional_number(fit.get("wall_s"), "fit.wall_s")
-    cost = v.optional_number(fit.get("cost"), "fit.cost")
-    warnings = d.get("warnings", [])
-    if not isinstance(warnings, list) or not all(isinstance(w, str) for w in warnings):
-        raise DataError(path, "warnings", "a list of strings", repr(warnings))
-    cal = Calibration(
-        rig=rig, method=method, parameters=params, std=std,
+    return Calibration(
+        rig=v.string(d["rig"], "rig"), method=v.string(d["method"], "method"), parameters=params, std=std,
         derived=params.derived(), derived_std=derived_std, geometry=geometry,
-        marker_sigma_mm=sigma,
-        fit=FitInfo(status=_fit_status(fit.get("status", "")), success=True, iterations=iterations,
-                    wall_s=nan if wall_s is None else wall_s, trials=tuple(trials),
-                    cost=nan if cost is None else cost, details=v.table(fit.get("details", {}), "fit.details")),
-        g=g, rods=rods, correlation=v.table(d.get("correlation") or {}, "correlation"),
-        status_of=v.table(d.get("parameter_status") or {}, "parameter_status"), warnings=tuple(warnings),
+        marker_sigma_mm=v.number(noise.get("marker_sigma_mm"), "noise.marker_sigma_mm", 0.0, 100.0,
+                                 "a marker noise level in (0, 100) mm"),
+        fit=v.fit(fit), g=g, rods=v.rods(d.get("rods", {})), correlation=v.correlation(d.get("correlation")),
+        status_of=v.strings(d.get("parameter_status"), "parameter_status"), warnings=v.warnings(d.get("warnings", [])),
         encoder=encoder, **v.model(v.table(d.get("model") or {}, "model")),
         markers=v.markers(v.table(d.get("markers") or {}, "markers")),
         process_noise=_process_noise(path, noise),
-        covariance=_covariance(path, d.get("covariance") or {}),
+        covariance=_schema.covariance(path, d.get("covariance"), std),
     )
-    return cal
+
+
+def _shown(x: object) -> str:
+    """``repr(x)`` for a message, cut at 80 characters (a field may hold a whole table)."""
+    text = repr(x)
+    return text if len(text) <= 80 else text[:77] + "..."
 
 
 def _is_number(x: object) -> bool:
@@ -383,20 +382,21 @@ class _Validator:
 
     def table(self, x: Any, field: str) -> dict[str, Any]:
         if not isinstance(x, dict):
-            raise DataError(self.path, field, "a JSON object", f"{x!r} ({type(x).__name__})")
+            raise DataError(self.path, field, "a JSON object", f"{_shown(x)} ({type(x).__name__})")
         return x
 
     def string(self, x: Any, field: str) -> str:
         if not isinstance(x, str):
-            raise DataError(self.path, field, "a string", f"{x!r} ({type(x).__name__})")
+            raise DataError(self.path, field, "a string", f"{_shown(x)} ({type(x).__name__})")
         return x
 
     def number(self, x: Any, field: str, lo: float, hi: float, words: str) -> float:
         """A JSON number in the open interval (lo, hi)."""
         if not _is_number(x):
-            raise DataError(self.path, field, "a number", "missing" if x is None else f"{x!r} ({type(x).__name__})")
+            raise DataError(self.path, field, "a number",
+                            "missing" if x is None else f"{_shown(x)} ({type(x).__name__})")
         if not math.isfinite(x):
-            raise DataError(self.path, field, "a finite number", repr(x))
+            raise DataError(self.path, field, "a finite number", _shown(x))
         if not lo < x < hi:
             raise DataError(self.path, field, words, f"{x:g}")
         return float(x)
@@ -409,7 +409,7 @@ class _Validator:
 
     def vector(self, x: Any, field: str) -> tuple[float, float, float]:
         if not isinstance(x, list) or len(x) != 3:
-            raise DataError(self.path, field, "three coordinates [x, y, z] (mm)", repr(x))
+            raise DataError(self.path, field, "three coordinates [x, y, z] (mm)", _shown(x))
         # 100 m from the lab origin: beyond any capture volume (a unit slip, m read as mm, lands there)
         return cast(tuple[float, float, float],    # (three: checked above)
                     tuple(self.number(c, f"{field}[{i}]", -1e5, 1e5, "a coordinate within 100 m (in mm)")
@@ -455,14 +455,14 @@ class _Validator:
         choices = {"normal_force": ("physical", "paper"), "smoothing": ("tanh", "sqrt")}
         for key, allowed in choices.items():
             if key in table and table[key] not in allowed:
-                raise DataError(self.path, f"model.{key}", " | ".join(allowed), repr(table[key]))
+                raise DataError(self.path, f"model.{key}", " | ".join(allowed), _shown(table[key]))
         if "eps" in table:
             self.number(table["eps"], "model.eps", 0.0, 1.0, "a friction smoothing width in (0, 1)")
         substeps = table.get("substeps")
         if "substeps" in table:
             if type(substeps) is not int or not 1 <= substeps <= 1000:
                 raise DataError(self.path, "model.substeps", "an integer number of RK4 sub-steps in [1, 1000]",
-                                repr(substeps))
+                                _shown(substeps))
         options = {k: table[k] for k in ("normal_force", "smoothing", "eps") if k in table}
         return {"model": ModelOptions(**options) if options else None, "substeps": substeps}
 
@@ -474,50 +474,98 @@ class _Validator:
         # type(...) is int: JSON true is an int in Python, and true == 1
         if (not isinstance(x, dict) or type(x.get("sign")) is not int or x["sign"] not in (1, -1)
                 or not _is_number(x.get("offset_rad")) or not math.isfinite(x["offset_rad"])):
-            raise DataError(self.path, "encoder", words, repr(x))
+            raise DataError(self.path, "encoder", words, _shown(x))
         rms = self.optional_number(x.get("rms_rad"), "encoder.rms_rad")
         for key in ("channel", "unit"):
             if key in x and not isinstance(x[key], str):
-                raise DataError(self.path, f"encoder.{key}", "a string", repr(x[key]))
+                raise DataError(self.path, f"encoder.{key}", "a string", _shown(x[key]))
         return EncoderAlignment(sign=x["sign"], offset_rad=x["offset_rad"],
                                 rms_rad=float("nan") if rms is None else x["rms_rad"],
                                 channel=x.get("channel", ""), unit=x.get("unit", "rad"))
 
+    def stds(self, x: Any, field: str, names: tuple[str, ...], signed: bool = False) -> dict[str, float | None]:
+        """A table of ``names`` (null or {}: none given) of null or finite numbers, >= 0 unless ``signed``."""
+        out: dict[str, float | None] = {}
+        for k, value in self.table(x if x is not None else {}, field).items():
+            if k not in names:   # (the schema's key check refuses it first)
+                raise DataError(self.path, f"{field}.{k}", "one of " + ", ".join(names), "an unknown key")
+            out[k] = self.optional_number(value, f"{field}.{k}")
+            if not signed and out[k] is not None and cast(float, out[k]) < 0:
+                raise DataError(self.path, f"{field}.{k}", "a standard deviation >= 0 or null", f"{value:g}")
+        return out
+
+    def strings(self, x: Any, field: str) -> dict[str, str]:
+        table = self.table(x if x is not None else {}, field)
+        for k, value in table.items():
+            self.string(value, f"{field}.{k}")
+        return table
+
+    def warnings(self, x: Any) -> tuple[str, ...]:
+        if not isinstance(x, list) or not all(isinstance(w, str) for w in x):
+            raise DataError(self.path, "warnings", "a list of strings", f"{_shown(x)}")
+        return tuple(x)
+
+    def fit(self, fit: dict[str, Any]) -> FitInfo:
+        """The ``fit`` table (``success`` is true: checked before)."""
+        iterations = fit.get("iterations", 0)
+        if type(iterations) is not int or iterations < 0:
+            raise DataError(self.path, "fit.iterations", "a non-negative integer", _shown(iterations))
+        trials = fit.get("trials", [])
+        if not isinstance(trials, list) or not all(isinstance(t, str) for t in trials):
+            raise DataError(self.path, "fit.trials", "a list of trial files", f"{_shown(trials)}")
+        status = self.string(fit.get("status", ""), "fit.status")
+        nan = float("nan")
+        wall_s = self.optional_number(fit.get("wall_s"), "fit.wall_s")
+        cost = self.optional_number(fit.get("cost"), "fit.cost")
+        return FitInfo(status=_fit_status(status), success=True, iterations=iterations,
+                       wall_s=nan if wall_s is None else wall_s, trials=tuple(trials),
+                       cost=nan if cost is None else cost, details=self.table(fit.get("details", {}), "fit.details"))
+
+    def rods(self, x: Any) -> dict[str, RodGeometry]:
+        rods = {}
+        for name, rod in self.table(x, "rods").items():
+            rod = self.table(rod, f"rods.{name}")
+            rods[name] = RodGeometry(origin_mm=self.vector(rod.get("origin_mm"), f"rods.{name}.origin_mm"),
+                                     yaw_rad=self.number(rod.get("yaw_rad"), f"rods.{name}.yaw_rad", -100.0, 100.0,
+                                                         "an azimuth in rad"))
+        return rods
+
+    def correlation(self, x: Any) -> dict[str, Any]:
+        """``{}`` or ``{names, matrix}``: the free parameters' correlations (null where not determined)."""
+        corr = self.table(x if x is not None else {}, "correlation")
+        if not corr:
+            return corr
+        names, matrix = corr.get("names"), corr.get("matrix")
+        if (not isinstance(names, list) or not all(isinstance(n, str) and n in PARAMETER_NAMES for n in names)
+                or len(set(names)) != len(names)):
+            raise DataError(self.path, "correlation.names", "distinct parameter names", f"{_shown(names)}")
+        n = len(names)
+        if (not isinstance(matrix, list) or len(matrix) != n
+                or not all(isinstance(r, list) and len(r) == n for r in matrix)):
+            raise DataError(self.path, "correlation.matrix", f"{n} rows of {n} entries (one per name)",
+                            f"{_shown(matrix)}")
+        for r in matrix:
+            for c in r:
+                if c is not None and not (_is_number(c) and -1.0 <= c <= 1.0):
+                    raise DataError(self.path, "correlation.matrix", "correlations in [-1, 1] or null",
+                                    f"{_shown(c)}")
+        return corr
+
     def markers(self, table: dict[str, Any]) -> dict[str, Any]:
         for key, name in table.items():
             if name is not None and not isinstance(name, str):
-                raise DataError(self.path, f"markers.{key}", "a marker name or null", repr(name))
+                raise DataError(self.path, f"markers.{key}", "a marker name or null", _shown(name))
         return table
-
-
-def _covariance(path: Path, cov: dict[str, Any]) -> dict[str, Any]:
-    if not cov:
-        return {}
-    if not isinstance(cov, dict):
-        raise DataError(path, "covariance", "a JSON object {names, matrix}", type(cov).__name__)
-    names: Any
-    matrix: Any  # JSON: checked below
-    names, matrix = cov.get("names"), cov.get("matrix")
-    n = len(names) if isinstance(names, list) else -1
-    # JSON numbers only: numpy would read the string "1e-6" as a number
-    rows_ok = isinstance(matrix, list) and all(isinstance(r, list) and all(_is_number(x) for x in r) for r in matrix)
-    m = np.asarray(matrix, dtype=float) if rows_ok and len({len(r) for r in matrix}) <= 1 else np.zeros((0, 0))
-    if isinstance(matrix, list) and not rows_ok:
-        raise DataError(path, "covariance.matrix", "rows of JSON numbers", "an entry that is not a number")
-    if n < 1 or m.shape != (n, n) or not np.all(np.isfinite(m)):
-        raise DataError(path, "covariance", "{names: [n names], matrix: n x n finite numbers}",
-                        f"{n} names and a matrix of shape {m.shape}")
-    return {"names": [str(x) for x in names], "matrix": m.tolist()}
 
 
 def _process_noise(path: Path, noise: dict[str, Any]) -> ProcessNoise | None:
     q = noise.get("process_q")
     if q is None:
         return None
-    if (not isinstance(q, list) or len(q) != 2
-            or not all(_is_number(v) and math.isfinite(v) and 0 < v < 1e3 for v in q)):
-        raise DataError(path, "noise.process_q", "two positive numbers below 1e3 [q_theta, q_r]", repr(q))
-    return ProcessNoise(q=(float(q[0]), float(q[1])), rule=str(noise.get("process_q_rule", "")))
+    rule = noise.get("process_q_rule", "")
+    if not isinstance(rule, str):
+        raise DataError(path, "noise.process_q_rule", "a string", f"{_shown(rule)} ({type(rule).__name__})")
+    return ProcessNoise(q=_schema.process_q(path, q), rule=rule)
 
 
 def compare_calibrations(a: Calibration, b: Calibration) -> pd.DataFrame:
