@@ -34,7 +34,7 @@ from pendulum_rig.params import DERIVED_NAMES
 from .noise import Q_BOUNDS
 
 __all__ = ["SCHEMA", "SCHEMA_VERSION", "KEYS", "MAX_BYTES", "MAX_DEPTH", "COVARIANCE_TOL", "STD_RTOL", "Q_RTOL",
-           "RECOMPUTED_ATOL", "load", "covariance", "process_q", "recomputed"]
+           "RECOMPUTED_ATOL", "load", "key_text", "covariance", "process_q", "recomputed"]
 
 #: The version of the keys and their meaning that this code writes and reads.
 SCHEMA_VERSION = 1
@@ -168,7 +168,7 @@ def _unique(path: Path, pairs: list[tuple[str, Any]]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for key, value in pairs:
         if key in out:
-            raise DataError(path, key, "each key once in its table", "it twice (which one is meant?)")
+            raise DataError(path, key_text(key), "each key once in its table", "it twice (which one is meant?)")
         out[key] = value
     return out
 
@@ -188,14 +188,20 @@ def _known_keys(path: Path, table: dict[str, Any], spec: dict[str, Any], where: 
     """Refuse a key ``spec`` does not know, in ``table`` and every table below it (``where``: its place)."""
     for key, value in table.items():
         if key not in spec:
-            raise DataError(path, f"{where}{key}", _known_words(key, spec, where), "an unknown key")
+            raise DataError(path, f"{where}{key_text(key)}", _known_words(key, spec, where), "an unknown key")
         sub = spec[key]
         if isinstance(sub, dict) and isinstance(value, dict):
             _known_keys(path, value, sub, f"{where}{key}.")
         elif isinstance(sub, _Each) and sub.spec is not None and isinstance(value, dict):
             for name, item in value.items():
                 if isinstance(item, dict):
-                    _known_keys(path, item, sub.spec, f"{where}{key}.{name}.")
+                    _known_keys(path, item, sub.spec, f"{where}{key}.{key_text(name)}.")
+
+
+def key_text(key: str) -> str:
+    """A key as a message shows it: as written, or quoted with escapes if it holds a control character
+    (a newline in a key would break the one-line message)."""
+    return key if key.isprintable() else repr(key)
 
 
 def _known_words(key: str, spec: dict[str, Any], where: str) -> str:
@@ -270,13 +276,20 @@ def covariance(path: Path, cov: Any, std: dict[str, float | None]) -> dict[str, 
                             f"{names[k]} (a covariance has |C_ij| <= sqrt(C_ii C_jj))", "non-zero entries")
     keep = np.flatnonzero(var > 0)
     s = np.sqrt(var[keep])
-    R = C[np.ix_(keep, keep)] / np.outer(s, s)      # the correlation scale: units out (COVARIANCE_TOL)
+    with np.errstate(over="ignore"):               # the correlation scale: units out (COVARIANCE_TOL);
+        R = C[np.ix_(keep, keep)] / s[:, None] / s[None, :]   # one factor at a time: no underflow to 0 / 0
     asym = np.abs(R - R.T)
     if asym.size and asym.max() > COVARIANCE_TOL:
         a, b = np.unravel_index(int(np.argmax(asym)), asym.shape)
         raise DataError(path, "covariance.matrix", f"a symmetric matrix (to {COVARIANCE_TOL:g} of sqrt(C_ii C_jj))",
                         f"C[{names[keep[a]]}, {names[keep[b]]}] = {C[keep[a], keep[b]]:.6g} against "
                         f"C[{names[keep[b]]}, {names[keep[a]]}] = {C[keep[b], keep[a]]:.6g}")
+    beyond = ~(np.abs(R) <= 1 + COVARIANCE_TOL)     # (an overflow to inf too): a 2 x 2 minor negative
+    if beyond.any():
+        a, b = np.argwhere(beyond)[0]
+        raise DataError(path, "covariance.matrix", "a positive semi-definite matrix (every correlation "
+                        f"C_ij / sqrt(C_ii C_jj) in [-1, 1], to {COVARIANCE_TOL:g})",
+                        f"{R[a, b]:.10g} for {names[keep[a]]} and {names[keep[b]]}")
     if R.size:
         ev = np.linalg.eigvalsh(0.5 * (R + R.T))
         if ev[0] < -COVARIANCE_TOL * ev[-1]:

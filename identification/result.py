@@ -524,9 +524,10 @@ class _Validator:
     def rods(self, x: Any) -> dict[str, RodGeometry]:
         rods = {}
         for name, rod in self.table(x, "rods").items():
-            rod = self.table(rod, f"rods.{name}")
-            rods[name] = RodGeometry(origin_mm=self.vector(rod.get("origin_mm"), f"rods.{name}.origin_mm"),
-                                     yaw_rad=self.number(rod.get("yaw_rad"), f"rods.{name}.yaw_rad", -100.0, 100.0,
+            field = f"rods.{_schema.key_text(name)}"
+            rod = self.table(rod, field)
+            rods[name] = RodGeometry(origin_mm=self.vector(rod.get("origin_mm"), f"{field}.origin_mm"),
+                                     yaw_rad=self.number(rod.get("yaw_rad"), f"{field}.yaw_rad", -100.0, 100.0,
                                                          "an azimuth in rad"))
         return rods
 
