@@ -47,18 +47,18 @@ _SCHEMA_RE = re.compile(r"pendulum-mhe/calibration/([0-9]+)")
 #: each), so a hundred-trial rig stays under 1 MB; 16 MiB is far beyond any calibration and still reads
 #: in a fraction of a second. A larger file is something else (a trial or a log passed by mistake).
 MAX_BYTES = 16 * 1024 * 1024
-#: Deepest nesting of JSON arrays and objects: the writer's deepest is 5 (``fit.details.stages[i]
+#: Deepest nesting of JSON arrays and objects: the writer's deepest is 6 (``fit.details.stages[i]
 #: .parameters``), 32 leaves room for any method's details and stops well before Python's
 #: recursion limit (1000), which ``json.loads`` reaches on ~1000 nested brackets with a traceback.
 MAX_DEPTH = 32
 
 #: Relative tolerance of the covariance's symmetry and positive semi-definiteness, in the correlation
-#: scale (each entry over ``sqrt(C_ii C_jj)``, so that mm^2, rad^2 and the nondimensional groups, 17
-#: orders of magnitude apart on the sample rig, count alike). The writer writes ``(C + C^T) / 2`` with
+#: scale (each entry over ``sqrt(C_ii C_jj)``, so that mm^2, rad^2 and the nondimensional groups, whose
+#: variances are 8 decades apart on the sample rig, count alike). The writer writes ``(C + C^T) / 2`` with
 #: 17 significant digits (exactly symmetric, read back bit for bit) and its correlation matrix's
 #: eigenvalues are computed to ~n eps = 4e-15; 1e-9 is five orders above that rounding (a matrix
 #: printed to 12 digits by another tool passes) and far below any edit that means something (a
-#: correlation of 1 + 1e-9 is refused; a negated block gives eigenvalues of order -1).
+#: correlation of 1 + 1e-6 is refused; a negated block gives eigenvalues of order -1).
 COVARIANCE_TOL = 1e-9
 #: Relative tolerance of a parameter's ``std`` against ``sqrt`` of the covariance's diagonal: the writer
 #: computes both from the same variance by different float paths (a hypot, a sum of squares), equal to
@@ -141,7 +141,7 @@ def load(path: Path) -> dict[str, Any]:
     depth = _depth(raw)
     if depth > MAX_DEPTH:
         raise DataError(path, "file", f"JSON nested at most {MAX_DEPTH} levels deep (calibration.json's "
-                        "deepest is 5)", f"{depth} levels")
+                        "deepest is 6)", f"{depth} levels")
     try:
         d = json.loads(raw.decode("utf-8"), object_pairs_hook=lambda pairs: _unique(path, pairs))
     except UnicodeDecodeError as exc:
@@ -346,11 +346,12 @@ def process_q(path: Path, q: Any) -> tuple[float, float]:
     (:data:`identification.noise.Q_BOUNDS`, the same constant): a level
     ``identify`` writes is always inside it, so the check cannot refuse a
     rig's own result; widening the search widens the check. Outside, on the
-    sample rig's held-out trial: ten times below the floor the EKF's
-    ``theta_std`` is overconfident (37 % of the frames beyond 3 std), ten
-    times above the top theta is 7.4 deg off at worst and 999 hundreds of
-    degrees off; at the box's corners the EKF and the MHE stay finite with
-    an honest std (the top: 1.5 deg off at worst, the model nearly ignored).
+    sample rig's held-out trial (EKF, measured): ten times below the floor
+    ``theta_std`` is overconfident (37 % of the frames beyond 3 std, 2 % at
+    the floor), ten times above the top theta is 7.4 deg off at worst, and a
+    ``q_theta`` of 999 makes the estimate non-finite after 1.27 s; at the
+    box's corners it stays finite with an honest std (the top: 1.9 deg off at
+    worst, 0.3 % beyond 3 std, the model nearly ignored).
 
     Parameters
     ----------

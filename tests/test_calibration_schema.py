@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from identification import read_calibration
-from identification._calibration_schema import MAX_BYTES, MAX_DEPTH, SCHEMA
+from identification._calibration_schema import MAX_BYTES, MAX_DEPTH, SCHEMA, _depth
 from identification.noise import Q_BOUNDS
 from mhe import estimate
 from mhe.cli import main
@@ -207,7 +207,7 @@ CASES = [
      r"parameter_status\.mu: expected a string, found 1 \(int\)"),
     # --- the file: size and nesting bounded before json.loads --------------------------------------------
     ("200000-brackets", _bad_nesting,
-     rf"file: expected JSON nested at most {MAX_DEPTH} levels deep \(calibration\.json's deepest is 5\), "
+     rf"file: expected JSON nested at most {MAX_DEPTH} levels deep \(calibration\.json's deepest is 6\), "
      r"found 200001 levels"),
     ("a-5000-digit-integer", _huge_int, r"file: expected valid JSON, found Exceeds the limit \(4300 digits\).*"),
     ("over-16-MiB", lambda d: json.dumps(d) + " " * MAX_BYTES,
@@ -482,3 +482,23 @@ def test_a_drawn_rig_edited_within_bounds_reads_and_estimates(seed, tmp_path):
     # takes seed 72 to 0.053 deg (6x), a lost encoder offset to degrees: twice the floor plus 0.02 deg
     # has room for the rounding and still catches an edit the reader got wrong
     assert _rmse_deg(b, ref) < 2 * _rmse_deg(a, ref) + 0.02, (_rmse_deg(a, ref), _rmse_deg(b, ref))
+
+
+def test_the_nesting_bound_counts_brackets_outside_strings(sample_calibration_json, doc, tmp_path):
+    assert _depth(Path(sample_calibration_json).read_bytes()) == 6      # fit.details.stages[i].parameters
+    assert _depth(b'{"a": "[[[[{{{{", "b": [[1]], "c": "\\"[["}') == 3    # brackets in strings do not nest
+    # at the bound the file is read (fit.details keeps anything); one more level is refused
+    def nested(levels: int) -> Path:
+        d = copy.deepcopy(doc)
+        d["fit"]["details"] = {"deep": "placeholder"}
+        text = json.dumps(d).replace('"placeholder"', "[" * levels + "]" * levels)
+        path = tmp_path / f"deep{levels}.json"
+        path.write_text(text)
+        return path
+
+    at_bound = nested(MAX_DEPTH - 3)                # the top table, fit, fit.details: 3 levels above
+    assert _depth(at_bound.read_bytes()) == MAX_DEPTH
+    assert read_calibration(at_bound).fit.details["deep"] is not None
+    with pytest.raises(DataError, match=rf"file: expected JSON nested at most {MAX_DEPTH} levels deep .*, "
+                                        rf"found {MAX_DEPTH + 1} levels$"):
+        read_calibration(nested(MAX_DEPTH - 2))
