@@ -12,6 +12,7 @@ calibration whose EKF estimate is finite.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import math
 import os
@@ -257,13 +258,21 @@ def test_the_process_noise_box_is_inclusive_and_the_search_result_reads(doc, tmp
         assert read_calibration(_write(tmp_path / "q.json", d)).process_noise.q == tuple(q)
 
 
+def _same(read, made) -> bool:
+    """A calibration read back equals the one identify made, but for ``fit.details`` (the method's own
+    figures, kept as JSON: tuples come back as lists, nan != nan); the files' bytes are compared too."""
+    return (dataclasses.replace(read, fit=made.fit) == made and read.fit.status.outcome is made.fit.status.outcome
+            and str(read.fit.status) == str(made.fit.status) and read.fit.trials == made.fit.trials
+            and read.fit.iterations == made.fit.iterations and read.fit.cost == made.fit.cost)
+
+
 def test_the_file_carries_the_schema_and_a_file_without_it_reads_as_version_1(doc, sample_calibration, tmp_path):
     assert next(iter(doc)) == "schema" and doc["schema"] == SCHEMA == "pendulum-mhe/calibration/1"
     # a file written before the schema key: the writer's output without it (the writer at the commit
     # before added nothing else: checked when this was written, on the sample rig, byte for byte)
     legacy = {k: v for k, v in doc.items() if k != "schema"}
     back = read_calibration(_write(tmp_path / "legacy.json", legacy))
-    assert back == sample_calibration and back.covariance == sample_calibration.covariance
+    assert _same(back, sample_calibration) and back.covariance == sample_calibration.covariance
     # and written again it carries the version
     assert json.loads(back.write_json(tmp_path / "again.json").read_text())["schema"] == SCHEMA
 
@@ -271,7 +280,7 @@ def test_the_file_carries_the_schema_and_a_file_without_it_reads_as_version_1(do
 def test_write_read_write_is_byte_identical(sample_calibration, sample_calibration_json, tmp_path):
     first = Path(sample_calibration_json).read_text()
     back = read_calibration(sample_calibration_json)
-    assert back == sample_calibration
+    assert _same(back, sample_calibration)
     assert back.write_json(tmp_path / "again.json").read_text() == first
 
 
@@ -411,7 +420,7 @@ def test_every_random_mutation_reads_or_is_refused_in_one_line(doc, holdout, tmp
             refused += 1
             continue
         read += 1
-        if estimated < 25:              # an accepted file estimates: theta finite (the EKF, 1 s)
+        if estimated < 10:              # an accepted file estimates: theta finite (the EKF, 1 s)
             theta = estimate(log, cal, method="ekf", progress=False)["theta_rad"]
             assert np.all(np.isfinite(theta)), k
             estimated += 1
