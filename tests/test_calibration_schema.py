@@ -511,3 +511,22 @@ def test_the_nesting_bound_counts_brackets_outside_strings(sample_calibration_js
     with pytest.raises(DataError, match=rf"file: expected JSON nested at most {MAX_DEPTH} levels deep .*, "
                                         rf"found {MAX_DEPTH + 1} levels$"):
         read_calibration(nested(MAX_DEPTH - 2))
+
+
+@pytest.mark.parametrize("seed", [None, 73])
+def test_the_classical_method_s_file_reads_back_byte_for_byte(seed, short_rig, tmp_path):
+    # the other writer (identify --method classical: no covariance, its own fit.details): inside the
+    # schema too, on the short rig and on a drawn one
+    from identification import classical_calibration
+    from pendulum_rig import read_rig
+
+    from conftest import drawn_rig
+
+    if seed is None:
+        manifest = short_rig.manifest
+    else:
+        drawn_rig(seed, tmp_path / "rig", durations_s=(2.0, 1.0, 4.0, 3.0))
+        manifest = tmp_path / "rig" / "rig.toml"
+    path = classical_calibration(read_rig(manifest)).write_json(tmp_path / "classical.json")
+    assert json.loads(path.read_text())["schema"] == SCHEMA
+    assert read_calibration(path).write_json(tmp_path / "again.json").read_text() == path.read_text()
