@@ -22,6 +22,7 @@ from pendulum_rig.params import DERIVED_NAMES
 from pendulum_rig import PARAMETER_NAMES, DataError, Geometry, ModelOptions, NondimensionalParameters, RodGeometry
 from pendulum_rig.atomic import write_text_atomic
 from pendulum_rig.params import check_parameter_value
+from pendulum_rig.paths import input_file_problem
 from pendulum_rig.status import Outcome, Status
 
 from .geometric import EncoderAlignment
@@ -306,10 +307,10 @@ def read_calibration(path: str | os.PathLike[str]) -> Calibration:
         out of range, a failed fit, a path that does not exist or is a directory.
     """
     path = Path(path)
-    if path.is_dir():
-        raise DataError(path, "file", "a calibration.json file", "a directory")
-    if not path.is_file():
-        raise DataError(path, "file", "an existing calibration.json", "no such file")
+    problem = input_file_problem(path)      # a FIFO or a device is named, never opened
+    if problem is not None:
+        raise DataError(path, "file", "an existing calibration.json" if problem == "no such file" else
+                        "a calibration.json file", problem)
     try:
         d = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:

@@ -42,6 +42,7 @@ from pendulum_rig import PARAMETER_NAMES, DataError, Rig, read_rig
 from pendulum_rig.params import DERIVED_NAMES
 from pendulum_rig.atomic import atomic_path, write_bytes_atomic
 from pendulum_rig.extras import require_extra
+from pendulum_rig.paths import check_input_file
 
 from pendulum_rig.version import __version__
 from ._runner import DaskRunner, SerialRunner, TaskProgress
@@ -287,8 +288,10 @@ class _Batch:
     def _plan_log(self, r: _Rig, log: _Log) -> None:
         rig, o = r.rig, self.options
         assert rig is not None  # (a rig that could not be read plans no log)
-        try:
-            log.digest = file_digest(log.path)
+        try:     # a FIFO or a device is named, never opened (reading one would block or never end)
+            log.digest = file_digest(check_input_file(log.path, what="log", expected="a readable trial file"))
+        except DataError as exc:
+            log.error = str(exc)
         except OSError as exc:
             log.error = f"cannot read the log {log.path}: {exc.strerror or exc}"
         for m in o.methods:
@@ -520,9 +523,7 @@ def batch(manifests: Iterable[str | Path], out: str | Path, *, options: BatchOpt
     if not paths:
         raise DataError(None, "manifests", "one or more rig manifests (.toml)", "none")
     for p in paths:                              # before any cluster starts
-        if not p.is_file():
-            raise DataError(p, "manifest", "an existing rig manifest (.toml)",
-                            "a directory" if p.is_dir() else "no such file")
+        check_input_file(p, what="manifest", expected="an existing rig manifest (.toml)")
     names = _unique([_safe(p.resolve().parent.name) for p in paths],
                     [_safe(f"{p.resolve().parent.name}-{p.stem}") for p in paths])
 

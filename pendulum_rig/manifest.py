@@ -30,10 +30,13 @@ it out (:meth:`Rig.calibration_rig`).
 
 from __future__ import annotations
 
+import collections
 import dataclasses
+import hashlib
 import math
 import os
 import tomllib
+from collections.abc import Callable
 from typing import Any, Literal, cast, get_args
 from dataclasses import dataclass
 from pathlib import Path
@@ -43,6 +46,7 @@ import numpy as np
 from .errors import DataError
 from .model import PHYSICAL_NAMES
 from .params import PARAMETER_NAMES, check_parameter_value
+from .paths import input_file_problem, resolved
 from .trial import Trial, read_trial
 
 __all__ = ["Known", "TrialEntry", "Rig", "read_rig", "manifest_text", "TRIAL_KINDS", "CALIBRATION_KINDS",
@@ -202,21 +206,28 @@ def read_rig(path: str | os.PathLike[str], *, read_logs: bool = True) -> Rig:
         The manifest (TOML).
     read_logs : bool, default True, keyword-only
         Read and check the ``log`` trials too. ``False`` lists them
-        (``TrialEntry.trial`` is None, the file is not opened or looked for):
-        a batch reads each log in its own task, so that one bad log is one
-        failed task rather than a rig that cannot be read.
+        (``TrialEntry.trial`` is None, the file is not read: a batch reads each
+        log in its own task, so that one bad log is one failed task rather
+        than a rig that cannot be read); a log that is a readable file is
+        still compared with the other entries (one listed twice is refused).
 
     Raises
     ------
     DataError
         Naming the manifest (or trial) file and the field at fault: a missing
         or unknown key, an unknown trial kind or unit, a trial file that does
-        not exist, a trial that lacks the marker or channel its kind needs.
+        not exist or is not a readable regular file (a directory, a FIFO, a
+        device, a symlink loop: named as such, never opened), a trial that
+        lacks the marker or channel its kind needs, and one recording listed
+        twice under any path (the same resolved file, a hard link, the same
+        bytes), calibration trials and logs alike:
+        ``trial[3] copy.c3d: expected each recording once, found the same data
+        as trial[2] coupled_decay.c3d (identical content)``.
     """
     path = Path(path)
-    if not path.is_file():
-        raise DataError(path, "file", "an existing rig manifest (TOML)",
-                        "a directory" if path.is_dir() else "no such file")
+    problem = input_file_problem(path)
+    if problem is not None:
+        raise DataError(path, "file", "an existing rig manifest (TOML)", problem)
     try:
         doc = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:
@@ -246,39 +257,19 @@ def read_rig(path: str | os.PathLike[str], *, read_logs: bool = True) -> Rig:
     entries = doc.get("trial")
     if not isinstance(entries, list) or not entries:
         raise DataError(path, "[[trial]]", "at least one [[trial]] table", "none")
+    listed = [_entry(entry, i, path, read_logs) for i, entry in enumerate(entries)]
+    _check_each_recording_once(listed, path)
+    needed_of: dict[str, list[tuple[str, str | None]]] = {
+        "locked": [("markers.pendulum", pendulum)], "slider": [("markers.slider", slider)],
+        "coupled": [("markers.slider", slider)], "log": [("markers.slider", slider)]}
     trials: list[TrialEntry] = []
-    seen: dict[Path, int] = {}                           # resolved file -> its entry: linear in the entries
-    for i, entry in enumerate(entries):
-        field = f"trial[{i}]"
-        if not isinstance(entry, dict):
-            raise DataError(path, field, "a table with file and kind", type(entry).__name__)
-        unknown = set(entry) - _TRIAL_KEYS
-        if unknown:
-            raise DataError(path, f"{field}.{', '.join(sorted(unknown))}", f"only the keys {sorted(_TRIAL_KEYS)}",
-                            "unknown keys")
-        for key in sorted(_TRIAL_KEYS):
-            if key not in entry:
-                raise DataError(path, f"{field}.{key}", f"a trial {key}", "missing")
-        kind = cast(TrialKind, _string(entry["kind"], path, f"{field}.kind", TRIAL_KINDS))
-        file = path.parent / _string(entry["file"], path, f"{field}.file")
-        # a file listed twice would count twice in the fit (and be read twice): a copy-paste slip
-        resolved = file.resolve()
-        if resolved in seen:
-            raise DataError(path, f"{field}.file", "each trial file listed once",
-                            f"{entry['file']!r}, already trial[{seen[resolved]}]")
-        seen[resolved] = i
+    for item in listed:
+        kind, file = item.kind, item.file
         if kind == "log" and not read_logs:
             trials.append(TrialEntry(file=file, kind=kind, trial=None))
             continue
-        if not file.is_file():
-            raise DataError(path, f"{field}.file", "an existing trial file (relative to the manifest)",
-                            f"no such file {file}")
         trial = read_trial(file, length_unit=length_unit)
-        needed_of: dict[str, list[tuple[str, str | None]]] = {
-            "locked": [("markers.pendulum", pendulum)], "slider": [("markers.slider", slider)],
-            "coupled": [("markers.slider", slider)], "log": [("markers.slider", slider)]}
-        needed = needed_of[kind]
-        for label, marker in needed:
+        for label, marker in needed_of[kind]:
             if marker is None:
                 raise DataError(path, label, f"a marker name ({kind} trials need it)", "missing")
             trial.marker(marker)  # raises, naming the trial file and the marker
@@ -288,6 +279,102 @@ def read_rig(path: str | os.PathLike[str], *, read_logs: bool = True) -> Rig:
     return Rig(path=path, name=name, pendulum_marker=pendulum, slider_marker=slider,
                encoder_channel=channel, encoder_unit=unit, csv_length_unit=length_unit,
                known=known, trials=tuple(trials))
+
+
+@dataclass(frozen=True)
+class _Listed:
+    """One ``[[trial]]`` as written (``text``: its ``file`` string) and where it points."""
+
+    index: int
+    text: str
+    kind: TrialKind
+    file: Path
+    readable: bool                     # a readable regular file (a log not read may be neither)
+
+    @property
+    def label(self) -> str:
+        return f"trial[{self.index}] {self.text}"
+
+
+def _entry(entry: Any, i: int, path: Path, read_logs: bool) -> _Listed:
+    """The ``[[trial]]`` table number `i`, its keys checked and its file found (unless a log not read)."""
+    field = f"trial[{i}]"
+    if not isinstance(entry, dict):
+        raise DataError(path, field, "a table with file and kind", type(entry).__name__)
+    unknown = set(entry) - _TRIAL_KEYS
+    if unknown:
+        raise DataError(path, f"{field}.{', '.join(sorted(unknown))}", f"only the keys {sorted(_TRIAL_KEYS)}",
+                        "unknown keys")
+    for key in sorted(_TRIAL_KEYS):
+        if key not in entry:
+            raise DataError(path, f"{field}.{key}", f"a trial {key}", "missing")
+    kind = cast(TrialKind, _string(entry["kind"], path, f"{field}.kind", TRIAL_KINDS))
+    text = _string(entry["file"], path, f"{field}.file")
+    file = path.parent / text
+    # looked at, never opened unless a regular file: a FIFO would block the reader, /dev/zero stream
+    problem = input_file_problem(file)
+    if problem is not None and (kind != "log" or read_logs):
+        raise DataError(path, f"{field}.file", "an existing trial file (relative to the manifest)",
+                        f"{problem}: {file}")
+    return _Listed(index=i, text=text, kind=kind, file=file, readable=problem is None)
+
+
+#: Bytes hashed first when two listed files have the same size: recordings that differ
+#: (a C3D file's size follows from its frame count alone) differ in their first frames.
+_PREFIX_BYTES = 1 << 20
+
+
+def _digest(file: Path, limit: int | None = None) -> str:
+    """SHA-256 (hex) of a file's first `limit` bytes, or of all of them."""
+    h = hashlib.sha256()
+    with open(file, "rb") as f:
+        if limit is not None:
+            h.update(f.read(limit))
+        else:
+            while chunk := f.read(_PREFIX_BYTES):
+                h.update(chunk)
+    return h.hexdigest()
+
+
+def _check_each_recording_once(listed: list[_Listed], path: Path) -> None:
+    """Refuse a recording listed twice: it would count twice in the fit (every std too small) or be
+    estimated twice, or a log would be scored on a trial the calibration was fitted to.
+
+    The same data under any path: the same resolved path (a symlink to it included), the same
+    file (``st_dev``, ``st_ino``: a hard link), or the same bytes (SHA-256; only files of equal
+    size are read, their first MiB first). Logs a batch does not read here that are not readable
+    files are left to their own task.
+    """
+    first: dict[Any, _Listed] = {}
+
+    def seen(key: Any, e: _Listed, why: str) -> None:
+        other = first.setdefault(key, e)
+        if other is not e:
+            raise DataError(path, e.label, "each recording once", f"the same data as {other.label} ({why})")
+
+    for e in listed:
+        other = first.get(("path", resolved(e.file)))
+        same = other is not None and os.path.abspath(other.file) == os.path.abspath(e.file)
+        seen(("path", resolved(e.file)), e, "the same file" if same else "the same file by another path")
+
+    def read(e: _Listed, fn: Callable[[Path], Any]) -> Any:
+        try:
+            return fn(e.file)
+        except OSError as exc:      # gone or unreadable since it was looked at
+            raise DataError(path, e.label, "a readable trial file", exc.strerror or type(exc).__name__) from None
+
+    files = [e for e in listed if e.readable]
+    stats = {e.index: read(e, os.stat) for e in files}
+    for e in files:
+        seen(("inode", stats[e.index].st_dev, stats[e.index].st_ino), e, "a hard link to the same file")
+    sizes = collections.Counter(st.st_size for st in stats.values())
+    twins = [e for e in files if sizes[stats[e.index].st_size] > 1]
+    prefixes = {e.index: (stats[e.index].st_size, read(e, lambda f: _digest(f, _PREFIX_BYTES))) for e in twins}
+    clash = collections.Counter(prefixes.values())
+    for e in twins:
+        size, prefix = prefixes[e.index]
+        if clash[(size, prefix)] > 1:
+            seen(("content", size, prefix if size <= _PREFIX_BYTES else read(e, _digest)), e, "identical content")
 
 
 def _toml_value(v: str | Known | float) -> str:

@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from .errors import DataError
+from .paths import input_file_problem
 
 __all__ = [
     "PhysicalParameters",
@@ -457,8 +458,9 @@ def load_parameters(path: str | Path) -> PhysicalParameters:
     ``physical`` table is read.
     """
     path = Path(path)
-    if not path.is_file():
-        raise DataError(path, "file", "an existing parameter file", "a directory" if path.is_dir() else "no such file")
+    problem = input_file_problem(path)      # a FIFO or a device is named, never opened
+    if problem is not None:
+        raise DataError(path, "file", "an existing parameter file", problem)
     try:
         text = path.read_text()
         if path.suffix.lower() == ".toml":

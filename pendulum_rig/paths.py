@@ -6,8 +6,9 @@ replaces the raw recording it was computed from, are the failures this module
 exists to prevent. Every command of the command line calls these checks on
 every path it was given *before* it reads a trial or starts a solver:
 
-* :func:`check_input_file`: the file exists and is a file (a directory is
-  reported as one, not as "no such file");
+* :func:`check_input_file`: the file exists and is a readable regular file
+  (:func:`input_file_problem`: a directory, a FIFO, a device or a symlink loop
+  is named as what it is, never "no such file", and is not opened);
 * :func:`check_output_file`: the suffix fits, the directory exists and is
   writable, the path is not a directory and not one of the inputs (the same
   file by :func:`os.path.samefile`, or the same resolved path);
@@ -36,18 +37,70 @@ Examples
 
 from __future__ import annotations
 
+import errno
 import os
 import secrets
 import shutil
+import stat
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
 from .errors import DataError
 
-__all__ = ["check_input_file", "check_output_file", "check_output_dir", "remove_on_error"]
+__all__ = ["check_input_file", "check_output_file", "check_output_dir", "remove_on_error", "input_file_problem",
+           "resolved"]
 
 PathLike = str | os.PathLike
+
+#: What a path that is not a regular file is, by its ``st_mode`` (:func:`input_file_problem`).
+_FILE_TYPES = ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
+               (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))
+
+
+def input_file_problem(path: PathLike) -> str | None:
+    """Why `path` cannot be read as an input file, in words; None when it is a readable regular file.
+
+    The path is looked at with ``os.stat`` (symlinks followed) and opened only
+    when it is a regular file: a FIFO would block the reader, a device
+    (``/dev/zero``) would stream forever, so neither is ever opened.
+
+    Parameters
+    ----------
+    path : str or PathLike
+
+    Returns
+    -------
+    str or None
+        ``"no such file"``, ``"a broken symlink to '...'"``, ``"a symlink loop"``,
+        ``"a directory"``, ``"a FIFO"``, ``"a character device"``, ``"a block device"``,
+        ``"a socket"``, ``"not readable (Permission denied)"``..., or None.
+
+    Examples
+    --------
+    >>> input_file_problem("/dev/null")
+    'a character device'
+    """
+    p = os.fspath(path)
+    try:
+        mode = os.stat(p).st_mode
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            return "a symlink loop"
+        if exc.errno in (errno.ENOENT, errno.ENOTDIR):
+            if os.path.islink(p):
+                return f"a broken symlink to {os.readlink(p)!r}"
+            return "no such file"
+        return f"not accessible ({exc.strerror or type(exc).__name__})"
+    except ValueError:                                 # an embedded NUL byte
+        return "not a valid path"
+    if not stat.S_ISREG(mode):
+        return next((words for test, words in _FILE_TYPES if test(mode)), "not a regular file")
+    try:
+        os.close(os.open(p, os.O_RDONLY))           # a regular file: opening it never blocks
+    except OSError as exc:
+        return f"not readable ({exc.strerror or type(exc).__name__})"
+    return None
 
 
 def check_input_file(path: PathLike, *, what: str, expected: str = "an existing file") -> Path:
@@ -68,13 +121,12 @@ def check_input_file(path: PathLike, *, what: str, expected: str = "an existing 
     Raises
     ------
     DataError
-        ``no such file`` or ``a directory``.
+        ``no such file``, ``a directory``, ``a FIFO``, ``a symlink loop``... (:func:`input_file_problem`).
     """
     p = Path(path)
-    if p.is_dir():
-        raise DataError(p, what, expected, "a directory")
-    if not p.is_file():
-        raise DataError(p, what, expected, "no such file")
+    problem = input_file_problem(p)
+    if problem is not None:
+        raise DataError(p, what, expected, problem)
     return p
 
 
@@ -261,12 +313,21 @@ def _check_writable(directory: Path, shown: Path, what: str) -> None:
         pass
 
 
+def resolved(p: PathLike) -> Path:
+    """``Path(p).resolve()``, or the absolute path where it cannot resolve (a symlink loop:
+    ``RuntimeError`` in Python < 3.13, ``OSError`` after)."""
+    try:
+        return Path(p).resolve()
+    except (OSError, RuntimeError):
+        return Path(os.path.abspath(p))
+
+
 def _same_file(a: Path, b: Path) -> bool:
     try:
         return os.path.samefile(a, b)
     except OSError:
         # one of them does not exist (yet): the same resolved path is still the same file
-        return a.resolve() == Path(b).resolve()
+        return resolved(a) == resolved(b)
 
 
 def _check_not_input(p: Path, inputs: Iterable[PathLike | None], what: str, shown: Path | None = None) -> None:

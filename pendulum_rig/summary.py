@@ -6,6 +6,7 @@ from pathlib import Path
 
 from .errors import DataError
 from .manifest import Rig, read_rig
+from .paths import input_file_problem
 from .trial import Trial, read_trial
 
 __all__ = ["describe_trial", "describe_rig", "inspect_path"]
@@ -58,12 +59,12 @@ def describe_rig(rig: Rig) -> str:
 def inspect_path(path: str | Path, *, length_unit: str | None = None) -> str:
     """Load and validate a rig manifest (``.toml``) or one trial, and describe it."""
     path = Path(path)
-    if path.is_dir():
+    problem = input_file_problem(path)      # a FIFO or a device is named, never opened
+    if problem is not None:
         raise DataError(path, "file",
-                        "a rig manifest (.toml) or a trial file (C3D, tidy CSV, Vicon Nexus CSV or OpenSim TRC)",
-                        "a directory")
+                        "a rig manifest (.toml) or a trial file (C3D, tidy CSV, Vicon Nexus CSV or OpenSim TRC)"
+                        if problem != "no such file" else
+                        "an existing rig manifest (.toml) or trial (.c3d, .csv, .trc)", problem)
     if path.suffix.lower() == ".toml":
         return describe_rig(read_rig(path))
-    if not path.exists():
-        raise DataError(path, "file", "an existing rig manifest (.toml) or trial (.c3d, .csv, .trc)", "no such file")
     return describe_trial(read_trial(path, length_unit=length_unit))

@@ -50,6 +50,7 @@ import pandas as pd
 
 from .errors import DataError
 from .gaps import resample_keeping_gaps
+from .paths import input_file_problem
 
 __all__ = [
     "LENGTH_UNITS",
@@ -581,15 +582,12 @@ def read_trial(
 
 
 def _check_readable(p: Path) -> int:
-    """Raise DataError unless `p` is an existing non-empty file; return its size."""
-    try:
-        st = p.stat()
-    except FileNotFoundError:
-        raise DataError(p, "file", "an existing file", "no such file") from None
-    except OSError as e:
-        raise DataError(p, "file", "a readable file", e.strerror or type(e).__name__) from None
-    if not p.is_file():
-        raise DataError(p, "file", "a file", "a directory" if p.is_dir() else "not a regular file")
+    """Raise DataError unless `p` is an existing, readable, non-empty regular file (a FIFO or a
+    device is named, never opened: :func:`~pendulum_rig.paths.input_file_problem`); return its size."""
+    problem = input_file_problem(p)
+    if problem is not None:
+        raise DataError(p, "file", "an existing file" if problem == "no such file" else "a readable file", problem)
+    st = p.stat()
     if st.st_size == 0:
         raise DataError(p, "file", "a non-empty file", "an empty file (0 bytes)")
     return st.st_size
