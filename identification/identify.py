@@ -31,7 +31,7 @@ from .shooting import ParameterSpec, ShootingOptions, ShootingProblem, ShootingS
 
 log = logging.getLogger(__name__)
 
-__all__ = ["identify", "parameter_spec", "build_problem", "METHODS"]
+__all__ = ["identify", "parameter_spec", "build_problem", "METHODS", "needed_kinds", "check_trial_kinds"]
 
 #: The identification methods (``identify(method=...)``).
 Method = Literal["shooting", "classical"]
@@ -367,8 +367,8 @@ def identify(rig: Rig | str | os.PathLike[str], *, method: Method = "shooting",
         coupled trials (:func:`identification.process_noise`: maximum EKF
         innovation likelihood), so that the calibration is complete for
         :func:`mhe.estimate`. ``False`` skips it (a calibration for its
-        parameters only; a few seconds less). A rig without a coupled trial
-        gets no level (``progress`` is told so).
+        parameters only; a few seconds less). The level needs a coupled trial:
+        without one the rig is refused (:func:`check_trial_kinds`).
     plots : str or Path, optional
         Folder for PNGs: the backbones, each trial's fit over its data and its residuals.
     progress : callable(str), bool or None, default None, keyword-only
@@ -384,7 +384,10 @@ def identify(rig: Rig | str | os.PathLike[str], *, method: Method = "shooting",
     Raises
     ------
     DataError
-        Bad manifest or trials, or trials that cannot identify what is asked.
+        Bad manifest or trials, or trials that cannot identify what is asked:
+        a rig without the trial kinds the method needs (:func:`needed_kinds`:
+        locked and slider for both; coupled for the shooting fit's alpha
+        unless ``[known]`` gives it, and for the process noise), named.
     TypeError
         `rig` is neither a :class:`~pendulum_rig.Rig` nor a path.
     SolverError
@@ -394,10 +397,60 @@ def identify(rig: Rig | str | os.PathLike[str], *, method: Method = "shooting",
     if method not in METHODS:
         raise DataError(rig.path, "method", " | ".join(METHODS), repr(method))
     rig = rig.calibration_rig()              # the manifest's logs are for estimation, not identification
+    check_trial_kinds(rig, method, process_noise=process_noise)
     noise = process_noise and bool(rig.trials_of_kind("coupled"))
     steps = ["geometry", "classical"] + (["joint fit"] if method == "shooting" else []) + (["process noise"] * noise)
     with Steps(check_progress(progress), "identify", steps, logger=log) as st:
         return _identify(rig, method, options, process_noise, plots, st)
+
+
+#: What each calibration trial kind gives the identification (the README's table).
+TRIAL_KIND_GIVES = {"locked": "omega_s, delta1, delta2", "slider": "gamma, eta, mu",
+                    "coupled": "alpha and beta, the coupling, unless [known] gives alpha",
+                    "process noise": "the estimators' process noise"}
+
+
+def needed_kinds(rig: Rig, method: Method, *, process_noise: bool = True) -> dict[str, str]:
+    """The calibration trial kinds `method` needs on `rig`, each with what it gives.
+
+    Both methods start from the backbones of the decoupled decays: a ``locked``
+    trial (``omega_s``, ``delta1``, ``delta2``) and a ``slider`` trial
+    (``gamma``, ``eta``, ``mu``). The joint fit (``shooting``) needs a
+    ``coupled`` trial for ``alpha`` (with ``g``, ``beta``): the decoupled
+    decays do not see the coupling, and without one ``alpha`` runs to its
+    bound; only an ``alpha`` in ``[known]`` (a value or a prior) makes it
+    optional. The classical method takes ``alpha`` from ``[known]`` or the
+    paper's value. The process noise (``process_noise=True``) is chosen on the
+    coupled trials, whatever the method.
+    """
+    need = {"locked": TRIAL_KIND_GIVES["locked"], "slider": TRIAL_KIND_GIVES["slider"]}
+    gives = []
+    if method == "shooting" and "alpha" not in rig.known:
+        gives.append(TRIAL_KIND_GIVES["coupled"])
+    if process_noise:
+        gives.append(TRIAL_KIND_GIVES["process noise"])
+    if gives:
+        need["coupled"] = "; ".join(gives)
+    return need
+
+
+def check_trial_kinds(rig: Rig, method: Method, *, process_noise: bool = True) -> None:
+    """Refuse a rig without the calibration trial kinds `method` needs (:func:`needed_kinds`), naming them.
+
+    Raises
+    ------
+    DataError
+        Naming the manifest: ``[[trial]]: expected the trial kinds the shooting
+        identification needs: ..., found no coupled trial (kinds: locked, slider)``.
+    """
+    need = needed_kinds(rig, method, process_noise=process_noise)
+    have = {e.kind for e in rig.trials}
+    missing = [k for k in need if k not in have]
+    if not missing:
+        return
+    listed = ", ".join(f"{k} ({v})" for k, v in need.items())
+    raise DataError(rig.path, "[[trial]]", f"the trial kinds the {method} identification needs: {listed}",
+                    f"no {' and no '.join(missing)} trial (kinds: {', '.join(sorted(have)) or 'none'})")
 
 
 def _as_rig(rig: object) -> Rig:

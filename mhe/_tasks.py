@@ -23,8 +23,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from pendulum_rig import read_rig, read_trial
+from pendulum_rig import read_rig
 
+from ._reference import find_reference, read_log
 from .estimate import _BUILT, estimate
 from .horizon import MHEOptions
 
@@ -56,24 +57,27 @@ def identify_task(manifest: str, method: IdentifyMethod, options) -> dict:
     return {"calibration": cal, "wall_s": time.perf_counter() - t0, "worker": os.getpid(), "span": (start, time.time())}
 
 
-def _read_log(log: str, slider: str, csv_unit: str):
+def _read_log(log: str, slider: str, csv_unit: str, pendulum: str | None = None):
+    """The log and the markers left out of it (tracked in no frame: :func:`mhe._reference.read_log`)."""
     unit = csv_unit if Path(log).suffix.lower() == ".csv" else None
-    trial = read_trial(log, length_unit=unit)
+    trial, missing = read_log(log, slider=slider, pendulum=pendulum, length_unit=unit)
     trial.marker(slider)                 # raises, naming the log and the marker
-    return trial
+    return trial, missing
 
 
-def _reference(trial, calibration, truth):
-    """The reference angle on the log's frames and what it is: the truth of a simulated log, else
-    the encoder (or the pendulum marker) as :func:`mhe.reference_angle` finds it, else None."""
-    from .estimate import reference_angle
-
+def _reference(trial, calibration, truth, missing=()):
+    """The reference angle on the log's frames, what it is and the warning about it: the truth of a
+    simulated log, else the encoder (or the pendulum marker) as :func:`mhe._reference.find_reference`
+    finds it; ``(None, "", note)`` when there is none (or it is empty)."""
     if truth is not None:
         from .study import truth_angle
 
         t, theta = truth_angle(*truth)
-        return np.interp(trial.time_s, t, theta), "truth"
-    return reference_angle(trial, calibration)
+        return np.interp(trial.time_s, t, theta), "truth", None
+    ref = find_reference(trial, calibration, missing_markers=missing)
+    if not ref.usable:
+        return None, "", ref.note
+    return ref.theta_rad, ref.kind, ref.note
 
 
 def _estimates(results: dict) -> dict:
@@ -87,18 +91,17 @@ def _estimates(results: dict) -> dict:
     return out
 
 
-def _accuracy(trial, calibration, slider, results, truth, speed=None):
-    """(AccuracyReport or None, reference, the inputs of its plots)."""
+def _accuracy(trial, calibration, slider, results, truth, speed=None, missing=()):
+    """(AccuracyReport or None, reference, the inputs of its plots, the warning about the reference or None)."""
     from .report import accuracy_report
 
-    ref = _reference(trial, calibration, truth)
-    if ref is None:
-        return None, "", None
-    theta_ref, kind = ref
+    theta_ref, kind, note = _reference(trial, calibration, truth, missing)
+    if theta_ref is None:
+        return None, "", None, note
     gap = ~np.isfinite(trial.marker(slider)).all(axis=1)
     est = _estimates(results)
     rep = accuracy_report(trial.time_s, theta_ref, est, gap_mask=gap, reference=kind, speed=speed)
-    return rep, kind, (trial.time_s, theta_ref, est, gap)
+    return rep, kind, (trial.time_s, theta_ref, est, gap), note
 
 
 def estimate_task(calibrated: dict, log: str, method: Method, options: MHEOptions | None, slider: str,
@@ -125,24 +128,26 @@ def estimate_task(calibrated: dict, log: str, method: Method, options: MHEOption
     -------
     dict
         ``result`` (EstimateResult), ``accuracy`` (the table's accuracy
-        columns), ``reference``, ``frames``, ``duration_s``, ``wall_s``,
+        columns, NaN without a reference), ``reference`` (``""``: none),
+        ``warnings`` (an empty reference named, or ``""``), ``frames``, ``duration_s``, ``wall_s``,
         ``step_ms_median``, ``builds`` (models and MHEs built by this task),
         ``worker`` (its pid), ``span`` (its start and end, Unix time).
     """
     cal = calibrated["calibration"]
     t0, start = time.perf_counter(), time.time()
     builds = _BUILT.builds
-    trial = _read_log(log, slider, csv_unit)
+    trial, missing = _read_log(log, slider, csv_unit, cal.markers.get("pendulum"))
     res = estimate(trial, cal, method=method, options=options if method in ("mhe", "smoother") else None,
                    marker=slider, progress=False)
     wall = time.perf_counter() - t0
     med = res.step_ms()[0]
-    rep, kind, _ = _accuracy(trial, cal, slider, {method: res}, truth)
+    # the reference is optional: without one (or with an empty one) a row without accuracy, not an error
+    rep, kind, _, note = _accuracy(trial, cal, slider, {method: res}, truth, missing=missing)
     acc = {col: float("nan") for col in ACCURACY_COLUMNS}
     if rep is not None:
         m = rep.methods[0]
         acc = {col: float(getattr(m, attr)) for col, attr in ACCURACY_COLUMNS.items()}
-    return {"result": res, "accuracy": acc, "reference": kind, "frames": int(trial.n_frames),
+    return {"result": res, "accuracy": acc, "reference": kind, "warnings": note or "", "frames": int(trial.n_frames),
             "duration_s": float(trial.duration_s), "wall_s": wall, "step_ms_median": med,
             "builds": _BUILT.builds - builds, "worker": os.getpid(), "span": (start, time.time())}
 
@@ -160,9 +165,9 @@ def plot_task(calibrated: dict, log: str, slider: str, csv_unit: str, truth: tup
     from .plots import plot_accuracy
 
     cal = calibrated["calibration"]
-    trial = _read_log(log, slider, csv_unit)
+    trial, missing = _read_log(log, slider, csv_unit, cal.markers.get("pendulum"))
     results = {m: (e["result"] if "result" in e else e) for m, e in zip(methods, estimates, strict=True)}
-    rep, _, inputs = _accuracy(trial, cal, slider, results, truth)
+    rep, _, inputs, _ = _accuracy(trial, cal, slider, results, truth, missing=missing)
     if rep is None:
         return {}
     t, ref, est, gap = inputs

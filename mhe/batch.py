@@ -378,7 +378,7 @@ class _Batch:
             write_estimate(value["result"], self.out / rel)
             row = {"status": "ok", "message": "", "frames": value["frames"], "duration_s": value["duration_s"],
                    "wall_s": value["wall_s"], "step_ms_median": value["step_ms_median"],
-                   "reference": value["reference"], **value["accuracy"]}
+                   "reference": value["reference"], "warnings": value.get("warnings", ""), **value["accuracy"]}
             self.rows[(r.name, log.name, method)].update(row)
             self.store.put(log.keys[method], {"row": row, "outputs": [rel], "builds": value["builds"],
                                               "worker": value["worker"], "span": value["span"]})

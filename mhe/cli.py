@@ -217,12 +217,21 @@ def _mhe_options(args, cal):
     return MHEOptions(horizon=args.horizon, window=window, engine=args.engine)
 
 
-def _report(trial, cal, rig, results, folder, say, slider):
+def _report(trial, cal, rig, results, folder, say, slider, missing=()):
+    """The accuracy table (and, with a folder, its files) of results already written: the reference is
+    optional, so a trial without one, or with an empty one, is a warning line (logged by
+    :func:`mhe.report_accuracy`), and a report that cannot be made one too, never a failure that would
+    take the estimates away."""
     from mhe import report_accuracy
 
-    rep = report_accuracy(trial, cal, results, rig=rig, marker=slider, folder=folder)
+    try:
+        rep = report_accuracy(trial, cal, results, rig=rig, marker=slider, folder=folder, missing_markers=missing)
+    except DataError as exc:
+        logging.getLogger("mhe").warning(f"no accuracy report: {exc}")
+        return None
     if rep is None:
-        say("no reference angle (encoder or pendulum marker) in the trial: no accuracy report")
+        if folder is not None:
+            say(f"wrote {Path(folder) / 'accuracy.txt'} (no accuracy report)")
         return None
     say(rep.to_text())
     if folder is not None:
@@ -230,11 +239,22 @@ def _report(trial, cal, rig, results, folder, say, slider):
     return rep
 
 
+def _read_log(path, cal, rig, marker):
+    """The trial to estimate (:func:`mhe._reference.read_log`: a marker no frame tracks, the slider's
+    apart, is left out) and the markers left out."""
+    from mhe._reference import read_log
+
+    unit = rig.csv_length_unit if rig is not None and Path(path).suffix.lower() == ".csv" else None
+    slider = marker or (rig.slider_marker if rig is not None else None) or cal.markers.get("slider")
+    pendulum = cal.markers.get("pendulum") or (rig.pendulum_marker if rig is not None else None)
+    return read_log(path, slider=slider, pendulum=pendulum, length_unit=unit)
+
+
 def _cmd_estimate(args: argparse.Namespace) -> int:
     from identification import read_calibration
     from mhe import EstimationError, estimate, write_estimate
     from mhe.estimate import slider_marker_name
-    from pendulum_rig import read_rig, read_trial
+    from pendulum_rig import read_rig
     from pendulum_rig.paths import check_input_file, remove_on_error
 
     say = (lambda m: None) if args.quiet else _print
@@ -250,8 +270,7 @@ def _cmd_estimate(args: argparse.Namespace) -> int:
         _check_estimate_outputs(args, inputs + [t.file for t in rig.trials])
     cal = read_calibration(args.calibration)
     # a calibration without its process-noise level: estimate() takes it from the rig's coupled trials
-    unit = rig.csv_length_unit if rig is not None and Path(args.trial).suffix.lower() == ".csv" else None
-    trial = read_trial(args.trial, length_unit=unit)
+    trial, missing = _read_log(args.trial, cal, rig, args.marker)
     slider = slider_marker_name(trial, cal, rig, args.marker)
     options = _mhe_options(args, cal)
     t0 = time.perf_counter()
@@ -270,10 +289,11 @@ def _cmd_estimate(args: argparse.Namespace) -> int:
         say(f"{args.method}: {wall:.2f} s"
             + (f", {med:.3f} ms/frame median, {p95:.3f} ms p95" if np.isfinite(med) else ""))
         path = write_estimate(res, args.out)
-        say(res.summary())
-        say(f"wrote {path}")
-        if args.report is not None or rig is not None or cal.markers.get("pendulum"):
-            _report(trial, cal, rig, {args.method: res}, args.report, say, slider)
+    # the estimate is written: from here on nothing takes it away (the report is a warning at worst)
+    say(res.summary())
+    say(f"wrote {path}")
+    if args.report is not None or rig is not None or cal.markers.get("pendulum"):
+        _report(trial, cal, rig, {args.method: res}, args.report, say, slider, missing)
     return 0
 
 
@@ -289,7 +309,8 @@ def _check_estimate_outputs(args, inputs):
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     from mhe import METHODS, MHEOptions
-    from pendulum_rig import read_rig, read_trial
+    from mhe._reference import read_log
+    from pendulum_rig import read_rig
     from pendulum_rig.paths import check_input_file, check_output_dir, remove_on_error
 
     say = _print
@@ -307,7 +328,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     MHEOptions(horizon=args.horizon)  # raises for a bad --horizon now, not after the identification
     rig = read_rig(args.rig)
     unit = rig.csv_length_unit if Path(trial_path).suffix.lower() == ".csv" else None
-    trial = read_trial(trial_path, length_unit=unit)
+    trial, args.missing_markers = read_log(trial_path, slider=rig.slider_marker, pendulum=rig.pendulum_marker,
+                                           length_unit=unit)
     trial.marker(rig.slider_marker)  # what every estimator reads: raises naming the trial and the marker
     check_output_dir(out, inputs=[args.rig, trial_path, *(t.file for t in rig.trials)], files=files, what="--out")
     t_all = time.perf_counter()
@@ -368,10 +390,10 @@ def _demo(args, rig, trial, variants, t_all, say) -> int:
         med, p95 = res.step_ms()
         say(f"   {label:14s} {wall:6.2f} s" + (f"  {med:.3f} ms/frame (p95 {p95:.3f})" if np.isfinite(med) else "")
             + "  " + res.summary().split(": ", 1)[1])
-    say("3/3 accuracy against the encoder (the estimators saw only the slider marker)")
+    say("3/3 accuracy against the reference (the estimators saw only the slider marker)")
     slider = rig.slider_marker
     if results:
-        _report(trial, cal, rig, results, out / "report", say, slider)
+        _report(trial, cal, rig, results, out / "report", say, slider, args.missing_markers)
     if failed:
         _error(f"demo: {len(failed)} of {len(variants)} methods failed ("
                + "; ".join(f"{k}: {v}" for k, v in failed.items()) + f"); the others are in {out}")

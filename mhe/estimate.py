@@ -36,9 +36,8 @@ from numpy.typing import ArrayLike
 import pandas as pd
 
 from identification import Calibration, read_calibration
-from pendulum_rig import DataError, Rig, Trial, angle_in_plane, read_rig, read_trial
+from pendulum_rig import DataError, Rig, Trial, read_rig, read_trial
 from pendulum_rig.errors import EstimationError
-from pendulum_rig.manifest import encoder_angle
 from pendulum_rig.atomic import atomic_path
 from pendulum_rig.geometry import slider_states
 from pendulum_rig.kalman import ekf, ukf
@@ -52,6 +51,7 @@ from .horizon import MHEOptions, MovingHorizonEstimator
 from .online import OnlineEstimator
 from ._monitor import ABSURD_MM, InnovationMonitor, noise_ratio
 from .preflight import preflight
+from ._reference import find_reference
 from .result import EstimateResult, nis_outliers, status_label
 from .smoother import smooth
 
@@ -212,6 +212,11 @@ def estimate(trial: Trial | str | os.PathLike[str], calibration: Calibration | s
         coupled = tuple((str(e.file), e.file.stat().st_mtime_ns) for e in rig.trials_of_kind("coupled"))
         calibration = _BUILT.get(("process noise", _fingerprint(calibration), coupled),
                                  lambda: process_noise(calibration, rig, progress=progress))
+    if method not in ("geometric", "naive", "lowpass") and calibration.process_noise is None and estimator is None:
+        where = ("none, and no rig (--rig) whose coupled trials would choose it" if rig is None else
+                 f"none, and {rig.path} has no coupled trial to choose it from")
+        raise DataError(None, "calibration noise.process_q", "a process-noise level (`pendulum-mhe identify` "
+                        "chooses it on the rig's coupled trials)", where)
     field = f"marker {name!r}"
     try:
         if method == "mhe":
@@ -412,8 +417,10 @@ def reference_angle(trial: Trial, calibration: Calibration, *, rig: Rig | None =
 
     The reference channel (the rig manifest's ``[reference]``, else the one
     recorded in the calibration) as it reads, since every estimate is in its
-    convention; else the angle of the pendulum marker about the calibrated
-    pivot, shifted by the calibration's theta offset; else None.
+    convention; else (or when that channel has no finite sample) the angle of
+    the pendulum marker about the calibrated pivot, shifted by the
+    calibration's theta offset; else None (:func:`mhe._reference.find_reference`
+    says why, and how many frames a partly empty one has).
 
     Parameters
     ----------
@@ -422,21 +429,8 @@ def reference_angle(trial: Trial, calibration: Calibration, *, rig: Rig | None =
     rig : Rig, optional
         For the reference channel's name and unit.
     """
-    channel: str | None = None
-    unit = "rad"
-    if rig is not None and rig.encoder_channel:
-        channel, unit = rig.encoder_channel, rig.encoder_unit or "rad"
-    elif calibration.encoder is not None and calibration.encoder.channel:
-        channel, unit = calibration.encoder.channel, calibration.encoder.unit
-    if channel is not None and channel in trial.analog_names:
-        t_enc, enc = encoder_angle(trial, channel, unit)
-        return np.interp(trial.time_s, t_enc, enc), "encoder"
-    pend = calibration.markers.get("pendulum") or (rig.pendulum_marker if rig is not None else None)
-    if pend and pend in trial.marker_names:
-        g = calibration.geometry
-        theta = angle_in_plane(trial.marker(pend), np.asarray(g.pivot_mm), g.plane_normal)
-        return theta + calibration.theta_offset_rad, "pendulum marker"
-    return None
+    ref = find_reference(trial, calibration, rig=rig)
+    return (ref.theta_rad, ref.kind) if ref.usable and ref.theta_rad is not None else None
 
 
 def in_output_convention(result: EstimateResult, calibration: Calibration, *, copy: bool = True) -> EstimateResult:

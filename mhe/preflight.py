@@ -36,7 +36,10 @@ What is compared (the slider marker model of :mod:`pendulum_rig.geometry`:
   be separated from it.
 
 When a check fails, the likeliest cause is found by trying the usual
-mistakes on the same frames and keeping the one that passes: a unit factor
+mistakes on the same frames and keeping the one that passes: the slider and
+pendulum labels swapped (the frames move as the calibrated pendulum marker
+does: at its calibrated distance from the pivot and from the swing plane,
+both constant, within the plane tolerance below), a unit factor
 (1000: metres read as mm or mm as metres; 25.4: inches; 10: cm), a different
 column order of x, y, z, or (for the rate) times in ms. When none passes the
 message asks whether the rig was moved or the trial is of another rig.
@@ -155,6 +158,48 @@ def _fails(Y: np.ndarray, calibration: Calibration, allowed: tuple[float, float]
     return None
 
 
+def _pendulum_fit(Y: np.ndarray, calibration: Calibration) -> tuple[bool, float, float]:
+    """Does the calibrated pendulum marker's geometry explain frames Y (K, 3)? ``(fits, distance from
+    the pivot mm, distance from the swing plane mm)`` (medians).
+
+    The pendulum marker is rigid: its in-plane distance from the pivot is the calibrated
+    ``pendulum_along_mm`` and its distance from the plane ``pendulum_out_of_plane_mm`` in every frame.
+    Both medians must be within the plane tolerance of :func:`_measure` (10 noise std plus 1 % of the
+    marker's distance from the pivot) of the calibrated values, and their robust spreads within it too
+    (the marker's distance from the pivot does not change: a slider's does, by its travel).
+    """
+    g = calibration.geometry
+    abc = project_to_plane(Y, np.asarray(g.pivot_mm), g.plane_normal)
+    rho = np.hypot(abc[:, 0], abc[:, 1])
+    tol = _PLANE_SIGMAS * calibration.marker_sigma_mm + _LEVER_FRACTION * abs(g.pendulum_along_mm)
+    d, c = float(np.median(rho)), float(np.median(abc[:, 2]))
+    spread = [1.4826 * float(np.median(np.abs(x - np.median(x)))) for x in (rho, abc[:, 2])]
+    fits = (abs(d - g.pendulum_along_mm) <= tol and abs(c - g.pendulum_out_of_plane_mm) <= tol
+            and max(spread) <= tol)
+    return fits, d, c
+
+
+def _swapped(Y: np.ndarray, calibration: Calibration, marker: str, trial: Trial, rows: np.ndarray,
+             allowed: tuple[float, float]) -> str | None:
+    """The hint when the slider marker's frames move as the calibrated pendulum marker does (and
+    the slider's geometry, already found not to explain them, does not): labels swapped."""
+    pend = calibration.markers.get("pendulum")
+    if not pend or pend == marker or calibration.geometry.pendulum_along_mm <= 0:
+        return None
+    fits, d, c = _pendulum_fit(Y, calibration)
+    if not fits:
+        return None
+    also = ""
+    if pend in trial.marker_names:
+        P = np.asarray(trial.marker(pend), dtype=float)[rows]
+        P = P[np.isfinite(P).all(axis=1)]
+        if len(P) >= _MIN_FRAMES and _fails(P, calibration, allowed) is None:
+            also = f", and {pend!r} as the slider does"
+    return (f"marker {marker!r} moves as the calibrated pendulum marker {pend!r} does ({d:,.1f} mm from the pivot, "
+            f"{c - calibration.geometry.pendulum_out_of_plane_mm:+.1f} mm from its plane, calibrated "
+            f"{calibration.geometry.pendulum_along_mm:,.1f} mm){also}: are the labels swapped?")
+
+
 def _likely_cause(Y: np.ndarray, calibration: Calibration, allowed: tuple[float, float], unit_hint: str) -> str:
     for factor, words in _UNIT_FACTORS:
         if _fails(Y * factor, calibration, allowed) is None:
@@ -219,8 +264,9 @@ def preflight(trial: Trial, calibration: Calibration, *, marker: str,
     problem = _fails(Yk, calibration, allowed, measured)
     if problem is not None:
         unit_hint = " (--rig sets csv.length_unit)" if str(trial.source).lower().endswith(".csv") else ""
-        raise DataError(trial.source, field, "the calibrated rig's slider",
-                        f"{problem}: {_likely_cause(Yk, calibration, allowed, unit_hint)}")
+        cause = (_swapped(Yk, calibration, marker, trial, rows, allowed)
+                 or _likely_cause(Yk, calibration, allowed, unit_hint))
+        raise DataError(trial.source, field, "the calibrated rig's slider", f"{problem}: {cause}")
     c, _, tol, r, _ = measured
     lo, hi = np.percentile(r, [2.0, 98.0])
     return PreflightReport(frames=int(rows.size), out_of_plane_mm=c,

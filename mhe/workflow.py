@@ -21,6 +21,7 @@ and the accuracy report (:func:`report_accuracy`).
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, TYPE_CHECKING
@@ -28,6 +29,9 @@ from typing import Any, TYPE_CHECKING
 import numpy as np
 
 from pendulum_rig import DataError, Rig, Trial
+from pendulum_rig.atomic import write_text_atomic
+
+from ._reference import NO_REFERENCE, find_reference
 
 if TYPE_CHECKING:
     from identification.result import Calibration
@@ -35,7 +39,9 @@ if TYPE_CHECKING:
     from .report import AccuracyReport
     from .result import EstimateResult
 
-__all__ = ["parameter_prior_std", "report_accuracy"]
+__all__ = ["parameter_prior_std", "report_accuracy", "REPORT_FILES"]
+
+log = logging.getLogger(__name__)
 
 
 def parameter_prior_std(calibration: Calibration, names: Sequence[str]) -> tuple[float, ...]:
@@ -76,10 +82,33 @@ def _estimates_dict(results: Mapping[str, EstimateResult]) -> dict[str, Any]:
     return out
 
 
+#: The files :func:`report_accuracy` writes into its folder (the table, then the plots).
+REPORT_FILES = ("accuracy.csv", "accuracy.txt", "per_cycle.csv", "estimate_over_reference.png", "error.png",
+                "error_per_cycle.png")
+
+
+def _no_report(folder: str | Path, reason: str) -> None:
+    """A report folder without a reference: ``accuracy.txt`` says why; the files of an earlier report,
+    which would pass for this trial's, are removed."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    for name in REPORT_FILES:
+        if name != "accuracy.txt":
+            (folder / name).unlink(missing_ok=True)
+    write_text_atomic(folder / "accuracy.txt", f"no accuracy report: {reason}\n")
+
+
 def report_accuracy(trial: Trial, calibration: Calibration, results: Mapping[str, EstimateResult], *,
                     rig: Rig | None = None, marker: str | None = None,
-                    folder: str | Path | None = None) -> AccuracyReport | None:
+                    folder: str | Path | None = None, missing_markers: Sequence[str] = ()) -> AccuracyReport | None:
     """Accuracy of estimates against the trial's reference angle (paper Eq. 12, Figs. 6-9).
+
+    The reference is optional: a trial without one, or whose reference
+    channel (or pendulum marker) is empty, gets no report, and a warning line
+    naming the file and the channel is logged (``mhe.workflow``, WARNING:
+    ``coupled_holdout.c3d: ENCODER: no finite sample: no accuracy against it``);
+    a partly empty one gets the accuracy over the frames it has, and the
+    warning says how many.
 
     Parameters
     ----------
@@ -93,22 +122,33 @@ def report_accuracy(trial: Trial, calibration: Calibration, results: Mapping[str
     marker : str, optional, keyword-only
         The slider marker (its gaps are scored apart); default as :func:`mhe.estimate` chooses it.
     folder : str or Path, optional, keyword-only
-        Write the table (CSV, text) and the plots (PNG) there.
+        Write the table (CSV, text) and the plots (PNG) there (:data:`REPORT_FILES`);
+        without a reference, ``accuracy.txt`` says why and the other files of an
+        earlier report there are removed.
+    missing_markers : sequence of str, optional, keyword-only
+        Markers the trial was read without because no frame tracks them
+        (:func:`mhe._reference.read_log`), named when one is the reference.
 
     Returns
     -------
     AccuracyReport or None
-        None when the trial has no reference angle. ``.to_text()``,
+        None when the trial has no usable reference angle. ``.to_text()``,
         ``.to_frame()``.
     """
-    from .estimate import reference_angle, slider_marker_name
+    from .estimate import slider_marker_name
     from .plots import plot_accuracy
     from .report import accuracy_report
 
-    ref = reference_angle(trial, calibration, rig=rig)
-    if ref is None:
+    ref = find_reference(trial, calibration, rig=rig, missing_markers=missing_markers)
+    if ref.note is not None:
+        log.warning(ref.note)
+    if not ref.usable or ref.theta_rad is None:
+        if ref.note is None:
+            log.info(f"{trial.source or trial.name}: {NO_REFERENCE}: no accuracy report")
+        if folder is not None:
+            _no_report(folder, ref.reason)
         return None
-    theta_ref, kind = ref
+    theta_ref, kind = ref.theta_rad, ref.kind
     slider = slider_marker_name(trial, calibration, rig, marker)
     gap = ~np.isfinite(trial.marker(slider)).all(axis=1)
     est = _estimates_dict(results)
