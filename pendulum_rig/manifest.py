@@ -257,8 +257,17 @@ def read_rig(path: str | os.PathLike[str], *, read_logs: bool = True) -> Rig:
     entries = doc.get("trial")
     if not isinstance(entries, list) or not entries:
         raise DataError(path, "[[trial]]", "at least one [[trial]] table", "none")
-    listed = [_entry(entry, i, path, read_logs) for i, entry in enumerate(entries)]
-    _check_each_recording_once(listed, path)
+    listed = [_entry(entry, i, path) for i, entry in enumerate(entries)]
+    # each entry's problem (a file that is not a readable regular file, a recording listed twice)
+    # is raised in the order of the entries: the first entry with one is the one named
+    problems = {e.index: DataError(path, f"trial[{e.index}].file", "an existing trial file (relative to the manifest)",
+                                   f"{e.problem}: {e.file}")
+                for e in listed if e.problem is not None and (e.kind != "log" or read_logs)}
+    twice = _listed_twice(listed, path)
+    if twice is not None:
+        problems.setdefault(*twice)
+    if problems:
+        raise problems[min(problems)]
     needed_of: dict[str, list[tuple[str, str | None]]] = {
         "locked": [("markers.pendulum", pendulum)], "slider": [("markers.slider", slider)],
         "coupled": [("markers.slider", slider)], "log": [("markers.slider", slider)]}
@@ -289,15 +298,19 @@ class _Listed:
     text: str
     kind: TrialKind
     file: Path
-    readable: bool                     # a readable regular file (a log not read may be neither)
+    problem: str | None                # why it is not a readable regular file (input_file_problem)
+
+    @property
+    def readable(self) -> bool:
+        return self.problem is None
 
     @property
     def label(self) -> str:
         return f"trial[{self.index}] {self.text}"
 
 
-def _entry(entry: Any, i: int, path: Path, read_logs: bool) -> _Listed:
-    """The ``[[trial]]`` table number `i`, its keys checked and its file found (unless a log not read)."""
+def _entry(entry: Any, i: int, path: Path) -> _Listed:
+    """The ``[[trial]]`` table number `i`, its keys checked and its file looked at."""
     field = f"trial[{i}]"
     if not isinstance(entry, dict):
         raise DataError(path, field, "a table with file and kind", type(entry).__name__)
@@ -312,11 +325,7 @@ def _entry(entry: Any, i: int, path: Path, read_logs: bool) -> _Listed:
     text = _string(entry["file"], path, f"{field}.file")
     file = path.parent / text
     # looked at, never opened unless a regular file: a FIFO would block the reader, /dev/zero stream
-    problem = input_file_problem(file)
-    if problem is not None and (kind != "log" or read_logs):
-        raise DataError(path, f"{field}.file", "an existing trial file (relative to the manifest)",
-                        f"{problem}: {file}")
-    return _Listed(index=i, text=text, kind=kind, file=file, readable=problem is None)
+    return _Listed(index=i, text=text, kind=kind, file=file, problem=input_file_problem(file))
 
 
 #: Bytes hashed first when two listed files have the same size: recordings that differ
@@ -336,8 +345,9 @@ def _digest(file: Path, limit: int | None = None) -> str:
     return h.hexdigest()
 
 
-def _check_each_recording_once(listed: list[_Listed], path: Path) -> None:
-    """Refuse a recording listed twice: it would count twice in the fit (every std too small) or be
+def _listed_twice(listed: list[_Listed], path: Path) -> tuple[int, DataError] | None:
+    """The first recording listed twice, as ``(its second entry's index, the error naming both
+    entries)``, or None. Listed twice, a recording would count twice in the fit (every std too small) or be
     estimated twice, or a log would be scored on a trial the calibration was fitted to.
 
     The same data under any path: the same resolved path (a symlink to it included), the same
@@ -346,11 +356,13 @@ def _check_each_recording_once(listed: list[_Listed], path: Path) -> None:
     files are left to their own task.
     """
     first: dict[Any, _Listed] = {}
+    found: list[tuple[int, DataError]] = []
 
     def seen(key: Any, e: _Listed, why: str) -> None:
         other = first.setdefault(key, e)
         if other is not e:
-            raise DataError(path, e.label, "each recording once", f"the same data as {other.label} ({why})")
+            found.append((e.index, DataError(path, e.label, "each recording once",
+                                             f"the same data as {other.label} ({why})")))
 
     for e in listed:
         other = first.get(("path", resolved(e.file)))
@@ -375,6 +387,7 @@ def _check_each_recording_once(listed: list[_Listed], path: Path) -> None:
         size, prefix = prefixes[e.index]
         if clash[(size, prefix)] > 1:
             seen(("content", size, prefix if size <= _PREFIX_BYTES else read(e, _digest)), e, "identical content")
+    return min(found, key=lambda f: f[0]) if found else None       # the first minimal: its likeliest why
 
 
 def _toml_value(v: str | Known | float) -> str:
