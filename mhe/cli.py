@@ -270,6 +270,7 @@ def _cmd_estimate(args: argparse.Namespace) -> int:
         _check_estimate_outputs(args, inputs + [t.file for t in rig.trials])
     cal = read_calibration(args.calibration)
     # a calibration without its process-noise level: estimate() takes it from the rig's coupled trials
+    _check_process_noise(args, cal, rig)
     trial, missing = _read_log(args.trial, cal, rig, args.marker)
     slider = slider_marker_name(trial, cal, rig, args.marker)
     options = _mhe_options(args, cal)
@@ -295,6 +296,19 @@ def _cmd_estimate(args: argparse.Namespace) -> int:
     if args.report is not None or rig is not None or cal.markers.get("pendulum"):
         _report(trial, cal, rig, {args.method: res}, args.report, say, slider, missing)
     return 0
+
+
+def _check_process_noise(args, cal, rig) -> None:
+    """Refuse, before any work, a calibration without its process-noise level for an estimator that
+    needs one when no rig with a coupled trial (``--rig``) can choose it, naming the calibration."""
+    if args.method in ("geometric", "naive", "lowpass") or cal.process_noise is not None:
+        return
+    if rig is not None and rig.trials_of_kind("coupled"):
+        return
+    where = ("none, and no --rig whose coupled trials would choose it" if rig is None else
+             f"none, and --rig {rig.path} has no coupled trial to choose it from")
+    raise DataError(args.calibration, "noise.process_q", f"a process-noise level for {args.method} "
+                    "(`pendulum-mhe identify` chooses it on the rig's coupled trials)", where)
 
 
 def _check_estimate_outputs(args, inputs):
