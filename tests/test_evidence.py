@@ -309,6 +309,9 @@ def _cases(folder: Path, bad: Path) -> list[tuple[list[str], str]]:
         (["identify", bad, "--out", folder / "c.json"], f"{bad}: rig: expected a rig manifest (.toml), found {{what}}"),
         (["inspect", bad], f"{bad}: file: expected a rig manifest (.toml) or {fmt}, found {{what}}"),
         (["inspect", manifest], entry),
+        (["replay", bad, "--lsl-out", "evidence"], f"{bad}: trial: expected {fmt}, found {{what}}"),
+        (["stream", "--calibration", bad, "--lsl-in", "evidence"],
+         f"{bad}: --calibration: expected a calibration.json from `pendulum-mhe identify`, found {{what}}"),
         (["identify", manifest, "--out", folder / "c.json"], entry),
     ]
 
@@ -335,3 +338,25 @@ def test_a_fifo_is_named_and_never_opened(tmp_path):
                           capture_output=True, text=True, timeout=120)
     expected = [x for _, line in cases for x in (f"pendulum-mhe: error: {line.format(what='a FIFO')}", "rc 2")]
     assert done.stderr.splitlines() == expected
+
+
+@pytest.mark.slow
+def test_the_demo_without_any_reference_writes_every_estimate_and_says_why_there_is_no_report(drawn, tmp_path,
+                                                                                              capsys):
+    """About two minutes: the demo identifies the drawn rig and runs every method."""
+    folder, _, holdout = drawn
+    log = write_csv(holdout, tmp_path / "log.csv")
+    d = pd.read_csv(log)
+    d[["PEND_x", "PEND_y", "PEND_z", "ENCODER"]] = np.nan
+    d.to_csv(log, index=False)
+    out = tmp_path / "demo"
+    rc, _, err = _run(["demo", "--rig", folder / "rig.toml", "--trial", log, "--out", out, "--quiet"], capsys)
+    note = (f"{log}: ENCODER: no finite sample: no accuracy against it (nor against the pendulum marker 'PEND': "
+            "tracked in no frame)")
+    assert rc == 0, err
+    assert [line for line in err if "warning" in line] == [f"pendulum-mhe: warning: {note}"]
+    estimates = sorted(p.name for p in (out / "estimates").iterdir())
+    assert "mhe.csv" in estimates and "ekf.csv" in estimates
+    assert all(len(pd.read_csv(out / "estimates" / f)) == holdout.n_frames for f in estimates)
+    assert sorted(p.name for p in (out / "report").iterdir()) == ["accuracy.txt"]
+    assert (out / "report" / "accuracy.txt").read_text() == f"no accuracy report: {note}\n"
