@@ -258,22 +258,20 @@ def read_rig(path: str | os.PathLike[str], *, read_logs: bool = True) -> Rig:
     if not isinstance(entries, list) or not entries:
         raise DataError(path, "[[trial]]", "at least one [[trial]] table", "none")
     listed = [_entry(entry, i, path) for i, entry in enumerate(entries)]
-    # each entry's problem (a file that is not a readable regular file, a recording listed twice)
-    # is raised in the order of the entries: the first entry with one is the one named
-    problems = {e.index: DataError(path, f"trial[{e.index}].file", "an existing trial file (relative to the manifest)",
-                                   f"{e.problem}: {e.file}")
-                for e in listed if e.problem is not None and (e.kind != "log" or read_logs)}
+    # each entry's problems (its file not a readable regular file, a recording listed twice, a
+    # marker missing) are raised in the order of the entries: the first entry with one is named
     twice = _listed_twice(listed, path)
-    if twice is not None:
-        problems.setdefault(*twice)
-    if problems:
-        raise problems[min(problems)]
     needed_of: dict[str, list[tuple[str, str | None]]] = {
         "locked": [("markers.pendulum", pendulum)], "slider": [("markers.slider", slider)],
         "coupled": [("markers.slider", slider)], "log": [("markers.slider", slider)]}
     trials: list[TrialEntry] = []
     for item in listed:
         kind, file = item.kind, item.file
+        if item.problem is not None and (kind != "log" or read_logs):
+            raise DataError(path, f"trial[{item.index}].file", "an existing trial file (relative to the manifest)",
+                            f"{item.problem}: {file}")
+        if item.index in twice:
+            raise twice[item.index]
         if kind == "log" and not read_logs:
             trials.append(TrialEntry(file=file, kind=kind, trial=None))
             continue
@@ -345,9 +343,9 @@ def _digest(file: Path, limit: int | None = None) -> str:
     return h.hexdigest()
 
 
-def _listed_twice(listed: list[_Listed], path: Path) -> tuple[int, DataError] | None:
-    """The first recording listed twice, as ``(its second entry's index, the error naming both
-    entries)``, or None. Listed twice, a recording would count twice in the fit (every std too small) or be
+def _listed_twice(listed: list[_Listed], path: Path) -> dict[int, DataError]:
+    """The entries that list a recording listed before them: index -> the error naming both
+    entries. Listed twice, a recording would count twice in the fit (every std too small) or be
     estimated twice, or a log would be scored on a trial the calibration was fitted to.
 
     The same data under any path: the same resolved path (a symlink to it included), the same
@@ -356,13 +354,13 @@ def _listed_twice(listed: list[_Listed], path: Path) -> tuple[int, DataError] | 
     files are left to their own task.
     """
     first: dict[Any, _Listed] = {}
-    found: list[tuple[int, DataError]] = []
+    found: dict[int, DataError] = {}
 
     def seen(key: Any, e: _Listed, why: str) -> None:
         other = first.setdefault(key, e)
         if other is not e:
-            found.append((e.index, DataError(path, e.label, "each recording once",
-                                             f"the same data as {other.label} ({why})")))
+            found.setdefault(e.index, DataError(path, e.label, "each recording once",   # its likeliest why
+                                                f"the same data as {other.label} ({why})"))
 
     for e in listed:
         other = first.get(("path", resolved(e.file)))
@@ -387,7 +385,7 @@ def _listed_twice(listed: list[_Listed], path: Path) -> tuple[int, DataError] | 
         size, prefix = prefixes[e.index]
         if clash[(size, prefix)] > 1:
             seen(("content", size, prefix if size <= _PREFIX_BYTES else read(e, _digest)), e, "identical content")
-    return min(found, key=lambda f: f[0]) if found else None       # the first minimal: its likeliest why
+    return found
 
 
 def _toml_value(v: str | Known | float) -> str:

@@ -218,6 +218,11 @@ def test_a_manifest_names_the_first_entry_with_a_problem(tmp_path, capsys):
     rc, _, err = _run(["inspect", manifest], capsys)
     assert (rc, err) == (2, [f"pendulum-mhe: error: {manifest}: trial[1].file: expected an existing trial file "
                              f"(relative to the manifest), found a directory: {folder / 'gone.c3d'}"])
+    # entry 1 the same file as entry 0, entry 2 a directory: entry 1 is named
+    manifest = _manifest(folder, (("locked_decay.c3d", "locked"), ("hard.c3d", "locked"), ("gone.c3d", "slider")))
+    rc, _, err = _run(["inspect", manifest], capsys)
+    assert (rc, err) == (2, [f"pendulum-mhe: error: {manifest}: trial[1] hard.c3d: expected each recording once, "
+                             "found the same data as trial[0] locked_decay.c3d (a hard link to the same file)"])
 
 
 @pytest.mark.parametrize(("method", "trials", "missing"), [
