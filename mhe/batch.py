@@ -428,7 +428,8 @@ class _Batch:
         # typed columns: text is text ("" where none), the rest numbers (NaN where none), whatever
         # rows happen to be first; the same table from Parquet, CSV or memory
         for c in cols:
-            table[c] = table[c].fillna("").astype(str) if c in TEXT_COLUMNS else table[c].astype(float)
+            # (as objects first: a text column no row has, all NaN, is float until then)
+            table[c] = table[c].astype(object).fillna("").astype(str) if c in TEXT_COLUMNS else table[c].astype(float)
         return table
 
 

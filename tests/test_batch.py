@@ -26,7 +26,7 @@ from identification import identify, read_calibration
 from mhe import estimate
 from mhe.batch import COLUMNS, BatchOptions, batch
 from mhe.cli import main
-from pendulum_rig import DataError, read_rig, read_trial, simulate_rig
+from pendulum_rig import DataError, read_rig, read_trial, simulate_rig, write_c3d
 from pendulum_rig.random_rig import random_rig
 from conftest import sigint_default
 
@@ -40,7 +40,8 @@ TIMES = ("wall_s", "step_ms_median")
 def _rig(seed: int, folder: Path, *, corrupt_log: bool = False) -> Path:
     rr = random_rig(seed, durations_s=DURATIONS)
     simulate_rig(rr.params, folder, options=rr.options)
-    shutil.copy(folder / "coupled_holdout.c3d", folder / "log_b.c3d")   # a second log of the rig
+    # a second log of the rig: another recording (a byte copy would be one recording listed twice)
+    write_c3d(read_trial(folder / "coupled_holdout.c3d").select(stop_s=3.0), folder / "log_b.c3d")
     logs = ["coupled_holdout.c3d", "log_b.c3d"]
     if corrupt_log:
         (folder / "broken.c3d").write_bytes(b"this is not a C3D file" * 40)
@@ -263,7 +264,8 @@ def test_ctrl_c_stops_cleanly_a_killed_run_resumes_and_only_unfinished_tasks_run
     # every stored task's output is complete; no temporary file has a final name
     for p in (out / ".tasks").glob("estimate-*.json"):
         rel = json.loads(p.read_text())["outputs"][0]
-        assert len(pd.read_csv(out / rel)) == read_trial(rigs[1].parent / "log_b.c3d").n_frames
+        log = Path(rel).name.split(".")[0]             # <rig>/<log>.<method>.csv
+        assert len(pd.read_csv(out / rel)) == read_trial(rigs[1].parent / f"{log}.c3d").n_frames
     res = batch([rigs[1]], out, options=dataclasses_replace(OPTIONS, report=False), workers=1)
     assert (res.computed, res.cached, res.failed) == (6 - done, 1 + done, 0)
     want = serial.table[serial.table["rig"] == "rig4"].reset_index(drop=True)
