@@ -46,6 +46,7 @@ from pendulum_rig.atomic import atomic_file, make_dirs, write_bytes_atomic
 from pendulum_rig.errors import OutputError
 from pendulum_rig.paths import check_output_dir, remove_on_error
 from pendulum_rig.extras import require_extra
+from pendulum_rig.paths import check_input_file
 
 from pendulum_rig.version import __version__
 from ._runner import DaskRunner, SerialRunner, TaskProgress
@@ -291,8 +292,10 @@ class _Batch:
     def _plan_log(self, r: _Rig, log: _Log) -> None:
         rig, o = r.rig, self.options
         assert rig is not None  # (a rig that could not be read plans no log)
-        try:
-            log.digest = file_digest(log.path)
+        try:     # a FIFO or a device is named, never opened (reading one would block or never end)
+            log.digest = file_digest(check_input_file(log.path, what="log", expected="a readable trial file"))
+        except DataError as exc:
+            log.error = str(exc)
         except OSError as exc:
             log.error = f"cannot read the log {log.path}: {exc.strerror or exc}"
         for m in o.methods:
@@ -381,7 +384,7 @@ class _Batch:
             write_estimate(value["result"], self.out / rel)
             row = {"status": "ok", "message": "", "frames": value["frames"], "duration_s": value["duration_s"],
                    "wall_s": value["wall_s"], "step_ms_median": value["step_ms_median"],
-                   "reference": value["reference"], **value["accuracy"]}
+                   "reference": value["reference"], "warnings": value.get("warnings", ""), **value["accuracy"]}
             self.rows[(r.name, log.name, method)].update(row)
             self.store.put(log.keys[method], {"row": row, "outputs": [rel], "builds": value["builds"],
                                               "worker": value["worker"], "span": value["span"]})
@@ -431,7 +434,8 @@ class _Batch:
         # typed columns: text is text ("" where none), the rest numbers (NaN where none), whatever
         # rows happen to be first; the same table from Parquet, CSV or memory
         for c in cols:
-            table[c] = table[c].fillna("").astype(str) if c in TEXT_COLUMNS else table[c].astype(float)
+            # (as objects first: a text column no row has, all NaN, is float until then)
+            table[c] = table[c].astype(object).fillna("").astype(str) if c in TEXT_COLUMNS else table[c].astype(float)
         return table
 
 
@@ -537,9 +541,7 @@ def batch(manifests: Iterable[str | Path], out: str | Path, *, options: BatchOpt
     if not paths:
         raise DataError(None, "manifests", "one or more rig manifests (.toml)", "none")
     for p in paths:                              # before any cluster starts
-        if not p.is_file():
-            raise DataError(p, "manifest", "an existing rig manifest (.toml)",
-                            "a directory" if p.is_dir() else "no such file")
+        check_input_file(p, what="manifest", expected="an existing rig manifest (.toml)")
     names = _unique([_safe(p.resolve().parent.name) for p in paths],
                     [_safe(f"{p.resolve().parent.name}-{p.stem}") for p in paths])
 

@@ -36,10 +36,9 @@ from numpy.typing import ArrayLike
 import pandas as pd
 
 from identification import Calibration, read_calibration
-from pendulum_rig import DataError, Rig, Trial, angle_in_plane, read_rig, read_trial
+from pendulum_rig import DataError, Rig, Trial, read_rig
 from pendulum_rig.errors import EstimationError, name_list
 from pendulum_rig.csvfiles import csv_header
-from pendulum_rig.manifest import encoder_angle
 from pendulum_rig.atomic import atomic_file
 from pendulum_rig.geometry import slider_states
 from pendulum_rig.kalman import ekf, ukf
@@ -53,6 +52,7 @@ from .horizon import MHEOptions, MovingHorizonEstimator
 from .online import OnlineEstimator
 from ._monitor import ABSURD_MM, InnovationMonitor, noise_ratio
 from .preflight import preflight
+from ._reference import find_reference, read_log as _read_kept
 from .result import EstimateResult, nis_outliers, status_label
 from .smoother import smooth
 
@@ -62,7 +62,7 @@ if TYPE_CHECKING:
     from pendulum_rig.statespace import StateSpaceModel
 
 __all__ = ["estimate", "METHODS", "reference_angle", "slider_marker_name", "write_estimate", "CSV_COLUMNS",
-           "estimator_model", "in_output_convention", "csv_frame", "built_estimator", "read_log"]
+           "estimator_model", "in_output_convention", "csv_frame", "built_estimator", "read_log", "read_log_kept"]
 
 #: The estimation methods (see the module docstring).
 Method = Literal["mhe", "smoother", "ekf", "ukf", "geometric", "naive", "lowpass"]
@@ -100,6 +100,10 @@ def read_log(path: str | os.PathLike[str], calibration: Calibration | None = Non
     """A log as estimation reads it: of a tidy CSV only the columns estimation and its accuracy
     report use, found in the header before any data row is parsed.
 
+    A marker other than the slider's that no frame tracks (an untracked
+    pendulum marker) is left out rather than the log refused
+    (:func:`mhe._reference.read_log`): the estimators read the slider marker alone.
+
     Parameters
     ----------
     path : str or path-like
@@ -127,14 +131,21 @@ def read_log(path: str | os.PathLike[str], calibration: Calibration | None = Non
         The slider marker not in the header (naming the first markers there
         and counting the others), or what :func:`pendulum_rig.read_trial` finds.
     """
+    return read_log_kept(path, calibration, rig=rig, marker=marker, length_unit=length_unit)[0]
+
+
+def read_log_kept(path: str | os.PathLike[str], calibration: Calibration | None = None, *, rig: Rig | None = None,
+                  marker: str | None = None, length_unit: str | None = None) -> tuple[Trial, tuple[str, ...]]:
+    """:func:`read_log`, and the markers it left out because no frame tracks them (for the report's note)."""
     p = Path(path)
     csv = p.suffix.lower() == ".csv"
     unit = length_unit or (rig.csv_length_unit if rig is not None and csv else None)
-    header = csv_header(p) if csv else None
-    if header is None:                                  # C3D, TRC, a Nexus export: whole
-        return read_trial(p, length_unit=unit)
     cal_markers = calibration.markers if calibration is not None else {}
     name = marker or (rig.slider_marker if rig is not None else None) or cal_markers.get("slider")
+    pend = cal_markers.get("pendulum") or (rig.pendulum_marker if rig is not None else None)
+    header = csv_header(p) if csv else None
+    if header is None:                                  # C3D, TRC, a Nexus export: whole
+        return _read_kept(p, slider=name, pendulum=pend, length_unit=unit)
     if name is None and header.n_markers == 1 and header.first_markers:
         name = header.first_markers[0]                 # the only marker
     if name is None or not header.has_marker(name):
@@ -142,10 +153,9 @@ def read_log(path: str | os.PathLike[str], calibration: Calibration | None = Non
         raise DataError(p, "markers" if name is None else f"marker {name!r}",
                         "a slider marker name (--marker, --rig or calibration.json)" if name is None
                         else "the slider marker in the trial", markers)
-    pend = cal_markers.get("pendulum") or (rig.pendulum_marker if rig is not None else None)
     channel = ((rig.encoder_channel if rig is not None else None)
                or (calibration.encoder.channel if calibration is not None and calibration.encoder else None))
-    return read_trial(p, length_unit=unit,
+    return _read_kept(p, slider=name, pendulum=pend, length_unit=unit,
                       markers=[name] + ([pend] if pend and pend != name and header.has_marker(pend) else []),
                       analogs=[channel] if channel and header.has_analog(channel) else [])
 
@@ -269,6 +279,11 @@ def estimate(trial: Trial | str | os.PathLike[str], calibration: Calibration | s
         coupled = tuple((str(e.file), e.file.stat().st_mtime_ns) for e in rig.trials_of_kind("coupled"))
         calibration = _BUILT.get(("process noise", _fingerprint(calibration), coupled),
                                  lambda: process_noise(calibration, rig, progress=progress))
+    if method not in ("geometric", "naive", "lowpass") and calibration.process_noise is None and estimator is None:
+        where = ("none, and no rig (--rig) whose coupled trials would choose it" if rig is None else
+                 f"none, and {rig.path} has no coupled trial to choose it from")
+        raise DataError(None, "calibration noise.process_q", "a process-noise level (`pendulum-mhe identify` "
+                        "chooses it on the rig's coupled trials)", where)
     field = f"marker {name!r}"
     try:
         if method == "mhe":
@@ -469,8 +484,10 @@ def reference_angle(trial: Trial, calibration: Calibration, *, rig: Rig | None =
 
     The reference channel (the rig manifest's ``[reference]``, else the one
     recorded in the calibration) as it reads, since every estimate is in its
-    convention; else the angle of the pendulum marker about the calibrated
-    pivot, shifted by the calibration's theta offset; else None.
+    convention; else (or when that channel has no finite sample) the angle of
+    the pendulum marker about the calibrated pivot, shifted by the
+    calibration's theta offset; else None (:func:`mhe._reference.find_reference`
+    says why, and how many frames a partly empty one has).
 
     Parameters
     ----------
@@ -479,21 +496,8 @@ def reference_angle(trial: Trial, calibration: Calibration, *, rig: Rig | None =
     rig : Rig, optional
         For the reference channel's name and unit.
     """
-    channel: str | None = None
-    unit = "rad"
-    if rig is not None and rig.encoder_channel:
-        channel, unit = rig.encoder_channel, rig.encoder_unit or "rad"
-    elif calibration.encoder is not None and calibration.encoder.channel:
-        channel, unit = calibration.encoder.channel, calibration.encoder.unit
-    if channel is not None and channel in trial.analog_names:
-        t_enc, enc = encoder_angle(trial, channel, unit)
-        return np.interp(trial.time_s, t_enc, enc), "encoder"
-    pend = calibration.markers.get("pendulum") or (rig.pendulum_marker if rig is not None else None)
-    if pend and pend in trial.marker_names:
-        g = calibration.geometry
-        theta = angle_in_plane(trial.marker(pend), np.asarray(g.pivot_mm), g.plane_normal)
-        return theta + calibration.theta_offset_rad, "pendulum marker"
-    return None
+    ref = find_reference(trial, calibration, rig=rig)
+    return (ref.theta_rad, ref.kind) if ref.usable and ref.theta_rad is not None else None
 
 
 def in_output_convention(result: EstimateResult, calibration: Calibration, *, copy: bool = True) -> EstimateResult:
