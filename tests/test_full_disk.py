@@ -946,10 +946,10 @@ def test_a_batch_on_a_disk_that_fills_up_leaves_its_folder_as_it_was(world, disk
 def test_the_stream_csv_on_a_disk_that_fills_up_keeps_whole_rows(world, disk):
     """``stream --out`` appends batches of rows: on a real tmpfs with room for one batch, the second
     meets ENOSPC: the one error line, and the file cut back to the whole batch before it."""
-    from mhe.estimate import csv_frame
+    from mhe.estimate import _csv_text, csv_frame
     from mhe.stream import _CsvRows
 
-    batch = len(csv_frame(world.result).to_csv(index=False, float_format="%.10g").encode())
+    batch = len(_csv_text(csv_frame(world.result), header=True).encode())   # the first batch, with its header
     d = disk("512k")
     fill(d, leave=batch)                  # rounded up to pages: less than a page more than one batch
     rows = _CsvRows(d / "e.csv")
