@@ -143,7 +143,8 @@ def load(path: Path) -> dict[str, Any]:
         raise DataError(path, "file", f"JSON nested at most {MAX_DEPTH} levels deep (calibration.json's "
                         "deepest is 6)", f"{depth} levels")
     try:
-        d = json.loads(raw.decode("utf-8"), object_pairs_hook=lambda pairs: _unique(path, pairs))
+        # utf-8-sig: a byte-order mark (Windows editors add one on save) is not part of the JSON
+        d = json.loads(raw.decode("utf-8-sig"), object_pairs_hook=lambda pairs: _unique(path, pairs))
     except UnicodeDecodeError as exc:
         raise DataError(path, "file", "UTF-8 text", str(exc).splitlines()[0]) from None
     except DataError:

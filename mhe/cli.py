@@ -58,7 +58,7 @@ from pathlib import Path
 import numpy as np
 
 from pendulum_rig import DataError
-from pendulum_rig.errors import MissingExtraError
+from pendulum_rig.errors import MissingExtraError, one_line
 from pendulum_rig.interrupt import describe, exit_status, interrupt_signal, terminate_as_interrupt
 
 __all__ = ["main", "build_parser"]
@@ -91,7 +91,7 @@ class _Console(logging.Handler):
         try:
             msg = self.format(record)
             if record.levelno >= logging.WARNING:
-                print(f"{PROG}: warning: {msg}", file=sys.stderr, flush=True)
+                print(f"{PROG}: warning: {one_line(msg)}", file=sys.stderr, flush=True)
             else:
                 from tqdm import tqdm
 
@@ -136,7 +136,7 @@ def _progress(args: argparse.Namespace) -> bool | None:
 
 def _error(msg: str) -> None:
     """The one line on stderr of a failed command."""
-    print(f"pendulum-mhe: error: {msg}", file=sys.stderr, flush=True)
+    print(f"pendulum-mhe: error: {one_line(msg)}", file=sys.stderr, flush=True)
 
 
 def _cmd_inspect(args: argparse.Namespace) -> int:

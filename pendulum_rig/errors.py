@@ -74,6 +74,20 @@ def name_list(names: Iterable[object], *, quote: bool = False, limit: int = 10, 
     return ", ".join(shown) + (f" ... and {more:,} more" if more else "")
 
 
+def one_line(text: str) -> str:
+    """`text` on one line: a control character (a newline in a file's name, a tab, an escape) shown as its
+    escape, so that a message stays the one line it promises whatever the names in it.
+
+    Examples
+    --------
+    >>> one_line("we\\nird.csv: time_s")
+    'we\\\\nird.csv: time_s'
+    """
+    if text.isprintable():
+        return text
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+
+
 def _capped(text: str) -> str:
     """`text` kept to :data:`MAX_PART_CHARS` characters, the rest counted."""
     if len(text) <= MAX_PART_CHARS:
@@ -115,7 +129,7 @@ class DataError(PendulumMHEError, ValueError):
         self.expected = expected
         self.found = found
         prefix = "" if file is None else f"{file}: "
-        super().__init__(f"{prefix}{field}: expected {expected}, found {found}")
+        super().__init__(one_line(f"{prefix}{field}: expected {expected}, found {found}"))
 
     def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:  # keep the four fields through pickling (multiprocessing)
         return (type(self), (self.file, self.field, self.expected, self.found))

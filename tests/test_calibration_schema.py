@@ -277,6 +277,14 @@ def test_the_file_carries_the_schema_and_a_file_without_it_reads_as_version_1(do
     assert json.loads(back.write_json(tmp_path / "again.json").read_text())["schema"] == SCHEMA
 
 
+def test_a_hand_edit_saved_with_windows_line_ends_and_a_byte_order_mark_reads_the_same(
+        sample_calibration, sample_calibration_json, tmp_path):
+    text = Path(sample_calibration_json).read_text()
+    edited = tmp_path / "notepad.json"
+    edited.write_bytes(b"\xef\xbb\xbf" + text.replace("\n", "\r\n").encode())
+    assert _same(read_calibration(edited), sample_calibration)
+
+
 def test_write_read_write_is_byte_identical(sample_calibration, sample_calibration_json, tmp_path):
     first = Path(sample_calibration_json).read_text()
     back = read_calibration(sample_calibration_json)

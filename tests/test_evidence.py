@@ -365,3 +365,14 @@ def test_the_demo_without_any_reference_writes_every_estimate_and_says_why_there
     assert all(len(pd.read_csv(out / "estimates" / f)) == holdout.n_frames for f in estimates)
     assert sorted(p.name for p in (out / "report").iterdir()) == ["accuracy.txt"]
     assert (out / "report" / "accuracy.txt").read_text() == f"no accuracy report: {note}\n"
+
+
+@pytest.mark.parametrize("control", ["\n", "\r", "\t", "\x1b"])
+def test_a_name_with_a_control_character_stays_one_line(control, tmp_path, capsys):
+    """A file's name may hold a newline (legal on POSIX): the refusal that names it is still one line,
+    the character shown as its escape (``pendulum_rig.errors.one_line``)."""
+    bad = tmp_path / f"bad{control}name.csv"
+    bad.write_text("time_s,A_x\n0,1\n")           # marker A without its y and z columns
+    rc, _, err = _run(["inspect", bad], capsys)
+    assert rc == 2 and len(err) == 1
+    assert err[0].startswith("pendulum-mhe: error: ") and repr(control)[1:-1] + "name.csv" in err[0]
