@@ -432,7 +432,11 @@ _MEASURE = textwrap.dedent("""
     trial = read_trial(path, markers=["M7", "M333333"], analogs=[])
     out["chosen_s"] = time.perf_counter() - t
     out["chosen"] = trial.marker("M333333").tolist()
-    out["peak_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    # VmHWM, this process's own peak: ru_maxrss keeps the high-water mark of the (large) pytest
+    # process it was spawned from, across the exec
+    with open("/proc/self/status") as f:
+        hwm = [line.split()[1] for line in f if line.startswith("VmHWM:")]
+    out["peak_mb"] = int(hwm[0]) / 1024 if hwm else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(json.dumps(out))
 """)
 
