@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from ._textcells import exact_texts
 from .atomic import atomic_file, make_dirs, write_text_atomic
 from .errors import DataError
 from .geometry import Geometry, RodGeometry
@@ -400,6 +401,8 @@ def write_states(states: pd.DataFrame, path: str | Path) -> Path:
     path : str or Path
         The ``.csv.gz`` file; its directory must exist.
     """
+    if "time_s" in states:   # the times exactly, as every writer (_textcells.exact_texts)
+        states = states.assign(time_s=exact_texts(states["time_s"].to_numpy(dtype=float)))
     with atomic_file(path) as f:
         states.to_csv(f, mode="wb", index=False, float_format="%.10g", compression="gzip")
     return Path(path)

@@ -122,6 +122,16 @@ def test_mot_times_round_trip_exactly_at_microsecond_steps(tmp_path):
     assert np.abs(back - t).max() <= 0.25 * MICRO_S      # a quarter step: each read as its own microsecond
 
 
+def test_true_states_gz_keeps_every_microsecond(tmp_path):
+    """simulate's truth/<trial>_states.csv.gz: the times exactly too (%.10g kept 0.1 s at 1.7e9 s)."""
+    from pendulum_rig.synth import write_states
+
+    t = EPOCH_S + np.arange(7) * MICRO_S
+    write_states(pd.DataFrame({"time_s": t, "theta_rad": np.linspace(0, 1, 7)}), tmp_path / "s.csv.gz")
+    back = pd.read_csv(tmp_path / "s.csv.gz")["time_s"].to_numpy()
+    assert len(np.unique(back)) == 7 and np.abs(back - t).max() <= 0.25 * MICRO_S   # as the .mot above
+
+
 def test_opensim_reads_the_epoch_times_of_a_mot_and_a_trc(epoch_rig, tmp_path):
     """OpenSim's readers (Storage, TimeSeriesTable, TimeSeriesTableVec3) on the exact-time files, in
     its own process (tests/test_opensim.py: it cannot share one with CasADi)."""
