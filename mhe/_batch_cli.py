@@ -13,6 +13,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from ._console import say as _console_say
+
 __all__ = ["add_commands"]
 
 _BATCH = ("identify many rigs and estimate all their logs (a Dask cluster or this machine), resumably", """\
@@ -123,7 +125,7 @@ def _finish(result, say) -> int:
 
 
 def _say(line: str) -> None:
-    print(line, flush=True)
+    _console_say(line)
 
 
 def _interrupted(out: Path, exc: KeyboardInterrupt) -> int:

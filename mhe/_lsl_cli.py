@@ -19,6 +19,8 @@ from pathlib import Path
 
 from pendulum_rig.interrupt import describe, exit_status, stop_on_signals
 
+from ._console import say as _say
+
 __all__ = ["add_commands"]
 
 _REPLAY = ("publish a recorded trial as an LSL marker stream, at its own frame times", """\
@@ -135,7 +137,7 @@ def _cmd_replay(args) -> int:
     import_pylsl()   # not loadable: one line now, before the trial is read
     trial = read_trial(args.trial, length_unit=args.length_unit)
     names = _replay_markers(trial, markers)   # an unknown marker: one line, before anything is printed
-    say = (lambda line: None) if args.quiet else (lambda line: print(line, flush=True))
+    say = (lambda line: None) if args.quiet else _say
     pace = "as fast as possible" if math.isinf(speed) else f"speed {speed:g}x"
     wait = f"; waiting up to {args.wait:g} s for a consumer" if args.wait > 0 else ""
     say(f"replay: LSL stream {args.lsl_out!r}: {', '.join(names)} (+ frame_time_s), {len(trial.time_s)} frames "
@@ -187,9 +189,9 @@ def _cmd_stream(args) -> int:
                      on_mismatch="continue" if args.continue_on_mismatch else "raise",
                      late=NEVER_LATE if args.late == "off" else LatePolicy(), stop=stop,
                      source_id=args.lsl_source_id, host=args.lsl_host)
-        print(res.summary(), flush=True)
+        _say(res.summary())
         if args.out is not None:
-            print(f"wrote {res.rows_written} rows to {args.out}", flush=True)
+            _say(f"wrote {res.rows_written} rows to {args.out}")
     if came:
         return _stopped(came[0], "the stream ended at the last frame (the CSV is complete up to it)")
     return 0

@@ -47,12 +47,10 @@ bad input (2), found at once rather than after the run.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import logging
 import shlex
 import sys
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -61,65 +59,15 @@ from pendulum_rig import DataError
 from pendulum_rig.errors import MissingExtraError, one_line
 from pendulum_rig.interrupt import describe, exit_status, interrupt_signal, terminate_as_interrupt
 
-__all__ = ["main", "build_parser"]
+from mhe._console import LOGGERS, PROG, console_logging, lost_stdout, reset_stdout, say as _print
 
-PROG = "pendulum-mhe"
+__all__ = ["main", "build_parser", "LOGGERS"]
+
 #: The files of an accuracy report (:meth:`mhe.AccuracyReport.write` and :func:`mhe.plot_accuracy`),
 #: checked before a run that writes one.
 REPORT_FILES = ("accuracy.csv", "accuracy.txt", "per_cycle.csv", "estimate_over_reference.png", "error.png",
                 "error_per_cycle.png")
 TRIAL_FORMATS = "C3D, tidy CSV, Vicon Nexus CSV or OpenSim TRC"
-
-
-#: The package's loggers: the command line prints what they log (the library adds no handler).
-LOGGERS = ("pendulum_rig", "identification", "mhe", "pendulum_mhe")
-
-
-def _print(msg: str) -> None:
-    print(msg, flush=True)
-
-
-class _Console(logging.Handler):
-    """The command line's log lines: INFO and DEBUG on stdout as they are (written above a progress
-    bar, through ``tqdm.write``), WARNING and above on stderr as ``pendulum-mhe: warning: ...``.
-
-    The streams are looked up at each line (``sys.stdout`` then), so a caller that replaces them
-    (a test's capture) gets the lines.
-    """
-
-    def emit(self, record: logging.LogRecord) -> None:
-        try:
-            msg = self.format(record)
-            if record.levelno >= logging.WARNING:
-                print(f"{PROG}: warning: {one_line(msg)}", file=sys.stderr, flush=True)
-            else:
-                from tqdm import tqdm
-
-                tqdm.write(msg, file=sys.stdout)
-                sys.stdout.flush()
-        except Exception:   # logging's rule: a handler never raises into the code that logs
-            self.handleError(record)
-
-
-@contextlib.contextmanager
-def console_logging(level: int) -> Iterator[None]:
-    """Print the package's log lines at `level` and above while the block runs (then as before).
-
-    ``--quiet`` is WARNING, the default INFO (the progress lines), ``-v``/``--verbose`` DEBUG.
-    """
-    handler = _Console(level)
-    saved = []
-    for name in LOGGERS:
-        logger = logging.getLogger(name)
-        saved.append((logger, logger.level))
-        logger.setLevel(level)
-        logger.addHandler(handler)
-    try:
-        yield
-    finally:
-        for logger, old in saved:
-            logger.removeHandler(handler)
-            logger.setLevel(old)
 
 
 def _level(args: argparse.Namespace) -> int:
@@ -660,13 +608,17 @@ def main(argv: list[str] | None = None) -> int:
     129; see the module docstring)."""
     # SIGTERM and SIGHUP raise a KeyboardInterrupt (Terminated) where Ctrl-C would: every clean-up
     # of an interruption (the atomic writers, the solvers', the batch's cluster) runs for them too
+    reset_stdout()
     with terminate_as_interrupt():
         try:
             try:
-                return _run(argv)
+                status = _run(argv)
             except (DataError, MissingExtraError) as exc:
                 _error(str(exc))
                 return 2
+            if lost_stdout() is not None:   # a full disk under `> job.log`: the files are written all the same
+                _last_line(str(lost_stdout()))
+            return status
         except KeyboardInterrupt as exc:
             signum = interrupt_signal(exc)
             _last_line(f"{PROG}: {describe(signum)}")

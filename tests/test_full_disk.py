@@ -985,3 +985,40 @@ def test_the_stream_csv_refused_at_its_opening_or_a_write(world, tmp_path, monke
     rows.close()
     assert str(info.value) == line(tmp_path / "e.csv", name)
     assert (tmp_path / "e.csv").read_bytes() == b"" and rows.rows == 0
+
+
+# --------------------------------------------------------------------------- stdout itself on a full disk
+
+def _cli(args, world, tmp_path, stdout):
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1]), "MPLBACKEND": "Agg"}
+    return subprocess.run([sys.executable, "-m", "mhe.cli", *map(str, args)], stdout=stdout,
+                          stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path, timeout=300)
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs Linux's /dev/full")
+def test_a_full_disk_under_stdout_costs_no_output(world, tmp_path):
+    """``estimate ... > job.log`` with job.log on a full disk (/dev/full: every write ENOSPC): the estimate
+    is written all the same, whole (the same bytes as a run with a working stdout), one warning line."""
+    args = ["estimate", world.folder / "coupled_holdout.c3d", "--calibration", world.folder / "calibration.json",
+            "--method", "ekf", "--out"]
+    with open("/dev/full", "w") as full:
+        r = _cli(args + ["full.csv"], world, tmp_path, full)
+    assert r.returncode == 0, r.stderr
+    assert r.stderr.splitlines() == [
+        "pendulum-mhe: warning: standard output refused a line: no space left on device (ENOSPC); the lines "
+        "after it are lost, the files are written as the exit status says"]
+    ok = _cli(args + ["ok.csv"], world, tmp_path, subprocess.DEVNULL)
+    assert ok.returncode == 0 and (tmp_path / "full.csv").read_bytes() == (tmp_path / "ok.csv").read_bytes()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["full.csv", "ok.csv"]
+
+
+def test_a_pipe_closed_by_its_reader_costs_no_output_and_prints_nothing(world, tmp_path):
+    """``estimate ... | head -1``: the reader leaves after one line (EPIPE on the next): no traceback, no
+    warning (the reader wanted no more), the estimate written, exit 0."""
+    r_fd, w_fd = os.pipe()
+    os.close(r_fd)                        # the reader already gone: the first line is EPIPE
+    with os.fdopen(w_fd, "w") as pipe:
+        r = _cli(["estimate", world.folder / "coupled_holdout.c3d", "--calibration",
+                  world.folder / "calibration.json", "--method", "ekf", "--out", "e.csv"], world, tmp_path, pipe)
+    assert r.returncode == 0 and r.stderr == ""
+    assert (tmp_path / "e.csv").stat().st_size > 0

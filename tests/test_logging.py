@@ -23,6 +23,10 @@ def _records(caplog, name_prefix: str) -> list[logging.LogRecord]:
     return [r for r in caplog.records if r.name.startswith(name_prefix)]
 
 
+#: The command line's modules: the application, which prints the package's log lines.
+APPLICATION = ("cli.py", "_console.py")
+
+
 @pytest.mark.parametrize("module", MODULES, ids=lambda p: str(p.relative_to(ROOT)))
 def test_modules_log_through_their_own_logger_and_add_no_handler(module):
     tree = ast.parse(module.read_text())
@@ -31,11 +35,14 @@ def test_modules_log_through_their_own_logger_and_add_no_handler(module):
             continue
         owner = node.func.value
         if (isinstance(owner, ast.Name) and owner.id == "logging" and node.func.attr == "getLogger"
-                and module.name != "cli.py"):
-            # the logger of the module itself, never the root's or another's (the command line,
-            # the application, configures the package's loggers)
-            assert [ast.unparse(a) for a in node.args] == ["__name__"], f"{module}: {ast.unparse(node)}"
-        if node.func.attr in ("basicConfig", "addHandler") and module.name != "cli.py":
+                and module.name not in APPLICATION):
+            # the logger of the module itself, never the root's or another of ours (the command line,
+            # the application, configures the package's loggers); Dask's own loggers may be given a
+            # filter (mhe._runner drops the local cluster's shut-down noise), never a handler
+            args = [ast.unparse(a) for a in node.args]
+            assert args == ["__name__"] or (len(args) == 1 and args[0].startswith("'distributed.")), \
+                f"{module}: {ast.unparse(node)}"
+        if node.func.attr in ("basicConfig", "addHandler") and module.name not in APPLICATION:
             # only the application (the command line) prints log lines; a library adds no handler
             pytest.fail(f"{module}: {ast.unparse(node)}")
 
