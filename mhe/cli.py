@@ -178,11 +178,15 @@ def _report(trial, cal, rig, results, folder, say, slider, missing=()):
     """The accuracy table (and, with a folder, its files) of results already written: the reference is
     optional, so a trial without one, or with an empty one, is a warning line (logged by
     :func:`mhe.report_accuracy`), and a report that cannot be made one too, never a failure that would
-    take the estimates away."""
+    take the estimates away; but an output the system refuses (a full disk) is raised: the command
+    ends as at any output, with nothing left behind."""
     from mhe import report_accuracy
+    from pendulum_rig.errors import OutputError
 
     try:
         rep = report_accuracy(trial, cal, results, rig=rig, marker=slider, folder=folder, missing_markers=missing)
+    except OutputError:
+        raise
     except DataError as exc:
         logging.getLogger("mhe").warning(f"no accuracy report: {exc}")
         return None
@@ -238,11 +242,12 @@ def _cmd_estimate(args: argparse.Namespace) -> int:
         say(f"{args.method}: {wall:.2f} s"
             + (f", {med:.3f} ms/frame median, {p95:.3f} ms p95" if np.isfinite(med) else ""))
         path = write_estimate(res, args.out)
-    # the estimate is written: from here on nothing takes it away (the report is a warning at worst)
-    say(res.summary())
-    say(f"wrote {path}")
-    if args.report is not None or rig is not None or cal.markers.get("pendulum"):
-        _report(trial, cal, rig, {args.method: res}, args.report, say, slider, missing)
+        # the estimate is written: from here on only a refused output takes it away (a report is
+        # a warning at worst)
+        say(res.summary())
+        say(f"wrote {path}")
+        if args.report is not None or rig is not None or cal.markers.get("pendulum"):
+            _report(trial, cal, rig, {args.method: res}, args.report, say, slider, missing)
     return 0
 
 

@@ -78,7 +78,8 @@ def input_file_problem(path: PathLike) -> str | None:
     str or None
         ``"no such file"``, ``"a broken symlink to '...'"``, ``"a symlink loop"``,
         ``"a directory"``, ``"a FIFO"``, ``"a character device"``, ``"a block device"``,
-        ``"a socket"``, ``"not readable (Permission denied)"``..., or None.
+        ``"a socket"``, ``"not readable: permission denied (EACCES)"``,
+        ``"file name too long (ENAMETOOLONG)"``..., or None.
 
     Examples
     --------
@@ -95,7 +96,7 @@ def input_file_problem(path: PathLike) -> str | None:
             if os.path.islink(p):
                 return f"a broken symlink to {os.readlink(p)!r}"
             return "no such file"
-        return f"not accessible ({exc.strerror or type(exc).__name__})"
+        return OutputError.from_os_error(p, exc).found      # "file name too long (ENAMETOOLONG)"
     except ValueError:                                 # an embedded NUL byte
         return "not a valid path"
     if not stat.S_ISREG(mode):
@@ -103,7 +104,7 @@ def input_file_problem(path: PathLike) -> str | None:
     try:
         os.close(os.open(p, os.O_RDONLY))           # a regular file: opening it never blocks
     except OSError as exc:
-        return f"not readable ({exc.strerror or type(exc).__name__})"
+        return f"not readable: {OutputError.from_os_error(p, exc).found}"   # "...: permission denied (EACCES)"
     return None
 
 
