@@ -30,7 +30,6 @@ import json
 import os
 import pickle
 import re
-import shutil
 import signal
 import subprocess
 import sys
@@ -44,7 +43,7 @@ import pandas as pd
 import psutil
 import pytest
 
-from pendulum_rig import read_trial, simulate_rig
+from pendulum_rig import read_trial, simulate_rig, write_c3d
 from pendulum_rig.interrupt import (
     Terminated,
     describe,
@@ -151,22 +150,24 @@ def _ipopt():
 
 
 def _csv(n):
-    import pandas as pd
+    # the n-th write into a temporary file (every writer's bytes pass through atomic._CountingWriter):
+    # half of its bytes in the file, then held
+    from pendulum_rig import atomic
 
-    to_csv, seen = pd.DataFrame.to_csv, []
+    write, seen = atomic._CountingWriter.write, []
 
-    def held(self, path_or_buf=None, *args, **kw):
-        name = os.path.basename(str(getattr(path_or_buf, "name", path_or_buf)))
+    def held(self, b):
+        name = os.path.basename(str(getattr(self.raw, "name", "")))
         if _temporary(name):
             seen.append(name)
             if len(seen) == n:
-                to_csv(self.iloc[:len(self) // 2], path_or_buf, *args, **kw)
-                if hasattr(path_or_buf, "flush"):
-                    path_or_buf.flush()
+                data = bytes(b)
+                write(self, data[:len(data) // 2])
+                self.flush()
                 _announce(f"csv {name}")
                 _hold()
-        return to_csv(self, path_or_buf, *args, **kw)
-    pd.DataFrame.to_csv = held
+        return write(self, b)
+    atomic._CountingWriter.write = held
 
 
 def _write(n):
@@ -202,7 +203,8 @@ def rig(tmp_path_factory):
     rr = random_rig(SEED, durations_s=DURATIONS)
     simulate_rig(rr.params, d / "rig", options=rr.options)
     manifest = d / "rig" / "rig.toml"
-    shutil.copy(d / "rig" / "coupled_holdout.c3d", d / "rig" / "log_b.c3d")
+    # another recording (a byte copy would be one recording listed twice: refused), its first 3 s
+    write_c3d(read_trial(d / "rig" / "coupled_holdout.c3d").select(stop_s=3.0), d / "rig" / "log_b.c3d")
     manifest.write_text(manifest.read_text() + "".join(LOG.format(file=f) for f in ("coupled_holdout.c3d",
                                                                                    "log_b.c3d")))
     # the truth and a generous process-noise level (identification.process_noise takes 10 s)
@@ -538,9 +540,10 @@ def test_batch_on_a_signal_shuts_its_cluster_down_and_resumes(rig, hook, tmp_pat
     assert err == [f"{LINE[signum]}; the tasks that finished are stored in {tasks}: the same command resumes"], err
     assert _temporary(out) == []
     done = len(list(tasks.glob("estimate-*.json")))
-    n = read_trial(holdout).n_frames
+    frames = {name: read_trial(holdout.parent / name).n_frames for name in ("coupled_holdout.c3d", "log_b.c3d")}
     for p in tasks.glob("estimate-*.json"):                        # every stored task's output whole
-        assert len(pd.read_csv(out / json.loads(p.read_text())["outputs"][0])) == n
+        written = out / json.loads(p.read_text())["outputs"][0]
+        assert len(pd.read_csv(written)) == frames[written.name.split(".")[0] + ".c3d"]
     total = 2 * len(methods)                                       # two logs
     print(f"{signal.Signals(signum).name}: {done} of {total} estimates stored")
     assert 1 <= done < total
