@@ -86,8 +86,11 @@ def short_random_rig(tmp_path_factory):
 
 def _relabelled(folder, tmp_path, trials):
     for f, _ in trials:
-        src = folder / f.replace("_copy", "_decay")      # a copy: a manifest lists each file once
-        (tmp_path / f).write_bytes(src.read_bytes()) if src.exists() else None
+        src = folder / f.replace("_copy", "_decay")
+        if "_copy" in f:          # another recording of that trial (a byte copy would be one listed twice)
+            write_c3d(read_trial(src).select(start_s=0.05), tmp_path / f)
+        elif src.exists():
+            (tmp_path / f).write_bytes(src.read_bytes())
     path = tmp_path / "rig.toml"
     path.write_text(manifest_text(name="r", pendulum_marker="PEND", slider_marker="SLIDER", trials=trials))
     return read_rig(path)
