@@ -122,6 +122,16 @@ def _preflight(cal_path: Path, repeat: int) -> None:
     print(f"   the check costs {pf / mhe_ms:.1f} MHE frames (goal: under 50 ms)")
 
 
+def _distinct(csv: bytes, i: int) -> bytes:
+    """`csv` with its first data row's second cell given trailing digits: another recording by content
+    (the value moves by under 1e-6 of its unit), the same trial to read."""
+    lines = csv.split(b"\n")
+    cells = lines[1].split(b",")
+    cells[1] += (b"" if b"." in cells[1] else b".") + f"{i:07d}".encode()
+    lines[1] = b",".join(cells)
+    return b"\n".join(lines)
+
+
 def _manifests(tmp: Path, sizes: list[int], duplicates: int) -> None:
     from pendulum_rig import DataError, SynthOptions, TrialSpec, paper_preset, read_rig, read_trial, simulate_rig
     from pendulum_rig.manifest import manifest_text
@@ -135,8 +145,8 @@ def _manifests(tmp: Path, sizes: list[int], duplicates: int) -> None:
     for n in sizes:
         folder = tmp / f"m{n}"
         folder.mkdir()
-        for i in range(n):
-            (folder / f"t{i}.csv").write_bytes(one)
+        for i in range(n):       # each its own recording (a byte copy is one listed twice: refused)
+            (folder / f"t{i}.csv").write_bytes(_distinct(one, i))
         (folder / "rig.toml").write_text(manifest_text(name="bench", slider_marker="SLIDER", pendulum_marker="PEND",
                                                       trials=[(f"t{i}.csv", "coupled") for i in range(n)]))
         t0 = time.perf_counter()
