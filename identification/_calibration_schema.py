@@ -31,7 +31,7 @@ import numpy as np
 from pendulum_rig import GEOMETRY_NAMES, PARAMETER_NAMES, DataError
 from pendulum_rig.params import DERIVED_NAMES
 
-from .noise import Q_BOUNDS
+from .noise_level import Q_BOUNDS
 
 __all__ = ["SCHEMA", "SCHEMA_VERSION", "KEYS", "MAX_BYTES", "MAX_DEPTH", "COVARIANCE_TOL", "STD_RTOL", "Q_RTOL",
            "RECOMPUTED_ATOL", "load", "key_text", "covariance", "process_q", "recomputed"]

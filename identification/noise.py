@@ -38,7 +38,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy.optimize import minimize_scalar
 
-from .noise_level import ProcessNoise
+from .noise_level import Q_BOUNDS, ProcessNoise
 from pendulum_rig import DataError, Rig
 from pendulum_rig.kalman import ekf
 from pendulum_rig.marker_states import initial_prior
@@ -52,8 +52,6 @@ log = logging.getLogger(__name__)
 
 __all__ = ["process_noise", "likelihood", "Q_BOUNDS", "RULE", "NO_COUPLED_TRIAL"]
 
-#: Search bounds of ``q_theta`` (rad s^-1.5) and ``q_r`` (m s^-1.5).
-Q_BOUNDS = ((1e-4, 3.0), (1e-6, 3e-2))
 #: The note of a calibration whose rig has no coupled trial to set the level from.
 NO_COUPLED_TRIAL = "no coupled trial: no process-noise level (estimate needs one from a rig with a coupled trial, or q)"
 #: The rule as written into calibration.json.

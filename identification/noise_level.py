@@ -16,7 +16,12 @@ from dataclasses import dataclass, field
 
 from pendulum_rig.errors import DataError
 
-__all__ = ["ProcessNoise"]
+__all__ = ["Q_BOUNDS", "ProcessNoise"]
+
+#: Search bounds of ``q_theta`` (rad s^-1.5) and ``q_r`` (m s^-1.5) of the process-noise search
+#: (:func:`identification.noise.process_noise`); also what ``calibration.json`` may hold. Here, in the
+#: leaf module, so that the calibration reader needs no part of the search.
+Q_BOUNDS = ((1e-4, 3.0), (1e-6, 3e-2))
 
 
 @dataclass(frozen=True)

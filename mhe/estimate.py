@@ -38,7 +38,7 @@ import pandas as pd
 from identification import Calibration, read_calibration
 from pendulum_rig import DataError, Rig, Trial, read_rig
 from pendulum_rig.errors import EstimationError, name_list
-from pendulum_rig.csvfiles import csv_header
+from pendulum_rig.csvfiles import csv_header, exact_texts
 from pendulum_rig.atomic import atomic_file
 from pendulum_rig.geometry import slider_states
 from pendulum_rig.kalman import ekf, ukf
@@ -588,5 +588,5 @@ def _csv_text(frame: pd.DataFrame, *, header: bool) -> str:
     """estimate.csv's lines of a :func:`csv_frame` table: ``time_s`` exactly (the shortest text that
     reads back as the same double: a Unix-epoch time, 1.7e9 s, keeps its microseconds, where
     ``%.10g`` kept a tenth of a second), the other numbers to 10 significant digits."""
-    text = frame.assign(time_s=[repr(v) for v in frame["time_s"].to_numpy(dtype=float).tolist()])
+    text = frame.assign(time_s=exact_texts(frame["time_s"].to_numpy(dtype=float)))
     return text.to_csv(index=False, header=header, float_format="%.10g")

@@ -19,6 +19,7 @@ from .trial import (LENGTH_UNITS, _AXES, _NEXUS_SECTIONS, Trial, _time_problem, 
 from ._textcells import (_rows, _read_bytes, _decode, _trim, _blank, _parse_columns, _data_block,
                         _column_names, _repr_floats, _check_widths, _check_readable)
 from ._textcells import MAX_COLUMNS as MAX_COLUMNS
+from ._textcells import exact_texts as exact_texts   # the times of every writer, exactly (re-exported)
 from ._widecsv import CsvHeader as CsvHeader
 from ._widecsv import read_wide, split_names
 
