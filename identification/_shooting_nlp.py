@@ -115,6 +115,34 @@ class _Mapped:
         return self._out
 
 
+class _Substeps:
+    """One sample as ``n`` chained RK4 sub-steps of a mapped one-sub-step kernel (:class:`_Mapped`).
+
+    Called as the kernel is, with the sample's ``dt``: ``(x_next,)`` for
+    ``step`` and ``(x_next, dx_next/dx, dx_next/dp)`` for ``step_jac``, the
+    Jacobians chained by the product rule over the sub-steps (``A = A_n ...
+    A_1``, ``B <- A_s B + B_s``): the same numbers as differentiating the
+    unrolled sample, to round-off. The outputs are reused by the next call.
+    """
+
+    def __init__(self, kernel: _Mapped, n: int):
+        self.kernel, self.n = kernel, n
+
+    def __call__(self, x, p, dt, eps) -> list[np.ndarray]:
+        h = np.asarray(dt, dtype=float) / self.n
+        out = self.kernel(x, p, h, eps)
+        if len(out) == 1:
+            for _ in range(self.n - 1):
+                out = self.kernel(out[0], p, h, eps)
+            return out
+        A, B = out[1].copy(), out[2].copy()
+        for _ in range(self.n - 1):
+            out = self.kernel(out[0], p, h, eps)
+            B = np.matmul(out[1], B) + out[2]
+            A = np.matmul(out[1], A)
+        return [out[0], A, B]
+
+
 class _Progress(ca.Callback):
     """IPOPT iteration callback: one line per iteration (cost and infeasibility)."""
 
@@ -317,10 +345,12 @@ class _ShootingNLP:
         p = ca.SX.sym("p", len(PARAMETER_NAMES))
         dt = ca.SX.sym("dt")
         eps = ca.SX.sym("eps")
-        xn = model.step(self.substeps)(x, ca.DM.zeros(model.n_dof, 1), p, dt, eps)
-        tag = f"{t.kind}_{self.substeps}"
-        step_jac = ca.Function(f"gn_step_jac_{tag}", [x, p, dt, eps], [xn, _jac_t(xn, x), _jac_t(xn, p)])
-        step = ca.Function(f"gn_step_{tag}", [x, p, dt, eps], [xn])
+        # one RK4 sub-step of length dt, chained substeps times at run time (:class:`_Substeps`): the
+        # compiled code does not grow with the sub-step count, nor does a new count compile it again
+        # (32 sub-steps unrolled were a 1.7 MB library that took gcc 76 s)
+        xn = model.step(1)(x, ca.DM.zeros(model.n_dof, 1), p, dt, eps)
+        step_jac = ca.Function(f"gn_substep_jac_{t.kind}", [x, p, dt, eps], [xn, _jac_t(xn, x), _jac_t(xn, p)])
+        step = ca.Function(f"gn_substep_{t.kind}", [x, p, dt, eps], [xn])
         funcs = marker_functions()
         q = ca.SX.sym("q", len(PARAMETER_NAMES) + len(GEOMETRY_NAMES) + 4)
         qp, qg, qr = q[:9], q[9:17], q[17:21]
@@ -340,7 +370,8 @@ class _ShootingNLP:
         mark = ca.Function(f"gn_markers_{ctag}", [x, q], [pos])
         if self.options.compile:
             step_jac, step, mark_jac, mark = (compiled(f, jacobian=False) for f in (step_jac, step, mark_jac, mark))
-        return {"step_jac": _Mapped(step_jac, N - 1), "step": _Mapped(step, N - 1),
+        return {"step_jac": _Substeps(_Mapped(step_jac, N - 1), self.substeps),
+                "step": _Substeps(_Mapped(step, N - 1), self.substeps),
                 "markers_jac": _Mapped(mark_jac, N), "markers": _Mapped(mark, N)}
 
     def _step(self, model) -> ca.Function:

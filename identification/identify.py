@@ -235,8 +235,31 @@ def _slider_prefit(slider: list[TrialData], spec: ParameterSpec, rods: dict[str,
     return dataclasses.replace(spec, initial=start), {**rods, **sol.rods}
 
 
+def _fit_phases(sol: ShootingSolution, before: dict[str, float]) -> dict[str, float]:
+    """The wall time of every phase of a shooting identification, s, in the order they ran.
+
+    ``before``: the phases ahead of the fit (geometry, classical, build: the
+    NLP's construction with the slider pre-fit and any kernel compilation);
+    then each eps stage of the fit (``fit eps=1e-02``; an IPOPT stage's NLP
+    build included), the bias correction's non-smooth reference simulation and
+    its refit, and the covariance. The process noise is added after it has run.
+    """
+    phases = dict(before)
+    for st in sol.stages:
+        if st.get("stage") == "bias":
+            phases["bias reference simulation"] = float(st.get("reference_s", 0.0))
+            phases["bias refit"] = float(st["wall_s"])
+        else:
+            phases[f"fit eps={st['eps']:.0e}"] = float(st["wall_s"])
+    timings = dict(getattr(sol, "timings", {}))
+    if "covariance" in timings:
+        phases["covariance"] = float(timings["covariance"])
+    return phases
+
+
 def _calibration_from_solution(rig: Rig, sol: ShootingSolution, problem: ShootingProblem,
-                               geo: GeometricCalibration, wall_s: float) -> Calibration:
+                               geo: GeometricCalibration, wall_s: float,
+                               phases: dict[str, float] | None = None) -> Calibration:
     p = sol.parameters
     spec = problem.spec
     share = problem.options.bias_std_fraction
@@ -299,7 +322,8 @@ def _calibration_from_solution(rig: Rig, sol: ShootingSolution, problem: Shootin
                   details={"stages": list(sol.stages), "residual_rms_mm": sol.residual_rms_mm,
                            "observations": sol.n_observations, "hessian": problem.options.hessian,
                            "substeps": problem.substeps, "bias": bias, "bias_status": sol.bias_status,
-                           "bias_std_fraction": share, "timings": dict(getattr(sol, "timings", {}))})
+                           "bias_std_fraction": share, "timings": dict(getattr(sol, "timings", {})),
+                           "phases_s": _fit_phases(sol, phases or {})})
     covariance = {}
     if sol.cov_model is not None:
         # the noise's covariance and, on the diagonal, the share of the model's bias (as in std)
@@ -468,23 +492,29 @@ def _identify(rig: Rig, method: Method, options: ShootingOptions, process_noise:
     t0 = time.perf_counter()
     st.step("geometry")
     geo = calibrate_geometry(rig)
+    phases = {"geometry": time.perf_counter() - t0}
     say(f"geometric calibration: pivot {np.round(geo.geometry.pivot_mm, 2).tolist()} mm, "
         f"L {1000 * geo.L_m:.2f} mm, marker noise {geo.marker_sigma_mm:.3f} mm")
     st.step("classical")
+    t1 = time.perf_counter()
     classical = classical_calibration(rig, geometric=geo, plots=plots)
+    phases["classical"] = time.perf_counter() - t1
     say("classical calibration: " + ", ".join(f"{k} = {v:.5g}" for k, v in classical.parameters.to_dict().items()))
     for kind in ("locked", "slider"):
         for d in classical.fit.details.get(kind, ()):
             if d["method"] != "backbone":
                 say("  " + d["method"])
     if method == "classical":
+        classical = _with_phases(classical, phases)
         return _with_process_noise(classical, rig, process_noise, st)
     st.step("joint fit")
+    t1 = time.perf_counter()
     problem = build_problem(rig, options=options, initial=classical, geometric=geo)
+    phases["build"] = time.perf_counter() - t1
     say(f"joint fit: {problem.nV} variables, {problem.ng} constraints, {problem.n_residuals} residuals, "
         f"Hessian {options.hessian}")
     sol = problem.solve(progress=st.relay)     # the fit logs its iterations itself
-    calibration = _calibration_from_solution(rig, sol, problem, geo, time.perf_counter() - t0)
+    calibration = _calibration_from_solution(rig, sol, problem, geo, time.perf_counter() - t0, phases)
     if plots is not None:
         from .plots import plot_fit
 
@@ -500,4 +530,14 @@ def _with_process_noise(calibration: Calibration, rig: Rig, wanted: bool, st: St
         st.say(f"note: {NO_COUPLED_TRIAL}")
         return calibration
     st.step("process noise")
-    return fit_process_noise(calibration, rig, progress=st.relay)   # its lines logged by identification.noise
+    t0 = time.perf_counter()
+    out = fit_process_noise(calibration, rig, progress=st.relay)   # its lines logged by identification.noise
+    phases = dict(calibration.fit.details.get("phases_s", {}))
+    phases["process noise"] = time.perf_counter() - t0
+    return _with_phases(out, phases)
+
+
+def _with_phases(calibration: Calibration, phases: dict[str, float]) -> Calibration:
+    """The calibration with ``fit.details["phases_s"]`` set (a copy: the types are frozen)."""
+    fit = dataclasses.replace(calibration.fit, details={**calibration.fit.details, "phases_s": dict(phases)})
+    return dataclasses.replace(calibration, fit=fit)

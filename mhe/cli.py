@@ -151,6 +151,9 @@ def _cmd_identify(args: argparse.Namespace) -> int:
             _print(f"warning: {w}")
         _print(f"{cal.method}: {cal.fit.status}, {cal.fit.iterations} iterations, {cal.fit.wall_s:.1f} s, "
                f"marker noise {cal.marker_sigma_mm:.3f} mm")
+        phases = cal.fit.details.get("phases_s", {})
+        if phases:
+            _print("phases: " + ", ".join(f"{k} {v:.2f} s" for k, v in phases.items()))
         _print(f"wrote {path}" + (f" and plots in {args.plots}" if args.plots else ""))
     return 0
 
