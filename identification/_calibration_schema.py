@@ -89,6 +89,7 @@ KEYS: dict[str, Any] = {
     "schema": None, "rig": None, "method": None,
     "parameters": dict.fromkeys(PARAMETER_NAMES),
     "std": dict.fromkeys(PARAMETER_NAMES),
+    "interval_95": dict.fromkeys(PARAMETER_NAMES),
     "derived": dict.fromkeys(DERIVED_NAMES),
     "derived_std": dict.fromkeys(DERIVED_NAMES),
     "geometry": dict.fromkeys(_GEOMETRY_KEYS),

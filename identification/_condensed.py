@@ -301,6 +301,22 @@ class Condensed:
         self.H = 0.5 * (H + H.T)
         self.b = b
 
+    def scores(self, j: int) -> np.ndarray:
+        """Trial ``j``'s per-node score ``R_k^T e_k`` (N, its columns of ``u``): ``b`` is their sum.
+
+        ``R_k = E_k G_k + D_k`` are node ``k``'s reduced rows; the series gives
+        the covariance of ``b`` when the residuals are correlated in time (a
+        sandwich covariance: :mod:`identification._shooting_covariance`).
+        """
+        t, G = self.lin.trials[j], self.G[j]
+        nh, n = self.n_head, len(self.cols[j])
+        out = np.zeros((G.shape[0], n))
+        for a in range(0, G.shape[0], _BLOCK):
+            R = np.matmul(t.E[a:a + _BLOCK], G[a:a + _BLOCK, :, :n])
+            R[:, :, :nh] += t.D[a:a + _BLOCK]
+            out[a:a + _BLOCK] = np.einsum("kmj,km->kj", R, t.e[a:a + _BLOCK])
+        return out
+
     def _forward(self, t: TrialLinearisation) -> np.ndarray:
         """``[G_k | c_k]`` for every node: ``dZ_k = G_k u_trial + c_k`` (forward recursion)."""
         N, nx = t.E.shape[0], t.E.shape[2]

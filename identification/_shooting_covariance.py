@@ -82,7 +82,8 @@ class _ShootingCovariance(_ShootingNLP):  # (a base for the type checker; the MR
                 at_bounds[name] = "at upper bound"
         cov_p = cov_d = corr = cov_pg = None
         if uncertainty and success:
-            cov_h = self._covariance(system.H, s2, [i for i, n in enumerate(self.free) if n in at_bounds])
+            held = [i for i, n in enumerate(self.free) if n in at_bounds]
+            cov_h = self._covariance(system.H, s2, held, _inflation(system, s2, held))
             if cov_h is not None:
                 T = self._head(x[:self.n_head])[1].full()[:, :self._n_s]
                 # (parameters, geometry) from their scaled variables: p = p(s), g = g_ref + g_scale sg
@@ -107,7 +108,8 @@ class _ShootingCovariance(_ShootingNLP):  # (a base for the type checker; the MR
                                 bias=None if bias is None else bias[0],
                                 geometry_bias=None if bias is None else bias[1], bias_status=bias_status)
 
-    def _covariance(self, H: np.ndarray, s2: float, held: list[int]) -> np.ndarray | None:
+    def _covariance(self, H: np.ndarray, s2: float, held: list[int],
+                    inflation: np.ndarray | None = None) -> np.ndarray | None:
         """Covariance of the free parameters' and the geometry's variables from the condensed system.
 
         ``H`` (:attr:`identification._condensed.Condensed.H`) is the
@@ -123,6 +125,10 @@ class _ShootingCovariance(_ShootingNLP):  # (a base for the type checker; the MR
             cov_all = np.linalg.inv(H[np.ix_(keep, keep)]) * s2
         except np.linalg.LinAlgError:
             return None
+        if inflation is not None:
+            # the variances of the sandwich where they are larger, the correlations kept
+            f = np.sqrt(inflation[keep])
+            cov_all = cov_all * np.outer(f, f)
         if not np.all(np.isfinite(cov_all)):
             return None
         n = self._n_s + len(self.g_free)   # the parameters' and the swing-plane geometry's variables
@@ -133,6 +139,45 @@ class _ShootingCovariance(_ShootingNLP):  # (a base for the type checker; the MR
                 if ra is not None and rb is not None:
                     cov[a, b] = cov_all[ra, rb]
         return 0.5 * (cov + cov.T)
+
+
+def _inflation(system, s2: float, held: list[int]) -> np.ndarray | None:
+    """Per variable of ``u``, how much the sandwich variance exceeds the Gauss-Newton one (>= 1).
+
+    ``s^2 H^-1`` assumes residuals independent in time. Where the model
+    differs from the rig (stick-slip against the smoothed friction, an
+    unmodelled mode), they are not: the residuals of neighbouring frames move
+    together, the information is smaller than ``H`` counts and the
+    parameters it informs are overconfident (on a heavy-friction rig ``mu`` 7.8
+    std off). The sandwich ``H^-1 S H^-1`` takes ``S``, the covariance of the
+    score ``b = sum_k R_k^T e_k``, from the scores themselves by overlapping
+    batch means (window ``ceil(sqrt(N))`` nodes per trial, the priors' part as
+    it is): it equals ``s^2 H^-1`` for independent residuals and grows with
+    their correlation. None when ``H`` is singular.
+    """
+    H = system.H
+    keep = [i for i in range(H.shape[0]) if i not in set(held)]
+    try:
+        Hinv = np.linalg.inv(H[np.ix_(keep, keep)])
+    except np.linalg.LinAlgError:
+        return None
+    S = np.zeros_like(H)
+    for j, cols in enumerate(system.cols):
+        sc = system.scores(j)
+        n = sc.shape[0]
+        w = max(1, min(math.ceil(math.sqrt(n)), n))
+        c = np.vstack([np.zeros((1, sc.shape[1])), np.cumsum(sc, axis=0)])
+        windows = c[w:] - c[:-w]                       # the score summed over each run of w nodes
+        S[np.ix_(cols, cols)] += windows.T @ windows * (n / (w * windows.shape[0]))
+    lin = system.lin
+    if lin.prior_r.size:
+        S[:lin.n_head, :lin.n_head] += s2 * (lin.prior_J.T @ lin.prior_J)
+    V = Hinv @ S[np.ix_(keep, keep)] @ Hinv
+    ratio = np.ones(H.shape[0])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r = np.diag(V) / (s2 * np.diag(Hinv))
+    ratio[keep] = np.where(np.isfinite(r), np.maximum(r, 1.0), 1.0)
+    return ratio
 
 
 def _corrected(p_fit: np.ndarray, bias: np.ndarray, free) -> np.ndarray:

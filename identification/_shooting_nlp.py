@@ -375,10 +375,18 @@ class _ShootingNLP:
                 "markers_jac": _Mapped(mark_jac, N), "markers": _Mapped(mark, N)}
 
     def _step(self, model) -> ca.Function:
-        F = model.step(self.substeps)
-        if self.options.compile and self.options.hessian == "gauss-newton":
-            F = compiled(F)
-        return F
+        if not (self.options.compile and self.options.hessian == "gauss-newton"):
+            return model.step(self.substeps)
+        # one compiled sub-step (and its Jacobian) called substeps times: as :class:`_Substeps`, the
+        # library does not grow with the count
+        one = compiled(model.step(1))
+        x, w = ca.MX.sym("x", model.n_states), ca.MX.sym("w", model.n_dof)
+        p, dt, eps = ca.MX.sym("p", len(PARAMETER_NAMES)), ca.MX.sym("dt"), ca.MX.sym("eps")
+        xk = x
+        for _ in range(self.substeps):
+            xk = one(xk, w, p, dt / self.substeps, eps)
+        return ca.Function(f"rk4_{model.kind}_{self.substeps}", [x, w, p, dt, eps], [xk],
+                           ["x", "w", "p", "dt", "eps"], ["x_next"])
 
     @staticmethod
     def _state_floor(kind: str) -> np.ndarray:

@@ -35,6 +35,7 @@ from pendulum_rig.status import Outcome, Status
 from ._shooting_types import ShootingSolution
 from ._condensed import StageResult, solve_stage
 from ._shooting_covariance import _ShootingCovariance
+from ._shooting_profile import _ShootingProfile
 
 log = logging.getLogger(__name__)
 
@@ -47,7 +48,11 @@ def _physical(p: NondimensionalParameters) -> PhysicalParameters:
     return p.to_physical(m=m, Rc=0.5 * (It - m * p.L**2) / m_rc)
 
 
-class _ShootingSolve(_ShootingCovariance):  # (a base for the type checker; the MRO is ShootingProblem's)
+#: Gauss-Newton iterations of one profile-likelihood refit (:mod:`identification._shooting_profile`).
+_PROFILE_ITER = 6
+
+
+class _ShootingSolve(_ShootingProfile, _ShootingCovariance):  # (bases for the type checker: see ShootingProblem)
     """The eps continuation, the fallback and the bias correction of
     :class:`~identification.shooting.ShootingProblem`."""
 
@@ -118,6 +123,19 @@ class _ShootingSolve(_ShootingCovariance):  # (a base for the type checker; the 
         sol = self._solution(x, self._data(eps), lbx, ubx, status, success, total_iter, cost, 0.0, stages,
                              uncertainty, bias, bias_status)
         timings["covariance"] = time.perf_counter() - t_sol
+        if uncertainty and success:
+            t_int = time.perf_counter()
+            data = self._data(eps)
+
+            def refit(x0, lo, hi, _data=data):
+                # a few iterations: the statistic is needed to ~0.1 (of 3.84); a refit stopped at its cap
+                # but feasible gives an upper bound of the profile's cost (a slightly narrower end)
+                res = self._gauss_newton(x0, _data, _PROFILE_ITER, lo, hi, "interval")
+                return res.success or res.infeasibility < 1e-6, res.cost
+
+            s2 = (sol.sigma_mm / self.sigma0) ** 2
+            sol = dataclasses.replace(sol, intervals=self._intervals(x, eps, lbx, ubx, s2, sol.at_bounds, refit))
+            timings["intervals"] = time.perf_counter() - t_int
         timings.update({k: v for st in stages for k, v in (("ipopt_build", st.get("ipopt_build_s")),) if v})
         return dataclasses.replace(sol, eps=eps, note=note, wall_s=time.perf_counter() - t0, timings=timings)
 

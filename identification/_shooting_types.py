@@ -259,3 +259,6 @@ class ShootingSolution:
     eps: float = float("nan")
     note: str = ""
     timings: dict[str, Any] = field(default_factory=dict)
+    #: 95 % intervals of the free parameters in the fitted model (before the bias correction), by name
+    #: (:class:`identification._shooting_profile.Interval`)
+    intervals: dict[str, Any] = field(default_factory=dict)

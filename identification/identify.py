@@ -25,6 +25,7 @@ from pendulum_rig.progress import ProgressOption, Steps, check_progress
 
 from .classical import classical_calibration
 from .geometric import EncoderAlignment, GeometricCalibration, _trial_of, calibrate_geometry, measured_states
+from ._shooting_profile import Z95, shifted
 from .noise import NO_COUPLED_TRIAL, process_noise as fit_process_noise
 from .result import DERIVED_NAMES, Calibration, FitInfo
 from .shooting import ParameterSpec, ShootingOptions, ShootingProblem, ShootingSolution, TrialData
@@ -252,8 +253,9 @@ def _fit_phases(sol: ShootingSolution, before: dict[str, float]) -> dict[str, fl
         else:
             phases[f"fit eps={st['eps']:.0e}"] = float(st["wall_s"])
     timings = dict(getattr(sol, "timings", {}))
-    if "covariance" in timings:
-        phases["covariance"] = float(timings["covariance"])
+    for key in ("covariance", "intervals"):
+        if key in timings:
+            phases[key] = float(timings[key])
     return phases
 
 
@@ -308,8 +310,13 @@ def _calibration_from_solution(rig: Rig, sol: ShootingSolution, problem: Shootin
         if s is not None and v != 0 and s > 0.5 * abs(v):
             warnings.append(f"{name} is poorly determined: std {s:.3g} against value {v:.3g}; "
                             + _which_trials(rig, name, sol.sigma_mm))
+    interval_95, interval_method = _intervals_95(p, std, status_of, sol, share * np.asarray(
+        sol.bias if sol.bias is not None else np.zeros(len(PARAMETER_NAMES))))
     for name, where in sol.at_bounds.items():
-        warnings.append(f"{name} ended {where} (reported without a variance)")
+        iv = interval_95.get(name)
+        warnings.append(f"{name} ended {where}: no std; its 95 % interval is [{iv[0]:.3g}, {iv[1]:.3g}] "
+                        f"({interval_method[name]})" if iv is not None else
+                        f"{name} ended {where} (reported without a variance or an interval)")
     if problem.options.bias_correction and sol.bias is None and sol.success:
         warnings.append(f"the smoothed model's bias was not corrected ({sol.bias_status}): the parameters are the "
                         "smoothed model's fit and their std leave its bias out")
@@ -323,7 +330,7 @@ def _calibration_from_solution(rig: Rig, sol: ShootingSolution, problem: Shootin
                            "observations": sol.n_observations, "hessian": problem.options.hessian,
                            "substeps": problem.substeps, "bias": bias, "bias_status": sol.bias_status,
                            "bias_std_fraction": share, "timings": dict(getattr(sol, "timings", {})),
-                           "phases_s": _fit_phases(sol, phases or {})})
+                           "phases_s": _fit_phases(sol, phases or {}), "interval_method": interval_method})
     covariance = {}
     if sol.cov_model is not None:
         # the noise's covariance and, on the diagonal, the share of the model's bias (as in std)
@@ -340,7 +347,41 @@ def _calibration_from_solution(rig: Rig, sol: ShootingSolution, problem: Shootin
                        derived_std=derived_std, geometry=sol.geometry or geo.geometry, marker_sigma_mm=sol.sigma_mm,
                        fit=fit, g=spec.g if spec.g is not None else p.g_implied, rods=sol.rods, correlation=corr,
                        status_of=status_of, warnings=tuple(warnings), encoder=encoder, model=model,
-                       substeps=problem.substeps, covariance=covariance, trial_states=sol.states)
+                       substeps=problem.substeps, covariance=covariance, trial_states=sol.states,
+                       interval_95=interval_95)
+
+
+def _intervals_95(p: NondimensionalParameters, std: dict[str, float | None], status_of: dict[str, str],
+                  sol: ShootingSolution | None, bias_share: np.ndarray | None = None
+                  ) -> tuple[dict[str, tuple[float, float] | None], dict[str, str]]:
+    """Every parameter's reported 95 % interval and how it was found.
+
+    The fit's own (:mod:`identification._shooting_profile`: profile or Wald, of
+    the fitted model) moved to the bias-corrected value and widened by the bias
+    share (``bias_share``, the std's); else ``value +- 1.96 std`` (the derived
+    parameter, the classical method); ``(value, value)`` for a fixed one. Every
+    parameter is positive (``alpha`` and ``beta`` below 1): the ends are kept there.
+    """
+    fitted = sol.model_parameters if sol is not None and sol.model_parameters is not None else p
+    out: dict[str, tuple[float, float] | None] = {}
+    how: dict[str, str] = {}
+    for i, name in enumerate(PARAMETER_NAMES):
+        v = float(getattr(p, name))
+        iv = sol.intervals.get(name) if sol is not None else None
+        if status_of.get(name) == "fixed":
+            out[name], how[name] = (v, v), "fixed"
+        elif iv is not None:
+            b = float(bias_share[i]) if bias_share is not None else 0.0
+            out[name], how[name] = shifted(iv, float(getattr(fitted, name)), v, b, 0.0), iv.method
+        elif std.get(name) is not None:
+            s = float(std[name])  # type: ignore[arg-type]  # (not None: checked)
+            out[name], how[name] = (max(v - Z95 * s, 0.0), v + Z95 * s), "wald"
+        else:
+            out[name], how[name] = None, "none (no covariance)"
+        if out[name] is not None and name in ("alpha", "beta"):
+            lo, hi = out[name]  # type: ignore[misc]
+            out[name] = (lo, min(hi, 1.0))
+    return out, how
 
 
 def _encoder_from_fit(rig: Rig, sol: ShootingSolution, geo: GeometricCalibration) -> EncoderAlignment | None:
@@ -505,7 +546,10 @@ def _identify(rig: Rig, method: Method, options: ShootingOptions, process_noise:
             if d["method"] != "backbone":
                 say("  " + d["method"])
     if method == "classical":
-        classical = _with_phases(classical, phases)
+        interval_95, how = _intervals_95(classical.parameters, classical.std, classical.status_of, None)
+        classical = _with_phases(dataclasses.replace(classical, interval_95=interval_95), phases)
+        classical = dataclasses.replace(classical, fit=dataclasses.replace(
+            classical.fit, details={**classical.fit.details, "interval_method": how}))
         return _with_process_noise(classical, rig, process_noise, st)
     st.step("joint fit")
     t1 = time.perf_counter()

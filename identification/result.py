@@ -159,6 +159,14 @@ class Calibration:
         not computed.
     trial_states : dict of str to ndarray (N, n_states)
         Fitted states per calibration trial (shooting only; not written to JSON).
+    interval_95 : dict of str to (float, float) or None
+        Every parameter's 95 % interval ``(low, high)`` in its units: the
+        profile likelihood where the quadratic (Wald) approximation is poor and
+        for a parameter at or near a bound (one-sided, ``(0, high)``, for a
+        damping parameter fitted at zero), else ``value +- 1.96 std``
+        (:mod:`identification._shooting_profile`); ``(value, value)`` for a
+        fixed one; None where neither exists (no covariance). How each was
+        found: ``fit.details["interval_method"]``.
 
     Raises
     ------
@@ -189,6 +197,7 @@ class Calibration:
     covariance: dict[str, Any] = field(default_factory=dict)
     trial_states: dict[str, np.ndarray] = field(default_factory=dict, repr=False, compare=False)
     substeps: int | None = None
+    interval_95: dict[str, tuple[float, float] | None] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         for name, types, words in _TYPED_FIELDS:
@@ -216,6 +225,8 @@ class Calibration:
             "method": self.method,
             "parameters": self.parameters.to_dict(),
             "std": {k: self.std.get(k) for k in PARAMETER_NAMES},
+            **({"interval_95": {k: (None if v is None else list(v)) for k, v in self.interval_95.items()}}
+               if self.interval_95 else {}),
             "derived": {k: self.derived[k] for k in DERIVED_NAMES},
             "derived_std": {k: self.derived_std.get(k) for k in DERIVED_NAMES},
             "geometry": {"pivot_mm": list(g.pivot_mm), "plane_u": g.plane_u.tolist(),
@@ -255,9 +266,11 @@ class Calibration:
         return path
 
     def to_frame(self) -> pd.DataFrame:
-        """One row per parameter and derived quantity: value, std, status."""
+        """One row per parameter and derived quantity: value, std, status, and the 95 % interval's ends."""
+        none = (None, None)
         rows = [{"name": k, "value": getattr(self.parameters, k), "std": self.std.get(k),
-                 "status": self.status_of.get(k, "")} for k in PARAMETER_NAMES]
+                 "status": self.status_of.get(k, ""), "low_95": (self.interval_95.get(k) or none)[0],
+                 "high_95": (self.interval_95.get(k) or none)[1]} for k in PARAMETER_NAMES]
         rows += [{"name": k, "value": self.derived[k], "std": self.derived_std.get(k), "status": "derived"}
                  for k in DERIVED_NAMES]
         return pd.DataFrame(rows).set_index("name")
@@ -361,6 +374,7 @@ def read_calibration(path: str | os.PathLike[str]) -> Calibration:
         markers=v.markers(v.table(d.get("markers") or {}, "markers")),
         process_noise=_process_noise(path, noise),
         covariance=_schema.covariance(path, d.get("covariance"), std),
+        interval_95=v.intervals(d.get("interval_95"), params),
     )
 
 
@@ -493,6 +507,26 @@ class _Validator:
             out[k] = self.optional_number(value, f"{field}.{k}")
             if not signed and out[k] is not None and cast(float, out[k]) < 0:
                 raise DataError(self.path, f"{field}.{k}", "a standard deviation >= 0 or null", f"{value:g}")
+        return out
+
+    def intervals(self, x: Any, params: NondimensionalParameters) -> dict[str, tuple[float, float] | None]:
+        """``interval_95``: per parameter null or ``[low, high]``, finite, holding the parameter's value."""
+        out: dict[str, tuple[float, float] | None] = {}
+        for k, value in self.table(x if x is not None else {}, "interval_95").items():
+            field = f"interval_95.{k}"
+            if value is None:
+                out[k] = None
+                continue
+            if not (isinstance(value, list) and len(value) == 2
+                    and all(_is_number(e) and math.isfinite(e) for e in value)):
+                raise DataError(self.path, field, "[low, high]: two finite numbers, or null", _shown(value))
+            lo, hi = float(value[0]), float(value[1])
+            val = float(getattr(params, k))
+            slack = 1e-9 * max(abs(val), 1e-12)     # the JSON round trip of the values
+            if not lo - slack <= val <= hi + slack:
+                raise DataError(self.path, field, f"an interval holding the parameter's value {val:g}",
+                                f"[{lo:g}, {hi:g}]")
+            out[k] = (lo, hi)
         return out
 
     def strings(self, x: Any, field: str) -> dict[str, str]:

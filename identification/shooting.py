@@ -61,6 +61,7 @@ from pendulum_rig import DataError, Geometry, RodGeometry
 
 from ._shooting_covariance import _ShootingCovariance
 from ._shooting_nlp import _ShootingNLP, choose_substeps
+from ._shooting_profile import _ShootingProfile
 from ._shooting_solve import _ShootingSolve
 from ._shooting_types import ParameterSpec, ShootingOptions, ShootingSolution, TrialData
 
@@ -68,7 +69,7 @@ __all__ = ["ShootingOptions", "ShootingProblem", "TrialData", "ParameterSpec", "
            "choose_substeps"]
 
 
-class ShootingProblem(_ShootingSolve, _ShootingCovariance, _ShootingNLP):
+class ShootingProblem(_ShootingSolve, _ShootingProfile, _ShootingCovariance, _ShootingNLP):
     """The joint multiple-shooting problem of one rig, built once.
 
     Parameters

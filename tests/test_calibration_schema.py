@@ -206,6 +206,12 @@ CASES = [
      r"correlation\.matrix: expected correlations in \[-1, 1\] or null, found 1\.5"),
     ("status-number", _edit(lambda d: d["parameter_status"].__setitem__("mu", 1)),
      r"parameter_status\.mu: expected a string, found 1 \(int\)"),
+    ("interval-not-holding-the-value", _edit(lambda d: d["interval_95"].__setitem__("mu", [0.5, 0.6])),
+     r"interval_95\.mu: expected an interval holding the parameter's value [0-9.e-]+, found \[0\.5, 0\.6\]"),
+    ("interval-one-number", _edit(lambda d: d["interval_95"].__setitem__("eta", 0.01)),
+     r"interval_95\.eta: expected \[low, high\]: two finite numbers, or null, found 0\.01"),
+    ("interval-unknown-name", _edit(lambda d: d["interval_95"].__setitem__("Mu", [0.0, 1.0])),
+     r"interval_95\.Mu: expected one of the known keys of interval_95 \(did you mean 'mu'\?\), found an unknown key"),
     # --- the file: size and nesting bounded before json.loads --------------------------------------------
     ("200000-brackets", _bad_nesting,
      rf"file: expected JSON nested at most {MAX_DEPTH} levels deep \(calibration\.json's deepest is 6\), "
