@@ -43,7 +43,8 @@ def test_path_shape_tells_a_line_from_an_arc_and_from_a_still_marker():
     # white noise gives |t| ~ N(0, 1) for a line; a 0.3 rad arc at 300 mm through 0.5 mm noise ~ 100s
     assert path_shape(line)["curvature_t"] < 4
     assert path_shape(arc)["curvature_t"] > 10 * CURVATURE_T
-    # travel is a 1-99 percentile range: noise alone gives 4.65 sigma, under the 10 sigma threshold
+    # travel is the range of the 5-frame average: noise alone gives 2 sqrt(2 ln 400) / sqrt(5) = 3.1 sigma
+    # (expected), under the 10 sigma threshold
     s = path_shape(still)
     assert s["travel_mm"] < 6 * s["noise_mm"]
     check_slider_trial("a.c3d", "S", line)
@@ -54,6 +55,21 @@ def test_path_shape_tells_a_line_from_an_arc_and_from_a_still_marker():
         check_slider_trial("a.c3d", "S", arc)
     with pytest.raises(DataError, match=r"does not move: .* mm of travel .* nothing can be fitted"):
         check_slider_trial("a.c3d", "S", still)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_long_slider_trial_that_stops_within_a_second_moves_and_a_long_still_one_does_not(seed):
+    # heavy friction stops the slider within its first second; a lab records 90 s at 200 Hz: the
+    # motion is 1 % of the frames, which a 1st-99th percentile range left out (refused as still)
+    rng = np.random.default_rng(seed)
+    t = np.arange(0, 90, 1 / 200)
+    amp = 12.0 * np.clip(1 - t / 0.8, 0, None)            # a Coulomb decay: linear envelope, stuck at 0.8 s
+    moving = np.column_stack([amp * np.cos(40 * t), 0 * t, 0 * t]) + rng.normal(0, 0.5, (t.size, 3))
+    assert check_slider_trial("long.c3d", "S", moving)["travel_mm"] > 20
+    # noise alone over the same 18,000 frames: 2 sqrt(2 ln n) / sqrt(5) = 3.96 sigma expected, the
+    # threshold 10 (a marker that never moves is still refused, however long the trial)
+    with pytest.raises(DataError, match=r"does not move"):
+        check_slider_trial("still.c3d", "S", rng.normal(0, 0.5, (t.size, 3)))
 
 
 # --- marker placements are parameters, not reasons to refuse ----------------------------------
