@@ -222,6 +222,23 @@ class OnlineEstimator:
             text = self._labels[status] = "ok" if first_attempt(status) else status_label(status)
         return text
 
+    def prepare(self) -> None:
+        """Build now what the first estimated frame would build (the compiled frame kernels: about
+        0.2 s, once per estimator): :func:`mhe.stream.stream` calls it before its first frame, so
+        that frame's solve does not keep the next ones waiting. The numbers are unchanged."""
+        if self.estimator.options.uses_compiled:
+            self.estimator._frame_kernels()
+
+    def pop_settled_rows(self) -> list[Row]:
+        """The rows of :meth:`pop_settled` as the frame loop keeps them (:class:`mhe._loop.Row`; no
+        table made: a few microseconds a row). For a caller that makes the table elsewhere
+        (:mod:`mhe._stream_writer`, on its own thread); each row is handed over once, by one of the two."""
+        return self._loop.pop_settled()
+
+    def finish_rows(self, *, check: bool = True) -> list[Row]:
+        """The rows of :meth:`finish` as the frame loop keeps them (see :meth:`pop_settled_rows`)."""
+        return self._loop.finish(check=check)
+
     def pop_settled(self) -> EstimateResult | None:
         """The rows whose outlier and mismatch flags are final since the last call (None: no new one).
 

@@ -32,7 +32,17 @@ lines (one write and a flush per batch, every ``flush_s``). A frame's row is
 written once its outlier flag (its residual as it leaves the window) and its
 mismatch flag (a second of frames after it) are final, so the file trails
 the stream by about a second; the end (Ctrl-C, ``duration_s``, an idle
-stream) writes the rest.
+stream, a mismatch) writes the rest. The text is made and written by a
+thread of its own (:mod:`mhe._stream_writer`): the estimating thread takes
+each frame's settled rows from the estimator (a few microseconds) and hands
+them over every ``flush_s``, so no frame waits for the file. A write the
+system refuses (a full disk, a quota) ends the stream at the next frame in an
+:class:`~pendulum_rig.errors.OutputError` naming the file, the file cut back
+to its last whole batch; the writer thread is joined however the run ends.
+
+*Before the first frame* the estimator's compiled frame is built
+(:meth:`~mhe.online.OnlineEstimator.prepare`, about 0.2 s), so the first
+solve does not keep a queue of frames waiting.
 
 A stream that disappears (its outlet closed, its machine gone) is waited
 for: one line when it has sent nothing for 2 s (10 frame intervals at
@@ -51,7 +61,6 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import threading
 import time
 from array import array
@@ -63,15 +72,14 @@ from typing import TYPE_CHECKING, Any, Callable, Literal, cast
 import numpy as np
 
 from pendulum_rig import DataError
-from pendulum_rig.errors import MismatchError, OutputError, name_list
+from pendulum_rig.errors import MismatchError, name_list
 from pendulum_rig.progress import line_sink
 
-from .estimate import _csv_text, csv_frame
 from .horizon import MHEOptions
 from .lsl import _linger, import_pylsl, read_layout, resolve_marker_stream
 from .online import OUTPUT_CHANNELS, OnlineEstimator
 from ._stepper import Mode
-from .result import EstimateResult
+from ._stream_writer import CsvWriter, RowText
 
 if TYPE_CHECKING:
     from identification.result import Calibration
@@ -132,7 +140,8 @@ NEVER_LATE = LatePolicy(rti_after_frames=2**62)
 def _percentiles(values: array[float]) -> dict[str, Any]:
     a = np.frombuffer(values, dtype=float) if len(values) else np.array([np.nan])
     return {"median": float(np.median(a)) * 1e3, "p95": float(np.percentile(a, 95)) * 1e3,
-            "p99": float(np.percentile(a, 99)) * 1e3, "max": float(np.max(a)) * 1e3}
+            "p99": float(np.percentile(a, 99)) * 1e3, "p999": float(np.percentile(a, 99.9)) * 1e3,
+            "max": float(np.max(a)) * 1e3}
 
 
 @dataclass(frozen=True)
@@ -153,8 +162,8 @@ class StreamResult:
     bridged : int
         Frames of prediction inserted to bridge pauses of the stream.
     latency_ms, age_ms : dict
-        ``median``, ``p95``, ``p99``, ``max``, ms: arrival to publication, and the
-        frame's LSL timestamp to publication.
+        ``median``, ``p95``, ``p99``, ``p999`` (99.9th percentile), ``max``, ms: arrival to
+        publication, and the frame's LSL timestamp to publication.
     wall_s : float
         From the first frame's arrival to the last's.
     rate_hz : float
@@ -190,9 +199,9 @@ class StreamResult:
         lines = [f"stream: {self.frames} frames in {self.wall_s:.1f} s ({self.rate_hz:.1f} Hz), {self.estimated} "
                  f"estimated, ended: {self.ended}",
                  f"latency arrival -> publication: median {lat['median']:.3f} ms, p95 {lat['p95']:.3f} ms, "
-                 f"p99 {lat['p99']:.3f} ms, max {lat['max']:.3f} ms",
+                 f"p99 {lat['p99']:.3f} ms, p99.9 {lat['p999']:.3f} ms, max {lat['max']:.3f} ms",
                  f"age frame timestamp -> publication: median {age['median']:.3f} ms, p95 {age['p95']:.3f} ms, "
-                 f"p99 {age['p99']:.3f} ms, max {age['max']:.3f} ms",
+                 f"p99 {age['p99']:.3f} ms, p99.9 {age['p999']:.3f} ms, max {age['max']:.3f} ms",
                  f"could not keep up with {self.behind} frames ({self.late['rti']} by one rti step, "
                  f"{self.late['predicted']} predicted)"]
         if any(self.rejected.values()):
@@ -218,53 +227,24 @@ def output_stream_info(name: str, rate_hz: float, *, pylsl: ModuleType | None = 
     return info
 
 
-class _CsvRows:
-    """estimate.csv's rows appended in batches of whole lines (one write and a flush each).
+@dataclass(frozen=True)
+class _StreamOptions:
+    """:func:`stream`'s settings (its keyword arguments, as documented there)."""
 
-    A batch the system refuses (a full disk, a quota, a file-size limit) ends
-    the stream in an :class:`~pendulum_rig.errors.OutputError` naming the file;
-    the file is cut back to its last whole batch (whole rows only).
-    """
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        try:
-            self.f = open(path, "wb")
-        except OSError as exc:
-            raise OutputError.from_os_error(path, exc) from None
-        self.rows = 0
-        self.size = 0                  # bytes of the whole batches written, B
-        self.failed = False
-
-    def write(self, result: EstimateResult | None) -> None:
-        if result is None:
-            return
-        data = _csv_text(csv_frame(result), header=(self.rows == 0)).encode()
-        try:
-            self.f.write(data)
-            self.f.flush()
-        except OSError as exc:
-            self.failed = True
-            raise OutputError.from_os_error(self.path, exc) from None
-        self.size += len(data)
-        self.rows += len(result.time_s)
-
-    def close(self) -> None:
-        try:
-            self.f.close()
-        except OSError as exc:
-            if not self.failed:        # its buffer met the disk at the end
-                self.failed = True
-                self._cut()
-                raise OutputError.from_os_error(self.path, exc) from None
-        if self.failed:
-            self._cut()
-
-    def _cut(self) -> None:
-        try:
-            os.truncate(self.path, self.size)
-        except OSError:
-            pass
+    marker: str | None = None
+    lsl_out: str | None = None
+    out: Path | None = None
+    duration_s: float | None = None
+    idle_s: float | None = None
+    wait_s: float = 10.0
+    consumer_wait_s: float = 0.0
+    rate_hz: float | None = None
+    options: MHEOptions | None = None
+    on_mismatch: Literal["raise", "continue"] = "raise"
+    late: LatePolicy = LatePolicy()
+    flush_s: float = 0.25
+    source_id: str | None = None
+    host: str | None = None
 
 
 def stream(calibration: Calibration, lsl_in: str, *, marker: str | None = None, lsl_out: str | None = None,
@@ -287,7 +267,8 @@ def stream(calibration: Calibration, lsl_in: str, *, marker: str | None = None, 
     lsl_out : str, optional, keyword-only
         Publish the estimates as an LSL stream of this name.
     out : str or Path, optional, keyword-only
-        Write the rows to this CSV (estimate.csv's columns).
+        Write the rows to this CSV (estimate.csv's columns), from a thread of its own
+        (:mod:`mhe._stream_writer`: the estimating thread never waits for the file).
     duration_s : float, optional, keyword-only
         End after this long (wall time from the first frame).
     idle_s : float, optional, keyword-only
@@ -326,149 +307,236 @@ def stream(calibration: Calibration, lsl_in: str, *, marker: str | None = None, 
         pylsl not loadable.
     MismatchError
         A sustained mismatch with the calibration (after the rows so far are written).
+    OutputError
+        The CSV refused (a full disk, a quota): the file holds the whole batches before it.
     """
-    lsl = import_pylsl()
-    say = line_sink(say, log)   # logged (mhe.stream, INFO), and to the callable
-    stop = stop or threading.Event()
-    where = f"LSL stream {lsl_in!r}"
-    info = resolve_marker_stream(lsl_in, timeout_s=wait_s, pylsl=lsl, source_id=source_id, host=host)
-    # recover: liblsl reconnects to a stream that comes back, and the frames already received are
-    # still delivered after their outlet has closed (a replay that ended)
-    inlet = lsl.StreamInlet(info, max_buflen=360, recover=True)
+    opts = _StreamOptions(marker=marker, lsl_out=lsl_out, out=Path(out) if out is not None else None,
+                          duration_s=duration_s, idle_s=idle_s, wait_s=wait_s, consumer_wait_s=consumer_wait_s,
+                          rate_hz=rate_hz, options=options, on_mismatch=on_mismatch, late=late, flush_s=flush_s,
+                          source_id=source_id, host=host)
+    session = _Session(calibration, lsl_in, opts, estimator=estimator, stop=stop or threading.Event(),
+                       say=line_sink(say, log))    # logged (mhe.stream, INFO), and to the callable
     try:
-        # the full info (the layout) does not subscribe: no frame is sent before open_stream below
-        layout = read_layout(inlet.info(timeout=max(wait_s, 1.0)), stream_name=lsl_in)
-    except _lsl_errors(lsl).TimeoutError as exc:
-        raise DataError(where, "stream", "a stream that answers (LSL)", f"no answer within {wait_s:g} s") from exc
-    name = marker or calibration.markers.get("slider")
-    if name is None and len(layout.markers) == 1:
-        name = next(iter(layout.markers))
-    if name not in layout.markers:
-        raise DataError(where, "marker" if name is None else f"marker {name!r}",
-                        "the slider marker (--marker or calibration.json)",
-                        f"markers [{name_list(layout.markers, quote=True)}]")
-    rate = float(rate_hz) if rate_hz is not None else layout.rate_hz
-    if not (rate > 0 and math.isfinite(rate)):
-        raise DataError(where, "nominal_srate", "the camera's frame rate (or pass rate_hz / --rate-hz)",
-                        f"{layout.rate_hz:g} (an irregular stream)")
-    if estimator is None:
-        estimator = OnlineEstimator(calibration, options=options, rate_hz=rate, on_mismatch=on_mismatch,
-                                    source=where, field=f"marker {name!r}")
-    outlet = lsl.StreamOutlet(output_stream_info(lsl_out, rate, pylsl=lsl)) if lsl_out else None
-    if outlet is not None and consumer_wait_s > 0 and not outlet.wait_for_consumers(consumer_wait_s):
-        raise DataError(f"LSL stream {lsl_out!r}", "consumer", "an inlet on the estimates (LSL)",
-                        f"none within {consumer_wait_s:g} s")
-    try:
-        inlet.open_stream(timeout=max(wait_s, 1.0))
-    except _lsl_errors(lsl).TimeoutError as exc:
-        raise DataError(where, "stream", "a stream that answers (LSL)", f"no answer within {wait_s:g} s") from exc
-    csv = _CsvRows(Path(out)) if out is not None else None
-    say(f"stream: {where}: marker {name!r} of {len(layout.markers)}, {rate:g} Hz"
-        + (f"; estimates on LSL stream {lsl_out!r}" if lsl_out else "") + (f"; rows to {out}" if out else ""))
-    ix = list(layout.markers[name])
-    scale = layout.to_mm[name] if isinstance(layout.to_mm, dict) else layout.to_mm
-    tchan = layout.time_channel
-    clock = lsl.local_clock
-    latency, age = array("d"), array("d")
-    waiting: dict[int, tuple[float, float]] = {}     # frame -> (LSL timestamp, arrival), until estimated
-    n_frames = estimated = lost = rejected = 0
-    n_late = {"rti": 0, "predicted": 0}
-    t_first: float | None = None
-    t_last_frame: float | None = None
-    t_flush = time.monotonic()
-    ended = "stopped"
-    mismatch = None
-    silent = False                                     # the stream has sent nothing for quiet_s
-    quiet_s = max(2.0, 10.0 / rate)                    # silence worth a line: 2 s, or 10 frames of a slow camera
-    t_start = time.monotonic()
-    predicted = 0
-    try:
-        while not stop.is_set():
-            now = time.monotonic()
-            if duration_s is not None and t_first is not None and now - t_first >= duration_s:
-                ended = "duration"
-                break
-            sample, ts = inlet.pull_sample(timeout=0.1)
-            if sample is None:
-                since = now - (t_last_frame if t_last_frame is not None else t_start)
-                if idle_s is not None and t_last_frame is not None and since >= idle_s:
-                    ended = "idle"
-                    break
-                if not silent and since >= quiet_s:
-                    silent = True
-                    lost += 1
-                    say(f"{where} sent nothing for {since:.0f} s (lost or paused) after {n_frames} frames: "
-                        "waiting for it (Ctrl-C to end)")
-                if now - t_flush >= flush_s:
-                    _rows(csv, estimator.pop_settled())
-                    t_flush = now
-                continue
-            if silent:
-                silent = False
-                say(f"{where} is back after {time.monotonic() - (t_last_frame or t_start):.1f} s")
-            arrival = clock()
-            t_last_frame = time.monotonic()
-            if t_first is None:
-                t_first = t_last_frame
-            n_frames += 1
-            behind = inlet.samples_available()
-            mode = late.mode(behind, rate, predicted)
-            predicted = predicted + 1 if mode == "predict" else 0
-            xyz = np.asarray(sample, dtype=float)[ix] * scale
-            t_frame = float(sample[tchan]) if tchan is not None else float(ts)
-            k = estimator.frames
-            try:
-                estimates = estimator.push(t_frame, xyz, mode=mode)
-            except MismatchError as exc:
-                mismatch, ended = exc, "mismatch"
-                break
-            if estimator.frames == k:                 # dropped: not after the last frame
-                rejected += 1
-                if rejected == 1:
-                    say(f"{where}: a frame at {t_frame:.6g} s is not after the last one (out of order or sent "
-                        "twice): dropped, not reordered (the count is in the summary)")
-            else:
-                waiting[k] = (ts, arrival)
-                if mode == "rti":
-                    n_late["rti"] += 1
-                elif mode == "predict":
-                    n_late["predicted"] += 1
-            for e in estimates:
-                ts_e, arr_e = waiting.pop(e.frame)
-                if outlet is not None:
-                    outlet.push_sample(e.values(), ts_e)
-                done = clock()
-                latency.append(done - arr_e)
-                age.append(done - ts_e)
-                estimated += 1
-            if t_last_frame - t_flush >= flush_s:
-                # rows whose flags are final (handed over even without a CSV: none piles up)
-                _rows(csv, estimator.pop_settled())
-                t_flush = t_last_frame
-        # the end: the frames still held for the prior estimated and published (not after a mismatch:
-        # nothing more is estimated then), the last rows
-        if mismatch is None:
-            for e in estimator.flush():
-                ts_e, _ = waiting.pop(e.frame)
-                if outlet is not None:
-                    outlet.push_sample(e.values(), ts_e)
-                estimated += 1
-        _rows(csv, estimator.finish(check=mismatch is None))
+        session.open()
+        session.loop()
+        session.end()
     finally:
-        if csv is not None:
-            csv.close()
-        if inlet is not None:
-            inlet.close_stream()
-    wall = (cast(float, t_last_frame) - t_first) if t_first is not None else 0.0  # (set together)
-    res = StreamResult(frames=n_frames, estimated=estimated, late=n_late, rejected=estimator.rejected,
-                       bridged=estimator.bridged, latency_ms=_percentiles(latency), age_ms=_percentiles(age),
-                       wall_s=wall, rate_hz=n_frames / wall if wall > 0 else 0.0,
-                       rows_written=csv.rows if csv is not None else 0, ended=ended, lost=lost)
-    if outlet is not None:
-        _linger(outlet, lsl.local_clock, None)   # until its consumers have the last samples
-    if mismatch is not None:
-        raise mismatch
+        session.close()
+    res = session.result()
+    if session.outlet is not None:
+        _linger(session.outlet, session.lsl.local_clock, None)   # until its consumers have the last samples
+    if session.mismatch is not None:
+        raise session.mismatch
     return res
+
+
+class _Session:
+    """One :func:`stream` run: :meth:`open` (the stream, the estimator, the outputs), :meth:`loop`
+    (frame by frame until the end), :meth:`end` (the last frames and rows), :meth:`close` (always:
+    the writer thread joined, the inlet closed), :meth:`result`."""
+
+    def __init__(self, calibration: Calibration, lsl_in: str, opts: _StreamOptions, *,
+                 estimator: OnlineEstimator | None, stop: threading.Event, say: Callable[[str], None]):
+        self.calibration, self.opts, self.stop, self.say = calibration, opts, stop, say
+        self.lsl = import_pylsl()
+        self.where = f"LSL stream {lsl_in!r}"
+        self.lsl_in = lsl_in
+        self.estimator = estimator
+        self.inlet: Any = None                         # pylsl.StreamInlet, once open
+        self.outlet: Any = None                        # pylsl.StreamOutlet of the estimates (lsl_out)
+        self.writer: CsvWriter | None = None
+        self._subscribed = False
+        self.latency, self.age = array("d"), array("d")
+        self.waiting: dict[int, tuple[float, float]] = {}   # frame -> (LSL timestamp, arrival), until estimated
+        self.n_frames = self.estimated = self.lost = self.n_rejected = self.predicted = 0
+        self.n_late = {"rti": 0, "predicted": 0}
+        self.t_first: float | None = None
+        self.t_last_frame: float | None = None
+        self.t_start = self.t_flush = time.monotonic()
+        self.ended = "stopped"
+        self.mismatch: MismatchError | None = None
+        self.silent = False                            # the stream has sent nothing for quiet_s
+        self.settled: list[Any] = []                   # rows with final flags, for the writer's next batch
+
+    # --- open --------------------------------------------------------------------------------
+    def open(self) -> None:
+        """Find the stream, read its layout, make the estimator (built before the first frame) and
+        the outputs; subscribe (the first frame is sent after this)."""
+        lsl, o, where = self.lsl, self.opts, self.where
+        info = resolve_marker_stream(self.lsl_in, timeout_s=o.wait_s, pylsl=lsl, source_id=o.source_id, host=o.host)
+        # recover: liblsl reconnects to a stream that comes back, and the frames already received are
+        # still delivered after their outlet has closed (a replay that ended)
+        self.inlet = lsl.StreamInlet(info, max_buflen=360, recover=True)
+        try:
+            # the full info (the layout) does not subscribe: no frame is sent before open_stream below
+            layout = read_layout(self.inlet.info(timeout=max(o.wait_s, 1.0)), stream_name=self.lsl_in)
+        except _lsl_errors(lsl).TimeoutError as exc:
+            raise DataError(where, "stream", "a stream that answers (LSL)",
+                            f"no answer within {o.wait_s:g} s") from exc
+        name = self._marker(layout)
+        rate = float(o.rate_hz) if o.rate_hz is not None else layout.rate_hz
+        if not (rate > 0 and math.isfinite(rate)):
+            raise DataError(where, "nominal_srate", "the camera's frame rate (or pass rate_hz / --rate-hz)",
+                            f"{layout.rate_hz:g} (an irregular stream)")
+        self.rate, self.quiet_s = rate, max(2.0, 10.0 / rate)   # silence worth a line: 2 s, or 10 frames
+        if self.estimator is None:
+            self.estimator = OnlineEstimator(self.calibration, options=o.options, rate_hz=rate,
+                                             on_mismatch=o.on_mismatch, source=where, field=f"marker {name!r}")
+        self.estimator.prepare()      # the compiled frame built now: the first frame's solve keeps none waiting
+        self.ix = list(layout.markers[name])
+        self.scale = layout.to_mm[name] if isinstance(layout.to_mm, dict) else layout.to_mm
+        self.tchan = layout.time_channel
+        self.clock = lsl.local_clock
+        if o.lsl_out:
+            self.outlet = lsl.StreamOutlet(output_stream_info(o.lsl_out, rate, pylsl=lsl))
+            if o.consumer_wait_s > 0 and not self.outlet.wait_for_consumers(o.consumer_wait_s):
+                raise DataError(f"LSL stream {o.lsl_out!r}", "consumer", "an inlet on the estimates (LSL)",
+                                f"none within {o.consumer_wait_s:g} s")
+        try:
+            self.inlet.open_stream(timeout=max(o.wait_s, 1.0))
+        except _lsl_errors(lsl).TimeoutError as exc:
+            raise DataError(where, "stream", "a stream that answers (LSL)",
+                            f"no answer within {o.wait_s:g} s") from exc
+        self._subscribed = True
+        if o.out is not None:
+            self.writer = CsvWriter(o.out, RowText.of(self.estimator))
+        self.say(f"stream: {where}: marker {name!r} of {len(layout.markers)}, {rate:g} Hz"
+                 + (f"; estimates on LSL stream {o.lsl_out!r}" if o.lsl_out else "")
+                 + (f"; rows to {o.out}" if o.out is not None else ""))
+
+    def _marker(self, layout: Any) -> str:
+        """The slider marker's name in the layout (``marker``, the calibration's, else the only one)."""
+        name = self.opts.marker or self.calibration.markers.get("slider")
+        if name is None and len(layout.markers) == 1:
+            name = next(iter(layout.markers))
+        if name not in layout.markers:
+            raise DataError(self.where, "marker" if name is None else f"marker {name!r}",
+                            "the slider marker (--marker or calibration.json)",
+                            f"markers [{name_list(layout.markers, quote=True)}]")
+        return cast(str, name)
+
+    # --- loop --------------------------------------------------------------------------------
+    def loop(self) -> None:
+        """Frames until the stop event, ``duration_s``, ``idle_s`` or a mismatch (:attr:`ended`)."""
+        duration_s, pull = self.opts.duration_s, self.inlet.pull_sample
+        while not self.stop.is_set():
+            now = time.monotonic()
+            if duration_s is not None and self.t_first is not None and now - self.t_first >= duration_s:
+                self.ended = "duration"
+                return
+            sample, ts = pull(timeout=0.1)
+            if sample is None:
+                if self._idle(now):
+                    return
+            elif not self._frame(sample, ts):
+                return
+
+    def _idle(self, now: float) -> bool:
+        """No frame within the pull's timeout: the lines of a silent stream, the rows; True: ``idle_s`` is up."""
+        since = now - (self.t_last_frame if self.t_last_frame is not None else self.t_start)
+        if self.opts.idle_s is not None and self.t_last_frame is not None and since >= self.opts.idle_s:
+            self.ended = "idle"
+            return True
+        if not self.silent and since >= self.quiet_s:
+            self.silent = True
+            self.lost += 1
+            self.say(f"{self.where} sent nothing for {since:.0f} s (lost or paused) after {self.n_frames} frames: "
+                     "waiting for it (Ctrl-C to end)")
+        self._rows(now)
+        return False
+
+    def _frame(self, sample: list[float], ts: float) -> bool:
+        """One frame: estimated, published, its rows handed on; False: a mismatch ends the stream."""
+        if self.silent:
+            self.silent = False
+            self.say(f"{self.where} is back after {time.monotonic() - (self.t_last_frame or self.t_start):.1f} s")
+        arrival = self.clock()
+        self.t_last_frame = t_mono = time.monotonic()
+        if self.t_first is None:
+            self.t_first = t_mono
+        self.n_frames += 1
+        mode = self.opts.late.mode(self.inlet.samples_available(), self.rate, self.predicted)
+        self.predicted = self.predicted + 1 if mode == "predict" else 0
+        xyz = np.asarray(sample, dtype=float)[self.ix] * self.scale
+        t_frame = float(sample[self.tchan]) if self.tchan is not None else float(ts)
+        est = cast(OnlineEstimator, self.estimator)
+        k = est.frames
+        try:
+            estimates = est.push(t_frame, xyz, mode=mode)
+        except MismatchError as exc:
+            self.mismatch, self.ended = exc, "mismatch"
+            return False
+        if est.frames == k:                           # dropped: not after the last frame
+            self.n_rejected += 1
+            if self.n_rejected == 1:
+                self.say(f"{self.where}: a frame at {t_frame:.6g} s is not after the last one (out of order or "
+                         "sent twice): dropped, not reordered (the count is in the summary)")
+        else:
+            self.waiting[k] = (ts, arrival)
+            if mode != "converged":
+                self.n_late["rti" if mode == "rti" else "predicted"] += 1
+        outlet, clock = self.outlet, self.clock
+        for e in estimates:
+            ts_e, arr_e = self.waiting.pop(e.frame)
+            if outlet is not None:
+                outlet.push_sample(e.values(), ts_e)
+            done = clock()
+            self.latency.append(done - arr_e)
+            self.age.append(done - ts_e)
+            self.estimated += 1
+        self._rows(t_mono)
+        return True
+
+    def _rows(self, now: float) -> None:
+        """The rows settled since the last frame (a few, a few us each: every frame, so no frame pays
+        for a batch), to the writer every ``flush_s`` (handed over even without a CSV: none piles up);
+        the writer's failure raised here, at the frame after it."""
+        self.settled.extend(cast(OnlineEstimator, self.estimator).pop_settled_rows())
+        if self.writer is not None:
+            self.writer.check()
+        if now - self.t_flush >= self.opts.flush_s:
+            self._hand_over()
+            self.t_flush = now
+
+    def _hand_over(self) -> None:
+        if self.writer is not None:
+            self.writer.put(self.settled)
+        self.settled = []
+
+    # --- end ---------------------------------------------------------------------------------
+    def end(self) -> None:
+        """The frames still held for the prior estimated and published (not after a mismatch: nothing
+        more is estimated then), and the last rows, all final, to the writer."""
+        est = cast(OnlineEstimator, self.estimator)
+        if self.mismatch is None:
+            for e in est.flush():
+                ts_e, _ = self.waiting.pop(e.frame)
+                if self.outlet is not None:
+                    self.outlet.push_sample(e.values(), ts_e)
+                self.estimated += 1
+        self.settled.extend(est.finish_rows(check=self.mismatch is None))
+        self._hand_over()
+
+    def close(self) -> None:
+        """Every batch handed over written and the writer thread joined (whatever ended the run),
+        the inlet closed; the writer's failure raised when nothing else was."""
+        try:
+            if self.writer is not None:
+                self.writer.close()
+        finally:
+            if self._subscribed:
+                self.inlet.close_stream()
+
+    def result(self) -> StreamResult:
+        t_first, t_last = self.t_first, self.t_last_frame
+        wall = (cast(float, t_last) - t_first) if t_first is not None else 0.0   # (set together)
+        est = cast(OnlineEstimator, self.estimator)
+        return StreamResult(frames=self.n_frames, estimated=self.estimated, late=self.n_late,
+                            rejected=est.rejected, bridged=est.bridged, latency_ms=_percentiles(self.latency),
+                            age_ms=_percentiles(self.age), wall_s=wall,
+                            rate_hz=self.n_frames / wall if wall > 0 else 0.0,
+                            rows_written=self.writer.rows if self.writer is not None else 0, ended=self.ended,
+                            lost=self.lost)
 
 
 def _lsl_errors(lsl: ModuleType) -> ModuleType:
@@ -479,8 +547,3 @@ def _lsl_errors(lsl: ModuleType) -> ModuleType:
         return importlib.import_module(lsl.__name__ + ".util")
     except ImportError:
         return lsl
-
-
-def _rows(csv: _CsvRows | None, result: EstimateResult | None) -> None:
-    if csv is not None:
-        csv.write(result)

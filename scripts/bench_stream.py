@@ -113,15 +113,16 @@ def timed_estimator(cal, options, rate_hz: float, n_frames: int):
             self.theta.update((e.frame, e.theta_rad) for e in out)
             return out
 
-        def _count(self, res):
-            self.mismatched += 0 if res is None or res.mismatch is None else int(np.sum(res.mismatch))
-            return res
+        def _count(self, rows):
+            self.mismatched += sum(r.mismatch for r in rows)
+            return rows
 
-        def pop_settled(self):
-            return self._count(super().pop_settled())
+        # the rows as stream() takes them (the writer thread makes their text)
+        def pop_settled_rows(self):
+            return self._count(super().pop_settled_rows())
 
-        def finish(self, *, check=True):
-            return self._count(super().finish(check=check))
+        def finish_rows(self, *, check=True):
+            return self._count(super().finish_rows(check=check))
 
     est = Timed(cal, options=options, rate_hz=rate_hz, on_mismatch="continue")
     est.theta, est.mismatched, est.last, est.done = {}, 0, n_frames, threading.Event()

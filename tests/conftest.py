@@ -64,3 +64,18 @@ def sigint_default() -> None:
 
     signal.signal(signal.SIGINT, signal.SIG_DFL)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
+def stream_rows(result):
+    """An :class:`~mhe.result.EstimateResult`'s frames as the rows ``stream --out`` hands its writer
+    thread (:class:`mhe._loop.Row`; :class:`mhe._stream_writer.RowText` makes estimate.csv's text of them)."""
+    import math
+
+    from mhe._loop import Row
+
+    p = result.parameters
+    return [Row(k=k, time_s=float(result.time_s[k]), x=result.x[k], std=result.x_std[k],
+                p=None if p is None else p[k], step_s=math.nan, iterations=0,
+                status=result.status_names[result.frame_status[k]], nis=float(result.nis[k]), m=3, gated=False,
+                outlier=bool(result.outlier[k]), mismatch=bool(result.mismatch[k]))
+            for k in range(len(result.time_s))]

@@ -42,6 +42,7 @@ import pytest
 
 from pendulum_rig import DataError, atomic
 from pendulum_rig.errors import OutputError
+from conftest import stream_rows
 
 TESTS = Path(__file__).resolve().parent
 REPORT_FILES = ("accuracy.csv", "accuracy.txt", "per_cycle.csv", "estimate_over_reference.png", "error.png",
@@ -944,47 +945,49 @@ def test_a_batch_on_a_disk_that_fills_up_leaves_its_folder_as_it_was(world, disk
 
 
 def test_the_stream_csv_on_a_disk_that_fills_up_keeps_whole_rows(world, disk):
-    """``stream --out`` appends batches of rows: on a real tmpfs with room for one batch, the second
-    meets ENOSPC: the one error line, and the file cut back to the whole batch before it."""
-    from mhe.estimate import _csv_text, csv_frame
-    from mhe.stream import _CsvRows
+    """``stream --out`` appends batches of rows (from its writer thread): on a real tmpfs with room
+    for one batch, the second meets ENOSPC: the one error line, and the file cut back to the whole
+    batch before it."""
+    from mhe._stream_writer import CsvWriter, RowText
 
-    batch = len(_csv_text(csv_frame(world.result), header=True).encode())   # the first batch, with its header
+    text, rows = RowText(world.result.state_names), stream_rows(world.result)
+    batch = len(text.text(rows, header=True).encode())   # the first batch, with its header
     d = disk("512k")
     fill(d, leave=batch)                  # rounded up to pages: less than a page more than one batch
-    rows = _CsvRows(d / "e.csv")
+    writer = CsvWriter(d / "e.csv", text)
+    for _ in range(2):                    # (a failure shows at the hand-over after it, or at close)
+        writer.put(rows)
     with pytest.raises(OutputError) as info:
-        for _ in range(100):
-            rows.write(world.result)
-    rows.close()
+        writer.close()
     assert str(info.value) == line(d / "e.csv", "ENOSPC")
-    assert (d / "e.csv").stat().st_size == rows.size == batch and rows.rows == world.trial.n_frames
+    assert (d / "e.csv").stat().st_size == writer.size == batch and writer.rows == world.trial.n_frames
     table = pd.read_csv(d / "e.csv")
-    assert len(table) == rows.rows and table["theta_rad"].notna().any()
+    assert len(table) == writer.rows and table["theta_rad"].notna().any()
 
 
 @pytest.mark.parametrize("name", ["EDQUOT", "EFBIG"])
 def test_the_stream_csv_refused_at_its_opening_or_a_write(world, tmp_path, monkeypatch, name):
-    from mhe.stream import _CsvRows
+    from mhe._stream_writer import CsvWriter, RowText
 
-    module = sys.modules["mhe.stream"]        # (mhe.stream is the function)
+    module = sys.modules["mhe._stream_writer"]
     code = getattr(errno, name)
     real_open = builtins.open
+    text = RowText(world.result.state_names)
     monkeypatch.setattr(module, "open", lambda *a, **k: (_ for _ in ()).throw(OSError(code, os.strerror(code))),
                         raising=False)
     with pytest.raises(OutputError) as info:
-        _CsvRows(tmp_path / "e.csv")
+        CsvWriter(tmp_path / "e.csv", text)
     assert str(info.value) == line(tmp_path / "e.csv", name)
     state = {"left": 1000}
     monkeypatch.setattr(module, "open", lambda p, mode: io.BufferedWriter(_FailingFile(p, "w", code, state))
                         if mode == "wb" else real_open(p, mode), raising=False)
-    rows = _CsvRows(tmp_path / "e.csv")
-    rows.write(None)
+    writer = CsvWriter(tmp_path / "e.csv", text)
+    writer.put([])
+    writer.put(stream_rows(world.result))
     with pytest.raises(OutputError) as info:
-        rows.write(world.result)
-    rows.close()
+        writer.close()
     assert str(info.value) == line(tmp_path / "e.csv", name)
-    assert (tmp_path / "e.csv").read_bytes() == b"" and rows.rows == 0
+    assert (tmp_path / "e.csv").read_bytes() == b"" and writer.rows == 0
 
 
 # --------------------------------------------------------------------------- stdout itself on a full disk

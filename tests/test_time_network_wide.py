@@ -23,6 +23,8 @@ import pytest
 from pendulum_rig import DataError, Trial, read_trial
 from pendulum_rig.errors import MAX_PART_CHARS, name_list
 
+from conftest import stream_rows
+
 ROOT = Path(__file__).resolve().parents[1]
 EPOCH_S = 1.7e9          # a Unix-epoch time of 2023: a double's step there is 2.4e-7 s
 MICRO_S = 1e-6           # the resolution every written time must keep (issue 21, item 6)
@@ -80,15 +82,15 @@ def test_estimate_csv_and_mot_keep_every_microsecond(epoch_rig, tmp_path, t0):
 
 
 def test_stream_csv_rows_keep_every_microsecond(epoch_rig, tmp_path):
+    from mhe._stream_writer import CsvWriter, RowText
     from mhe.estimate import estimate
-    from mhe.stream import _CsvRows
 
     trial = _shifted(epoch_rig.trial, EPOCH_S)
     result = estimate(trial, epoch_rig.cal, method="geometric")
-    rows = _CsvRows(tmp_path / "live.csv")        # what `stream --out` appends
-    rows.write(result)
-    rows.write(result)                            # a second batch: no header again
-    rows.close()
+    writer = CsvWriter(tmp_path / "live.csv", RowText(result.state_names))   # what `stream --out` appends
+    writer.put(stream_rows(result))
+    writer.put(stream_rows(result))               # a second batch: no header again
+    writer.close()
     back = pd.read_csv(tmp_path / "live.csv")["time_s"].to_numpy()
     # 1 us, the requirement (the text is the double's shortest exact form: Python reads it back exactly)
     assert np.abs(back - np.concatenate([trial.time_s, trial.time_s])).max() <= MICRO_S
