@@ -17,6 +17,12 @@ run on its own LSL stream name (uuid4); the calibration is identified from
    same status text). Once with the default :class:`~mhe.stream.LatePolicy`,
    once with a policy that never goes late (identity expected: max diff 0).
    Goals: p99 latency <= 2 ms at 100 Hz; identical at 1x.
+1b. Faster than real time, the default policy, the CSV written: ``speed=4``
+   (400 frames/s) with the default MHE: frames converged / late rti /
+   predicted, max |theta_stream - theta_offline| (goal 1e-9 rad: every frame
+   converged, as offline) and the CSV's rows equal; ``speed=10`` (1,000
+   frames/s) with the real-time iteration: every frame one rti step (goal:
+   none predicted); latency median, p99, p99.9, max.
 2. Sustained rate: the replay as fast as possible (``speed=inf``), with the
    default MHE and with the real-time iteration (``WindowOptions(solver="rti")``),
    each with the default and the never-late policy. The rate is frames
@@ -191,6 +197,42 @@ def alone(trial, name: str, cal, options) -> float:
     return t.size / (time.perf_counter() - tic)
 
 
+def faster(trial, cal, solvers: dict, theta_off: dict, offline: pd.DataFrame, repeats: int) -> None:
+    """Section 1b: the replay at 4x (default MHE, with its CSV) and 10x (rti), the default late policy."""
+    from mhe.stream import LatePolicy
+
+    runs: dict[tuple[float, str], list[dict]] = {(4.0, GN): [], (10.0, "rti"): []}
+    with tempfile.TemporaryDirectory(prefix="bench_stream_") as work:
+        for i in range(repeats):
+            for speed, s in runs:
+                out = Path(work) / f"x{speed:g}_{i}.csv"
+                r = stream_run(trial, cal, solvers[s], LatePolicy(), speed, theta_off[s], out=out)
+                if s == GN:
+                    r["diff"], r["equal"], r["differ"] = compare(out, offline)
+                runs[(speed, s)].append(r)
+    print(f"## 1b. Faster than real time: replay at 4x and 10x ({4 * trial.rate_hz:g} and "
+          f"{10 * trial.rate_hz:g} frames/s), default late policy, CSV written")
+    print()
+    rows = []
+    for (speed, s), r in runs.items():
+        conv = med(r, "estimated") - med(r, "rti") - med(r, "predicted")
+        rows.append([f"{speed:g}x, {s}", f"{med(r, 'frames'):.0f}", f"{conv:.0f}", f"{med(r, 'rti'):.0f}",
+                     f"{med(r, 'predicted'):.0f}", f"{max(x['dtheta'] for x in r):.3g}",
+                     f"{sum(x['equal'] for x in r)}/{len(r)}" if s == GN else "-",
+                     f"{med(r, 'lat_median'):.3f}", f"{med(r, 'lat_p99'):.3f}", f"{med(r, 'lat_p999'):.3f}",
+                     f"{med(r, 'lat_max'):.3f}", f"{med(r, 'age_p99'):.3f}"])
+    table(["replay", "frames", "not late", "late rti", "predicted", "max abs dtheta rad vs offline (published)",
+           "CSV rows equal", "latency median ms", "p99", "p99.9", "max", "age p99 ms"], rows)
+    gn, rti = runs[(4.0, GN)], runs[(10.0, "rti")]
+    ok4 = all(x["rti"] == x["predicted"] == 0 and x["dtheta"] <= 1e-9 and x["equal"] for x in gn)
+    ok10 = all(x["predicted"] == 0 for x in rti)
+    print(f"goal: at 4x every frame converged and equal to the offline estimate (max |dtheta| <= 1e-9 rad, "
+          f"CSV rows equal): {'MET' if ok4 else 'NOT MET'}")
+    print(f"goal: at 10x with the rti solver every frame one rti step (none predicted): "
+          f"{'MET' if ok10 else 'NOT MET'}")
+    print()
+
+
 def med(runs: list[dict], key: str) -> float:
     return statistics.median(r[key] for r in runs)
 
@@ -265,11 +307,13 @@ def main(argv=None) -> int:
     print(f"## 1. Real time (speed 1, {trial.rate_hz:g} Hz), default MHE: latency and identity with the "
           "offline estimate")
     print()
-    table(["late policy", "frames", "behind (rti/pred)", "latency median ms", "p95", "p99", "max", "age median ms",
-           "age p99", "max abs dtheta rad (CSV)", "rows equal", "status rows differing", "mismatch rows"],
+    table(["late policy", "frames", "behind (rti/pred)", "latency median ms", "p95", "p99", "p99.9", "max",
+           "age median ms", "age p99", "max abs dtheta rad (CSV)", "rows equal", "status rows differing",
+           "mismatch rows"],
           [[p, f"{med(r, 'frames'):.0f}", f"{med(r, 'behind'):.0f} ({med(r, 'rti'):.0f}/{med(r, 'predicted'):.0f})",
             f"{med(r, 'lat_median'):.3f}", f"{med(r, 'lat_p95'):.3f}", f"{med(r, 'lat_p99'):.3f}",
-            f"{med(r, 'lat_max'):.3f}", f"{med(r, 'age_median'):.3f}", f"{med(r, 'age_p99'):.3f}",
+            f"{med(r, 'lat_p999'):.3f}", f"{med(r, 'lat_max'):.3f}", f"{med(r, 'age_median'):.3f}",
+            f"{med(r, 'age_p99'):.3f}",
             f"{max(x['diff'] for x in r):.3g}", f"{sum(x['equal'] for x in r)}/{len(r)}",
             f"{med(r, 'differ'):.0f}", f"{med(r, 'mismatched'):.0f}"] for p, r in rt.items()])
     print("(latency max: the first 4 frames wait for the prior, up to 4 frame intervals, by design)")
@@ -282,6 +326,8 @@ def main(argv=None) -> int:
     print(f"goal: identical to the offline estimate at 1x: never-late policy {'MET' if same else 'NOT MET'}; "
           f"default policy {'MET' if same_default else 'NOT MET'}")
     print()
+
+    faster(trial, cal, solvers, theta_off, offline, repeats)
 
     # --- 2. sustained rate ---------------------------------------------------------------
     fast: dict[tuple[str, str], list[dict]] = {(s, p): [] for s in solvers for p in policies}

@@ -6,6 +6,9 @@ frames sent out of order, twice or after a stall are counted and bridged as the 
 does offline. A solver slowed on purpose must not build a queue.
 """
 
+import csv as _csv
+import errno
+import io
 import os
 import re
 import signal
@@ -14,6 +17,7 @@ import sys
 import threading
 import time
 import uuid
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -288,3 +292,108 @@ def test_a_log_from_another_rig_stops_with_one_line_and_the_rows_so_far(rig, sam
     assert rc == 2 and len(lines) == 1 and src in lines[0] and "mismatch" in lines[0].lower(), err
     live = pd.read_csv(csv)
     assert 0 < len(live) < trial.n_frames
+
+
+# --------------------------------------------------------------------------- the estimating thread never waits
+
+#: The machine is busy above this 1-minute load average per core (os.getloadavg): the 4x test below
+#: measures that the stream keeps up, which a machine whose cores are taken by other work cannot show.
+BUSY_LOAD_PER_CORE = 1.0
+
+
+def _skip_when_busy():
+    """Skip a test of keeping up (no frame late) on a busy machine, naming its load."""
+    load, cores = os.getloadavg()[0], os.cpu_count() or 1
+    if load > BUSY_LOAD_PER_CORE * cores:
+        pytest.skip(f"machine busy: 1-minute load average {load:.2f} on {cores} cores (over "
+                    f"{BUSY_LOAD_PER_CORE:g} per core): no frame late cannot be shown")
+
+
+def test_a_4x_replay_of_the_sample_log_is_never_late_and_is_the_offline_estimate(sample_calibration, tmp_path):
+    # 10 s of the sample's held-out log (100 Hz) replayed at 4x (400 frames/s) by `pendulum-mhe replay`
+    # in its own process, into stream() with its CSV and the default late policy: the compiled frame
+    # costs 0.2-0.3 ms of the 2.5 ms between frames, so with the CSV written off the estimating thread
+    # no frame finds another waiting: none late, and the CSV is the offline estimate row for row.
+    # A test of keeping up: skipped on a busy machine (_skip_when_busy, before anything runs).
+    from pendulum_rig import Trial, write_c3d
+
+    _skip_when_busy()
+    cal = sample_calibration
+    full = read_trial(Path(__file__).resolve().parents[1] / "data" / "sample" / "coupled_holdout.c3d")
+    n = 1000                                                # 10 s at 100 Hz
+    cut = Trial(time_s=full.time_s[:n].copy(), markers={m: np.asarray(full.marker(m))[:n].copy()
+                                                        for m in full.markers},
+                rate_hz=full.rate_hz, source=full.source, name=full.name)
+    path = tmp_path / "log10s.c3d"
+    write_c3d(cut, path)
+    trial = read_trial(path)                                # the numbers the replay sends
+    offline = estimate(trial, cal, check=False)             # also builds the MHE before the stream
+    src, csv = _name("fast"), tmp_path / "live.csv"
+    rp = _cli("replay", path, "--lsl-out", src, "--speed", "4", "--wait", "60")
+    try:
+        res = stream(cal, src, out=csv, idle_s=2.0, wait_s=60.0)
+    finally:
+        rc, _, err = _done(rp)
+    assert rc == 0, err
+    assert res.frames == res.estimated == trial.n_frames, res.summary()
+    assert res.late == {"rti": 0, "predicted": 0}, res.summary()
+    live, ref = pd.read_csv(csv), csv_frame(offline)
+    assert len(live) == len(ref) == trial.n_frames
+    _assert_rows_equal(live, ref)
+
+
+def _assert_rows_equal(live, ref):
+    """The stream's CSV is the offline table: the same flags and status text, the numbers to 1e-9
+    relative (the same MHE on the same numbers: the CSV's 10 significant digits are the only loss)."""
+    assert list(live.columns) == list(ref.columns)
+    for c in ("theta_rad", "theta_dot_rad_s", "r_m", "r_dot_m_s", "theta_std_rad", "nis"):
+        a, b = live[c].to_numpy(), ref[c].to_numpy()
+        assert np.array_equal(np.isnan(a), np.isnan(b)), c
+        assert np.nanmax(np.abs(a - b) / np.maximum(1.0, np.abs(b))) < 1e-9, c
+    for c in ("status", "outlier", "mismatch"):
+        assert (live[c].astype(str).to_numpy() == ref[c].astype(str).to_numpy()).all(), c
+
+
+class _Refusing(io.FileIO):
+    """A raw file that takes ``left`` bytes (the last write short, as the kernel does), then ENOSPC."""
+
+    def __init__(self, path, left):
+        super().__init__(path, "w")
+        self.left = left
+
+    def write(self, b):
+        if self.left <= 0:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        view = memoryview(b).cast("B")[:self.left]
+        self.left -= len(view)
+        return super().write(view)
+
+
+def test_a_write_refused_on_the_writer_thread_ends_the_stream_with_whole_lines(rig, tmp_path, monkeypatch):
+    import mhe._stream_writer as writer_module
+    from pendulum_rig.errors import OutputError
+
+    rr, cal, _, trial, _ = rig
+    csv, name, stop = tmp_path / "live.csv", _name("enospc"), threading.Event()
+    # the file takes 8,000 bytes (a few batches of rows at 4x), then the disk is full
+    monkeypatch.setattr(writer_module, "open", lambda p, mode: io.BufferedWriter(_Refusing(p, 8000)),
+                        raising=False)
+    th = threading.Thread(target=lambda: replay(trial, name, speed=4.0, loop=True, wait_s=60.0, stop=stop))
+    th.start()
+    try:
+        # a looping replay, no duration or idle end: only the refused write can end this stream
+        with pytest.raises(OutputError) as info:
+            stream(cal, name, out=csv, wait_s=30.0)
+    finally:
+        stop.set()
+        th.join()
+    assert str(csv) in str(info.value) and "ENOSPC" in str(info.value)
+    assert not [t for t in threading.enumerate() if t.name.startswith("pendulum-mhe csv")]   # joined
+    # cut back to its last whole batch: the header once, every row whole
+    text = csv.read_text()
+    assert 0 < len(text.encode()) < 8000 and text.endswith("\n")
+    lines = list(_csv.reader(io.StringIO(text)))
+    assert lines[0][:2] == ["time_s", "theta_rad"] and all(len(row) == len(lines[0]) for row in lines)
+    assert all(row[0] != "time_s" for row in lines[1:])
+    times = np.array([float(row[0]) for row in lines[1:]])
+    assert len(times) > 0 and np.all(np.diff(times) > 0)
