@@ -54,7 +54,7 @@ of the converged solve, and with more than 50 ms waiting none (the
 prediction): the queue never grows (--late off: always converge). Frames out
 of order or twice are dropped and counted; a stall is bridged by prediction.
 On exit (Ctrl-C, --duration, --idle-timeout) prints the latency from each
-frame's arrival to its publication (median, p95, p99, max) and the frames it
+frame's arrival to its publication (median, p95, p99, p99.9, max) and the frames it
 could not keep up with.""", """\
 example:
   pendulum-mhe replay data/sample/coupled_holdout.c3d --lsl-out rig1-markers &

@@ -499,6 +499,7 @@ class _Session:
             self.t_flush = now
 
     def _hand_over(self) -> None:
+        """The rows settled so far to the writer as one batch (one write of whole lines)."""
         if self.writer is not None:
             self.writer.put(self.settled)
         self.settled = []
@@ -528,6 +529,7 @@ class _Session:
                 self.inlet.close_stream()
 
     def result(self) -> StreamResult:
+        """What the run did (after :meth:`close`: the rows written are counted then)."""
         t_first, t_last = self.t_first, self.t_last_frame
         wall = (cast(float, t_last) - t_first) if t_first is not None else 0.0   # (set together)
         est = cast(OnlineEstimator, self.estimator)
