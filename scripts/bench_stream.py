@@ -216,12 +216,15 @@ def faster(trial, cal, solvers: dict, theta_off: dict, offline: pd.DataFrame, re
     rows = []
     for (speed, s), r in runs.items():
         conv = med(r, "estimated") - med(r, "rti") - med(r, "predicted")
-        rows.append([f"{speed:g}x, {s}", f"{med(r, 'frames'):.0f}", f"{conv:.0f}", f"{med(r, 'rti'):.0f}",
-                     f"{med(r, 'predicted'):.0f}", f"{max(x['dtheta'] for x in r):.3g}",
+        each = "/".join(f"{x['rti']}" for x in r)
+        rows.append([f"{speed:g}x, {s}", f"{med(r, 'frames'):.0f}", f"{conv:.0f}", f"{med(r, 'rti'):.0f} ({each})",
+                     f"{med(r, 'predicted'):.0f} ({'/'.join(str(x['predicted']) for x in r)})",
+                     f"{max(x['dtheta'] for x in r):.3g}",
                      f"{sum(x['equal'] for x in r)}/{len(r)}" if s == GN else "-",
                      f"{med(r, 'lat_median'):.3f}", f"{med(r, 'lat_p99'):.3f}", f"{med(r, 'lat_p999'):.3f}",
                      f"{med(r, 'lat_max'):.3f}", f"{med(r, 'age_p99'):.3f}"])
-    table(["replay", "frames", "not late", "late rti", "predicted", "max abs dtheta rad vs offline (published)",
+    table(["replay", "frames", "not late", "late rti (each run)", "predicted (each run)",
+           "max abs dtheta rad vs offline (published)",
            "CSV rows equal", "latency median ms", "p99", "p99.9", "max", "age p99 ms"], rows)
     gn, rti = runs[(4.0, GN)], runs[(10.0, "rti")]
     ok4 = all(x["rti"] == x["predicted"] == 0 and x["dtheta"] <= 1e-9 and x["equal"] for x in gn)
