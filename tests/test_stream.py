@@ -397,3 +397,31 @@ def test_a_write_refused_on_the_writer_thread_ends_the_stream_with_whole_lines(r
     assert all(row[0] != "time_s" for row in lines[1:])
     times = np.array([float(row[0]) for row in lines[1:]])
     assert len(times) > 0 and np.all(np.diff(times) > 0)
+
+
+def test_the_writer_thread_s_text_is_estimate_csv_s_byte_for_byte(rig):
+    # the known answer: the rows' table through pandas, as estimate.csv is written (_csv_text of
+    # csv_frame); the rows from the online MHE on the log with dropouts, late modes drawn (seed 22:
+    # rti steps and predictions, whose status text has a comma, so its quoting), a pause bridged
+    from mhe._stream_writer import RowText
+    from mhe.estimate import _csv_text
+
+    rr, cal, _, trial, _ = rig
+    rng = np.random.default_rng(22)
+    online = OnlineEstimator(cal, rate_hz=trial.rate_hz, on_mismatch="continue")
+    t, Y = trial.time_s, trial.marker("SLIDER")
+    modes = rng.choice(["converged", "rti", "predict"], size=t.size, p=[0.8, 0.1, 0.1])
+    rows = []
+    for k in range(t.size):
+        if 100 <= k < 110:
+            continue                                             # 0.1 s never sent: bridged
+        online.push(float(t[k]), Y[k], mode=str(modes[k]))
+        rows += online.pop_settled_rows()
+    rows += online.finish_rows()
+    assert len(rows) == t.size - 10
+    text = RowText.of(online)
+    ref = _csv_text(csv_frame(online._loop.rows_result(rows, info=online._info())), header=True)
+    assert text.text(rows, header=True) == ref
+    assert '"late fallback: predicted, not solved"' in ref       # the quoting was tested
+    half = len(rows) // 2                                         # two batches: one header
+    assert text.text(rows[:half], header=True) + text.text(rows[half:], header=False) == ref
