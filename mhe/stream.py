@@ -102,6 +102,12 @@ class LatePolicy:
         Frames waiting in the inlet from which a frame gets one Gauss-Newton
         step instead of the converged solve (:data:`NEVER_LATE`: every frame
         converged, whatever waits).
+    rti_after_s : float, default 0.01
+        The same in seconds of the stream's rate; the larger of the two counts.
+        At 100 Hz one frame, as ``rti_after_frames``; at 400 Hz four: a
+        scheduler's pause or one IPOPT fallback (about 5 ms) holds one or two
+        frames of a fast camera, which the converged solve (0.3 ms a frame)
+        catches up at once, so they need not be solved short.
     predict_after_s : float, default 0.05
         Frames waiting (in seconds of the stream's rate, at least 2 frames)
         from which a frame is not solved at all: its estimate is the prediction.
@@ -114,12 +120,15 @@ class LatePolicy:
     """
 
     rti_after_frames: int = 1
+    rti_after_s: float = 0.01
     predict_after_s: float = 0.05
     max_predicted: int = 4
 
     def __post_init__(self) -> None:
         if not (isinstance(self.rti_after_frames, int) and self.rti_after_frames >= 1):
             raise DataError(None, "rti_after_frames", "an integer >= 1", repr(self.rti_after_frames))
+        if not (self.rti_after_s >= 0):
+            raise DataError(None, "rti_after_s", "seconds >= 0", repr(self.rti_after_s))
         if not (self.predict_after_s >= 0):
             raise DataError(None, "predict_after_s", "seconds >= 0", repr(self.predict_after_s))
         if not (isinstance(self.max_predicted, int) and self.max_predicted >= 0):
@@ -127,10 +136,12 @@ class LatePolicy:
 
     def mode(self, waiting: int, rate_hz: float, predicted: int = 0) -> Mode:
         """The solve of a frame with ``waiting`` frames behind it, after ``predicted`` frames predicted in a row."""
-        if (waiting >= max(2, math.ceil(self.predict_after_s * rate_hz), self.rti_after_frames + 1)
+        # (1e-9: 0.01 s at 100 Hz is one frame, not two by round-off)
+        rti = max(self.rti_after_frames, math.ceil(self.rti_after_s * rate_hz - 1e-9))
+        if (waiting >= max(2, math.ceil(self.predict_after_s * rate_hz), rti + 1)
                 and predicted < self.max_predicted):
             return "predict"
-        return "rti" if waiting >= self.rti_after_frames else "converged"
+        return "rti" if waiting >= rti else "converged"
 
 
 #: A policy that never solves a frame short of convergence (a queue may then grow: for comparisons).

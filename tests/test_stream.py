@@ -425,3 +425,20 @@ def test_the_writer_thread_s_text_is_estimate_csv_s_byte_for_byte(rig):
     assert '"late fallback: predicted, not solved"' in ref       # the quoting was tested
     half = len(rows) // 2                                         # two batches: one header
     assert text.text(rows[:half], header=True) + text.text(rows[half:], header=False) == ref
+
+
+def test_the_late_policy_counts_waiting_frames_in_seconds_at_fast_cameras():
+    from mhe.stream import LatePolicy
+    from pendulum_rig import DataError
+
+    p = LatePolicy()
+    # 100 Hz: one frame waiting (10 ms) is late, as before rti_after_s
+    assert p.mode(0, 100.0) == "converged" and p.mode(1, 100.0) == "rti" and p.mode(5, 100.0) == "predict"
+    # 400 Hz: a 5 ms pause holds two frames, converged (0.3 ms each catches up at once); 10 ms is late
+    assert p.mode(3, 400.0) == "converged" and p.mode(4, 400.0) == "rti"
+    assert p.mode(19, 400.0) == "rti" and p.mode(20, 400.0) == "predict"
+    # 1,000 Hz: ten frames; never late stays never late
+    assert p.mode(9, 1000.0) == "converged" and p.mode(10, 1000.0) == "rti"
+    assert LatePolicy(rti_after_frames=2**62).mode(10**6, 1000.0) == "converged"
+    with pytest.raises(DataError, match="rti_after_s"):
+        LatePolicy(rti_after_s=-1.0)
