@@ -67,7 +67,10 @@ class SyntheticRun:
         One row per parameter and derived quantity: ``truth``, ``value``,
         ``std``, ``z`` (error in std), ``rel_error``, ``tolerance``, ``within``
         (the tolerance, or a loose parameter the calibration says is loose:
-        its std above the tolerance and the truth within 3 std), ``status``.
+        its std above the tolerance and the truth within 3 std), ``status``, and
+        the calibration's 95 % interval: ``low``, ``high`` (NaN) and ``inside`` (the
+        truth within ``[low, high]``; None) where it gives none (``interval_95``,
+        the identified parameters only).
     geometry_mm : dict
         Errors of the pivot, offsets and ``L`` (mm).
     theta_rmse_deg, theta_max_deg : float
@@ -80,10 +83,13 @@ class SyntheticRun:
         Theta RMSE after the first second (the start-up from the first frames' geometric angle).
     theta_oracle_rmse_deg : float
         The same with the true calibration (:func:`true_calibration`): the marker noise's floor.
+    theta_smoother_rmse_deg : float
+        The same with the identified calibration and ``method="smoother"`` (the full-log
+        smoother, the best the calibration allows offline), deg; NaN if the smoother failed.
     wall_s : dict
-        Seconds per step (simulate, identify, process noise, estimate).
+        Seconds per step (simulate, identify, process noise, estimate, smoother).
     warnings : tuple of str
-        The calibration's warnings.
+        The calibration's warnings (and ``"smoother: ..."`` if the smoother failed).
     """
 
     seed: int
@@ -97,6 +103,7 @@ class SyntheticRun:
     theta_rms_z: float = float("nan")
     theta_tracked_rmse_deg: float = float("nan")
     theta_oracle_rmse_deg: float = float("nan")
+    theta_smoother_rmse_deg: float = float("nan")
     wall_s: dict = field(default_factory=dict)
     warnings: tuple = ()
 
@@ -122,8 +129,24 @@ def _describe(rr: RandomRig) -> dict:
             "encoder_sign": o.encoder_sign, "gaps": o.gaps_per_marker}
 
 
+def _interval_columns(intervals: dict, name: str, truth: float) -> dict:
+    """``low``, ``high`` and ``inside`` of one row: the calibration's 95 % interval of ``name`` and
+    whether ``truth`` lies in it (closed); NaN, NaN and None where it gives none."""
+    pair = intervals.get(name)
+    if pair is None:
+        return {"low": float("nan"), "high": float("nan"), "inside": None}
+    low, high = float(pair[0]), float(pair[1])
+    return {"low": low, "high": high, "inside": bool(low <= truth <= high)}
+
+
 def _parameter_table(cal, truth: NondimensionalParameters) -> pd.DataFrame:
+    """One row per parameter and derived quantity of ``truth``: see :attr:`SyntheticRun.parameters`.
+
+    ``cal`` is a calibration (or any object with its ``parameters``, ``derived``, ``std``,
+    ``derived_std``, ``fit.details``, ``status_of`` and, optionally, ``interval_95``).
+    """
     rows = []
+    intervals = getattr(cal, "interval_95", None) or {}
     values = {**cal.parameters.to_dict(), **cal.derived}
     stds = {**cal.std, **cal.derived_std}
     true = {**truth.to_dict(), **truth.derived()}
@@ -148,7 +171,7 @@ def _parameter_table(cal, truth: NondimensionalParameters) -> pd.DataFrame:
         rows.append({"name": name, "truth": tv, "value": v, "std": s, "z": err / s if s > 0 else float("nan"),
                      "bias": b, "z_noise": err / s_noise if s_noise > 0 else float("nan"),
                      "rel_error": rel, "tolerance": tol, "within": within,
-                     "status": cal.status_of.get(name, "derived")})
+                     "status": cal.status_of.get(name, "derived"), **_interval_columns(intervals, name, tv)})
     return pd.DataFrame(rows)
 
 
@@ -284,6 +307,15 @@ def run_synthetic(rr: RandomRig, folder: str | Path, *, estimate_method: Method 
     oracle = estimate(log, true_calibration(cal, rr, truth), method=estimate_method, rig=rig, progress=False)
     err_o = oracle["theta_rad"] - theta_ref
     tracked_o = tracked & np.isfinite(err_o)
+    smoother_rmse, notes = float("nan"), tuple(cal.warnings)
+    t0 = time.perf_counter()
+    try:
+        err_s = estimate(log, cal, method="smoother", rig=rig, progress=False)["theta_rad"] - theta_ref
+        tracked_s = tracked & np.isfinite(err_s)
+        smoother_rmse = float(np.degrees(np.sqrt(np.mean(err_s[tracked_s] ** 2))))
+    except (DataError, SolverError, RuntimeError) as exc:    # the run's other figures stand without it
+        notes += (f"smoother: {str(exc).splitlines()[0]}",)
+    walls["smoother"] = time.perf_counter() - t0
     return SyntheticRun(seed=rr.seed, rig=desc, parameters=_parameter_table(cal, rr.nondimensional),
                         geometry_mm=_geometry_errors(cal, rr),
                         theta_rmse_deg=float(np.degrees(np.sqrt(np.mean(err[ok] ** 2)))),
@@ -293,4 +325,4 @@ def run_synthetic(rr: RandomRig, folder: str | Path, *, estimate_method: Method 
                                      else float("nan")),
                         theta_tracked_rmse_deg=float(np.degrees(np.sqrt(np.mean(err[tracked] ** 2)))),
                         theta_oracle_rmse_deg=float(np.degrees(np.sqrt(np.mean(err_o[tracked_o] ** 2)))),
-                        wall_s=walls, warnings=tuple(cal.warnings))
+                        theta_smoother_rmse_deg=smoother_rmse, wall_s=walls, warnings=notes)

@@ -35,12 +35,32 @@ every run: the machine may be shared.
 ``--scaling`` adds the 200 Hz rig with 45 s trials (new solver only): the
 time per iteration against the number of samples.
 
+``--hard`` (scripts/_bench_hard.py; the modes above are not run): a lab's
+first run on hard randomised rigs, seeded, generated in a temporary folder:
+three 200 Hz rigs with three 90 s calibration trials (the frequency ratio
+drawn over :class:`pendulum_rig.random_rig.RigRanges`' 1.8-15, and one at the
+2:1 internal resonance), three with heavy Coulomb friction (mu 0.08-0.15) at
+60 Hz with 0.5 mm noise and no encoder, two with a slow slider (frequency
+ratio 1.5-2.0, mu up to 0.15, 60 Hz), and the sample rig. Each is identified
+in a child process exactly as the CLI does (``python -m mhe.cli identify RIG
+--out cal.json``, the wall time measured around it) with an empty compile
+cache (``PENDULUM_MHE_CACHE`` a fresh folder per rig); ``--warm`` adds a
+second run on the cache it left. Printed per rig: every phase of the written
+calibration's ``fit.details.phases_s`` (geometry, classical, build, the eps
+continuation's fits, the bias correction, covariance, process noise),
+"process start-up + rest" (the wall time less their sum), the total wall
+time and the load average, beside the goals (every randomised rig under 60 s
+on 2 cores, the sample under 10 s). About 10 minutes (twice that with
+``--warm``); with ``--quick`` one rig of each family with 10 s trials (~1-2 min).
+
 Run from the repository root, in the dev environment::
 
     python scripts/bench_identify.py                           # sample + generated 200 Hz rig
     python scripts/bench_identify.py --quick                   # new and old on a 10/2/6 s 100 Hz rig (~25 s)
     python scripts/bench_identify.py --rig-200 /path/rig.toml --repeat 5 --repeat-old 2
     python scripts/bench_identify.py --skip-old --scaling      # new solver only, with the 45 s rig
+    python scripts/bench_identify.py --hard [--warm]          # hard randomised rigs, cold compile cache
+    python scripts/bench_identify.py --hard --quick           # one rig of each family, short trials
 
 Output is plain text on stdout; nothing is plotted.
 """
@@ -298,11 +318,24 @@ def main(argv=None) -> int:
     ap.add_argument("--baseline", default=BASELINE_REV, help=f"git revision of the old fit (default {BASELINE_REV})")
     ap.add_argument("--scaling", action="store_true",
                     help="also a 200 Hz rig with trials half as long (45 s; new solver)")
+    ap.add_argument("--hard", action="store_true",
+                    help="only the hard randomised rigs and the sample, each identified by the CLI in a child "
+                    "process with an empty compile cache (scripts/_bench_hard.py)")
+    ap.add_argument("--warm", action="store_true", help="--hard: also a second run on the cache the first left")
     add_quick(ap, "--repeat 1, a generated 100 Hz rig of short trials in place of the sample (unless --rig), "
-              "--skip-200")
+              "--skip-200; with --hard: one rig of each family, 10 s trials, no sample")
     args = ap.parse_args(argv)
     resolve_defaults(args, **QUICK)
     require_positive(ap, args, "trial_s_200", "repeat", "repeat_old")
+    if args.warm and not args.hard:
+        ap.error("--warm goes with --hard")
+    if args.hard:
+        from _bench_hard import run_hard
+
+        print("bench_identify --hard: identification of hard randomised rigs, as a lab's first run")
+        for line in machine_info():
+            print("  " + line)
+        return run_hard(quick=args.quick, warm=args.warm)
 
     print("bench_identify: joint multiple-shooting fit, condensed Gauss-Newton vs IPOPT")
     for line in machine_info():
