@@ -19,7 +19,7 @@ Each is identified in a child process exactly as the CLI does (``python -m mhe.c
 ``fit.details.phases_s``; "process start-up + rest" is the wall time less their sum (the
 interpreter's and the packages' import, reading the rig, writing the calibration). The goals: every
 randomised rig under 60 s on 2 cores, the sample under 10 s. ``--quick``: one rig of each family
-with short trials (10 s; the 200 Hz slider trial 10 s, the others' 2 s), the sample rig skipped.
+with short trials (200 Hz: 3 x 8 s; the others 10, 2, 10 s), the sample rig skipped.
 """
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ REST = "process start-up + rest"
 #: The trial lengths, s (locked, slider, coupled, held out; the held-out log is not identified).
 DURATIONS = {"200 Hz": (90.0, 90.0, 90.0, 2.0), "heavy friction": (60.0, 8.0, 60.0, 2.0),
              "slow slider": (60.0, 8.0, 60.0, 2.0)}
-QUICK_DURATIONS = {"200 Hz": (10.0, 10.0, 10.0, 2.0), "heavy friction": (10.0, 2.0, 10.0, 2.0),
+QUICK_DURATIONS = {"200 Hz": (8.0, 8.0, 8.0, 2.0), "heavy friction": (10.0, 2.0, 10.0, 2.0),
                    "slow slider": (10.0, 2.0, 10.0, 2.0)}
 _REFERENCE = re.compile(r"^\[reference\]\n(?:(?!\[).*\n)*", re.M)
 
@@ -82,8 +82,9 @@ class HardRig:
 
 def hard_rigs(quick: bool = False) -> list[HardRig]:
     """The benchmark's hard rigs (``quick``: the first of each family)."""
-    at_200 = Family("200 Hz, 3 x 90 s trials", RigRanges(), {"rate_hz": 200.0})
-    resonant = Family("200 Hz, 3 x 90 s trials, 2:1 resonance", RigRanges(frequency_ratio=(2.0, 2.0)),
+    long_s = (QUICK_DURATIONS if quick else DURATIONS)["200 Hz"][0]
+    at_200 = Family(f"200 Hz, 3 x {long_s:g} s trials", RigRanges(), {"rate_hz": 200.0})
+    resonant = Family(f"200 Hz, 3 x {long_s:g} s trials, 2:1 resonance", RigRanges(frequency_ratio=(2.0, 2.0)),
                       {"rate_hz": 200.0})
     heavy, slow = FAMILIES["heavy-friction"], FAMILIES["slow-slider"]
     families = {

@@ -51,7 +51,7 @@ continuation's fits, the bias correction, covariance, process noise),
 "process start-up + rest" (the wall time less their sum), the total wall
 time and the load average, beside the goals (every randomised rig under 60 s
 on 2 cores, the sample under 10 s). About 10 minutes (twice that with
-``--warm``); with ``--quick`` one rig of each family with 10 s trials (~1-2 min).
+``--warm``); with ``--quick`` one rig of each family with 8-10 s trials (~1-2 min).
 
 Run from the repository root, in the dev environment::
 
@@ -323,7 +323,7 @@ def main(argv=None) -> int:
                     "process with an empty compile cache (scripts/_bench_hard.py)")
     ap.add_argument("--warm", action="store_true", help="--hard: also a second run on the cache the first left")
     add_quick(ap, "--repeat 1, a generated 100 Hz rig of short trials in place of the sample (unless --rig), "
-              "--skip-200; with --hard: one rig of each family, 10 s trials, no sample")
+              "--skip-200; with --hard: one rig of each family, 8-10 s trials, no sample")
     args = ap.parse_args(argv)
     resolve_defaults(args, **QUICK)
     require_positive(ap, args, "trial_s_200", "repeat", "repeat_old")
