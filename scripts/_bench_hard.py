@@ -4,9 +4,13 @@ first run.
 The rigs (:func:`hard_rigs`, seeded, drawn by :func:`pendulum_rig.random_rig.random_rig` and written
 by :func:`pendulum_rig.simulate_rig` into a temporary folder):
 
-* ``200 Hz``: 200 Hz, three calibration trials of 90 s (locked, slider, coupled), the frequency
+* ``200 Hz``: 200 Hz, the locked and the coupled calibration trials 90 s long, the frequency
   ratio drawn over :class:`pendulum_rig.random_rig.RigRanges`' range (1.8-15; seeds 0 and 1) and
-  one at the 2:1 internal resonance (ratio 2.0, seed 2);
+  one at the 2:1 internal resonance (ratio 2.0, seed 2). The slider decay on the horizontal rod is
+  10 s, as a lab records it: Coulomb friction stops the slider within seconds, and a 90 s slider
+  trial is refused by the trial-kind check (:func:`identification.identify`: its travel is taken
+  between the 1st and 99th percentiles, so a slider at rest for 95 % of the trial "does not
+  move"; seeds 0 and 1, mu 0.088 and 0.049);
 * ``heavy friction``: Coulomb mu 0.08-0.15 at 60 Hz with 0.5 mm marker noise and no encoder (the
   ``[reference]`` table dropped from the written rig.toml; seeds 0-2; 60, 8 and 60 s trials);
 * ``slow slider``: frequency ratio 1.5-2.0, mu 0-0.15, at 60 Hz (seeds 0 and 1; 60, 8, 60 s);
@@ -46,7 +50,7 @@ SAMPLE = ROOT / "data" / "sample" / "rig.toml"
 GOAL_S = {"random": 60.0, "sample": 10.0}
 REST = "process start-up + rest"
 #: The trial lengths, s (locked, slider, coupled, held out; the held-out log is not identified).
-DURATIONS = {"200 Hz": (90.0, 90.0, 90.0, 2.0), "heavy friction": (60.0, 8.0, 60.0, 2.0),
+DURATIONS = {"200 Hz": (90.0, 10.0, 90.0, 2.0), "heavy friction": (60.0, 8.0, 60.0, 2.0),
              "slow slider": (60.0, 8.0, 60.0, 2.0)}
 QUICK_DURATIONS = {"200 Hz": (8.0, 8.0, 8.0, 2.0), "heavy friction": (10.0, 2.0, 10.0, 2.0),
                    "slow slider": (10.0, 2.0, 10.0, 2.0)}
@@ -83,8 +87,8 @@ class HardRig:
 def hard_rigs(quick: bool = False) -> list[HardRig]:
     """The benchmark's hard rigs (``quick``: the first of each family)."""
     long_s = (QUICK_DURATIONS if quick else DURATIONS)["200 Hz"][0]
-    at_200 = Family(f"200 Hz, 3 x {long_s:g} s trials", RigRanges(), {"rate_hz": 200.0})
-    resonant = Family(f"200 Hz, 3 x {long_s:g} s trials, 2:1 resonance", RigRanges(frequency_ratio=(2.0, 2.0)),
+    at_200 = Family(f"200 Hz, 2 x {long_s:g} s trials", RigRanges(), {"rate_hz": 200.0})
+    resonant = Family(f"200 Hz, 2 x {long_s:g} s trials, 2:1 resonance", RigRanges(frequency_ratio=(2.0, 2.0)),
                       {"rate_hz": 200.0})
     heavy, slow = FAMILIES["heavy-friction"], FAMILIES["slow-slider"]
     families = {
@@ -167,9 +171,12 @@ def _print_rows(label: str, what: str, runs: list[dict], goal: float) -> None:
     sys.stdout.flush()
 
 
-def run_hard(quick: bool = False, warm: bool = False) -> int:
-    """Generate the hard rigs, identify each in a child process, print the tables (0; 1 if one failed)."""
-    rigs = hard_rigs(quick)
+def run_hard(quick: bool = False, warm: bool = False, only: tuple[str, ...] = ()) -> int:
+    """Generate the hard rigs, identify each in a child process, print the tables (0; 1 if one failed).
+
+    ``only``: the labels to run (``sample`` among them for the sample rig); empty: all.
+    """
+    rigs = [r for r in hard_rigs(quick) if not only or r.label in only]
     cols = ["rig", "what makes it hard", "phase", "cold s"] + (["warm s"] if warm else [])
     summary = []
     with tempfile.TemporaryDirectory(prefix="bench_hard_") as tmp:
@@ -179,8 +186,9 @@ def run_hard(quick: bool = False, warm: bool = False) -> int:
             manifest, drawn = make_rig(rig, Path(tmp) / rig.label / "rig", quick)
             print(f"  {rig.label}: {drawn} (generated in {time.perf_counter() - t0:.1f} s)")
             made.append((rig.label, rig.what, manifest, GOAL_S["random"]))
-        if quick:
-            print(f"  sample: skipped (--quick: {SAMPLE.relative_to(ROOT)} is not identified)")
+        if quick or (only and "sample" not in only):
+            why = "--quick" if quick else "not in --hard-rigs"
+            print(f"  sample: skipped ({why}: {SAMPLE.relative_to(ROOT)} is not identified)")
         else:
             made.append(("sample", "none (the sample rig, 100 Hz, 60/5/60 s)", SAMPLE, GOAL_S["sample"]))
         print("\nidentification in a child process (python -m mhe.cli identify), an empty compile cache per rig"

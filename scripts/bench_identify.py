@@ -37,11 +37,13 @@ time per iteration against the number of samples.
 
 ``--hard`` (scripts/_bench_hard.py; the modes above are not run): a lab's
 first run on hard randomised rigs, seeded, generated in a temporary folder:
-three 200 Hz rigs with three 90 s calibration trials (the frequency ratio
-drawn over :class:`pendulum_rig.random_rig.RigRanges`' 1.8-15, and one at the
-2:1 internal resonance), three with heavy Coulomb friction (mu 0.08-0.15) at
-60 Hz with 0.5 mm noise and no encoder, two with a slow slider (frequency
-ratio 1.5-2.0, mu up to 0.15, 60 Hz), and the sample rig. Each is identified
+three 200 Hz rigs with 90 s locked and coupled calibration trials and a 10 s
+slider decay (the frequency ratio drawn over
+:class:`pendulum_rig.random_rig.RigRanges`' 1.8-15, and one at the 2:1
+internal resonance; why not a 90 s slider trial: scripts/_bench_hard.py),
+three with heavy Coulomb friction (mu 0.08-0.15) at 60 Hz with 0.5 mm noise
+and no encoder, two with a slow slider (frequency ratio 1.5-2.0, mu up to
+0.15, 60 Hz), and the sample rig (``--hard-rigs`` picks some). Each is identified
 in a child process exactly as the CLI does (``python -m mhe.cli identify RIG
 --out cal.json``, the wall time measured around it) with an empty compile
 cache (``PENDULUM_MHE_CACHE`` a fresh folder per rig); ``--warm`` adds a
@@ -322,20 +324,23 @@ def main(argv=None) -> int:
                     help="only the hard randomised rigs and the sample, each identified by the CLI in a child "
                     "process with an empty compile cache (scripts/_bench_hard.py)")
     ap.add_argument("--warm", action="store_true", help="--hard: also a second run on the cache the first left")
+    ap.add_argument("--hard-rigs", default="",
+                    help="--hard: only these rigs, comma-separated labels (e.g. 200hz-s0,heavy-s1,sample)")
     add_quick(ap, "--repeat 1, a generated 100 Hz rig of short trials in place of the sample (unless --rig), "
               "--skip-200; with --hard: one rig of each family, 8-10 s trials, no sample")
     args = ap.parse_args(argv)
     resolve_defaults(args, **QUICK)
     require_positive(ap, args, "trial_s_200", "repeat", "repeat_old")
-    if args.warm and not args.hard:
-        ap.error("--warm goes with --hard")
+    if (args.warm or args.hard_rigs) and not args.hard:
+        ap.error("--warm and --hard-rigs go with --hard")
     if args.hard:
         from _bench_hard import run_hard
 
         print("bench_identify --hard: identification of hard randomised rigs, as a lab's first run")
         for line in machine_info():
             print("  " + line)
-        return run_hard(quick=args.quick, warm=args.warm)
+        return run_hard(quick=args.quick, warm=args.warm,
+                        only=tuple(x.strip() for x in args.hard_rigs.split(",") if x.strip()))
 
     print("bench_identify: joint multiple-shooting fit, condensed Gauss-Newton vs IPOPT")
     for line in machine_info():

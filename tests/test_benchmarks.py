@@ -106,6 +106,26 @@ def test_bench_identify_quick_without_the_baseline_revision_says_why(tmp_path):
     assert re.search(r"^short 100 Hz \| old \| 1 \| \d", proc.stdout, re.M)
 
 
+#: bench_identify --hard's phase table header, with --quick (no --warm: one column of seconds)
+HARD_HEADER = r"^rig \| what makes it hard \| phase \| cold s$"
+
+
+# 1-2 min unloaded (3 min at load 5): three short rigs, each identified by the CLI with a cold compile cache
+def test_bench_identify_hard_quick_identifies_one_rig_of_each_family_in_a_child(tmp_path):
+    proc = run_quick("bench_identify", tmp_path, "--hard")
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "Traceback" not in proc.stderr and not CRASHED.search(proc.stdout), proc.stdout[-3000:]
+    assert re.search(HARD_HEADER, proc.stdout, re.M), proc.stdout[-3000:]
+    for rig in ("200hz-s0", "heavy-s0", "slow-s0"):
+        # its phases from the written calibration, the rest, and the total wall time with the load
+        assert re.search(rf"^{rig} \| [^|]+ \| fit eps=1e-03 \| \d+\.\d\d$", proc.stdout, re.M), rig
+        assert re.search(rf"^{rig} \| [^|]+ \| process start-up \+ rest \| -?\d+\.\d\d$", proc.stdout, re.M)
+        assert re.search(rf"^{rig} \| [^|]+ \| total wall \| \d+\.\d\d \| goal < 60 s: .*; load \d", proc.stdout,
+                         re.M), rig
+    assert "sample: skipped (--quick" in proc.stdout
+    assert "heavy-s0: " in proc.stdout and "no encoder" in proc.stdout
+
+
 # 30-40 s: three pools of worker processes start (2 + 1 + 2), each importing the package
 def test_bench_batch_quick(tmp_path):
     proc = run_quick("bench_batch", tmp_path)

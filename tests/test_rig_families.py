@@ -101,7 +101,8 @@ def test_the_hard_bench_rigs(scripts):
     by = {f: [r for r in rigs if r.family == f] for f in ("200 Hz", "heavy friction", "slow slider")}
     assert [len(v) for v in by.values()] == [3, 3, 2]
     assert all(r.draw.overrides["rate_hz"] == 200.0 for r in by["200 Hz"])
-    assert hard.DURATIONS["200 Hz"][:3] == (90.0, 90.0, 90.0)
+    # 90 s locked and coupled trials; a 10 s slider decay (a 90 s one is refused: the module docstring)
+    assert hard.DURATIONS["200 Hz"][:3] == (90.0, 10.0, 90.0)
     assert [r.draw.ranges.frequency_ratio for r in by["200 Hz"]] == [(1.8, 15.0), (1.8, 15.0), (2.0, 2.0)]
     assert not any(r.encoder for r in by["heavy friction"]) and all(r.encoder for r in by["slow slider"])
     assert len({(r.family, r.seed) for r in rigs}) == len(rigs)
