@@ -68,9 +68,9 @@ class SyntheticRun:
         ``std``, ``z`` (error in std), ``rel_error``, ``tolerance``, ``within``
         (the tolerance, or a loose parameter the calibration says is loose:
         its std above the tolerance and the truth within 3 std), ``status``, and
-        the calibration's 95 % interval: ``low``, ``high`` (NaN) and ``inside`` (the
-        truth within ``[low, high]``; None) where it gives none (``interval_95``,
-        the identified parameters only).
+        the calibration's 95 % interval ``low``, ``high`` with ``inside`` (the truth
+        within ``[low, high]``): NaN, NaN and None where the calibration gives none
+        (its ``interval_95`` covers the identified parameters only).
     geometry_mm : dict
         Errors of the pivot, offsets and ``L`` (mm).
     theta_rmse_deg, theta_max_deg : float
