@@ -53,7 +53,7 @@ continuation's fits, the bias correction, covariance, process noise),
 "process start-up + rest" (the wall time less their sum), the total wall
 time and the load average, beside the goals (every randomised rig under 60 s
 on 2 cores, the sample under 10 s). About 10 minutes (twice that with
-``--warm``); with ``--quick`` one rig of each family with 8-10 s trials (~1-2 min).
+``--warm``); with ``--quick`` one rig of each family with 8-10 s trials (~30 s unloaded).
 
 Run from the repository root, in the dev environment::
 

@@ -110,7 +110,7 @@ def test_bench_identify_quick_without_the_baseline_revision_says_why(tmp_path):
 HARD_HEADER = r"^rig \| what makes it hard \| phase \| cold s$"
 
 
-# 1-2 min unloaded (3 min at load 5): three short rigs, each identified by the CLI with a cold compile cache
+# about 30 s unloaded (3.5 min at load 5): three short rigs, each identified by the CLI with a cold compile cache
 def test_bench_identify_hard_quick_identifies_one_rig_of_each_family_in_a_child(tmp_path):
     proc = run_quick("bench_identify", tmp_path, "--hard")
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
