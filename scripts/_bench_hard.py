@@ -21,7 +21,9 @@ Each is identified in a child process exactly as the CLI does (``python -m mhe.c
 (``PENDULUM_MHE_CACHE`` a fresh temporary folder per rig: a lab's first run on a new rig); with
 ``--warm`` a second run keeps that cache. The phases are read from the written calibration's
 ``fit.details.phases_s``; "process start-up + rest" is the wall time less their sum (the
-interpreter's and the packages' import, reading the rig, writing the calibration). The goals: every
+interpreter's and the packages' import, reading the rig, writing the calibration); the child's CPU time
+(user + system over its threads: less sensitive to the other users of a shared machine than the wall
+time) and the load average before and after each run are printed with it. The goals: every
 randomised rig under 60 s on 2 cores, the sample under 10 s. ``--quick``: one rig of each family
 with short trials (200 Hz: 3 x 8 s; the others 10, 2, 10 s), the sample rig skipped.
 """
@@ -32,6 +34,7 @@ import json
 import math
 import os
 import re
+import resource
 import subprocess
 import sys
 import tempfile
@@ -129,15 +132,20 @@ def _load() -> str:
 
 def identify_child(manifest: Path, out: Path, cache: Path) -> dict:
     """``python -m mhe.cli identify manifest --out out`` with ``PENDULUM_MHE_CACHE=cache``: its wall
-    time, exit status, the load average before it, and the written calibration's phases (s)."""
+    time, its CPU time (user + system, of all its threads), exit status, the load average before and
+    after it, and the written calibration's phases (s)."""
     env = {**os.environ, "PENDULUM_MHE_CACHE": str(cache),
            "PYTHONPATH": os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH", "")) if p)}
     load = _load()
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     proc = subprocess.run([sys.executable, "-m", "mhe.cli", "identify", str(manifest), "--out", str(out)],
                           capture_output=True, text=True, env=env, cwd=out.parent, check=False)
     wall = time.perf_counter() - t0
-    run = {"wall": wall, "load": load, "exit": proc.returncode, "phases": {}, "status": ""}
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    run = {"wall": wall, "cpu": cpu, "load": load, "load_after": _load(), "exit": proc.returncode, "phases": {},
+           "status": ""}
     if proc.returncode != 0 or not out.exists():
         last = (proc.stderr.strip().splitlines() or proc.stdout.strip().splitlines() or ["no output"])[-1]
         run["status"] = f"failed (exit {proc.returncode}): {last}"
@@ -167,7 +175,9 @@ def _print_rows(label: str, what: str, runs: list[dict], goal: float) -> None:
     print(f"{label} | {what} | {REST} | " + " | ".join(f"{x:.2f}" for x in rest))
     print(f"{label} | {what} | total wall | " + " | ".join(f"{r['wall']:.2f}" for r in runs)
           + f" | goal < {goal:g} s: " + ("met" if runs[0]["wall"] < goal else "MISSED")
-          + "; load " + ", ".join(r["load"] for r in runs) + "; " + "; ".join(r["status"] for r in runs))
+          + "; CPU " + ", ".join(f"{r['cpu']:.1f} s" for r in runs)
+          + "; load before/after " + ", ".join(f"{r['load']} / {r['load_after']}" for r in runs) + "; "
+          + "; ".join(r["status"] for r in runs))
     sys.stdout.flush()
 
 
@@ -203,11 +213,12 @@ def run_hard(quick: bool = False, warm: bool = False, only: tuple[str, ...] = ()
             summary.append((label, what, runs, goal))
     print("\nsummary (goal: every randomised rig < 60 s on 2 cores, the sample < 10 s)")
     print("rig | what makes it hard | cold wall s | phases s | " + REST + " s | " + ("warm wall s | " if warm else "")
-          + "goal s | met | load (1, 5, 15 min) before the cold run")
+          + "goal s | met | child CPU s | load (1, 5, 15 min) before / after the cold run")
     for label, what, runs, goal in summary:
         cold = runs[0]
         warm_text = (f"{runs[1]['wall']:.1f} | " if warm else "")
         phases = sum(cold["phases"].values()) if cold["phases"] else math.nan
         print(f"{label} | {what} | {cold['wall']:.1f} | {phases:.1f} | {cold['wall'] - phases:.1f} | {warm_text}"
-              f"{goal:g} | {'yes' if cold['wall'] < goal and not cold['exit'] else 'NO'} | {cold['load']}")
+              f"{goal:g} | {'yes' if cold['wall'] < goal and not cold['exit'] else 'NO'} | {cold['cpu']:.1f} | "
+              f"{cold['load']} / {cold['load_after']}")
     return 1 if any(r["exit"] for _, _, runs, _ in summary for r in runs) else 0

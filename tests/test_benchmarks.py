@@ -120,8 +120,8 @@ def test_bench_identify_hard_quick_identifies_one_rig_of_each_family_in_a_child(
         # its phases from the written calibration, the rest, and the total wall time with the load
         assert re.search(rf"^{rig} \| [^|]+ \| fit eps=1e-03 \| \d+\.\d\d$", proc.stdout, re.M), rig
         assert re.search(rf"^{rig} \| [^|]+ \| process start-up \+ rest \| -?\d+\.\d\d$", proc.stdout, re.M)
-        assert re.search(rf"^{rig} \| [^|]+ \| total wall \| \d+\.\d\d \| goal < 60 s: .*; load \d", proc.stdout,
-                         re.M), rig
+        total = rf"^{rig} \| [^|]+ \| total wall \| \d+\.\d\d \| goal < 60 s: .*; CPU \d.*; load before/after \d"
+        assert re.search(total, proc.stdout, re.M), rig
     assert "sample: skipped (--quick" in proc.stdout
     assert "heavy-s0: " in proc.stdout and "no encoder" in proc.stdout
 
