@@ -61,6 +61,7 @@ __all__ = ["TrialLinearisation", "Linearisation", "Condensed", "StageResult", "s
 # the outcomes of solve_stage, named as IPOPT's statuses where one exists
 STATUS_CONVERGED = Status.from_solver("Solve_Succeeded", solver="Gauss-Newton")
 STATUS_MAX_ITER = Status.from_solver("Maximum_Iterations_Exceeded", solver="Gauss-Newton")
+STATUS_ACCEPTABLE = Status.from_solver("Solved_To_Acceptable_Level", solver="Gauss-Newton")
 STATUS_LINE_SEARCH = Status.from_solver("Line_Search_Failed", solver="Gauss-Newton")
 STATUS_NON_FINITE = Status.from_solver("Invalid_Number_Detected", solver="Gauss-Newton")
 
@@ -399,7 +400,8 @@ class StageResult:
 
 def solve_stage(x0: np.ndarray, *, linearise: Callable, evaluate: Callable, apply_step: Callable,
                 lo: np.ndarray, hi: np.ndarray, max_iter: int, step_tol: float, constr_tol: float,
-                report: Callable[[int, float, float, str], None] | None = None) -> StageResult:
+                report: Callable[[int, float, float, str], None] | None = None,
+                acceptable: tuple[int, float, float] | None = None) -> StageResult:
     """Gauss-Newton SQP iterations with condensing, an active set on the head's bounds and an l1-merit line search.
 
     Parameters
@@ -421,6 +423,12 @@ def solve_stage(x0: np.ndarray, *, linearise: Callable, evaluate: Callable, appl
         the test has not passed after that many.
     step_tol, constr_tol : float
         Convergence test (module docstring).
+    acceptable : (int, float, float), optional, keyword-only
+        ``(iterations, step_tol, constr_tol)``: after that many iterations an
+        iterate that passes the looser test ends the stage, with the status
+        ``Solved_To_Acceptable_Level`` (IPOPT's rule of the same name): a
+        stage that converges only linearly stops where its remaining steps
+        no longer move the fit.
     report : callable, optional
         ``report(iteration, cost, infeasibility, extra)`` once per iterate.
     """
@@ -460,6 +468,9 @@ def solve_stage(x0: np.ndarray, *, linearise: Callable, evaluate: Callable, appl
             report(it, cost, inf, f"step {decrement:9.2e}{alpha_text}")
         if inf <= constr_tol and decrement <= step_tol:
             return StageResult(x, STATUS_CONVERGED, it, cost, inf, system=sysm, held=held, damped=damped,
+                               history=history)
+        if acceptable is not None and it >= acceptable[0] and inf <= acceptable[2] and decrement <= acceptable[1]:
+            return StageResult(x, STATUS_ACCEPTABLE, it, cost, inf, system=sysm, held=held, damped=damped,
                                history=history)
         if it >= max_iter:
             return StageResult(x, STATUS_MAX_ITER, it, cost, inf, system=sysm, held=held, damped=damped,

@@ -200,6 +200,7 @@ class _ShootingSolve(_ShootingProfile, _ShootingCovariance):  # (bases for the t
     def _gauss_newton(self, x, data, limit, lbx, ubx, tag) -> StageResult:
         """One stage by the condensed Gauss-Newton iteration; caches the linearisation at its solution."""
         nh = self.n_head
+        o = self.options
 
         def report(it, cost, inf, extra):
             self._say(f"  {tag} iter {it:4d}  cost {cost:14.6e}  infeasibility {inf:9.2e}  {extra}")
@@ -207,7 +208,8 @@ class _ShootingSolve(_ShootingProfile, _ShootingCovariance):  # (bases for the t
         res = solve_stage(x, linearise=lambda v: self._linearise(v, data), evaluate=lambda v: self._evaluate(v, data),
                           apply_step=lambda v, u, dZ, a, held: self._apply_step(v, u, dZ, a, held, lbx, ubx),
                           lo=lbx[:nh], hi=ubx[:nh], max_iter=limit, step_tol=self.options.step_tol,
-                          constr_tol=self.options.constr_tol, report=report)
+                          constr_tol=self.options.constr_tol, report=report,
+                          acceptable=(o.acceptable_iter, o.acceptable_step_tol, o.acceptable_constr_tol))
         if res.success and data["key"][1]:  # the fit's own data (not the bias refit's): kept for the covariance
             self._cache = (res.x.copy(), data["key"], res.system)
         return res

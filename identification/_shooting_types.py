@@ -71,6 +71,14 @@ class ShootingOptions:
         ``|J dV| <= step_tol`` (in units of the marker noise, so no variable
         moves by more than ``step_tol`` of its standard deviation when the
         residuals are at the noise level); default 1e-6.
+    acceptable_iter, acceptable_step_tol, acceptable_constr_tol : int, float, float
+        After ``acceptable_iter`` iterations of a stage (default 15), an
+        iterate with ``|J dV| <= acceptable_step_tol`` (1e-2: the remaining
+        step moves no variable by a hundredth of its std) and defects within
+        ``acceptable_constr_tol`` (1e-6) ends it, "Solved_To_Acceptable_Level"
+        (IPOPT's rule): on a 200 Hz rig with 90 s trials the last stage
+        converged linearly (rate 0.87) and took 140 iterations, 113 s, to
+        reach ``step_tol``, its cost unchanged after the third.
     constr_tol : float
         Gauss-Newton convergence: largest continuity defect, in units of each
         state's spread over its trial; default 1e-8.
@@ -109,6 +117,9 @@ class ShootingOptions:
     tol: float = 1e-8
     step_tol: float = 1e-6
     constr_tol: float = 1e-8
+    acceptable_iter: int = 15
+    acceptable_step_tol: float = 1e-2
+    acceptable_constr_tol: float = 1e-6
     model: ModelOptions = ModelOptions()
     compile: bool = True
     ipopt: dict[str, Any] = field(default_factory=dict)
@@ -136,11 +147,11 @@ class ShootingOptions:
                             f"{self.eps_schedule[-1]:g} (eps_schedule sets the fit's eps; leave model.eps out)",
                             repr(self.model.eps))
         object.__setattr__(self, "model", dataclasses.replace(self.model, eps=float(self.eps_schedule[-1])))
-        for name in ("max_iter", "stage_max_iter", "bias_iterations"):
+        for name in ("max_iter", "stage_max_iter", "bias_iterations", "acceptable_iter"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1:
                 raise DataError(None, name, "a positive iteration count", repr(v))
-        for name in ("tol", "step_tol", "constr_tol"):
+        for name in ("tol", "step_tol", "constr_tol", "acceptable_step_tol", "acceptable_constr_tol"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and v > 0 and math.isfinite(v)):
                 raise DataError(None, name, "a positive tolerance", repr(v))

@@ -32,7 +32,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -66,6 +66,9 @@ def _coupled_logs(calibration: Calibration, rig: Rig, max_s: float) -> list[tupl
         assert tr is not None  # calibration trials are always read
         t = tr.time_s
         keep = t <= t[0] + max_s
+        # and at most MAX_FRAMES: 30 s of a 200 Hz camera are 6,000 frames, twice the filter runs' cost
+        # for a level the likelihood is flat about
+        keep &= np.arange(t.size) < MAX_FRAMES
         Y = tr.marker(rig.slider_marker)[keep]
         logs.append((t[keep], Y, *initial_prior(t[keep], Y, calibration.geometry)))
     if not logs:
@@ -86,6 +89,25 @@ def likelihood(model: StateSpaceModel, logs: list[tuple[np.ndarray, ...]], q: Ar
     return total
 
 
+#: Frames of each coupled trial the search uses at most (30 s at 100 Hz).
+MAX_FRAMES = 3000
+#: Half-width (in log q) of the bracket of the sweeps after the first.
+_RESWEEP = 1.0
+
+
+def _edge_minimum(f: Callable[[float], float], box: tuple[float, float], tol: float) -> float | None:
+    """The box's lower end when ``f`` (unimodal) rises from it within ``tol``, else None.
+
+    On every rig tried the likelihood is largest at the search box's lower
+    end (the trials tell nothing below it); a bounded Brent search creeps to an
+    end in a dozen filter runs, this finds it in two.
+    """
+    lo = box[0]
+    if box[1] - lo <= 2 * tol:
+        return None
+    return lo if f(lo) <= f(lo + tol) else None
+
+
 def process_noise(calibration: Calibration, rig: Rig, *, max_s: float = 30.0, sweeps: int = 2, xatol: float = 0.1,
                   progress: ProgressOption = None) -> Calibration:
     """Choose the process-noise level by maximum likelihood and return the calibration with it.
@@ -96,7 +118,8 @@ def process_noise(calibration: Calibration, rig: Rig, *, max_s: float = 30.0, sw
     rig : pendulum_rig.Rig
         The rig whose ``coupled`` trials set the level.
     max_s : float, default 30
-        Seconds of each coupled trial used (the likelihood is flat well before).
+        Seconds of each coupled trial used (the likelihood is flat well before), and at most
+        :data:`MAX_FRAMES` frames.
     sweeps : int
         Coordinate sweeps.
     xatol : float, default 0.1
@@ -133,8 +156,22 @@ def process_noise(calibration: Calibration, rig: Rig, *, max_s: float = 30.0, sw
                 lq = logq.copy()
                 lq[j] = v
                 return min(-ll(lq), 1e300)  # a diverged filter (-inf) is just a very bad candidate
-            logq[j] = minimize_scalar(neg_ll, bounds=tuple(bounds[j]), method="bounded",
-                                      options={"xatol": xatol}).x
+            box = tuple(bounds[j])
+            if sweep > 0:
+                # the first sweep found each level within a factor of ~2 given the other; later sweeps move
+                # it within a factor e (half the filter runs of a search over the whole box; an end of the
+                # bracket that is reached widens it again)
+                box = (max(box[0], logq[j] - _RESWEEP), min(box[1], logq[j] + _RESWEEP))
+            # the first sweep to 3 xatol (it only brackets the next), the later ones to xatol
+            tol = 3 * xatol if sweep == 0 and sweeps > 1 else xatol
+            v = _edge_minimum(neg_ll, box, tol)
+            if v is None:
+                v = minimize_scalar(neg_ll, bounds=box, method="bounded", options={"xatol": tol}).x
+            lo_edge = v - box[0] < xatol and box[0] > bounds[j][0]
+            hi_edge = box[1] - v < xatol and box[1] < bounds[j][1]
+            if lo_edge or hi_edge:
+                v = minimize_scalar(neg_ll, bounds=tuple(bounds[j]), method="bounded", options={"xatol": xatol}).x
+            logq[j] = v
         say(f"  process noise: sweep {sweep + 1}/{sweeps}: q_theta = {math.exp(logq[0]):.3g} rad s^-1.5, "
             f"q_r = {math.exp(logq[1]):.3g} m s^-1.5, loglik = {ll(logq):.1f}")
     q = np.exp(logq)
