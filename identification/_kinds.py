@@ -47,12 +47,14 @@ __all__ = ["path_shape", "check_slider_trial", "check_swing_trial", "check_slide
 #: correlates the noise over a few samples, which inflates |t| by about 2-3. A swing of
 #: 0.25 rad seen by a marker 100 mm from the pivot through 0.8 mm noise has |t| > 100.
 CURVATURE_T = 12.0
-#: A marker "moves" when the range of its path, averaged over :data:`_AVERAGED` frames, is this many
-#: times its noise: for noise alone that range is below 5 sigma up to a million frames (2 sqrt(2 ln n)
-#: sigma / sqrt(5)). The whole range, not percentiles nor a std: a decay that ends stuck (heavy
-#: friction) moves for a second of a 90 s trial, under the 1 % a percentile would leave out.
+#: A marker "moves" when the range of its path is this many times its noise. The range leaves out the
+#: 1 % most extreme frames at either end, but never more than :data:`_TAIL_FRAMES`: a decay that ends
+#: stuck (heavy friction) moves for a second of a 90 s trial, under the 1 % a percentile would leave
+#: out. For noise alone that range is 4.65 sigma (1 %) and below 9.5 sigma up to ten million frames
+#: (10 frames left out: 2 z(1 - 10 / n) sigma). Not a std (a stuck decay would read as no motion),
+#: not a moving average (a 10 Hz slider at 50 Hz has 5 frames a period).
 MOVES_SIGMAS = 10.0
-_AVERAGED = 5
+_TAIL_FRAMES = 10
 #: A clamped slider's along-rod variance may exceed the noise's by this factor before a locked
 #: trial is refused (anisotropic camera noise can differ by ~2x in std between directions).
 CLAMPED_VARIANCE_RATIO = 9.0
@@ -72,7 +74,7 @@ def path_shape(points) -> dict:
     Returns
     -------
     dict
-        ``travel_mm`` (range along the principal direction of the path averaged over 5 frames), ``noise_mm`` (RMS
+        ``travel_mm`` (range along the principal direction, the extreme 1 % or 10 frames left out), ``noise_mm`` (RMS
         scatter off the path's best plane after a quadratic fit), ``curvature_t``
         (largest |t| of the quadratic term of the two off-line coordinates
         against the along-line one), ``direction`` (unit principal direction,
@@ -98,9 +100,9 @@ def path_shape(points) -> dict:
         se = math.sqrt(max(s2 * XtX_inv[2, 2], 1e-300))
         ts.append(abs(beta[2]) / se)
         resid_rms.append(math.sqrt(s2))
-    w = min(_AVERAGED, n)
-    averaged = np.convolve(s, np.ones(w) / w, mode="valid")
-    travel = float(np.max(averaged) - np.min(averaged))
+    k = min(math.ceil(0.01 * n), _TAIL_FRAMES)
+    ends = np.partition(s, (k - 1, n - k))
+    travel = float(ends[n - k] - ends[k - 1])
     return {"travel_mm": travel, "noise_mm": resid_rms[1], "curvature_t": float(max(ts)),
             "direction": vt[0], "n": n}
 
@@ -116,7 +118,7 @@ def check_slider_trial(file, marker: str, points) -> dict:
     shape = path_shape(points)
     if not shape["travel_mm"] > MOVES_SIGMAS * shape["noise_mm"]:
         raise DataError(file, marker, "a slider moving on the horizontal rod (a slider trial)",
-                        f"a marker that does not move: {shape['travel_mm']:.3g} mm of travel (5-frame average) "
+                        f"a marker that does not move: {shape['travel_mm']:.3g} mm of travel "
                         f"against {shape['noise_mm']:.3g} mm of noise; nothing can be fitted from this trial")
     if shape["curvature_t"] > CURVATURE_T:
         raise DataError(file, marker, "a slider moving along a straight rod (a slider trial: the curvature of its "
@@ -131,7 +133,7 @@ def check_swing_trial(file, kind: str, marker: str, points) -> dict:
     shape = path_shape(points)
     if not shape["travel_mm"] > MOVES_SIGMAS * shape["noise_mm"]:
         raise DataError(file, marker, f"a marker swinging about the pivot (a {kind} trial)",
-                        f"a marker that does not move: {shape['travel_mm']:.3g} mm of travel (5-frame average) "
+                        f"a marker that does not move: {shape['travel_mm']:.3g} mm of travel "
                         f"against {shape['noise_mm']:.3g} mm of noise; is the trial's kind right?")
     if shape["curvature_t"] < CURVATURE_T:
         raise DataError(file, marker, f"a marker swinging about the pivot on an arc (a {kind} trial: the curvature "

@@ -43,8 +43,8 @@ def test_path_shape_tells_a_line_from_an_arc_and_from_a_still_marker():
     # white noise gives |t| ~ N(0, 1) for a line; a 0.3 rad arc at 300 mm through 0.5 mm noise ~ 100s
     assert path_shape(line)["curvature_t"] < 4
     assert path_shape(arc)["curvature_t"] > 10 * CURVATURE_T
-    # travel is the range of the 5-frame average: noise alone gives 2 sqrt(2 ln 400) / sqrt(5) = 3.1 sigma
-    # (expected), under the 10 sigma threshold
+    # travel leaves out the extreme 1 % (4 frames of 400) at either end: noise alone gives 4.65 sigma,
+    # under the 10 sigma threshold
     s = path_shape(still)
     assert s["travel_mm"] < 6 * s["noise_mm"]
     check_slider_trial("a.c3d", "S", line)
@@ -65,9 +65,10 @@ def test_a_long_slider_trial_that_stops_within_a_second_moves_and_a_long_still_o
     t = np.arange(0, 90, 1 / 200)
     amp = 12.0 * np.clip(1 - t / 0.8, 0, None)            # a Coulomb decay: linear envelope, stuck at 0.8 s
     moving = np.column_stack([amp * np.cos(40 * t), 0 * t, 0 * t]) + rng.normal(0, 0.5, (t.size, 3))
-    assert check_slider_trial("long.c3d", "S", moving)["travel_mm"] > 20
-    # noise alone over the same 18,000 frames: 2 sqrt(2 ln n) / sqrt(5) = 3.96 sigma expected, the
-    # threshold 10 (a marker that never moves is still refused, however long the trial)
+    # accepted: 10 frames left out at either end of 24 mm peak to peak still leave over 10 noise std
+    assert check_slider_trial("long.c3d", "S", moving)["travel_mm"] > 10 * 0.5
+    # noise alone over the same 18,000 frames, 10 left out at either end: 2 z(1 - 10/18000) = 6.5 sigma,
+    # under the threshold 10 (a marker that never moves is still refused, however long the trial)
     with pytest.raises(DataError, match=r"does not move"):
         check_slider_trial("still.c3d", "S", rng.normal(0, 0.5, (t.size, 3)))
 
