@@ -138,8 +138,9 @@ def process_noise(calibration: Calibration, rig: Rig, *, max_s: float = 30.0, sw
     say = line_sink(check_progress(progress), log)
     logs = _coupled_logs(calibration, rig, max_s)
     model = rig_model(calibration, q=[1e-2, 1e-3])
-    for kernel in ("linearization", "fast_step", "fast_output"):
-        getattr(model, kernel)  # build once: every candidate q reuses them
+    # build once: every candidate q reuses it (the EKF needs only the linearisation: compiling the step
+    # with its Jacobian too cost a first run 4 s)
+    model.linearization  # noqa: B018
     logq = np.log([1e-2, 1e-3])
     bounds = np.log(np.array(Q_BOUNDS))
     cache: dict[tuple[Any, ...], float] = {}
