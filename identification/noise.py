@@ -96,7 +96,7 @@ _RESWEEP = 1.0
 
 
 def _edge_minimum(f: Callable[[float], float], box: tuple[float, float], tol: float) -> float | None:
-    """The box's lower end when ``f`` (unimodal) rises from it within ``tol``, else None.
+    """The box's lower end when ``f`` rises from it within ``tol`` and is higher at the box's middle, else None.
 
     On every rig tried the likelihood is largest at the search box's lower
     end (the trials tell nothing below it); a bounded Brent search creeps to an
@@ -105,7 +105,12 @@ def _edge_minimum(f: Callable[[float], float], box: tuple[float, float], tol: fl
     lo = box[0]
     if box[1] - lo <= 2 * tol:
         return None
-    return lo if f(lo) <= f(lo + tol) else None
+    f_lo = f(lo)
+    # a filter that diverges there (the 1e300 of a bad candidate) is no minimum; the box's middle guards
+    # against a second, lower valley further in
+    if not f_lo < 1e299 or f_lo > f(lo + tol) or f_lo > f(0.5 * (lo + box[1])):
+        return None
+    return lo
 
 
 def process_noise(calibration: Calibration, rig: Rig, *, max_s: float = 30.0, sweeps: int = 2, xatol: float = 0.1,
