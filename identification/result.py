@@ -374,7 +374,7 @@ def read_calibration(path: str | os.PathLike[str]) -> Calibration:
         markers=v.markers(v.table(d.get("markers") or {}, "markers")),
         process_noise=_process_noise(path, noise),
         covariance=_schema.covariance(path, d.get("covariance"), std),
-        interval_95=v.intervals(d.get("interval_95"), params),
+        interval_95=v.intervals(d.get("interval_95")),
     )
 
 
@@ -509,8 +509,8 @@ class _Validator:
                 raise DataError(self.path, f"{field}.{k}", "a standard deviation >= 0 or null", f"{value:g}")
         return out
 
-    def intervals(self, x: Any, params: NondimensionalParameters) -> dict[str, tuple[float, float] | None]:
-        """``interval_95``: per parameter null or ``[low, high]``, finite, holding the parameter's value."""
+    def intervals(self, x: Any) -> dict[str, tuple[float, float] | None]:
+        """``interval_95``: per parameter null or ``[low, high]``, finite, ``low <= high``."""
         out: dict[str, tuple[float, float] | None] = {}
         for k, value in self.table(x if x is not None else {}, "interval_95").items():
             field = f"interval_95.{k}"
@@ -521,11 +521,10 @@ class _Validator:
                     and all(_is_number(e) and math.isfinite(e) for e in value)):
                 raise DataError(self.path, field, "[low, high]: two finite numbers, or null", _shown(value))
             lo, hi = float(value[0]), float(value[1])
-            val = float(getattr(params, k))
-            slack = 1e-9 * max(abs(val), 1e-12)     # the JSON round trip of the values
-            if not lo - slack <= val <= hi + slack:
-                raise DataError(self.path, field, f"an interval holding the parameter's value {val:g}",
-                                f"[{lo:g}, {hi:g}]")
+            # not checked against the value: a hand-edited parameter keeps the interval it was identified with
+            # (the estimators do not read it), as a hand-edited std keeps its correlations
+            if not lo <= hi:
+                raise DataError(self.path, field, "[low, high] with low <= high", f"[{lo:g}, {hi:g}]")
             out[k] = (lo, hi)
         return out
 
