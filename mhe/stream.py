@@ -59,6 +59,7 @@ the innovation monitor (a second of frames beyond 10 noise std:
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import threading
@@ -102,12 +103,13 @@ class LatePolicy:
         Frames waiting in the inlet from which a frame gets one Gauss-Newton
         step instead of the converged solve (:data:`NEVER_LATE`: every frame
         converged, whatever waits).
-    rti_after_s : float, default 0.01
+    rti_after_s : float, default 0.02
         The same in seconds of the stream's rate; the larger of the two counts.
-        At 100 Hz one frame, as ``rti_after_frames``; at 400 Hz four: a
-        scheduler's pause or one IPOPT fallback (about 5 ms) holds one or two
+        At 100 Hz two frames, at 400 Hz eight: a scheduler's pause or an IPOPT
+        fallback (5 ms, 10-12 ms on its first call in a process) holds a few
         frames of a fast camera, which the converged solve (0.3 ms a frame)
-        catches up at once, so they need not be solved short.
+        catches up at once, so they need not be solved short; a frame waits at
+        most this long more before the estimator gives up converging.
     predict_after_s : float, default 0.05
         Frames waiting (in seconds of the stream's rate, at least 2 frames)
         from which a frame is not solved at all: its estimate is the prediction.
@@ -120,7 +122,7 @@ class LatePolicy:
     """
 
     rti_after_frames: int = 1
-    rti_after_s: float = 0.01
+    rti_after_s: float = 0.02
     predict_after_s: float = 0.05
     max_predicted: int = 4
 
@@ -136,7 +138,7 @@ class LatePolicy:
 
     def mode(self, waiting: int, rate_hz: float, predicted: int = 0) -> Mode:
         """The solve of a frame with ``waiting`` frames behind it, after ``predicted`` frames predicted in a row."""
-        # (1e-9: 0.01 s at 100 Hz is one frame, not two by round-off)
+        # (1e-9: 0.02 s at 100 Hz is two frames, not three by round-off)
         rti = max(self.rti_after_frames, math.ceil(self.rti_after_s * rate_hz - 1e-9))
         if (waiting >= max(2, math.ceil(self.predict_after_s * rate_hz), rti + 1)
                 and predicted < self.max_predicted):
@@ -357,6 +359,7 @@ class _Session:
         self.outlet: Any = None                        # pylsl.StreamOutlet of the estimates (lsl_out)
         self.writer: CsvWriter | None = None
         self._subscribed = False
+        self._frozen = False                    # gc.freeze() at open, undone at close
         self.latency, self.age = array("d"), array("d")
         self.waiting: dict[int, tuple[float, float]] = {}   # frame -> (LSL timestamp, arrival), until estimated
         self.n_frames = self.estimated = self.lost = self.n_rejected = self.predicted = 0
@@ -411,6 +414,11 @@ class _Session:
         self._subscribed = True
         if o.out is not None:
             self.writer = CsvWriter(o.out, RowText.of(self.estimator))
+        # what exists now (the estimator, the caller's whole process) out of the garbage collector's
+        # sweeps until the end: a full collection over a large process (a notebook, a test run) holds
+        # the estimating thread 10 ms and more, four frames of a 400 Hz camera
+        gc.freeze()
+        self._frozen = True
         self.say(f"stream: {where}: marker {name!r} of {len(layout.markers)}, {rate:g} Hz"
                  + (f"; estimates on LSL stream {o.lsl_out!r}" if o.lsl_out else "")
                  + (f"; rows to {o.out}" if o.out is not None else ""))
@@ -536,6 +544,9 @@ class _Session:
             if self.writer is not None:
                 self.writer.close()
         finally:
+            if self._frozen:
+                gc.unfreeze()
+                self._frozen = False
             if self._subscribed:
                 self.inlet.close_stream()
 

@@ -496,10 +496,9 @@ def _interrupt_when(proc, predicate, timeout_s=120.0):
 def test_ctrl_c_during_identify_exits_130_without_a_calibration(tmp_path):
     out = tmp_path / "calibration.json"
     proc = _popen("identify", SAMPLE / "rig.toml", "--out", out)
-    # the first line (the geometric calibration, about 3 s in): the command runs, its imports are done
-    t0 = time.monotonic()
-    stdout, err = _interrupt_when(proc, lambda line: True)
-    assert time.monotonic() - t0 > 1.0
+    # at the first line (the geometric calibration): the command runs, its imports are done
+    stdout, err = _interrupt_when(proc, lambda line: line.startswith("geometric calibration"))
+    assert "geometric calibration" in stdout
     assert proc.returncode == 130, (stdout[-500:], err)
     assert err.strip().splitlines() == ["pendulum-mhe: interrupted"]
     assert not out.exists() and list(tmp_path.iterdir()) == []

@@ -432,13 +432,14 @@ def test_the_late_policy_counts_waiting_frames_in_seconds_at_fast_cameras():
     from pendulum_rig import DataError
 
     p = LatePolicy()
-    # 100 Hz: one frame waiting (10 ms) is late, as before rti_after_s
-    assert p.mode(0, 100.0) == "converged" and p.mode(1, 100.0) == "rti" and p.mode(5, 100.0) == "predict"
-    # 400 Hz: a 5 ms pause holds two frames, converged (0.3 ms each catches up at once); 10 ms is late
-    assert p.mode(3, 400.0) == "converged" and p.mode(4, 400.0) == "rti"
+    # 100 Hz: two frames waiting (20 ms) are late
+    assert p.mode(1, 100.0) == "converged" and p.mode(2, 100.0) == "rti" and p.mode(5, 100.0) == "predict"
+    assert LatePolicy(rti_after_s=0.0).mode(1, 100.0) == "rti"       # frames alone, as before rti_after_s
+    # 400 Hz: an IPOPT fallback's 12 ms holds five frames, converged (0.3 ms each catches up); 20 ms is late
+    assert p.mode(7, 400.0) == "converged" and p.mode(8, 400.0) == "rti"
     assert p.mode(19, 400.0) == "rti" and p.mode(20, 400.0) == "predict"
-    # 1,000 Hz: ten frames; never late stays never late
-    assert p.mode(9, 1000.0) == "converged" and p.mode(10, 1000.0) == "rti"
+    # 1,000 Hz: twenty frames; never late stays never late
+    assert p.mode(19, 1000.0) == "converged" and p.mode(20, 1000.0) == "rti"
     assert LatePolicy(rti_after_frames=2**62).mode(10**6, 1000.0) == "converged"
     with pytest.raises(DataError, match="rti_after_s"):
         LatePolicy(rti_after_s=-1.0)
