@@ -55,7 +55,7 @@ class Interval:
 
     low: float
     high: float
-    method: str               # "wald", "profile", "profile (one-sided)", "wald (profile failed)"
+    method: str               # "profile", "profile (one-sided)", "wald (profile failed)"
 
 
 class _ShootingProfile(_ShootingNLP):  # (a base for the type checker; the MRO is ShootingProblem's)
@@ -63,13 +63,17 @@ class _ShootingProfile(_ShootingNLP):  # (a base for the type checker; the MRO i
 
     def _intervals(self, x: np.ndarray, eps: float, lbx: np.ndarray, ubx: np.ndarray, s2: float,
                    at_bounds: dict, refit: Callable) -> dict[str, Interval]:
-        """Every free parameter's interval in its fitted value (``x`` the solution, ``s2`` the variance factor).
+        """The profiled parameters' intervals in their fitted values (``x`` the solution, ``s2`` the variance
+        factor); a parameter where Wald holds has none here (its interval is ``value +- 1.96 std``).
 
         ``refit(x0, lbx, ubx) -> (ok, cost)``: the fit again from ``x0`` within the bounds given.
         """
         data = self._data(eps)
         base = self._evaluate(x, data)
-        system = self.linearise(x, eps)
+        # the condensed system at the solution: the covariance's, when it was kept (else built now)
+        cache = self._cache
+        system = (cache[2] if cache is not None and cache[1] == data["key"] and np.array_equal(cache[0], x)
+                  else self.linearise(x, eps))
         if base is None or system is None:
             return {}
         cost0 = base[0]
@@ -90,8 +94,7 @@ class _ShootingProfile(_ShootingNLP):  # (a base for the type checker; the MRO i
             near = math.isfinite(var_s) and x[i] - Z95 * math.sqrt(var_s) < lbx[i]
             loose = math.isfinite(sd_p) and value != 0 and sd_p > PROFILE_REL_STD * abs(value)
             if name not in at_bounds and not near and not loose and math.isfinite(sd_p):
-                out[name] = Interval(value - Z95 * sd_p, value + Z95 * sd_p, "wald")
-                continue
+                continue           # Wald holds: value +- 1.96 std, from the covariance (identify's)
             step = math.sqrt(var_s) if math.isfinite(var_s) and var_s > 0 else 0.1
             ends = []
             for side in (-1.0, 1.0):

@@ -104,14 +104,9 @@ def test_replay_to_stream_is_the_offline_estimate_row_for_row(rig, tmp_path):
     # 1e-9 rad (both are the same MHE on the same numbers: the CSV's 10 digits are the only loss)
     offline = estimate(trial, cal, check=False)
     ref, live = csv_frame(offline), pd.read_csv(csv)
-    assert list(live.columns) == list(ref.columns) and len(live) == len(ref) == trial.n_frames
+    assert len(live) == len(ref) == trial.n_frames
     np.testing.assert_array_equal(live["time_s"].to_numpy(), pd.read_csv(_written(ref, tmp_path))["time_s"])
-    for c in ("theta_rad", "theta_dot_rad_s", "r_m", "r_dot_m_s", "theta_std_rad", "nis"):
-        a, b = live[c].to_numpy(), ref[c].to_numpy()
-        assert np.array_equal(np.isnan(a), np.isnan(b)), c
-        assert np.nanmax(np.abs(a - b) / np.maximum(1.0, np.abs(b))) < 1e-9, c
-    for c in ("status", "outlier", "mismatch"):
-        assert (live[c].astype(str).to_numpy() == ref[c].astype(str).to_numpy()).all(), c
+    _assert_rows_equal(live, ref)
     assert np.isnan(live["theta_rad"][:7]).all()          # the log's leading gap: no estimate there
     # the LSL output: one sample per frame, the estimate's five channels exactly (double64)
     assert got.shape == (trial.n_frames, 5)
