@@ -21,6 +21,7 @@ import logging
 from collections.abc import Callable, Iterator
 from typing import Any
 
+from pendulum_rig.interrupt import solver_interrupts
 from pendulum_rig.progress import Progress
 
 log = logging.getLogger(__name__)
@@ -43,7 +44,9 @@ class _Done:
     def run(self) -> None:
         try:
             args = [a.get() if isinstance(a, _Done) else a for a in self.args]
-            self.value = self.fn(*args)
+            # a Ctrl-C that CasADi swallowed (in a graph build) raised at the task's end
+            with solver_interrupts(solver=False):
+                self.value = self.fn(*args)
         except Exception as exc:        # the task's failure is its result (KeyboardInterrupt is not)
             self.error = exc
         finally:

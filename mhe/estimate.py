@@ -41,6 +41,7 @@ from pendulum_rig.errors import EstimationError, name_list
 from pendulum_rig.csvfiles import csv_header, exact_texts
 from pendulum_rig.atomic import atomic_file
 from pendulum_rig.geometry import slider_states
+from pendulum_rig.interrupt import solver_interrupts
 from pendulum_rig.kalman import ekf, ukf
 from pendulum_rig.marker_states import initial_prior, lowpass_states
 from pendulum_rig.mot import write_mot
@@ -431,7 +432,9 @@ class _Built:
             if key in self._items:
                 self._items.move_to_end(key)
                 return cast(_T, self._items[key])  # what build() made for this key
-            value = build()
+            # CasADi's argument conversion swallows a Ctrl-C during a build: kept and raised after it
+            with solver_interrupts(solver=False):
+                value = build()
             self.builds += 1
             self._items[key] = value
             while len(self._items) > self.size:

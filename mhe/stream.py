@@ -65,6 +65,7 @@ import math
 import threading
 import time
 from array import array
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import ModuleType
@@ -104,7 +105,10 @@ class LatePolicy:
         step instead of the converged solve (:data:`NEVER_LATE`: every frame
         converged, whatever waits).
     rti_after_s : float, default 0.02
-        The same in seconds of the stream's rate; the larger of the two counts.
+        The same in seconds of the rate the frames are sent at (the camera's,
+        or faster: a replay at 4x sends a 100 Hz log at 400 frames/s, measured
+        from the LSL timestamps of the last :data:`SEND_RATE_FRAMES` frames);
+        the larger of the two counts.
         At 100 Hz two frames, at 400 Hz eight: a scheduler's pause or an IPOPT
         fallback (5 ms, 10-12 ms on its first call in a process) holds a few
         frames of a fast camera, which the converged solve (0.3 ms a frame)
@@ -146,8 +150,25 @@ class LatePolicy:
         return "rti" if waiting >= rti else "converged"
 
 
+#: Frames over which the rate the frames are sent at is measured (their LSL timestamps' span): the
+#: late policy's seconds are seconds of that rate, never below the stream's nominal rate.
+SEND_RATE_FRAMES = 32
+
+
 #: A policy that never solves a frame short of convergence (a queue may then grow: for comparisons).
 NEVER_LATE = LatePolicy(rti_after_frames=2**62)
+
+
+def _send_rate(sent: deque[float], ts: float, nominal_hz: float) -> float:
+    """Frames per second the source sends at, `ts` appended to `sent` (the last frames' LSL
+    timestamps, ``maxlen`` :data:`SEND_RATE_FRAMES` + 1): the nominal rate, or faster over those
+    frames (a replay at speed > 1). Timestamp differences: an offset between machines' clocks does
+    not count; a pause in the stream only lowers the measure, which the nominal rate bounds."""
+    sent.append(ts)
+    span = sent[-1] - sent[0]
+    if len(sent) <= SEND_RATE_FRAMES or not span > 0:
+        return nominal_hz
+    return max(nominal_hz, SEND_RATE_FRAMES / span)
 
 
 def _percentiles(values: array[float]) -> dict[str, Any]:
@@ -362,6 +383,7 @@ class _Session:
         self._frozen = False                    # gc.freeze() at open, undone at close
         self.latency, self.age = array("d"), array("d")
         self.waiting: dict[int, tuple[float, float]] = {}   # frame -> (LSL timestamp, arrival), until estimated
+        self.sent_ts: deque[float] = deque(maxlen=SEND_RATE_FRAMES + 1)   # the last frames' LSL timestamps
         self.n_frames = self.estimated = self.lost = self.n_rejected = self.predicted = 0
         self.n_late = {"rti": 0, "predicted": 0}
         self.t_first: float | None = None
@@ -474,7 +496,8 @@ class _Session:
         if self.t_first is None:
             self.t_first = t_mono
         self.n_frames += 1
-        mode = self.opts.late.mode(self.inlet.samples_available(), self.rate, self.predicted)
+        rate = _send_rate(self.sent_ts, ts, self.rate)
+        mode = self.opts.late.mode(self.inlet.samples_available(), rate, self.predicted)
         self.predicted = self.predicted + 1 if mode == "predict" else 0
         xyz = np.asarray(sample, dtype=float)[self.ix] * self.scale
         t_frame = float(sample[self.tchan]) if self.tchan is not None else float(ts)

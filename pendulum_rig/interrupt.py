@@ -6,6 +6,10 @@ raises, prints ``WARNING("KeyboardInterruptException")`` and returns as a
 failed solve (status ``NonIpopt_Exception_Thrown``). The interruption is gone:
 the joint fit reported it as a solver failure (exit 3), and the MHE took it
 for one window that did not converge and carried on to the end of the log.
+Building a CasADi expression loses it too: SWIG's conversion of an argument
+(``DM_from_array``) catches what a Python call raises and tries the next
+overload, so a Ctrl-C that lands during the MHE's build vanished and the
+batch ran to its end.
 
 :func:`solver_interrupts` wraps a solver call: during it, the handlers of
 SIGINT, SIGTERM and SIGHUP also keep the exception they raise (and still
@@ -14,7 +18,8 @@ raised again in the caller, and CasADi's warning line is dropped from stderr
 (the command line prints its own one line). A handler that does not raise
 (one that only sets a flag, as ``stream``'s) is left to its caller: the
 solve goes on. Outside the main thread, or for a signal Python does not
-handle, it does nothing.
+handle, it does nothing. The estimators' builds (:mod:`mhe.estimate`'s cache)
+and every task of a serial batch run inside one too.
 
 :func:`terminate_as_interrupt` is the command line's: while it is active,
 SIGTERM (``kill``, ``timeout``, SLURM, PBS, systemd) and SIGHUP (the terminal
@@ -209,14 +214,21 @@ def _keeping(previous: Callable[[int, FrameType | None], Any], hit: list[BaseExc
 
 
 @contextmanager
-def solver_interrupts() -> Iterator[None]:
-    """Run a CasADi solver call so that an interruption during it is raised after it.
+def solver_interrupts(*, solver: bool = True) -> Iterator[None]:
+    """Run a CasADi call so that an interruption during it is raised after it.
+
+    Parameters
+    ----------
+    solver : bool, default True, keyword-only
+        A solver's call: CasADi's "KeyboardInterruptException" warning line
+        is dropped from stderr. False: a build (an expression graph, a task
+        of them), stderr as it is.
 
     Raises
     ------
     KeyboardInterrupt
         When a handler of SIGINT, SIGTERM or SIGHUP raised during the block
-        (``KeyboardInterrupt``, :class:`Terminated`), even if the solver caught it.
+        (``KeyboardInterrupt``, :class:`Terminated`), even if CasADi caught it.
     """
     if not _main_thread():
         yield
@@ -234,14 +246,16 @@ def solver_interrupts() -> Iterator[None]:
         yield
         return
     stderr = sys.stderr
-    sys.stderr = _DropInterruptWarning(stderr)
+    if solver:
+        sys.stderr = _DropInterruptWarning(stderr)
     try:
         yield
     finally:
         for s, (previous, handler) in installed.items():
             if signal.getsignal(s) is handler:   # (a handler may have replaced itself: that change stays)
                 signal.signal(s, previous)
-        sys.stderr.flush()
-        sys.stderr = stderr
+        if solver:
+            sys.stderr.flush()
+            sys.stderr = stderr
     if hit:
         raise hit[0].with_traceback(None)   # from here: the solver's frames are not the interruption's

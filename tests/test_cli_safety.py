@@ -560,6 +560,45 @@ def test_solver_interrupts_raises_after_ipopt_swallowed_the_signal(capsys):
     assert "KeyboardInterruptException" not in capsys.readouterr().err   # CasADi's warning line is dropped
 
 
+def _swallowing(value):
+    """A call that catches the KeyboardInterrupt a Ctrl-C raises in it, as CasADi's SWIG argument
+    conversion does (DM_from_array: the next overload is tried) while an expression is built."""
+    def build():
+        try:
+            signal.raise_signal(signal.SIGINT)
+        except KeyboardInterrupt:
+            pass
+        return value
+    return build
+
+
+def test_a_ctrl_c_that_a_build_swallowed_is_raised_after_the_build_and_after_a_serial_task():
+    # the batch's Ctrl-C test lost one in twenty runs on an empty compile cache: the signal landed
+    # in the MHE's graph build, where SWIG swallowed it, and the batch ran to its end (exit 0)
+    from mhe._runner import SerialRunner
+    from mhe.estimate import _Built
+
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        assert _swallowing("built")() == "built"                # unguarded: the interruption is lost
+        cache = _Built()
+        with pytest.raises(KeyboardInterrupt):
+            cache.get("key", _swallowing("built"))
+        assert cache.builds == 0 and cache.get("key", lambda: "again") == "again"   # nothing half-kept
+        runner = SerialRunner()
+        runner.submit(_swallowing(1), key="a")
+        runner.submit(lambda: 2, key="b")
+        done = []
+        with pytest.raises(KeyboardInterrupt):
+            for h in runner.completed():
+                done.append(h.key)
+        assert done == []                                       # raised at the first task's end
+        restored = signal.getsignal(signal.SIGINT)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert restored is signal.default_int_handler
+
+
 # --- the small things ---------------------------------------------------------------------------
 def test_version(capsys):
     import identification

@@ -438,3 +438,26 @@ def test_the_late_policy_counts_waiting_frames_in_seconds_at_fast_cameras():
     assert LatePolicy(rti_after_frames=2**62).mode(10**6, 1000.0) == "converged"
     with pytest.raises(DataError, match="rti_after_s"):
         LatePolicy(rti_after_s=-1.0)
+
+
+def test_the_late_policy_counts_seconds_at_the_rate_the_frames_are_sent_at():
+    # a 100 Hz log replayed at 4x sends a frame every 2.5 ms: the policy's 20 ms are eight frames
+    # there, not the two of the camera's nominal rate (a 5 ms pause would then be "late")
+    from collections import deque
+
+    from mhe.stream import SEND_RATE_FRAMES, _send_rate
+
+    sent: deque[float] = deque(maxlen=SEND_RATE_FRAMES + 1)
+    rates = [_send_rate(sent, 7.0 + 0.0025 * k, 100.0) for k in range(SEND_RATE_FRAMES + 8)]
+    assert rates[:SEND_RATE_FRAMES] == [100.0] * SEND_RATE_FRAMES     # too few frames yet: nominal
+    assert rates[-1] == pytest.approx(400.0, rel=1e-9)
+    assert LatePolicy().mode(7, rates[-1]) == "converged" and LatePolicy().mode(8, rates[-1]) == "rti"
+    # real time (jittered by 0.1 ms, seeded), a pause of a second, a burst with one timestamp:
+    # never below the nominal rate (the pause), never a division by a zero span (the burst)
+    rng = np.random.default_rng(3)
+    for ts in (np.arange(80) * 0.01 + rng.normal(0, 1e-4, 80),
+               np.r_[np.arange(20) * 0.01, 1.2 + np.arange(20) * 0.01],
+               np.full(40, 5.0)):
+        sent.clear()
+        r = [_send_rate(sent, float(t), 100.0) for t in ts]
+        assert min(r) == 100.0 and max(r) < 101.0, r
