@@ -11,7 +11,8 @@ import numpy as np
 import pandas as pd
 
 from .errors import DataError
-from .trial import _AXES, Trial, _check_readable
+from ._formats import _check_readable
+from ._trial_type import _AXES, Trial
 
 #: The most columns (cells in a line) a text trial file is read whole with: a tidy CSV wider than
 #: this is read only by the columns named (:mod:`pendulum_rig._widecsv`), a wider Nexus export or

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import DataError, name_list
-from .trial import _AXES
+from ._trial_type import _AXES
 from ._textcells import MAX_COLUMNS, _parse_columns
 
 _COMMA = 44

@@ -14,8 +14,9 @@ from .atomic import atomic_path, short_file_error
 from .errors import DataError
 from ._c3d_layout import C3DLayout, check_c3d
 from ._isolated import ChildFailed, run_in_child
-from .trial import (LENGTH_UNITS, _C3D_MAX_FRAME, Trial, _check_length_unit, _unit_choices, _strip_subject,
-                    _check_readable, _pick_markers, _add_unique, _frame_grid, _analog_layout)
+from ._formats import (LENGTH_UNITS, _C3D_MAX_FRAME, _check_length_unit, _unit_choices, _strip_subject,
+                       _check_readable, _pick_markers, _add_unique, _frame_grid, _analog_layout)
+from ._trial_type import Trial
 
 
 def _ezc3d() -> Any:  # the ezc3d module (no type information)

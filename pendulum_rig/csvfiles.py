@@ -14,8 +14,8 @@ import pandas as pd
 from .atomic import atomic_file
 from .errors import DataError, name_list
 from .nexus import _read_nexus
-from .trial import (LENGTH_UNITS, _AXES, _NEXUS_SECTIONS, Trial, _time_problem, _rate_from_time,
-                    _check_length_unit, _pick_markers)
+from ._formats import LENGTH_UNITS, _NEXUS_SECTIONS, _check_length_unit, _pick_markers
+from ._trial_type import _AXES, Trial, _time_problem, _rate_from_time
 from ._textcells import (_rows, _read_bytes, _decode, _trim, _blank, _parse_columns, _data_block,
                         _column_names, _repr_floats, _check_widths, _check_readable)
 from ._textcells import MAX_COLUMNS as MAX_COLUMNS

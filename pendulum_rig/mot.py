@@ -50,7 +50,7 @@ import pandas as pd
 from .atomic import write_text_atomic
 from .errors import DataError
 from ._textcells import _is_nan_text, _read_text, exact_texts
-from .trial import _time_problem
+from ._trial_type import _time_problem
 
 __all__ = ["read_mot", "write_mot"]
 

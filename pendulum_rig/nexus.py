@@ -12,8 +12,9 @@ import numpy as np
 
 from .atomic import atomic_file
 from .errors import DataError
-from .trial import (LENGTH_UNITS, Trial, _time_problem, _unit_choices, _strip_subject, _pick_markers,
-                    _add_unique, _frame_grid, _analog_layout)
+from ._formats import (LENGTH_UNITS, _unit_choices, _strip_subject, _pick_markers, _add_unique, _frame_grid,
+                       _analog_layout)
+from ._trial_type import Trial, _time_problem
 from ._textcells import _trim, _blank, _parse_columns, _data_block, _repr_floats
 
 

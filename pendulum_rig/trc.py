@@ -36,7 +36,8 @@ import numpy as np
 from .atomic import write_text_atomic
 from .errors import DataError
 from ._textcells import _check_widths, _parse_columns, _read_text, exact_texts
-from .trial import LENGTH_UNITS, Trial, _check_length_unit, _pick_markers, _rate_from_time, _time_problem
+from ._formats import LENGTH_UNITS, _check_length_unit, _pick_markers
+from ._trial_type import Trial, _rate_from_time, _time_problem
 
 __all__ = ["read_trc", "write_trc"]
 

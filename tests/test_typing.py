@@ -70,7 +70,7 @@ reveal_type(res.outlier)
 reveal_type(pm.write_estimate(res, "estimate.mot"))
 """
 
-REVEALED = ["pendulum_rig.manifest.Rig", "identification.result.Calibration", "pendulum_rig.trial.Trial",
+REVEALED = ["pendulum_rig.manifest.Rig", "identification.result.Calibration", "pendulum_rig._trial_type.Trial",
             "mhe.result.EstimateResult", "pendulum_rig.geometry.Geometry", "identification.result.FitInfo",
             "pandas.core.frame.DataFrame", "numpy.ndarray[", "pathlib."]
 

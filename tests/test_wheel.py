@@ -117,4 +117,4 @@ def test_a_users_mypy_sees_the_installed_packages_types(installed, tmp_path):
     assert errors == [], out
     revealed = [line.split("Revealed type is ", 1)[1] for line in out.splitlines() if "Revealed type is" in line]
     assert revealed == ['"pendulum_rig.manifest.Rig"', '"identification.result.Calibration"',
-                        '"pendulum_rig.trial.Trial"', '"mhe.result.EstimateResult"'], out
+                        '"pendulum_rig._trial_type.Trial"', '"mhe.result.EstimateResult"'], out
