@@ -26,7 +26,8 @@ import numpy as np
 from pendulum_rig import read_rig
 
 from ._reference import find_reference, read_log
-from .estimate import _BUILT, estimate
+from ._built import _BUILT
+from .estimate import estimate
 from .horizon import MHEOptions
 
 if TYPE_CHECKING:

@@ -20,19 +20,14 @@ for the accuracy report.
 
 from __future__ import annotations
 
-import collections
 import dataclasses
-import hashlib
-import json
 import logging
 import os
-import threading
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Hashable, Literal, TypeVar, cast, get_args
+from typing import Any, Literal, get_args
 
 import numpy as np
-from numpy.typing import ArrayLike
 import pandas as pd
 
 from identification import Calibration, read_calibration
@@ -41,14 +36,14 @@ from pendulum_rig.errors import EstimationError, name_list
 from pendulum_rig.csvfiles import csv_header, exact_texts
 from pendulum_rig.atomic import atomic_file
 from pendulum_rig.geometry import slider_states
-from pendulum_rig.interrupt import solver_interrupts
 from pendulum_rig.kalman import ekf, ukf
 from pendulum_rig.marker_states import initial_prior, lowpass_states
 from pendulum_rig.mot import write_mot
-from pendulum_rig.statespace import rig_model
 
 from pendulum_rig.progress import Progress, ProgressOption, check_progress, line_sink
 
+from ._built import _BUILT, _fingerprint, built_estimator, estimator_model
+from ._built import _Built as _Built   # (re-exported: the cache's type, as before)
 from .horizon import MHEOptions, MovingHorizonEstimator
 from .online import OnlineEstimator
 from ._monitor import ABSURD_MM, InnovationMonitor, noise_ratio
@@ -58,9 +53,6 @@ from .result import EstimateResult, nis_outliers, status_label
 from .smoother import smooth
 
 log = logging.getLogger(__name__)
-
-if TYPE_CHECKING:
-    from pendulum_rig.statespace import StateSpaceModel
 
 __all__ = ["estimate", "METHODS", "reference_angle", "slider_marker_name", "write_estimate", "CSV_COLUMNS",
            "estimator_model", "in_output_convention", "csv_frame", "built_estimator", "read_log", "read_log_kept"]
@@ -159,29 +151,6 @@ def read_log_kept(path: str | os.PathLike[str], calibration: Calibration | None 
     return _read_kept(p, slider=name, pendulum=pend, length_unit=unit,
                       markers=[name] + ([pend] if pend and pend != name and header.has_marker(pend) else []),
                       analogs=[channel] if channel and header.has_analog(channel) else [])
-
-
-def _process_q(calibration: Calibration, q: ArrayLike | None) -> np.ndarray:
-    if q is not None:
-        return np.asarray(q, dtype=float)
-    if calibration.process_noise is not None:
-        return np.asarray(calibration.process_noise.q, dtype=float)
-    raise DataError(None, "calibration noise.process_q",
-                    "a process-noise level (written by `pendulum-mhe identify`; or pass q=/--rig)", "missing")
-
-
-def estimator_model(calibration: Calibration, *, q: ArrayLike | None = None, substeps: int = 4) -> StateSpaceModel:
-    """The rig's :class:`~pendulum_rig.statespace.StateSpaceModel` with the calibration's noise levels.
-
-    Parameters
-    ----------
-    calibration : identification.Calibration
-    q : array_like (2,), optional, keyword-only
-        Process-noise spectral density (default the calibration's).
-    substeps : int, default 4, keyword-only
-        RK4 sub-steps per frame.
-    """
-    return rig_model(calibration, q=_process_q(calibration, q), substeps=substeps)
 
 
 def estimate(trial: Trial | str | os.PathLike[str], calibration: Calibration | str | os.PathLike[str], *,
@@ -340,13 +309,6 @@ def _rate(trial: Trial) -> float:
     return float(trial.rate_hz) if trial.rate_hz else 100.0
 
 
-def built_estimator(calibration: Calibration, options: MHEOptions) -> MovingHorizonEstimator:
-    """The calibration's MHE with these options, built once (the last few are kept, :class:`_Built`)."""
-    key = _fingerprint(calibration)
-    model = _BUILT.get(("model", key), lambda: estimator_model(calibration))
-    return _BUILT.get(("mhe", key, repr(options)), lambda: MovingHorizonEstimator(model, options=options))
-
-
 def _inputs(trial: object, calibration: object, rig: object, marker: str | None) -> tuple[Trial, Calibration,
                                                                                            Rig | None]:
     """estimate()'s data, read where they are paths; any other type a TypeError naming the argument."""
@@ -408,51 +370,6 @@ def _run(method: str, t: np.ndarray, Y: np.ndarray, calibration: Calibration, op
     res = smooth(model, t, Yc, x0=x0, P0=P0, initial=fr.x, progress=progress, **kw)
     return dataclasses.replace(res, outlier=res.outlier | fr.gated, nis=fr.nis, mismatch=monitor.mismatch,
                                info={**res.info, **info})
-
-
-_T = TypeVar("_T")
-
-
-class _Built:
-    """The last few built models and MHEs, by calibration and options (rockit: build once, call many).
-
-    A loop of ``estimate(log, calibration)`` over logs builds the rig model (its
-    compiled kernels) and the MHE's window NLP once; a lock keeps two threads
-    from building the same one twice.
-    """
-
-    def __init__(self, size: int = 6) -> None:
-        self.size = size
-        self.builds = 0                 # how many were built (not found): a batch checks build-once with it
-        self._items: collections.OrderedDict[Hashable, Any] = collections.OrderedDict()
-        self._lock = threading.Lock()
-
-    def get(self, key: Hashable, build: Callable[[], _T]) -> _T:
-        with self._lock:
-            if key in self._items:
-                self._items.move_to_end(key)
-                return cast(_T, self._items[key])  # what build() made for this key
-            # CasADi's argument conversion swallows a Ctrl-C during a build: kept and raised after it
-            with solver_interrupts(solver=False):
-                value = build()
-            self.builds += 1
-            self._items[key] = value
-            while len(self._items) > self.size:
-                self._items.popitem(last=False)
-            return value
-
-    def clear(self) -> None:
-        with self._lock:
-            self._items.clear()
-
-
-_BUILT = _Built()
-
-
-def _fingerprint(calibration: Calibration) -> str:
-    """A digest of everything calibration.json holds: equal calibrations build equal models."""
-    text = json.dumps(calibration.to_dict(), sort_keys=True, default=str)
-    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def _pad_front(res: EstimateResult, time_s: np.ndarray, k0: int) -> EstimateResult:

@@ -46,6 +46,7 @@ from numpy.typing import ArrayLike
 from pendulum_rig import DataError
 from pendulum_rig.progress import Progress, ProgressOption
 
+from ._built import built_estimator
 from ._loop import RESTART_AFTER_S, FrameLoop, Row
 from ._monitor import ABSURD_MM, InnovationMonitor
 from ._stepper import MODES, Mode
@@ -142,8 +143,6 @@ class OnlineEstimator:
                 and rate_hz > 0):
             raise DataError(source, "rate_hz", "a positive frame rate in Hz", repr(rate_hz))
         if estimator is None:
-            from .estimate import built_estimator
-
             estimator = built_estimator(calibration, options if options is not None else MHEOptions())
         elif options is not None and options != estimator.options:
             raise DataError(None, "options", "no options with a built estimator (it has its own)", repr(options))
