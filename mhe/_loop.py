@@ -41,7 +41,7 @@ from __future__ import annotations
 import collections
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, cast
+from typing import TYPE_CHECKING, Any, Protocol, cast
 
 import numpy as np
 
@@ -57,11 +57,12 @@ if TYPE_CHECKING:
     from pendulum_rig.geometry import Geometry
 
     from pendulum_rig.progress import Progress
+    from pendulum_rig.statespace import StateSpaceModel
     from pendulum_rig.status import Status
 
-    from .horizon import MovingHorizonEstimator
+    from .window import WindowOptions, WindowProblem
 
-__all__ = ["BRIDGE_FACTOR", "RESTART_AFTER_S", "FrameLoop", "Row", "innovation_z"]
+__all__ = ["BRIDGE_FACTOR", "RESTART_AFTER_S", "Estimator", "FrameLoop", "Row", "innovation_z"]
 
 #: An interval longer than this many frame intervals is a pause: it is bridged at the frame rate.
 BRIDGE_FACTOR = 1.5
@@ -107,12 +108,37 @@ class Row:
     mismatch: bool = False
 
 
+class _Options(Protocol):
+    """What the loop reads of :class:`mhe.horizon.MHEOptions`."""
+
+    @property
+    def window(self) -> WindowOptions: ...
+    @property
+    def warm_start(self) -> bool: ...
+    @property
+    def uses_compiled(self) -> bool: ...
+
+
+class Estimator(Protocol):
+    """What the loop needs of the MHE: :class:`mhe.horizon.MovingHorizonEstimator` is one (a protocol,
+    not an import of it: :mod:`mhe.horizon` imports this module, for its offline run)."""
+
+    @property
+    def model(self) -> StateSpaceModel: ...
+    @property
+    def problem(self) -> WindowProblem: ...
+    @property
+    def options(self) -> _Options: ...
+    def stepper(self, x0: np.ndarray, P0: np.ndarray) -> Any: ...
+
+
 class FrameLoop:
     """Frames pushed one at a time through the MHE (see the module docstring).
 
     Parameters
     ----------
-    estimator : MovingHorizonEstimator
+    estimator : Estimator
+        A :class:`mhe.horizon.MovingHorizonEstimator`.
     prior : tuple (x0, P0), optional, keyword-only
         The prior of the first frame's state; default from the first
         tracked frames (needs ``geometry``).
@@ -130,7 +156,7 @@ class FrameLoop:
     prior_frames : int, default 5, keyword-only
     """
 
-    def __init__(self, estimator: MovingHorizonEstimator, *, prior: tuple[np.ndarray, np.ndarray] | None = None,
+    def __init__(self, estimator: Estimator, *, prior: tuple[np.ndarray, np.ndarray] | None = None,
                  geometry: Geometry | None = None, rate_hz: float | None = None,
                  monitor: InnovationMonitor | None = None, theta_offset: float = 0.0, absurd: float | None = None,
                  restart_after_s: float | None = RESTART_AFTER_S, prior_frames: int = 5):
