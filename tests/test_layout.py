@@ -56,3 +56,87 @@ def test_the_readme_layout_names_every_module():
     stale = sorted(n for n in named if not any(m.name == n for m in MODULES) and not (ROOT / "scripts" / n).exists()
                    and not (ROOT / "tests" / n).exists())
     assert not stale, f"the README's layout names modules that do not exist: {stale}"
+
+
+def _module_name(path: Path) -> str:
+    parts = path.relative_to(ROOT).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _import_graph() -> dict[str, set[str]]:
+    """Module -> the modules of the four packages it imports, anywhere in it (a lazy import inside
+    a function and one under ``if TYPE_CHECKING:`` count). ``from pkg import name`` is an edge to
+    the submodule ``pkg.name`` where there is one, else to ``pkg`` (its ``__init__``)."""
+    names = {_module_name(ROOT / m): ROOT / m for m in MODULES}
+    graph: dict[str, set[str]] = {}
+    for mod, path in names.items():
+        package = mod if path.name == "__init__.py" else mod.rpartition(".")[0]
+        edges = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                for a in node.names:
+                    parts = a.name.split(".")
+                    found = [".".join(parts[:i]) for i in range(len(parts), 0, -1) if ".".join(parts[:i]) in names]
+                    edges.update(found[:1])
+            elif isinstance(node, ast.ImportFrom):
+                if node.level:
+                    base = package.split(".")[:len(package.split(".")) - (node.level - 1)]
+                    target = ".".join(base + ([node.module] if node.module else []))
+                else:
+                    target = node.module or ""
+                for a in node.names:
+                    if f"{target}.{a.name}" in names:
+                        edges.add(f"{target}.{a.name}")
+                    elif target in names:
+                        edges.add(target)
+        edges.discard(mod)                            # a self-edge is no circle
+        graph[mod] = edges
+    return graph
+
+
+def _circles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    out: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def test_the_import_graph_finds_a_circle():
+    # the check itself: a circle through a lazy import, one through a package's __init__
+    assert _circles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"d", "a"}}) == [["a", "b", "c"]]
+    graph = _import_graph()
+    assert "pendulum_rig" in graph and "pendulum_rig.trial" in graph["pendulum_rig"]
+    assert "mhe.online" in graph["mhe.stream"]                    # a relative import resolved
+    assert "pendulum_rig._ezc3d_child" in graph["pendulum_rig.c3d"]  # `from . import x` in a function
+
+
+def test_no_import_circle_between_modules():
+    # issue 23: a module imports only modules that do not import it back, at module level or inside
+    # a function; a submodule importing its own package's __init__ (which imports it) is a circle
+    circles = _circles(_import_graph())
+    assert not circles, "import circles: " + "; ".join(" <-> ".join(c) for c in circles)
