@@ -147,100 +147,21 @@ class Trial:
 
         file = None if self.source is None else str(self.source)
         put("source", file)
-
-        t = _as_float_array(self.time_s, file, "time_s")
-        if t.ndim != 1:
-            raise DataError(file, "time_s", "a 1-D array of shape (T,)", f"shape {t.shape}")
-        n = t.size
-        if n < 2:
-            raise DataError(file, "time_s", "at least 2 frames", f"{n}")
-        if not np.all(np.isfinite(t)):
-            i = int(np.flatnonzero(~np.isfinite(t))[0])
-            raise DataError(file, "time_s", "a finite time in every frame", f"{t[i]} at frame {i}")
-        problem = _time_problem(t, _frame_label)
-        if problem:
-            raise DataError(file, "time_s", "strictly increasing times", problem)
-        t.setflags(write=False)
+        t = _checked_frame_times(self.time_s, file)
         put("time_s", t)
-
-        if not isinstance(self.markers, Mapping) or len(self.markers) == 0:
-            raise DataError(file, "markers", "at least one marker", "none")
-        markers: dict[str, np.ndarray] = {}
-        for key, value in self.markers.items():
-            if not isinstance(key, str) or not key.strip():
-                raise DataError(file, "markers", "non-empty marker names", repr(key))
-            what = f"marker {key!r}"
-            a = _as_float_array(value, file, what)
-            if a.shape != (n, 3):
-                raise DataError(file, what, f"shape ({n}, 3) to match time_s", f"shape {a.shape}")
-            if np.isinf(a).any():
-                i = int(np.flatnonzero(np.isinf(a).any(axis=1))[0])
-                raise DataError(file, what, "finite coordinates or NaN", f"an infinite value at frame {i}")
-            # a position is tracked or not: one NaN coordinate makes the frame missing
-            a[np.isnan(a).any(axis=1)] = np.nan
-            if np.isnan(a[:, 0]).all():
-                raise DataError(file, what, "at least one tracked frame", f"all {n} frames missing")
-            a.setflags(write=False)
-            markers[key] = a
+        markers = _checked_markers(self.markers, t.size, file)
         put("markers", markers)
-
         rate = self.rate_hz
         rate = _rate_from_time(t) if rate is None else rate
         if not isinstance(rate, (int, float, np.number)) or not math.isfinite(rate) or rate <= 0:
             raise DataError(file, "rate_hz", "a positive frame rate in Hz", repr(rate))
         put("rate_hz", float(rate))
-
-        ta = _as_float_array(self.analog_time_s, file, "analog_time_s")
-        if ta.ndim != 1:
-            raise DataError(file, "analog_time_s", "a 1-D array of shape (Ta,)", f"shape {ta.shape}")
-        if not isinstance(self.analogs, Mapping):
-            raise DataError(file, "analogs", "a mapping of channel name to samples", type(self.analogs).__name__)
-        if self.analogs and ta.size == 0:
-            raise DataError(file, "analog_time_s", "sample times for the analog channels", "none")
-        if not np.all(np.isfinite(ta)):
-            i = int(np.flatnonzero(~np.isfinite(ta))[0])
-            raise DataError(file, "analog_time_s", "a finite time for every sample", f"{ta[i]} at sample {i}")
-        problem = _time_problem(ta, lambda i: f"sample {i}")
-        if problem:
-            raise DataError(file, "analog_time_s", "strictly increasing times", problem)
-        ta.setflags(write=False)
+        ta = _checked_analog_times(self.analog_time_s, self.analogs, file)
         put("analog_time_s", ta)
-
-        analogs: dict[str, np.ndarray] = {}
-        for key, value in self.analogs.items():
-            if not isinstance(key, str) or not key.strip():
-                raise DataError(file, "analogs", "non-empty channel names", repr(key))
-            what = f"analog {key!r}"
-            a = _as_float_array(value, file, what)
-            if a.shape != ta.shape:
-                raise DataError(file, what, f"shape {ta.shape} to match analog_time_s", f"shape {a.shape}")
-            if np.isinf(a).any():
-                i = int(np.flatnonzero(np.isinf(a))[0])
-                raise DataError(file, what, "finite samples or NaN", f"an infinite value at sample {i}")
-            a.setflags(write=False)
-            analogs[key] = a
+        analogs = _checked_analogs(self.analogs, ta, file)
         put("analogs", analogs)
-
-        arate = self.analog_rate_hz
-        if arate is None and analogs:
-            if ta.size < 2:
-                raise DataError(file, "analog_rate_hz", "a rate for a single analog sample", "none")
-            arate = _rate_from_time(ta)
-        if arate is not None:
-            if not isinstance(arate, (int, float, np.number)) or not math.isfinite(arate) or arate <= 0:
-                raise DataError(file, "analog_rate_hz", "a positive sample rate in Hz", repr(arate))
-            arate = float(arate)
-        put("analog_rate_hz", arate)
-
-        if not isinstance(self.analog_units, Mapping):
-            raise DataError(file, "analog_units", "a mapping of channel name to unit", type(self.analog_units).__name__)
-        for key, unit in self.analog_units.items():
-            if key not in analogs:
-                raise DataError(file, f"analog_units {key!r}", "the name of an analog channel", "no such channel")
-            if not isinstance(unit, str):
-                raise DataError(file, f"analog_units {key!r}", "a unit string", repr(unit))
-        put("analog_units", {key: str(self.analog_units.get(key, "")) for key in analogs})
-
+        put("analog_rate_hz", _checked_analog_rate(self.analog_rate_hz, analogs, ta, file))
+        put("analog_units", _checked_analog_units(self.analog_units, analogs, file))
         name = self.name
         if not name:
             name = Path(file).stem if file else "trial"
@@ -465,3 +386,111 @@ class Trial:
     def with_markers(self, names: Iterable[str]) -> "Trial":
         """A new Trial with only these markers (see :meth:`select`)."""
         return self.select(list(names))
+
+
+# -- the checks of Trial's fields (Trial.__post_init__, in its order) ---------------------------
+
+
+def _checked_frame_times(time_s: Any, file: str | None) -> np.ndarray:
+    """``time_s`` as a read-only float array: 1-D, at least 2 frames, finite, strictly increasing."""
+    t = _as_float_array(time_s, file, "time_s")
+    if t.ndim != 1:
+        raise DataError(file, "time_s", "a 1-D array of shape (T,)", f"shape {t.shape}")
+    n = t.size
+    if n < 2:
+        raise DataError(file, "time_s", "at least 2 frames", f"{n}")
+    if not np.all(np.isfinite(t)):
+        i = int(np.flatnonzero(~np.isfinite(t))[0])
+        raise DataError(file, "time_s", "a finite time in every frame", f"{t[i]} at frame {i}")
+    problem = _time_problem(t, _frame_label)
+    if problem:
+        raise DataError(file, "time_s", "strictly increasing times", problem)
+    t.setflags(write=False)
+    return t
+
+
+def _checked_markers(given: Any, n: int, file: str | None) -> dict[str, np.ndarray]:
+    """The markers as read-only ``(n, 3)`` arrays, a frame with one NaN coordinate all NaN."""
+    if not isinstance(given, Mapping) or len(given) == 0:
+        raise DataError(file, "markers", "at least one marker", "none")
+    markers: dict[str, np.ndarray] = {}
+    for key, value in given.items():
+        if not isinstance(key, str) or not key.strip():
+            raise DataError(file, "markers", "non-empty marker names", repr(key))
+        what = f"marker {key!r}"
+        a = _as_float_array(value, file, what)
+        if a.shape != (n, 3):
+            raise DataError(file, what, f"shape ({n}, 3) to match time_s", f"shape {a.shape}")
+        if np.isinf(a).any():
+            i = int(np.flatnonzero(np.isinf(a).any(axis=1))[0])
+            raise DataError(file, what, "finite coordinates or NaN", f"an infinite value at frame {i}")
+        # a position is tracked or not: one NaN coordinate makes the frame missing
+        a[np.isnan(a).any(axis=1)] = np.nan
+        if np.isnan(a[:, 0]).all():
+            raise DataError(file, what, "at least one tracked frame", f"all {n} frames missing")
+        a.setflags(write=False)
+        markers[key] = a
+    return markers
+
+
+def _checked_analog_times(analog_time_s: Any, analogs: Any, file: str | None) -> np.ndarray:
+    """``analog_time_s`` as a read-only float array (1-D, finite, increasing; given with analogs)."""
+    ta = _as_float_array(analog_time_s, file, "analog_time_s")
+    if ta.ndim != 1:
+        raise DataError(file, "analog_time_s", "a 1-D array of shape (Ta,)", f"shape {ta.shape}")
+    if not isinstance(analogs, Mapping):
+        raise DataError(file, "analogs", "a mapping of channel name to samples", type(analogs).__name__)
+    if analogs and ta.size == 0:
+        raise DataError(file, "analog_time_s", "sample times for the analog channels", "none")
+    if not np.all(np.isfinite(ta)):
+        i = int(np.flatnonzero(~np.isfinite(ta))[0])
+        raise DataError(file, "analog_time_s", "a finite time for every sample", f"{ta[i]} at sample {i}")
+    problem = _time_problem(ta, lambda i: f"sample {i}")
+    if problem:
+        raise DataError(file, "analog_time_s", "strictly increasing times", problem)
+    ta.setflags(write=False)
+    return ta
+
+
+def _checked_analogs(given: Mapping[str, Any], ta: np.ndarray, file: str | None) -> dict[str, np.ndarray]:
+    """The analog channels as read-only arrays of ``analog_time_s``'s shape (NaN allowed, no inf)."""
+    analogs: dict[str, np.ndarray] = {}
+    for key, value in given.items():
+        if not isinstance(key, str) or not key.strip():
+            raise DataError(file, "analogs", "non-empty channel names", repr(key))
+        what = f"analog {key!r}"
+        a = _as_float_array(value, file, what)
+        if a.shape != ta.shape:
+            raise DataError(file, what, f"shape {ta.shape} to match analog_time_s", f"shape {a.shape}")
+        if np.isinf(a).any():
+            i = int(np.flatnonzero(np.isinf(a))[0])
+            raise DataError(file, what, "finite samples or NaN", f"an infinite value at sample {i}")
+        a.setflags(write=False)
+        analogs[key] = a
+    return analogs
+
+
+def _checked_analog_rate(arate: Any, analogs: dict[str, np.ndarray], ta: np.ndarray,
+                         file: str | None) -> float | None:
+    """The analog rate given, or from the analog times when there are channels; None without."""
+    if arate is None and analogs:
+        if ta.size < 2:
+            raise DataError(file, "analog_rate_hz", "a rate for a single analog sample", "none")
+        arate = _rate_from_time(ta)
+    if arate is not None:
+        if not isinstance(arate, (int, float, np.number)) or not math.isfinite(arate) or arate <= 0:
+            raise DataError(file, "analog_rate_hz", "a positive sample rate in Hz", repr(arate))
+        return float(arate)
+    return None
+
+
+def _checked_analog_units(units: Any, analogs: dict[str, np.ndarray], file: str | None) -> dict[str, str]:
+    """A unit string for every analog channel ("" when not given); a unit names an existing channel."""
+    if not isinstance(units, Mapping):
+        raise DataError(file, "analog_units", "a mapping of channel name to unit", type(units).__name__)
+    for key, unit in units.items():
+        if key not in analogs:
+            raise DataError(file, f"analog_units {key!r}", "the name of an analog channel", "no such channel")
+        if not isinstance(unit, str):
+            raise DataError(file, f"analog_units {key!r}", "a unit string", repr(unit))
+    return {key: str(units.get(key, "")) for key in analogs}
