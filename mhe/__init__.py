@@ -32,8 +32,10 @@
   rig and estimates all its logs as Dask tasks (one process, a LocalCluster,
   or a cluster's scheduler), resumable, into one results table and an HTML
   report; :func:`study` is a simulation study of accuracy against the rig's
-  and cameras' settings (:mod:`mhe.study`).
+  and cameras' settings (:mod:`mhe.batch`).
 """
+
+import sys as _sys
 
 from pendulum_rig.errors import EstimationError, MismatchError
 from pendulum_rig.kalman import FilterResult, ekf, rts_smoother, ukf
@@ -44,16 +46,23 @@ from .batch import BatchOptions, BatchResult, batch, study
 from .corrupt import Corruption, corrupt_marker
 from .estimate import METHODS, estimate, estimator_model, reference_angle, write_estimate
 from .horizon import MHEOptions, MovingHorizonEstimator, mhe
-from .lsl import replay
-from .online import FrameEstimate, OnlineEstimator
+from .online import FrameEstimate, LatePolicy, OnlineEstimator, StreamResult, replay, stream
 from .plots import plot_accuracy
 from .preflight import PreflightReport, preflight
 from .report import AccuracyReport, MethodAccuracy, accuracy_report
 from .result import EstimateResult
 from .smoother import smooth
-from .stream import LatePolicy, StreamResult, stream
 from .window import WindowOptions
+from .batch import _report as _batch_report, _study as _batch_study
+from .online import _lsl as _online_lsl, _stream as _online_stream
 from .workflow import parameter_prior_std, report_accuracy
+
+# the modules' paths before mhe.online and mhe.batch (issue 23): `from mhe.stream import LatePolicy`
+# and the like still import, the same module objects
+_sys.modules.setdefault("mhe.stream", _online_stream)
+_sys.modules.setdefault("mhe.lsl", _online_lsl)
+_sys.modules.setdefault("mhe.study", _batch_study)
+_sys.modules.setdefault("mhe.batch_report", _batch_report)
 
 __all__ = [
     "__version__",

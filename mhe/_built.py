@@ -4,7 +4,7 @@ A loop of ``estimate(log, calibration)`` over logs, and an
 :class:`~mhe.online.OnlineEstimator` made from a calibration, take the rig model (its
 compiled kernels) and the MHE's window NLP from one cache (:data:`_BUILT`, the last few kept,
 by a digest of the calibration and the options). Below both :mod:`mhe.estimate` and
-:mod:`mhe.online`, which import it (and :mod:`mhe._tasks`, which counts the builds).
+:mod:`mhe.online`, which import it (and :mod:`mhe.batch._tasks`, which counts the builds).
 """
 
 from __future__ import annotations

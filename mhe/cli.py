@@ -13,7 +13,7 @@ Subcommands::
 Exit status, the same rule for every command:
 
 (``batch`` and ``study``: 0 when every task succeeded, 1 when some failed and the
-others are written; see :mod:`mhe._batch_cli`.)
+others are written; see :mod:`mhe.batch._cli`.)
 
 0
     The result is written. Frames whose window did not converge at the
@@ -589,15 +589,15 @@ def build_parser() -> _Parser:
     p.set_defaults(func=_cmd_demo)
     parser.commands["demo"] = p
 
-    from mhe._batch_cli import add_commands
+    from mhe.batch._cli import add_commands as add_batch_commands
 
     def make(name, help_, description, example):
         return _with_verbose(sub.add_parser(name, help=help_, description=description, epilog=example,
                                             formatter_class=argparse.RawDescriptionHelpFormatter))
 
-    parser.commands.update(add_commands(sub, make))
-    from mhe import _lsl_cli
-    parser.commands.update(_lsl_cli.add_commands(sub, make))
+    parser.commands.update(add_batch_commands(sub, make))
+    from mhe.online._cli import add_commands as add_online_commands
+    parser.commands.update(add_online_commands(sub, make))
     return parser
 
 

@@ -45,7 +45,8 @@ from pendulum_rig.progress import Progress, ProgressOption, check_progress, line
 from ._built import _BUILT, _fingerprint, built_estimator, estimator_model
 from ._built import _Built as _Built   # (re-exported: the cache's type, as before)
 from .horizon import MHEOptions, MovingHorizonEstimator
-from .online import OnlineEstimator
+from .result import CSV_COLUMNS, STATE_NAMES
+from .online._estimator import OnlineEstimator
 from ._monitor import ABSURD_MM, InnovationMonitor, noise_ratio
 from .preflight import preflight
 from ._reference import find_reference, read_log as _read_kept
@@ -60,17 +61,6 @@ __all__ = ["estimate", "METHODS", "reference_angle", "slider_marker_name", "writ
 #: The estimation methods (see the module docstring).
 Method = Literal["mhe", "smoother", "ekf", "ukf", "geometric", "naive", "lowpass"]
 METHODS: tuple[str, ...] = get_args(Method)
-#: Columns of estimate.csv (then a ``<name>_estimate`` column per parameter estimated with the
-#: states). ``status``: ``ok`` where the frame's window converged at the first attempt, else the
-#: solver's status; ``outlier``: 1 where the frame's measurement is an outlier
-#: (:data:`mhe.result.OUTLIER_WEIGHT`; for the geometric methods only coordinates beyond
-#: :data:`mhe._monitor.ABSURD_MM`).
-#: ``nis``: the frame's normalised innovation squared against the prediction from the frames
-#: before it (:mod:`mhe._monitor`; empty for the geometric methods and where nothing was measured);
-#: ``mismatch``: 1 inside a sustained mismatch with the calibration (``--continue-on-mismatch``).
-CSV_COLUMNS = ("time_s", "theta_rad", "theta_dot_rad_s", "r_m", "r_dot_m_s", "theta_std_rad", "status", "outlier",
-               "nis", "mismatch")
-STATE_NAMES = ("theta_rad", "theta_dot_rad_s", "r_m", "r_dot_m_s")
 
 
 def slider_marker_name(trial: Trial, calibration: Calibration, rig: Rig | None = None,

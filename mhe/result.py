@@ -25,8 +25,21 @@ from pendulum_rig.status import Outcome, Status
 
 from ._monitor import NOISE_WARN_RATIO
 
-__all__ = ["EstimateResult", "NO_SOLVER", "status_label", "first_attempt", "OUTLIER_WEIGHT", "OUTLIER_FALSE_ALARM",
+__all__ = ["CSV_COLUMNS", "STATE_NAMES",
+           "EstimateResult", "NO_SOLVER", "status_label", "first_attempt", "OUTLIER_WEIGHT", "OUTLIER_FALSE_ALARM",
            "outlier_threshold", "residual_outliers", "nis_outliers"]
+
+#: Columns of estimate.csv (then a ``<name>_estimate`` column per parameter estimated with the
+#: states). ``status``: ``ok`` where the frame's window converged at the first attempt, else the
+#: solver's status; ``outlier``: 1 where the frame's measurement is an outlier
+#: (:data:`mhe.result.OUTLIER_WEIGHT`; for the geometric methods only coordinates beyond
+#: :data:`mhe._monitor.ABSURD_MM`).
+#: ``nis``: the frame's normalised innovation squared against the prediction from the frames
+#: before it (:mod:`mhe._monitor`; empty for the geometric methods and where nothing was measured);
+#: ``mismatch``: 1 inside a sustained mismatch with the calibration (``--continue-on-mismatch``).
+CSV_COLUMNS = ("time_s", "theta_rad", "theta_dot_rad_s", "r_m", "r_dot_m_s", "theta_std_rad", "status", "outlier",
+               "nis", "mismatch")
+STATE_NAMES = ("theta_rad", "theta_dot_rad_s", "r_m", "r_dot_m_s")
 
 #: The status of a method without a solver (the filters, the geometric methods): written ``ok``.
 NO_SOLVER = Status(Outcome.SUCCESS, detail="ok")

@@ -86,8 +86,8 @@ def overhead(manifest: Path, out: Path, repeat: int, method: str = "mhe") -> dic
     """
     from distributed import Client, LocalCluster
     from identification import read_calibration
-    from mhe._runner import LOCAL_CONFIG
-    from mhe._tasks import estimate_task
+    from mhe.batch._runner import LOCAL_CONFIG
+    from mhe.batch._tasks import estimate_task
     from mhe.horizon import MHEOptions
     from pendulum_rig import read_rig
 
@@ -122,7 +122,7 @@ def ceiling(manifest: Path, out: Path, repeat: int, method: str = "mhe") -> floa
     from concurrent.futures import ProcessPoolExecutor
 
     from identification import read_calibration
-    from mhe._tasks import estimate_task
+    from mhe.batch._tasks import estimate_task
     from mhe.horizon import MHEOptions
     from pendulum_rig import read_rig
 

@@ -2,8 +2,8 @@
 
 What it measures, in one process, on the sample rig's held-out trial
 (``data/sample/coupled_holdout.c3d``, 60 s at 100 Hz; ``--seconds`` cuts it
-to its first S s). The trial is published by :func:`mhe.lsl.replay` in a
-thread and estimated by :func:`mhe.stream.stream` in the main thread, each
+to its first S s). The trial is published by :func:`mhe.online._lsl.replay` in a
+thread and estimated by :func:`mhe.online._stream.stream` in the main thread, each
 run on its own LSL stream name (uuid4); the calibration is identified from
 ``data/sample/rig.toml`` (30-70 s) or read from ``--calibration``.
 
@@ -14,7 +14,7 @@ run on its own LSL stream name (uuid4); the calibration is identified from
    and the stream's CSV against the offline ``mhe.estimate(trial, cal)``
    (both at the CSV's 10 significant digits): max |theta_stream -
    theta_offline| over all rows, and whether the rows are equal (same count,
-   same status text). Once with the default :class:`~mhe.stream.LatePolicy`,
+   same status text). Once with the default :class:`~mhe.online._stream.LatePolicy`,
    once with a policy that never goes late (identity expected: max diff 0).
    Goals: p99 latency <= 2 ms at 100 Hz; identical at 1x.
 1b. Faster than real time, the default policy, the CSV written: ``speed=4``
@@ -137,8 +137,8 @@ def timed_estimator(cal, options, rate_hz: float, n_frames: int):
 
 def stream_run(trial, cal, options, late, speed: float, offline: np.ndarray, out: Path | None = None) -> dict:
     """One replay (thread) -> stream (here) run on fresh uuid4 stream names; its figures."""
-    import mhe.lsl
-    from mhe.stream import stream
+    import mhe.online._lsl
+    from mhe.online import stream
 
     name = f"bench-stream-{uuid.uuid4().hex[:12]}"
     est = timed_estimator(cal, options, float(trial.rate_hz), trial.n_frames)
@@ -146,7 +146,7 @@ def stream_run(trial, cal, options, late, speed: float, offline: np.ndarray, out
 
     def publish():
         try:
-            box["replay"] = mhe.lsl.replay(trial, name, speed=speed, wait_s=30.0)
+            box["replay"] = mhe.online._lsl.replay(trial, name, speed=speed, wait_s=30.0)
         except BaseException as exc:  # noqa: BLE001 - re-raised in the main thread
             box["error"] = exc
 
@@ -199,7 +199,7 @@ def alone(trial, name: str, cal, options) -> float:
 
 def faster(trial, cal, solvers: dict, theta_off: dict, offline: pd.DataFrame, repeats: int) -> None:
     """Section 1b: the replay at 4x (default MHE, with its CSV) and 10x (rti), the default late policy."""
-    from mhe.stream import LatePolicy
+    from mhe.online import LatePolicy
 
     runs: dict[tuple[float, str], list[dict]] = {(4.0, GN): [], (10.0, "rti"): []}
     with tempfile.TemporaryDirectory(prefix="bench_stream_") as work:
@@ -260,7 +260,7 @@ def main(argv=None) -> int:
 
     import mhe
     from mhe.estimate import csv_frame, slider_marker_name
-    from mhe.stream import NEVER_LATE, LatePolicy
+    from mhe.online import NEVER_LATE, LatePolicy
     from pendulum_rig import read_rig, read_trial
 
     policies = {"default": LatePolicy(), "never late": NEVER_LATE}

@@ -68,7 +68,7 @@ def sigint_default() -> None:
 
 def stream_rows(result):
     """An :class:`~mhe.result.EstimateResult`'s frames as the rows ``stream --out`` hands its writer
-    thread (:class:`mhe._loop.Row`; :class:`mhe._stream_writer.RowText` makes estimate.csv's text of them)."""
+    thread (:class:`mhe._loop.Row`; :class:`mhe.online._writer.RowText` makes estimate.csv's text of them)."""
     import math
 
     from mhe._loop import Row

@@ -310,7 +310,7 @@ def test_an_output_folder_that_is_a_file_and_a_damaged_task_record_are_named(tmp
     (tmp_path / "file").write_text("x")
     assert main(["batch", str(SAMPLE), "--out", str(tmp_path / "file"), "--quiet"]) == 2
     assert "an existing file" in capsys.readouterr().err
-    from mhe._store import TaskStore
+    from mhe.batch._store import TaskStore
 
     store = TaskStore(tmp_path / "out")
     (tmp_path / "out" / "x.csv").write_text("theta_rad\n0.1\n")
@@ -328,8 +328,8 @@ def test_an_output_folder_that_is_a_file_and_a_damaged_task_record_are_named(tmp
 def test_a_task_whose_worker_dies_is_an_error_row_message_and_the_cluster_goes_on():
     import dask
 
-    from mhe._runner import DaskRunner
-    from mhe.batch import _one_line
+    from mhe.batch._runner import DaskRunner
+    from mhe.batch._run import _one_line
 
     def die():
         os._exit(3)                 # the worker process ends mid-task, as a native crash would

@@ -1,4 +1,4 @@
-"""The batch report (mhe.batch_report): one self-contained HTML page, parsed back with html.parser.
+"""The batch report (mhe.batch._report): one self-contained HTML page, parsed back with html.parser.
 
 The table has 2 rigs x 2 logs x 2 methods plus one identification row per rig; rig ``beta`` failed
 its identification and one estimation task failed. One log is called ``<b>&x`` to check that names
@@ -17,7 +17,7 @@ import pytest
 from matplotlib.figure import Figure
 from matplotlib.image import imread
 
-from mhe.batch_report import PARAMETER_NAMES, write_batch_report
+from mhe.batch import PARAMETER_NAMES, write_batch_report
 from pendulum_rig import DataError
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"

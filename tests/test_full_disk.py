@@ -122,7 +122,7 @@ def make_world(folder: Path) -> World:
 
 def batch_table() -> pd.DataFrame:
     """A batch's results table: one rig, its identification row and two estimates."""
-    from mhe.batch_report import PARAMETER_NAMES, REQUIRED_COLUMNS
+    from mhe.batch import PARAMETER_NAMES, REQUIRED_COLUMNS
 
     cols = list(REQUIRED_COLUMNS) + [c for n in PARAMETER_NAMES for c in (n, f"{n}_std")]
     base = dict.fromkeys(cols, np.nan) | {"message": "", "warnings": "", "reference": ""}
@@ -183,12 +183,12 @@ def _write_png(w, p):
 
 
 def _write_html(w, p):
-    from mhe.batch_report import write_batch_report
+    from mhe.batch import write_batch_report
     return write_batch_report(p, w.table)
 
 
 def _write_parquet(w, p):   # results.parquet, then results.csv: the first one fails here
-    from mhe.batch import _write_table
+    from mhe.batch._run import _write_table
     return _write_table(w.table, p.parent)
 
 
@@ -907,7 +907,7 @@ def test_study_refused_at_any_file(tmp_path, monkeypatch, capsys):
     """``study`` (in this process; short smooth-model trials at 50 Hz, the classical fit): a simulated
     rig's files (written by its task), then the batch's; a full disk in the simulation is the run's
     error, not a task's."""
-    import mhe.study
+    from mhe.batch import _study
     from pendulum_rig.synth import SynthOptions, TrialSpec
 
     pytest.importorskip("pyarrow")
@@ -916,11 +916,11 @@ def test_study_refused_at_any_file(tmp_path, monkeypatch, capsys):
         TrialSpec("slider_decay", "slider", 2.0, r0_offset_mm=15.0),
         TrialSpec("coupled_decay", "coupled", 2.0, theta0_rad=0.5, r0_offset_mm=6.0),
         TrialSpec("coupled_holdout", "coupled", 1.0, theta0_rad=-0.4, in_manifest=False)))
-    real = mhe.study.study_rigs
+    real = _study.study_rigs
 
     def quick(m):
         _fixed_noise(m)
-        m.setattr(mhe.study, "study_rigs", lambda *a, **k: real(*a, **{**k, "base": base}))
+        m.setattr(_study, "study_rigs", lambda *a, **k: real(*a, **{**k, "base": base}))
 
     refused_run(["study", "--vary", "noise_mm=0.3", "--out", "{out}", "--workers", "1", "--methods", "geometric",
                  "--identify-method", "classical", "--no-report", "--quiet"], tmp_path / "out" / "study",
@@ -948,7 +948,7 @@ def test_the_stream_csv_on_a_disk_that_fills_up_keeps_whole_rows(world, disk):
     """``stream --out`` appends batches of rows (from its writer thread): on a real tmpfs with room
     for one batch, the second meets ENOSPC: the one error line, and the file cut back to the whole
     batch before it."""
-    from mhe._stream_writer import CsvWriter, RowText
+    from mhe.online._writer import CsvWriter, RowText
 
     text, rows = RowText(world.result.state_names), stream_rows(world.result)
     batch = len(text.text(rows, header=True).encode())   # the first batch, with its header
@@ -967,9 +967,9 @@ def test_the_stream_csv_on_a_disk_that_fills_up_keeps_whole_rows(world, disk):
 
 @pytest.mark.parametrize("name", ["EDQUOT", "EFBIG"])
 def test_the_stream_csv_refused_at_its_opening_or_a_write(world, tmp_path, monkeypatch, name):
-    from mhe._stream_writer import CsvWriter, RowText
+    from mhe.online._writer import CsvWriter, RowText
 
-    module = sys.modules["mhe._stream_writer"]
+    module = sys.modules["mhe.online._writer"]
     code = getattr(errno, name)
     real_open = builtins.open
     text = RowText(world.result.state_names)

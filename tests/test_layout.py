@@ -13,7 +13,7 @@ PACKAGES = ("pendulum_rig", "identification", "mhe", "pendulum_mhe")
 #: a package imports only those below it.
 BELOW = {"pendulum_rig": set(), "identification": {"pendulum_rig"}, "mhe": {"pendulum_rig", "identification"},
          "pendulum_mhe": {"pendulum_rig", "identification", "mhe"}}
-MODULES = sorted(p.relative_to(ROOT) for pkg in PACKAGES for p in (ROOT / pkg).glob("*.py"))
+MODULES = sorted(p.relative_to(ROOT) for pkg in PACKAGES for p in (ROOT / pkg).rglob("*.py"))
 #: The issue's bound ("no module over ~700 lines"): beyond it a module holds more than one thing.
 MAX_LINES = 700
 
@@ -131,7 +131,7 @@ def test_the_import_graph_finds_a_circle():
     assert _circles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"d", "a"}}) == [["a", "b", "c"]]
     graph = _import_graph()
     assert "pendulum_rig" in graph and "pendulum_rig.trial" in graph["pendulum_rig"]
-    assert "mhe.online" in graph["mhe.stream"]                    # a relative import resolved
+    assert {"mhe.online._estimator", "mhe.horizon"} <= graph["mhe.online._stream"]   # relative imports resolved
     assert "pendulum_rig._ezc3d_child" in graph["pendulum_rig.c3d"]  # `from . import x` in a function
 
 
@@ -140,3 +140,18 @@ def test_no_import_circle_between_modules():
     # a function; a submodule importing its own package's __init__ (which imports it) is a circle
     circles = _circles(_import_graph())
     assert not circles, "import circles: " + "; ".join(" <-> ".join(c) for c in circles)
+
+
+#: Issue 23: beyond this a function does more than one step (``def`` to its last line, docstring included).
+MAX_FUNCTION_LINES = 100
+
+
+def test_no_library_function_is_over_100_lines():
+    long = []
+    for module in MODULES:
+        for node in ast.walk(ast.parse((ROOT / module).read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                n = node.end_lineno - node.lineno + 1
+                if n > MAX_FUNCTION_LINES:
+                    long.append(f"{module}:{node.lineno} {node.name} ({n} lines)")
+    assert not long, "functions over 100 lines: " + "; ".join(long)

@@ -38,7 +38,7 @@ def test_modules_log_through_their_own_logger_and_add_no_handler(module):
                 and module.name not in APPLICATION):
             # the logger of the module itself, never the root's or another of ours (the command line,
             # the application, configures the package's loggers); Dask's own loggers may be given a
-            # filter (mhe._runner drops the local cluster's shut-down noise), never a handler
+            # filter (mhe.batch._runner drops the local cluster's shut-down noise), never a handler
             args = [ast.unparse(a) for a in node.args]
             assert args == ["__name__"] or (len(args) == 1 and args[0].startswith("'distributed.")), \
                 f"{module}: {ast.unparse(node)}"

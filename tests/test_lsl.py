@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 from mhe.cli import main
-from mhe.lsl import (
+from mhe.online import (
     TIME_LABEL,
     import_pylsl,
     marker_stream_info,
@@ -239,7 +239,7 @@ def test_liblsl_info_lines_are_quiet_unless_the_user_configured_lsl(tmp_path):
         import logging, sys, time
         if len(sys.argv) > 2:
             logging.basicConfig(level=logging.DEBUG)    # pendulum-mhe -v: liblsl's own lines too
-        from mhe.lsl import import_pylsl, marker_stream_info, resolve_marker_stream
+        from mhe.online._lsl import import_pylsl, marker_stream_info, resolve_marker_stream
         pylsl = import_pylsl()
         outlet = pylsl.StreamOutlet(marker_stream_info(sys.argv[1], ["A"], 100.0))
         inlet = pylsl.StreamInlet(resolve_marker_stream(sys.argv[1], timeout_s=5.0))
@@ -301,9 +301,9 @@ def test_cli_bad_options_exit_2_with_one_line(extra, words, capsys):
 def test_cli_missing_trial_and_pylsl_not_loadable_exit_2(tmp_path, capsys, monkeypatch):
     code, _, err = _run(["replay", tmp_path / "nope.c3d", "--lsl-out", _name("cli")], capsys)
     assert code == 2 and "nope.c3d: trial: " in _one_error_line(err) and "no such file" in err
-    import mhe.lsl
+    import mhe.online._lsl
 
-    monkeypatch.setattr(mhe.lsl, "_pylsl", None)
+    monkeypatch.setattr(mhe.online._lsl, "_pylsl", None)
     monkeypatch.setitem(sys.modules, "pylsl", None)   # what Python does when a package cannot be imported
     code, _, err = _run(["replay", SAMPLE_TRIAL, "--lsl-out", _name("cli")], capsys)
     # the extra named with the pip install that adds it, before the trial is read

@@ -6,7 +6,7 @@ import inspect
 
 import pytest
 
-PACKAGES = ("pendulum_rig", "identification", "mhe", "pendulum_mhe")
+PACKAGES = ("pendulum_rig", "identification", "mhe", "mhe.batch", "mhe.online", "pendulum_mhe")
 
 
 def _public():
@@ -64,3 +64,29 @@ def test_options_after_the_data_are_keyword_only(name, f):
     positional_defaults = [p.name for p in inspect.signature(f).parameters.values()
                            if p.kind is p.POSITIONAL_OR_KEYWORD and p.default is not p.empty]
     assert positional_defaults == [], f"{name}: options that may be passed by position: {positional_defaults}"
+
+
+#: The modules' paths before mhe.batch and mhe.online (issue 23) -> where they are now.
+MOVED = {"mhe.stream": "mhe.online._stream", "mhe.lsl": "mhe.online._lsl", "mhe.study": "mhe.batch._study",
+         "mhe.batch_report": "mhe.batch._report"}
+
+
+def test_the_paths_before_the_sub_packages_still_import_the_same_objects():
+    import subprocess
+    import sys
+
+    for old, new in MOVED.items():
+        assert importlib.import_module(old) is importlib.import_module(new)
+    for pkg in ("mhe.batch", "mhe.online"):
+        mod, top = importlib.import_module(pkg), importlib.import_module("mhe")
+        for name in mod.__all__:
+            if name in top.__all__:
+                assert getattr(top, name) is getattr(mod, name), f"{pkg}.{name}"
+    # in a fresh interpreter (``mhe.batch`` as an attribute of mhe is the function, as before: the
+    # package through importlib), with nothing of mhe imported before: the old paths of today's scripts
+    code = ("from mhe.stream import LatePolicy, stream; from mhe.lsl import replay; from mhe.study import parse_vary; "
+            "from mhe.batch_report import write_batch_report; import importlib; "
+            "o, b = importlib.import_module('mhe.online'), importlib.import_module('mhe.batch'); "
+            "assert LatePolicy is o.LatePolicy and replay is o.replay and parse_vary is b.parse_vary")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr

@@ -26,8 +26,8 @@ import pytest
 from identification import read_calibration
 from mhe import OnlineEstimator, estimate
 from mhe.estimate import csv_frame
-from mhe.lsl import import_pylsl, marker_stream_info, replay
-from mhe.stream import NEVER_LATE, LatePolicy, stream
+from mhe.online import import_pylsl, marker_stream_info, replay
+from mhe.online import NEVER_LATE, LatePolicy, stream
 from pendulum_rig import read_trial
 
 from test_online import _with_gaps
@@ -365,7 +365,7 @@ class _Refusing(io.FileIO):
 
 
 def test_a_write_refused_on_the_writer_thread_ends_the_stream_with_whole_lines(rig, tmp_path, monkeypatch):
-    import mhe._stream_writer as writer_module
+    import mhe.online._writer as writer_module
     from pendulum_rig.errors import OutputError
 
     rr, cal, _, trial, _ = rig
@@ -398,7 +398,7 @@ def test_the_writer_thread_s_text_is_estimate_csv_s_byte_for_byte(rig):
     # the known answer: the rows' table through pandas, as estimate.csv is written (_csv_text of
     # csv_frame); the rows from the online MHE on the log with dropouts, late modes drawn (seed 22:
     # rti steps and predictions, whose status text has a comma, so its quoting), a pause bridged
-    from mhe._stream_writer import RowText
+    from mhe.online._writer import RowText
     from mhe.estimate import _csv_text
 
     rr, cal, _, trial, _ = rig
@@ -423,7 +423,7 @@ def test_the_writer_thread_s_text_is_estimate_csv_s_byte_for_byte(rig):
 
 
 def test_the_late_policy_counts_waiting_frames_in_seconds_at_fast_cameras():
-    from mhe.stream import LatePolicy
+    from mhe.online import LatePolicy
     from pendulum_rig import DataError
 
     p = LatePolicy()
@@ -445,7 +445,7 @@ def test_the_late_policy_counts_seconds_at_the_rate_the_frames_are_sent_at():
     # there, not the two of the camera's nominal rate (a 5 ms pause would then be "late")
     from collections import deque
 
-    from mhe.stream import SEND_RATE_FRAMES, _send_rate
+    from mhe.online._stream import SEND_RATE_FRAMES, _send_rate
 
     sent: deque[float] = deque(maxlen=SEND_RATE_FRAMES + 1)
     rates = [_send_rate(sent, 7.0 + 0.0025 * k, 100.0) for k in range(SEND_RATE_FRAMES + 8)]

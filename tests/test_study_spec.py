@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from mhe.study import (
+from mhe.batch import (
     STUDY_MANIFEST,
     VARY_KEYS,
     parse_vary,

@@ -82,7 +82,7 @@ def test_estimate_csv_and_mot_keep_every_microsecond(epoch_rig, tmp_path, t0):
 
 
 def test_stream_csv_rows_keep_every_microsecond(epoch_rig, tmp_path):
-    from mhe._stream_writer import CsvWriter, RowText
+    from mhe.online._writer import CsvWriter, RowText
     from mhe.estimate import estimate
 
     trial = _shifted(epoch_rig.trial, EPOCH_S)
@@ -177,7 +177,7 @@ def _listening(pid: int) -> list[tuple[str, int]]:
     (":0", True), ("127.0.0.1", True), ("127.0.0.1:http", True), ("127.0.0.1:65536", True), ("a b:1", True),
 ])
 def test_dashboard_address_is_host_and_port(address, bad):
-    from mhe._runner import dashboard_address
+    from mhe.batch._runner import dashboard_address
 
     if bad:
         with pytest.raises(DataError, match="--dashboard-address: expected HOST:PORT"):
@@ -187,7 +187,7 @@ def test_dashboard_address_is_host_and_port(address, bad):
 
 
 def _cluster_listeners(dashboard: bool | str) -> tuple[list[tuple[str, int]], str, dict]:
-    from mhe._runner import DaskRunner
+    from mhe.batch._runner import DaskRunner
 
     runner = DaskRunner(workers=1, dashboard=dashboard)
     try:
@@ -224,7 +224,7 @@ def test_dashboard_address_picks_the_dashboards_host():
 def test_batch_cli_passes_the_dashboard_address(tmp_path, monkeypatch, capsys):
     from mhe.cli import main
 
-    batch_module = importlib.import_module("mhe.batch")      # the module (``mhe.batch`` is also the function)
+    batch_module = importlib.import_module("mhe.batch._run")   # the module that runs the batch
     seen: dict = {}
 
     def fake_batch(rigs, out, **kw):
@@ -246,7 +246,7 @@ def test_batch_cli_passes_the_dashboard_address(tmp_path, monkeypatch, capsys):
 
 
 def _outlets(name: str, source_ids: list[str]) -> list:
-    from mhe.lsl import import_pylsl, marker_stream_info
+    from mhe.online import import_pylsl, marker_stream_info
 
     lsl = import_pylsl()
     return [lsl.StreamOutlet(marker_stream_info(name, ["SLIDER"], 100.0, source_id=s)) for s in source_ids]
@@ -254,7 +254,7 @@ def _outlets(name: str, source_ids: list[str]) -> list:
 
 @pytest.mark.parametrize("seed", [None, 91])
 def test_lsl_sources_of_one_name_are_refused_unless_one_is_picked(seed):
-    from mhe.lsl import resolve_marker_stream
+    from mhe.online import resolve_marker_stream
 
     if seed is None:
         ids = ["rig-a", "rig-b"]
@@ -304,7 +304,7 @@ def test_stream_cli_refuses_two_sources_and_passes_the_pick(epoch_rig, tmp_path,
         seen.update(kw)
         return SimpleNamespace(summary=lambda: "0 frames", rows_written=0)
 
-    monkeypatch.setattr(importlib.import_module("mhe.stream"), "stream", fake_stream)   # the module's
+    monkeypatch.setattr(importlib.import_module("mhe.online._stream"), "stream", fake_stream)   # the module's
     assert main([*argv, "--lsl-source-id", "cam-2", "--lsl-host", "rig-pc"]) == 0
     assert (seen["source_id"], seen["host"]) == ("cam-2", "rig-pc")
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ._console import say as _console_say
+from .._console import say as _console_say
 
 __all__ = ["add_commands"]
 
@@ -52,8 +52,8 @@ example:
 
 
 def _common(p: argparse.ArgumentParser) -> None:
-    from .estimate import METHODS
-    from .horizon import DEFAULT_HORIZON
+    from ..estimate import METHODS
+    from ..horizon import DEFAULT_HORIZON
 
     p.add_argument("--out", type=Path, required=True, help="output folder (created; reused to resume)")
     p.add_argument("--methods", default="mhe",
@@ -93,8 +93,8 @@ def add_commands(sub, make_parser) -> dict:
 def _options(args):
     from pendulum_rig import DataError
 
-    from .batch import BatchOptions
-    from .horizon import MHEOptions
+    from ._run import BatchOptions
+    from ..horizon import MHEOptions
 
     methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
     if args.workers is not None and args.workers < 1:
@@ -147,7 +147,7 @@ def _cmd_batch(args) -> int:
     from pendulum_rig.extras import require_extra
 
     require_extra("batch", what="pendulum-mhe batch")   # one line now, before any input is read
-    from .batch import batch
+    from ._run import batch
 
     options = _options(args)
     try:
@@ -163,8 +163,8 @@ def _cmd_study(args) -> int:
     from pendulum_rig.extras import require_extra
 
     require_extra("batch", what="pendulum-mhe study")
-    from .batch import study
-    from .study import parse_vary
+    from ._run import study
+    from ._study import parse_vary
 
     options = _options(args)
     vary = parse_vary(args.vary)

@@ -33,12 +33,13 @@ import os
 import re
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
-import jinja2
 import pandas as pd
 
 from pendulum_rig.atomic import write_text_atomic
 from pendulum_rig.errors import DataError, name_list
+from pendulum_rig.extras import require_extra
 from pendulum_rig.params import DERIVED_NAMES
 from pendulum_rig.params import PARAMETER_NAMES as _PARAMETERS
 
@@ -204,8 +205,19 @@ ul.notes { font-family: ui-monospace, monospace; font-size: 90%; }
 </html>
 """
 
-_COMPILED = jinja2.Environment(autoescape=True, undefined=jinja2.StrictUndefined, trim_blocks=True,
-                               lstrip_blocks=True).from_string(_TEMPLATE)
+_COMPILED: Any = None   # the template, compiled at the first report (jinja2 is the batch extra's)
+
+
+def _template() -> Any:
+    """The page's template, compiled once (jinja2 imported here: ``import mhe`` does not need it)."""
+    global _COMPILED
+    if _COMPILED is None:
+        require_extra("batch", what="the batch report")   # one line naming the pip install, not an ImportError
+        import jinja2
+
+        _COMPILED = jinja2.Environment(autoescape=True, undefined=jinja2.StrictUndefined, trim_blocks=True,
+                                       lstrip_blocks=True).from_string(_TEMPLATE)
+    return _COMPILED
 
 
 def write_batch_report(path: str | os.PathLike, table: pd.DataFrame, *,
@@ -298,7 +310,7 @@ def write_batch_report(path: str | os.PathLike, table: pd.DataFrame, *,
         acc_rows.append({"rig": r["rig"], "log": r["log"], "method": r["method"], "cells": cells,
                          "log_id": _anchor("log", r["rig"], r["log"]), "failed": r["status"] == "error"})
 
-    html = _COMPILED.render(
+    html = _template().render(
         title=str(title), notes=[str(n) for n in notes], charts=chart_data, rigs=rigs, failures=failures,
         n_rigs=len(rigs), n_logs=len(known), n_tasks=len(est),
         n_failed_ident=int((rig_rows["status"] == "error").sum()), n_failed_tasks=int((est["status"] == "error").sum()),

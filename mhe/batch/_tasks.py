@@ -25,15 +25,15 @@ import numpy as np
 
 from pendulum_rig import read_rig
 
-from ._reference import find_reference, read_log
-from ._built import _BUILT
-from .estimate import estimate
-from .horizon import MHEOptions
+from .._reference import find_reference, read_log
+from .._built import _BUILT
+from ..estimate import estimate
+from ..horizon import MHEOptions
 
 if TYPE_CHECKING:
     from identification.identify import Method as IdentifyMethod
 
-    from .estimate import Method
+    from ..estimate import Method
 
 __all__ = ["identify_task", "estimate_task", "plot_task", "simulate_task", "ACCURACY_COLUMNS"]
 
@@ -71,7 +71,7 @@ def _reference(trial, calibration, truth, missing=()):
     simulated log, else the encoder (or the pendulum marker) as :func:`mhe._reference.find_reference`
     finds it; ``(None, "", note)`` when there is none (or it is empty)."""
     if truth is not None:
-        from .study import truth_angle
+        from ._study import truth_angle
 
         t, theta = truth_angle(*truth)
         return np.interp(trial.time_s, t, theta), "truth", None
@@ -94,7 +94,7 @@ def _estimates(results: dict) -> dict:
 
 def _accuracy(trial, calibration, slider, results, truth, speed=None, missing=()):
     """(AccuracyReport or None, reference, the inputs of its plots, the warning about the reference or None)."""
-    from .report import accuracy_report
+    from ..report import accuracy_report
 
     theta_ref, kind, note = _reference(trial, calibration, truth, missing)
     if theta_ref is None:
@@ -123,7 +123,7 @@ def estimate_task(calibrated: dict, log: str, method: Method, options: MHEOption
     csv_unit : str
         The unit of a CSV log's coordinates (the rig's ``[csv] length_unit``).
     truth : (folder, log name), optional
-        A simulated log: score against its true angle (:func:`mhe.study.truth_angle`).
+        A simulated log: score against its true angle (:func:`mhe.batch.truth_angle`).
 
     Returns
     -------
@@ -163,7 +163,7 @@ def plot_task(calibrated: dict, log: str, slider: str, csv_unit: str, truth: tup
     CSV (a task done in an earlier run). Returns ``{file name: bytes}``
     (:data:`LOG_PLOTS`), empty when the log has no reference angle.
     """
-    from .plots import plot_accuracy
+    from ..plots import plot_accuracy
 
     cal = calibrated["calibration"]
     trial, missing = _read_log(log, slider, csv_unit, cal.markers.get("pendulum"))
@@ -178,12 +178,12 @@ def plot_task(calibrated: dict, log: str, slider: str, csv_unit: str, truth: tup
 
 
 def simulate_task(study_rig, folder: str) -> dict:
-    """Simulate one rig of a study into ``folder`` (:func:`mhe.study.simulate_study_rig`).
+    """Simulate one rig of a study into ``folder`` (:func:`mhe.batch.simulate_study_rig`).
 
     Unlike the other tasks this one writes, since the rig's tasks read its
     files: ``folder`` must be on a filesystem the workers share.
     """
-    from .study import simulate_study_rig
+    from ._study import simulate_study_rig
 
     t0 = time.perf_counter()
     manifest = simulate_study_rig(study_rig, folder)

@@ -1,6 +1,6 @@
 """Theta live from a Lab Streaming Layer marker stream: :func:`stream` (``pendulum-mhe stream``).
 
-The loop: pull a frame from the marker stream (:mod:`mhe.lsl`'s convention),
+The loop: pull a frame from the marker stream (:mod:`mhe.online`'s convention),
 push its slider marker to an :class:`~mhe.online.OnlineEstimator`, publish
 the estimate at once on an LSL stream (channels :data:`mhe.online.OUTPUT_CHANNELS`,
 timestamped with the frame's own LSL timestamp) and append the rows whose
@@ -33,7 +33,7 @@ written once its outlier flag (its residual as it leaves the window) and its
 mismatch flag (a second of frames after it) are final, so the file trails
 the stream by about a second; the end (Ctrl-C, ``duration_s``, an idle
 stream, a mismatch) writes the rest. The text is made and written by a
-thread of its own (:mod:`mhe._stream_writer`): the estimating thread takes
+thread of its own (:mod:`mhe.online._writer`): the estimating thread takes
 each frame's settled rows from the estimator (a few microseconds) and hands
 them over every ``flush_s``, so no frame waits for the file. A write the
 system refuses (a full disk, a quota) ends the stream at the next frame in an
@@ -77,11 +77,11 @@ from pendulum_rig import DataError
 from pendulum_rig.errors import MismatchError, name_list
 from pendulum_rig.progress import line_sink
 
-from .horizon import MHEOptions
-from .lsl import _linger, import_pylsl, read_layout, resolve_marker_stream
-from .online import OUTPUT_CHANNELS, OnlineEstimator
-from ._stepper import Mode
-from ._stream_writer import CsvWriter, RowText
+from ..horizon import MHEOptions
+from ._lsl import _linger, import_pylsl, read_layout, resolve_marker_stream
+from ._estimator import OUTPUT_CHANNELS, OnlineEstimator
+from .._stepper import Mode
+from ._writer import CsvWriter, RowText
 
 if TYPE_CHECKING:
     from identification.result import Calibration
@@ -249,7 +249,22 @@ class StreamResult:
 
 
 def output_stream_info(name: str, rate_hz: float, *, pylsl: ModuleType | None = None) -> Any:  # pylsl.StreamInfo
-    """The LSL stream of the estimates: type ``Estimate``, :data:`~mhe.online.OUTPUT_CHANNELS` (double64)."""
+    """The LSL stream of the estimates: type ``Estimate``, :data:`~mhe.online.OUTPUT_CHANNELS` (double64).
+
+    Parameters
+    ----------
+    name : str
+        The stream's name (its source id ``pendulum-mhe:<name>``).
+    rate_hz : float
+        Its nominal rate: the camera's, Hz.
+    pylsl : module, optional, keyword-only
+        The ``pylsl`` module to use (default: :func:`~mhe.online.import_pylsl`).
+
+    Returns
+    -------
+    pylsl.StreamInfo
+        One channel per estimate, each with its label and unit.
+    """
     lsl = import_pylsl() if pylsl is None else pylsl
     info = lsl.StreamInfo(name, "Estimate", len(OUTPUT_CHANNELS), float(rate_hz), lsl.cf_double64,
                           f"pendulum-mhe:{name}")
@@ -302,7 +317,7 @@ def stream(calibration: Calibration, lsl_in: str, *, marker: str | None = None, 
         Publish the estimates as an LSL stream of this name.
     out : str or Path, optional, keyword-only
         Write the rows to this CSV (estimate.csv's columns), from a thread of its own
-        (:mod:`mhe._stream_writer`: the estimating thread never waits for the file).
+        (:mod:`mhe.online._writer`: the estimating thread never waits for the file).
     duration_s : float, optional, keyword-only
         End after this long (wall time from the first frame).
     idle_s : float, optional, keyword-only
@@ -325,10 +340,10 @@ def stream(calibration: Calibration, lsl_in: str, *, marker: str | None = None, 
         Ends the run at the next frame boundary (Ctrl-C in the command line).
     say : callable, optional, keyword-only
         Receives one-line messages (the stream found, lost, back); they are logged too
-        (``mhe.stream``, INFO).
+        (``mhe.online._stream``, INFO).
     source_id, host : str, optional, keyword-only
         Pick the stream named `lsl_in` by its source id or host when more than one has that name
-        (:func:`mhe.lsl.resolve_marker_stream`; without them, more than one is a DataError).
+        (:func:`mhe.online.resolve_marker_stream`; without them, more than one is a DataError).
 
     Returns
     -------
@@ -349,7 +364,7 @@ def stream(calibration: Calibration, lsl_in: str, *, marker: str | None = None, 
                           rate_hz=rate_hz, options=options, on_mismatch=on_mismatch, late=late, flush_s=flush_s,
                           source_id=source_id, host=host)
     session = _Session(calibration, lsl_in, opts, estimator=estimator, stop=stop or threading.Event(),
-                       say=line_sink(say, log))    # logged (mhe.stream, INFO), and to the callable
+                       say=line_sink(say, log))    # logged (mhe.online._stream, INFO), and to the callable
     try:
         session.open()
         session.loop()

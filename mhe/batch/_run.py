@@ -19,7 +19,7 @@ Outputs in ``out``:
     Self-contained: summary, parameters per rig, the accuracy table, each
     log's plots (``<rig>/plots/<log>_*.png``).
 ``.tasks/``
-    The task store (:mod:`mhe._store`): a rerun skips every task whose inputs
+    The task store (:mod:`mhe.batch._store`): a rerun skips every task whose inputs
     (content hashes), options and package version are unchanged.
 
 Inputs are read by the workers from their paths (a cluster needs them on a
@@ -52,14 +52,14 @@ from pendulum_rig.version import __version__
 from ._runner import DaskRunner, SerialRunner, TaskProgress
 from ._store import TaskStore, file_digest, task_key
 from ._tasks import ACCURACY_COLUMNS, LOG_PLOTS, estimate_task, identify_task, plot_task
-from .estimate import METHODS, write_estimate
-from .horizon import MHEOptions
+from ..estimate import METHODS, write_estimate
+from ..horizon import MHEOptions
 
 if TYPE_CHECKING:
     from identification import Calibration, ShootingOptions
     from pendulum_rig import PhysicalParameters, SynthOptions
 
-    from .study import StudyRig
+    from ._study import StudyRig
 
 _Charts = Callable[[pd.DataFrame], Sequence[tuple[str, str | Path]]]
 
@@ -602,7 +602,7 @@ def _write_table(table: pd.DataFrame, out: Path) -> list[Path]:
 
 def _write_report(b: _Batch, table: pd.DataFrame, out: Path, charts: Sequence[tuple[str, str | Path]],
                   settings: Sequence[str]) -> Path:
-    from .batch_report import write_batch_report
+    from ._report import write_batch_report
 
     plots = {k: [(cap, out / rel) for (cap, _), rel in zip(LOG_PLOTS, files, strict=True)]
              for k, files in b.plots.items()}
@@ -623,7 +623,7 @@ def study(preset: str | PhysicalParameters, vary: Mapping[str, Sequence[Any]], s
     preset : str or PhysicalParameters
         The parameters every rig starts from (``"paper"``).
     vary : dict of str to sequence
-        Setting -> values (:data:`mhe.study.VARY_KEYS`; :func:`mhe.study.parse_vary` reads ``--vary``).
+        Setting -> values (:data:`mhe.batch.VARY_KEYS`; :func:`mhe.batch.parse_vary` reads ``--vary``).
     seeds : int
         Seeds per combination (the marker noise and the gaps).
     out : str or Path
@@ -641,7 +641,7 @@ def study(preset: str | PhysicalParameters, vary: Mapping[str, Sequence[Any]], s
         Its table has a column per varied setting and ``seed``; the accuracy
         columns are against the simulated truth (``reference`` is ``truth``).
     """
-    from .study import study_rigs
+    from ._study import study_rigs
 
     rigs = study_rigs(preset, vary, seeds, base=base)
     names = list(vary) + ["seed"]
@@ -653,7 +653,7 @@ def study(preset: str | PhysicalParameters, vary: Mapping[str, Sequence[Any]], s
             _plan_simulation(b, sr)
 
     def charts(table: pd.DataFrame) -> list[tuple[str, str | Path]]:
-        from .study import plot_planning
+        from ._study import plot_planning
 
         make_dirs(out_dir / "charts")
         return [(f"theta RMSE against {Path(p).stem.removeprefix('rmse_vs_')}", p)
@@ -666,7 +666,7 @@ def study(preset: str | PhysicalParameters, vary: Mapping[str, Sequence[Any]], s
 
 def _plan_simulation(b: _Batch, sr: StudyRig) -> None:
     from ._tasks import simulate_task
-    from .study import STUDY_MANIFEST
+    from ._study import STUDY_MANIFEST
 
     settings = {**sr.settings, "seed": sr.seed}
     folder = b.out / "rigs" / sr.name

@@ -1,4 +1,4 @@
-"""The live CSV of :func:`mhe.stream.stream`, written by a thread of its own (:class:`CsvWriter`).
+"""The live CSV of :func:`mhe.online.stream`, written by a thread of its own (:class:`CsvWriter`).
 
 The estimating thread must never wait for its output (issue 22): a batch of
 rows formatted and written on it (0.25 s of frames, about 3 ms through
@@ -49,14 +49,13 @@ from typing import TYPE_CHECKING, Sequence
 
 from pendulum_rig.errors import OutputError
 
-from .estimate import CSV_COLUMNS, STATE_NAMES
-from .result import first_attempt, status_label
+from ..result import CSV_COLUMNS, STATE_NAMES, first_attempt, status_label
 
 if TYPE_CHECKING:
     from pendulum_rig.status import Status
 
-    from ._loop import Row
-    from .online import OnlineEstimator
+    from .._loop import Row
+    from ._estimator import OnlineEstimator
 
 log = logging.getLogger(__name__)
 
@@ -72,13 +71,13 @@ MAX_BATCHES = 240
 
 
 class RowText:
-    """estimate.csv's lines of the frame loop's rows (the columns of :data:`mhe.estimate.CSV_COLUMNS`,
+    """estimate.csv's lines of the frame loop's rows (the columns of :data:`mhe.result.CSV_COLUMNS`,
     then ``<name>_estimate`` per parameter estimated with the states).
 
     Parameters
     ----------
     state_names : sequence of str
-        The model's states (the rig's: :data:`mhe.estimate.STATE_NAMES` among them).
+        The model's states (the rig's: :data:`mhe.result.STATE_NAMES` among them).
     estimate_names : sequence of str
         The parameters estimated with the states, in the rows' ``p`` order (none: no such column).
     """

@@ -1,5 +1,5 @@
 """``pendulum-mhe replay`` and ``pendulum-mhe stream``: the command lines of
-:func:`mhe.lsl.replay` and :func:`mhe.stream.stream`.
+:func:`mhe.online.replay` and :func:`mhe.online.stream`.
 
 Exit status: 0 when the trial was sent / the stream ended (``--duration``,
 ``--idle-timeout``); 2 for bad input (one line: a missing trial or
@@ -19,7 +19,7 @@ from pathlib import Path
 
 from pendulum_rig.interrupt import describe, exit_status, stop_on_signals
 
-from ._console import say as _say
+from .._console import say as _say
 
 __all__ = ["add_commands"]
 
@@ -126,7 +126,7 @@ def _cmd_replay(args) -> int:
 
     from pendulum_rig.extras import require_extra
 
-    from .lsl import _replay_markers, import_pylsl, replay
+    from ._lsl import _replay_markers, import_pylsl, replay
 
     require_extra("lsl", what="pendulum-mhe replay")   # one line now, before any input is read
     check_input_file(args.trial, what="trial", expected="a trial file (C3D, tidy CSV, Vicon Nexus CSV or OpenSim TRC)")
@@ -160,8 +160,8 @@ def _cmd_stream(args) -> int:
     from pendulum_rig import DataError
     from pendulum_rig.paths import check_input_file, check_output_file
 
-    from .lsl import import_pylsl
-    from .stream import NEVER_LATE, LatePolicy, stream
+    from ._lsl import import_pylsl
+    from ._stream import NEVER_LATE, LatePolicy, stream
     from pendulum_rig.extras import require_extra
 
     require_extra("lsl", what="pendulum-mhe stream")

@@ -20,7 +20,7 @@ What a live stream brings, and what the estimator does with it
 * a stall: an interval longer than 1.5 frame intervals is bridged by
   prediction at the frame rate, like a gap; after more than 10 s
   (:data:`mhe._loop.RESTART_AFTER_S`) the estimator starts again from the next frames;
-* a caller that falls behind (:func:`mhe.stream.stream`): ``mode="rti"``
+* a caller that falls behind (:func:`mhe.online.stream`): ``mode="rti"``
   solves a frame's window by one Gauss-Newton step instead of iterating
   to convergence, ``mode="predict"`` not at all (the frame's data stay in
   the window for the next solve).
@@ -46,12 +46,12 @@ from numpy.typing import ArrayLike
 from pendulum_rig import DataError
 from pendulum_rig.progress import Progress, ProgressOption
 
-from ._built import built_estimator
-from ._loop import RESTART_AFTER_S, FrameLoop, Row
-from ._monitor import ABSURD_MM, InnovationMonitor
-from ._stepper import MODES, Mode
-from .horizon import MHEOptions, MovingHorizonEstimator
-from .result import EstimateResult, first_attempt, status_label
+from .._built import built_estimator
+from .._loop import RESTART_AFTER_S, FrameLoop, Row
+from .._monitor import ABSURD_MM, InnovationMonitor
+from .._stepper import MODES, Mode
+from ..horizon import MHEOptions, MovingHorizonEstimator
+from ..result import EstimateResult, first_attempt, status_label
 
 log = logging.getLogger(__name__)
 
@@ -61,7 +61,7 @@ if TYPE_CHECKING:
 
 __all__ = ["OnlineEstimator", "FrameEstimate", "OUTPUT_CHANNELS"]
 
-#: The estimate's channels, as the LSL output stream carries them (:mod:`mhe.stream`).
+#: The estimate's channels, as the LSL output stream carries them (:mod:`mhe.online`).
 OUTPUT_CHANNELS = ("theta_rad", "theta_dot_rad_s", "r_m", "r_dot_m_s", "theta_std_rad")
 
 
@@ -223,7 +223,7 @@ class OnlineEstimator:
 
     def prepare(self) -> None:
         """Build now what the first estimated frame would build (the compiled frame kernels: about
-        0.2 s, once per estimator): :func:`mhe.stream.stream` calls it before its first frame, so
+        0.2 s, once per estimator): :func:`mhe.online.stream` calls it before its first frame, so
         that frame's solve does not keep the next ones waiting. The numbers are unchanged."""
         if self.estimator.options.uses_compiled:
             self.estimator._frame_kernels()
@@ -231,7 +231,7 @@ class OnlineEstimator:
     def pop_settled_rows(self) -> list[Row]:
         """The rows of :meth:`pop_settled` as the frame loop keeps them (:class:`mhe._loop.Row`; no
         table made: a few microseconds a row). For a caller that makes the table elsewhere
-        (:mod:`mhe._stream_writer`, on its own thread); each row is handed over once, by one of the two."""
+        (:mod:`mhe.online._writer`, on its own thread); each row is handed over once, by one of the two."""
         return self._loop.pop_settled()
 
     def finish_rows(self, *, check: bool = True) -> list[Row]:

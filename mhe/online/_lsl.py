@@ -442,7 +442,7 @@ def replay(trial: Trial, name: str, *, speed: float = 1.0, loop: bool = False, m
     stop : threading.Event, optional
         Checked between frames and while waiting: set, the replay ends.
     progress : callable(str), bool or None, default None
-        A line at most every 5 s, to logging (``mhe.lsl``, INFO) and to a callable; ``False`` is
+        A line at most every 5 s, to logging (``mhe.online._lsl``, INFO) and to a callable; ``False`` is
         silent (:data:`pendulum_rig.progress.ProgressOption`).
 
     Returns
