@@ -184,55 +184,74 @@ class WindowStepper:
             How the window is solved (:data:`MODES`).
         """
         tic = time.perf_counter()
-        prob, o = self.problem, self.options
-        N, nx, nw, nz, nv, ne = self.N, self.nx, self.nw, self.nz, self.nv, self.ne
-        lin, v, wbuf, q2 = self.lin, self.v, self.wbuf, self.q2
         k = self.k
-        left = None
         if k == 0:
-            P_pred = self.P0
+            P_pred, left = self.P0, None
         else:
-            X = self.X
-            if k >= N:
-                # the window slides: the arrival cost of the frame leaving it
-                left = np.empty(self.ny)
-                self.arrival.update(self.Yw[0], _index(self.Fw[0]), X[0], self.p_hat, self.dtw[0],
-                                    q2 / self.dtw[0], left)
-            # the prediction from the previous frame, linearised at its estimate
-            lin.x[:] = X[-1]
-            lin.dt[0] = dt
-            lin.evaluate()
-            self.x_new = lin.x_next.copy()
-            A_prev, G_prev = lin.A.copy(), lin.G.copy()
-            Qd = q2 / dt
-            if self.nc:
-                jac = self.consider.kernel
-                jx, jw, jdt, jp = jac.raw_in
-                jx[:] = X[-1]
-                jw[:] = 0.0
-                jdt[0] = dt
-                jp[:] = self.p_hat
-                jac()
-                Fp_prev = self.consider.F_p[:, self.consider.index].copy()
-                self.Pxx, self.Pxp = consider_predict(A_prev, Fp_prev, G_prev, Qd, self.Pxx, self.Pxp,
-                                                      self.consider.C)
-            # warm start: the previous solution shifted by one frame (same intervals, so the scaled
-            # disturbances shift unchanged); the new last node is the prediction
-            if o.warm_start:
-                self.Xg[:-1] = X[1:]
-                self.Xg[-1] = self.x_new
-                V = wbuf[nz:nz + nv].reshape(N - 1, nw)
-                V[:-1] = V[1:].copy()
-                V[-1] = 0.0
-            else:  # cold start: every node at the prediction, no disturbance
-                self.Xg[:] = self.x_new
-                wbuf[nz:] = 0.0
-            P_pred = A_prev @ self.P_end @ A_prev.T + (G_prev * Qd) @ G_prev.T
-            self.Yw[:-1] = self.Yw[1:]
-            self.Fw[:-1] = self.Fw[1:]
-            self.dtw[:-1] = self.dtw[1:]
-            self.dtw[-1] = dt
-            self.dt_last = dt
+            P_pred, left = self._slide(dt)
+        y, idx, nis, m_k, gated = self._innovation(y, P_pred)
+        self._window_data(k)
+        st, it = self._solve(mode, self._scaling())
+        X, p_out = self._window_estimate()
+        self._covariance(X[-1], y, idx, P_pred)
+        std = np.sqrt(np.maximum(np.diag(self.Pxx if self.nc else self.P_end), 0.0))
+        self.k = k + 1
+        return StepRecord(x=X[-1].copy(), std=std, p=p_out, y=y, nis=nis, m=m_k, gated=gated, status=st,
+                          iterations=it, step_s=time.perf_counter() - tic, left=left, index=k)
+
+    def _slide(self, dt: float) -> tuple[np.ndarray, np.ndarray | None]:
+        """Slide the window by one frame: arrival cost, prediction, warm start; ``(P_pred, left)``."""
+        N, nw, nz, nv = self.N, self.nw, self.nz, self.nv
+        lin, wbuf, q2, X = self.lin, self.wbuf, self.q2, self.X
+        left = None
+        if self.k >= N:
+            # the window slides: the arrival cost of the frame leaving it
+            left = np.empty(self.ny)
+            self.arrival.update(self.Yw[0], _index(self.Fw[0]), X[0], self.p_hat, self.dtw[0],
+                                q2 / self.dtw[0], left)
+        # the prediction from the previous frame, linearised at its estimate
+        lin.x[:] = X[-1]
+        lin.dt[0] = dt
+        lin.evaluate()
+        self.x_new = lin.x_next.copy()
+        A_prev, G_prev = lin.A.copy(), lin.G.copy()
+        Qd = q2 / dt
+        if self.nc:
+            self._consider_jacobian(X[-1], dt)
+            Fp_prev = self.consider.F_p[:, self.consider.index].copy()
+            self.Pxx, self.Pxp = consider_predict(A_prev, Fp_prev, G_prev, Qd, self.Pxx, self.Pxp,
+                                                  self.consider.C)
+        # warm start: the previous solution shifted by one frame (same intervals, so the scaled
+        # disturbances shift unchanged); the new last node is the prediction
+        if self.options.warm_start:
+            self.Xg[:-1] = X[1:]
+            self.Xg[-1] = self.x_new
+            V = wbuf[nz:nz + nv].reshape(N - 1, nw)
+            V[:-1] = V[1:].copy()
+            V[-1] = 0.0
+        else:  # cold start: every node at the prediction, no disturbance
+            self.Xg[:] = self.x_new
+            wbuf[nz:] = 0.0
+        P_pred = A_prev @ self.P_end @ A_prev.T + (G_prev * Qd) @ G_prev.T
+        self.Yw[:-1] = self.Yw[1:]
+        self.Fw[:-1] = self.Fw[1:]
+        self.dtw[:-1] = self.dtw[1:]
+        self.dtw[-1] = dt
+        self.dt_last = dt
+        return P_pred, left
+
+    def _consider_jacobian(self, x: np.ndarray, dt: float) -> None:
+        """Evaluate the parameter Jacobians (``consider.F_p``, ``consider.H_p``) at ``x``, ``dt``, no disturbance."""
+        jac = self.consider.kernel
+        jx, jw, jdt, jp = jac.raw_in
+        jx[:] = x
+        jw[:] = 0.0
+        jdt[0] = dt
+        jp[:] = self.p_hat
+        jac()
+
+    def _innovation(self, y, P_pred: np.ndarray) -> tuple[np.ndarray, Any, float, int, bool]:
+        """Take the new frame into the window: ``(y, idx, nis, m, gated)``, a gross outlier blanked."""
         # the frame's innovation against the prediction from the frames before it; a gross outlier
         # is blanked before any window sees it
         y = np.array(y, dtype=float)
@@ -240,6 +259,7 @@ class WindowStepper:
         idx = _index(fin)
         nis, m_k, gated = float("nan"), int(np.count_nonzero(fin)), False
         if idx is not None:
+            lin = self.lin
             lin.x[:] = self.x_new
             lin.dt[0] = self.dt_last
             lin.evaluate()
@@ -251,9 +271,13 @@ class WindowStepper:
                 idx = None
         self.Yw[-1] = y
         self.Fw[-1] = fin
-        # window data; in start-up the first nodes are copies of frame 0 (dt = 0, masked)
-        n_real = min(k + 1, N)
-        pad = N - n_real
+        return y, idx, nis, m_k, gated
+
+    def _window_data(self, k: int) -> None:
+        """Fill the window NLP's data (measurements, mask, intervals, disturbance std) for step ``k``."""
+        # in start-up the first nodes are copies of frame 0 (dt = 0, masked)
+        N, v = self.N, self.v
+        pad = N - min(k + 1, N)
         Yv, Mv, DTv, wsdv = v.Y, v.M, v.DT, v.wsd
         Yv[:pad] = 0.0
         Mv[:pad] = 0.0
@@ -264,7 +288,11 @@ class WindowStepper:
         Yv[pad:][~Fr] = 0.0                            # missing channels: masked, any finite value
         Mv[pad:] = Fr
         DTv[pad:] = self.dtw[pad:]
-        wsdv[pad:] = np.sqrt(q2[None, :] / self.dtw[pad:, None])
+        wsdv[pad:] = np.sqrt(self.q2[None, :] / self.dtw[pad:, None])
+
+    def _scaling(self) -> np.ndarray | None:
+        """Set the arrival prior and the variables' scaling; the multipliers rescaled to it (or None)."""
+        N, nx, nz, nv, v, wbuf = self.N, self.nx, self.nz, self.nv, self.v, self.wbuf
         zbar, Pbar = self.arrival.z, self.arrival.P
         v.xbar[:] = zbar[:nx]
         v.ST[:] = sqrt_information(Pbar).T
@@ -276,13 +304,19 @@ class WindowStepper:
         v.xnom[:] = self.Xg
         v.xsc[:] = np.maximum(sd[:nx], self.sc_floor)
         wbuf[:nz] = 0.0
-        if ne:
+        if self.ne:
             v.psc[:] = np.maximum(sd[nx:], 1e-12 * np.abs(zbar[nx:]) + 1e-300)
             v.p[self.est] = zbar[nx:]
             wbuf[nz + nv:] = 0.0
+        return lam
+
+    def _solve(self, mode: Mode, lam: np.ndarray | None) -> tuple[Status, int]:
+        """Solve the window as ``mode`` says (the solution in ``wbuf``, the multipliers kept); ``(status, it)``."""
+        o, nx, wbuf = self.options, self.nx, self.wbuf
         if mode == "predict":
             st, it = LATE_PREDICTED, 0
         else:
+            prob = self.problem
             one = mode == "rti" and o.window.solver == "gauss-newton"
             lam0 = lam if o.warm_start else None
             lam_new, st, it = prob.solve_in_place(lam0, max_iter=1) if one else prob.solve_in_place(lam0)
@@ -295,36 +329,36 @@ class WindowStepper:
             wbuf[:] = 0.0                              # keep the warm start
             lam = None
         self.lam = lam
+        return st, it
+
+    def _window_estimate(self) -> tuple[np.ndarray, np.ndarray | None]:
+        """The window's estimate from the solution: ``(X, p)``, the parameters re-estimated (or None)."""
+        N, nx, nz, nv, v, wbuf = self.N, self.nx, self.nz, self.nv, self.v, self.wbuf
         X = v.xnom + v.xsc * wbuf[:nz].reshape(N, nx)
         self.X = X
         p_out = None
-        if ne:
-            self.p_hat[self.est] = zbar[nx:] + v.psc * wbuf[nz + nv:]
+        if self.ne:
+            self.p_hat[self.est] = self.arrival.z[nx:] + v.psc * wbuf[nz + nv:]
             p_out = self.p_hat[self.est].copy()
-            lin.p[:] = self.p_hat                      # linearise at the estimated parameters
-        # covariance of the filtering estimate, along the MHE's estimates (P_pred: above)
-        lin.x[:] = X[-1]
+            self.lin.p[:] = self.p_hat                 # linearise at the estimated parameters
+        return X, p_out
+
+    def _covariance(self, x: np.ndarray, y: np.ndarray, idx, P_pred: np.ndarray) -> None:
+        """Update the filtering covariance (``P_end``; the consider one) at the frame's estimate ``x``."""
+        # along the MHE's estimates (P_pred: the prediction from the previous frame's)
+        lin = self.lin
+        lin.x[:] = x
         lin.dt[0] = self.dt_last
         lin.evaluate()
         if idx is None:
             self.P_end = P_pred
-        else:
-            Rk = self._R_of(self.R, y, lin.y)
-            if self.nc:
-                jac = self.consider.kernel
-                jx, jw, jdt, jp = jac.raw_in
-                jx[:] = X[-1]
-                jw[:] = 0.0
-                jdt[0] = self.dt_last
-                jp[:] = self.p_hat
-                jac()
-                self.Pxx, self.Pxp = consider_update(P_pred, self.Pxx, self.Pxp, self.consider.C, lin.H,
-                                                     self.consider.H_p[:, self.consider.index], Rk, idx)
-            _, self.P_end, _, _, _ = masked_update(X[-1], P_pred, y, lin.y, lin.H, Rk, idx, self.eye)
-        std = np.sqrt(np.maximum(np.diag(self.Pxx if self.nc else self.P_end), 0.0))
-        self.k = k + 1
-        return StepRecord(x=X[-1].copy(), std=std, p=p_out, y=y, nis=nis, m=m_k, gated=gated, status=st,
-                          iterations=it, step_s=time.perf_counter() - tic, left=left, index=k)
+            return
+        Rk = self._R_of(self.R, y, lin.y)
+        if self.nc:
+            self._consider_jacobian(x, self.dt_last)
+            self.Pxx, self.Pxp = consider_update(P_pred, self.Pxx, self.Pxp, self.consider.C, lin.H,
+                                                 self.consider.H_p[:, self.consider.index], Rk, idx)
+        _, self.P_end, _, _, _ = masked_update(x, P_pred, y, lin.y, lin.H, Rk, idx, self.eye)
 
     def window_outputs(self) -> tuple[int, np.ndarray]:
         """``h`` at the current window's estimate of the frames still in it.
