@@ -347,7 +347,25 @@ def accuracy_report(time_s: ArrayLike, reference_theta_rad: ArrayLike, estimates
     the per-cycle table also gives the amplitude-to-amplitude variant.
     """
     t, ref, est, gap = check_inputs(time_s, reference_theta_rad, estimates, gap_mask)
-    n = t.size
+    skip_s, use, speed = _checked_options(t, ref, est, skip_s, speed, min_extremum_frac)
+    ev = _evaluation(t, ref, use, gap, reference_theta_dot_rad_s, min_extremum_frac)
+    rows = []
+    methods = []
+    for name, arrays in est.items():
+        accuracy, method_rows = _method_accuracy(name, arrays, ev, speed)
+        rows.extend(method_rows)
+        methods.append(accuracy)
+    per_cycle = pd.DataFrame(rows, columns=list(_PER_CYCLE_COLUMNS))
+    deg = math.degrees(1.0)
+    return AccuracyReport(methods=tuple(methods), reference=str(reference), per_cycle=per_cycle, skip_s=skip_s,
+                          n_frames=t.size, reference_rate=ev.rate_source, extremum_threshold_deg=ev.threshold * deg,
+                          period_s=ev.period)
+
+
+def _checked_options(t: np.ndarray, ref: np.ndarray, est: Mapping[str, Any], skip_s: float,
+                     speed: Mapping[str, tuple[float, float]] | None,
+                     min_extremum_frac: float) -> tuple[float, np.ndarray, dict[str, tuple[float, float]]]:
+    """Check the report's options: ``(skip_s, use, speed)``, ``use`` the evaluated frames."""
     skip_s = float(skip_s)
     if not (math.isfinite(skip_s) and skip_s >= 0):
         raise DataError(None, "skip_s", "a finite number of seconds >= 0", f"{skip_s}")
@@ -367,14 +385,37 @@ def accuracy_report(time_s: ArrayLike, reference_theta_rad: ArrayLike, estimates
         except (TypeError, ValueError):
             raise DataError(None, f"speed[{name!r}]", "a pair (median_ms, p95_ms)", repr(v)) from None
         speed[name] = (med, p95)
+    return skip_s, use, speed
 
+
+@dataclass(frozen=True)
+class _Evaluation:
+    """The reference side of a report: the evaluated frames, the reference's rate and extrema."""
+
+    t: np.ndarray
+    ref: np.ndarray
+    use: np.ndarray
+    gap: np.ndarray
+    ref_rate: np.ndarray
+    rate_source: str
+    period: float
+    threshold: float
+    imax: np.ndarray
+    imin: np.ndarray
+    half_window: int
+    span: float
+
+
+def _evaluation(t: np.ndarray, ref: np.ndarray, use: np.ndarray, gap: np.ndarray,
+                reference_theta_dot_rad_s: ArrayLike | None, min_extremum_frac: float) -> _Evaluation:
+    """Reduce the reference over the evaluated frames: its period, rate, extrema and range."""
     ref_use = np.where(use, ref, np.nan)
     period = dominant_period(t, ref_use)
     if reference_theta_dot_rad_s is None:
         ref_rate = reference_rate(t, ref, period)
         rate_source = "computed (cubic Savitzky-Golay derivative of the reference angle)"
     else:
-        ref_rate = as_vector(reference_theta_dot_rad_s, "reference_theta_dot_rad_s", n)
+        ref_rate = as_vector(reference_theta_dot_rad_s, "reference_theta_dot_rad_s", t.size)
         rate_source = "given"
 
     amax = float(np.nanmax(np.abs(ref_use)))
@@ -383,70 +424,79 @@ def accuracy_report(time_s: ArrayLike, reference_theta_rad: ArrayLike, estimates
     dt = float(np.median(np.diff(t)))
     half_window = int(round(0.25 * period / dt)) if np.isfinite(period) else 0
     span = float(np.nanmax(ref_use) - np.nanmin(ref_use))
-    deg = math.degrees(1.0)
+    return _Evaluation(t=t, ref=ref, use=use, gap=gap, ref_rate=ref_rate, rate_source=rate_source, period=period,
+                       threshold=threshold, imax=imax, imin=imin, half_window=half_window, span=span)
 
-    rows = []
-    methods = []
-    for name, arrays in est.items():
-        theta = arrays["theta_rad"]
-        err = theta - ref
-        have = use & np.isfinite(theta)
-        e = err[have] * deg
-        in_gap = use & gap
-        e_gap = err[in_gap & np.isfinite(theta)] * deg
-        rmse = _rmse(e)
-        rate = arrays.get("theta_dot_rad_s")
-        if rate is not None:
-            ok = use & np.isfinite(rate) & np.isfinite(ref_rate)
-            rate_rmse = _rmse((rate[ok] - ref_rate[ok]) * deg)
-        else:
-            rate_rmse = _NAN
-        std = arrays.get("theta_std_rad")
-        if std is not None:
-            ok = have & np.isfinite(std)
-            within = float(np.mean(np.abs(err[ok]) <= 2.0 * std[ok])) if ok.any() else _NAN
-        else:
-            within = _NAN
-        eq12 = {}
-        method_rows = []
-        for kind, idx in (("max", imax), ("min", imin)):
-            r = ref[idx]
-            th = theta[idx]
-            rel = 100.0 * (th - r) / r
-            peak = np.full(idx.size, np.nan)
-            if half_window > 0:
-                for j, i in enumerate(idx.tolist()):
-                    w = theta[max(0, i - half_window):i + half_window + 1]
-                    w = w[np.isfinite(w)]
-                    if w.size:
-                        peak[j] = w.max() if kind == "max" else w.min()
+
+def _method_accuracy(name: str, arrays: Mapping[str, Any], ev: _Evaluation,
+                     speed: Mapping[str, tuple[float, float]]) -> tuple[MethodAccuracy, list[tuple[Any, ...]]]:
+    """One method's figures, and its per-cycle rows in time order."""
+    deg = math.degrees(1.0)
+    use, ref = ev.use, ev.ref
+    theta = arrays["theta_rad"]
+    err = theta - ref
+    have = use & np.isfinite(theta)
+    e = err[have] * deg
+    in_gap = use & ev.gap
+    e_gap = err[in_gap & np.isfinite(theta)] * deg
+    rmse = _rmse(e)
+    rate = arrays.get("theta_dot_rad_s")
+    if rate is not None:
+        ok = use & np.isfinite(rate) & np.isfinite(ev.ref_rate)
+        rate_rmse = _rmse((rate[ok] - ev.ref_rate[ok]) * deg)
+    else:
+        rate_rmse = _NAN
+    std = arrays.get("theta_std_rad")
+    if std is not None:
+        ok = have & np.isfinite(std)
+        within = float(np.mean(np.abs(err[ok]) <= 2.0 * std[ok])) if ok.any() else _NAN
+    else:
+        within = _NAN
+    method_rows, eq12 = _eq12_rows(name, theta, ev)
+    med, p95 = speed.get(name, (_NAN, _NAN))
+    span = ev.span
+    accuracy = MethodAccuracy(
+        method=name,
+        rmse_deg=rmse,
+        max_abs_deg=_maxabs(e),
+        rmse_gap_deg=_rmse(e_gap),
+        max_abs_gap_deg=_maxabs(e_gap),
+        n_gap_frames=int(in_gap.sum()),
+        n_gap_estimated=int(e_gap.size),
+        range_pct=100.0 * rmse / (span * deg) if span > 0 else _NAN,
+        theta_dot_rmse_deg_s=rate_rmse,
+        eq12_min_pct=_median(eq12["min"]),
+        eq12_max_pct=_median(eq12["max"]),
+        coverage=float(have.sum() / use.sum()),
+        n_frames=int(use.sum()),
+        step_ms_median=med,
+        step_ms_p95=p95,
+        eq12_min_worst_pct=_worst(eq12["min"]),
+        eq12_max_worst_pct=_worst(eq12["max"]),
+        within_2std=within,
+    )
+    return accuracy, sorted(method_rows, key=lambda r: r[3])  # in time order
+
+
+def _eq12_rows(name: str, theta: np.ndarray, ev: _Evaluation) -> tuple[list[tuple[Any, ...]], dict[str, np.ndarray]]:
+    """Eq. (12) at each reference extremum: the per-cycle rows and ``|E%|`` by kind ("max", "min")."""
+    deg = math.degrees(1.0)
+    ref, t, half_window = ev.ref, ev.t, ev.half_window
+    eq12 = {}
+    method_rows = []
+    for kind, idx in (("max", ev.imax), ("min", ev.imin)):
+        r = ref[idx]
+        th = theta[idx]
+        rel = 100.0 * (th - r) / r
+        peak = np.full(idx.size, np.nan)
+        if half_window > 0:
             for j, i in enumerate(idx.tolist()):
-                method_rows.append((name, kind, j + 1, i, t[i], r[j] * deg, th[j] * deg, rel[j], abs(rel[j]),
-                             peak[j] * deg, 100.0 * abs(peak[j] - r[j]) / abs(r[j])))
-            eq12[kind] = np.abs(rel)
-        rows.extend(sorted(method_rows, key=lambda r: r[3]))  # in time order
-        med, p95 = speed.get(name, (_NAN, _NAN))
-        methods.append(MethodAccuracy(
-            method=name,
-            rmse_deg=rmse,
-            max_abs_deg=_maxabs(e),
-            rmse_gap_deg=_rmse(e_gap),
-            max_abs_gap_deg=_maxabs(e_gap),
-            n_gap_frames=int(in_gap.sum()),
-            n_gap_estimated=int(e_gap.size),
-            range_pct=100.0 * rmse / (span * deg) if span > 0 else _NAN,
-            theta_dot_rmse_deg_s=rate_rmse,
-            eq12_min_pct=_median(eq12["min"]),
-            eq12_max_pct=_median(eq12["max"]),
-            coverage=float(have.sum() / use.sum()),
-            n_frames=int(use.sum()),
-            step_ms_median=med,
-            step_ms_p95=p95,
-            eq12_min_worst_pct=_worst(eq12["min"]),
-            eq12_max_worst_pct=_worst(eq12["max"]),
-            within_2std=within,
-        ))
-    per_cycle = pd.DataFrame(rows, columns=list(_PER_CYCLE_COLUMNS))
-    return AccuracyReport(methods=tuple(methods), reference=str(reference), per_cycle=per_cycle, skip_s=skip_s,
-                          n_frames=n, reference_rate=rate_source, extremum_threshold_deg=threshold * deg,
-                          period_s=period)
+                w = theta[max(0, i - half_window):i + half_window + 1]
+                w = w[np.isfinite(w)]
+                if w.size:
+                    peak[j] = w.max() if kind == "max" else w.min()
+        for j, i in enumerate(idx.tolist()):
+            method_rows.append((name, kind, j + 1, i, t[i], r[j] * deg, th[j] * deg, rel[j], abs(rel[j]),
+                                peak[j] * deg, 100.0 * abs(peak[j] - r[j]) / abs(r[j])))
+        eq12[kind] = np.abs(rel)
+    return method_rows, eq12
