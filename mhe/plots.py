@@ -87,13 +87,17 @@ def plot_accuracy(time_s: ArrayLike, reference_theta_rad: ArrayLike, estimates: 
     if names != list(est):
         raise DataError(None, "report", f"the report of these estimates ({list(est)})", f"methods {names}")
     folder = make_dirs(folder)
-    deg = math.degrees(1.0)
     skip_end = t[0] + report.skip_s if report.skip_s > 0 else None
     colors = [f"C{k + 1}" for k in range(len(est))]
-    out = []
+    return [
+        save_png(_over_reference(t, ref, est, report, gap, skip_end, colors), folder / "estimate_over_reference.png"),
+        save_png(_errors(t, ref, est, report, gap, skip_end, colors), folder / "error.png"),
+        save_png(_per_cycle(est, report, colors), folder / "error_per_cycle.png"),
+    ]
 
-    # estimate over reference: whole record and a zoom
-    fig, (ax_all, ax_zoom) = _figure(2)
+
+def _zoom(t: np.ndarray, gap: np.ndarray, report: AccuracyReport, skip_end: float | None) -> tuple[float, float]:
+    """The zoom's time range: three dominant periods around the longest dropout, or at the start."""
     period = report.period_s if math.isfinite(report.period_s) else 0.1 * (t[-1] - t[0])
     runs = _runs(gap)
     if runs:
@@ -104,6 +108,15 @@ def plot_accuracy(time_s: ArrayLike, reference_theta_rad: ArrayLike, estimates: 
     lo = max(t[0], centre - 1.5 * period)
     hi = min(t[-1], lo + 3.0 * period)
     lo = max(t[0], hi - 3.0 * period)
+    return lo, hi
+
+
+def _over_reference(t: np.ndarray, ref: np.ndarray, est: Mapping[str, Mapping[str, Any]], report: AccuracyReport,
+                    gap: np.ndarray, skip_end: float | None, colors: list[str]) -> Figure:
+    """The figure of each estimate over the reference: the whole record and a zoom (paper Figs. 6a, 7a, 8)."""
+    deg = math.degrees(1.0)
+    fig, (ax_all, ax_zoom) = _figure(2)
+    lo, hi = _zoom(t, gap, report, skip_end)
     for ax in (ax_all, ax_zoom):
         ax.plot(t, ref * deg, color="k", lw=1.6, label=report.reference)
         for (name, arrays), c in zip(est.items(), colors, strict=True):
@@ -125,9 +138,13 @@ def plot_accuracy(time_s: ArrayLike, reference_theta_rad: ArrayLike, estimates: 
         pad = 0.05 * (vals.max() - vals.min() + 1e-12)
         ax_zoom.set_ylim(vals.min() - pad, vals.max() + pad)
     ax_zoom.set_title("zoom")
-    out.append(save_png(fig, folder / "estimate_over_reference.png"))
+    return fig
 
-    # error vs time per method
+
+def _errors(t: np.ndarray, ref: np.ndarray, est: Mapping[str, Mapping[str, Any]], report: AccuracyReport,
+            gap: np.ndarray, skip_end: float | None, colors: list[str]) -> Figure:
+    """The figure of each method's error over time, with its +-2 std band when given."""
+    deg = math.degrees(1.0)
     fig, axes = _figure(len(est), height=2.0)
     for ax, (name, arrays), c, m in zip(axes, est.items(), colors, report.methods, strict=False):
         e = (arrays["theta_rad"] - ref) * deg
@@ -142,9 +159,11 @@ def plot_accuracy(time_s: ArrayLike, reference_theta_rad: ArrayLike, estimates: 
         ax.legend(loc="upper right", fontsize=8)
     axes[0].set_title(f"estimate - {report.reference}")
     axes[-1].set_xlabel("time [s]")
-    out.append(save_png(fig, folder / "error.png"))
+    return fig
 
-    # Eq. 12 per cycle, minimal and maximal amplitudes
+
+def _per_cycle(est: Mapping[str, Mapping[str, Any]], report: AccuracyReport, colors: list[str]) -> Figure:
+    """The figure of Eq. 12 at each minimal and maximal amplitude vs cycle number (paper Fig. 9)."""
     fig, axes = _figure(2, height=2.4)
     pc = report.per_cycle
     for ax, kind, what in zip(axes, ("min", "max"), ("minimal", "maximal"), strict=True):
@@ -162,5 +181,4 @@ def plot_accuracy(time_s: ArrayLike, reference_theta_rad: ArrayLike, estimates: 
         else:
             ax.set_ylim(bottom=0)
     axes[-1].set_xlabel("cycle")
-    out.append(save_png(fig, folder / "error_per_cycle.png"))
-    return out
+    return fig
