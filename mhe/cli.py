@@ -496,14 +496,34 @@ def build_parser() -> _Parser:
     parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     parser.commands = {}
+    for name, add in (("inspect", _add_inspect), ("simulate", _add_simulate), ("identify", _add_identify),
+                      ("estimate", _add_estimate), ("demo", _add_demo)):
+        parser.commands[name] = add(sub)
 
+    from mhe._batch_cli import add_commands
+
+    def make(name, help_, description, example):
+        return _with_verbose(sub.add_parser(name, help=help_, description=description, epilog=example,
+                                            formatter_class=argparse.RawDescriptionHelpFormatter))
+
+    parser.commands.update(add_commands(sub, make))
+    from mhe import _lsl_cli
+    parser.commands.update(_lsl_cli.add_commands(sub, make))
+    return parser
+
+
+def _add_inspect(sub) -> argparse.ArgumentParser:
+    """Add the ``inspect`` command (validate a rig manifest or a trial and summarise it)."""
     p = _add_command(sub, "inspect")
     p.add_argument("path", help=f"rig manifest (.toml) or trial ({TRIAL_FORMATS}: .c3d or .csv)")
     p.add_argument("--length-unit", choices=("mm", "m"), default=None,
                    help="coordinate unit of a CSV trial (default mm)")
     p.set_defaults(func=_cmd_inspect)
-    parser.commands["inspect"] = p
+    return p
 
+
+def _add_simulate(sub) -> argparse.ArgumentParser:
+    """Add the ``simulate`` command (write a synthetic rig with known parameters)."""
     p = _add_command(sub, "simulate")
     src = p.add_mutually_exclusive_group()
     src.add_argument("--preset", choices=("paper",), default="paper", help="parameter preset (default paper)")
@@ -524,8 +544,11 @@ def build_parser() -> _Parser:
     p.add_argument("--encoder-ratio", type=int, default=2, help="encoder samples per frame (default 2)")
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
     p.set_defaults(func=_cmd_simulate)
-    parser.commands["simulate"] = p
+    return p
 
+
+def _add_identify(sub) -> argparse.ArgumentParser:
+    """Add the ``identify`` command (a rig's parameters from its calibration trials)."""
     p = _add_command(sub, "identify")
     p.add_argument("rig", type=Path, help="rig manifest (.toml)")
     p.add_argument("--out", type=Path, required=True, help="calibration file to write (.json)")
@@ -543,8 +566,11 @@ def build_parser() -> _Parser:
                         "and rate)")
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
     p.set_defaults(func=_cmd_identify)
-    parser.commands["identify"] = p
+    return p
 
+
+def _add_estimate(sub) -> argparse.ArgumentParser:
+    """Add the ``estimate`` command (theta(t) on a trial from its slider marker)."""
     from mhe.horizon import DEFAULT_HORIZON, ENGINES
     from mhe.window import WindowOptions
     from mhe.estimate import METHODS
@@ -575,7 +601,12 @@ def build_parser() -> _Parser:
                         "second), go on and mark the frames (the mismatch column) instead of stopping")
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
     p.set_defaults(func=_cmd_estimate)
-    parser.commands["estimate"] = p
+    return p
+
+
+def _add_demo(sub) -> argparse.ArgumentParser:
+    """Add the ``demo`` command (identify the sample rig and estimate its held-out trial)."""
+    from mhe.horizon import DEFAULT_HORIZON
 
     p = _add_command(sub, "demo")
     p.add_argument("--rig", type=Path, default=None,
@@ -587,18 +618,7 @@ def build_parser() -> _Parser:
     p.add_argument("--horizon", type=int, default=DEFAULT_HORIZON, help=f"MHE window (default {DEFAULT_HORIZON})")
     p.add_argument("--quiet", action="store_true", help="less progress output")
     p.set_defaults(func=_cmd_demo)
-    parser.commands["demo"] = p
-
-    from mhe._batch_cli import add_commands
-
-    def make(name, help_, description, example):
-        return _with_verbose(sub.add_parser(name, help=help_, description=description, epilog=example,
-                                            formatter_class=argparse.RawDescriptionHelpFormatter))
-
-    parser.commands.update(add_commands(sub, make))
-    from mhe import _lsl_cli
-    parser.commands.update(_lsl_cli.add_commands(sub, make))
-    return parser
+    return p
 
 
 def _demo_defaults(args: argparse.Namespace) -> None:
