@@ -252,6 +252,33 @@ def estimate(trial: Trial | str | os.PathLike[str], calibration: Calibration | s
     """
     trial, calibration, rig = _inputs(trial, calibration, rig, marker)
     progress = check_progress(progress)
+    estimator, method_name = _method_of(method, options)
+    name = slider_marker_name(trial, calibration, rig, marker)
+    Y_raw = trial.marker(name)
+    trial, Y_all, absurd = _without_absurd(trial, name, Y_raw)
+    pre = preflight(trial, calibration, marker=name) if check else None
+    calibration = _with_process_noise(calibration, method_name, estimator, rig, progress)
+    res, k0 = _estimated(method_name, estimator, trial, Y_raw, Y_all, calibration, options, name, progress,
+                         on_mismatch)
+    res.info["marker"] = name
+    if pre is not None:
+        res.info["preflight"] = pre.to_dict()
+    if method_name == "mhe":                           # the online estimator did the rest
+        _check_usable(res, Y_all, res.outlier)
+        return res
+    if k0:
+        res = _pad_front(res, trial.time_s, k0)
+    if absurd.any():
+        res = dataclasses.replace(res, outlier=res.outlier | absurd,
+                                  info={**res.info, "gross_outliers": int(res.info.get("gross_outliers", 0))
+                                        + int(absurd.sum())})
+    _check_usable(res, Y_all, res.outlier)
+    return in_output_convention(res, calibration, copy=False)
+
+
+def _method_of(method: Method | MovingHorizonEstimator,
+               options: MHEOptions | None) -> tuple[MovingHorizonEstimator | None, str]:
+    """Check estimate()'s method: ``(estimator, method)``, an MHE built already and ``"mhe"``, or None and the name."""
     estimator = method if isinstance(method, MovingHorizonEstimator) else None
     if estimator is not None:
         method = "mhe"
@@ -260,15 +287,23 @@ def estimate(trial: Trial | str | os.PathLike[str], calibration: Calibration | s
                             repr(options))
     elif method not in METHODS:
         raise DataError(None, "method", f"one of {METHODS} or a MovingHorizonEstimator", repr(method))
-    name = slider_marker_name(trial, calibration, rig, marker)
-    Y_raw = Y_all = trial.marker(name)
+    return estimator, cast(str, method)
+
+
+def _without_absurd(trial: Trial, name: str, Y_all: np.ndarray) -> tuple[Trial, np.ndarray, np.ndarray]:
+    """Blank the slider marker's absurd frames: ``(trial, Y_all, absurd)``, the trial with them NaN."""
     # coordinates no camera volume can report (beyond ABSURD_MM): gross outliers, left out before
     # any arithmetic sees them
     absurd = (np.abs(np.nan_to_num(Y_all, nan=0.0)) > ABSURD_MM).any(axis=1)
     if absurd.any():
         Y_all = np.where(absurd[:, None], np.nan, Y_all)
         trial = dataclasses.replace(trial, markers={**trial.markers, name: Y_all})
-    pre = preflight(trial, calibration, marker=name) if check else None
+    return trial, Y_all, absurd
+
+
+def _with_process_noise(calibration: Calibration, method: str, estimator: MovingHorizonEstimator | None,
+                        rig: Rig | None, progress: ProgressOption) -> Calibration:
+    """The calibration with a process-noise level where the method needs one (chosen on the rig), else an error."""
     if (method not in ("geometric", "naive", "lowpass") and calibration.process_noise is None
             and estimator is None and rig is not None and rig.trials_of_kind("coupled")):
         # what `pendulum-mhe estimate --rig` does: the level from the rig's coupled trials
@@ -285,6 +320,13 @@ def estimate(trial: Trial | str | os.PathLike[str], calibration: Calibration | s
                  f"none, and {rig.path} has no coupled trial to choose it from")
         raise DataError(None, "calibration noise.process_q", "a process-noise level (`pendulum-mhe identify` "
                         "chooses it on the rig's coupled trials)", where)
+    return calibration
+
+
+def _estimated(method: str, estimator: MovingHorizonEstimator | None, trial: Trial, Y_raw: np.ndarray,
+               Y_all: np.ndarray, calibration: Calibration, options: MHEOptions | None, name: str,
+               progress: ProgressOption, on_mismatch: Literal["raise", "continue"]) -> tuple[EstimateResult, int]:
+    """Run the method on the trial: ``(result, k0)``, the result from frame ``k0`` on (the MHE's: from 0)."""
     field = f"marker {name!r}"
     try:
         if method == "mhe":
@@ -297,16 +339,14 @@ def estimate(trial: Trial | str | os.PathLike[str], calibration: Calibration | s
             online = OnlineEstimator(calibration, estimator=estimator, rate_hz=_rate(trial),
                                      on_mismatch=on_mismatch, source=trial.source, field=field)
             report = Progress.of(progress, "  mhe", log)
-            res = online.run(trial.time_s, Y_raw, progress=report)
-            k0 = 0
-        else:
-            # the estimators start at the first tracked frame: before it there is nothing to estimate
-            # from (a prior extrapolated over seconds of no data would start the filter far from the truth)
-            tracked = np.flatnonzero(np.isfinite(Y_all).all(axis=1))
-            k0 = int(tracked[0]) if tracked.size and tracked[0] < trial.n_frames - 1 else 0
-            t, Y = trial.time_s[k0:], Y_all[k0:]
-            monitor = InnovationMonitor(t, on_mismatch=on_mismatch, file=trial.source, field=field)
-            res = _run(method, t, Y, calibration, options, progress, monitor)
+            return online.run(trial.time_s, Y_raw, progress=report), 0
+        # the estimators start at the first tracked frame: before it there is nothing to estimate
+        # from (a prior extrapolated over seconds of no data would start the filter far from the truth)
+        tracked = np.flatnonzero(np.isfinite(Y_all).all(axis=1))
+        k0 = int(tracked[0]) if tracked.size and tracked[0] < trial.n_frames - 1 else 0
+        t, Y = trial.time_s[k0:], Y_all[k0:]
+        monitor = InnovationMonitor(t, on_mismatch=on_mismatch, file=trial.source, field=field)
+        return _run(method, t, Y, calibration, options, progress, monitor), k0
     except EstimationError:
         raise                                          # a filter that diverged: its own status
     except (RuntimeError, np.linalg.LinAlgError) as exc:
@@ -314,20 +354,6 @@ def estimate(trial: Trial | str | os.PathLike[str], calibration: Calibration | s
         # error is a traceback of lines, its last one says what)
         lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()] or [type(exc).__name__]
         raise EstimationError(method, lines[-1].removeprefix(f"{method}: ")) from exc
-    res.info["marker"] = name
-    if pre is not None:
-        res.info["preflight"] = pre.to_dict()
-    if method == "mhe":                                # the online estimator did the rest
-        _check_usable(res, Y_all, res.outlier)
-        return res
-    if k0:
-        res = _pad_front(res, trial.time_s, k0)
-    if absurd.any():
-        res = dataclasses.replace(res, outlier=res.outlier | absurd,
-                                  info={**res.info, "gross_outliers": int(res.info.get("gross_outliers", 0))
-                                        + int(absurd.sum())})
-    _check_usable(res, Y_all, res.outlier)
-    return in_output_convention(res, calibration, copy=False)
 
 
 def _rate(trial: Trial) -> float:
