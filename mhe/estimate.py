@@ -279,15 +279,14 @@ def estimate(trial: Trial | str | os.PathLike[str], calibration: Calibration | s
 def _method_of(method: Method | MovingHorizonEstimator,
                options: MHEOptions | None) -> tuple[MovingHorizonEstimator | None, str]:
     """Check estimate()'s method: ``(estimator, method)``, an MHE built already and ``"mhe"``, or None and the name."""
-    estimator = method if isinstance(method, MovingHorizonEstimator) else None
-    if estimator is not None:
-        method = "mhe"
-        if options is not None and options != estimator.options:
+    if isinstance(method, MovingHorizonEstimator):
+        if options is not None and options != method.options:
             raise DataError(None, "options", "no options with a built estimator (it has its own)",
                             repr(options))
-    elif method not in METHODS:
+        return method, "mhe"
+    if method not in METHODS:
         raise DataError(None, "method", f"one of {METHODS} or a MovingHorizonEstimator", repr(method))
-    return estimator, cast(str, method)
+    return None, method
 
 
 def _without_absurd(trial: Trial, name: str, Y_all: np.ndarray) -> tuple[Trial, np.ndarray, np.ndarray]:
