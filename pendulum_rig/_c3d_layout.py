@@ -214,44 +214,64 @@ def _numbers(p: Path, params: dict, group: str, name: str, kinds: tuple[int, ...
 
 
 def _layout(p: Path, size: int, head: bytes, codec: _Codec, params: dict, pstart: int, pend: int) -> C3DLayout:
-    def hw(k: int) -> int:  # header word k (1-based), unsigned
-        return codec.u16(head, 2 * (k - 1))
+    """The file's layout from its header and parameters, every count checked against the others and the size."""
+    # the checks run in this order (POINT, ANALOG, header, data section): the first failure is the one reported
+    n_points, scale, is_float, rate, n_frames, ds_p, data_block, labels = _point_parameters(p, params)
+    n_analog, per_frame, arate, alabels = _analog_parameters(p, params, rate)
+    first = _check_header(p, head, codec, n_points, data_block, n_analog, per_frame, scale, is_float, rate, n_frames)
+    data_start, data_bytes = _data_section(
+        p, size, params, pend, ds_p, data_block, is_float, n_points, n_analog, per_frame, n_frames, rate
+    )
+    return C3DLayout(
+        file_size=size,
+        processor=codec.processor,
+        parameter_start=pstart,
+        parameter_end=pend,
+        parameters=params,
+        n_points=n_points,
+        n_frames=n_frames,
+        first_frame=first,
+        rate_hz=rate,
+        is_float=is_float,
+        n_analog=n_analog,
+        analog_per_frame=per_frame,
+        analog_rate_hz=arate,
+        data_start=data_start,
+        data_bytes=data_bytes,
+        labels=tuple(labels),
+        analog_labels=tuple(alabels),
+    )
 
-    def field(prm: C3DParameter) -> str:
-        return f"{_SECTION}: {prm.label}"
 
+def _field(prm: C3DParameter) -> str:
+    """The error field naming a parameter: ``parameter section: GROUP:NAME``."""
+    return f"{_SECTION}: {prm.label}"
+
+
+def _point_parameters(
+    p: Path, params: dict
+) -> tuple[int, float, bool, float, int, C3DParameter, int, list[str]]:
+    """POINT:USED, SCALE, RATE, FRAMES, DATA_START and LABELS, checked."""
     if "POINT" not in params:
         raise DataError(p, _SECTION, "a POINT group", f"the groups {', '.join(params) or 'none'}")
 
     used_p = _get(p, params, "POINT", "USED", (1, 2))
     n_points = int(used_p.count())
     if n_points > 32767:
-        raise DataError(p, field(used_p), "a number of points up to 32767", f"{n_points}")
+        raise DataError(p, _field(used_p), "a number of points up to 32767", f"{n_points}")
 
     scale_p = _get(p, params, "POINT", "SCALE", (4,))
     scale = scale_p.value[0]
     if not math.isfinite(scale) or scale == 0:
-        raise DataError(p, field(scale_p), "a non-zero finite scale (negative: float data)", repr(scale))
+        raise DataError(p, _field(scale_p), "a non-zero finite scale (negative: float data)", repr(scale))
     is_float = scale < 0
 
     rate_p = _get(p, params, "POINT", "RATE", (4,))
     rate = rate_p.value[0]
     if not (math.isfinite(rate) and rate > 0):
-        raise DataError(p, field(rate_p), "a positive frame rate in Hz", repr(rate))
+        raise DataError(p, _field(rate_p), "a positive frame rate in Hz", repr(rate))
 
-    frames_p = _get(p, params, "POINT", "FRAMES", (1, 2, 4))
-    n_frames = frames_p.count()
-    if frames_p.type == 4 and not (math.isfinite(n_frames) and n_frames == int(n_frames) and 0 <= n_frames):
-        raise DataError(p, field(frames_p), "a whole number of frames", repr(n_frames))
-    n_frames = int(n_frames)
-    if n_frames == 0:
-        raise DataError(p, field(frames_p), "at least one frame", "0 frames")
-    longer = "LONG_FRAMES" in params["POINT"] or "ACTUAL_END_FIELD" in params.get("TRIAL", {})
-    if n_frames >= _MAX_FRAMES and longer:
-        raise DataError(
-            p, field(frames_p), f"at most {_MAX_FRAMES - 1} frames (ezc3d reads no more than POINT:FRAMES)",
-            f"{_MAX_FRAMES} with POINT:LONG_FRAMES or TRIAL:ACTUAL_END_FIELD: a longer recording; split it",
-        )
+    n_frames = _point_frames(p, params)
 
     ds_p = _get(p, params, "POINT", "DATA_START", (1, 2))
     data_block = int(ds_p.count())
@@ -266,15 +286,36 @@ def _layout(p: Path, size: int, head: bytes, codec: _Codec, params: dict, pstart
             p, f"{_SECTION}: {labels_field}", f"{_count(n_points, 'label')}, one per point (POINT:USED = {n_points})",
             f"{len(labels)}{extra}",
         )
+    return n_points, scale, is_float, rate, n_frames, ds_p, data_block, labels
 
-    # -- analog channels --------------------------------------------------------
+
+def _point_frames(p: Path, params: dict) -> int:
+    """POINT:FRAMES, a whole number from 1, and short enough for ezc3d to read the whole recording."""
+    frames_p = _get(p, params, "POINT", "FRAMES", (1, 2, 4))
+    n_frames = frames_p.count()
+    if frames_p.type == 4 and not (math.isfinite(n_frames) and n_frames == int(n_frames) and 0 <= n_frames):
+        raise DataError(p, _field(frames_p), "a whole number of frames", repr(n_frames))
+    n_frames = int(n_frames)
+    if n_frames == 0:
+        raise DataError(p, _field(frames_p), "at least one frame", "0 frames")
+    longer = "LONG_FRAMES" in params["POINT"] or "ACTUAL_END_FIELD" in params.get("TRIAL", {})
+    if n_frames >= _MAX_FRAMES and longer:
+        raise DataError(
+            p, _field(frames_p), f"at most {_MAX_FRAMES - 1} frames (ezc3d reads no more than POINT:FRAMES)",
+            f"{_MAX_FRAMES} with POINT:LONG_FRAMES or TRIAL:ACTUAL_END_FIELD: a longer recording; split it",
+        )
+    return n_frames
+
+
+def _analog_parameters(p: Path, params: dict, rate: float) -> tuple[int, int, float | None, list[str]]:
+    """ANALOG:USED, RATE, LABELS, SCALE and OFFSET, checked: channels, samples per frame, rate, labels."""
     n_analog, per_frame, arate = 0, 0, None
     alabels: list[str] = []
     if "ANALOG" in params:
         aused_p = _get(p, params, "ANALOG", "USED", (1, 2))
         n_analog = int(aused_p.count())
         if n_analog > 32767:
-            raise DataError(p, field(aused_p), "a number of analog channels up to 32767", f"{n_analog}")
+            raise DataError(p, _field(aused_p), "a number of analog channels up to 32767", f"{n_analog}")
         # ezc3d reads these (index 0) whether or not there are channels: none may be empty
         for name in ("RATE", "GEN_SCALE"):
             _get(p, params, "ANALOG", name, (4,), required=n_analog > 0 and name == "RATE")
@@ -285,7 +326,7 @@ def _layout(p: Path, size: int, head: bytes, codec: _Codec, params: dict, pstart
         per_frame = int(round(ratio)) if math.isfinite(ratio) else 0
         if per_frame < 1 or abs(ratio - per_frame) > 1e-6 * ratio:
             raise DataError(
-                p, field(arate_p), f"a whole multiple of POINT:RATE = {rate:g} Hz (analog samples per frame)",
+                p, _field(arate_p), f"a whole multiple of POINT:RATE = {rate:g} Hz (analog samples per frame)",
                 f"{arate!r} Hz",
             )
         alabels, alabels_field = _strings(p, params, "ANALOG", "LABELS")
@@ -295,18 +336,32 @@ def _layout(p: Path, size: int, head: bytes, codec: _Codec, params: dict, pstart
                 f"{_count(n_analog, 'label')}, one per channel (ANALOG:USED = {n_analog})",
                 f"{len(alabels)}",
             )
-        # ezc3d scales channel k with SCALE[k] and OFFSET[k], unchecked: both must cover every channel
-        for name, kinds in (("SCALE", (4,)), ("OFFSET", (1, 2))):
-            values = _numbers(p, params, "ANALOG", name, kinds)
-            if len(values) < n_analog:
-                raise DataError(
-                    p, f"{_SECTION}: ANALOG:{name}", f"{_count(n_analog, 'value')}, one per channel", f"{len(values)}"
-                )
-            if name == "SCALE" and not all(math.isfinite(v) for v in values):
-                raise DataError(p, f"{_SECTION}: ANALOG:SCALE", "finite scales",
-                                repr([v for v in values if not math.isfinite(v)][0]))
+        _check_analog_scaling(p, params, n_analog)
+    return n_analog, per_frame, arate, alabels
 
-    # -- the header repeats the parameters ------------------------------------------
+
+def _check_analog_scaling(p: Path, params: dict, n_analog: int) -> None:
+    """ANALOG:SCALE (finite) and ANALOG:OFFSET (with their continuations) have a value for every channel."""
+    # ezc3d scales channel k with SCALE[k] and OFFSET[k], unchecked: both must cover every channel
+    for name, kinds in (("SCALE", (4,)), ("OFFSET", (1, 2))):
+        values = _numbers(p, params, "ANALOG", name, kinds)
+        if len(values) < n_analog:
+            raise DataError(
+                p, f"{_SECTION}: ANALOG:{name}", f"{_count(n_analog, 'value')}, one per channel", f"{len(values)}"
+            )
+        if name == "SCALE" and not all(math.isfinite(v) for v in values):
+            raise DataError(p, f"{_SECTION}: ANALOG:SCALE", "finite scales",
+                            repr([v for v in values if not math.isfinite(v)][0]))
+
+
+def _check_header(
+    p: Path, head: bytes, codec: _Codec, n_points: int, data_block: int, n_analog: int, per_frame: int,
+    scale: float, is_float: bool, rate: float, n_frames: int,
+) -> int:
+    """The header words that repeat the parameters must agree with them; returns the first frame (word 4)."""
+    def hw(k: int) -> int:  # header word k (1-based), unsigned
+        return codec.u16(head, 2 * (k - 1))
+
     def header_mismatch(words: str, expected: str, found: str) -> None:
         raise DataError(p, f"header {words}", expected, found)
 
@@ -338,12 +393,18 @@ def _layout(p: Path, size: int, head: bytes, codec: _Codec, params: dict, pstart
             "words 4-5 (first and last frame)", f"a range of {n_frames} frames as POINT:FRAMES says",
             f"frames {first} to {last}",
         )
+    return first
 
-    # -- the data section ---------------------------------------------------------
+
+def _data_section(
+    p: Path, size: int, params: dict, pend: int, ds_p: C3DParameter, data_block: int, is_float: bool,
+    n_points: int, n_analog: int, per_frame: int, n_frames: int, rate: float,
+) -> tuple[int, int]:
+    """Where the data section starts and its size in bytes, checked against the parameter section and the file size."""
     data_start = (data_block - 1) * _BLOCK
     if data_block < 1 or data_start < pend:
         raise DataError(
-            p, field(ds_p), f"a block after the parameter section (block {pend // _BLOCK + 1} or later)",
+            p, _field(ds_p), f"a block after the parameter section (block {pend // _BLOCK + 1} or later)",
             f"block {data_block}"
         )
     word = 4 if is_float else 2
@@ -355,26 +416,7 @@ def _layout(p: Path, size: int, head: bytes, codec: _Codec, params: dict, pstart
     if rot is not None:
         end, rotations = max(end, rot[0]), rot[1]
     _check_size(p, size, data_start, data_bytes, end, rotations, n_frames, n_points, n_analog, per_frame, is_float)
-
-    return C3DLayout(
-        file_size=size,
-        processor=codec.processor,
-        parameter_start=pstart,
-        parameter_end=pend,
-        parameters=params,
-        n_points=n_points,
-        n_frames=n_frames,
-        first_frame=first,
-        rate_hz=rate,
-        is_float=is_float,
-        n_analog=n_analog,
-        analog_per_frame=per_frame,
-        analog_rate_hz=arate,
-        data_start=data_start,
-        data_bytes=data_bytes,
-        labels=tuple(labels),
-        analog_labels=tuple(alabels),
-    )
+    return data_start, data_bytes
 
 
 def _rotation_block(p: Path, params: dict, n_frames: int, rate: float, data_end: int) -> tuple[int, bool] | None:
