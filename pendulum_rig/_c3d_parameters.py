@@ -31,7 +31,7 @@ import math
 import struct
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 
@@ -258,100 +258,154 @@ def _walk(p: Path, sec: bytes, pstart: int, codec: _Codec) -> dict[str, dict[str
     pos = 4
     groups: dict[int, tuple[str, int]] = {}  # id -> (name, file offset)
     raw_params: list[tuple[int, str, int, tuple[int, ...], int, bytes, int]] = []
-
-    def at(i: int) -> str:
-        return f"byte {pstart + i:,}"
-
-    def fail(field: str, expected: str, found: str) -> None:
-        raise DataError(p, f"{_SECTION}{': ' + field if field else ''}", expected, found)
-
     while True:
         if pos + 2 > end:
-            fail(
-                "", f"records ending with a next-pointer of 0 within its {end // _BLOCK} blocks",
-                f"the records run to the section's end ({at(end)})",
+            _fail(
+                p, "", f"records ending with a next-pointer of 0 within its {end // _BLOCK} blocks",
+                f"the records run to the section's end ({_at(pstart, end)})",
             )
-        n = struct.unpack_from("b", sec, pos)[0]
-        if n == 0:  # a name length of 0 ends the section (ezc3d stops there too)
+        if struct.unpack_from("b", sec, pos)[0] == 0:  # a name length of 0 ends the section (ezc3d stops there too)
             break
-        gid = struct.unpack_from("b", sec, pos + 1)[0]
-        nlen = abs(n)
-        where = f"record at {at(pos)}"
-        if nlen > 127:
-            fail(where, "a name of 1 to 127 characters", f"{nlen}")
-        q = pos + 2 + nlen  # the next-pointer
-        if q + 4 > end:
-            fail(where, "a record inside the section", f"its name runs past the section's end ({at(end)})")
-        raw_name = sec[pos + 2 : q]
-        if not all(0x21 <= c < 0x7F for c in raw_name):
-            fail(where, "a name of printable ASCII characters", repr(raw_name.decode("latin-1")))
-        name = raw_name.decode("ascii")
-        if gid == 0:
-            fail(f"{name} ({where})", "a group id from -127 to -1 (a group) or 1 to 127 (a parameter)", "0")
-        offset = codec.i16(sec, q)
+        gid, name, offset, rec_end, what, (kind, dims, data_at, dlen_at) = _record(p, sec, pstart, codec, pos, groups)
         if gid < 0:
-            what = f"group {name} ({where})"
-            dlen_at = q + 2
-            parts = f"name {nlen}"
-        else:
-            owner = groups[gid][0] + ":" if gid in groups else f"group id {gid}: "
-            what = f"{owner}{name} ({where})"
-            kind = struct.unpack_from("b", sec, q + 2)[0]
-            if kind not in _TYPE_NAMES:
-                fail(what, "a data type of -1 (character), 1 (byte), 2 (integer) or 4 (float)", f"{kind}")
-            nd = sec[q + 3]
-            if nd > 7:
-                fail(what, "0 to 7 dimensions", f"{nd}")
-            if q + 4 + nd > end:
-                fail(what, "a record inside the section", f"its dimensions run past the section's end ({at(end)})")
-            dims = tuple(sec[q + 4 : q + 4 + nd])
-            if kind == -1 and nd == 0:
-                # ezc3d 1.7.2 reads a character scalar out of an empty list of dimensions
-                fail(what, "a character parameter with at least one dimension (its length)", "none")
-            data_at = q + 4 + nd
-            nbytes = abs(kind) * math.prod(dims)
-            dlen_at = data_at + nbytes
-            parts = f"name {nlen} + {nd} dimensions {list(dims)} + {_bytes(nbytes)} of data"
-            if dlen_at >= end:
-                fail(what, "data inside the section", f"{parts} run past the section's end ({at(end)})")
-        dlen = sec[dlen_at]
-        rec_end = dlen_at + 1 + dlen
-        if dlen > 127:
-            # ezc3d reads this byte signed: 128..255 would be a negative length (a crash)
-            fail(what, "a description of 0 to 127 characters", f"a description length of {dlen}")
-        if rec_end > end:
-            fail(what, "a record inside the section",
-                 f"{parts} + a {dlen}-character description run past its end ({at(end)})")
-        if offset < 0:
-            fail(what, "a next-pointer of 0 (the last record) or pointing forward", f"{offset} (backward)")
-        if offset != 0 and q + offset != rec_end:
-            fail(
-                what,
-                f"the record to end where its next-pointer says ({at(q + offset)})",
-                f"it ends at {at(rec_end)} ({parts} + a {dlen}-character description)",
-            )
-        if gid < 0:
-            if -gid in groups:
-                fail(what, f"one group with id {gid}",
-                     f"also group {groups[-gid][0]} ({'record at ' + at(groups[-gid][1])})")
-            if any(g == name for g, _ in groups.values()):
-                fail(what, f"one group named {name}", "two")
-            groups[-gid] = (name, pos)
+            _add_group(p, pstart, groups, gid, name, pos, what)
         else:
             raw_params.append((gid, name, kind, dims, pos, sec[data_at:dlen_at], data_at))
         if offset == 0:
             break
         pos = rec_end
+    return _parameters(p, pstart, codec, groups, raw_params)
 
+
+def _at(pstart: int, i: int) -> str:
+    """Where byte `i` of the section is in the file, for the messages."""
+    return f"byte {pstart + i:,}"
+
+
+def _fail(p: Path, field: str, expected: str, found: str) -> NoReturn:
+    """Raise the DataError of the parameter section, naming the record `field` (none: the section)."""
+    raise DataError(p, f"{_SECTION}{': ' + field if field else ''}", expected, found)
+
+
+def _record(
+    p: Path, sec: bytes, pstart: int, codec: _Codec, pos: int, groups: dict[int, tuple[str, int]]
+) -> tuple[int, str, int, int, str, tuple[int, tuple[int, ...], int, int]]:
+    """The record at `pos`: group id, name, next-pointer, end, its name in messages, (type, dims, data range)."""
+    dims: tuple[int, ...]
+    gid, nlen, name, q, where = _record_name(p, sec, pstart, pos)
+    offset = codec.i16(sec, q)
+    kind, dims = 0, ()  # a group has neither
+    if gid < 0:
+        what = f"group {name} ({where})"
+        dlen_at = q + 2
+        data_at = dlen_at
+        parts = f"name {nlen}"
+    else:
+        owner = groups[gid][0] + ":" if gid in groups else f"group id {gid}: "
+        what = f"{owner}{name} ({where})"
+        kind, dims, data_at, dlen_at, parts = _parameter_data(p, sec, pstart, q, nlen, what)
+    rec_end = _record_end(p, sec, pstart, q, offset, dlen_at, what, parts)
+    return gid, name, offset, rec_end, what, (kind, dims, data_at, dlen_at)
+
+
+def _record_name(p: Path, sec: bytes, pstart: int, pos: int) -> tuple[int, int, str, int, str]:
+    """A record's group id, name length, name, next-pointer offset and place, checked to fit the section."""
+    end = len(sec)
+    n = struct.unpack_from("b", sec, pos)[0]
+    gid = struct.unpack_from("b", sec, pos + 1)[0]
+    nlen = abs(n)
+    where = f"record at {_at(pstart, pos)}"
+    if nlen > 127:
+        _fail(p, where, "a name of 1 to 127 characters", f"{nlen}")
+    q = pos + 2 + nlen  # the next-pointer
+    if q + 4 > end:
+        _fail(p, where, "a record inside the section", f"its name runs past the section's end ({_at(pstart, end)})")
+    raw_name = sec[pos + 2 : q]
+    if not all(0x21 <= c < 0x7F for c in raw_name):
+        _fail(p, where, "a name of printable ASCII characters", repr(raw_name.decode("latin-1")))
+    name = raw_name.decode("ascii")
+    if gid == 0:
+        _fail(p, f"{name} ({where})", "a group id from -127 to -1 (a group) or 1 to 127 (a parameter)", "0")
+    return gid, nlen, name, q, where
+
+
+def _parameter_data(
+    p: Path, sec: bytes, pstart: int, q: int, nlen: int, what: str
+) -> tuple[int, tuple[int, ...], int, int, str]:
+    """A parameter record's data type, dimensions and data range, checked to fit the section (and ezc3d)."""
+    end = len(sec)
+    kind = struct.unpack_from("b", sec, q + 2)[0]
+    if kind not in _TYPE_NAMES:
+        _fail(p, what, "a data type of -1 (character), 1 (byte), 2 (integer) or 4 (float)", f"{kind}")
+    nd = sec[q + 3]
+    if nd > 7:
+        _fail(p, what, "0 to 7 dimensions", f"{nd}")
+    if q + 4 + nd > end:
+        _fail(p, what, "a record inside the section",
+              f"its dimensions run past the section's end ({_at(pstart, end)})")
+    dims = tuple(sec[q + 4 : q + 4 + nd])
+    if kind == -1 and nd == 0:
+        # ezc3d 1.7.2 reads a character scalar out of an empty list of dimensions
+        _fail(p, what, "a character parameter with at least one dimension (its length)", "none")
+    data_at = q + 4 + nd
+    nbytes = abs(kind) * math.prod(dims)
+    dlen_at = data_at + nbytes
+    parts = f"name {nlen} + {nd} dimensions {list(dims)} + {_bytes(nbytes)} of data"
+    if dlen_at >= end:
+        _fail(p, what, "data inside the section", f"{parts} run past the section's end ({_at(pstart, end)})")
+    return kind, dims, data_at, dlen_at, parts
+
+
+def _record_end(
+    p: Path, sec: bytes, pstart: int, q: int, offset: int, dlen_at: int, what: str, parts: str
+) -> int:
+    """Where the record ends after its description, checked against the section's end and its next-pointer."""
+    end = len(sec)
+    dlen = sec[dlen_at]
+    rec_end = dlen_at + 1 + dlen
+    if dlen > 127:
+        # ezc3d reads this byte signed: 128..255 would be a negative length (a crash)
+        _fail(p, what, "a description of 0 to 127 characters", f"a description length of {dlen}")
+    if rec_end > end:
+        _fail(p, what, "a record inside the section",
+              f"{parts} + a {dlen}-character description run past its end ({_at(pstart, end)})")
+    if offset < 0:
+        _fail(p, what, "a next-pointer of 0 (the last record) or pointing forward", f"{offset} (backward)")
+    if offset != 0 and q + offset != rec_end:
+        _fail(
+            p, what,
+            f"the record to end where its next-pointer says ({_at(pstart, q + offset)})",
+            f"it ends at {_at(pstart, rec_end)} ({parts} + a {dlen}-character description)",
+        )
+    return rec_end
+
+
+def _add_group(
+    p: Path, pstart: int, groups: dict[int, tuple[str, int]], gid: int, name: str, pos: int, what: str
+) -> None:
+    """Register a group record; its id and its name must be the only ones."""
+    if -gid in groups:
+        _fail(p, what, f"one group with id {gid}",
+              f"also group {groups[-gid][0]} ({'record at ' + _at(pstart, groups[-gid][1])})")
+    if any(g == name for g, _ in groups.values()):
+        _fail(p, what, f"one group named {name}", "two")
+    groups[-gid] = (name, pos)
+
+
+def _parameters(
+    p: Path, pstart: int, codec: _Codec, groups: dict[int, tuple[str, int]],
+    raw_params: list[tuple[int, str, int, tuple[int, ...], int, bytes, int]],
+) -> dict[str, dict[str, C3DParameter]]:
+    """The parameter records decoded, by group name and name: each in a group of the file, each name once."""
     out: dict[str, dict[str, C3DParameter]] = {g: {} for g, _ in groups.values()}
     for gid, name, kind, dims, pos, raw, data_at in raw_params:
         if gid not in groups:
             have = ", ".join(f"{g} ({-i})" for i, (g, _) in sorted(groups.items())) or "none"
-            fail(f"parameter {name} (record at {at(pos)})", f"the group id of a group in the file ({have})",
-                 f"group id {gid}")
+            _fail(p, f"parameter {name} (record at {_at(pstart, pos)})",
+                  f"the group id of a group in the file ({have})", f"group id {gid}")
         gname = groups[gid][0]
         if name in out[gname]:
-            fail(f"{gname}:{name} (record at {at(pos)})", f"one parameter {name} in group {gname}", "two")
+            _fail(p, f"{gname}:{name} (record at {_at(pstart, pos)})", f"one parameter {name} in group {gname}", "two")
         if kind == -1:
             width = dims[0]
             count = math.prod(dims[1:]) if len(dims) > 1 else 1
