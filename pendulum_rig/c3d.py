@@ -198,7 +198,27 @@ def read_c3d(
     rate = _c3d_float(point, "RATE") or header_rate
     if not (math.isfinite(rate) and rate > 0):
         raise DataError(p, "POINT:RATE", "a positive frame rate in Hz", repr(rate))
+    factor = _c3d_length_factor(p, point, length_unit)
+    chosen, n_frames = _c3d_markers(p, point, pts, res, factor, markers)
+    time_s = (first + np.arange(n_frames)) / rate
+    analogs, analog_units, analog_time, analog_rate = _c3d_analogs(
+        p, analog_group, an, header_analog_rate, time_s, first, rate
+    )
 
+    return Trial(
+        time_s=time_s,
+        markers=chosen,
+        analog_time_s=analog_time,
+        analogs=analogs,
+        rate_hz=rate,
+        analog_rate_hz=analog_rate,
+        analog_units=analog_units,
+        source=str(p),
+    )
+
+
+def _c3d_length_factor(p: Path, point: Mapping[str, Any], length_unit: str | None) -> float:
+    """The factor to mm of the markers: from POINT:UNITS, else `length_unit`; both given must agree."""
     units = _c3d_strings(point, "UNITS") or []
     unit = units[0].lower() if units and units[0] else None
     if unit is None:
@@ -209,8 +229,14 @@ def read_c3d(
         raise DataError(p, "POINT:UNITS", _unit_choices(), repr(units[0]))
     elif length_unit is not None and length_unit != unit:
         raise DataError(p, "POINT:UNITS", f"{length_unit!r} as passed in length_unit", repr(units[0]))
-    factor = LENGTH_UNITS[unit]
+    return LENGTH_UNITS[unit]
 
+
+def _c3d_markers(
+    p: Path, point: Mapping[str, Any], pts: np.ndarray, res: np.ndarray, factor: float,
+    markers: Sequence[str] | None,
+) -> tuple[dict[str, np.ndarray], int]:
+    """The chosen markers in mm by name (missing samples NaN) and the number of frames."""
     if pts.ndim != 3 or pts.shape[0] < 3:
         raise DataError(p, "points", "point data of shape (4, n_points, n_frames)", f"shape {pts.shape}")
     n_points, n_frames = pts.shape[1], pts.shape[2]
@@ -230,10 +256,14 @@ def read_c3d(
         if not key:
             raise DataError(p, f"POINT:LABELS[{k}]", "a non-empty point label", repr(label))
         _add_unique(found, key, xyz[:, k, :], p, "marker", label)
-    chosen = _pick_markers(found, markers, p)
+    return _pick_markers(found, markers, p), n_frames
 
-    time_s = (first + np.arange(n_frames)) / rate
 
+def _c3d_analogs(
+    p: Path, analog_group: Mapping[str, Any], an: np.ndarray, header_analog_rate: float, time_s: np.ndarray,
+    first: int, rate: float,
+) -> tuple[dict[str, np.ndarray], dict[str, str], np.ndarray, float | None]:
+    """The analog channels by label, their units, their times from the first frame and their rate (None: none)."""
     analogs: dict[str, np.ndarray] = {}
     analog_units: dict[str, str] = {}
     analog_time = np.empty(0)
@@ -253,19 +283,9 @@ def read_c3d(
                 raise DataError(p, f"ANALOG:LABELS[{k}]", "a non-empty channel label", repr(alabels[k]))
             _add_unique(analogs, alabels[k], an[0, k, :], p, "analog", alabels[k])
             analog_units[alabels[k]] = aunits[k]
-        t0 = time_s[0] if n_frames else first / rate
+        t0 = time_s[0] if len(time_s) else first / rate
         analog_time = t0 + np.arange(n_samples) / analog_rate
-
-    return Trial(
-        time_s=time_s,
-        markers=chosen,
-        analog_time_s=analog_time,
-        analogs=analogs,
-        rate_hz=rate,
-        analog_rate_hz=analog_rate,
-        analog_units=analog_units,
-        source=str(p),
-    )
+    return analogs, analog_units, analog_time, analog_rate
 
 
 def write_c3d(trial: Trial, path: str | os.PathLike[str]) -> Path:
