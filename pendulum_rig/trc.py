@@ -88,6 +88,28 @@ def read_trc(path: str | os.PathLike[str], *, length_unit: str | None = None,
     _check_length_unit(length_unit, p)
     lines = _read_text(p).splitlines()
     _check_widths(p, lines, "\t", "a TRC file is read whole")   # before a cell is held as a string
+    rate, n_frames, n_markers, unit = _trc_header(p, lines, length_unit)
+    names = _trc_names(p, lines, n_markers)
+    table, line_no = _trc_rows(p, lines, n_markers, n_frames)
+    time_s = _parse_columns(p, table[:, [1]], ["Time"], line_no, required=[True])[0]
+    problem = _time_problem(time_s, lambda i: f"line {line_no[i]}")
+    if problem:
+        raise DataError(p, "Time", "strictly increasing times", problem)
+    factor = LENGTH_UNITS[unit]
+    found = {}
+    for j, name in enumerate(names):
+        cols = [2 + 3 * j + a for a in range(3)]
+        xyz = _parse_columns(p, table[:, cols], [f"{name} {a}" for a in "XYZ"], line_no)
+        found[name] = np.column_stack(xyz) * factor
+    found = _pick_markers(found, markers, p)
+    measured = _rate_from_time(time_s)
+    if abs(measured - rate) > 1e-3 * rate:
+        raise DataError(p, "DataRate (line 3)", f"the rate of the Time column ({measured:.6g} Hz)", f"{rate:g} Hz")
+    return Trial(time_s=time_s, markers=found, rate_hz=rate, source=str(p), name=p.stem)
+
+
+def _trc_header(p: Path, lines: list[str], length_unit: str | None) -> tuple[float, int, int, str]:
+    """Lines 1-3: DataRate, NumFrames, NumMarkers and Units, checked (the unit against `length_unit`)."""
     if len(lines) < 5:
         raise DataError(p, "header", "the 5 header lines of a TRC file", f"{len(lines)} lines")
     if _cells(lines[0])[0] != "PathFileType":
@@ -110,6 +132,11 @@ def read_trc(path: str | os.PathLike[str], *, length_unit: str | None = None,
         raise DataError(p, "Units (line 3)", f"one of {sorted(LENGTH_UNITS)}", repr(unit))
     if length_unit is not None and length_unit != unit:
         raise DataError(p, "Units (line 3)", f"{length_unit!r} as passed in length_unit", repr(unit))
+    return rate, n_frames, n_markers, unit
+
+
+def _trc_names(p: Path, lines: list[str], n_markers: int) -> list[str]:
+    """Line 4: the marker names, one above each X column, NumMarkers of them, each once."""
     names_row = _cells(lines[3])
     if names_row[:2] != ["Frame#", "Time"]:
         raise DataError(p, "line 4", "'Frame#' and 'Time' as the first two columns", repr(names_row[:2]))
@@ -122,7 +149,11 @@ def read_trc(path: str | os.PathLike[str], *, length_unit: str | None = None,
     if len(set(names)) != len(names):
         dup = next(n for n in names if names.count(n) > 1)
         raise DataError(p, f"marker {dup!r}", "unique marker names", f"{dup!r} twice on line 4")
+    return names
 
+
+def _trc_rows(p: Path, lines: list[str], n_markers: int, n_frames: int) -> tuple[np.ndarray, np.ndarray]:
+    """The data rows as a table of cells, each as wide as the header, and their line numbers (from 1)."""
     # the data rows: after the coordinate line (5) and an optional blank line; trailing blank lines ok
     start = 5
     while start < len(lines) and not lines[start].strip():
@@ -149,21 +180,7 @@ def read_trc(path: str | os.PathLike[str], *, length_unit: str | None = None,
         raise DataError(p, "NumFrames (line 3)", "at least 2 frames", f"{n_frames}")
     table = np.array(rows, dtype=str).reshape(len(rows), width)
     line_no = np.arange(start, stop) + 1
-    time_s = _parse_columns(p, table[:, [1]], ["Time"], line_no, required=[True])[0]
-    problem = _time_problem(time_s, lambda i: f"line {line_no[i]}")
-    if problem:
-        raise DataError(p, "Time", "strictly increasing times", problem)
-    factor = LENGTH_UNITS[unit]
-    found = {}
-    for j, name in enumerate(names):
-        cols = [2 + 3 * j + a for a in range(3)]
-        xyz = _parse_columns(p, table[:, cols], [f"{name} {a}" for a in "XYZ"], line_no)
-        found[name] = np.column_stack(xyz) * factor
-    found = _pick_markers(found, markers, p)
-    measured = _rate_from_time(time_s)
-    if abs(measured - rate) > 1e-3 * rate:
-        raise DataError(p, "DataRate (line 3)", f"the rate of the Time column ({measured:.6g} Hz)", f"{rate:g} Hz")
-    return Trial(time_s=time_s, markers=found, rate_hz=rate, source=str(p), name=p.stem)
+    return table, line_no
 
 
 def write_trc(trial: Trial, path: str | os.PathLike[str], *, length_unit: str = "mm") -> Path:
