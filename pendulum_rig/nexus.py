@@ -113,16 +113,54 @@ def _frames(p: Path, sec: _Section) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _read_nexus(p: Path, rows: list[list[str]], length_unit: str | None, wanted: Sequence[str] | None) -> Trial:
+    """The trial of a Nexus CSV export's rows: markers from Trajectories, analog channels from Devices."""
     sections = _nexus_sections(p, rows)
     if "Trajectories" not in sections:
         raise DataError(p, "Trajectories", "a Trajectories section with the markers", f"only {', '.join(sections)}")
     traj = sections["Trajectories"]
+    cols_of, units_of = _marker_columns(p, traj, length_unit)
+    if wanted is not None:
+        cols_of = _pick_markers(cols_of, wanted, p)
+
+    found: dict[str, np.ndarray] = {}
+    frame, _ = _frames(p, traj)
+    f0 = frame[0]
+    time_s = (frame - f0) / traj.rate
+    problem = _time_problem(time_s, lambda i: f"line {traj.lines[i]}")
+    if problem:
+        raise DataError(p, "Frame (Trajectories)", "strictly increasing frame numbers", problem)
+    for key, idx in cols_of.items():
+        vals = _parse_columns(p, traj.cells[:, idx], [f"{key} {traj.header[j]}" for j in idx], traj.lines)
+        found[key] = np.column_stack(vals) * LENGTH_UNITS[units_of[key]]
+
+    analogs: dict[str, np.ndarray] = {}
+    analog_units: dict[str, str] = {}
+    analog_time = np.empty(0)
+    analog_rate = None
+    if "Devices" in sections:
+        analogs, analog_units, analog_time = _device_channels(p, sections["Devices"], traj, f0)
+        analog_rate = sections["Devices"].rate
+
+    return Trial(
+        time_s=time_s,
+        markers=found,
+        analog_time_s=analog_time,
+        analogs=analogs,
+        rate_hz=traj.rate,
+        analog_rate_hz=analog_rate,
+        analog_units=analog_units,
+        source=str(p),
+    )
+
+
+def _marker_columns(
+    p: Path, traj: _Section, length_unit: str | None
+) -> tuple[dict[str, list[int]], dict[str, str]]:
+    """Each marker's X, Y, Z columns and its unit, by name without the subject, from the Trajectories header."""
     width = len(traj.header)
     if (width - 2) % 3:
         raise DataError(p, f"line {traj.header_line}", "X,Y,Z columns for every marker",
                         f"{width - 2} columns after Sub Frame")
-
-    found: dict[str, np.ndarray] = {}
     units_of: dict[str, str] = {}
     cols_of: dict[str, list[int]] = {}
     for j in range(2, width, 3):
@@ -139,80 +177,64 @@ def _read_nexus(p: Path, rows: list[list[str]], length_unit: str | None, wanted:
         if not key:
             raise DataError(p, f"line {traj.names_line}", "a marker name after the subject", repr(label))
         _add_unique(cols_of, key, [j, j + 1, j + 2], p, "marker", label)
-        unit_cells = {u.lower() for u in traj.units[j : j + 3]}
-        if len(unit_cells) != 1:
-            raise DataError(p, f"units of marker {key!r} (line {traj.units_line})", "one unit for X, Y and Z",
-                            repr(",".join(traj.units[j : j + 3])))
-        unit = unit_cells.pop() or length_unit
-        if unit is None:
-            raise DataError(p, f"units of marker {key!r} (line {traj.units_line})", _unit_choices(), "an empty unit")
-        if unit not in LENGTH_UNITS:
-            raise DataError(p, f"units of marker {key!r} (line {traj.units_line})", _unit_choices(),
-                            repr(traj.units[j]))
-        if length_unit is not None and unit != length_unit:
-            raise DataError(
-                p, f"units of marker {key!r} (line {traj.units_line})", f"{length_unit!r} as passed in length_unit",
-                repr(unit)
-            )
-        units_of[key] = unit
-    if wanted is not None:
-        cols_of = _pick_markers(cols_of, wanted, p)
+        units_of[key] = _marker_unit(p, traj, j, key, length_unit)
+    return cols_of, units_of
 
-    frame, _ = _frames(p, traj)
-    f0 = frame[0]
-    time_s = (frame - f0) / traj.rate
-    problem = _time_problem(time_s, lambda i: f"line {traj.lines[i]}")
+
+def _marker_unit(p: Path, traj: _Section, j: int, key: str, length_unit: str | None) -> str:
+    """The unit of the marker in columns j to j + 2: one for X, Y and Z, known, as `length_unit` when given."""
+    unit_cells = {u.lower() for u in traj.units[j : j + 3]}
+    if len(unit_cells) != 1:
+        raise DataError(p, f"units of marker {key!r} (line {traj.units_line})", "one unit for X, Y and Z",
+                        repr(",".join(traj.units[j : j + 3])))
+    unit = unit_cells.pop() or length_unit
+    if unit is None:
+        raise DataError(p, f"units of marker {key!r} (line {traj.units_line})", _unit_choices(), "an empty unit")
+    if unit not in LENGTH_UNITS:
+        raise DataError(p, f"units of marker {key!r} (line {traj.units_line})", _unit_choices(),
+                        repr(traj.units[j]))
+    if length_unit is not None and unit != length_unit:
+        raise DataError(
+            p, f"units of marker {key!r} (line {traj.units_line})", f"{length_unit!r} as passed in length_unit",
+            repr(unit)
+        )
+    return unit
+
+
+def _device_channels(
+    p: Path, dev: _Section, traj: _Section, f0: float
+) -> tuple[dict[str, np.ndarray], dict[str, str], np.ndarray]:
+    """The Devices section's channels by name (``device:channel`` when a name repeats), their units, their times."""
+    dframe, dsub = _frames(p, dev)
+    per_frame = dev.rate / traj.rate
+    bad = np.flatnonzero(dsub >= per_frame * (1 + 1e-9))
+    if bad.size:
+        raise DataError(
+            p,
+            f"line {dev.lines[bad[0]]}",
+            f"Sub Frame below {per_frame:g} (device rate {dev.rate:g} Hz / trajectory rate {traj.rate:g} Hz)",
+            f"{dsub[bad[0]]:g}",
+        )
+    analog_time = (dframe - f0) / traj.rate + dsub / dev.rate
+    problem = _time_problem(analog_time, lambda i: f"line {dev.lines[i]}")
     if problem:
-        raise DataError(p, "Frame (Trajectories)", "strictly increasing frame numbers", problem)
-    for key, idx in cols_of.items():
-        vals = _parse_columns(p, traj.cells[:, idx], [f"{key} {traj.header[j]}" for j in idx], traj.lines)
-        found[key] = np.column_stack(vals) * LENGTH_UNITS[units_of[key]]
-
+        raise DataError(p, "Frame, Sub Frame (Devices)", "strictly increasing device samples", problem)
+    if not dev.names[2]:
+        raise DataError(p, f"line {dev.names_line}", "a device name above the first channel", "an empty cell")
+    owners, owner = [], ""
+    for j in range(2, len(dev.header)):
+        owner = dev.names[j] or owner
+        owners.append(owner)
+    channels = dev.header[2:]
+    repeated = {c for c in channels if channels.count(c) > 1}
+    values = _parse_columns(p, dev.cells[:, 2:], channels, dev.lines)
     analogs: dict[str, np.ndarray] = {}
     analog_units: dict[str, str] = {}
-    analog_time = np.empty(0)
-    analog_rate = None
-    if "Devices" in sections:
-        dev = sections["Devices"]
-        dframe, dsub = _frames(p, dev)
-        per_frame = dev.rate / traj.rate
-        bad = np.flatnonzero(dsub >= per_frame * (1 + 1e-9))
-        if bad.size:
-            raise DataError(
-                p,
-                f"line {dev.lines[bad[0]]}",
-                f"Sub Frame below {per_frame:g} (device rate {dev.rate:g} Hz / trajectory rate {traj.rate:g} Hz)",
-                f"{dsub[bad[0]]:g}",
-            )
-        analog_time = (dframe - f0) / traj.rate + dsub / dev.rate
-        problem = _time_problem(analog_time, lambda i: f"line {dev.lines[i]}")
-        if problem:
-            raise DataError(p, "Frame, Sub Frame (Devices)", "strictly increasing device samples", problem)
-        if not dev.names[2]:
-            raise DataError(p, f"line {dev.names_line}", "a device name above the first channel", "an empty cell")
-        owners, owner = [], ""
-        for j in range(2, len(dev.header)):
-            owner = dev.names[j] or owner
-            owners.append(owner)
-        channels = dev.header[2:]
-        repeated = {c for c in channels if channels.count(c) > 1}
-        values = _parse_columns(p, dev.cells[:, 2:], channels, dev.lines)
-        for ch, own, unit, samples in zip(channels, owners, dev.units[2:], values, strict=True):
-            key = f"{own}:{ch}" if ch in repeated else ch
-            _add_unique(analogs, key, samples, p, "analog", key)
-            analog_units[key] = unit
-        analog_rate = dev.rate
-
-    return Trial(
-        time_s=time_s,
-        markers=found,
-        analog_time_s=analog_time,
-        analogs=analogs,
-        rate_hz=traj.rate,
-        analog_rate_hz=analog_rate,
-        analog_units=analog_units,
-        source=str(p),
-    )
+    for ch, own, unit, samples in zip(channels, owners, dev.units[2:], values, strict=True):
+        key = f"{own}:{ch}" if ch in repeated else ch
+        _add_unique(analogs, key, samples, p, "analog", key)
+        analog_units[key] = unit
+    return analogs, analog_units, analog_time
 
 
 def write_nexus_csv(trial: Trial, path: str | os.PathLike, *, subject: str = "Subject") -> Path:
