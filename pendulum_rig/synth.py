@@ -25,6 +25,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+from collections.abc import Callable
 from typing import Any, Literal, cast
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -321,6 +322,26 @@ def simulate_rig(params: PhysicalParameters, out_dir: str | Path, *, options: Sy
         raise DataError(out, "out_dir", "a folder (created if missing, reused if it exists)", "an existing file")
     make_dirs(out / "truth")
     say = line_sink(check_progress(progress), log)
+    files, states_all, trial_info, manifest_trials = _simulate_trials(params, out, options, say)
+    manifests = _write_manifests(params, out, options, preset, manifest_trials)
+    files += manifests.values()
+    if plot:
+        from .plots import plot_truth
+
+        files += plot_truth(states_all, {t["name"]: t["kind"] for t in trial_info}, params, out / "plots")
+
+    truth = _truth(params, options, preset, command, manifests, trial_info)
+    truth_path = out / "truth.json"
+    write_text_atomic(truth_path, json.dumps(truth, indent=2) + "\n")
+    files.append(truth_path)
+    return SyntheticRig(out_dir=out, manifest=out / "rig.toml", truth=truth_path,
+                        files=tuple(files), states=states_all)
+
+
+def _simulate_trials(
+    params: PhysicalParameters, out: Path, options: SynthOptions, say: Callable[[str], None]
+) -> tuple[list[Path], dict[str, pd.DataFrame], list[dict[str, Any]], dict[str, list[tuple[str, str]]]]:
+    """Simulate, record and write every trial: the files, the true states, truth.json's entries, the manifests'."""
     seeds = np.random.SeedSequence(options.seed).spawn(len(options.trials))
     files: list[Path] = []
     states_all: dict[str, pd.DataFrame] = {}
@@ -348,7 +369,14 @@ def simulate_rig(params: PhysicalParameters, out_dir: str | Path, *, options: Sy
             "frames": int(n), "initial": _initial(spec, params), "gaps_s": gaps,
         })
         say(f"simulated {spec.name} ({spec.kind}, {time_s[-1]:.1f} s, {n} frames)")
+    return files, states_all, trial_info, manifest_trials
 
+
+def _write_manifests(
+    params: PhysicalParameters, out: Path, options: SynthOptions, preset: str | None,
+    manifest_trials: dict[str, list[tuple[str, str]]],
+) -> dict[str, Path]:
+    """Write one manifest per file format, listing its trials; their paths by format."""
     pend_name, slider_name = options.markers
     manifests = {}
     for fmt in dict.fromkeys(options.formats):
@@ -361,14 +389,17 @@ def simulate_rig(params: PhysicalParameters, out_dir: str | Path, *, options: Sy
                              known={"g": params.g}, trials=manifest_trials[fmt])
         write_text_atomic(out / name, text)
         manifests[fmt] = out / name
-        files.append(out / name)
-    if plot:
-        from .plots import plot_truth
+    return manifests
 
-        files += plot_truth(states_all, {t["name"]: t["kind"] for t in trial_info}, params, out / "plots")
 
+def _truth(
+    params: PhysicalParameters, options: SynthOptions, preset: str | None, command: str | None,
+    manifests: dict[str, Path], trial_info: list[dict[str, Any]],
+) -> dict[str, Any]:
+    """The contents of truth.json: the parameters, the model, the recording's options, the files."""
+    pend_name, slider_name = options.markers
     nd = params.to_nondimensional()
-    truth = {
+    return {
         "preset": preset, "command": command,
         "physical": params.to_dict(), "nondimensional": nd.to_dict(), "derived": nd.derived(),
         "It": params.It, "g": params.g,
@@ -384,11 +415,6 @@ def simulate_rig(params: PhysicalParameters, out_dir: str | Path, *, options: Sy
         "manifests": {fmt: p.name for fmt, p in manifests.items()},
         "trials": trial_info,
     }
-    truth_path = out / "truth.json"
-    write_text_atomic(truth_path, json.dumps(truth, indent=2) + "\n")
-    files.append(truth_path)
-    return SyntheticRig(out_dir=out, manifest=out / "rig.toml", truth=truth_path,
-                        files=tuple(files), states=states_all)
 
 
 def write_states(states: pd.DataFrame, path: str | Path) -> Path:
