@@ -371,29 +371,8 @@ def ukf(model: StateSpaceModel, time_s: ArrayLike, Y: ArrayLike, *, x0: ArrayLik
             raise DataError(None, name, "a finite number", repr(v))
     if not alpha > 0:
         raise DataError(None, "alpha", "a positive number", repr(alpha))
-    T, nx, nw, ny = t.size, model.nx, model.nw, model.ny
-    na = nx + nw
-    wm_a, wc_a, c_a = _ukf_weights(na, alpha, beta, kappa)
-    wm_x, wc_x, c_x = _ukf_weights(nx, alpha, beta, kappa)
-    n_a, n_x = 2 * na + 1, 2 * nx + 1
-    # the C-compiled copies when the model has them (same functions, ~2x faster mapped)
-    step_fn = getattr(model, "fast_step", model.step)
-    output_fn = getattr(model, "fast_output", model.output)
-    step = Kernel(step_fn.map("ukf_step", "serial", n_a, [2, 3], []))  # dt and p shared by all points
-    out = Kernel(output_fn.map("ukf_output", "serial", n_x, [1], []))
-    Xa_in, Wa_in, dt_in, p_step = step.raw_in
-    Xa_out = step.raw_out[0].reshape(n_a, nx)
-    Xa_in = Xa_in.reshape(n_a, nx)
-    Wa_in = Wa_in.reshape(n_a, nw)
-    Xy_in, p_out = out.raw_in
-    Xy_in = Xy_in.reshape(n_x, nx)
-    Yy_out = out.raw_out[0].reshape(n_x, ny)
-    p_step[:] = model.p
-    p_out[:] = model.p
-    # unit noise offsets of the augmented points: +-c_a at the w block, 0 elsewhere
-    Wunit = np.zeros((n_a, nw))
-    Wunit[1 + nx:1 + na] = c_a * np.eye(nw)
-    Wunit[1 + na + nx:] = -c_a * np.eye(nw)
+    T, nx = t.size, model.nx
+    pts = _UkfPoints.of(model, alpha, beta, kappa)
     q2 = model.q**2
     R = np.diag(model.sigma**2)
     eye = np.eye(nx)
@@ -406,26 +385,11 @@ def ukf(model: StateSpaceModel, time_s: ArrayLike, Y: ArrayLike, *, x0: ArrayLik
     Xp[0], PPp[0] = x0, P0
     report = Progress.of(progress, "ukf", log)
     clock = time.perf_counter
-    sl_p, sl_m = slice(1, 1 + nx), slice(1 + na, 1 + na + nx)
     for k in range(T):
         t0 = clock()
         idx = frames.index(k)
         if idx is not None:
-            Lp = _chol(P, "ukf", k)
-            D = c_x * Lp.T  # rows: the scaled square-root columns
-            Xy_in[0] = x
-            Xy_in[1:1 + nx] = x + D
-            Xy_in[1 + nx:] = x - D
-            out()
-            ym = wm_x @ Yy_out
-            dY = Yy_out - ym
-            dX = Xy_in - x
-            dYw = dY.T * wc_x
-            Pyy = dYw @ dY
-            Pxy = (dX.T * wc_x) @ dY
-            Hs = _potrs(Lp, Pxy, lower=1)[0].T  # P_xy^T P^-1 (P symmetric)
-            Reff = R + (Pyy - Hs @ Pxy)
-            x, P, e, nis_k, logdet = masked_update(x, P, Y[k], ym, Hs, Reff, idx, eye, gate2)
+            x, P, e, nis_k, logdet = _ukf_update(pts, x, P, Y[k], idx, R, eye, gate2, k)
             nis[k] = nis_k
             if not nis_k <= gate2 * e.size:
                 gated[k] = True
@@ -434,26 +398,111 @@ def ukf(model: StateSpaceModel, time_s: ArrayLike, Y: ArrayLike, *, x0: ArrayLik
         X[k] = x
         PP[k] = P
         if k < T - 1:
-            dtk = dt[k]
-            D = c_a * _chol(P, "ukf", k).T
-            Xa_in[:] = x
-            Xa_in[sl_p] += D
-            Xa_in[sl_m] -= D
-            np.multiply(Wunit, np.sqrt(q2 / dtk), out=Wa_in)
-            dt_in[0] = dtk
-            step()
-            x = wm_a @ Xa_out
-            if not math.isfinite(x.sum()):
-                raise _diverged("ukf", k + 1, t[k + 1])
-            d = Xa_out - x
-            P = (d.T * wc_a) @ d
-            P = 0.5 * (P + P.T)
+            x, P = _ukf_predict(pts, x, P, q2, dt[k], k, t[k + 1])
             Xp[k + 1] = x
             PPp[k + 1] = P
         step_s[k] = clock() - t0
         if report is not None:
             report.update(k + 1, T)
     return FilterResult(t, X, PP, Xp, PPp, nis, float(loglik), "ukf", tuple(model.state_names), step_s, gated)
+
+
+@dataclass
+class _UkfPoints:
+    """The UKF's sigma-point weights and its mapped model functions with views of their buffers."""
+
+    nx: int
+    na: int
+    wm_a: np.ndarray
+    wc_a: np.ndarray
+    c_a: float
+    wm_x: np.ndarray
+    wc_x: np.ndarray
+    c_x: float
+    step: Kernel
+    out: Kernel
+    Xa_in: np.ndarray
+    Wa_in: np.ndarray
+    dt_in: np.ndarray
+    Xa_out: np.ndarray
+    Xy_in: np.ndarray
+    Yy_out: np.ndarray
+    Wunit: np.ndarray
+
+    @classmethod
+    def of(cls, model: StateSpaceModel, alpha: float, beta: float, kappa: float) -> _UkfPoints:
+        """The weights of both unscented transforms and the kernels mapped over their points."""
+        nx, nw, ny = model.nx, model.nw, model.ny
+        na = nx + nw
+        wm_a, wc_a, c_a = _ukf_weights(na, alpha, beta, kappa)
+        wm_x, wc_x, c_x = _ukf_weights(nx, alpha, beta, kappa)
+        n_a, n_x = 2 * na + 1, 2 * nx + 1
+        # the C-compiled copies when the model has them (same functions, ~2x faster mapped)
+        step_fn = getattr(model, "fast_step", model.step)
+        output_fn = getattr(model, "fast_output", model.output)
+        step = Kernel(step_fn.map("ukf_step", "serial", n_a, [2, 3], []))  # dt and p shared by all points
+        out = Kernel(output_fn.map("ukf_output", "serial", n_x, [1], []))
+        Xa_in, Wa_in, dt_in, p_step = step.raw_in
+        Xa_out = step.raw_out[0].reshape(n_a, nx)
+        Xa_in = Xa_in.reshape(n_a, nx)
+        Wa_in = Wa_in.reshape(n_a, nw)
+        Xy_in, p_out = out.raw_in
+        Xy_in = Xy_in.reshape(n_x, nx)
+        Yy_out = out.raw_out[0].reshape(n_x, ny)
+        p_step[:] = model.p
+        p_out[:] = model.p
+        # unit noise offsets of the augmented points: +-c_a at the w block, 0 elsewhere
+        Wunit = np.zeros((n_a, nw))
+        Wunit[1 + nx:1 + na] = c_a * np.eye(nw)
+        Wunit[1 + na + nx:] = -c_a * np.eye(nw)
+        return cls(nx, na, wm_a, wc_a, c_a, wm_x, wc_x, c_x, step, out, Xa_in, Wa_in, dt_in, Xa_out, Xy_in, Yy_out,
+                   Wunit)
+
+
+def _ukf_update(
+    pts: _UkfPoints, x: np.ndarray, P: np.ndarray, y: np.ndarray, idx: np.ndarray | bool, R: np.ndarray,
+    eye: np.ndarray,
+    gate2: float, k: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
+    """The measurement update of frame k through ``2 nx + 1`` points: x, P, innovation, NIS, log det."""
+    nx, Xy_in, Yy_out, wc_x = pts.nx, pts.Xy_in, pts.Yy_out, pts.wc_x
+    Lp = _chol(P, "ukf", k)
+    D = pts.c_x * Lp.T  # rows: the scaled square-root columns
+    Xy_in[0] = x
+    Xy_in[1:1 + nx] = x + D
+    Xy_in[1 + nx:] = x - D
+    pts.out()
+    ym = pts.wm_x @ Yy_out
+    dY = Yy_out - ym
+    dX = Xy_in - x
+    dYw = dY.T * wc_x
+    Pyy = dYw @ dY
+    Pxy = (dX.T * wc_x) @ dY
+    Hs = _potrs(Lp, Pxy, lower=1)[0].T  # P_xy^T P^-1 (P symmetric)
+    Reff = R + (Pyy - Hs @ Pxy)
+    x, P, e, nis_k, logdet = masked_update(x, P, y, ym, Hs, Reff, idx, eye, gate2)
+    return x, P, e, nis_k, logdet
+
+
+def _ukf_predict(
+    pts: _UkfPoints, x: np.ndarray, P: np.ndarray, q2: np.ndarray, dtk: float, k: int, t_next: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The prediction from frame k over dtk through the augmented ``2 (nx + nw) + 1`` points: x, P."""
+    nx, na, Xa_in, Xa_out, wc_a = pts.nx, pts.na, pts.Xa_in, pts.Xa_out, pts.wc_a
+    D = pts.c_a * _chol(P, "ukf", k).T
+    Xa_in[:] = x
+    Xa_in[1:1 + nx] += D
+    Xa_in[1 + na:1 + na + nx] -= D
+    np.multiply(pts.Wunit, np.sqrt(q2 / dtk), out=pts.Wa_in)
+    pts.dt_in[0] = dtk
+    pts.step()
+    x = pts.wm_a @ Xa_out
+    if not math.isfinite(x.sum()):
+        raise _diverged("ukf", k + 1, t_next)
+    d = Xa_out - x
+    P = (d.T * wc_a) @ d
+    P = 0.5 * (P + P.T)
+    return x, P
 
 
 def rts_smoother(model: StateSpaceModel, filtered: FilterResult, *, Y: ArrayLike | None = None) -> FilterResult:
