@@ -423,8 +423,24 @@ def peak_backbone(time_s: ArrayLike, y: ArrayLike, *, min_amplitude: float | Non
     extremum or a long gap.
     """
     t, v = _check_series(time_s, y)
+    min_amplitude, (trim0, trim1), how, window_periods, tail_fraction, max_gap_s = _check_peak_options(
+        min_amplitude, trim, offset, smooth, half_window, window_periods, tail_fraction, max_gap_s)
+    ext = _find_extrema(t, v, min_amplitude=min_amplitude, half_window=half_window, window_periods=window_periods,
+                        max_gap_s=max_gap_s)
+    off = _estimate_offset(ext, t, v, how, tail_fraction)
+    tt, aa, ss, rr = _usable_extrema(ext, off, min_amplitude, trim0, trim1)
+    F, zeta = _peak_rates(tt, aa, ss, rr, smooth)
+    return Backbone(time_s=tt, amplitude=aa, frequency_hz=F, zeta=zeta, side=ss, segment=rr,
+                    method="peak", offset=off, noise_std=ext.noise)
+
+
+def _check_peak_options(
+    min_amplitude: float | None, trim: int | tuple[int, int], offset: _Offset, smooth: int, half_window: int | None,
+    window_periods: float, tail_fraction: float, max_gap_s: float | None,
+) -> tuple[float | None, tuple[int, int], Literal["extrema", "tail"] | float, float, float, float | None]:
+    """:func:`peak_backbone`'s options checked, in the order of its signature (max_gap_s last)."""
     min_amplitude = _check_positive("min_amplitude", min_amplitude, allow_none=True, allow_zero=True)
-    trim0, trim1 = _check_trim(trim)
+    trims = _check_trim(trim)
     how = _check_offset(offset)
     if not (isinstance(smooth, (int, np.integer)) and not isinstance(smooth, bool) and smooth >= 1):
         raise DataError(None, "smooth", "a positive integer number of extrema", repr(smooth))
@@ -435,10 +451,13 @@ def peak_backbone(time_s: ArrayLike, y: ArrayLike, *, min_amplitude: float | Non
     tail_fraction = _check_positive("tail_fraction", tail_fraction)
 
     max_gap_s = _check_positive("max_gap_s", max_gap_s, allow_none=True, allow_zero=True)
-    ext = _find_extrema(t, v, min_amplitude=min_amplitude, half_window=half_window, window_periods=window_periods,
-                        max_gap_s=max_gap_s)
-    off = _estimate_offset(ext, t, v, how, tail_fraction)
+    return min_amplitude, trims, how, window_periods, tail_fraction, max_gap_s
 
+
+def _usable_extrema(
+    ext: _Extrema, off: float, min_amplitude: float | None, trim0: int, trim1: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The kept extrema's times, amplitudes, sides and runs (numbered from 0), enough of them for Eq. (1)."""
     # amplitudes; an extremum on the wrong side of the rest value (or too small) is dropped
     amp = ext.side * (ext.value - off)
     keep = amp > (0.0 if min_amplitude is None else min_amplitude)
@@ -458,7 +477,13 @@ def peak_backbone(time_s: ArrayLike, y: ArrayLike, *, min_amplitude: float | Non
     if np.bincount(rr).max() < _MIN_EXTREMA:
         raise DataError(None, "y", f"a run of at least {_MIN_EXTREMA} consecutive extrema (paper Eq. 1)",
                         f"runs of at most {np.bincount(rr).max()} between gaps")
+    return tt, aa, ss, rr
 
+
+def _peak_rates(
+    tt: np.ndarray, aa: np.ndarray, ss: np.ndarray, rr: np.ndarray, smooth: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Frequency (Eq. 1) and damping ratio at each extremum, run by run; NaN where neighbours are missing."""
     F = np.full(tt.size, np.nan)
     zeta = np.full(tt.size, np.nan)
     for r in np.unique(rr):
@@ -479,8 +504,7 @@ def peak_backbone(time_s: ArrayLike, y: ArrayLike, *, min_amplitude: float | Non
                     adot_over_a[ss_sel] = a_der / a_fit
         h = -(adot_over_a[okf] + 0.5 * dlnw)
         zeta[okf] = h / omega
-    return Backbone(time_s=tt, amplitude=aa, frequency_hz=F, zeta=zeta, side=ss, segment=rr,
-                    method="peak", offset=off, noise_std=ext.noise)
+    return F, zeta
 
 
 # --- the Hilbert backbone -------------------------------------------------------------
@@ -560,18 +584,34 @@ def hilbert_backbone(time_s: ArrayLike, y: ArrayLike, *, smooth_s: float | None 
         raise DataError(None, "y", "a free decay with at least 3 extrema (to set the mean period)",
                         f"{ext.time.size} extrema")
     off = _estimate_offset(ext, t, v, how, 0.1)
-    runs = [np.diff(ext.time[ext.run == r]) for r in np.unique(ext.run)]
-    spacings = np.concatenate([s for s in runs if s.size]) if any(s.size for s in runs) else np.array([])
-    if spacings.size == 0:
-        raise DataError(None, "y", "a free decay with consecutive extrema", "no pair of neighbouring extrema")
-    period = 2.0 * float(np.median(spacings))
+    period = _mean_period(ext)
     smooth_s = period if smooth_s is None else smooth_s
     trim_s = 3.0 * period if trim_s is None else trim_s
     trim_s = max(trim_s, smooth_s)
     step_s = 0.5 * period if step_s is None else step_s
     max_gap_s = ext.max_gap_s if max_gap_s is None else max_gap_s
 
-    # uniform grid, NaN where a sample is missing
+    dt, tu, yu = _uniform_grid(t, v)
+    missing, short, short_guard, long_bad = _gap_masks(tu, yu, dt, max_gap_s, ext.time[-1] + 0.25 * period)
+    samples, x = _bridged(tu, yu - off, missing, short)
+    A_s, omega, zeta, invalid = _analytic_rates(tu, samples, x, dt, smooth_s, trim_s, long_bad, short_guard)
+    pick, stretch = _picked(~invalid & (omega > 0) & np.isfinite(zeta), A_s, min_amplitude, step_s, dt, trim_s)
+    return Backbone(time_s=tu[pick], amplitude=A_s[pick], frequency_hz=omega[pick] / (2.0 * math.pi),
+                    zeta=zeta[pick], side=np.zeros(pick.size, dtype=np.int8), segment=stretch[pick] - 1,
+                    method="hilbert", offset=off, noise_std=ext.noise)
+
+
+def _mean_period(ext: _Extrema) -> float:
+    """The mean period: twice the median spacing of neighbouring extrema within runs."""
+    runs = [np.diff(ext.time[ext.run == r]) for r in np.unique(ext.run)]
+    spacings = np.concatenate([s for s in runs if s.size]) if any(s.size for s in runs) else np.array([])
+    if spacings.size == 0:
+        raise DataError(None, "y", "a free decay with consecutive extrema", "no pair of neighbouring extrema")
+    return 2.0 * float(np.median(spacings))
+
+
+def _uniform_grid(t: np.ndarray, v: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """The median spacing, a uniform grid of it and the signal on it (NaN where a sample is missing)."""
     dt = float(np.median(np.diff(t)))
     fin = np.isfinite(v)
     if np.allclose(np.diff(t), dt, rtol=1e-6, atol=0.0):
@@ -583,6 +623,13 @@ def hilbert_backbone(time_s: ArrayLike, y: ArrayLike, *, smooth_s: float | None 
         hole = ~(fin[j] & fin[j - 1]) | (t[j] - t[j - 1] > 1.5 * dt)
         yu = np.interp(tu, t[fin], v[fin])
         yu[hole] = np.nan
+    return dt, tu, yu
+
+
+def _gap_masks(
+    tu: np.ndarray, yu: np.ndarray, dt: float, max_gap_s: float, motion_end_s: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The missing samples, the short interior gaps, their guard bands, and the long gaps with the end of motion."""
     missing = ~np.isfinite(yu)
     n_u = tu.size
     # short interior gaps: bridged by a cubic spline, invalid only near themselves;
@@ -593,16 +640,43 @@ def hilbert_backbone(time_s: ArrayLike, y: ArrayLike, *, smooth_s: float | None 
         if a > 0 and b < n_u and (b - a) * dt <= max_gap_s * (1 + 1e-9):
             short[a:b] = True
             short_guard[max(0, 2 * a - b):min(n_u, 2 * b - a)] = True
-    long_bad = (missing & ~short) | (tu > ext.time[-1] + 0.25 * period)
+    long_bad = (missing & ~short) | (tu > motion_end_s)
     if long_bad.all():
         raise DataError(None, "y", "valid samples during the motion", "none")
-    x = yu - off
+    return missing, short, short_guard, long_bad
+
+
+def _bridged(tu: np.ndarray, x: np.ndarray, missing: np.ndarray, short: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The sample numbers and the signal with short gaps filled by a cubic spline, the others linearly."""
     if short.any():
         ok_u = ~missing
         x[short] = CubicSpline(tu[ok_u], x[ok_u])(tu[short])
     samples = np.arange(x.size)           # the grid is uniform: interpolate by sample
-    x = fill_gaps(samples, x)
+    return samples, fill_gaps(samples, x)
 
+
+def _picked(
+    ok: np.ndarray, A_s: np.ndarray, min_amplitude: float | None, step_s: float, dt: float, trim_s: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The valid samples returned, every ``step_s``, and the number (from 1) of the valid stretch of each sample."""
+    if min_amplitude is not None:
+        ok &= A_s >= min_amplitude
+    step_n = max(1, int(round(step_s / dt)))
+    pick = np.flatnonzero(ok & (np.arange(ok.size) % step_n == 0))
+    if pick.size < 2:
+        raise DataError(None, "y", f"a decay longer than 2 trim_s = {2 * trim_s:.3g} s plus gaps",
+                        f"{int(ok.sum())} valid samples after trimming")
+    # number the valid stretches
+    starts = np.concatenate([[True], ~ok[:-1]]) & ok
+    return pick, np.cumsum(starts)
+
+
+def _analytic_rates(
+    tu: np.ndarray, samples: np.ndarray, x: np.ndarray, dt: float, smooth_s: float, trim_s: float,
+    long_bad: np.ndarray, short_guard: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Smoothed amplitude, angular frequency and damping ratio from the analytic signal, and the samples invalid."""
+    n_u = tu.size
     z = hilbert(x, next_fast_len(x.size))[:x.size]
     amp = np.abs(z)
     lnA = np.log(np.maximum(amp, np.finfo(float).tiny))
@@ -622,17 +696,4 @@ def hilbert_backbone(time_s: ArrayLike, y: ArrayLike, *, smooth_s: float | None 
         h = -(dlnA + 0.5 * wdot_over_w)
         zeta = h / omega
         A_s = np.exp(lnA_s)
-    ok = ~invalid & (omega > 0) & np.isfinite(zeta)
-    if min_amplitude is not None:
-        ok &= A_s >= min_amplitude
-    step_n = max(1, int(round(step_s / dt)))
-    pick = np.flatnonzero(ok & (np.arange(n_u) % step_n == 0))
-    if pick.size < 2:
-        raise DataError(None, "y", f"a decay longer than 2 trim_s = {2 * trim_s:.3g} s plus gaps",
-                        f"{int(ok.sum())} valid samples after trimming")
-    # number the valid stretches
-    starts = np.concatenate([[True], ~ok[:-1]]) & ok
-    stretch = np.cumsum(starts)
-    return Backbone(time_s=tu[pick], amplitude=A_s[pick], frequency_hz=omega[pick] / (2.0 * math.pi),
-                    zeta=zeta[pick], side=np.zeros(pick.size, dtype=np.int8), segment=stretch[pick] - 1,
-                    method="hilbert", offset=off, noise_std=ext.noise)
+    return A_s, omega, zeta, invalid
