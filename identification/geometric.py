@@ -255,31 +255,90 @@ def calibrate_geometry(rig: Rig) -> GeometricCalibration:
     notes = []
     swing = [t for t in rig.trials if t.kind in ("locked", "coupled")]
     pend, slid = rig.pendulum_marker, rig.slider_marker
-
-    def cloud(entries: list[TrialEntry], name: str) -> np.ndarray:
-        parts = [_trial_of(t).markers[name] for t in entries if name in _trial_of(t).markers]
-        return np.vstack(parts) if parts else np.zeros((0, 3))
-
-    rods, rod_sigmas = {}, []
-    for t in rig.trials_of_kind("slider"):
-        check_slider_trial(t.file, slid, _trial_of(t).marker(slid))
-        rod, s = _fit_rod(_trial_of(t), slid)
-        rods[_trial_of(t).name] = rod
-        rod_sigmas.append(s)
+    rods, rod_sigmas = _fit_rods(rig, slid)
     if not swing:
         notes.append("no locked or coupled trial: swing-plane geometry not determined")
         geom = Geometry(pivot_mm=(0.0, 0.0, 0.0), yaw_rad=0.0)
         sigma = float(np.mean(rod_sigmas)) if rod_sigmas else float("nan")
         return GeometricCalibration(geometry=geom, rods=rods, marker_sigma_mm=sigma, notes=tuple(notes))
 
-    P = cloud(swing, pend) if pend else np.zeros((0, 3))
+    plane, sigmas = _swing_plane(swing, pend, slid, notes)
+    lateral, out, L_m = _slider_offsets(swing, plane, notes)
+    if not plane.use_pend:
+        lateral = 0.0
+        L_m = plane.radius / 1000.0
+    else:
+        _check_sliders_on_rod(swing, plane, lateral)
+    if math.isfinite(L_m):
+        _check_length_scale(rig, swing, plane.theta, L_m)
+    geom = Geometry(pivot_mm=tuple(plane.pivot), yaw_rad=plane.yaw,
+                    pendulum_along_mm=plane.radius if plane.use_pend else 0.0,
+                    pendulum_out_of_plane_mm=0.0, slider_lateral_mm=lateral, slider_out_of_plane_mm=out)
+    sigma = float(np.sqrt(np.mean(np.square(sigmas + rod_sigmas))))
+
+    encoder = None
+    if rig.encoder_channel is not None:
+        encoder = _encoder_alignment(rig, rig.encoder_channel, swing, plane)
+        if encoder.sign < 0:
+            geom = flip_theta(geom)
+            notes.append(f"theta follows the reference {rig.encoder_channel!r}: its sign is opposite to the lab "
+                         "convention, so the swing plane's axis was turned (yaw + 180 degrees)")
+    return GeometricCalibration(geometry=geom, rods=rods, L_m=L_m, marker_sigma_mm=sigma, encoder=encoder,
+                                notes=tuple(notes))
+
+
+def _cloud(entries: list[TrialEntry], name: str) -> np.ndarray:
+    """All samples of marker `name` over the trials that have it, stacked (0 x 3 when none has)."""
+    parts = [_trial_of(t).markers[name] for t in entries if name in _trial_of(t).markers]
+    return np.vstack(parts) if parts else np.zeros((0, 3))
+
+
+def _fit_rods(rig: Rig, slid: str) -> tuple[dict[str, RodGeometry], list[float]]:
+    """The rod of each slider trial, by trial name, and the marker noise each fit leaves."""
+    rods, rod_sigmas = {}, []
+    for t in rig.trials_of_kind("slider"):
+        check_slider_trial(t.file, slid, _trial_of(t).marker(slid))
+        rod, s = _fit_rod(_trial_of(t), slid)
+        rods[_trial_of(t).name] = rod
+        rod_sigmas.append(s)
+    return rods, rod_sigmas
+
+
+@dataclass(frozen=True)
+class _SwingPlane:
+    """The swing plane and pivot the swinging trials' marker fixes, and theta measured in it."""
+
+    pend: str | None
+    slid: str
+    use_pend: bool  # plane and pivot from the pendulum marker (else from the slider marker)
+    pivot: np.ndarray
+    normal: np.ndarray
+    yaw: float
+    radius: float
+
+    def theta(self, entry: TrialEntry) -> np.ndarray:
+        """The trial's angle from the marker that fixed the plane (the slider's, uncorrected, without it)."""
+        tr = _trial_of(entry)
+        if self.use_pend and self.pend in tr.markers:
+            pts = tr.markers[self.pend]
+            q = project_to_plane(pts, self.pivot, self.normal)
+            return cast(np.ndarray, np.arctan2(q[:, 0], -q[:, 1]))
+        g0 = Geometry(pivot_mm=tuple(self.pivot), yaw_rad=self.yaw)
+        return slider_angle(tr.markers[self.slid], g0, corrected=False)
+
+
+def _swing_plane(
+    swing: list[TrialEntry], pend: str | None, slid: str, notes: list[str]
+) -> tuple[_SwingPlane, list[float]]:
+    """The plane and circle fitted to the swinging marker (each trial checked to swing), and the noise they leave."""
+    P = _cloud(swing, pend) if pend else np.zeros((0, 3))
     use_pend = np.isfinite(P).all(axis=1).sum() >= 10
     for entry in swing:
         name = pend if use_pend and pend in _trial_of(entry).markers else slid
         check_swing_trial(entry.file, entry.kind, name, _trial_of(entry).marker(name))
     if not use_pend:
         notes.append("no pendulum marker: plane and pivot from the slider marker (lateral offset folded in)")
-        P = cloud(swing, slid)
+        P = _cloud(swing, slid)
     centroid, normal = fit_plane(P)
     frame = plane_frame(normal)
     abc = project_to_plane(P, centroid, normal)
@@ -292,22 +351,18 @@ def calibrate_geometry(rig: Rig) -> GeometricCalibration:
     radial = np.hypot(abc[ok, 0] - center[0], abc[ok, 1] - center[1]) - radius
     # out-of-plane scatter and radial scatter are both pure noise for a rigid marker
     sigmas = [float(np.std(abc[ok, 2])), float(np.std(radial))]
+    return _SwingPlane(pend, slid, use_pend, pivot, normal, yaw, radius), sigmas
 
-    def theta_of(entry: TrialEntry) -> np.ndarray:
-        tr = _trial_of(entry)
-        if use_pend and pend in tr.markers:
-            pts = tr.markers[pend]
-            q = project_to_plane(pts, pivot, normal)
-            return cast(np.ndarray, np.arctan2(q[:, 0], -q[:, 1]))
-        g0 = Geometry(pivot_mm=tuple(pivot), yaw_rad=yaw)
-        return slider_angle(tr.markers[slid], g0, corrected=False)
 
+def _slider_offsets(swing: list[TrialEntry], plane: _SwingPlane, notes: list[str]) -> tuple[float, float, float]:
+    """The slider marker's lateral and out-of-plane offsets (mm) and L (m), from the clamped slider if any."""
+    slid, pivot, normal = plane.slid, plane.pivot, plane.normal
     # slider offsets: clamped slider (locked) first, else the coupled trials' means
     along_all, lat_all, out_all = [], [], []
     sources = [t for t in swing if t.kind == "locked" and slid in _trial_of(t).markers] or \
               [t for t in swing if slid in _trial_of(t).markers]
     for entry in sources:
-        th = theta_of(entry)
+        th = plane.theta(entry)
         q = project_to_plane(_trial_of(entry).markers[slid], pivot, normal)
         along, lat = _rod_frame(q, th)
         good = np.isfinite(along) & np.isfinite(lat)
@@ -325,47 +380,39 @@ def calibrate_geometry(rig: Rig) -> GeometricCalibration:
         lateral = out = 0.0
         L_m = float("nan")
         notes.append("no slider marker on a swinging trial: slider offsets and L not determined")
-    if not use_pend:
-        lateral = 0.0
-        L_m = radius / 1000.0
-    else:
-        for entry in swing:
-            tr = _trial_of(entry)
-            if slid not in tr.markers or pend not in tr.markers:
-                continue
-            q = project_to_plane(tr.markers[slid], pivot, normal)
-            along, _ = _rod_frame(q, theta_of(entry))
-            q_pend = project_to_plane(tr.markers[pend], pivot, normal)
-            check_slider_on_rod(entry.file, entry.kind, slid, along, q, q_pend, lateral, radius)
-    if math.isfinite(L_m):
-        _check_length_scale(rig, swing, theta_of, L_m)
-    geom = Geometry(pivot_mm=tuple(pivot), yaw_rad=yaw, pendulum_along_mm=radius if use_pend else 0.0,
-                    pendulum_out_of_plane_mm=0.0, slider_lateral_mm=lateral, slider_out_of_plane_mm=out)
-    sigma = float(np.sqrt(np.mean(np.square(sigmas + rod_sigmas))))
+    return lateral, out, L_m
 
-    encoder = None
-    if rig.encoder_channel is not None:
-        pairs = []
-        for entry in swing:
-            angle = rig.encoder_angle(_trial_of(entry))
-            assert angle is not None  # the rig has a reference channel
-            t_enc, th_enc = angle
-            th_m = theta_of(entry)
-            ok = np.isfinite(th_m)
-            pairs.append((np.interp(_trial_of(entry).time_s[ok], t_enc, th_enc), th_m[ok]))
-        enc = np.concatenate([p[0] for p in pairs])
-        mk = np.concatenate([p[1] for p in pairs])
-        sign = 1 if np.corrcoef(enc, mk)[0, 1] >= 0 else -1
-        offset = float(np.mean(enc - sign * mk))
-        rms = float(np.sqrt(np.mean((enc - sign * mk - offset) ** 2)))
-        encoder = EncoderAlignment(sign=sign, offset_rad=offset, rms_rad=rms, channel=rig.encoder_channel,
-                                   unit=rig.encoder_unit or "rad")
-        if sign < 0:
-            geom = flip_theta(geom)
-            notes.append(f"theta follows the reference {rig.encoder_channel!r}: its sign is opposite to the lab "
-                         "convention, so the swing plane's axis was turned (yaw + 180 degrees)")
-    return GeometricCalibration(geometry=geom, rods=rods, L_m=L_m, marker_sigma_mm=sigma, encoder=encoder,
-                                notes=tuple(notes))
+
+def _check_sliders_on_rod(swing: list[TrialEntry], plane: _SwingPlane, lateral: float) -> None:
+    """Each swinging trial with both markers must have its slider on the pendulum's rod."""
+    slid, pend, pivot, normal = plane.slid, plane.pend, plane.pivot, plane.normal
+    for entry in swing:
+        tr = _trial_of(entry)
+        if slid not in tr.markers or pend not in tr.markers:
+            continue
+        q = project_to_plane(tr.markers[slid], pivot, normal)
+        along, _ = _rod_frame(q, plane.theta(entry))
+        q_pend = project_to_plane(tr.markers[pend], pivot, normal)
+        check_slider_on_rod(entry.file, entry.kind, slid, along, q, q_pend, lateral, plane.radius)
+
+
+def _encoder_alignment(rig: Rig, channel: str, swing: list[TrialEntry], plane: _SwingPlane) -> EncoderAlignment:
+    """The reference channel's sign and offset against the markers' theta, and the rms between them."""
+    pairs = []
+    for entry in swing:
+        angle = rig.encoder_angle(_trial_of(entry))
+        assert angle is not None  # the rig has a reference channel
+        t_enc, th_enc = angle
+        th_m = plane.theta(entry)
+        ok = np.isfinite(th_m)
+        pairs.append((np.interp(_trial_of(entry).time_s[ok], t_enc, th_enc), th_m[ok]))
+    enc = np.concatenate([p[0] for p in pairs])
+    mk = np.concatenate([p[1] for p in pairs])
+    sign = 1 if np.corrcoef(enc, mk)[0, 1] >= 0 else -1
+    offset = float(np.mean(enc - sign * mk))
+    rms = float(np.sqrt(np.mean((enc - sign * mk - offset) ** 2)))
+    return EncoderAlignment(sign=sign, offset_rad=offset, rms_rad=rms, channel=channel,
+                            unit=rig.encoder_unit or "rad")
 
 
 def flip_theta(geometry: Geometry) -> Geometry:
