@@ -444,65 +444,96 @@ def solve_stage(x0: np.ndarray, *, linearise: Callable, evaluate: Callable, appl
             return StageResult(x, STATUS_NON_FINITE, it, float("nan"), float("nan"), history=history)
         cost, inf, l1 = lin.cost(), lin.infeasibility(), lin.l1()
         try:
-            sysm = Condensed(lin)
-            nh = lin.n_head
-            lo_u = np.full(sysm.n_u, -np.inf)
-            hi_u = np.full(sysm.n_u, np.inf)
-            lo_u[:nh] = lo - x[:nh]
-            hi_u[:nh] = hi - x[:nh]
-            # an iterate on its bound: exactly zero room (no round-off that would read as room)
-            lo_u[:nh][lo_u[:nh] > 0] = 0.0
-            hi_u[:nh][hi_u[:nh] < 0] = 0.0
-            u, held, _ = box_qp(sysm.H, sysm.b, lo_u, hi_u)
-            if _spd_factor(sysm.H[np.ix_(~held, ~held)])[2] > 0:
-                damped += 1
+            sysm, u, held, was_damped = _bounded_step(lin, x, lo, hi)
         except np.linalg.LinAlgError:
             return StageResult(x, STATUS_NON_FINITE, it, cost, inf, history=history)
+        if was_damped:
+            damped += 1
         rho, rp = sysm.predicted(u)
-        # the step's change of the fitted residuals, |J dV| (noise units)
-        Jd2 = sum(float(np.sum((r - t.e) ** 2)) for r, t in zip(rho, lin.trials, strict=True))
-        Jd2 += float(np.sum((rp - lin.prior_r) ** 2))
-        decrement = math.sqrt(Jd2)
+        decrement = _decrement(lin, rho, rp)
         history.append((cost, inf, decrement))
         if report is not None:
             report(it, cost, inf, f"step {decrement:9.2e}{alpha_text}")
-        if inf <= constr_tol and decrement <= step_tol:
-            return StageResult(x, STATUS_CONVERGED, it, cost, inf, system=sysm, held=held, damped=damped,
-                               history=history)
-        if acceptable is not None and it >= acceptable[0] and inf <= acceptable[2] and decrement <= acceptable[1]:
-            return StageResult(x, STATUS_ACCEPTABLE, it, cost, inf, system=sysm, held=held, damped=damped,
-                               history=history)
-        if it >= max_iter:
-            return StageResult(x, STATUS_MAX_ITER, it, cost, inf, system=sysm, held=held, damped=damped,
-                               history=history)
+        status = _stop_status(it, inf, decrement, max_iter=max_iter, step_tol=step_tol, constr_tol=constr_tol,
+                              acceptable=acceptable)
+        if status is not None:
+            return StageResult(x, status, it, cost, inf, system=sysm, held=held, damped=damped, history=history)
         # the step descends on the l1 merit when rho_pen > |lambda|_inf (Nocedal and Wright, Thm. 18.2);
         # raised only when needed and never lowered within a stage, so the merit does not change under the
         # line search from one iteration to the next unless it must
         lam_max = _lam_max(sysm, rho)
         if rho_pen <= lam_max:
             rho_pen = 1.5 * lam_max + 1e-10
-        dZ = sysm.nodes(u)
-        grad_d = sum(float(np.sum(t.e * (r - t.e))) for r, t in zip(rho, lin.trials, strict=True))
-        grad_d += float(lin.prior_r @ (rp - lin.prior_r)) if lin.prior_r.size else 0.0
-        slope = grad_d - rho_pen * l1
-        phi0 = cost + rho_pen * l1
-        alpha = 1.0
-        while True:
-            x_try = apply_step(x, u, dZ, alpha, held)
-            val = evaluate(x_try)
-            if val is not None:
-                c_try, l1_try, _ = val
-                phi = c_try + rho_pen * l1_try
-                if phi <= phi0 + _ARMIJO * alpha * min(slope, 0.0) + _ROUNDOFF * abs(phi0):
-                    break
-            alpha *= 0.5
-            if alpha < _ALPHA_MIN:
-                return StageResult(x, STATUS_LINE_SEARCH, it, cost, inf, system=sysm, held=held,
-                                   damped=damped, history=history)
-        x = x_try
+        step = _line_search(lin, sysm, x, u, held, rho, rp, cost, l1, rho_pen, apply_step, evaluate)
+        if step is None:
+            return StageResult(x, STATUS_LINE_SEARCH, it, cost, inf, system=sysm, held=held,
+                               damped=damped, history=history)
+        x, alpha = step
         it += 1
         alpha_text = "" if alpha == 1.0 else f"  alpha {alpha:.3g}"
         lin = linearise(x)
+
+
+def _bounded_step(
+    lin: Linearisation, x: np.ndarray, lo: np.ndarray, hi: np.ndarray
+) -> tuple[Condensed, np.ndarray, np.ndarray, bool]:
+    """The condensed system at `lin`, its step within the head's bounds, the variables held, whether LM-damped."""
+    sysm = Condensed(lin)
+    nh = lin.n_head
+    lo_u = np.full(sysm.n_u, -np.inf)
+    hi_u = np.full(sysm.n_u, np.inf)
+    lo_u[:nh] = lo - x[:nh]
+    hi_u[:nh] = hi - x[:nh]
+    # an iterate on its bound: exactly zero room (no round-off that would read as room)
+    lo_u[:nh][lo_u[:nh] > 0] = 0.0
+    hi_u[:nh][hi_u[:nh] < 0] = 0.0
+    u, held, _ = box_qp(sysm.H, sysm.b, lo_u, hi_u)
+    return sysm, u, held, _spd_factor(sysm.H[np.ix_(~held, ~held)])[2] > 0
+
+
+def _decrement(lin: Linearisation, rho: list, rp: np.ndarray) -> float:
+    """The step's change of the fitted residuals, |J dV| (noise units)."""
+    Jd2 = sum(float(np.sum((r - t.e) ** 2)) for r, t in zip(rho, lin.trials, strict=True))
+    Jd2 += float(np.sum((rp - lin.prior_r) ** 2))
+    return math.sqrt(Jd2)
+
+
+def _stop_status(
+    it: int, inf: float, decrement: float, *, max_iter: int, step_tol: float, constr_tol: float,
+    acceptable: tuple[int, float, float] | None,
+) -> Status | None:
+    """The status that ends the stage at this iterate (converged, acceptable, out of steps), or None to go on."""
+    if inf <= constr_tol and decrement <= step_tol:
+        return STATUS_CONVERGED
+    if acceptable is not None and it >= acceptable[0] and inf <= acceptable[2] and decrement <= acceptable[1]:
+        return STATUS_ACCEPTABLE
+    if it >= max_iter:
+        return STATUS_MAX_ITER
+    return None
+
+
+def _line_search(
+    lin: Linearisation, sysm: Condensed, x: np.ndarray, u: np.ndarray, held: np.ndarray, rho: list,
+    rp: np.ndarray, cost: float, l1: float, rho_pen: float, apply_step: Callable, evaluate: Callable,
+) -> tuple[np.ndarray, float] | None:
+    """Backtracking on the l1 merit from the full step: the new iterate and its step length (None: none found)."""
+    dZ = sysm.nodes(u)
+    grad_d = sum(float(np.sum(t.e * (r - t.e))) for r, t in zip(rho, lin.trials, strict=True))
+    grad_d += float(lin.prior_r @ (rp - lin.prior_r)) if lin.prior_r.size else 0.0
+    slope = grad_d - rho_pen * l1
+    phi0 = cost + rho_pen * l1
+    alpha = 1.0
+    while True:
+        x_try = apply_step(x, u, dZ, alpha, held)
+        val = evaluate(x_try)
+        if val is not None:
+            c_try, l1_try, _ = val
+            phi = c_try + rho_pen * l1_try
+            if phi <= phi0 + _ARMIJO * alpha * min(slope, 0.0) + _ROUNDOFF * abs(phi0):
+                return x_try, alpha
+        alpha *= 0.5
+        if alpha < _ALPHA_MIN:
+            return None
 
 
 def _lam_max(sysm: Condensed, rho) -> float:
