@@ -50,7 +50,7 @@ from pendulum_rig.marker_states import initial_prior
 
 from ._frame import LOG_CHUNK
 from ._monitor import InnovationMonitor, noise_ratio
-from ._stepper import Mode
+from ._stepper import Mode, Stepper
 from .result import NO_SOLVER, EstimateResult, residual_outliers
 
 if TYPE_CHECKING:
@@ -129,7 +129,7 @@ class Estimator(Protocol):
     def problem(self) -> WindowProblem: ...
     @property
     def options(self) -> _Options: ...
-    def stepper(self, x0: np.ndarray, P0: np.ndarray) -> Any: ...
+    def stepper(self, x0: np.ndarray, P0: np.ndarray) -> Stepper: ...
 
 
 class FrameLoop:
@@ -181,7 +181,7 @@ class FrameLoop:
         self.bridged = 0                              # frames inserted to bridge pauses
         self.restarts = 0
         self.gross = 0
-        self._stepper: Any = None                     # a WindowStepper or CompiledStepper
+        self._stepper: Any = None                     # a Stepper: WindowStepper or CompiledStepper (steps())
         self._queue: list | None = None               # a log's steps waiting for one compiled call (run)
         self._held: list = []                         # start-up: (row, y) until the prior's frames are in
         self._n_held_tracked = 0

@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Literal, Protocol
 
 import numpy as np
 
@@ -54,6 +54,37 @@ MODES = ("converged", "rti", "predict")
 LATE_RTI = Status(Outcome.SUCCESS, solver="late", detail="rti step", fallback=True)
 #: A frame skipped by a caller that was too late even for one step: its estimate is the prediction.
 LATE_PREDICTED = Status(Outcome.ACCEPTABLE, solver="late", detail="predicted, not solved", fallback=True)
+
+
+class Stepper(Protocol):
+    """One log's MHE, frame by frame: what the frame loop (:mod:`mhe._loop`) calls.
+
+    :class:`WindowStepper` (Python, every solver) and
+    :class:`mhe._frame.CompiledStepper` (the frame as one compiled call)
+    implement it; :meth:`mhe.horizon.MovingHorizonEstimator.stepper` returns one
+    of them, checked against this protocol by the type checker. The compiled one
+    also takes a log's frames in chunks (``steps``).
+    """
+
+    N: int
+
+    @property
+    def n_real(self) -> int:
+        """Frames in the current window (fewer than N during start-up)."""
+        ...
+
+    @property
+    def X(self) -> Any:
+        """The current window's nodes ``(N, nx)``, None before the first frame."""
+        ...
+
+    def step(self, dt: float, y: Any, *, mode: Mode = "converged") -> StepRecord:
+        """One frame: ``dt`` s after the last one, its measurement ``y`` (NaN: not measured)."""
+        ...
+
+    def window_outputs(self) -> tuple[int, np.ndarray]:
+        """``(first, Y_hat)``: the measurement function at the window's estimate of its frames."""
+        ...
 
 
 def non_finite(status: Status) -> Status:

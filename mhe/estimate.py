@@ -23,7 +23,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
-import time
 from pathlib import Path
 from typing import Any, Literal, get_args
 
@@ -35,23 +34,19 @@ from pendulum_rig import DataError, Rig, Trial, read_rig
 from pendulum_rig.errors import EstimationError, name_list
 from pendulum_rig.csvfiles import csv_header, exact_texts
 from pendulum_rig.atomic import atomic_file
-from pendulum_rig.geometry import slider_states
-from pendulum_rig.kalman import ekf, ukf
-from pendulum_rig.marker_states import initial_prior, lowpass_states
 from pendulum_rig.mot import write_mot
 
-from pendulum_rig.progress import Progress, ProgressOption, check_progress, line_sink
+from pendulum_rig.progress import ProgressOption, check_progress, line_sink
 
 from ._built import _BUILT, _fingerprint, built_estimator, estimator_model
 from ._built import _Built as _Built   # (re-exported: the cache's type, as before)
 from .horizon import MHEOptions, MovingHorizonEstimator
-from .result import CSV_COLUMNS, STATE_NAMES
-from .online import OnlineEstimator
-from ._monitor import ABSURD_MM, InnovationMonitor, noise_ratio
+from .result import CSV_COLUMNS
+from ._methods import METHOD_CLASSES, EstimationMethod, Job, MHEMethod
+from ._monitor import ABSURD_MM
 from .preflight import preflight
 from ._reference import find_reference, read_log as _read_kept
-from .result import EstimateResult, nis_outliers, status_label
-from .smoother import smooth
+from .result import EstimateResult, status_label
 
 log = logging.getLogger(__name__)
 
@@ -60,7 +55,9 @@ __all__ = ["estimate", "METHODS", "reference_angle", "slider_marker_name", "writ
 
 #: The estimation methods (see the module docstring).
 Method = Literal["mhe", "smoother", "ekf", "ukf", "geometric", "naive", "lowpass"]
-METHODS: tuple[str, ...] = get_args(Method)
+METHODS: tuple[str, ...] = tuple(METHOD_CLASSES)     # the name -> class table's (mhe._methods)
+if METHODS != get_args(Method):                      # (the Literal for type checkers, the table for the run)
+    raise ImportError(f"mhe._methods.METHOD_CLASSES {METHODS} and mhe.estimate.Method {get_args(Method)} differ")
 
 
 def slider_marker_name(trial: Trial, calibration: Calibration, rig: Rig | None = None,
@@ -285,26 +282,11 @@ def _estimated(method: str, estimator: MovingHorizonEstimator | None, trial: Tri
                Y_all: np.ndarray, calibration: Calibration, options: MHEOptions | None, name: str,
                progress: ProgressOption, on_mismatch: Literal["raise", "continue"]) -> tuple[EstimateResult, int]:
     """Run the method on the trial: ``(result, k0)``, the result from frame ``k0`` on (the MHE's: from 0)."""
-    field = f"marker {name!r}"
+    runner: EstimationMethod = MHEMethod(estimator) if estimator is not None else METHOD_CLASSES[method]()
+    job = Job(trial=trial, slider_raw_mm=Y_raw, slider_mm=Y_all, calibration=calibration, options=options,
+              field=f"marker {name!r}", progress=progress, on_mismatch=on_mismatch)
     try:
-        if method == "mhe":
-            # the online estimator run over the log (mhe.online): the same numbers as a stream of it
-            if estimator is None:
-                opts = options if options is not None else MHEOptions()
-                if opts.horizon > trial.n_frames:      # a window longer than the log: the whole log
-                    opts = dataclasses.replace(opts, horizon=max(trial.n_frames, 2))
-                estimator = built_estimator(calibration, opts)
-            online = OnlineEstimator(calibration, estimator=estimator, rate_hz=_rate(trial),
-                                     on_mismatch=on_mismatch, source=trial.source, field=field)
-            report = Progress.of(progress, "  mhe", log)
-            return online.run(trial.time_s, Y_raw, progress=report), 0
-        # the estimators start at the first tracked frame: before it there is nothing to estimate
-        # from (a prior extrapolated over seconds of no data would start the filter far from the truth)
-        tracked = np.flatnonzero(np.isfinite(Y_all).all(axis=1))
-        k0 = int(tracked[0]) if tracked.size and tracked[0] < trial.n_frames - 1 else 0
-        t, Y = trial.time_s[k0:], Y_all[k0:]
-        monitor = InnovationMonitor(t, on_mismatch=on_mismatch, file=trial.source, field=field)
-        return _run(method, t, Y, calibration, options, progress, monitor), k0
+        return runner.run(job)
     except EstimationError:
         raise                                          # a filter that diverged: its own status
     except (RuntimeError, np.linalg.LinAlgError) as exc:
@@ -312,16 +294,6 @@ def _estimated(method: str, estimator: MovingHorizonEstimator | None, trial: Tri
         # error is a traceback of lines, its last one says what)
         lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()] or [type(exc).__name__]
         raise EstimationError(method, lines[-1].removeprefix(f"{method}: ")) from exc
-
-
-def _rate(trial: Trial) -> float:
-    """The log's frame rate, Hz, from its times (the median interval: pauses are bridged at it, so a
-    declared rate that its times do not keep must not set it), else the declared one."""
-    t = trial.time_s
-    dt = np.diff(t)
-    if dt.size and np.isfinite(dt).all() and np.median(dt) > 0:
-        return float(1.0 / np.median(dt))
-    return float(trial.rate_hz) if trial.rate_hz else 100.0
 
 
 def _inputs(trial: object, calibration: object, rig: object, marker: str | None) -> tuple[Trial, Calibration,
@@ -344,47 +316,6 @@ def _inputs(trial: object, calibration: object, rig: object, marker: str | None)
     elif not isinstance(trial, Trial):
         raise wrong("trial", "a pendulum_rig.Trial or the path of a trial file", trial)
     return trial, calibration, rig
-
-
-def _run(method: str, t: np.ndarray, Y: np.ndarray, calibration: Calibration, options: MHEOptions | None,
-         progress: ProgressOption, monitor: InnovationMonitor) -> EstimateResult:
-    geo = calibration.geometry
-    T = t.size
-    nan = np.full((T, 4), np.nan)
-    if method in ("geometric", "naive", "lowpass"):
-        tic = time.perf_counter()
-        if method == "lowpass":
-            X = lowpass_states(t, Y, geo)
-        else:
-            X = slider_states(t, Y, geo, corrected=(method == "geometric"))
-        wall = time.perf_counter() - tic
-        # no residual, no outlier test: the outlier column stays 0
-        return EstimateResult(time_s=t, x=X, x_std=nan, state_names=STATE_NAMES, method=method,
-                              step_s=np.full(T, wall / T), iterations=np.zeros(T, dtype=int),
-                              info={"outlier_test": False})
-    x0, P0 = initial_prior(t, Y, geo)
-    model = _BUILT.get(("model", _fingerprint(calibration)), lambda: estimator_model(calibration))
-    m_all = np.isfinite(Y).sum(axis=1)
-    f = ukf if method == "ukf" else ekf
-    # the smoother is initialised by the EKF (cheap, and already close), on the frames it used
-    fr = f(model, t, Y, x0=x0, P0=P0, progress=progress if method != "smoother" else False)
-    assert fr.gated is not None  # (the filters mark their gross outliers)
-    monitor.run(fr.nis, m_all)                         # the filters are fast: their monitor runs after
-    info = {"gross_outliers": int(fr.gated.sum()), "innovation_ratio": noise_ratio(monitor.z, m_all),
-            "sigma_mm": float(np.median(model.sigma))}
-    if method in ("ekf", "ukf"):
-        return EstimateResult(time_s=t, x=fr.x, x_std=fr.std, state_names=STATE_NAMES, method=method,
-                              step_s=fr.step_s, iterations=np.zeros(T, dtype=int),
-                              outlier=nis_outliers(fr.nis, Y) | fr.gated,
-                              info={"q": model.q.tolist(), "loglik": fr.loglik, **info},
-                              nis=fr.nis, mismatch=monitor.mismatch)
-    # the smoother: the MHE options' loss if given; the EKF's gross outliers left out
-    Yc = np.where(fr.gated[:, None], np.nan, Y)
-    kw: dict[str, Any] = ({} if options is None else
-                          {"loss": options.window.loss, "huber_delta": options.window.huber_delta})
-    res = smooth(model, t, Yc, x0=x0, P0=P0, initial=fr.x, progress=progress, **kw)
-    return dataclasses.replace(res, outlier=res.outlier | fr.gated, nis=fr.nis, mismatch=monitor.mismatch,
-                               info={**res.info, **info})
 
 
 def _pad_front(res: EstimateResult, time_s: np.ndarray, k0: int) -> EstimateResult:

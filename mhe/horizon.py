@@ -63,7 +63,7 @@ from ._arrival import huber_inflation
 from ._loop import FrameLoop
 from ._monitor import InnovationMonitor
 from ._frame import CompiledStepper, FrameKernels
-from ._stepper import WindowStepper, non_finite  # noqa: F401  (non_finite: the MHE's status of a non-finite window)
+from ._stepper import Stepper, WindowStepper, non_finite  # noqa: F401  (non_finite: the MHE's status of a non-finite window)
 from .result import EstimateResult
 from .window import WindowOptions, WindowProblem, check_log
 
@@ -212,11 +212,13 @@ class MovingHorizonEstimator:
         self.problem = WindowProblem(model, options.horizon, x_scale, options=options.window)
         self._frames: FrameKernels | None = None
 
-    def stepper(self, x0: np.ndarray, P0: np.ndarray) -> CompiledStepper | WindowStepper:
+    def stepper(self, x0: np.ndarray, P0: np.ndarray) -> Stepper:
         """A fresh per-frame MHE of one log from the prior ``(x0, P0)``: compiled or Python (``engine``)."""
         if self.options.uses_compiled:
-            return CompiledStepper(self, x0, P0)
-        return WindowStepper(self, x0, P0)
+            compiled: Stepper = CompiledStepper(self, x0, P0)   # (the type checker holds both to Stepper)
+            return compiled
+        python: Stepper = WindowStepper(self, x0, P0)
+        return python
 
     def _frame_kernels(self) -> FrameKernels:
         """The compiled frame functions, built (and C-compiled, cached on disk) at first use."""
