@@ -428,7 +428,7 @@ def test_estimate_command_without_a_usable_result_exits_3_and_writes_nothing(rig
         return fr
 
     assert np.isfinite(trial.marker("SLIDER")[300:310]).all()
-    monkeypatch.setattr(importlib.import_module("mhe.estimate"), "ekf", ekf)
+    monkeypatch.setattr(importlib.import_module("mhe._methods").EKFMethod, "filter", staticmethod(ekf))
     csv = tmp_path / "estimate.csv"
     rc = main(["estimate", str(out / "coupled_holdout.c3d"), "--calibration", str(cal_path), "--out", str(csv),
                "--method", "ekf", "--quiet"])
@@ -554,7 +554,7 @@ def test_demo_without_a_usable_result_exits_3(rig_case, tmp_path, capsys, monkey
     def ukf(*a, **kw):
         raise RuntimeError("ukf: the estimate became non-finite at frame 9 (t = 0.09 s)")
 
-    monkeypatch.setattr(importlib.import_module("mhe.estimate"), "ukf", ukf)
+    monkeypatch.setattr(importlib.import_module("mhe._methods").UKFMethod, "filter", staticmethod(ukf))
     (tmp_path / "estimates").mkdir()
     (tmp_path / "estimates" / "ukf.csv").write_text("stale")
     assert main(args) == 3
