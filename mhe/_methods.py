@@ -46,7 +46,7 @@ if TYPE_CHECKING:
     from identification import Calibration
     from pendulum_rig import StateSpaceModel, Trial
 
-log = logging.getLogger("mhe.estimate")   # the progress lines' logger, as before the methods were objects
+log = logging.getLogger(__name__)
 
 __all__ = ["Job", "EstimationMethod", "METHOD_CLASSES", "MHEMethod", "SmootherMethod", "EKFMethod", "UKFMethod",
            "GeometricMethod", "NaiveMethod", "LowpassMethod", "log_rate"]

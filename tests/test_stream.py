@@ -33,6 +33,10 @@ from pendulum_rig import read_trial
 from test_online import _with_gaps
 from conftest import drawn_rig, sigint_default
 
+#: Real-time tests (latencies, a 4x replay that must keep up): run by themselves, after the parallel run
+#: of the rest (the README's test command), on a machine no other test is using.
+pytestmark = pytest.mark.serial
+
 
 def _name(tag):
     return f"pmhe-test-{tag}-{uuid.uuid4().hex[:10]}"
@@ -291,17 +295,35 @@ def test_a_log_from_another_rig_stops_with_one_line_and_the_rows_so_far(rig, sam
 
 # --------------------------------------------------------------------------- the estimating thread never waits
 
-#: The machine is busy above this 1-minute load average per core (os.getloadavg): the 4x test below
-#: measures that the stream keeps up, which a machine whose cores are taken by other work cannot show.
-BUSY_LOAD_PER_CORE = 1.0
+#: The machine is busy when more than this many cores' worth of CPU time was taken over the last
+#: half second (/proc/stat; elsewhere the 1-minute load average): the 4x test below measures that the
+#: stream keeps up, which a machine whose cores are taken by other work cannot show. Sampled now, not
+#: the load average's last minute, which still counts a test run that has just ended.
+BUSY_CORES = 1.0
+
+
+def _busy_cores(interval_s: float = 0.5) -> float:
+    """Cores' worth of CPU time in use over `interval_s` (Linux), else the 1-minute load average."""
+    def sample():
+        with open("/proc/stat") as f:
+            v = [float(x) for x in f.readline().split()[1:]]
+        return sum(v), v[3] + (v[4] if len(v) > 4 else 0.0)   # total, idle + iowait
+
+    try:
+        t0, i0 = sample()
+        time.sleep(interval_s)
+        t1, i1 = sample()
+    except OSError:
+        return os.getloadavg()[0]
+    return (1.0 - (i1 - i0) / max(t1 - t0, 1e-9)) * (os.cpu_count() or 1)
 
 
 def _skip_when_busy():
-    """Skip a test of keeping up (no frame late) on a busy machine, naming its load."""
-    load, cores = os.getloadavg()[0], os.cpu_count() or 1
-    if load > BUSY_LOAD_PER_CORE * cores:
-        pytest.skip(f"machine busy: 1-minute load average {load:.2f} on {cores} cores (over "
-                    f"{BUSY_LOAD_PER_CORE:g} per core): no frame late cannot be shown")
+    """Skip a test of keeping up (no frame late) on a busy machine, naming how busy it is."""
+    busy, cores = _busy_cores(), os.cpu_count() or 1
+    if busy > BUSY_CORES:
+        pytest.skip(f"machine busy: {busy:.2f} of {cores} cores in use over the last 0.5 s (over "
+                    f"{BUSY_CORES:g}): no frame late cannot be shown")
 
 
 def test_a_4x_replay_of_the_sample_log_is_never_late_and_is_the_offline_estimate(sample_calibration, tmp_path):
