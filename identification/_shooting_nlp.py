@@ -38,7 +38,7 @@ from pendulum_rig import (
     NondimensionalParameters,
     build_model,
 )
-from pendulum_rig.compiled import compiled
+from pendulum_rig.compiled import compiled, compiled_together
 from pendulum_rig.geometry import marker_functions
 
 from ._shooting_types import ParameterSpec, ShootingOptions, TrialData
@@ -369,7 +369,8 @@ class _ShootingNLP:
         mark_jac = ca.Function(f"gn_markers_jac_{ctag}", [x, q], [pos, _jac_t(pos, x), _jac_t(pos, q)])
         mark = ca.Function(f"gn_markers_{ctag}", [x, q], [pos])
         if self.options.compile:
-            step_jac, step, mark_jac, mark = (compiled(f, jacobian=False) for f in (step_jac, step, mark_jac, mark))
+            # one library per trial (one gcc run, their common code once): a first run compiles 3, not 12
+            step_jac, step, mark_jac, mark = compiled_together([step_jac, step, mark_jac, mark])
         return {"step_jac": _Substeps(_Mapped(step_jac, N - 1), self.substeps),
                 "step": _Substeps(_Mapped(step, N - 1), self.substeps),
                 "markers_jac": _Mapped(mark_jac, N), "markers": _Mapped(mark, N)}
