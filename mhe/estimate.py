@@ -39,7 +39,6 @@ from pendulum_rig.mot import write_mot
 from pendulum_rig.progress import ProgressOption, check_progress, line_sink
 
 from ._built import _BUILT, _fingerprint, built_estimator, estimator_model
-from ._built import _Built as _Built   # (re-exported: the cache's type, as before)
 from .horizon import MHEOptions, MovingHorizonEstimator
 from .result import CSV_COLUMNS
 from ._methods import METHOD_CLASSES, EstimationMethod, Job, MHEMethod
@@ -55,9 +54,7 @@ __all__ = ["estimate", "METHODS", "reference_angle", "slider_marker_name", "writ
 
 #: The estimation methods (see the module docstring).
 Method = Literal["mhe", "smoother", "ekf", "ukf", "geometric", "naive", "lowpass"]
-METHODS: tuple[str, ...] = tuple(METHOD_CLASSES)     # the name -> class table's (mhe._methods)
-if METHODS != get_args(Method):                      # (the Literal for type checkers, the table for the run)
-    raise ImportError(f"mhe._methods.METHOD_CLASSES {METHODS} and mhe.estimate.Method {get_args(Method)} differ")
+METHODS: tuple[str, ...] = get_args(Method)   # each a class of mhe._methods.METHOD_CLASSES (tests/test_methods.py)
 
 
 def slider_marker_name(trial: Trial, calibration: Calibration, rig: Rig | None = None,

@@ -576,7 +576,7 @@ def test_a_ctrl_c_that_a_build_swallowed_is_raised_after_the_build_and_after_a_s
     # the batch's Ctrl-C test lost one in twenty runs on an empty compile cache: the signal landed
     # in the MHE's graph build, where SWIG swallowed it, and the batch ran to its end (exit 0)
     from mhe.batch._runner import SerialRunner
-    from mhe.estimate import _Built
+    from mhe._built import _Built
 
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:

@@ -12,6 +12,7 @@ from mhe.cli import build_parser
 
 
 def test_the_table_is_the_methods_and_every_class_is_named_by_its_key():
+    # METHODS is the Literal's (what type checkers see); the run takes the class from the table
     assert tuple(METHOD_CLASSES) == METHODS
     for name, cls in METHOD_CLASSES.items():
         assert cls.name == name

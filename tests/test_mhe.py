@@ -629,7 +629,7 @@ def test_estimate_builds_each_model_and_mhe_once_for_equal_calibrations(sample_c
 
     from identification import read_calibration
     from mhe import estimate
-    from mhe.estimate import _BUILT
+    from mhe._built import _BUILT
     from pendulum_rig import read_trial
 
     _BUILT.clear()

@@ -267,7 +267,7 @@ def test_the_build_once_cache_gives_each_random_rig_its_own_model(random_rigs):
     # drawn rigs (geometry, yaw, friction, rates, noise, dropouts; the non-smooth simulator): a
     # cached model must be the one a fresh build gives for that calibration, never another rig's.
     # The same deterministic EKF on the same inputs: equal to the last bit
-    from mhe.estimate import _BUILT
+    from mhe._built import _BUILT
 
     runs = []
     for _rr, cal, log in random_rigs[:3]:
