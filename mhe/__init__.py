@@ -7,7 +7,9 @@
 * :class:`MovingHorizonEstimator` (:class:`MHEOptions`, its window NLP's
   :class:`WindowOptions` in ``window``): the MHE of any
   :class:`StateSpaceModel`, its NLP built once and run on any number of
-  logs; :func:`smooth`: the full-log smoother; :func:`ekf`, :func:`ukf`,
+  logs; :func:`smooth`: the full-log smoother; :func:`full_information`: the
+  best estimate from past frames only, at chosen frames (what the MHE is judged
+  against); :func:`ekf`, :func:`ukf`,
   :func:`rts_smoother`: the Kalman baselines on the same model (the filter
   core lives in the base package: :mod:`pendulum_rig.statespace`,
   :mod:`pendulum_rig.kalman`, re-exported here).
@@ -45,6 +47,7 @@ from pendulum_rig.version import __version__
 from .batch import BatchOptions, BatchResult, batch, study
 from .corrupt import Corruption, corrupt_marker
 from .estimate import METHODS, estimate, estimator_model, reference_angle, write_estimate
+from .full_information import full_information
 from .horizon import MHEOptions, MovingHorizonEstimator, mhe
 from .online import FrameEstimate, LatePolicy, OnlineEstimator, StreamResult, replay, stream
 from .plots import plot_accuracy
@@ -70,7 +73,7 @@ __all__ = [
     "parameter_prior_std", "report_accuracy",
     "MovingHorizonEstimator", "MHEOptions", "WindowOptions", "EstimateResult",
     "EstimationError", "MismatchError",
-    "mhe", "smooth", "ekf", "ukf", "rts_smoother", "FilterResult",
+    "mhe", "smooth", "ekf", "ukf", "rts_smoother", "FilterResult", "full_information",
     "preflight", "PreflightReport",
     "corrupt_marker", "Corruption",
     "accuracy_report", "plot_accuracy", "AccuracyReport", "MethodAccuracy",

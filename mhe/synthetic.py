@@ -86,8 +86,14 @@ class SyntheticRun:
     theta_smoother_rmse_deg : float
         The same with the identified calibration and ``method="smoother"`` (the full-log
         smoother, the best the calibration allows offline), deg; NaN if the smoother failed.
+    causal_bound : dict
+        With ``bound_frames`` > 0: at that many frames drawn after the first second (seeded by the
+        rig's seed), the theta RMSE (deg) of the MHE (``"mhe_deg"``), of the full-information
+        estimate (``"fie_deg"``, :func:`mhe.full_information`: the best an estimator of past frames
+        can do with the identified calibration) and of the smoother (``"smoother_deg"``), and
+        ``"frames"``; empty otherwise or when the smoother failed.
     wall_s : dict
-        Seconds per step (simulate, identify, process noise, estimate, smoother).
+        Seconds per step (simulate, identify, process noise, estimate, smoother, causal_bound).
     warnings : tuple of str
         The calibration's warnings (and ``"smoother: ..."`` if the smoother failed).
     """
@@ -104,6 +110,7 @@ class SyntheticRun:
     theta_tracked_rmse_deg: float = float("nan")
     theta_oracle_rmse_deg: float = float("nan")
     theta_smoother_rmse_deg: float = float("nan")
+    causal_bound: dict = field(default_factory=dict)
     wall_s: dict = field(default_factory=dict)
     warnings: tuple = ()
 
@@ -241,8 +248,22 @@ def true_calibration(cal, rr: RandomRig, truth: dict):
     return dataclasses.replace(cal, parameters=rr.nondimensional, geometry=g, encoder=encoder, covariance={})
 
 
+def _causal_bound(log, cal, rig, theta_ref: np.ndarray, err: np.ndarray, err_s: np.ndarray, tracked: np.ndarray,
+                  n: int, seed: int) -> dict:
+    """:attr:`SyntheticRun.causal_bound` at ``n`` frames drawn among the ``tracked`` ones."""
+    from .full_information import full_information
+
+    pool = np.flatnonzero(tracked & np.isfinite(err_s))
+    k = np.sort(np.random.default_rng(seed).choice(pool, size=min(n, pool.size), replace=False))
+    fie = full_information(log, cal, k, rig=rig, progress=False)
+    deg = lambda e: float(np.degrees(np.sqrt(np.mean(e ** 2))))  # noqa: E731
+    return {"frames": int(k.size), "mhe_deg": deg(err[k]), "fie_deg": deg(fie["theta_rad"] - theta_ref[k]),
+            "smoother_deg": deg(err_s[k])}
+
+
 def run_synthetic(rr: RandomRig, folder: str | Path, *, estimate_method: Method = "mhe",
-                  identify_options=None, progress: Callable[[str], None] | None = None) -> SyntheticRun:
+                  identify_options=None, bound_frames: int = 0,
+                  progress: Callable[[str], None] | None = None) -> SyntheticRun:
     """Simulate, identify and estimate one drawn rig, and score it against its truth.
 
     Parameters
@@ -255,6 +276,9 @@ def run_synthetic(rr: RandomRig, folder: str | Path, *, estimate_method: Method 
     estimate_method : str, default "mhe"
         Method of :func:`mhe.estimate` run on the held-out log.
     identify_options : identification.ShootingOptions, optional
+    bound_frames : int, default 0
+        Frames at which the full-information estimate is computed (:attr:`SyntheticRun.causal_bound`;
+        one smoother run each); 0: none.
     progress : callable, optional
         One line per step.
 
@@ -307,15 +331,19 @@ def run_synthetic(rr: RandomRig, folder: str | Path, *, estimate_method: Method 
     oracle = estimate(log, true_calibration(cal, rr, truth), method=estimate_method, rig=rig, progress=False)
     err_o = oracle["theta_rad"] - theta_ref
     tracked_o = tracked & np.isfinite(err_o)
-    smoother_rmse, notes = float("nan"), tuple(cal.warnings)
+    smoother_rmse, notes, bound = float("nan"), tuple(cal.warnings), {}
     t0 = time.perf_counter()
     try:
         err_s = estimate(log, cal, method="smoother", rig=rig, progress=False)["theta_rad"] - theta_ref
         tracked_s = tracked & np.isfinite(err_s)
         smoother_rmse = float(np.degrees(np.sqrt(np.mean(err_s[tracked_s] ** 2))))
+        walls["smoother"] = time.perf_counter() - t0
+        if bound_frames > 0:
+            t0 = time.perf_counter()
+            bound = _causal_bound(log, cal, rig, theta_ref, err, err_s, tracked & ok, bound_frames, rr.seed)
+            walls["causal_bound"] = time.perf_counter() - t0
     except (DataError, SolverError, RuntimeError) as exc:    # the run's other figures stand without it
         notes += (f"smoother: {str(exc).splitlines()[0]}",)
-    walls["smoother"] = time.perf_counter() - t0
     return SyntheticRun(seed=rr.seed, rig=desc, parameters=_parameter_table(cal, rr.nondimensional),
                         geometry_mm=_geometry_errors(cal, rr),
                         theta_rmse_deg=float(np.degrees(np.sqrt(np.mean(err[ok] ** 2)))),
@@ -325,4 +353,4 @@ def run_synthetic(rr: RandomRig, folder: str | Path, *, estimate_method: Method 
                                      else float("nan")),
                         theta_tracked_rmse_deg=float(np.degrees(np.sqrt(np.mean(err[tracked] ** 2)))),
                         theta_oracle_rmse_deg=float(np.degrees(np.sqrt(np.mean(err_o[tracked_o] ** 2)))),
-                        theta_smoother_rmse_deg=smoother_rmse, wall_s=walls, warnings=notes)
+                        theta_smoother_rmse_deg=smoother_rmse, causal_bound=bound, wall_s=walls, warnings=notes)

@@ -20,8 +20,12 @@ alone and by the full-log smoother (:func:`mhe.synthetic.run_synthetic`). Printe
 * per rig: its family, what was drawn, the identification time, the largest
   |z| (error in reported std), the tolerances missed, theta RMSE against the
   truth in the reference's convention, the share of frames within 2
-  theta_std, and the ratio MHE / smoother of the theta RMSE after the first
-  second;
+  theta_std, the ratio MHE / smoother of the theta RMSE after the first
+  second, and at ``--bound-frames`` frames drawn after the first second the
+  ratios MHE / full-information estimate (:func:`mhe.full_information`: the
+  best an estimator that sees only past frames can do; about 1 when the MHE
+  is as good as an online estimate can be) and full-information / smoother
+  (what the frames still to come add, which no online estimator has);
 * over all (rig, parameter) pairs: the share within 2 and within 3 reported
   std (the goal: about 95 % and at least 99 %), and within the tolerances;
 * per family and over all, over the (rig, parameter) pairs of the identified
@@ -29,7 +33,7 @@ alone and by the full-log smoother (:func:`mhe.synthetic.run_synthetic`). Printe
   calibration's ``interval_95`` (goal >= 0.93; NaN while calibrations have
   none) and the share within 3 std where a std is given (goal >= 0.99); the
   median and max of the ratio MHE / smoother (goal <= 1.5 on heavy-friction
-  rigs);
+  rigs) and of the two ratios at the drawn frames;
 * theta: RMSE median / max, coverage median.
 
 ``--out FILE.csv`` writes every (rig, parameter) row (with its family and the
@@ -122,9 +126,9 @@ def _seeds(text: str) -> list[int]:
 
 
 def _one(args):
-    seed, durations, family = args
+    seed, durations, family, bound_frames = args
     with tempfile.TemporaryDirectory(prefix=f"coverage_{seed}_") as tmp:
-        return run_synthetic(FAMILIES[family].rig(seed, durations), tmp)
+        return run_synthetic(FAMILIES[family].rig(seed, durations), tmp, bound_frames=bound_frames)
 
 
 def _share(flags) -> tuple[float, int]:
@@ -133,19 +137,34 @@ def _share(flags) -> tuple[float, int]:
     return (float(np.mean(kept)) if kept else math.nan), len(kept)
 
 
-def family_summary(label: str, rows: pd.DataFrame, ratios) -> list[str]:
+def _median_max(values) -> tuple[float, float]:
+    r = np.asarray([x for x in values if math.isfinite(x)])
+    return (float(np.median(r)), float(np.max(r))) if r.size else (math.nan, math.nan)
+
+
+def family_summary(label: str, rows: pd.DataFrame, ratios, bounds=()) -> list[str]:
     """The summary lines of one family (or of all): interval and 3 std coverage over the
-    identified parameters' (rig, parameter) pairs, the MHE / smoother theta RMSE ratio."""
+    identified parameters' (rig, parameter) pairs, the MHE / smoother theta RMSE ratio, and with
+    ``bounds`` (the runs' :attr:`~mhe.synthetic.SyntheticRun.causal_bound` dicts) the MHE / full-information
+    and full-information / smoother ratios at the drawn frames."""
     ident = rows[rows["name"].isin(IDENTIFIED)]
     inside, n_in = _share(ident["inside"] if "inside" in ident else [])
     z = np.abs(ident["z"].to_numpy(dtype=float))
     in3, n3 = _share(list(z[np.isfinite(z)] <= 3))
-    r = np.asarray([x for x in ratios if math.isfinite(x)])
-    med, big = (float(np.median(r)), float(np.max(r))) if r.size else (math.nan, math.nan)
+    n = sum(math.isfinite(x) for x in ratios)
+    med, big = _median_max(ratios)
     goal = " (goal <= 1.5)" if label == "heavy-friction" else ""
-    return [f"{label}: inside interval_95 {inside:.3f} of {n_in} pairs (goal >= 0.93); within 3 std "
-            f"{in3:.3f} of {n3} (goal >= 0.99); MHE / smoother theta RMSE after 1 s: median {med:.2f}, "
-            f"max {big:.2f} over {r.size} rigs{goal}"]
+    lines = [f"{label}: inside interval_95 {inside:.3f} of {n_in} pairs (goal >= 0.93); within 3 std "
+             f"{in3:.3f} of {n3} (goal >= 0.99); MHE / smoother theta RMSE after 1 s: median {med:.2f}, "
+             f"max {big:.2f} over {n} rigs{goal}"]
+    bounds = [b for b in bounds if b]
+    if bounds:
+        m_f = _median_max([b["mhe_deg"] / b["fie_deg"] for b in bounds])
+        f_s = _median_max([b["fie_deg"] / b["smoother_deg"] for b in bounds])
+        lines.append(f"{' ' * len(label)}  at {bounds[0]['frames']} frames per rig: MHE / full-information median "
+                     f"{m_f[0]:.2f}, max {m_f[1]:.2f}; full-information / smoother (the future frames' share) "
+                     f"median {f_s[0]:.2f}, max {f_s[1]:.2f} over {len(bounds)} rigs")
+    return lines
 
 
 def main(argv=None) -> int:
@@ -156,6 +175,9 @@ def main(argv=None) -> int:
     ap.add_argument("--durations", default="30,4,30,20",
                     help="locked, slider, coupled and held-out trial lengths, s (default 30,4,30,20)")
     ap.add_argument("--workers", type=int, default=2, help="processes (default 2)")
+    ap.add_argument("--bound-frames", type=int, default=40,
+                    help="frames per rig at which the full-information estimate (the best of an estimator of "
+                         "past frames) is computed, one smoother run each; 0: none (default 40)")
     ap.add_argument("--out", type=Path, default=None, help="CSV of every (rig, parameter) row")
     args = ap.parse_args(argv)
     try:
@@ -166,12 +188,13 @@ def main(argv=None) -> int:
         durations = tuple(float(x) for x in args.durations.split(","))
     except ValueError:
         ap.error(f"--durations: four lengths, s, e.g. 30,4,30,20, found {args.durations!r}")
-    if len(durations) != 4 or min(durations) <= 0 or not seeds or args.workers < 1:
-        ap.error("--durations: four positive lengths, s; --seeds: at least one; --workers: at least 1")
+    if len(durations) != 4 or min(durations) <= 0 or not seeds or args.workers < 1 or args.bound_frames < 0:
+        ap.error("--durations: four positive lengths, s; --seeds: at least one; --workers: at least 1; "
+                 "--bound-frames: 0 or more")
     for line in machine_info():
         print(line)
     t0 = time.perf_counter()
-    jobs = [(s, durations, family_of(args.family, s)) for s in seeds]
+    jobs = [(s, durations, family_of(args.family, s), args.bound_frames) for s in seeds]
     if args.workers > 1:
         with ProcessPoolExecutor(args.workers) as pool:
             runs = list(pool.map(_one, jobs))
@@ -180,11 +203,11 @@ def main(argv=None) -> int:
     print(f"\n{len(runs)} rigs in {time.perf_counter() - t0:.0f} s ({args.workers} workers)\n")
     head = (f"{'seed':>4} {'family':14s} {'ratio':>5} {'mu':>5} {'zq':>6} {'Hz':>4} {'noise':>5} {'yaw':>4} {'enc':>3} "
             f"{'id s':>5} {'max|z|':>6} {'missed tolerances':30s} {'theta deg':>9} {'>1 s':>8} {'oracle':>8} "
-            f"{'in 2sd':>6} {'rms z':>5} {'smoother':>8} {'mhe/sm':>6}")
+            f"{'in 2sd':>6} {'rms z':>5} {'smoother':>8} {'mhe/sm':>6} {'mhe/fie':>7} {'fie/sm':>6}")
     print(head)
     print("-" * len(head))
-    frames, thetas, ratios = [], [], {}
-    for r, (_, _, fam) in zip(runs, jobs, strict=True):
+    frames, thetas, ratios, bounds = [], [], {}, {}
+    for r, (_, _, fam, _) in zip(runs, jobs, strict=True):
         d = r.rig
         prefix = (f"{r.seed:4d} {fam:14s} {d['ratio']:5.2f} {d['mu_true']:5.3f} {d['zeta_q_true']:6.4f} "
                   f"{d['rate_hz']:4.0f} {d['noise_mm']:5.2f} {d['yaw_deg']:4.0f} {d['encoder_sign']:+3d}")
@@ -196,6 +219,9 @@ def main(argv=None) -> int:
         frames.append(df)
         ratio = r.theta_tracked_rmse_deg / r.theta_smoother_rmse_deg if r.theta_smoother_rmse_deg > 0 else math.nan
         ratios.setdefault(fam, []).append(ratio)
+        b = r.causal_bound
+        bounds.setdefault(fam, []).append(b)
+        m_f, f_s = (b["mhe_deg"] / b["fie_deg"], b["fie_deg"] / b["smoother_deg"]) if b else (math.nan, math.nan)
         cov = df[df["name"].isin(COVERED)]
         zmax = np.nanmax(np.abs(cov["z"].to_numpy(dtype=float)))
         missed = ",".join(df.loc[df["within"] == False, "name"])  # noqa: E712 (None = no tolerance)
@@ -203,7 +229,8 @@ def main(argv=None) -> int:
                        r.theta_oracle_rmse_deg))
         print(f"{prefix} {r.wall_s.get('identify', math.nan):5.1f} {zmax:6.2f} {missed or '-':30s} "
               f"{r.theta_rmse_deg:9.5f} {r.theta_tracked_rmse_deg:8.5f} {r.theta_oracle_rmse_deg:8.5f} "
-              f"{r.theta_within_2std:6.3f} {r.theta_rms_z:5.2f} {r.theta_smoother_rmse_deg:8.5f} {ratio:6.2f}")
+              f"{r.theta_within_2std:6.3f} {r.theta_rms_z:5.2f} {r.theta_smoother_rmse_deg:8.5f} {ratio:6.2f} "
+              f"{m_f:7.2f} {f_s:6.2f}")
     if not frames:
         return 1
     all_rows = pd.concat(frames, ignore_index=True)
@@ -230,9 +257,10 @@ def main(argv=None) -> int:
           f"calibration: median {np.median(th[:, 4]):.5f}, max {np.max(th[:, 4]):.5f} deg")
     print("\nper family, over the identified parameters (" + ", ".join(IDENTIFIED) + ")")
     for fam in [f for f in FAMILIES if f in ratios]:
-        for line in family_summary(fam, all_rows[all_rows["family"] == fam], ratios[fam]):
+        for line in family_summary(fam, all_rows[all_rows["family"] == fam], ratios[fam], bounds[fam]):
             print("  " + line)
-    for line in family_summary("all", all_rows, [x for v in ratios.values() for x in v]):
+    for line in family_summary("all", all_rows, [x for v in ratios.values() for x in v],
+                               [b for v in bounds.values() for b in v]):
         print("  " + line)
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
