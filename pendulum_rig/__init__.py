@@ -39,6 +39,7 @@ from .manifest import TRIAL_KINDS, Known, Rig, TrialEntry, read_rig
 from .nonsmooth import simulate_nonsmooth
 from .synth import SynthOptions, TrialSpec, simulate_rig
 from .statespace import StateSpaceModel, linear_model, rig_model
+from .usermodel import Coordinate, Coulomb, Input, Parameter, UserModel, load_model, user_state_space
 from .kalman import FilterResult, ekf, rts_smoother, ukf
 from .sample import sample_dir, sample_path
 from .version import __version__
@@ -57,6 +58,8 @@ __all__ = [
     "TRIAL_KINDS", "Known", "Rig", "TrialEntry", "read_rig",
     "simulate_nonsmooth",
     "SynthOptions", "TrialSpec", "simulate_rig",
-    "StateSpaceModel", "rig_model", "linear_model", "ekf", "ukf", "rts_smoother", "FilterResult",
+    "StateSpaceModel", "rig_model", "linear_model",
+    "Coordinate", "Parameter", "Input", "Coulomb", "UserModel", "load_model", "user_state_space",
+    "ekf", "ukf", "rts_smoother", "FilterResult",
     "sample_path", "sample_dir",
 ]
