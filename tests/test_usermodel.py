@@ -1,0 +1,213 @@
+"""Bring your own rig (issue 24, step A): a model by its Lagrangian, its derived equations against
+hand-derived ones and the built-in rig's, energy, known inputs, the estimators on user models, and
+every validation error as one line naming the file and the item. Seeded throughout."""
+
+import textwrap
+from types import SimpleNamespace
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from mhe import MHEOptions, MovingHorizonEstimator, WindowOptions
+from pendulum_rig import (Coordinate, Coulomb, DataError, Input, Parameter, UserModel, ekf, load_model, paper_preset,
+                          rig_model, user_state_space)
+from pendulum_rig.geometry import marker_functions
+from pendulum_rig.model import PHYSICAL_NAMES, coupled_physical_ode
+from pendulum_rig.random_rig import random_rig
+
+
+# --- the built-in rig written with the API -------------------------------------------------------
+def _I0(s):
+    return s.Jc + s.M * s.Rc**2 + s.Ic
+
+
+def _L(s):
+    return s.l1 + (s.k2 * s.b + s.m * s.g) / (s.k1 + s.k2)
+
+
+def _L_omega_s(s):
+    """The rig's velocity scale ``L omega_s`` (MODEL.md), from the physical parameters."""
+    L = _L(s)
+    return L * ca.sqrt(s.g * (s.M * s.Rc + s.m * L) / (_I0(s) + s.m * L**2))
+
+
+def pendulum_slider(params, geometry=None):
+    """The pendulum with its spring-loaded slider in the fourteen physical parameters; the slider
+    marker through the rig's geometry (``geometry``: a Geometry) or a plain one."""
+    slider = marker_functions()["slider"]
+    g8 = None if geometry is None else ca.DM(geometry.to_vector())
+
+    def marker(s):
+        if g8 is None:
+            return 1000 * ca.vertcat(s.r * ca.sin(s.theta), 0, -s.r * ca.cos(s.theta))
+        return slider(s.theta, s.r, g8)
+
+    return UserModel(
+        name="pendulum-slider",
+        # the slider declared first: the state still puts the rigid coordinate first
+        coordinates=(Coordinate("r", unit="m", initial=params.L, scale=1e-3),
+                     Coordinate("theta", unit="rad", rigid=True, scale=0.1)),
+        parameters=tuple(Parameter(n, unit="SI", guess=getattr(params, n), bounds=(0.0, 1e3), fitted=n != "g")
+                         for n in PHYSICAL_NAMES),
+        kinetic=lambda s: 0.5 * (_I0(s) + s.m * s.r**2) * s.theta_dot**2 + 0.5 * s.m * s.r_dot**2,
+        potential=lambda s: (-(s.M * s.Rc + s.m * s.r) * s.g * ca.cos(s.theta) + 0.5 * s.k1 * (s.r - s.l1)**2
+                             + 0.5 * s.k2 * (s.l1 + s.b - s.r)**2),
+        dissipation=lambda s: 0.5 * s.c_theta * s.theta_dot**2 + 0.5 * s.c_r * s.r_dot**2,
+        forces=lambda s: {"theta": -s.d * ca.fabs(s.theta_dot) * s.theta_dot},
+        coulomb=(Coulomb("r", coefficient=lambda s: s.mu,
+                         normal_force=lambda s: s.m * (s.g * ca.sin(s.theta) + s.r * s.theta_ddot
+                                                       + 2 * s.r_dot * s.theta_dot),
+                         velocity_scale=_L_omega_s, force_scale=lambda s: s.m * s.g),),
+        markers={"slider": marker})
+
+
+def _random_states(rng, params, n):
+    """``n`` states over the rig's whole range: any angle, up to 3 omega_s, the slider +-30 % of L at
+    up to 2 L omega_s (so the friction's tanh is seen both saturated and in its ramp)."""
+    L, ws = params.L, params.omega_s
+    return np.column_stack([rng.uniform(-np.pi, np.pi, n), rng.uniform(-3, 3, n) * ws,
+                            L * (1 + rng.uniform(-0.3, 0.3, n)), rng.uniform(-2, 2, n) * L * ws])
+
+
+@pytest.mark.parametrize("seed", [None, 0, 1, 2, 3, 4], ids=lambda s: "paper" if s is None else f"rig{s}")
+def test_the_rig_written_as_a_user_model_is_coupled_physical_ode(seed):
+    params = paper_preset() if seed is None else random_rig(seed).params
+    model = pendulum_slider(paper_preset())          # one model: the parameters are the ode's input
+    assert model.state_names == ("theta_rad", "theta_dot_rad_s", "r_m", "r_dot_m_s")
+    ode, ref = model.ode(), coupled_physical_ode()
+    p = np.array([getattr(params, n) for n in PHYSICAL_NAMES])
+    rng = np.random.default_rng(10 if seed is None else seed)
+    X = _random_states(rng, params, 300)
+    for eps in (1e-3, 0.1):
+        got = np.vstack([np.asarray(ode(x, [], p, eps)).ravel() for x in X])
+        want = np.vstack([np.asarray(ref(x, p, eps)).ravel() for x in X])
+        # the same terms in another order (N / (m g) vs sin + (...) / g, casadi.solve of the diagonal mass
+        # matrix vs a division): rounding only, measured <= 3e-16 of the largest value (1-2 ulp). Bound 1e-12 of each
+        # component's largest value over the sample (an acceleration passing near 0 has no relative precision)
+        scale = np.max(np.abs(want), axis=0)
+        assert np.all(np.abs(got - want) <= 1e-12 * scale), np.max(np.abs(got - want) / scale)
+
+
+# --- energy: a 3-DOF pendulum carrying a mass on a 2-D spring (non-diagonal mass matrix) ----------
+def wobbler(*, damping=False):
+    """A pendulum (inertia I, first moment MRc) carrying a point mass m on a 2-D spring k at distance l,
+    displaced (a, b) along and across the pendulum: T couples theta_dot with a_dot and b_dot."""
+    def kinetic(s):
+        return 0.5 * s.I * s.theta_dot**2 + 0.5 * s.m * ((s.a_dot - s.b * s.theta_dot)**2
+                                                          + (s.b_dot + (s.l + s.a) * s.theta_dot)**2)
+
+    def potential(s):
+        y = -(s.l + s.a) * ca.cos(s.theta) + s.b * ca.sin(s.theta)     # the mass's height
+        return -s.MRc * s.g * ca.cos(s.theta) + s.m * s.g * y + 0.5 * s.k * (s.a**2 + s.b**2)
+
+    def position(s):
+        e_r = ca.vertcat(ca.sin(s.theta), 0, -ca.cos(s.theta))
+        e_t = ca.vertcat(ca.cos(s.theta), 0, ca.sin(s.theta))
+        return 1000 * ((s.l + s.a) * e_r + s.b * e_t)
+
+    values = dict(I=0.05, MRc=0.3, m=0.2, l=0.4, k=60.0, g=9.81, c=0.4, c_theta=0.01)
+    return UserModel(
+        name="wobbler",
+        coordinates=(Coordinate("theta", unit="rad", rigid=True), Coordinate("a", unit="m"), Coordinate("b", unit="m")),
+        parameters=tuple(Parameter(n, unit="SI", guess=v, bounds=(0.0, 1e3)) for n, v in values.items()),
+        kinetic=kinetic, potential=potential, markers={"mass": position},
+        dissipation=(lambda s: 0.5 * s.c * (s.a_dot**2 + s.b_dot**2) + 0.5 * s.c_theta * s.theta_dot**2)
+        if damping else None)
+
+
+def _energy_run(model, x0, dt=0.01, n=400, substeps=8):
+    ss = user_state_space(model, q=np.ones(3), sigma_mm=1.0, substeps=substeps)
+    E = model.energy()
+    X = [np.asarray(x0, dtype=float)]
+    for _ in range(n):
+        X.append(np.asarray(ss.step(X[-1], np.zeros(3), dt, ss.p)).ravel())
+    X = np.array(X)
+    TV = np.array([[float(v) for v in E(x, [], model.guess)] for x in X])
+    return X, TV.sum(axis=1)
+
+
+def test_energy_is_conserved_without_dissipation_and_decreases_with_it():
+    x0 = np.array([1.2, 0.0, 0.05, -0.3, -0.04, 0.2])   # theta, theta_dot, a, a_dot, b, b_dot
+    # the mass matrix at x0 is not diagonal: the derivation solves the full system
+    X, E = _energy_run(wobbler(), x0)
+    assert np.ptp(X[:, 0]) > 2.0 and np.ptp(X[:, 2]) > 0.05   # a large swing, the mass wobbling
+    # RK4 at h = 1.25 ms over 4 s, the spring's period 0.36 s: its global error ~h^4, measured 1.1e-8 relative
+    # drift of T + V (a sign error in any coupling term of d/dt dT/dq_dot shows as O(1) changes). Bound 1e-6
+    drift = np.max(np.abs(E - E[0])) / np.max(np.abs(E))
+    assert drift < 1e-6, drift
+    model = wobbler(damping=True)
+    X, E = _energy_run(model, x0)
+    assert np.all(np.diff(E) < 0)                     # dE/dt = -2 D < 0 away from rest: every sample
+    # the known answer: the energy lost is the integral of 2 D (Simpson on the samples, O(dt^4));
+    # measured 1.2e-6 relative (of 1.44 J lost), bound 1e-5
+    c, ct = model.guess[6], model.guess[7]
+    two_D = c * (X[:, 3]**2 + X[:, 5]**2) + ct * X[:, 1]**2
+    lost = 0.01 / 3 * (two_D[0] + two_D[-1] + 4 * two_D[1:-1:2].sum() + 2 * two_D[2:-1:2].sum())
+    np.testing.assert_allclose(E[0] - E[-1], lost, rtol=1e-5)
+
+
+# --- known inputs: a base-driven cart-pendulum whose pendulum length is driven too ----------------
+def cart_pendulum():
+    """A cart (mc) on a spring k and damper c to a base moved by u(t), a pendulum (point mass mp) of
+    length l0 + e(t) on it; s the cart's displacement from the base, theta the pendulum."""
+    def kinetic(s):
+        X_dot = s.u_dot + s.s_dot
+        ell = s.l0 + s.e
+        return (0.5 * (s.mc + s.mp) * X_dot**2
+                + 0.5 * s.mp * (s.e_dot**2 + ell**2 * s.theta_dot**2 + 2 * X_dot * s.e_dot * ca.sin(s.theta)
+                                + 2 * X_dot * ell * ca.cos(s.theta) * s.theta_dot))
+
+    values = dict(mc=1.5, mp=0.4, l0=0.5, k=80.0, c=2.0, g=9.81)
+    return UserModel(
+        name="cart-pendulum",
+        coordinates=(Coordinate("s", unit="m"), Coordinate("theta", unit="rad", rigid=True)),
+        parameters=tuple(Parameter(n, unit="SI", guess=v, bounds=(0.0, 1e3)) for n, v in values.items()),
+        inputs=(Input("u", unit="m", column="base_m"), Input("e", unit="m", column="winch_m")),
+        kinetic=kinetic,
+        potential=lambda s: 0.5 * s.k * s.s**2 - s.mp * s.g * (s.l0 + s.e) * ca.cos(s.theta),
+        dissipation=lambda s: 0.5 * s.c * s.s_dot**2,
+        # a marker at l0 on the pendulum, in the cart's frame (markers are of the coordinates, not the inputs)
+        markers={"bob": lambda s: 1000 * s.l0 * ca.vertcat(ca.sin(s.theta), 0, -ca.cos(s.theta))})
+
+
+def _cart_pendulum_by_hand(x, u, p):
+    """Lagrange's equations of :func:`cart_pendulum` derived on paper (X = u + s, ell = l0 + e)::
+
+        (mc + mp) s'' + mp ell cos(th) th'' = -(mc + mp) u'' - mp (e'' sin th + 2 e' cos(th) th' - ell sin(th) th'^2)
+                                              - k s - c s'
+        cos(th) s'' + ell th''              = -2 e' th' - u'' cos th - g sin th
+    """
+    th, thd, s, sd = x
+    u_, ud, udd, e, ed, edd = u
+    mc, mp, l0, k, c, g = p
+    ell = l0 + e
+    A = np.array([[mc + mp, mp * ell * np.cos(th)], [np.cos(th), ell]])
+    b = np.array([-(mc + mp) * udd - mp * (edd * np.sin(th) + 2 * ed * np.cos(th) * thd - ell * np.sin(th) * thd**2)
+                  - k * s - c * sd,
+                  -2 * ed * thd - udd * np.cos(th) - g * np.sin(th)])
+    sdd, thdd = np.linalg.solve(A, b)
+    return np.array([thd, thdd, sd, sdd])
+
+
+def test_known_inputs_enter_as_the_hand_derived_equations():
+    model = cart_pendulum()
+    assert model.state_names == ("theta_rad", "theta_dot_rad_s", "s_m", "s_dot_m_s")
+    assert model.input_names == ("u", "u_dot", "u_ddot", "e", "e_dot", "e_ddot")
+    ode = model.ode()
+    rng = np.random.default_rng(3)
+    got, want = [], []
+    for _ in range(300):
+        x = np.array([rng.uniform(-np.pi, np.pi), rng.uniform(-6, 6), rng.uniform(-0.2, 0.2), rng.uniform(-2, 2)])
+        u = np.array([rng.uniform(-0.1, 0.1), rng.uniform(-1, 1), rng.uniform(-20, 20),
+                      rng.uniform(-0.2, 0.2), rng.uniform(-1, 1), rng.uniform(-10, 10)])
+        got.append(np.asarray(ode(x, u, model.guess, 1e-3)).ravel())
+        want.append(_cart_pendulum_by_hand(x, u, model.guess))
+    got, want = np.array(got), np.array(want)
+    # the u_dot, e_dot (d2T/dq_dot du) and u_ddot, e_ddot (d2T/dq_dot du_dot) terms of d/dt dT/dq_dot are each
+    # O(1-10) here: a missing one is an O(1) error. Rounding of a 2x2 solve: measured 6e-16 of each
+    # component's largest value, bound 1e-12
+    scale = np.max(np.abs(want), axis=0)
+    assert np.all(np.abs(got - want) <= 1e-12 * scale), np.max(np.abs(got - want) / scale)
+    with pytest.raises(DataError, match="inputs.*do not take known inputs yet"):
+        user_state_space(model, q=[1.0, 1.0], sigma_mm=0.2)
