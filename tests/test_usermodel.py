@@ -211,3 +211,83 @@ def test_known_inputs_enter_as_the_hand_derived_equations():
     assert np.all(np.abs(got - want) <= 1e-12 * scale), np.max(np.abs(got - want) / scale)
     with pytest.raises(DataError, match="inputs.*do not take known inputs yet"):
         user_state_space(model, q=[1.0, 1.0], sigma_mm=0.2)
+
+
+# --- the estimators on user models -----------------------------------------------------------------
+def two_masses():
+    """Two masses on springs and dampers in a chain (wall - k1, c1 - m1 - k2, c2 - m2), two markers linear in q."""
+    values = dict(m1=1.0, m2=0.5, k1=40.0, k2=25.0, c1=0.6, c2=0.3)
+    return UserModel(
+        name="two-masses",
+        coordinates=(Coordinate("x1", unit="m", rigid=True, scale=0.01), Coordinate("x2", unit="m", scale=0.01)),
+        parameters=tuple(Parameter(n, unit="SI", guess=v, bounds=(0.0, 1e3)) for n, v in values.items()),
+        kinetic=lambda s: 0.5 * s.m1 * s.x1_dot**2 + 0.5 * s.m2 * s.x2_dot**2,
+        potential=lambda s: 0.5 * s.k1 * s.x1**2 + 0.5 * s.k2 * (s.x2 - s.x1)**2,
+        dissipation=lambda s: 0.5 * s.c1 * s.x1_dot**2 + 0.5 * s.c2 * (s.x2_dot - s.x1_dot)**2,
+        markers={"A": lambda s: 1000 * ca.vertcat(s.x1, 0.2 * s.x2, 0),
+                 "B": lambda s: 1000 * ca.vertcat(s.x2, s.x1 - s.x2, 0.1 * s.x1)})
+
+
+def _textbook_kf(A, G, H, Q, R, x0, P0, Y):
+    """The Kalman filter as in tests/test_mhe.py (missing channels dropped), the covariance in Joseph form:
+    filtered means and covariances."""
+    T, nx = Y.shape[0], A.shape[0]
+    xf, Pf = np.empty((T, nx)), np.empty((T, nx, nx))
+    x, P = x0, P0
+    for k in range(T):
+        if k:
+            x, P = A @ x, A @ P @ A.T + G @ Q @ G.T
+        m = np.isfinite(Y[k])
+        if m.any():
+            Hm, Rm = H[m], R[np.ix_(m, m)]
+            K = P @ Hm.T @ np.linalg.inv(Hm @ P @ Hm.T + Rm)
+            x = x + K @ (Y[k, m] - Hm @ x)
+            IKH = np.eye(nx) - K @ Hm
+            P = IKH @ P @ IKH.T + K @ Rm @ K.T
+        xf[k], Pf[k] = x, P
+    return xf, Pf
+
+
+@pytest.fixture(scope="module")
+def linear_user_case():
+    model = user_state_space(two_masses(), q=[0.5, 0.3], sigma_mm=np.array([0.2, 0.3, 0.2, 0.2, 0.4, 0.3]))
+    dt, T = 0.01, 250
+    lin = model.linearization(np.zeros(4), np.zeros(2), dt, model.p)
+    A, G, H = (np.asarray(lin[i]) for i in (1, 2, 4))
+    rng = np.random.default_rng(11)
+    # RK4 of a linear ODE is linear: the step is A x + G w exactly (rounding)
+    for _ in range(5):
+        x, w = rng.normal(size=4) * 0.01, rng.normal(size=2)
+        np.testing.assert_allclose(np.asarray(model.step(x, w, dt, model.p)).ravel(), A @ x + G @ w,
+                                   rtol=0, atol=1e-15)
+    X = np.zeros((T, 4))
+    X[0] = [0.01, 0.0, -0.008, 0.05]
+    for k in range(T - 1):
+        X[k + 1] = A @ X[k] + G @ (rng.normal(size=2) * model.q / np.sqrt(dt))
+    Y = X @ H.T + model.sigma * rng.normal(size=(T, 6))
+    Y[80:110] = np.nan                                 # a gap longer than the window
+    Y[150:160, :3] = np.nan                            # one marker missing
+    t = np.arange(T) * dt
+    x0, P0 = np.array([0.008, 0.01, -0.006, 0.03]), np.diag([0.005, 0.05, 0.005, 0.05]) ** 2
+    kf = _textbook_kf(A, G, H, np.diag(model.q**2 / dt), np.diag(model.sigma**2), x0, P0, Y)
+    return model, t, Y, x0, P0, kf
+
+
+def test_the_mhe_and_the_ekf_are_the_kalman_filter_on_a_linear_user_model(linear_user_case):
+    model, t, Y, x0, P0, (xf, Pf) = linear_user_case
+    assert model.info["kind"] == "user" and model.info["compile"] is False
+    assert model.p_names == ("m1", "m2", "k1", "k2", "c1", "c2", "eps")
+    window = WindowOptions(solver="gauss-newton", loss="quadratic", compile=False)
+    res = MovingHorizonEstimator(model, options=MHEOptions(horizon=10, window=window, engine="python")).run(
+        t, Y, x0=x0, P0=P0)
+    # a linear-Gaussian window with the exact (KF) arrival cost is the full-information estimate, the KF's
+    # filtered mean; one Gauss-Newton step solves the quadratic window exactly (tests/test_mhe.py). States up to
+    # 0.1 m and 0.8 m/s: measured 7.5e-13 absolute (4e-11 of the KF's std, the textbook filter's own rounding:
+    # the EKF is as far from it and as close to the MHE), bound 1e-10; the std measured 3e-15 relative
+    sd = np.sqrt(np.einsum("kii->ki", Pf))
+    np.testing.assert_allclose(res.x, xf, atol=1e-10, rtol=0)
+    np.testing.assert_allclose(res.x_std, sd, rtol=1e-10)
+    f = ekf(model, t, Y, x0=x0, P0=P0)
+    # the EKF's linearisation of a linear model is the model: the Kalman filter (measured 7.3e-13), same bounds
+    np.testing.assert_allclose(f.x, xf, atol=1e-10, rtol=0)
+    np.testing.assert_allclose(f.std, sd, rtol=1e-10)
