@@ -291,3 +291,56 @@ def test_the_mhe_and_the_ekf_are_the_kalman_filter_on_a_linear_user_model(linear
     # the EKF's linearisation of a linear model is the model: the Kalman filter (measured 7.3e-13), same bounds
     np.testing.assert_allclose(f.x, xf, atol=1e-10, rtol=0)
     np.testing.assert_allclose(f.std, sd, rtol=1e-10)
+
+
+@pytest.fixture(scope="module")
+def rig_case():
+    """The paper rig twice, as the built-in rig_model and as a user model with the same slider marker
+    (the rig's geometry), and 4 s of its motion simulated at 100 Hz with process and marker noise."""
+    drawn = random_rig(2)
+    params, geometry = paper_preset(), drawn.options.geometry
+    cal = SimpleNamespace(model=None, parameters=params.to_nondimensional(), geometry=geometry, marker_sigma_mm=0.2)
+    q = np.array([0.05, 0.02])
+    rig = rig_model(cal, q=q, compile=False)
+    user = user_state_space(pendulum_slider(params, geometry), q=q, sigma_mm=0.2)
+    rng = np.random.default_rng(21)
+    dt, T = 0.01, 400
+    X = np.zeros((T, 4))
+    X[0] = [0.6, 0.0, params.L + 0.004, 0.0]
+    for k in range(T - 1):
+        X[k + 1] = np.asarray(user.step(X[k], rng.normal(size=2) * q / np.sqrt(dt), dt, user.p)).ravel()
+    Y = np.vstack([np.asarray(user.output(x, user.p)).ravel() for x in X]) + 0.2 * rng.normal(size=(T, 3))
+    t = np.arange(T) * dt
+    x0, P0 = X[0] + np.array([0.02, 0.05, 0.001, 0.01]), np.diag([0.05, 0.2, 0.003, 0.03]) ** 2
+    return rig, user, t, X, Y, x0, P0
+
+
+def test_the_user_rig_is_the_built_in_rig_to_the_estimators(rig_case):
+    rig, user, t, X, Y, x0, P0 = rig_case
+    assert user.state_names == rig.state_names and user.nw == rig.nw == 2
+    x, w = X[123], np.array([0.3, -0.1])
+    # nondimensional (rig) vs physical (user) form of the same equations, through 4 RK4 sub-steps: measured
+    # 2e-15 relative on the step, 0 on the marker (the same geometry function), bounds 1e-12
+    np.testing.assert_allclose(np.asarray(user.step(x, w, 0.01, user.p)).ravel(),
+                               np.asarray(rig.step(x, w, 0.01, rig.p)).ravel(), rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(np.asarray(user.output(x, user.p)).ravel(),
+                               np.asarray(rig.output(x, rig.p)).ravel(), rtol=1e-12, atol=1e-9)
+    fu, fr = ekf(user, t, Y, x0=x0, P0=P0), ekf(rig, t, Y, x0=x0, P0=P0)
+    # the same filter on two parameterisations: measured 3.4e-12 of the std apart (the std 1e-13 relative),
+    # bound 1e-6 of the std
+    assert np.max(np.abs(fu.x - fr.x) / fr.std) < 1e-6
+    np.testing.assert_allclose(fu.std, fr.std, rtol=1e-6)
+    # and it tracks the simulated truth: after 0.5 s, every state's error within 3 std on 99 % of the frames
+    # (Gaussian: 99.7 %; measured 99.7-100 %), its RMS within [0.5, 1.5] std (measured 0.79-1.00)
+    z = (fu.x[50:] - X[50:]) / fu.std[50:]
+    assert np.all(np.mean(np.abs(z) < 3, axis=0) >= 0.99), np.mean(np.abs(z) < 3, axis=0)
+    rms = np.sqrt(np.mean(z**2, axis=0))
+    assert np.all((rms > 0.5) & (rms < 1.5)), rms
+    window = WindowOptions(solver="gauss-newton", loss="quadratic", compile=False)
+    opts = MHEOptions(horizon=8, window=window, engine="python")
+    mu = MovingHorizonEstimator(user, options=opts).run(t[:120], Y[:120], x0=x0, P0=P0)
+    mr = MovingHorizonEstimator(rig, options=opts).run(t[:120], Y[:120], x0=x0, P0=P0)
+    # the MHE likewise, 1.2 s (measured 3e-12 of the std apart; bound 1e-6: Gauss-Newton stops at its tolerance,
+    # and two parameterisations may stop one iteration apart)
+    assert mu.success and mr.success
+    assert np.max(np.abs(mu.x - mr.x) / mr.x_std) < 1e-6
