@@ -417,7 +417,7 @@ def _validate(model: UserModel) -> None:
         raise DataError(src, "coordinates", "at least one Coordinate", "none")
     if not any(c.rigid for c in model.coordinates):
         raise DataError(src, "coordinates", "at least one rigid=True coordinate (the rigid body's motion)",
-                        name_list(c.name for c in model.coordinates))
+                        f"none of {name_list(c.name for c in model.coordinates)}")
     symbols: list[str] = []
     for c in model.coordinates:
         symbols += [c.name, f"{c.name}_dot", f"{c.name}_ddot"]
@@ -438,6 +438,8 @@ def _validate(model: UserModel) -> None:
     for what in ("kinetic", "potential"):
         if not callable(getattr(model, what)):
             raise DataError(src, what, "a function of the symbols s", type(getattr(model, what)).__name__)
+    if not (isinstance(model.name, str) and model.name):
+        raise DataError(src, "name", "the model's name", repr(model.name))
     if model.smoothing not in ("tanh", "sqrt"):
         raise DataError(src, "smoothing", "'tanh' or 'sqrt'", repr(model.smoothing))
 

@@ -344,3 +344,143 @@ def test_the_user_rig_is_the_built_in_rig_to_the_estimators(rig_case):
     # and two parameterisations may stop one iteration apart)
     assert mu.success and mr.success
     assert np.max(np.abs(mu.x - mr.x) / mr.x_std) < 1e-6
+
+
+# --- model files and their errors ------------------------------------------------------------------
+GOOD = textwrap.dedent('''\
+    import casadi as ca
+    from pendulum_rig import Coordinate, Coulomb, Input, Parameter, UserModel
+
+    COORDINATES = (Coordinate("theta", unit="rad", rigid=True), Coordinate("r", unit="m", initial=0.3))
+    PARAMETERS = (Parameter("m", unit="kg", guess=0.2, bounds=(1e-3, 10.0)),
+                  Parameter("k", unit="N/m", guess=50.0, bounds=(1.0, 1e3)),
+                  Parameter("I0", unit="kg m^2", guess=0.05, bounds=(1e-4, 1.0)),
+                  Parameter("g", unit="m/s^2", guess=9.81, bounds=(9.0, 10.0), fitted=False))
+
+
+    def kinetic(s):
+        return 0.5 * (s.I0 + s.m * s.r**2) * s.theta_dot**2 + 0.5 * s.m * s.r_dot**2
+
+
+    def potential(s):
+        return -s.m * s.g * s.r * ca.cos(s.theta) + 0.5 * s.k * (s.r - 0.3)**2
+
+
+    def forces(s):
+        return {"theta": -0.01 * s.theta_dot}
+
+
+    def normal(s):
+        return s.m * (s.g * ca.sin(s.theta) + s.r * s.theta_ddot + 2 * s.r_dot * s.theta_dot)
+
+
+    def marker(s):
+        return 1000 * ca.vertcat(s.r * ca.sin(s.theta), 0, -s.r * ca.cos(s.theta))
+
+
+    MODEL = UserModel(name="good", coordinates=COORDINATES, parameters=PARAMETERS, kinetic=kinetic,
+                      potential=potential, dissipation=lambda s: 0.05 * s.r_dot**2, forces=forces,
+                      coulomb=(Coulomb("r", coefficient=0.1, normal_force=normal, velocity_scale=1.0,
+                                       force_scale=lambda s: s.m * s.g),),
+                      markers={"SLIDER": marker})
+    ''')
+
+
+def _write(tmp_path, text, name="model.py"):
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def test_a_model_file_loads(tmp_path):
+    path = _write(tmp_path, GOOD)
+    model = load_model(path)
+    assert isinstance(model, UserModel) and model.source == str(path) and model.name == "good"
+    assert model.state_names == ("theta_rad", "theta_dot_rad_s", "r_m", "r_dot_m_s")
+    assert model.output_names == ("SLIDER_x_mm", "SLIDER_y_mm", "SLIDER_z_mm")
+    assert model.parameter_names == ("m", "k", "I0", "g") and model.fitted.tolist() == [True, True, True, False]
+    np.testing.assert_array_equal(model.bounds[0], [1e-3, 1.0, 1e-4, 9.0])
+    # at rest at the spring's equilibrium (hanging, theta = 0, the spring stretched by m g / k): x_dot = 0 but for
+    # the rounding of k (r - 0.3) - m g (1.96 N) over m = 0.2 kg: measured 2.2e-15 m/s^2, bound 1e-13
+    x = np.array([0.0, 0.0, 0.3 + 0.2 * 9.81 / 50.0, 0.0])
+    np.testing.assert_allclose(np.asarray(model.ode()(x, [], model.guess, 1e-3)).ravel(), 0.0, atol=1e-13)
+    np.testing.assert_allclose(np.asarray(model.marker_function()(x, model.guess)).ravel(),
+                               [0.0, 0.0, -1000 * x[2]], atol=1e-12)
+    assert model.ode() is model.ode()                          # derived once
+    again = load_model(_write(tmp_path, GOOD.replace('name="good"', 'name="other"'), "other.py"))
+    assert again.name == "other" and model.name == "good"      # each file its own module
+
+
+def _error(path, **kw):
+    with pytest.raises(DataError) as info:
+        load_model(path, **kw)
+    msg = str(info.value)
+    assert "\n" not in msg and msg.startswith(f"{path}: "), msg
+    return info.value
+
+
+def test_model_file_errors_are_one_line(tmp_path):
+    e = _error(tmp_path / "missing.py")
+    assert "no such file" in str(e)
+    e = _error(_write(tmp_path, "import casadi\nraise RuntimeError('boom\\nsecond line')\n", "raises.py"))
+    assert e.field == "import" and "RuntimeError: boom" in e.found and "second" not in str(e)
+    e = _error(_write(tmp_path, GOOD, "good.py"), name="OTHER")
+    assert e.field == "OTHER" and "no such name" in e.found
+    e = _error(_write(tmp_path, GOOD + "\nMODEL = 3\n", "wrong.py"))
+    assert e.field == "MODEL" and e.found == "int"
+
+
+#: (what is changed in GOOD, the item the error names, words of the message)
+BAD = {
+    "name twice": ([('Parameter("k"', 'Parameter("r"')], "name 'r'", "used twice"),
+    "name twice with _dot": ([('Parameter("k"', 'Parameter("theta_dot"')], "name 'theta_dot'", "used twice"),
+    "coordinate not an identifier": ([('Coordinate("r"', 'Coordinate("r-1"')], "coordinate", "identifier"),
+    "parameter not an identifier": ([('Parameter("k"', 'Parameter("2k"')], "parameter", "identifier"),
+    "unit": ([('unit="m", initial', 'unit="m/s", initial')], "coordinate 'r': unit", "letters and digits"),
+    "guess outside the bounds": ([("guess=50.0", "guess=5e3")], "parameter 'k': guess", "within the bounds"),
+    "bounds reversed": ([("bounds=(1.0, 1e3)", "bounds=(1e3, 1.0)")], "parameter 'k': bounds", "low < high"),
+    "eps reserved": ([('Parameter("k"', 'Parameter("eps"')], "parameter 'eps'", "friction smoothing"),
+    "no rigid coordinate": ([("rigid=True", "rigid=False")], "coordinates", "rigid"),
+    "kinetic not scalar": ([("return 0.5 * (s.I0", "return ca.vertcat(1, 2) * 0.5 * (s.I0")], "kinetic",
+                           "scalar"),
+    "force not scalar": ([("-0.01 * s.theta_dot}", "ca.vertcat(1, s.theta_dot)}")], "forces['theta']", "scalar"),
+    "normal force not scalar": ([("return s.m * (s.g", "return ca.vertcat(1, 1) * s.m * (s.g")],
+                                "coulomb[0] (r): normal_force", "scalar"),
+    "marker not 3x1": ([("ca.vertcat(s.r * ca.sin(s.theta), 0, ", "ca.vertcat(s.r * ca.sin(s.theta), ")],
+                       "markers['SLIDER']", "3x1"),
+    "acceleration in the potential": ([("(s.r - 0.3)**2", "(s.r - 0.3)**2 + s.r_ddot")], "potential",
+                                      "acceleration"),
+    "acceleration in a force": ([("-0.01 * s.theta_dot}", "-0.01 * s.theta_ddot}")], "forces['theta']",
+                                "acceleration"),
+    "marker of no coordinate": ([("1000 * ca.vertcat(s.r * ca.sin(s.theta), 0, -s.r * ca.cos(s.theta))",
+                                  "ca.vertcat(s.m, 0, 0)")], "markers['SLIDER']", "depends on a coordinate"),
+    "marker of a velocity": ([("0, -s.r * ca.cos", "s.r_dot, -s.r * ca.cos")], "markers['SLIDER']",
+                             "coordinates and parameters"),
+    "force on an unknown coordinate": ([('{"theta":', '{"phi":')], "forces", "'phi'"),
+    "coulomb on an unknown coordinate": ([('Coulomb("r"', 'Coulomb("x"')], "coulomb[0]", "'x'"),
+    "mass matrix singular": ([(" + 0.5 * s.m * s.r_dot**2", "")], "kinetic", "positive definite"),
+    "mass matrix not positive definite": ([(" + 0.5 * s.m * s.r_dot**2", " - 0.5 * s.m * s.r_dot**2")], "kinetic",
+                                          "positive definite"),
+    "coulomb scale not positive": ([("velocity_scale=1.0", "velocity_scale=-1.0")], "coulomb[0] (r): velocity_scale",
+                                   "positive"),
+    "unknown symbol": ([("0.5 * s.k * ", "0.5 * s.kk * ")], "potential", "s.kk"),
+    "expression raising": ([("return -s.m * s.g", "1 / 0\n    return -s.m * s.g")], "potential",
+                           "ZeroDivisionError"),
+    "not an expression": ([("return {", "return 'theta'\n    return {")], "forces", "mapping"),
+    "momenta of input accelerations": ([('markers={"SLIDER": marker}',
+                                         'markers={"SLIDER": marker}, inputs=(Input("u", unit="m", column="u_m"),)'),
+                                        ("0.5 * s.m * s.r_dot**2", "0.5 * s.m * (s.r_dot + s.u_ddot)**2")],
+                                       "kinetic", "inputs' accelerations"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD))
+def test_each_model_error_names_the_file_and_the_item(tmp_path, case):
+    changes, item, words = BAD[case]
+    text = GOOD
+    for old, new in changes:
+        assert old in text, old                           # the case still changes what it means to
+        text = text.replace(old, new)
+    e = _error(_write(tmp_path, text))
+    assert e.field.startswith(item), str(e)
+    assert words in str(e), str(e)
