@@ -103,7 +103,7 @@ def _symbols(model: Any) -> _Sym:
     qds: list[ca.SX] = []
     qdds: list[ca.SX] = []
     xs: list[ca.SX] = []
-    for c in model.ordered:
+    for c in model.state_coordinates:
         q, qd, qdd = ca.SX.sym(c.name), ca.SX.sym(f"{c.name}_dot"), ca.SX.sym(f"{c.name}_ddot")
         table.update({c.name: q, f"{c.name}_dot": qd, f"{c.name}_ddot": qdd})
         qs.append(q)
@@ -128,7 +128,7 @@ def _symbols(model: Any) -> _Sym:
 
     return _Sym(q=vec(qs, "q"), qd=vec(qds, "qd"), qdd=vec(qdds, "qdd"), ui=vec(us, "ui"), udi=vec(uds, "udi"),
                 uddi=vec(udds, "uddi"), u=vec(u, "u"), p=vec(ps, "p"), eps=ca.SX.sym("eps"), x=vec(xs, "x"),
-                table=table, index={c.name: k for k, c in enumerate(model.ordered)})
+                table=table, index={c.name: k for k, c in enumerate(model.state_coordinates)})
 
 
 def _call(model: Any, item: str, fn: Any, sym: _Sym) -> Any:
@@ -249,7 +249,7 @@ def _check_at_guesses(model: Any, sym: _Sym, M: ca.SX, scales: list[tuple[str, c
     """The mass matrix positive definite, the Coulomb scales positive, at the guesses, the coordinates'
     ``initial`` values, at rest, the inputs 0."""
     f = ca.Function("at_guesses", [sym.x, sym.u, sym.p], [M] + [s for _, s in scales])
-    x0 = np.array([v for c in model.ordered for v in (c.initial, 0.0)], dtype=float)
+    x0 = np.array([v for c in model.state_coordinates for v in (c.initial, 0.0)], dtype=float)
     args = [x0, np.zeros(sym.u.numel()), np.array([p.guess for p in model.parameters], dtype=float)]
     out = f(*args)
     Mn = np.asarray(out[0] if scales else out, dtype=float).reshape(M.shape)

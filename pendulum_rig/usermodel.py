@@ -14,24 +14,51 @@ symbols by name (attributes)::
     s.<parameter>                          the parameters
     s.<input>, s.<input>_dot, s.<input>_ddot   a known input u(t) and its derivatives
 
-Example (the built-in rig's pendulum with its spring-loaded slider, in part)::
+Example: a model file (``pendulum_slider.py``; ``tests/test_usermodel.py`` loads this very text)::
 
     import casadi as ca
     from pendulum_rig import Coordinate, Coulomb, Parameter, UserModel
 
+
+    def kinetic(s):
+        return 0.5 * (s.I0 + s.m * s.r**2) * s.theta_dot**2 + 0.5 * s.m * s.r_dot**2
+
+
+    def potential(s):
+        return -(s.MRc + s.m * s.r) * s.g * ca.cos(s.theta) + 0.5 * s.k * (s.r - s.l0)**2
+
+
+    def normal_force(s):  # the rod pushing on the slider: it needs theta's acceleration
+        return s.m * (s.g * ca.sin(s.theta) + s.r * s.theta_ddot + 2 * s.r_dot * s.theta_dot)
+
+
     MODEL = UserModel(
         name="pendulum-slider",
-        coordinates=(Coordinate("theta", unit="rad", rigid=True), Coordinate("r", unit="m", initial=0.3)),
+        coordinates=(Coordinate("theta", unit="rad", rigid=True, scale=0.1),
+                     Coordinate("r", unit="m", initial=0.3, scale=1e-3)),
         parameters=(Parameter("I0", unit="kg m^2", guess=0.05, bounds=(1e-4, 1.0)),
-                    Parameter("m", unit="kg", guess=0.2, bounds=(1e-3, 10.0), fitted=False), ...),
-        kinetic=lambda s: 0.5 * (s.I0 + s.m * s.r**2) * s.theta_dot**2 + 0.5 * s.m * s.r_dot**2,
-        potential=lambda s: -(s.MRc + s.m * s.r) * s.g * ca.cos(s.theta) + 0.5 * s.k * (s.r - s.l0)**2,
-        dissipation=lambda s: 0.5 * s.c_r * s.r_dot**2,
-        coulomb=(Coulomb("r", coefficient=lambda s: s.mu, normal_force=lambda s: s.m * (
-            s.g * ca.sin(s.theta) + s.r * s.theta_ddot + 2 * s.r_dot * s.theta_dot),
-            velocity_scale=1.0, force_scale=lambda s: s.m * s.g),),
-        markers={"SLIDER": lambda s: 1000 * ca.vertcat(s.r * ca.sin(s.theta), 0, -s.r * ca.cos(s.theta))},
+                    Parameter("MRc", unit="kg m", guess=0.3, bounds=(1e-3, 10.0)),
+                    Parameter("m", unit="kg", guess=0.2, bounds=(1e-3, 10.0), fitted=False),
+                    Parameter("k", unit="N/m", guess=60.0, bounds=(1.0, 1e4)),
+                    Parameter("l0", unit="m", guess=0.27, bounds=(0.0, 1.0)),
+                    Parameter("c_r", unit="N s/m", guess=0.05, bounds=(0.0, 10.0)),
+                    Parameter("d", unit="N m s^2", guess=1e-3, bounds=(0.0, 1.0)),
+                    Parameter("mu", unit="1", guess=0.1, bounds=(0.0, 1.0)),
+                    Parameter("g", unit="m/s^2", guess=9.81, bounds=(9.7, 9.9), fitted=False)),
+        kinetic=kinetic,
+        potential=potential,
+        dissipation=lambda s: 0.5 * s.c_r * s.r_dot**2,                            # Rayleigh
+        forces=lambda s: {"theta": -s.d * ca.fabs(s.theta_dot) * s.theta_dot},    # air drag
+        coulomb=(Coulomb("r", coefficient=lambda s: s.mu, normal_force=normal_force,
+                         velocity_scale=0.5, force_scale=lambda s: s.m * s.g),),
+        markers={"SLIDER": lambda s: 1000 * ca.vertcat(s.r * ca.sin(s.theta), 0.0, -s.r * ca.cos(s.theta))},
     )
+
+and its use::
+
+    model = load_model("pendulum_slider.py")          # -> x = [theta, theta_dot, r, r_dot]
+    ss = user_state_space(model, q=[0.05, 0.02], sigma_mm=0.2)
+    result = pendulum_rig.ekf(ss, time_s, Y, x0=..., P0=...)
 """
 
 from __future__ import annotations
@@ -304,7 +331,7 @@ class UserModel:
 
     # --- names and vectors ------------------------------------------------------------
     @property
-    def ordered(self) -> tuple[Coordinate, ...]:
+    def state_coordinates(self) -> tuple[Coordinate, ...]:
         """The coordinates in state order: the rigid ones first."""
         return (tuple(c for c in self.coordinates if c.rigid)
                 + tuple(c for c in self.coordinates if not c.rigid))
@@ -317,7 +344,7 @@ class UserModel:
     @property
     def state_names(self) -> tuple[str, ...]:
         """``x``'s names: ``(q, q_dot)`` per coordinate, rigid coordinates first."""
-        return tuple(n for c in self.ordered for n in c.state_names)
+        return tuple(n for c in self.state_coordinates for n in c.state_names)
 
     @property
     def parameter_names(self) -> tuple[str, ...]:
@@ -353,12 +380,12 @@ class UserModel:
     @property
     def x_initial(self) -> np.ndarray:
         """The coordinates' ``initial`` values at rest, shape (nx,) in state order."""
-        return np.array([v for c in self.ordered for v in (c.initial, 0.0)], dtype=float)
+        return np.array([v for c in self.state_coordinates for v in (c.initial, 0.0)], dtype=float)
 
     @property
     def x_scale(self) -> np.ndarray:
         """The states' typical sizes (``scale``, ``10 * scale`` per coordinate), shape (nx,)."""
-        return np.array([v for c in self.ordered for v in (c.scale, 10.0 * c.scale)], dtype=float)
+        return np.array([v for c in self.state_coordinates for v in (c.scale, 10.0 * c.scale)], dtype=float)
 
     # --- the derived functions (built once, on first use) -----------------------------
     @functools.cached_property
@@ -478,7 +505,7 @@ def load_model(path: str | Path, *, name: str = "MODEL") -> UserModel:
     try:
         spec.loader.exec_module(module)
     except DataError as e:                       # the model's own check (a Parameter's bounds): name the file
-        raise DataError(p, e.field, e.expected, e.found) from None
+        raise (e if e.file is not None else DataError(p, e.field, e.expected, e.found)) from None
     except Exception as e:                       # any exception of the user's code: one line naming it
         first = (str(e).strip().splitlines() or [""])[0]
         raise DataError(p, "import", "a file that imports", f"{type(e).__name__}: {first}") from None

@@ -467,6 +467,7 @@ BAD = {
     "expression raising": ([("return -s.m * s.g", "1 / 0\n    return -s.m * s.g")], "potential",
                            "ZeroDivisionError"),
     "not an expression": ([("return {", "return 'theta'\n    return {")], "forces", "mapping"),
+    "no return": ([("return -s.m * s.g * s.r", "-s.m * s.g * s.r")], "potential", "NoneType"),
     "momenta of input accelerations": ([('markers={"SLIDER": marker}',
                                          'markers={"SLIDER": marker}, inputs=(Input("u", unit="m", column="u_m"),)'),
                                         ("0.5 * s.m * s.r_dot**2", "0.5 * s.m * (s.r_dot + s.u_ddot)**2")],
@@ -484,3 +485,22 @@ def test_each_model_error_names_the_file_and_the_item(tmp_path, case):
     e = _error(_write(tmp_path, text))
     assert e.field.startswith(item), str(e)
     assert words in str(e), str(e)
+
+
+def test_the_docstring_s_example_file_loads_and_runs(tmp_path):
+    import pendulum_rig.usermodel as um
+
+    doc = um.__doc__
+    code = textwrap.dedent(doc.split("a model file (``pendulum_slider.py``", 1)[1].split("::\n", 1)[1]
+                           .split("\nand its use::", 1)[0])
+    model = load_model(_write(tmp_path, code, "pendulum_slider.py"))
+    assert model.state_names == ("theta_rad", "theta_dot_rad_s", "r_m", "r_dot_m_s")
+    ss = user_state_space(model, q=[0.05, 0.02], sigma_mm=0.2, parameters={"mu": 0.2})
+    assert ss.p[model.parameter_names.index("mu")] == 0.2 and ss.p[-1] == 1e-3
+    np.testing.assert_array_equal(ss.info["x_scale"], [0.1, 1.0, 1e-3, 1e-2])
+    x = np.asarray(ss.step([0.5, 0.0, 0.3, 0.0], [0.0, 0.0], 0.01, ss.p)).ravel()
+    assert x[1] < 0                                   # released at 0.5 rad, it swings back
+    with pytest.raises(DataError, match="parameters.*'mass'"):
+        user_state_space(model, q=[0.05, 0.02], sigma_mm=0.2, parameters={"mass": 0.2})
+    with pytest.raises(DataError, match="substeps"):
+        user_state_space(model, q=[0.05, 0.02], sigma_mm=0.2, substeps=0)
