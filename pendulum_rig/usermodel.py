@@ -279,7 +279,13 @@ class UserModel:
     once more at the result (a fixed point, two passes). That is exact when the
     accelerations the normal force needs are not changed by the friction it
     sets (the built-in rig: a diagonal mass matrix, ``theta_ddot`` free of the
-    slider's friction); otherwise it is two fixed-point passes.
+    slider's friction); otherwise the error is that of two fixed-point passes,
+    ``b^2`` times the friction's first change of the accelerations, with ``b``
+    the change of the friction's acceleration per unit change of the accelerations
+    the normal force reads (small: a friction coefficient times a mass ratio).
+    The process noise of :func:`user_state_space` is added to the
+    accelerations after this (the normal force does not see it, as in the
+    built-in rig).
 
     Parameters
     ----------

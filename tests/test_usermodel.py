@@ -147,6 +147,29 @@ def test_energy_is_conserved_without_dissipation_and_decreases_with_it():
     np.testing.assert_allclose(E[0] - E[-1], lost, rtol=1e-5)
 
 
+
+def test_a_normal_force_of_the_friction_s_own_acceleration_is_two_fixed_point_passes():
+    # a block pushed by F on a surface whose normal force grows with its own acceleration, N = m (g + kappa x_ddot):
+    # exactly m x_ddot = F - mu m (g + kappa x_ddot) sgn(x_dot), so x* = (F / m - mu g s) / (1 + b), b = mu kappa s.
+    # The passes x0 = F / m, x(k+1) = F / m - mu (g + kappa x(k)) s have the error e(k+1) = -b e(k): after two, b^2 e0
+    values = dict(m=2.0, F=5.0, mu=0.3, kappa=0.4, g=9.81)
+    model = UserModel(
+        name="block", coordinates=(Coordinate("x", unit="m", rigid=True),),
+        parameters=tuple(Parameter(n, unit="SI", guess=v) for n, v in values.items()),
+        kinetic=lambda s: 0.5 * s.m * s.x_dot**2, potential=lambda s: -s.F * s.x,
+        coulomb=(Coulomb("x", coefficient=lambda s: s.mu, normal_force=lambda s: s.m * (s.g + s.kappa * s.x_ddot),
+                         velocity_scale=1.0, force_scale=lambda s: s.m * s.g),),
+        markers={"block": lambda s: 1000 * ca.vertcat(s.x, 0, 0)})
+    m, F, mu, kappa, g = values.values()
+    for v in (1.0, -1.0):                 # sliding either way: tanh(v / eps) = s exactly, abs_eps off by eps^2 / 2
+        s = np.sign(v)
+        b = mu * kappa * s
+        exact = (F / m - mu * g * s) / (1 + b)
+        got = float(model.ode()([0.0, v], [], model.guess, 1e-9)[1])
+        # the known error of the two passes (b^2 = 0.0144 of the first pass's 2.9-3.7 m/s^2): 0.04-0.05 m/s^2, to
+        # the rounding and the eps^2 of abs_eps: measured 2.5e-14 relative; bound 1e-9 (4e-11 m/s^2)
+        np.testing.assert_allclose(got - exact, b**2 * (F / m - exact), rtol=1e-9, atol=0)
+
 # --- known inputs: a base-driven cart-pendulum whose pendulum length is driven too ----------------
 def cart_pendulum():
     """A cart (mc) on a spring k and damper c to a base moved by u(t), a pendulum (point mass mp) of
