@@ -249,8 +249,7 @@ def _check_at_guesses(model: Any, sym: _Sym, M: ca.SX, scales: list[tuple[str, c
     """The mass matrix positive definite, the Coulomb scales positive, at the guesses, the coordinates'
     ``initial`` values, at rest, the inputs 0."""
     f = ca.Function("at_guesses", [sym.x, sym.u, sym.p], [M] + [s for _, s in scales])
-    x0 = np.array([v for c in model.state_coordinates for v in (c.initial, 0.0)], dtype=float)
-    args = [x0, np.zeros(sym.u.numel()), np.array([p.guess for p in model.parameters], dtype=float)]
+    args = [model.x_initial, np.zeros(sym.u.numel()), model.guess]
     out = f(*args)
     Mn = np.asarray(out[0] if scales else out, dtype=float).reshape(M.shape)
     where = "at the guesses and the coordinates' initial values"
