@@ -156,8 +156,15 @@ def process_noise(calibration: Calibration, rig: Rig, *, max_s: float = 30.0, sw
             cache[key] = likelihood(model, logs, np.exp(lq))
         return cache[key]
 
+    # per coordinate: the other's log q when it was last searched, and whether it was found at the box's end
+    last: list[tuple[float, bool] | None] = [None, None]
     for sweep in range(sweeps):
         for j in range(2):
+            if last[j] is not None and last[j] == (logq[1 - j], True):
+                # the same 1-D problem as last time, whose minimum was at the box's end: exact there (a later
+                # sweep only refines an interior minimum), so no new filter runs (two saved on the sample)
+                continue
+
             def neg_ll(v: float, j: int = j) -> float:
                 lq = logq.copy()
                 lq[j] = v
@@ -178,6 +185,7 @@ def process_noise(calibration: Calibration, rig: Rig, *, max_s: float = 30.0, sw
             if lo_edge or hi_edge:
                 v = minimize_scalar(neg_ll, bounds=tuple(bounds[j]), method="bounded", options={"xatol": xatol}).x
             logq[j] = v
+            last[j] = (float(logq[1 - j]), bool(v in (bounds[j][0], bounds[j][1])))
         say(f"  process noise: sweep {sweep + 1}/{sweeps}: q_theta = {math.exp(logq[0]):.3g} rad s^-1.5, "
             f"q_r = {math.exp(logq[1]):.3g} m s^-1.5, loglik = {ll(logq):.1f}")
     q = np.exp(logq)
