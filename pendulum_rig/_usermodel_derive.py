@@ -18,7 +18,7 @@ import numpy as np
 from .errors import DataError, name_list
 from .model import ModelOptions
 
-__all__ = ["Derived", "Symbols", "derive"]
+__all__ = ["Derived", "Pieces", "Symbols", "derive", "derive_pieces"]
 
 
 @dataclass(frozen=True)
@@ -41,6 +41,34 @@ class Derived:
     ode_w: ca.Function
     markers: ca.Function
     energy: ca.Function
+
+
+@dataclass(frozen=True)
+class Pieces:
+    """A user model's unsmoothed pieces, for the event-driven simulator (built once per model).
+
+    Lagrange's equations are ``M q_ddot = Q_free + sum_j e_{index[j]} f_j`` with ``f_j`` the
+    Coulomb force of term ``j`` (``-mu_j |N_j| sgn(q_dot)`` while slipping), coordinates in state order.
+
+    Attributes
+    ----------
+    dynamics : casadi.Function
+        ``(x (2n,), qdd (n,), u (3m,), p (np,)) -> v``, one packed column (one conversion per
+        call, the simulator calls it thousands of times): ``M`` (n x n, column-major), ``Q_free``
+        (n), then per Coulomb term ``mu`` (k), the signed normal force ``N`` at `qdd` (k),
+        ``dN/dqdd`` (k x n, column-major) and the force scale (k).
+    linear : casadi.Function
+        ``(x, u, p) -> (M, K, C)``: ``K = -dQ_free/dq``, ``C = -dQ_free/dq_dot`` (the step cap's frequencies).
+    index : tuple of int
+        Per Coulomb term, its coordinate's place in ``q`` (state order).
+    affine : bool
+        Every normal force affine in the accelerations (then one linear solve is exact).
+    """
+
+    dynamics: ca.Function
+    linear: ca.Function
+    index: tuple[int, ...]
+    affine: bool
 
 
 class Symbols:
@@ -201,8 +229,9 @@ def _coulomb_forces(model: Any, sym: _Sym) -> tuple[ca.SX, list[tuple[str, ca.SX
     return C, scales
 
 
-def _accelerations(model: Any, sym: _Sym) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX, list[tuple[str, ca.SX]]]:
-    """``q_ddot`` by Lagrange (general mass matrix), with T, V, M and the Coulomb scales."""
+def _lagrange(model: Any, sym: _Sym) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
+    """``T``, ``V``, the mass matrix ``M`` and the right-hand side without Coulomb friction, ``Q_free``:
+    Lagrange's equations are ``M q_ddot = Q_free + (the Coulomb forces)``."""
     T = _term(model, "kinetic", model.kinetic, sym)
     V = _term(model, "potential", model.potential, sym)
     L = T - V
@@ -216,7 +245,12 @@ def _accelerations(model: Any, sym: _Sym) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX, l
     bias = ca.jacobian(pL, sym.q) @ sym.qd - ca.gradient(L, sym.q)
     if sym.ui.numel():
         bias += ca.jacobian(pL, sym.ui) @ sym.udi + ca.jacobian(pL, sym.udi) @ sym.uddi
-    rhs = _applied_forces(model, sym) - bias
+    return T, V, M, _applied_forces(model, sym) - bias
+
+
+def _accelerations(model: Any, sym: _Sym) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX, list[tuple[str, ca.SX]]]:
+    """``q_ddot`` by Lagrange (general mass matrix), with T, V, M and the Coulomb scales."""
+    T, V, M, rhs = _lagrange(model, sym)
     C, scales = _coulomb_forces(model, sym)
     if not model.coulomb:
         return ca.solve(M, rhs), T, V, M, scales
@@ -293,3 +327,39 @@ def derive(model: Any) -> Derived:
                           ["x", "w", "u", "p", "eps"], ["x_dot"]),
         markers=ca.Function("user_markers", [sym.x, sym.p], [y], ["x", "p"], ["y"]),
         energy=ca.Function("user_energy", [sym.x, sym.u, sym.p], [T, V], ["x", "u", "p"], ["T", "V"]))
+
+
+def derive_pieces(model: Any) -> Pieces:
+    """The unsmoothed mass matrix, right-hand side and Coulomb terms of a model (already :func:`derive`-d:
+    every expression was checked there).
+
+    Parameters
+    ----------
+    model : pendulum_rig.usermodel.UserModel
+
+    Returns
+    -------
+    Pieces
+    """
+    sym = _symbols(model)
+    _, _, M, Q = _lagrange(model, sym)
+    n, k = sym.q.numel(), len(model.coulomb)
+    mus, Ns, fss = [], [], []
+    for j, cf in enumerate(model.coulomb):
+        item = f"coulomb[{j}] ({cf.coordinate})"
+        mus.append(_term(model, f"{item}: coefficient", cf.coefficient, sym))
+        Ns.append(_term(model, f"{item}: normal_force", cf.normal_force, sym, accelerations=True))
+        fss.append(_term(model, f"{item}: force_scale", cf.force_scale, sym))
+
+    def col(items: list[ca.SX]) -> ca.SX:
+        return ca.vertcat(*items) if items else ca.SX(0, 1)
+
+    N = col(Ns)
+    JN = ca.jacobian(N, sym.qdd) if k else ca.SX(0, n)
+    packed = ca.densify(ca.vertcat(ca.vec(M), Q, col(mus), N, ca.vec(JN), col(fss)))
+    dynamics = ca.Function("user_pieces", [sym.x, sym.qdd, sym.u, sym.p], [packed], ["x", "qdd", "u", "p"], ["v"])
+    linear = ca.Function("user_linear", [sym.x, sym.u, sym.p],
+                         [M, -ca.jacobian(Q, sym.q), -ca.jacobian(Q, sym.qd)], ["x", "u", "p"], ["M", "K", "C"])
+    affine = not (k and ca.depends_on(JN, sym.qdd))
+    return Pieces(dynamics=dynamics, linear=linear, index=tuple(sym.index[cf.coordinate] for cf in model.coulomb),
+                  affine=bool(affine))

@@ -81,7 +81,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ._usermodel_derive import Derived, derive
+from ._usermodel_derive import Derived, Pieces, derive, derive_pieces
 from .errors import DataError, name_list
 from .statespace import StateSpaceModel
 
@@ -397,6 +397,13 @@ class UserModel:
     @functools.cached_property
     def _derived(self) -> Derived:
         return derive(self)
+
+    @functools.cached_property
+    def _pieces(self) -> Pieces:
+        # the unsmoothed pieces of the event-driven simulator (pendulum_rig.usersim); derived after the
+        # equations, so that every error of the model is the one ode() raises
+        _ = self._derived
+        return derive_pieces(self)
 
     def ode(self) -> ca.Function:
         """The equations of motion: ``ode(x, u, p, eps) -> x_dot``.
