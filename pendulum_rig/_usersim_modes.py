@@ -103,7 +103,8 @@ class _System:
         p_in[:] = p
         v = self._kernel.raw_out[0]
         cuts = np.cumsum([0, n * n, n, k, k, k * n, k])
-        self._M, self._Q, self._mu, self._N, self._J, self._fs = (v[a:b] for a, b in zip(cuts[:-1], cuts[1:]))
+        parts = (v[a:b] for a, b in zip(cuts[:-1], cuts[1:], strict=True))
+        self._M, self._Q, self._mu, self._N, self._J, self._fs = parts
         self._last: tuple[Any, _Eval] | None = None
 
     def u(self, t: float) -> np.ndarray:
@@ -191,9 +192,15 @@ class _System:
         for j in range(self.k):
             iv = 2 * int(self.idx[j]) + 1
             if modes[j]:
-                add(lambda t, y, iv=iv: float(y[iv]), -modes[j], "velocity", j)   # leaving the slip direction
+                def velocity(t: float, y: np.ndarray, iv: int = iv) -> float:
+                    return float(y[iv])
+
+                add(velocity, -modes[j], "velocity", j)   # leaving the slip direction
                 if sigma[j]:             # none when the normal force starts at exactly 0 (it may stay there)
-                    add(lambda t, y, j=j: float(self.evaluate(t, y, modes, sigma).N[j]), -sigma[j], "normal", j)
+                    def normal(t: float, y: np.ndarray, j: int = j) -> float:
+                        return float(self.evaluate(t, y, modes, sigma).N[j])
+
+                    add(normal, -sigma[j], "normal", j)
             else:
                 def slack(t: float, y: np.ndarray, j: int = j) -> float:
                     e = self.evaluate(t, y, modes, sigma)

@@ -146,7 +146,7 @@ def _check_options(model: UserModel, rtol: float, atol: ArrayLike | None, max_ev
         raise DataError(model.source, "max_events", "a positive integer", repr(max_events))
     nx = len(model.state_names)
     if atol is None:
-        return float(rtol) * _ATOL_OF_SCALE * model.x_scale
+        return np.asarray(float(rtol) * _ATOL_OF_SCALE * model.x_scale, dtype=float)
     a = np.asarray(atol, dtype=float)
     a = np.full(nx, float(a)) if a.ndim == 0 else a.ravel()
     if a.size != nx or not np.all(np.isfinite(a) & (a > 0)):

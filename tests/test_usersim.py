@@ -201,8 +201,9 @@ def test_the_smoothed_ode_converges_to_the_non_smooth_simulation_as_eps_shrinks(
     scale = np.array([1.0, params.omega_s, params.L, params.L * params.omega_s])
     errs = []
     for eps in (1e-2, 1e-3, 1e-4):
-        sol = solve_ivp(lambda tt, y: np.asarray(f(y, eps)[0]).ravel(), (0.0, 2.0), x0, method="Radau",
-                        t_eval=t, rtol=1e-9, atol=1e-12 * scale, jac=lambda tt, y: np.asarray(f(y, eps)[1]))
+        sol = solve_ivp(lambda tt, y, eps=eps: np.asarray(f(y, eps)[0]).ravel(), (0.0, 2.0), x0, method="Radau",
+                        t_eval=t, rtol=1e-9, atol=1e-12 * scale,
+                        jac=lambda tt, y, eps=eps: np.asarray(f(y, eps)[1]))
         errs.append(np.max(np.abs(sol.y.T - exact) / scale))
     print("smooth vs non-smooth, eps 1e-2, 1e-3, 1e-4:", ", ".join(f"{v:.2e}" for v in errs))
     # a tanh of width eps (of L omega_s) lets the stuck slider creep at speeds ~eps: the error shrinks with eps
