@@ -262,3 +262,35 @@ def test_inputs_missing_or_wrong_for_a_model_that_has_them():
         assert "\n" not in msg and info.value.field == "inputs" and words in msg, msg
     with pytest.raises(DataError, match="model.*UserModel"):
         simulate_user("pendulum", t)
+
+
+# --- a normal force of the accelerations: solved exactly, not by fixed-point passes ------------------
+@pytest.mark.parametrize("power", [1, 3], ids=["affine", "cubic"])
+def test_a_normal_force_of_the_block_s_own_acceleration_is_solved_exactly(power):
+    # a block pushed by F while sliding forward, on a surface whose normal force reads its own acceleration:
+    # N = m (g + kappa a0 (x_ddot / a0)^power). Affine (power 1): the one linear solve; cubic: Newton's method on it.
+    # Either way the acceleration is the root of m a = F - mu N(a), constant while it slides: x = v0 t + a t^2 / 2
+    values = dict(m=2.0, F=5.0, mu=0.3, kappa=0.4, g=9.81, a0=2.0)
+    model = UserModel(
+        name="block", coordinates=(Coordinate("x", unit="m", rigid=True),),
+        parameters=tuple(Parameter(n, unit="SI", guess=v) for n, v in values.items()),
+        kinetic=lambda s: 0.5 * s.m * s.x_dot**2, potential=lambda s: -s.F * s.x,
+        coulomb=(Coulomb("x", coefficient=lambda s: s.mu,
+                         normal_force=lambda s: s.m * (s.g + s.kappa * s.a0 * (s.x_ddot / s.a0)**power),
+                         velocity_scale=1.0, force_scale=lambda s: s.m * s.g),),
+        markers={"block": lambda s: 1000 * ca.vertcat(s.x, 0, 0)})
+    assert model._pieces.affine is (power == 1)
+    m, F, mu, kappa, g, a0 = values.values()
+    # the root by bisection on [-10, 10] m/s^2 (the residual is monotonic there)
+    lo, hi = -10.0, 10.0
+    for _ in range(200):
+        a = 0.5 * (lo + hi)
+        lo, hi = (a, hi) if m * a - F + mu * m * (g + kappa * a0 * (a / a0)**power) < 0 else (lo, a)
+    t = np.linspace(0.0, 1.0, 11)
+    res = simulate_user(model, t, x0=[0.0, 3.0])
+    assert np.all(res.modes == 1)                 # still sliding forward at 1 s (a ~ -0.9 m/s^2)
+    # a constant acceleration: DOP853 is exact on a quadratic but for rounding (measured 2.2e-15 m; the force
+    # 1.5e-15 relative), bounds 1e-12 m and 1e-12;
+    # two fixed-point passes (the smoothed ode()) would be off by b^2 e0 ~ 0.04 m/s^2, 0.02 m at 1 s
+    np.testing.assert_allclose(res.x[:, 0], 3.0 * t + 0.5 * a * t**2, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(res.coulomb_force[:, 0], m * a - F, rtol=1e-12)
