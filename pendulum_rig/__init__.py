@@ -40,7 +40,7 @@ from .nonsmooth import simulate_nonsmooth
 from .synth import SynthOptions, TrialSpec, simulate_rig
 from .statespace import StateSpaceModel, linear_model, rig_model
 from .usermodel import Coordinate, Coulomb, Input, Parameter, UserModel, load_model, user_state_space
-from .usersim import UserSimResult, simulate_user
+from .usersim import UserSimResult, simulate_user, write_user_trial
 from .kalman import FilterResult, ekf, rts_smoother, ukf
 from .sample import sample_dir, sample_path
 from .version import __version__
@@ -61,7 +61,7 @@ __all__ = [
     "SynthOptions", "TrialSpec", "simulate_rig",
     "StateSpaceModel", "rig_model", "linear_model",
     "Coordinate", "Parameter", "Input", "Coulomb", "UserModel", "load_model", "user_state_space",
-    "UserSimResult", "simulate_user",
+    "UserSimResult", "simulate_user", "write_user_trial",
     "ekf", "ukf", "rts_smoother", "FilterResult",
     "sample_path", "sample_dir",
 ]

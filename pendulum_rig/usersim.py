@@ -19,6 +19,11 @@ Example::
     model = load_model("pendulum_slider.py")
     result = simulate_user(model, np.arange(0, 10, 0.01), x0=[0.6, 0.0, 0.3, 0.0], parameters={"mu": 0.2})
     frame = result.to_frame()                 # time_s, theta_rad, ..., mode_r (+1, -1, 0 stuck)
+    write_user_trial(result, model, {"mu": 0.2}, "trial.c3d", noise_mm=0.2, seed=1)   # its markers, a trial
+
+:func:`write_user_trial` writes a simulated trial's markers (the model's ``marker_function``, with
+Gaussian noise if asked) through the project's writers (C3D, tidy CSV, TRC by suffix), a file
+:func:`~pendulum_rig.trial.read_trial` reads back.
 """
 
 from __future__ import annotations
@@ -26,20 +31,27 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
 from numpy.typing import ArrayLike
 
+from ._trial_type import Trial
 from ._usersim_modes import run_modes, step_frequency
+from .c3d import write_c3d
+from .csvfiles import write_csv
 from .errors import DataError, name_list
+from .trc import write_trc
 from .usermodel import UserModel, _parameter_vector
 
-__all__ = ["UserSimResult", "simulate_user"]
+__all__ = ["UserSimResult", "simulate_user", "write_user_trial"]
 
 #: The default absolute tolerance, per state: this fraction of ``rtol`` times the state's typical size
 #: (``UserModel.x_scale``), so that a state at 1 % of its typical size is still held to ``rtol``.
 _ATOL_OF_SCALE = 1e-2
+#: The trial writers by suffix (synth.py's): the markers only, in mm.
+_WRITERS: dict[str, Callable[[Trial, Path], Path]] = {".c3d": write_c3d, ".csv": write_csv, ".trc": write_trc}
 
 
 @dataclass(frozen=True)
@@ -218,3 +230,56 @@ def simulate_user(model: UserModel, time_s: ArrayLike, *, x0: ArrayLike | None =
     return UserSimResult(time_s=t.copy(), x=seg.x, state_names=model.state_names,
                          coulomb_coordinates=tuple(on), modes=seg.modes, coulomb_force=seg.force,
                          n_events=seg.n_events)
+
+
+def write_user_trial(result: UserSimResult, model: UserModel, parameters: Mapping[str, float] | None,
+                     path: str | Path, *, noise_mm: float = 0.0, seed: int = 0) -> Path:
+    """Write the markers of a simulated trial as a trial file (C3D, tidy CSV or TRC, by suffix).
+
+    Parameters
+    ----------
+    result : UserSimResult
+        A :func:`simulate_user` result of `model` (at least two samples, on a uniform grid for C3D and TRC).
+    model : UserModel
+        Its markers (``marker_function``) give the file's markers, named as in the model, mm.
+    parameters : mapping of str to float or None
+        The parameters the result was simulated with (the others at their guesses); the markers may use them.
+    path : str or Path
+        ``.c3d``, ``.csv`` or ``.trc``; the directory must exist. Written atomically by the format's writer.
+    noise_mm : float, default 0.0, keyword-only
+        Standard deviation of independent Gaussian noise added to every marker coordinate, mm.
+    seed : int, default 0, keyword-only
+        Seed of the noise (``numpy.random.default_rng``).
+
+    Returns
+    -------
+    Path
+        `path`.
+
+    Raises
+    ------
+    DataError
+        `result` not of `model` (other states), an unknown parameter, `noise_mm` negative or not finite, an
+        unknown suffix, or what the writer refuses (a time grid C3D cannot hold, fewer than two frames).
+    """
+    if not isinstance(model, UserModel):
+        raise DataError(None, "model", "a UserModel", type(model).__name__)
+    if not isinstance(result, UserSimResult) or result.state_names != model.state_names:
+        found = result.state_names if isinstance(result, UserSimResult) else (type(result).__name__,)
+        raise DataError(model.source, "result", f"a simulate_user result of the model (states "
+                        f"{name_list(model.state_names)})", name_list(found))
+    p = _parameter_vector(model, parameters)
+    if isinstance(noise_mm, bool) or not (isinstance(noise_mm, (int, float)) and math.isfinite(noise_mm)
+                                          and noise_mm >= 0):
+        raise DataError(model.source, "noise_mm", "a finite standard deviation >= 0 (mm)", repr(noise_mm))
+    out = Path(path)
+    writer = _WRITERS.get(out.suffix.lower())
+    if writer is None:
+        raise DataError(out, "file suffix", "'.c3d', '.csv' or '.trc'", repr(out.suffix) if out.suffix else "none")
+    T = result.time_s.size
+    Y = np.asarray(model.marker_function().map(T)(result.x.T, p), dtype=float).T    # (T, 3 n_markers), mm
+    if noise_mm > 0:
+        Y = Y + np.random.default_rng(seed).normal(0.0, float(noise_mm), size=Y.shape)
+    markers = {name: Y[:, 3 * i:3 * i + 3] for i, name in enumerate(model.markers)}
+    trial = Trial(time_s=result.time_s, markers=markers, name=out.stem)
+    return writer(trial, out)

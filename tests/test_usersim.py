@@ -294,3 +294,30 @@ def test_a_normal_force_of_the_block_s_own_acceleration_is_solved_exactly(power)
     # two fixed-point passes (the smoothed ode()) would be off by b^2 e0 ~ 0.04 m/s^2, 0.02 m at 1 s
     np.testing.assert_allclose(res.x[:, 0], 3.0 * t + 0.5 * a * t**2, rtol=0, atol=1e-12)
     np.testing.assert_allclose(res.coulomb_force[:, 0], m * a - F, rtol=1e-12)
+
+
+# --- simulated trials on disk -----------------------------------------------------------------------------
+def test_a_simulated_trial_written_reads_back(tmp_path):
+    from pendulum_rig import read_trial, write_user_trial
+
+    params = paper_preset()
+    model = pendulum_slider(params)
+    t = np.arange(0, 301) / 100.0                    # 100 Hz, 3 s
+    res = simulate_user(model, t, x0=_rig_start(params, theta=0.8))
+    clean = np.asarray(model.marker_function().map(t.size)(res.x.T, model.guess)).T
+    for suffix in (".c3d", ".csv", ".trc"):
+        path = write_user_trial(res, model, None, tmp_path / f"sim{suffix}")
+        trial = read_trial(path)
+        assert list(trial.markers) == ["slider"] and trial.rate_hz == pytest.approx(100.0)
+        np.testing.assert_allclose(trial.time_s, t, rtol=0, atol=1e-9)
+        # C3D stores float32 mm (~2e-5 mm at 300 mm: measured 1.5e-5), the text formats 4 decimals of mm
+        # (5e-5 mm); bound 1e-4 mm
+        np.testing.assert_allclose(trial.markers["slider"], clean, rtol=0, atol=1e-4)
+    noisy = read_trial(write_user_trial(res, model, None, tmp_path / "noisy.c3d", noise_mm=0.5, seed=3))
+    resid = noisy.markers["slider"] - clean
+    # 903 Gaussian samples of std 0.5 mm: their std within 10 % (5 sigma of its sampling error, 2.4 %)
+    assert abs(resid.std() / 0.5 - 1) < 0.1 and abs(resid.mean()) < 0.1
+    with pytest.raises(DataError, match="file suffix"):
+        write_user_trial(res, model, None, tmp_path / "sim.txt")
+    with pytest.raises(DataError, match="result"):
+        write_user_trial(simulate_user(block(), t[:3]), model, None, tmp_path / "x.c3d")
