@@ -31,7 +31,8 @@ holding forces): the one whose slack is most positive breaks away, and so on unt
 slack is negative. The guards are nonsmooth.py's: a friction floor of ``1e-12`` of the term's
 ``force_scale`` (a balanced rest is stuck with a strictly negative slack), no kink event on a
 segment that starts with a normal force of exactly 0, a step cap of ``0.5 / omega`` (the model's
-fastest linearised frequency, so no step holds two velocity zeros), an event-free nudge of
+fastest linearised frequency at the start and at its coordinates' ``initial`` values, so no step holds
+two velocity zeros; known inputs faster than that need ``simulate_user``'s ``max_step``), an event-free nudge of
 ``1e-9 / omega`` after a segment that ends where it began (Zeno guard), and at most
 ``max_events`` events (then :class:`~pendulum_rig.errors.SolverError`).
 """
@@ -263,14 +264,16 @@ def _initial_modes(system: _System, t0: float, y: np.ndarray) -> tuple[int, ...]
 
 
 def run_modes(pieces: Pieces, n: int, p: np.ndarray, inputs: Callable[[float], np.ndarray] | None, x0: np.ndarray,
-              t: np.ndarray, *, rtol: float, atol: np.ndarray, max_events: int, omega: float) -> Segments:
-    """Integrate mode set by mode set, switching at events (module docstring); samples at `t`."""
+              t: np.ndarray, *, rtol: float, atol: np.ndarray, max_events: int, omega: float,
+              max_step: float | None = None) -> Segments:
+    """Integrate mode set by mode set, switching at events (module docstring); samples at `t`. `max_step`
+    (s), when given, caps the steps further than ``0.5 / omega``."""
     system = _System(pieces, n, p, inputs)
     T, k = t.size, system.k
     X, modes_out, force = np.empty((T, 2 * n)), np.zeros((T, k), dtype=np.int8), np.zeros((T, k))
     t_end = float(t[-1])
     tiny = _TINY / omega if omega > 0 else _TINY * max(t_end - float(t[0]), 1.0)
-    max_step = _MAX_STEP / omega if omega > 0 else np.inf
+    max_step = min(_MAX_STEP / omega if omega > 0 else np.inf, np.inf if max_step is None else max_step)
     nxt = 0                               # the first sample not yet written
 
     def fill(sol_fun: Callable[[np.ndarray], np.ndarray], upto: float, modes: tuple[int, ...],

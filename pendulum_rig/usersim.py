@@ -85,6 +85,10 @@ class UserSimResult:
     coulomb_force: np.ndarray
     n_events: int
 
+    def __post_init__(self) -> None:
+        for name in ("time_s", "x", "modes", "coulomb_force"):   # a frozen result: its arrays read-only too
+            getattr(self, name).flags.writeable = False
+
     @property
     def stuck(self) -> np.ndarray:
         """Where each Coulomb term is stuck, bool array of shape (T, k)."""
@@ -170,7 +174,8 @@ def _check_options(model: UserModel, rtol: float, atol: ArrayLike | None, max_ev
 def simulate_user(model: UserModel, time_s: ArrayLike, *, x0: ArrayLike | None = None,
                   parameters: Mapping[str, float] | None = None,
                   inputs: Callable[[float], ArrayLike] | None = None, rtol: float = 1e-10,
-                  atol: ArrayLike | None = None, max_events: int = 100_000) -> UserSimResult:
+                  atol: ArrayLike | None = None, max_events: int = 100_000,
+                  max_step: float | None = None) -> UserSimResult:
     """Simulate a user model: its Lagrange equations integrated exactly, Coulomb friction as true stick-slip.
 
     Parameters
@@ -195,6 +200,10 @@ def simulate_user(model: UserModel, time_s: ArrayLike, *, x0: ArrayLike | None =
         ``solve_ivp``'s absolute tolerance per state; default ``rtol * 0.01 * model.x_scale``.
     max_events : int, default 100000, keyword-only
         Cap on the number of terminal events (Zeno guard).
+    max_step : float, optional, keyword-only
+        A largest step (s) smaller than the default ``0.5 / omega``, ``omega`` the fastest frequency of
+        the model linearised at `x0` and at ``model.x_initial`` (events are found between step ends: a
+        step must not hold two velocity zeros). Set it for known inputs faster than the model.
 
     Returns
     -------
@@ -207,7 +216,7 @@ def simulate_user(model: UserModel, time_s: ArrayLike, *, x0: ArrayLike | None =
         One line naming the item: `model` not a UserModel or with two Coulomb terms on one coordinate,
         `time_s` empty, not finite or not increasing, `x0` of the wrong length or not finite, an unknown
         parameter, `inputs` missing (or given to a model without inputs, or of the wrong size),
-        bad tolerances or `max_events`.
+        bad tolerances, `max_events` or `max_step`.
     SolverError
         More than `max_events` events (status ``MAX_ITERATIONS``), or the integrator failed (``FAILED``).
     """
@@ -222,11 +231,14 @@ def simulate_user(model: UserModel, time_s: ArrayLike, *, x0: ArrayLike | None =
     p = _parameter_vector(model, parameters)
     u = _check_inputs(model, inputs, float(t[0]))
     atol_v = _check_options(model, rtol, atol, max_events)
+    if max_step is not None and (isinstance(max_step, bool) or not isinstance(max_step, (int, float))
+                                 or not (math.isfinite(max_step) and max_step > 0)):
+        raise DataError(model.source, "max_step", "a positive finite step (s)", repr(max_step))
     pieces = model._pieces
     u0 = u(float(t[0])) if u is not None else np.zeros(0)
     omega = step_frequency(pieces, [x, model.x_initial], u0, p)
     seg = run_modes(pieces, model.n_dof, p, u, x, t, rtol=float(rtol), atol=atol_v, max_events=max_events,
-                    omega=omega)
+                    omega=omega, max_step=None if max_step is None else float(max_step))
     return UserSimResult(time_s=t.copy(), x=seg.x, state_names=model.state_names,
                          coulomb_coordinates=tuple(on), modes=seg.modes, coulomb_force=seg.force,
                          n_events=seg.n_events)

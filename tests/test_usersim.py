@@ -184,6 +184,9 @@ def test_a_known_input_is_the_hand_derived_equations_integrated():
     err = np.max(np.abs(res.x - ref.y.T) / scale)
     print(f"cart-pendulum: {err:.2e} of the states' ranges")
     assert err < 1e-8, err
+    # a smaller step cap: the same solution (measured 5.7e-10 apart; bound 1e-8)
+    capped = simulate_user(model, t, x0=x0, inputs=_drive, max_step=0.005)
+    assert np.max(np.abs(capped.x - res.x) / scale) < 1e-8
 
 
 # --- the smooth model converges to the non-smooth one ------------------------------------------------
@@ -238,6 +241,7 @@ BAD = {
     "rtol": (dict(rtol=0.0), "rtol", "positive"),
     "atol": (dict(atol=[1e-12]), "atol", "one per state"),
     "max_events": (dict(max_events=0), "max_events", "positive integer"),
+    "max_step": (dict(max_step=-1.0), "max_step", "positive"),
 }
 
 
