@@ -8,7 +8,7 @@ import pytest
 from scipy.integrate import solve_ivp
 from test_usermodel import _cart_pendulum_by_hand, cart_pendulum, pendulum_slider, wobbler
 
-from pendulum_rig import (Coordinate, Coulomb, DataError, Parameter, SolverError, UserModel, UserSimResult,
+from pendulum_rig import (Coordinate, Coulomb, DataError, Input, Parameter, SolverError, UserModel, UserSimResult,
                           paper_preset, simulate_nonsmooth, simulate_user)
 from pendulum_rig.model import PHYSICAL_NAMES
 from pendulum_rig.random_rig import random_rig
@@ -325,3 +325,36 @@ def test_a_simulated_trial_written_reads_back(tmp_path):
         write_user_trial(res, model, None, tmp_path / "sim.txt")
     with pytest.raises(DataError, match="result"):
         write_user_trial(simulate_user(block(), t[:3]), model, None, tmp_path / "x.c3d")
+
+
+def test_a_block_on_a_shaking_table_sticks_while_friction_can_carry_it():
+    # the block's position s on a table moved by u(t) = A sin(w t) (a known input): m s'' = -m u'' + f, f the
+    # friction (N = m g). Stuck exactly while |u''| <= mu g, held by f = m u''; slipping, s' = -u' - mu g sgn t + c
+    A, w, m, mu, g = 0.02, 12.0, 0.5, 0.2, 9.81         # peak table acceleration 2.88 m/s^2 > mu g = 1.96
+    model = UserModel(
+        name="table", coordinates=(Coordinate("s", unit="m", rigid=True, scale=0.01),),
+        parameters=tuple(Parameter(n, unit="SI", guess=v) for n, v in dict(m=m, mu=mu, g=g).items()),
+        inputs=(Input("u", unit="m", column="table_m"),),
+        kinetic=lambda s: 0.5 * s.m * (s.u_dot + s.s_dot)**2, potential=lambda s: 0.0 * s.s,
+        coulomb=(Coulomb("s", coefficient=lambda s: s.mu, normal_force=lambda s: s.m * s.g, velocity_scale=1.0,
+                         force_scale=lambda s: s.m * s.g),),
+        markers={"block": lambda s: 1000 * ca.vertcat(s.s, 0, 0)})
+
+    def table(t):
+        return np.array([A * np.sin(w * t), A * w * np.cos(w * t), -A * w**2 * np.sin(w * t)])
+
+    t = np.linspace(0.0, 3.0, 3001)
+    res = simulate_user(model, t, x0=[0.0, 0.0], inputs=table)
+    U = np.array([table(tt) for tt in t])
+    held, mode = res.stuck[:, 0], res.modes[:, 0]
+    assert held.any() and (~held).any() and res.n_events >= 10
+    # stuck: the friction carries the block, exactly the table's pull, within mu m g (the floor 1e-12 m g)
+    np.testing.assert_allclose(res.coulomb_force[held, 0], m * U[held, 2], rtol=1e-12, atol=1e-12)
+    assert np.all(np.abs(U[held, 2]) <= mu * g * (1 + 1e-9))
+    # slipping: between two samples of one slip, s' + u' changes by -mu g sgn(s') dt, exactly (a constant force);
+    # measured 2.3e-13 m/s (rounding; the dense output of a linear-in-t velocity is exact); bound 1e-9 m/s
+    same = (mode[1:] == mode[:-1]) & (mode[1:] != 0)
+    vel = res.x[:, 1] + U[:, 1]
+    step = vel[1:] - vel[:-1] + mu * g * mode[1:] * np.diff(t)
+    print(f"shaking table: {res.n_events} events, slip velocity error {np.max(np.abs(step[same])):.2e} m/s")
+    assert np.max(np.abs(step[same])) < 1e-9
