@@ -352,7 +352,7 @@ def test_a_block_on_a_shaking_table_sticks_while_friction_can_carry_it():
     np.testing.assert_allclose(res.coulomb_force[held, 0], m * U[held, 2], rtol=1e-12, atol=1e-12)
     assert np.all(np.abs(U[held, 2]) <= mu * g * (1 + 1e-9))
     # slipping: between two samples of one slip, s' + u' changes by -mu g sgn(s') dt, exactly (a constant force);
-    # measured 2.3e-13 m/s (rounding; the dense output of a linear-in-t velocity is exact); bound 1e-9 m/s
+    # measured 2.3e-13 m/s; bound 1e-9 m/s (rtol 1e-10 of the ~0.3 m/s velocities is 3e-11, with margin)
     same = (mode[1:] == mode[:-1]) & (mode[1:] != 0)
     vel = res.x[:, 1] + U[:, 1]
     step = vel[1:] - vel[:-1] + mu * g * mode[1:] * np.diff(t)
