@@ -26,7 +26,7 @@ from pendulum_rig.progress import ProgressOption, Steps, check_progress
 from .classical import classical_calibration
 from .geometric import EncoderAlignment, GeometricCalibration, _trial_of, calibrate_geometry, measured_states
 from ._shooting_profile import Z95, shifted
-from .noise import NO_COUPLED_TRIAL, process_noise as fit_process_noise
+from .noise import NO_COUPLED_TRIAL, process_noise as fit_process_noise, warm_kernels
 from .result import DERIVED_NAMES, Calibration, FitInfo
 from .shooting import ParameterSpec, ShootingOptions, ShootingProblem, ShootingSolution, TrialData
 
@@ -557,12 +557,17 @@ def _identify(rig: Rig, method: Method, options: ShootingOptions, process_noise:
     phases["build"] = time.perf_counter() - t1
     say(f"joint fit: {problem.nV} variables, {problem.ng} constraints, {problem.n_residuals} residuals, "
         f"Hessian {options.hessian}")
+    # the process-noise search's kernels compiled on the other core while the fit runs (1.4 s on a first run)
+    warm = (warm_kernels(dataclasses.replace(classical, model=options.model))
+            if process_noise and rig.trials_of_kind("coupled") else None)
     sol = problem.solve(progress=st.relay)     # the fit logs its iterations itself
     calibration = _calibration_from_solution(rig, sol, problem, geo, time.perf_counter() - t0, phases)
     if plots is not None:
         from .plots import plot_fit
 
         plot_fit(rig, calibration, plots)
+    if warm is not None:
+        warm.join()
     return _with_process_noise(calibration, rig, process_noise, st)
 
 

@@ -32,6 +32,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import threading
 from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
@@ -50,7 +51,7 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-__all__ = ["process_noise", "likelihood", "Q_BOUNDS", "RULE", "NO_COUPLED_TRIAL"]
+__all__ = ["process_noise", "likelihood", "warm_kernels", "Q_BOUNDS", "RULE", "NO_COUPLED_TRIAL"]
 
 #: The note of a calibration whose rig has no coupled trial to set the level from.
 NO_COUPLED_TRIAL = "no coupled trial: no process-noise level (estimate needs one from a rig with a coupled trial, or q)"
@@ -87,6 +88,43 @@ def likelihood(model: StateSpaceModel, logs: list[tuple[np.ndarray, ...]], q: Ar
         except RuntimeError:  # diverged: this q is not a candidate
             return -math.inf
     return total
+
+
+def warm_kernels(calibration: Calibration) -> threading.Thread | None:
+    """Start compiling the search's filter kernels on a thread; join it before :func:`process_noise`.
+
+    The EKF's linearisation is a C library compiled once per model form and
+    cached on disk (:func:`pendulum_rig.compiled.compiled`): about 1.4 s of gcc
+    on a first run, 98 % of it in the compiler's own process. Its source
+    depends on the model's form only (sub-steps, normal force, smoothing), not
+    on the parameter values, so it can be compiled from any calibration of the
+    rig (the classical one) while the joint fit runs on the other core; the
+    search then loads the library from the cache.
+
+    Parameters
+    ----------
+    calibration : identification.Calibration
+        Any calibration of the rig whose ``model`` is the final one's form.
+
+    Returns
+    -------
+    threading.Thread or None
+        The running thread (a daemon), or None without a C compiler (nothing to warm).
+    """
+    from pendulum_rig.compiled import _compiler
+
+    if _compiler() is None:
+        return None
+
+    def build() -> None:
+        try:
+            rig_model(calibration, q=[1e-2, 1e-3]).linearization  # noqa: B018
+        except Exception:       # best effort: the search builds it again and reports what failed
+            log.debug("warming the filter kernels failed", exc_info=True)
+
+    thread = threading.Thread(target=build, name="warm-filter-kernels", daemon=True)
+    thread.start()
+    return thread
 
 
 #: Frames of each coupled trial the search uses at most (30 s at 100 Hz).

@@ -74,3 +74,23 @@ def test_a_level_at_the_end_is_searched_again_when_the_other_moved(monkeypatch):
     # off the floor: searched again once q_r had moved (a_best = floor + 1.3 there); within 0.5 of its
     # maximum (q_theta was searched given the first sweep's q_r, 3 xatol = 0.3 off, times the slope 1.5)
     assert a > lo + 0.5 and abs(a - a_best(b)) < 0.5
+
+
+def test_the_warmed_filter_library_is_the_one_the_search_loads(sample_calibration, tmp_path, monkeypatch):
+    """identify() compiles the search's EKF kernels on a thread during the fit (noise.warm_kernels): the
+    library it leaves in the cache is the one the search's model then loads, nothing compiled twice."""
+    from pendulum_rig.statespace import rig_model
+
+    monkeypatch.setenv("PENDULUM_MHE_CACHE", str(tmp_path))
+    thread = noise.warm_kernels(sample_calibration)
+    if thread is None:
+        pytest.skip("no C compiler here: nothing is compiled, so nothing is warmed")
+    thread.join(timeout=300)
+    assert not thread.is_alive()
+    libs = sorted(tmp_path.glob("*.so"))
+    assert [p.name.split("_")[0] for p in libs] == ["linearization"]
+    stamp = libs[0].stat().st_mtime_ns
+    model = rig_model(sample_calibration, q=[1e-2, 1e-3])
+    model.linearization  # noqa: B018
+    assert sorted(tmp_path.glob("*.so")) == libs and libs[0].stat().st_mtime_ns == stamp
+    assert not list(tmp_path.glob(".*.tmp"))            # no partial library left behind
