@@ -111,9 +111,9 @@ def warm_kernels(calibration: Calibration) -> threading.Thread | None:
     threading.Thread or None
         The running thread (a daemon), or None without a C compiler (nothing to warm).
     """
-    from pendulum_rig.compiled import _compiler
+    from pendulum_rig.compiled import compiler_available
 
-    if _compiler() is None:
+    if not compiler_available():
         return None
 
     def build() -> None:

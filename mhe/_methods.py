@@ -26,7 +26,7 @@ import dataclasses
 import logging
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, ClassVar, Literal, Protocol
+from typing import TYPE_CHECKING, Any, ClassVar, Literal, Protocol, cast
 
 import numpy as np
 
@@ -37,7 +37,7 @@ from pendulum_rig.progress import Progress, ProgressOption
 
 from ._built import _BUILT, _fingerprint, built_estimator, estimator_model
 from ._monitor import InnovationMonitor, noise_ratio
-from .horizon import MHEOptions, MovingHorizonEstimator
+from .horizon import MHEOptions, MovingHorizonEstimator, with_rig_horizon
 from .online import OnlineEstimator
 from .result import STATE_NAMES, EstimateResult, nis_outliers
 from .smoother import smooth
@@ -124,8 +124,9 @@ class MHEMethod:
         """Every frame of the log estimated (``k0 = 0``)."""
         trial, estimator = job.trial, self.estimator
         if estimator is None:
-            opts = job.options if job.options is not None else MHEOptions()
-            if opts.horizon > trial.n_frames:      # a window longer than the log: the whole log
+            opts = with_rig_horizon(job.options if job.options is not None else MHEOptions(), job.calibration,
+                                    log_rate(trial))
+            if cast(int, opts.horizon) > trial.n_frames:      # a window longer than the log: the whole log
                 opts = dataclasses.replace(opts, horizon=max(trial.n_frames, 2))
             estimator = built_estimator(job.calibration, opts)
         online = OnlineEstimator(job.calibration, estimator=estimator, rate_hz=log_rate(trial),

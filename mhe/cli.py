@@ -583,8 +583,9 @@ def _add_estimate(sub) -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True,
                    help="estimate file: .csv, or .mot for OpenSim (angles in degrees, r_m and r_dot_m_s in metres)")
     p.add_argument("--method", choices=METHODS, default="mhe", help="estimator (default mhe)")
-    p.add_argument("--horizon", type=int, default=DEFAULT_HORIZON,
-                   help=f"MHE window, samples (default {DEFAULT_HORIZON})")
+    p.add_argument("--horizon", type=int, default=None,
+                   help=f"MHE window, samples (default: the rig's, at least {DEFAULT_HORIZON} and one slider period "
+                        "at the log's rate)")
     p.add_argument("--solver", choices=SOLVERS, default="gauss-newton", help="MHE solver (default gauss-newton)")
     p.add_argument("--engine", choices=ENGINES, default="auto",
                    help="MHE frame: compiled (one generated C function a frame), python, or auto (default: "
@@ -615,7 +616,9 @@ def _add_demo(sub) -> argparse.ArgumentParser:
                    help=f"trial to estimate ({TRIAL_FORMATS}; default the rig's coupled_holdout.c3d)")
     p.add_argument("--out", type=Path, default=Path("out/demo"),
                    help="output folder (default out/demo; created, or reused if it exists)")
-    p.add_argument("--horizon", type=int, default=DEFAULT_HORIZON, help=f"MHE window (default {DEFAULT_HORIZON})")
+    p.add_argument("--horizon", type=int, default=None,
+                   help=f"MHE window, samples (default: the rig's, at least {DEFAULT_HORIZON} and one slider period "
+                        "at the stream's rate)")
     p.add_argument("--quiet", action="store_true", help="less progress output")
     p.set_defaults(func=_cmd_demo)
     return p

@@ -46,8 +46,10 @@ whole trial; :class:`~mhe.result.EstimateResult` is what both return.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
-from typing import cast
+import math
+from typing import TYPE_CHECKING, cast
 from dataclasses import dataclass
 
 import numpy as np
@@ -67,9 +69,13 @@ from ._stepper import Stepper, WindowStepper, non_finite  # noqa: F401  (non_fin
 from .result import EstimateResult
 from .window import WindowOptions, WindowProblem, check_log
 
+if TYPE_CHECKING:
+    from identification import Calibration
+
 log = logging.getLogger(__name__)
 
-__all__ = ["DEFAULT_HORIZON", "MAX_HORIZON", "MHEOptions", "MovingHorizonEstimator", "mhe"]
+__all__ = ["DEFAULT_HORIZON", "MAX_HORIZON", "MHEOptions", "MovingHorizonEstimator", "mhe", "horizon_for",
+           "with_rig_horizon"]
 
 #: Default window (samples). At 100 Hz, 20 samples are 0.2 s: two periods of
 #: the slider's resonance (9.8 Hz on the paper's rig), so the window sees the
@@ -96,8 +102,13 @@ class MHEOptions:
 
     Attributes
     ----------
-    horizon : int, default :data:`DEFAULT_HORIZON`
-        Samples per window ``N``.
+    horizon : int or None, default None
+        Samples per window ``N``. None: the rig's window, :func:`horizon_for`
+        (at least :data:`DEFAULT_HORIZON` samples and one period of the
+        slider's resonance at the log's rate), chosen where the rate is known
+        (:func:`mhe.estimate`, :class:`mhe.OnlineEstimator`, and so every
+        command); a :class:`MovingHorizonEstimator` built directly takes
+        :data:`DEFAULT_HORIZON` for None (a model alone has no rate).
     window : WindowOptions, default WindowOptions()
         The window NLP and its solver (:class:`mhe.window.WindowOptions`):
         ``solver``, ``loss`` (the robust ``huber`` by default: it costs no
@@ -126,17 +137,18 @@ class MHEOptions:
         The two agree to rounding (tested).
     """
 
-    horizon: int = DEFAULT_HORIZON
+    horizon: int | None = None
     window: WindowOptions = WindowOptions()
     warm_start: bool = True
     parameter_drift: tuple[float, ...] = ()
     engine: str = "auto"
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.horizon, (int, np.integer)) and not isinstance(self.horizon, bool)
-                and 2 <= self.horizon <= MAX_HORIZON):
-            raise DataError(None, "horizon", f"an integer number of samples from 2 to {MAX_HORIZON} (MAX_HORIZON)",
-                            repr(self.horizon))
+        n = self.horizon
+        whole = isinstance(n, (int, np.integer)) and not isinstance(n, bool)
+        if n is not None and not (whole and 2 <= n <= MAX_HORIZON):
+            raise DataError(None, "horizon", f"an integer number of samples from 2 to {MAX_HORIZON} (MAX_HORIZON), "
+                            "or None (the rig's: horizon_for)", repr(self.horizon))
         if not isinstance(self.window, WindowOptions):
             raise DataError(None, "window", "a WindowOptions", type(self.window).__name__)
         n_est = len(self.window.estimate)
@@ -191,6 +203,52 @@ class _Consider:
     H_p: np.ndarray                                   # (ny, np) view of dh/dp
 
 
+def horizon_for(calibration: Calibration, rate_hz: float) -> int:
+    """The rig's MHE window at a frame rate: at least one period of the slider's resonance.
+
+    The information about theta is carried by the slider's motion (the
+    module docstring), so a window should hold at least one of its periods:
+    ``N = ceil(rate_hz * 2 pi / Omega_r)`` samples (``Omega_r`` the slider's
+    natural frequency, rad/s, :attr:`pendulum_rig.NondimensionalParameters.Omega_r`),
+    and never fewer than :data:`DEFAULT_HORIZON` nor more than :data:`MAX_HORIZON`.
+    On the sample rig (a 9.8 Hz slider at 100 Hz) that is 20; on a slow
+    slider at 60 Hz (1.46 Hz: 41 samples a period) 42, where 20 samples, half a
+    period, left the MHE at 1.50x the smoother's error against 1.10x with 40
+    (README, "Why the MHE is behind the smoother").
+
+    Parameters
+    ----------
+    calibration : identification.Calibration
+        The rig's parameters (``Omega_r``).
+    rate_hz : float
+        The log's frame rate, Hz.
+
+    Returns
+    -------
+    int
+        The window, samples.
+
+    Raises
+    ------
+    DataError
+        ``rate_hz`` not a positive finite number.
+    """
+    if not (isinstance(rate_hz, (int, float, np.floating)) and math.isfinite(rate_hz) and rate_hz > 0):
+        raise DataError(None, "rate_hz", "a positive frame rate in Hz", repr(rate_hz))
+    omega = float(calibration.parameters.Omega_r)
+    if not (math.isfinite(omega) and omega > 0):
+        return DEFAULT_HORIZON
+    period = math.ceil(float(rate_hz) * 2.0 * math.pi / omega - 1e-9)   # (a whole number of samples stays one)
+    return int(min(MAX_HORIZON, max(DEFAULT_HORIZON, period)))
+
+
+def with_rig_horizon(options: MHEOptions, calibration: Calibration, rate_hz: float) -> MHEOptions:
+    """``options`` with the rig's window (:func:`horizon_for`) where its horizon is None, else as they are."""
+    if options.horizon is not None:
+        return options
+    return dataclasses.replace(options, horizon=horizon_for(calibration, rate_hz))
+
+
 class MovingHorizonEstimator:
     """The MHE of one model, its window NLP built once (call :meth:`run` on any number of logs).
 
@@ -206,10 +264,12 @@ class MovingHorizonEstimator:
     def __init__(self, model: StateSpaceModel, *, options: MHEOptions = MHEOptions(),
                  x_scale: ArrayLike | None = None):
         self.model = model
+        if options.horizon is None:    # no rate here to choose the rig's window by (see MHEOptions.horizon)
+            options = dataclasses.replace(options, horizon=DEFAULT_HORIZON)
         self.options = options
         if x_scale is None:
             x_scale = model.info.get("x_scale", np.ones(model.nx))
-        self.problem = WindowProblem(model, options.horizon, x_scale, options=options.window)
+        self.problem = WindowProblem(model, cast(int, options.horizon), x_scale, options=options.window)
         self._frames: FrameKernels | None = None
 
     def stepper(self, x0: np.ndarray, P0: np.ndarray) -> Stepper:

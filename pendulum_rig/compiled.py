@@ -26,7 +26,7 @@ from pathlib import Path
 
 import casadi as ca
 
-__all__ = ["compiled", "compiled_together", "cache_dir"]
+__all__ = ["compiled", "compiled_together", "cache_dir", "compiler_available"]
 
 _FLAGS = ("-O2", "-fPIC", "-shared")
 
@@ -45,6 +45,16 @@ def _compiler() -> str | None:
         if cc and shutil.which(cc):
             return cc
     return None
+
+
+def compiler_available() -> bool:
+    """Whether a C compiler is there (``$CC``, ``gcc``, ``cc`` or ``clang``): without one nothing is compiled.
+
+    Returns
+    -------
+    bool
+    """
+    return _compiler() is not None
 
 
 def compiled(fun: ca.Function, *, jacobian: bool = True) -> ca.Function:

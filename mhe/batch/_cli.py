@@ -67,7 +67,9 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="where the local cluster's Dask dashboard listens (default 127.0.0.1:0: this machine "
                         "only, a free port; 0.0.0.0:8787 would serve it to the network)")
     p.add_argument("--force", action="store_true", help="recompute every task (ignore the stored results)")
-    p.add_argument("--horizon", type=int, default=DEFAULT_HORIZON, help=f"MHE window (default {DEFAULT_HORIZON})")
+    p.add_argument("--horizon", type=int, default=None,
+                   help=f"MHE window, samples (default: each rig's, at least {DEFAULT_HORIZON} and one slider period "
+                        "at the log's rate)")
     p.add_argument("--identify-method", choices=("shooting", "classical"), default="shooting",
                    help="identification method (default shooting)")
     p.add_argument("--no-report", action="store_true", help="no report.html and no per-log plots")

@@ -50,7 +50,7 @@ from .._built import built_estimator
 from .._loop import RESTART_AFTER_S, FrameLoop, Row
 from .._monitor import ABSURD_MM, InnovationMonitor
 from .._stepper import MODES, Mode
-from ..horizon import MHEOptions, MovingHorizonEstimator
+from ..horizon import MHEOptions, MovingHorizonEstimator, with_rig_horizon
 from ..result import EstimateResult, first_attempt, status_label
 
 log = logging.getLogger(__name__)
@@ -143,7 +143,8 @@ class OnlineEstimator:
                 and rate_hz > 0):
             raise DataError(source, "rate_hz", "a positive frame rate in Hz", repr(rate_hz))
         if estimator is None:
-            estimator = built_estimator(calibration, options if options is not None else MHEOptions())
+            estimator = built_estimator(calibration, with_rig_horizon(options if options is not None else MHEOptions(),
+                                                                      calibration, rate_hz))
         elif options is not None and options != estimator.options:
             raise DataError(None, "options", "no options with a built estimator (it has its own)", repr(options))
         self.calibration: Calibration = calibration
