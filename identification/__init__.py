@@ -10,6 +10,8 @@
 * A :class:`Calibration`'s typed parts: :class:`FitInfo`, :class:`EncoderAlignment`
   (the reference channel against the markers), :class:`ProcessNoise` (the
   estimators' process-noise level, chosen by :func:`identification.process_noise`).
+* A user model's joint fit over its trials: :func:`fit_user` (:class:`UserTrial`,
+  :class:`UserFitOptions`, :class:`UserFit`; :mod:`.user_fit`).
 """
 
 from pendulum_rig.errors import FitError
@@ -24,6 +26,7 @@ from .noise_level import ProcessNoise
 from .plots import plot_backbone
 from .result import Calibration, FitInfo, compare_calibrations, read_calibration
 from .shooting import ShootingOptions
+from .user_fit import UserFit, UserFitOptions, UserTrial, fit_user
 
 __all__ = [
     "identify", "METHODS", "process_noise", "ShootingOptions", "FitError",
@@ -31,4 +34,5 @@ __all__ = [
     "classical_calibration", "GeometricCalibration", "calibrate_geometry",
     "Backbone", "peak_backbone", "hilbert_backbone", "three_period_frequency", "fit_softening",
     "fit_log_decrement", "fit_quadratic_damping", "fit_coulomb_damping", "fit_coulomb_decay", "plot_backbone",
+    "fit_user", "UserTrial", "UserFitOptions", "UserFit",
 ]
