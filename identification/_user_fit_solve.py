@@ -151,9 +151,9 @@ def uncertainty(problem: UserProblem, run: FitRun, opts: Any, steps: Any) -> Unc
     held = run.last.held[:nh] if run.last.held is not None else np.zeros(nh, dtype=bool)
     at_lo = held & (np.abs(x[:nh] - problem.lo) <= np.abs(x[:nh] - problem.hi)) | (p <= lo)
     at_hi = (held & ~at_lo) | (p >= hi)
-    for i in np.flatnonzero(at_lo | at_hi):
-        side, b = ("lower", lo[i]) if at_lo[i] else ("upper", hi[i])
-        warnings.append(f"{names[i]} is at its {side} bound {b:g}")
+    for j in np.flatnonzero(at_lo | at_hi):
+        side, b = ("lower", lo[j]) if at_lo[j] else ("upper", hi[j])
+        warnings.append(f"{names[j]} is at its {side} bound {b:g}")
     low, high = np.clip(p - 1.96 * std, lo, hi), np.clip(p + 1.96 * std, lo, hi)
     if opts.profile and run.status.success:
         steps.step("intervals")

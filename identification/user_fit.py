@@ -209,7 +209,7 @@ class UserFitOptions:
             raise DataError(None, "UserFitOptions.eps_schedule", "a tuple of positive numbers", repr(eps))
         for v in eps:
             _positive("eps_schedule", v)
-        if any(b >= a for a, b in zip(eps, eps[1:])):
+        if any(b >= a for a, b in zip(eps, eps[1:], strict=False)):
             raise DataError(None, "UserFitOptions.eps_schedule", "decreasing values", repr(eps))
         object.__setattr__(self, "eps_schedule", tuple(float(v) for v in eps))
         if self.loss not in ("huber", "quadratic"):

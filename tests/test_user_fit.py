@@ -58,3 +58,57 @@ def simulated_trial(model, truth, x0, *, noise_mm=NOISE_MM, seed=0, duration_s=5
 def off_guesses(truth, rng, fitted):
     """Guesses 10-30 % off the truth (either side) for the fitted parameters."""
     return {n: v * (1 + rng.choice([-1, 1]) * rng.uniform(0.1, 0.3)) if n in fitted else v for n, v in truth.items()}
+
+
+def _wobbler_case(seed, *, noise_mm=NOISE_MM):
+    """Seeded true parameters (the fitted ones 0.8-1.2 times WOBBLER's), guesses 10-30 % off them, one 5 s trial."""
+    rng = np.random.default_rng(seed)
+    fitted = [n for n in WOBBLER if n not in ("m", "g")]
+    truth = {n: v * rng.uniform(0.8, 1.2) if n in fitted else v for n, v in WOBBLER.items()}
+    model = wobbler(off_guesses(truth, rng, fitted))
+    trial, _ = simulated_trial(model, truth, X0_WOBBLER, noise_mm=noise_mm, seed=100 + seed)
+    return model, truth, fitted, trial
+
+
+@pytest.fixture(scope="module")
+def wobbler_fits():
+    out = []
+    for seed in (0, 1, 2):
+        model, truth, fitted, trial = _wobbler_case(seed)
+        out.append((truth, fitted, fit_user(model, [trial], progress=False)))
+    return out
+
+
+def test_the_wobbler_s_parameters_are_found_within_their_uncertainty(wobbler_fits):
+    outside = []
+    for seed, (truth, fitted, fit) in enumerate(wobbler_fits):
+        assert isinstance(fit, UserFit) and fit.status.success, fit.status.message
+        assert fit.warnings == ()
+        # the noise estimated per coordinate: 0.2 mm from 500 samples each, its relative sampling error
+        # 1 / sqrt(2 * 500) = 3 %; bound 15 % (5 of those)
+        for name, s in fit.marker_sigma_mm.items():
+            assert abs(s - NOISE_MM) < 0.15 * NOISE_MM, (name, s)
+        for n in fitted:
+            err, std = fit.parameters[n] - truth[n], fit.std[n]
+            # an unbiased fit (no Coulomb term to smooth; RK4's error at 2 sub-steps ~(h omega)^4 / 120 ~ 1e-6
+            # relative, far below the noise's std) is within 5 std: 5.7e-7 of chance per parameter. Measured
+            # |z| <= 2.43 over the 18 (seed, parameter) pairs
+            assert abs(err) < 5 * std, (seed, n, truth[n], fit.parameters[n], std)
+            low, high = fit.interval_95[n]
+            if not low <= truth[n] <= high:
+                outside.append((seed, n))
+    # 18 pairs at 95 %: 0.9 outside expected, P(>= 2 outside) = 0.23 -- a seeded draw that is checked to be
+    # at most 1 (the brief's criterion); measured 1 (seed 2, c_theta at z = -2.4)
+    assert len(outside) <= 1, outside
+
+
+def test_noise_free_data_give_the_parameters_to_the_fit_s_own_accuracy():
+    model, truth, fitted, trial = _wobbler_case(3, noise_mm=0.0)
+    fit = fit_user(model, [trial], options=UserFitOptions(substeps=16, loss="quadratic"), progress=False)
+    assert fit.status.success, fit.status.message
+    rel = {n: abs(fit.parameters[n] / truth[n] - 1) for n in fitted}
+    # the only errors left: RK4 at 16 sub-steps (h omega = 0.011: (h omega)^4 / 120 = 1e-10 per step) and the
+    # simulator's rtol 1e-10: measured 2.2e-9 relative at most (I), the residuals' RMS 1.0e-8 mm (at the
+    # auto choice of 2 sub-steps, RK4's own error: 9e-6 and 4.6e-5 mm). Bounds 1e-7 and 1e-6 mm
+    assert max(rel.values()) < 1e-7, rel
+    assert max(fit.residual_rms_mm.values()) < 1e-6
