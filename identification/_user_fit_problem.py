@@ -56,7 +56,10 @@ def choose_user_substeps(model: UserModel, states: np.ndarray, rate_hz: float, e
     jac = ca.Function("user_ode_jac", [x, u], [ca.jacobian(model.ode()(x, u, model.guess, eps), x)])
     h_max = math.inf
     for row in np.atleast_2d(states):
-        lam = np.linalg.eigvals(np.asarray(jac(row, np.zeros(m3)), dtype=float))
+        J = np.asarray(jac(row, np.zeros(m3)), dtype=float)
+        if not np.all(np.isfinite(J)):
+            continue                # a state where the model is not finite: the fit's start refuses it
+        lam = np.linalg.eigvals(J)
         for v in lam[np.isfinite(lam)]:
             mag = abs(v)
             if mag > 0:

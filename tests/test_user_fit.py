@@ -112,3 +112,101 @@ def test_noise_free_data_give_the_parameters_to_the_fit_s_own_accuracy():
     # auto choice of 2 sub-steps, RK4's own error: 9e-6 and 4.6e-5 mm). Bounds 1e-7 and 1e-6 mm
     assert max(rel.values()) < 1e-7, rel
     assert max(fit.residual_rms_mm.values()) < 1e-6
+
+
+def oscillator(guess, *, fixed=("m",)):
+    """A mass on a spring and a damper, its marker 1000 x mm along x (offset from the origin). With ``k1`` and
+    ``k2`` in the guesses the spring's stiffness is their product: they enter only as ``k1 k2``."""
+    def stiffness(s):
+        return s.k1 * s.k2 if "k1" in guess else s.k
+
+    return UserModel(
+        name="oscillator", coordinates=(Coordinate("x", unit="m", rigid=True, scale=1e-2),),
+        parameters=tuple(Parameter(n, unit="SI", guess=v, bounds=(0.0, 1e3), fitted=n not in fixed)
+                         for n, v in guess.items()),
+        kinetic=lambda s: 0.5 * s.m * s.x_dot**2, potential=lambda s: 0.5 * stiffness(s) * s.x**2,
+        dissipation=lambda s: 0.5 * s.c * s.x_dot**2,
+        markers={"bob": lambda s: ca.vertcat(100.0 + 1000 * s.x, 0.0, 50.0)})
+
+
+def test_two_parameters_seen_only_as_their_product_are_named_in_a_warning():
+    truth = dict(m=1.0, k1=5.0, k2=8.0, c=0.5)
+    model = oscillator(dict(m=1.0, k1=6.0, k2=7.5, c=0.4))
+    trial, _ = simulated_trial(model, truth, [0.05, 0.0], seed=7)
+    fit = fit_user(model, [trial], progress=False)          # no exception
+    assert fit.status.success, fit.status.message
+    near_null = [w for w in fit.warnings if "cannot separate" in w]
+    assert len(near_null) == 1 and "k1" in near_null[0] and "k2" in near_null[0], fit.warnings
+    assert near_null[0].split(":")[0].endswith("separate k1 and k2")        # c is not in it
+    # the Jacobian's columns of k1 and k2 are parallel to round-off: the direction's eigenvalue ~1e-16 of the
+    # largest, below the 1e-10 that makes a std NaN
+    for n in ("k1", "k2"):
+        assert np.isnan(fit.std[n]) or fit.std[n] > 0.1 * fit.parameters[n], (n, fit.std[n])
+    # the product is what the data fix: the frequency from 5 s of a 1 Hz decay (std of k ~ 1e-3 relative);
+    # bound 1 %
+    assert abs(fit.parameters["k1"] * fit.parameters["k2"] / 40.0 - 1) < 0.01
+    assert np.isfinite(fit.std["c"]) and abs(fit.parameters["c"] - 0.5) < 5 * fit.std["c"]
+
+
+def test_a_damping_whose_truth_is_zero_gets_a_one_sided_interval_holding_it():
+    truth = dict(m=1.0, k=40.0, c=0.0)
+    model = oscillator(dict(m=1.0, k=34.0, c=0.05))
+    trial, _ = simulated_trial(model, truth, [0.05, 0.0], seed=8)
+    fit = fit_user(model, [trial], progress=False)
+    assert fit.status.success, fit.status.message
+    low, high = fit.interval_95["c"]
+    # one-sided: the profile's low end is the bound (the statistic is below 3.84 there, or the fit sits on it)
+    assert low == 0.0 and high > 0.0, (low, high)
+    assert low <= truth["c"] <= high
+    # the high end: where 2 (cost(c) - cost) / s^2 = 3.84 within the search's 0.15 (the statistic is
+    # quadratic near the optimum, so the end is ~ c_hat + 1.96 std); measured c_hat = 1.1e-4, std 3.5e-4,
+    # high 7.9e-4 = c_hat + 1.96 std. Bounds 1 and 3 std (a profile gone astray lands outside)
+    c_hat, std = fit.parameters["c"], fit.std["c"]
+    assert c_hat + 1.0 * std < high < c_hat + 3.0 * std, (c_hat, std, high)
+    # k's interval is Wald's (far from its bounds) and holds the truth
+    assert fit.interval_95["k"][0] < 40.0 < fit.interval_95["k"][1]
+
+
+def _error(fn, *args, **kw) -> str:
+    with pytest.raises(DataError) as info:
+        fn(*args, **kw)
+    text = str(info.value)
+    assert "\n" not in text
+    return text
+
+
+def test_bad_input_is_a_one_line_error_naming_the_item():
+    model = oscillator(dict(m=1.0, k=40.0, c=0.1))
+    t = np.arange(0.0, 1.0, 0.01)
+    good = {"bob": np.zeros((t.size, 3))}
+    # a trial without the model's marker: by UserTrial.from_trial and by fit_user
+    text = _error(UserTrial.from_trial, Trial(time_s=t, markers={"other": np.zeros((t.size, 3))}, name="t1"), model)
+    assert "t1" in text and "'bob'" in text
+    text = _error(fit_user, model, [UserTrial(name="t2", time_s=t, markers={"other": np.zeros((t.size, 3))})])
+    assert "t2" in text and "'bob'" in text
+    # mismatched shapes and times
+    assert "marker 'bob'" in _error(UserTrial, name="t3", time_s=t, markers={"bob": np.zeros((t.size - 1, 3))})
+    assert "t4" in _error(UserTrial, name="t4", time_s=t[::-1], markers=good)
+    assert "time_s" in _error(UserTrial, name="t5", time_s=np.r_[t[:-1], np.nan], markers=good)
+    assert "inputs" in _error(UserTrial, name="t6", time_s=t, markers=good, inputs=np.zeros((3, 3)))
+    assert "inputs" in _error(fit_user, model, [UserTrial(name="t7", time_s=t, markers=good,
+                                                          inputs=np.zeros((t.size, 3)))])
+    assert "used twice" in _error(fit_user, model, [UserTrial(name="a", time_s=t, markers=good)] * 2)
+    # bad options, each naming its field
+    for kw, field in ((dict(loss="l1"), "loss"), (dict(eps_schedule=(1e-3, 1e-2)), "eps_schedule"),
+                      (dict(huber_delta=-1.0), "huber_delta"), (dict(substeps=0), "substeps"),
+                      (dict(substeps="many"), "substeps"), (dict(max_iter=2.5), "max_iter"),
+                      (dict(profile="yes"), "profile")):
+        assert field in _error(UserFitOptions, **kw), kw
+    with pytest.raises(TypeError):
+        UserFitOptions((1e-2,))                              # the options are keyword-only
+    # NaN at the start: the trial named (a marker never tracked leaves the coordinates undetermined, and
+    # a non-finite guess cannot occur; a model whose dynamics are NaN at the start can)
+    nan_model = UserModel(
+        name="nan", coordinates=(Coordinate("x", unit="m", rigid=True),),
+        parameters=(Parameter("k", unit="SI", guess=1.0),),
+        kinetic=lambda s: 0.5 * s.x_dot**2, potential=lambda s: s.k * ca.sqrt(s.x - 10.0),
+        markers={"bob": lambda s: ca.vertcat(1000 * s.x, 0, 0)})
+    y = np.column_stack([np.linspace(0, 50, t.size), np.zeros(t.size), np.zeros(t.size)])
+    text = _error(fit_user, nan_model, [UserTrial(name="t8", time_s=t, markers={"bob": y})])
+    assert "t8" in text and "NaN" in text
