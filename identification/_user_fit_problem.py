@@ -46,7 +46,9 @@ def choose_user_substeps(model: UserModel, states: np.ndarray, rate_hz: float, e
     """RK4 sub-steps per sample: the step resolves the fastest mode of the model at the guesses.
 
     The modes are the eigenvalues of ``d ode / dx`` at `states` (rows, the
-    model's state order) at the smallest smoothing `eps`; each oscillatory one
+    model's state order; with Coulomb terms also at the same states with
+    their coordinates at rest, where the smoothed friction is stiffest) at the
+    smallest smoothing `eps`; each oscillatory one
     must keep ``h |lambda| <= 0.3`` and each real one (a smoothed friction on a
     stuck coordinate) ``h |lambda| <= 0.5``, ``h = 1 / (rate_hz substeps)``;
     the smallest count of ``(2, 4, 8, 16, 32)`` that does is used.
@@ -55,7 +57,16 @@ def choose_user_substeps(model: UserModel, states: np.ndarray, rate_hz: float, e
     x, u = ca.SX.sym("x", nx), ca.SX.sym("u", m3)
     jac = ca.Function("user_ode_jac", [x, u], [ca.jacobian(model.ode()(x, u, model.guess, eps), x)])
     h_max = math.inf
-    for row in np.atleast_2d(states):
+    rows = np.atleast_2d(np.asarray(states, dtype=float))
+    # the smoothed friction is stiffest where its coordinate is at rest (tanh'(0)): the rows again with
+    # every Coulomb coordinate's velocity at 0 (a stuck slider, as the rig's formula assumes)
+    order = [c.name for c in model.state_coordinates]
+    vel = [2 * order.index(c.coordinate) + 1 for c in model.coulomb]
+    if vel:
+        still = rows.copy()
+        still[:, vel] = 0.0
+        rows = np.vstack([rows, still])
+    for row in rows:
         J = np.asarray(jac(row, np.zeros(m3)), dtype=float)
         if not np.all(np.isfinite(J)):
             continue                # a state where the model is not finite: the fit's start refuses it

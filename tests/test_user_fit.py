@@ -210,3 +210,52 @@ def test_bad_input_is_a_one_line_error_naming_the_item():
     y = np.column_stack([np.linspace(0, 50, t.size), np.zeros(t.size), np.zeros(t.size)])
     text = _error(fit_user, nan_model, [UserTrial(name="t8", time_s=t, markers={"bob": y})])
     assert "t8" in text and "NaN" in text
+
+
+def pendulum_slider(guess):
+    """The pendulum-slider in physical parameters (pendulum_rig.usermodel's example): a rod swinging, a slider on
+    it held by a spring k at rest length l0, with a viscous c_r and Coulomb friction mu against the rod's normal
+    force. m, d (air drag) and g are fixed."""
+    def normal_force(s):
+        return s.m * (s.g * ca.sin(s.theta) + s.r * s.theta_ddot + 2 * s.r_dot * s.theta_dot)
+
+    return UserModel(
+        name="pendulum-slider",
+        coordinates=(Coordinate("theta", unit="rad", rigid=True, scale=0.1),
+                     Coordinate("r", unit="m", initial=0.3, scale=1e-3)),
+        parameters=tuple(Parameter(n, unit="SI", guess=v, bounds=(0.0, 1e3), fitted=n not in ("m", "d", "g"))
+                         for n, v in guess.items()),
+        kinetic=lambda s: 0.5 * (s.I0 + s.m * s.r**2) * s.theta_dot**2 + 0.5 * s.m * s.r_dot**2,
+        potential=lambda s: -(s.MRc + s.m * s.r) * s.g * ca.cos(s.theta) + 0.5 * s.k * (s.r - s.l0)**2,
+        dissipation=lambda s: 0.5 * s.c_r * s.r_dot**2,
+        forces=lambda s: {"theta": -s.d * ca.fabs(s.theta_dot) * s.theta_dot},
+        coulomb=(Coulomb("r", coefficient=lambda s: s.mu, normal_force=normal_force,
+                         velocity_scale=0.5, force_scale=lambda s: s.m * s.g),),
+        markers={"SLIDER": lambda s: 1000 * ca.vertcat(s.r * ca.sin(s.theta), 0.0, -s.r * ca.cos(s.theta))})
+
+
+SLIDER = dict(I0=0.05, MRc=0.3, m=0.2, k=60.0, l0=0.27, c_r=0.05, d=1e-3, mu=0.1, g=9.81)
+
+
+def test_the_pendulum_slider_with_coulomb_friction_is_fitted_through_the_eps_schedule():
+    rng = np.random.default_rng(5)
+    truth = dict(SLIDER, mu=1.0)        # friction that holds the slider over half the samples (below)
+    fitted = [n for n in truth if n not in ("m", "d", "g")]
+    model = pendulum_slider(off_guesses(truth, rng, fitted))
+    trial, sim = simulated_trial(model, truth, [0.3, 0.0, 0.33, 0.0], seed=9)
+    assert sim.stuck.mean() > 0.3 and sim.n_events > 10      # true stick-slip: measured 59 % stuck, 28 events
+    fit = fit_user(model, [trial], progress=False)
+    assert fit.status.success, fit.status.message
+    assert fit.substeps == 32      # the smoothed friction's stiffness on a stuck slider at eps = 1e-3
+    rel = {n: fit.parameters[n] / truth[n] - 1 for n in fitted}
+    # The smoothed model (eps = 1e-3 of 0.5 m/s) lets a stuck slider creep, and the stick phases are what it
+    # cannot follow: the residuals along the rod's length (z here) are 0.39 mm against the noise's 0.2, and the
+    # estimates carry that bias beyond their std (which assumes the model exact). Measured: mu -0.20 % (0.3 std),
+    # k -0.33 % (1.7 std), l0 +0.10 % (3.6 std), I0 +2.6 % and MRc +2.3 % (3.7 std: the pendulum's inertia
+    # and moment absorb the missing stick forces), c_r -11 % (0.6 std; a viscous force on a slider that is
+    # stuck half the time is weakly seen). Bounds about twice those: the smoothing bias, not the noise, sets them
+    # (the rig's fit removes it by its bias correction, not done here)
+    bounds = dict(mu=0.01, k=0.01, l0=0.003, I0=0.06, MRc=0.06, c_r=0.3)
+    for n, b in bounds.items():
+        assert abs(rel[n]) < b, (n, rel[n])
+    assert abs(fit.parameters["c_r"] - truth["c_r"]) < 3 * fit.std["c_r"]
