@@ -58,7 +58,7 @@ def _readonly(a: np.ndarray) -> np.ndarray:
     return a
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)   # arrays: no single truth value (compare them when needed)
 class UserTrial:
     """One calibration trial of a user model: its marker trajectories and its known inputs.
 
@@ -225,7 +225,7 @@ class UserFitOptions:
                 raise DataError(None, f"UserFitOptions.{name}", "True or False", repr(getattr(self, name)))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class UserFit:
     """The outcome of :func:`fit_user`.
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from identification import UserFit, UserFitOptions, UserTrial, fit_user
-from pendulum_rig import Coordinate, Coulomb, DataError, Parameter, Trial, UserModel, simulate_user
+from pendulum_rig import Coordinate, Coulomb, DataError, Input, Parameter, Trial, UserModel, simulate_user
 
 RATE_HZ = 100.0
 NOISE_MM = 0.2
@@ -259,3 +259,67 @@ def test_the_pendulum_slider_with_coulomb_friction_is_fitted_through_the_eps_sch
     for n, b in bounds.items():
         assert abs(rel[n]) < b, (n, rel[n])
     assert abs(fit.parameters["c_r"] - truth["c_r"]) < 3 * fit.std["c_r"]
+
+
+def cart_pendulum(guess):
+    """tests/test_usermodel.py's cart-pendulum: a cart (mc) on a spring k and damper c to a base moved by the
+    known input u(t), a pendulum (point mass mp) of length l0 + e(t) on it, e a second known input; markers
+    on the cart (its displacement s from the base) and the bob at l0, in the cart's frame. mc and g fixed."""
+    def kinetic(s):
+        X_dot = s.u_dot + s.s_dot
+        ell = s.l0 + s.e
+        return (0.5 * (s.mc + s.mp) * X_dot**2
+                + 0.5 * s.mp * (s.e_dot**2 + ell**2 * s.theta_dot**2 + 2 * X_dot * s.e_dot * ca.sin(s.theta)
+                                + 2 * X_dot * ell * ca.cos(s.theta) * s.theta_dot))
+
+    return UserModel(
+        name="cart-pendulum",
+        coordinates=(Coordinate("s", unit="m", scale=1e-2), Coordinate("theta", unit="rad", rigid=True, scale=0.1)),
+        parameters=tuple(Parameter(n, unit="SI", guess=v, bounds=(0.0, 1e3), fitted=n not in ("mc", "g"))
+                         for n, v in guess.items()),
+        inputs=(Input("u", unit="m", column="base_m"), Input("e", unit="m", column="winch_m")),
+        kinetic=kinetic,
+        potential=lambda s: 0.5 * s.k * s.s**2 - s.mp * s.g * (s.l0 + s.e) * ca.cos(s.theta),
+        dissipation=lambda s: 0.5 * s.c * s.s_dot**2,
+        markers={"bob": lambda s: 1000 * s.l0 * ca.vertcat(ca.sin(s.theta), 0, -ca.cos(s.theta)),
+                 "cart": lambda s: ca.vertcat(1000 * s.s, 0, 0)})
+
+
+def _drive(amplitude, omega):
+    """The known inputs: the base ``A sin(w t)``, the winch ``0.05 sin(1.3 t)``, each with its two derivatives."""
+    def inputs(t):
+        return np.array([amplitude * np.sin(omega * t), amplitude * omega * np.cos(omega * t),
+                         -amplitude * omega**2 * np.sin(omega * t),
+                         0.05 * np.sin(1.3 * t), 0.065 * np.cos(1.3 * t), -0.0845 * np.sin(1.3 * t)])
+    return inputs
+
+
+def test_known_inputs_over_two_trials_give_the_cart_pendulum_s_parameters():
+    truth = dict(mc=1.5, mp=0.4, l0=0.5, k=80.0, c=2.0, g=9.81)
+    model = cart_pendulum(dict(truth, mp=0.47, l0=0.42, k=95.0, c=1.6))
+    t = np.arange(0.0, 5.0, 1.0 / RATE_HZ)
+    trials = []
+    drives = [(0.02, 9.0, [0.0, 0.0, 0.3, 0.0]), (0.03, 5.0, [0.01, 0.0, -0.2, 0.5])]   # x0: theta, s (state order)
+    for j, (amplitude, omega, x0) in enumerate(drives):
+        drive = _drive(amplitude, omega)
+        sim = simulate_user(model, t, x0=x0, parameters=truth, inputs=drive)
+        p = np.array([truth[q.name] for q in model.parameters])
+        Y = np.asarray(model.marker_function().map(t.size)(sim.x.T, p), dtype=float).T
+        Y = Y + np.random.default_rng(20 + j).normal(0.0, NOISE_MM, Y.shape)
+        U = np.array([drive(v) for v in t])
+        trials.append(UserTrial(name=f"drive{j}", time_s=t, markers={"bob": Y[:, :3], "cart": Y[:, 3:]}, inputs=U))
+    fit = fit_user(model, trials, progress=False)
+    assert fit.status.success, fit.status.message
+    assert set(fit.trial_states) == {"drive0", "drive1"} and fit.trial_states["drive0"].shape == (t.size, 4)
+    for n in ("mp", "l0", "k", "c"):
+        # the inputs interpolated linearly between the samples: a drive at w is seen with the gain
+        # 1 - (w dt)^2 / 8 (1e-3 at 9 rad/s), a bias that the fit's std (3e-4 to 1e-4 relative) can just see:
+        # measured z = -1.2, 0.3, -1.0, -2.8 (c, 0.03 % of it). Bound 5 std
+        assert abs(fit.parameters[n] - truth[n]) < 5 * fit.std[n], (n, fit.parameters[n], fit.std[n])
+
+
+def test_a_fit_that_does_not_converge_says_so():
+    model, truth, fitted, trial = _wobbler_case(0)
+    fit = fit_user(model, [trial], options=UserFitOptions(max_iter=1), progress=False)
+    assert not fit.status.success and "iteration limit" in fit.status.message
+    assert any("did not converge" in w for w in fit.warnings)
