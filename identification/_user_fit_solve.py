@@ -24,7 +24,7 @@ from pendulum_rig.status import Status
 
 from ._condensed import StageResult, solve_stage
 from ._user_fit_problem import UserProblem
-from ._user_fit_stats import covariance, identifiability, information, profile_end
+from ._user_fit_stats import covariance, identifiability, inflation, information, profile_end
 
 __all__ = ["run_fit", "uncertainty", "FitRun", "Uncertainty", "estimate_sigma"]
 
@@ -112,7 +112,8 @@ def solve_stage_logged(problem: UserProblem, x: np.ndarray, opts: Any, steps: An
 
 @dataclass
 class Uncertainty:
-    """The fitted parameters' covariance (model units), std, 95 % intervals and warnings (fitted order)."""
+    """The fitted parameters' covariance (model units), std, 95 % intervals and warnings (fitted order);
+    ``inflation`` the sandwich's variance ratio per parameter."""
 
     cov: np.ndarray
     std: np.ndarray
@@ -120,6 +121,7 @@ class Uncertainty:
     high: np.ndarray
     warnings: list[str]
     s2: float
+    inflation: np.ndarray
 
 
 def _residual_variance(problem: UserProblem, x: np.ndarray) -> float:
@@ -136,11 +138,12 @@ def uncertainty(problem: UserProblem, run: FitRun, opts: Any, steps: Any) -> Unc
     s2 = _residual_variance(problem, x)
     nan = np.full(nh, np.nan)
     if run.last.system is None:
-        return Uncertainty(np.full((nh, nh), np.nan), nan, nan.copy(), nan.copy(), [], s2)
+        return Uncertainty(np.full((nh, nh), np.nan), nan, nan.copy(), nan.copy(), [], s2, np.ones(nh))
     F = information(run.last.system.H, nh)
     C_h, undetermined = covariance(F, s2)
     S = problem.scale
-    cov = C_h * S[:, None] * S[None, :]
+    f = inflation(run.last.system, s2, nh)
+    cov = C_h * S[:, None] * S[None, :] * np.sqrt(np.outer(f, f))
     std = np.sqrt(np.maximum(np.diag(cov), 0.0))
     std[undetermined] = np.nan
     cov[undetermined, :] = np.nan
@@ -161,11 +164,11 @@ def uncertainty(problem: UserProblem, run: FitRun, opts: Any, steps: Any) -> Unc
             near = np.isfinite(std[i]) and (p[i] - lo[i] <= 2 * std[i] or hi[i] - p[i] <= 2 * std[i])
             if not (near or at_lo[i] or at_hi[i]):
                 continue
-            lr = _profile_statistic(problem, run, opts, i, s2)
+            lr = _profile_statistic(problem, run, opts, i, s2 * f[i])
             low[i] = lo[i] if at_lo[i] else profile_end(lr, p[i], std[i], -1.0, lo[i])
             high[i] = hi[i] if at_hi[i] else profile_end(lr, p[i], std[i], +1.0, hi[i])
             steps.say(f"  profile {names[i]}: [{low[i]:.6g}, {high[i]:.6g}]")
-    return Uncertainty(cov, std, low, high, warnings, s2)
+    return Uncertainty(cov, std, low, high, warnings, s2, f)
 
 
 def _profile_statistic(problem: UserProblem, run: FitRun, opts: Any, i: int,

@@ -10,6 +10,14 @@
   diagonal: unit diagonal, eigenvalues in ``[0, n]``) with an eigenvalue
   below 1e-10 of the largest is not determined at all: the parameters with
   weight in it get a NaN std.
+* The sandwich's inflation (:func:`inflation`, the rig's: ``s^2 H^-1``
+  assumes residuals independent in time; where the model differs from the
+  data -- a stick phase against the smoothed friction -- neighbouring
+  residuals move together and the information is smaller than ``H`` counts):
+  each variance grows by the ratio of the sandwich ``H^-1 S H^-1`` to
+  ``s^2 H^-1`` where that ratio exceeds 1, ``S`` the covariance of the score
+  by overlapping batch means (``ceil(sqrt(N))`` nodes per window); the
+  profile's statistic is divided by the same ratio.
 * Identifiability: every eigenvalue below 1e-6 of the largest (parameters
   correlated beyond ``|rho| ~ 1 - 1e-6``) is a warning naming the parameters
   of its eigenvector with the largest weights.
@@ -23,11 +31,11 @@
 from __future__ import annotations
 
 import math
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 
-__all__ = ["information", "covariance", "identifiability", "profile_end", "LR_95"]
+__all__ = ["information", "covariance", "identifiability", "profile_end", "inflation", "LR_95"]
 
 #: The 95 % point of chi-square with one degree of freedom.
 LR_95 = 3.841458820694124
@@ -66,6 +74,26 @@ def covariance(F: np.ndarray, s2: float) -> tuple[np.ndarray, np.ndarray]:
     C = s2 * Cn / d[:, None] / d[None, :]
     undetermined = np.any(np.abs(V[:, ~ok]) > 1e-3, axis=1) if (~ok).any() else np.zeros(nh, dtype=bool)
     return 0.5 * (C + C.T), undetermined
+
+
+def inflation(system: Any, s2: float, nh: int) -> np.ndarray:
+    """Per head variable, the sandwich variance over the Gauss-Newton one, at least 1 (module docstring)."""
+    H = system.H
+    d = np.sqrt(np.abs(np.diag(H)))
+    d[~(d > 0)] = 1.0
+    Hinv = np.linalg.pinv(H / d[:, None] / d[None, :], rcond=1e-12, hermitian=True) / d[:, None] / d[None, :]
+    S = np.zeros_like(H)
+    for j, cols in enumerate(system.cols):
+        sc = system.scores(j)
+        n = sc.shape[0]
+        w = max(1, min(math.ceil(math.sqrt(n)), n))
+        c = np.vstack([np.zeros((1, sc.shape[1])), np.cumsum(sc, axis=0)])
+        windows = c[w:] - c[:-w]                       # the score summed over each run of w nodes
+        S[np.ix_(cols, cols)] += windows.T @ windows * (n / (w * windows.shape[0]))
+    V = Hinv[:nh] @ S @ Hinv[:, :nh]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r = np.diag(V) / (s2 * np.diag(Hinv)[:nh])
+    return np.where(np.isfinite(r), np.maximum(r, 1.0), 1.0)
 
 
 def identifiability(F: np.ndarray, names: list[str]) -> list[str]:

@@ -250,15 +250,18 @@ def test_the_pendulum_slider_with_coulomb_friction_is_fitted_through_the_eps_sch
     rel = {n: fit.parameters[n] / truth[n] - 1 for n in fitted}
     # The smoothed model (eps = 1e-3 of 0.5 m/s) lets a stuck slider creep, and the stick phases are what it
     # cannot follow: the residuals along the rod's length (z here) are 0.39 mm against the noise's 0.2, and the
-    # estimates carry that bias beyond their std (which assumes the model exact). Measured: mu -0.20 % (0.3 std),
-    # k -0.33 % (1.7 std), l0 +0.10 % (3.6 std), I0 +2.6 % and MRc +2.3 % (3.7 std: the pendulum's inertia
-    # and moment absorb the missing stick forces), c_r -11 % (0.6 std; a viscous force on a slider that is
-    # stuck half the time is weakly seen). Bounds about twice those: the smoothing bias, not the noise, sets them
-    # (the rig's fit removes it by its bias correction, not done here)
+    # estimates carry that bias (the rig's fit removes it by its bias correction, not done here). Measured:
+    # mu -0.20 %, k -0.33 %, l0 +0.10 %, I0 +2.6 % and MRc +2.3 % (the pendulum's inertia and moment absorb the
+    # missing stick forces), c_r -11 % (a viscous force on a slider stuck half the time is weakly seen). mu is
+    # not the worst here: the smoothing's bias lands on I0 and MRc. Bounds about twice those: the smoothing's
+    # bias, not the noise, sets them
     bounds = dict(mu=0.01, k=0.01, l0=0.003, I0=0.06, MRc=0.06, c_r=0.3)
     for n, b in bounds.items():
         assert abs(rel[n]) < b, (n, rel[n])
-    assert abs(fit.parameters["c_r"] - truth["c_r"]) < 3 * fit.std["c_r"]
+    # the residuals correlated in time (the misfit of the stick phases): the sandwich's inflation widens the std
+    # (k's z from -1.7 to -0.7, l0's from 3.6 to 1.5); measured |z| <= 3.3 (I0, MRc), bound 5
+    for n in fitted:
+        assert abs(fit.parameters[n] - truth[n]) < 5 * fit.std[n], (n, fit.parameters[n], fit.std[n])
 
 
 def cart_pendulum(guess):
