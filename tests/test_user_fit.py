@@ -326,3 +326,16 @@ def test_a_fit_that_does_not_converge_says_so():
     fit = fit_user(model, [trial], options=UserFitOptions(max_iter=1), progress=False)
     assert not fit.status.success and "iteration limit" in fit.status.message
     assert any("did not converge" in w for w in fit.warnings)
+
+
+def test_a_trial_file_written_by_write_user_trial_becomes_a_user_trial(tmp_path):
+    from pendulum_rig import read_trial, write_user_trial
+
+    model = oscillator(dict(m=1.0, k=40.0, c=0.1))
+    t = np.arange(0.0, 1.0, 0.01)
+    sim = simulate_user(model, t, x0=[0.05, 0.0])
+    path = write_user_trial(sim, model, None, tmp_path / "osc.csv", noise_mm=0.2, seed=3)
+    trial = UserTrial.from_trial(read_trial(path), model)
+    assert trial.name == "osc" and list(trial.markers) == ["bob"] and trial.markers["bob"].shape == (t.size, 3)
+    np.testing.assert_allclose(trial.time_s, t, atol=1e-9)
+    assert not trial.markers["bob"].flags.writeable                # frozen, arrays too
