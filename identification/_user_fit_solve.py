@@ -143,6 +143,8 @@ def uncertainty(problem: UserProblem, run: FitRun, opts: Any, steps: Any) -> Unc
     C_h, undetermined = covariance(F, s2)
     S = problem.scale
     f = inflation(run.last.system, s2, nh)
+    steps.say("  covariance: s^2 " + f"{s2:.3g}, the sandwich's variance ratio "
+              + ", ".join(f"{n} {v:.2f}" for n, v in zip(names, f, strict=True)))
     cov = C_h * S[:, None] * S[None, :] * np.sqrt(np.outer(f, f))
     std = np.sqrt(np.maximum(np.diag(cov), 0.0))
     std[undetermined] = np.nan

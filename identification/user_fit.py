@@ -361,7 +361,9 @@ def fit_user(model: UserModel, trials: Sequence[UserTrial], *, options: UserFitO
     the fit runs the eps continuation at a first noise level of 1 mm, estimates
     the noise per coordinate from the residuals and refits once
     (:mod:`identification._user_fit_solve`). Progress: lines to logging
-    (``identification._user_fit_solve``, INFO) and `progress`, a bar over the steps.
+    (``identification.user_fit``, INFO: each Gauss-Newton iteration, each
+    stage's end, the noise, the profile intervals) and `progress` (a
+    :class:`pendulum_rig.progress.Steps` bar over the stages where a person watches).
 
     Parameters
     ----------
