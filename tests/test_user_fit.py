@@ -339,3 +339,18 @@ def test_a_trial_file_written_by_write_user_trial_becomes_a_user_trial(tmp_path)
     assert trial.name == "osc" and list(trial.markers) == ["bob"] and trial.markers["bob"].shape == (t.size, 3)
     np.testing.assert_allclose(trial.time_s, t, atol=1e-9)
     assert not trial.markers["bob"].flags.writeable                # frozen, arrays too
+
+
+def test_frames_whose_markers_do_not_fix_the_coordinates_are_bridged_and_masked():
+    model, truth, fitted, trial = _wobbler_case(0)
+    rod, mass = np.array(trial.markers["rod"]), np.array(trial.markers["mass"])
+    rod[100:130] = np.nan            # 0.3 s without the rod: the mass's planar marker alone cannot fix 3 coordinates
+    mass[300:310] = np.nan           # and 0.1 s without any marker
+    gappy = UserTrial(name="gaps", time_s=trial.time_s, markers={"rod": rod, "mass": mass})
+    fit = fit_user(model, [gappy], progress=False)
+    assert fit.status.success, fit.status.message
+    X = fit.trial_states["gaps"]
+    assert np.all(np.isfinite(X))
+    for n in fitted:
+        # the same data less 40 frames of 500: as the known-answer test, within 5 std
+        assert abs(fit.parameters[n] - truth[n]) < 5 * fit.std[n], (n, fit.parameters[n], fit.std[n])
