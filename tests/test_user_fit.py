@@ -159,8 +159,8 @@ def test_a_damping_whose_truth_is_zero_gets_a_one_sided_interval_holding_it():
     assert low == 0.0 and high > 0.0, (low, high)
     assert low <= truth["c"] <= high
     # the high end: where 2 (cost(c) - cost) / s^2 = 3.84 within the search's 0.15 (the statistic is
-    # quadratic near the optimum, so the end is ~ c_hat + 1.96 std); measured c_hat = 1.1e-4, std 3.5e-4,
-    # high 7.9e-4 = c_hat + 1.96 std. Bounds 1 and 3 std (a profile gone astray lands outside)
+    # quadratic near the optimum, so the end is ~ c_hat + 1.96 std); measured c_hat = 1.1e-4, std 3.9e-4,
+    # high 8.7e-4 = c_hat + 1.96 std. Bounds 1 and 3 std (a profile gone astray lands outside)
     c_hat, std = fit.parameters["c"], fit.std["c"]
     assert c_hat + 1.0 * std < high < c_hat + 3.0 * std, (c_hat, std, high)
     # k's interval is Wald's (far from its bounds) and holds the truth
