@@ -11,7 +11,8 @@
   (the reference channel against the markers), :class:`ProcessNoise` (the
   estimators' process-noise level, chosen by :func:`identification.process_noise`).
 * A user model's joint fit over its trials: :func:`fit_user` (:class:`UserTrial`,
-  :class:`UserFitOptions`, :class:`UserFit`; :mod:`.user_fit`).
+  :class:`UserFitOptions`, :class:`UserFit`; :mod:`.user_fit`), its calibration on disk:
+  :class:`UserCalibration`, :func:`read_user_calibration` (:mod:`.user_calibration`).
 """
 
 from pendulum_rig.errors import FitError
@@ -27,6 +28,7 @@ from .plots import plot_backbone
 from .result import Calibration, FitInfo, compare_calibrations, read_calibration
 from .shooting import ShootingOptions
 from .user_fit import UserFit, UserFitOptions, UserTrial, fit_user
+from .user_calibration import UserCalibration, read_user_calibration, user_trial, user_trials
 
 __all__ = [
     "identify", "METHODS", "process_noise", "ShootingOptions", "FitError",
@@ -35,4 +37,5 @@ __all__ = [
     "Backbone", "peak_backbone", "hilbert_backbone", "three_period_frequency", "fit_softening",
     "fit_log_decrement", "fit_quadratic_damping", "fit_coulomb_damping", "fit_coulomb_decay", "plot_backbone",
     "fit_user", "UserTrial", "UserFitOptions", "UserFit",
+    "UserCalibration", "read_user_calibration", "user_trial", "user_trials",
 ]

@@ -154,9 +154,16 @@ def load(path: Path) -> dict[str, Any]:
         raise DataError(path, "file", "valid JSON", str(exc).splitlines()[0]) from None
     if not isinstance(d, dict):
         raise DataError(path, "file", "a JSON object of calibration fields", type(d).__name__)
+    if "kind" in d:     # a user model's calibration (identification.user_calibration): another schema
+        raise DataError(path, "kind", "a calibration of the built-in rig (no 'kind')",
+                        f"{_shown_kind(d['kind'])}: read it with identification.read_user_calibration")
     _version(path, d.get("schema", SCHEMA))
     _known_keys(path, d, KEYS, "")
     return d
+
+
+def _shown_kind(kind: Any) -> str:
+    return "a user model's calibration ('kind': 'user')" if kind == "user" else f"'kind': {kind!r}"
 
 
 def _depth(raw: bytes) -> int:

@@ -59,6 +59,8 @@ from pendulum_rig import DataError
 from pendulum_rig.errors import MissingExtraError, one_line
 from pendulum_rig.interrupt import describe, exit_status, interrupt_signal, terminate_as_interrupt
 
+from mhe._cli_user import (add_simulate_arguments, describe_user_rig, identify_user_rig, refuse_estimate,
+                           simulate_user_rig)
 from mhe._console import LOGGERS, PROG, console_logging, lost_stdout, reset_stdout, say as _print
 
 __all__ = ["main", "build_parser", "LOGGERS"]
@@ -88,9 +90,12 @@ def _error(msg: str) -> None:
 
 
 def _cmd_inspect(args: argparse.Namespace) -> int:
+    from pendulum_rig import manifest_kind
     from pendulum_rig.summary import inspect_path
 
-    _print(inspect_path(args.path, length_unit=args.length_unit))
+    path = Path(args.path)
+    user = path.suffix.lower() == ".toml" and path.is_file() and manifest_kind(path) == "user"
+    _print(describe_user_rig(path) if user else inspect_path(args.path, length_unit=args.length_unit))
     return 0
 
 
@@ -99,6 +104,9 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from pendulum_rig.paths import check_input_file, check_output_dir, remove_on_error
     from pendulum_rig.synth import output_files
 
+    if args.model is not None:     # a user model's rig (mhe._cli_user)
+        return simulate_user_rig(args)
+    args.noise_mm = 0.15 if args.noise_mm is None else args.noise_mm
     if args.params is not None:
         check_input_file(args.params, what="--params", expected="a parameter file (.json or .toml)")
         params, preset = load_parameters(args.params), None
@@ -129,10 +137,12 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 def _cmd_identify(args: argparse.Namespace) -> int:
     from identification import ShootingOptions, identify
     from pendulum_rig.errors import SolverError
-    from pendulum_rig import read_rig
+    from pendulum_rig import manifest_kind, read_rig
     from pendulum_rig.paths import check_input_file, remove_on_error
 
     check_input_file(args.rig, what="rig", expected="a rig manifest (.toml)")
+    if manifest_kind(args.rig) == "user":     # a user model's rig (mhe._cli_user)
+        return identify_user_rig(args, _progress(args))
     options = ShootingOptions(hessian=args.hessian, solver=args.solver, substeps=args.substeps)
     _check_identify_outputs(args, [args.rig])
     rig = read_rig(args.rig)
@@ -215,6 +225,7 @@ def _cmd_estimate(args: argparse.Namespace) -> int:
     check_input_file(args.calibration, what="--calibration", expected="a calibration.json from `pendulum-mhe identify`")
     if args.rig is not None:
         check_input_file(args.rig, what="--rig", expected="a rig manifest (.toml)")
+    refuse_estimate(args)      # a user model's rig or calibration: one line, not supported yet
     inputs = [args.trial, args.calibration, args.rig]
     _check_estimate_outputs(args, inputs)
     rig = read_rig(args.rig) if args.rig else None
@@ -531,7 +542,8 @@ def _add_simulate(sub) -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="output folder (created, or reused if it exists)")
     p.add_argument("--plot", action="store_true", help="write PNGs of theta(t) and the slider elongation")
     p.add_argument("--rate-hz", type=float, default=100.0, help="marker frame rate (default 100)")
-    p.add_argument("--noise-mm", type=float, default=0.15, help="marker noise std per coordinate (default 0.15)")
+    p.add_argument("--noise-mm", type=float, default=None,
+                   help="marker noise std per coordinate (default 0.15; 0.2 with --model)")
     p.add_argument("--gaps", type=int, default=3, help="dropout gaps per marker per trial (default 3)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--formats", default="c3d,csv",
@@ -542,6 +554,7 @@ def _add_simulate(sub) -> argparse.ArgumentParser:
     p.add_argument("--normal-force", choices=("physical", "paper"), default="physical",
                    help="Coulomb normal force form (default physical; paper = the printed Eq. 4)")
     p.add_argument("--encoder-ratio", type=int, default=2, help="encoder samples per frame (default 2)")
+    add_simulate_arguments(p)      # --model FILE.py and its options (mhe._cli_user)
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
     p.set_defaults(func=_cmd_simulate)
     return p

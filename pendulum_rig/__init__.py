@@ -41,6 +41,7 @@ from .synth import SynthOptions, TrialSpec, simulate_rig
 from .statespace import StateSpaceModel, linear_model, rig_model
 from .usermodel import Coordinate, Coulomb, Input, Parameter, UserModel, load_model, user_state_space
 from .usersim import UserSimResult, simulate_user, write_user_trial
+from .user_manifest import UserRig, UserTrialEntry, manifest_kind, read_user_rig
 from .kalman import FilterResult, ekf, rts_smoother, ukf
 from .sample import sample_dir, sample_path
 from .version import __version__
@@ -62,6 +63,7 @@ __all__ = [
     "StateSpaceModel", "rig_model", "linear_model",
     "Coordinate", "Parameter", "Input", "Coulomb", "UserModel", "load_model", "user_state_space",
     "UserSimResult", "simulate_user", "write_user_trial",
+    "UserRig", "UserTrialEntry", "read_user_rig", "manifest_kind",
     "ekf", "ukf", "rts_smoother", "FilterResult",
     "sample_path", "sample_dir",
 ]

@@ -234,6 +234,10 @@ def read_rig(path: str | os.PathLike[str], *, read_logs: bool = True) -> Rig:
         raise DataError(path, "file", "valid TOML", str(exc)) from None
     except UnicodeDecodeError:
         raise DataError(path, "file", "a UTF-8 text file", "binary content") from None
+    if "model" in doc:      # a user model's rig (pendulum_rig.user_manifest): not this schema at all
+        raise DataError(path, "[model]", "a built-in rig's manifest ([markers], no [model]); read a user-model "
+                        "rig with pendulum_rig.read_user_rig", "a user-model rig ([model]): the commands read it "
+                        "as one")
     unknown = set(doc) - _TOP_KEYS
     if unknown:
         raise DataError(path, ", ".join(sorted(unknown)), f"only the keys {sorted(_TOP_KEYS)}", "unknown keys")
