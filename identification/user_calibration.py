@@ -292,7 +292,7 @@ def _text(path: Path, x: Any, field: str) -> str:
 
 def _model_file(path: Path, d: dict[str, Any], check_model: bool) -> Path:
     file = Path(_text(path, d["model_file"], "model_file"))
-    file = file if file.is_absolute() else path.parent / file
+    file = file if file.is_absolute() else Path(os.path.normpath(path.parent / file))   # "../x" resolved
     digest = _text(path, d["model_sha256"], "model_sha256")
     if check_model:
         problem = input_file_problem(file)
