@@ -197,7 +197,7 @@ def identify_user_rig(args: argparse.Namespace, progress: bool | None) -> int:
     options = UserFitOptions(substeps="auto" if args.substeps is None else args.substeps)
     fit = fit_user(rig.model, trials, options=options, progress=progress)
     if not fit.status.success:
-        print(f"pendulum-mhe: error: the fit of {rig.model.name} failed: {fit.status}; no calibration written",
+        print(f"pendulum-mhe: error: the fit of {rig.model.name} failed: {fit.status.message}; no calibration written",
               file=sys.stderr, flush=True)
         return 3
     cal = UserCalibration.from_fit(fit, rig, eps=options.eps_schedule[-1])

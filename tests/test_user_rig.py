@@ -299,3 +299,44 @@ def test_a_log_may_leave_the_inputs_out(tmp_path):
     path = _manifest(tmp_path, 'name = "s"\n[model]\nfile = "shaken.py"\n[[trial]]\nfile = "drive.csv"\nkind = "log"\n')
     rig = read_user_rig(path)
     assert rig.logs[0].inputs == {} and rig.calibration_trials == ()
+
+
+def test_a_failed_fit_exits_3_with_its_status_and_writes_nothing(rig_dir, tmp_path, monkeypatch, capsys):
+    import identification
+
+    real = identification.UserFitOptions
+    monkeypatch.setattr(identification, "UserFitOptions", lambda **kw: real(max_iter=1, **kw))   # cannot converge
+    out = tmp_path / "cal.json"
+    assert main(["identify", str(rig_dir / "rig.toml"), "--out", str(out), "--quiet"]) == 3
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "iteration limit" in err[0] and "no calibration written" in err[0], err
+    assert not out.exists()
+
+
+def test_identify_fits_a_model_with_a_known_input_read_from_a_column(tmp_path):
+    from pendulum_rig import load_model, simulate_user
+
+    (tmp_path / "shaken.py").write_text(SHAKEN)
+    model = load_model(tmp_path / "shaken.py")
+    truth = dict(m=1.0, k=50.0, c=0.4)
+    A, w = 0.01, 2 * np.pi * 1.0                     # the base: 10 mm at 1 Hz, the spring's own mode at 1.1 Hz
+
+    def drive(t):
+        return np.array([A * np.sin(w * t), A * w * np.cos(w * t), -A * w**2 * np.sin(w * t)])
+
+    t = np.arange(0.0, 10.0, 0.01)
+    sim = simulate_user(model, t, x0=[0.02, 0.0], parameters=truth, inputs=drive)
+    bob = np.column_stack([1000 * sim.x[:, 0], np.zeros_like(t), np.zeros_like(t)])
+    bob = bob + np.random.default_rng(7).normal(0.0, 0.2, bob.shape)
+    write_csv(Trial(time_s=t, markers={"bob": bob}, analog_time_s=t, analogs={"shaker_mm": 1000 * A * np.sin(w * t)}),
+              tmp_path / "drive.csv")
+    _manifest(tmp_path, 'name = "s"\n[model]\nfile = "shaken.py"\n[[trial]]\nfile = "drive.csv"\n'
+              'kind = "calibration"\ninputs = { base = "shaker_mm" }\ninput_scale = { base = 0.001 }\n')
+    assert main(["identify", str(tmp_path / "rig.toml"), "--out", str(tmp_path / "cal.json"), "--quiet"]) == 0
+    cal = read_user_calibration(tmp_path / "cal.json")
+    z = {n: (cal.parameters[n] - truth[n]) / cal.std[n] for n in ("k", "c")}
+    # the input's derivatives by Savitzky-Golay (at 1 Hz and 100 Hz measured 2.5e-5 (u_dot) and 1.5e-5
+    # (u_ddot) of their amplitudes in the interior, 3.1e-3 (u_ddot) in the 5 samples at either end) and
+    # interpolated linearly between the samples by the fit (a gain 1 - (w dt)^2 / 8 = 5e-5): biases far
+    # below the std (k 3.7e-5, c 6.3e-4 relative). Bound 5 std; measured z: k -0.96, c -0.95
+    assert all(abs(v) < 5 for v in z.values()), (z, cal.parameters, cal.std)
