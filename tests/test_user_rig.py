@@ -340,3 +340,35 @@ def test_identify_fits_a_model_with_a_known_input_read_from_a_column(tmp_path):
     # interpolated linearly between the samples by the fit (a gain 1 - (w dt)^2 / 8 = 5e-5): biases far
     # below the std (k 3.7e-5, c 6.3e-4 relative). Bound 5 std; measured z: k -0.96, c -0.95
     assert all(abs(v) < 5 for v in z.values()), (z, cal.parameters, cal.std)
+
+
+def test_identify_prints_the_parameter_table(rig_dir, tmp_path, capsys):
+    assert main(["identify", str(rig_dir / "rig.toml"), "--out", str(tmp_path / "cal.json")]) == 0
+    out = capsys.readouterr().out
+    assert "value" in out and "std" in out and "low" in out and "high" in out and "c_theta" in out
+    assert "fit_user: Solve_Succeeded" in out and f"wrote {tmp_path / 'cal.json'}" in out
+    with pytest.raises(SystemExit):     # the built-in rig's options are refused on a user-model rig
+        main(["identify", str(rig_dir / "rig.toml"), "--out", str(tmp_path / "x.json"), "--method", "nope"])
+    assert main(["identify", str(rig_dir / "rig.toml"), "--out", str(tmp_path / "x.json"),
+                 "--method", "classical"]) == 2
+    assert "--method" in capsys.readouterr().err and not (tmp_path / "x.json").exists()
+
+
+@pytest.mark.parametrize("edit, field", [
+    (lambda d: d.update(colour="red"), "colour"),
+    (lambda d: d.update(schema="pendulum-mhe/user-calibration/2"), "schema"),
+    (lambda d: d.update(success=False), "success"),
+    (lambda d: d["parameters"].update(k="70"), "parameters.k"),
+    (lambda d: d.pop("eps"), "eps"),
+    (lambda d: d.update(substeps=0), "substeps"),
+    (lambda d: d["covariance"].update(names=["k"]), "covariance"),
+])
+def test_a_bad_user_calibration_is_a_one_line_error_naming_the_field(rig_dir, tmp_path, edit, field):
+    d = json.loads((rig_dir / "calibration.json").read_text())
+    d["model_file"] = str(rig_dir / "wobble.py")
+    edit(d)
+    path = tmp_path / "cal.json"
+    path.write_text(json.dumps(d))
+    with pytest.raises(DataError) as e:
+        read_user_calibration(path)
+    assert e.value.file == str(path) and e.value.field == field and "\n" not in str(e.value), str(e.value)
