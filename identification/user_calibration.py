@@ -341,6 +341,10 @@ def read_user_calibration(path: str | os.PathLike[str], *, check_model: bool = T
             raise DataError(path, f"interval_95.{k}", "[low, high]", repr(v))
         iv[k] = (_num(path, v[0], f"interval_95.{k}", nullable=True), _num(path, v[1], f"interval_95.{k}",
                                                                            nullable=True))
+    for field, table in (("std", std), ("interval_95", iv)):
+        if set(table) != set(fitted):
+            raise DataError(path, field, f"one entry per fitted parameter ({name_list(fitted)})",
+                            name_list(table) or "none")
     cov = _table(path, d["covariance"], "covariance")
     names = tuple(cov.get("names") or ())
     try:

@@ -362,6 +362,8 @@ def test_identify_prints_the_parameter_table(rig_dir, tmp_path, capsys):
     (lambda d: d.pop("eps"), "eps"),
     (lambda d: d.update(substeps=0), "substeps"),
     (lambda d: d["covariance"].update(names=["k"]), "covariance"),
+    (lambda d: d["std"].pop("k"), "std"),
+    (lambda d: d["fitted"].append("nope"), "fitted"),
 ])
 def test_a_bad_user_calibration_is_a_one_line_error_naming_the_field(rig_dir, tmp_path, edit, field):
     d = json.loads((rig_dir / "calibration.json").read_text())
