@@ -29,6 +29,7 @@ from .result import Calibration, FitInfo, compare_calibrations, read_calibration
 from .shooting import ShootingOptions
 from .user_fit import UserFit, UserFitOptions, UserTrial, fit_user
 from .user_calibration import UserCalibration, read_user_calibration, user_trial, user_trials
+from .user_noise import user_process_noise
 
 __all__ = [
     "identify", "METHODS", "process_noise", "ShootingOptions", "FitError",
@@ -37,5 +38,5 @@ __all__ = [
     "Backbone", "peak_backbone", "hilbert_backbone", "three_period_frequency", "fit_softening",
     "fit_log_decrement", "fit_quadratic_damping", "fit_coulomb_damping", "fit_coulomb_decay", "plot_backbone",
     "fit_user", "UserTrial", "UserFitOptions", "UserFit",
-    "UserCalibration", "read_user_calibration", "user_trial", "user_trials",
+    "UserCalibration", "read_user_calibration", "user_trial", "user_trials", "user_process_noise",
 ]

@@ -6,6 +6,8 @@ a :class:`~pendulum_rig.user_manifest.UserRig` and the model it was found for
 writes it atomically and :func:`read_user_calibration` reads it back, validated.
 
 The file says ``"kind": "user"`` and ``"schema": "pendulum-mhe/user-calibration/1"``,
+(the optional ``process_q`` and ``process_q_rule``, :func:`identification.user_process_noise`,
+were added without a new version: a file without them reads as a calibration without a level),
 so that the built-in rig's ``calibration.json`` (:func:`identification.read_calibration`)
 and this one are never taken for each other: each reader refuses the other's
 with one line naming the reader to use.
@@ -57,6 +59,8 @@ _MAX_BYTES = 16 * 1024 * 1024
 _KEYS = ("schema", "kind", "rig", "model", "model_file", "model_sha256", "model_object", "parameters", "units",
          "fitted", "std", "interval_95", "covariance", "marker_sigma_mm", "status", "success", "warnings",
          "substeps", "eps", "trials")
+#: Optional keys (a calibration written before the process-noise search has neither: no level, same schema).
+_OPTIONAL = ("process_q", "process_q_rule")
 
 
 def file_sha256(path: str | os.PathLike[str]) -> str:
@@ -139,6 +143,11 @@ class UserCalibration:
         The friction smoothing of its last stage.
     trials : tuple of str, keyword-only
         The calibration trials' names.
+    process_q : dict of str to float or None, default None, keyword-only
+        The process-noise spectral density per coordinate (the coordinate's unit s^-1.5,
+        :func:`identification.user_process_noise`); None: not chosen.
+    process_q_rule : str, default "", keyword-only
+        How it was chosen.
     """
 
     _: KW_ONLY
@@ -159,6 +168,8 @@ class UserCalibration:
     substeps: int
     eps: float
     trials: tuple[str, ...]
+    process_q: dict[str, float] | None = None
+    process_q_rule: str = ""
 
     @classmethod
     def from_fit(cls, fit: UserFit, rig: UserRig, *, eps: float) -> "UserCalibration":
@@ -210,7 +221,8 @@ class UserCalibration:
             "interval_95": {k: list(v) for k, v in self.interval_95.items()},
             "covariance": {"names": list(names), "matrix": np.asarray(cov, dtype=float).tolist()},
             "marker_sigma_mm": self.marker_sigma_mm, "status": self.status, "success": True,
-            "warnings": list(self.warnings), "substeps": self.substeps, "eps": self.eps, "trials": list(self.trials)}))
+            "warnings": list(self.warnings), "substeps": self.substeps, "eps": self.eps, "trials": list(self.trials),
+            "process_q": self.process_q, "process_q_rule": self.process_q_rule}))
 
     def write_json(self, path: str | os.PathLike[str]) -> Path:
         """Write the calibration atomically (a temporary file, then renamed over `path`).
@@ -261,7 +273,7 @@ def _load(path: Path) -> dict[str, Any]:
                         "rig)", found)
     if d.get("schema") != USER_SCHEMA:
         raise DataError(path, "schema", repr(USER_SCHEMA), repr(d.get("schema")))
-    unknown = [k for k in d if k not in _KEYS]
+    unknown = [k for k in d if k not in _KEYS + _OPTIONAL]
     if unknown:
         raise DataError(path, name_list(unknown), f"only the keys {name_list(_KEYS, limit=30)}", "unknown keys")
     missing = [k for k in _KEYS if k not in d]
@@ -359,6 +371,11 @@ def read_user_calibration(path: str | os.PathLike[str], *, check_model: bool = T
     substeps = d["substeps"]
     if type(substeps) is not int or substeps < 1:
         raise DataError(path, "substeps", "a positive integer", repr(substeps))
+    process_q = None
+    if d.get("process_q") is not None:
+        process_q = {k: _num(path, v, f"process_q.{k}") for k, v in _table(path, d["process_q"], "process_q").items()}
+        if any(v <= 0 for v in process_q.values()):
+            raise DataError(path, "process_q", "positive spectral densities", repr(d["process_q"]))
     return UserCalibration(
         rig=_text(path, d["rig"], "rig"), model=_text(path, d["model"], "model"),
         model_file=_model_file(path, d, check_model), model_sha256=d["model_sha256"],
@@ -371,4 +388,5 @@ def read_user_calibration(path: str | os.PathLike[str], *, check_model: bool = T
         warnings=tuple(_text(path, w, "warnings") for w in (d["warnings"] if isinstance(d["warnings"], list)
                                                             else [None])),
         substeps=substeps, eps=_num(path, d["eps"], "eps"),
-        trials=tuple(_text(path, t, "trials") for t in (d["trials"] if isinstance(d["trials"], list) else [None])))
+        trials=tuple(_text(path, t, "trials") for t in (d["trials"] if isinstance(d["trials"], list) else [None])),
+        process_q=process_q, process_q_rule=_text(path, d.get("process_q_rule", ""), "process_q_rule"))

@@ -55,6 +55,7 @@ from .preflight import PreflightReport, preflight
 from .report import AccuracyReport, MethodAccuracy, accuracy_report
 from .result import EstimateResult
 from .smoother import smooth
+from .user_estimate import estimate_user, write_user_estimate
 from .window import WindowOptions
 from .batch import _report as _batch_report, _study as _batch_study
 from .online import _lsl as _online_lsl, _stream as _online_stream
@@ -70,6 +71,7 @@ _sys.modules.setdefault("mhe.batch_report", _batch_report)
 __all__ = [
     "__version__",
     "estimate", "METHODS", "estimator_model", "reference_angle", "write_estimate",
+    "estimate_user", "write_user_estimate",
     "parameter_prior_std", "report_accuracy",
     "MovingHorizonEstimator", "MHEOptions", "WindowOptions", "EstimateResult",
     "EstimationError", "MismatchError",
