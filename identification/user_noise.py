@@ -6,9 +6,14 @@ density per coordinate (the white acceleration disturbance on its
 innovation likelihood** (:func:`identification.noise.likelihood`) on the
 rig's calibration trials by coordinate-wise bounded Brent searches in
 ``log q`` (two sweeps). Each coordinate's bounds are :data:`USER_Q_BOUNDS`
-times its ``scale`` (its typical size): 1e-3 to 1e3 typical sizes per
-s^1.5, which holds a perfect model (clean data drive ``q`` to the floor)
-and a model off by much more than its scale each second.
+times its ``scale`` (its typical size): 1e-2 to 1e3 typical sizes per
+s^1.5 (the wobbler's theta, scale 0.1 rad: 1e-3 to 100 rad s^-1.5; its
+spring, scale 1 mm: 1e-5 to 1 m s^-1.5), wide enough for a model off by
+far more than its scale each second. Clean data drive ``q`` to the floor;
+the floor is not lower because below it the filters trust the model past
+its RK4 steps and its fitted parameters' error: on the wobbler (0.2 mm
+noise) a floor of 1e-3 typical sizes left the MHE's theta within 3 std on
+only 73 % of the frames (100 % at 1e-2, tests/test_user_estimate.py).
 
 Each trial's prior is its first frames' states (:func:`initial_states`:
 inverse kinematics and smoothed differences at the calibrated parameters)
@@ -41,7 +46,7 @@ __all__ = ["user_process_noise", "user_prior", "user_estimator_model", "calibrat
 log = logging.getLogger(__name__)
 
 #: Search bounds of each coordinate's q, in typical sizes (the coordinate's ``scale``) per s^1.5.
-USER_Q_BOUNDS = (1e-3, 1e3)
+USER_Q_BOUNDS = (1e-2, 1e3)
 #: The rule as written into the user calibration.
 USER_RULE = "maximum EKF innovation likelihood on the calibration trials"
 #: Frames whose inverse kinematics give the prior's mean (0.25 s at 100 Hz).

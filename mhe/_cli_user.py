@@ -2,9 +2,10 @@
 
 :mod:`mhe.cli` dispatches here when ``simulate`` gets ``--model FILE.py``, or
 ``identify`` / ``inspect`` a manifest with a ``[model]`` table
-(:func:`pendulum_rig.manifest_kind`); ``estimate`` on a user-model rig or a
-user calibration is refused with one line (:func:`refuse_estimate`: the
-estimators for user models come next).
+(:func:`pendulum_rig.manifest_kind`), and ``estimate`` a user calibration
+(:func:`estimate_user_rig`: :func:`mhe.estimate_user`, the built-in rig's
+``--report``, ``--estimate-params``, ``--marker``, ``--continue-on-mismatch``
+refused with one line).
 
 ``simulate --model`` writes, to ``--out``: ``calibration.c3d`` and ``log.c3d``
 (:func:`pendulum_rig.simulate_user` from a seeded start, the markers with
@@ -36,7 +37,7 @@ from pendulum_rig.errors import DataError, name_list
 
 from mhe._console import say as _print
 
-__all__ = ["add_simulate_arguments", "simulate_user_rig", "identify_user_rig", "describe_user_rig", "refuse_estimate",
+__all__ = ["add_simulate_arguments", "simulate_user_rig", "identify_user_rig", "describe_user_rig", "estimate_user_rig",
            "START_SCALES"]
 
 #: The seeded start of a simulated trial: each coordinate within +-10 typical sizes of its initial value
@@ -181,7 +182,7 @@ def identify_user_rig(args: argparse.Namespace, progress: bool | None) -> int:
     int
         0, or 3 when the fit failed (one line with its status; nothing written).
     """
-    from identification import UserCalibration, UserFitOptions, fit_user, user_trials
+    from identification import UserCalibration, UserFitOptions, fit_user, user_process_noise, user_trials
     from pendulum_rig import read_user_rig
     from pendulum_rig.paths import check_output_file, remove_on_error
 
@@ -201,6 +202,8 @@ def identify_user_rig(args: argparse.Namespace, progress: bool | None) -> int:
               file=sys.stderr, flush=True)
         return 3
     cal = UserCalibration.from_fit(fit, rig, eps=options.eps_schedule[-1])
+    if not rig.model.inputs:        # (the estimators take no known inputs yet: no level to choose for them)
+        cal = user_process_noise(cal, rig, progress=progress)
     with remove_on_error(args.out):
         path = cal.write_json(args.out)
     if not args.quiet:
@@ -210,6 +213,11 @@ def identify_user_rig(args: argparse.Namespace, progress: bool | None) -> int:
         sigma = np.array(list(fit.marker_sigma_mm.values()))
         _print(f"fit_user: {fit.status}, {fit.iterations} iterations, {fit.wall_s:.1f} s, marker noise "
                f"{np.median(sigma):.3f} mm (median of {sigma.size} coordinates)")
+        if cal.process_q is None:
+            _print("process noise: none chosen (a model with known inputs: estimation of it is the next step)")
+        else:
+            _print("process noise (" + cal.process_q_rule + "): " + ", ".join(
+                f"q_{c.name} = {cal.process_q[c.name]:.3g} {c.unit} s^-1.5" for c in rig.model.state_coordinates))
         _print(f"wrote {path}")
     return 0
 
@@ -261,23 +269,81 @@ def _user_calibration_file(path: Path | None) -> bool:
     return isinstance(d, dict) and d.get("kind") == "user"
 
 
-def refuse_estimate(args: argparse.Namespace) -> None:
-    """``estimate`` on a user-model rig or a user calibration: one line, not supported yet.
+#: ``estimate``'s options of the built-in rig only, and their defaults: refused on a user model when given.
+_RIG_ESTIMATE_OPTIONS = (("--report", "report", None), ("--estimate-params", "estimate_params", ""),
+                         ("--marker", "marker", None), ("--continue-on-mismatch", "continue_on_mismatch", False))
+
+
+def _user_estimate_kind(args: argparse.Namespace) -> bool:
+    """Whether ``estimate`` is on a user model; a user rig with a built-in calibration refused in one line."""
+    from pendulum_rig import manifest_kind
+
+    user_cal = _user_calibration_file(args.calibration)
+    user_rig = args.rig is not None and Path(args.rig).is_file() and manifest_kind(args.rig) == "user"
+    if user_rig and not user_cal:
+        raise DataError(args.calibration, "kind", "a user model's calibration (`pendulum-mhe identify` on the "
+                        "user-model rig) for a user-model rig", "a calibration of the built-in rig")
+    if user_cal and args.rig is not None and not user_rig:
+        raise DataError(args.rig, "[model]", "a user-model rig's manifest for a user calibration",
+                        "a built-in rig's manifest")
+    return user_cal
+
+
+def _check_user_estimate(args: argparse.Namespace) -> None:
+    from mhe.user_estimate import USER_METHODS
+
+    for name, attr, default in _RIG_ESTIMATE_OPTIONS:
+        if getattr(args, attr) != default:
+            raise DataError(None, name, f"{name} left out on a user model (it is the built-in rig's)",
+                            repr(getattr(args, attr)))
+    if args.method not in USER_METHODS:
+        raise DataError(None, "--method", f"one of {', '.join(USER_METHODS)} on a user model", repr(args.method))
+    if Path(args.out).suffix.lower() != ".csv":
+        raise DataError(args.out, "suffix", "'.csv' (a user model's estimate.csv)", repr(Path(args.out).suffix))
+
+
+def estimate_user_rig(args: argparse.Namespace, progress: bool | None) -> int | None:
+    """``pendulum-mhe estimate LOG --calibration user_cal.json [--rig RIG.toml] --out estimate.csv``.
 
     Parameters
     ----------
     args : argparse.Namespace
         The ``estimate`` command's arguments.
+    progress : bool or None
+        :data:`pendulum_rig.progress.ProgressOption` of the estimator.
 
-    Raises
-    ------
-    DataError
-        When ``--calibration`` is a user calibration or ``--rig`` a user-model rig.
+    Returns
+    -------
+    int or None
+        None when the calibration is not a user model's (the built-in rig's command goes on); 0, or 3
+        when the estimator failed (one line; nothing written).
     """
-    from pendulum_rig import manifest_kind
+    from mhe import MHEOptions, WindowOptions
+    from mhe.user_estimate import estimate_user, write_user_estimate
+    from pendulum_rig import read_user_rig
+    from pendulum_rig.errors import EstimationError
+    from pendulum_rig.paths import check_output_file, remove_on_error
 
-    why = "estimate on a user model is not supported yet (the estimators for user models come next)"
-    if _user_calibration_file(args.calibration):
-        raise DataError(args.calibration, "kind", "a calibration of the built-in rig", f"a user model's: {why}")
-    if args.rig is not None and Path(args.rig).is_file() and manifest_kind(args.rig) == "user":
-        raise DataError(args.rig, "[model]", "a built-in rig's manifest", f"a user-model rig: {why}")
+    if not _user_estimate_kind(args):
+        return None
+    _check_user_estimate(args)
+    rig = read_user_rig(args.rig) if args.rig is not None else None
+    inputs = [args.trial, args.calibration, args.rig, *((rig.model_file, *(t.file for t in rig.trials)) if rig else ())]
+    check_output_file(args.out, suffixes=(".csv",), inputs=inputs, what="--out")
+    options = MHEOptions(horizon=args.horizon, window=WindowOptions(solver=args.solver, loss=args.loss),
+                         engine=args.engine)
+    t0 = time.perf_counter()
+    with remove_on_error(args.out):
+        try:
+            res = estimate_user(args.trial, args.calibration, method=args.method, rig=rig, options=options,
+                                progress=progress)
+        except EstimationError as exc:
+            print(f"pendulum-mhe: error: {str(exc).splitlines()[0]}; nothing written to {args.out}",
+                  file=sys.stderr, flush=True)
+            return 3
+        path = write_user_estimate(res, args.out)
+    if not args.quiet:
+        _print(f"{args.method} on {args.trial} ({res.time_s.size} frames), model {res.info['model']}: "
+               f"{time.perf_counter() - t0:.2f} s")
+        _print(f"wrote {path}")
+    return 0

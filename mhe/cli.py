@@ -59,7 +59,7 @@ from pendulum_rig import DataError
 from pendulum_rig.errors import MissingExtraError, one_line
 from pendulum_rig.interrupt import describe, exit_status, interrupt_signal, terminate_as_interrupt
 
-from mhe._cli_user import (add_simulate_arguments, describe_user_rig, identify_user_rig, refuse_estimate,
+from mhe._cli_user import (add_simulate_arguments, describe_user_rig, identify_user_rig, estimate_user_rig,
                            simulate_user_rig)
 from mhe._console import LOGGERS, PROG, console_logging, lost_stdout, reset_stdout, say as _print
 
@@ -225,7 +225,9 @@ def _cmd_estimate(args: argparse.Namespace) -> int:
     check_input_file(args.calibration, what="--calibration", expected="a calibration.json from `pendulum-mhe identify`")
     if args.rig is not None:
         check_input_file(args.rig, what="--rig", expected="a rig manifest (.toml)")
-    refuse_estimate(args)      # a user model's rig or calibration: one line, not supported yet
+    code = estimate_user_rig(args, _progress(args))      # a user model's calibration: its own run
+    if code is not None:
+        return code
     inputs = [args.trial, args.calibration, args.rig]
     _check_estimate_outputs(args, inputs)
     rig = read_rig(args.rig) if args.rig else None

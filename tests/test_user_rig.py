@@ -173,14 +173,14 @@ def test_each_calibration_and_manifest_kind_refuses_the_other(rig_dir, tmp_path)
     assert e.value.field == "kind" and "read_calibration" in str(e.value) and "\n" not in str(e.value)
 
 
-def test_estimate_on_a_user_model_is_one_line_not_supported_yet(rig_dir, tmp_path, capsys):
-    assert main(["estimate", str(rig_dir / "log.c3d"), "--calibration", str(rig_dir / "calibration.json"),
-                 "--out", str(tmp_path / "e.csv")]) == 2
-    err = capsys.readouterr().err.strip()
-    assert "not supported yet" in err and "\n" not in err and not (tmp_path / "e.csv").exists()
-    assert main(["estimate", str(rig_dir / "log.c3d"), "--calibration", str(rig_dir / "calibration.json"),
+def test_estimate_refuses_a_user_model_rig_with_a_built_in_calibration(rig_dir, tmp_path, capsys):
+    # (estimate on a user calibration: tests/test_user_estimate.py); refused on the file's kind, before reading it
+    rig_cal = tmp_path / "calibration.json"
+    rig_cal.write_text(json.dumps({"schema": "pendulum-mhe/calibration/1", "rig": "bench", "method": "shooting"}))
+    assert main(["estimate", str(rig_dir / "log.c3d"), "--calibration", str(rig_cal),
                  "--rig", str(rig_dir / "rig.toml"), "--out", str(tmp_path / "e.csv")]) == 2
-    assert "not supported yet" in capsys.readouterr().err
+    err = capsys.readouterr().err.strip()
+    assert "a user model's calibration" in err and "\n" not in err and not (tmp_path / "e.csv").exists()
 
 
 def test_simulate_refuses_a_model_with_inputs(tmp_path, capsys):
