@@ -55,16 +55,17 @@ def _model(calibration: UserCalibration) -> UserModel:
     return model
 
 
-def _q(model: UserModel, calibration: UserCalibration, rig: UserRig | None, progress: ProgressOption) -> np.ndarray:
+def _q(model: UserModel, calibration: UserCalibration, rig: UserRig | None, progress: ProgressOption,
+       where: Path | None) -> np.ndarray:
     if calibration.process_q is None and rig is not None:
         calibration = user_process_noise(calibration, rig, progress=progress)
     if calibration.process_q is None:
-        raise DataError(None, "calibration process_q", "a process-noise level (`pendulum-mhe identify` on the "
+        raise DataError(where, "process_q", "a process-noise level (`pendulum-mhe identify` on the "
                         "user-model rig chooses it), or a rig (--rig) whose calibration trials choose it", "none")
     names = [c.name for c in model.state_coordinates]
     missing = [n for n in names if n not in calibration.process_q]
     if missing:
-        raise DataError(None, "calibration process_q", f"one level per coordinate ({name_list(names)})",
+        raise DataError(where, "process_q", f"one level per coordinate ({name_list(names)})",
                         f"none for {missing[0]}")
     return np.array([calibration.process_q[n] for n in names])
 
@@ -120,7 +121,7 @@ def estimate_user(trial: Trial | str | os.PathLike[str], calibration: UserCalibr
     cal = calibration if isinstance(calibration, UserCalibration) else read_user_calibration(calibration)
     model = _model(cal)
     rig_ = rig if isinstance(rig, UserRig) or rig is None else read_user_rig(rig)
-    q = _q(model, cal, rig_, progress)
+    q = _q(model, cal, rig_, progress, None if isinstance(calibration, UserCalibration) else Path(calibration))
     tr = trial if isinstance(trial, Trial) else read_trial(trial)
     Y = _markers(tr, model)
     t = np.asarray(tr.time_s, dtype=float)

@@ -162,3 +162,21 @@ def test_a_model_with_known_inputs_is_refused(case, tmp_path):
     with pytest.raises(DataError, match="known inputs: next step") as e:
         estimate_user(tmp_path / "log.c3d", shaken, method="ekf")
     assert "\n" not in str(e.value)
+
+
+def test_the_process_noise_is_read_back_and_an_older_file_without_it_reads(case, tmp_path):
+    out, cal, _, _, _ = case
+    d = json.loads((out / "calibration.json").read_text())
+    assert d["schema"] == "pendulum-mhe/user-calibration/1" and d["process_q"] == cal.process_q
+    old = {k: v for k, v in d.items() if k not in ("process_q", "process_q_rule")}
+    old["model_file"] = str(out / d["model_file"])
+    (tmp_path / "old.json").write_text(json.dumps(old))
+    got = read_user_calibration(tmp_path / "old.json")
+    assert got.process_q is None and got.process_q_rule == "" and got.parameters == cal.parameters
+    (tmp_path / "bad.json").write_text(json.dumps({**old, "process_q": {"theta": -1.0, "a": 1e-3, "b": 1e-3}}))
+    with pytest.raises(DataError, match="process_q") as e:
+        read_user_calibration(tmp_path / "bad.json")
+    assert "\n" not in str(e.value)
+    # without a level, a rig's calibration trials choose it: the same search as identify's, the same levels
+    res = estimate_user(out / "log.c3d", tmp_path / "old.json", method="ekf", rig=out / "rig.toml", progress=False)
+    np.testing.assert_allclose(res.info["q"], [cal.process_q[n] for n in ("theta", "a", "b")], rtol=1e-12)
