@@ -593,7 +593,8 @@ def _add_estimate(sub) -> argparse.ArgumentParser:
 
     p = _add_command(sub, "estimate")
     p.add_argument("trial", type=Path, help=f"trial ({TRIAL_FORMATS}: .c3d or .csv)")
-    p.add_argument("--calibration", type=Path, required=True, help="calibration.json from `identify`")
+    p.add_argument("--calibration", type=Path, required=True,
+                   help="calibration.json from `identify` (the built-in rig's, or a user model's: its states then)")
     p.add_argument("--rig", type=Path, default=None, help="rig manifest: marker names, encoder, CSV unit")
     p.add_argument("--out", type=Path, required=True,
                    help="estimate file: .csv, or .mot for OpenSim (angles in degrees, r_m and r_dot_m_s in metres)")
