@@ -249,7 +249,8 @@ def describe_user_rig(path: str | Path) -> str:
               + ("" if p.fitted else "  (fixed)") for p in m.parameters]
     lines.append(f"  markers: {', '.join(m.markers)}")
     lines.append("  inputs: " + (", ".join(f"{i.name} [{i.unit}]" for i in m.inputs) if m.inputs else "none"))
-    lines.append(f"  trials: {len(rig.calibration_trials)} calibration, {len(rig.logs)} logs")
+    n_logs = len(rig.logs)
+    lines.append(f"  trials: {len(rig.calibration_trials)} calibration, {n_logs} log{'' if n_logs == 1 else 's'}")
     for e in rig.trials:
         lines.append(describe_trial(e.trial.with_markers(m.markers), kind=e.kind, indent="  "))
         if e.inputs:

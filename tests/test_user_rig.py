@@ -99,7 +99,7 @@ def test_inspect_prints_the_model_and_its_trials(rig_dir, capsys):
     assert main(["inspect", str(rig_dir / "rig.toml")]) == 0
     out = capsys.readouterr().out
     for text in ("user-model rig wobbler", "theta [rad] rigid", "a [m]", "m        0.2", "(fixed)",
-                 "markers: mass, rod", "inputs: none", "1 calibration, 1 logs", "frames 1000 at 100 Hz"):
+                 "markers: mass, rod", "inputs: none", "trials: 1 calibration, 1 log\n", "frames 1000 at 100 Hz"):
         assert text in out, text
 
 
