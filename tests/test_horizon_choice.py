@@ -41,11 +41,6 @@ def test_a_given_horizon_is_kept_and_a_bad_rate_refused():
             horizon_for(_cal(1.0), bad)
 
 
-def test_an_estimator_built_without_a_rate_takes_the_default(sample_calibration):
-    mhe = MovingHorizonEstimator(estimator_model(sample_calibration), options=MHEOptions())
-    assert mhe.options.horizon == DEFAULT_HORIZON and mhe.problem.N == DEFAULT_HORIZON
-
-
 @pytest.fixture(scope="module")
 def slow_rig(tmp_path_factory):
     """A seeded slow-slider rig at 60 Hz (true calibration, process noise from its trials) and its log."""
@@ -70,6 +65,9 @@ def test_on_a_slow_slider_the_window_is_a_period_and_nearer_the_full_information
     assert auto.info["horizon"] == n
     # the online estimator at the camera's rate chooses the same window, so offline = online still holds
     assert OnlineEstimator(cal, rate_hz=60.0).estimator.problem.N == n
+    # a MovingHorizonEstimator built on its own has no rate to choose by: the default window
+    alone = MovingHorizonEstimator(estimator_model(cal), options=MHEOptions())
+    assert alone.options.horizon == DEFAULT_HORIZON and alone.problem.N == DEFAULT_HORIZON
     short = estimate(log, cal, options=MHEOptions(horizon=DEFAULT_HORIZON), progress=False)
     frames = np.linspace(2 * n, log.n_frames - 1, 12).astype(int)
     fie = full_information(log, cal, frames, progress=False)["theta_rad"]
