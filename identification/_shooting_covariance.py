@@ -141,6 +141,24 @@ class _ShootingCovariance(_ShootingNLP):  # (a base for the type checker; the MR
         return 0.5 * (cov + cov.T)
 
 
+def score_covariance(system) -> np.ndarray:
+    """``S``, the covariance of the condensed system's score by overlapping batch means (:func:`_inflation`).
+
+    Per trial (``system.cols[j]`` its columns of ``u``, ``system.scores(j)`` its per-node scores,
+    shape (N, len(cols))) the score summed over every run of ``w = ceil(sqrt(N))`` nodes, scaled to N
+    nodes; shape of ``system.H``. Also the user-model fit's (:mod:`identification._user_fit_stats`).
+    """
+    S = np.zeros_like(system.H)
+    for j, cols in enumerate(system.cols):
+        sc = system.scores(j)
+        n = sc.shape[0]
+        w = max(1, min(math.ceil(math.sqrt(n)), n))
+        c = np.vstack([np.zeros((1, sc.shape[1])), np.cumsum(sc, axis=0)])
+        windows = c[w:] - c[:-w]                       # the score summed over each run of w nodes
+        S[np.ix_(cols, cols)] += windows.T @ windows * (n / (w * windows.shape[0]))
+    return S
+
+
 def _inflation(system, s2: float, held: list[int]) -> np.ndarray | None:
     """Per variable of ``u``, how much the sandwich variance exceeds the Gauss-Newton one (>= 1).
 
@@ -161,14 +179,7 @@ def _inflation(system, s2: float, held: list[int]) -> np.ndarray | None:
         Hinv = np.linalg.inv(H[np.ix_(keep, keep)])
     except np.linalg.LinAlgError:
         return None
-    S = np.zeros_like(H)
-    for j, cols in enumerate(system.cols):
-        sc = system.scores(j)
-        n = sc.shape[0]
-        w = max(1, min(math.ceil(math.sqrt(n)), n))
-        c = np.vstack([np.zeros((1, sc.shape[1])), np.cumsum(sc, axis=0)])
-        windows = c[w:] - c[:-w]                       # the score summed over each run of w nodes
-        S[np.ix_(cols, cols)] += windows.T @ windows * (n / (w * windows.shape[0]))
+    S = score_covariance(system)
     lin = system.lin
     if lin.prior_r.size:
         S[:lin.n_head, :lin.n_head] += s2 * (lin.prior_J.T @ lin.prior_J)

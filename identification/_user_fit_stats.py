@@ -35,6 +35,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from ._shooting_covariance import score_covariance
+
 __all__ = ["information", "covariance", "identifiability", "profile_end", "inflation", "LR_95"]
 
 #: The 95 % point of chi-square with one degree of freedom.
@@ -82,14 +84,7 @@ def inflation(system: Any, s2: float, nh: int) -> np.ndarray:
     d = np.sqrt(np.abs(np.diag(H)))
     d[~(d > 0)] = 1.0
     Hinv = np.linalg.pinv(H / d[:, None] / d[None, :], rcond=1e-12, hermitian=True) / d[:, None] / d[None, :]
-    S = np.zeros_like(H)
-    for j, cols in enumerate(system.cols):
-        sc = system.scores(j)
-        n = sc.shape[0]
-        w = max(1, min(math.ceil(math.sqrt(n)), n))
-        c = np.vstack([np.zeros((1, sc.shape[1])), np.cumsum(sc, axis=0)])
-        windows = c[w:] - c[:-w]                       # the score summed over each run of w nodes
-        S[np.ix_(cols, cols)] += windows.T @ windows * (n / (w * windows.shape[0]))
+    S = score_covariance(system)           # the rig's fit's batch means (identification._shooting_covariance)
     V = Hinv[:nh] @ S @ Hinv[:, :nh]
     with np.errstate(invalid="ignore", divide="ignore"):
         r = np.diag(V) / (s2 * np.diag(Hinv)[:nh])

@@ -90,13 +90,17 @@ def full_information(trial: Trial | str | os.PathLike[str], calibration: Calibra
     ------
     DataError
         ``frames`` not frame indices of the log; the log or calibration refused by
-        :func:`mhe.estimate` (its pre-flight check runs on the first cut only: the
-        others are the same data).
+        :func:`mhe.estimate` (its pre-flight check runs once, on the whole log: the
+        cuts are the same data).
     """
-    from .estimate import _inputs, estimate
+    from .estimate import _inputs, estimate, slider_marker_name
+    from .preflight import preflight
 
     log_trial, cal, rig_obj = _inputs(trial, calibration, rig, marker)   # paths read once, not per cut
     k = _frames(frames, log_trial.n_frames, log_trial.source)
+    # the pre-flight check on the whole log once (a short first cut would be judged on a few frames);
+    # the cuts are the same data
+    preflight(log_trial, cal, marker=slider_marker_name(log_trial, cal, rig_obj, marker))
     bar = Progress.of(progress, "full-information", log, unit="frames")
     rows: list[np.ndarray] = []
     stds: list[np.ndarray] = []
@@ -104,8 +108,7 @@ def full_information(trial: Trial | str | os.PathLike[str], calibration: Calibra
     t = log_trial.time_s
     for i, kk in enumerate(k):
         cut = log_trial.select(stop_s=float(t[kk]))
-        res = estimate(cut, cal, method="smoother", rig=rig_obj, marker=marker, progress=False,
-                       check=(i == 0))
+        res = estimate(cut, cal, method="smoother", rig=rig_obj, marker=marker, progress=False, check=False)
         rows.append(res.x[-1])
         stds.append(res.x_std[-1])
         names = res.state_names

@@ -44,16 +44,17 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.integrate import solve_ivp
 
 from ._usermodel_derive import Pieces
 from .errors import SolverError
 from .kernels import Kernel
+from .nonsmooth import solve_mode
 from .status import Outcome, Status
 
 __all__ = ["Segments", "run_modes", "step_frequency"]
 
-_METHOD = "DOP853"
+#: How a failed integration is named (:func:`pendulum_rig.nonsmooth.solve_mode`).
+_WHAT = "user simulation: the integration"
 # Largest step, in units of 1 / omega (nonsmooth.py's _MAX_STEP): a velocity's zeros are pi / omega
 # apart, six steps, so that an event is never hidden between two step ends.
 _MAX_STEP = 0.5
@@ -247,16 +248,6 @@ def step_frequency(pieces: Pieces, states: list[np.ndarray], u: np.ndarray, p: n
     return omega if np.isfinite(omega) else 0.0
 
 
-def _solve(rhs: Callable[[float, np.ndarray], np.ndarray], t0: float, t1: float, y0: np.ndarray,
-           events: list[_Event] | None, rtol: float, atol: np.ndarray, max_step: float) -> Any:  # scipy's OdeResult
-    sol = solve_ivp(rhs, (t0, t1), y0, method=_METHOD, events=events, dense_output=True,
-                    rtol=rtol, atol=atol, max_step=max_step)
-    if sol.status == -1:
-        raise SolverError(f"user simulation: the integration failed at t = {sol.t[-1]:.9g} s: {sol.message}",
-                          Status(Outcome.FAILED, solver=_METHOD, detail=str(sol.message)))
-    return sol
-
-
 def _initial_modes(system: _System, t0: float, y: np.ndarray) -> tuple[int, ...]:
     """Slipping the way a moving coordinate moves; a resting one stuck unless its holding force exceeds the bound."""
     modes = [int(np.sign(y[2 * i + 1])) for i in system.idx]
@@ -303,12 +294,12 @@ def run_modes(pieces: Pieces, n: int, p: np.ndarray, inputs: Callable[[float], n
         t_start, y_start = tc, y.copy()
         if nudge:                         # the last segment ended where it began: step over it without events
             t_n = min(tc + tiny, t_end)
-            sol = _solve(rhs, tc, t_n, y, None, rtol, atol, max_step)
+            sol = solve_mode(rhs, tc, t_n, y, None, rtol, atol, max_step, what=_WHAT)
             fill(sol.sol, t_n, modes, sigma, y_start)
             if t_n >= t_end:
                 break
             tc, y = t_n, sol.y[:, -1].copy()
-        sol = _solve(rhs, tc, t_end, y, events or None, rtol, atol, max_step)
+        sol = solve_mode(rhs, tc, t_end, y, events or None, rtol, atol, max_step, what=_WHAT)
         if sol.status != 1:               # reached the last sample
             fill(sol.sol, t_end, modes, sigma, y_start)
             break

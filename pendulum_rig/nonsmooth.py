@@ -434,12 +434,33 @@ def _decide(system: _CoupledSystem | _SliderSystem, y: _State) -> int:
     return _sign(F)
 
 
-def _solve(rhs: _Rhs, t0: float, t1: float, y0: np.ndarray, events: list[_Event] | None, rtol: float, atol: float,
-           max_step: float) -> Any:  # scipy's OdeResult
+def check_times(time_s: ArrayLike) -> np.ndarray:
+    """``time_s`` as a float array: 1-D, at least one finite time, strictly increasing (DataError otherwise).
+
+    Also the user-model simulator's check (:mod:`pendulum_rig.usersim`).
+    """
+    t = np.asarray(time_s, dtype=float)
+    if t.ndim != 1 or t.size < 1 or not np.all(np.isfinite(t)):
+        raise DataError(None, "time_s", "a 1-D array of at least one finite time", f"shape {t.shape}")
+    dt = np.diff(t)
+    if np.any(dt <= 0):
+        i = int(np.argmax(dt <= 0))
+        raise DataError(None, "time_s", "strictly increasing times", f"time_s[{i + 1}] <= time_s[{i}]")
+    return t
+
+
+def solve_mode(rhs: Callable[[float, np.ndarray], Any], t0: float, t1: float, y0: np.ndarray,
+               events: list[_Event] | None, rtol: float, atol: float | np.ndarray, max_step: float, *,
+               what: str = "non-smooth integration") -> Any:  # scipy's OdeResult
+    """One smooth mode integrated by DOP853 with dense output up to its first terminal event.
+
+    A failed integration is a SolverError, ``what`` naming it; ``rhs`` may return a list or an
+    array. Also the user-model simulator's (:mod:`pendulum_rig._usersim_modes`).
+    """
     sol = solve_ivp(rhs, (t0, t1), y0, method=_METHOD, events=events, dense_output=True,
                     rtol=rtol, atol=atol, max_step=max_step)
     if sol.status == -1:
-        raise SolverError(f"non-smooth integration failed at t = {sol.t[-1]:.9g} s: {sol.message}",
+        raise SolverError(f"{what} failed at t = {sol.t[-1]:.9g} s: {sol.message}",
                           Status(Outcome.FAILED, solver=_METHOD, detail=str(sol.message)))
     return sol
 
@@ -489,12 +510,12 @@ def _run_modes(system: _CoupledSystem | _SliderSystem, x0: np.ndarray, t: np.nda
             # the previous segment ended where it began: step over the
             # degenerate start without events so that time advances
             t_n = min(tc + tiny, t_end)
-            sol = _solve(rhs, tc, t_n, z0, None, rtol, atol, max_step)
+            sol = solve_mode(rhs, tc, t_n, z0, None, rtol, atol, max_step)
             fill(sol.sol, t_n, expand, mode == 0)
             if t_n >= t_end:
                 break
             tc, z0 = t_n, sol.y[:, -1]
-        sol = _solve(rhs, tc, t_end, z0, events, rtol, atol, max_step)
+        sol = solve_mode(rhs, tc, t_end, z0, events, rtol, atol, max_step)
         if sol.status != 1:  # reached the last sample
             fill(sol.sol, t_end, expand, mode == 0)
             break
@@ -579,13 +600,7 @@ def simulate_nonsmooth(kind: str, x0: ArrayLike, phys: PhysicalParameters, time_
         raise DataError(None, "x0", f"{n} values {NONSMOOTH_COLUMNS[kind]}", f"{x0.size} values")
     if not np.all(np.isfinite(x0)):
         raise DataError(None, "x0", "finite values", repr(x0.tolist()))
-    t = np.asarray(time_s, dtype=float)
-    if t.ndim != 1 or t.size < 1 or not np.all(np.isfinite(t)):
-        raise DataError(None, "time_s", "a 1-D array of at least one finite time", f"shape {t.shape}")
-    dt = np.diff(t)
-    if np.any(dt <= 0):
-        i = int(np.argmax(dt <= 0))
-        raise DataError(None, "time_s", "strictly increasing times", f"time_s[{i + 1}] <= time_s[{i}]")
+    t = check_times(time_s)
     for name, tol in (("rtol", rtol), ("atol", atol)):
         if not (isinstance(tol, (int, float)) and math.isfinite(tol) and tol > 0):
             raise DataError(None, name, "a positive finite tolerance", repr(tol))
@@ -604,7 +619,7 @@ def simulate_nonsmooth(kind: str, x0: ArrayLike, phys: PhysicalParameters, time_
         if t.size == 1:
             states = x0[None, :].copy()
         else:
-            sol = _solve(rhs, float(t[0]), float(t[-1]), x0, None, rtol, atol, _MAX_STEP / c.omega_s)
+            sol = solve_mode(rhs, float(t[0]), float(t[-1]), x0, None, rtol, atol, _MAX_STEP / c.omega_s)
             states = np.asarray(sol.sol(t)).T
             states[0] = x0
         return NonsmoothResult(kind, t.copy(), states, np.zeros(t.size, dtype=bool), 0)

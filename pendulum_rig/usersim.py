@@ -42,6 +42,7 @@ from ._usersim_modes import run_modes, step_frequency
 from .c3d import write_c3d
 from .csvfiles import write_csv
 from .errors import DataError, name_list
+from .nonsmooth import check_times
 from .trc import write_trc
 from .usermodel import UserModel, _parameter_vector
 
@@ -107,17 +108,6 @@ class UserSimResult:
         for j, name in enumerate(self.coulomb_coordinates):
             frame[f"mode_{name}"] = self.modes[:, j]
         return frame
-
-
-def _check_time(time_s: ArrayLike) -> np.ndarray:
-    t = np.asarray(time_s, dtype=float)
-    if t.ndim != 1 or t.size < 1 or not np.all(np.isfinite(t)):
-        raise DataError(None, "time_s", "a 1-D array of at least one finite time", f"shape {t.shape}")
-    dt = np.diff(t)
-    if np.any(dt <= 0):
-        i = int(np.argmax(dt <= 0))
-        raise DataError(None, "time_s", "strictly increasing times", f"time_s[{i + 1}] <= time_s[{i}]")
-    return t
 
 
 def _check_x0(model: UserModel, x0: ArrayLike | None) -> np.ndarray:
@@ -226,7 +216,7 @@ def simulate_user(model: UserModel, time_s: ArrayLike, *, x0: ArrayLike | None =
     twice = sorted({c for c in on if on.count(c) > 1})
     if twice:
         raise DataError(model.source, "coulomb", "one Coulomb term per coordinate", f"two on {twice[0]!r}")
-    t = _check_time(time_s)
+    t = check_times(time_s)
     x = _check_x0(model, x0)
     p = _parameter_vector(model, parameters)
     u = _check_inputs(model, inputs, float(t[0]))
