@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import math
 import shlex
 import sys
@@ -45,7 +44,6 @@ __all__ = ["add_simulate_arguments", "simulate_user_rig", "identify_user_rig", "
 START_SCALES = 10.0
 #: The simulated files in ``--out`` (the model file's copy keeps its name).
 _FILES = ("calibration.c3d", "log.c3d", "rig.toml", "truth.json")
-log = logging.getLogger(__name__)
 
 
 def _read_params(path: Path, names: tuple[str, ...]) -> dict[str, float]:
