@@ -235,26 +235,27 @@ def solver_interrupts(*, solver: bool = True) -> Iterator[None]:
         return
     hit: list[BaseException] = []
     installed: dict[int, tuple[Any, Any]] = {}
-    for s in INTERRUPT_SIGNALS:
-        previous = signal.getsignal(s)
-        if callable(previous):
-            # not SIG_IGN (a background job), SIG_DFL or None: Python never sees the signal
-            handler = _keeping(previous, hit)
-            signal.signal(s, handler)
-            installed[s] = (previous, handler)
-    if not installed:
-        yield
-        return
     stderr = sys.stderr
-    if solver:
-        sys.stderr = _DropInterruptWarning(stderr)
+    wrapped: _DropInterruptWarning | None = None
+    # everything is set up inside the try: a signal landing between installing a handler and the block
+    # (the handler raises at once) still finds the finally that takes it down again, and the stderr filter
     try:
+        for s in INTERRUPT_SIGNALS:
+            previous = signal.getsignal(s)
+            if callable(previous):
+                # not SIG_IGN (a background job), SIG_DFL or None: Python never sees the signal
+                handler = _keeping(previous, hit)
+                installed[s] = (previous, handler)     # recorded first: the finally restores what it finds
+                signal.signal(s, handler)
+        if installed and solver:
+            wrapped = _DropInterruptWarning(stderr)
+            sys.stderr = wrapped
         yield
     finally:
         for s, (previous, handler) in installed.items():
             if signal.getsignal(s) is handler:   # (a handler may have replaced itself: that change stays)
                 signal.signal(s, previous)
-        if solver:
+        if wrapped is not None:
             sys.stderr.flush()
             sys.stderr = stderr
     if hit:

@@ -715,3 +715,24 @@ def test_unknown_keywords_raise(tmp_path):
         check_parameter_value("mu", 0.1, path="x")
     with pytest.raises(TypeError):
         output_files(None, plots=True)
+
+
+def test_a_signal_landing_while_the_handlers_are_set_up_leaves_nothing_installed(monkeypatch):
+    """An interruption between installing solver_interrupts' handlers and its block (the handler raises
+    at once) must still take them down and leave stderr as it was (it once left both behind: the next
+    test on that worker then failed on a closed stream)."""
+    import sys
+
+    from pendulum_rig import interrupt
+
+    def interrupted(stream):
+        raise KeyboardInterrupt    # as if SIGINT arrived right after the handlers went in
+
+    before = {s: signal.getsignal(s) for s in interrupt.INTERRUPT_SIGNALS}
+    stderr = sys.stderr
+    monkeypatch.setattr(interrupt, "_DropInterruptWarning", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        with interrupt.solver_interrupts():
+            pytest.fail("the block must not run")
+    assert {s: signal.getsignal(s) for s in interrupt.INTERRUPT_SIGNALS} == before
+    assert sys.stderr is stderr
